@@ -1,0 +1,689 @@
+//! The bus: every quadstate process opens its iceoryx2 services through this crate.
+//!
+//! Contract:
+//! - **One place for names and QoS.** [`topics`] lists every service with its payload type and
+//!   QoS; nothing else in the project spells a service name.
+//! - **Isolation.** A [`Namespace`] maps to its own iceoryx2 file prefix (`iox2_qs_<ns>_`) and
+//!   root path (`/tmp/iceoryx2/quadstate/<ns>/`), built in code from `Config::default()` (no
+//!   config-file lookup), so two deployments or two tests on one machine never see each other.
+//! - **No publisher ever blocks.** Every service is created with safe overflow (a full
+//!   subscriber buffer overwrites its oldest sample) and every publisher discards rather than
+//!   retries.
+//! - **Dead nodes are swept.** [`Bus::sweep_dead_nodes`] removes the stale resources of
+//!   processes that died without cleaning up; consumers call it when an input falls silent.
+//! - **Leftovers.** iceoryx2 never removes its `…global_mgmt` file; [`remove_namespace_leftovers`]
+//!   does, once no node of the namespace is alive (the owner of a namespace calls it).
+//! - Errors are typed per operation ([`BusOpenError`], [`PortError`], [`SendError`]); a process
+//!   maps a setup failure to exit code 3.
+
+use core::fmt::Debug;
+use core::marker::PhantomData;
+use core::time::Duration;
+use std::path::PathBuf;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use quadstate_messages::{Header, Role};
+
+pub use iceoryx2::prelude::ZeroCopySend;
+
+/// A deployment namespace: lowercase letters, digits, `-` and `_`, 1 to 40 characters.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Namespace(String);
+
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+#[error("namespace {0:?} is invalid: use 1 to 40 of a-z, 0-9, '-', '_'")]
+pub struct InvalidNamespace(pub String);
+
+impl Namespace {
+    pub fn new(name: &str) -> Result<Self, InvalidNamespace> {
+        let ok = !name.is_empty()
+            && name.len() <= 40
+            && name
+                .bytes()
+                .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_');
+        if ok {
+            Ok(Self(name.to_string()))
+        } else {
+            Err(InvalidNamespace(name.to_string()))
+        }
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+
+    /// The iceoryx2 file prefix of this namespace (files in /dev/shm start with it).
+    pub fn file_prefix(&self) -> String {
+        format!("iox2_qs_{}_", self.0)
+    }
+
+    /// The iceoryx2 root path of this namespace.
+    pub fn root_path(&self) -> PathBuf {
+        PathBuf::from(format!("/tmp/iceoryx2/quadstate/{}/", self.0))
+    }
+
+    /// The iceoryx2 configuration of this namespace, built in code.
+    pub fn iceoryx2_config(&self) -> Result<Config, InvalidNamespace> {
+        let mut config = Config::default();
+        let prefix = FileName::new(self.file_prefix().as_bytes())
+            .map_err(|_| InvalidNamespace(self.0.clone()))?;
+        let root = Path::new(self.root_path().to_string_lossy().as_bytes())
+            .map_err(|_| InvalidNamespace(self.0.clone()))?;
+        config.global.prefix = prefix;
+        config.global.set_root_path(&root);
+        Ok(config)
+    }
+}
+
+/// Quality of service of one topic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Qos {
+    /// Samples a subscriber can hold before the oldest is overwritten.
+    pub subscriber_buffer: usize,
+    /// Samples a late-joining subscriber receives on connect.
+    pub history: usize,
+    /// Publishers (2 lets a restarted process connect before the dead one is swept).
+    pub max_publishers: usize,
+    pub max_subscribers: usize,
+    pub max_nodes: usize,
+}
+
+const QOS_STREAM: Qos = Qos {
+    subscriber_buffer: 64,
+    history: 0,
+    max_publishers: 2,
+    max_subscribers: 8,
+    max_nodes: 16,
+};
+
+const QOS_LATEST: Qos = Qos {
+    subscriber_buffer: 8,
+    history: 1,
+    max_publishers: 2,
+    max_subscribers: 8,
+    max_nodes: 16,
+};
+
+/// A topic: a service name, its payload type and its QoS.
+#[derive(Debug)]
+pub struct Topic<P> {
+    name: &'static str,
+    pub qos: Qos,
+    _payload: PhantomData<fn() -> P>,
+}
+
+impl<P> Clone for Topic<P> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<P> Copy for Topic<P> {}
+
+impl<P> Topic<P> {
+    const fn new(name: &'static str, qos: Qos) -> Self {
+        Self {
+            name,
+            qos,
+            _payload: PhantomData,
+        }
+    }
+
+    pub fn name(&self) -> &'static str {
+        self.name
+    }
+}
+
+/// Every service of the process set.
+pub mod topics {
+    use super::*;
+    use quadstate_messages::*;
+
+    pub const IMU: Topic<ImuSample> = Topic::new("imu", QOS_STREAM);
+    pub const MOCAP: Topic<MocapSample> = Topic::new("mocap", QOS_STREAM);
+    pub const LEGS: Topic<LegState> = Topic::new("legs", QOS_STREAM);
+    pub const COMMAND: Topic<LegCommand> = Topic::new("command", QOS_STREAM);
+    pub const ESTIMATE: Topic<StateEstimate> = Topic::new("estimate", QOS_STREAM);
+    pub const SIM_TRUTH: Topic<SimTruth> = Topic::new("sim/truth", QOS_STREAM);
+    /// Event service the IMU reader notifies after each sample (the estimator's event mode).
+    pub const IMU_EVENT: &str = "imu/event";
+
+    /// `health/<role>`.
+    pub const fn health(role: Role) -> Topic<Health> {
+        let name = match role {
+            Role::Sim => "health/sim",
+            Role::Imu => "health/imu",
+            Role::Mocap => "health/mocap",
+            Role::Estimator => "health/estimator",
+            Role::Gait => "health/gait",
+        };
+        Topic::new(name, QOS_LATEST)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum BusOpenError {
+    #[error(transparent)]
+    Namespace(#[from] InvalidNamespace),
+    #[error("could not create the iceoryx2 node {node:?}: {detail}")]
+    Node { node: String, detail: String },
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PortError {
+    #[error("could not open service {service:?}: {detail}")]
+    Service { service: String, detail: String },
+    #[error("could not create a {kind} on {service:?}: {detail}")]
+    Port {
+        kind: &'static str,
+        service: String,
+        detail: String,
+    },
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SendError {
+    #[error("could not loan a sample on {service:?}: {detail}")]
+    Loan { service: &'static str, detail: String },
+    #[error("could not send on {service:?}: {detail}")]
+    Send { service: &'static str, detail: String },
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("could not receive on {service:?}: {detail}")]
+pub struct ReceiveError {
+    pub service: &'static str,
+    pub detail: String,
+}
+
+/// A process's connection to the bus: one iceoryx2 node in one namespace.
+pub struct Bus {
+    node: Node<ipc::Service>,
+    namespace: Namespace,
+    config: Config,
+}
+
+impl Debug for Bus {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Bus")
+            .field("namespace", &self.namespace)
+            .finish()
+    }
+}
+
+/// Sets iceoryx2's own log level to warnings (its default is chatty; real-time processes
+/// must not print on their loop).
+pub fn quiet_iceoryx2_logs() {
+    set_log_level(LogLevel::Warn);
+}
+
+impl Bus {
+    /// Opens a node named `quadstate-<role>` (or `node_name`) in the namespace.
+    pub fn open(namespace: &Namespace, node_name: &str) -> Result<Self, BusOpenError> {
+        let config = namespace.iceoryx2_config()?;
+        let name = NodeName::new(node_name).map_err(|e| BusOpenError::Node {
+            node: node_name.to_string(),
+            detail: format!("{e:?}"),
+        })?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&config)
+            // The processes handle SIGINT/SIGTERM themselves.
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| BusOpenError::Node {
+                node: node_name.to_string(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(Self {
+            node,
+            namespace: namespace.clone(),
+            config,
+        })
+    }
+
+    pub fn for_role(namespace: &Namespace, role: Role) -> Result<Self, BusOpenError> {
+        Self::open(namespace, &format!("quadstate-{}", role.name()))
+    }
+
+    pub fn namespace(&self) -> &Namespace {
+        &self.namespace
+    }
+
+    fn service<P: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        topic: Topic<P>,
+    ) -> Result<PortFactory<ipc::Service, P, ()>, PortError> {
+        let name = ServiceName::new(topic.name).map_err(|e| PortError::Service {
+            service: topic.name.to_string(),
+            detail: format!("{e:?}"),
+        })?;
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<P>()
+            .enable_safe_overflow(true)
+            .subscriber_max_buffer_size(topic.qos.subscriber_buffer)
+            .history_size(topic.qos.history)
+            .max_publishers(topic.qos.max_publishers)
+            .max_subscribers(topic.qos.max_subscribers)
+            .max_nodes(topic.qos.max_nodes)
+            .open_or_create()
+            .map_err(|e| PortError::Service {
+                service: topic.name.to_string(),
+                detail: format!("{e:?}"),
+            })
+    }
+
+    pub fn publisher<P: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        topic: Topic<P>,
+    ) -> Result<Pub<P>, PortError> {
+        let service = self.service(topic)?;
+        let publisher = service
+            .publisher_builder()
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| PortError::Port {
+                kind: "publisher",
+                service: topic.name.to_string(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(Pub {
+            publisher,
+            _service: service,
+            name: topic.name,
+            seq: 0,
+        })
+    }
+
+    pub fn subscriber<P: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        topic: Topic<P>,
+    ) -> Result<Sub<P>, PortError> {
+        let service = self.service(topic)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(topic.qos.subscriber_buffer)
+            .create()
+            .map_err(|e| PortError::Port {
+                kind: "subscriber",
+                service: topic.name.to_string(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(Sub {
+            subscriber,
+            _service: service,
+            name: topic.name,
+        })
+    }
+
+    fn event_service(
+        &self,
+        name: &'static str,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, PortError> {
+        let service_name = ServiceName::new(name).map_err(|e| PortError::Service {
+            service: name.to_string(),
+            detail: format!("{e:?}"),
+        })?;
+        self.node
+            .service_builder(&service_name)
+            .event()
+            .max_notifiers(4)
+            .max_listeners(8)
+            .max_nodes(16)
+            .open_or_create()
+            .map_err(|e| PortError::Service {
+                service: name.to_string(),
+                detail: format!("{e:?}"),
+            })
+    }
+
+    pub fn notifier(&self, name: &'static str) -> Result<Notify, PortError> {
+        let service = self.event_service(name)?;
+        let notifier = service
+            .notifier_builder()
+            .create()
+            .map_err(|e| PortError::Port {
+                kind: "notifier",
+                service: name.to_string(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(Notify { notifier })
+    }
+
+    pub fn listener(&self, name: &'static str) -> Result<Listen, PortError> {
+        let service = self.event_service(name)?;
+        let listener = service
+            .listener_builder()
+            .create()
+            .map_err(|e| PortError::Port {
+                kind: "listener",
+                service: name.to_string(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(Listen { listener })
+    }
+
+    /// Removes the stale resources of every dead node of the namespace; returns how many
+    /// nodes were cleaned up.
+    pub fn sweep_dead_nodes(&self) -> u64 {
+        self.node.try_cleanup_dead_nodes().cleanups
+    }
+
+    /// Nodes of the namespace: (alive, dead).
+    pub fn count_nodes(&self) -> (usize, usize) {
+        count_nodes_in(&self.config)
+    }
+}
+
+fn count_nodes_in(config: &Config) -> (usize, usize) {
+    let mut alive = 0;
+    let mut dead = 0;
+    let _ = Node::<ipc::Service>::list(config, |state| {
+        match state {
+            NodeState::Alive(_) => alive += 1,
+            NodeState::Dead(_) => dead += 1,
+            _ => {}
+        }
+        CallbackProgression::Continue
+    });
+    (alive, dead)
+}
+
+/// Nodes of a namespace: (alive, dead), without opening a node of one's own.
+pub fn count_nodes(namespace: &Namespace) -> Result<(usize, usize), InvalidNamespace> {
+    Ok(count_nodes_in(&namespace.iceoryx2_config()?))
+}
+
+/// Removes the stale resources of the namespace's dead nodes without opening a node.
+pub fn sweep_dead_nodes(namespace: &Namespace) -> Result<u64, InvalidNamespace> {
+    let config = namespace.iceoryx2_config()?;
+    let mut cleaned = 0;
+    let _ = Node::<ipc::Service>::list(&config, |state| {
+        if let NodeState::Dead(view) = state {
+            if view.try_remove_stale_resources().is_ok() {
+                cleaned += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    Ok(cleaned)
+}
+
+/// Files in /dev/shm that belong to the namespace.
+pub fn shm_files(namespace: &Namespace) -> Vec<PathBuf> {
+    let prefix = namespace.file_prefix();
+    let Ok(dir) = std::fs::read_dir("/dev/shm") else {
+        return Vec::new();
+    };
+    let mut files: Vec<PathBuf> = dir
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|e| e.path())
+        .collect();
+    files.sort();
+    files
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LeftoverRemovalError {
+    #[error(transparent)]
+    Namespace(#[from] InvalidNamespace),
+    #[error("{alive} node(s) of namespace {namespace:?} are still alive")]
+    NodesAlive { namespace: String, alive: usize },
+}
+
+/// Once no node of the namespace is alive: sweeps dead nodes, then removes what iceoryx2
+/// leaves behind (the `…global_mgmt` file and any file of the namespace in /dev/shm, and the
+/// namespace's root directory). Returns the number of /dev/shm files removed.
+pub fn remove_namespace_leftovers(namespace: &Namespace) -> Result<usize, LeftoverRemovalError> {
+    sweep_dead_nodes(namespace)?;
+    let (alive, _) = count_nodes(namespace)?;
+    if alive > 0 {
+        return Err(LeftoverRemovalError::NodesAlive {
+            namespace: namespace.as_str().to_string(),
+            alive,
+        });
+    }
+    let mut removed = 0;
+    for file in shm_files(namespace) {
+        if std::fs::remove_file(&file).is_ok() {
+            removed += 1;
+        }
+    }
+    let _ = std::fs::remove_dir_all(namespace.root_path());
+    Ok(removed)
+}
+
+/// A publisher of one topic; stamps the header (`seq`, `sent_ns`) of every sample.
+pub struct Pub<P: Debug + ZeroCopySend + Copy + 'static> {
+    publisher: Publisher<ipc::Service, P, ()>,
+    _service: PortFactory<ipc::Service, P, ()>,
+    name: &'static str,
+    seq: u64,
+}
+
+/// Samples whose header the bus writes.
+pub trait Stamped {
+    fn header_mut(&mut self) -> &mut Header;
+    fn header(&self) -> &Header;
+}
+
+macro_rules! stamped {
+    ($($t:ty),*) => {$(
+        impl Stamped for $t {
+            fn header_mut(&mut self) -> &mut Header { &mut self.header }
+            fn header(&self) -> &Header { &self.header }
+        }
+    )*};
+}
+stamped!(
+    quadstate_messages::ImuSample,
+    quadstate_messages::MocapSample,
+    quadstate_messages::LegState,
+    quadstate_messages::LegCommand,
+    quadstate_messages::StateEstimate,
+    quadstate_messages::Health,
+    quadstate_messages::SimTruth
+);
+
+impl<P: Debug + ZeroCopySend + Copy + Stamped + 'static> Pub<P> {
+    /// Writes `value` into a loaned shared-memory sample with the next `seq` and `sent_ns`,
+    /// and sends it. Never blocks. Returns the sequence number used.
+    pub fn publish(&mut self, mut value: P, sent_ns: u64) -> Result<u64, SendError> {
+        self.seq += 1;
+        let header = value.header_mut();
+        header.seq = self.seq;
+        header.sent_ns = sent_ns;
+        let sample = self.publisher.loan_uninit().map_err(|e| SendError::Loan {
+            service: self.name,
+            detail: format!("{e:?}"),
+        })?;
+        let sample = sample.write_payload(value);
+        sample.send().map_err(|e| SendError::Send {
+            service: self.name,
+            detail: format!("{e:?}"),
+        })?;
+        Ok(self.seq)
+    }
+
+    /// Like [`Pub::publish`], but stamps `sent_ns` from `clock` at the last moment, after the
+    /// loan, so the stamp is as close to the send as possible.
+    pub fn publish_now(&mut self, mut value: P, clock: impl Fn() -> u64) -> Result<u64, SendError> {
+        self.seq += 1;
+        let sample = self.publisher.loan_uninit().map_err(|e| SendError::Loan {
+            service: self.name,
+            detail: format!("{e:?}"),
+        })?;
+        let header = value.header_mut();
+        header.seq = self.seq;
+        header.sent_ns = clock();
+        let sample = sample.write_payload(value);
+        sample.send().map_err(|e| SendError::Send {
+            service: self.name,
+            detail: format!("{e:?}"),
+        })?;
+        Ok(self.seq)
+    }
+
+    pub fn last_seq(&self) -> u64 {
+        self.seq
+    }
+}
+
+/// A subscriber of one topic.
+pub struct Sub<P: Debug + ZeroCopySend + Copy + 'static> {
+    subscriber: Subscriber<ipc::Service, P, ()>,
+    _service: PortFactory<ipc::Service, P, ()>,
+    name: &'static str,
+}
+
+impl<P: Debug + ZeroCopySend + Copy + 'static> Sub<P> {
+    /// The oldest sample not yet received, copied out of shared memory.
+    pub fn receive(&self) -> Result<Option<P>, ReceiveError> {
+        match self.subscriber.receive() {
+            Ok(Some(sample)) => Ok(Some(*sample.payload())),
+            Ok(None) => Ok(None),
+            Err(e) => Err(ReceiveError {
+                service: self.name,
+                detail: format!("{e:?}"),
+            }),
+        }
+    }
+
+    /// Drains the buffer; returns the newest sample and how many were drained.
+    pub fn latest(&self) -> Result<(Option<P>, usize), ReceiveError> {
+        let mut newest = None;
+        let mut n = 0;
+        while let Some(s) = self.receive()? {
+            newest = Some(s);
+            n += 1;
+        }
+        Ok((newest, n))
+    }
+}
+
+/// An event notifier (wakes listeners).
+pub struct Notify {
+    notifier: Notifier<ipc::Service>,
+}
+
+impl Notify {
+    pub fn notify(&self) -> bool {
+        self.notifier.notify().is_ok()
+    }
+}
+
+/// An event listener.
+pub struct Listen {
+    listener: Listener<ipc::Service>,
+}
+
+impl Listen {
+    /// Waits up to `timeout` for a notification; returns whether one arrived.
+    pub fn wait(&self, timeout: Duration) -> bool {
+        let mut woke = false;
+        let _ = self.listener.timed_wait(|_| woke = true, timeout);
+        woke
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use quadstate_messages::ImuSample;
+
+    fn unique_namespace(tag: &str) -> Namespace {
+        Namespace::new(&format!("t-{tag}-{}", std::process::id())).unwrap()
+    }
+
+    #[test]
+    fn namespaces_reject_characters_that_could_escape_the_prefix() {
+        assert!(Namespace::new("lab-1_a").is_ok());
+        assert!(Namespace::new("").is_err());
+        assert!(Namespace::new("../x").is_err());
+        assert!(Namespace::new("Upper").is_err());
+        assert!(Namespace::new(&"a".repeat(41)).is_err());
+    }
+
+    #[test]
+    fn a_sample_published_is_received_with_its_header_stamped() {
+        let ns = unique_namespace("pubsub");
+        {
+            let bus = Bus::open(&ns, "test-node").unwrap();
+            let mut publisher = bus.publisher(topics::IMU).unwrap();
+            let subscriber = bus.subscriber(topics::IMU).unwrap();
+            let mut s = ImuSample::default();
+            s.header.stamp_ns = 42;
+            s.gyro_radps = [1.0, 2.0, 3.0];
+            publisher.publish(s, 99).unwrap();
+            publisher.publish(s, 100).unwrap();
+            let first = subscriber.receive().unwrap().unwrap();
+            assert_eq!(first.header.seq, 1);
+            assert_eq!(first.header.stamp_ns, 42);
+            assert_eq!(first.header.sent_ns, 99);
+            assert_eq!(first.gyro_radps, [1.0, 2.0, 3.0]);
+            let (newest, n) = subscriber.latest().unwrap();
+            assert_eq!(n, 1);
+            assert_eq!(newest.unwrap().header.seq, 2);
+        }
+        remove_namespace_leftovers(&ns).unwrap();
+        assert!(shm_files(&ns).is_empty());
+    }
+
+    #[test]
+    fn a_publisher_never_blocks_when_a_subscriber_does_not_read() {
+        let ns = unique_namespace("overflow");
+        {
+            let bus = Bus::open(&ns, "test-node").unwrap();
+            let mut publisher = bus.publisher(topics::IMU).unwrap();
+            let subscriber = bus.subscriber(topics::IMU).unwrap();
+            let n = topics::IMU.qos.subscriber_buffer as u64 * 4;
+            for i in 0..n {
+                publisher.publish(ImuSample::default(), i).unwrap();
+            }
+            // The oldest were overwritten: the first one left is a late one.
+            let first = subscriber.receive().unwrap().unwrap();
+            assert!(first.header.seq > n - topics::IMU.qos.subscriber_buffer as u64 - 1);
+        }
+        remove_namespace_leftovers(&ns).unwrap();
+    }
+
+    #[test]
+    fn two_namespaces_do_not_see_each_other() {
+        let a = unique_namespace("iso-a");
+        let b = unique_namespace("iso-b");
+        {
+            let bus_a = Bus::open(&a, "a").unwrap();
+            let bus_b = Bus::open(&b, "b").unwrap();
+            let mut pa = bus_a.publisher(topics::IMU).unwrap();
+            let sb = bus_b.subscriber(topics::IMU).unwrap();
+            pa.publish(ImuSample::default(), 1).unwrap();
+            assert!(sb.receive().unwrap().is_none());
+        }
+        remove_namespace_leftovers(&a).unwrap();
+        remove_namespace_leftovers(&b).unwrap();
+        assert!(shm_files(&a).is_empty() && shm_files(&b).is_empty());
+    }
+
+    #[test]
+    fn leftovers_are_not_removed_while_a_node_is_alive() {
+        let ns = unique_namespace("alive");
+        let bus = Bus::open(&ns, "x").unwrap();
+        let _p = bus.publisher(topics::IMU).unwrap();
+        assert!(matches!(
+            remove_namespace_leftovers(&ns),
+            Err(LeftoverRemovalError::NodesAlive { .. })
+        ));
+        drop(_p);
+        drop(bus);
+        remove_namespace_leftovers(&ns).unwrap();
+        assert!(shm_files(&ns).is_empty());
+    }
+}

@@ -1,0 +1,357 @@
+//! The samples exchanged by the quadstate processes.
+//!
+//! Contract:
+//! - every type is `#[repr(C)]`, `Copy`, [`ZeroCopySend`], holds only fixed-size fields and has
+//!   a versioned type name (`quadstate.ImuSample.v1`). iceoryx2 matches a service on type name,
+//!   size and alignment only, so **any layout change must bump the version** in the name;
+//!   the size of every type is pinned by a compile-time assertion below, which fails the build
+//!   when a field is added without thinking about it.
+//! - every sample starts with [`Header`]: `seq` (+1 per sample per publisher), `stamp_ns`
+//!   (time of validity, CLOCK_MONOTONIC) and `sent_ns` (publish time, CLOCK_MONOTONIC).
+//! - units and frames are in the field names. World frame: x forward, y left, z up, gravity
+//!   −9.80665 m/s² along z. Rotations are unit quaternions `[w, x, y, z]`; `world_from_body`
+//!   maps body-frame vectors into the world frame. The body frame is x forward, y left, z up,
+//!   so a positive pitch (rotation about +y) lowers the nose.
+
+#![no_std]
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Standard gravity, m/s².
+pub const GRAVITY_MPS2: f64 = 9.80665;
+
+/// Maximum number of motion-capture markers carried in one [`MocapSample`].
+pub const MAX_MARKERS: usize = 8;
+
+/// Common header of every sample.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("quadstate.Header.v1")]
+pub struct Header {
+    /// Per-publisher sequence number, +1 per sample.
+    pub seq: u64,
+    /// Time of validity (when the measurement was taken), CLOCK_MONOTONIC ns.
+    pub stamp_ns: u64,
+    /// When the sample was published, CLOCK_MONOTONIC ns.
+    pub sent_ns: u64,
+}
+
+/// Status bits of an [`ImuSample`].
+pub mod imu_flags {
+    /// The sensor reported fresh data for this sample.
+    pub const NEW_DATA: u32 = 1 << 0;
+    /// The sensor raised its error/alarm bit.
+    pub const SENSOR_ERROR: u32 = 1 << 1;
+    /// At least one axis is at the end of its range.
+    pub const SATURATED: u32 = 1 << 2;
+}
+
+/// One IMU sample in the IMU frame (which the calibration maps to the body frame).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("quadstate.ImuSample.v1")]
+pub struct ImuSample {
+    pub header: Header,
+    /// Angular rate, rad/s, IMU frame.
+    pub gyro_radps: [f64; 3],
+    /// Specific force (gravity included: +9.81 on the up axis at rest), m/s², IMU frame.
+    pub accel_mps2: [f64; 3],
+    /// Sensor temperature, °C.
+    pub temperature_c: f64,
+    /// Bits of [`imu_flags`].
+    pub flags: u32,
+    pub _pad: u32,
+}
+
+/// Status bits of a [`MocapSample`].
+pub mod mocap_flags {
+    /// The pose was solved from three or more markers (full 6-DoF pose).
+    pub const FULL_POSE: u32 = 1 << 0;
+    /// The pose came from the two-marker fallback (pitch/yaw only).
+    pub const TWO_MARKER_FALLBACK: u32 = 1 << 1;
+}
+
+/// One motion-capture body pose, already mapped from the camera frame into the world frame.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("quadstate.MocapSample.v1")]
+pub struct MocapSample {
+    pub header: Header,
+    /// Frame number of the camera system.
+    pub frame: u64,
+    /// Body position (the CoM), world frame, m.
+    pub pos_world_m: [f64; 3],
+    /// Body orientation, unit quaternion w, x, y, z.
+    pub world_from_body: [f64; 4],
+    /// RMS residual of the rigid-body fit, m.
+    pub fit_rms_m: f64,
+    /// Markers used in the fit.
+    pub markers_used: u32,
+    /// Bits of [`mocap_flags`].
+    pub flags: u32,
+}
+
+/// Leg pair index: 0 = back, 1 = front.
+pub const LEG_BACK: usize = 0;
+pub const LEG_FRONT: usize = 1;
+
+/// Measured leg data from the gait controller (per leg pair: back, front).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("quadstate.LegState.v1")]
+pub struct LegState {
+    pub header: Header,
+    /// Leg angle relative to the body's −z axis, about +y, rad (positive swings the foot backwards).
+    pub angle_body_rad: [f64; 2],
+    /// Leg length hip to foot, m.
+    pub length_m: [f64; 2],
+    /// Leg length rate, m/s.
+    pub length_rate_mps: [f64; 2],
+    /// Hip torque the controller applied (on the leg, about +y), N·m.
+    pub hip_torque_nm: [f64; 2],
+    /// 1 when the leg pair is in stance.
+    pub contact: [u8; 2],
+    pub _pad: [u8; 6],
+}
+
+/// Actuator command from the gait controller.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("quadstate.LegCommand.v1")]
+pub struct LegCommand {
+    pub header: Header,
+    /// Hip torque on the leg (reaction on the body), about +y, N·m.
+    pub hip_torque_nm: [f64; 2],
+    /// Leg angle target in flight, relative to the body's −z axis, rad.
+    pub angle_target_body_rad: [f64; 2],
+    /// Leg rest-length offset from the free length (thrust actuator), m.
+    pub rest_length_offset_m: [f64; 2],
+    /// 1 while the controller is in its safe behaviour.
+    pub safe_mode: u8,
+    pub _pad: [u8; 7],
+}
+
+/// Flag bits of a [`StateEstimate`].
+pub mod estimate_flags {
+    /// The estimate may be used for control.
+    pub const VALID: u32 = 1 << 0;
+    /// No IMU sample within the input deadline: prediction only.
+    pub const IMU_STALE: u32 = 1 << 1;
+    /// No motion-capture frame within its staleness limit.
+    pub const MOCAP_STALE: u32 = 1 << 2;
+    /// No leg data within its staleness limit.
+    pub const LEGS_STALE: u32 = 1 << 3;
+    /// The filter was re-initialised this cycle.
+    pub const RESET: u32 = 1 << 4;
+    /// A measurement was rejected by the innovation gate this cycle.
+    pub const MEAS_REJECTED: u32 = 1 << 5;
+    /// The filter is still initialising (static alignment).
+    pub const INITIALISING: u32 = 1 << 6;
+    /// Any input stale.
+    pub const DEGRADED: u32 = IMU_STALE | MOCAP_STALE | LEGS_STALE;
+}
+
+/// The estimator's body state, one per IMU sample.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("quadstate.StateEstimate.v1")]
+pub struct StateEstimate {
+    /// `stamp_ns` is the time of validity (the IMU sample's stamp).
+    pub header: Header,
+    pub world_from_body: [f64; 4],
+    pub pos_world_m: [f64; 3],
+    pub vel_world_mps: [f64; 3],
+    /// Angular rate, body frame, bias removed, rad/s.
+    pub gyro_body_radps: [f64; 3],
+    pub gyro_bias_radps: [f64; 3],
+    pub accel_bias_mps2: [f64; 3],
+    /// Error-state covariance diagonal: attitude (rad²), position, velocity, gyro bias, accel bias.
+    pub cov_diag: [f64; 15],
+    /// Sequence numbers of the inputs used: imu, mocap, legs.
+    pub imu_seq: u64,
+    pub mocap_seq: u64,
+    pub legs_seq: u64,
+    /// Time from receiving the IMU sample to publishing this estimate, ns.
+    pub compute_ns: u32,
+    /// Bits of [`estimate_flags`].
+    pub flags: u32,
+    pub resets: u32,
+    pub rejected: u32,
+}
+
+impl StateEstimate {
+    pub fn is_valid(&self) -> bool {
+        self.flags & estimate_flags::VALID != 0
+    }
+}
+
+/// Process roles, used for `health/<role>` and process names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum Role {
+    Sim = 0,
+    Imu = 1,
+    Mocap = 2,
+    Estimator = 3,
+    Gait = 4,
+}
+
+impl Role {
+    pub const ALL: [Role; 5] = [Role::Sim, Role::Imu, Role::Mocap, Role::Estimator, Role::Gait];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Sim => "sim",
+            Role::Imu => "imu",
+            Role::Mocap => "mocap",
+            Role::Estimator => "estimator",
+            Role::Gait => "gait",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Role> {
+        Role::ALL.into_iter().find(|r| r.name() == name)
+    }
+}
+
+/// Process state bits of [`Health`].
+pub mod health_flags {
+    /// The process's main loop is running.
+    pub const RUNNING: u32 = 1 << 0;
+    /// An input is stale.
+    pub const INPUT_STALE: u32 = 1 << 1;
+    /// The gait controller is in its safe behaviour.
+    pub const SAFE_MODE: u32 = 1 << 2;
+    /// The deadline contract is being broken.
+    pub const DEADLINE_TROUBLE: u32 = 1 << 3;
+}
+
+/// Health of one process, 10 Hz and on every change.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("quadstate.Health.v1")]
+pub struct Health {
+    pub header: Header,
+    /// `Role as u8`.
+    pub role: u8,
+    pub _pad: [u8; 3],
+    /// Bits of [`health_flags`].
+    pub flags: u32,
+    /// Main-loop cycles since start.
+    pub cycles: u64,
+    /// Samples published since start (main output).
+    pub published: u64,
+    /// Input samples rejected (bad values, bad stamps, bad sequence numbers) since start.
+    pub rejected_inputs: u64,
+    /// Input deadline misses since start.
+    pub deadline_misses: u64,
+    /// Compute budget overruns since start.
+    pub overruns: u64,
+    /// Dead nodes swept since start.
+    pub dead_nodes_swept: u64,
+    /// Role-specific counters (estimator: resets, gate rejections, sequence gaps, stale events).
+    pub counters: [u64; 4],
+    /// Latency percentiles over the last report window, ns: p50, p99, p999, max.
+    pub latency_ns: [u64; 4],
+    /// Cycle/compute-time percentiles over the last report window, ns: p50, p99, p999, max.
+    pub compute_ns: [u64; 4],
+}
+
+/// Ground-truth of the simulated robot (sim only).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("quadstate.SimTruth.v1")]
+pub struct SimTruth {
+    pub header: Header,
+    pub world_from_body: [f64; 4],
+    pub pos_world_m: [f64; 3],
+    pub vel_world_mps: [f64; 3],
+    pub acc_world_mps2: [f64; 3],
+    /// Angular rate, body frame, rad/s.
+    pub gyro_body_radps: [f64; 3],
+    /// Pitch angle (about +y), rad.
+    pub pitch_rad: f64,
+    /// Foot positions per leg pair, world frame x, z, m.
+    pub foot_world_m: [[f64; 2]; 2],
+    pub contact: [u8; 2],
+    /// 1 when the body touched the ground (a fall).
+    pub fallen: u8,
+    pub _pad: [u8; 5],
+}
+
+// Pin every layout: a change here means a new `.vN` in the type name.
+const _: () = assert!(core::mem::size_of::<Header>() == 24);
+const _: () = assert!(core::mem::size_of::<ImuSample>() == 24 + 48 + 8 + 8);
+const _: () = assert!(core::mem::size_of::<MocapSample>() == 24 + 8 + 24 + 32 + 8 + 8);
+const _: () = assert!(core::mem::size_of::<LegState>() == 24 + 4 * 16 + 8);
+const _: () = assert!(core::mem::size_of::<LegCommand>() == 24 + 3 * 16 + 8);
+const _: () = assert!(core::mem::size_of::<StateEstimate>() == 24 + 32 + 5 * 24 + 120 + 24 + 16);
+const _: () = assert!(core::mem::size_of::<Health>() == 24 + 8 + 6 * 8 + 32 + 32 + 32);
+const _: () = assert!(core::mem::size_of::<SimTruth>() == 24 + 32 + 4 * 24 + 8 + 32 + 8);
+const _: () = assert!(core::mem::align_of::<ImuSample>() == 8);
+const _: () = assert!(core::mem::align_of::<StateEstimate>() == 8);
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use iceoryx2::prelude::ZeroCopySend;
+    use std::string::ToString;
+
+    fn name_of<T: ZeroCopySend>() -> std::string::String {
+        // SAFETY: type_name only reads a static string.
+        unsafe { <T as ZeroCopySend>::type_name() }.to_string()
+    }
+
+    #[test]
+    fn every_sample_type_name_carries_a_version() {
+        let names = [
+            name_of::<Header>(),
+            name_of::<ImuSample>(),
+            name_of::<MocapSample>(),
+            name_of::<LegState>(),
+            name_of::<LegCommand>(),
+            name_of::<StateEstimate>(),
+            name_of::<Health>(),
+            name_of::<SimTruth>(),
+        ];
+        for n in &names {
+            assert!(n.starts_with("quadstate."), "{n}");
+            let version = n.rsplit('.').next().unwrap_or("");
+            assert!(version.starts_with('v') && version[1..].parse::<u32>().is_ok(), "{n}");
+        }
+    }
+
+    #[test]
+    fn every_sample_is_eight_byte_aligned_and_padded_to_a_multiple_of_eight() {
+        fn check<T>() {
+            assert_eq!(core::mem::align_of::<T>(), 8);
+            assert_eq!(core::mem::size_of::<T>() % 8, 0);
+        }
+        check::<Header>();
+        check::<ImuSample>();
+        check::<MocapSample>();
+        check::<LegState>();
+        check::<LegCommand>();
+        check::<StateEstimate>();
+        check::<Health>();
+        check::<SimTruth>();
+    }
+
+    #[test]
+    fn header_is_the_first_field_of_every_sample() {
+        let imu = ImuSample::default();
+        let base = &imu as *const _ as usize;
+        assert_eq!(&imu.header as *const _ as usize, base);
+        let est = StateEstimate::default();
+        assert_eq!(&est.header as *const _ as usize, &est as *const _ as usize);
+    }
+
+    #[test]
+    fn roles_round_trip_through_their_names() {
+        for r in Role::ALL {
+            assert_eq!(Role::from_name(r.name()), Some(r));
+        }
+        assert_eq!(Role::from_name("nope"), None);
+    }
+}
