@@ -107,6 +107,8 @@ pub struct LegState {
     pub length_m: [f64; 2],
     /// Leg length rate, m/s.
     pub length_rate_mps: [f64; 2],
+    /// Leg angle rate relative to the body, rad/s.
+    pub angle_rate_body_radps: [f64; 2],
     /// Hip torque the controller applied (on the leg, about +y), N·m.
     pub hip_torque_nm: [f64; 2],
     /// 1 when the leg pair is in stance.
@@ -273,6 +275,12 @@ pub struct SimTruth {
     pub pitch_rad: f64,
     /// Foot positions per leg pair, world frame x, z, m.
     pub foot_world_m: [[f64; 2]; 2],
+    /// Leg joint readings as the leg's encoders see them: angle relative to the body's −z
+    /// axis (rad), its rate (rad/s), hip-to-foot length (m) and its rate (m/s).
+    pub leg_angle_body_rad: [f64; 2],
+    pub leg_angle_rate_body_radps: [f64; 2],
+    pub leg_length_m: [f64; 2],
+    pub leg_length_rate_mps: [f64; 2],
     pub contact: [u8; 2],
     /// 1 when the body touched the ground (a fall).
     pub fallen: u8,
@@ -283,11 +291,11 @@ pub struct SimTruth {
 const _: () = assert!(core::mem::size_of::<Header>() == 24);
 const _: () = assert!(core::mem::size_of::<ImuSample>() == 24 + 48 + 8 + 8);
 const _: () = assert!(core::mem::size_of::<MocapSample>() == 24 + 8 + 24 + 32 + 8 + 8);
-const _: () = assert!(core::mem::size_of::<LegState>() == 24 + 4 * 16 + 8);
+const _: () = assert!(core::mem::size_of::<LegState>() == 24 + 5 * 16 + 8);
 const _: () = assert!(core::mem::size_of::<LegCommand>() == 24 + 3 * 16 + 8);
 const _: () = assert!(core::mem::size_of::<StateEstimate>() == 24 + 32 + 5 * 24 + 120 + 24 + 16);
 const _: () = assert!(core::mem::size_of::<Health>() == 24 + 8 + 6 * 8 + 32 + 32 + 32);
-const _: () = assert!(core::mem::size_of::<SimTruth>() == 24 + 32 + 4 * 24 + 8 + 32 + 8);
+const _: () = assert!(core::mem::size_of::<SimTruth>() == 24 + 32 + 4 * 24 + 8 + 32 + 4 * 16 + 8);
 const _: () = assert!(core::mem::align_of::<ImuSample>() == 8);
 const _: () = assert!(core::mem::align_of::<StateEstimate>() == 8);
 

@@ -1,1 +1,341 @@
+//! Real-time plumbing shared by every quadstate process.
+//!
+//! Contract:
+//! - Time is CLOCK_MONOTONIC nanoseconds everywhere, read through the [`Clock`] trait so tests
+//!   and replay can drive it ([`ManualClock`]).
+//! - Periodic loops sleep to absolute deadlines ([`Periodic`], `clock_nanosleep` with
+//!   `TIMER_ABSTIME`); a late cycle is counted, never "caught up" in a burst.
+//! - [`setup_realtime`] applies, in this order: memory locking (`mlockall`), stack prefault,
+//!   pinning to one core, `SCHED_FIFO`. Each step that the system refuses is reported in the
+//!   returned [`RtReport`]; whether that is fatal is the caller's decision (config).
+//! - [`DeadlineMonitor`] records into preallocated HdrHistograms: recording never allocates.
+//! - [`exit_code`] is the one table of exit codes of every binary.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+pub mod health;
+pub mod monitor;
+
+pub use monitor::{DeadlineMonitor, Percentiles};
+
+/// Exit codes, the same in every binary.
+pub mod exit_code {
+    /// Clean stop (SIGTERM/SIGINT or end of run).
+    pub const OK: i32 = 0;
+    /// Bad configuration or arguments.
+    pub const CONFIG: i32 = 2;
+    /// The bus could not be set up.
+    pub const BUS: i32 = 3;
+    /// The hardware did not answer.
+    pub const HARDWARE: i32 = 4;
+    /// The deadline contract was broken beyond its configured tolerance.
+    pub const DEADLINE: i32 = 70;
+}
+
+/// A source of CLOCK_MONOTONIC time in nanoseconds.
+pub trait Clock {
+    fn now_ns(&self) -> u64;
+}
+
+/// The host's CLOCK_MONOTONIC.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct MonotonicClock;
+
+/// CLOCK_MONOTONIC now, ns.
+pub fn monotonic_now_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: ts is a valid out-pointer; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+impl Clock for MonotonicClock {
+    fn now_ns(&self) -> u64 {
+        monotonic_now_ns()
+    }
+}
+
+/// A clock the test moves by hand.
+#[derive(Debug, Default)]
+pub struct ManualClock(std::cell::Cell<u64>);
+
+impl ManualClock {
+    pub fn new(start_ns: u64) -> Self {
+        Self(std::cell::Cell::new(start_ns))
+    }
+    pub fn set(&self, t_ns: u64) {
+        self.0.set(t_ns)
+    }
+    pub fn advance(&self, dt_ns: u64) {
+        self.0.set(self.0.get() + dt_ns)
+    }
+}
+
+impl Clock for ManualClock {
+    fn now_ns(&self) -> u64 {
+        self.0.get()
+    }
+}
+
+/// Sleeps until CLOCK_MONOTONIC reaches `deadline_ns` (absolute; immune to wake-up drift).
+pub fn sleep_until_ns(deadline_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
+    };
+    loop {
+        // SAFETY: ts is valid; a null remainder is allowed with TIMER_ABSTIME.
+        let rc = unsafe {
+            libc::clock_nanosleep(
+                libc::CLOCK_MONOTONIC,
+                libc::TIMER_ABSTIME,
+                &ts,
+                std::ptr::null_mut(),
+            )
+        };
+        if rc != libc::EINTR {
+            return;
+        }
+    }
+}
+
+/// A periodic schedule on absolute deadlines.
+#[derive(Debug)]
+pub struct Periodic {
+    period_ns: u64,
+    next_ns: u64,
+    late_cycles: u64,
+}
+
+impl Periodic {
+    pub fn new(start_ns: u64, period_ns: u64) -> Self {
+        Self {
+            period_ns,
+            next_ns: start_ns + period_ns,
+            late_cycles: 0,
+        }
+    }
+
+    /// The deadline the next [`Periodic::wait`] sleeps to.
+    pub fn next_deadline_ns(&self) -> u64 {
+        self.next_ns
+    }
+
+    /// Sleeps to the next deadline and returns it (the nominal time of this cycle). If the
+    /// loop fell more than a period behind, the schedule restarts from now and the skipped
+    /// cycles are counted as late, so the loop never runs a burst to catch up.
+    pub fn wait(&mut self, clock: &impl Clock) -> u64 {
+        let now = clock.now_ns();
+        if now > self.next_ns + self.period_ns {
+            let behind = (now - self.next_ns) / self.period_ns;
+            self.late_cycles += behind;
+            self.next_ns += behind * self.period_ns;
+        }
+        sleep_until_ns(self.next_ns);
+        let this = self.next_ns;
+        self.next_ns += self.period_ns;
+        this
+    }
+
+    pub fn late_cycles(&self) -> u64 {
+        self.late_cycles
+    }
+}
+
+/// SIGINT / SIGTERM as a flag the main loop polls.
+#[derive(Debug, Clone)]
+pub struct Shutdown(Arc<AtomicBool>);
+
+impl Shutdown {
+    /// Registers the handlers. Fails only if the OS refuses a signal handler.
+    pub fn install() -> std::io::Result<Self> {
+        let flag = Arc::new(AtomicBool::new(false));
+        signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&flag))?;
+        signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&flag))?;
+        Ok(Self(flag))
+    }
+
+    /// A flag no signal sets (tests, in-process runs).
+    pub fn manual() -> Self {
+        Self(Arc::new(AtomicBool::new(false)))
+    }
+
+    pub fn requested(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
+
+    pub fn request(&self) {
+        self.0.store(true, Ordering::Relaxed)
+    }
+}
+
+/// Number of CPUs this process may run on.
+pub fn available_cores() -> Vec<usize> {
+    core_affinity::get_core_ids()
+        .unwrap_or_default()
+        .into_iter()
+        .map(|c| c.id)
+        .collect()
+}
+
+/// What to apply to the real-time thread.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RtRequest {
+    /// Core to pin the calling thread to.
+    pub core: Option<usize>,
+    /// SCHED_FIFO priority (1..=99); `None` keeps the default scheduler.
+    pub fifo_priority: Option<i32>,
+    /// `mlockall(MCL_CURRENT | MCL_FUTURE)`.
+    pub lock_memory: bool,
+}
+
+/// What [`setup_realtime`] achieved; each `Err` says why a step was refused.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RtReport {
+    pub memory_locked: Result<bool, String>,
+    pub pinned: Result<Option<usize>, String>,
+    pub fifo: Result<Option<i32>, String>,
+}
+
+impl RtReport {
+    /// Human-readable warnings for every refused step.
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w = Vec::new();
+        if let Err(e) = &self.memory_locked {
+            w.push(format!("memory not locked: {e}"));
+        }
+        if let Err(e) = &self.pinned {
+            w.push(format!("not pinned: {e}"));
+        }
+        if let Err(e) = &self.fifo {
+            w.push(format!("SCHED_FIFO not set: {e}"));
+        }
+        w
+    }
+}
+
+/// Touches `bytes` of stack so the pages are resident before the loop starts.
+#[inline(never)]
+pub fn prefault_stack(bytes: usize) {
+    const CHUNK: usize = 16 * 1024;
+    fn touch(depth: usize) {
+        let mut buf = [0u8; CHUNK];
+        // Keep the buffer alive through the recursion.
+        std::hint::black_box(&mut buf);
+        if depth > 0 {
+            touch(depth - 1);
+        }
+    }
+    touch(bytes / CHUNK);
+}
+
+/// Applies the real-time setup to the calling thread, in the order of the design:
+/// mlockall, stack prefault, pinning, SCHED_FIFO.
+pub fn setup_realtime(req: &RtRequest) -> RtReport {
+    let memory_locked = if req.lock_memory {
+        // SAFETY: plain syscall.
+        let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+        if rc == 0 {
+            Ok(true)
+        } else {
+            Err(std::io::Error::last_os_error().to_string())
+        }
+    } else {
+        Ok(false)
+    };
+    prefault_stack(256 * 1024);
+    let pinned = match req.core {
+        None => Ok(None),
+        Some(core) if !available_cores().contains(&core) => Err(format!(
+            "core {core} is not one this process may run on ({:?})",
+            available_cores()
+        )),
+        Some(core) => {
+            if core_affinity::set_for_current(core_affinity::CoreId { id: core }) {
+                Ok(Some(core))
+            } else {
+                Err(format!("core {core} refused"))
+            }
+        }
+    };
+    let fifo = match req.fifo_priority {
+        None => Ok(None),
+        Some(prio) => {
+            let param = libc::sched_param {
+                sched_priority: prio,
+            };
+            // SAFETY: param is valid; 0 = the calling thread.
+            let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+            if rc == 0 {
+                Ok(Some(prio))
+            } else {
+                Err(std::io::Error::last_os_error().to_string())
+            }
+        }
+    };
+    RtReport {
+        memory_locked,
+        pinned,
+        fifo,
+    }
+}
+
+/// Sets the calling process's name as `ps`/`pgrep` show it (`comm`, 15 bytes max).
+pub fn set_process_name(name: &str) {
+    let mut buf = [0u8; 16];
+    let n = name.len().min(15);
+    buf[..n].copy_from_slice(&name.as_bytes()[..n]);
+    // SAFETY: buf is NUL-terminated and lives for the call.
+    unsafe { libc::prctl(libc::PR_SET_NAME, buf.as_ptr() as libc::c_ulong, 0, 0, 0) };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_periodic_schedule_advances_by_exactly_one_period_per_cycle() {
+        let clock = MonotonicClock;
+        let start = clock.now_ns();
+        let mut p = Periodic::new(start, 1_000_000);
+        let a = p.wait(&clock);
+        let b = p.wait(&clock);
+        assert_eq!(a, start + 1_000_000);
+        assert_eq!(b - a, 1_000_000);
+        assert!(clock.now_ns() >= b);
+    }
+
+    #[test]
+    fn a_periodic_schedule_that_fell_behind_counts_late_cycles_instead_of_bursting() {
+        let clock = MonotonicClock;
+        let start = clock.now_ns() - 10_000_000; // pretend we started 10 ms ago
+        let mut p = Periodic::new(start, 1_000_000);
+        let t = p.wait(&clock);
+        assert!(p.late_cycles() >= 8, "late {}", p.late_cycles());
+        let t2 = p.wait(&clock);
+        assert_eq!(t2 - t, 1_000_000);
+    }
+
+    #[test]
+    fn the_manual_clock_moves_only_when_told() {
+        let c = ManualClock::new(5);
+        assert_eq!(c.now_ns(), 5);
+        c.advance(10);
+        assert_eq!(c.now_ns(), 15);
+    }
+
+    #[test]
+    fn realtime_setup_reports_a_core_that_does_not_exist_as_refused() {
+        let r = setup_realtime(&RtRequest {
+            core: Some(10_000),
+            fifo_priority: None,
+            lock_memory: false,
+        });
+        assert!(r.pinned.is_err());
+        assert_eq!(r.warnings().len(), 1);
+    }
+}
