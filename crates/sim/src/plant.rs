@@ -32,6 +32,8 @@ pub struct PlantParams {
     pub hip_separation_m: f64,
     /// Flight leg-angle servo time constant, s.
     pub leg_servo_tau_s: f64,
+    /// Slew-rate limit of the rest-length (thrust) actuator, m/s.
+    pub thrust_rate_mps: f64,
     /// Integration step, s.
     pub step_s: f64,
     /// Amplitudes of the lateral / roll / yaw disturbance overlay (m, rad, rad).
@@ -50,6 +52,7 @@ impl Default for PlantParams {
             leg_free_length_m: 0.33,
             hip_separation_m: 0.54,
             leg_servo_tau_s: 0.015,
+            thrust_rate_mps: 0.5,
             step_s: 0.0002,
             lateral_amplitude_m: 0.004,
             roll_amplitude_rad: 0.008,
@@ -170,6 +173,8 @@ pub struct Plant {
     s: Sagittal,
     legs: [LegPhase; 2],
     input: [LegInput; 2],
+    /// Actual rest-length offsets (the actuator slews toward the command).
+    offset_m: [f64; 2],
     t_s: f64,
     wobble: [Wobble; 3], // lateral, roll, yaw
     fallen: bool,
@@ -211,6 +216,7 @@ impl Plant {
             },
             legs: [LegPhase::Flight { angle_body_rad: 0.0 }; 2],
             input: [LegInput::default(); 2],
+            offset_m: [0.0; 2],
             t_s: 0.0,
             wobble,
             fallen: false,
@@ -250,7 +256,7 @@ impl Plant {
     }
 
     fn rest_length(&self, i: usize) -> f64 {
-        self.p.leg_free_length_m + self.input[i].rest_length_offset_m
+        self.p.leg_free_length_m + self.offset_m[i]
     }
 
     fn eval_leg(&self, s: &Sagittal, i: usize) -> LegEval {
@@ -441,6 +447,9 @@ impl Plant {
     /// already below the ground (a retracted leg being swung) is not swung into it.
     fn servo_legs(&mut self, h: f64) {
         for i in 0..2 {
+            let max_step = self.p.thrust_rate_mps * h;
+            let want = self.input[i].rest_length_offset_m - self.offset_m[i];
+            self.offset_m[i] += want.clamp(-max_step, max_step);
             if let LegPhase::Flight { angle_body_rad } = self.legs[i] {
                 let target = self.input[i].angle_target_body_rad;
                 let a = angle_body_rad

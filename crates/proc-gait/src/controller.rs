@@ -1,0 +1,357 @@
+//! The bounding controller (pure: no I/O, no clock of its own).
+//!
+//! Event-driven bound: the two leg pairs take turns. While one pair is in stance the other is
+//! retracted (its thrust actuator shortens it) and swung to its touchdown angle; when the
+//! stance pair lifts off, the other pair is extended ("armed") and lands. Three loops, after
+//! Raibert:
+//! - hopping height: the stance pair's thrust during decompression, adapted once per stance
+//!   from the last flight's apex height against `hop_height_m`;
+//! - forward speed: the touchdown angle places the foot at `vx·T_s/2 + k_v·(vx − v_des)`;
+//! - pitch: the stance pair's hip torque is a PD on pitch and pitch rate.
+//!
+//! Feedback comes from the estimator's [`BodyFeedback`]; leg readings from the leg encoders.
+//! Safe behaviour (stale or invalid estimate): both legs extended at rest length, hip torque
+//! holding the legs under the hips — the robot settles standing.
+
+use serde::Deserialize;
+
+/// Controller gains and targets (config section `[gait]`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GaitParams {
+    /// Forward speed target, m/s.
+    pub forward_speed_mps: f64,
+    /// CoM apex height target, m.
+    pub hop_height_m: f64,
+    /// Seconds of standing (estimator alignment) before bounding starts.
+    pub stand_time_s: f64,
+    /// Foot-placement speed gain, s.
+    pub speed_gain_s: f64,
+    /// Apex-height integral gain (thrust m per m of apex error per stance).
+    pub height_gain: f64,
+    /// Nominal thrust, m.
+    pub thrust_nominal_m: f64,
+    pub thrust_max_m: f64,
+    /// Retraction of the waiting pair, m (negative offset).
+    pub retract_m: f64,
+    /// Differential thrust per rad of mean pitch (front pushes more when the nose is down), m/rad.
+    pub pitch_thrust_gain_m_per_rad: f64,
+    /// Time constant of the mean-pitch filter, s.
+    pub pitch_mean_tau_s: f64,
+    /// Stance pitch PD gains, N·m/rad and N·m·s/rad.
+    pub pitch_kp_nm_per_rad: f64,
+    pub pitch_kd_nms_per_rad: f64,
+    /// Hip torque limit, N·m.
+    pub torque_limit_nm: f64,
+    /// Standing leg-angle PD gains (safe posture), N·m/rad and N·m·s/rad.
+    pub stand_kp_nm_per_rad: f64,
+    pub stand_kd_nms_per_rad: f64,
+}
+
+impl Default for GaitParams {
+    fn default() -> Self {
+        Self {
+            forward_speed_mps: 0.5,
+            hop_height_m: 0.36,
+            stand_time_s: 1.5,
+            speed_gain_s: 0.08,
+            height_gain: 0.03,
+            thrust_nominal_m: 0.005,
+            thrust_max_m: 0.03,
+            retract_m: 0.06,
+            pitch_thrust_gain_m_per_rad: 0.15,
+            pitch_mean_tau_s: 0.3,
+            pitch_kp_nm_per_rad: 0.0,
+            pitch_kd_nms_per_rad: 8.0,
+            torque_limit_nm: 40.0,
+            stand_kp_nm_per_rad: 120.0,
+            stand_kd_nms_per_rad: 6.0,
+        }
+    }
+}
+
+/// Body state the controller uses (from the estimate).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct BodyFeedback {
+    pub pitch_rad: f64,
+    pub pitch_rate_radps: f64,
+    pub vel_x_mps: f64,
+    pub height_m: f64,
+    pub vel_z_mps: f64,
+}
+
+/// One leg pair's encoder and contact readings.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LegReading {
+    pub contact: bool,
+    pub angle_body_rad: f64,
+    pub angle_rate_body_radps: f64,
+    pub length_m: f64,
+    pub length_rate_mps: f64,
+}
+
+/// One leg pair's actuator command.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LegOutput {
+    pub hip_torque_nm: f64,
+    pub angle_target_body_rad: f64,
+    pub rest_length_offset_m: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    Stand,
+    Bound,
+    Safe,
+}
+
+/// The controller's state.
+#[derive(Debug, Clone)]
+pub struct Controller {
+    p: GaitParams,
+    leg_free_length_m: f64,
+    mode: Mode,
+    stand_since_s: Option<f64>,
+    /// Leg pair allowed to land next.
+    armed: usize,
+    was_contact: [bool; 2],
+    thrust_m: f64,
+    apex_m: f64,
+    stance_start_s: [f64; 2],
+    stance_duration_s: f64,
+    pitch_mean_rad: f64,
+    last_t_s: f64,
+    pub strides: u64,
+}
+
+impl Controller {
+    pub fn new(p: GaitParams, leg_free_length_m: f64) -> Self {
+        Self {
+            p,
+            leg_free_length_m,
+            mode: Mode::Stand,
+            stand_since_s: None,
+            armed: 0,
+            was_contact: [true, true],
+            thrust_m: p.thrust_nominal_m,
+            apex_m: 0.0,
+            stance_start_s: [0.0; 2],
+            stance_duration_s: 0.11,
+            pitch_mean_rad: 0.0,
+            last_t_s: 0.0,
+            strides: 0,
+        }
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    /// One control cycle at time `t_s`. `feedback` is `None` when the estimate is stale or
+    /// invalid: the controller then goes to its safe behaviour.
+    pub fn step(&mut self, t_s: f64, feedback: Option<&BodyFeedback>, legs: &[LegReading; 2]) -> [LegOutput; 2] {
+        let Some(fb) = feedback else {
+            self.mode = Mode::Safe;
+            self.stand_since_s = None;
+            return self.stand(legs, None);
+        };
+        match self.mode {
+            Mode::Safe | Mode::Stand => {
+                let since = *self.stand_since_s.get_or_insert(t_s);
+                let both_down = legs[0].contact && legs[1].contact;
+                self.mode = Mode::Stand;
+                if both_down && t_s - since >= self.p.stand_time_s {
+                    self.mode = Mode::Bound;
+                    self.armed = 0; // the back pair pushes off first
+                    self.was_contact = [true, true];
+                    self.apex_m = fb.height_m;
+                    self.last_t_s = t_s;
+                    self.pitch_mean_rad = fb.pitch_rad;
+                }
+                if self.mode == Mode::Stand {
+                    return self.stand(legs, Some(fb));
+                }
+                self.bound(t_s, fb, legs)
+            }
+            Mode::Bound => self.bound(t_s, fb, legs),
+        }
+    }
+
+    fn stand(&self, legs: &[LegReading; 2], fb: Option<&BodyFeedback>) -> [LegOutput; 2] {
+        let (pitch, rate) = fb.map_or((0.0, 0.0), |f| (f.pitch_rad, f.pitch_rate_radps));
+        let mut out = [LegOutput::default(); 2];
+        for (o, l) in out.iter_mut().zip(legs) {
+            // Keep each leg under its hip in the world: world angle = body angle + pitch.
+            let world = l.angle_body_rad + pitch;
+            let world_rate = l.angle_rate_body_radps + rate;
+            o.hip_torque_nm = if l.contact {
+                self.limit(-self.p.stand_kp_nm_per_rad * world - self.p.stand_kd_nms_per_rad * world_rate)
+            } else {
+                0.0
+            };
+            o.angle_target_body_rad = -pitch;
+        }
+        out
+    }
+
+    fn limit(&self, tau: f64) -> f64 {
+        tau.clamp(-self.p.torque_limit_nm, self.p.torque_limit_nm)
+    }
+
+    fn bound(&mut self, t_s: f64, fb: &BodyFeedback, legs: &[LegReading; 2]) -> [LegOutput; 2] {
+        self.apex_m = self.apex_m.max(fb.height_m);
+        let dt = (t_s - self.last_t_s).clamp(0.0, 0.05);
+        self.last_t_s = t_s;
+        self.pitch_mean_rad += (fb.pitch_rad - self.pitch_mean_rad) * (dt / self.p.pitch_mean_tau_s).min(1.0);
+        for i in 0..2 {
+            let c = legs[i].contact;
+            if c && !self.was_contact[i] {
+                // Touchdown: adapt the thrust from the apex of the flight just ended.
+                self.stance_start_s[i] = t_s;
+                let err = self.p.hop_height_m - self.apex_m;
+                self.thrust_m = (self.thrust_m + self.p.height_gain * err).clamp(0.0, self.p.thrust_max_m);
+                self.apex_m = fb.height_m;
+            }
+            if !c && self.was_contact[i] {
+                // Lift-off: the other pair lands next.
+                let d = t_s - self.stance_start_s[i];
+                if d > 0.02 && d < 0.5 {
+                    self.stance_duration_s = 0.8 * self.stance_duration_s + 0.2 * d;
+                }
+                self.armed = 1 - i;
+                if i == 1 {
+                    self.strides += 1;
+                }
+            }
+            self.was_contact[i] = c;
+        }
+        let l0 = self.leg_free_length_m;
+        let x_foot = fb.vel_x_mps * self.stance_duration_s / 2.0
+            + self.p.speed_gain_s * (fb.vel_x_mps - self.p.forward_speed_mps);
+        let touchdown_world = -(x_foot / l0).clamp(-0.6, 0.6).asin();
+        let mut out = [LegOutput::default(); 2];
+        for i in 0..2 {
+            let l = &legs[i];
+            let o = &mut out[i];
+            if l.contact {
+                let decompressing = l.length_rate_mps > 0.0;
+                o.rest_length_offset_m = if i != self.armed {
+                    // Not this pair's turn (the other has landed, or this one touched down
+                    // while retracted): stay short and get out of the way.
+                    -self.p.retract_m
+                } else if decompressing {
+                    let side = if i == 1 { 1.0 } else { -1.0 };
+                    (self.thrust_m + side * self.p.pitch_thrust_gain_m_per_rad * self.pitch_mean_rad)
+                        .clamp(0.0, self.p.thrust_max_m)
+                } else {
+                    0.0
+                };
+                o.hip_torque_nm = self.limit(
+                    self.p.pitch_kp_nm_per_rad * fb.pitch_rad + self.p.pitch_kd_nms_per_rad * fb.pitch_rate_radps,
+                );
+                o.angle_target_body_rad = l.angle_body_rad;
+            } else {
+                o.rest_length_offset_m = if i == self.armed { 0.0 } else { -self.p.retract_m };
+                o.angle_target_body_rad = touchdown_world - fb.pitch_rad;
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use quadstate_sim::{LegInput, Plant, PlantParams};
+
+    struct Run {
+        fell_at_s: Option<f64>,
+        strides: u64,
+        mean_speed_mps: f64,
+        mean_apex_m: f64,
+        single_stance_fraction: f64,
+    }
+
+    /// Closed loop on the plant with the truth as feedback (the estimator is tested elsewhere).
+    fn run(seconds: f64) -> Run {
+        let pp = PlantParams::default();
+        let gp = GaitParams::default();
+        let mut plant = Plant::standing(pp, 1);
+        let mut c = Controller::new(gp, pp.leg_free_length_m);
+        let (mut n, mut speed, mut single) = (0.0, 0.0, 0.0);
+        let (mut apex_sum, mut apexes, mut apex, mut prev_vz) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        let steps = (seconds * 1000.0) as usize;
+        for k in 0..steps {
+            let t = plant.truth();
+            if t.fallen {
+                return Run { fell_at_s: Some(t.t_s), strides: c.strides, mean_speed_mps: 0.0, mean_apex_m: 0.0, single_stance_fraction: 0.0 };
+            }
+            let fb = BodyFeedback {
+                pitch_rad: t.pitch_rad,
+                pitch_rate_radps: t.gyro_body_radps.y,
+                vel_x_mps: t.vel_world_mps.x,
+                height_m: t.pos_world_m.z,
+                vel_z_mps: t.vel_world_mps.z,
+            };
+            let legs = [0, 1].map(|i| LegReading {
+                contact: t.contact[i],
+                angle_body_rad: t.leg_angle_body_rad[i],
+                angle_rate_body_radps: t.leg_angle_rate_body_radps[i],
+                length_m: t.leg_length_m[i],
+                length_rate_mps: t.leg_length_rate_mps[i],
+            });
+            let out = c.step(t.t_s, Some(&fb), &legs);
+            plant.set_input(out.map(|o| LegInput {
+                hip_torque_nm: o.hip_torque_nm,
+                angle_target_body_rad: o.angle_target_body_rad,
+                rest_length_offset_m: o.rest_length_offset_m,
+            }));
+            plant.advance(0.001);
+            if k > 5000 {
+                n += 1.0;
+                speed += t.vel_world_mps.x;
+                single += f64::from(u8::from(t.contact[0] ^ t.contact[1]));
+                apex = apex.max(t.pos_world_m.z);
+                if prev_vz > 0.0 && t.vel_world_mps.z <= 0.0 && !t.contact[0] && !t.contact[1] {
+                    apex_sum += apex;
+                    apexes += 1.0;
+                    apex = 0.0;
+                }
+            }
+            prev_vz = t.vel_world_mps.z;
+        }
+        Run {
+            fell_at_s: None,
+            strides: c.strides,
+            mean_speed_mps: speed / n,
+            mean_apex_m: apex_sum / apexes.max(1.0),
+            single_stance_fraction: single / n,
+        }
+    }
+
+    #[test]
+    fn the_controller_keeps_the_plant_bounding_for_thirty_seconds() {
+        let r = run(30.0);
+        assert_eq!(r.fell_at_s, None);
+        // Bounding: the pairs take turns (mostly one pair down at a time) at about 2 Hz.
+        assert!(r.strides > 50, "strides {}", r.strides);
+        assert!(r.single_stance_fraction > 0.3, "single stance {}", r.single_stance_fraction);
+        // Regulated: mean speed and apex near their targets.
+        let gp = GaitParams::default();
+        assert!((r.mean_speed_mps - gp.forward_speed_mps).abs() < 0.2, "speed {}", r.mean_speed_mps);
+        assert!((r.mean_apex_m - gp.hop_height_m).abs() < 0.05, "apex {}", r.mean_apex_m);
+    }
+
+    #[test]
+    fn without_feedback_the_controller_goes_safe_and_holds_the_legs_under_the_hips() {
+        let mut c = Controller::new(GaitParams::default(), 0.33);
+        let legs = [LegReading { contact: true, angle_body_rad: 0.1, ..Default::default() }; 2];
+        let out = c.step(0.0, None, &legs);
+        assert_eq!(c.mode(), Mode::Safe);
+        for o in out {
+            assert_eq!(o.rest_length_offset_m, 0.0);
+            // The leg is behind the hip (positive angle): the torque pulls it forward.
+            assert!(o.hip_torque_nm < 0.0);
+        }
+    }
+}
