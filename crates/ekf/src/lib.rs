@@ -1,1 +1,359 @@
+//! The estimator's filter: an error-state EKF on the body state.
+//!
+//! Contract:
+//! - Pure math: no I/O, no clock (time comes in with each input), no allocation (fixed-size
+//!   nalgebra matrices), `no_std`.
+//! - Nominal state: `world_from_body` (unit quaternion), position and velocity in the world
+//!   frame, gyro bias and accelerometer bias in the body frame (the IMU is at the CoM, its
+//!   axes the body's). Error state (15): attitude error in the body frame
+//!   (`q_true = q ⊗ exp(δθ)`), δp, δv, δb_g, δb_a.
+//! - Prediction from each IMU sample; updates: motion-capture pose, stance-leg kinematics
+//!   (the stance foot is on the ground and does not move), gravity direction from the
+//!   accelerometer weighted by how far the body is from quasi-static.
+//! - Numerical health: Joseph-form update, symmetrised covariance, variance floors and
+//!   ceilings, quaternion renormalisation, a chi-square gate on every update.
+//! - Units SI; world z up, gravity −9.80665 m/s² along z.
 
+#![cfg_attr(not(test), no_std)]
+
+use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
+
+pub type Mat15 = SMatrix<f64, 15, 15>;
+pub type Vec15 = SVector<f64, 15>;
+
+pub const GRAVITY_MPS2: f64 = 9.80665;
+
+const TH: usize = 0;
+const POS: usize = 3;
+const VEL: usize = 6;
+const BG: usize = 9;
+const BA: usize = 12;
+
+/// Noise and gating parameters (config section `[estimator.filter]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FilterParams {
+    /// Gyro white noise, rad/s/√Hz.
+    pub gyro_noise_radps_rthz: f64,
+    /// Accelerometer white noise, m/s²/√Hz.
+    pub accel_noise_mps2_rthz: f64,
+    /// Gyro bias random walk, rad/s²/√Hz.
+    pub gyro_bias_walk_radps2_rthz: f64,
+    /// Accelerometer bias random walk, m/s³/√Hz.
+    pub accel_bias_walk_mps3_rthz: f64,
+    /// Motion-capture position and orientation noise (1σ), m and rad.
+    pub mocap_pos_sigma_m: f64,
+    pub mocap_att_sigma_rad: f64,
+    /// Stance-foot height and velocity noise (1σ), m and m/s.
+    pub leg_height_sigma_m: f64,
+    pub leg_vel_sigma_mps: f64,
+    /// Gravity update: base noise (1σ, m/s²) and growth per m/s² of |‖a‖ − g| and per rad/s
+    /// of body rate; above `gravity_max_dev_mps2` the update is skipped.
+    pub gravity_sigma_mps2: f64,
+    pub gravity_sigma_per_dev: f64,
+    pub gravity_sigma_per_rate: f64,
+    pub gravity_max_dev_mps2: f64,
+    /// Chi-square gate probability mass (0.999 → 99.9 %), used per measurement dimension.
+    pub gate_chi2_3: f64,
+    pub gate_chi2_6: f64,
+    pub gate_chi2_1: f64,
+    pub gate_chi2_2: f64,
+    /// Variance floor and ceiling applied to every diagonal element.
+    pub var_floor: f64,
+    pub var_ceiling: f64,
+}
+
+impl Default for FilterParams {
+    fn default() -> Self {
+        Self {
+            gyro_noise_radps_rthz: 0.0009,
+            accel_noise_mps2_rthz: 0.006,
+            gyro_bias_walk_radps2_rthz: 2e-5,
+            accel_bias_walk_mps3_rthz: 2e-4,
+            mocap_pos_sigma_m: 0.0005,
+            mocap_att_sigma_rad: 0.003,
+            leg_height_sigma_m: 0.004,
+            leg_vel_sigma_mps: 0.05,
+            gravity_sigma_mps2: 0.3,
+            gravity_sigma_per_dev: 4.0,
+            gravity_sigma_per_rate: 2.0,
+            gravity_max_dev_mps2: 1.5,
+            gate_chi2_1: 10.83,
+            gate_chi2_2: 13.82,
+            gate_chi2_3: 16.27,
+            gate_chi2_6: 22.46,
+            var_floor: 1e-14,
+            var_ceiling: 1e4,
+        }
+    }
+}
+
+/// The nominal state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NominalState {
+    pub world_from_body: UnitQuaternion<f64>,
+    pub pos_world_m: Vector3<f64>,
+    pub vel_world_mps: Vector3<f64>,
+    pub gyro_bias_radps: Vector3<f64>,
+    pub accel_bias_mps2: Vector3<f64>,
+}
+
+/// Why an update was not applied.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum UpdateError {
+    /// The innovation failed the chi-square gate (its normalised squared size is given).
+    Gated { nis: f64 },
+    /// The innovation covariance could not be inverted, or an input was not finite.
+    Singular,
+    /// Not applicable now (e.g. the body is far from quasi-static for a gravity update).
+    NotApplicable,
+}
+
+/// One stance leg as the encoders see it, body frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StanceLeg {
+    /// Hip position in the body frame, m.
+    pub hip_body_m: Vector3<f64>,
+    /// Leg angle relative to the body's −z axis, about +y, and its rate.
+    pub angle_body_rad: f64,
+    pub angle_rate_body_radps: f64,
+    pub length_m: f64,
+    pub length_rate_mps: f64,
+}
+
+impl StanceLeg {
+    /// Hip→foot vector in the body frame.
+    fn leg_body(&self) -> Vector3<f64> {
+        let (s, c) = (libm::sin(self.angle_body_rad), libm::cos(self.angle_body_rad));
+        Vector3::new(-s, 0.0, -c) * self.length_m
+    }
+
+    /// d/dt of the hip→foot vector in the body frame.
+    fn leg_body_rate(&self) -> Vector3<f64> {
+        let (s, c) = (libm::sin(self.angle_body_rad), libm::cos(self.angle_body_rad));
+        Vector3::new(-s, 0.0, -c) * self.length_rate_mps
+            + Vector3::new(-c, 0.0, s) * (self.length_m * self.angle_rate_body_radps)
+    }
+}
+
+/// Skew-symmetric matrix: `skew(a) * b == a × b`.
+pub fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
+}
+
+/// The error-state EKF.
+#[derive(Debug, Clone)]
+pub struct Eskf {
+    pub params: FilterParams,
+    pub x: NominalState,
+    pub p: Mat15,
+    /// Last bias-corrected body rate, rad/s (used by the leg update).
+    pub last_gyro_body_radps: Vector3<f64>,
+    /// Updates rejected by the gate since start.
+    pub rejected: u64,
+}
+
+impl Eskf {
+    /// A filter at `x` with the diagonal covariance `sigma` (1σ per error-state element).
+    pub fn new(params: FilterParams, x: NominalState, sigma: &Vec15) -> Self {
+        let mut p = Mat15::zeros();
+        for i in 0..15 {
+            p[(i, i)] = sigma[i] * sigma[i];
+        }
+        Self {
+            params,
+            x,
+            p,
+            last_gyro_body_radps: Vector3::zeros(),
+            rejected: 0,
+        }
+    }
+
+    /// Propagates by `dt_s` with one IMU sample (body-frame rate and specific force).
+    pub fn predict(&mut self, gyro_radps: &Vector3<f64>, accel_mps2: &Vector3<f64>, dt_s: f64) {
+        if !(dt_s > 0.0 && dt_s < 1.0) {
+            return;
+        }
+        let w = gyro_radps - self.x.gyro_bias_radps;
+        let a = accel_mps2 - self.x.accel_bias_mps2;
+        self.last_gyro_body_radps = w;
+        let r = self.x.world_from_body.to_rotation_matrix().into_inner();
+        let g = Vector3::new(0.0, 0.0, -GRAVITY_MPS2);
+        let acc_world = r * a + g;
+        self.x.pos_world_m += self.x.vel_world_mps * dt_s + acc_world * (0.5 * dt_s * dt_s);
+        self.x.vel_world_mps += acc_world * dt_s;
+        self.x.world_from_body =
+            UnitQuaternion::new_normalize(*(self.x.world_from_body * UnitQuaternion::from_scaled_axis(w * dt_s)).quaternion());
+
+        // Φ = I + F·dt (first order is ample at 1 kHz).
+        let mut phi = Mat15::identity();
+        let rot_w = Matrix3::identity() - skew(&w) * dt_s;
+        phi.fixed_view_mut::<3, 3>(TH, TH).copy_from(&rot_w);
+        phi.fixed_view_mut::<3, 3>(TH, BG).copy_from(&(-Matrix3::identity() * dt_s));
+        phi.fixed_view_mut::<3, 3>(POS, VEL).copy_from(&(Matrix3::identity() * dt_s));
+        phi.fixed_view_mut::<3, 3>(VEL, TH).copy_from(&(-r * skew(&a) * dt_s));
+        phi.fixed_view_mut::<3, 3>(VEL, BA).copy_from(&(-r * dt_s));
+
+        let pr = &self.params;
+        let qg = pr.gyro_noise_radps_rthz * pr.gyro_noise_radps_rthz * dt_s;
+        let qa = pr.accel_noise_mps2_rthz * pr.accel_noise_mps2_rthz * dt_s;
+        let qbg = pr.gyro_bias_walk_radps2_rthz * pr.gyro_bias_walk_radps2_rthz * dt_s;
+        let qba = pr.accel_bias_walk_mps3_rthz * pr.accel_bias_walk_mps3_rthz * dt_s;
+        self.p = phi * self.p * phi.transpose();
+        for i in 0..3 {
+            self.p[(TH + i, TH + i)] += qg;
+            self.p[(VEL + i, VEL + i)] += qa;
+            self.p[(POS + i, POS + i)] += qa * dt_s * dt_s * 0.25;
+            self.p[(BG + i, BG + i)] += qbg;
+            self.p[(BA + i, BA + i)] += qba;
+        }
+        self.condition();
+    }
+
+    /// Symmetrises P and clamps its diagonal into [floor, ceiling].
+    fn condition(&mut self) {
+        let pt = self.p.transpose();
+        self.p = (self.p + pt) * 0.5;
+        for i in 0..15 {
+            let v = self.p[(i, i)];
+            if !(v >= self.params.var_floor) {
+                self.p[(i, i)] = self.params.var_floor;
+            } else if v > self.params.var_ceiling {
+                self.p[(i, i)] = self.params.var_ceiling;
+            }
+        }
+    }
+
+    /// Generic gated Joseph-form update: residual `r = z − h(x)`, Jacobian `h`, noise `rn`.
+    pub fn update<const M: usize>(
+        &mut self,
+        r: &SVector<f64, M>,
+        h: &SMatrix<f64, M, 15>,
+        rn: &SMatrix<f64, M, M>,
+        gate: f64,
+    ) -> Result<f64, UpdateError> {
+        if !r.iter().all(|v| v.is_finite()) {
+            return Err(UpdateError::Singular);
+        }
+        let pht = self.p * h.transpose();
+        let s = h * pht + rn;
+        let s_inv = s.try_inverse().ok_or(UpdateError::Singular)?;
+        let nis = (r.transpose() * s_inv * r)[(0, 0)];
+        if !nis.is_finite() {
+            return Err(UpdateError::Singular);
+        }
+        if nis > gate {
+            self.rejected += 1;
+            return Err(UpdateError::Gated { nis });
+        }
+        let k = pht * s_inv;
+        let dx = k * r;
+        let ikh = Mat15::identity() - k * h;
+        self.p = ikh * self.p * ikh.transpose() + k * rn * k.transpose();
+        self.inject(&dx);
+        self.condition();
+        Ok(nis)
+    }
+
+    /// Folds an error-state correction into the nominal state.
+    fn inject(&mut self, dx: &Vec15) {
+        let dth = Vector3::new(dx[TH], dx[TH + 1], dx[TH + 2]);
+        self.x.world_from_body = UnitQuaternion::new_normalize(
+            *(self.x.world_from_body * UnitQuaternion::from_scaled_axis(dth)).quaternion(),
+        );
+        self.x.pos_world_m += dx.fixed_rows::<3>(POS);
+        self.x.vel_world_mps += dx.fixed_rows::<3>(VEL);
+        self.x.gyro_bias_radps += dx.fixed_rows::<3>(BG);
+        self.x.accel_bias_mps2 += dx.fixed_rows::<3>(BA);
+        // The reset Jacobian of the attitude error is I − ½[δθ]×; at these step sizes the
+        // correction to P is below the floor, so it is left out.
+    }
+
+    /// Motion-capture pose update (position and orientation, world frame).
+    pub fn update_mocap(
+        &mut self,
+        pos_world_m: &Vector3<f64>,
+        world_from_body: &UnitQuaternion<f64>,
+    ) -> Result<f64, UpdateError> {
+        let dq = self.x.world_from_body.inverse() * world_from_body;
+        let att = dq.scaled_axis();
+        let dp = pos_world_m - self.x.pos_world_m;
+        let r = SVector::<f64, 6>::new(att.x, att.y, att.z, dp.x, dp.y, dp.z);
+        let mut h = SMatrix::<f64, 6, 15>::zeros();
+        h.fixed_view_mut::<3, 3>(0, TH).copy_from(&Matrix3::identity());
+        h.fixed_view_mut::<3, 3>(3, POS).copy_from(&Matrix3::identity());
+        let sa = self.params.mocap_att_sigma_rad * self.params.mocap_att_sigma_rad;
+        let sp = self.params.mocap_pos_sigma_m * self.params.mocap_pos_sigma_m;
+        let rn = SMatrix::<f64, 6, 6>::from_diagonal(&SVector::<f64, 6>::new(sa, sa, sa, sp, sp, sp));
+        self.update(&r, &h, &rn, self.params.gate_chi2_6)
+    }
+
+    /// Stance-leg update: the foot is on the ground (z = 0) and does not move (x, z velocity).
+    pub fn update_stance_leg(&mut self, leg: &StanceLeg) -> Result<f64, UpdateError> {
+        let rot = self.x.world_from_body.to_rotation_matrix().into_inner();
+        let r_foot_b = leg.hip_body_m + leg.leg_body();
+        let w = self.last_gyro_body_radps;
+        let u = w.cross(&r_foot_b) + leg.leg_body_rate();
+        let foot_z = self.x.pos_world_m.z + (rot * r_foot_b).z;
+        let foot_v = self.x.vel_world_mps + rot * u;
+        let r = SVector::<f64, 3>::new(-foot_z, -foot_v.x, -foot_v.z);
+        let mut h = SMatrix::<f64, 3, 15>::zeros();
+        // Height row: ∂/∂δp_z = 1, ∂/∂δθ = −e_zᵀ R [r]×.
+        h[(0, POS + 2)] = 1.0;
+        let hth = -(rot * skew(&r_foot_b));
+        for j in 0..3 {
+            h[(0, TH + j)] = hth[(2, j)];
+        }
+        // Velocity rows (x, z): ∂/∂δv = I, ∂/∂δθ = −R [u]×, ∂/∂δb_g = R [r]×.
+        let hvth = -(rot * skew(&u));
+        let hvbg = rot * skew(&r_foot_b);
+        for (row, axis) in [(1, 0), (2, 2)] {
+            h[(row, VEL + axis)] = 1.0;
+            for j in 0..3 {
+                h[(row, TH + j)] = hvth[(axis, j)];
+                h[(row, BG + j)] = hvbg[(axis, j)];
+            }
+        }
+        let sh = self.params.leg_height_sigma_m * self.params.leg_height_sigma_m;
+        let sv = self.params.leg_vel_sigma_mps * self.params.leg_vel_sigma_mps;
+        let rn = SMatrix::<f64, 3, 3>::from_diagonal(&Vector3::new(sh, sv, sv));
+        self.update(&r, &h, &rn, self.params.gate_chi2_3)
+    }
+
+    /// Gravity-direction update from the accelerometer, weighted by how far the body is from
+    /// quasi-static (|‖a‖ − g| and body rate); skipped far from it.
+    pub fn update_gravity(&mut self, accel_mps2: &Vector3<f64>) -> Result<f64, UpdateError> {
+        let dev = libm::fabs(accel_mps2.norm() - GRAVITY_MPS2);
+        if dev > self.params.gravity_max_dev_mps2 {
+            return Err(UpdateError::NotApplicable);
+        }
+        let rate = self.last_gyro_body_radps.norm();
+        let sigma = self.params.gravity_sigma_mps2
+            + self.params.gravity_sigma_per_dev * dev
+            + self.params.gravity_sigma_per_rate * rate;
+        let rot = self.x.world_from_body.to_rotation_matrix().into_inner();
+        let up_body = rot.transpose() * Vector3::new(0.0, 0.0, GRAVITY_MPS2);
+        let predicted = up_body + self.x.accel_bias_mps2;
+        let r = accel_mps2 - predicted;
+        let mut h = SMatrix::<f64, 3, 15>::zeros();
+        h.fixed_view_mut::<3, 3>(0, TH).copy_from(&skew(&up_body));
+        h.fixed_view_mut::<3, 3>(0, BA).copy_from(&Matrix3::identity());
+        let rn = Matrix3::identity() * (sigma * sigma);
+        self.update(&r, &h, &rn, self.params.gate_chi2_3)
+    }
+
+    /// 1σ of the error state (square root of P's diagonal).
+    pub fn sigma(&self) -> Vec15 {
+        Vec15::from_fn(|i, _| libm::sqrt(self.p[(i, i)]))
+    }
+}
+
+/// Static alignment: attitude (roll, pitch) from the mean specific force, yaw given.
+pub fn align_from_accel(mean_accel_mps2: &Vector3<f64>, yaw_rad: f64) -> UnitQuaternion<f64> {
+    let a = mean_accel_mps2;
+    let roll = libm::atan2(a.y, a.z);
+    let pitch = libm::atan2(-a.x, libm::sqrt(a.y * a.y + a.z * a.z));
+    UnitQuaternion::from_euler_angles(roll, pitch, yaw_rad)
+}
+
+#[cfg(test)]
+mod tests;
