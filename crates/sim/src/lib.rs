@@ -16,6 +16,8 @@
 //!   to the bit.
 //! - Units SI, frames as in `quadstate-messages` (world z up, body x forward).
 
+pub mod imu_model;
+pub mod mocap_model;
 pub mod plant;
 pub mod rotation;
 
