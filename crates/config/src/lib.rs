@@ -1,1 +1,514 @@
+//! The quadstate configuration (TOML).
+//!
+//! Contract:
+//! - One file configures the whole process set; every process reads the same file and uses
+//!   its own sections. `config/sim.toml` documents every key with a comment.
+//! - Unknown keys, wrong types and impossible values are refused with a [`ConfigError`] that
+//!   names the file, the key (`section.key`) and the problem; processes exit with code 2.
+//! - Units are in the key names, as in the code.
 
+use std::path::{Path, PathBuf};
+
+use quadstate_ekf::FilterParams;
+use quadstate_gait::GaitParams;
+use quadstate_sim::imu_model::ImuModelParams;
+use quadstate_sim::mocap_model::MocapModelParams;
+use quadstate_sim::PlantParams;
+use serde::Deserialize;
+
+/// A configuration error: file, key, problem.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{file}: key `{key}`: {problem}")]
+pub struct ConfigError {
+    pub file: PathBuf,
+    pub key: String,
+    pub problem: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub bus: BusSection,
+    #[serde(default)]
+    pub scenario: ScenarioSection,
+    #[serde(default)]
+    pub sim: SimSection,
+    #[serde(default)]
+    pub imu: ImuSection,
+    #[serde(default)]
+    pub mocap: MocapSection,
+    #[serde(default)]
+    pub estimator: EstimatorSection,
+    #[serde(default)]
+    pub gait: GaitSection,
+    #[serde(default)]
+    pub health: HealthSection,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BusSection {
+    pub namespace: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ScenarioSection {
+    pub name: String,
+    pub seed: u64,
+}
+
+impl Default for ScenarioSection {
+    fn default() -> Self {
+        Self {
+            name: "bounding".into(),
+            seed: 1,
+        }
+    }
+}
+
+/// Named scenarios the live set can run.
+pub const SCENARIOS: [&str; 2] = ["bounding", "rest"];
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimSection {
+    pub rate_hz: f64,
+    pub plant: PlantParams,
+    pub imu: ImuModelParams,
+    pub mocap: MocapModelParams,
+}
+
+impl Default for SimSection {
+    fn default() -> Self {
+        Self {
+            rate_hz: 1000.0,
+            plant: PlantParams::default(),
+            imu: ImuModelParams::default(),
+            mocap: MocapModelParams::default(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImuSection {
+    pub source: String,
+    pub rate_hz: f64,
+}
+
+impl Default for ImuSection {
+    fn default() -> Self {
+        Self {
+            source: "sim".into(),
+            rate_hz: 1000.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MocapSection {
+    pub source: String,
+    pub rate_hz: f64,
+    /// Marker positions in the body frame, m.
+    pub markers_body_m: Vec<[f64; 3]>,
+    /// Camera-to-world rotation as roll, pitch, yaw (rad).
+    pub world_from_camera_rpy_rad: [f64; 3],
+    pub camera_origin_world_m: [f64; 3],
+    /// Fits with a larger RMS residual are rejected (marker swap, reflections), m.
+    pub max_fit_rms_m: f64,
+}
+
+impl Default for MocapSection {
+    fn default() -> Self {
+        Self {
+            source: "sim".into(),
+            rate_hz: 480.0,
+            markers_body_m: vec![
+                [0.25, 0.05, 0.05],
+                [-0.25, 0.05, 0.05],
+                [0.0, -0.08, 0.06],
+                [0.1, 0.0, 0.12],
+            ],
+            world_from_camera_rpy_rad: [0.0, 0.053, 0.0],
+            camera_origin_world_m: [0.0, 0.0, 0.0],
+            max_fit_rms_m: 0.005,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorSection {
+    /// Core the estimator loop is pinned to.
+    pub core: usize,
+    /// "spin" or "event".
+    pub wait: String,
+    /// SCHED_FIFO priority 1..=99; 0 keeps the default scheduler.
+    pub fifo_priority: i32,
+    pub lock_memory: bool,
+    /// Exit 2 when pinning, memory locking or SCHED_FIFO is refused (else warn and go on).
+    pub require_realtime: bool,
+    /// An IMU gap longer than this many periods is a deadline miss.
+    pub imu_deadline_periods: f64,
+    pub compute_budget_us: f64,
+    pub mocap_stale_ms: f64,
+    pub legs_stale_ms: f64,
+    /// With the IMU silent this long the estimate is marked invalid.
+    pub invalid_after_ms: f64,
+    /// IMU sequence gaps up to this many samples are tolerated silently (counted above it).
+    pub seq_gap_tolerance: u64,
+    /// Samples of rest used for the static alignment.
+    pub init_samples: u32,
+    /// Exit 70 after this many deadline misses in a row (0 = never).
+    pub max_consecutive_misses: u64,
+    pub filter: FilterSection,
+}
+
+impl Default for EstimatorSection {
+    fn default() -> Self {
+        Self {
+            core: 1,
+            wait: "spin".into(),
+            fifo_priority: 0,
+            lock_memory: false,
+            require_realtime: false,
+            imu_deadline_periods: 1.5,
+            compute_budget_us: 200.0,
+            mocap_stale_ms: 50.0,
+            legs_stale_ms: 20.0,
+            invalid_after_ms: 100.0,
+            seq_gap_tolerance: 2,
+            init_samples: 500,
+            max_consecutive_misses: 0,
+            filter: FilterSection::default(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FilterSection {
+    pub gyro_noise_radps_rthz: f64,
+    pub accel_noise_mps2_rthz: f64,
+    pub gyro_bias_walk_radps2_rthz: f64,
+    pub accel_bias_walk_mps3_rthz: f64,
+    pub mocap_pos_sigma_m: f64,
+    pub mocap_att_sigma_rad: f64,
+    pub leg_height_sigma_m: f64,
+    pub leg_vel_sigma_mps: f64,
+    pub gravity_sigma_mps2: f64,
+    pub gravity_max_dev_mps2: f64,
+}
+
+impl Default for FilterSection {
+    fn default() -> Self {
+        let f = FilterParams::default();
+        Self {
+            gyro_noise_radps_rthz: f.gyro_noise_radps_rthz,
+            accel_noise_mps2_rthz: f.accel_noise_mps2_rthz,
+            gyro_bias_walk_radps2_rthz: f.gyro_bias_walk_radps2_rthz,
+            accel_bias_walk_mps3_rthz: f.accel_bias_walk_mps3_rthz,
+            mocap_pos_sigma_m: f.mocap_pos_sigma_m,
+            mocap_att_sigma_rad: f.mocap_att_sigma_rad,
+            leg_height_sigma_m: f.leg_height_sigma_m,
+            leg_vel_sigma_mps: f.leg_vel_sigma_mps,
+            gravity_sigma_mps2: f.gravity_sigma_mps2,
+            gravity_max_dev_mps2: f.gravity_max_dev_mps2,
+        }
+    }
+}
+
+impl FilterSection {
+    pub fn params(&self) -> FilterParams {
+        FilterParams {
+            gyro_noise_radps_rthz: self.gyro_noise_radps_rthz,
+            accel_noise_mps2_rthz: self.accel_noise_mps2_rthz,
+            gyro_bias_walk_radps2_rthz: self.gyro_bias_walk_radps2_rthz,
+            accel_bias_walk_mps3_rthz: self.accel_bias_walk_mps3_rthz,
+            mocap_pos_sigma_m: self.mocap_pos_sigma_m,
+            mocap_att_sigma_rad: self.mocap_att_sigma_rad,
+            leg_height_sigma_m: self.leg_height_sigma_m,
+            leg_vel_sigma_mps: self.leg_vel_sigma_mps,
+            gravity_sigma_mps2: self.gravity_sigma_mps2,
+            gravity_max_dev_mps2: self.gravity_max_dev_mps2,
+            ..FilterParams::default()
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GaitSection {
+    pub rate_hz: f64,
+    /// An estimate older than this (or invalid) sends the controller to its safe behaviour.
+    pub estimate_stale_ms: f64,
+    /// 1σ of the leg-angle encoder noise, rad.
+    pub encoder_noise_rad: f64,
+    pub controller: GaitParams,
+}
+
+impl Default for GaitSection {
+    fn default() -> Self {
+        Self {
+            rate_hz: 1000.0,
+            estimate_stale_ms: 5.0,
+            encoder_noise_rad: 0.0005,
+            controller: GaitParams::default(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HealthSection {
+    pub rate_hz: f64,
+}
+
+impl Default for HealthSection {
+    fn default() -> Self {
+        Self { rate_hz: 10.0 }
+    }
+}
+
+/// The key a TOML error points at: `section.key` from the span's line and the last header.
+fn key_at(text: &str, offset: usize) -> String {
+    let before = &text[..offset.min(text.len())];
+    let line_start = before.rfind('\n').map_or(0, |i| i + 1);
+    let line_end = text[line_start..].find('\n').map_or(text.len(), |i| line_start + i);
+    let line = &text[line_start..line_end];
+    let key = line.split('=').next().unwrap_or("").trim().to_string();
+    let section = before[..line_start]
+        .lines()
+        .rev()
+        .find_map(|l| {
+            let l = l.trim();
+            (l.starts_with('[') && l.ends_with(']')).then(|| l.trim_matches(['[', ']']).trim().to_string())
+        })
+        .unwrap_or_default();
+    match (section.is_empty(), key.starts_with('[')) {
+        (_, true) => key.trim_matches(['[', ']']).to_string(),
+        (true, false) => key,
+        (false, false) if key.is_empty() => section,
+        (false, false) => format!("{section}.{key}"),
+    }
+}
+
+impl Config {
+    /// Reads, parses and validates a configuration file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+            file: path.to_path_buf(),
+            key: "-".into(),
+            problem: format!("cannot read the file: {e}"),
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses and validates TOML text (`path` names it in errors).
+    pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let config: Config = toml::from_str(text).map_err(|e| {
+            let key = e.span().map_or_else(|| "-".to_string(), |s| key_at(text, s.start));
+            ConfigError {
+                file: path.to_path_buf(),
+                key,
+                problem: e.message().to_string(),
+            }
+        })?;
+        config.validate(path)?;
+        Ok(config)
+    }
+
+    fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+        let err = |key: &str, problem: String| ConfigError {
+            file: path.to_path_buf(),
+            key: key.to_string(),
+            problem,
+        };
+        let positive = |key: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(err(key, format!("must be a positive number, got {v}")))
+            }
+        };
+        let non_negative = |key: &str, v: f64| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                Err(err(key, format!("must be zero or positive, got {v}")))
+            }
+        };
+        let probability = |key: &str, v: f64| {
+            if (0.0..=1.0).contains(&v) {
+                Ok(())
+            } else {
+                Err(err(key, format!("must be a probability in [0, 1], got {v}")))
+            }
+        };
+        quadstate_bus::Namespace::new(&self.bus.namespace).map_err(|e| err("bus.namespace", e.to_string()))?;
+        if !SCENARIOS.contains(&self.scenario.name.as_str()) {
+            return Err(err("scenario.name", format!("unknown scenario {:?}; known: {SCENARIOS:?}", self.scenario.name)));
+        }
+        positive("sim.rate_hz", self.sim.rate_hz)?;
+        let pl = &self.sim.plant;
+        for (k, v) in [
+            ("sim.plant.mass_kg", pl.mass_kg),
+            ("sim.plant.inertia_kgm2", pl.inertia_kgm2),
+            ("sim.plant.leg_stiffness_npm", pl.leg_stiffness_npm),
+            ("sim.plant.leg_free_length_m", pl.leg_free_length_m),
+            ("sim.plant.hip_separation_m", pl.hip_separation_m),
+            ("sim.plant.leg_servo_tau_s", pl.leg_servo_tau_s),
+            ("sim.plant.thrust_rate_mps", pl.thrust_rate_mps),
+            ("sim.plant.step_s", pl.step_s),
+        ] {
+            positive(k, v)?;
+        }
+        non_negative("sim.plant.leg_damping_nspm", pl.leg_damping_nspm)?;
+        let im = &self.sim.imu;
+        for (k, v) in [
+            ("sim.imu.gyro_range_dps", im.gyro_range_dps),
+            ("sim.imu.gyro_lsb_dps", im.gyro_lsb_dps),
+            ("sim.imu.accel_range_g", im.accel_range_g),
+            ("sim.imu.accel_lsb_mg", im.accel_lsb_mg),
+        ] {
+            positive(k, v)?;
+        }
+        for (k, v) in [
+            ("sim.imu.gyro_noise_radps_rthz", im.gyro_noise_radps_rthz),
+            ("sim.imu.accel_noise_mps2_rthz", im.accel_noise_mps2_rthz),
+            ("sim.imu.jitter_sigma_s", im.jitter_sigma_s),
+            ("sim.mocap.marker_noise_m", self.sim.mocap.marker_noise_m),
+            ("sim.mocap.latency_s", self.sim.mocap.latency_s),
+        ] {
+            non_negative(k, v)?;
+        }
+        probability("sim.mocap.occlusion_probability", self.sim.mocap.occlusion_probability)?;
+        probability("sim.mocap.frame_drop_probability", self.sim.mocap.frame_drop_probability)?;
+        if !["sim"].contains(&self.imu.source.as_str()) {
+            return Err(err("imu.source", format!("unknown source {:?}; this build knows \"sim\"", self.imu.source)));
+        }
+        positive("imu.rate_hz", self.imu.rate_hz)?;
+        let ratio = self.sim.rate_hz / self.imu.rate_hz;
+        if self.imu.source == "sim" && (ratio.round() - ratio).abs() > 1e-9 {
+            return Err(err("imu.rate_hz", format!("must divide sim.rate_hz ({}) with the sim source", self.sim.rate_hz)));
+        }
+        if !["sim"].contains(&self.mocap.source.as_str()) {
+            return Err(err("mocap.source", format!("unknown source {:?}; this build knows \"sim\"", self.mocap.source)));
+        }
+        positive("mocap.rate_hz", self.mocap.rate_hz)?;
+        if self.mocap.markers_body_m.len() < 3 || self.mocap.markers_body_m.len() > quadstate_markers::MAX_MARKERS {
+            return Err(err("mocap.markers_body_m", format!("needs 3 to {} markers, got {}", quadstate_markers::MAX_MARKERS, self.mocap.markers_body_m.len())));
+        }
+        positive("mocap.max_fit_rms_m", self.mocap.max_fit_rms_m)?;
+        let es = &self.estimator;
+        let cores = quadstate_rt::available_cores();
+        if !cores.contains(&es.core) {
+            return Err(err("estimator.core", format!("core {} does not exist here (available: {cores:?})", es.core)));
+        }
+        if !["spin", "event"].contains(&es.wait.as_str()) {
+            return Err(err("estimator.wait", format!("must be \"spin\" or \"event\", got {:?}", es.wait)));
+        }
+        if !(0..=99).contains(&es.fifo_priority) {
+            return Err(err("estimator.fifo_priority", format!("must be 0 (off) or 1..=99, got {}", es.fifo_priority)));
+        }
+        if !(es.imu_deadline_periods > 1.0 && es.imu_deadline_periods.is_finite()) {
+            return Err(err("estimator.imu_deadline_periods", format!("must be above 1, got {}", es.imu_deadline_periods)));
+        }
+        for (k, v) in [
+            ("estimator.compute_budget_us", es.compute_budget_us),
+            ("estimator.mocap_stale_ms", es.mocap_stale_ms),
+            ("estimator.legs_stale_ms", es.legs_stale_ms),
+            ("estimator.invalid_after_ms", es.invalid_after_ms),
+        ] {
+            positive(k, v)?;
+        }
+        if es.init_samples == 0 {
+            return Err(err("estimator.init_samples", "must be at least 1".into()));
+        }
+        let f = &es.filter;
+        for (k, v) in [
+            ("estimator.filter.gyro_noise_radps_rthz", f.gyro_noise_radps_rthz),
+            ("estimator.filter.accel_noise_mps2_rthz", f.accel_noise_mps2_rthz),
+            ("estimator.filter.mocap_pos_sigma_m", f.mocap_pos_sigma_m),
+            ("estimator.filter.mocap_att_sigma_rad", f.mocap_att_sigma_rad),
+            ("estimator.filter.leg_height_sigma_m", f.leg_height_sigma_m),
+            ("estimator.filter.leg_vel_sigma_mps", f.leg_vel_sigma_mps),
+            ("estimator.filter.gravity_sigma_mps2", f.gravity_sigma_mps2),
+            ("estimator.filter.gravity_max_dev_mps2", f.gravity_max_dev_mps2),
+        ] {
+            positive(k, v)?;
+        }
+        non_negative("estimator.filter.gyro_bias_walk_radps2_rthz", f.gyro_bias_walk_radps2_rthz)?;
+        non_negative("estimator.filter.accel_bias_walk_mps3_rthz", f.accel_bias_walk_mps3_rthz)?;
+        positive("gait.rate_hz", self.gait.rate_hz)?;
+        positive("gait.estimate_stale_ms", self.gait.estimate_stale_ms)?;
+        non_negative("gait.encoder_noise_rad", self.gait.encoder_noise_rad)?;
+        positive("gait.controller.hop_height_m", self.gait.controller.hop_height_m)?;
+        non_negative("gait.controller.stand_time_s", self.gait.controller.stand_time_s)?;
+        positive("gait.controller.torque_limit_nm", self.gait.controller.torque_limit_nm)?;
+        positive("health.rate_hz", self.health.rate_hz)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MIN: &str = "[bus]\nnamespace = \"t\"\n[estimator]\ncore = 0\n";
+
+    fn parse(text: &str) -> Result<Config, ConfigError> {
+        Config::parse(text, Path::new("test.toml"))
+    }
+
+    #[test]
+    fn the_shipped_sim_config_is_valid() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/sim.toml");
+        Config::load(&path).unwrap();
+    }
+
+    #[test]
+    fn a_minimal_config_takes_the_defaults() {
+        let c = parse(MIN).unwrap();
+        assert_eq!(c.imu.rate_hz, 1000.0);
+        assert_eq!(c.scenario.name, "bounding");
+    }
+
+    #[test]
+    fn an_unknown_key_is_named_with_its_section() {
+        let e = parse(&format!("{MIN}colour = 3\n")).unwrap_err();
+        assert_eq!(e.key, "estimator.colour");
+        assert!(e.problem.contains("unknown field"), "{e}");
+        assert!(e.to_string().starts_with("test.toml: key `estimator.colour`"));
+    }
+
+    #[test]
+    fn a_wrong_type_is_named_with_its_key() {
+        let e = parse("[bus]\nnamespace = \"t\"\n[imu]\nrate_hz = \"fast\"\n").unwrap_err();
+        assert_eq!(e.key, "imu.rate_hz");
+        assert!(e.problem.contains("invalid type"), "{e}");
+    }
+
+    #[test]
+    fn a_core_that_does_not_exist_is_refused() {
+        let e = parse("[bus]\nnamespace = \"t\"\n[estimator]\ncore = 4096\n").unwrap_err();
+        assert_eq!(e.key, "estimator.core");
+        assert!(e.problem.contains("does not exist"));
+    }
+
+    #[test]
+    fn a_negative_rate_is_refused() {
+        let e = parse(&format!("{MIN}[imu]\nrate_hz = -5.0\n")).unwrap_err();
+        assert_eq!(e.key, "imu.rate_hz");
+    }
+
+    #[test]
+    fn a_bad_namespace_and_an_unknown_scenario_are_refused() {
+        let e = parse("[bus]\nnamespace = \"../x\"\n[estimator]\ncore = 0\n").unwrap_err();
+        assert_eq!(e.key, "bus.namespace");
+        let e = parse(&format!("{MIN}[scenario]\nname = \"moonwalk\"\n")).unwrap_err();
+        assert_eq!(e.key, "scenario.name");
+    }
+}

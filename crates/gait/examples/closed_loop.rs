@@ -1,4 +1,4 @@
-use quadstate_proc_gait::controller::*;
+use quadstate_gait::controller::*;
 use quadstate_sim::{LegInput, Plant, PlantParams};
 fn main() {
     let args: Vec<f64> = std::env::args().skip(1).map(|a| a.parse().unwrap()).collect();
