@@ -1,1 +1,114 @@
-fn main() {}
+//! `quadstate`: the CLI and the multi-call process binary.
+//!
+//! - `quadstate` (no arguments) = `quadstate up --config config/sim.toml`.
+//! - `quadstate up [--config FILE] [--duration SECS] [--summary FILE.json]` launches the
+//!   process set, supervises it, prints a status line per second and a summary at the end.
+//! - `quadstate <role> --config FILE` runs one process (`sim`, `imu`, `mocap`, `estimator`,
+//!   `gait`); started as `quadstate-<role>` (argv[0]) it runs that role too, which is how `up`
+//!   spawns them so `ps`/`pgrep` show the roles by name.
+//!
+//! Exit codes (every process): 0 clean stop, 2 bad config or arguments, 3 bus set-up failed,
+//! 4 hardware did not answer, 70 deadline contract broken; `up` exits 1 when a child died.
+
+mod up;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use quadstate_messages::Role;
+use quadstate_rt::{exit_code, ExitError, Shutdown};
+
+#[derive(Parser, Debug)]
+#[command(name = "quadstate", version, about = "State estimation for a legged robot")]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Launch and supervise the process set.
+    Up(up::UpArgs),
+    /// Run the simulated robot process.
+    Sim(RoleArgs),
+    /// Run the IMU reader process.
+    Imu(RoleArgs),
+    /// Run the motion-capture receiver process.
+    Mocap(RoleArgs),
+    /// Run the estimator process.
+    Estimator(RoleArgs),
+    /// Run the gait controller process.
+    Gait(RoleArgs),
+}
+
+#[derive(clap::Args, Debug, Clone)]
+struct RoleArgs {
+    /// Configuration file.
+    #[arg(long, default_value = "config/sim.toml")]
+    config: PathBuf,
+}
+
+fn run_role(role: Role, args: &RoleArgs) -> i32 {
+    quadstate_rt::set_process_name(&format!("qs-{}", role.name()));
+    quadstate_bus::quiet_iceoryx2_logs();
+    let config = match quadstate_config::Config::load(&args.config) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("quadstate-{}: {e}", role.name());
+            return exit_code::CONFIG;
+        }
+    };
+    let shutdown = match Shutdown::install() {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("quadstate-{}: cannot install signal handlers: {e}", role.name());
+            return exit_code::BUS;
+        }
+    };
+    let result: Result<(), ExitError> = match role {
+        Role::Sim => quadstate_proc_sim::run(&config, &shutdown),
+        Role::Imu => quadstate_proc_imu::run(&config, &shutdown),
+        Role::Mocap => quadstate_proc_mocap::run(&config, &shutdown),
+        Role::Estimator => quadstate_proc_estimator::run(&config, &shutdown),
+        Role::Gait => quadstate_proc_gait::run(&config, &shutdown),
+    };
+    match result {
+        Ok(()) => exit_code::OK,
+        Err(e) => {
+            eprintln!("quadstate-{}: {e}", role.name());
+            e.code
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let mut argv: Vec<String> = std::env::args().collect();
+    // Multi-call: argv[0] = quadstate-<role> runs that role.
+    let arg0 = argv.first().cloned().unwrap_or_default();
+    let base = std::path::Path::new(&arg0)
+        .file_name()
+        .map(|f| f.to_string_lossy().to_string())
+        .unwrap_or_default();
+    if let Some(role) = base.strip_prefix("quadstate-").and_then(Role::from_name) {
+        argv[0] = "quadstate".into();
+        argv.insert(1, role.name().into());
+    }
+    let cli = match Cli::try_parse_from(&argv) {
+        Ok(c) => c,
+        Err(e) => {
+            let _ = e.print();
+            return ExitCode::from(if e.use_stderr() { exit_code::CONFIG as u8 } else { 0 });
+        }
+    };
+    let code = match cli.command {
+        None => up::run(&up::UpArgs::default()),
+        Some(Command::Up(a)) => up::run(&a),
+        Some(Command::Sim(a)) => run_role(Role::Sim, &a),
+        Some(Command::Imu(a)) => run_role(Role::Imu, &a),
+        Some(Command::Mocap(a)) => run_role(Role::Mocap, &a),
+        Some(Command::Estimator(a)) => run_role(Role::Estimator, &a),
+        Some(Command::Gait(a)) => run_role(Role::Gait, &a),
+    };
+    ExitCode::from(code.clamp(0, 255) as u8)
+}

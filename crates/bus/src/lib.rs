@@ -152,6 +152,8 @@ pub mod topics {
     pub const SIM_TRUTH: Topic<SimTruth> = Topic::new("sim/truth", QOS_STREAM);
     /// Event service the IMU reader notifies after each sample (the estimator's event mode).
     pub const IMU_EVENT: &str = "imu/event";
+    /// Event service the simulator notifies after each `sim/truth` sample (sim sources wake on it).
+    pub const SIM_TRUTH_EVENT: &str = "sim/truth/event";
 
     /// `health/<role>`.
     pub const fn health(role: Role) -> Topic<Health> {

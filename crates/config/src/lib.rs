@@ -163,6 +163,9 @@ pub struct EstimatorSection {
     pub init_samples: u32,
     /// Exit 70 after this many deadline misses in a row (0 = never).
     pub max_consecutive_misses: u64,
+    /// Robot geometry the leg update needs: hip separation (2d) and leg free length, m.
+    pub hip_separation_m: f64,
+    pub leg_free_length_m: f64,
     pub filter: FilterSection,
 }
 
@@ -182,6 +185,8 @@ impl Default for EstimatorSection {
             seq_gap_tolerance: 2,
             init_samples: 500,
             max_consecutive_misses: 0,
+            hip_separation_m: 0.54,
+            leg_free_length_m: 0.33,
             filter: FilterSection::default(),
         }
     }
@@ -421,6 +426,8 @@ impl Config {
             ("estimator.mocap_stale_ms", es.mocap_stale_ms),
             ("estimator.legs_stale_ms", es.legs_stale_ms),
             ("estimator.invalid_after_ms", es.invalid_after_ms),
+            ("estimator.hip_separation_m", es.hip_separation_m),
+            ("estimator.leg_free_length_m", es.leg_free_length_m),
         ] {
             positive(k, v)?;
         }

@@ -1,1 +1,381 @@
+//! `quadstate-estimator`: the EKF process.
+//!
+//! Contract:
+//! - Its loop runs on `estimator.core` (pinned), optionally SCHED_FIFO with locked memory
+//!   (the order and refusal rules of `quadstate-rt`), and waits for `imu` by spinning or on
+//!   `imu/event` (`estimator.wait`).
+//! - One `estimate` per IMU sample, stamped with the IMU sample's time of validity; its
+//!   `sent_ns` is the publish time, so end-to-end latency = `sent_ns − stamp_ns`.
+//! - Motion capture is fused at its own time stamp: the residual is formed against the state
+//!   of that time (a short history), then applied now. Stance legs give the foot-on-ground and
+//!   foot-at-rest updates; the accelerometer gives gravity direction near rest.
+//! - It never stops publishing because an input died: stale inputs are flagged; a silent IMU
+//!   gives prediction-free estimates flagged `IMU_STALE`, invalid after
+//!   `estimator.invalid_after_ms`. Bad samples (non-finite, stamps going backwards, duplicate
+//!   sequence numbers) are rejected and counted, never fused.
+//! - Steady state allocates nothing; no logging on the loop.
 
+use core::time::Duration;
+
+use heapless::Deque;
+use nalgebra::{UnitQuaternion, Vector3};
+use quadstate_bus::{topics, Bus, Listen, Sub};
+use quadstate_config::Config;
+use quadstate_ekf::{align_from_accel, Eskf, NominalState, StanceLeg, UpdateError, Vec15};
+use quadstate_messages::{
+    estimate_flags as ef, health_flags, Header, Health, ImuSample, LegState, MocapSample, Role, StateEstimate,
+};
+use quadstate_rt::health::HealthReporter;
+use quadstate_rt::monitor::DeadlineLimits;
+use quadstate_rt::{setup_realtime, Clock, DeadlineMonitor, ExitError, MonotonicClock, RtRequest, Shutdown};
+use quadstate_sim::rotation::{from_wxyz, wxyz};
+
+/// How the loop waits for the next IMU sample.
+enum Waiter {
+    Spin,
+    Event(Listen),
+}
+
+/// Snapshot of the nominal state at one IMU stamp (for delayed measurements).
+#[derive(Clone, Copy)]
+struct Snapshot {
+    stamp_ns: u64,
+    q: UnitQuaternion<f64>,
+    p: Vector3<f64>,
+}
+
+/// The estimator's filter logic around the EKF, clock-free (times come with the samples).
+pub struct Estimator {
+    cfg: quadstate_config::EstimatorSection,
+    filter: Option<Eskf>,
+    init_sum_accel: Vector3<f64>,
+    init_sum_gyro: Vector3<f64>,
+    init_n: u32,
+    last_imu: Option<ImuSample>,
+    latest_mocap: Option<MocapSample>,
+    latest_legs: Option<LegState>,
+    history: Deque<Snapshot, 128>,
+    pub resets: u32,
+    pub rejected_inputs: u64,
+    pub seq_gaps: u64,
+}
+
+impl Estimator {
+    pub fn new(cfg: quadstate_config::EstimatorSection) -> Self {
+        Self {
+            cfg,
+            filter: None,
+            init_sum_accel: Vector3::zeros(),
+            init_sum_gyro: Vector3::zeros(),
+            init_n: 0,
+            last_imu: None,
+            latest_mocap: None,
+            latest_legs: None,
+            history: Deque::new(),
+            resets: 0,
+            rejected_inputs: 0,
+            seq_gaps: 0,
+        }
+    }
+
+    fn imu_ok(&mut self, s: &ImuSample) -> bool {
+        let finite = s.gyro_radps.iter().chain(&s.accel_mps2).all(|v| v.is_finite());
+        let ordered = self
+            .last_imu
+            .is_none_or(|l| s.header.stamp_ns > l.header.stamp_ns && s.header.seq > l.header.seq);
+        if !(finite && ordered) {
+            self.rejected_inputs += 1;
+            return false;
+        }
+        if let Some(l) = self.last_imu {
+            if s.header.seq > l.header.seq + 1 + self.cfg.seq_gap_tolerance {
+                self.seq_gaps += 1;
+            }
+        }
+        true
+    }
+
+    pub fn offer_mocap(&mut self, m: MocapSample) {
+        let finite = m.pos_world_m.iter().chain(&m.world_from_body).all(|v| v.is_finite());
+        let newer = self.latest_mocap.is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
+        if finite && newer {
+            self.latest_mocap = Some(m);
+            if let Some(f) = self.filter.as_mut() {
+                let _ = fuse_mocap(f, &self.history, &m);
+            }
+        } else {
+            self.rejected_inputs += 1;
+        }
+    }
+
+    pub fn offer_legs(&mut self, l: LegState) {
+        let finite = l.angle_body_rad.iter().chain(&l.length_m).chain(&l.length_rate_mps).chain(&l.angle_rate_body_radps).all(|v| v.is_finite());
+        if finite {
+            self.latest_legs = Some(l);
+        } else {
+            self.rejected_inputs += 1;
+        }
+    }
+
+    fn fresh(stamp_ns: u64, now_ns: u64, limit_ms: f64) -> bool {
+        (now_ns.saturating_sub(stamp_ns) as f64) < limit_ms * 1e6
+    }
+
+    /// One IMU sample in; the estimate out (`None` when the sample was rejected).
+    pub fn step(&mut self, s: &ImuSample) -> Option<StateEstimate> {
+        if !self.imu_ok(s) {
+            return None;
+        }
+        let gyro = Vector3::from(s.gyro_radps);
+        let accel = Vector3::from(s.accel_mps2);
+        let now = s.header.stamp_ns;
+        let mut flags = 0u32;
+        let mocap_fresh = self.latest_mocap.is_some_and(|m| Self::fresh(m.header.stamp_ns, now, self.cfg.mocap_stale_ms));
+        let legs_fresh = self.latest_legs.is_some_and(|l| Self::fresh(l.header.stamp_ns, now, self.cfg.legs_stale_ms));
+        if !mocap_fresh {
+            flags |= ef::MOCAP_STALE;
+        }
+        if !legs_fresh {
+            flags |= ef::LEGS_STALE;
+        }
+        let gap_ns = self.last_imu.map_or(0, |l| now - l.header.stamp_ns);
+        // A long IMU gap invalidates the integrated state: start over from the alignment.
+        if self.filter.is_some() && gap_ns as f64 > self.cfg.invalid_after_ms * 1e6 {
+            self.filter = None;
+            self.init_n = 0;
+            self.init_sum_accel = Vector3::zeros();
+            self.init_sum_gyro = Vector3::zeros();
+            self.resets += 1;
+            flags |= ef::RESET;
+        }
+        self.last_imu = Some(*s);
+        let Some(f) = self.filter.as_mut() else {
+            self.init_sum_accel += accel;
+            self.init_sum_gyro += gyro;
+            self.init_n += 1;
+            if self.init_n >= self.cfg.init_samples {
+                let n = f64::from(self.init_n);
+                let yaw = self.latest_mocap.map_or(0.0, |m| from_wxyz(m.world_from_body).euler_angles().2);
+                let pos = match self.latest_mocap {
+                    Some(m) if mocap_fresh => Vector3::from(m.pos_world_m),
+                    _ => Vector3::new(0.0, 0.0, self.cfg.leg_free_length_m),
+                };
+                let x = NominalState {
+                    world_from_body: align_from_accel(&(self.init_sum_accel / n), yaw),
+                    pos_world_m: pos,
+                    vel_world_mps: Vector3::zeros(),
+                    gyro_bias_radps: self.init_sum_gyro / n,
+                    accel_bias_mps2: Vector3::zeros(),
+                };
+                let mut sigma = Vec15::zeros();
+                for i in 0..3 {
+                    sigma[i] = 0.01;
+                    sigma[3 + i] = if mocap_fresh { 0.005 } else { 0.05 };
+                    sigma[6 + i] = 0.02;
+                    sigma[9 + i] = 0.002;
+                    sigma[12 + i] = 0.05;
+                }
+                self.filter = Some(Eskf::new(self.cfg.filter.params(), x, &sigma));
+                self.history.clear();
+            }
+            return Some(StateEstimate {
+                header: Header { stamp_ns: now, ..Default::default() },
+                imu_seq: s.header.seq,
+                flags: flags | ef::INITIALISING,
+                resets: self.resets,
+                ..Default::default()
+            });
+        };
+        let dt = gap_ns as f64 * 1e-9;
+        f.predict(&gyro, &accel, dt);
+        let rejected_before = f.rejected;
+        let _ = f.update_gravity(&accel);
+        if legs_fresh {
+            if let Some(l) = self.latest_legs {
+                let d = self.cfg.hip_separation_m / 2.0;
+                for i in 0..2 {
+                    if l.contact[i] != 0 {
+                        let leg = StanceLeg {
+                            hip_body_m: Vector3::new(if i == 0 { -d } else { d }, 0.0, 0.0),
+                            angle_body_rad: l.angle_body_rad[i],
+                            angle_rate_body_radps: l.angle_rate_body_radps[i],
+                            length_m: l.length_m[i],
+                            length_rate_mps: l.length_rate_mps[i],
+                        };
+                        let _ = f.update_stance_leg(&leg);
+                    }
+                }
+            }
+        }
+        if f.rejected > rejected_before {
+            flags |= ef::MEAS_REJECTED;
+        }
+        if self.history.is_full() {
+            self.history.pop_front();
+        }
+        let _ = self.history.push_back(Snapshot { stamp_ns: now, q: f.x.world_from_body, p: f.x.pos_world_m });
+        let sigma2 = f.p.diagonal();
+        let x = f.x;
+        Some(StateEstimate {
+            header: Header { stamp_ns: now, ..Default::default() },
+            world_from_body: wxyz(&x.world_from_body),
+            pos_world_m: x.pos_world_m.into(),
+            vel_world_mps: x.vel_world_mps.into(),
+            gyro_body_radps: f.last_gyro_body_radps.into(),
+            gyro_bias_radps: x.gyro_bias_radps.into(),
+            accel_bias_mps2: x.accel_bias_mps2.into(),
+            cov_diag: core::array::from_fn(|i| sigma2[i]),
+            imu_seq: s.header.seq,
+            mocap_seq: self.latest_mocap.map_or(0, |m| m.header.seq),
+            legs_seq: self.latest_legs.map_or(0, |l| l.header.seq),
+            compute_ns: 0,
+            flags: flags | ef::VALID,
+            resets: self.resets,
+            rejected: f.rejected as u32,
+        })
+    }
+
+    pub fn last_imu_stamp_ns(&self) -> Option<u64> {
+        self.last_imu.map(|s| s.header.stamp_ns)
+    }
+
+    pub fn gate_rejections(&self) -> u64 {
+        self.filter.as_ref().map_or(0, |f| f.rejected)
+    }
+}
+
+/// Motion-capture update at the measurement's own time: the residual against the state of
+/// that time, applied to the current state (valid while the error changes little over the
+/// latency, a few ms here).
+fn fuse_mocap(f: &mut Eskf, history: &Deque<Snapshot, 128>, m: &MocapSample) -> Result<f64, UpdateError> {
+    let q_m = from_wxyz(m.world_from_body);
+    let p_m = Vector3::from(m.pos_world_m);
+    let Some(past) = history.iter().rev().find(|s| s.stamp_ns <= m.header.stamp_ns) else {
+        return f.update_mocap(&p_m, &q_m);
+    };
+    // Shift the measurement by the motion since its time, so it compares with now.
+    let q_now = f.x.world_from_body;
+    let q_shifted = q_m * (past.q.inverse() * q_now);
+    let p_shifted = p_m + (f.x.pos_world_m - past.p);
+    f.update_mocap(&p_shifted, &q_shifted)
+}
+
+pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
+    let es = &config.estimator;
+    let ns = quadstate_bus::Namespace::new(&config.bus.namespace).map_err(|e| ExitError::config(e.to_string()))?;
+    let bus = Bus::for_role(&ns, Role::Estimator).map_err(ExitError::bus)?;
+    let imu_sub: Sub<ImuSample> = bus.subscriber(topics::IMU).map_err(ExitError::bus)?;
+    let mocap_sub = bus.subscriber(topics::MOCAP).map_err(ExitError::bus)?;
+    let legs_sub = bus.subscriber(topics::LEGS).map_err(ExitError::bus)?;
+    let mut est_pub = bus.publisher(topics::ESTIMATE).map_err(ExitError::bus)?;
+    let mut health = HealthReporter::new(&bus, Role::Estimator, (1e9 / config.health.rate_hz) as u64).map_err(ExitError::bus)?;
+    let waiter = if es.wait == "event" {
+        Waiter::Event(bus.listener(topics::IMU_EVENT).map_err(ExitError::bus)?)
+    } else {
+        Waiter::Spin
+    };
+    let report = setup_realtime(&RtRequest {
+        core: Some(es.core),
+        fifo_priority: (es.fifo_priority > 0).then_some(es.fifo_priority),
+        lock_memory: es.lock_memory,
+    });
+    for w in report.warnings() {
+        if es.require_realtime {
+            return Err(ExitError::config(format!("estimator.require_realtime is set and {w}")));
+        }
+        eprintln!("quadstate-estimator: warning: {w}");
+    }
+    let clock = MonotonicClock;
+    let period_ns = 1e9 / config.imu.rate_hz;
+    let mut monitor = DeadlineMonitor::new(DeadlineLimits {
+        imu_deadline_ns: (period_ns * es.imu_deadline_periods) as u64,
+        compute_budget_ns: (es.compute_budget_us * 1e3) as u64,
+    });
+    let mut est = Estimator::new(es.clone());
+    let mut h = Health::default();
+    let mut consecutive_misses = 0u64;
+    let mut last_rx_ns = clock.now_ns();
+    let mut last_published: Option<StateEstimate> = None;
+    let mut stale_published_at = 0u64;
+    while !shutdown.requested() {
+        let sample = match imu_sub.receive() {
+            Ok(s) => s,
+            Err(_) => {
+                h.rejected_inputs += 1;
+                None
+            }
+        };
+        let now = clock.now_ns();
+        let Some(s) = sample else {
+            if monitor.check_imu_deadline(now) {
+                consecutive_misses += 1;
+                h.deadline_misses = monitor.deadline_misses;
+                h.dead_nodes_swept += bus.sweep_dead_nodes();
+                if es.max_consecutive_misses > 0 && consecutive_misses >= es.max_consecutive_misses {
+                    return Err(ExitError::deadline(format!("{consecutive_misses} consecutive IMU deadline misses")));
+                }
+            }
+            // IMU silent: keep publishing the last state, flagged, every input deadline.
+            let silent_ns = now.saturating_sub(last_rx_ns);
+            if silent_ns > monitor.limits().imu_deadline_ns && now - stale_published_at > monitor.limits().imu_deadline_ns {
+                if let Some(mut e) = last_published {
+                    e.flags |= ef::IMU_STALE;
+                    if silent_ns as f64 > es.invalid_after_ms * 1e6 {
+                        e.flags &= !ef::VALID;
+                    }
+                    e.header.stamp_ns = now;
+                    let _ = est_pub.publish_now(e, || clock.now_ns());
+                    stale_published_at = now;
+                }
+            }
+            let flags = health_flags::RUNNING | health_flags::INPUT_STALE;
+            if health.due(now, flags) {
+                h.flags = flags;
+                let _ = health.publish(h, now);
+            }
+            match &waiter {
+                Waiter::Spin => core::hint::spin_loop(),
+                Waiter::Event(l) => {
+                    l.wait(Duration::from_micros(500));
+                }
+            }
+            continue;
+        };
+        let rx_ns = now;
+        last_rx_ns = rx_ns;
+        consecutive_misses = 0;
+        monitor.imu_received(rx_ns);
+        while let Ok(Some(m)) = mocap_sub.receive() {
+            est.offer_mocap(m);
+        }
+        while let Ok(Some(l)) = legs_sub.receive() {
+            est.offer_legs(l);
+        }
+        if let Some(mut e) = est.step(&s) {
+            e.compute_ns = (clock.now_ns() - rx_ns) as u32;
+            if est_pub.publish_now(e, || clock.now_ns()).is_ok() {
+                h.published += 1;
+            }
+            let publish_ns = clock.now_ns();
+            monitor.cycle(s.header.stamp_ns, rx_ns, publish_ns);
+            last_published = Some(e);
+        }
+        h.cycles += 1;
+        if health.due(publish_or_now(&clock), h.flags) {
+            let (e2e, compute) = monitor.take_window();
+            h.flags = health_flags::RUNNING;
+            h.rejected_inputs = est.rejected_inputs;
+            h.deadline_misses = monitor.deadline_misses;
+            h.overruns = monitor.overruns;
+            h.counters = [u64::from(est.resets), est.gate_rejections(), est.seq_gaps, 0];
+            h.latency_ns = e2e.as_array();
+            h.compute_ns = compute.as_array();
+            let _ = health.publish(h, clock.now_ns());
+        }
+    }
+    Ok(())
+}
+
+fn publish_or_now(clock: &MonotonicClock) -> u64 {
+    clock.now_ns()
+}

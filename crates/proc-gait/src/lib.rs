@@ -1,1 +1,116 @@
-pub mod controller;
+//! `quadstate-gait`: the gait controller process. Every `gait.rate_hz` tick (absolute
+//! deadlines) it takes the newest `estimate` and the leg encoders (sim: the joint readings of
+//! `sim/truth` plus encoder noise), runs the bounding law of `quadstate-gait`, and publishes
+//! `command` and `legs`. An estimate older than `gait.estimate_stale_ms` or not flagged valid
+//! sends the controller to its safe behaviour, reported in `health/gait` (`SAFE_MODE`).
+
+use nalgebra::UnitQuaternion;
+use quadstate_bus::{topics, Bus};
+use quadstate_config::Config;
+use quadstate_gait::{BodyFeedback, Controller, LegReading, Mode};
+use quadstate_messages::{health_flags, Header, Health, LegCommand, LegState, Role, SimTruth, StateEstimate};
+use quadstate_rt::health::HealthReporter;
+use quadstate_rt::{Clock, ExitError, MonotonicClock, Periodic, Shutdown};
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+
+pub fn feedback_from(e: &StateEstimate) -> BodyFeedback {
+    let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        e.world_from_body[0],
+        e.world_from_body[1],
+        e.world_from_body[2],
+        e.world_from_body[3],
+    ));
+    BodyFeedback {
+        pitch_rad: q.euler_angles().1,
+        pitch_rate_radps: e.gyro_body_radps[1],
+        vel_x_mps: e.vel_world_mps[0],
+        height_m: e.pos_world_m[2],
+        vel_z_mps: e.vel_world_mps[2],
+    }
+}
+
+pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
+    let ns = quadstate_bus::Namespace::new(&config.bus.namespace).map_err(|e| ExitError::config(e.to_string()))?;
+    let bus = Bus::for_role(&ns, Role::Gait).map_err(ExitError::bus)?;
+    let est_sub = bus.subscriber(topics::ESTIMATE).map_err(ExitError::bus)?;
+    let truth_sub = bus.subscriber(topics::SIM_TRUTH).map_err(ExitError::bus)?;
+    let mut cmd_pub = bus.publisher(topics::COMMAND).map_err(ExitError::bus)?;
+    let mut legs_pub = bus.publisher(topics::LEGS).map_err(ExitError::bus)?;
+    let mut health = HealthReporter::new(&bus, Role::Gait, (1e9 / config.health.rate_hz) as u64).map_err(ExitError::bus)?;
+    let clock = MonotonicClock;
+    let mut params = config.gait.controller;
+    if config.scenario.name == "rest" {
+        params.stand_time_s = f64::INFINITY;
+    }
+    let mut controller = Controller::new(params, config.sim.plant.leg_free_length_m);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.scenario.seed ^ 0x6a17);
+    let encoder = Normal::new(0.0, config.gait.encoder_noise_rad).unwrap_or_else(|_| Normal::new(0.0, 0.0).unwrap_or_else(|_| unreachable!()));
+    let period_ns = (1e9 / config.gait.rate_hz) as u64;
+    let start_ns = clock.now_ns();
+    let mut periodic = Periodic::new(start_ns, period_ns);
+    let stale_ns = (config.gait.estimate_stale_ms * 1e6) as u64;
+    let mut latest: Option<StateEstimate> = None;
+    let mut truth: Option<SimTruth> = None;
+    let mut h = Health::default();
+    let mut safe_entries = 0u64;
+    let mut was_safe = false;
+    while !shutdown.requested() {
+        let t_ns = periodic.wait(&clock);
+        if let Ok((Some(e), _)) = est_sub.latest() {
+            latest = Some(e);
+        }
+        if let Ok((Some(t), _)) = truth_sub.latest() {
+            truth = Some(t);
+        }
+        let Some(t) = truth else { continue };
+        let legs = [0, 1].map(|i| LegReading {
+            contact: t.contact[i] != 0,
+            angle_body_rad: t.leg_angle_body_rad[i] + encoder.sample(&mut rng),
+            angle_rate_body_radps: t.leg_angle_rate_body_radps[i],
+            length_m: t.leg_length_m[i],
+            length_rate_mps: t.leg_length_rate_mps[i],
+        });
+        let now = clock.now_ns();
+        let usable = latest.filter(|e| e.is_valid() && now.saturating_sub(e.header.stamp_ns) <= stale_ns);
+        let fb = usable.as_ref().map(feedback_from);
+        let t_s = (t_ns - start_ns) as f64 * 1e-9;
+        let out = controller.step(t_s, fb.as_ref(), &legs);
+        let safe = controller.mode() == Mode::Safe;
+        if safe && !was_safe {
+            safe_entries += 1;
+        }
+        was_safe = safe;
+        let header = Header { stamp_ns: t_ns, ..Default::default() };
+        let cmd = LegCommand {
+            header,
+            hip_torque_nm: out.map(|o| o.hip_torque_nm),
+            angle_target_body_rad: out.map(|o| o.angle_target_body_rad),
+            rest_length_offset_m: out.map(|o| o.rest_length_offset_m),
+            safe_mode: u8::from(safe),
+            _pad: [0; 7],
+        };
+        let _ = cmd_pub.publish_now(cmd, || clock.now_ns());
+        let state = LegState {
+            header,
+            angle_body_rad: legs.map(|l| l.angle_body_rad),
+            length_m: legs.map(|l| l.length_m),
+            length_rate_mps: legs.map(|l| l.length_rate_mps),
+            angle_rate_body_radps: legs.map(|l| l.angle_rate_body_radps),
+            hip_torque_nm: out.map(|o| o.hip_torque_nm),
+            contact: legs.map(|l| u8::from(l.contact)),
+            _pad: [0; 6],
+        };
+        if legs_pub.publish_now(state, || clock.now_ns()).is_ok() {
+            h.published += 1;
+        }
+        h.cycles += 1;
+        h.overruns = periodic.late_cycles();
+        h.flags = health_flags::RUNNING | if safe { health_flags::SAFE_MODE } else { 0 };
+        h.counters = [controller.strides, safe_entries, 0, 0];
+        if health.due(now, h.flags) {
+            let _ = health.publish(h, now);
+        }
+    }
+    Ok(())
+}

@@ -1,1 +1,152 @@
+//! `quadstate-mocap`: the motion-capture receiver. Source `sim`: on `sim/truth/event`, takes
+//! frames at `mocap.rate_hz` from the camera model (markers in the camera frame, noise,
+//! occlusion, drops), holds each for the configured latency, then runs the real pipeline —
+//! camera-to-world calibration, least-squares rigid-body fit — and publishes `mocap` stamped
+//! at the capture time. Fits with too few markers or a residual above `mocap.max_fit_rms_m`
+//! are rejected and counted in `health/mocap`.
 
+use core::time::Duration;
+use std::collections::VecDeque;
+
+use nalgebra::{UnitQuaternion, Vector3};
+use quadstate_bus::{topics, Bus};
+use quadstate_config::Config;
+use quadstate_markers::{fit_rigid_body, CameraCalibration};
+use quadstate_messages::{health_flags, mocap_flags, Header, Health, MocapSample, Role};
+use quadstate_rt::health::HealthReporter;
+use quadstate_rt::{Clock, ExitError, MonotonicClock, Shutdown};
+use quadstate_sim::mocap_model::{MarkerFrame, MocapModel};
+use quadstate_sim::rotation::{from_wxyz, wxyz};
+
+/// The marker-to-pose pipeline of one frame (calibration, then the rigid-body fit).
+pub fn solve_frame(
+    calibration: &CameraCalibration,
+    model_body: &[Vector3<f64>],
+    frame: &MarkerFrame,
+    max_rms_m: f64,
+) -> Result<quadstate_markers::Pose, String> {
+    let world: Vec<Option<Vector3<f64>>> = frame
+        .markers_camera_m
+        .iter()
+        .map(|m| m.map(|p| calibration.to_world(&p)))
+        .collect();
+    let pose = fit_rigid_body(model_body, &world).map_err(|e| e.to_string())?;
+    if pose.rms_residual_m > max_rms_m {
+        return Err(format!("fit residual {:.4} m above the limit", pose.rms_residual_m));
+    }
+    Ok(pose)
+}
+
+pub fn calibration(config: &Config) -> CameraCalibration {
+    let [r, p, y] = config.mocap.world_from_camera_rpy_rad;
+    CameraCalibration {
+        world_from_camera: UnitQuaternion::from_euler_angles(r, p, y),
+        camera_origin_world_m: Vector3::from(config.mocap.camera_origin_world_m),
+    }
+}
+
+pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
+    let ns = quadstate_bus::Namespace::new(&config.bus.namespace).map_err(|e| ExitError::config(e.to_string()))?;
+    let bus = Bus::for_role(&ns, Role::Mocap).map_err(ExitError::bus)?;
+    let mut mocap_pub = bus.publisher(topics::MOCAP).map_err(ExitError::bus)?;
+    let truth_sub = bus.subscriber(topics::SIM_TRUTH).map_err(ExitError::bus)?;
+    let truth_wake = bus.listener(topics::SIM_TRUTH_EVENT).map_err(ExitError::bus)?;
+    let mut health = HealthReporter::new(&bus, Role::Mocap, (1e9 / config.health.rate_hz) as u64).map_err(ExitError::bus)?;
+    let clock = MonotonicClock;
+    let calib = calibration(config);
+    let model_body: Vec<Vector3<f64>> = config.mocap.markers_body_m.iter().map(|m| Vector3::from(*m)).collect();
+    let mut camera = MocapModel::new(config.sim.mocap.clone(), config.scenario.seed);
+    let latency_ns = (camera.latency_s() * 1e9) as u64;
+    let frame_period_ns = (1e9 / config.mocap.rate_hz) as u64;
+    let mut next_frame_ns = 0u64;
+    let mut frame_no = 0u64;
+    let mut in_flight: VecDeque<(u64, u64, MarkerFrame)> = VecDeque::with_capacity(64);
+    let mut h = Health::default();
+    while !shutdown.requested() {
+        truth_wake.wait(Duration::from_millis(5));
+        while let Ok(Some(t)) = truth_sub.receive() {
+            if next_frame_ns == 0 {
+                next_frame_ns = t.header.stamp_ns;
+            }
+            if t.header.stamp_ns < next_frame_ns {
+                continue;
+            }
+            next_frame_ns += frame_period_ns;
+            frame_no += 1;
+            let q = from_wxyz(t.world_from_body);
+            if let Some(frame) = camera.frame(&q, &Vector3::from(t.pos_world_m), &model_body, &calib.world_from_camera, &calib.camera_origin_world_m) {
+                if in_flight.len() < 64 {
+                    in_flight.push_back((t.header.stamp_ns, frame_no, frame));
+                }
+            }
+        }
+        let now = clock.now_ns();
+        while in_flight.front().is_some_and(|(stamp, _, _)| stamp + latency_ns <= now) {
+            let Some((stamp, frame, markers)) = in_flight.pop_front() else { break };
+            match solve_frame(&calib, &model_body, &markers, config.mocap.max_fit_rms_m) {
+                Ok(pose) => {
+                    let s = MocapSample {
+                        header: Header { stamp_ns: stamp, ..Default::default() },
+                        frame,
+                        pos_world_m: [pose.pos_m.x, pose.pos_m.y, pose.pos_m.z],
+                        world_from_body: wxyz(&pose.world_from_body),
+                        fit_rms_m: pose.rms_residual_m,
+                        markers_used: pose.markers_used as u32,
+                        flags: mocap_flags::FULL_POSE,
+                    };
+                    if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
+                        h.published += 1;
+                    }
+                }
+                Err(_) => h.rejected_inputs += 1,
+            }
+        }
+        h.cycles += 1;
+        h.flags = health_flags::RUNNING;
+        if health.due(now, h.flags) {
+            let _ = health.publish(h, now);
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_pipeline_recovers_the_pose_through_a_tilted_camera() {
+        let calib = CameraCalibration {
+            world_from_camera: UnitQuaternion::from_euler_angles(0.0, 0.053, 0.0),
+            camera_origin_world_m: Vector3::new(0.1, -0.2, 0.0),
+        };
+        let model: Vec<_> = [[0.25, 0.05, 0.05], [-0.25, 0.05, 0.05], [0.0, -0.08, 0.06], [0.1, 0.0, 0.12]]
+            .iter()
+            .map(|m| Vector3::from(*m))
+            .collect();
+        let q = UnitQuaternion::from_euler_angles(0.01, 0.12, -0.02);
+        let p = Vector3::new(0.7, 0.0, 0.33);
+        let frame = MarkerFrame {
+            markers_camera_m: model.iter().map(|m| Some(calib.to_camera(&(q * m + p)))).collect(),
+        };
+        let pose = solve_frame(&calib, &model, &frame, 0.005).unwrap();
+        assert!(pose.world_from_body.angle_to(&q) < 1e-9);
+        assert!((pose.pos_m - p).norm() < 1e-9);
+    }
+
+    #[test]
+    fn a_marker_swap_is_rejected_by_the_residual() {
+        let calib = CameraCalibration {
+            world_from_camera: UnitQuaternion::identity(),
+            camera_origin_world_m: Vector3::zeros(),
+        };
+        let model: Vec<_> = [[0.25, 0.05, 0.05], [-0.25, 0.05, 0.05], [0.0, -0.08, 0.06], [0.1, 0.0, 0.12]]
+            .iter()
+            .map(|m| Vector3::from(*m))
+            .collect();
+        let mut markers: Vec<_> = model.iter().map(|m| Some(m + Vector3::new(0.0, 0.0, 0.3))).collect();
+        markers.swap(0, 2);
+        let frame = MarkerFrame { markers_camera_m: markers };
+        assert!(solve_frame(&calib, &model, &frame, 0.005).is_err());
+    }
+}

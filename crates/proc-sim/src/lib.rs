@@ -1,1 +1,85 @@
+//! `quadstate-sim`: the simulated robot. Integrates the plant under the latest `command` at
+//! `sim.rate_hz` on absolute deadlines, publishes `sim/truth` stamped with the cycle's nominal
+//! time, notifies `sim/truth/event`, and reports `health/sim`. A non-finite command is
+//! rejected (counted; the previous command stays).
 
+use quadstate_bus::{topics, Bus};
+use quadstate_config::Config;
+use quadstate_messages::{health_flags, Health, LegCommand, Role, SimTruth};
+use quadstate_rt::health::HealthReporter;
+use quadstate_rt::{Clock, ExitError, MonotonicClock, Periodic, Shutdown};
+use quadstate_sim::rotation::wxyz;
+use quadstate_sim::{LegInput, Plant};
+
+fn finite_command(c: &LegCommand) -> bool {
+    c.hip_torque_nm
+        .iter()
+        .chain(&c.angle_target_body_rad)
+        .chain(&c.rest_length_offset_m)
+        .all(|v| v.is_finite())
+}
+
+pub fn truth_sample(plant: &Plant, stamp_ns: u64) -> SimTruth {
+    let t = plant.truth();
+    let v = |x: &nalgebra::Vector3<f64>| [x.x, x.y, x.z];
+    SimTruth {
+        header: quadstate_messages::Header { stamp_ns, ..Default::default() },
+        world_from_body: wxyz(&t.world_from_body),
+        pos_world_m: v(&t.pos_world_m),
+        vel_world_mps: v(&t.vel_world_mps),
+        acc_world_mps2: v(&t.acc_world_mps2),
+        gyro_body_radps: v(&t.gyro_body_radps),
+        pitch_rad: t.pitch_rad,
+        foot_world_m: t.foot_world_m,
+        leg_angle_body_rad: t.leg_angle_body_rad,
+        leg_angle_rate_body_radps: t.leg_angle_rate_body_radps,
+        leg_length_m: t.leg_length_m,
+        leg_length_rate_mps: t.leg_length_rate_mps,
+        contact: t.contact.map(u8::from),
+        fallen: u8::from(t.fallen),
+        _pad: [0; 5],
+    }
+}
+
+pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
+    let ns = quadstate_bus::Namespace::new(&config.bus.namespace).map_err(|e| ExitError::config(e.to_string()))?;
+    let bus = Bus::for_role(&ns, Role::Sim).map_err(ExitError::bus)?;
+    let mut truth_pub = bus.publisher(topics::SIM_TRUTH).map_err(ExitError::bus)?;
+    let notify = bus.notifier(topics::SIM_TRUTH_EVENT).map_err(ExitError::bus)?;
+    let command_sub = bus.subscriber(topics::COMMAND).map_err(ExitError::bus)?;
+    let mut health = HealthReporter::new(&bus, Role::Sim, (1e9 / config.health.rate_hz) as u64).map_err(ExitError::bus)?;
+    let clock = MonotonicClock;
+    let mut plant = Plant::standing(config.sim.plant, config.scenario.seed);
+    let period_ns = (1e9 / config.sim.rate_hz).round() as u64;
+    let dt_s = period_ns as f64 * 1e-9;
+    let mut periodic = Periodic::new(clock.now_ns(), period_ns);
+    let mut h = Health::default();
+    while !shutdown.requested() {
+        let t_ns = periodic.wait(&clock);
+        loop {
+            match command_sub.receive() {
+                Ok(Some(c)) if finite_command(&c) => plant.set_input([0, 1].map(|i| LegInput {
+                    hip_torque_nm: c.hip_torque_nm[i],
+                    angle_target_body_rad: c.angle_target_body_rad[i],
+                    rest_length_offset_m: c.rest_length_offset_m[i],
+                })),
+                Ok(Some(_)) | Err(_) => h.rejected_inputs += 1,
+                Ok(None) => break,
+            }
+        }
+        plant.advance(dt_s);
+        let sample = truth_sample(&plant, t_ns);
+        if truth_pub.publish_now(sample, || clock.now_ns()).is_ok() {
+            h.published += 1;
+        }
+        notify.notify();
+        h.cycles += 1;
+        h.flags = health_flags::RUNNING;
+        h.overruns = periodic.late_cycles();
+        let now = clock.now_ns();
+        if health.due(now, h.flags) {
+            let _ = health.publish(h, now);
+        }
+    }
+    Ok(())
+}

@@ -33,6 +33,26 @@ pub mod exit_code {
     pub const DEADLINE: i32 = 70;
 }
 
+/// Why a process stopped: its exit code and a message for its log.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{message}")]
+pub struct ExitError {
+    pub code: i32,
+    pub message: String,
+}
+
+impl ExitError {
+    pub fn config(message: impl Into<String>) -> Self {
+        Self { code: exit_code::CONFIG, message: message.into() }
+    }
+    pub fn bus(message: impl core::fmt::Display) -> Self {
+        Self { code: exit_code::BUS, message: message.to_string() }
+    }
+    pub fn deadline(message: impl Into<String>) -> Self {
+        Self { code: exit_code::DEADLINE, message: message.into() }
+    }
+}
+
 /// A source of CLOCK_MONOTONIC time in nanoseconds.
 pub trait Clock {
     fn now_ns(&self) -> u64;

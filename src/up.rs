@@ -1,0 +1,397 @@
+//! `quadstate up`: launch, supervise and score the process set.
+
+use std::collections::VecDeque;
+use std::os::unix::process::CommandExt;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use hdrhistogram::Histogram;
+use quadstate_bus::{topics, Bus, Namespace};
+use quadstate_messages::{estimate_flags, health_flags, Health, Role, SimTruth};
+use quadstate_rt::monitor::{new_histogram, Percentiles};
+use quadstate_rt::{exit_code, monotonic_now_ns, Shutdown};
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct UpArgs {
+    /// Configuration file.
+    #[arg(long, default_value = "config/sim.toml")]
+    pub config: PathBuf,
+    /// Stop after this many seconds (default: run until Ctrl-C / SIGTERM).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Write the summary as JSON to this file.
+    #[arg(long)]
+    pub summary: Option<PathBuf>,
+}
+
+impl Default for UpArgs {
+    fn default() -> Self {
+        Self {
+            config: PathBuf::from("config/sim.toml"),
+            duration: None,
+            summary: None,
+        }
+    }
+}
+
+struct Proc {
+    role: Role,
+    child: Child,
+    exit: Option<std::process::ExitStatus>,
+}
+
+/// Running sums of squared errors.
+#[derive(Default, Clone, Copy)]
+struct Rms {
+    sum_sq: f64,
+    n: u64,
+}
+
+impl Rms {
+    fn add(&mut self, e: f64) {
+        self.sum_sq += e * e;
+        self.n += 1;
+    }
+    fn value(&self) -> f64 {
+        if self.n == 0 {
+            f64::NAN
+        } else {
+            (self.sum_sq / self.n as f64).sqrt()
+        }
+    }
+}
+
+fn pitch_of(q: [f64; 4]) -> f64 {
+    quadstate_sim::rotation::pitch_of(&quadstate_sim::rotation::from_wxyz(q))
+}
+
+fn spawn(role: Role, config: &PathBuf) -> std::io::Result<Child> {
+    let exe = std::env::current_exe()?;
+    Command::new(exe)
+        .arg0(format!("quadstate-{}", role.name()))
+        .arg("--config")
+        .arg(config)
+        .stdin(Stdio::null())
+        .spawn()
+}
+
+fn signal(child: &Child, sig: i32) {
+    // SAFETY: plain kill(2) on our own child's pid.
+    unsafe { libc::kill(child.id() as libc::pid_t, sig) };
+}
+
+fn json_percentiles_us(p: &Percentiles) -> serde_json::Value {
+    serde_json::json!({
+        "p50": p.p50 as f64 / 1e3, "p99": p.p99 as f64 / 1e3,
+        "p999": p.p999 as f64 / 1e3, "max": p.max as f64 / 1e3, "count": p.count,
+    })
+}
+
+pub fn run(args: &UpArgs) -> i32 {
+    quadstate_bus::quiet_iceoryx2_logs();
+    let config = match quadstate_config::Config::load(&args.config) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("quadstate up: {e}");
+            return exit_code::CONFIG;
+        }
+    };
+    if let Some(d) = args.duration {
+        if !(d.is_finite() && d > 0.0) {
+            eprintln!("quadstate up: --duration must be a positive number of seconds, got {d}");
+            return exit_code::CONFIG;
+        }
+    }
+    let Ok(ns) = Namespace::new(&config.bus.namespace) else {
+        eprintln!("quadstate up: invalid namespace");
+        return exit_code::CONFIG;
+    };
+    let shutdown = match Shutdown::install() {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("quadstate up: cannot install signal handlers: {e}");
+            return exit_code::BUS;
+        }
+    };
+    // A namespace with live nodes belongs to another running set.
+    match quadstate_bus::count_nodes(&ns) {
+        Ok((alive, _)) if alive > 0 => {
+            eprintln!("quadstate up: namespace {:?} already has {alive} live node(s); is another set running?", ns.as_str());
+            return exit_code::BUS;
+        }
+        _ => {
+            let _ = quadstate_bus::remove_namespace_leftovers(&ns);
+        }
+    }
+    let code = supervise(args, &config, &ns, &shutdown);
+    code
+}
+
+fn supervise(args: &UpArgs, config: &quadstate_config::Config, ns: &Namespace, shutdown: &Shutdown) -> i32 {
+    let mut procs: Vec<Proc> = Vec::new();
+    for role in [Role::Sim, Role::Imu, Role::Mocap, Role::Estimator, Role::Gait] {
+        match spawn(role, &args.config) {
+            Ok(child) => procs.push(Proc { role, child, exit: None }),
+            Err(e) => {
+                eprintln!("quadstate up: cannot start quadstate-{}: {e}", role.name());
+                stop_all(&mut procs);
+                return exit_code::BUS;
+            }
+        }
+    }
+    let mut failed = false;
+    let summary = match observe(args, config, ns, shutdown, &mut procs, &mut failed) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("quadstate up: {e}");
+            failed = true;
+            serde_json::json!({})
+        }
+    };
+    let alive_at_end = procs.iter_mut().map(|p| p.exit.is_none() && matches!(p.child.try_wait(), Ok(None))).filter(|alive| *alive).count();
+    stop_all(&mut procs);
+    let leftover_processes = procs.iter_mut().map(|p| matches!(p.child.try_wait(), Ok(None))).filter(|alive| *alive).count();
+    // Once every node is gone, remove what iceoryx2 leaves behind in /dev/shm.
+    let mut removed = 0;
+    for _ in 0..50 {
+        match quadstate_bus::remove_namespace_leftovers(ns) {
+            Ok(n) => {
+                removed = n;
+                break;
+            }
+            Err(_) => std::thread::sleep(Duration::from_millis(20)),
+        }
+    }
+    let leftover_shm = quadstate_bus::shm_files(ns).len();
+    let mut summary = summary;
+    if let Some(obj) = summary.as_object_mut() {
+        obj.insert("processes_alive_at_end".into(), alive_at_end.into());
+        obj.insert("leftover_processes".into(), leftover_processes.into());
+        obj.insert("leftover_shm_files".into(), leftover_shm.into());
+        obj.insert("shm_files_removed_at_exit".into(), removed.into());
+        let exits: serde_json::Map<String, serde_json::Value> = procs
+            .iter()
+            .map(|p| (p.role.name().to_string(), p.exit.map_or("running".to_string(), |s| s.to_string()).into()))
+            .collect();
+        obj.insert("exit_status".into(), exits.into());
+    }
+    print_summary(&summary);
+    if let Some(path) = &args.summary {
+        let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
+        if let Err(e) = std::fs::write(path, text) {
+            eprintln!("quadstate up: cannot write {}: {e}", path.display());
+            failed = true;
+        }
+    }
+    if failed {
+        1
+    } else {
+        exit_code::OK
+    }
+}
+
+fn stop_all(procs: &mut [Proc]) {
+    for p in procs.iter_mut() {
+        if p.exit.is_none() {
+            signal(&p.child, libc::SIGTERM);
+        }
+    }
+    let deadline = monotonic_now_ns() + 3_000_000_000;
+    while monotonic_now_ns() < deadline && procs.iter_mut().any(|p| matches!(p.child.try_wait(), Ok(None))) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    for p in procs.iter_mut() {
+        if matches!(p.child.try_wait(), Ok(None)) {
+            eprintln!("quadstate up: quadstate-{} ignored SIGTERM; killing it", p.role.name());
+            let _ = p.child.kill();
+        }
+        if let Ok(status) = p.child.wait() {
+            p.exit.get_or_insert(status);
+        }
+    }
+}
+
+fn print_summary(s: &serde_json::Value) {
+    println!("\n── quadstate up: summary ──────────────────────────────");
+    let g = |k: &str| s.get(k).cloned().unwrap_or(serde_json::Value::Null);
+    let lat = g("e2e_latency_us");
+    let l = |k: &str| lat.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
+    println!("{:<34} {}", "run seconds", g("duration_s"));
+    println!("{:<34} {}", "estimates per second", g("estimates_per_s"));
+    println!("{:<34} p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}", "end-to-end latency (µs)", l("p50"), l("p99"), l("p999"), l("max"));
+    println!("{:<34} {}", "deadline misses", g("deadline_misses"));
+    println!("{:<34} {}", "pitch RMSE, estimator (°)", g("pitch_rmse_deg"));
+    println!("{:<34} {}", "pitch RMSE, gyro integration (°)", g("baseline_pitch_rmse_deg"));
+    println!("{:<34} {}", "CoM height RMSE, estimator (mm)", g("height_rmse_mm"));
+    println!("{:<34} {}", "strides", g("strides"));
+    println!("{:<34} {}", "processes alive at end", g("processes_alive_at_end"));
+    println!("{:<34} {}", "leftover processes", g("leftover_processes"));
+    println!("{:<34} {}", "leftover /dev/shm files", g("leftover_shm_files"));
+}
+
+fn observe(
+    args: &UpArgs,
+    config: &quadstate_config::Config,
+    ns: &Namespace,
+    shutdown: &Shutdown,
+    procs: &mut [Proc],
+    failed: &mut bool,
+) -> Result<serde_json::Value, String> {
+    let bus = Bus::open(ns, "quadstate-up").map_err(|e| e.to_string())?;
+    let est_sub = bus.subscriber(topics::ESTIMATE).map_err(|e| e.to_string())?;
+    let truth_sub = bus.subscriber(topics::SIM_TRUTH).map_err(|e| e.to_string())?;
+    let imu_sub = bus.subscriber(topics::IMU).map_err(|e| e.to_string())?;
+    let mocap_sub = bus.subscriber(topics::MOCAP).map_err(|e| e.to_string())?;
+    let legs_sub = bus.subscriber(topics::LEGS).map_err(|e| e.to_string())?;
+    let cmd_sub = bus.subscriber(topics::COMMAND).map_err(|e| e.to_string())?;
+    let health_subs: Vec<_> = Role::ALL
+        .iter()
+        .map(|r| bus.subscriber(topics::health(*r)).map_err(|e| e.to_string()))
+        .collect::<Result<_, _>>()?;
+    let start = monotonic_now_ns();
+    let end = args.duration.map(|d| start + (d * 1e9) as u64);
+    let mut e2e: Histogram<u64> = new_histogram();
+    let mut e2e_window: Histogram<u64> = new_histogram();
+    let mut truth: VecDeque<SimTruth> = VecDeque::with_capacity(512);
+    let (mut pitch, mut height, mut base_pitch) = (Rms::default(), Rms::default(), Rms::default());
+    let (mut w_pitch, mut w_height) = (Rms::default(), Rms::default());
+    let mut baseline: Option<(nalgebra::UnitQuaternion<f64>, u64)> = None;
+    let mut counts = [0u64; 6];
+    let mut window_counts = [0u64; 6];
+    let mut estimates_valid = 0u64;
+    let mut last_health: [Option<Health>; 5] = [None; 5];
+    let mut next_status = start + 1_000_000_000;
+    let mut first_valid_ns: Option<u64> = None;
+    let mut pending_imu: VecDeque<quadstate_messages::ImuSample> = VecDeque::new();
+    loop {
+        std::thread::sleep(Duration::from_millis(5));
+        let now = monotonic_now_ns();
+        while let Ok(Some(t)) = truth_sub.receive() {
+            counts[0] += 1;
+            if truth.len() == 512 {
+                truth.pop_front();
+            }
+            truth.push_back(t);
+        }
+        let find_truth = |stamp: u64, truth: &VecDeque<SimTruth>| {
+            truth.iter().rev().find(|t| t.header.stamp_ns.abs_diff(stamp) < 600_000).copied()
+        };
+        while let Ok(Some(s)) = imu_sub.receive() {
+            counts[1] += 1;
+            pending_imu.push_back(s);
+        }
+        // Plain gyro integration from the truth attitude at the moment the estimator is valid.
+        while let Some(s) = pending_imu.front().copied() {
+            let Some(t0) = first_valid_ns else {
+                pending_imu.pop_front();
+                continue;
+            };
+            if s.header.stamp_ns < t0 {
+                pending_imu.pop_front();
+                continue;
+            }
+            let Some(t) = find_truth(s.header.stamp_ns, &truth) else { break };
+            pending_imu.pop_front();
+            match baseline.as_mut() {
+                None => baseline = Some((quadstate_sim::rotation::from_wxyz(t.world_from_body), s.header.stamp_ns)),
+                Some((q, last)) => {
+                    let dt = (s.header.stamp_ns - *last) as f64 * 1e-9;
+                    *q *= nalgebra::UnitQuaternion::from_scaled_axis(nalgebra::Vector3::from(s.gyro_radps) * dt);
+                    *last = s.header.stamp_ns;
+                    base_pitch.add((quadstate_sim::rotation::pitch_of(q) - t.pitch_rad).to_degrees());
+                }
+            }
+        }
+        while let Ok(Some(_)) = mocap_sub.receive() {
+            counts[2] += 1;
+        }
+        while let Ok(Some(_)) = legs_sub.receive() {
+            counts[3] += 1;
+        }
+        while let Ok(Some(_)) = cmd_sub.receive() {
+            counts[4] += 1;
+        }
+        while let Ok(Some(e)) = est_sub.receive() {
+            counts[5] += 1;
+            let lat = e.header.sent_ns.saturating_sub(e.header.stamp_ns).max(1);
+            e2e.saturating_record(lat);
+            e2e_window.saturating_record(lat);
+            if e.flags & estimate_flags::VALID == 0 {
+                continue;
+            }
+            estimates_valid += 1;
+            first_valid_ns.get_or_insert(e.header.stamp_ns);
+            if let Some(t) = find_truth(e.header.stamp_ns, &truth) {
+                let pe = (pitch_of(e.world_from_body) - t.pitch_rad).to_degrees();
+                let he = (e.pos_world_m[2] - t.pos_world_m[2]) * 1e3;
+                pitch.add(pe);
+                height.add(he);
+                w_pitch.add(pe);
+                w_height.add(he);
+            }
+        }
+        for (i, sub) in health_subs.iter().enumerate() {
+            while let Ok(Some(h)) = sub.receive() {
+                last_health[i] = Some(h);
+            }
+        }
+        for p in procs.iter_mut() {
+            if p.exit.is_none() {
+                if let Ok(Some(status)) = p.child.try_wait() {
+                    eprintln!("quadstate up: quadstate-{} died unexpectedly: {status}", p.role.name());
+                    p.exit = Some(status);
+                    *failed = true;
+                }
+            }
+        }
+        if now >= next_status {
+            next_status += 1_000_000_000;
+            let rates: Vec<u64> = counts.iter().zip(window_counts.iter()).map(|(c, w)| c - w).collect();
+            window_counts = counts;
+            let w = Percentiles::of(&e2e_window);
+            e2e_window.reset();
+            let misses = last_health[Role::Estimator as usize].map_or(0, |h| h.deadline_misses);
+            let gait = last_health[Role::Gait as usize];
+            let safe = gait.is_some_and(|h| h.flags & health_flags::SAFE_MODE != 0);
+            println!(
+                "t={:>5.1}s truth {:>4}/s imu {:>4}/s mocap {:>3}/s legs {:>4}/s cmd {:>4}/s est {:>4}/s | e2e p50 {:>6.1}µs p99 {:>6.1}µs | misses {} | pitch err {:.3}° height err {:.2}mm | gait {} strides {}",
+                (now - start) as f64 * 1e-9, rates[0], rates[1], rates[2], rates[3], rates[4], rates[5],
+                w.p50 as f64 / 1e3, w.p99 as f64 / 1e3, misses, w_pitch.value(), w_height.value(),
+                if safe { "SAFE" } else { "ok" }, gait.map_or(0, |h| h.counters[0]),
+            );
+            w_pitch = Rms::default();
+            w_height = Rms::default();
+        }
+        if *failed || shutdown.requested() || end.is_some_and(|e| now >= e) {
+            break;
+        }
+    }
+    let elapsed_s = (monotonic_now_ns() - start) as f64 * 1e-9;
+    let est_health = last_health[Role::Estimator as usize];
+    let gait = last_health[Role::Gait as usize];
+    let valid_span_s = first_valid_ns.map_or(0.0, |t| (monotonic_now_ns().saturating_sub(t)) as f64 * 1e-9);
+    let _ = config;
+    Ok(serde_json::json!({
+        "duration_s": (elapsed_s * 10.0).round() / 10.0,
+        "estimates_per_s": counts[5] as f64 / elapsed_s,
+        "valid_estimates_per_s": if valid_span_s > 0.0 { estimates_valid as f64 / valid_span_s } else { 0.0 },
+        "topic_rates_per_s": {
+            "sim_truth": counts[0] as f64 / elapsed_s, "imu": counts[1] as f64 / elapsed_s,
+            "mocap": counts[2] as f64 / elapsed_s, "legs": counts[3] as f64 / elapsed_s,
+            "command": counts[4] as f64 / elapsed_s, "estimate": counts[5] as f64 / elapsed_s,
+        },
+        "e2e_latency_us": json_percentiles_us(&Percentiles::of(&e2e)),
+        "deadline_misses": est_health.map_or(0, |h| h.deadline_misses),
+        "compute_budget_overruns": est_health.map_or(0, |h| h.overruns),
+        "rejected_inputs": est_health.map_or(0, |h| h.rejected_inputs),
+        "pitch_rmse_deg": pitch.value(),
+        "height_rmse_mm": height.value(),
+        "baseline_pitch_rmse_deg": base_pitch.value(),
+        "scored_samples": pitch.n,
+        "strides": gait.map_or(0, |h| h.counters[0]),
+        "gait_safe_entries": gait.map_or(0, |h| h.counters[1]),
+        "estimator_wait": config.estimator.wait,
+        "scenario": config.scenario.name,
+    }))
+}
