@@ -218,10 +218,10 @@ impl Debug for Bus {
     }
 }
 
-/// Sets iceoryx2's own log level to warnings (its default is chatty; real-time processes
+/// Sets iceoryx2's own log level to errors (its default is chatty; real-time processes
 /// must not print on their loop).
 pub fn quiet_iceoryx2_logs() {
-    set_log_level(LogLevel::Warn);
+    set_log_level(LogLevel::Error);
 }
 
 impl Bus {

@@ -52,6 +52,8 @@ pub struct FilterParams {
     pub gravity_sigma_per_dev: f64,
     pub gravity_sigma_per_rate: f64,
     pub gravity_max_dev_mps2: f64,
+    /// Velocity uncertainty added per saturated accelerometer sample, m/s² (1σ).
+    pub saturated_accel_sigma_mps2: f64,
     /// Chi-square gate probability mass (0.999 → 99.9 %), used per measurement dimension.
     pub gate_chi2_3: f64,
     pub gate_chi2_6: f64,
@@ -77,6 +79,7 @@ impl Default for FilterParams {
             gravity_sigma_per_dev: 4.0,
             gravity_sigma_per_rate: 2.0,
             gravity_max_dev_mps2: 1.5,
+            saturated_accel_sigma_mps2: 20.0,
             gate_chi2_1: 10.83,
             gate_chi2_2: 13.82,
             gate_chi2_3: 16.27,
@@ -170,6 +173,13 @@ impl Eskf {
 
     /// Propagates by `dt_s` with one IMU sample (body-frame rate and specific force).
     pub fn predict(&mut self, gyro_radps: &Vector3<f64>, accel_mps2: &Vector3<f64>, dt_s: f64) {
+        self.predict_with(gyro_radps, accel_mps2, dt_s, false);
+    }
+
+    /// As [`Eskf::predict`]; `accel_saturated` marks a specific force clipped at the sensor's
+    /// range: the true value is unknown beyond it, so the velocity uncertainty grows by
+    /// `saturated_accel_sigma_mps2` for that sample.
+    pub fn predict_with(&mut self, gyro_radps: &Vector3<f64>, accel_mps2: &Vector3<f64>, dt_s: f64, accel_saturated: bool) {
         if !(dt_s > 0.0 && dt_s < 1.0) {
             return;
         }
@@ -199,6 +209,11 @@ impl Eskf {
         let qbg = pr.gyro_bias_walk_radps2_rthz * pr.gyro_bias_walk_radps2_rthz * dt_s;
         let qba = pr.accel_bias_walk_mps3_rthz * pr.accel_bias_walk_mps3_rthz * dt_s;
         self.p = phi * self.p * phi.transpose();
+        let qa = if accel_saturated {
+            qa + pr.saturated_accel_sigma_mps2 * pr.saturated_accel_sigma_mps2 * dt_s * dt_s
+        } else {
+            qa
+        };
         for i in 0..3 {
             self.p[(TH + i, TH + i)] += qg;
             self.p[(VEL + i, VEL + i)] += qa;
@@ -268,23 +283,53 @@ impl Eskf {
         // correction to P is below the floor, so it is left out.
     }
 
-    /// Motion-capture pose update (position and orientation, world frame).
+    /// Motion-capture pose update (world frame): position and orientation, each with its own
+    /// gate, so a bad position (a jump) does not take a good orientation with it.
     pub fn update_mocap(
         &mut self,
         pos_world_m: &Vector3<f64>,
         world_from_body: &UnitQuaternion<f64>,
     ) -> Result<f64, UpdateError> {
-        let dq = self.x.world_from_body.inverse() * world_from_body;
-        let att = dq.scaled_axis();
-        let dp = pos_world_m - self.x.pos_world_m;
-        let r = SVector::<f64, 6>::new(att.x, att.y, att.z, dp.x, dp.y, dp.z);
-        let mut h = SMatrix::<f64, 6, 15>::zeros();
+        let att = self.update_mocap_attitude(world_from_body);
+        let pos = self.update_mocap_position(pos_world_m);
+        match (att, pos) {
+            (Ok(a), Ok(p)) => Ok(a + p),
+            (Err(e), _) | (_, Err(e)) => Err(e),
+        }
+    }
+
+    pub fn update_mocap_attitude(&mut self, world_from_body: &UnitQuaternion<f64>) -> Result<f64, UpdateError> {
+        let att = (self.x.world_from_body.inverse() * world_from_body).scaled_axis();
+        let mut h = SMatrix::<f64, 3, 15>::zeros();
         h.fixed_view_mut::<3, 3>(0, TH).copy_from(&Matrix3::identity());
-        h.fixed_view_mut::<3, 3>(3, POS).copy_from(&Matrix3::identity());
         let sa = self.params.mocap_att_sigma_rad * self.params.mocap_att_sigma_rad;
+        self.update(&att, &h, &(Matrix3::identity() * sa), self.params.gate_chi2_3)
+    }
+
+    pub fn update_mocap_position(&mut self, pos_world_m: &Vector3<f64>) -> Result<f64, UpdateError> {
+        let dp = pos_world_m - self.x.pos_world_m;
+        let mut h = SMatrix::<f64, 3, 15>::zeros();
+        h.fixed_view_mut::<3, 3>(0, POS).copy_from(&Matrix3::identity());
         let sp = self.params.mocap_pos_sigma_m * self.params.mocap_pos_sigma_m;
-        let rn = SMatrix::<f64, 6, 6>::from_diagonal(&SVector::<f64, 6>::new(sa, sa, sa, sp, sp, sp));
-        self.update(&r, &h, &rn, self.params.gate_chi2_6)
+        self.update(&dp, &h, &(Matrix3::identity() * sp), self.params.gate_chi2_3)
+    }
+
+    /// Re-initialises position and velocity from a trusted position (the thesis's reset,
+    /// done properly): the state jumps, and its covariance rows are re-inflated and
+    /// decorrelated so the filter neither over-trusts the old velocity nor the new fix.
+    pub fn reset_position(&mut self, pos_world_m: &Vector3<f64>, pos_sigma_m: f64, vel_sigma_mps: f64) {
+        self.x.pos_world_m = *pos_world_m;
+        for i in POS..VEL + 3 {
+            for j in 0..15 {
+                self.p[(i, j)] = 0.0;
+                self.p[(j, i)] = 0.0;
+            }
+        }
+        for i in 0..3 {
+            self.p[(POS + i, POS + i)] = pos_sigma_m * pos_sigma_m;
+            self.p[(VEL + i, VEL + i)] = vel_sigma_mps * vel_sigma_mps;
+        }
+        self.condition();
     }
 
     /// Stance-leg update: the foot is on the ground (z = 0) and does not move (x, z velocity).

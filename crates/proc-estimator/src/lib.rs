@@ -56,9 +56,15 @@ pub struct Estimator {
     latest_legs: Option<LegState>,
     history: Deque<Snapshot, 128>,
     pub resets: u32,
+    /// Motion-capture positions rejected in a row (the reset trigger).
+    mocap_rejections_in_row: u32,
     pub rejected_inputs: u64,
     pub seq_gaps: u64,
+    reset_pending: bool,
 }
+
+/// Consecutive gated motion-capture frames that trigger a position reset.
+const RESET_AFTER_REJECTIONS: u32 = 24;
 
 impl Estimator {
     pub fn new(cfg: quadstate_config::EstimatorSection) -> Self {
@@ -73,8 +79,10 @@ impl Estimator {
             latest_legs: None,
             history: Deque::new(),
             resets: 0,
+            mocap_rejections_in_row: 0,
             rejected_inputs: 0,
             seq_gaps: 0,
+            reset_pending: false,
         }
     }
 
@@ -101,7 +109,18 @@ impl Estimator {
         if finite && newer {
             self.latest_mocap = Some(m);
             if let Some(f) = self.filter.as_mut() {
-                let _ = fuse_mocap(f, &self.history, &m);
+                match fuse_mocap(f, &self.history, &m) {
+                    Err(UpdateError::Gated { .. }) => self.mocap_rejections_in_row += 1,
+                    _ => self.mocap_rejections_in_row = 0,
+                }
+                // Consistently rejected: the state, not the camera, is wrong. Re-initialise
+                // the position from motion capture with re-inflated covariance.
+                if self.mocap_rejections_in_row >= RESET_AFTER_REJECTIONS {
+                    f.reset_position(&Vector3::from(m.pos_world_m), 0.002, 0.3);
+                    self.mocap_rejections_in_row = 0;
+                    self.resets += 1;
+                    self.reset_pending = true;
+                }
             }
         } else {
             self.rejected_inputs += 1;
@@ -186,10 +205,16 @@ impl Estimator {
                 ..Default::default()
             });
         };
+        if core::mem::take(&mut self.reset_pending) {
+            flags |= ef::RESET;
+        }
         let dt = gap_ns as f64 * 1e-9;
-        f.predict(&gyro, &accel, dt);
+        let saturated = s.flags & quadstate_messages::imu_flags::SATURATED != 0;
+        f.predict_with(&gyro, &accel, dt, saturated);
         let rejected_before = f.rejected;
-        let _ = f.update_gravity(&accel);
+        if !saturated {
+            let _ = f.update_gravity(&accel);
+        }
         if legs_fresh {
             if let Some(l) = self.latest_legs {
                 let d = self.cfg.hip_separation_m / 2.0;
@@ -257,7 +282,8 @@ fn fuse_mocap(f: &mut Eskf, history: &Deque<Snapshot, 128>, m: &MocapSample) -> 
     let q_now = f.x.world_from_body;
     let q_shifted = q_m * (past.q.inverse() * q_now);
     let p_shifted = p_m + (f.x.pos_world_m - past.p);
-    f.update_mocap(&p_shifted, &q_shifted)
+    let _ = f.update_mocap_attitude(&q_shifted);
+    f.update_mocap_position(&p_shifted)
 }
 
 pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {

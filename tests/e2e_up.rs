@@ -1,0 +1,112 @@
+//! End to end: `quadstate up` runs the five real processes over real iceoryx2 shared memory
+//! in a namespace of this test's own; the test subscribes to `estimate` and `sim/truth` like
+//! any client and checks rates, sequence numbers, accuracy and cleanup.
+//!
+//! Bound (documented in README.md): the RMS pitch error of valid estimates against
+//! `sim/truth` stays under 0.2° while bounding with motion capture (measured ≈ 0.03°).
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use quadstate_bus::{topics, Bus, Namespace};
+use quadstate_messages::{estimate_flags, SimTruth};
+
+const PITCH_RMS_BOUND_DEG: f64 = 0.2;
+const RUN_S: f64 = 9.0;
+
+fn pitch_of(q: [f64; 4]) -> f64 {
+    let (w, x, y, z) = (q[0], q[1], q[2], q[3]);
+    (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin()
+}
+
+#[test]
+fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
+    let ns_name = format!("e2e-{}", std::process::id());
+    let ns = Namespace::new(&ns_name).unwrap();
+    let dir = std::env::temp_dir().join(&ns_name);
+    std::fs::create_dir_all(&dir).unwrap();
+    let fixture = include_str!("e2e_up.toml").replace("NAMESPACE", &ns_name);
+    let config = dir.join("e2e.toml");
+    std::fs::write(&config, fixture).unwrap();
+    let summary = dir.join("summary.json");
+
+    let mut up = Command::new(env!("CARGO_BIN_EXE_quadstate"))
+        .args(["up", "--duration", &RUN_S.to_string(), "--config"])
+        .arg(&config)
+        .arg("--summary")
+        .arg(&summary)
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+
+    // Wait for the estimator to publish valid estimates, then listen for a window.
+    std::thread::sleep(Duration::from_millis(1500));
+    let (estimates, truth, nodes_alive) = {
+        let bus = Bus::open(&ns, "e2e-client").unwrap();
+        let est_sub = bus.subscriber(topics::ESTIMATE).unwrap();
+        let truth_sub = bus.subscriber(topics::SIM_TRUTH).unwrap();
+        let mut estimates = Vec::new();
+        let mut truth: Vec<SimTruth> = Vec::new();
+        let t0 = Instant::now();
+        let mut nodes_alive = 0;
+        while t0.elapsed() < Duration::from_secs(5) {
+            while let Some(e) = est_sub.receive().unwrap() {
+                estimates.push(e);
+            }
+            while let Some(t) = truth_sub.receive().unwrap() {
+                truth.push(t);
+            }
+            if t0.elapsed() > Duration::from_secs(4) && nodes_alive == 0 {
+                nodes_alive = bus.count_nodes().0;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        (estimates, truth, nodes_alive)
+    };
+    let status = up.wait().unwrap();
+    assert!(status.success(), "quadstate up exited with {status}");
+
+    // All five processes alive (plus the launcher's node and ours).
+    assert!(nodes_alive >= 7, "only {nodes_alive} live nodes in the namespace");
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert_eq!(s["processes_alive_at_end"], 5, "{s}");
+    assert_eq!(s["leftover_processes"], 0);
+
+    // Estimates arrive at the IMU rate (±5 %), measured on the estimates' own stamps.
+    let first = estimates.first().unwrap();
+    let last = estimates.last().unwrap();
+    let span_s = (last.header.stamp_ns - first.header.stamp_ns) as f64 * 1e-9;
+    let rate = (estimates.len() - 1) as f64 / span_s;
+    assert!((rate / 1000.0 - 1.0).abs() < 0.05, "estimate rate {rate}/s");
+
+    // IMU sequence numbers in the estimates increase, gaps within the configured tolerance.
+    let tolerance = 2;
+    let mut big_gaps = 0;
+    for w in estimates.windows(2) {
+        assert!(w[1].imu_seq > w[0].imu_seq || w[1].flags & estimate_flags::IMU_STALE != 0);
+        if w[1].imu_seq > w[0].imu_seq + 1 + tolerance {
+            big_gaps += 1;
+        }
+    }
+    assert_eq!(big_gaps, 0, "IMU sequence gaps beyond tolerance");
+
+    // Pitch error against the truth.
+    let mut sq = 0.0;
+    let mut n = 0;
+    for e in estimates.iter().filter(|e| e.flags & estimate_flags::VALID != 0) {
+        if let Some(t) = truth.iter().find(|t| t.header.stamp_ns.abs_diff(e.header.stamp_ns) < 500_000) {
+            let err = (pitch_of(e.world_from_body) - t.pitch_rad).to_degrees();
+            sq += err * err;
+            n += 1;
+        }
+    }
+    assert!(n > 2000, "only {n} valid estimates matched to truth");
+    let rms = (sq / n as f64).sqrt();
+    assert!(rms < PITCH_RMS_BOUND_DEG, "pitch RMS error {rms}° over {n} estimates");
+
+    // Nothing left in /dev/shm for the namespace.
+    // (Our client node was dropped before `up` stopped, so `up` itself must have cleaned up.)
+    assert_eq!(s["leftover_shm_files"], 0, "{s}");
+    assert!(quadstate_bus::shm_files(&ns).is_empty(), "{:?}", quadstate_bus::shm_files(&ns));
+    let _ = std::fs::remove_dir_all(&dir);
+}
