@@ -20,7 +20,11 @@ use quadstate_messages::Role;
 use quadstate_rt::{exit_code, ExitError, Shutdown};
 
 #[derive(Parser, Debug)]
-#[command(name = "quadstate", version, about = "State estimation for a legged robot")]
+#[command(
+    name = "quadstate",
+    version,
+    about = "State estimation for a legged robot"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
@@ -62,7 +66,10 @@ fn run_role(role: Role, args: &RoleArgs) -> i32 {
     let shutdown = match Shutdown::install() {
         Ok(s) => s,
         Err(e) => {
-            eprintln!("quadstate-{}: cannot install signal handlers: {e}", role.name());
+            eprintln!(
+                "quadstate-{}: cannot install signal handlers: {e}",
+                role.name()
+            );
             return exit_code::BUS;
         }
     };
@@ -98,7 +105,11 @@ fn main() -> ExitCode {
         Ok(c) => c,
         Err(e) => {
             let _ = e.print();
-            return ExitCode::from(if e.use_stderr() { exit_code::CONFIG as u8 } else { 0 });
+            return ExitCode::from(if e.use_stderr() {
+                exit_code::CONFIG as u8
+            } else {
+                0
+            });
         }
     };
     let code = match cli.command {

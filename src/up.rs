@@ -128,11 +128,26 @@ pub fn run(args: &UpArgs) -> i32 {
     code
 }
 
-fn supervise(args: &UpArgs, config: &quadstate_config::Config, ns: &Namespace, shutdown: &Shutdown) -> i32 {
+fn supervise(
+    args: &UpArgs,
+    config: &quadstate_config::Config,
+    ns: &Namespace,
+    shutdown: &Shutdown,
+) -> i32 {
     let mut procs: Vec<Proc> = Vec::new();
-    for role in [Role::Sim, Role::Imu, Role::Mocap, Role::Estimator, Role::Gait] {
+    for role in [
+        Role::Sim,
+        Role::Imu,
+        Role::Mocap,
+        Role::Estimator,
+        Role::Gait,
+    ] {
         match spawn(role, &args.config) {
-            Ok(child) => procs.push(Proc { role, child, exit: None }),
+            Ok(child) => procs.push(Proc {
+                role,
+                child,
+                exit: None,
+            }),
             Err(e) => {
                 eprintln!("quadstate up: cannot start quadstate-{}: {e}", role.name());
                 stop_all(&mut procs);
@@ -149,9 +164,17 @@ fn supervise(args: &UpArgs, config: &quadstate_config::Config, ns: &Namespace, s
             serde_json::json!({})
         }
     };
-    let alive_at_end = procs.iter_mut().map(|p| p.exit.is_none() && matches!(p.child.try_wait(), Ok(None))).filter(|alive| *alive).count();
+    let alive_at_end = procs
+        .iter_mut()
+        .map(|p| p.exit.is_none() && matches!(p.child.try_wait(), Ok(None)))
+        .filter(|alive| *alive)
+        .count();
     stop_all(&mut procs);
-    let leftover_processes = procs.iter_mut().map(|p| matches!(p.child.try_wait(), Ok(None))).filter(|alive| *alive).count();
+    let leftover_processes = procs
+        .iter_mut()
+        .map(|p| matches!(p.child.try_wait(), Ok(None)))
+        .filter(|alive| *alive)
+        .count();
     // Once every node is gone, remove what iceoryx2 leaves behind in /dev/shm.
     let mut removed = 0;
     for _ in 0..50 {
@@ -172,7 +195,14 @@ fn supervise(args: &UpArgs, config: &quadstate_config::Config, ns: &Namespace, s
         obj.insert("shm_files_removed_at_exit".into(), removed.into());
         let exits: serde_json::Map<String, serde_json::Value> = procs
             .iter()
-            .map(|p| (p.role.name().to_string(), p.exit.map_or("running".to_string(), |s| s.to_string()).into()))
+            .map(|p| {
+                (
+                    p.role.name().to_string(),
+                    p.exit
+                        .map_or("running".to_string(), |s| s.to_string())
+                        .into(),
+                )
+            })
             .collect();
         obj.insert("exit_status".into(), exits.into());
     }
@@ -198,12 +228,19 @@ fn stop_all(procs: &mut [Proc]) {
         }
     }
     let deadline = monotonic_now_ns() + 3_000_000_000;
-    while monotonic_now_ns() < deadline && procs.iter_mut().any(|p| matches!(p.child.try_wait(), Ok(None))) {
+    while monotonic_now_ns() < deadline
+        && procs
+            .iter_mut()
+            .any(|p| matches!(p.child.try_wait(), Ok(None)))
+    {
         std::thread::sleep(Duration::from_millis(10));
     }
     for p in procs.iter_mut() {
         if matches!(p.child.try_wait(), Ok(None)) {
-            eprintln!("quadstate up: quadstate-{} ignored SIGTERM; killing it", p.role.name());
+            eprintln!(
+                "quadstate up: quadstate-{} ignored SIGTERM; killing it",
+                p.role.name()
+            );
             let _ = p.child.kill();
         }
         if let Ok(status) = p.child.wait() {
@@ -219,15 +256,42 @@ fn print_summary(s: &serde_json::Value) {
     let l = |k: &str| lat.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
     println!("{:<34} {}", "run seconds", g("duration_s"));
     println!("{:<34} {}", "estimates per second", g("estimates_per_s"));
-    println!("{:<34} p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}", "end-to-end latency (µs)", l("p50"), l("p99"), l("p999"), l("max"));
+    println!(
+        "{:<34} p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}",
+        "end-to-end latency (µs)",
+        l("p50"),
+        l("p99"),
+        l("p999"),
+        l("max")
+    );
     println!("{:<34} {}", "deadline misses", g("deadline_misses"));
-    println!("{:<34} {}", "pitch RMSE, estimator (°)", g("pitch_rmse_deg"));
-    println!("{:<34} {}", "pitch RMSE, gyro integration (°)", g("baseline_pitch_rmse_deg"));
-    println!("{:<34} {}", "CoM height RMSE, estimator (mm)", g("height_rmse_mm"));
+    println!(
+        "{:<34} {}",
+        "pitch RMSE, estimator (°)",
+        g("pitch_rmse_deg")
+    );
+    println!(
+        "{:<34} {}",
+        "pitch RMSE, gyro integration (°)",
+        g("baseline_pitch_rmse_deg")
+    );
+    println!(
+        "{:<34} {}",
+        "CoM height RMSE, estimator (mm)",
+        g("height_rmse_mm")
+    );
     println!("{:<34} {}", "strides", g("strides"));
-    println!("{:<34} {}", "processes alive at end", g("processes_alive_at_end"));
+    println!(
+        "{:<34} {}",
+        "processes alive at end",
+        g("processes_alive_at_end")
+    );
     println!("{:<34} {}", "leftover processes", g("leftover_processes"));
-    println!("{:<34} {}", "leftover /dev/shm files", g("leftover_shm_files"));
+    println!(
+        "{:<34} {}",
+        "leftover /dev/shm files",
+        g("leftover_shm_files")
+    );
 }
 
 fn observe(
@@ -239,15 +303,22 @@ fn observe(
     failed: &mut bool,
 ) -> Result<serde_json::Value, String> {
     let bus = Bus::open(ns, "quadstate-up").map_err(|e| e.to_string())?;
-    let est_sub = bus.subscriber(topics::ESTIMATE).map_err(|e| e.to_string())?;
-    let truth_sub = bus.subscriber(topics::SIM_TRUTH).map_err(|e| e.to_string())?;
+    let est_sub = bus
+        .subscriber(topics::ESTIMATE)
+        .map_err(|e| e.to_string())?;
+    let truth_sub = bus
+        .subscriber(topics::SIM_TRUTH)
+        .map_err(|e| e.to_string())?;
     let imu_sub = bus.subscriber(topics::IMU).map_err(|e| e.to_string())?;
     let mocap_sub = bus.subscriber(topics::MOCAP).map_err(|e| e.to_string())?;
     let legs_sub = bus.subscriber(topics::LEGS).map_err(|e| e.to_string())?;
     let cmd_sub = bus.subscriber(topics::COMMAND).map_err(|e| e.to_string())?;
     let health_subs: Vec<_> = Role::ALL
         .iter()
-        .map(|r| bus.subscriber(topics::health(*r)).map_err(|e| e.to_string()))
+        .map(|r| {
+            bus.subscriber(topics::health(*r))
+                .map_err(|e| e.to_string())
+        })
         .collect::<Result<_, _>>()?;
     let start = monotonic_now_ns();
     let end = args.duration.map(|d| start + (d * 1e9) as u64);
@@ -275,7 +346,11 @@ fn observe(
             truth.push_back(t);
         }
         let find_truth = |stamp: u64, truth: &VecDeque<SimTruth>| {
-            truth.iter().rev().find(|t| t.header.stamp_ns.abs_diff(stamp) < 600_000).copied()
+            truth
+                .iter()
+                .rev()
+                .find(|t| t.header.stamp_ns.abs_diff(stamp) < 600_000)
+                .copied()
         };
         while let Ok(Some(s)) = imu_sub.receive() {
             counts[1] += 1;
@@ -291,15 +366,25 @@ fn observe(
                 pending_imu.pop_front();
                 continue;
             }
-            let Some(t) = find_truth(s.header.stamp_ns, &truth) else { break };
+            let Some(t) = find_truth(s.header.stamp_ns, &truth) else {
+                break;
+            };
             pending_imu.pop_front();
             match baseline.as_mut() {
-                None => baseline = Some((quadstate_sim::rotation::from_wxyz(t.world_from_body), s.header.stamp_ns)),
+                None => {
+                    baseline = Some((
+                        quadstate_sim::rotation::from_wxyz(t.world_from_body),
+                        s.header.stamp_ns,
+                    ))
+                }
                 Some((q, last)) => {
                     let dt = (s.header.stamp_ns - *last) as f64 * 1e-9;
-                    *q *= nalgebra::UnitQuaternion::from_scaled_axis(nalgebra::Vector3::from(s.gyro_radps) * dt);
+                    *q *= nalgebra::UnitQuaternion::from_scaled_axis(
+                        nalgebra::Vector3::from(s.gyro_radps) * dt,
+                    );
                     *last = s.header.stamp_ns;
-                    base_pitch.add((quadstate_sim::rotation::pitch_of(q) - t.pitch_rad).to_degrees());
+                    base_pitch
+                        .add((quadstate_sim::rotation::pitch_of(q) - t.pitch_rad).to_degrees());
                 }
             }
         }
@@ -339,7 +424,10 @@ fn observe(
         for p in procs.iter_mut() {
             if p.exit.is_none() {
                 if let Ok(Some(status)) = p.child.try_wait() {
-                    eprintln!("quadstate up: quadstate-{} died unexpectedly: {status}", p.role.name());
+                    eprintln!(
+                        "quadstate up: quadstate-{} died unexpectedly: {status}",
+                        p.role.name()
+                    );
                     p.exit = Some(status);
                     *failed = true;
                 }
@@ -347,7 +435,11 @@ fn observe(
         }
         if now >= next_status {
             next_status += 1_000_000_000;
-            let rates: Vec<u64> = counts.iter().zip(window_counts.iter()).map(|(c, w)| c - w).collect();
+            let rates: Vec<u64> = counts
+                .iter()
+                .zip(window_counts.iter())
+                .map(|(c, w)| c - w)
+                .collect();
             window_counts = counts;
             let w = Percentiles::of(&e2e_window);
             e2e_window.reset();
@@ -370,7 +462,9 @@ fn observe(
     let elapsed_s = (monotonic_now_ns() - start) as f64 * 1e-9;
     let est_health = last_health[Role::Estimator as usize];
     let gait = last_health[Role::Gait as usize];
-    let valid_span_s = first_valid_ns.map_or(0.0, |t| (monotonic_now_ns().saturating_sub(t)) as f64 * 1e-9);
+    let valid_span_s = first_valid_ns.map_or(0.0, |t| {
+        (monotonic_now_ns().saturating_sub(t)) as f64 * 1e-9
+    });
     let _ = config;
     Ok(serde_json::json!({
         "duration_s": (elapsed_s * 10.0).round() / 10.0,

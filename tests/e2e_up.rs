@@ -67,8 +67,12 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
     assert!(status.success(), "quadstate up exited with {status}");
 
     // All five processes alive (plus the launcher's node and ours).
-    assert!(nodes_alive >= 7, "only {nodes_alive} live nodes in the namespace");
-    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert!(
+        nodes_alive >= 7,
+        "only {nodes_alive} live nodes in the namespace"
+    );
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
     assert_eq!(s["processes_alive_at_end"], 5, "{s}");
     assert_eq!(s["leftover_processes"], 0);
 
@@ -93,8 +97,14 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
     // Pitch error against the truth.
     let mut sq = 0.0;
     let mut n = 0;
-    for e in estimates.iter().filter(|e| e.flags & estimate_flags::VALID != 0) {
-        if let Some(t) = truth.iter().find(|t| t.header.stamp_ns.abs_diff(e.header.stamp_ns) < 500_000) {
+    for e in estimates
+        .iter()
+        .filter(|e| e.flags & estimate_flags::VALID != 0)
+    {
+        if let Some(t) = truth
+            .iter()
+            .find(|t| t.header.stamp_ns.abs_diff(e.header.stamp_ns) < 500_000)
+        {
             let err = (pitch_of(e.world_from_body) - t.pitch_rad).to_degrees();
             sq += err * err;
             n += 1;
@@ -102,11 +112,18 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
     }
     assert!(n > 2000, "only {n} valid estimates matched to truth");
     let rms = (sq / n as f64).sqrt();
-    assert!(rms < PITCH_RMS_BOUND_DEG, "pitch RMS error {rms}° over {n} estimates");
+    assert!(
+        rms < PITCH_RMS_BOUND_DEG,
+        "pitch RMS error {rms}° over {n} estimates"
+    );
 
     // Nothing left in /dev/shm for the namespace.
     // (Our client node was dropped before `up` stopped, so `up` itself must have cleaned up.)
     assert_eq!(s["leftover_shm_files"], 0, "{s}");
-    assert!(quadstate_bus::shm_files(&ns).is_empty(), "{:?}", quadstate_bus::shm_files(&ns));
+    assert!(
+        quadstate_bus::shm_files(&ns).is_empty(),
+        "{:?}",
+        quadstate_bus::shm_files(&ns)
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

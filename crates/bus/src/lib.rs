@@ -21,11 +21,11 @@ use core::marker::PhantomData;
 use core::time::Duration;
 use std::path::PathBuf;
 
+use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use quadstate_messages::{Header, Role};
@@ -191,9 +191,15 @@ pub enum PortError {
 #[derive(Debug, thiserror::Error)]
 pub enum SendError {
     #[error("could not loan a sample on {service:?}: {detail}")]
-    Loan { service: &'static str, detail: String },
+    Loan {
+        service: &'static str,
+        detail: String,
+    },
     #[error("could not send on {service:?}: {detail}")]
-    Send { service: &'static str, detail: String },
+    Send {
+        service: &'static str,
+        detail: String,
+    },
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -281,7 +281,9 @@ impl Default for HealthSection {
 fn key_at(text: &str, offset: usize) -> String {
     let before = &text[..offset.min(text.len())];
     let line_start = before.rfind('\n').map_or(0, |i| i + 1);
-    let line_end = text[line_start..].find('\n').map_or(text.len(), |i| line_start + i);
+    let line_end = text[line_start..]
+        .find('\n')
+        .map_or(text.len(), |i| line_start + i);
     let line = &text[line_start..line_end];
     let key = line.split('=').next().unwrap_or("").trim().to_string();
     let section = before[..line_start]
@@ -289,7 +291,8 @@ fn key_at(text: &str, offset: usize) -> String {
         .rev()
         .find_map(|l| {
             let l = l.trim();
-            (l.starts_with('[') && l.ends_with(']')).then(|| l.trim_matches(['[', ']']).trim().to_string())
+            (l.starts_with('[') && l.ends_with(']'))
+                .then(|| l.trim_matches(['[', ']']).trim().to_string())
         })
         .unwrap_or_default();
     match (section.is_empty(), key.starts_with('[')) {
@@ -314,7 +317,9 @@ impl Config {
     /// Parses and validates TOML text (`path` names it in errors).
     pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
         let config: Config = toml::from_str(text).map_err(|e| {
-            let key = e.span().map_or_else(|| "-".to_string(), |s| key_at(text, s.start));
+            let key = e
+                .span()
+                .map_or_else(|| "-".to_string(), |s| key_at(text, s.start));
             ConfigError {
                 file: path.to_path_buf(),
                 key,
@@ -349,12 +354,22 @@ impl Config {
             if (0.0..=1.0).contains(&v) {
                 Ok(())
             } else {
-                Err(err(key, format!("must be a probability in [0, 1], got {v}")))
+                Err(err(
+                    key,
+                    format!("must be a probability in [0, 1], got {v}"),
+                ))
             }
         };
-        quadstate_bus::Namespace::new(&self.bus.namespace).map_err(|e| err("bus.namespace", e.to_string()))?;
+        quadstate_bus::Namespace::new(&self.bus.namespace)
+            .map_err(|e| err("bus.namespace", e.to_string()))?;
         if !SCENARIOS.contains(&self.scenario.name.as_str()) {
-            return Err(err("scenario.name", format!("unknown scenario {:?}; known: {SCENARIOS:?}", self.scenario.name)));
+            return Err(err(
+                "scenario.name",
+                format!(
+                    "unknown scenario {:?}; known: {SCENARIOS:?}",
+                    self.scenario.name
+                ),
+            ));
         }
         positive("sim.rate_hz", self.sim.rate_hz)?;
         let pl = &self.sim.plant;
@@ -389,37 +404,85 @@ impl Config {
         ] {
             non_negative(k, v)?;
         }
-        probability("sim.mocap.occlusion_probability", self.sim.mocap.occlusion_probability)?;
-        probability("sim.mocap.frame_drop_probability", self.sim.mocap.frame_drop_probability)?;
+        probability(
+            "sim.mocap.occlusion_probability",
+            self.sim.mocap.occlusion_probability,
+        )?;
+        probability(
+            "sim.mocap.frame_drop_probability",
+            self.sim.mocap.frame_drop_probability,
+        )?;
         if !["sim"].contains(&self.imu.source.as_str()) {
-            return Err(err("imu.source", format!("unknown source {:?}; this build knows \"sim\"", self.imu.source)));
+            return Err(err(
+                "imu.source",
+                format!(
+                    "unknown source {:?}; this build knows \"sim\"",
+                    self.imu.source
+                ),
+            ));
         }
         positive("imu.rate_hz", self.imu.rate_hz)?;
         let ratio = self.sim.rate_hz / self.imu.rate_hz;
         if self.imu.source == "sim" && (ratio.round() - ratio).abs() > 1e-9 {
-            return Err(err("imu.rate_hz", format!("must divide sim.rate_hz ({}) with the sim source", self.sim.rate_hz)));
+            return Err(err(
+                "imu.rate_hz",
+                format!(
+                    "must divide sim.rate_hz ({}) with the sim source",
+                    self.sim.rate_hz
+                ),
+            ));
         }
         if !["sim"].contains(&self.mocap.source.as_str()) {
-            return Err(err("mocap.source", format!("unknown source {:?}; this build knows \"sim\"", self.mocap.source)));
+            return Err(err(
+                "mocap.source",
+                format!(
+                    "unknown source {:?}; this build knows \"sim\"",
+                    self.mocap.source
+                ),
+            ));
         }
         positive("mocap.rate_hz", self.mocap.rate_hz)?;
-        if self.mocap.markers_body_m.len() < 3 || self.mocap.markers_body_m.len() > quadstate_markers::MAX_MARKERS {
-            return Err(err("mocap.markers_body_m", format!("needs 3 to {} markers, got {}", quadstate_markers::MAX_MARKERS, self.mocap.markers_body_m.len())));
+        if self.mocap.markers_body_m.len() < 3
+            || self.mocap.markers_body_m.len() > quadstate_markers::MAX_MARKERS
+        {
+            return Err(err(
+                "mocap.markers_body_m",
+                format!(
+                    "needs 3 to {} markers, got {}",
+                    quadstate_markers::MAX_MARKERS,
+                    self.mocap.markers_body_m.len()
+                ),
+            ));
         }
         positive("mocap.max_fit_rms_m", self.mocap.max_fit_rms_m)?;
         let es = &self.estimator;
         let cores = quadstate_rt::available_cores();
         if !cores.contains(&es.core) {
-            return Err(err("estimator.core", format!("core {} does not exist here (available: {cores:?})", es.core)));
+            return Err(err(
+                "estimator.core",
+                format!(
+                    "core {} does not exist here (available: {cores:?})",
+                    es.core
+                ),
+            ));
         }
         if !["spin", "event"].contains(&es.wait.as_str()) {
-            return Err(err("estimator.wait", format!("must be \"spin\" or \"event\", got {:?}", es.wait)));
+            return Err(err(
+                "estimator.wait",
+                format!("must be \"spin\" or \"event\", got {:?}", es.wait),
+            ));
         }
         if !(0..=99).contains(&es.fifo_priority) {
-            return Err(err("estimator.fifo_priority", format!("must be 0 (off) or 1..=99, got {}", es.fifo_priority)));
+            return Err(err(
+                "estimator.fifo_priority",
+                format!("must be 0 (off) or 1..=99, got {}", es.fifo_priority),
+            ));
         }
         if !(es.imu_deadline_periods > 1.0 && es.imu_deadline_periods.is_finite()) {
-            return Err(err("estimator.imu_deadline_periods", format!("must be above 1, got {}", es.imu_deadline_periods)));
+            return Err(err(
+                "estimator.imu_deadline_periods",
+                format!("must be above 1, got {}", es.imu_deadline_periods),
+            ));
         }
         for (k, v) in [
             ("estimator.compute_budget_us", es.compute_budget_us),
@@ -436,25 +499,52 @@ impl Config {
         }
         let f = &es.filter;
         for (k, v) in [
-            ("estimator.filter.gyro_noise_radps_rthz", f.gyro_noise_radps_rthz),
-            ("estimator.filter.accel_noise_mps2_rthz", f.accel_noise_mps2_rthz),
+            (
+                "estimator.filter.gyro_noise_radps_rthz",
+                f.gyro_noise_radps_rthz,
+            ),
+            (
+                "estimator.filter.accel_noise_mps2_rthz",
+                f.accel_noise_mps2_rthz,
+            ),
             ("estimator.filter.mocap_pos_sigma_m", f.mocap_pos_sigma_m),
-            ("estimator.filter.mocap_att_sigma_rad", f.mocap_att_sigma_rad),
+            (
+                "estimator.filter.mocap_att_sigma_rad",
+                f.mocap_att_sigma_rad,
+            ),
             ("estimator.filter.leg_height_sigma_m", f.leg_height_sigma_m),
             ("estimator.filter.leg_vel_sigma_mps", f.leg_vel_sigma_mps),
             ("estimator.filter.gravity_sigma_mps2", f.gravity_sigma_mps2),
-            ("estimator.filter.gravity_max_dev_mps2", f.gravity_max_dev_mps2),
+            (
+                "estimator.filter.gravity_max_dev_mps2",
+                f.gravity_max_dev_mps2,
+            ),
         ] {
             positive(k, v)?;
         }
-        non_negative("estimator.filter.gyro_bias_walk_radps2_rthz", f.gyro_bias_walk_radps2_rthz)?;
-        non_negative("estimator.filter.accel_bias_walk_mps3_rthz", f.accel_bias_walk_mps3_rthz)?;
+        non_negative(
+            "estimator.filter.gyro_bias_walk_radps2_rthz",
+            f.gyro_bias_walk_radps2_rthz,
+        )?;
+        non_negative(
+            "estimator.filter.accel_bias_walk_mps3_rthz",
+            f.accel_bias_walk_mps3_rthz,
+        )?;
         positive("gait.rate_hz", self.gait.rate_hz)?;
         positive("gait.estimate_stale_ms", self.gait.estimate_stale_ms)?;
         non_negative("gait.encoder_noise_rad", self.gait.encoder_noise_rad)?;
-        positive("gait.controller.hop_height_m", self.gait.controller.hop_height_m)?;
-        non_negative("gait.controller.stand_time_s", self.gait.controller.stand_time_s)?;
-        positive("gait.controller.torque_limit_nm", self.gait.controller.torque_limit_nm)?;
+        positive(
+            "gait.controller.hop_height_m",
+            self.gait.controller.hop_height_m,
+        )?;
+        non_negative(
+            "gait.controller.stand_time_s",
+            self.gait.controller.stand_time_s,
+        )?;
+        positive(
+            "gait.controller.torque_limit_nm",
+            self.gait.controller.torque_limit_nm,
+        )?;
         positive("health.rate_hz", self.health.rate_hz)?;
         Ok(())
     }
@@ -488,7 +578,9 @@ mod tests {
         let e = parse(&format!("{MIN}colour = 3\n")).unwrap_err();
         assert_eq!(e.key, "estimator.colour");
         assert!(e.problem.contains("unknown field"), "{e}");
-        assert!(e.to_string().starts_with("test.toml: key `estimator.colour`"));
+        assert!(e
+            .to_string()
+            .starts_with("test.toml: key `estimator.colour`"));
     }
 
     #[test]

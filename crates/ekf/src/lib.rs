@@ -126,13 +126,19 @@ pub struct StanceLeg {
 impl StanceLeg {
     /// Hip→foot vector in the body frame.
     fn leg_body(&self) -> Vector3<f64> {
-        let (s, c) = (libm::sin(self.angle_body_rad), libm::cos(self.angle_body_rad));
+        let (s, c) = (
+            libm::sin(self.angle_body_rad),
+            libm::cos(self.angle_body_rad),
+        );
         Vector3::new(-s, 0.0, -c) * self.length_m
     }
 
     /// d/dt of the hip→foot vector in the body frame.
     fn leg_body_rate(&self) -> Vector3<f64> {
-        let (s, c) = (libm::sin(self.angle_body_rad), libm::cos(self.angle_body_rad));
+        let (s, c) = (
+            libm::sin(self.angle_body_rad),
+            libm::cos(self.angle_body_rad),
+        );
         Vector3::new(-s, 0.0, -c) * self.length_rate_mps
             + Vector3::new(-c, 0.0, s) * (self.length_m * self.angle_rate_body_radps)
     }
@@ -179,7 +185,13 @@ impl Eskf {
     /// As [`Eskf::predict`]; `accel_saturated` marks a specific force clipped at the sensor's
     /// range: the true value is unknown beyond it, so the velocity uncertainty grows by
     /// `saturated_accel_sigma_mps2` for that sample.
-    pub fn predict_with(&mut self, gyro_radps: &Vector3<f64>, accel_mps2: &Vector3<f64>, dt_s: f64, accel_saturated: bool) {
+    pub fn predict_with(
+        &mut self,
+        gyro_radps: &Vector3<f64>,
+        accel_mps2: &Vector3<f64>,
+        dt_s: f64,
+        accel_saturated: bool,
+    ) {
         if !(dt_s > 0.0 && dt_s < 1.0) {
             return;
         }
@@ -191,16 +203,20 @@ impl Eskf {
         let acc_world = r * a + g;
         self.x.pos_world_m += self.x.vel_world_mps * dt_s + acc_world * (0.5 * dt_s * dt_s);
         self.x.vel_world_mps += acc_world * dt_s;
-        self.x.world_from_body =
-            UnitQuaternion::new_normalize(*(self.x.world_from_body * UnitQuaternion::from_scaled_axis(w * dt_s)).quaternion());
+        self.x.world_from_body = UnitQuaternion::new_normalize(
+            *(self.x.world_from_body * UnitQuaternion::from_scaled_axis(w * dt_s)).quaternion(),
+        );
 
         // Φ = I + F·dt (first order is ample at 1 kHz).
         let mut phi = Mat15::identity();
         let rot_w = Matrix3::identity() - skew(&w) * dt_s;
         phi.fixed_view_mut::<3, 3>(TH, TH).copy_from(&rot_w);
-        phi.fixed_view_mut::<3, 3>(TH, BG).copy_from(&(-Matrix3::identity() * dt_s));
-        phi.fixed_view_mut::<3, 3>(POS, VEL).copy_from(&(Matrix3::identity() * dt_s));
-        phi.fixed_view_mut::<3, 3>(VEL, TH).copy_from(&(-r * skew(&a) * dt_s));
+        phi.fixed_view_mut::<3, 3>(TH, BG)
+            .copy_from(&(-Matrix3::identity() * dt_s));
+        phi.fixed_view_mut::<3, 3>(POS, VEL)
+            .copy_from(&(Matrix3::identity() * dt_s));
+        phi.fixed_view_mut::<3, 3>(VEL, TH)
+            .copy_from(&(-r * skew(&a) * dt_s));
         phi.fixed_view_mut::<3, 3>(VEL, BA).copy_from(&(-r * dt_s));
 
         let pr = &self.params;
@@ -298,26 +314,49 @@ impl Eskf {
         }
     }
 
-    pub fn update_mocap_attitude(&mut self, world_from_body: &UnitQuaternion<f64>) -> Result<f64, UpdateError> {
+    pub fn update_mocap_attitude(
+        &mut self,
+        world_from_body: &UnitQuaternion<f64>,
+    ) -> Result<f64, UpdateError> {
         let att = (self.x.world_from_body.inverse() * world_from_body).scaled_axis();
         let mut h = SMatrix::<f64, 3, 15>::zeros();
-        h.fixed_view_mut::<3, 3>(0, TH).copy_from(&Matrix3::identity());
+        h.fixed_view_mut::<3, 3>(0, TH)
+            .copy_from(&Matrix3::identity());
         let sa = self.params.mocap_att_sigma_rad * self.params.mocap_att_sigma_rad;
-        self.update(&att, &h, &(Matrix3::identity() * sa), self.params.gate_chi2_3)
+        self.update(
+            &att,
+            &h,
+            &(Matrix3::identity() * sa),
+            self.params.gate_chi2_3,
+        )
     }
 
-    pub fn update_mocap_position(&mut self, pos_world_m: &Vector3<f64>) -> Result<f64, UpdateError> {
+    pub fn update_mocap_position(
+        &mut self,
+        pos_world_m: &Vector3<f64>,
+    ) -> Result<f64, UpdateError> {
         let dp = pos_world_m - self.x.pos_world_m;
         let mut h = SMatrix::<f64, 3, 15>::zeros();
-        h.fixed_view_mut::<3, 3>(0, POS).copy_from(&Matrix3::identity());
+        h.fixed_view_mut::<3, 3>(0, POS)
+            .copy_from(&Matrix3::identity());
         let sp = self.params.mocap_pos_sigma_m * self.params.mocap_pos_sigma_m;
-        self.update(&dp, &h, &(Matrix3::identity() * sp), self.params.gate_chi2_3)
+        self.update(
+            &dp,
+            &h,
+            &(Matrix3::identity() * sp),
+            self.params.gate_chi2_3,
+        )
     }
 
     /// Re-initialises position and velocity from a trusted position (the thesis's reset,
     /// done properly): the state jumps, and its covariance rows are re-inflated and
     /// decorrelated so the filter neither over-trusts the old velocity nor the new fix.
-    pub fn reset_position(&mut self, pos_world_m: &Vector3<f64>, pos_sigma_m: f64, vel_sigma_mps: f64) {
+    pub fn reset_position(
+        &mut self,
+        pos_world_m: &Vector3<f64>,
+        pos_sigma_m: f64,
+        vel_sigma_mps: f64,
+    ) {
         self.x.pos_world_m = *pos_world_m;
         for i in POS..VEL + 3 {
             for j in 0..15 {
@@ -381,7 +420,8 @@ impl Eskf {
         let r = accel_mps2 - predicted;
         let mut h = SMatrix::<f64, 3, 15>::zeros();
         h.fixed_view_mut::<3, 3>(0, TH).copy_from(&skew(&up_body));
-        h.fixed_view_mut::<3, 3>(0, BA).copy_from(&Matrix3::identity());
+        h.fixed_view_mut::<3, 3>(0, BA)
+            .copy_from(&Matrix3::identity());
         let rn = Matrix3::identity() * (sigma * sigma);
         self.update(&r, &h, &rn, self.params.gate_chi2_3)
     }

@@ -70,7 +70,8 @@ fn the_gravity_update_jacobian_matches_finite_differences() {
     let up_body = rot.transpose() * Vector3::new(0.0, 0.0, GRAVITY_MPS2);
     let mut h = SMatrix::<f64, 3, 15>::zeros();
     h.fixed_view_mut::<3, 3>(0, TH).copy_from(&skew(&up_body));
-    h.fixed_view_mut::<3, 3>(0, BA).copy_from(&Matrix3::identity());
+    h.fixed_view_mut::<3, 3>(0, BA)
+        .copy_from(&Matrix3::identity());
     assert!((numeric - h).abs().max() < 1e-6, "{numeric} vs {h}");
 }
 
@@ -123,7 +124,11 @@ fn the_stance_leg_jacobian_matches_finite_differences() {
 fn a_thirty_centimetre_mocap_jump_is_gated_and_leaves_the_state_unchanged() {
     let mut f = Eskf::new(FilterParams::default(), at_rest(), &sigma0());
     for _ in 0..200 {
-        f.predict(&Vector3::zeros(), &Vector3::new(0.0, 0.0, GRAVITY_MPS2), 0.001);
+        f.predict(
+            &Vector3::zeros(),
+            &Vector3::new(0.0, 0.0, GRAVITY_MPS2),
+            0.001,
+        );
         f.update_mocap(&Vector3::new(0.0, 0.0, 0.32), &UnitQuaternion::identity())
             .unwrap();
     }
@@ -139,7 +144,8 @@ fn a_zero_innovation_leaves_the_state_unchanged_and_shrinks_the_covariance() {
     let mut f = Eskf::new(FilterParams::default(), at_rest(), &sigma0());
     let before = f.x;
     let trace = f.p.trace();
-    f.update_mocap(&before.pos_world_m, &before.world_from_body).unwrap();
+    f.update_mocap(&before.pos_world_m, &before.world_from_body)
+        .unwrap();
     assert!((f.x.pos_world_m - before.pos_world_m).norm() < 1e-15);
     assert!(f.x.world_from_body.angle_to(&before.world_from_body) < 1e-12);
     assert!(f.p.trace() < trace);
@@ -150,7 +156,9 @@ fn the_covariance_stays_symmetric_positive_definite_and_the_quaternion_unit() {
     let mut f = Eskf::new(FilterParams::default(), some_state(), &sigma0());
     let mut seed = 12345u64;
     let mut rnd = || {
-        seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
     };
     for k in 0..5000 {
@@ -207,6 +215,10 @@ fn the_filter_tracks_the_simulated_plant_from_a_perfect_imu_and_mocap() {
         let err = (f.x.world_from_body.inverse() * t.world_from_body).angle();
         worst_pitch = worst_pitch.max(err);
     }
-    assert!(worst_pitch.to_degrees() < 0.1, "worst attitude error {}°", worst_pitch.to_degrees());
+    assert!(
+        worst_pitch.to_degrees() < 0.1,
+        "worst attitude error {}°",
+        worst_pitch.to_degrees()
+    );
     assert_eq!(f.rejected, 0);
 }

@@ -149,7 +149,12 @@ impl Controller {
 
     /// One control cycle at time `t_s`. `feedback` is `None` when the estimate is stale or
     /// invalid: the controller then goes to its safe behaviour.
-    pub fn step(&mut self, t_s: f64, feedback: Option<&BodyFeedback>, legs: &[LegReading; 2]) -> [LegOutput; 2] {
+    pub fn step(
+        &mut self,
+        t_s: f64,
+        feedback: Option<&BodyFeedback>,
+        legs: &[LegReading; 2],
+    ) -> [LegOutput; 2] {
         let Some(fb) = feedback else {
             self.mode = Mode::Safe;
             self.stand_since_s = None;
@@ -185,7 +190,9 @@ impl Controller {
             let world = l.angle_body_rad + pitch;
             let world_rate = l.angle_rate_body_radps + rate;
             o.hip_torque_nm = if l.contact {
-                self.limit(-self.p.stand_kp_nm_per_rad * world - self.p.stand_kd_nms_per_rad * world_rate)
+                self.limit(
+                    -self.p.stand_kp_nm_per_rad * world - self.p.stand_kd_nms_per_rad * world_rate,
+                )
             } else {
                 0.0
             };
@@ -202,14 +209,16 @@ impl Controller {
         self.apex_m = self.apex_m.max(fb.height_m);
         let dt = (t_s - self.last_t_s).clamp(0.0, 0.05);
         self.last_t_s = t_s;
-        self.pitch_mean_rad += (fb.pitch_rad - self.pitch_mean_rad) * (dt / self.p.pitch_mean_tau_s).min(1.0);
+        self.pitch_mean_rad +=
+            (fb.pitch_rad - self.pitch_mean_rad) * (dt / self.p.pitch_mean_tau_s).min(1.0);
         for i in 0..2 {
             let c = legs[i].contact;
             if c && !self.was_contact[i] {
                 // Touchdown: adapt the thrust from the apex of the flight just ended.
                 self.stance_start_s[i] = t_s;
                 let err = self.p.hop_height_m - self.apex_m;
-                self.thrust_m = (self.thrust_m + self.p.height_gain * err).clamp(0.0, self.p.thrust_max_m);
+                self.thrust_m =
+                    (self.thrust_m + self.p.height_gain * err).clamp(0.0, self.p.thrust_max_m);
                 self.apex_m = fb.height_m;
             }
             if !c && self.was_contact[i] {
@@ -241,17 +250,23 @@ impl Controller {
                     -self.p.retract_m
                 } else if decompressing {
                     let side = if i == 1 { 1.0 } else { -1.0 };
-                    (self.thrust_m + side * self.p.pitch_thrust_gain_m_per_rad * self.pitch_mean_rad)
+                    (self.thrust_m
+                        + side * self.p.pitch_thrust_gain_m_per_rad * self.pitch_mean_rad)
                         .clamp(0.0, self.p.thrust_max_m)
                 } else {
                     0.0
                 };
                 o.hip_torque_nm = self.limit(
-                    self.p.pitch_kp_nm_per_rad * fb.pitch_rad + self.p.pitch_kd_nms_per_rad * fb.pitch_rate_radps,
+                    self.p.pitch_kp_nm_per_rad * fb.pitch_rad
+                        + self.p.pitch_kd_nms_per_rad * fb.pitch_rate_radps,
                 );
                 o.angle_target_body_rad = l.angle_body_rad;
             } else {
-                o.rest_length_offset_m = if i == self.armed { 0.0 } else { -self.p.retract_m };
+                o.rest_length_offset_m = if i == self.armed {
+                    0.0
+                } else {
+                    -self.p.retract_m
+                };
                 o.angle_target_body_rad = touchdown_world - fb.pitch_rad;
             }
         }
@@ -284,7 +299,13 @@ mod tests {
         for k in 0..steps {
             let t = plant.truth();
             if t.fallen {
-                return Run { fell_at_s: Some(t.t_s), strides: c.strides, mean_speed_mps: 0.0, mean_apex_m: 0.0, single_stance_fraction: 0.0 };
+                return Run {
+                    fell_at_s: Some(t.t_s),
+                    strides: c.strides,
+                    mean_speed_mps: 0.0,
+                    mean_apex_m: 0.0,
+                    single_stance_fraction: 0.0,
+                };
             }
             let fb = BodyFeedback {
                 pitch_rad: t.pitch_rad,
@@ -335,17 +356,33 @@ mod tests {
         assert_eq!(r.fell_at_s, None);
         // Bounding: the pairs take turns (mostly one pair down at a time) at about 2 Hz.
         assert!(r.strides > 50, "strides {}", r.strides);
-        assert!(r.single_stance_fraction > 0.3, "single stance {}", r.single_stance_fraction);
+        assert!(
+            r.single_stance_fraction > 0.3,
+            "single stance {}",
+            r.single_stance_fraction
+        );
         // Regulated: mean speed and apex near their targets.
         let gp = GaitParams::default();
-        assert!((r.mean_speed_mps - gp.forward_speed_mps).abs() < 0.2, "speed {}", r.mean_speed_mps);
-        assert!((r.mean_apex_m - gp.hop_height_m).abs() < 0.05, "apex {}", r.mean_apex_m);
+        assert!(
+            (r.mean_speed_mps - gp.forward_speed_mps).abs() < 0.2,
+            "speed {}",
+            r.mean_speed_mps
+        );
+        assert!(
+            (r.mean_apex_m - gp.hop_height_m).abs() < 0.05,
+            "apex {}",
+            r.mean_apex_m
+        );
     }
 
     #[test]
     fn without_feedback_the_controller_goes_safe_and_holds_the_legs_under_the_hips() {
         let mut c = Controller::new(GaitParams::default(), 0.33);
-        let legs = [LegReading { contact: true, angle_body_rad: 0.1, ..Default::default() }; 2];
+        let legs = [LegReading {
+            contact: true,
+            angle_body_rad: 0.1,
+            ..Default::default()
+        }; 2];
         let out = c.step(0.0, None, &legs);
         assert_eq!(c.mode(), Mode::Safe);
         for o in out {

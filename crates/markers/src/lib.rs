@@ -38,7 +38,10 @@ pub enum FitError {
 
 /// Least-squares pose mapping `model_body` (marker positions in the body frame) onto
 /// `observed` (the same markers in the target frame; `None` = occluded).
-pub fn fit_rigid_body(model_body: &[Vector3<f64>], observed: &[Option<Vector3<f64>>]) -> Result<Pose, FitError> {
+pub fn fit_rigid_body(
+    model_body: &[Vector3<f64>],
+    observed: &[Option<Vector3<f64>>],
+) -> Result<Pose, FitError> {
     if model_body.len() > MAX_MARKERS || observed.len() > MAX_MARKERS {
         return Err(FitError::TooMany {
             given: model_body.len().max(observed.len()),
@@ -161,7 +164,10 @@ mod tests {
         assert_eq!(pose.markers_used, 3);
         assert!(pose.world_from_body.angle_to(&q) < 1e-9);
         obs[0] = None;
-        assert_eq!(fit_rigid_body(&model(), &obs), Err(FitError::TooFewMarkers { seen: 2 }));
+        assert_eq!(
+            fit_rigid_body(&model(), &obs),
+            Err(FitError::TooFewMarkers { seen: 2 })
+        );
     }
 
     #[test]
@@ -180,7 +186,11 @@ mod tests {
                 .collect();
             let pose = fit_rigid_body(&model(), &obs).unwrap();
             sq_pos += (pose.pos_m - t).norm_squared();
-            sq_att += pose.world_from_body.scaled_axis().metric_distance(&q.scaled_axis()).powi(2);
+            sq_att += pose
+                .world_from_body
+                .scaled_axis()
+                .metric_distance(&q.scaled_axis())
+                .powi(2);
         }
         let rms_pos = (sq_pos / trials as f64).sqrt();
         let rms_att = (sq_att / trials as f64).sqrt();
@@ -195,13 +205,23 @@ mod tests {
         }
         let allowed_att = att_var.sqrt();
         let allowed_pos = sigma * (3.0 / m.len() as f64).sqrt() + allowed_att * c.norm();
-        assert!(rms_att < 1.3 * allowed_att, "rms attitude {rms_att} vs {allowed_att}");
-        assert!(rms_pos < 1.3 * allowed_pos, "rms position {rms_pos} vs {allowed_pos}");
+        assert!(
+            rms_att < 1.3 * allowed_att,
+            "rms attitude {rms_att} vs {allowed_att}"
+        );
+        assert!(
+            rms_pos < 1.3 * allowed_pos,
+            "rms position {rms_pos} vs {allowed_pos}"
+        );
     }
 
     #[test]
     fn collinear_markers_are_refused() {
-        let m = [Vector3::new(0.0, 0.0, 0.0), Vector3::new(0.1, 0.0, 0.0), Vector3::new(0.2, 0.0, 0.0)];
+        let m = [
+            Vector3::new(0.0, 0.0, 0.0),
+            Vector3::new(0.1, 0.0, 0.0),
+            Vector3::new(0.2, 0.0, 0.0),
+        ];
         let obs: Vec<_> = m.iter().map(|p| Some(*p)).collect();
         assert_eq!(fit_rigid_body(&m, &obs), Err(FitError::Degenerate));
     }

@@ -199,7 +199,13 @@ pub enum Role {
 }
 
 impl Role {
-    pub const ALL: [Role; 5] = [Role::Sim, Role::Imu, Role::Mocap, Role::Estimator, Role::Gait];
+    pub const ALL: [Role; 5] = [
+        Role::Sim,
+        Role::Imu,
+        Role::Mocap,
+        Role::Estimator,
+        Role::Gait,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -326,7 +332,10 @@ mod tests {
         for n in &names {
             assert!(n.starts_with("quadstate."), "{n}");
             let version = n.rsplit('.').next().unwrap_or("");
-            assert!(version.starts_with('v') && version[1..].parse::<u32>().is_ok(), "{n}");
+            assert!(
+                version.starts_with('v') && version[1..].parse::<u32>().is_ok(),
+                "{n}"
+            );
         }
     }
 

@@ -23,11 +23,14 @@ use quadstate_bus::{topics, Bus, Listen, Sub};
 use quadstate_config::Config;
 use quadstate_ekf::{align_from_accel, Eskf, NominalState, StanceLeg, UpdateError, Vec15};
 use quadstate_messages::{
-    estimate_flags as ef, health_flags, Header, Health, ImuSample, LegState, MocapSample, Role, StateEstimate,
+    estimate_flags as ef, health_flags, Header, Health, ImuSample, LegState, MocapSample, Role,
+    StateEstimate,
 };
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::monitor::DeadlineLimits;
-use quadstate_rt::{setup_realtime, Clock, DeadlineMonitor, ExitError, MonotonicClock, RtRequest, Shutdown};
+use quadstate_rt::{
+    setup_realtime, Clock, DeadlineMonitor, ExitError, MonotonicClock, RtRequest, Shutdown,
+};
 use quadstate_sim::rotation::{from_wxyz, wxyz};
 
 /// How the loop waits for the next IMU sample.
@@ -87,7 +90,11 @@ impl Estimator {
     }
 
     fn imu_ok(&mut self, s: &ImuSample) -> bool {
-        let finite = s.gyro_radps.iter().chain(&s.accel_mps2).all(|v| v.is_finite());
+        let finite = s
+            .gyro_radps
+            .iter()
+            .chain(&s.accel_mps2)
+            .all(|v| v.is_finite());
         let ordered = self
             .last_imu
             .is_none_or(|l| s.header.stamp_ns > l.header.stamp_ns && s.header.seq > l.header.seq);
@@ -104,8 +111,14 @@ impl Estimator {
     }
 
     pub fn offer_mocap(&mut self, m: MocapSample) {
-        let finite = m.pos_world_m.iter().chain(&m.world_from_body).all(|v| v.is_finite());
-        let newer = self.latest_mocap.is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
+        let finite = m
+            .pos_world_m
+            .iter()
+            .chain(&m.world_from_body)
+            .all(|v| v.is_finite());
+        let newer = self
+            .latest_mocap
+            .is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
         if finite && newer {
             self.latest_mocap = Some(m);
             if let Some(f) = self.filter.as_mut() {
@@ -128,7 +141,13 @@ impl Estimator {
     }
 
     pub fn offer_legs(&mut self, l: LegState) {
-        let finite = l.angle_body_rad.iter().chain(&l.length_m).chain(&l.length_rate_mps).chain(&l.angle_rate_body_radps).all(|v| v.is_finite());
+        let finite = l
+            .angle_body_rad
+            .iter()
+            .chain(&l.length_m)
+            .chain(&l.length_rate_mps)
+            .chain(&l.angle_rate_body_radps)
+            .all(|v| v.is_finite());
         if finite {
             self.latest_legs = Some(l);
         } else {
@@ -149,8 +168,12 @@ impl Estimator {
         let accel = Vector3::from(s.accel_mps2);
         let now = s.header.stamp_ns;
         let mut flags = 0u32;
-        let mocap_fresh = self.latest_mocap.is_some_and(|m| Self::fresh(m.header.stamp_ns, now, self.cfg.mocap_stale_ms));
-        let legs_fresh = self.latest_legs.is_some_and(|l| Self::fresh(l.header.stamp_ns, now, self.cfg.legs_stale_ms));
+        let mocap_fresh = self
+            .latest_mocap
+            .is_some_and(|m| Self::fresh(m.header.stamp_ns, now, self.cfg.mocap_stale_ms));
+        let legs_fresh = self
+            .latest_legs
+            .is_some_and(|l| Self::fresh(l.header.stamp_ns, now, self.cfg.legs_stale_ms));
         if !mocap_fresh {
             flags |= ef::MOCAP_STALE;
         }
@@ -174,7 +197,9 @@ impl Estimator {
             self.init_n += 1;
             if self.init_n >= self.cfg.init_samples {
                 let n = f64::from(self.init_n);
-                let yaw = self.latest_mocap.map_or(0.0, |m| from_wxyz(m.world_from_body).euler_angles().2);
+                let yaw = self
+                    .latest_mocap
+                    .map_or(0.0, |m| from_wxyz(m.world_from_body).euler_angles().2);
                 let pos = match self.latest_mocap {
                     Some(m) if mocap_fresh => Vector3::from(m.pos_world_m),
                     _ => Vector3::new(0.0, 0.0, self.cfg.leg_free_length_m),
@@ -198,7 +223,10 @@ impl Estimator {
                 self.history.clear();
             }
             return Some(StateEstimate {
-                header: Header { stamp_ns: now, ..Default::default() },
+                header: Header {
+                    stamp_ns: now,
+                    ..Default::default()
+                },
                 imu_seq: s.header.seq,
                 flags: flags | ef::INITIALISING,
                 resets: self.resets,
@@ -238,11 +266,18 @@ impl Estimator {
         if self.history.is_full() {
             self.history.pop_front();
         }
-        let _ = self.history.push_back(Snapshot { stamp_ns: now, q: f.x.world_from_body, p: f.x.pos_world_m });
+        let _ = self.history.push_back(Snapshot {
+            stamp_ns: now,
+            q: f.x.world_from_body,
+            p: f.x.pos_world_m,
+        });
         let sigma2 = f.p.diagonal();
         let x = f.x;
         Some(StateEstimate {
-            header: Header { stamp_ns: now, ..Default::default() },
+            header: Header {
+                stamp_ns: now,
+                ..Default::default()
+            },
             world_from_body: wxyz(&x.world_from_body),
             pos_world_m: x.pos_world_m.into(),
             vel_world_mps: x.vel_world_mps.into(),
@@ -272,10 +307,18 @@ impl Estimator {
 /// Motion-capture update at the measurement's own time: the residual against the state of
 /// that time, applied to the current state (valid while the error changes little over the
 /// latency, a few ms here).
-fn fuse_mocap(f: &mut Eskf, history: &Deque<Snapshot, 128>, m: &MocapSample) -> Result<f64, UpdateError> {
+fn fuse_mocap(
+    f: &mut Eskf,
+    history: &Deque<Snapshot, 128>,
+    m: &MocapSample,
+) -> Result<f64, UpdateError> {
     let q_m = from_wxyz(m.world_from_body);
     let p_m = Vector3::from(m.pos_world_m);
-    let Some(past) = history.iter().rev().find(|s| s.stamp_ns <= m.header.stamp_ns) else {
+    let Some(past) = history
+        .iter()
+        .rev()
+        .find(|s| s.stamp_ns <= m.header.stamp_ns)
+    else {
         return f.update_mocap(&p_m, &q_m);
     };
     // Shift the measurement by the motion since its time, so it compares with now.
@@ -288,13 +331,16 @@ fn fuse_mocap(f: &mut Eskf, history: &Deque<Snapshot, 128>, m: &MocapSample) -> 
 
 pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     let es = &config.estimator;
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace).map_err(|e| ExitError::config(e.to_string()))?;
+    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+        .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Estimator).map_err(ExitError::bus)?;
     let imu_sub: Sub<ImuSample> = bus.subscriber(topics::IMU).map_err(ExitError::bus)?;
     let mocap_sub = bus.subscriber(topics::MOCAP).map_err(ExitError::bus)?;
     let legs_sub = bus.subscriber(topics::LEGS).map_err(ExitError::bus)?;
     let mut est_pub = bus.publisher(topics::ESTIMATE).map_err(ExitError::bus)?;
-    let mut health = HealthReporter::new(&bus, Role::Estimator, (1e9 / config.health.rate_hz) as u64).map_err(ExitError::bus)?;
+    let mut health =
+        HealthReporter::new(&bus, Role::Estimator, (1e9 / config.health.rate_hz) as u64)
+            .map_err(ExitError::bus)?;
     let waiter = if es.wait == "event" {
         Waiter::Event(bus.listener(topics::IMU_EVENT).map_err(ExitError::bus)?)
     } else {
@@ -307,7 +353,9 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     });
     for w in report.warnings() {
         if es.require_realtime {
-            return Err(ExitError::config(format!("estimator.require_realtime is set and {w}")));
+            return Err(ExitError::config(format!(
+                "estimator.require_realtime is set and {w}"
+            )));
         }
         eprintln!("quadstate-estimator: warning: {w}");
     }
@@ -337,13 +385,18 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
                 consecutive_misses += 1;
                 h.deadline_misses = monitor.deadline_misses;
                 h.dead_nodes_swept += bus.sweep_dead_nodes();
-                if es.max_consecutive_misses > 0 && consecutive_misses >= es.max_consecutive_misses {
-                    return Err(ExitError::deadline(format!("{consecutive_misses} consecutive IMU deadline misses")));
+                if es.max_consecutive_misses > 0 && consecutive_misses >= es.max_consecutive_misses
+                {
+                    return Err(ExitError::deadline(format!(
+                        "{consecutive_misses} consecutive IMU deadline misses"
+                    )));
                 }
             }
             // IMU silent: keep publishing the last state, flagged, every input deadline.
             let silent_ns = now.saturating_sub(last_rx_ns);
-            if silent_ns > monitor.limits().imu_deadline_ns && now - stale_published_at > monitor.limits().imu_deadline_ns {
+            if silent_ns > monitor.limits().imu_deadline_ns
+                && now - stale_published_at > monitor.limits().imu_deadline_ns
+            {
                 if let Some(mut e) = last_published {
                     e.flags |= ef::IMU_STALE;
                     if silent_ns as f64 > es.invalid_after_ms * 1e6 {
@@ -393,7 +446,12 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             h.rejected_inputs = est.rejected_inputs;
             h.deadline_misses = monitor.deadline_misses;
             h.overruns = monitor.overruns;
-            h.counters = [u64::from(est.resets), est.gate_rejections(), est.seq_gaps, 0];
+            h.counters = [
+                u64::from(est.resets),
+                est.gate_rejections(),
+                est.seq_gaps,
+                0,
+            ];
             h.latency_ns = e2e.as_array();
             h.compute_ns = compute.as_array();
             let _ = health.publish(h, clock.now_ns());

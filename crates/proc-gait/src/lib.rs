@@ -8,7 +8,9 @@ use nalgebra::UnitQuaternion;
 use quadstate_bus::{topics, Bus};
 use quadstate_config::Config;
 use quadstate_gait::{BodyFeedback, Controller, LegReading, Mode};
-use quadstate_messages::{health_flags, Header, Health, LegCommand, LegState, Role, SimTruth, StateEstimate};
+use quadstate_messages::{
+    health_flags, Header, Health, LegCommand, LegState, Role, SimTruth, StateEstimate,
+};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Periodic, Shutdown};
 use rand::SeedableRng;
@@ -31,13 +33,15 @@ pub fn feedback_from(e: &StateEstimate) -> BodyFeedback {
 }
 
 pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace).map_err(|e| ExitError::config(e.to_string()))?;
+    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+        .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Gait).map_err(ExitError::bus)?;
     let est_sub = bus.subscriber(topics::ESTIMATE).map_err(ExitError::bus)?;
     let truth_sub = bus.subscriber(topics::SIM_TRUTH).map_err(ExitError::bus)?;
     let mut cmd_pub = bus.publisher(topics::COMMAND).map_err(ExitError::bus)?;
     let mut legs_pub = bus.publisher(topics::LEGS).map_err(ExitError::bus)?;
-    let mut health = HealthReporter::new(&bus, Role::Gait, (1e9 / config.health.rate_hz) as u64).map_err(ExitError::bus)?;
+    let mut health = HealthReporter::new(&bus, Role::Gait, (1e9 / config.health.rate_hz) as u64)
+        .map_err(ExitError::bus)?;
     let clock = MonotonicClock;
     let mut params = config.gait.controller;
     if config.scenario.name == "rest" {
@@ -45,7 +49,8 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     }
     let mut controller = Controller::new(params, config.sim.plant.leg_free_length_m);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.scenario.seed ^ 0x6a17);
-    let encoder = Normal::new(0.0, config.gait.encoder_noise_rad).unwrap_or_else(|_| Normal::new(0.0, 0.0).unwrap_or_else(|_| unreachable!()));
+    let encoder = Normal::new(0.0, config.gait.encoder_noise_rad)
+        .unwrap_or_else(|_| Normal::new(0.0, 0.0).unwrap_or_else(|_| unreachable!()));
     let period_ns = (1e9 / config.gait.rate_hz) as u64;
     let start_ns = clock.now_ns();
     let mut periodic = Periodic::new(start_ns, period_ns);
@@ -72,7 +77,8 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             length_rate_mps: t.leg_length_rate_mps[i],
         });
         let now = clock.now_ns();
-        let usable = latest.filter(|e| e.is_valid() && now.saturating_sub(e.header.stamp_ns) <= stale_ns);
+        let usable =
+            latest.filter(|e| e.is_valid() && now.saturating_sub(e.header.stamp_ns) <= stale_ns);
         let fb = usable.as_ref().map(feedback_from);
         let t_s = (t_ns - start_ns) as f64 * 1e-9;
         let out = controller.step(t_s, fb.as_ref(), &legs);
@@ -81,7 +87,10 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             safe_entries += 1;
         }
         was_safe = safe;
-        let header = Header { stamp_ns: t_ns, ..Default::default() };
+        let header = Header {
+            stamp_ns: t_ns,
+            ..Default::default()
+        };
         let cmd = LegCommand {
             header,
             hip_torque_nm: out.map(|o| o.hip_torque_nm),

@@ -15,13 +15,17 @@ use quadstate_sim::imu_model::ImuModel;
 use quadstate_sim::rotation::from_wxyz;
 
 pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace).map_err(|e| ExitError::config(e.to_string()))?;
+    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+        .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Imu).map_err(ExitError::bus)?;
     let mut imu_pub = bus.publisher(topics::IMU).map_err(ExitError::bus)?;
     let imu_event = bus.notifier(topics::IMU_EVENT).map_err(ExitError::bus)?;
     let truth_sub = bus.subscriber(topics::SIM_TRUTH).map_err(ExitError::bus)?;
-    let truth_wake = bus.listener(topics::SIM_TRUTH_EVENT).map_err(ExitError::bus)?;
-    let mut health = HealthReporter::new(&bus, Role::Imu, (1e9 / config.health.rate_hz) as u64).map_err(ExitError::bus)?;
+    let truth_wake = bus
+        .listener(topics::SIM_TRUTH_EVENT)
+        .map_err(ExitError::bus)?;
+    let mut health = HealthReporter::new(&bus, Role::Imu, (1e9 / config.health.rate_hz) as u64)
+        .map_err(ExitError::bus)?;
     let clock = MonotonicClock;
     let mut model = ImuModel::new(config.sim.imu, config.scenario.seed);
     let decimation = (config.sim.rate_hz / config.imu.rate_hz).round().max(1.0) as u64;
@@ -39,14 +43,21 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             let q: UnitQuaternion<f64> = from_wxyz(t.world_from_body);
             let a = Vector3::from(t.acc_world_mps2) + Vector3::new(0.0, 0.0, GRAVITY_MPS2);
             let specific_force_body = q.inverse() * a;
-            let r = model.read(&Vector3::from(t.gyro_body_radps), &specific_force_body, config.imu.rate_hz);
+            let r = model.read(
+                &Vector3::from(t.gyro_body_radps),
+                &specific_force_body,
+                config.imu.rate_hz,
+            );
             let stamp = (t.header.stamp_ns as i64 + (r.jitter_s * 1e9) as i64).max(0) as u64;
             let mut flags = imu_flags::NEW_DATA;
             if r.saturated {
                 flags |= imu_flags::SATURATED;
             }
             let sample = ImuSample {
-                header: Header { stamp_ns: stamp, ..Default::default() },
+                header: Header {
+                    stamp_ns: stamp,
+                    ..Default::default()
+                },
                 gyro_radps: [r.gyro_radps.x, r.gyro_radps.y, r.gyro_radps.z],
                 accel_mps2: [r.accel_mps2.x, r.accel_mps2.y, r.accel_mps2.z],
                 temperature_c: 25.0,

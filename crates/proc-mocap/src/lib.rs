@@ -32,7 +32,10 @@ pub fn solve_frame(
         .collect();
     let pose = fit_rigid_body(model_body, &world).map_err(|e| e.to_string())?;
     if pose.rms_residual_m > max_rms_m {
-        return Err(format!("fit residual {:.4} m above the limit", pose.rms_residual_m));
+        return Err(format!(
+            "fit residual {:.4} m above the limit",
+            pose.rms_residual_m
+        ));
     }
     Ok(pose)
 }
@@ -46,15 +49,24 @@ pub fn calibration(config: &Config) -> CameraCalibration {
 }
 
 pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace).map_err(|e| ExitError::config(e.to_string()))?;
+    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+        .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Mocap).map_err(ExitError::bus)?;
     let mut mocap_pub = bus.publisher(topics::MOCAP).map_err(ExitError::bus)?;
     let truth_sub = bus.subscriber(topics::SIM_TRUTH).map_err(ExitError::bus)?;
-    let truth_wake = bus.listener(topics::SIM_TRUTH_EVENT).map_err(ExitError::bus)?;
-    let mut health = HealthReporter::new(&bus, Role::Mocap, (1e9 / config.health.rate_hz) as u64).map_err(ExitError::bus)?;
+    let truth_wake = bus
+        .listener(topics::SIM_TRUTH_EVENT)
+        .map_err(ExitError::bus)?;
+    let mut health = HealthReporter::new(&bus, Role::Mocap, (1e9 / config.health.rate_hz) as u64)
+        .map_err(ExitError::bus)?;
     let clock = MonotonicClock;
     let calib = calibration(config);
-    let model_body: Vec<Vector3<f64>> = config.mocap.markers_body_m.iter().map(|m| Vector3::from(*m)).collect();
+    let model_body: Vec<Vector3<f64>> = config
+        .mocap
+        .markers_body_m
+        .iter()
+        .map(|m| Vector3::from(*m))
+        .collect();
     let mut camera = MocapModel::new(config.sim.mocap.clone(), config.scenario.seed);
     let latency_ns = (camera.latency_s() * 1e9) as u64;
     let frame_period_ns = (1e9 / config.mocap.rate_hz) as u64;
@@ -74,19 +86,33 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             next_frame_ns += frame_period_ns;
             frame_no += 1;
             let q = from_wxyz(t.world_from_body);
-            if let Some(frame) = camera.frame(&q, &Vector3::from(t.pos_world_m), &model_body, &calib.world_from_camera, &calib.camera_origin_world_m) {
+            if let Some(frame) = camera.frame(
+                &q,
+                &Vector3::from(t.pos_world_m),
+                &model_body,
+                &calib.world_from_camera,
+                &calib.camera_origin_world_m,
+            ) {
                 if in_flight.len() < 64 {
                     in_flight.push_back((t.header.stamp_ns, frame_no, frame));
                 }
             }
         }
         let now = clock.now_ns();
-        while in_flight.front().is_some_and(|(stamp, _, _)| stamp + latency_ns <= now) {
-            let Some((stamp, frame, markers)) = in_flight.pop_front() else { break };
+        while in_flight
+            .front()
+            .is_some_and(|(stamp, _, _)| stamp + latency_ns <= now)
+        {
+            let Some((stamp, frame, markers)) = in_flight.pop_front() else {
+                break;
+            };
             match solve_frame(&calib, &model_body, &markers, config.mocap.max_fit_rms_m) {
                 Ok(pose) => {
                     let s = MocapSample {
-                        header: Header { stamp_ns: stamp, ..Default::default() },
+                        header: Header {
+                            stamp_ns: stamp,
+                            ..Default::default()
+                        },
                         frame,
                         pos_world_m: [pose.pos_m.x, pose.pos_m.y, pose.pos_m.z],
                         world_from_body: wxyz(&pose.world_from_body),
@@ -120,14 +146,22 @@ mod tests {
             world_from_camera: UnitQuaternion::from_euler_angles(0.0, 0.053, 0.0),
             camera_origin_world_m: Vector3::new(0.1, -0.2, 0.0),
         };
-        let model: Vec<_> = [[0.25, 0.05, 0.05], [-0.25, 0.05, 0.05], [0.0, -0.08, 0.06], [0.1, 0.0, 0.12]]
-            .iter()
-            .map(|m| Vector3::from(*m))
-            .collect();
+        let model: Vec<_> = [
+            [0.25, 0.05, 0.05],
+            [-0.25, 0.05, 0.05],
+            [0.0, -0.08, 0.06],
+            [0.1, 0.0, 0.12],
+        ]
+        .iter()
+        .map(|m| Vector3::from(*m))
+        .collect();
         let q = UnitQuaternion::from_euler_angles(0.01, 0.12, -0.02);
         let p = Vector3::new(0.7, 0.0, 0.33);
         let frame = MarkerFrame {
-            markers_camera_m: model.iter().map(|m| Some(calib.to_camera(&(q * m + p)))).collect(),
+            markers_camera_m: model
+                .iter()
+                .map(|m| Some(calib.to_camera(&(q * m + p))))
+                .collect(),
         };
         let pose = solve_frame(&calib, &model, &frame, 0.005).unwrap();
         assert!(pose.world_from_body.angle_to(&q) < 1e-9);
@@ -140,13 +174,23 @@ mod tests {
             world_from_camera: UnitQuaternion::identity(),
             camera_origin_world_m: Vector3::zeros(),
         };
-        let model: Vec<_> = [[0.25, 0.05, 0.05], [-0.25, 0.05, 0.05], [0.0, -0.08, 0.06], [0.1, 0.0, 0.12]]
+        let model: Vec<_> = [
+            [0.25, 0.05, 0.05],
+            [-0.25, 0.05, 0.05],
+            [0.0, -0.08, 0.06],
+            [0.1, 0.0, 0.12],
+        ]
+        .iter()
+        .map(|m| Vector3::from(*m))
+        .collect();
+        let mut markers: Vec<_> = model
             .iter()
-            .map(|m| Vector3::from(*m))
+            .map(|m| Some(m + Vector3::new(0.0, 0.0, 0.3)))
             .collect();
-        let mut markers: Vec<_> = model.iter().map(|m| Some(m + Vector3::new(0.0, 0.0, 0.3))).collect();
         markers.swap(0, 2);
-        let frame = MarkerFrame { markers_camera_m: markers };
+        let frame = MarkerFrame {
+            markers_camera_m: markers,
+        };
         assert!(solve_frame(&calib, &model, &frame, 0.005).is_err());
     }
 }

@@ -23,7 +23,10 @@ pub fn truth_sample(plant: &Plant, stamp_ns: u64) -> SimTruth {
     let t = plant.truth();
     let v = |x: &nalgebra::Vector3<f64>| [x.x, x.y, x.z];
     SimTruth {
-        header: quadstate_messages::Header { stamp_ns, ..Default::default() },
+        header: quadstate_messages::Header {
+            stamp_ns,
+            ..Default::default()
+        },
         world_from_body: wxyz(&t.world_from_body),
         pos_world_m: v(&t.pos_world_m),
         vel_world_mps: v(&t.vel_world_mps),
@@ -42,12 +45,16 @@ pub fn truth_sample(plant: &Plant, stamp_ns: u64) -> SimTruth {
 }
 
 pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace).map_err(|e| ExitError::config(e.to_string()))?;
+    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+        .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Sim).map_err(ExitError::bus)?;
     let mut truth_pub = bus.publisher(topics::SIM_TRUTH).map_err(ExitError::bus)?;
-    let notify = bus.notifier(topics::SIM_TRUTH_EVENT).map_err(ExitError::bus)?;
+    let notify = bus
+        .notifier(topics::SIM_TRUTH_EVENT)
+        .map_err(ExitError::bus)?;
     let command_sub = bus.subscriber(topics::COMMAND).map_err(ExitError::bus)?;
-    let mut health = HealthReporter::new(&bus, Role::Sim, (1e9 / config.health.rate_hz) as u64).map_err(ExitError::bus)?;
+    let mut health = HealthReporter::new(&bus, Role::Sim, (1e9 / config.health.rate_hz) as u64)
+        .map_err(ExitError::bus)?;
     let clock = MonotonicClock;
     let mut plant = Plant::standing(config.sim.plant, config.scenario.seed);
     let period_ns = (1e9 / config.sim.rate_hz).round() as u64;

@@ -29,7 +29,11 @@ impl HealthReporter {
     }
 
     /// Publishes `health` (role, stamp filled in here). Errors are counted by the caller.
-    pub fn publish(&mut self, mut health: Health, now_ns: u64) -> Result<(), quadstate_bus::SendError> {
+    pub fn publish(
+        &mut self,
+        mut health: Health,
+        now_ns: u64,
+    ) -> Result<(), quadstate_bus::SendError> {
         health.role = self.role as u8;
         health.header.stamp_ns = now_ns;
         self.last_flags = health.flags;

@@ -43,13 +43,22 @@ pub struct ExitError {
 
 impl ExitError {
     pub fn config(message: impl Into<String>) -> Self {
-        Self { code: exit_code::CONFIG, message: message.into() }
+        Self {
+            code: exit_code::CONFIG,
+            message: message.into(),
+        }
     }
     pub fn bus(message: impl core::fmt::Display) -> Self {
-        Self { code: exit_code::BUS, message: message.to_string() }
+        Self {
+            code: exit_code::BUS,
+            message: message.to_string(),
+        }
     }
     pub fn deadline(message: impl Into<String>) -> Self {
-        Self { code: exit_code::DEADLINE, message: message.into() }
+        Self {
+            code: exit_code::DEADLINE,
+            message: message.into(),
+        }
     }
 }
 

@@ -110,7 +110,8 @@ impl ImuModel {
         let accel_bias = normal3(&mut rng, p.accel_bias_sigma_mps2);
         let gyro_scale = Vector3::repeat(1.0) + normal3(&mut rng, p.scale_error_sigma);
         let accel_scale = Vector3::repeat(1.0) + normal3(&mut rng, p.scale_error_sigma);
-        let imu_from_body = UnitQuaternion::from_scaled_axis(normal3(&mut rng, p.misalignment_sigma_rad));
+        let imu_from_body =
+            UnitQuaternion::from_scaled_axis(normal3(&mut rng, p.misalignment_sigma_rad));
         Self {
             p,
             rng,
@@ -127,7 +128,12 @@ impl ImuModel {
     }
 
     /// One reading from the true body rate and specific force, sampled at `rate_hz`.
-    pub fn read(&mut self, gyro_body_radps: &Vector3<f64>, specific_force_body_mps2: &Vector3<f64>, rate_hz: f64) -> ImuReading {
+    pub fn read(
+        &mut self,
+        gyro_body_radps: &Vector3<f64>,
+        specific_force_body_mps2: &Vector3<f64>,
+        rate_hz: f64,
+    ) -> ImuReading {
         let p = self.p;
         let dt = 1.0 / rate_hz;
         self.gyro_bias += normal3(&mut self.rng, p.gyro_bias_walk_radps2_rthz * dt.sqrt());
@@ -199,7 +205,11 @@ mod tests {
     fn readings_are_quantised_to_the_configured_lsb() {
         let p = quiet();
         let mut m = ImuModel::new(p, 1);
-        let r = m.read(&Vector3::new(0.1, 0.2, 0.3), &Vector3::new(0.0, 0.0, 9.8), 1000.0);
+        let r = m.read(
+            &Vector3::new(0.1, 0.2, 0.3),
+            &Vector3::new(0.0, 0.0, 9.8),
+            1000.0,
+        );
         let g_lsb = p.gyro_lsb_dps.to_radians();
         let a_lsb = p.accel_lsb_mg * 1e-3 * 9.80665;
         for i in 0..3 {
@@ -234,7 +244,11 @@ mod tests {
     #[test]
     fn readings_beyond_the_range_saturate_and_are_flagged() {
         let mut m = ImuModel::new(quiet(), 3);
-        let r = m.read(&Vector3::zeros(), &Vector3::new(0.0, 0.0, 3.0 * 9.80665), 1000.0);
+        let r = m.read(
+            &Vector3::zeros(),
+            &Vector3::new(0.0, 0.0, 3.0 * 9.80665),
+            1000.0,
+        );
         assert!(r.saturated);
         assert!((r.accel_mps2.z - 1.7 * 9.80665).abs() < 0.01);
     }

@@ -192,7 +192,10 @@ impl Plant {
         let z = p.leg_free_length_m - p.mass_kg * G / k_total;
         let mut plant = Self::in_flight(p, seed, z, 0.0, 0.0, 0.0);
         let d = p.hip_separation_m / 2.0;
-        plant.legs = [LegPhase::Stance { foot_x_m: -d }, LegPhase::Stance { foot_x_m: d }];
+        plant.legs = [
+            LegPhase::Stance { foot_x_m: -d },
+            LegPhase::Stance { foot_x_m: d },
+        ];
         plant
     }
 
@@ -214,7 +217,9 @@ impl Plant {
                 vz: 0.0,
                 w,
             },
-            legs: [LegPhase::Flight { angle_body_rad: 0.0 }; 2],
+            legs: [LegPhase::Flight {
+                angle_body_rad: 0.0,
+            }; 2],
             input: [LegInput::default(); 2],
             offset_m: [0.0; 2],
             t_s: 0.0,
@@ -266,8 +271,9 @@ impl Plant {
             LegPhase::Flight { angle_body_rad } => LegEval {
                 length: self.rest_length(i),
                 angle_world: angle_body_rad + s.theta,
-                angle_world_rate: s.w + (self.input[i].angle_target_body_rad - angle_body_rad)
-                    / self.p.leg_servo_tau_s,
+                angle_world_rate: s.w
+                    + (self.input[i].angle_target_body_rad - angle_body_rad)
+                        / self.p.leg_servo_tau_s,
                 ..Default::default()
             },
             LegPhase::Stance { foot_x_m } => {
@@ -399,7 +405,11 @@ impl Plant {
         }
         if let Some((alpha, i)) = first {
             let h1 = alpha * h;
-            self.s = if h1 > 0.0 { self.rk4(&before, h1) } else { before };
+            self.s = if h1 > 0.0 {
+                self.rk4(&before, h1)
+            } else {
+                before
+            };
             self.t_s += h1;
             self.servo_legs(h1);
             if let LegPhase::Flight { angle_body_rad } = self.legs[i] {
@@ -497,7 +507,10 @@ impl Plant {
             angle_rate[i] = e.angle_world_rate - s.w;
             length[i] = e.length;
             length_rate[i] = e.length_rate;
-            foot[i] = [hx - e.length * e.angle_world.sin(), hz - e.length * e.angle_world.cos()];
+            foot[i] = [
+                hx - e.length * e.angle_world.sin(),
+                hz - e.length * e.angle_world.cos(),
+            ];
         }
         Truth {
             t_s: t,
@@ -594,8 +607,11 @@ mod tests {
             let b = p2.truth();
             let numeric = (b.vel_world_mps - a.vel_world_mps) / 1e-5;
             if a.contact == b.contact {
-                assert!((numeric - a.acc_world_mps2).norm() < 0.05 * (1.0 + a.acc_world_mps2.norm()),
-                    "{numeric} vs {}", a.acc_world_mps2);
+                assert!(
+                    (numeric - a.acc_world_mps2).norm() < 0.05 * (1.0 + a.acc_world_mps2.norm()),
+                    "{numeric} vs {}",
+                    a.acc_world_mps2
+                );
             }
         }
     }

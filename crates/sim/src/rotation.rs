@@ -38,7 +38,8 @@ mod tests {
 
     #[test]
     fn body_rate_of_a_pure_pitch_rate_is_about_body_y() {
-        let w = body_rate_from_euler_rates(Vector3::new(0.0, 0.3, 0.0), Vector3::new(0.0, 2.0, 0.0));
+        let w =
+            body_rate_from_euler_rates(Vector3::new(0.0, 0.3, 0.0), Vector3::new(0.0, 2.0, 0.0));
         assert!((w - Vector3::new(0.0, 2.0, 0.0)).norm() < 1e-12);
     }
 
@@ -54,7 +55,10 @@ mod tests {
         let dq = q0.inverse() * q1;
         let numeric = dq.scaled_axis() / h;
         let analytic = body_rate_from_euler_rates(e0 + rates * h / 2.0, rates);
-        assert!((numeric - analytic).norm() < 1e-5, "{numeric} vs {analytic}");
+        assert!(
+            (numeric - analytic).norm() < 1e-5,
+            "{numeric} vs {analytic}"
+        );
     }
 
     #[test]
