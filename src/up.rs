@@ -331,6 +331,7 @@ fn observe(
     let mut counts = [0u64; 6];
     let mut window_counts = [0u64; 6];
     let mut estimates_valid = 0u64;
+    let mut stale_estimates = 0u64;
     let mut last_health: [Option<Health>; 5] = [None; 5];
     let mut next_status = start + 1_000_000_000;
     let mut first_valid_ns: Option<u64> = None;
@@ -399,6 +400,11 @@ fn observe(
         }
         while let Ok(Some(e)) = est_sub.receive() {
             counts[5] += 1;
+            if e.flags & estimate_flags::IMU_STALE != 0 {
+                // A re-publication while the IMU is silent, not a cycle: no latency to score.
+                stale_estimates += 1;
+                continue;
+            }
             let lat = e.header.sent_ns.saturating_sub(e.header.stamp_ns).max(1);
             e2e.saturating_record(lat);
             e2e_window.saturating_record(lat);
@@ -447,10 +453,14 @@ fn observe(
             let gait = last_health[Role::Gait as usize];
             let safe = gait.is_some_and(|h| h.flags & health_flags::SAFE_MODE != 0);
             println!(
-                "t={:>5.1}s truth {:>4}/s imu {:>4}/s mocap {:>3}/s legs {:>4}/s cmd {:>4}/s est {:>4}/s | e2e p50 {:>6.1}µs p99 {:>6.1}µs | misses {} | pitch err {:.3}° height err {:.2}mm | gait {} strides {}",
+                "t={:>5.1}s truth {:>4}/s imu {:>4}/s mocap {:>3}/s legs {:>4}/s cmd {:>4}/s est {:>4}/s | e2e p50 {:>6.1}µs p99 {:>6.1}µs | misses {} resets {} gated {} | pitch err {:.3}° height err {:.2}mm | gait {} strides {} safe×{}{}",
                 (now - start) as f64 * 1e-9, rates[0], rates[1], rates[2], rates[3], rates[4], rates[5],
-                w.p50 as f64 / 1e3, w.p99 as f64 / 1e3, misses, w_pitch.value(), w_height.value(),
-                if safe { "SAFE" } else { "ok" }, gait.map_or(0, |h| h.counters[0]),
+                w.p50 as f64 / 1e3, w.p99 as f64 / 1e3, misses,
+                last_health[Role::Estimator as usize].map_or(0, |h| h.counters[0]),
+                last_health[Role::Estimator as usize].map_or(0, |h| h.counters[1]),
+                w_pitch.value(), w_height.value(),
+                if safe { "SAFE" } else { "ok" }, gait.map_or(0, |h| h.counters[0]), gait.map_or(0, |h| h.counters[1]),
+                if truth.back().is_some_and(|t| t.fallen != 0) { " FALLEN" } else { "" },
             );
             w_pitch = Rms::default();
             w_height = Rms::default();
@@ -468,7 +478,8 @@ fn observe(
     let _ = config;
     Ok(serde_json::json!({
         "duration_s": (elapsed_s * 10.0).round() / 10.0,
-        "estimates_per_s": counts[5] as f64 / elapsed_s,
+        "estimates_per_s": (counts[5] - stale_estimates) as f64 / elapsed_s,
+        "imu_stale_estimates": stale_estimates,
         "valid_estimates_per_s": if valid_span_s > 0.0 { estimates_valid as f64 / valid_span_s } else { 0.0 },
         "topic_rates_per_s": {
             "sim_truth": counts[0] as f64 / elapsed_s, "imu": counts[1] as f64 / elapsed_s,

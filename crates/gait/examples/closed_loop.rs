@@ -1,34 +1,32 @@
+//! Robustness sweep of the bounding controller on the plant: truth feedback with noise and one
+//! cycle of delay (as from the estimator), several seeds, 60 s each. Prints falls per gain set.
+//! `cargo run --release -p quadstate-gait --example closed_loop -- [kt kd kv kh kp]`
 use quadstate_gait::controller::*;
 use quadstate_sim::{LegInput, Plant, PlantParams};
-fn main() {
-    let args: Vec<f64> = std::env::args()
-        .skip(1)
-        .map(|a| a.parse().unwrap())
-        .collect();
-    let mut gp = GaitParams::default();
-    if args.len() >= 6 {
-        gp.thrust_nominal_m = args[4];
-        gp.torque_limit_nm = args[5];
-    }
-    let verbose = std::env::var("V").is_ok();
-    let (mut n, mut sv, mut sp, mut fell) = (0.0, 0.0, 0.0, -1.0);
-    if args.len() >= 4 {
-        gp.pitch_thrust_gain_m_per_rad = args[0];
-        gp.pitch_kd_nms_per_rad = args[1];
-        gp.speed_gain_s = args[2];
-        gp.height_gain = args[3];
-    }
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+
+fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) {
     let pp = PlantParams::default();
-    let mut plant = Plant::standing(pp, 1);
+    let mut plant = Plant::standing(pp, seed);
     let mut c = Controller::new(gp, pp.leg_free_length_m);
-    for k in 0..60000 {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let n = |s: f64| Normal::new(0.0, s).unwrap();
+    let (np, nr, nv, nz) = (n(0.0005), n(0.01), n(0.01), n(0.0005));
+    let mut prev = plant.truth();
+    let (mut k_n, mut sv, mut sp) = (0.0, 0.0, 0.0);
+    for k in 0..(seconds * 1000.0) as usize {
         let t = plant.truth();
+        if t.fallen {
+            return (Some(t.t_s), 0.0, 0.0, c.strides);
+        }
+        let d = &prev; // one cycle old, like an estimate read by the controller
         let fb = BodyFeedback {
-            pitch_rad: t.pitch_rad,
-            pitch_rate_radps: t.gyro_body_radps.y,
-            vel_x_mps: t.vel_world_mps.x,
-            height_m: t.pos_world_m.z,
-            vel_z_mps: t.vel_world_mps.z,
+            pitch_rad: d.pitch_rad + np.sample(&mut rng),
+            pitch_rate_radps: d.gyro_body_radps.y + nr.sample(&mut rng),
+            vel_x_mps: d.vel_world_mps.x + nv.sample(&mut rng),
+            height_m: d.pos_world_m.z + nz.sample(&mut rng),
+            vel_z_mps: d.vel_world_mps.z + nv.sample(&mut rng),
         };
         let legs = [0, 1].map(|i| LegReading {
             contact: t.contact[i],
@@ -44,35 +42,83 @@ fn main() {
             rest_length_offset_m: o.rest_length_offset_m,
         }));
         plant.advance(0.001);
+        if std::env::var("TRACE").is_ok() && k % 20 == 0 {
+            println!("t={:.2} z={:.3} th={:+.1}° w={:+.2} vx={:+.2} vz={:+.2} c={}{} thr={:.3}/{:.3} tau={:+.1}/{:+.1} ang={:+.2}/{:+.2}", t.t_s, t.pos_world_m.z, t.pitch_rad.to_degrees(), t.gyro_body_radps.y, t.vel_world_mps.x, t.vel_world_mps.z, t.contact[0] as u8, t.contact[1] as u8, out[0].rest_length_offset_m, out[1].rest_length_offset_m, out[0].hip_torque_nm, out[1].hip_torque_nm, t.leg_angle_body_rad[0], t.leg_angle_body_rad[1]);
+        }
+        prev = t;
         if k > 5000 {
-            n += 1.0;
-            sv += (t.vel_world_mps.x - gp.forward_speed_mps).powi(2);
+            k_n += 1.0;
+            sv += t.vel_world_mps.x;
             sp += t.pitch_rad.powi(2);
         }
-        if verbose && k % 100 == 0 {
-            println!(
-                "t={:.1} mode={:?} x={:.2} z={:.3} th={:.1}° vx={:.2} c={:?} strides={} fallen={}",
-                t.t_s,
-                c.mode(),
-                t.pos_world_m.x,
-                t.pos_world_m.z,
-                t.pitch_rad.to_degrees(),
-                t.vel_world_mps.x,
-                t.contact,
-                c.strides,
-                t.fallen
-            );
-        }
-        if t.fallen {
-            fell = t.t_s;
-            break;
-        }
     }
-    println!(
-        "{:?} fell={fell:.1} v_rms_err={:.3} pitch_rms_deg={:.2} strides={}",
-        args,
-        (sv / n).sqrt(),
-        (sp / n).sqrt().to_degrees(),
-        c.strides
-    );
+    (None, sv / k_n, (sp / k_n).sqrt().to_degrees(), c.strides)
+}
+
+fn main() {
+    let args: Vec<f64> = std::env::args()
+        .skip(1)
+        .filter_map(|a| a.parse().ok())
+        .collect();
+    let base = GaitParams::default();
+    let sets: Vec<GaitParams> = if args.len() >= 5 {
+        vec![GaitParams {
+            pitch_thrust_gain_m_per_rad: args[0],
+            pitch_kd_nms_per_rad: args[1],
+            speed_gain_s: args[2],
+            height_gain: args[3],
+            pitch_kp_nm_per_rad: args[4],
+            ..base
+        }]
+    } else if std::env::var("SWEEP").is_ok() {
+        let mut v = Vec::new();
+        for kt in [0.05, 0.1, 0.15, 0.25] {
+            for kd in [2.0, 4.0, 8.0] {
+                for kv in [0.01, 0.02, 0.03, 0.05] {
+                    for kh in [0.01, 0.02, 0.03] {
+                        for kp in [0.0, 15.0] {
+                            for hop in [0.34, 0.36] {
+                                v.push(GaitParams {
+                                    pitch_thrust_gain_m_per_rad: kt,
+                                    pitch_kd_nms_per_rad: kd,
+                                    speed_gain_s: kv,
+                                    height_gain: kh,
+                                    pitch_kp_nm_per_rad: kp,
+                                    hop_height_m: hop,
+                                    ..base
+                                });
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        v
+    } else {
+        vec![base]
+    };
+    for gp in sets {
+        let mut falls = 0;
+        let mut first_fall = f64::INFINITY;
+        let (mut v, mut p, mut s) = (0.0, 0.0, 0);
+        for seed in 1..=std::env::var("SEEDS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(6)
+        {
+            let (fell, speed, pitch, strides) = run(gp, seed, 60.0);
+            if let Some(t) = fell {
+                falls += 1;
+                first_fall = first_fall.min(t);
+            } else {
+                v += speed / 6.0;
+                p += pitch / 6.0;
+            }
+            s += strides;
+        }
+        println!(
+            "kt {} kd {} kv {} kh {} kp {} hop {} | falls {falls}/6 first {first_fall:.1}s | mean speed {v:.2} pitch rms {p:.1}° strides {s}",
+            gp.pitch_thrust_gain_m_per_rad, gp.pitch_kd_nms_per_rad, gp.speed_gain_s, gp.height_gain, gp.pitch_kp_nm_per_rad, gp.hop_height_m
+        );
+    }
 }

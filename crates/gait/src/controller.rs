@@ -27,6 +27,8 @@ pub struct GaitParams {
     pub stand_time_s: f64,
     /// Foot-placement speed gain, s.
     pub speed_gain_s: f64,
+    /// Limit of the foot's touchdown offset from under the hip, m.
+    pub foot_offset_max_m: f64,
     /// Apex-height integral gain (thrust m per m of apex error per stance).
     pub height_gain: f64,
     /// Nominal thrust, m.
@@ -55,6 +57,7 @@ impl Default for GaitParams {
             hop_height_m: 0.36,
             stand_time_s: 1.5,
             speed_gain_s: 0.08,
+            foot_offset_max_m: 0.08,
             height_gain: 0.03,
             thrust_nominal_m: 0.005,
             thrust_max_m: 0.03,
@@ -237,7 +240,8 @@ impl Controller {
         let l0 = self.leg_free_length_m;
         let x_foot = fb.vel_x_mps * self.stance_duration_s / 2.0
             + self.p.speed_gain_s * (fb.vel_x_mps - self.p.forward_speed_mps);
-        let touchdown_world = -(x_foot / l0).clamp(-0.6, 0.6).asin();
+        let x_foot = x_foot.clamp(-self.p.foot_offset_max_m, self.p.foot_offset_max_m);
+        let touchdown_world = -(x_foot / l0).clamp(-0.9, 0.9).asin();
         let mut out = [LegOutput::default(); 2];
         for i in 0..2 {
             let l = &legs[i];
