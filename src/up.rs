@@ -62,8 +62,13 @@ impl Rms {
     }
 }
 
-fn pitch_of(q: [f64; 4]) -> f64 {
-    quadstate_sim::rotation::pitch_of(&quadstate_sim::rotation::from_wxyz(q))
+/// Pitch error (rad) of an estimate against the truth: the component about body y of the
+/// rotation from the true to the estimated attitude (no Euler-angle wrap at ±90°).
+fn pitch_error_rad(estimate: [f64; 4], truth: [f64; 4]) -> f64 {
+    use quadstate_sim::rotation::from_wxyz;
+    (from_wxyz(truth).inverse() * from_wxyz(estimate))
+        .scaled_axis()
+        .y
 }
 
 fn spawn(role: Role, config: &PathBuf) -> std::io::Result<Child> {
@@ -281,6 +286,7 @@ fn print_summary(s: &serde_json::Value) {
         g("height_rmse_mm")
     );
     println!("{:<34} {}", "strides", g("strides"));
+    println!("{:<34} {}", "falls (robot on the floor)", g("falls"));
     println!(
         "{:<34} {}",
         "processes alive at end",
@@ -332,6 +338,9 @@ fn observe(
     let mut window_counts = [0u64; 6];
     let mut estimates_valid = 0u64;
     let mut stale_estimates = 0u64;
+    let mut falls = 0u64;
+    let mut last_estimate: Option<quadstate_messages::StateEstimate> = None;
+    let mut last_mocap: Option<quadstate_messages::MocapSample> = None;
     let mut last_health: [Option<Health>; 5] = [None; 5];
     let mut next_status = start + 1_000_000_000;
     let mut first_valid_ns: Option<u64> = None;
@@ -341,6 +350,9 @@ fn observe(
         let now = monotonic_now_ns();
         while let Ok(Some(t)) = truth_sub.receive() {
             counts[0] += 1;
+            if t.fallen != 0 && truth.back().is_some_and(|p| p.fallen == 0) {
+                falls += 1;
+            }
             if truth.len() == 512 {
                 truth.pop_front();
             }
@@ -389,8 +401,9 @@ fn observe(
                 }
             }
         }
-        while let Ok(Some(_)) = mocap_sub.receive() {
+        while let Ok(Some(m)) = mocap_sub.receive() {
             counts[2] += 1;
+            last_mocap = Some(m);
         }
         while let Ok(Some(_)) = legs_sub.receive() {
             counts[3] += 1;
@@ -400,6 +413,7 @@ fn observe(
         }
         while let Ok(Some(e)) = est_sub.receive() {
             counts[5] += 1;
+            last_estimate = Some(e);
             if e.flags & estimate_flags::IMU_STALE != 0 {
                 // A re-publication while the IMU is silent, not a cycle: no latency to score.
                 stale_estimates += 1;
@@ -414,7 +428,7 @@ fn observe(
             estimates_valid += 1;
             first_valid_ns.get_or_insert(e.header.stamp_ns);
             if let Some(t) = find_truth(e.header.stamp_ns, &truth) {
-                let pe = (pitch_of(e.world_from_body) - t.pitch_rad).to_degrees();
+                let pe = pitch_error_rad(e.world_from_body, t.world_from_body).to_degrees();
                 let he = (e.pos_world_m[2] - t.pos_world_m[2]) * 1e3;
                 pitch.add(pe);
                 height.add(he);
@@ -462,6 +476,15 @@ fn observe(
                 if safe { "SAFE" } else { "ok" }, gait.map_or(0, |h| h.counters[0]), gait.map_or(0, |h| h.counters[1]),
                 if truth.back().is_some_and(|t| t.fallen != 0) { " FALLEN" } else { "" },
             );
+            if std::env::var_os("QUADSTATE_UP_DEBUG").is_some() {
+                if let (Some(t), Some(e)) = (truth.back(), last_estimate) {
+                    eprintln!(
+                        "  debug: truth z {:.3} pitch {:.1}° fallen {} | estimate z {:.3} flags {:#x} | mocap z {:.3}",
+                        t.pos_world_m[2], t.pitch_rad.to_degrees(), t.fallen, e.pos_world_m[2], e.flags,
+                        last_mocap.map_or(f64::NAN, |m| m.pos_world_m[2]),
+                    );
+                }
+            }
             w_pitch = Rms::default();
             w_height = Rms::default();
         }
@@ -496,6 +519,7 @@ fn observe(
         "scored_samples": pitch.n,
         "strides": gait.map_or(0, |h| h.counters[0]),
         "gait_safe_entries": gait.map_or(0, |h| h.counters[1]),
+        "falls": falls,
         "estimator_wait": config.estimator.wait,
         "scenario": config.scenario.name,
     }))

@@ -14,9 +14,25 @@ use quadstate_messages::{estimate_flags, SimTruth};
 const PITCH_RMS_BOUND_DEG: f64 = 0.2;
 const RUN_S: f64 = 9.0;
 
-fn pitch_of(q: [f64; 4]) -> f64 {
-    let (w, x, y, z) = (q[0], q[1], q[2], q[3]);
-    (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin()
+/// Pitch error: the body-y component of the rotation from the true to the estimated attitude.
+fn pitch_error_rad(est: [f64; 4], truth: [f64; 4]) -> f64 {
+    // q_err = q_truth⁻¹ ⊗ q_est; for small errors its vector part ≈ half the rotation vector.
+    let (a, b) = (truth, est);
+    let (aw, ax, ay, az) = (a[0], -a[1], -a[2], -a[3]);
+    let (bw, bx, by, bz) = (b[0], b[1], b[2], b[3]);
+    let w = aw * bw - ax * bx - ay * by - az * bz;
+    let y = aw * by - ax * bz + ay * bw + az * bx;
+    let (w, y) = if w < 0.0 { (-w, -y) } else { (w, y) };
+    let v = {
+        let x = aw * bx + ax * bw + ay * bz - az * by;
+        let z = aw * bz + ax * by - ay * bx + az * bw;
+        (x * x + y * y + z * z).sqrt()
+    };
+    if v < 1e-12 {
+        2.0 * y
+    } else {
+        2.0 * v.atan2(w) * y / v
+    }
 }
 
 #[test]
@@ -105,7 +121,7 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
             .iter()
             .find(|t| t.header.stamp_ns.abs_diff(e.header.stamp_ns) < 500_000)
         {
-            let err = (pitch_of(e.world_from_body) - t.pitch_rad).to_degrees();
+            let err = pitch_error_rad(e.world_from_body, t.world_from_body).to_degrees();
             sq += err * err;
             n += 1;
         }

@@ -17,7 +17,7 @@ fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) 
     let (mut k_n, mut sv, mut sp) = (0.0, 0.0, 0.0);
     for k in 0..(seconds * 1000.0) as usize {
         let t = plant.truth();
-        if t.fallen {
+        if std::env::var("NOSTOP").is_err() && (t.fallen || t.pitch_rad.abs() > 0.6) {
             return (Some(t.t_s), 0.0, 0.0, c.strides);
         }
         let d = &prev; // one cycle old, like an estimate read by the controller
@@ -43,7 +43,7 @@ fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) 
         }));
         plant.advance(0.001);
         if std::env::var("TRACE").is_ok() && k % 20 == 0 {
-            println!("t={:.2} z={:.3} th={:+.1}° w={:+.2} vx={:+.2} vz={:+.2} c={}{} thr={:.3}/{:.3} tau={:+.1}/{:+.1} ang={:+.2}/{:+.2}", t.t_s, t.pos_world_m.z, t.pitch_rad.to_degrees(), t.gyro_body_radps.y, t.vel_world_mps.x, t.vel_world_mps.z, t.contact[0] as u8, t.contact[1] as u8, out[0].rest_length_offset_m, out[1].rest_length_offset_m, out[0].hip_torque_nm, out[1].hip_torque_nm, t.leg_angle_body_rad[0], t.leg_angle_body_rad[1]);
+            println!("tgt={:.3} t={:.2} z={:.3} th={:+.1}° w={:+.2} vx={:+.2} vz={:+.2} c={}{} thr={:.3}/{:.3} tau={:+.1}/{:+.1} ang={:+.2}/{:+.2}", c.hip_apex_target_m(), t.t_s, t.pos_world_m.z, t.pitch_rad.to_degrees(), t.gyro_body_radps.y, t.vel_world_mps.x, t.vel_world_mps.z, t.contact[0] as u8, t.contact[1] as u8, out[0].rest_length_offset_m, out[1].rest_length_offset_m, out[0].hip_torque_nm, out[1].hip_torque_nm, t.leg_angle_body_rad[0], t.leg_angle_body_rad[1]);
         }
         prev = t;
         if k > 5000 {
@@ -72,25 +72,13 @@ fn main() {
         }]
     } else if std::env::var("SWEEP").is_ok() {
         let mut v = Vec::new();
-        for kt in [0.05, 0.1, 0.15, 0.25] {
-            for kd in [2.0, 4.0, 8.0] {
-                for kv in [0.01, 0.02, 0.03, 0.05] {
-                    for kh in [0.01, 0.02, 0.03] {
-                        for kp in [0.0, 15.0] {
-                            for hop in [0.34, 0.36] {
-                                v.push(GaitParams {
-                                    pitch_thrust_gain_m_per_rad: kt,
-                                    pitch_kd_nms_per_rad: kd,
-                                    speed_gain_s: kv,
-                                    height_gain: kh,
-                                    pitch_kp_nm_per_rad: kp,
-                                    hop_height_m: hop,
-                                    ..base
-                                });
-                            }
-                        }
-                    }
-                }
+        for ki in [0.0, 0.01, 0.02, 0.05] {
+            for kv in [0.01, 0.02, 0.03] {
+                v.push(GaitParams {
+                    speed_integral_gain: ki,
+                    speed_gain_s: kv,
+                    ..base
+                });
             }
         }
         v
@@ -101,10 +89,14 @@ fn main() {
         let mut falls = 0;
         let mut first_fall = f64::INFINITY;
         let (mut v, mut p, mut s) = (0.0, 0.0, 0);
-        for seed in 1..=std::env::var("SEEDS")
+        for seed in std::env::var("SEED0")
             .ok()
             .and_then(|v| v.parse().ok())
-            .unwrap_or(6)
+            .unwrap_or(1)
+            ..=std::env::var("SEEDS")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(6)
         {
             let (fell, speed, pitch, strides) = run(gp, seed, 60.0);
             if let Some(t) = fell {
@@ -117,8 +109,8 @@ fn main() {
             s += strides;
         }
         println!(
-            "kt {} kd {} kv {} kh {} kp {} hop {} | falls {falls}/6 first {first_fall:.1}s | mean speed {v:.2} pitch rms {p:.1}° strides {s}",
-            gp.pitch_thrust_gain_m_per_rad, gp.pitch_kd_nms_per_rad, gp.speed_gain_s, gp.height_gain, gp.pitch_kp_nm_per_rad, gp.hop_height_m
+            "ki {} tmax {} lead {} tau {} kt {} kd {} kv {} kh {} kp {} hop {} | falls {falls}/6 first {first_fall:.1}s | mean speed {v:.2} pitch rms {p:.1}° strides {s}",
+            gp.speed_integral_gain, gp.thrust_max_m, gp.apex_lead_m, gp.pitch_mean_tau_s, gp.pitch_thrust_gain_m_per_rad, gp.pitch_kd_nms_per_rad, gp.speed_gain_s, gp.height_gain, gp.pitch_kp_nm_per_rad, gp.hop_height_m
         );
     }
 }

@@ -288,7 +288,7 @@ pub struct SimTruth {
     pub leg_length_m: [f64; 2],
     pub leg_length_rate_mps: [f64; 2],
     pub contact: [u8; 2],
-    /// 1 when the body touched the ground (a fall).
+    /// 1 while the body is on the floor (a fall).
     pub fallen: u8,
     pub _pad: [u8; 5],
 }

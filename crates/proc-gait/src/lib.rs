@@ -116,7 +116,7 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
         h.cycles += 1;
         h.overruns = periodic.late_cycles();
         h.flags = health_flags::RUNNING | if safe { health_flags::SAFE_MODE } else { 0 };
-        h.counters = [controller.strides, safe_entries, 0, 0];
+        h.counters = [controller.strides, safe_entries, controller.falls, 0];
         if health.due(now, h.flags) {
             let _ = health.publish(h, now);
         }

@@ -52,7 +52,7 @@ impl Default for PlantParams {
             leg_free_length_m: 0.33,
             hip_separation_m: 0.54,
             leg_servo_tau_s: 0.015,
-            thrust_rate_mps: 0.5,
+            thrust_rate_mps: 2.0,
             step_s: 0.0002,
             lateral_amplitude_m: 0.004,
             roll_amplitude_rad: 0.008,
@@ -151,6 +151,7 @@ pub struct Truth {
     pub leg_angle_rate_body_radps: [f64; 2],
     pub leg_length_m: [f64; 2],
     pub leg_length_rate_mps: [f64; 2],
+    /// The body is on the floor now.
     pub fallen: bool,
 }
 
@@ -178,6 +179,7 @@ pub struct Plant {
     t_s: f64,
     wobble: [Wobble; 3], // lateral, roll, yaw
     fallen: bool,
+    falls: u64,
     /// Energy injected by the actuators and lost to damping is not tracked; this is only the
     /// mechanical energy of the current state.
     _private: (),
@@ -225,6 +227,7 @@ impl Plant {
             t_s: 0.0,
             wobble,
             fallen: false,
+            falls: 0,
             _private: (),
         }
     }
@@ -239,6 +242,11 @@ impl Plant {
 
     pub fn set_input(&mut self, input: [LegInput; 2]) {
         self.input = input;
+    }
+
+    /// Falls (the body reaching the floor) since start.
+    pub fn falls(&self) -> u64 {
+        self.falls
     }
 
     pub fn contact(&self) -> [bool; 2] {
@@ -448,9 +456,13 @@ impl Plant {
                 }
             }
         }
-        if self.s.z < 0.12 || self.hip(&self.s, 0).1 < 0.02 || self.hip(&self.s, 1).1 < 0.02 {
-            self.fallen = true;
+        // Down = the body (a hip) is on the floor or the CoM is that low; counted per fall.
+        let down =
+            self.s.z < 0.12 || self.hip(&self.s, 0).1 < 0.02 || self.hip(&self.s, 1).1 < 0.02;
+        if down && !self.fallen {
+            self.falls += 1;
         }
+        self.fallen = down;
     }
 
     /// Flight legs follow their angle target with a first-order lag; a leg whose foot is
