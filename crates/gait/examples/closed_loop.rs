@@ -14,6 +14,7 @@ fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) 
     let n = |s: f64| Normal::new(0.0, s).unwrap();
     let (np, nr, nv, nz) = (n(0.0005), n(0.01), n(0.01), n(0.0005));
     let mut prev = plant.truth();
+    let (mut apex_sum, mut apex_n, mut prev_vz) = (0.0f64, 0.0f64, 0.0f64);
     let (mut k_n, mut sv, mut sp) = (0.0, 0.0, 0.0);
     for k in 0..(seconds * 1000.0) as usize {
         let t = plant.truth();
@@ -45,14 +46,19 @@ fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) 
         if std::env::var("TRACE").is_ok() && k % 20 == 0 {
             println!("tgt={:.3} t={:.2} z={:.3} th={:+.1}° w={:+.2} vx={:+.2} vz={:+.2} c={}{} thr={:.3}/{:.3} tau={:+.1}/{:+.1} ang={:+.2}/{:+.2}", c.hip_apex_target_m(), t.t_s, t.pos_world_m.z, t.pitch_rad.to_degrees(), t.gyro_body_radps.y, t.vel_world_mps.x, t.vel_world_mps.z, t.contact[0] as u8, t.contact[1] as u8, out[0].rest_length_offset_m, out[1].rest_length_offset_m, out[0].hip_torque_nm, out[1].hip_torque_nm, t.leg_angle_body_rad[0], t.leg_angle_body_rad[1]);
         }
+        prev_vz = t.vel_world_mps.z;
         prev = t;
         if k > 5000 {
             k_n += 1.0;
             sv += t.vel_world_mps.x;
             sp += t.pitch_rad.powi(2);
+            if prev_vz > 0.0 && t.vel_world_mps.z <= 0.0 && !t.contact[0] && !t.contact[1] {
+                apex_sum += t.pos_world_m.z;
+                apex_n += 1.0;
+            }
         }
     }
-    (None, sv / k_n, (sp / k_n).sqrt().to_degrees(), c.strides)
+    (None, sv / k_n, apex_sum / apex_n.max(1.0), c.strides)
 }
 
 fn main() {
@@ -61,7 +67,19 @@ fn main() {
         .filter_map(|a| a.parse().ok())
         .collect();
     let base = GaitParams::default();
-    let sets: Vec<GaitParams> = if args.len() >= 5 {
+    let sets: Vec<GaitParams> = if std::env::var("AKP").is_ok() {
+        let g = |k: &str| std::env::var(k).ok().and_then(|v| v.parse().ok());
+        vec![GaitParams {
+            attitude_kd_nms_per_rad: g("AKD").unwrap_or(0.0),
+            torque_limit_nm: g("LIM").unwrap_or(40.0),
+            speed_gain_s: g("KV").unwrap_or(base.speed_gain_s),
+            foot_toward_com: g("BETA").unwrap_or(0.0),
+            hop_height_m: g("HOP").unwrap_or(base.hop_height_m),
+            attitude_kp_nm_per_rad: g("AKP").unwrap_or(base.attitude_kp_nm_per_rad),
+            foot_offset_max_m: g("FMAX").unwrap_or(base.foot_offset_max_m),
+            ..base
+        }]
+    } else if args.len() >= 5 {
         vec![GaitParams {
             pitch_thrust_gain_m_per_rad: args[0],
             pitch_kd_nms_per_rad: args[1],
@@ -72,13 +90,16 @@ fn main() {
         }]
     } else if std::env::var("SWEEP").is_ok() {
         let mut v = Vec::new();
-        for ki in [0.0, 0.01, 0.02, 0.05] {
-            for kv in [0.01, 0.02, 0.03] {
-                v.push(GaitParams {
-                    speed_integral_gain: ki,
-                    speed_gain_s: kv,
-                    ..base
-                });
+        for brake in [0.0, 0.01, 0.02, 0.04] {
+            for band in [0.0, 0.02] {
+                for kh in [0.05, 0.1, 0.3] {
+                    v.push(GaitParams {
+                        brake_m: brake,
+                        brake_band_m: band,
+                        height_gain: kh,
+                        ..base
+                    });
+                }
             }
         }
         v
@@ -109,8 +130,8 @@ fn main() {
             s += strides;
         }
         println!(
-            "ki {} tmax {} lead {} tau {} kt {} kd {} kv {} kh {} kp {} hop {} | falls {falls}/6 first {first_fall:.1}s | mean speed {v:.2} pitch rms {p:.1}° strides {s}",
-            gp.speed_integral_gain, gp.thrust_max_m, gp.apex_lead_m, gp.pitch_mean_tau_s, gp.pitch_thrust_gain_m_per_rad, gp.pitch_kd_nms_per_rad, gp.speed_gain_s, gp.height_gain, gp.pitch_kp_nm_per_rad, gp.hop_height_m
+            "brake {} band {} kvt {} fmax {} lead {} tau {} kt {} kd {} kv {} kh {} kp {} hop {} | falls {falls}/6 first {first_fall:.1}s | mean speed {v:.2} apex {p:.3} m strides {s}",
+            gp.brake_m, gp.brake_band_m, gp.speed_torque_gain_nms_per_m, gp.foot_offset_max_m, gp.apex_lead_m, gp.pitch_mean_tau_s, gp.pitch_thrust_gain_m_per_rad, gp.pitch_kd_nms_per_rad, gp.speed_gain_s, gp.height_gain, gp.pitch_kp_nm_per_rad, gp.hop_height_m
         );
     }
 }

@@ -50,6 +50,19 @@ pub struct GaitParams {
     pub apex_lead_m: f64,
     /// A pair stops thrusting once the pitch rate it drives exceeds this, rad/s.
     pub pitch_rate_limit_radps: f64,
+    /// Stance attitude servo on the instantaneous pitch and pitch rate, N·m/rad, N·m·s/rad.
+    pub attitude_kp_nm_per_rad: f64,
+    pub attitude_kd_nms_per_rad: f64,
+    /// Thrust of the launch hop, m.
+    pub launch_thrust_m: f64,
+    /// Above the hip-apex target by more than `brake_band_m`, the stance pair shortens by
+    /// `brake_m` while extending (removing energy), m.
+    pub brake_band_m: f64,
+    pub brake_m: f64,
+    /// Stance hip torque per m/s of speed error, N·m·s/m.
+    pub speed_torque_gain_nms_per_m: f64,
+    /// Fraction of the way from the hip toward the CoM that foot placement is measured from.
+    pub foot_toward_com: f64,
     /// Half the hip separation (d), m.
     pub hip_half_separation_m: f64,
     /// A pitch beyond this, or a CoM below `fall_height_m`, is a fall: the controller goes
@@ -69,9 +82,9 @@ impl Default for GaitParams {
             forward_speed_mps: 0.5,
             hop_height_m: 0.38,
             stand_time_s: 1.5,
-            speed_gain_s: 0.02,
+            speed_gain_s: 0.03,
             speed_integral_gain: 0.0,
-            foot_offset_max_m: 0.08,
+            foot_offset_max_m: 0.15,
             height_gain: 0.1,
             thrust_max_m: 0.05,
             retract_m: 0.06,
@@ -81,10 +94,17 @@ impl Default for GaitParams {
             pitch_kd_nms_per_rad: 10.0,
             apex_lead_m: 0.0,
             pitch_rate_limit_radps: 0.5,
+            attitude_kp_nm_per_rad: 100.0,
+            attitude_kd_nms_per_rad: 20.0,
+            launch_thrust_m: 0.03,
+            speed_torque_gain_nms_per_m: 40.0,
+            brake_band_m: 0.02,
+            brake_m: 0.04,
+            foot_toward_com: 0.0,
             hip_half_separation_m: 0.27,
             fall_pitch_rad: 0.6,
             fall_height_m: 0.2,
-            torque_limit_nm: 40.0,
+            torque_limit_nm: 80.0,
             stand_kp_nm_per_rad: 120.0,
             stand_kd_nms_per_rad: 6.0,
         }
@@ -122,6 +142,8 @@ pub struct LegOutput {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mode {
     Stand,
+    /// A hop on both pairs that gets the body airborne; the back pair lands first.
+    Launch,
     Bound,
     Safe,
 }
@@ -198,7 +220,7 @@ impl Controller {
                 let both_down = legs[0].contact && legs[1].contact;
                 self.mode = Mode::Stand;
                 if both_down && t_s - since >= self.p.stand_time_s {
-                    self.mode = Mode::Bound;
+                    self.mode = Mode::Launch;
                     self.armed = 0; // the back pair pushes off first
                     self.was_contact = [true, true];
                     self.apex_m = fb.height_m;
@@ -208,8 +230,9 @@ impl Controller {
                 if self.mode == Mode::Stand {
                     return self.stand(legs, Some(fb));
                 }
-                self.bound(t_s, fb, legs)
+                self.launch(fb, legs)
             }
+            Mode::Launch => self.launch(fb, legs),
             Mode::Bound => self.bound(t_s, fb, legs),
         }
     }
@@ -229,6 +252,27 @@ impl Controller {
                 0.0
             };
             o.angle_target_body_rad = -pitch;
+        }
+        out
+    }
+
+    fn launch(&mut self, fb: &BodyFeedback, legs: &[LegReading; 2]) -> [LegOutput; 2] {
+        let mut out = self.stand(legs, Some(fb));
+        if !legs[0].contact && !legs[1].contact {
+            // Airborne: bound, the back pair lands first, the front retracts.
+            self.mode = Mode::Bound;
+            self.armed = 0;
+            self.was_contact = [false, false];
+            self.apex_m = fb.height_m;
+            out[1].rest_length_offset_m = -self.p.retract_m;
+            return out;
+        }
+        for (o, l) in out.iter_mut().zip(legs) {
+            o.rest_length_offset_m = if l.contact {
+                self.p.launch_thrust_m
+            } else {
+                0.0
+            };
         }
         out
     }
@@ -259,7 +303,7 @@ impl Controller {
                 // Outer height loop: move the hips' apex target by the CoM apex error.
                 let err = self.p.hop_height_m - self.apex_m;
                 self.hip_apex_target_m = (self.hip_apex_target_m + self.p.height_gain * err)
-                    .clamp(self.leg_free_length_m - 0.05, self.leg_free_length_m + 0.1);
+                    .clamp(self.leg_free_length_m - 0.1, self.leg_free_length_m + 0.1);
                 self.apex_m = fb.height_m;
             }
             if !c && self.was_contact[i] {
@@ -283,7 +327,15 @@ impl Controller {
             + self.p.speed_gain_s * speed_err
             + self.p.speed_integral_gain * self.speed_error_integral_m;
         let x_foot = x_foot.clamp(-self.p.foot_offset_max_m, self.p.foot_offset_max_m);
-        let touchdown_world = -(x_foot / l0).clamp(-0.9, 0.9).asin();
+        // Touchdown angle per pair: the foot lands `x_foot` ahead of a point between its hip
+        // and the CoM (`foot_toward_com` of the way); with the stance attitude servo cancelling
+        // the leg's pitching moment, the ground force points at the CoM, so the CoM is the
+        // neutral reference.
+        let touchdown_world = |i: usize| {
+            let side = if i == 1 { 1.0 } else { -1.0 };
+            let x = x_foot - side * self.p.foot_toward_com * self.p.hip_half_separation_m;
+            -(x / l0).clamp(-0.9, 0.9).asin()
+        };
         let mut out = [LegOutput::default(); 2];
         for i in 0..2 {
             let l = &legs[i];
@@ -310,6 +362,9 @@ impl Controller {
                     let rate_ok = side * fb.pitch_rate_radps > -self.p.pitch_rate_limit_radps;
                     if rate_ok && apex + self.p.apex_lead_m < target {
                         self.p.thrust_max_m
+                    } else if apex > target + self.p.brake_band_m {
+                        // Too much energy: shortening under load takes it out.
+                        -self.p.brake_m
                     } else {
                         0.0
                     }
@@ -320,7 +375,12 @@ impl Controller {
                 // its stride-averaged drift (mean pitch and mean pitch rate).
                 o.hip_torque_nm = self.limit(
                     self.p.pitch_kp_nm_per_rad * self.pitch_mean_rad
-                        + self.p.pitch_kd_nms_per_rad * self.pitch_rate_mean_radps,
+                        + self.p.pitch_kd_nms_per_rad * self.pitch_rate_mean_radps
+                        + self.p.attitude_kp_nm_per_rad * fb.pitch_rad
+                        + self.p.attitude_kd_nms_per_rad * fb.pitch_rate_radps
+                        // The hip torque's ground reaction pushes the body along: use it
+                        // for speed too (positive torque pushes forward).
+                        - self.p.speed_torque_gain_nms_per_m * speed_err,
                 );
                 o.angle_target_body_rad = l.angle_body_rad;
             } else {
@@ -329,7 +389,7 @@ impl Controller {
                 } else {
                     -self.p.retract_m
                 };
-                o.angle_target_body_rad = touchdown_world - fb.pitch_rad;
+                o.angle_target_body_rad = touchdown_world(i) - fb.pitch_rad;
             }
         }
         out
@@ -347,15 +407,23 @@ mod tests {
         mean_speed_mps: f64,
         mean_apex_m: f64,
         single_stance_fraction: f64,
+        /// Of all touchdowns, the fraction made by the other pair than the one before.
+        alternation: f64,
+        flight_fraction: f64,
     }
 
     /// Closed loop on the plant with the truth as feedback (the estimator is tested elsewhere).
     fn run(seconds: f64) -> Run {
+        run_with(GaitParams::default(), seconds)
+    }
+
+    fn run_with(gp: GaitParams, seconds: f64) -> Run {
         let pp = PlantParams::default();
-        let gp = GaitParams::default();
         let mut plant = Plant::standing(pp, 1);
         let mut c = Controller::new(gp, pp.leg_free_length_m);
-        let (mut n, mut speed, mut single) = (0.0, 0.0, 0.0);
+        let (mut n, mut speed, mut single, mut flight) = (0.0, 0.0, 0.0, 0.0);
+        let (mut touchdowns, mut alternating, mut last_pair) = (0u32, 0u32, None::<usize>);
+        let mut was = [true, true];
         let (mut apex_sum, mut apexes, mut apex, mut prev_vz) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
         let steps = (seconds * 1000.0) as usize;
         for k in 0..steps {
@@ -367,6 +435,8 @@ mod tests {
                     mean_speed_mps: 0.0,
                     mean_apex_m: 0.0,
                     single_stance_fraction: 0.0,
+                    alternation: 0.0,
+                    flight_fraction: 0.0,
                 };
             }
             let fb = BodyFeedback {
@@ -394,6 +464,16 @@ mod tests {
                 n += 1.0;
                 speed += t.vel_world_mps.x;
                 single += f64::from(u8::from(t.contact[0] ^ t.contact[1]));
+                flight += f64::from(u8::from(!t.contact[0] && !t.contact[1]));
+                for i in 0..2 {
+                    if t.contact[i] && !was[i] {
+                        touchdowns += 1;
+                        if last_pair.is_some_and(|p| p != i) {
+                            alternating += 1;
+                        }
+                        last_pair = Some(i);
+                    }
+                }
                 apex = apex.max(t.pos_world_m.z);
                 if prev_vz > 0.0 && t.vel_world_mps.z <= 0.0 && !t.contact[0] && !t.contact[1] {
                     apex_sum += apex;
@@ -402,6 +482,7 @@ mod tests {
                 }
             }
             prev_vz = t.vel_world_mps.z;
+            was = t.contact;
         }
         Run {
             fell_at_s: None,
@@ -409,6 +490,8 @@ mod tests {
             mean_speed_mps: speed / n,
             mean_apex_m: apex_sum / apexes.max(1.0),
             single_stance_fraction: single / n,
+            alternation: f64::from(alternating) / f64::from(touchdowns.max(2) - 1),
+            flight_fraction: flight / n,
         }
     }
 
@@ -416,13 +499,16 @@ mod tests {
     fn the_controller_keeps_the_plant_bounding_for_thirty_seconds() {
         let r = run(30.0);
         assert_eq!(r.fell_at_s, None);
-        // Bounding: the pairs take turns (mostly one pair down at a time) at about 2 Hz.
+        // Bounding: the pairs take turns landing, with flight phases, at about 2 Hz.
         assert!(r.strides > 50, "strides {}", r.strides);
+        // Mostly the other pair lands next (measured ≈ 0.74; the rest are re-bounces).
+        assert!(r.alternation > 0.6, "alternation {}", r.alternation);
         assert!(
-            r.single_stance_fraction > 0.3,
+            r.single_stance_fraction > 0.2,
             "single stance {}",
             r.single_stance_fraction
         );
+        assert!(r.flight_fraction > 0.1, "flight {}", r.flight_fraction);
         // Forward speed regulated: the mean speed near its target.
         let gp = GaitParams::default();
         assert!(
