@@ -10,6 +10,7 @@
 //! Exit codes (every process): 0 clean stop, 2 bad config or arguments, 3 bus set-up failed,
 //! 4 hardware did not answer, 70 deadline contract broken; `up` exits 1 when a child died.
 
+mod offline;
 mod up;
 
 use std::path::PathBuf;
@@ -34,8 +35,9 @@ struct Cli {
 enum Command {
     /// Launch and supervise the process set.
     Up(up::UpArgs),
-    /// Run the simulated robot process.
-    Sim(RoleArgs),
+    /// Run the simulated robot process; with `--scenario`, run a named scenario offline (no
+    /// processes: plant, sensors, estimator and gait controller on simulated time).
+    Sim(SimArgs),
     /// Run the IMU reader process.
     Imu(RoleArgs),
     /// Run the motion-capture receiver process.
@@ -44,6 +46,26 @@ enum Command {
     Estimator(RoleArgs),
     /// Run the gait controller process.
     Gait(RoleArgs),
+}
+
+#[derive(clap::Args, Debug, Clone)]
+struct SimArgs {
+    /// Configuration file.
+    #[arg(long, default_value = "config/sim.toml")]
+    config: PathBuf,
+    /// Run this scenario offline: rest-10min, bound-60s, bound-60s-no-mocap,
+    /// bound-60s-mocap-dropouts, four-strides-fall.
+    #[arg(long)]
+    scenario: Option<String>,
+    /// Seed of the scenario (default: the config's scenario.seed).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Seconds to run (default: the scenario's own length).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Write the run's metrics as JSON here.
+    #[arg(long)]
+    metrics: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -115,7 +137,10 @@ fn main() -> ExitCode {
     let code = match cli.command {
         None => up::run(&up::UpArgs::default()),
         Some(Command::Up(a)) => up::run(&a),
-        Some(Command::Sim(a)) => run_role(Role::Sim, &a),
+        Some(Command::Sim(a)) => match &a.scenario {
+            Some(name) => offline::run_scenario(name, &a.config, a.seed, a.duration, a.metrics.as_deref()),
+            None => run_role(Role::Sim, &RoleArgs { config: a.config.clone() }),
+        },
         Some(Command::Imu(a)) => run_role(Role::Imu, &a),
         Some(Command::Mocap(a)) => run_role(Role::Mocap, &a),
         Some(Command::Estimator(a)) => run_role(Role::Estimator, &a),

@@ -12,7 +12,10 @@ fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) 
     let mut c = Controller::new(gp, pp.leg_free_length_m);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let n = |s: f64| Normal::new(0.0, s).unwrap();
-    let (np, nr, nv, nz) = (n(0.0005), n(0.01), n(0.01), n(0.0005));
+    let level: f64 = std::env::var("NOISE").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0);
+    let (np, nr, nv, nz) = (n(0.0005 * level), n(0.01 * level), n(0.01 * level), n(0.0005 * level));
+    let delay: usize = std::env::var("DELAY").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    let mut history: std::collections::VecDeque<quadstate_sim::plant::Truth> = std::collections::VecDeque::new();
     let mut prev = plant.truth();
     let (mut apex_sum, mut apex_n, mut prev_vz) = (0.0f64, 0.0f64, 0.0f64);
     let (mut k_n, mut sv, mut sp) = (0.0, 0.0, 0.0);
@@ -21,7 +24,11 @@ fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) 
         if std::env::var("NOSTOP").is_err() && (t.fallen || t.pitch_rad.abs() > 0.6) {
             return (Some(t.t_s), 0.0, 0.0, c.strides);
         }
-        let d = &prev; // one cycle old, like an estimate read by the controller
+        history.push_back(t);
+        if history.len() > delay + 1 {
+            history.pop_front();
+        }
+        let d = history.front().unwrap_or(&prev); // `delay` cycles old, like an estimate
         let fb = BodyFeedback {
             pitch_rad: d.pitch_rad + np.sample(&mut rng),
             pitch_rate_radps: d.gyro_body_radps.y + nr.sample(&mut rng),

@@ -8,11 +8,33 @@ use core::time::Duration;
 use nalgebra::{UnitQuaternion, Vector3};
 use quadstate_bus::{topics, Bus};
 use quadstate_config::Config;
-use quadstate_messages::{health_flags, imu_flags, Header, Health, ImuSample, Role, GRAVITY_MPS2};
+use quadstate_messages::{health_flags, imu_flags, Header, Health, ImuSample, Role, SimTruth, GRAVITY_MPS2};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Shutdown};
 use quadstate_sim::imu_model::ImuModel;
 use quadstate_sim::rotation::from_wxyz;
+
+/// The sim source: one modelled ADIS16354 sample of a `sim/truth` sample, stamped at its time
+/// of validity (the truth time plus the sampling jitter).
+pub fn sample_from_truth(model: &mut ImuModel, t: &SimTruth, rate_hz: f64) -> ImuSample {
+    let q: UnitQuaternion<f64> = from_wxyz(t.world_from_body);
+    let a = Vector3::from(t.acc_world_mps2) + Vector3::new(0.0, 0.0, GRAVITY_MPS2);
+    let specific_force_body = q.inverse() * a;
+    let r = model.read(&Vector3::from(t.gyro_body_radps), &specific_force_body, rate_hz);
+    let stamp = (t.header.stamp_ns as i64 + (r.jitter_s * 1e9) as i64).max(0) as u64;
+    let mut flags = imu_flags::NEW_DATA;
+    if r.saturated {
+        flags |= imu_flags::SATURATED;
+    }
+    ImuSample {
+        header: Header { stamp_ns: stamp, ..Default::default() },
+        gyro_radps: [r.gyro_radps.x, r.gyro_radps.y, r.gyro_radps.z],
+        accel_mps2: [r.accel_mps2.x, r.accel_mps2.y, r.accel_mps2.z],
+        temperature_c: 25.0,
+        flags,
+        _pad: 0,
+    }
+}
 
 pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
@@ -40,30 +62,7 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             if n_truth % decimation != 0 {
                 continue;
             }
-            let q: UnitQuaternion<f64> = from_wxyz(t.world_from_body);
-            let a = Vector3::from(t.acc_world_mps2) + Vector3::new(0.0, 0.0, GRAVITY_MPS2);
-            let specific_force_body = q.inverse() * a;
-            let r = model.read(
-                &Vector3::from(t.gyro_body_radps),
-                &specific_force_body,
-                config.imu.rate_hz,
-            );
-            let stamp = (t.header.stamp_ns as i64 + (r.jitter_s * 1e9) as i64).max(0) as u64;
-            let mut flags = imu_flags::NEW_DATA;
-            if r.saturated {
-                flags |= imu_flags::SATURATED;
-            }
-            let sample = ImuSample {
-                header: Header {
-                    stamp_ns: stamp,
-                    ..Default::default()
-                },
-                gyro_radps: [r.gyro_radps.x, r.gyro_radps.y, r.gyro_radps.z],
-                accel_mps2: [r.accel_mps2.x, r.accel_mps2.y, r.accel_mps2.z],
-                temperature_c: 25.0,
-                flags,
-                _pad: 0,
-            };
+            let sample = sample_from_truth(&mut model, &t, config.imu.rate_hz);
             if imu_pub.publish_now(sample, || clock.now_ns()).is_ok() {
                 h.published += 1;
             }

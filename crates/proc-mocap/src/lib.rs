@@ -40,6 +40,24 @@ pub fn solve_frame(
     Ok(pose)
 }
 
+/// The sample the receiver publishes for a solved frame.
+pub fn sample_from_pose(pose: &quadstate_markers::Pose, capture_ns: u64, frame: u64) -> MocapSample {
+    MocapSample {
+        header: Header { stamp_ns: capture_ns, ..Default::default() },
+        frame,
+        pos_world_m: [pose.pos_m.x, pose.pos_m.y, pose.pos_m.z],
+        world_from_body: wxyz(&pose.world_from_body),
+        fit_rms_m: pose.rms_residual_m,
+        markers_used: pose.markers_used as u32,
+        flags: mocap_flags::FULL_POSE,
+    }
+}
+
+/// The marker model of the configuration, body frame.
+pub fn marker_model(config: &Config) -> Vec<Vector3<f64>> {
+    config.mocap.markers_body_m.iter().map(|m| Vector3::from(*m)).collect()
+}
+
 pub fn calibration(config: &Config) -> CameraCalibration {
     let [r, p, y] = config.mocap.world_from_camera_rpy_rad;
     CameraCalibration {
@@ -108,18 +126,7 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             };
             match solve_frame(&calib, &model_body, &markers, config.mocap.max_fit_rms_m) {
                 Ok(pose) => {
-                    let s = MocapSample {
-                        header: Header {
-                            stamp_ns: stamp,
-                            ..Default::default()
-                        },
-                        frame,
-                        pos_world_m: [pose.pos_m.x, pose.pos_m.y, pose.pos_m.z],
-                        world_from_body: wxyz(&pose.world_from_body),
-                        fit_rms_m: pose.rms_residual_m,
-                        markers_used: pose.markers_used as u32,
-                        flags: mocap_flags::FULL_POSE,
-                    };
+                    let s = sample_from_pose(&pose, stamp, frame);
                     if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
                         h.published += 1;
                     }

@@ -1,0 +1,264 @@
+//! Named scenarios run without processes: the same plant, sensor models, motion-capture
+//! pipeline, estimator and gait controller as the live set, stepped in one thread on simulated
+//! time (1 ms), so a scenario with a seed is reproducible to the bit and fast.
+//!
+//! Contract: [`run`] calls `on_step` once per millisecond with every sample of that step
+//! (truth, IMU, any delivered motion-capture sample, legs, the estimate); it allocates only
+//! for the motion-capture latency queue. The gait controller sees the estimate of the
+//! previous step (as the live controller reads the newest estimate on its own tick).
+
+use std::collections::VecDeque;
+
+use quadstate_config::Config;
+use quadstate_gait::{Controller, LegReading, Mode};
+use quadstate_messages::{Header, ImuSample, LegState, MocapSample, SimTruth, StateEstimate};
+use quadstate_proc_estimator::Estimator;
+use quadstate_sim::imu_model::ImuModel;
+use quadstate_sim::mocap_model::{MarkerFrame, MocapModel};
+use quadstate_sim::{LegInput, Plant};
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+
+/// A named scenario.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Scenario {
+    /// Standing still for 10 minutes.
+    Rest10Min,
+    /// Bounding for 60 s with motion capture.
+    Bound60s,
+    /// Bounding for 60 s, no motion capture (IMU + legs).
+    Bound60sNoMocap,
+    /// Bounding for 60 s, 30 % of motion-capture frames lost, 20 ms latency.
+    Bound60sMocapDropouts,
+    /// Four strides, then the controller stops and the robot falls.
+    FourStridesFall,
+}
+
+impl Scenario {
+    pub const ALL: [Scenario; 5] = [
+        Scenario::Rest10Min,
+        Scenario::Bound60s,
+        Scenario::Bound60sNoMocap,
+        Scenario::Bound60sMocapDropouts,
+        Scenario::FourStridesFall,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Scenario::Rest10Min => "rest-10min",
+            Scenario::Bound60s => "bound-60s",
+            Scenario::Bound60sNoMocap => "bound-60s-no-mocap",
+            Scenario::Bound60sMocapDropouts => "bound-60s-mocap-dropouts",
+            Scenario::FourStridesFall => "four-strides-fall",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Scenario> {
+        Scenario::ALL.into_iter().find(|s| s.name() == name)
+    }
+
+    pub fn duration_s(self) -> f64 {
+        match self {
+            Scenario::Rest10Min => 600.0,
+            Scenario::FourStridesFall => 8.0,
+            _ => 60.0,
+        }
+    }
+
+    /// The configuration of this scenario, derived from `base`.
+    pub fn configure(self, base: &Config) -> Config {
+        let mut c = base.clone();
+        match self {
+            Scenario::Rest10Min => c.scenario.name = "rest".into(),
+            Scenario::Bound60sMocapDropouts => {
+                c.sim.mocap.frame_drop_probability = 0.3;
+                c.sim.mocap.latency_s = 0.020;
+                c.scenario.name = "bounding".into();
+            }
+            _ => c.scenario.name = "bounding".into(),
+        }
+        c
+    }
+
+    fn has_mocap(self) -> bool {
+        self != Scenario::Bound60sNoMocap
+    }
+}
+
+/// Everything of one simulated millisecond.
+#[derive(Debug, Clone, Copy)]
+pub struct Step {
+    pub truth: SimTruth,
+    pub imu: ImuSample,
+    pub mocap: Option<MocapSample>,
+    pub legs: LegState,
+    pub estimate: Option<StateEstimate>,
+    pub gait_mode: Mode,
+}
+
+/// Summary of a run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Summary {
+    pub steps: u64,
+    pub strides: u64,
+    pub falls: u64,
+    pub controller_falls: u64,
+}
+
+const STEP_NS: u64 = 1_000_000;
+/// Simulated clock origin (CLOCK_MONOTONIC-like, away from zero).
+const T0_NS: u64 = 1_000_000_000;
+
+/// Runs `scenario` with `config` (already [`Scenario::configure`]d) for `duration_s`.
+pub fn run(
+    scenario: Scenario,
+    config: &Config,
+    duration_s: f64,
+    mut on_step: impl FnMut(&Step),
+) -> Summary {
+    let seed = config.scenario.seed;
+    let mut plant = Plant::standing(config.sim.plant, seed);
+    let mut imu_model = ImuModel::new(config.sim.imu, seed);
+    let mut camera = MocapModel::new(config.sim.mocap.clone(), seed);
+    let calib = quadstate_proc_mocap::calibration(config);
+    let markers = quadstate_proc_mocap::marker_model(config);
+    let mut estimator = Estimator::new(config.estimator.clone());
+    let mut gait_params = config.gait.controller;
+    if config.scenario.name == "rest" {
+        gait_params.stand_time_s = f64::INFINITY;
+    }
+    let mut controller = Controller::new(gait_params, config.sim.plant.leg_free_length_m);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6a17);
+    let encoder = Normal::new(0.0, config.gait.encoder_noise_rad.max(0.0)).ok();
+    let latency_ns = (camera.latency_s() * 1e9) as u64;
+    let frame_period_ns = (1e9 / config.mocap.rate_hz) as u64;
+    let mut next_frame_ns = T0_NS;
+    let mut frame_no = 0u64;
+    let mut queue: VecDeque<(u64, u64, MarkerFrame)> = VecDeque::new();
+    let mut last_estimate: Option<StateEstimate> = None;
+    let (mut imu_seq, mut mocap_seq, mut legs_seq) = (0u64, 0u64, 0u64);
+    let steps = (duration_s * 1000.0).round() as u64;
+    let mut falls = 0;
+    let mut was_fallen = false;
+    let mut controller_stopped = false;
+    for k in 0..steps {
+        let t_ns = T0_NS + k * STEP_NS;
+        let truth = quadstate_proc_sim::truth_sample(&plant, t_ns);
+        if truth.fallen != 0 && !was_fallen {
+            falls += 1;
+        }
+        was_fallen = truth.fallen != 0;
+        // IMU.
+        imu_seq += 1;
+        let mut imu = quadstate_proc_imu::sample_from_truth(&mut imu_model, &truth, config.imu.rate_hz);
+        imu.header.seq = imu_seq;
+        imu.header.sent_ns = t_ns;
+        // Motion capture: capture, hold for the latency, solve.
+        let mut mocap = None;
+        if scenario.has_mocap() && t_ns >= next_frame_ns {
+            next_frame_ns += frame_period_ns;
+            frame_no += 1;
+            let q = quadstate_sim::rotation::from_wxyz(truth.world_from_body);
+            if let Some(f) = camera.frame(
+                &q,
+                &nalgebra::Vector3::from(truth.pos_world_m),
+                &markers,
+                &calib.world_from_camera,
+                &calib.camera_origin_world_m,
+            ) {
+                queue.push_back((t_ns, frame_no, f));
+            }
+        }
+        while queue.front().is_some_and(|(c, _, _)| c + latency_ns <= t_ns) {
+            let Some((capture, frame, f)) = queue.pop_front() else { break };
+            if let Ok(pose) = quadstate_proc_mocap::solve_frame(&calib, &markers, &f, config.mocap.max_fit_rms_m) {
+                mocap_seq += 1;
+                let mut m = quadstate_proc_mocap::sample_from_pose(&pose, capture, frame);
+                m.header.seq = mocap_seq;
+                m.header.sent_ns = t_ns;
+                mocap = Some(m);
+                estimator.offer_mocap(m);
+            }
+        }
+        // Legs (the encoders, as the gait controller reads and publishes them).
+        let legs = [0, 1].map(|i| LegReading {
+            contact: truth.contact[i] != 0,
+            angle_body_rad: truth.leg_angle_body_rad[i] + encoder.map_or(0.0, |n| n.sample(&mut rng)),
+            angle_rate_body_radps: truth.leg_angle_rate_body_radps[i],
+            length_m: truth.leg_length_m[i],
+            length_rate_mps: truth.leg_length_rate_mps[i],
+        });
+        legs_seq += 1;
+        let legs_sample = LegState {
+            header: Header { seq: legs_seq, stamp_ns: t_ns, sent_ns: t_ns },
+            angle_body_rad: legs.map(|l| l.angle_body_rad),
+            length_m: legs.map(|l| l.length_m),
+            length_rate_mps: legs.map(|l| l.length_rate_mps),
+            angle_rate_body_radps: legs.map(|l| l.angle_rate_body_radps),
+            hip_torque_nm: [0.0; 2],
+            contact: legs.map(|l| u8::from(l.contact)),
+            _pad: [0; 6],
+        };
+        estimator.offer_legs(legs_sample);
+        let estimate = estimator.step(&imu);
+        // Gait controller on the previous estimate.
+        let fb = last_estimate
+            .filter(|e| e.is_valid())
+            .map(|e| quadstate_proc_gait::feedback_from(&e));
+        let t_s = (t_ns - T0_NS) as f64 * 1e-9;
+        if scenario == Scenario::FourStridesFall && controller.strides >= 4 {
+            controller_stopped = true;
+        }
+        let out = if controller_stopped {
+            // The controller gives up: legs limp.
+            [quadstate_gait::LegOutput::default(); 2]
+        } else {
+            controller.step(t_s, fb.as_ref(), &legs)
+        };
+        plant.set_input(out.map(|o| LegInput {
+            hip_torque_nm: o.hip_torque_nm,
+            angle_target_body_rad: o.angle_target_body_rad,
+            rest_length_offset_m: o.rest_length_offset_m,
+        }));
+        on_step(&Step {
+            truth,
+            imu,
+            mocap,
+            legs: legs_sample,
+            estimate,
+            gait_mode: controller.mode(),
+        });
+        if estimate.is_some() {
+            last_estimate = estimate;
+        }
+        plant.advance(STEP_NS as f64 * 1e-9);
+    }
+    Summary {
+        steps,
+        strides: controller.strides,
+        falls,
+        controller_falls: controller.falls,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config() -> Config {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/sim.toml");
+        #[allow(clippy::unwrap_used)]
+        Config::load(&path).unwrap()
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_run_to_the_bit() {
+        let c = Scenario::Bound60s.configure(&config());
+        let mut a = Vec::new();
+        let mut b = Vec::new();
+        run(Scenario::Bound60s, &c, 3.0, |s| a.push((s.truth, s.imu, s.estimate)));
+        run(Scenario::Bound60s, &c, 3.0, |s| b.push((s.truth, s.imu, s.estimate)));
+        assert_eq!(a.len(), 3000);
+        assert!(a == b);
+    }
+}
