@@ -18,7 +18,7 @@
 use core::time::Duration;
 
 use heapless::Deque;
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use quadstate_bus::{topics, Bus, Listen, Sub};
 use quadstate_config::Config;
 use quadstate_ekf::{align_from_accel, Eskf, NominalState, StanceLeg, UpdateError, Vec15};
@@ -39,13 +39,20 @@ enum Waiter {
     Event(Listen),
 }
 
-/// Snapshot of the nominal state at one IMU stamp (for delayed measurements).
-#[derive(Clone, Copy)]
-struct Snapshot {
+/// One filter cycle kept for delayed measurements: the filter after the cycle, and the
+/// inputs of the cycle, so a late motion-capture frame can be fused at its own time and the
+/// cycles after it re-run.
+#[derive(Clone)]
+struct Cycle {
     stamp_ns: u64,
-    q: UnitQuaternion<f64>,
-    p: Vector3<f64>,
+    dt_s: f64,
+    imu: ImuSample,
+    legs: Option<LegState>,
+    after: Eskf,
 }
+
+/// Cycles kept: 64 ms at 1 kHz, above the motion-capture latency of every scenario.
+const HISTORY: usize = 64;
 
 /// The estimator's filter logic around the EKF, clock-free (times come with the samples).
 pub struct Estimator {
@@ -57,7 +64,7 @@ pub struct Estimator {
     last_imu: Option<ImuSample>,
     latest_mocap: Option<MocapSample>,
     latest_legs: Option<LegState>,
-    history: Deque<Snapshot, 128>,
+    history: Deque<Cycle, HISTORY>,
     pub resets: u32,
     /// Motion-capture positions rejected in a row (the reset trigger).
     mocap_rejections_in_row: u32,
@@ -68,6 +75,32 @@ pub struct Estimator {
 
 /// Consecutive gated motion-capture frames that trigger a position reset.
 const RESET_AFTER_REJECTIONS: u32 = 24;
+
+/// Prediction and the per-cycle updates (gravity, stance legs) of one IMU sample.
+fn cycle(f: &mut Eskf, cfg: &quadstate_config::EstimatorSection, imu: &ImuSample, dt_s: f64, legs: Option<&LegState>) {
+    let gyro = Vector3::from(imu.gyro_radps);
+    let accel = Vector3::from(imu.accel_mps2);
+    let saturated = imu.flags & quadstate_messages::imu_flags::SATURATED != 0;
+    f.predict_with(&gyro, &accel, dt_s, saturated);
+    if !saturated {
+        let _ = f.update_gravity(&accel);
+    }
+    if let Some(l) = legs {
+        let d = cfg.hip_separation_m / 2.0;
+        for i in 0..2 {
+            if l.contact[i] != 0 {
+                let leg = StanceLeg {
+                    hip_body_m: Vector3::new(if i == 0 { -d } else { d }, 0.0, 0.0),
+                    angle_body_rad: l.angle_body_rad[i],
+                    angle_rate_body_radps: l.angle_rate_body_radps[i],
+                    length_m: l.length_m[i],
+                    length_rate_mps: l.length_rate_mps[i],
+                };
+                let _ = f.update_stance_leg(&leg);
+            }
+        }
+    }
+}
 
 impl Estimator {
     pub fn new(cfg: quadstate_config::EstimatorSection) -> Self {
@@ -90,11 +123,7 @@ impl Estimator {
     }
 
     fn imu_ok(&mut self, s: &ImuSample) -> bool {
-        let finite = s
-            .gyro_radps
-            .iter()
-            .chain(&s.accel_mps2)
-            .all(|v| v.is_finite());
+        let finite = s.gyro_radps.iter().chain(&s.accel_mps2).all(|v| v.is_finite());
         let ordered = self
             .last_imu
             .is_none_or(|l| s.header.stamp_ns > l.header.stamp_ns && s.header.seq > l.header.seq);
@@ -111,33 +140,57 @@ impl Estimator {
     }
 
     pub fn offer_mocap(&mut self, m: MocapSample) {
-        let finite = m
-            .pos_world_m
-            .iter()
-            .chain(&m.world_from_body)
-            .all(|v| v.is_finite());
-        let newer = self
-            .latest_mocap
-            .is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
-        if finite && newer {
-            self.latest_mocap = Some(m);
-            if let Some(f) = self.filter.as_mut() {
-                match fuse_mocap(f, &self.history, &m) {
-                    Err(UpdateError::Gated { .. }) => self.mocap_rejections_in_row += 1,
-                    _ => self.mocap_rejections_in_row = 0,
-                }
-                // Consistently rejected: the state, not the camera, is wrong. Re-initialise
-                // the position from motion capture with re-inflated covariance.
-                if self.mocap_rejections_in_row >= RESET_AFTER_REJECTIONS {
-                    f.reset_position(&Vector3::from(m.pos_world_m), 0.002, 0.3);
-                    self.mocap_rejections_in_row = 0;
-                    self.resets += 1;
-                    self.reset_pending = true;
-                }
-            }
-        } else {
+        let finite = m.pos_world_m.iter().chain(&m.world_from_body).all(|v| v.is_finite());
+        let newer = self.latest_mocap.is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
+        if !(finite && newer) {
             self.rejected_inputs += 1;
+            return;
         }
+        self.latest_mocap = Some(m);
+        if self.filter.is_none() {
+            return;
+        }
+        match self.fuse_mocap(&m) {
+            Err(UpdateError::Gated { .. }) => self.mocap_rejections_in_row += 1,
+            _ => self.mocap_rejections_in_row = 0,
+        }
+        // Consistently rejected: the state, not the camera, is wrong. Re-initialise the
+        // position from motion capture with re-inflated covariance.
+        if self.mocap_rejections_in_row >= RESET_AFTER_REJECTIONS {
+            if let Some(f) = self.filter.as_mut() {
+                f.reset_position(&Vector3::from(m.pos_world_m), 0.002, 0.3);
+            }
+            self.history.clear();
+            self.mocap_rejections_in_row = 0;
+            self.resets += 1;
+            self.reset_pending = true;
+        }
+    }
+
+    /// Fuses a motion-capture sample at its own time: from the filter of the last cycle at or
+    /// before its stamp, update, then re-run the later cycles with their stored inputs.
+    fn fuse_mocap(&mut self, m: &MocapSample) -> Result<f64, UpdateError> {
+        let q_m = from_wxyz(m.world_from_body);
+        let p_m = Vector3::from(m.pos_world_m);
+        let Some(idx) = self.history.iter().rposition(|c| c.stamp_ns <= m.header.stamp_ns) else {
+            // Older than the history (or no history yet): fuse now.
+            let f = self.filter.as_mut().ok_or(UpdateError::NotApplicable)?;
+            let _ = f.update_mocap_attitude(&q_m);
+            return f.update_mocap_position(&p_m);
+        };
+        let cfg = &self.cfg;
+        let mut iter = self.history.iter_mut().skip(idx);
+        let Some(first) = iter.next() else { return Err(UpdateError::NotApplicable) };
+        let mut f = first.after.clone();
+        let _ = f.update_mocap_attitude(&q_m);
+        let result = f.update_mocap_position(&p_m);
+        first.after = f.clone();
+        for c in iter {
+            cycle(&mut f, cfg, &c.imu, c.dt_s, c.legs.as_ref());
+            c.after = f.clone();
+        }
+        self.filter = Some(f);
+        result
     }
 
     pub fn offer_legs(&mut self, l: LegState) {
@@ -168,12 +221,8 @@ impl Estimator {
         let accel = Vector3::from(s.accel_mps2);
         let now = s.header.stamp_ns;
         let mut flags = 0u32;
-        let mocap_fresh = self
-            .latest_mocap
-            .is_some_and(|m| Self::fresh(m.header.stamp_ns, now, self.cfg.mocap_stale_ms));
-        let legs_fresh = self
-            .latest_legs
-            .is_some_and(|l| Self::fresh(l.header.stamp_ns, now, self.cfg.legs_stale_ms));
+        let mocap_fresh = self.latest_mocap.is_some_and(|m| Self::fresh(m.header.stamp_ns, now, self.cfg.mocap_stale_ms));
+        let legs_fresh = self.latest_legs.is_some_and(|l| Self::fresh(l.header.stamp_ns, now, self.cfg.legs_stale_ms));
         if !mocap_fresh {
             flags |= ef::MOCAP_STALE;
         }
@@ -184,6 +233,7 @@ impl Estimator {
         // A long IMU gap invalidates the integrated state: start over from the alignment.
         if self.filter.is_some() && gap_ns as f64 > self.cfg.invalid_after_ms * 1e6 {
             self.filter = None;
+            self.history.clear();
             self.init_n = 0;
             self.init_sum_accel = Vector3::zeros();
             self.init_sum_gyro = Vector3::zeros();
@@ -197,9 +247,7 @@ impl Estimator {
             self.init_n += 1;
             if self.init_n >= self.cfg.init_samples {
                 let n = f64::from(self.init_n);
-                let yaw = self
-                    .latest_mocap
-                    .map_or(0.0, |m| from_wxyz(m.world_from_body).euler_angles().2);
+                let yaw = self.latest_mocap.map_or(0.0, |m| from_wxyz(m.world_from_body).euler_angles().2);
                 let pos = match self.latest_mocap {
                     Some(m) if mocap_fresh => Vector3::from(m.pos_world_m),
                     _ => Vector3::new(0.0, 0.0, self.cfg.leg_free_length_m),
@@ -223,10 +271,7 @@ impl Estimator {
                 self.history.clear();
             }
             return Some(StateEstimate {
-                header: Header {
-                    stamp_ns: now,
-                    ..Default::default()
-                },
+                header: Header { stamp_ns: now, ..Default::default() },
                 imu_seq: s.header.seq,
                 flags: flags | ef::INITIALISING,
                 resets: self.resets,
@@ -236,48 +281,21 @@ impl Estimator {
         if core::mem::take(&mut self.reset_pending) {
             flags |= ef::RESET;
         }
-        let dt = gap_ns as f64 * 1e-9;
-        let saturated = s.flags & quadstate_messages::imu_flags::SATURATED != 0;
-        f.predict_with(&gyro, &accel, dt, saturated);
+        let dt_s = gap_ns as f64 * 1e-9;
         let rejected_before = f.rejected;
-        if !saturated {
-            let _ = f.update_gravity(&accel);
-        }
-        if legs_fresh {
-            if let Some(l) = self.latest_legs {
-                let d = self.cfg.hip_separation_m / 2.0;
-                for i in 0..2 {
-                    if l.contact[i] != 0 {
-                        let leg = StanceLeg {
-                            hip_body_m: Vector3::new(if i == 0 { -d } else { d }, 0.0, 0.0),
-                            angle_body_rad: l.angle_body_rad[i],
-                            angle_rate_body_radps: l.angle_rate_body_radps[i],
-                            length_m: l.length_m[i],
-                            length_rate_mps: l.length_rate_mps[i],
-                        };
-                        let _ = f.update_stance_leg(&leg);
-                    }
-                }
-            }
-        }
+        let legs = if legs_fresh { self.latest_legs } else { None };
+        cycle(f, &self.cfg, s, dt_s, legs.as_ref());
         if f.rejected > rejected_before {
             flags |= ef::MEAS_REJECTED;
         }
         if self.history.is_full() {
             self.history.pop_front();
         }
-        let _ = self.history.push_back(Snapshot {
-            stamp_ns: now,
-            q: f.x.world_from_body,
-            p: f.x.pos_world_m,
-        });
+        let _ = self.history.push_back(Cycle { stamp_ns: now, dt_s, imu: *s, legs, after: f.clone() });
         let sigma2 = f.p.diagonal();
         let x = f.x;
         Some(StateEstimate {
-            header: Header {
-                stamp_ns: now,
-                ..Default::default()
-            },
+            header: Header { stamp_ns: now, ..Default::default() },
             world_from_body: wxyz(&x.world_from_body),
             pos_world_m: x.pos_world_m.into(),
             vel_world_mps: x.vel_world_mps.into(),
@@ -302,31 +320,6 @@ impl Estimator {
     pub fn gate_rejections(&self) -> u64 {
         self.filter.as_ref().map_or(0, |f| f.rejected)
     }
-}
-
-/// Motion-capture update at the measurement's own time: the residual against the state of
-/// that time, applied to the current state (valid while the error changes little over the
-/// latency, a few ms here).
-fn fuse_mocap(
-    f: &mut Eskf,
-    history: &Deque<Snapshot, 128>,
-    m: &MocapSample,
-) -> Result<f64, UpdateError> {
-    let q_m = from_wxyz(m.world_from_body);
-    let p_m = Vector3::from(m.pos_world_m);
-    let Some(past) = history
-        .iter()
-        .rev()
-        .find(|s| s.stamp_ns <= m.header.stamp_ns)
-    else {
-        return f.update_mocap(&p_m, &q_m);
-    };
-    // Shift the measurement by the motion since its time, so it compares with now.
-    let q_now = f.x.world_from_body;
-    let q_shifted = q_m * (past.q.inverse() * q_now);
-    let p_shifted = p_m + (f.x.pos_world_m - past.p);
-    let _ = f.update_mocap_attitude(&q_shifted);
-    f.update_mocap_position(&p_shifted)
 }
 
 pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
