@@ -138,8 +138,15 @@ fn main() -> ExitCode {
         None => up::run(&up::UpArgs::default()),
         Some(Command::Up(a)) => up::run(&a),
         Some(Command::Sim(a)) => match &a.scenario {
-            Some(name) => offline::run_scenario(name, &a.config, a.seed, a.duration, a.metrics.as_deref()),
-            None => run_role(Role::Sim, &RoleArgs { config: a.config.clone() }),
+            Some(name) => {
+                offline::run_scenario(name, &a.config, a.seed, a.duration, a.metrics.as_deref())
+            }
+            None => run_role(
+                Role::Sim,
+                &RoleArgs {
+                    config: a.config.clone(),
+                },
+            ),
         },
         Some(Command::Imu(a)) => run_role(Role::Imu, &a),
         Some(Command::Mocap(a)) => run_role(Role::Mocap, &a),

@@ -27,7 +27,13 @@ impl Rms {
     }
 }
 
-pub fn run_scenario(name: &str, config: &Path, seed: Option<u64>, duration: Option<f64>, metrics: Option<&Path>) -> i32 {
+pub fn run_scenario(
+    name: &str,
+    config: &Path,
+    seed: Option<u64>,
+    duration: Option<f64>,
+    metrics: Option<&Path>,
+) -> i32 {
     let Some(scenario) = Scenario::from_name(name) else {
         let known: Vec<&str> = Scenario::ALL.iter().map(|s| s.name()).collect();
         eprintln!("quadstate sim: unknown scenario {name:?}; known: {known:?}");
@@ -52,12 +58,15 @@ pub fn run_scenario(name: &str, config: &Path, seed: Option<u64>, duration: Opti
     let (mut pitch, mut height, mut pos) = (Rms::default(), Rms::default(), Rms::default());
     let started = std::time::Instant::now();
     let summary = run(scenario, &cfg, duration_s, |s| {
-        let Some(e) = s.estimate.filter(|e| e.flags & estimate_flags::VALID != 0) else { return };
+        let Some(e) = s.estimate.filter(|e| e.flags & estimate_flags::VALID != 0) else {
+            return;
+        };
         let q_t = quadstate_sim::rotation::from_wxyz(s.truth.world_from_body);
         let q_e = quadstate_sim::rotation::from_wxyz(e.world_from_body);
         pitch.add((q_t.inverse() * q_e).scaled_axis().y.to_degrees());
         height.add((e.pos_world_m[2] - s.truth.pos_world_m[2]) * 1e3);
-        let d = nalgebra::Vector3::from(e.pos_world_m) - nalgebra::Vector3::from(s.truth.pos_world_m);
+        let d =
+            nalgebra::Vector3::from(e.pos_world_m) - nalgebra::Vector3::from(s.truth.pos_world_m);
         pos.add(d.norm() * 1e3);
     });
     let wall_s = started.elapsed().as_secs_f64();
@@ -75,9 +84,15 @@ pub fn run_scenario(name: &str, config: &Path, seed: Option<u64>, duration: Opti
         "scored_samples": pitch.n,
         "steps_per_s": summary.steps as f64 / wall_s,
     });
-    println!("{}", serde_json::to_string_pretty(&json).unwrap_or_default());
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&json).unwrap_or_default()
+    );
     if let Some(path) = metrics {
-        if let Err(e) = std::fs::write(path, serde_json::to_string_pretty(&json).unwrap_or_default()) {
+        if let Err(e) = std::fs::write(
+            path,
+            serde_json::to_string_pretty(&json).unwrap_or_default(),
+        ) {
             eprintln!("quadstate sim: cannot write {}: {e}", path.display());
             return 1;
         }

@@ -348,6 +348,20 @@ impl Eskf {
         )
     }
 
+    /// Re-initialises the attitude from a trusted one (motion capture), with its covariance
+    /// re-inflated and decorrelated from the rest of the state.
+    pub fn reset_attitude(&mut self, world_from_body: &UnitQuaternion<f64>, att_sigma_rad: f64) {
+        self.x.world_from_body = *world_from_body;
+        for i in TH..TH + 3 {
+            for j in 0..15 {
+                self.p[(i, j)] = 0.0;
+                self.p[(j, i)] = 0.0;
+            }
+            self.p[(i, i)] = att_sigma_rad * att_sigma_rad;
+        }
+        self.condition();
+    }
+
     /// Re-initialises position and velocity from a trusted position (the thesis's reset,
     /// done properly): the state jumps, and its covariance rows are re-inflated and
     /// decorrelated so the filter neither over-trusts the old velocity nor the new fix.

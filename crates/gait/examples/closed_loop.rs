@@ -12,10 +12,22 @@ fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) 
     let mut c = Controller::new(gp, pp.leg_free_length_m);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let n = |s: f64| Normal::new(0.0, s).unwrap();
-    let level: f64 = std::env::var("NOISE").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0);
-    let (np, nr, nv, nz) = (n(0.0005 * level), n(0.01 * level), n(0.01 * level), n(0.0005 * level));
-    let delay: usize = std::env::var("DELAY").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
-    let mut history: std::collections::VecDeque<quadstate_sim::plant::Truth> = std::collections::VecDeque::new();
+    let level: f64 = std::env::var("NOISE")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1.0);
+    let (np, nr, nv, nz) = (
+        n(0.0005 * level),
+        n(0.01 * level),
+        n(0.01 * level),
+        n(0.0005 * level),
+    );
+    let delay: usize = std::env::var("DELAY")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1);
+    let mut history: std::collections::VecDeque<quadstate_sim::plant::Truth> =
+        std::collections::VecDeque::new();
     let mut prev = plant.truth();
     let (mut apex_sum, mut apex_n, mut prev_vz) = (0.0f64, 0.0f64, 0.0f64);
     let (mut k_n, mut sv, mut sp) = (0.0, 0.0, 0.0);

@@ -68,6 +68,7 @@ pub struct Estimator {
     pub resets: u32,
     /// Motion-capture positions rejected in a row (the reset trigger).
     mocap_rejections_in_row: u32,
+    mocap_att_rejections_in_row: u32,
     pub rejected_inputs: u64,
     pub seq_gaps: u64,
     reset_pending: bool,
@@ -77,7 +78,13 @@ pub struct Estimator {
 const RESET_AFTER_REJECTIONS: u32 = 24;
 
 /// Prediction and the per-cycle updates (gravity, stance legs) of one IMU sample.
-fn cycle(f: &mut Eskf, cfg: &quadstate_config::EstimatorSection, imu: &ImuSample, dt_s: f64, legs: Option<&LegState>) {
+fn cycle(
+    f: &mut Eskf,
+    cfg: &quadstate_config::EstimatorSection,
+    imu: &ImuSample,
+    dt_s: f64,
+    legs: Option<&LegState>,
+) {
     let gyro = Vector3::from(imu.gyro_radps);
     let accel = Vector3::from(imu.accel_mps2);
     let saturated = imu.flags & quadstate_messages::imu_flags::SATURATED != 0;
@@ -116,6 +123,7 @@ impl Estimator {
             history: Deque::new(),
             resets: 0,
             mocap_rejections_in_row: 0,
+            mocap_att_rejections_in_row: 0,
             rejected_inputs: 0,
             seq_gaps: 0,
             reset_pending: false,
@@ -123,7 +131,11 @@ impl Estimator {
     }
 
     fn imu_ok(&mut self, s: &ImuSample) -> bool {
-        let finite = s.gyro_radps.iter().chain(&s.accel_mps2).all(|v| v.is_finite());
+        let finite = s
+            .gyro_radps
+            .iter()
+            .chain(&s.accel_mps2)
+            .all(|v| v.is_finite());
         let ordered = self
             .last_imu
             .is_none_or(|l| s.header.stamp_ns > l.header.stamp_ns && s.header.seq > l.header.seq);
@@ -140,8 +152,14 @@ impl Estimator {
     }
 
     pub fn offer_mocap(&mut self, m: MocapSample) {
-        let finite = m.pos_world_m.iter().chain(&m.world_from_body).all(|v| v.is_finite());
-        let newer = self.latest_mocap.is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
+        let finite = m
+            .pos_world_m
+            .iter()
+            .chain(&m.world_from_body)
+            .all(|v| v.is_finite());
+        let newer = self
+            .latest_mocap
+            .is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
         if !(finite && newer) {
             self.rejected_inputs += 1;
             return;
@@ -150,18 +168,34 @@ impl Estimator {
         if self.filter.is_none() {
             return;
         }
-        match self.fuse_mocap(&m) {
-            Err(UpdateError::Gated { .. }) => self.mocap_rejections_in_row += 1,
-            _ => self.mocap_rejections_in_row = 0,
-        }
-        // Consistently rejected: the state, not the camera, is wrong. Re-initialise the
-        // position from motion capture with re-inflated covariance.
-        if self.mocap_rejections_in_row >= RESET_AFTER_REJECTIONS {
+        let (att, pos) = self.fuse_mocap(&m);
+        let gated = |r: &Result<f64, UpdateError>| matches!(r, Err(UpdateError::Gated { .. }));
+        self.mocap_att_rejections_in_row = if gated(&att) {
+            self.mocap_att_rejections_in_row + 1
+        } else {
+            0
+        };
+        self.mocap_rejections_in_row = if gated(&pos) {
+            self.mocap_rejections_in_row + 1
+        } else {
+            0
+        };
+        // Consistently rejected: the state, not the camera, is wrong (the thesis's reset, done
+        // properly). Re-initialise from motion capture with re-inflated covariance.
+        let reset_att = self.mocap_att_rejections_in_row >= RESET_AFTER_REJECTIONS;
+        let reset_pos = self.mocap_rejections_in_row >= RESET_AFTER_REJECTIONS;
+        if reset_att || reset_pos {
             if let Some(f) = self.filter.as_mut() {
-                f.reset_position(&Vector3::from(m.pos_world_m), 0.002, 0.3);
+                if reset_att {
+                    f.reset_attitude(&from_wxyz(m.world_from_body), 0.01);
+                }
+                if reset_pos {
+                    f.reset_position(&Vector3::from(m.pos_world_m), 0.002, 0.3);
+                }
             }
             self.history.clear();
             self.mocap_rejections_in_row = 0;
+            self.mocap_att_rejections_in_row = 0;
             self.resets += 1;
             self.reset_pending = true;
         }
@@ -169,28 +203,44 @@ impl Estimator {
 
     /// Fuses a motion-capture sample at its own time: from the filter of the last cycle at or
     /// before its stamp, update, then re-run the later cycles with their stored inputs.
-    fn fuse_mocap(&mut self, m: &MocapSample) -> Result<f64, UpdateError> {
+    fn fuse_mocap(
+        &mut self,
+        m: &MocapSample,
+    ) -> (Result<f64, UpdateError>, Result<f64, UpdateError>) {
         let q_m = from_wxyz(m.world_from_body);
         let p_m = Vector3::from(m.pos_world_m);
-        let Some(idx) = self.history.iter().rposition(|c| c.stamp_ns <= m.header.stamp_ns) else {
+        let Some(idx) = self
+            .history
+            .iter()
+            .rposition(|c| c.stamp_ns <= m.header.stamp_ns)
+        else {
             // Older than the history (or no history yet): fuse now.
-            let f = self.filter.as_mut().ok_or(UpdateError::NotApplicable)?;
-            let _ = f.update_mocap_attitude(&q_m);
-            return f.update_mocap_position(&p_m);
+            let Some(f) = self.filter.as_mut() else {
+                return (
+                    Err(UpdateError::NotApplicable),
+                    Err(UpdateError::NotApplicable),
+                );
+            };
+            return (f.update_mocap_attitude(&q_m), f.update_mocap_position(&p_m));
         };
         let cfg = &self.cfg;
         let mut iter = self.history.iter_mut().skip(idx);
-        let Some(first) = iter.next() else { return Err(UpdateError::NotApplicable) };
+        let Some(first) = iter.next() else {
+            return (
+                Err(UpdateError::NotApplicable),
+                Err(UpdateError::NotApplicable),
+            );
+        };
         let mut f = first.after.clone();
-        let _ = f.update_mocap_attitude(&q_m);
-        let result = f.update_mocap_position(&p_m);
+        let att = f.update_mocap_attitude(&q_m);
+        let pos = f.update_mocap_position(&p_m);
         first.after = f.clone();
         for c in iter {
             cycle(&mut f, cfg, &c.imu, c.dt_s, c.legs.as_ref());
             c.after = f.clone();
         }
         self.filter = Some(f);
-        result
+        (att, pos)
     }
 
     pub fn offer_legs(&mut self, l: LegState) {
@@ -221,8 +271,12 @@ impl Estimator {
         let accel = Vector3::from(s.accel_mps2);
         let now = s.header.stamp_ns;
         let mut flags = 0u32;
-        let mocap_fresh = self.latest_mocap.is_some_and(|m| Self::fresh(m.header.stamp_ns, now, self.cfg.mocap_stale_ms));
-        let legs_fresh = self.latest_legs.is_some_and(|l| Self::fresh(l.header.stamp_ns, now, self.cfg.legs_stale_ms));
+        let mocap_fresh = self
+            .latest_mocap
+            .is_some_and(|m| Self::fresh(m.header.stamp_ns, now, self.cfg.mocap_stale_ms));
+        let legs_fresh = self
+            .latest_legs
+            .is_some_and(|l| Self::fresh(l.header.stamp_ns, now, self.cfg.legs_stale_ms));
         if !mocap_fresh {
             flags |= ef::MOCAP_STALE;
         }
@@ -247,7 +301,9 @@ impl Estimator {
             self.init_n += 1;
             if self.init_n >= self.cfg.init_samples {
                 let n = f64::from(self.init_n);
-                let yaw = self.latest_mocap.map_or(0.0, |m| from_wxyz(m.world_from_body).euler_angles().2);
+                let yaw = self
+                    .latest_mocap
+                    .map_or(0.0, |m| from_wxyz(m.world_from_body).euler_angles().2);
                 let pos = match self.latest_mocap {
                     Some(m) if mocap_fresh => Vector3::from(m.pos_world_m),
                     _ => Vector3::new(0.0, 0.0, self.cfg.leg_free_length_m),
@@ -271,7 +327,10 @@ impl Estimator {
                 self.history.clear();
             }
             return Some(StateEstimate {
-                header: Header { stamp_ns: now, ..Default::default() },
+                header: Header {
+                    stamp_ns: now,
+                    ..Default::default()
+                },
                 imu_seq: s.header.seq,
                 flags: flags | ef::INITIALISING,
                 resets: self.resets,
@@ -291,11 +350,20 @@ impl Estimator {
         if self.history.is_full() {
             self.history.pop_front();
         }
-        let _ = self.history.push_back(Cycle { stamp_ns: now, dt_s, imu: *s, legs, after: f.clone() });
+        let _ = self.history.push_back(Cycle {
+            stamp_ns: now,
+            dt_s,
+            imu: *s,
+            legs,
+            after: f.clone(),
+        });
         let sigma2 = f.p.diagonal();
         let x = f.x;
         Some(StateEstimate {
-            header: Header { stamp_ns: now, ..Default::default() },
+            header: Header {
+                stamp_ns: now,
+                ..Default::default()
+            },
             world_from_body: wxyz(&x.world_from_body),
             pos_world_m: x.pos_world_m.into(),
             vel_world_mps: x.vel_world_mps.into(),
@@ -455,4 +523,91 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
 
 fn publish_or_now(clock: &MonotonicClock) -> u64 {
     clock.now_ns()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use quadstate_messages::GRAVITY_MPS2;
+
+    fn imu(seq: u64, t_ns: u64) -> ImuSample {
+        ImuSample {
+            header: Header {
+                seq,
+                stamp_ns: t_ns,
+                sent_ns: t_ns,
+            },
+            accel_mps2: [0.0, 0.0, GRAVITY_MPS2],
+            ..Default::default()
+        }
+    }
+
+    fn mocap(seq: u64, t_ns: u64) -> MocapSample {
+        MocapSample {
+            header: Header {
+                seq,
+                stamp_ns: t_ns,
+                sent_ns: t_ns,
+            },
+            pos_world_m: [0.0, 0.0, 0.32],
+            world_from_body: [1.0, 0.0, 0.0, 0.0],
+            ..Default::default()
+        }
+    }
+
+    /// Runs `ms` milliseconds of a robot at rest seen by motion capture every 2 ms.
+    fn feed(e: &mut Estimator, from_ms: u64, ms: u64) -> Option<StateEstimate> {
+        let mut last = None;
+        for k in from_ms..from_ms + ms {
+            let t = 1_000_000_000 + k * 1_000_000;
+            if k % 2 == 0 {
+                e.offer_mocap(mocap(k / 2 + 1, t - 500_000));
+            }
+            last = e.step(&imu(k + 1, t));
+        }
+        last
+    }
+
+    #[test]
+    fn a_corrupted_state_is_reset_from_motion_capture_and_recovers() {
+        let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+        let est = feed(&mut e, 0, 800).unwrap();
+        assert!(est.is_valid());
+        // Corrupt the state: 20° of pitch and 30 cm of position, with a confident covariance.
+        if let Some(f) = e.filter.as_mut() {
+            f.x.world_from_body = nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.35, 0.0);
+            f.x.pos_world_m.x += 0.3;
+            f.p *= 1e-6;
+        }
+        // The corruption is older than the delayed-fusion history (else the replay undoes it).
+        e.history.clear();
+        let est = feed(&mut e, 800, 200).unwrap();
+        assert!(e.resets >= 1, "no reset");
+        let q = from_wxyz(est.world_from_body);
+        assert!(
+            q.angle().to_degrees() < 0.5,
+            "attitude still {}°",
+            q.angle().to_degrees()
+        );
+        assert!(
+            (est.pos_world_m[0]).abs() < 0.005,
+            "position still {}",
+            est.pos_world_m[0]
+        );
+    }
+
+    #[test]
+    fn samples_with_stamps_going_backwards_or_nan_are_rejected_and_counted() {
+        let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+        feed(&mut e, 0, 600);
+        let mut bad = imu(10_000, 1_000_000_000 + 599 * 1_000_000 - 1);
+        assert!(e.step(&bad).is_none());
+        bad = imu(10_001, 1_000_000_000 + 600 * 1_000_000);
+        bad.gyro_radps[1] = f64::NAN;
+        assert!(e.step(&bad).is_none());
+        assert_eq!(e.rejected_inputs, 2);
+        let est = feed(&mut e, 601, 50).unwrap();
+        assert!(est.is_valid());
+        assert!(from_wxyz(est.world_from_body).angle() < 1e-3);
+    }
 }

@@ -8,7 +8,9 @@ use core::time::Duration;
 use nalgebra::{UnitQuaternion, Vector3};
 use quadstate_bus::{topics, Bus};
 use quadstate_config::Config;
-use quadstate_messages::{health_flags, imu_flags, Header, Health, ImuSample, Role, SimTruth, GRAVITY_MPS2};
+use quadstate_messages::{
+    health_flags, imu_flags, Header, Health, ImuSample, Role, SimTruth, GRAVITY_MPS2,
+};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Shutdown};
 use quadstate_sim::imu_model::ImuModel;
@@ -20,14 +22,21 @@ pub fn sample_from_truth(model: &mut ImuModel, t: &SimTruth, rate_hz: f64) -> Im
     let q: UnitQuaternion<f64> = from_wxyz(t.world_from_body);
     let a = Vector3::from(t.acc_world_mps2) + Vector3::new(0.0, 0.0, GRAVITY_MPS2);
     let specific_force_body = q.inverse() * a;
-    let r = model.read(&Vector3::from(t.gyro_body_radps), &specific_force_body, rate_hz);
+    let r = model.read(
+        &Vector3::from(t.gyro_body_radps),
+        &specific_force_body,
+        rate_hz,
+    );
     let stamp = (t.header.stamp_ns as i64 + (r.jitter_s * 1e9) as i64).max(0) as u64;
     let mut flags = imu_flags::NEW_DATA;
     if r.saturated {
         flags |= imu_flags::SATURATED;
     }
     ImuSample {
-        header: Header { stamp_ns: stamp, ..Default::default() },
+        header: Header {
+            stamp_ns: stamp,
+            ..Default::default()
+        },
         gyro_radps: [r.gyro_radps.x, r.gyro_radps.y, r.gyro_radps.z],
         accel_mps2: [r.accel_mps2.x, r.accel_mps2.y, r.accel_mps2.z],
         temperature_c: 25.0,

@@ -41,9 +41,16 @@ pub fn solve_frame(
 }
 
 /// The sample the receiver publishes for a solved frame.
-pub fn sample_from_pose(pose: &quadstate_markers::Pose, capture_ns: u64, frame: u64) -> MocapSample {
+pub fn sample_from_pose(
+    pose: &quadstate_markers::Pose,
+    capture_ns: u64,
+    frame: u64,
+) -> MocapSample {
     MocapSample {
-        header: Header { stamp_ns: capture_ns, ..Default::default() },
+        header: Header {
+            stamp_ns: capture_ns,
+            ..Default::default()
+        },
         frame,
         pos_world_m: [pose.pos_m.x, pose.pos_m.y, pose.pos_m.z],
         world_from_body: wxyz(&pose.world_from_body),
@@ -55,7 +62,12 @@ pub fn sample_from_pose(pose: &quadstate_markers::Pose, capture_ns: u64, frame: 
 
 /// The marker model of the configuration, body frame.
 pub fn marker_model(config: &Config) -> Vec<Vector3<f64>> {
-    config.mocap.markers_body_m.iter().map(|m| Vector3::from(*m)).collect()
+    config
+        .mocap
+        .markers_body_m
+        .iter()
+        .map(|m| Vector3::from(*m))
+        .collect()
 }
 
 pub fn calibration(config: &Config) -> CameraCalibration {

@@ -58,11 +58,16 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     let clock = MonotonicClock;
     let mut plant = Plant::standing(config.sim.plant, config.scenario.seed);
     let period_ns = (1e9 / config.sim.rate_hz).round() as u64;
-    let dt_s = period_ns as f64 * 1e-9;
-    let mut periodic = Periodic::new(clock.now_ns(), period_ns);
+    let start_ns = clock.now_ns();
+    let mut periodic = Periodic::new(start_ns, period_ns);
+    let mut last_ns = start_ns;
     let mut h = Health::default();
     while !shutdown.requested() {
         let t_ns = periodic.wait(&clock);
+        // After a stall the plant catches up over the whole interval (capped), so the truth's
+        // motion always matches its stamps; the sensors then see a gap, as they would.
+        let dt_s = ((t_ns - last_ns) as f64 * 1e-9).min(0.1);
+        last_ns = t_ns;
         loop {
             match command_sub.receive() {
                 Ok(Some(c)) if finite_command(&c) => plant.set_input([0, 1].map(|i| LegInput {

@@ -1,9 +1,15 @@
 //! Prints truth against estimate every 100 ms of a scenario (diagnostics).
 fn main() {
-    let name = std::env::args().nth(1).unwrap_or_else(|| "bound-60s".into());
-    let secs: f64 = std::env::args().nth(2).and_then(|s| s.parse().ok()).unwrap_or(5.0);
+    let name = std::env::args()
+        .nth(1)
+        .unwrap_or_else(|| "bound-60s".into());
+    let secs: f64 = std::env::args()
+        .nth(2)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(5.0);
     let sc = quadstate_scenario::Scenario::from_name(&name).expect("scenario");
-    let base = quadstate_config::Config::load(std::path::Path::new("config/sim.toml")).expect("config");
+    let base =
+        quadstate_config::Config::load(std::path::Path::new("config/sim.toml")).expect("config");
     let cfg = sc.configure(&base);
     let mut k = 0u64;
     quadstate_scenario::run(sc, &cfg, secs, |s| {

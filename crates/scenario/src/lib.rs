@@ -150,7 +150,8 @@ pub fn run(
         was_fallen = truth.fallen != 0;
         // IMU.
         imu_seq += 1;
-        let mut imu = quadstate_proc_imu::sample_from_truth(&mut imu_model, &truth, config.imu.rate_hz);
+        let mut imu =
+            quadstate_proc_imu::sample_from_truth(&mut imu_model, &truth, config.imu.rate_hz);
         imu.header.seq = imu_seq;
         imu.header.sent_ns = t_ns;
         // Motion capture: capture, hold for the latency, solve.
@@ -169,9 +170,16 @@ pub fn run(
                 queue.push_back((t_ns, frame_no, f));
             }
         }
-        while queue.front().is_some_and(|(c, _, _)| c + latency_ns <= t_ns) {
-            let Some((capture, frame, f)) = queue.pop_front() else { break };
-            if let Ok(pose) = quadstate_proc_mocap::solve_frame(&calib, &markers, &f, config.mocap.max_fit_rms_m) {
+        while queue
+            .front()
+            .is_some_and(|(c, _, _)| c + latency_ns <= t_ns)
+        {
+            let Some((capture, frame, f)) = queue.pop_front() else {
+                break;
+            };
+            if let Ok(pose) =
+                quadstate_proc_mocap::solve_frame(&calib, &markers, &f, config.mocap.max_fit_rms_m)
+            {
                 mocap_seq += 1;
                 let mut m = quadstate_proc_mocap::sample_from_pose(&pose, capture, frame);
                 m.header.seq = mocap_seq;
@@ -183,14 +191,19 @@ pub fn run(
         // Legs (the encoders, as the gait controller reads and publishes them).
         let legs = [0, 1].map(|i| LegReading {
             contact: truth.contact[i] != 0,
-            angle_body_rad: truth.leg_angle_body_rad[i] + encoder.map_or(0.0, |n| n.sample(&mut rng)),
+            angle_body_rad: truth.leg_angle_body_rad[i]
+                + encoder.map_or(0.0, |n| n.sample(&mut rng)),
             angle_rate_body_radps: truth.leg_angle_rate_body_radps[i],
             length_m: truth.leg_length_m[i],
             length_rate_mps: truth.leg_length_rate_mps[i],
         });
         legs_seq += 1;
         let legs_sample = LegState {
-            header: Header { seq: legs_seq, stamp_ns: t_ns, sent_ns: t_ns },
+            header: Header {
+                seq: legs_seq,
+                stamp_ns: t_ns,
+                sent_ns: t_ns,
+            },
             angle_body_rad: legs.map(|l| l.angle_body_rad),
             length_m: legs.map(|l| l.length_m),
             length_rate_mps: legs.map(|l| l.length_rate_mps),
@@ -256,8 +269,12 @@ mod tests {
         let c = Scenario::Bound60s.configure(&config());
         let mut a = Vec::new();
         let mut b = Vec::new();
-        run(Scenario::Bound60s, &c, 3.0, |s| a.push((s.truth, s.imu, s.estimate)));
-        run(Scenario::Bound60s, &c, 3.0, |s| b.push((s.truth, s.imu, s.estimate)));
+        run(Scenario::Bound60s, &c, 3.0, |s| {
+            a.push((s.truth, s.imu, s.estimate))
+        });
+        run(Scenario::Bound60s, &c, 3.0, |s| {
+            b.push((s.truth, s.imu, s.estimate))
+        });
         assert_eq!(a.len(), 3000);
         assert!(a == b);
     }
