@@ -35,6 +35,9 @@ struct Cli {
 enum Command {
     /// Launch and supervise the process set.
     Up(up::UpArgs),
+    /// Run the estimator offline on recorded data (a BROAD trial CSV, gzip or plain) and
+    /// score it.
+    Estimate(EstimateArgs),
     /// Run the simulated robot process; with `--scenario`, run a named scenario offline (no
     /// processes: plant, sensors, estimator and gait controller on simulated time).
     Sim(SimArgs),
@@ -46,6 +49,19 @@ enum Command {
     Estimator(RoleArgs),
     /// Run the gait controller process.
     Gait(RoleArgs),
+}
+
+#[derive(clap::Args, Debug, Clone)]
+struct EstimateArgs {
+    /// Recorded data: a BROAD trial (`shared/data/broad/*.csv.gz`).
+    #[arg(long)]
+    input: PathBuf,
+    /// Write the estimate (t_s, qw, qx, qy, qz) as CSV here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Write the metrics as JSON here.
+    #[arg(long)]
+    metrics: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -137,6 +153,9 @@ fn main() -> ExitCode {
     let code = match cli.command {
         None => up::run(&up::UpArgs::default()),
         Some(Command::Up(a)) => up::run(&a),
+        Some(Command::Estimate(a)) => {
+            offline::estimate(&a.input, a.out.as_deref(), a.metrics.as_deref())
+        }
         Some(Command::Sim(a)) => match &a.scenario {
             Some(name) => {
                 offline::run_scenario(name, &a.config, a.seed, a.duration, a.metrics.as_deref())

@@ -99,3 +99,55 @@ pub fn run_scenario(
     }
     exit_code::OK
 }
+
+/// `quadstate estimate --input TRIAL`: the 6D orientation estimate of a BROAD trial, scored
+/// with the benchmark's metric.
+pub fn estimate(input: &Path, out: Option<&Path>, metrics: Option<&Path>) -> i32 {
+    use quadstate_assess::broad;
+    let trial = match broad::read(input) {
+        Ok(t) => t,
+        Err(e) => {
+            eprintln!("quadstate estimate: {e}");
+            return exit_code::CONFIG;
+        }
+    };
+    let options = broad::OrientationOptions::default();
+    let started = std::time::Instant::now();
+    let est = broad::estimate(&trial, &options);
+    let wall_s = started.elapsed().as_secs_f64();
+    let s = broad::score(&trial, &est);
+    let json = serde_json::json!({
+        "input": input.display().to_string(),
+        "samples": trial.len(),
+        "scored_samples": s.samples,
+        "inclination_rmse_deg": s.inclination_rmse_deg,
+        "heading_rmse_deg": s.heading_rmse_deg,
+        "total_rmse_deg": s.total_rmse_deg,
+        "samples_per_s": trial.len() as f64 / wall_s,
+        "mode": "6D (gyro + accelerometer)",
+    });
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&json).unwrap_or_default()
+    );
+    if let Some(path) = out {
+        let mut text = String::from("t_s,qw,qx,qy,qz\n");
+        for (t, q) in trial.t_s.iter().zip(&est) {
+            text += &format!("{t},{},{},{},{}\n", q.w, q.i, q.j, q.k);
+        }
+        if let Err(e) = std::fs::write(path, text) {
+            eprintln!("quadstate estimate: cannot write {}: {e}", path.display());
+            return 1;
+        }
+    }
+    if let Some(path) = metrics {
+        if let Err(e) = std::fs::write(
+            path,
+            serde_json::to_string_pretty(&json).unwrap_or_default(),
+        ) {
+            eprintln!("quadstate estimate: cannot write {}: {e}", path.display());
+            return 1;
+        }
+    }
+    exit_code::OK
+}

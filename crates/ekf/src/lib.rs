@@ -417,6 +417,23 @@ impl Eskf {
         self.update(&r, &h, &rn, self.params.gate_chi2_3)
     }
 
+    /// Velocity update (world frame), e.g. a zero-velocity pseudo-measurement for a body
+    /// that does not travel: it bounds the integrated specific force, so persistent tilt
+    /// errors (which integrate into velocity) are corrected while short translational
+    /// accelerations average out.
+    pub fn update_velocity(
+        &mut self,
+        vel_world_mps: &Vector3<f64>,
+        sigma_mps: f64,
+    ) -> Result<f64, UpdateError> {
+        let r = vel_world_mps - self.x.vel_world_mps;
+        let mut h = SMatrix::<f64, 3, 15>::zeros();
+        h.fixed_view_mut::<3, 3>(0, VEL)
+            .copy_from(&Matrix3::identity());
+        let rn = Matrix3::identity() * (sigma_mps * sigma_mps);
+        self.update(&r, &h, &rn, f64::INFINITY)
+    }
+
     /// Gravity-direction update from the accelerometer, weighted by how far the body is from
     /// quasi-static (|‖a‖ − g| and body rate); skipped far from it.
     pub fn update_gravity(&mut self, accel_mps2: &Vector3<f64>) -> Result<f64, UpdateError> {
@@ -428,6 +445,15 @@ impl Eskf {
         let sigma = self.params.gravity_sigma_mps2
             + self.params.gravity_sigma_per_dev * dev
             + self.params.gravity_sigma_per_rate * rate;
+        self.update_gravity_with_sigma(accel_mps2, sigma)
+    }
+
+    /// Gravity-direction update with a given noise (1σ, m/s²), e.g. at detected rest.
+    pub fn update_gravity_with_sigma(
+        &mut self,
+        accel_mps2: &Vector3<f64>,
+        sigma: f64,
+    ) -> Result<f64, UpdateError> {
         let rot = self.x.world_from_body.to_rotation_matrix().into_inner();
         let up_body = rot.transpose() * Vector3::new(0.0, 0.0, GRAVITY_MPS2);
         let predicted = up_body + self.x.accel_bias_mps2;

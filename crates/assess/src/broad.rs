@@ -1,0 +1,409 @@
+//! BROAD trials (Laidig et al., 2021), in the CSV layout of `shared/data/broad/README.md`.
+
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+
+/// The columns a trial must have, in this order.
+pub const COLUMNS: [&str; 18] = [
+    "t_s", "gyr_x", "gyr_y", "gyr_z", "acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z",
+    "ref_qw", "ref_qx", "ref_qy", "ref_qz", "ref_px", "ref_py", "ref_pz", "movement",
+];
+
+#[derive(Debug, thiserror::Error)]
+#[error("{file}:{line}: {problem}")]
+pub struct ReadError {
+    pub file: PathBuf,
+    /// 1-based line number (0 when the problem is the file as a whole).
+    pub line: usize,
+    pub problem: String,
+}
+
+/// One trial in memory.
+#[derive(Debug, Clone, Default)]
+pub struct Trial {
+    pub name: String,
+    pub t_s: Vec<f64>,
+    pub gyro_radps: Vec<Vector3<f64>>,
+    pub accel_mps2: Vec<Vector3<f64>>,
+    pub mag_ut: Vec<Vector3<f64>>,
+    /// world(ENU)_from_imu; `None` where the cameras lost the markers.
+    pub reference: Vec<Option<UnitQuaternion<f64>>>,
+    pub movement: Vec<bool>,
+}
+
+impl Trial {
+    pub fn len(&self) -> usize {
+        self.t_s.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.t_s.is_empty()
+    }
+
+    /// Mean sample period, s.
+    pub fn period_s(&self) -> f64 {
+        if self.len() < 2 {
+            return 0.0;
+        }
+        (self.t_s[self.len() - 1] - self.t_s[0]) / (self.len() - 1) as f64
+    }
+}
+
+/// Reads a trial; `.gz` files are decompressed.
+pub fn read(path: &Path) -> Result<Trial, ReadError> {
+    let err = |line: usize, problem: String| ReadError {
+        file: path.to_path_buf(),
+        line,
+        problem,
+    };
+    let file = std::fs::File::open(path).map_err(|e| err(0, format!("cannot open: {e}")))?;
+    let reader: Box<dyn Read> = if path.extension().is_some_and(|e| e == "gz") {
+        Box::new(flate2::read::GzDecoder::new(file))
+    } else {
+        Box::new(file)
+    };
+    let mut trial = Trial {
+        name: path
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_default(),
+        ..Trial::default()
+    };
+    let mut header_seen = false;
+    let mut fields: Vec<f64> = Vec::with_capacity(COLUMNS.len());
+    for (i, line) in BufReader::new(reader).lines().enumerate() {
+        let n = i + 1;
+        let line =
+            line.map_err(|e| err(n, format!("cannot read (truncated or corrupt file?): {e}")))?;
+        if line.starts_with('#') || line.trim().is_empty() {
+            continue;
+        }
+        if !header_seen {
+            let names: Vec<&str> = line.split(',').map(str::trim).collect();
+            for (k, want) in COLUMNS.iter().enumerate() {
+                if names.get(k) != Some(want) {
+                    return Err(err(
+                        n,
+                        format!(
+                            "column {} should be {want:?}, found {:?}",
+                            k + 1,
+                            names.get(k)
+                        ),
+                    ));
+                }
+            }
+            header_seen = true;
+            continue;
+        }
+        fields.clear();
+        for (k, f) in line.split(',').enumerate() {
+            let v: f64 = f.trim().parse().map_err(|_| {
+                err(
+                    n,
+                    format!(
+                        "column {:?}: {f:?} is not a number",
+                        COLUMNS.get(k).unwrap_or(&"?")
+                    ),
+                )
+            })?;
+            fields.push(v);
+        }
+        if fields.len() != COLUMNS.len() {
+            return Err(err(
+                n,
+                format!("{} fields, expected {}", fields.len(), COLUMNS.len()),
+            ));
+        }
+        let f = &fields;
+        for (k, v) in f.iter().enumerate().take(10) {
+            if !v.is_finite() {
+                return Err(err(n, format!("column {:?} is not finite", COLUMNS[k])));
+            }
+        }
+        if trial.t_s.last().is_some_and(|&t| f[0] <= t) {
+            return Err(err(n, format!("time {} does not increase", f[0])));
+        }
+        trial.t_s.push(f[0]);
+        trial.gyro_radps.push(Vector3::new(f[1], f[2], f[3]));
+        trial.accel_mps2.push(Vector3::new(f[4], f[5], f[6]));
+        trial.mag_ut.push(Vector3::new(f[7], f[8], f[9]));
+        let q = Quaternion::new(f[10], f[11], f[12], f[13]);
+        trial.reference.push(
+            q.coords
+                .iter()
+                .all(|v| v.is_finite())
+                .then(|| UnitQuaternion::from_quaternion(q)),
+        );
+        trial.movement.push(f[17] != 0.0);
+    }
+    if !header_seen {
+        return Err(err(0, "empty file: no header".into()));
+    }
+    if trial.is_empty() {
+        return Err(err(0, "no samples".into()));
+    }
+    Ok(trial)
+}
+
+/// The benchmark's errors, degrees.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Scores {
+    pub inclination_rmse_deg: f64,
+    pub heading_rmse_deg: f64,
+    pub total_rmse_deg: f64,
+    pub samples: usize,
+}
+
+/// Errors of one estimate against one reference (both world_from_imu), degrees:
+/// (total, heading, inclination) of `q_err = q_est ⊗ q_ref⁻¹`.
+pub fn errors_deg(est: &UnitQuaternion<f64>, reference: &UnitQuaternion<f64>) -> (f64, f64, f64) {
+    let e = est * reference.inverse();
+    let (w, z) = (e.w, e.k);
+    let total = 2.0 * w.abs().min(1.0).acos();
+    let heading = 2.0 * (z / w).abs().atan();
+    let inclination = 2.0 * (w * w + z * z).sqrt().min(1.0).acos();
+    (
+        total.to_degrees(),
+        heading.to_degrees(),
+        inclination.to_degrees(),
+    )
+}
+
+/// Scores `estimates` (one per sample) against the trial's reference.
+pub fn score(trial: &Trial, estimates: &[UnitQuaternion<f64>]) -> Scores {
+    let (mut t, mut h, mut i, mut n) = (0.0, 0.0, 0.0, 0usize);
+    for (k, est) in estimates.iter().enumerate().take(trial.len()) {
+        let (Some(r), true) = (trial.reference[k], trial.movement[k]) else {
+            continue;
+        };
+        let (et, eh, ei) = errors_deg(est, &r);
+        t += et * et;
+        h += eh * eh;
+        i += ei * ei;
+        n += 1;
+    }
+    let rms = |s: f64| (s / n.max(1) as f64).sqrt();
+    Scores {
+        inclination_rmse_deg: rms(i),
+        heading_rmse_deg: rms(h),
+        total_rmse_deg: rms(t),
+        samples: n,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Write;
+
+    fn header() -> String {
+        format!("# test\n{}\n", COLUMNS.join(","))
+    }
+
+    fn row(t: f64) -> String {
+        format!("{t},0,0,0,0,0,9.81,20,0,-40,1,0,0,0,0,0,0,1\n")
+    }
+
+    fn write(name: &str, text: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("qs-broad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn a_well_formed_file_is_read() {
+        let p = write("ok.csv", &(header() + &row(0.0) + &row(0.0035)));
+        let t = read(&p).unwrap();
+        assert_eq!(t.len(), 2);
+        assert!(t.reference[0].is_some());
+    }
+
+    #[test]
+    fn errors_name_the_file_the_line_and_the_problem() {
+        let cases = [
+            (
+                "missing.csv",
+                header().replace(",movement", "") + &row(0.0),
+                2,
+                "movement",
+            ),
+            (
+                "nonmono.csv",
+                header() + &row(1.0) + &row(0.5),
+                4,
+                "does not increase",
+            ),
+            (
+                "nan.csv",
+                header() + &row(0.0).replacen(",0,0,0,", ",nan,0,0,", 1),
+                3,
+                "not finite",
+            ),
+            (
+                "text.csv",
+                header() + &row(0.0).replace("9.81", "x"),
+                3,
+                "not a number",
+            ),
+            ("empty.csv", String::new(), 0, "empty"),
+        ];
+        for (name, text, line, problem) in cases {
+            let p = write(name, &text);
+            let e = read(&p).unwrap_err();
+            assert_eq!(e.line, line, "{name}: {e}");
+            assert!(e.problem.contains(problem), "{name}: {e}");
+            assert!(e.to_string().contains(name));
+        }
+    }
+
+    #[test]
+    fn a_truncated_gzip_is_an_error_not_a_short_trial() {
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+        let mut text = header();
+        for k in 0..2000 {
+            text += &row(k as f64 * 0.0035);
+        }
+        gz.write_all(text.as_bytes()).unwrap();
+        let bytes = gz.finish().unwrap();
+        let dir = std::env::temp_dir().join(format!("qs-broad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("cut.csv.gz");
+        std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
+        let e = read(&p).unwrap_err();
+        assert!(e.problem.contains("truncated"), "{e}");
+    }
+
+    #[test]
+    fn the_metric_separates_heading_from_inclination() {
+        let r = UnitQuaternion::identity();
+        let yawed = UnitQuaternion::from_euler_angles(0.0, 0.0, 0.1);
+        let (t, h, i) = errors_deg(&yawed, &r);
+        assert!(i < 1e-9 && (h - 0.1f64.to_degrees()).abs() < 1e-9 && (t - h).abs() < 1e-9);
+        let tilted = UnitQuaternion::from_euler_angles(0.05, 0.0, 0.0);
+        let (_, h, i) = errors_deg(&tilted, &r);
+        assert!(h < 1e-9 && (i - 0.05f64.to_degrees()).abs() < 1e-9);
+    }
+}
+
+/// Settings of the 6D orientation estimate on recorded data (one set for every trial).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OrientationOptions {
+    pub filter: quadstate_ekf::FilterParams,
+    /// A hand-held or table-top IMU does not travel: zero velocity with this 1σ, m/s.
+    pub zero_velocity_sigma_mps: f64,
+    /// Rest = gyro below this and |‖a‖ − g| below `rest_accel_dev_mps2` for `rest_s`.
+    pub rest_gyro_radps: f64,
+    pub rest_accel_dev_mps2: f64,
+    pub rest_s: f64,
+    /// Gravity update noise at rest, m/s² (1σ).
+    pub rest_gravity_sigma_mps2: f64,
+    /// Initial 1σ of the accelerometer bias, m/s².
+    pub accel_bias_sigma_mps2: f64,
+    /// Longest initial rest used for the alignment and the gyro bias, s.
+    pub init_max_s: f64,
+}
+
+impl Default for OrientationOptions {
+    fn default() -> Self {
+        Self {
+            filter: quadstate_ekf::FilterParams {
+                gyro_noise_radps_rthz: 0.003,
+                accel_noise_mps2_rthz: 0.006,
+                ..quadstate_ekf::FilterParams::default()
+            },
+            zero_velocity_sigma_mps: 2.0,
+            rest_gyro_radps: 0.05,
+            rest_accel_dev_mps2: 0.3,
+            rest_s: 0.2,
+            rest_gravity_sigma_mps2: 0.03,
+            accel_bias_sigma_mps2: 0.01,
+            init_max_s: 1.0,
+        }
+    }
+}
+
+/// Orientation estimate of a trial with the project's EKF (6D: gyro and accelerometer).
+/// The accelerometer enters twice: through a loose zero-velocity pseudo-measurement (tilt
+/// errors integrate into velocity, short translational accelerations average out) and as
+/// gravity direction at detected rest. The first samples at rest (up to `init_max_s`) give
+/// the initial tilt and gyro bias; heading starts at zero (inclination does not depend on it).
+pub fn estimate(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64>> {
+    use quadstate_ekf::{align_from_accel, Eskf, NominalState, Vec15, GRAVITY_MPS2};
+    let dt = trial.period_s();
+    let max_init = ((o.init_max_s / dt.max(1e-6)) as usize).clamp(1, trial.len());
+    let mut n = 0usize;
+    let (mut a_sum, mut g_sum) = (Vector3::zeros(), Vector3::zeros());
+    while n < max_init && trial.gyro_radps[n].norm() < o.rest_gyro_radps {
+        a_sum += trial.accel_mps2[n];
+        g_sum += trial.gyro_radps[n];
+        n += 1;
+    }
+    let (a0, bias) = if n == 0 {
+        (trial.accel_mps2[0], Vector3::zeros())
+    } else {
+        (a_sum / n as f64, g_sum / n as f64)
+    };
+    let x = NominalState {
+        world_from_body: align_from_accel(&a0, 0.0),
+        pos_world_m: Vector3::zeros(),
+        vel_world_mps: Vector3::zeros(),
+        gyro_bias_radps: bias,
+        accel_bias_mps2: Vector3::zeros(),
+    };
+    let mut sigma = Vec15::zeros();
+    for i in 0..3 {
+        sigma[i] = 0.02;
+        sigma[3 + i] = 1.0;
+        sigma[6 + i] = 0.1;
+        sigma[9 + i] = if n > 0 { 0.002 } else { 0.02 };
+        sigma[12 + i] = o.accel_bias_sigma_mps2;
+    }
+    let mut f = Eskf::new(o.filter, x, &sigma);
+    let mut out = Vec::with_capacity(trial.len());
+    let rest_samples = (o.rest_s / dt.max(1e-6)) as usize;
+    let mut rest_run = 0usize;
+    for k in 0..trial.len() {
+        if k > 0 {
+            let dt_k = trial.t_s[k] - trial.t_s[k - 1];
+            f.predict(&trial.gyro_radps[k], &trial.accel_mps2[k], dt_k);
+            let _ = f.update_velocity(&Vector3::zeros(), o.zero_velocity_sigma_mps);
+            // Position is not observable here; keep it from growing without bound.
+            f.x.pos_world_m = Vector3::zeros();
+            let at_rest = trial.gyro_radps[k].norm() < o.rest_gyro_radps
+                && (trial.accel_mps2[k].norm() - GRAVITY_MPS2).abs() < o.rest_accel_dev_mps2;
+            rest_run = if at_rest { rest_run + 1 } else { 0 };
+            if rest_run >= rest_samples {
+                let _ =
+                    f.update_gravity_with_sigma(&trial.accel_mps2[k], o.rest_gravity_sigma_mps2);
+            }
+        }
+        out.push(f.x.world_from_body);
+    }
+    out
+}
+
+#[cfg(test)]
+mod trial_tests {
+    use super::*;
+
+    /// Documented bound for the offline estimate of BROAD trial 02 (measured 0.39°; VQF 0.43°).
+    const TRIAL_02_INCLINATION_BOUND_DEG: f64 = 0.5;
+
+    #[test]
+    fn the_offline_estimate_of_broad_trial_02_stays_under_its_bound() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/data/broad/02_undisturbed_slow_rotation_B.csv.gz");
+        let trial = read(&path).unwrap();
+        let est = estimate(&trial, &OrientationOptions::default());
+        let s = score(&trial, &est);
+        assert!(s.samples > 10_000);
+        assert!(
+            s.inclination_rmse_deg < TRIAL_02_INCLINATION_BOUND_DEG,
+            "{s:?}"
+        );
+    }
+}

@@ -1,0 +1,10 @@
+//! Recorded data and how it is scored.
+//!
+//! Contract:
+//! - [`broad`]: reads a BROAD trial (CSV, gzip or plain) into memory; every malformed input
+//!   (missing columns, non-numeric fields, time going backwards, an empty or truncated file)
+//!   is a [`broad::ReadError`] naming the file, the line and the problem.
+//! - [`broad::score`]: the benchmark's own metric (inclination, heading, total RMSE over the
+//!   movement samples with a valid reference).
+
+pub mod broad;
