@@ -56,8 +56,21 @@ pub fn run_scenario(
         return exit_code::CONFIG;
     }
     let (mut pitch, mut height, mut pos) = (Rms::default(), Rms::default(), Rms::default());
+    // CoM apex of each flight (both pairs off the ground, vertical speed crossing zero).
+    let (mut apex_sum, mut apexes, mut prev_vz) = (0.0f64, 0u64, 0.0f64);
+    let (mut speed_sum, mut speed_n) = (0.0f64, 0u64);
     let started = std::time::Instant::now();
     let summary = run(scenario, &cfg, duration_s, |s| {
+        let vz = s.truth.vel_world_mps[2];
+        if prev_vz > 0.0 && vz <= 0.0 && s.truth.contact == [0, 0] {
+            apex_sum += s.truth.pos_world_m[2];
+            apexes += 1;
+        }
+        prev_vz = vz;
+        if s.gait_mode == quadstate_gait::Mode::Bound {
+            speed_sum += s.truth.vel_world_mps[0];
+            speed_n += 1;
+        }
         let Some(e) = s.estimate.filter(|e| e.flags & estimate_flags::VALID != 0) else {
             return;
         };
@@ -75,6 +88,8 @@ pub fn run_scenario(
         "seed": cfg.scenario.seed,
         "duration_s": duration_s,
         "strides": summary.strides,
+        "mean_apex_m": apex_sum / apexes.max(1) as f64,
+        "mean_speed_mps": speed_sum / speed_n.max(1) as f64,
         "falls": summary.falls,
         "pitch_rmse_deg": pitch.rms(),
         "pitch_mae_deg": pitch.mae(),
