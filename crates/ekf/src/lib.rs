@@ -387,13 +387,24 @@ impl Eskf {
 
     /// Stance-leg update: the foot is on the ground (z = 0) and does not move (x, z velocity).
     pub fn update_stance_leg(&mut self, leg: &StanceLeg) -> Result<f64, UpdateError> {
+        let (predicted, h) = self.stance_leg_model(leg);
+        // Measured: the foot on the ground (z = 0) and at rest (x, z velocity 0).
+        let r = -predicted;
+        let sh = self.params.leg_height_sigma_m * self.params.leg_height_sigma_m;
+        let sv = self.params.leg_vel_sigma_mps * self.params.leg_vel_sigma_mps;
+        let rn = SMatrix::<f64, 3, 3>::from_diagonal(&Vector3::new(sh, sv, sv));
+        self.update(&r, &h, &rn, self.params.gate_chi2_3)
+    }
+
+    /// The stance-leg measurement model at the current state: the predicted stance-foot
+    /// height and x, z velocity (world frame), and its Jacobian with respect to the error
+    /// state.
+    pub fn stance_leg_model(&self, leg: &StanceLeg) -> (Vector3<f64>, SMatrix<f64, 3, 15>) {
         let rot = self.x.world_from_body.to_rotation_matrix().into_inner();
         let r_foot_b = leg.hip_body_m + leg.leg_body();
-        let w = self.last_gyro_body_radps;
-        let u = w.cross(&r_foot_b) + leg.leg_body_rate();
+        let u = self.last_gyro_body_radps.cross(&r_foot_b) + leg.leg_body_rate();
         let foot_z = self.x.pos_world_m.z + (rot * r_foot_b).z;
         let foot_v = self.x.vel_world_mps + rot * u;
-        let r = SVector::<f64, 3>::new(-foot_z, -foot_v.x, -foot_v.z);
         let mut h = SMatrix::<f64, 3, 15>::zeros();
         // Height row: ∂/∂δp_z = 1, ∂/∂δθ = −e_zᵀ R [r]×.
         h[(0, POS + 2)] = 1.0;
@@ -411,10 +422,7 @@ impl Eskf {
                 h[(row, BG + j)] = hvbg[(axis, j)];
             }
         }
-        let sh = self.params.leg_height_sigma_m * self.params.leg_height_sigma_m;
-        let sv = self.params.leg_vel_sigma_mps * self.params.leg_vel_sigma_mps;
-        let rn = SMatrix::<f64, 3, 3>::from_diagonal(&Vector3::new(sh, sv, sv));
-        self.update(&r, &h, &rn, self.params.gate_chi2_3)
+        (Vector3::new(foot_z, foot_v.x, foot_v.z), h)
     }
 
     /// Velocity update (world frame), e.g. a zero-velocity pseudo-measurement for a body
@@ -454,16 +462,22 @@ impl Eskf {
         accel_mps2: &Vector3<f64>,
         sigma: f64,
     ) -> Result<f64, UpdateError> {
+        let (predicted, h) = self.gravity_model();
+        let r = accel_mps2 - predicted;
+        let rn = Matrix3::identity() * (sigma * sigma);
+        self.update(&r, &h, &rn, self.params.gate_chi2_3)
+    }
+
+    /// The accelerometer-at-rest model: the predicted specific force (gravity seen in the
+    /// body frame plus the bias) and its Jacobian with respect to the error state.
+    pub fn gravity_model(&self) -> (Vector3<f64>, SMatrix<f64, 3, 15>) {
         let rot = self.x.world_from_body.to_rotation_matrix().into_inner();
         let up_body = rot.transpose() * Vector3::new(0.0, 0.0, GRAVITY_MPS2);
-        let predicted = up_body + self.x.accel_bias_mps2;
-        let r = accel_mps2 - predicted;
         let mut h = SMatrix::<f64, 3, 15>::zeros();
         h.fixed_view_mut::<3, 3>(0, TH).copy_from(&skew(&up_body));
         h.fixed_view_mut::<3, 3>(0, BA)
             .copy_from(&Matrix3::identity());
-        let rn = Matrix3::identity() * (sigma * sigma);
-        self.update(&r, &h, &rn, self.params.gate_chi2_3)
+        (up_body + self.x.accel_bias_mps2, h)
     }
 
     /// 1σ of the error state (square root of P's diagonal).

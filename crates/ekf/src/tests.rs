@@ -60,19 +60,14 @@ fn some_state() -> NominalState {
 #[test]
 fn the_gravity_update_jacobian_matches_finite_differences() {
     let x = some_state();
-    let predicted = |s: &NominalState| {
-        let rot = s.world_from_body.to_rotation_matrix().into_inner();
-        rot.transpose() * Vector3::new(0.0, 0.0, GRAVITY_MPS2) + s.accel_bias_mps2
-    };
-    let numeric = numeric_jacobian(&x, predicted);
-    // Recover the analytic H by running the update machinery's construction.
-    let rot = x.world_from_body.to_rotation_matrix().into_inner();
-    let up_body = rot.transpose() * Vector3::new(0.0, 0.0, GRAVITY_MPS2);
-    let mut h = SMatrix::<f64, 3, 15>::zeros();
-    h.fixed_view_mut::<3, 3>(0, TH).copy_from(&skew(&up_body));
-    h.fixed_view_mut::<3, 3>(0, BA)
-        .copy_from(&Matrix3::identity());
-    assert!((numeric - h).abs().max() < 1e-6, "{numeric} vs {h}");
+    let model_at =
+        |s: &NominalState| Eskf::new(FilterParams::default(), *s, &sigma0()).gravity_model();
+    let numeric = numeric_jacobian(&x, |s| model_at(s).0);
+    let (_, analytic) = model_at(&x);
+    assert!(
+        (numeric - analytic).abs().max() < 1e-6,
+        "{numeric} vs {analytic}"
+    );
 }
 
 #[test]
@@ -86,38 +81,19 @@ fn the_stance_leg_jacobian_matches_finite_differences() {
         length_rate_mps: 0.2,
     };
     let gyro_meas = Vector3::new(0.1, 1.5, -0.2);
-    let predicted = |s: &NominalState| {
-        let rot = s.world_from_body.to_rotation_matrix().into_inner();
-        let r = leg.hip_body_m + leg.leg_body();
-        let w = gyro_meas - s.gyro_bias_radps;
-        let v = s.vel_world_mps + rot * (w.cross(&r) + leg.leg_body_rate());
-        Vector3::new(s.pos_world_m.z + (rot * r).z, v.x, v.z)
+    // The filter's own model, evaluated at perturbed states (the body rate it uses is the
+    // measured rate minus the perturbed bias).
+    let model_at = |s: &NominalState| {
+        let mut f = Eskf::new(FilterParams::default(), *s, &sigma0());
+        f.last_gyro_body_radps = gyro_meas - s.gyro_bias_radps;
+        f.stance_leg_model(&leg)
     };
-    let numeric = numeric_jacobian(&x, predicted);
-    // The filter's own H: capture it through a zero-noise probe of `update_stance_leg`.
-    let mut f = Eskf::new(FilterParams::default(), x, &sigma0());
-    f.last_gyro_body_radps = gyro_meas - x.gyro_bias_radps;
-    let rot = x.world_from_body.to_rotation_matrix().into_inner();
-    let r_foot_b = leg.hip_body_m + leg.leg_body();
-    let u = f.last_gyro_body_radps.cross(&r_foot_b) + leg.leg_body_rate();
-    let mut h = SMatrix::<f64, 3, 15>::zeros();
-    h[(0, POS + 2)] = 1.0;
-    let hth = -(rot * skew(&r_foot_b));
-    for j in 0..3 {
-        h[(0, TH + j)] = hth[(2, j)];
-    }
-    let hvth = -(rot * skew(&u));
-    let hvbg = rot * skew(&r_foot_b);
-    for (row, axis) in [(1, 0), (2, 2)] {
-        h[(row, VEL + axis)] = 1.0;
-        for j in 0..3 {
-            h[(row, TH + j)] = hvth[(axis, j)];
-            h[(row, BG + j)] = hvbg[(axis, j)];
-        }
-    }
-    assert!((numeric - h).abs().max() < 1e-5, "{numeric}\nvs\n{h}");
-    // And the update itself moves the state toward consistency.
-    assert!(f.update_stance_leg(&leg).is_ok() || f.rejected == 1);
+    let numeric = numeric_jacobian(&x, |s| model_at(s).0);
+    let (_, analytic) = model_at(&x);
+    assert!(
+        (numeric - analytic).abs().max() < 1e-5,
+        "{numeric}\nvs\n{analytic}"
+    );
 }
 
 #[test]
