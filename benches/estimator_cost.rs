@@ -1,0 +1,106 @@
+//! Cost of the estimator's parts (`cargo bench --bench estimator_cost`): one prediction, one
+//! motion-capture update, one stance-leg update, one gravity update, and one whole 1 kHz cycle
+//! of the estimator process's logic (legs every cycle, motion capture every other cycle with
+//! 4 ms latency, so fused in the past and re-propagated).
+
+use criterion::{black_box, criterion_group, criterion_main, Criterion};
+use nalgebra::{UnitQuaternion, Vector3};
+use quadstate_ekf::{Eskf, FilterParams, NominalState, StanceLeg, Vec15};
+use quadstate_messages::{Header, ImuSample, LegState, MocapSample, GRAVITY_MPS2};
+use quadstate_proc_estimator::Estimator;
+
+fn filter() -> Eskf {
+    let x = NominalState {
+        world_from_body: UnitQuaternion::from_euler_angles(0.01, 0.05, 0.2),
+        pos_world_m: Vector3::new(0.3, 0.0, 0.32),
+        vel_world_mps: Vector3::new(0.5, 0.0, 0.1),
+        gyro_bias_radps: Vector3::zeros(),
+        accel_bias_mps2: Vector3::zeros(),
+    };
+    Eskf::new(FilterParams::default(), x, &Vec15::repeat(0.01))
+}
+
+fn parts(c: &mut Criterion) {
+    let gyro = Vector3::new(0.01, 0.8, -0.02);
+    let accel = Vector3::new(0.3, 0.1, 9.9);
+    c.bench_function("predict", |b| {
+        let mut f = filter();
+        b.iter(|| f.predict(black_box(&gyro), black_box(&accel), 0.001))
+    });
+    c.bench_function("mocap_update", |b| {
+        let f0 = filter();
+        let p = f0.x.pos_world_m;
+        let q = f0.x.world_from_body;
+        b.iter_batched_ref(
+            || f0.clone(),
+            |f| f.update_mocap(black_box(&p), black_box(&q)),
+            criterion::BatchSize::SmallInput,
+        )
+    });
+    let leg = StanceLeg {
+        hip_body_m: Vector3::new(-0.27, 0.0, 0.0),
+        angle_body_rad: 0.1,
+        angle_rate_body_radps: -0.5,
+        length_m: 0.31,
+        length_rate_mps: 0.1,
+    };
+    c.bench_function("stance_leg_update", |b| {
+        let f0 = filter();
+        b.iter_batched_ref(
+            || f0.clone(),
+            |f| f.update_stance_leg(black_box(&leg)),
+            criterion::BatchSize::SmallInput,
+        )
+    });
+    c.bench_function("gravity_update", |b| {
+        let f0 = filter();
+        b.iter_batched_ref(
+            || f0.clone(),
+            |f| f.update_gravity(black_box(&accel)),
+            criterion::BatchSize::SmallInput,
+        )
+    });
+}
+
+fn whole_cycle(c: &mut Criterion) {
+    let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+    let mut k = 0u64;
+    let mut step = |e: &mut Estimator| {
+        let t = 1_000_000_000 + k * 1_000_000;
+        let h = |seq| Header {
+            seq,
+            stamp_ns: t,
+            sent_ns: t,
+        };
+        if k % 2 == 0 {
+            let mut m = MocapSample {
+                header: h(k / 2 + 1),
+                pos_world_m: [0.0, 0.0, 0.32],
+                world_from_body: [1.0, 0.0, 0.0, 0.0],
+                ..Default::default()
+            };
+            m.header.stamp_ns = t - 4_000_000;
+            e.offer_mocap(m);
+        }
+        e.offer_legs(LegState {
+            header: h(k + 1),
+            length_m: [0.322; 2],
+            contact: [1, 0],
+            ..Default::default()
+        });
+        let imu = ImuSample {
+            header: h(k + 1),
+            accel_mps2: [0.0, 0.0, GRAVITY_MPS2],
+            ..Default::default()
+        };
+        k += 1;
+        black_box(e.step(&imu))
+    };
+    for _ in 0..1000 {
+        step(&mut e);
+    }
+    c.bench_function("whole_cycle_1khz", |b| b.iter(|| step(&mut e)));
+}
+
+criterion_group!(benches, parts, whole_cycle);
+criterion_main!(benches);
