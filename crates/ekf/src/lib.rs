@@ -207,24 +207,14 @@ impl Eskf {
             *(self.x.world_from_body * UnitQuaternion::from_scaled_axis(w * dt_s)).quaternion(),
         );
 
-        // Φ = I + F·dt (first order is ample at 1 kHz).
-        let mut phi = Mat15::identity();
-        let rot_w = Matrix3::identity() - skew(&w) * dt_s;
-        phi.fixed_view_mut::<3, 3>(TH, TH).copy_from(&rot_w);
-        phi.fixed_view_mut::<3, 3>(TH, BG)
-            .copy_from(&(-Matrix3::identity() * dt_s));
-        phi.fixed_view_mut::<3, 3>(POS, VEL)
-            .copy_from(&(Matrix3::identity() * dt_s));
-        phi.fixed_view_mut::<3, 3>(VEL, TH)
-            .copy_from(&(-r * skew(&a) * dt_s));
-        phi.fixed_view_mut::<3, 3>(VEL, BA).copy_from(&(-r * dt_s));
+        // Φ = I + F·dt (first order is ample at 1 kHz); Φ P Φᵀ by blocks, F being sparse.
+        self.p = propagate_covariance(&self.p, &skew(&w), &(-r * skew(&a)), &(-r), dt_s);
 
         let pr = &self.params;
         let qg = pr.gyro_noise_radps_rthz * pr.gyro_noise_radps_rthz * dt_s;
         let qa = pr.accel_noise_mps2_rthz * pr.accel_noise_mps2_rthz * dt_s;
         let qbg = pr.gyro_bias_walk_radps2_rthz * pr.gyro_bias_walk_radps2_rthz * dt_s;
         let qba = pr.accel_bias_walk_mps3_rthz * pr.accel_bias_walk_mps3_rthz * dt_s;
-        self.p = phi * self.p * phi.transpose();
         let qa = if accel_saturated {
             qa + pr.saturated_accel_sigma_mps2 * pr.saturated_accel_sigma_mps2 * dt_s * dt_s
         } else {
@@ -278,8 +268,9 @@ impl Eskf {
         }
         let k = pht * s_inv;
         let dx = k * r;
-        let ikh = Mat15::identity() - k * h;
-        self.p = ikh * self.p * ikh.transpose() + k * rn * k.transpose();
+        // Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, as B = P − K(HP), then B − (BHᵀ)Kᵀ.
+        let b = self.p - k * pht.transpose();
+        self.p = b - (b * h.transpose()) * k.transpose() + k * rn * k.transpose();
         self.inject(&dx);
         self.condition();
         Ok(nis)
@@ -484,6 +475,59 @@ impl Eskf {
     pub fn sigma(&self) -> Vec15 {
         Vec15::from_fn(|i, _| libm::sqrt(self.p[(i, i)]))
     }
+}
+
+/// Φ P Φᵀ for Φ = I + F·dt with the error-state F of this filter:
+/// F[θ,θ] = −[ω]×, F[θ,b_g] = −I, F[p,v] = I, F[v,θ] = `v_th` (−R[a]×), F[v,b_a] = `v_ba` (−R).
+/// Computed by 3×15 blocks instead of two dense 15×15 products.
+pub fn propagate_covariance(
+    p: &Mat15,
+    w_skew: &Matrix3<f64>,
+    v_th: &Matrix3<f64>,
+    v_ba: &Matrix3<f64>,
+    dt: f64,
+) -> Mat15 {
+    // A = Φ P = P + dt·F·P (rows of F·P from the rows of P).
+    let mut a = *p;
+    let p_th = p.fixed_rows::<3>(TH);
+    let p_v = p.fixed_rows::<3>(VEL);
+    let p_bg = p.fixed_rows::<3>(BG);
+    let p_ba = p.fixed_rows::<3>(BA);
+    let fp_th = -(w_skew * p_th) - p_bg;
+    let fp_v = v_th * p_th + v_ba * p_ba;
+    {
+        let mut view = a.fixed_rows_mut::<3>(TH);
+        view += fp_th * dt;
+    }
+    {
+        let mut view = a.fixed_rows_mut::<3>(POS);
+        view += p_v * dt;
+    }
+    {
+        let mut view = a.fixed_rows_mut::<3>(VEL);
+        view += fp_v * dt;
+    }
+    // Φ P Φᵀ = A + dt·A·Fᵀ (columns of A·Fᵀ from the columns of A).
+    let mut out = a;
+    let a_th = a.fixed_columns::<3>(TH);
+    let a_v = a.fixed_columns::<3>(VEL);
+    let a_bg = a.fixed_columns::<3>(BG);
+    let a_ba = a.fixed_columns::<3>(BA);
+    let aft_th = a_th * w_skew - a_bg; // (−[ω]×)ᵀ = [ω]×
+    let aft_v = a_th * v_th.transpose() + a_ba * v_ba.transpose();
+    {
+        let mut view = out.fixed_columns_mut::<3>(TH);
+        view += aft_th * dt;
+    }
+    {
+        let mut view = out.fixed_columns_mut::<3>(POS);
+        view += a_v * dt;
+    }
+    {
+        let mut view = out.fixed_columns_mut::<3>(VEL);
+        view += aft_v * dt;
+    }
+    out
 }
 
 /// Static alignment: attitude (roll, pitch) from the mean specific force, yaw given.

@@ -198,3 +198,58 @@ fn the_filter_tracks_the_simulated_plant_from_a_perfect_imu_and_mocap() {
     );
     assert_eq!(f.rejected, 0);
 }
+
+#[test]
+fn the_block_covariance_propagation_equals_the_dense_product() {
+    let mut seed = 7u64;
+    let mut rnd = || {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+    };
+    let m = Mat15::from_fn(|_, _| rnd());
+    let p = m * m.transpose();
+    let w = Vector3::new(rnd(), rnd(), rnd());
+    let a = Vector3::new(rnd(), rnd(), 9.8 + rnd());
+    let r = UnitQuaternion::from_euler_angles(rnd(), rnd(), rnd())
+        .to_rotation_matrix()
+        .into_inner();
+    let dt = 0.001;
+    let mut phi = Mat15::identity();
+    phi.fixed_view_mut::<3, 3>(TH, TH)
+        .copy_from(&(Matrix3::identity() - skew(&w) * dt));
+    phi.fixed_view_mut::<3, 3>(TH, BG)
+        .copy_from(&(-Matrix3::identity() * dt));
+    phi.fixed_view_mut::<3, 3>(POS, VEL)
+        .copy_from(&(Matrix3::identity() * dt));
+    phi.fixed_view_mut::<3, 3>(VEL, TH)
+        .copy_from(&(-r * skew(&a) * dt));
+    phi.fixed_view_mut::<3, 3>(VEL, BA).copy_from(&(-r * dt));
+    let dense = phi * p * phi.transpose();
+    let blocks = propagate_covariance(&p, &skew(&w), &(-r * skew(&a)), &(-r), dt);
+    assert!(
+        (dense - blocks).abs().max() < 1e-12,
+        "{}",
+        (dense - blocks).abs().max()
+    );
+}
+
+#[test]
+fn the_update_is_the_joseph_form() {
+    let mut f = Eskf::new(FilterParams::default(), some_state(), &sigma0());
+    let p0 = f.p;
+    let mut h = SMatrix::<f64, 3, 15>::zeros();
+    h.fixed_view_mut::<3, 3>(0, POS)
+        .copy_from(&Matrix3::identity());
+    h[(1, TH)] = 0.3;
+    let rn = Matrix3::identity() * 1e-4;
+    let r = Vector3::new(0.001, -0.002, 0.0005);
+    f.update(&r, &h, &rn, f64::INFINITY).unwrap();
+    let s = h * p0 * h.transpose() + rn;
+    let k = p0 * h.transpose() * s.try_inverse().unwrap();
+    let ikh = Mat15::identity() - k * h;
+    let joseph = ikh * p0 * ikh.transpose() + k * rn * k.transpose();
+    let sym = (joseph + joseph.transpose()) * 0.5;
+    assert!((f.p - sym).abs().max() < 1e-12);
+}
