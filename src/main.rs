@@ -53,9 +53,13 @@ enum Command {
 
 #[derive(clap::Args, Debug, Clone)]
 struct EstimateArgs {
-    /// Recorded data: a BROAD trial (`shared/data/broad/*.csv.gz`).
+    /// Recorded data: a log of `quadstate sim --out`, or a BROAD trial
+    /// (`shared/data/broad/*.csv.gz`).
     #[arg(long)]
     input: PathBuf,
+    /// Configuration (the estimator's settings) for logs.
+    #[arg(long, default_value = "config/sim.toml")]
+    config: PathBuf,
     /// Write the estimate (t_s, qw, qx, qy, qz) as CSV here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -82,6 +86,9 @@ struct SimArgs {
     /// Write the run's metrics as JSON here.
     #[arg(long)]
     metrics: Option<PathBuf>,
+    /// Write every sample of the run (sensor streams and truth) to this log.
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -154,12 +161,17 @@ fn main() -> ExitCode {
         None => up::run(&up::UpArgs::default()),
         Some(Command::Up(a)) => up::run(&a),
         Some(Command::Estimate(a)) => {
-            offline::estimate(&a.input, a.out.as_deref(), a.metrics.as_deref())
+            offline::estimate(&a.input, &a.config, a.out.as_deref(), a.metrics.as_deref())
         }
         Some(Command::Sim(a)) => match &a.scenario {
-            Some(name) => {
-                offline::run_scenario(name, &a.config, a.seed, a.duration, a.metrics.as_deref())
-            }
+            Some(name) => offline::run_scenario(
+                name,
+                &a.config,
+                a.seed,
+                a.duration,
+                a.metrics.as_deref(),
+                a.out.as_deref(),
+            ),
             None => run_role(
                 Role::Sim,
                 &RoleArgs {

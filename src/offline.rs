@@ -4,6 +4,7 @@ use std::path::Path;
 
 use quadstate_messages::estimate_flags;
 use quadstate_rt::exit_code;
+use quadstate_scenario::log::{LogWriter, Record};
 use quadstate_scenario::{run, Scenario};
 
 #[derive(Default)]
@@ -33,6 +34,7 @@ pub fn run_scenario(
     seed: Option<u64>,
     duration: Option<f64>,
     metrics: Option<&Path>,
+    out: Option<&Path>,
 ) -> i32 {
     let Some(scenario) = Scenario::from_name(name) else {
         let known: Vec<&str> = Scenario::ALL.iter().map(|s| s.name()).collect();
@@ -59,8 +61,40 @@ pub fn run_scenario(
     // CoM apex of each flight (both pairs off the ground, vertical speed crossing zero).
     let (mut apex_sum, mut apexes, mut prev_vz) = (0.0f64, 0u64, 0.0f64);
     let (mut speed_sum, mut speed_n) = (0.0f64, 0u64);
+    let mut writer = match out.map(std::fs::File::create).transpose() {
+        Ok(file) => match file
+            .map(|f| LogWriter::new(f, scenario.name(), cfg.scenario.seed))
+            .transpose()
+        {
+            Ok(w) => w,
+            Err(e) => {
+                eprintln!("quadstate sim: cannot write the log: {e}");
+                return 1;
+            }
+        },
+        Err(e) => {
+            eprintln!("quadstate sim: cannot create the log: {e}");
+            return 1;
+        }
+    };
+    let mut write_failed = None;
     let started = std::time::Instant::now();
     let summary = run(scenario, &cfg, duration_s, |s| {
+        if let Some(w) = writer.as_mut() {
+            // In delivery order: what the estimator takes before the IMU sample of this step.
+            let mut records = Vec::with_capacity(4);
+            if let Some(m) = s.mocap {
+                records.push(Record::Mocap(m));
+            }
+            records.push(Record::Legs(s.legs));
+            records.push(Record::Imu(s.imu));
+            records.push(Record::Truth(s.truth));
+            for r in &records {
+                if let Err(e) = w.write(r) {
+                    write_failed.get_or_insert(e);
+                }
+            }
+        }
         let vz = s.truth.vel_world_mps[2];
         if prev_vz > 0.0 && vz <= 0.0 && s.truth.contact == [0, 0] {
             apex_sum += s.truth.pos_world_m[2];
@@ -83,6 +117,15 @@ pub fn run_scenario(
         pos.add(d.norm() * 1e3);
     });
     let wall_s = started.elapsed().as_secs_f64();
+    if let Some(w) = writer {
+        if let Err(e) = w.finish() {
+            write_failed.get_or_insert(e);
+        }
+    }
+    if let Some(e) = write_failed {
+        eprintln!("quadstate sim: writing the log failed: {e}");
+        return 1;
+    }
     let json = serde_json::json!({
         "scenario": scenario.name(),
         "seed": cfg.scenario.seed,
@@ -117,8 +160,11 @@ pub fn run_scenario(
 
 /// `quadstate estimate --input TRIAL`: the 6D orientation estimate of a BROAD trial, scored
 /// with the benchmark's metric.
-pub fn estimate(input: &Path, out: Option<&Path>, metrics: Option<&Path>) -> i32 {
+pub fn estimate(input: &Path, config: &Path, out: Option<&Path>, metrics: Option<&Path>) -> i32 {
     use quadstate_assess::broad;
+    if quadstate_scenario::log::is_log(input) {
+        return estimate_log(input, config, out, metrics);
+    }
     let trial = match broad::read(input) {
         Ok(t) => t,
         Err(e) => {
@@ -149,6 +195,162 @@ pub fn estimate(input: &Path, out: Option<&Path>, metrics: Option<&Path>) -> i32
         let mut text = String::from("t_s,qw,qx,qy,qz\n");
         for (t, q) in trial.t_s.iter().zip(&est) {
             text += &format!("{t},{},{},{},{}\n", q.w, q.i, q.j, q.k);
+        }
+        if let Err(e) = std::fs::write(path, text) {
+            eprintln!("quadstate estimate: cannot write {}: {e}", path.display());
+            return 1;
+        }
+    }
+    if let Some(path) = metrics {
+        if let Err(e) = std::fs::write(
+            path,
+            serde_json::to_string_pretty(&json).unwrap_or_default(),
+        ) {
+            eprintln!("quadstate estimate: cannot write {}: {e}", path.display());
+            return 1;
+        }
+    }
+    exit_code::OK
+}
+
+/// Scores of an estimate stream against the truth of a log.
+#[derive(Default)]
+struct LogScores {
+    roll: Rms,
+    pitch: Rms,
+    yaw: Rms,
+    pos: Rms,
+    height: Rms,
+    nees_sum: f64,
+    nees_n: u64,
+}
+
+/// `quadstate estimate --input LOG`: the estimator replayed on a scenario log.
+fn estimate_log(input: &Path, config: &Path, out: Option<&Path>, metrics: Option<&Path>) -> i32 {
+    let cfg = match quadstate_config::Config::load(config) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("quadstate estimate: {e}");
+            return exit_code::CONFIG;
+        }
+    };
+    let records = match quadstate_scenario::log::read(input) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("quadstate estimate: {e}");
+            return exit_code::CONFIG;
+        }
+    };
+    let mut estimator = quadstate_proc_estimator::Estimator::new(cfg.estimator.clone());
+    let mut truths: std::collections::VecDeque<quadstate_messages::SimTruth> =
+        std::collections::VecDeque::new();
+    let mut pending: std::collections::VecDeque<quadstate_messages::StateEstimate> =
+        std::collections::VecDeque::new();
+    let mut estimates = Vec::new();
+    let mut scores = LogScores::default();
+    let mut imu_samples = 0u64;
+    let started = std::time::Instant::now();
+    let score = |e: &quadstate_messages::StateEstimate,
+                 t: &quadstate_messages::SimTruth,
+                 sc: &mut LogScores| {
+        let q_t = quadstate_sim::rotation::from_wxyz(t.world_from_body);
+        let q_e = quadstate_sim::rotation::from_wxyz(e.world_from_body);
+        let err = (q_t.inverse() * q_e).scaled_axis();
+        sc.roll.add(err.x.to_degrees());
+        sc.pitch.add(err.y.to_degrees());
+        sc.yaw.add(err.z.to_degrees());
+        let d = nalgebra::Vector3::from(e.pos_world_m) - nalgebra::Vector3::from(t.pos_world_m);
+        sc.pos.add(d.norm() * 1e3);
+        sc.height.add(d.z * 1e3);
+        // NEES of attitude and position with the published (diagonal) covariance.
+        let mut nees = 0.0;
+        for i in 0..3 {
+            nees += err[i] * err[i] / e.cov_diag[i].max(1e-30);
+            nees += d[i] * d[i] / e.cov_diag[3 + i].max(1e-30);
+        }
+        sc.nees_sum += nees;
+        sc.nees_n += 1;
+    };
+    for r in &records {
+        match r {
+            Record::Mocap(m) => estimator.offer_mocap(*m),
+            Record::Legs(l) => estimator.offer_legs(*l),
+            Record::Imu(s) => {
+                imu_samples += 1;
+                if let Some(e) = estimator.step(s) {
+                    estimates.push(e);
+                    if e.flags & estimate_flags::VALID != 0 {
+                        pending.push_back(e);
+                    }
+                }
+            }
+            Record::Truth(t) => {
+                truths.push_back(*t);
+                if truths.len() > 8 {
+                    truths.pop_front();
+                }
+            }
+        }
+        while let Some(e) = pending.front().copied() {
+            let Some(t) = truths
+                .iter()
+                .find(|t| t.header.stamp_ns.abs_diff(e.header.stamp_ns) < 600_000)
+                .copied()
+            else {
+                if truths
+                    .back()
+                    .is_some_and(|t| t.header.stamp_ns > e.header.stamp_ns + 600_000)
+                {
+                    pending.pop_front();
+                    continue;
+                }
+                break;
+            };
+            pending.pop_front();
+            score(&e, &t, &mut scores);
+        }
+    }
+    let wall_s = started.elapsed().as_secs_f64();
+    let json = serde_json::json!({
+        "input": input.display().to_string(),
+        "imu_samples": imu_samples,
+        "scored_samples": scores.pitch.n,
+        "pitch_rmse_deg": scores.pitch.rms(),
+        "roll_rmse_deg": scores.roll.rms(),
+        "yaw_rmse_deg": scores.yaw.rms(),
+        "pos_rmse_mm": scores.pos.rms(),
+        "height_rmse_mm": scores.height.rms(),
+        "pitch_mae_deg": scores.pitch.mae(),
+        "height_mae_mm": scores.height.mae(),
+        "nees_mean": scores.nees_sum / scores.nees_n.max(1) as f64,
+        "nees_note": "attitude and position (6 dof) with the diagonal of the published covariance",
+        "samples_per_s": imu_samples as f64 / wall_s,
+    });
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&json).unwrap_or_default()
+    );
+    if let Some(path) = out {
+        let mut text = String::from("stamp_ns,flags,qw,qx,qy,qz,px,py,pz,vx,vy,vz\n");
+        for e in &estimates {
+            let q = e.world_from_body;
+            let p = e.pos_world_m;
+            let v = e.vel_world_mps;
+            text += &format!(
+                "{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                e.header.stamp_ns,
+                e.flags,
+                q[0],
+                q[1],
+                q[2],
+                q[3],
+                p[0],
+                p[1],
+                p[2],
+                v[0],
+                v[1],
+                v[2]
+            );
         }
         if let Err(e) = std::fs::write(path, text) {
             eprintln!("quadstate estimate: cannot write {}: {e}", path.display());

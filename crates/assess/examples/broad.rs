@@ -10,16 +10,30 @@ fn main() {
     ];
     let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
     let mut o = quadstate_assess::broad::OrientationOptions::default();
-    if let Some(v) = env("BA") { o.accel_bias_sigma_mps2 = v; }
-    if let Some(v) = env("ZV") { o.zero_velocity_sigma_mps = v; }
-    if let Some(v) = env("RS") { o.rest_gravity_sigma_mps2 = v; }
-    if let Some(v) = env("GN") { o.filter.gyro_noise_radps_rthz = v; }
-    if let Some(v) = env("BW") { o.filter.accel_bias_walk_mps3_rthz = v; }
-    if let Some(v) = env("GW") { o.filter.gyro_bias_walk_radps2_rthz = v; }
+    if let Some(v) = env("BA") {
+        o.accel_bias_sigma_mps2 = v;
+    }
+    if let Some(v) = env("ZV") {
+        o.zero_velocity_sigma_mps = v;
+    }
+    if let Some(v) = env("RS") {
+        o.rest_gravity_sigma_mps2 = v;
+    }
+    if let Some(v) = env("GN") {
+        o.filter.gyro_noise_radps_rthz = v;
+    }
+    if let Some(v) = env("BW") {
+        o.filter.accel_bias_walk_mps3_rthz = v;
+    }
+    if let Some(v) = env("GW") {
+        o.filter.gyro_bias_walk_radps2_rthz = v;
+    }
     let mut sum = 0.0;
     let mut line = String::new();
     for f in files {
-        let Ok(t) = quadstate_assess::broad::read(&dir.join(f)) else { continue };
+        let Ok(t) = quadstate_assess::broad::read(&dir.join(f)) else {
+            continue;
+        };
         let s = quadstate_assess::broad::score(&t, &quadstate_assess::broad::estimate(&t, &o));
         line += &format!("{:.3} ", s.inclination_rmse_deg);
         sum += s.inclination_rmse_deg;

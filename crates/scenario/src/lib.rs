@@ -7,6 +7,8 @@
 //! for the motion-capture latency queue. The gait controller sees the estimate of the
 //! previous step (as the live controller reads the newest estimate on its own tick).
 
+pub mod log;
+
 use std::collections::VecDeque;
 
 use quadstate_config::Config;
