@@ -7,6 +7,18 @@ use quadstate_rt::exit_code;
 use quadstate_scenario::log::{LogWriter, Record};
 use quadstate_scenario::{run, Scenario};
 
+/// Writes `text` to `path` when one is given; reports a failure on stderr.
+fn write_file(path: Option<&Path>, text: &str, tool: &str) -> bool {
+    let Some(path) = path else { return true };
+    match std::fs::write(path, text) {
+        Ok(()) => true,
+        Err(e) => {
+            eprintln!("quadstate {tool}: cannot write {}: {e}", path.display());
+            false
+        }
+    }
+}
+
 #[derive(Default)]
 struct Rms {
     sum_sq: f64,
@@ -142,18 +154,10 @@ pub fn run_scenario(
         "scored_samples": pitch.n,
         "steps_per_s": summary.steps as f64 / wall_s,
     });
-    println!(
-        "{}",
-        serde_json::to_string_pretty(&json).unwrap_or_default()
-    );
-    if let Some(path) = metrics {
-        if let Err(e) = std::fs::write(
-            path,
-            serde_json::to_string_pretty(&json).unwrap_or_default(),
-        ) {
-            eprintln!("quadstate sim: cannot write {}: {e}", path.display());
-            return 1;
-        }
+    let report = serde_json::to_string_pretty(&json).unwrap_or_default();
+    println!("{report}");
+    if !write_file(metrics, &report, "sim") {
+        return 1;
     }
     exit_code::OK
 }
@@ -187,28 +191,19 @@ pub fn estimate(input: &Path, config: &Path, out: Option<&Path>, metrics: Option
         "samples_per_s": trial.len() as f64 / wall_s,
         "mode": "6D (gyro + accelerometer)",
     });
-    println!(
-        "{}",
-        serde_json::to_string_pretty(&json).unwrap_or_default()
-    );
+    let report = serde_json::to_string_pretty(&json).unwrap_or_default();
+    println!("{report}");
     if let Some(path) = out {
         let mut text = String::from("t_s,qw,qx,qy,qz\n");
         for (t, q) in trial.t_s.iter().zip(&est) {
             text += &format!("{t},{},{},{},{}\n", q.w, q.i, q.j, q.k);
         }
-        if let Err(e) = std::fs::write(path, text) {
-            eprintln!("quadstate estimate: cannot write {}: {e}", path.display());
+        if !write_file(Some(path), &text, "estimate") {
             return 1;
         }
     }
-    if let Some(path) = metrics {
-        if let Err(e) = std::fs::write(
-            path,
-            serde_json::to_string_pretty(&json).unwrap_or_default(),
-        ) {
-            eprintln!("quadstate estimate: cannot write {}: {e}", path.display());
-            return 1;
-        }
+    if !write_file(metrics, &report, "estimate") {
+        return 1;
     }
     exit_code::OK
 }
@@ -326,10 +321,8 @@ fn estimate_log(input: &Path, config: &Path, out: Option<&Path>, metrics: Option
         "nees_note": "attitude and position (6 dof) with the diagonal of the published covariance",
         "samples_per_s": imu_samples as f64 / wall_s,
     });
-    println!(
-        "{}",
-        serde_json::to_string_pretty(&json).unwrap_or_default()
-    );
+    let report = serde_json::to_string_pretty(&json).unwrap_or_default();
+    println!("{report}");
     if let Some(path) = out {
         let mut text = String::from("stamp_ns,flags,qw,qx,qy,qz,px,py,pz,vx,vy,vz\n");
         for e in &estimates {
@@ -352,19 +345,12 @@ fn estimate_log(input: &Path, config: &Path, out: Option<&Path>, metrics: Option
                 v[2]
             );
         }
-        if let Err(e) = std::fs::write(path, text) {
-            eprintln!("quadstate estimate: cannot write {}: {e}", path.display());
+        if !write_file(Some(path), &text, "estimate") {
             return 1;
         }
     }
-    if let Some(path) = metrics {
-        if let Err(e) = std::fs::write(
-            path,
-            serde_json::to_string_pretty(&json).unwrap_or_default(),
-        ) {
-            eprintln!("quadstate estimate: cannot write {}: {e}", path.display());
-            return 1;
-        }
+    if !write_file(metrics, &report, "estimate") {
+        return 1;
     }
     exit_code::OK
 }
