@@ -52,7 +52,8 @@ pub struct FilterParams {
     pub gravity_sigma_per_dev: f64,
     pub gravity_sigma_per_rate: f64,
     pub gravity_max_dev_mps2: f64,
-    /// Velocity uncertainty added per saturated accelerometer sample, m/s² (1σ).
+    /// Velocity uncertainty added per saturated accelerometer sample, m/s² (1σ): the true
+    /// specific force is unknown beyond the range; an impact can reach tens of g.
     pub saturated_accel_sigma_mps2: f64,
     /// Chi-square gate probability mass (0.999 → 99.9 %), used per measurement dimension.
     pub gate_chi2_3: f64,
@@ -71,7 +72,7 @@ impl Default for FilterParams {
             accel_noise_mps2_rthz: 0.006,
             gyro_bias_walk_radps2_rthz: 2e-5,
             accel_bias_walk_mps3_rthz: 2e-4,
-            mocap_pos_sigma_m: 0.0005,
+            mocap_pos_sigma_m: 0.003,
             mocap_att_sigma_rad: 0.003,
             leg_height_sigma_m: 0.004,
             leg_vel_sigma_mps: 0.05,
@@ -79,7 +80,7 @@ impl Default for FilterParams {
             gravity_sigma_per_dev: 4.0,
             gravity_sigma_per_rate: 2.0,
             gravity_max_dev_mps2: 1.5,
-            saturated_accel_sigma_mps2: 20.0,
+            saturated_accel_sigma_mps2: 500.0,
             gate_chi2_1: 10.83,
             gate_chi2_2: 13.82,
             gate_chi2_3: 16.27,
