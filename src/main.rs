@@ -60,6 +60,9 @@ struct EstimateArgs {
     /// Configuration (the estimator's settings) for logs.
     #[arg(long, default_value = "config/sim.toml")]
     config: PathBuf,
+    /// BROAD: also use the magnetometer for heading (9D).
+    #[arg(long)]
+    mag: bool,
     /// Write the estimate (t_s, qw, qx, qy, qz) as CSV here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -160,9 +163,13 @@ fn main() -> ExitCode {
     let code = match cli.command {
         None => up::run(&up::UpArgs::default()),
         Some(Command::Up(a)) => up::run(&a),
-        Some(Command::Estimate(a)) => {
-            offline::estimate(&a.input, &a.config, a.out.as_deref(), a.metrics.as_deref())
-        }
+        Some(Command::Estimate(a)) => offline::estimate(
+            &a.input,
+            &a.config,
+            a.mag,
+            a.out.as_deref(),
+            a.metrics.as_deref(),
+        ),
         Some(Command::Sim(a)) => match &a.scenario {
             Some(name) => offline::run_scenario(
                 name,

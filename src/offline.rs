@@ -164,7 +164,13 @@ pub fn run_scenario(
 
 /// `quadstate estimate --input TRIAL`: the 6D orientation estimate of a BROAD trial, scored
 /// with the benchmark's metric.
-pub fn estimate(input: &Path, config: &Path, out: Option<&Path>, metrics: Option<&Path>) -> i32 {
+pub fn estimate(
+    input: &Path,
+    config: &Path,
+    mag: bool,
+    out: Option<&Path>,
+    metrics: Option<&Path>,
+) -> i32 {
     use quadstate_assess::broad;
     if quadstate_scenario::log::is_log(input) {
         return estimate_log(input, config, out, metrics);
@@ -176,7 +182,10 @@ pub fn estimate(input: &Path, config: &Path, out: Option<&Path>, metrics: Option
             return exit_code::CONFIG;
         }
     };
-    let options = broad::OrientationOptions::default();
+    let options = broad::OrientationOptions {
+        magnetometer_heading_sigma_rad: mag.then_some(broad::MAGNETOMETER_HEADING_SIGMA_RAD),
+        ..broad::OrientationOptions::default()
+    };
     let started = std::time::Instant::now();
     let est = broad::estimate(&trial, &options);
     let wall_s = started.elapsed().as_secs_f64();
@@ -189,7 +198,7 @@ pub fn estimate(input: &Path, config: &Path, out: Option<&Path>, metrics: Option
         "heading_rmse_deg": s.heading_rmse_deg,
         "total_rmse_deg": s.total_rmse_deg,
         "samples_per_s": trial.len() as f64 / wall_s,
-        "mode": "6D (gyro + accelerometer)",
+        "mode": if mag { "9D (gyro + accelerometer + magnetometer heading)" } else { "6D (gyro + accelerometer)" },
     });
     let report = serde_json::to_string_pretty(&json).unwrap_or_default();
     println!("{report}");

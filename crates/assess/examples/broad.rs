@@ -28,15 +28,33 @@ fn main() {
     if let Some(v) = env("GW") {
         o.filter.gyro_bias_walk_radps2_rthz = v;
     }
+    if let Some(v) = env("MAG") {
+        o.magnetometer_heading_sigma_rad = Some(v);
+    }
+    if let Some(v) = env("GATE1") {
+        o.filter.gate_chi2_1 = v;
+    }
     let mut sum = 0.0;
     let mut line = String::new();
     for f in files {
         let Ok(t) = quadstate_assess::broad::read(&dir.join(f)) else {
             continue;
         };
-        let s = quadstate_assess::broad::score(&t, &quadstate_assess::broad::estimate(&t, &o));
-        line += &format!("{:.3} ", s.inclination_rmse_deg);
-        sum += s.inclination_rmse_deg;
+        let est = quadstate_assess::broad::estimate(&t, &o);
+        if std::env::var("DEBUG0").is_ok() {
+            if let Some(r) = t.reference[0] {
+                println!(
+                    "t0 errors {:?}",
+                    quadstate_assess::broad::errors_deg(&est[0], &r)
+                );
+            }
+        }
+        let s = quadstate_assess::broad::score(&t, &est);
+        line += &format!(
+            "{:.3}/{:.2}/{:.2} ",
+            s.inclination_rmse_deg, s.heading_rmse_deg, s.total_rmse_deg
+        );
+        sum += s.total_rmse_deg;
     }
-    println!("{line}| mean {:.3}°", sum / 4.0);
+    println!("{line}| mean total {:.3}°", sum / 4.0);
 }

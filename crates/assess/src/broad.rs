@@ -289,6 +289,10 @@ mod tests {
     }
 }
 
+/// Heading noise of the magnetometer update for 9D runs (1σ): loose, since indoor fields are
+/// disturbed; chosen on the four shared BROAD trials.
+pub const MAGNETOMETER_HEADING_SIGMA_RAD: f64 = 0.3;
+
 /// Settings of the 6D orientation estimate on recorded data (one set for every trial).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OrientationOptions {
@@ -305,6 +309,8 @@ pub struct OrientationOptions {
     pub accel_bias_sigma_mps2: f64,
     /// Longest initial rest used for the alignment and the gyro bias, s.
     pub init_max_s: f64,
+    /// 9D: heading from the magnetometer with this noise (1σ, rad); `None` = 6D.
+    pub magnetometer_heading_sigma_rad: Option<f64>,
 }
 
 impl Default for OrientationOptions {
@@ -322,6 +328,7 @@ impl Default for OrientationOptions {
             rest_gravity_sigma_mps2: 0.03,
             accel_bias_sigma_mps2: 0.01,
             init_max_s: 1.0,
+            magnetometer_heading_sigma_rad: None,
         }
     }
 }
@@ -347,8 +354,16 @@ pub fn estimate(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64
     } else {
         (a_sum / n as f64, g_sum / n as f64)
     };
+    // 9D: start with the heading that points the field's horizontal part north.
+    let tilt = align_from_accel(&a0, 0.0);
+    let yaw0 = if o.magnetometer_heading_sigma_rad.is_some() {
+        let h = tilt * trial.mag_ut[0];
+        h.x.atan2(h.y)
+    } else {
+        0.0
+    };
     let x = NominalState {
-        world_from_body: align_from_accel(&a0, 0.0),
+        world_from_body: UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw0) * tilt,
         pos_world_m: Vector3::zeros(),
         vel_world_mps: Vector3::zeros(),
         gyro_bias_radps: bias,
@@ -379,6 +394,9 @@ pub fn estimate(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64
             if rest_run >= rest_samples {
                 let _ =
                     f.update_gravity_with_sigma(&trial.accel_mps2[k], o.rest_gravity_sigma_mps2);
+            }
+            if let Some(sigma) = o.magnetometer_heading_sigma_rad {
+                let _ = f.update_heading_from_magnetometer(&trial.mag_ut[k], sigma);
             }
         }
         out.push(f.x.world_from_body);

@@ -472,6 +472,54 @@ impl Eskf {
         (up_body + self.x.accel_bias_mps2, h)
     }
 
+    /// Heading update from a magnetometer: the horizontal part of the field, seen in the world
+    /// frame, points to magnetic north (+y of an east-north-up world). Only heading is
+    /// corrected; the field's inclination and magnitude are not used, so a disturbed field can
+    /// only tilt nothing. `sigma_rad` is the heading noise (1σ).
+    pub fn update_heading_from_magnetometer(
+        &mut self,
+        mag_body: &Vector3<f64>,
+        sigma_rad: f64,
+    ) -> Result<f64, UpdateError> {
+        let (psi, h) = self
+            .magnetic_heading_model(mag_body)
+            .ok_or(UpdateError::NotApplicable)?;
+        // Use the heading information only: the Jacobian projected onto rotations about the
+        // world vertical (in the body frame, Rᵀ e_z), so the field cannot tilt the estimate.
+        let up_body = self.x.world_from_body.inverse() * Vector3::z();
+        let h_th = Vector3::new(h[(0, TH)], h[(0, TH + 1)], h[(0, TH + 2)]);
+        let h_yaw = up_body * h_th.dot(&up_body);
+        let mut h = SMatrix::<f64, 1, 15>::zeros();
+        for j in 0..3 {
+            h[(0, TH + j)] = h_yaw[j];
+        }
+        let r = SVector::<f64, 1>::new(-psi);
+        let rn = SMatrix::<f64, 1, 1>::new(sigma_rad * sigma_rad);
+        self.update(&r, &h, &rn, self.params.gate_chi2_1)
+    }
+
+    /// The magnetic heading model: the angle of the field's horizontal part from north
+    /// (`atan2(h_east, h_north)`) and its Jacobian; `None` when the field is (nearly) vertical.
+    pub fn magnetic_heading_model(
+        &self,
+        mag_body: &Vector3<f64>,
+    ) -> Option<(f64, SMatrix<f64, 1, 15>)> {
+        let rot = self.x.world_from_body.to_rotation_matrix().into_inner();
+        let h = rot * mag_body;
+        let n2 = h.x * h.x + h.y * h.y;
+        if !(n2 > 1e-6 * mag_body.norm_squared().max(1e-30)) {
+            return None;
+        }
+        let psi = libm::atan2(h.x, h.y);
+        // dh = −R [m]× δθ; dψ = (h_y dh_x − h_x dh_y) / (h_x² + h_y²).
+        let dh = -(rot * skew(mag_body));
+        let mut jac = SMatrix::<f64, 1, 15>::zeros();
+        for j in 0..3 {
+            jac[(0, TH + j)] = (h.y * dh[(0, j)] - h.x * dh[(1, j)]) / n2;
+        }
+        Some((psi, jac))
+    }
+
     /// 1σ of the error state (square root of P's diagonal).
     pub fn sigma(&self) -> Vec15 {
         Vec15::from_fn(|i, _| libm::sqrt(self.p[(i, i)]))

@@ -253,3 +253,20 @@ fn the_update_is_the_joseph_form() {
     let sym = (joseph + joseph.transpose()) * 0.5;
     assert!((f.p - sym).abs().max() < 1e-12);
 }
+
+#[test]
+fn the_magnetic_heading_jacobian_matches_finite_differences() {
+    let x = some_state();
+    let mag = Vector3::new(20.0, 5.0, -40.0);
+    let model_at = |s: &NominalState| {
+        Eskf::new(FilterParams::default(), *s, &sigma0())
+            .magnetic_heading_model(&mag)
+            .unwrap()
+    };
+    let numeric = numeric_jacobian(&x, |s| SVector::<f64, 1>::new(model_at(s).0));
+    let (_, analytic) = model_at(&x);
+    assert!(
+        (numeric - analytic).abs().max() < 1e-6,
+        "{numeric} vs {analytic}"
+    );
+}
