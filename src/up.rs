@@ -129,8 +129,7 @@ pub fn run(args: &UpArgs) -> i32 {
             let _ = quadstate_bus::remove_namespace_leftovers(&ns);
         }
     }
-    let code = supervise(args, &config, &ns, &shutdown);
-    code
+    supervise(args, &config, &ns, &shutdown)
 }
 
 fn supervise(

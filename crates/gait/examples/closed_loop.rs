@@ -92,7 +92,6 @@ fn main() {
             attitude_kd_nms_per_rad: g("AKD").unwrap_or(0.0),
             torque_limit_nm: g("LIM").unwrap_or(40.0),
             speed_gain_s: g("KV").unwrap_or(base.speed_gain_s),
-            foot_toward_com: g("BETA").unwrap_or(0.0),
             hop_height_m: g("HOP").unwrap_or(base.hop_height_m),
             attitude_kp_nm_per_rad: g("AKP").unwrap_or(base.attitude_kp_nm_per_rad),
             foot_offset_max_m: g("FMAX").unwrap_or(base.foot_offset_max_m),

@@ -61,8 +61,6 @@ pub struct GaitParams {
     pub brake_m: f64,
     /// Stance hip torque per m/s of speed error, N·m·s/m.
     pub speed_torque_gain_nms_per_m: f64,
-    /// Fraction of the way from the hip toward the CoM that foot placement is measured from.
-    pub foot_toward_com: f64,
     /// Half the hip separation (d), m.
     pub hip_half_separation_m: f64,
     /// A pitch beyond this, or a CoM below `fall_height_m`, is a fall: the controller goes
@@ -100,7 +98,6 @@ impl Default for GaitParams {
             speed_torque_gain_nms_per_m: 40.0,
             brake_band_m: 0.02,
             brake_m: 0.04,
-            foot_toward_com: 0.0,
             hip_half_separation_m: 0.27,
             fall_pitch_rad: 0.6,
             fall_height_m: 0.2,
@@ -327,15 +324,8 @@ impl Controller {
             + self.p.speed_gain_s * speed_err
             + self.p.speed_integral_gain * self.speed_error_integral_m;
         let x_foot = x_foot.clamp(-self.p.foot_offset_max_m, self.p.foot_offset_max_m);
-        // Touchdown angle per pair: the foot lands `x_foot` ahead of a point between its hip
-        // and the CoM (`foot_toward_com` of the way); with the stance attitude servo cancelling
-        // the leg's pitching moment, the ground force points at the CoM, so the CoM is the
-        // neutral reference.
-        let touchdown_world = |i: usize| {
-            let side = if i == 1 { 1.0 } else { -1.0 };
-            let x = x_foot - side * self.p.foot_toward_com * self.p.hip_half_separation_m;
-            -(x / l0).clamp(-0.9, 0.9).asin()
-        };
+        // Touchdown angle: the foot lands `x_foot` ahead of its hip.
+        let touchdown_world = -(x_foot / l0).clamp(-0.9, 0.9).asin();
         let mut out = [LegOutput::default(); 2];
         for i in 0..2 {
             let l = &legs[i];
@@ -389,7 +379,7 @@ impl Controller {
                 } else {
                     -self.p.retract_m
                 };
-                o.angle_target_body_rad = touchdown_world(i) - fb.pitch_rad;
+                o.angle_target_body_rad = touchdown_world - fb.pitch_rad;
             }
         }
         out

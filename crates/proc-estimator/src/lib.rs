@@ -381,10 +381,6 @@ impl Estimator {
         })
     }
 
-    pub fn last_imu_stamp_ns(&self) -> Option<u64> {
-        self.last_imu.map(|s| s.header.stamp_ns)
-    }
-
     pub fn gate_rejections(&self) -> u64 {
         self.filter.as_ref().map_or(0, |f| f.rejected)
     }
@@ -501,7 +497,7 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             last_published = Some(e);
         }
         h.cycles += 1;
-        if health.due(publish_or_now(&clock), h.flags) {
+        if health.due(clock.now_ns(), h.flags) {
             let (e2e, compute) = monitor.take_window();
             h.flags = health_flags::RUNNING;
             h.rejected_inputs = est.rejected_inputs;
@@ -519,10 +515,6 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
         }
     }
     Ok(())
-}
-
-fn publish_or_now(clock: &MonotonicClock) -> u64 {
-    clock.now_ns()
 }
 
 #[cfg(test)]

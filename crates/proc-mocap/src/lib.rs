@@ -159,13 +159,9 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
 mod tests {
     use super::*;
 
-    #[test]
-    fn the_pipeline_recovers_the_pose_through_a_tilted_camera() {
-        let calib = CameraCalibration {
-            world_from_camera: UnitQuaternion::from_euler_angles(0.0, 0.053, 0.0),
-            camera_origin_world_m: Vector3::new(0.1, -0.2, 0.0),
-        };
-        let model: Vec<_> = [
+    /// The default configuration's marker model.
+    fn model() -> Vec<Vector3<f64>> {
+        [
             [0.25, 0.05, 0.05],
             [-0.25, 0.05, 0.05],
             [0.0, -0.08, 0.06],
@@ -173,7 +169,16 @@ mod tests {
         ]
         .iter()
         .map(|m| Vector3::from(*m))
-        .collect();
+        .collect()
+    }
+
+    #[test]
+    fn the_pipeline_recovers_the_pose_through_a_tilted_camera() {
+        let calib = CameraCalibration {
+            world_from_camera: UnitQuaternion::from_euler_angles(0.0, 0.053, 0.0),
+            camera_origin_world_m: Vector3::new(0.1, -0.2, 0.0),
+        };
+        let model = model();
         let q = UnitQuaternion::from_euler_angles(0.01, 0.12, -0.02);
         let p = Vector3::new(0.7, 0.0, 0.33);
         let frame = MarkerFrame {
@@ -193,15 +198,7 @@ mod tests {
             world_from_camera: UnitQuaternion::identity(),
             camera_origin_world_m: Vector3::zeros(),
         };
-        let model: Vec<_> = [
-            [0.25, 0.05, 0.05],
-            [-0.25, 0.05, 0.05],
-            [0.0, -0.08, 0.06],
-            [0.1, 0.0, 0.12],
-        ]
-        .iter()
-        .map(|m| Vector3::from(*m))
-        .collect();
+        let model = model();
         let mut markers: Vec<_> = model
             .iter()
             .map(|m| Some(m + Vector3::new(0.0, 0.0, 0.3)))

@@ -180,9 +180,6 @@ pub struct Plant {
     wobble: [Wobble; 3], // lateral, roll, yaw
     fallen: bool,
     falls: u64,
-    /// Energy injected by the actuators and lost to damping is not tracked; this is only the
-    /// mechanical energy of the current state.
-    _private: (),
 }
 
 const G: f64 = quadstate_messages::GRAVITY_MPS2;
@@ -228,7 +225,6 @@ impl Plant {
             wobble,
             fallen: false,
             falls: 0,
-            _private: (),
         }
     }
 
