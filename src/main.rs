@@ -3,6 +3,7 @@
 //! - `quadstate` (no arguments) = `quadstate up --config config/sim.toml`.
 //! - `quadstate up [--config FILE] [--duration SECS] [--summary FILE.json]` launches the
 //!   process set, supervises it, prints a status line per second and a summary at the end.
+//! - `quadstate bench [--quick] [--json FILE] [--out DIR]`: latency and cost benchmarks.
 //! - `quadstate <role> --config FILE` runs one process (`sim`, `imu`, `mocap`, `estimator`,
 //!   `gait`); started as `quadstate-<role>` (argv[0]) it runs that role too, which is how `up`
 //!   spawns them so `ps`/`pgrep` show the roles by name.
@@ -10,6 +11,7 @@
 //! Exit codes (every process): 0 clean stop, 2 bad config or arguments, 3 bus set-up failed,
 //! 4 hardware did not answer, 70 deadline contract broken; `up` exits 1 when a child died.
 
+mod bench;
 mod offline;
 mod up;
 
@@ -41,6 +43,9 @@ enum Command {
     /// Run the simulated robot process; with `--scenario`, run a named scenario offline (no
     /// processes: plant, sensors, estimator and gait controller on simulated time).
     Sim(SimArgs),
+    /// Latency and cost benchmarks: bus hops against raw iceoryx2, UDP and Unix sockets; the
+    /// estimator's cycle by part; the real process set end to end.
+    Bench(bench::BenchArgs),
     /// Run the IMU reader process.
     Imu(RoleArgs),
     /// Run the motion-capture receiver process.
@@ -186,6 +191,7 @@ fn main() -> ExitCode {
                 },
             ),
         },
+        Some(Command::Bench(a)) => bench::run(&a),
         Some(Command::Imu(a)) => run_role(Role::Imu, &a),
         Some(Command::Mocap(a)) => run_role(Role::Mocap, &a),
         Some(Command::Estimator(a)) => run_role(Role::Estimator, &a),

@@ -155,6 +155,12 @@ pub mod topics {
     /// Event service the simulator notifies after each `sim/truth` sample (sim sources wake on it).
     pub const SIM_TRUTH_EVENT: &str = "sim/truth/event";
 
+    /// Ping and pong of `quadstate bench`'s hop measurement (our own samples, our QoS).
+    pub const BENCH_PING: Topic<ImuSample> = Topic::new("bench/ping", QOS_STREAM);
+    pub const BENCH_PONG: Topic<ImuSample> = Topic::new("bench/pong", QOS_STREAM);
+    pub const BENCH_PING_EVENT: &str = "bench/ping/event";
+    pub const BENCH_PONG_EVENT: &str = "bench/pong/event";
+
     /// `health/<role>`.
     pub const fn health(role: Role) -> Topic<Health> {
         let name = match role {

@@ -5,7 +5,10 @@
 //!   (the order and refusal rules of `quadstate-rt`), and waits for `imu` by spinning or on
 //!   `imu/event` (`estimator.wait`).
 //! - One `estimate` per IMU sample, stamped with the IMU sample's time of validity; its
-//!   `sent_ns` is the publish time, so end-to-end latency = `sent_ns − stamp_ns`.
+//!   `sent_ns` is the publish time, so end-to-end latency = `sent_ns − stamp_ns`. The
+//!   estimate is the prediction with that sample; the cycle's updates (gravity, legs, motion
+//!   capture) run after it is published and reach the next estimate, so the IMU → estimate
+//!   path holds only the prediction (offline runs do the same, in the same order).
 //! - Motion capture is fused at its own time stamp: the residual is formed against the state
 //!   of that time (a short history), then applied now. Stance legs give the foot-on-ground and
 //!   foot-at-rest updates; the accelerometer gives gravity direction near rest.
@@ -72,23 +75,31 @@ pub struct Estimator {
     pub rejected_inputs: u64,
     pub seq_gaps: u64,
     reset_pending: bool,
+    pending: Option<PendingCorrection>,
+    /// Gate rejections already reported in an estimate's flags.
+    rejections_reported: u64,
 }
 
 /// Consecutive gated motion-capture frames that trigger a position reset.
 const RESET_AFTER_REJECTIONS: u32 = 24;
 
-/// Prediction and the per-cycle updates (gravity, stance legs) of one IMU sample.
-fn cycle(
-    f: &mut Eskf,
-    cfg: &quadstate_config::EstimatorSection,
-    imu: &ImuSample,
-    dt_s: f64,
-    legs: Option<&LegState>,
-) {
+/// The prediction of one IMU sample.
+fn predict(f: &mut Eskf, imu: &ImuSample, dt_s: f64) {
     let gyro = Vector3::from(imu.gyro_radps);
     let accel = Vector3::from(imu.accel_mps2);
     let saturated = imu.flags & quadstate_messages::imu_flags::SATURATED != 0;
     f.predict_with(&gyro, &accel, dt_s, saturated);
+}
+
+/// The per-cycle updates of one IMU sample: gravity direction, stance legs.
+fn correct(
+    f: &mut Eskf,
+    cfg: &quadstate_config::EstimatorSection,
+    imu: &ImuSample,
+    legs: Option<&LegState>,
+) {
+    let accel = Vector3::from(imu.accel_mps2);
+    let saturated = imu.flags & quadstate_messages::imu_flags::SATURATED != 0;
     if !saturated {
         let _ = f.update_gravity(&accel);
     }
@@ -109,6 +120,27 @@ fn cycle(
     }
 }
 
+/// Prediction and the per-cycle updates of one IMU sample.
+fn cycle(
+    f: &mut Eskf,
+    cfg: &quadstate_config::EstimatorSection,
+    imu: &ImuSample,
+    dt_s: f64,
+    legs: Option<&LegState>,
+) {
+    predict(f, imu, dt_s);
+    correct(f, cfg, imu, legs);
+}
+
+/// The corrections of the last predicted cycle, still to be applied.
+#[derive(Clone, Copy)]
+struct PendingCorrection {
+    stamp_ns: u64,
+    dt_s: f64,
+    imu: ImuSample,
+    legs: Option<LegState>,
+}
+
 impl Estimator {
     pub fn new(cfg: quadstate_config::EstimatorSection) -> Self {
         Self {
@@ -127,6 +159,8 @@ impl Estimator {
             rejected_inputs: 0,
             seq_gaps: 0,
             reset_pending: false,
+            pending: None,
+            rejections_reported: 0,
         }
     }
 
@@ -168,6 +202,8 @@ impl Estimator {
         if self.filter.is_none() {
             return;
         }
+        // The current cycle belongs in the history before anything is fused in the past.
+        self.correct();
         let (att, pos) = self.fuse_mocap(&m);
         let gated = |r: &Result<f64, UpdateError>| matches!(r, Err(UpdateError::Gated { .. }));
         self.mocap_att_rejections_in_row = if gated(&att) {
@@ -262,8 +298,43 @@ impl Estimator {
         (now_ns.saturating_sub(stamp_ns) as f64) < limit_ms * 1e6
     }
 
-    /// One IMU sample in; the estimate out (`None` when the sample was rejected).
+    /// One IMU sample in; the estimate out (`None` when the sample was rejected). Same as
+    /// [`Estimator::predict_estimate`] then [`Estimator::correct`]: the estimate is the
+    /// prediction, the cycle's updates reach the next one (as in the process).
     pub fn step(&mut self, s: &ImuSample) -> Option<StateEstimate> {
+        let e = self.predict_estimate(s);
+        self.correct();
+        e
+    }
+
+    /// Applies the updates of the last predicted cycle (gravity direction, stance legs) and
+    /// keeps the cycle in the history. The process calls it after publishing the estimate, so
+    /// the updates' cost is off the IMU → estimate path.
+    pub fn correct(&mut self) {
+        let Some(p) = self.pending.take() else {
+            return;
+        };
+        let Some(f) = self.filter.as_mut() else {
+            return;
+        };
+        correct(f, &self.cfg, &p.imu, p.legs.as_ref());
+        if self.history.is_full() {
+            self.history.pop_front();
+        }
+        let _ = self.history.push_back(Cycle {
+            stamp_ns: p.stamp_ns,
+            dt_s: p.dt_s,
+            imu: p.imu,
+            legs: p.legs,
+            after: f.clone(),
+        });
+    }
+
+    /// The latency-critical half of a cycle: checks the sample, predicts, and returns the
+    /// estimate; [`Estimator::correct`] does the rest.
+    pub fn predict_estimate(&mut self, s: &ImuSample) -> Option<StateEstimate> {
+        // A caller that skipped `correct` still gets every update, in order.
+        self.correct();
         if !self.imu_ok(s) {
             return None;
         }
@@ -341,22 +412,19 @@ impl Estimator {
             flags |= ef::RESET;
         }
         let dt_s = gap_ns as f64 * 1e-9;
-        let rejected_before = f.rejected;
         let legs = if legs_fresh { self.latest_legs } else { None };
-        cycle(f, &self.cfg, s, dt_s, legs.as_ref());
-        if f.rejected > rejected_before {
-            flags |= ef::MEAS_REJECTED;
-        }
-        if self.history.is_full() {
-            self.history.pop_front();
-        }
-        let _ = self.history.push_back(Cycle {
+        predict(f, s, dt_s);
+        self.pending = Some(PendingCorrection {
             stamp_ns: now,
             dt_s,
             imu: *s,
             legs,
-            after: f.clone(),
         });
+        // Rejections since the last estimate (updates of the previous cycle, motion capture).
+        if f.rejected > self.rejections_reported {
+            flags |= ef::MEAS_REJECTED;
+            self.rejections_reported = f.rejected;
+        }
         let sigma2 = f.p.diagonal();
         let x = f.x;
         Some(StateEstimate {
@@ -481,13 +549,10 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
         last_rx_ns = rx_ns;
         consecutive_misses = 0;
         monitor.imu_received(rx_ns);
-        while let Ok(Some(m)) = mocap_sub.receive() {
-            est.offer_mocap(m);
-        }
         while let Ok(Some(l)) = legs_sub.receive() {
             est.offer_legs(l);
         }
-        if let Some(mut e) = est.step(&s) {
+        if let Some(mut e) = est.predict_estimate(&s) {
             e.compute_ns = (clock.now_ns() - rx_ns) as u32;
             if est_pub.publish_now(e, || clock.now_ns()).is_ok() {
                 h.published += 1;
@@ -495,6 +560,13 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             let publish_ns = clock.now_ns();
             monitor.cycle(s.header.stamp_ns, rx_ns, publish_ns);
             last_published = Some(e);
+        }
+        // The updates are applied after the estimate is out: the IMU → estimate path holds
+        // only the prediction. Motion capture, fused in the past, re-runs the cycles since the
+        // frame's stamp (tens of µs). Both corrections reach the next cycle's estimate.
+        est.correct();
+        while let Ok(Some(m)) = mocap_sub.receive() {
+            est.offer_mocap(m);
         }
         h.cycles += 1;
         if health.due(clock.now_ns(), h.flags) {

@@ -93,6 +93,7 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
         };
         let cmd = LegCommand {
             header,
+            estimate_stamp_ns: usable.map_or(0, |e| e.header.stamp_ns),
             hip_torque_nm: out.map(|o| o.hip_torque_nm),
             angle_target_body_rad: out.map(|o| o.angle_target_body_rad),
             rest_length_offset_m: out.map(|o| o.rest_length_offset_m),
