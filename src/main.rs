@@ -116,6 +116,10 @@ fn run_role(role: Role, args: &RoleArgs) -> i32 {
             return exit_code::CONFIG;
         }
     };
+    if role != Role::Estimator && config.estimator.exclusive_core {
+        // Keep off the estimator's core; with a single core there is nowhere else to go.
+        let _ = quadstate_rt::avoid_core(config.estimator.core);
+    }
     let shutdown = match Shutdown::install() {
         Ok(s) => s,
         Err(e) => {

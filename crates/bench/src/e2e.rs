@@ -216,8 +216,14 @@ fn probe(ns: &Namespace, c: &E2eConfig, log: &Path) -> Result<Probe, E2eError> {
             let _ = out
                 .stamp_to_received
                 .record(now.saturating_sub(e.header.stamp_ns).max(1));
-            // The reader's send time of that sample, if the probe saw it.
-            let (seq, sent) = imu_sent[(e.imu_seq as usize) % RING];
+            // The reader's send time of that sample (it may have landed after the last drain).
+            let slot = (e.imu_seq as usize) % RING;
+            if imu_sent[slot].0 != e.imu_seq {
+                while let Ok(Some(s)) = imu.receive() {
+                    imu_sent[(s.header.seq as usize) % RING] = (s.header.seq, s.header.sent_ns);
+                }
+            }
+            let (seq, sent) = imu_sent[slot];
             if seq == e.imu_seq && sent > 0 {
                 let _ = out
                     .reader_to_received

@@ -143,6 +143,9 @@ impl Default for MocapSection {
 pub struct EstimatorSection {
     /// Core the estimator loop is pinned to.
     pub core: usize,
+    /// The other processes of the set (and `quadstate up`) keep off `core`, so nothing
+    /// time-shares the estimator's core with it (when the machine has another core).
+    pub exclusive_core: bool,
     /// "spin" or "event".
     pub wait: String,
     /// SCHED_FIFO priority 1..=99; 0 keeps the default scheduler.
@@ -173,6 +176,7 @@ impl Default for EstimatorSection {
     fn default() -> Self {
         Self {
             core: 1,
+            exclusive_core: true,
             wait: "spin".into(),
             fifo_priority: 0,
             lock_memory: false,

@@ -80,6 +80,11 @@ pub struct Estimator {
     rejections_reported: u64,
 }
 
+/// IMU silence after which the estimator sweeps the namespace's dead nodes, ns.
+const SWEEP_AFTER_SILENCE_NS: u64 = 10_000_000;
+/// At most one sweep per this long, ns.
+const SWEEP_EVERY_NS: u64 = 100_000_000;
+
 /// Consecutive gated motion-capture frames that trigger a position reset.
 const RESET_AFTER_REJECTIONS: u32 = 24;
 
@@ -496,6 +501,7 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     let mut last_rx_ns = clock.now_ns();
     let mut last_published: Option<StateEstimate> = None;
     let mut stale_published_at = 0u64;
+    let mut last_sweep_ns = 0u64;
     while !shutdown.requested() {
         let sample = match imu_sub.receive() {
             Ok(s) => s,
@@ -509,7 +515,6 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             if monitor.check_imu_deadline(now) {
                 consecutive_misses += 1;
                 h.deadline_misses = monitor.deadline_misses;
-                h.dead_nodes_swept += bus.sweep_dead_nodes();
                 if es.max_consecutive_misses > 0 && consecutive_misses >= es.max_consecutive_misses
                 {
                     return Err(ExitError::deadline(format!(
@@ -519,6 +524,12 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             }
             // IMU silent: keep publishing the last state, flagged, every input deadline.
             let silent_ns = now.saturating_sub(last_rx_ns);
+            // A sweep walks the namespace's files (≈0.1–1 ms): only for a real silence, not
+            // for a late sample, and not more than every SWEEP_EVERY_NS.
+            if silent_ns > SWEEP_AFTER_SILENCE_NS && now - last_sweep_ns > SWEEP_EVERY_NS {
+                h.dead_nodes_swept += bus.sweep_dead_nodes();
+                last_sweep_ns = now;
+            }
             if silent_ns > monitor.limits().imu_deadline_ns
                 && now - stale_published_at > monitor.limits().imu_deadline_ns
             {

@@ -211,6 +211,29 @@ pub fn available_cores() -> Vec<usize> {
         .collect()
 }
 
+/// Restricts the calling thread (and the threads it starts later) to every available core
+/// but `core`; returns the cores kept. With no other core it changes nothing and says so.
+pub fn avoid_core(core: usize) -> Result<Vec<usize>, String> {
+    let keep: Vec<usize> = available_cores().into_iter().filter(|c| *c != core).collect();
+    if keep.is_empty() {
+        return Err(format!("core {core} is the only core: nothing to move to"));
+    }
+    // SAFETY: a zeroed cpu_set_t is the empty set; CPU_SET stays in bounds for ids below
+    // CPU_SETSIZE, which `keep` (ids the kernel reported) respects.
+    let rc = unsafe {
+        let mut set: libc::cpu_set_t = core::mem::zeroed();
+        for c in &keep {
+            libc::CPU_SET(*c, &mut set);
+        }
+        libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set)
+    };
+    if rc == 0 {
+        Ok(keep)
+    } else {
+        Err(std::io::Error::last_os_error().to_string())
+    }
+}
+
 /// What to apply to the real-time thread.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RtRequest {
@@ -325,6 +348,23 @@ pub fn set_process_name(name: &str) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_thread_that_avoids_a_core_runs_on_every_other_core_only() {
+        let cores = available_cores();
+        let handle = std::thread::spawn(move || {
+            let r = avoid_core(cores[0]);
+            (r, available_cores())
+        });
+        let (r, now) = handle.join().unwrap();
+        let cores = available_cores();
+        if cores.len() > 1 {
+            assert_eq!(r.unwrap(), cores[1..].to_vec());
+            assert_eq!(now, cores[1..].to_vec());
+        } else {
+            assert!(r.is_err());
+        }
+    }
 
     #[test]
     fn a_periodic_schedule_advances_by_exactly_one_period_per_cycle() {
