@@ -546,6 +546,23 @@ impl<P: Debug + ZeroCopySend + Copy + Stamped + 'static> Pub<P> {
         Ok(self.seq)
     }
 
+    /// Sends `value` with its header exactly as given (`seq`, `stamp_ns`, `sent_ns`): for
+    /// replaying recorded samples and for fault injection. Never blocks.
+    pub fn publish_as_is(&mut self, value: P) -> Result<(), SendError> {
+        let sample = self.publisher.loan_uninit().map_err(|e| SendError::Loan {
+            service: self.name,
+            detail: format!("{e:?}"),
+        })?;
+        sample
+            .write_payload(value)
+            .send()
+            .map(|_| ())
+            .map_err(|e| SendError::Send {
+                service: self.name,
+                detail: format!("{e:?}"),
+            })
+    }
+
     pub fn last_seq(&self) -> u64 {
         self.seq
     }

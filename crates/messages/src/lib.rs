@@ -240,12 +240,14 @@ pub mod health_flags {
 /// Health of one process, 10 Hz and on every change.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("quadstate.Health.v1")]
+#[type_name("quadstate.Health.v2")]
 pub struct Health {
     pub header: Header,
     /// `Role as u8`.
     pub role: u8,
-    pub _pad: [u8; 3],
+    /// The reason of the latest rejected input: a [`reject_reason`] index + 1 (0: none yet).
+    pub last_reject_reason: u8,
+    pub _pad: [u8; 2],
     /// Bits of [`health_flags`].
     pub flags: u32,
     /// Main-loop cycles since start.
@@ -266,6 +268,67 @@ pub struct Health {
     pub latency_ns: [u64; 4],
     /// Cycle/compute-time percentiles over the last report window, ns: p50, p99, p999, max.
     pub compute_ns: [u64; 4],
+    /// Rejected inputs since start, by [`reject_reason`]; they sum to `rejected_inputs`.
+    pub rejected_by_reason: [u64; reject_reason::COUNT],
+}
+
+/// Why an input was rejected: the index into [`Health::rejected_by_reason`].
+pub mod reject_reason {
+    /// NaN or ±Inf in a value.
+    pub const NON_FINITE: usize = 0;
+    /// A stamp not after the previous sample's.
+    pub const STAMP_NOT_INCREASING: usize = 1;
+    /// A stamp ahead of the receiver's clock (a jump forward).
+    pub const STAMP_IN_FUTURE: usize = 2;
+    /// The sequence number of the previous sample again.
+    pub const DUPLICATE_SEQ: usize = 3;
+    /// A value outside what the sensor or the model can produce.
+    pub const OUT_OF_RANGE: usize = 4;
+    /// Rejected by the filter's chi-square innovation gate (an outlier: a jump, a swap).
+    pub const GATED: usize = 5;
+    /// A motion-capture rigid-body fit with too large a residual, or too few markers.
+    pub const BAD_FIT: usize = 6;
+    /// Undecodable: a receive error, a malformed packet or record.
+    pub const MALFORMED: usize = 7;
+    pub const COUNT: usize = 8;
+    pub const NAMES: [&str; COUNT] = [
+        "non_finite",
+        "stamp_not_increasing",
+        "stamp_in_future",
+        "duplicate_seq",
+        "out_of_range",
+        "gated",
+        "bad_fit",
+        "malformed",
+    ];
+}
+
+/// Counts rejected inputs by reason (what a process puts in its [`Health`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Rejections {
+    pub by_reason: [u64; reject_reason::COUNT],
+    /// Last reason + 1 (0: none).
+    pub last: u8,
+}
+
+impl Rejections {
+    pub fn count(&mut self, reason: usize) {
+        if let Some(c) = self.by_reason.get_mut(reason) {
+            *c += 1;
+            self.last = reason as u8 + 1;
+        }
+    }
+
+    pub fn total(&self) -> u64 {
+        self.by_reason.iter().sum()
+    }
+
+    /// Copies the counts into a health sample.
+    pub fn fill(&self, h: &mut Health) {
+        h.rejected_inputs = self.total();
+        h.rejected_by_reason = self.by_reason;
+        h.last_reject_reason = self.last;
+    }
 }
 
 /// Ground-truth of the simulated robot (sim only).
@@ -303,7 +366,7 @@ const _: () = assert!(core::mem::size_of::<MocapSample>() == 24 + 8 + 24 + 32 + 
 const _: () = assert!(core::mem::size_of::<LegState>() == 24 + 5 * 16 + 8);
 const _: () = assert!(core::mem::size_of::<LegCommand>() == 24 + 8 + 3 * 16 + 8);
 const _: () = assert!(core::mem::size_of::<StateEstimate>() == 24 + 32 + 5 * 24 + 120 + 24 + 16);
-const _: () = assert!(core::mem::size_of::<Health>() == 24 + 8 + 6 * 8 + 32 + 32 + 32);
+const _: () = assert!(core::mem::size_of::<Health>() == 24 + 8 + 6 * 8 + 32 + 32 + 32 + 64);
 const _: () = assert!(core::mem::size_of::<SimTruth>() == 24 + 32 + 4 * 24 + 8 + 32 + 4 * 16 + 8);
 const _: () = assert!(core::mem::align_of::<ImuSample>() == 8);
 const _: () = assert!(core::mem::align_of::<StateEstimate>() == 8);

@@ -26,8 +26,8 @@ use quadstate_bus::{topics, Bus, Listen, Sub};
 use quadstate_config::Config;
 use quadstate_ekf::{align_from_accel, Eskf, NominalState, StanceLeg, UpdateError, Vec15};
 use quadstate_messages::{
-    estimate_flags as ef, health_flags, Header, Health, ImuSample, LegState, MocapSample, Role,
-    StateEstimate,
+    estimate_flags as ef, health_flags, reject_reason as reason, Header, Health, ImuSample,
+    LegState, MocapSample, Rejections, Role, StateEstimate,
 };
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::monitor::DeadlineLimits;
@@ -72,13 +72,21 @@ pub struct Estimator {
     /// Motion-capture positions rejected in a row (the reset trigger).
     mocap_rejections_in_row: u32,
     mocap_att_rejections_in_row: u32,
-    pub rejected_inputs: u64,
+    /// Rejected inputs by reason (what `health/estimator` reports).
+    pub rejections: Rejections,
     pub seq_gaps: u64,
+    /// IMU sources that restarted (sequence numbers starting over with later stamps).
+    pub imu_restarts: u64,
+    /// IMU samples flagged saturated (used with inflated noise, not rejected).
+    pub saturated_samples: u64,
     reset_pending: bool,
     pending: Option<PendingCorrection>,
     /// Gate rejections already reported in an estimate's flags.
     rejections_reported: u64,
 }
+
+/// A sample stamped further ahead of the estimator's clock than this is rejected, ns.
+const FUTURE_TOLERANCE_NS: u64 = 2_000_000;
 
 /// IMU silence after which the estimator sweeps the namespace's dead nodes, ns.
 const SWEEP_AFTER_SILENCE_NS: u64 = 10_000_000;
@@ -161,33 +169,62 @@ impl Estimator {
             resets: 0,
             mocap_rejections_in_row: 0,
             mocap_att_rejections_in_row: 0,
-            rejected_inputs: 0,
+            rejections: Rejections::default(),
             seq_gaps: 0,
+            imu_restarts: 0,
+            saturated_samples: 0,
             reset_pending: false,
             pending: None,
             rejections_reported: 0,
         }
     }
 
-    fn imu_ok(&mut self, s: &ImuSample) -> bool {
+    /// Inputs rejected since start.
+    pub fn rejected_inputs(&self) -> u64 {
+        self.rejections.total()
+    }
+
+    /// Counts an input the caller rejected (e.g. a stamp ahead of the process's clock).
+    pub fn reject(&mut self, reason: usize) {
+        self.rejections.count(reason);
+    }
+
+    fn imu_check(&mut self, s: &ImuSample) -> Result<(), usize> {
         let finite = s
             .gyro_radps
             .iter()
             .chain(&s.accel_mps2)
+            .chain(core::iter::once(&s.temperature_c))
             .all(|v| v.is_finite());
-        let ordered = self
-            .last_imu
-            .is_none_or(|l| s.header.stamp_ns > l.header.stamp_ns && s.header.seq > l.header.seq);
-        if !(finite && ordered) {
-            self.rejected_inputs += 1;
-            return false;
+        if !finite {
+            return Err(reason::NON_FINITE);
         }
-        if let Some(l) = self.last_imu {
-            if s.header.seq > l.header.seq + 1 + self.cfg.seq_gap_tolerance {
-                self.seq_gaps += 1;
+        let Some(l) = self.last_imu else {
+            return Ok(());
+        };
+        if s.header.seq == l.header.seq {
+            return Err(reason::DUPLICATE_SEQ);
+        }
+        if s.header.stamp_ns <= l.header.stamp_ns {
+            return Err(reason::STAMP_NOT_INCREASING);
+        }
+        if s.header.seq < l.header.seq {
+            // Later stamps, sequence numbers from the start: a restarted reader.
+            self.imu_restarts += 1;
+        } else if s.header.seq > l.header.seq + 1 + self.cfg.seq_gap_tolerance {
+            self.seq_gaps += 1;
+        }
+        Ok(())
+    }
+
+    fn imu_ok(&mut self, s: &ImuSample) -> bool {
+        match self.imu_check(s) {
+            Ok(()) => true,
+            Err(r) => {
+                self.rejections.count(r);
+                false
             }
         }
-        true
     }
 
     pub fn offer_mocap(&mut self, m: MocapSample) {
@@ -199,8 +236,12 @@ impl Estimator {
         let newer = self
             .latest_mocap
             .is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
-        if !(finite && newer) {
-            self.rejected_inputs += 1;
+        if !finite {
+            self.rejections.count(reason::NON_FINITE);
+            return;
+        }
+        if !newer {
+            self.rejections.count(reason::STAMP_NOT_INCREASING);
             return;
         }
         self.latest_mocap = Some(m);
@@ -211,6 +252,9 @@ impl Estimator {
         self.correct();
         let (att, pos) = self.fuse_mocap(&m);
         let gated = |r: &Result<f64, UpdateError>| matches!(r, Err(UpdateError::Gated { .. }));
+        if gated(&att) || gated(&pos) {
+            self.rejections.count(reason::GATED);
+        }
         self.mocap_att_rejections_in_row = if gated(&att) {
             self.mocap_att_rejections_in_row + 1
         } else {
@@ -295,7 +339,7 @@ impl Estimator {
         if finite {
             self.latest_legs = Some(l);
         } else {
-            self.rejected_inputs += 1;
+            self.rejections.count(reason::NON_FINITE);
         }
     }
 
@@ -360,17 +404,62 @@ impl Estimator {
             flags |= ef::LEGS_STALE;
         }
         let gap_ns = self.last_imu.map_or(0, |l| now - l.header.stamp_ns);
-        // A long IMU gap invalidates the integrated state: start over from the alignment.
+        if s.flags & quadstate_messages::imu_flags::SATURATED != 0 {
+            self.saturated_samples += 1;
+        }
+        // A long IMU gap invalidates the integrated pose and velocity. With fresh motion
+        // capture: re-initialise them from it at once, keeping the biases (and their
+        // covariance), which a gap does not change. Without: start over from the alignment.
         if self.filter.is_some() && gap_ns as f64 > self.cfg.invalid_after_ms * 1e6 {
-            self.filter = None;
             self.history.clear();
-            self.init_n = 0;
-            self.init_sum_accel = Vector3::zeros();
-            self.init_sum_gyro = Vector3::zeros();
             self.resets += 1;
             flags |= ef::RESET;
+            match (self.filter.as_mut(), self.latest_mocap) {
+                (Some(f), Some(m)) if mocap_fresh => {
+                    f.x.vel_world_mps = Vector3::zeros();
+                    f.reset_attitude(&from_wxyz(m.world_from_body), 0.01);
+                    f.reset_position(&Vector3::from(m.pos_world_m), 0.005, 0.5);
+                    self.last_imu = Some(*s);
+                    return Some(self.estimate(s, flags));
+                }
+                _ => {
+                    self.filter = None;
+                    self.init_n = 0;
+                    self.init_sum_accel = Vector3::zeros();
+                    self.init_sum_gyro = Vector3::zeros();
+                }
+            }
         }
         self.last_imu = Some(*s);
+        // Started (or restarted) while the robot moves: the static alignment would be wrong and
+        // slow, so take the pose from fresh motion capture at once; the biases start at zero
+        // with their turn-on uncertainty.
+        let moving =
+            gyro.norm() > 0.3 || (accel.norm() - quadstate_messages::GRAVITY_MPS2).abs() > 3.0;
+        if let (None, true, Some(m)) = (
+            self.filter.as_ref(),
+            moving && mocap_fresh,
+            self.latest_mocap,
+        ) {
+            let x = NominalState {
+                world_from_body: from_wxyz(m.world_from_body),
+                pos_world_m: Vector3::from(m.pos_world_m),
+                vel_world_mps: Vector3::zeros(),
+                gyro_bias_radps: Vector3::zeros(),
+                accel_bias_mps2: Vector3::zeros(),
+            };
+            let mut sigma = Vec15::zeros();
+            for i in 0..3 {
+                sigma[i] = 0.01;
+                sigma[3 + i] = 0.005;
+                sigma[6 + i] = 0.5;
+                sigma[9 + i] = 0.005;
+                sigma[12 + i] = 0.1;
+            }
+            self.filter = Some(Eskf::new(self.cfg.filter.params(), x, &sigma));
+            self.history.clear();
+            return Some(self.estimate(s, flags));
+        }
         let Some(f) = self.filter.as_mut() else {
             self.init_sum_accel += accel;
             self.init_sum_gyro += gyro;
@@ -430,11 +519,28 @@ impl Estimator {
             flags |= ef::MEAS_REJECTED;
             self.rejections_reported = f.rejected;
         }
+        Some(self.estimate(s, flags))
+    }
+
+    /// The estimate of the filter as it is now, for sample `s`.
+    fn estimate(&self, s: &ImuSample, flags: u32) -> StateEstimate {
+        let Some(f) = self.filter.as_ref() else {
+            return StateEstimate {
+                header: Header {
+                    stamp_ns: s.header.stamp_ns,
+                    ..Default::default()
+                },
+                imu_seq: s.header.seq,
+                flags: flags | ef::INITIALISING,
+                resets: self.resets,
+                ..Default::default()
+            };
+        };
         let sigma2 = f.p.diagonal();
         let x = f.x;
-        Some(StateEstimate {
+        StateEstimate {
             header: Header {
-                stamp_ns: now,
+                stamp_ns: s.header.stamp_ns,
                 ..Default::default()
             },
             world_from_body: wxyz(&x.world_from_body),
@@ -451,11 +557,30 @@ impl Estimator {
             flags: flags | ef::VALID,
             resets: self.resets,
             rejected: f.rejected as u32,
-        })
+        }
     }
 
     pub fn gate_rejections(&self) -> u64 {
         self.filter.as_ref().map_or(0, |f| f.rejected)
+    }
+}
+
+/// Everything `health/estimator` reports besides the flags; takes the monitor's window.
+fn fill_health(h: &mut Health, est: &Estimator, monitor: &mut DeadlineMonitor) {
+    let (e2e, compute) = monitor.take_window();
+    est.rejections.fill(h);
+    h.deadline_misses = monitor.deadline_misses;
+    h.overruns = monitor.overruns;
+    h.counters = [
+        u64::from(est.resets),
+        est.gate_rejections(),
+        est.seq_gaps,
+        est.saturated_samples,
+    ];
+    // An empty window (the IMU silent) keeps the last figures.
+    if e2e.count > 0 {
+        h.latency_ns = e2e.as_array();
+        h.compute_ns = compute.as_array();
     }
 }
 
@@ -502,15 +627,25 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     let mut last_published: Option<StateEstimate> = None;
     let mut stale_published_at = 0u64;
     let mut last_sweep_ns = 0u64;
+    let mut held_mocap: Option<MocapSample> = None;
     while !shutdown.requested() {
         let sample = match imu_sub.receive() {
             Ok(s) => s,
             Err(_) => {
-                h.rejected_inputs += 1;
+                est.reject(reason::MALFORMED);
                 None
             }
         };
         let now = clock.now_ns();
+        // A stamp ahead of our own clock is a jump forward: fusing it would make every later,
+        // honest sample look like it went backwards.
+        let sample = match sample {
+            Some(s) if s.header.stamp_ns > now + FUTURE_TOLERANCE_NS => {
+                est.reject(reason::STAMP_IN_FUTURE);
+                None
+            }
+            other => other,
+        };
         let Some(s) = sample else {
             if monitor.check_imu_deadline(now) {
                 consecutive_misses += 1;
@@ -543,10 +678,22 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
                     stale_published_at = now;
                 }
             }
-            let flags = health_flags::RUNNING | health_flags::INPUT_STALE;
+            let flags = if silent_ns > monitor.limits().imu_deadline_ns {
+                health_flags::RUNNING | health_flags::INPUT_STALE
+            } else {
+                health_flags::RUNNING
+            };
             if health.due(now, flags) {
                 h.flags = flags;
+                fill_health(&mut h, &est, &mut monitor);
                 let _ = health.publish(h, now);
+            }
+            // Motion capture goes on while the IMU is silent: hold the newest frame, so a
+            // reader that comes back after a long gap is re-initialised from a fresh pose.
+            if silent_ns > monitor.limits().imu_deadline_ns {
+                if let Ok((Some(m), _)) = mocap_sub.latest() {
+                    held_mocap = Some(m);
+                }
             }
             match &waiter {
                 Waiter::Spin => core::hint::spin_loop(),
@@ -558,10 +705,23 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
         };
         let rx_ns = now;
         last_rx_ns = rx_ns;
+        if let Some(m) = held_mocap.take() {
+            est.offer_mocap(m);
+        }
         consecutive_misses = 0;
         monitor.imu_received(rx_ns);
-        while let Ok(Some(l)) = legs_sub.receive() {
-            est.offer_legs(l);
+        loop {
+            match legs_sub.receive() {
+                Ok(Some(l)) if l.header.stamp_ns > rx_ns + FUTURE_TOLERANCE_NS => {
+                    est.reject(reason::STAMP_IN_FUTURE)
+                }
+                Ok(Some(l)) => est.offer_legs(l),
+                Ok(None) => break,
+                Err(_) => {
+                    est.reject(reason::MALFORMED);
+                    break;
+                }
+            }
         }
         if let Some(mut e) = est.predict_estimate(&s) {
             e.compute_ns = (clock.now_ns() - rx_ns) as u32;
@@ -576,24 +736,23 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
         // only the prediction. Motion capture, fused in the past, re-runs the cycles since the
         // frame's stamp (tens of µs). Both corrections reach the next cycle's estimate.
         est.correct();
-        while let Ok(Some(m)) = mocap_sub.receive() {
-            est.offer_mocap(m);
+        loop {
+            match mocap_sub.receive() {
+                Ok(Some(m)) if m.header.stamp_ns > rx_ns + FUTURE_TOLERANCE_NS => {
+                    est.reject(reason::STAMP_IN_FUTURE)
+                }
+                Ok(Some(m)) => est.offer_mocap(m),
+                Ok(None) => break,
+                Err(_) => {
+                    est.reject(reason::MALFORMED);
+                    break;
+                }
+            }
         }
         h.cycles += 1;
-        if health.due(clock.now_ns(), h.flags) {
-            let (e2e, compute) = monitor.take_window();
+        if health.due(clock.now_ns(), health_flags::RUNNING) {
             h.flags = health_flags::RUNNING;
-            h.rejected_inputs = est.rejected_inputs;
-            h.deadline_misses = monitor.deadline_misses;
-            h.overruns = monitor.overruns;
-            h.counters = [
-                u64::from(est.resets),
-                est.gate_rejections(),
-                est.seq_gaps,
-                0,
-            ];
-            h.latency_ns = e2e.as_array();
-            h.compute_ns = compute.as_array();
+            fill_health(&mut h, &est, &mut monitor);
             let _ = health.publish(h, clock.now_ns());
         }
     }
@@ -680,9 +839,98 @@ mod tests {
         bad = imu(10_001, 1_000_000_000 + 600 * 1_000_000);
         bad.gyro_radps[1] = f64::NAN;
         assert!(e.step(&bad).is_none());
-        assert_eq!(e.rejected_inputs, 2);
+        assert_eq!(e.rejected_inputs(), 2);
+        assert_eq!(e.rejections.by_reason[reason::STAMP_NOT_INCREASING], 1);
+        assert_eq!(e.rejections.by_reason[reason::NON_FINITE], 1);
+        assert_eq!(e.rejections.last, reason::NON_FINITE as u8 + 1);
         let est = feed(&mut e, 601, 50).unwrap();
         assert!(est.is_valid());
         assert!(from_wxyz(est.world_from_body).angle() < 1e-3);
+    }
+
+    #[test]
+    fn a_duplicate_sequence_number_is_rejected_as_such() {
+        let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+        feed(&mut e, 0, 600);
+        let dup = imu(600, 1_000_000_000 + 600 * 1_000_000);
+        assert!(e.step(&dup).is_none());
+        assert_eq!(e.rejections.by_reason[reason::DUPLICATE_SEQ], 1);
+        assert_eq!(e.rejected_inputs(), 1);
+    }
+
+    #[test]
+    fn a_restarted_reader_counting_from_one_is_accepted_without_a_reset_after_a_short_gap() {
+        let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+        feed(&mut e, 0, 600);
+        let resets = e.resets;
+        // 60 ms of silence (under invalid_after_ms), then seq 1, 2, … with later stamps.
+        let t0 = 1_000_000_000 + 660 * 1_000_000;
+        let mut last = None;
+        for k in 0..20u64 {
+            last = e.step(&imu(1 + k, t0 + k * 1_000_000));
+            assert!(
+                last.is_some(),
+                "sample {k} of the restarted reader rejected"
+            );
+        }
+        assert!(last.unwrap().is_valid());
+        assert_eq!(e.imu_restarts, 1);
+        assert_eq!(e.resets, resets, "a 60 ms gap must not re-initialise");
+        assert_eq!(e.rejected_inputs(), 0);
+    }
+
+    #[test]
+    fn a_long_gap_with_fresh_motion_capture_resets_the_pose_at_once_and_keeps_the_biases() {
+        let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+        let mut gyro_bias = [0.0; 3];
+        for k in 0..600u64 {
+            let t = 1_000_000_000 + k * 1_000_000;
+            let mut s = imu(k + 1, t);
+            s.gyro_radps = [0.002, -0.001, 0.0005];
+            if k % 2 == 0 {
+                e.offer_mocap(mocap(k / 2 + 1, t));
+            }
+            if let Some(est) = e.step(&s) {
+                gyro_bias = est.gyro_bias_radps;
+            }
+        }
+        assert!((gyro_bias[0] - 0.002).abs() < 5e-4, "{gyro_bias:?}");
+        let resets = e.resets;
+        // 300 ms without IMU (motion capture goes on), then the reader is back.
+        let t_back = 1_000_000_000 + 900 * 1_000_000;
+        e.offer_mocap(mocap(1000, t_back - 2_000_000));
+        let mut s = imu(1, t_back);
+        s.gyro_radps = [0.002, -0.001, 0.0005];
+        let est = e.step(&s).unwrap();
+        assert!(
+            est.is_valid(),
+            "not valid at the first sample after the gap"
+        );
+        assert_ne!(est.flags & ef::RESET, 0);
+        assert_eq!(e.resets, resets + 1);
+        assert!(
+            (est.gyro_bias_radps[0] - gyro_bias[0]).abs() < 1e-9,
+            "bias lost"
+        );
+        assert!((est.pos_world_m[2] - 0.32).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_start_while_moving_takes_the_pose_from_motion_capture_without_waiting_for_rest() {
+        let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+        let t = 1_000_000_000;
+        let mut m = mocap(1, t);
+        m.world_from_body = wxyz(&nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.2, 0.5));
+        e.offer_mocap(m);
+        let mut s = imu(1, t + 1_000_000);
+        s.gyro_radps = [0.0, 1.5, 0.0];
+        let est = e.step(&s).unwrap();
+        assert!(est.is_valid());
+        let q = from_wxyz(est.world_from_body);
+        assert!((q.euler_angles().1 - 0.2).abs() < 1e-6);
+        // At rest the static alignment is still used (not valid before init_samples).
+        let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+        e.offer_mocap(mocap(1, t));
+        assert!(!e.step(&imu(1, t + 1_000_000)).unwrap().is_valid());
     }
 }

@@ -77,8 +77,13 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             length_rate_mps: t.leg_length_rate_mps[i],
         });
         let now = clock.now_ns();
-        let usable =
-            latest.filter(|e| e.is_valid() && now.saturating_sub(e.header.stamp_ns) <= stale_ns);
+        // An estimate the estimator flags IMU-stale is a frozen state, not a measurement:
+        // the controller goes safe as soon as it sees one, as it does on an old or invalid one.
+        let usable = latest.filter(|e| {
+            e.is_valid()
+                && e.flags & quadstate_messages::estimate_flags::IMU_STALE == 0
+                && now.saturating_sub(e.header.stamp_ns) <= stale_ns
+        });
         let fb = usable.as_ref().map(feedback_from);
         let t_s = (t_ns - start_ns) as f64 * 1e-9;
         let out = controller.step(t_s, fb.as_ref(), &legs);

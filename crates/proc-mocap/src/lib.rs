@@ -12,7 +12,9 @@ use nalgebra::{UnitQuaternion, Vector3};
 use quadstate_bus::{topics, Bus};
 use quadstate_config::Config;
 use quadstate_markers::{fit_rigid_body, CameraCalibration};
-use quadstate_messages::{health_flags, mocap_flags, Header, Health, MocapSample, Role};
+use quadstate_messages::{
+    health_flags, mocap_flags, reject_reason, Header, Health, MocapSample, Rejections, Role,
+};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Shutdown};
 use quadstate_sim::mocap_model::{MarkerFrame, MocapModel};
@@ -104,6 +106,7 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     let mut frame_no = 0u64;
     let mut in_flight: VecDeque<(u64, u64, MarkerFrame)> = VecDeque::with_capacity(64);
     let mut h = Health::default();
+    let mut rejections = Rejections::default();
     while !shutdown.requested() {
         truth_wake.wait(Duration::from_millis(5));
         while let Ok(Some(t)) = truth_sub.receive() {
@@ -143,11 +146,13 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
                         h.published += 1;
                     }
                 }
-                Err(_) => h.rejected_inputs += 1,
+                // Too few markers seen, or a residual that betrays a swap or a reflection.
+                Err(_) => rejections.count(reject_reason::BAD_FIT),
             }
         }
         h.cycles += 1;
         h.flags = health_flags::RUNNING;
+        rejections.fill(&mut h);
         if health.due(now, h.flags) {
             let _ = health.publish(h, now);
         }

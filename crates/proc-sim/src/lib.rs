@@ -5,7 +5,9 @@
 
 use quadstate_bus::{topics, Bus};
 use quadstate_config::Config;
-use quadstate_messages::{health_flags, Health, LegCommand, Role, SimTruth};
+use quadstate_messages::{
+    health_flags, reject_reason, Health, LegCommand, Rejections, Role, SimTruth,
+};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Periodic, Shutdown};
 use quadstate_sim::rotation::wxyz;
@@ -62,6 +64,7 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     let mut periodic = Periodic::new(start_ns, period_ns);
     let mut last_ns = start_ns;
     let mut h = Health::default();
+    let mut rejections = Rejections::default();
     while !shutdown.requested() {
         let t_ns = periodic.wait(&clock);
         // After a stall the plant catches up over the whole interval (capped), so the truth's
@@ -75,7 +78,11 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
                     angle_target_body_rad: c.angle_target_body_rad[i],
                     rest_length_offset_m: c.rest_length_offset_m[i],
                 })),
-                Ok(Some(_)) | Err(_) => h.rejected_inputs += 1,
+                Ok(Some(_)) => rejections.count(reject_reason::NON_FINITE),
+                Err(_) => {
+                    rejections.count(reject_reason::MALFORMED);
+                    break;
+                }
                 Ok(None) => break,
             }
         }
@@ -88,6 +95,7 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
         h.cycles += 1;
         h.flags = health_flags::RUNNING;
         h.overruns = periodic.late_cycles();
+        rejections.fill(&mut h);
         let now = clock.now_ns();
         if health.due(now, h.flags) {
             let _ = health.publish(h, now);

@@ -214,7 +214,10 @@ pub fn available_cores() -> Vec<usize> {
 /// Restricts the calling thread (and the threads it starts later) to every available core
 /// but `core`; returns the cores kept. With no other core it changes nothing and says so.
 pub fn avoid_core(core: usize) -> Result<Vec<usize>, String> {
-    let keep: Vec<usize> = available_cores().into_iter().filter(|c| *c != core).collect();
+    let keep: Vec<usize> = available_cores()
+        .into_iter()
+        .filter(|c| *c != core)
+        .collect();
     if keep.is_empty() {
         return Err(format!("core {core} is the only core: nothing to move to"));
     }
