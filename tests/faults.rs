@@ -333,10 +333,16 @@ impl Probe {
         })
     }
 
-    fn stop(mut self) {
+    fn stop(self) {}
+}
+
+impl Drop for Probe {
+    // Also on a failed assertion: the probe's node must be gone before the set removes the
+    // namespace's files.
+    fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
         if let Some(t) = self.thread.take() {
-            t.join().unwrap();
+            let _ = t.join();
         }
     }
 }

@@ -262,7 +262,7 @@ impl Default for GaitSection {
     fn default() -> Self {
         Self {
             rate_hz: 1000.0,
-            estimate_stale_ms: 5.0,
+            estimate_stale_ms: 4.0,
             encoder_noise_rad: 0.0005,
             controller: GaitParams::default(),
         }
