@@ -130,12 +130,14 @@ fn run_role(role: Role, args: &RoleArgs) -> i32 {
             return exit_code::BUS;
         }
     };
+    // READY / WATCHDOG / STOPPING for systemd (a no-op when not started by it).
+    let link = quadstate_rt::systemd::SystemdLink::from_env();
     let result: Result<(), ExitError> = match role {
-        Role::Sim => quadstate_proc_sim::run(&config, &shutdown),
-        Role::Imu => quadstate_proc_imu::run(&config, &shutdown),
-        Role::Mocap => quadstate_proc_mocap::run(&config, &shutdown),
-        Role::Estimator => quadstate_proc_estimator::run(&config, &shutdown),
-        Role::Gait => quadstate_proc_gait::run(&config, &shutdown),
+        Role::Sim => quadstate_proc_sim::run(&config, &shutdown, &link),
+        Role::Imu => quadstate_proc_imu::run(&config, &shutdown, &link),
+        Role::Mocap => quadstate_proc_mocap::run(&config, &shutdown, &link),
+        Role::Estimator => quadstate_proc_estimator::run(&config, &shutdown, &link),
+        Role::Gait => quadstate_proc_gait::run(&config, &shutdown, &link),
     };
     match result {
         Ok(()) => exit_code::OK,

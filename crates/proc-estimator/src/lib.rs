@@ -30,6 +30,7 @@ use quadstate_messages::{
     LegState, MocapSample, Rejections, Role, StateEstimate,
 };
 use quadstate_rt::health::HealthReporter;
+use quadstate_rt::systemd::SystemdLink;
 use quadstate_rt::monitor::DeadlineLimits;
 use quadstate_rt::{
     setup_realtime, Clock, DeadlineMonitor, ExitError, MonotonicClock, RtRequest, Shutdown,
@@ -584,7 +585,11 @@ fn fill_health(h: &mut Health, est: &Estimator, monitor: &mut DeadlineMonitor) {
     }
 }
 
-pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
+pub fn run(
+    config: &Config,
+    shutdown: &Shutdown,
+    link: &SystemdLink,
+) -> Result<(), ExitError> {
     let es = &config.estimator;
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
         .map_err(|e| ExitError::config(e.to_string()))?;
@@ -628,7 +633,9 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     let mut stale_published_at = 0u64;
     let mut last_sweep_ns = 0u64;
     let mut held_mocap: Option<MocapSample> = None;
+    link.ready("estimator: ports open, loop starting");
     while !shutdown.requested() {
+        link.tick();
         let sample = match imu_sub.receive() {
             Ok(s) => s,
             Err(_) => {
@@ -756,6 +763,7 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             let _ = health.publish(h, clock.now_ns());
         }
     }
+    link.stopping();
     Ok(())
 }
 

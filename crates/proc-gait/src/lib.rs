@@ -12,6 +12,7 @@ use quadstate_messages::{
     health_flags, Header, Health, LegCommand, LegState, Role, SimTruth, StateEstimate,
 };
 use quadstate_rt::health::HealthReporter;
+use quadstate_rt::systemd::SystemdLink;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Periodic, Shutdown};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -32,7 +33,11 @@ pub fn feedback_from(e: &StateEstimate) -> BodyFeedback {
     }
 }
 
-pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
+pub fn run(
+    config: &Config,
+    shutdown: &Shutdown,
+    link: &SystemdLink,
+) -> Result<(), ExitError> {
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Gait).map_err(ExitError::bus)?;
@@ -60,7 +65,9 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     let mut h = Health::default();
     let mut safe_entries = 0u64;
     let mut was_safe = false;
+    link.ready("gait: ports open, loop starting");
     while !shutdown.requested() {
+        link.tick();
         let t_ns = periodic.wait(&clock);
         if let Ok((Some(e), _)) = est_sub.latest() {
             latest = Some(e);
@@ -127,5 +134,6 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             let _ = health.publish(h, now);
         }
     }
+    link.stopping();
     Ok(())
 }

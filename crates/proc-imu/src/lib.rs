@@ -12,6 +12,7 @@ use quadstate_messages::{
     health_flags, imu_flags, Header, Health, ImuSample, Role, SimTruth, GRAVITY_MPS2,
 };
 use quadstate_rt::health::HealthReporter;
+use quadstate_rt::systemd::SystemdLink;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Shutdown};
 use quadstate_sim::imu_model::ImuModel;
 use quadstate_sim::rotation::from_wxyz;
@@ -45,7 +46,11 @@ pub fn sample_from_truth(model: &mut ImuModel, t: &SimTruth, rate_hz: f64) -> Im
     }
 }
 
-pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
+pub fn run(
+    config: &Config,
+    shutdown: &Shutdown,
+    link: &SystemdLink,
+) -> Result<(), ExitError> {
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Imu).map_err(ExitError::bus)?;
@@ -63,7 +68,9 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     let mut h = Health::default();
     let mut n_truth = 0u64;
     let mut last_truth_ns = clock.now_ns();
+    link.ready("imu: ports open, loop starting");
     while !shutdown.requested() {
+        link.tick();
         truth_wake.wait(Duration::from_millis(5));
         while let Ok(Some(t)) = truth_sub.receive() {
             last_truth_ns = clock.now_ns();
@@ -90,5 +97,6 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             let _ = health.publish(h, now);
         }
     }
+    link.stopping();
     Ok(())
 }

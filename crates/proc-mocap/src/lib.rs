@@ -16,6 +16,7 @@ use quadstate_messages::{
     health_flags, mocap_flags, reject_reason, Header, Health, MocapSample, Rejections, Role,
 };
 use quadstate_rt::health::HealthReporter;
+use quadstate_rt::systemd::SystemdLink;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Shutdown};
 use quadstate_sim::mocap_model::{MarkerFrame, MocapModel};
 use quadstate_sim::rotation::{from_wxyz, wxyz};
@@ -80,7 +81,11 @@ pub fn calibration(config: &Config) -> CameraCalibration {
     }
 }
 
-pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
+pub fn run(
+    config: &Config,
+    shutdown: &Shutdown,
+    link: &SystemdLink,
+) -> Result<(), ExitError> {
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Mocap).map_err(ExitError::bus)?;
@@ -107,7 +112,9 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     let mut in_flight: VecDeque<(u64, u64, MarkerFrame)> = VecDeque::with_capacity(64);
     let mut h = Health::default();
     let mut rejections = Rejections::default();
+    link.ready("mocap: ports open, loop starting");
     while !shutdown.requested() {
+        link.tick();
         truth_wake.wait(Duration::from_millis(5));
         while let Ok(Some(t)) = truth_sub.receive() {
             if next_frame_ns == 0 {
@@ -157,6 +164,7 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             let _ = health.publish(h, now);
         }
     }
+    link.stopping();
     Ok(())
 }
 

@@ -9,6 +9,7 @@ use quadstate_messages::{
     health_flags, reject_reason, Health, LegCommand, Rejections, Role, SimTruth,
 };
 use quadstate_rt::health::HealthReporter;
+use quadstate_rt::systemd::SystemdLink;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Periodic, Shutdown};
 use quadstate_sim::rotation::wxyz;
 use quadstate_sim::{LegInput, Plant};
@@ -46,7 +47,11 @@ pub fn truth_sample(plant: &Plant, stamp_ns: u64) -> SimTruth {
     }
 }
 
-pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
+pub fn run(
+    config: &Config,
+    shutdown: &Shutdown,
+    link: &SystemdLink,
+) -> Result<(), ExitError> {
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Sim).map_err(ExitError::bus)?;
@@ -65,7 +70,9 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
     let mut last_ns = start_ns;
     let mut h = Health::default();
     let mut rejections = Rejections::default();
+    link.ready("sim: ports open, loop starting");
     while !shutdown.requested() {
+        link.tick();
         let t_ns = periodic.wait(&clock);
         // After a stall the plant catches up over the whole interval (capped), so the truth's
         // motion always matches its stamps; the sensors then see a gap, as they would.
@@ -101,5 +108,6 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), ExitError> {
             let _ = health.publish(h, now);
         }
     }
+    link.stopping();
     Ok(())
 }

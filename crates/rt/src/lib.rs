@@ -16,6 +16,7 @@ use std::sync::Arc;
 
 pub mod health;
 pub mod monitor;
+pub mod systemd;
 
 pub use monitor::{DeadlineMonitor, Percentiles};
 

@@ -1,0 +1,204 @@
+//! A register-level model of the ADIS16354 behind [`SpiTransport`]: the pipelined read, byte
+//! writes, SMPL_PRD-paced samples with the new-data bit (cleared when read), the
+//! error/alarm bit while DIAG_STAT has a bit set (cleared when DIAG_STAT is read), the
+//! self-test through MSC_CTRL, SENS_AVG's range. Readings are a robot at rest (1 g on +z)
+//! with a configurable rate and seeded noise. Faults to inject: a failing self-test, a stuck
+//! MISO line, failing transfers, DIAG_STAT bits.
+//!
+//! Time: [`SimulatedAdis::advance_ns`] (tests), or a clock given with
+//! [`SimulatedAdis::with_clock`] (the IMU process without hardware).
+
+use super::{reg, SpiError, SpiTransport, ERROR_ALARM, MSC_CTRL_SELF_TEST, NEW_DATA, SMPL_PRD_BASE_S};
+
+pub struct SimulatedAdis {
+    regs: [u16; 32],
+    pending: u16,
+    manual_ns: u64,
+    clock: Option<Box<dyn Fn() -> u64 + Send>>,
+    last_sample_ns: Option<u64>,
+    rng: u64,
+    rest_rate_dps: [f64; 3],
+    self_test_polls_left: u32,
+    self_test_result: u16,
+    stuck: Option<u16>,
+    fail_next: u32,
+}
+
+impl core::fmt::Debug for SimulatedAdis {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("SimulatedAdis").field("regs", &self.regs).finish()
+    }
+}
+
+const OUTPUTS: [u8; 8] = [
+    reg::SUPPLY_OUT,
+    reg::XGYRO_OUT,
+    reg::YGYRO_OUT,
+    reg::ZGYRO_OUT,
+    reg::XACCL_OUT,
+    reg::YACCL_OUT,
+    reg::ZACCL_OUT,
+    reg::XTEMP_OUT,
+];
+
+impl SimulatedAdis {
+    pub fn new(seed: u64) -> Self {
+        let mut regs = [0u16; 32];
+        regs[usize::from(reg::SMPL_PRD / 2)] = 0x0001;
+        regs[usize::from(reg::SENS_AVG / 2)] = 0x0402;
+        Self {
+            regs,
+            pending: 0,
+            manual_ns: 0,
+            clock: None,
+            last_sample_ns: None,
+            rng: seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1,
+            rest_rate_dps: [0.0; 3],
+            self_test_polls_left: 0,
+            self_test_result: 0,
+            stuck: None,
+            fail_next: 0,
+        }
+    }
+
+    /// Samples follow this clock (ns) instead of [`SimulatedAdis::advance_ns`].
+    pub fn with_clock(seed: u64, clock: Box<dyn Fn() -> u64 + Send>) -> Self {
+        let mut s = Self::new(seed);
+        s.clock = Some(clock);
+        s
+    }
+
+    pub fn advance_ns(&mut self, dt: u64) {
+        self.manual_ns += dt;
+    }
+
+    /// The angular rate the part measures, °/s.
+    pub fn set_rest_rate_dps(&mut self, rate: [f64; 3]) {
+        self.rest_rate_dps = rate;
+    }
+
+    /// Sets DIAG_STAT bits (the output words carry the error/alarm bit until it is read).
+    pub fn raise_diag(&mut self, bits: u16) {
+        self.regs[usize::from(reg::DIAG_STAT / 2)] |= bits;
+    }
+
+    /// The next self-test sets these DIAG_STAT bits.
+    pub fn fail_self_test(&mut self, bits: u16) {
+        self.self_test_result = bits;
+    }
+
+    /// MISO reads this word whatever is asked.
+    pub fn stick_miso(&mut self, word: u16) {
+        self.stuck = Some(word);
+    }
+
+    /// The next `n` transfers fail.
+    pub fn fail_transfers(&mut self, n: u32) {
+        self.fail_next = n;
+    }
+
+    fn now(&self) -> u64 {
+        self.clock.as_ref().map_or(self.manual_ns, |c| c())
+    }
+
+    fn gauss(&mut self) -> f64 {
+        // Sum of four uniforms: mean 0, variance 1/3; scaled to 1.
+        let mut s = 0.0;
+        for _ in 0..4 {
+            self.rng ^= self.rng << 13;
+            self.rng ^= self.rng >> 7;
+            self.rng ^= self.rng << 17;
+            s += (self.rng >> 11) as f64 / (1u64 << 53) as f64 - 0.5;
+        }
+        s * 3f64.sqrt()
+    }
+
+    fn gyro_lsb_dps(&self) -> f64 {
+        match (self.regs[usize::from(reg::SENS_AVG / 2)] >> 8) & 0b111 {
+            0b001 => 0.07326 / 4.0,
+            0b010 => 0.07326 / 2.0,
+            _ => 0.07326,
+        }
+    }
+
+    fn sample(&mut self) {
+        let now = self.now();
+        let n = u64::from(self.regs[usize::from(reg::SMPL_PRD / 2)] & 0x7F);
+        let period_ns = (SMPL_PRD_BASE_S * 1e9) as u64 * (n + 1);
+        if self.last_sample_ns.is_some_and(|t| now < t + period_ns) {
+            return;
+        }
+        self.last_sample_ns = Some(now);
+        let word14 = |v: f64| -> u16 { (v.round().clamp(-8191.0, 8191.0) as i16 as u16) & 0x3FFF };
+        let alarm = if self.regs[usize::from(reg::DIAG_STAT / 2)] != 0 {
+            ERROR_ALARM
+        } else {
+            0
+        };
+        let lsb = self.gyro_lsb_dps();
+        // The part clamps at its range: ±4095 LSB whatever the range.
+        let limit = (300.0 / 0.07326f64).round();
+        for i in 0..3 {
+            let rate = self.rest_rate_dps[i] + 0.05 * self.gauss();
+            let raw = (rate / lsb).clamp(-limit, limit);
+            self.regs[usize::from(reg::XGYRO_OUT / 2) + i] = word14(raw) | NEW_DATA | alarm;
+            let g = if i == 2 { 1.0 } else { 0.0 };
+            let accel_lsb = (g + 0.001 * self.gauss()) / 0.4672e-3;
+            self.regs[usize::from(reg::XACCL_OUT / 2) + i] = word14(accel_lsb) | NEW_DATA | alarm;
+        }
+        self.regs[usize::from(reg::XTEMP_OUT / 2)] = NEW_DATA | alarm;
+        self.regs[usize::from(reg::SUPPLY_OUT / 2)] = (5.0 / 2.418e-3) as u16 | NEW_DATA | alarm;
+    }
+
+    fn read_reg(&mut self, addr: u8) -> u16 {
+        let i = usize::from(addr / 2) % self.regs.len();
+        let v = self.regs[i];
+        if OUTPUTS.contains(&(addr & !1)) {
+            self.regs[i] &= !NEW_DATA;
+        } else if addr & !1 == reg::DIAG_STAT {
+            self.regs[i] = 0;
+        } else if addr & !1 == reg::MSC_CTRL && v & MSC_CTRL_SELF_TEST != 0 {
+            if self.self_test_polls_left == 0 {
+                self.regs[i] &= !MSC_CTRL_SELF_TEST;
+                self.regs[usize::from(reg::DIAG_STAT / 2)] |= self.self_test_result;
+            } else {
+                self.self_test_polls_left -= 1;
+            }
+        }
+        v
+    }
+
+    fn write_byte(&mut self, addr: u8, byte: u8) {
+        let i = usize::from(addr / 2) % self.regs.len();
+        let w = &mut self.regs[i];
+        *w = if addr & 1 == 0 {
+            (*w & 0xFF00) | u16::from(byte)
+        } else {
+            (*w & 0x00FF) | (u16::from(byte) << 8)
+        };
+        if addr & !1 == reg::MSC_CTRL && *w & MSC_CTRL_SELF_TEST != 0 {
+            self.self_test_polls_left = 2;
+        }
+    }
+}
+
+impl SpiTransport for SimulatedAdis {
+    fn transfer(&mut self, tx: &[u16], rx: &mut [u16]) -> Result<(), SpiError> {
+        if self.fail_next > 0 {
+            self.fail_next -= 1;
+            return Err(SpiError("simulated transfer failure".into()));
+        }
+        self.sample();
+        for (t, r) in tx.iter().zip(rx.iter_mut()) {
+            *r = self.stuck.unwrap_or(self.pending);
+            let addr = ((t >> 8) & 0x3F) as u8;
+            if t & 0x8000 != 0 {
+                self.write_byte(addr, (t & 0xFF) as u8);
+                self.pending = 0;
+            } else {
+                self.pending = self.read_reg(addr);
+            }
+        }
+        Ok(())
+    }
+}
