@@ -115,7 +115,10 @@ mod tests {
                 assert!(text.lines().any(|l| l.trim().starts_with("WatchdogSec=")), "{name}");
                 assert!(text.lines().any(|l| l.trim() == "Restart=on-failure"), "{name}");
             }
-            assert!(!text.contains("DynamicUser"), "{name}");
+            assert!(
+                !text.lines().any(|l| l.trim_start().starts_with("DynamicUser")),
+                "{name}"
+            );
             assert!(!text.lines().any(|l| l.trim_start().starts_with("BindsTo=")), "{name}");
         }
     }

@@ -4,6 +4,8 @@
 //! - `quadstate up [--config FILE] [--duration SECS] [--summary FILE.json]` launches the
 //!   process set, supervises it, prints a status line per second and a summary at the end.
 //! - `quadstate bench [--quick] [--json FILE] [--out DIR]`: latency and cost benchmarks.
+//! - `quadstate install --prefix DIR`: binaries, robot configuration and systemd units.
+//! - `quadstate mocap-send --to ADDR`: a test motion-capture UDP stream.
 //! - `quadstate <role> --config FILE` runs one process (`sim`, `imu`, `mocap`, `estimator`,
 //!   `gait`); started as `quadstate-<role>` (argv[0]) it runs that role too, which is how `up`
 //!   spawns them so `ps`/`pgrep` show the roles by name.
@@ -12,6 +14,8 @@
 //! 4 hardware did not answer, 70 deadline contract broken; `up` exits 1 when a child died.
 
 mod bench;
+mod install;
+mod mocap_send;
 mod offline;
 mod up;
 
@@ -46,6 +50,10 @@ enum Command {
     /// Latency and cost benchmarks: bus hops against raw iceoryx2, UDP and Unix sockets; the
     /// estimator's cycle by part; the real process set end to end.
     Bench(bench::BenchArgs),
+    /// Install the binaries, the robot configuration and the systemd units under a root.
+    Install(install::InstallArgs),
+    /// Send a test motion-capture UDP stream (packet format v1).
+    MocapSend(mocap_send::MocapSendArgs),
     /// Run the IMU reader process.
     Imu(RoleArgs),
     /// Run the motion-capture receiver process.
@@ -198,6 +206,8 @@ fn main() -> ExitCode {
             ),
         },
         Some(Command::Bench(a)) => bench::run(&a),
+        Some(Command::Install(a)) => install::run(&a),
+        Some(Command::MocapSend(a)) => mocap_send::run(&a),
         Some(Command::Imu(a)) => run_role(Role::Imu, &a),
         Some(Command::Mocap(a)) => run_role(Role::Mocap, &a),
         Some(Command::Estimator(a)) => run_role(Role::Estimator, &a),

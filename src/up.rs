@@ -139,6 +139,10 @@ fn supervise(
     shutdown: &Shutdown,
 ) -> i32 {
     let mut procs: Vec<Proc> = Vec::new();
+    // The simulated robot runs only when some input comes from it.
+    let needs_sim = config.imu.source == "sim"
+        || config.mocap.source == "sim"
+        || config.gait.legs_source == "sim";
     for role in [
         Role::Sim,
         Role::Imu,
@@ -146,6 +150,9 @@ fn supervise(
         Role::Estimator,
         Role::Gait,
     ] {
+        if role == Role::Sim && !needs_sim {
+            continue;
+        }
         match spawn(role, &args.config) {
             Ok(child) => procs.push(Proc {
                 role,

@@ -120,6 +120,12 @@ pub trait SpiTransport {
     fn transfer(&mut self, tx: &[u16], rx: &mut [u16]) -> Result<(), SpiError>;
 }
 
+impl<T: SpiTransport + ?Sized> SpiTransport for Box<T> {
+    fn transfer(&mut self, tx: &[u16], rx: &mut [u16]) -> Result<(), SpiError> {
+        (**self).transfer(tx, rx)
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum AdisError {
     #[error("SPI failed {attempts} times in a row: {detail}")]

@@ -93,8 +93,23 @@ impl Default for SimSection {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ImuSection {
+    /// "sim" (the ADIS16354 model on `sim/truth`) or "adis16354" (the part on SPI).
     pub source: String,
     pub rate_hz: f64,
+    /// adis16354: the spidev device, or "simulated" for the register-level model.
+    pub spi_device: String,
+    pub spi_speed_hz: u32,
+    /// Failed SPI transfers retried before the reader exits 4.
+    pub spi_retries: u32,
+    /// 75, 150 or 300 (SENS_AVG range).
+    pub gyro_range_dps: f64,
+    /// SENS_AVG filter: 2^n taps, n = 0 ..= 7.
+    pub filter_taps_log2: u8,
+    /// Run the self-test at start-up (MSC_CTRL).
+    pub self_test: bool,
+    /// Scale factors: gyro at ±300 °/s, accelerometer.
+    pub gyro_lsb_dps: f64,
+    pub accel_lsb_mg: f64,
 }
 
 impl Default for ImuSection {
@@ -102,6 +117,14 @@ impl Default for ImuSection {
         Self {
             source: "sim".into(),
             rate_hz: 1000.0,
+            spi_device: "/dev/spidev0.0".into(),
+            spi_speed_hz: 300_000,
+            spi_retries: 3,
+            gyro_range_dps: 300.0,
+            filter_taps_log2: 2,
+            self_test: true,
+            gyro_lsb_dps: 0.07326,
+            accel_lsb_mg: 0.4672,
         }
     }
 }
@@ -109,8 +132,17 @@ impl Default for ImuSection {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MocapSection {
+    /// "sim" (the camera model on `sim/truth`), "udp" (the marker stream, packet format v1 of
+    /// `quadstate-mocap-wire`) or "replay" (the camera system's text export).
     pub source: String,
     pub rate_hz: f64,
+    /// udp: the address to receive on.
+    pub udp_bind: String,
+    /// udp / replay: capture → delivery latency; a frame is stamped receive time − this, s.
+    pub latency_s: f64,
+    /// replay: the export file and its column map (TOML).
+    pub replay_file: String,
+    pub replay_columns: String,
     /// Marker positions in the body frame, m.
     pub markers_body_m: Vec<[f64; 3]>,
     /// Camera-to-world rotation as roll, pitch, yaw (rad).
@@ -125,6 +157,10 @@ impl Default for MocapSection {
         Self {
             source: "sim".into(),
             rate_hz: 480.0,
+            udp_bind: "0.0.0.0:7801".into(),
+            latency_s: 0.004,
+            replay_file: String::new(),
+            replay_columns: String::new(),
             markers_body_m: vec![
                 [0.25, 0.05, 0.05],
                 [-0.25, 0.05, 0.05],
@@ -250,6 +286,9 @@ impl FilterSection {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GaitSection {
+    /// Leg encoders: "sim" (the joint readings of `sim/truth`) or "none" (no leg hardware
+    /// interface: the controller holds its safe behaviour and publishes no `legs`).
+    pub legs_source: String,
     pub rate_hz: f64,
     /// An estimate older than this (or invalid) sends the controller to its safe behaviour.
     pub estimate_stale_ms: f64,
@@ -261,6 +300,7 @@ pub struct GaitSection {
 impl Default for GaitSection {
     fn default() -> Self {
         Self {
+            legs_source: "sim".into(),
             rate_hz: 1000.0,
             estimate_stale_ms: 4.0,
             encoder_noise_rad: 0.0005,
@@ -416,14 +456,25 @@ impl Config {
             "sim.mocap.frame_drop_probability",
             self.sim.mocap.frame_drop_probability,
         )?;
-        if !["sim"].contains(&self.imu.source.as_str()) {
+        if !["sim", "adis16354"].contains(&self.imu.source.as_str()) {
             return Err(err(
                 "imu.source",
                 format!(
-                    "unknown source {:?}; this build knows \"sim\"",
+                    "unknown source {:?}; this build knows \"sim\" and \"adis16354\"",
                     self.imu.source
                 ),
             ));
+        }
+        if ![75.0, 150.0, 300.0].contains(&self.imu.gyro_range_dps) {
+            return Err(err("imu.gyro_range_dps", "must be 75, 150 or 300".into()));
+        }
+        if self.imu.filter_taps_log2 > 7 {
+            return Err(err("imu.filter_taps_log2", "must be 0 ..= 7".into()));
+        }
+        positive("imu.gyro_lsb_dps", self.imu.gyro_lsb_dps)?;
+        positive("imu.accel_lsb_mg", self.imu.accel_lsb_mg)?;
+        if self.imu.source == "adis16354" && self.imu.spi_speed_hz == 0 {
+            return Err(err("imu.spi_speed_hz", "must be positive".into()));
         }
         positive("imu.rate_hz", self.imu.rate_hz)?;
         let ratio = self.sim.rate_hz / self.imu.rate_hz;
@@ -436,13 +487,38 @@ impl Config {
                 ),
             ));
         }
-        if !["sim"].contains(&self.mocap.source.as_str()) {
+        if !["sim", "udp", "replay"].contains(&self.mocap.source.as_str()) {
             return Err(err(
                 "mocap.source",
                 format!(
-                    "unknown source {:?}; this build knows \"sim\"",
+                    "unknown source {:?}; this build knows \"sim\", \"udp\" and \"replay\"",
                     self.mocap.source
                 ),
+            ));
+        }
+        non_negative("mocap.latency_s", self.mocap.latency_s)?;
+        if self.mocap.source == "udp"
+            && self.mocap.udp_bind.parse::<std::net::SocketAddr>().is_err()
+        {
+            return Err(err(
+                "mocap.udp_bind",
+                format!("{:?} is not an address:port", self.mocap.udp_bind),
+            ));
+        }
+        if self.mocap.source == "replay" {
+            for (k, v) in [
+                ("mocap.replay_file", &self.mocap.replay_file),
+                ("mocap.replay_columns", &self.mocap.replay_columns),
+            ] {
+                if !Path::new(v).is_file() {
+                    return Err(err(k, format!("{v:?} is not a readable file")));
+                }
+            }
+        }
+        if !["sim", "none"].contains(&self.gait.legs_source.as_str()) {
+            return Err(err(
+                "gait.legs_source",
+                format!("unknown source {:?}: \"sim\" or \"none\"", self.gait.legs_source),
             ));
         }
         positive("mocap.rate_hz", self.mocap.rate_hz)?;

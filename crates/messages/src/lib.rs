@@ -235,6 +235,8 @@ pub mod health_flags {
     pub const SAFE_MODE: u32 = 1 << 2;
     /// The deadline contract is being broken.
     pub const DEADLINE_TROUBLE: u32 = 1 << 3;
+    /// The hardware reports a fault (IMU: a DIAG_STAT fault bit; the word is in the counters).
+    pub const HARDWARE_FAULT: u32 = 1 << 4;
 }
 
 /// Health of one process, 10 Hz and on every change.

@@ -1,7 +1,8 @@
 //! `quadstate-gait`: the gait controller process. Every `gait.rate_hz` tick (absolute
 //! deadlines) it takes the newest `estimate` and the leg encoders (sim: the joint readings of
 //! `sim/truth` plus encoder noise), runs the bounding law of `quadstate-gait`, and publishes
-//! `command` and `legs`. An estimate older than `gait.estimate_stale_ms` or not flagged valid
+//! `command` and `legs`. With `gait.legs_source = "none"` (no leg hardware interface) it
+//! only holds the safe behaviour. An estimate older than `gait.estimate_stale_ms` or not flagged valid
 //! sends the controller to its safe behaviour, reported in `health/gait` (`SAFE_MODE`).
 
 use nalgebra::UnitQuaternion;
@@ -75,7 +76,29 @@ pub fn run(
         if let Ok((Some(t), _)) = truth_sub.latest() {
             truth = Some(t);
         }
-        let Some(t) = truth else { continue };
+        let Some(t) = truth else {
+            if config.gait.legs_source == "none" {
+                // No leg hardware interface: hold the safe behaviour (zero torque, legs at
+                // rest length under the hips) and say so; no `legs`.
+                let cmd = LegCommand {
+                    header: Header {
+                        stamp_ns: t_ns,
+                        ..Default::default()
+                    },
+                    estimate_stamp_ns: 0,
+                    safe_mode: 1,
+                    ..Default::default()
+                };
+                let _ = cmd_pub.publish_now(cmd, || clock.now_ns());
+                h.cycles += 1;
+                h.flags = health_flags::RUNNING | health_flags::SAFE_MODE;
+                let now = clock.now_ns();
+                if health.due(now, h.flags) {
+                    let _ = health.publish(h, now);
+                }
+            }
+            continue;
+        };
         let legs = [0, 1].map(|i| LegReading {
             contact: t.contact[i] != 0,
             angle_body_rad: t.leg_angle_body_rad[i] + encoder.sample(&mut rng),

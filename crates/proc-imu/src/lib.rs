@@ -1,4 +1,5 @@
-//! `quadstate-imu`: the IMU reader. Source `sim`: wakes on `sim/truth/event`, applies the
+//! `quadstate-imu`: the IMU reader. Source `adis16354`: the part on Linux spidev (or its
+//! register-level model), see `run_adis`. Source `sim`: wakes on `sim/truth/event`, applies the
 //! ADIS16354 model to each `sim/truth` sample (decimated to `imu.rate_hz`), publishes `imu`
 //! stamped at the sample's time of validity (truth time + sampling jitter) and notifies
 //! `imu/event` (the estimator's event mode). Reports `health/imu`.
@@ -13,7 +14,7 @@ use quadstate_messages::{
 };
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::systemd::SystemdLink;
-use quadstate_rt::{Clock, ExitError, MonotonicClock, Shutdown};
+use quadstate_rt::{Clock, ExitError, MonotonicClock, Periodic, Shutdown};
 use quadstate_sim::imu_model::ImuModel;
 use quadstate_sim::rotation::from_wxyz;
 
@@ -51,6 +52,130 @@ pub fn run(
     shutdown: &Shutdown,
     link: &SystemdLink,
 ) -> Result<(), ExitError> {
+    match config.imu.source.as_str() {
+        "adis16354" => run_adis(config, shutdown, link),
+        _ => run_sim(config, shutdown, link),
+    }
+}
+
+/// The ADIS16354 on SPI (or its register-level model, `imu.spi_device = "simulated"`): start
+/// it up, then read it every `1 / imu.rate_hz` on absolute deadlines, stamping each sample at
+/// the read. Any SPI failure beyond the retries, a failed start-up or self-test: exit 4.
+/// `health/imu` counters: last DIAG_STAT word, retried transfers, reads without new data,
+/// alarms seen.
+fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
+    use quadstate_adis16354::{diag, simulated::SimulatedAdis, Adis16354, Scales, SpiTransport, StartConfig};
+    let c = &config.imu;
+    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+        .map_err(|e| ExitError::config(e.to_string()))?;
+    let bus = Bus::for_role(&ns, Role::Imu).map_err(ExitError::bus)?;
+    let mut imu_pub = bus.publisher(topics::IMU).map_err(ExitError::bus)?;
+    let imu_event = bus.notifier(topics::IMU_EVENT).map_err(ExitError::bus)?;
+    let mut health = HealthReporter::new(&bus, Role::Imu, (1e9 / config.health.rate_hz) as u64)
+        .map_err(ExitError::bus)?;
+    let transport: Box<dyn SpiTransport> = if c.spi_device == "simulated" {
+        Box::new(SimulatedAdis::with_clock(
+            config.scenario.seed,
+            Box::new(quadstate_rt::monotonic_now_ns),
+        ))
+    } else {
+        open_spidev(&c.spi_device, c.spi_speed_hz)?
+    };
+    let scales = Scales {
+        gyro_lsb_dps: c.gyro_lsb_dps,
+        accel_lsb_mg: c.accel_lsb_mg,
+        ..Scales::default()
+    };
+    let mut dev = Adis16354::new(transport, scales, c.spi_retries);
+    let start = StartConfig {
+        rate_hz: c.rate_hz,
+        gyro_range_dps: c.gyro_range_dps,
+        filter_taps_log2: c.filter_taps_log2,
+        self_test: c.self_test,
+    };
+    dev.start(&start, || std::thread::sleep(Duration::from_millis(1)))
+        .map_err(|e| ExitError::hardware(format!("ADIS16354 on {}: {e}", c.spi_device)))?;
+    let clock = MonotonicClock;
+    let period_ns = (1e9 / c.rate_hz).round() as u64;
+    let mut periodic = Periodic::new(clock.now_ns(), period_ns);
+    let mut h = Health::default();
+    let (mut diag_word, mut stale_reads, mut alarms) = (0u64, 0u64, 0u64);
+    link.ready("imu: ADIS16354 started, loop starting");
+    while !shutdown.requested() {
+        link.tick();
+        periodic.wait(&clock);
+        let t = clock.now_ns();
+        let r = dev
+            .read()
+            .map_err(|e| ExitError::hardware(format!("ADIS16354 on {}: {e}", c.spi_device)))?;
+        h.cycles += 1;
+        h.flags = health_flags::RUNNING;
+        if r.alarm {
+            alarms += 1;
+            let word = dev
+                .diag_stat()
+                .map_err(|e| ExitError::hardware(format!("ADIS16354 on {}: {e}", c.spi_device)))?;
+            diag_word = u64::from(word);
+        }
+        if diag_word & u64::from(diag::FAULTS) != 0 {
+            h.flags |= health_flags::HARDWARE_FAULT;
+        }
+        if r.new_data {
+            let mut flags = imu_flags::NEW_DATA;
+            if r.alarm {
+                flags |= imu_flags::SENSOR_ERROR;
+            }
+            if r.saturated {
+                flags |= imu_flags::SATURATED;
+            }
+            let sample = ImuSample {
+                header: Header {
+                    stamp_ns: t,
+                    ..Default::default()
+                },
+                gyro_radps: r.gyro_radps,
+                accel_mps2: r.accel_mps2,
+                temperature_c: r.temperature_c,
+                flags,
+                _pad: 0,
+            };
+            if imu_pub.publish_now(sample, || clock.now_ns()).is_ok() {
+                h.published += 1;
+            }
+            imu_event.notify();
+        } else {
+            stale_reads += 1;
+        }
+        h.overruns = periodic.late_cycles();
+        h.counters = [diag_word, dev.retried, stale_reads, alarms];
+        let now = clock.now_ns();
+        if health.due(now, h.flags) {
+            let _ = health.publish(h, now);
+        }
+    }
+    link.stopping();
+    Ok(())
+}
+
+#[cfg(target_os = "linux")]
+fn open_spidev(
+    path: &str,
+    speed_hz: u32,
+) -> Result<Box<dyn quadstate_adis16354::SpiTransport>, ExitError> {
+    quadstate_adis16354::spidev::SpidevTransport::open(path, speed_hz)
+        .map(|t| Box::new(t) as Box<dyn quadstate_adis16354::SpiTransport>)
+        .map_err(|e| ExitError::hardware(format!("imu.spi_device {path}: {e}")))
+}
+
+#[cfg(not(target_os = "linux"))]
+fn open_spidev(
+    path: &str,
+    _speed_hz: u32,
+) -> Result<Box<dyn quadstate_adis16354::SpiTransport>, ExitError> {
+    Err(ExitError::hardware(format!("imu.spi_device {path}: spidev needs Linux")))
+}
+
+fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Imu).map_err(ExitError::bus)?;

@@ -1,4 +1,5 @@
-//! `quadstate-mocap`: the motion-capture receiver. Source `sim`: on `sim/truth/event`, takes
+//! `quadstate-mocap`: the motion-capture receiver. Sources `udp` (the marker stream) and
+//! `replay` (the camera system's text export): see `run_udp`, `run_replay`. Source `sim`: on `sim/truth/event`, takes
 //! frames at `mocap.rate_hz` from the camera model (markers in the camera frame, noise,
 //! occlusion, drops), holds each for the configured latency, then runs the real pipeline —
 //! camera-to-world calibration, least-squares rigid-body fit — and publishes `mocap` stamped
@@ -19,6 +20,7 @@ use quadstate_rt::health::HealthReporter;
 use quadstate_rt::systemd::SystemdLink;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Shutdown};
 use quadstate_sim::mocap_model::{MarkerFrame, MocapModel};
+use quadstate_mocap_wire::{FrameTracker, FrameVerdict, Marker, Packet};
 use quadstate_sim::rotation::{from_wxyz, wxyz};
 
 /// The marker-to-pose pipeline of one frame (calibration, then the rigid-body fit).
@@ -86,6 +88,206 @@ pub fn run(
     shutdown: &Shutdown,
     link: &SystemdLink,
 ) -> Result<(), ExitError> {
+    match config.mocap.source.as_str() {
+        "udp" => run_udp(config, shutdown, link),
+        "replay" => run_replay(config, shutdown, link),
+        _ => run_sim(config, shutdown, link),
+    }
+}
+
+/// The markers of a packet as a frame of the model (None: not sent, or quality 0).
+pub fn frame_from_packet(p: &Packet, model_len: usize) -> MarkerFrame {
+    let mut markers_camera_m = vec![None; model_len];
+    for m in &p.markers {
+        if m.quality > 0 {
+            if let Some(slot) = markers_camera_m.get_mut(usize::from(m.id)) {
+                let [x, y, z] = m.pos_camera_m.map(f64::from);
+                *slot = Some(Vector3::new(x, y, z));
+            }
+        }
+    }
+    MarkerFrame { markers_camera_m }
+}
+
+/// Source `udp`: one packet (format v1 of `quadstate-mocap-wire`) per frame on
+/// `mocap.udp_bind`. Malformed packets are rejected (reason `malformed`), late or duplicate
+/// frames dropped, losses counted; a frame is stamped at its receipt − `mocap.latency_s`.
+/// `health/mocap` counters: frames accepted, lost, late (reordered or duplicate), sender
+/// restarts.
+fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
+    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+        .map_err(|e| ExitError::config(e.to_string()))?;
+    let bus = Bus::for_role(&ns, Role::Mocap).map_err(ExitError::bus)?;
+    let mut mocap_pub = bus.publisher(topics::MOCAP).map_err(ExitError::bus)?;
+    let mut health = HealthReporter::new(&bus, Role::Mocap, (1e9 / config.health.rate_hz) as u64)
+        .map_err(ExitError::bus)?;
+    let socket = std::net::UdpSocket::bind(&config.mocap.udp_bind).map_err(|e| {
+        ExitError::config(format!("mocap.udp_bind {}: {e}", config.mocap.udp_bind))
+    })?;
+    socket
+        .set_read_timeout(Some(Duration::from_millis(5)))
+        .map_err(|e| ExitError::config(format!("mocap.udp_bind: {e}")))?;
+    let clock = MonotonicClock;
+    let calib = calibration(config);
+    let model_body = marker_model(config);
+    let latency_ns = (config.mocap.latency_s * 1e9) as u64;
+    let mut tracker = FrameTracker::default();
+    let mut rejections = Rejections::default();
+    let mut h = Health::default();
+    let mut buf = [0u8; 2048];
+    link.ready("mocap: listening for the marker stream");
+    while !shutdown.requested() {
+        link.tick();
+        let got = socket.recv(&mut buf);
+        let now = clock.now_ns();
+        h.cycles += 1;
+        h.flags = health_flags::RUNNING;
+        match got {
+            Ok(n) => match Packet::decode(&buf[..n], model_body.len()) {
+                Err(_) => rejections.count(reject_reason::MALFORMED),
+                Ok(p) => match tracker.accept(p.frame) {
+                    FrameVerdict::Late => rejections.count(reject_reason::STAMP_NOT_INCREASING),
+                    FrameVerdict::Fresh { .. } | FrameVerdict::Restarted => {
+                        let frame = frame_from_packet(&p, model_body.len());
+                        match solve_frame(&calib, &model_body, &frame, config.mocap.max_fit_rms_m)
+                        {
+                            Ok(pose) => {
+                                let s = sample_from_pose(&pose, now.saturating_sub(latency_ns), p.frame);
+                                if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
+                                    h.published += 1;
+                                }
+                            }
+                            Err(_) => rejections.count(reject_reason::BAD_FIT),
+                        }
+                    }
+                },
+            },
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                h.flags |= health_flags::INPUT_STALE;
+            }
+            Err(_) => rejections.count(reject_reason::MALFORMED),
+        }
+        rejections.fill(&mut h);
+        h.counters = [tracker.accepted, tracker.lost, tracker.late, tracker.restarts];
+        if health.due(now, h.flags) {
+            let _ = health.publish(h, now);
+        }
+    }
+    link.stopping();
+    Ok(())
+}
+
+/// Source `replay`: the camera system's text export (`mocap.replay_file`, column map
+/// `mocap.replay_columns`), played at its own pace from the start, each frame stamped on our
+/// clock at (start + its time − the first frame's time); then idle.
+fn run_replay(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
+    use quadstate_mocap_wire::text_export;
+    let map = text_export::ColumnMap::load(std::path::Path::new(&config.mocap.replay_columns))
+        .map_err(|e| ExitError::config(format!("mocap.replay_columns: {e}")))?;
+    let frames = text_export::read(std::path::Path::new(&config.mocap.replay_file), &map)
+        .map_err(|e| ExitError::config(format!("mocap.replay_file: {e}")))?;
+    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+        .map_err(|e| ExitError::config(e.to_string()))?;
+    let bus = Bus::for_role(&ns, Role::Mocap).map_err(ExitError::bus)?;
+    let mut mocap_pub = bus.publisher(topics::MOCAP).map_err(ExitError::bus)?;
+    let mut health = HealthReporter::new(&bus, Role::Mocap, (1e9 / config.health.rate_hz) as u64)
+        .map_err(ExitError::bus)?;
+    let clock = MonotonicClock;
+    let calib = calibration(config);
+    let model_body = marker_model(config);
+    let latency_ns = (config.mocap.latency_s * 1e9) as u64;
+    let mut rejections = Rejections::default();
+    let mut h = Health::default();
+    let t0 = clock.now_ns();
+    let first_s = frames.first().map_or(0.0, |f| f.time_s);
+    let mut next = 0usize;
+    link.ready("mocap: replaying the text export");
+    while !shutdown.requested() {
+        link.tick();
+        let now = clock.now_ns();
+        while let Some(f) = frames.get(next) {
+            let stamp = t0 + ((f.time_s - first_s).max(0.0) * 1e9) as u64;
+            if stamp + latency_ns > now {
+                break;
+            }
+            next += 1;
+            let frame = MarkerFrame {
+                markers_camera_m: (0..model_body.len())
+                    .map(|k| f.markers_camera_m.get(k).copied().flatten().map(Vector3::from))
+                    .collect(),
+            };
+            match solve_frame(&calib, &model_body, &frame, config.mocap.max_fit_rms_m) {
+                Ok(pose) => {
+                    let s = sample_from_pose(&pose, stamp, f.frame);
+                    if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
+                        h.published += 1;
+                    }
+                }
+                Err(_) => rejections.count(reject_reason::BAD_FIT),
+            }
+        }
+        h.cycles += 1;
+        h.flags = health_flags::RUNNING;
+        if next >= frames.len() {
+            h.flags |= health_flags::INPUT_STALE;
+        }
+        rejections.fill(&mut h);
+        h.counters = [next as u64, frames.len() as u64, 0, 0];
+        if health.due(now, h.flags) {
+            let _ = health.publish(h, now);
+        }
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    link.stopping();
+    Ok(())
+}
+
+/// The test sender of the UDP stream: frames of a body standing at `pos_world_m` with a slow
+/// pitch sway, seen through the configured calibration, as packets; with seeded loss,
+/// reordering and malformed packets to inject.
+pub struct TestSender {
+    calib: CameraCalibration,
+    model_body: Vec<Vector3<f64>>,
+    pub pos_world_m: Vector3<f64>,
+    frame: u64,
+}
+
+impl TestSender {
+    pub fn new(config: &Config) -> Self {
+        Self {
+            calib: calibration(config),
+            model_body: marker_model(config),
+            pos_world_m: Vector3::new(0.0, 0.0, 0.33),
+            frame: 0,
+        }
+    }
+
+    /// The next frame's packet, at time `t_s`.
+    pub fn next_packet(&mut self, t_s: f64, capture_ns: u64) -> Packet {
+        self.frame += 1;
+        let q = UnitQuaternion::from_euler_angles(0.0, 0.02 * (t_s * 2.0).sin(), 0.0);
+        let markers = self
+            .model_body
+            .iter()
+            .enumerate()
+            .map(|(k, m)| {
+                let c = self.calib.to_camera(&(q * m + self.pos_world_m));
+                Marker {
+                    id: k as u16,
+                    quality: 100,
+                    pos_camera_m: [c.x as f32, c.y as f32, c.z as f32],
+                }
+            })
+            .collect();
+        Packet {
+            frame: self.frame,
+            capture_ns,
+            markers,
+        }
+    }
+}
+
+fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Mocap).map_err(ExitError::bus)?;

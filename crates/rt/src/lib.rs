@@ -55,6 +55,12 @@ impl ExitError {
             message: message.to_string(),
         }
     }
+    pub fn hardware(message: impl core::fmt::Display) -> Self {
+        Self {
+            code: exit_code::HARDWARE,
+            message: message.to_string(),
+        }
+    }
     pub fn deadline(message: impl Into<String>) -> Self {
         Self {
             code: exit_code::DEADLINE,
