@@ -13,11 +13,26 @@
 use std::path::{Path, PathBuf};
 
 const UNITS: [(&str, &str); 5] = [
-    ("quadstate.target", include_str!("../config/systemd/quadstate.target")),
-    ("quadstate-imu.service", include_str!("../config/systemd/quadstate-imu.service")),
-    ("quadstate-mocap.service", include_str!("../config/systemd/quadstate-mocap.service")),
-    ("quadstate-estimator.service", include_str!("../config/systemd/quadstate-estimator.service")),
-    ("quadstate-gait.service", include_str!("../config/systemd/quadstate-gait.service")),
+    (
+        "quadstate.target",
+        include_str!("../config/systemd/quadstate.target"),
+    ),
+    (
+        "quadstate-imu.service",
+        include_str!("../config/systemd/quadstate-imu.service"),
+    ),
+    (
+        "quadstate-mocap.service",
+        include_str!("../config/systemd/quadstate-mocap.service"),
+    ),
+    (
+        "quadstate-estimator.service",
+        include_str!("../config/systemd/quadstate-estimator.service"),
+    ),
+    (
+        "quadstate-gait.service",
+        include_str!("../config/systemd/quadstate-gait.service"),
+    ),
 ];
 const ROBOT_TOML: &str = include_str!("../config/robot.toml");
 const ROLES: [&str; 5] = ["sim", "imu", "mocap", "estimator", "gait"];
@@ -60,7 +75,10 @@ pub fn run(a: &InstallArgs) -> i32 {
 fn install(a: &InstallArgs) -> anyhow::Result<Vec<PathBuf>> {
     use anyhow::Context;
     for (key, v) in [("--bindir", &a.bindir), ("--confdir", &a.confdir)] {
-        anyhow::ensure!(v.starts_with('/'), "{key} must be an absolute path, got {v}");
+        anyhow::ensure!(
+            v.starts_with('/'),
+            "{key} must be an absolute path, got {v}"
+        );
     }
     let mut done = Vec::new();
     let bin = under(&a.prefix, &a.bindir);
@@ -83,7 +101,8 @@ fn install(a: &InstallArgs) -> anyhow::Result<Vec<PathBuf>> {
     std::fs::create_dir_all(&conf).with_context(|| format!("creating {}", conf.display()))?;
     let robot = conf.join("robot.toml");
     if a.force || !robot.exists() {
-        std::fs::write(&robot, ROBOT_TOML).with_context(|| format!("writing {}", robot.display()))?;
+        std::fs::write(&robot, ROBOT_TOML)
+            .with_context(|| format!("writing {}", robot.display()))?;
         done.push(robot);
     } else {
         println!("kept {} (use --force to overwrite)", robot.display());
@@ -111,15 +130,29 @@ mod tests {
             if name.ends_with(".service") {
                 assert!(text.lines().any(|l| l.trim() == "RemoveIPC=no"), "{name}");
                 assert!(text.lines().any(|l| l.trim() == "Type=notify"), "{name}");
-                assert!(text.lines().any(|l| l.trim() == "PartOf=quadstate.target"), "{name}");
-                assert!(text.lines().any(|l| l.trim().starts_with("WatchdogSec=")), "{name}");
-                assert!(text.lines().any(|l| l.trim() == "Restart=on-failure"), "{name}");
+                assert!(
+                    text.lines().any(|l| l.trim() == "PartOf=quadstate.target"),
+                    "{name}"
+                );
+                assert!(
+                    text.lines().any(|l| l.trim().starts_with("WatchdogSec=")),
+                    "{name}"
+                );
+                assert!(
+                    text.lines().any(|l| l.trim() == "Restart=on-failure"),
+                    "{name}"
+                );
             }
             assert!(
-                !text.lines().any(|l| l.trim_start().starts_with("DynamicUser")),
+                !text
+                    .lines()
+                    .any(|l| l.trim_start().starts_with("DynamicUser")),
                 "{name}"
             );
-            assert!(!text.lines().any(|l| l.trim_start().starts_with("BindsTo=")), "{name}");
+            assert!(
+                !text.lines().any(|l| l.trim_start().starts_with("BindsTo=")),
+                "{name}"
+            );
         }
     }
 }

@@ -316,7 +316,10 @@ impl<T: SpiTransport> Adis16354<T> {
     pub fn start(&mut self, c: &StartConfig, mut pause: impl FnMut()) -> Result<u16, AdisError> {
         let _ = self.read_reg(reg::DIAG_STAT)?;
         self.write_checked(reg::SMPL_PRD, smpl_prd_for(c.rate_hz)?)?;
-        self.write_checked(reg::SENS_AVG, sens_avg_for(c.gyro_range_dps, c.filter_taps_log2)?)?;
+        self.write_checked(
+            reg::SENS_AVG,
+            sens_avg_for(c.gyro_range_dps, c.filter_taps_log2)?,
+        )?;
         self.gyro_range_dps = c.gyro_range_dps;
         if c.self_test {
             let msc = self.read_reg(reg::MSC_CTRL)?;
@@ -476,7 +479,8 @@ mod tests {
     #[test]
     fn a_failing_self_test_and_a_stuck_bus_are_refused() {
         let mut d = device();
-        d.transport_mut().fail_self_test(diag::XGYRO_FAIL | diag::SELF_TEST_FAIL);
+        d.transport_mut()
+            .fail_self_test(diag::XGYRO_FAIL | diag::SELF_TEST_FAIL);
         let e = d.start(&start_config(), || {}).unwrap_err();
         assert!(matches!(e, AdisError::SelfTest { .. }), "{e}");
         assert!(e.to_string().contains("x gyro self-test failed"), "{e}");

@@ -8,7 +8,9 @@
 //! Time: [`SimulatedAdis::advance_ns`] (tests), or a clock given with
 //! [`SimulatedAdis::with_clock`] (the IMU process without hardware).
 
-use super::{reg, SpiError, SpiTransport, ERROR_ALARM, MSC_CTRL_SELF_TEST, NEW_DATA, SMPL_PRD_BASE_S};
+use super::{
+    reg, SpiError, SpiTransport, ERROR_ALARM, MSC_CTRL_SELF_TEST, NEW_DATA, SMPL_PRD_BASE_S,
+};
 
 pub struct SimulatedAdis {
     regs: [u16; 32],
@@ -26,7 +28,9 @@ pub struct SimulatedAdis {
 
 impl core::fmt::Debug for SimulatedAdis {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.debug_struct("SimulatedAdis").field("regs", &self.regs).finish()
+        f.debug_struct("SimulatedAdis")
+            .field("regs", &self.regs)
+            .finish()
     }
 }
 
@@ -125,10 +129,12 @@ impl SimulatedAdis {
         let now = self.now();
         let n = u64::from(self.regs[usize::from(reg::SMPL_PRD / 2)] & 0x7F);
         let period_ns = (SMPL_PRD_BASE_S * 1e9) as u64 * (n + 1);
-        if self.last_sample_ns.is_some_and(|t| now < t + period_ns) {
-            return;
+        // The part samples on its own free-running clock: a grid of periods from power-up.
+        match self.last_sample_ns {
+            Some(t) if now < t + period_ns => return,
+            Some(t) => self.last_sample_ns = Some(t + (now - t) / period_ns * period_ns),
+            None => self.last_sample_ns = Some(now),
         }
-        self.last_sample_ns = Some(now);
         let word14 = |v: f64| -> u16 { (v.round().clamp(-8191.0, 8191.0) as i16 as u16) & 0x3FFF };
         let alarm = if self.regs[usize::from(reg::DIAG_STAT / 2)] != 0 {
             ERROR_ALARM

@@ -31,7 +31,10 @@ impl SpiTransport for SpidevTransport {
     fn transfer(&mut self, tx: &[u16], rx: &mut [u16]) -> Result<(), SpiError> {
         const MAX: usize = 16;
         if tx.len() > MAX || rx.len() < tx.len() {
-            return Err(SpiError(format!("{} words in one message (at most {MAX})", tx.len())));
+            return Err(SpiError(format!(
+                "{} words in one message (at most {MAX})",
+                tx.len()
+            )));
         }
         let mut tx_bytes = [[0u8; 2]; MAX];
         let mut rx_bytes = [[0u8; 2]; MAX];

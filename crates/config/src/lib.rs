@@ -518,7 +518,10 @@ impl Config {
         if !["sim", "none"].contains(&self.gait.legs_source.as_str()) {
             return Err(err(
                 "gait.legs_source",
-                format!("unknown source {:?}: \"sim\" or \"none\"", self.gait.legs_source),
+                format!(
+                    "unknown source {:?}: \"sim\" or \"none\"",
+                    self.gait.legs_source
+                ),
             ));
         }
         positive("mocap.rate_hz", self.mocap.rate_hz)?;

@@ -199,7 +199,9 @@ impl FrameTracker {
     pub fn accept(&mut self, frame: u64) -> FrameVerdict {
         let v = match self.newest {
             None => FrameVerdict::Fresh { lost: 0 },
-            Some(n) if frame > n => FrameVerdict::Fresh { lost: frame - n - 1 },
+            Some(n) if frame > n => FrameVerdict::Fresh {
+                lost: frame - n - 1,
+            },
             Some(n) if n - frame > RESTART_BACKSTEP => FrameVerdict::Restarted,
             Some(_) => FrameVerdict::Late,
         };

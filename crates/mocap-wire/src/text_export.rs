@@ -73,13 +73,22 @@ impl ColumnMap {
         let text = std::fs::read_to_string(path).map_err(|e| err(0, e.to_string()))?;
         let map: ColumnMap = toml::from_str(&text).map_err(|e| err(0, e.to_string()))?;
         if map.markers.is_empty() {
-            return Err(err(0, "markers: at least one marker's columns are needed".into()));
+            return Err(err(
+                0,
+                "markers: at least one marker's columns are needed".into(),
+            ));
         }
         if !(map.rate_hz > 0.0 && map.units_per_m > 0.0) {
             return Err(err(0, "rate_hz and units_per_m must be positive".into()));
         }
         if !matches!(map.delimiter.as_str(), "," | ";" | "\t" | "whitespace") {
-            return Err(err(0, format!("delimiter {:?}: one of \",\" \";\" \"\\t\" \"whitespace\"", map.delimiter)));
+            return Err(err(
+                0,
+                format!(
+                    "delimiter {:?}: one of \",\" \";\" \"\\t\" \"whitespace\"",
+                    map.delimiter
+                ),
+            ));
         }
         Ok(map)
     }
@@ -119,13 +128,21 @@ pub fn read(path: &Path, map: &ColumnMap) -> Result<Vec<Frame>, ExportError> {
             .or_else(|_| frame_text.parse::<f64>().map(|v| v as u64))
             .map_err(|_| err(n, format!("frame number {frame_text:?} is not a number")))?;
         if last_frame.is_some_and(|l| frame <= l) {
-            return Err(err(n, format!("frame {frame} does not follow frame {}", last_frame.unwrap_or(0))));
+            return Err(err(
+                n,
+                format!(
+                    "frame {frame} does not follow frame {}",
+                    last_frame.unwrap_or(0)
+                ),
+            ));
         }
         last_frame = Some(frame);
         let time_s = match map.time_column {
             Some(c) => {
                 let t = field(c)?;
-                let v: f64 = t.parse().map_err(|_| err(n, format!("time {t:?} is not a number")))?;
+                let v: f64 = t
+                    .parse()
+                    .map_err(|_| err(n, format!("time {t:?} is not a number")))?;
                 if !v.is_finite() {
                     return Err(err(n, format!("time {t:?} is not finite")));
                 }
@@ -198,13 +215,22 @@ mod tests {
         let map = ColumnMap::load(&write("map2.toml", MAP)).unwrap();
         for (text, needle) in [
             ("h\n1,0.002,250,50,350,-250,50\n", ":2: no column 7"),
-            ("h\n1,0.002,250,50,350,-250,50,350\n3,0.004,x,50,350,-250,50,350\n", ":3: marker 0"),
-            ("h\n2,0.002,250,50,350,-250,50,350\n2,0.004,250,50,350,-250,50,350\n", ":3: frame 2 does not follow"),
+            (
+                "h\n1,0.002,250,50,350,-250,50,350\n3,0.004,x,50,350,-250,50,350\n",
+                ":3: marker 0",
+            ),
+            (
+                "h\n2,0.002,250,50,350,-250,50,350\n2,0.004,250,50,350,-250,50,350\n",
+                ":3: frame 2 does not follow",
+            ),
             ("h\n", ":0: no frames"),
         ] {
             let p = write("bad.csv", text);
             let e = read(&p, &map).unwrap_err().to_string();
-            assert!(e.contains(needle) && e.contains("bad.csv"), "{needle:?} not in {e}");
+            assert!(
+                e.contains(needle) && e.contains("bad.csv"),
+                "{needle:?} not in {e}"
+            );
         }
         let e = ColumnMap::load(&write("map3.toml", "frame_column = 0\n")).unwrap_err();
         assert!(e.to_string().contains("map3.toml"), "{e}");

@@ -30,8 +30,8 @@ use quadstate_messages::{
     LegState, MocapSample, Rejections, Role, StateEstimate,
 };
 use quadstate_rt::health::HealthReporter;
-use quadstate_rt::systemd::SystemdLink;
 use quadstate_rt::monitor::DeadlineLimits;
+use quadstate_rt::systemd::SystemdLink;
 use quadstate_rt::{
     setup_realtime, Clock, DeadlineMonitor, ExitError, MonotonicClock, RtRequest, Shutdown,
 };
@@ -585,11 +585,7 @@ fn fill_health(h: &mut Health, est: &Estimator, monitor: &mut DeadlineMonitor) {
     }
 }
 
-pub fn run(
-    config: &Config,
-    shutdown: &Shutdown,
-    link: &SystemdLink,
-) -> Result<(), ExitError> {
+pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
     let es = &config.estimator;
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
         .map_err(|e| ExitError::config(e.to_string()))?;

@@ -34,11 +34,7 @@ pub fn feedback_from(e: &StateEstimate) -> BodyFeedback {
     }
 }
 
-pub fn run(
-    config: &Config,
-    shutdown: &Shutdown,
-    link: &SystemdLink,
-) -> Result<(), ExitError> {
+pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Gait).map_err(ExitError::bus)?;

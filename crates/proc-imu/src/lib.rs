@@ -47,11 +47,7 @@ pub fn sample_from_truth(model: &mut ImuModel, t: &SimTruth, rate_hz: f64) -> Im
     }
 }
 
-pub fn run(
-    config: &Config,
-    shutdown: &Shutdown,
-    link: &SystemdLink,
-) -> Result<(), ExitError> {
+pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
     match config.imu.source.as_str() {
         "adis16354" => run_adis(config, shutdown, link),
         _ => run_sim(config, shutdown, link),
@@ -64,7 +60,9 @@ pub fn run(
 /// `health/imu` counters: last DIAG_STAT word, retried transfers, reads without new data,
 /// alarms seen.
 fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
-    use quadstate_adis16354::{diag, simulated::SimulatedAdis, Adis16354, Scales, SpiTransport, StartConfig};
+    use quadstate_adis16354::{
+        diag, simulated::SimulatedAdis, Adis16354, Scales, SpiTransport, StartConfig,
+    };
     let c = &config.imu;
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
         .map_err(|e| ExitError::config(e.to_string()))?;
@@ -172,7 +170,9 @@ fn open_spidev(
     path: &str,
     _speed_hz: u32,
 ) -> Result<Box<dyn quadstate_adis16354::SpiTransport>, ExitError> {
-    Err(ExitError::hardware(format!("imu.spi_device {path}: spidev needs Linux")))
+    Err(ExitError::hardware(format!(
+        "imu.spi_device {path}: spidev needs Linux"
+    )))
 }
 
 fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {

@@ -16,11 +16,11 @@ use quadstate_markers::{fit_rigid_body, CameraCalibration};
 use quadstate_messages::{
     health_flags, mocap_flags, reject_reason, Header, Health, MocapSample, Rejections, Role,
 };
+use quadstate_mocap_wire::{FrameTracker, FrameVerdict, Marker, Packet};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::systemd::SystemdLink;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Shutdown};
 use quadstate_sim::mocap_model::{MarkerFrame, MocapModel};
-use quadstate_mocap_wire::{FrameTracker, FrameVerdict, Marker, Packet};
 use quadstate_sim::rotation::{from_wxyz, wxyz};
 
 /// The marker-to-pose pipeline of one frame (calibration, then the rigid-body fit).
@@ -83,11 +83,7 @@ pub fn calibration(config: &Config) -> CameraCalibration {
     }
 }
 
-pub fn run(
-    config: &Config,
-    shutdown: &Shutdown,
-    link: &SystemdLink,
-) -> Result<(), ExitError> {
+pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
     match config.mocap.source.as_str() {
         "udp" => run_udp(config, shutdown, link),
         "replay" => run_replay(config, shutdown, link),
@@ -121,9 +117,8 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let mut mocap_pub = bus.publisher(topics::MOCAP).map_err(ExitError::bus)?;
     let mut health = HealthReporter::new(&bus, Role::Mocap, (1e9 / config.health.rate_hz) as u64)
         .map_err(ExitError::bus)?;
-    let socket = std::net::UdpSocket::bind(&config.mocap.udp_bind).map_err(|e| {
-        ExitError::config(format!("mocap.udp_bind {}: {e}", config.mocap.udp_bind))
-    })?;
+    let socket = std::net::UdpSocket::bind(&config.mocap.udp_bind)
+        .map_err(|e| ExitError::config(format!("mocap.udp_bind {}: {e}", config.mocap.udp_bind)))?;
     socket
         .set_read_timeout(Some(Duration::from_millis(5)))
         .map_err(|e| ExitError::config(format!("mocap.udp_bind: {e}")))?;
@@ -149,10 +144,13 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                     FrameVerdict::Late => rejections.count(reject_reason::STAMP_NOT_INCREASING),
                     FrameVerdict::Fresh { .. } | FrameVerdict::Restarted => {
                         let frame = frame_from_packet(&p, model_body.len());
-                        match solve_frame(&calib, &model_body, &frame, config.mocap.max_fit_rms_m)
-                        {
+                        match solve_frame(&calib, &model_body, &frame, config.mocap.max_fit_rms_m) {
                             Ok(pose) => {
-                                let s = sample_from_pose(&pose, now.saturating_sub(latency_ns), p.frame);
+                                let s = sample_from_pose(
+                                    &pose,
+                                    now.saturating_sub(latency_ns),
+                                    p.frame,
+                                );
                                 if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
                                     h.published += 1;
                                 }
@@ -162,13 +160,23 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                     }
                 },
             },
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
                 h.flags |= health_flags::INPUT_STALE;
             }
             Err(_) => rejections.count(reject_reason::MALFORMED),
         }
         rejections.fill(&mut h);
-        h.counters = [tracker.accepted, tracker.lost, tracker.late, tracker.restarts];
+        h.counters = [
+            tracker.accepted,
+            tracker.lost,
+            tracker.late,
+            tracker.restarts,
+        ];
         if health.due(now, h.flags) {
             let _ = health.publish(h, now);
         }
@@ -213,7 +221,13 @@ fn run_replay(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Resul
             next += 1;
             let frame = MarkerFrame {
                 markers_camera_m: (0..model_body.len())
-                    .map(|k| f.markers_camera_m.get(k).copied().flatten().map(Vector3::from))
+                    .map(|k| {
+                        f.markers_camera_m
+                            .get(k)
+                            .copied()
+                            .flatten()
+                            .map(Vector3::from)
+                    })
                     .collect(),
             };
             match solve_frame(&calib, &model_body, &frame, config.mocap.max_fit_rms_m) {

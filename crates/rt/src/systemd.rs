@@ -143,7 +143,8 @@ mod tests {
         let path = dir.join("notify.sock");
         let _ = std::fs::remove_file(&path);
         let sock = UnixDatagram::bind(&path).unwrap();
-        sock.set_read_timeout(Some(Duration::from_millis(20))).unwrap();
+        sock.set_read_timeout(Some(Duration::from_millis(20)))
+            .unwrap();
         std::env::set_var("NOTIFY_SOCKET", &path);
         std::env::set_var("WATCHDOG_USEC", "40000");
         std::env::remove_var("WATCHDOG_PID");
@@ -167,7 +168,12 @@ mod tests {
         assert!(drain(1).iter().all(|m| !m.contains("WATCHDOG=1")));
         link.ready("test");
         let ready = drain(30);
-        assert!(ready.iter().any(|m| m.contains("READY=1") && m.contains("STATUS=test")), "{ready:?}");
+        assert!(
+            ready
+                .iter()
+                .any(|m| m.contains("READY=1") && m.contains("STATUS=test")),
+            "{ready:?}"
+        );
         // Running: fed.
         let stop = Arc::new(AtomicBool::new(false));
         let ticking = {
@@ -188,7 +194,10 @@ mod tests {
         ticking.join().unwrap();
         let _ = drain(50);
         let stalled = drain(200);
-        assert!(stalled.iter().all(|m| !m.contains("WATCHDOG=1")), "{stalled:?}");
+        assert!(
+            stalled.iter().all(|m| !m.contains("WATCHDOG=1")),
+            "{stalled:?}"
+        );
         link.stopping();
         assert!(drain(30).iter().any(|m| m.contains("STOPPING=1")));
         drop(link);

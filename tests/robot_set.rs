@@ -1,0 +1,339 @@
+//! The robot's process set with stand-ins for the hardware (fixture `robot_set.toml`:
+//! `config/robot.toml` with the simulated ADIS16354 register device and the UDP test sender
+//! on loopback): the systemd notify protocol against a fake NOTIFY_SOCKET, the UDP source
+//! against the test sender (loss, reordering, malformed packets counted, good frames
+//! published), a stuck SPI bus giving exit 4, and the whole set run by `quadstate up`.
+
+use std::os::unix::net::UnixDatagram;
+use std::os::unix::process::CommandExt;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use quadstate_bus::{topics, Bus, Namespace};
+use quadstate_messages::{estimate_flags as ef, reject_reason, Role};
+
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+struct Setup {
+    ns: Namespace,
+    dir: PathBuf,
+    config: PathBuf,
+    port: u16,
+}
+
+impl Setup {
+    fn new(tag: &str, edit: impl Fn(String) -> String) -> Self {
+        let name = format!("rob-{tag}-{}", std::process::id());
+        let ns = Namespace::new(&name).unwrap();
+        let dir = std::env::temp_dir().join(&name);
+        std::fs::create_dir_all(&dir).unwrap();
+        // A free loopback port (bound and released: the receiver binds it next).
+        let port = std::net::UdpSocket::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let config = dir.join("config.toml");
+        let text = include_str!("robot_set.toml")
+            .replace("NAMESPACE", &name)
+            .replace("UDP_PORT", &port.to_string());
+        std::fs::write(&config, edit(text)).unwrap();
+        Self {
+            ns,
+            dir,
+            config,
+            port,
+        }
+    }
+
+    fn role(&self, role: &str) -> Command {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_quadstate"));
+        c.arg0(format!("quadstate-{role}"))
+            .arg("--config")
+            .arg(&self.config)
+            .stdin(Stdio::null());
+        c
+    }
+
+    fn sender(&self, args: &[&str]) -> Child {
+        Command::new(env!("CARGO_BIN_EXE_quadstate"))
+            .arg("mocap-send")
+            .arg("--config")
+            .arg(&self.config)
+            .arg("--to")
+            .arg(format!("127.0.0.1:{}", self.port))
+            .args(args)
+            .stdout(Stdio::piped())
+            .spawn()
+            .unwrap()
+    }
+}
+
+impl Drop for Setup {
+    fn drop(&mut self) {
+        let _ = quadstate_bus::remove_namespace_leftovers(&self.ns);
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+fn term_and_wait(child: &mut Child) -> std::process::ExitStatus {
+    // SAFETY: kill(2) on a child this test started and has not reaped.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let t0 = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if t0.elapsed() > Duration::from_secs(10) {
+            let _ = child.kill();
+            panic!("did not stop within 10 s");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn recv_all(sock: &UnixDatagram, for_ms: u64) -> Vec<(Instant, String)> {
+    let mut out = Vec::new();
+    let mut buf = [0u8; 512];
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(for_ms) {
+        if let Ok(n) = sock.recv(&mut buf) {
+            out.push((
+                Instant::now(),
+                String::from_utf8_lossy(&buf[..n]).to_string(),
+            ));
+        }
+    }
+    out
+}
+
+#[test]
+fn the_estimator_speaks_the_notify_protocol_ready_after_setup_watchdog_while_running_stopping_on_sigterm(
+) {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let s = Setup::new("notify", |t| t);
+    let sock_path = s.dir.join("notify.sock");
+    let sock = UnixDatagram::bind(&sock_path).unwrap();
+    sock.set_read_timeout(Some(Duration::from_millis(10)))
+        .unwrap();
+    let mut est = s
+        .role("estimator")
+        .env("NOTIFY_SOCKET", &sock_path)
+        .env("WATCHDOG_USEC", "200000")
+        .env_remove("WATCHDOG_PID")
+        .spawn()
+        .unwrap();
+    // READY, and at that moment the node is up and the loop pinned (and memory locked).
+    let t0 = Instant::now();
+    let mut ready = None;
+    while ready.is_none() && t0.elapsed() < Duration::from_secs(10) {
+        for (_, m) in recv_all(&sock, 10) {
+            if m.contains("READY=1") {
+                ready = Some(m);
+                break;
+            }
+        }
+    }
+    let ready = ready.expect("no READY=1");
+    let (alive, _) = quadstate_bus::count_nodes(&s.ns).unwrap();
+    assert!(alive >= 1, "READY before the node was up");
+    let status = std::fs::read_to_string(format!("/proc/{}/status", est.id())).unwrap();
+    let field = |k: &str| {
+        status
+            .lines()
+            .find(|l| l.starts_with(k))
+            .map(|l| l[k.len()..].trim().to_string())
+            .unwrap()
+    };
+    assert_eq!(
+        field("Cpus_allowed_list:"),
+        "1",
+        "READY before the loop was pinned"
+    );
+    if unsafe { libc::geteuid() } == 0 {
+        assert_ne!(field("VmLck:"), "0 kB", "READY before memory was locked");
+    }
+    assert!(ready.contains("STATUS="), "{ready}");
+    // Running: WATCHDOG=1 about every 100 ms.
+    let running = recv_all(&sock, 1000);
+    let fed = running
+        .iter()
+        .filter(|(_, m)| m.contains("WATCHDOG=1"))
+        .count();
+    assert!(fed >= 5, "{fed} WATCHDOG=1 in a second: {running:?}");
+    // Stopped (the loop cannot advance): none.
+    unsafe { libc::kill(est.id() as i32, libc::SIGSTOP) };
+    let _ = recv_all(&sock, 50);
+    let stalled = recv_all(&sock, 600);
+    assert!(
+        stalled.iter().all(|(_, m)| !m.contains("WATCHDOG=1")),
+        "{stalled:?}"
+    );
+    unsafe { libc::kill(est.id() as i32, libc::SIGCONT) };
+    let resumed = recv_all(&sock, 500);
+    assert!(resumed.iter().any(|(_, m)| m.contains("WATCHDOG=1")));
+    let code = term_and_wait(&mut est);
+    let last = recv_all(&sock, 100);
+    assert!(
+        last.iter().any(|(_, m)| m.contains("STOPPING=1")),
+        "{last:?}"
+    );
+    assert_eq!(code.code(), Some(0));
+}
+
+#[test]
+fn the_udp_source_counts_loss_reordering_and_malformed_packets_and_publishes_the_good_frames() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let s = Setup::new("udp", |t| t);
+    let mut mocap = s.role("mocap").spawn().unwrap();
+    let bus = Bus::open(&s.ns, "udp-probe").unwrap();
+    let sub = bus.subscriber(topics::MOCAP).unwrap();
+    let health = bus.subscriber(topics::health(Role::Mocap)).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let sender = s.sender(&[
+        "--duration",
+        "3",
+        "--rate",
+        "480",
+        "--lose",
+        "0.05",
+        "--reorder",
+        "0.05",
+        "--malformed",
+        "0.05",
+        "--seed",
+        "3",
+    ]);
+    let mut published = 0u64;
+    let mut last_pos = [0.0; 3];
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(3600) {
+        while let Ok(Some(m)) = sub.receive() {
+            published += 1;
+            last_pos = m.pos_world_m;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let out = sender.wait_with_output().unwrap();
+    let line = String::from_utf8_lossy(&out.stdout).to_string();
+    // "sent N frames, lost L, reordered R, malformed M"
+    let nums: Vec<u64> = line
+        .split(|c: char| !c.is_ascii_digit())
+        .filter_map(|w| w.parse().ok())
+        .collect();
+    let [sent, lost, reordered, malformed] = [nums[0], nums[1], nums[2], nums[3]];
+    std::thread::sleep(Duration::from_millis(300));
+    let (h, _) = health.latest().unwrap();
+    let h = h.expect("no health/mocap");
+    let [accepted, rx_lost, late, restarts] = h.counters;
+    assert!(lost > 0 && reordered > 0 && malformed > 0, "{line}");
+    assert_eq!(accepted + late, sent, "{h:?} / {line}");
+    assert_eq!(late, reordered, "{h:?} / {line}");
+    // A held-back frame shows as lost until it arrives late.
+    assert_eq!(rx_lost, lost + reordered, "{h:?} / {line}");
+    assert_eq!(restarts, 0);
+    assert_eq!(
+        h.rejected_by_reason[reject_reason::MALFORMED],
+        malformed,
+        "{h:?}"
+    );
+    assert_eq!(
+        published,
+        accepted - h.rejected_by_reason[reject_reason::BAD_FIT]
+    );
+    // The pose is the sender's body at (0, 0, 0.33), through the configured calibration.
+    assert!(
+        (last_pos[2] - 0.33).abs() < 1e-3 && last_pos[0].abs() < 1e-3,
+        "{last_pos:?}"
+    );
+    drop((sub, health, bus));
+    assert_eq!(term_and_wait(&mut mocap).code(), Some(0));
+}
+
+#[test]
+fn a_stuck_spi_bus_and_a_missing_device_stop_the_imu_reader_with_exit_code_4() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let s = Setup::new("spi", |t| {
+        t.replace(
+            "spi_device = \"simulated\"",
+            "spi_device = \"/dev/quadstate-no-such-spidev\"",
+        )
+    });
+    let out = s.role("imu").output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(4), "{stderr}");
+    assert!(stderr.contains("/dev/quadstate-no-such-spidev"), "{stderr}");
+    // A bus that answers nothing (a regular file is not an SPI device: every transfer fails).
+    let not_spi = s.dir.join("not-spi");
+    std::fs::write(&not_spi, b"").unwrap();
+    let s2 = Setup::new("spi2", |t| {
+        t.replace(
+            "spi_device = \"simulated\"",
+            &format!("spi_device = \"{}\"", not_spi.display()),
+        )
+    });
+    let out = s2.role("imu").output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(4), "{stderr}");
+}
+
+#[test]
+fn the_robot_set_runs_under_up_with_the_simulated_imu_and_the_test_sender() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let s = Setup::new("set", |t| t);
+    let summary = s.dir.join("summary.json");
+    let mut up = Command::new(env!("CARGO_BIN_EXE_quadstate"))
+        .arg("up")
+        .arg("--config")
+        .arg(&s.config)
+        .arg("--duration")
+        .arg("8")
+        .arg("--summary")
+        .arg(&summary)
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let sender = s.sender(&["--duration", "9"]);
+    // Join once the set is up (`up` refuses a namespace with live nodes of others).
+    let t0 = Instant::now();
+    while quadstate_bus::count_nodes(&s.ns).unwrap().0 < 4 && t0.elapsed() < Duration::from_secs(10)
+    {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let bus = Bus::open(&s.ns, "set-probe").unwrap();
+    let est = bus.subscriber(topics::ESTIMATE).unwrap();
+    let imu_health = bus.subscriber(topics::health(Role::Imu)).unwrap();
+    std::thread::sleep(Duration::from_secs(3));
+    let _ = est.latest();
+    std::thread::sleep(Duration::from_secs(2));
+    let (last, n) = est.latest().unwrap();
+    let e = last.expect("no estimate");
+    let (ih, _) = imu_health.latest().unwrap();
+    drop((est, imu_health, bus));
+    let status = up.wait().unwrap();
+    let _ = sender.wait_with_output();
+    assert!(status.success(), "up: {status:?}");
+    // 2 s of estimates at the IMU's 819.2 Hz (the subscriber keeps the newest 64).
+    assert!(n >= 60, "{n} estimates buffered");
+    assert!(e.is_valid(), "{e:?}");
+    assert_eq!(e.flags & ef::MOCAP_STALE, 0, "motion capture not fused");
+    assert_ne!(
+        e.flags & ef::LEGS_STALE,
+        0,
+        "no legs on this robot yet, so LEGS_STALE"
+    );
+    // At rest, level, where the sender's markers put it.
+    let q = quadstate_sim::rotation::from_wxyz(e.world_from_body);
+    assert!(q.angle().to_degrees() < 3.0, "{e:?}");
+    assert!((e.pos_world_m[2] - 0.33).abs() < 0.01, "{e:?}");
+    let ih = ih.expect("no health/imu");
+    assert_eq!(ih.counters[0], 0, "DIAG_STAT {:#x}", ih.counters[0]);
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert_eq!(j["processes_alive_at_end"], 4, "{j}");
+    assert_eq!(j["leftover_processes"], 0, "{j}");
+    assert_eq!(j["leftover_shm_files"], 0, "{j}");
+    let rate = j["estimates_per_s"].as_f64().unwrap();
+    assert!((rate - 819.2).abs() < 0.05 * 819.2, "{rate} estimates/s");
+}
