@@ -337,3 +337,62 @@ fn the_robot_set_runs_under_up_with_the_simulated_imu_and_the_test_sender() {
     let rate = j["estimates_per_s"].as_f64().unwrap();
     assert!((rate - 819.2).abs() < 0.05 * 819.2, "{rate} estimates/s");
 }
+
+#[test]
+fn the_replay_source_plays_a_text_export_through_the_marker_pipeline() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    // An export of the default marker model at rest at (0.1, 0, 0.33) m, in mm, 480 Hz,
+    // marker 2 occluded in every 10th frame; camera = world (no tilt in this fixture edit).
+    let dir = std::env::temp_dir().join(format!("rob-replay-files-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let model = [[0.25, 0.05, 0.05], [-0.25, 0.05, 0.05], [0.0, -0.08, 0.06], [0.1, 0.0, 0.12]];
+    let mut text = String::from("frame,time,m0x,m0y,m0z,m1x,m1y,m1z,m2x,m2y,m2z,m3x,m3y,m3z\n");
+    for k in 1..=960u64 {
+        let mut row = format!("{k},{:.6}", k as f64 / 480.0);
+        for (i, m) in model.iter().enumerate() {
+            let p = [m[0] + 0.1, m[1], m[2] + 0.33];
+            if i == 2 && k % 10 == 0 {
+                row += ",0,0,0";
+            } else {
+                row += &format!(",{:.3},{:.3},{:.3}", p[0] * 1e3, p[1] * 1e3, p[2] * 1e3);
+            }
+        }
+        text += &row;
+        text.push('\n');
+    }
+    let export = dir.join("export.csv");
+    std::fs::write(&export, text).unwrap();
+    let map = dir.join("columns.toml");
+    std::fs::write(
+        &map,
+        "delimiter = \",\"\nheader_lines = 1\nframe_column = 0\ntime_column = 1\nrate_hz = 480.0\nunits_per_m = 1000.0\nmissing = \"0\"\nmarkers = [[2, 3, 4], [5, 6, 7], [8, 9, 10], [11, 12, 13]]\n",
+    )
+    .unwrap();
+    let (e, m) = (export.display().to_string(), map.display().to_string());
+    let s = Setup::new("replay", |t| {
+        t.replace("source = \"udp\"", "source = \"replay\"")
+            .replace("replay_file = \"\"", &format!("replay_file = \"{e}\""))
+            .replace("replay_columns = \"\"", &format!("replay_columns = \"{m}\""))
+            .replace("world_from_camera_rpy_rad = [0.0, 0.053, 0.0]", "world_from_camera_rpy_rad = [0.0, 0.0, 0.0]")
+    });
+    let mut mocap = s.role("mocap").spawn().unwrap();
+    let bus = Bus::open(&s.ns, "replay-probe").unwrap();
+    let sub = bus.subscriber(topics::MOCAP).unwrap();
+    let mut frames = Vec::new();
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(3000) {
+        while let Ok(Some(x)) = sub.receive() {
+            frames.push(x);
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    drop((sub, bus));
+    assert_eq!(term_and_wait(&mut mocap).code(), Some(0));
+    // Every frame published (with three markers the fit still holds), in order, in place.
+    assert!(frames.len() >= 900, "{} frames", frames.len());
+    assert!(frames.windows(2).all(|w| w[1].frame > w[0].frame && w[1].header.stamp_ns > w[0].header.stamp_ns));
+    let last = frames.last().unwrap();
+    assert!((last.pos_world_m[0] - 0.1).abs() < 1e-4 && (last.pos_world_m[2] - 0.33).abs() < 1e-4, "{last:?}");
+    assert!(frames.iter().any(|f| f.markers_used == 3));
+    let _ = std::fs::remove_dir_all(&dir);
+}
