@@ -3,6 +3,7 @@
 //! - `quadstate` (no arguments) = `quadstate up --config config/sim.toml`.
 //! - `quadstate up [--config FILE] [--duration SECS] [--summary FILE.json]` launches the
 //!   process set, supervises it, prints a status line per second and a summary at the end.
+//! - `quadstate assess --input TRIAL | --imu F --mocap F --out DIR`: the IMU assessment.
 //! - `quadstate bench [--quick] [--json FILE] [--out DIR]`: latency and cost benchmarks.
 //! - `quadstate install --prefix DIR`: binaries, robot configuration and systemd units.
 //! - `quadstate mocap-send --to ADDR`: a test motion-capture UDP stream.
@@ -13,6 +14,7 @@
 //! Exit codes (every process): 0 clean stop, 2 bad config or arguments, 3 bus set-up failed,
 //! 4 hardware did not answer, 70 deadline contract broken; `up` exits 1 when a child died.
 
+mod assess;
 mod bench;
 mod install;
 mod mocap_send;
@@ -47,6 +49,9 @@ enum Command {
     /// Run the simulated robot process; with `--scenario`, run a named scenario offline (no
     /// processes: plant, sensors, estimator and gait controller on simulated time).
     Sim(SimArgs),
+    /// Assess an IMU against motion capture: time offset, drift, frame alignment, errors,
+    /// ratio, diagnosis, Allan deviation and noise settings, an HTML report.
+    Assess(assess::AssessArgs),
     /// Latency and cost benchmarks: bus hops against raw iceoryx2, UDP and Unix sockets; the
     /// estimator's cycle by part; the real process set end to end.
     Bench(bench::BenchArgs),
@@ -205,6 +210,7 @@ fn main() -> ExitCode {
                 },
             ),
         },
+        Some(Command::Assess(a)) => assess::run(&a),
         Some(Command::Bench(a)) => bench::run(&a),
         Some(Command::Install(a)) => install::run(&a),
         Some(Command::MocapSend(a)) => mocap_send::run(&a),

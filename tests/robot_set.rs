@@ -345,7 +345,12 @@ fn the_replay_source_plays_a_text_export_through_the_marker_pipeline() {
     // marker 2 occluded in every 10th frame; camera = world (no tilt in this fixture edit).
     let dir = std::env::temp_dir().join(format!("rob-replay-files-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let model = [[0.25, 0.05, 0.05], [-0.25, 0.05, 0.05], [0.0, -0.08, 0.06], [0.1, 0.0, 0.12]];
+    let model = [
+        [0.25, 0.05, 0.05],
+        [-0.25, 0.05, 0.05],
+        [0.0, -0.08, 0.06],
+        [0.1, 0.0, 0.12],
+    ];
     let mut text = String::from("frame,time,m0x,m0y,m0z,m1x,m1y,m1z,m2x,m2y,m2z,m3x,m3y,m3z\n");
     for k in 1..=960u64 {
         let mut row = format!("{k},{:.6}", k as f64 / 480.0);
@@ -372,8 +377,14 @@ fn the_replay_source_plays_a_text_export_through_the_marker_pipeline() {
     let s = Setup::new("replay", |t| {
         t.replace("source = \"udp\"", "source = \"replay\"")
             .replace("replay_file = \"\"", &format!("replay_file = \"{e}\""))
-            .replace("replay_columns = \"\"", &format!("replay_columns = \"{m}\""))
-            .replace("world_from_camera_rpy_rad = [0.0, 0.053, 0.0]", "world_from_camera_rpy_rad = [0.0, 0.0, 0.0]")
+            .replace(
+                "replay_columns = \"\"",
+                &format!("replay_columns = \"{m}\""),
+            )
+            .replace(
+                "world_from_camera_rpy_rad = [0.0, 0.053, 0.0]",
+                "world_from_camera_rpy_rad = [0.0, 0.0, 0.0]",
+            )
     });
     let mut mocap = s.role("mocap").spawn().unwrap();
     let bus = Bus::open(&s.ns, "replay-probe").unwrap();
@@ -390,9 +401,14 @@ fn the_replay_source_plays_a_text_export_through_the_marker_pipeline() {
     assert_eq!(term_and_wait(&mut mocap).code(), Some(0));
     // Every frame published (with three markers the fit still holds), in order, in place.
     assert!(frames.len() >= 900, "{} frames", frames.len());
-    assert!(frames.windows(2).all(|w| w[1].frame > w[0].frame && w[1].header.stamp_ns > w[0].header.stamp_ns));
+    assert!(frames
+        .windows(2)
+        .all(|w| w[1].frame > w[0].frame && w[1].header.stamp_ns > w[0].header.stamp_ns));
     let last = frames.last().unwrap();
-    assert!((last.pos_world_m[0] - 0.1).abs() < 1e-4 && (last.pos_world_m[2] - 0.33).abs() < 1e-4, "{last:?}");
+    assert!(
+        (last.pos_world_m[0] - 0.1).abs() < 1e-4 && (last.pos_world_m[2] - 0.33).abs() < 1e-4,
+        "{last:?}"
+    );
     assert!(frames.iter().any(|f| f.markers_used == 3));
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -31,6 +31,8 @@ pub struct Trial {
     /// world(ENU)_from_imu; `None` where the cameras lost the markers.
     pub reference: Vec<Option<UnitQuaternion<f64>>>,
     pub movement: Vec<bool>,
+    /// Reference position of the marker body, m; `None` where lost.
+    pub ref_pos_m: Vec<Option<Vector3<f64>>>,
 }
 
 impl Trial {
@@ -137,6 +139,10 @@ pub fn read(path: &Path) -> Result<Trial, ReadError> {
                 .then(|| UnitQuaternion::from_quaternion(q)),
         );
         trial.movement.push(f[17] != 0.0);
+        let p = Vector3::new(f[14], f[15], f[16]);
+        trial
+            .ref_pos_m
+            .push(p.iter().all(|v| v.is_finite()).then_some(p));
     }
     if !header_seen {
         return Err(err(0, "empty file: no header".into()));

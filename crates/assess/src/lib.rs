@@ -7,4 +7,11 @@
 //! - [`broad::score`]: the benchmark's own metric (inclination, heading, total RMSE over the
 //!   movement samples with a valid reference).
 
+pub mod align;
+pub mod allan;
+pub mod analysis;
 pub mod broad;
+pub mod butter;
+pub mod logs;
+pub mod report;
+pub mod sync;

@@ -1,0 +1,535 @@
+//! The IMU-against-motion-capture analysis (`quadstate assess`), as data in, figures out.
+//!
+//! Contract: [`analyse`] takes a [`Record`] (IMU samples on the IMU's clock, reference
+//! orientations — and positions when there are any — on the reference's clock) and returns
+//! an [`Analysis`]: the time offset and clock drift ([`crate::sync`]), the IMU-to-body
+//! rotation ([`crate::align`]), roll/pitch/yaw from plain gyro integration and from the
+//! estimator (`quadstate-ekf` through [`crate::broad::estimate`]) against the reference, the
+//! error and IMU/reference ratio series with their statistics, a diagnosis when the figures
+//! point to a scale, sign or axis error, and the Allan deviation of every axis over a static
+//! segment ([`crate::allan`]) written as estimator noise settings. Angles are degrees,
+//! rates rad/s, times s. Nothing here draws or writes files ([`crate::report`] does).
+
+use nalgebra::{UnitQuaternion, Vector3};
+
+use crate::align::rotation_from_pairs;
+use crate::allan::{allan_deviation, read_off, AllanCurve, NoiseFigures};
+use crate::broad::{estimate, OrientationOptions, Trial};
+use crate::butter::{filtfilt, ButterError, Butterworth};
+use crate::sync::{clock_drift, resample, time_offset, Uniform};
+
+/// Two records, each on its own clock.
+#[derive(Debug, Clone, Default)]
+pub struct Record {
+    pub name: String,
+    pub imu_t_s: Vec<f64>,
+    pub gyro_radps: Vec<Vector3<f64>>,
+    pub accel_mps2: Vec<Vector3<f64>>,
+    pub ref_t_s: Vec<f64>,
+    /// world_from_body (the marker body); None where the markers were lost.
+    pub ref_q: Vec<Option<UnitQuaternion<f64>>>,
+    pub ref_pos_m: Vec<Option<Vector3<f64>>>,
+}
+
+impl Record {
+    /// A BROAD trial: one clock for both, the reference already world_from_imu.
+    pub fn from_trial(t: &Trial) -> Self {
+        Self {
+            name: t.name.clone(),
+            imu_t_s: t.t_s.clone(),
+            gyro_radps: t.gyro_radps.clone(),
+            accel_mps2: t.accel_mps2.clone(),
+            ref_t_s: t.t_s.clone(),
+            ref_q: t.reference.clone(),
+            ref_pos_m: t.ref_pos_m.clone(),
+        }
+    }
+
+    pub fn imu_period_s(&self) -> f64 {
+        let n = self.imu_t_s.len();
+        if n < 2 {
+            return 0.0;
+        }
+        (self.imu_t_s[n - 1] - self.imu_t_s[0]) / (n - 1) as f64
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// The offset is searched within ±this, s.
+    pub max_lag_s: f64,
+    /// Butterworth low-pass of the IMU signals before the comparison: (order, cut-off Hz).
+    pub lowpass: Option<(usize, f64)>,
+    /// A record at rest for the Allan deviation (else the longest static segment is found).
+    pub static_imu: Option<(f64, Vec<Vector3<f64>>, Vec<Vector3<f64>>)>,
+    pub orientation: OrientationOptions,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Self {
+            max_lag_s: 2.0,
+            lowpass: None,
+            static_imu: None,
+            orientation: OrientationOptions::default(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum AnalysisError {
+    #[error("too few samples: {imu} IMU, {reference} with a reference (need 200 of each)")]
+    TooShort { imu: usize, reference: usize },
+    #[error("the records do not overlap in motion (correlation {0:.2}): no offset can be found")]
+    NoOverlap(f64),
+    #[error("too little rotation to align the frames")]
+    NoRotation,
+    #[error("low-pass: {0}")]
+    Lowpass(#[from] ButterError),
+}
+
+/// Statistics of one error series, degrees.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Stats {
+    pub mean: f64,
+    pub rmse: f64,
+    pub max_abs: f64,
+    pub drift_deg_per_min: f64,
+}
+
+impl Stats {
+    pub fn of(t_s: &[f64], e: &[f64]) -> Self {
+        let pts: Vec<(f64, f64)> = t_s
+            .iter()
+            .zip(e)
+            .filter(|(_, v)| v.is_finite())
+            .map(|(t, v)| (*t, *v))
+            .collect();
+        if pts.is_empty() {
+            return Self::default();
+        }
+        let n = pts.len() as f64;
+        let mean = pts.iter().map(|p| p.1).sum::<f64>() / n;
+        let rmse = (pts.iter().map(|p| p.1 * p.1).sum::<f64>() / n).sqrt();
+        let max_abs = pts.iter().map(|p| p.1.abs()).fold(0.0, f64::max);
+        let mt = pts.iter().map(|p| p.0).sum::<f64>() / n;
+        let stt: f64 = pts.iter().map(|p| (p.0 - mt).powi(2)).sum();
+        let ste: f64 = pts.iter().map(|p| (p.0 - mt) * (p.1 - mean)).sum();
+        let drift = if stt > 0.0 { ste / stt * 60.0 } else { 0.0 };
+        Self {
+            mean,
+            rmse,
+            max_abs,
+            drift_deg_per_min: drift,
+        }
+    }
+}
+
+/// The comparison series on the IMU's time base (after the offset).
+#[derive(Debug, Clone, Default)]
+pub struct Series {
+    pub t_s: Vec<f64>,
+    /// [roll, pitch, yaw], degrees; NaN where the reference is missing.
+    pub reference_rpy_deg: Vec<[f64; 3]>,
+    pub gyro_rpy_deg: Vec<[f64; 3]>,
+    pub estimator_rpy_deg: Vec<[f64; 3]>,
+    pub gyro_error_deg: Vec<[f64; 3]>,
+    pub estimator_error_deg: Vec<[f64; 3]>,
+    /// Gyro-integration pitch / reference pitch where |reference pitch| > 2° (else NaN).
+    pub pitch_ratio: Vec<f64>,
+    /// Reference position (x, z) of the body, m (NaN where missing).
+    pub ref_pos_xz_m: Vec<(f64, f64)>,
+}
+
+#[derive(Debug, Clone)]
+pub struct AxisNoise {
+    pub axis: &'static str,
+    pub curve: AllanCurve,
+    pub figures: Option<NoiseFigures>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Analysis {
+    /// Reference time − IMU time at the middle of the IMU record (with drift it changes along
+    /// the record by `clock_drift_ppm`).
+    pub time_offset_s: f64,
+    pub offset_correlation: f64,
+    pub clock_drift_ppm: Option<f64>,
+    pub body_from_imu: UnitQuaternion<f64>,
+    pub misalignment_deg: f64,
+    /// Per axis (x, y, z): IMU rate / reference rate regression slope after alignment.
+    pub rate_scale: [f64; 3],
+    pub series: Series,
+    pub gyro_stats: [Stats; 3],
+    pub estimator_stats: [Stats; 3],
+    pub diagnosis: Vec<String>,
+    /// Where the static segment came from, and its length, s.
+    pub static_segment: String,
+    pub noise: Vec<AxisNoise>,
+    pub noise_toml: String,
+    pub samples: usize,
+}
+
+/// Body-frame angular velocity between two orientations, at their midpoint.
+fn body_rate(a: &UnitQuaternion<f64>, b: &UnitQuaternion<f64>, dt: f64) -> Vector3<f64> {
+    (a.inverse() * b).scaled_axis() / dt
+}
+
+fn wrap180(d: f64) -> f64 {
+    (d + 180.0).rem_euclid(360.0) - 180.0
+}
+
+fn rpy_deg(q: &UnitQuaternion<f64>) -> [f64; 3] {
+    let (r, p, y) = q.euler_angles();
+    [r.to_degrees(), p.to_degrees(), y.to_degrees()]
+}
+
+/// The reference orientation at reference time `t` (slerp between neighbours; None in gaps
+/// or outside).
+fn ref_at(rec: &Record, t: f64, hint: &mut usize) -> Option<UnitQuaternion<f64>> {
+    let ts = &rec.ref_t_s;
+    if ts.is_empty() || t < ts[0] || t > ts[ts.len() - 1] {
+        return None;
+    }
+    while *hint + 1 < ts.len() && ts[*hint + 1] < t {
+        *hint += 1;
+    }
+    while *hint > 0 && ts[*hint] > t {
+        *hint -= 1;
+    }
+    let i = *hint;
+    let j = (i + 1).min(ts.len() - 1);
+    let (a, b) = (rec.ref_q[i]?, rec.ref_q[j]?);
+    let f = if ts[j] > ts[i] {
+        (t - ts[i]) / (ts[j] - ts[i])
+    } else {
+        0.0
+    };
+    Some(a.slerp(&b, f.clamp(0.0, 1.0)))
+}
+
+fn lowpassed(v: &[Vector3<f64>], f: &Butterworth) -> Vec<Vector3<f64>> {
+    let comps: Vec<Vec<f64>> = (0..3)
+        .map(|i| filtfilt(f, &v.iter().map(|x| x[i]).collect::<Vec<_>>()))
+        .collect();
+    (0..v.len())
+        .map(|k| Vector3::new(comps[0][k], comps[1][k], comps[2][k]))
+        .collect()
+}
+
+/// The longest stretch of at least 10 s where the IMU is still.
+fn static_segment(rec: &Record) -> Option<(usize, usize)> {
+    let g = 9.81;
+    let still: Vec<bool> = rec
+        .gyro_radps
+        .iter()
+        .zip(&rec.accel_mps2)
+        .map(|(w, a)| w.norm() < 0.05 && (a.norm() - g).abs() < 0.5)
+        .collect();
+    let dt = rec.imu_period_s();
+    let mut best: Option<(usize, usize)> = None;
+    let mut start = None;
+    for (k, s) in still.iter().chain(core::iter::once(&false)).enumerate() {
+        match (s, start) {
+            (true, None) => start = Some(k),
+            (false, Some(s0)) => {
+                if best.is_none_or(|(a, b)| k - s0 > b - a) {
+                    best = Some((s0, k));
+                }
+                start = None;
+            }
+            _ => {}
+        }
+    }
+    best.filter(|(a, b)| (b - a) as f64 * dt >= 10.0)
+}
+
+pub fn analyse(
+    rec: &Record,
+    o: &Options,
+    progress: &mut dyn FnMut(&str),
+) -> Result<Analysis, AnalysisError> {
+    let n = rec.imu_t_s.len();
+    let valid_ref = rec.ref_q.iter().filter(|q| q.is_some()).count();
+    if n < 200 || valid_ref < 200 {
+        return Err(AnalysisError::TooShort {
+            imu: n,
+            reference: valid_ref,
+        });
+    }
+    let dt = rec.imu_period_s();
+    progress("angular rates");
+    // The reference's body rate, at the midpoints of consecutive valid orientations.
+    let mut rt = Vec::with_capacity(rec.ref_t_s.len());
+    let mut rw = Vec::with_capacity(rec.ref_t_s.len());
+    for k in 0..rec.ref_t_s.len().saturating_sub(1) {
+        if let (Some(a), Some(b)) = (rec.ref_q[k], rec.ref_q[k + 1]) {
+            let h = rec.ref_t_s[k + 1] - rec.ref_t_s[k];
+            if h > 0.0 {
+                rt.push(0.5 * (rec.ref_t_s[k] + rec.ref_t_s[k + 1]));
+                rw.push(body_rate(&a, &b, h));
+            }
+        }
+    }
+    let ref_mag = resample(&rt, &rw.iter().map(|w| w.norm()).collect::<Vec<_>>(), dt);
+    let ref_axes: Vec<Uniform> = (0..3)
+        .map(|i| resample(&rt, &rw.iter().map(|w| w[i]).collect::<Vec<_>>(), dt))
+        .collect();
+    let imu_mag = Uniform {
+        t0_s: rec.imu_t_s[0],
+        dt_s: dt,
+        v: rec.gyro_radps.iter().map(|w| w.norm()).collect(),
+    };
+    progress("time offset");
+    let off = time_offset(&imu_mag, &ref_mag, o.max_lag_s);
+    if off.correlation < 0.3 {
+        return Err(AnalysisError::NoOverlap(off.correlation));
+    }
+    let duration = rec.imu_t_s[n - 1] - rec.imu_t_s[0];
+    let drift = (duration > 60.0)
+        .then(|| clock_drift(&imu_mag, &ref_mag, off.offset_s, 8))
+        .flatten();
+    // With drift the offset moves along the record: t_ref = t + offset_at(t), the line through
+    // the window offsets; without, one offset.
+    let line = drift.as_ref().map(|d| {
+        let n = d.windows.len() as f64;
+        let mt = d.windows.iter().map(|w| w.0).sum::<f64>() / n;
+        let mo = d.windows.iter().map(|w| w.1).sum::<f64>() / n;
+        (mt, mo, d.drift_ppm * 1e-6)
+    });
+    let offset_at = |t: f64| line.map_or(off.offset_s, |(mt, mo, k)| mo + k * (t - mt));
+    let t_mid = rec.imu_t_s[0] + 0.5 * duration;
+    let drift = drift.map(|d| d.drift_ppm);
+
+    progress("frame alignment");
+    let stride = (n / 20_000).max(1);
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    for k in (0..n).step_by(stride) {
+        let t = rec.imu_t_s[k] + offset_at(rec.imu_t_s[k]);
+        let w = rec.gyro_radps[k];
+        if w.norm() < 0.2 {
+            continue;
+        }
+        if let (Some(x), Some(y), Some(z)) =
+            (ref_axes[0].at(t), ref_axes[1].at(t), ref_axes[2].at(t))
+        {
+            if x.is_finite() && y.is_finite() && z.is_finite() {
+                a.push(w);
+                b.push(Vector3::new(x, y, z));
+            }
+        }
+    }
+    let body_from_imu = rotation_from_pairs(&a, &b).ok_or(AnalysisError::NoRotation)?;
+    let mut rate_scale = [0.0; 3];
+    for (i, s) in rate_scale.iter_mut().enumerate() {
+        let (num, den) = a.iter().zip(&b).fold((0.0, 0.0), |(nu, de), (ai, bi)| {
+            let ai = body_from_imu * ai;
+            (nu + ai[i] * bi[i], de + bi[i] * bi[i])
+        });
+        *s = if den > 0.0 { num / den } else { f64::NAN };
+    }
+
+    progress("comparison");
+    let (mut gyro, mut accel) = (rec.gyro_radps.clone(), rec.accel_mps2.clone());
+    if let Some((order, cutoff)) = o.lowpass {
+        let f = Butterworth::low_pass(order, cutoff, 1.0 / dt)?;
+        gyro = lowpassed(&gyro, &f);
+        accel = lowpassed(&accel, &f);
+    }
+    let gyro_body: Vec<Vector3<f64>> = gyro.iter().map(|w| body_from_imu * w).collect();
+    let accel_body: Vec<Vector3<f64>> = accel.iter().map(|f| body_from_imu * f).collect();
+    let mut hint = 0;
+    let reference: Vec<Option<UnitQuaternion<f64>>> = rec
+        .imu_t_s
+        .iter()
+        .map(|t| ref_at(rec, t + offset_at(*t), &mut hint))
+        .collect();
+    // Plain gyro integration from the first reference orientation.
+    let first = reference.iter().position(|q| q.is_some()).unwrap_or(0);
+    let mut q = reference[first].unwrap_or_else(UnitQuaternion::identity);
+    let mut gyro_q = vec![UnitQuaternion::identity(); n];
+    gyro_q[first] = q;
+    for k in first + 1..n {
+        let h = rec.imu_t_s[k] - rec.imu_t_s[k - 1];
+        q *= UnitQuaternion::from_scaled_axis(0.5 * (gyro_body[k - 1] + gyro_body[k]) * h);
+        gyro_q[k] = q;
+    }
+    // The estimator on the aligned IMU (its heading is its own: turned onto the reference's
+    // at the first reference sample).
+    let trial = Trial {
+        name: rec.name.clone(),
+        t_s: rec.imu_t_s.clone(),
+        gyro_radps: gyro_body.clone(),
+        accel_mps2: accel_body,
+        mag_ut: vec![Vector3::zeros(); n],
+        reference: reference.clone(),
+        movement: vec![true; n],
+        ref_pos_m: vec![None; n],
+    };
+    let est = estimate(&trial, &o.orientation);
+    let heading = reference[first].map_or(UnitQuaternion::identity(), |r| {
+        let d = r * est[first].inverse();
+        UnitQuaternion::from_euler_angles(0.0, 0.0, d.euler_angles().2)
+    });
+    let mut s = Series::default();
+    let mut hint_p = 0;
+    for k in 0..n {
+        let t = rec.imu_t_s[k];
+        let nan3 = [f64::NAN; 3];
+        let r = reference[k].map_or(nan3, |q| rpy_deg(&q));
+        let g = rpy_deg(&gyro_q[k]);
+        let e = rpy_deg(&(heading * est[k]));
+        let err = |x: [f64; 3]| [0, 1, 2].map(|i| wrap180(x[i] - r[i]));
+        s.t_s.push(t);
+        s.reference_rpy_deg.push(r);
+        s.gyro_rpy_deg.push(g);
+        s.estimator_rpy_deg.push(e);
+        s.gyro_error_deg.push(err(g));
+        s.estimator_error_deg.push(err(e));
+        s.pitch_ratio.push(if r[1].abs() > 2.0 {
+            g[1] / r[1]
+        } else {
+            f64::NAN
+        });
+        let tr = t + offset_at(t);
+        while hint_p + 1 < rec.ref_t_s.len() && rec.ref_t_s[hint_p + 1] <= tr {
+            hint_p += 1;
+        }
+        let p = rec.ref_pos_m.get(hint_p).copied().flatten();
+        s.ref_pos_xz_m
+            .push(p.map_or((f64::NAN, f64::NAN), |p| (p.x, p.z)));
+    }
+    let axis_stats = |e: &[[f64; 3]]| {
+        [0, 1, 2].map(|i| Stats::of(&s.t_s, &e.iter().map(|x| x[i]).collect::<Vec<_>>()))
+    };
+    let gyro_stats = axis_stats(&s.gyro_error_deg);
+    let estimator_stats = axis_stats(&s.estimator_error_deg);
+
+    let misalignment_deg = body_from_imu.angle().to_degrees();
+    let mut diagnosis = Vec::new();
+    for (i, k) in rate_scale.iter().enumerate() {
+        let axis = ["x", "y", "z"][i];
+        if *k < -0.5 {
+            diagnosis.push(format!(
+                "the {axis} gyro reads {k:.2}× the reference rate: a sign error on {axis}"
+            ));
+        } else if (k - 1.0).abs() > 0.1 && k.is_finite() {
+            diagnosis.push(format!(
+                "the {axis} gyro reads {k:.2}× the reference rate: a scale error (wrong scale factor or range setting, degrees taken for radians: 57.3×, or the 2.67× the thesis could not explain)"
+            ));
+        }
+    }
+    if misalignment_deg > 20.0 {
+        diagnosis.push(format!(
+            "the IMU frame is {misalignment_deg:.1}° from the marker body: an axis error (swapped or mislabelled axes, or the IMU mounted turned)"
+        ));
+    }
+    if off.correlation < 0.8 {
+        diagnosis.push(format!(
+            "the angular rates correlate only {:.2} at the best offset: the records may not show the same motion",
+            off.correlation
+        ));
+    }
+
+    progress("Allan deviation");
+    let (static_segment, sdt, sg, sa) = match &o.static_imu {
+        Some((sdt, g, a)) => (
+            format!("static file, {:.1} s", g.len() as f64 * sdt),
+            *sdt,
+            g.clone(),
+            a.clone(),
+        ),
+        None => match static_segment(rec) {
+            Some((a0, b0)) => (
+                format!(
+                    "longest still segment of the record, {:.1} s from t = {:.1} s",
+                    (b0 - a0) as f64 * dt,
+                    rec.imu_t_s[a0]
+                ),
+                dt,
+                rec.gyro_radps[a0..b0].to_vec(),
+                rec.accel_mps2[a0..b0].to_vec(),
+            ),
+            None => (
+                "none (no still segment of 10 s; give --static)".into(),
+                dt,
+                vec![],
+                vec![],
+            ),
+        },
+    };
+    let mut noise = Vec::new();
+    for (name, data, i) in [
+        ("gyro_x", &sg, 0),
+        ("gyro_y", &sg, 1),
+        ("gyro_z", &sg, 2),
+        ("accel_x", &sa, 0),
+        ("accel_y", &sa, 1),
+        ("accel_z", &sa, 2),
+    ] {
+        let v: Vec<f64> = data.iter().map(|x| x[i]).collect();
+        let curve = allan_deviation(&v, sdt);
+        let figures = read_off(&curve);
+        noise.push(AxisNoise {
+            axis: name,
+            curve,
+            figures,
+        });
+    }
+    let worst = |range: core::ops::Range<usize>, f: &dyn Fn(&NoiseFigures) -> Option<f64>| {
+        noise[range]
+            .iter()
+            .filter_map(|a| a.figures.as_ref().and_then(f))
+            .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
+    };
+    let mut noise_toml = String::from("[estimator.filter]\n# From the Allan deviation of the static segment (the worst axis of each sensor).\n");
+    let line = |k: &str, v: Option<f64>, what: &str| match v {
+        Some(v) => format!("{k} = {v:.3e}   # {what}\n"),
+        None => format!("# {k}: not measurable from this segment ({what})\n"),
+    };
+    noise_toml += &line(
+        "gyro_noise_radps_rthz",
+        worst(0..3, &|f| Some(f.white_density_rthz)),
+        "angle random walk",
+    );
+    noise_toml += &line(
+        "accel_noise_mps2_rthz",
+        worst(3..6, &|f| Some(f.white_density_rthz)),
+        "velocity random walk",
+    );
+    // Bias walk: the rising part of the curve when the segment shows it; else the bias
+    // instability spread over its τ (a bias that wanders B within τ_B).
+    let walk = |f: &NoiseFigures| {
+        Some(
+            f.rate_random_walk
+                .unwrap_or(f.bias_instability / f.bias_instability_tau_s.sqrt()),
+        )
+    };
+    noise_toml += &line(
+        "gyro_bias_walk_radps2_rthz",
+        worst(0..3, &walk),
+        "rate random walk, or bias instability / √τ",
+    );
+    noise_toml += &line(
+        "accel_bias_walk_mps3_rthz",
+        worst(3..6, &walk),
+        "acceleration random walk, or bias instability / √τ",
+    );
+
+    Ok(Analysis {
+        time_offset_s: offset_at(t_mid),
+        offset_correlation: off.correlation,
+        clock_drift_ppm: drift,
+        body_from_imu,
+        misalignment_deg,
+        rate_scale,
+        series: s,
+        gyro_stats,
+        estimator_stats,
+        diagnosis,
+        static_segment,
+        noise,
+        noise_toml,
+        samples: n,
+    })
+}

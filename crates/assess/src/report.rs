@@ -1,0 +1,281 @@
+//! The assessment's files: `metrics.json`, the PNG plots and `index.html` that shows them.
+//!
+//! Contract: [`write`] creates `dir` and writes `metrics.json` (keys at least `time_offset_s`,
+//! `clock_drift_ppm`, `imu_to_body_quat_wxyz`, `misalignment_deg`,
+//! `gyro_integration_pitch_rmse_deg`, `estimator_pitch_rmse_deg`, `allan` per axis), the
+//! plots `pitch.png`, `pitch_error.png`, `pitch_ratio.png`, `trajectory.png` (when the
+//! reference has positions) and `allan.png`, and `index.html` referencing every plot it
+//! wrote. A plot that cannot be drawn (no font, no data) is left out of the page with the
+//! reason written in its place; the metrics are always written.
+
+use std::path::{Path, PathBuf};
+
+use quadstate_report::{line_plot, Plot, Series};
+
+use crate::analysis::{Analysis, Stats};
+
+#[derive(Debug, thiserror::Error)]
+#[error("writing {path}: {detail}")]
+pub struct ReportError {
+    pub path: PathBuf,
+    pub detail: String,
+}
+
+fn stats_json(s: &Stats) -> serde_json::Value {
+    serde_json::json!({
+        "mean_deg": s.mean, "rmse_deg": s.rmse, "max_abs_deg": s.max_abs,
+        "drift_deg_per_min": s.drift_deg_per_min,
+    })
+}
+
+pub fn metrics(a: &Analysis, elapsed_s: f64) -> serde_json::Value {
+    let q = a.body_from_imu;
+    let allan: serde_json::Map<String, serde_json::Value> = a
+        .noise
+        .iter()
+        .map(|n| {
+            let v = match &n.figures {
+                Some(f) => serde_json::json!({
+                    "white_noise_density_rthz": f.white_density_rthz,
+                    "bias_instability": f.bias_instability,
+                    "bias_instability_tau_s": f.bias_instability_tau_s,
+                    "rate_random_walk": f.rate_random_walk,
+                }),
+                None => serde_json::Value::Null,
+            };
+            (n.axis.to_string(), v)
+        })
+        .collect();
+    let axes = ["roll", "pitch", "yaw"];
+    let per_axis = |st: &[Stats; 3]| -> serde_json::Value {
+        axes.iter()
+            .zip(st)
+            .map(|(k, s)| (k.to_string(), stats_json(s)))
+            .collect::<serde_json::Map<_, _>>()
+            .into()
+    };
+    let ratio: Vec<f64> = a
+        .series
+        .pitch_ratio
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite())
+        .collect();
+    let mut sorted = ratio.clone();
+    sorted.sort_by(|x, y| x.total_cmp(y));
+    serde_json::json!({
+        "samples": a.samples,
+        "analysis_s": elapsed_s,
+        "samples_per_s": a.samples as f64 / elapsed_s.max(1e-9),
+        "time_offset_s": a.time_offset_s,
+        "offset_correlation": a.offset_correlation,
+        "clock_drift_ppm": a.clock_drift_ppm,
+        "imu_to_body_quat_wxyz": [q.w, q.i, q.j, q.k],
+        "misalignment_deg": a.misalignment_deg,
+        "rate_scale_xyz": a.rate_scale,
+        "gyro_integration_pitch_rmse_deg": a.gyro_stats[1].rmse,
+        "estimator_pitch_rmse_deg": a.estimator_stats[1].rmse,
+        "gyro_integration": per_axis(&a.gyro_stats),
+        "estimator": per_axis(&a.estimator_stats),
+        "pitch_ratio_median": sorted.get(sorted.len() / 2),
+        "diagnosis": a.diagnosis,
+        "static_segment": a.static_segment,
+        "allan": allan,
+        "noise_toml": a.noise_toml,
+    })
+}
+
+/// Keeps at most ~4000 points per curve (a plot needs no more).
+fn thin(pts: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
+    let step = (pts.len() / 4000).max(1);
+    pts.into_iter().step_by(step).collect()
+}
+
+fn esc(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+pub fn write(
+    dir: &Path,
+    title: &str,
+    a: &Analysis,
+    elapsed_s: f64,
+) -> Result<Vec<PathBuf>, ReportError> {
+    let err = |path: &Path, e: &dyn core::fmt::Display| ReportError {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    };
+    std::fs::create_dir_all(dir).map_err(|e| err(dir, &e))?;
+    let m = metrics(a, elapsed_s);
+    let mpath = dir.join("metrics.json");
+    std::fs::write(&mpath, serde_json::to_string_pretty(&m).unwrap_or_default())
+        .map_err(|e| err(&mpath, &e))?;
+    let s = &a.series;
+    let t = &s.t_s;
+    let col = |v: &[[f64; 3]], i: usize| thin(t.iter().zip(v).map(|(t, x)| (*t, x[i])).collect());
+    let mut figures: Vec<(String, String, Result<(), String>)> = Vec::new();
+    let mut plot = |file: &str, caption: &str, p: Plot, series: Vec<Series>| {
+        let path = dir.join(file);
+        let r = line_plot(&path, &p, &series).map_err(|e| e.to_string());
+        figures.push((file.to_string(), caption.to_string(), r));
+    };
+    plot(
+        "pitch.png",
+        "Pitch: reference, plain gyro integration, estimator",
+        Plot::new("Pitch", "t (s, IMU clock)", "pitch (°)"),
+        vec![
+            Series::new("reference", col(&s.reference_rpy_deg, 1)),
+            Series::new("gyro integration", col(&s.gyro_rpy_deg, 1)),
+            Series::new("estimator", col(&s.estimator_rpy_deg, 1)),
+        ],
+    );
+    plot(
+        "pitch_error.png",
+        "Pitch error against the reference",
+        Plot::new("Pitch error", "t (s)", "error (°)"),
+        vec![
+            Series::new("gyro integration", col(&s.gyro_error_deg, 1)),
+            Series::new("estimator", col(&s.estimator_error_deg, 1)),
+        ],
+    );
+    plot(
+        "pitch_ratio.png",
+        "IMU (gyro integration) pitch / reference pitch where |reference| > 2° (the thesis's figure 25)",
+        Plot::new("Pitch ratio IMU / reference", "t (s)", "ratio"),
+        vec![Series::new(
+            "ratio",
+            thin(t.iter().zip(&s.pitch_ratio).map(|(t, r)| (*t, r.clamp(-5.0, 5.0))).collect()),
+        )],
+    );
+    if s.ref_pos_xz_m.iter().any(|p| p.0.is_finite()) {
+        plot(
+            "trajectory.png",
+            "Reference trajectory of the body, x against z (world)",
+            Plot::new("Trajectory", "x (m)", "z (m)"),
+            vec![Series::new("body", thin(s.ref_pos_xz_m.clone()))],
+        );
+    }
+    let mut allan_plot = Plot::new("Allan deviation", "τ (s)", "σ (rad/s or m/s²)");
+    allan_plot.log_x = true;
+    allan_plot.log_y = true;
+    plot(
+        "allan.png",
+        &format!("Allan deviation of every axis ({})", a.static_segment),
+        allan_plot,
+        a.noise
+            .iter()
+            .map(|n| {
+                Series::new(
+                    n.axis,
+                    n.curve
+                        .tau_s
+                        .iter()
+                        .copied()
+                        .zip(n.curve.sigma.iter().copied())
+                        .collect(),
+                )
+            })
+            .collect(),
+    );
+    // The page.
+    let row = |k: &str, v: String| format!("<tr><th>{}</th><td>{}</td></tr>\n", esc(k), esc(&v));
+    let mut html = format!(
+        "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>{0}</title>\n<style>body{{font-family:sans-serif;max-width:1250px;margin:auto}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:4px 8px;text-align:left}}img{{max-width:100%}}</style></head><body>\n<h1>{0}</h1>\n",
+        esc(title)
+    );
+    html += "<h2>Alignment</h2><table>\n";
+    html += &row(
+        "time offset (reference − IMU)",
+        format!(
+            "{:.4} s (correlation {:.3})",
+            a.time_offset_s, a.offset_correlation
+        ),
+    );
+    html += &row(
+        "clock drift",
+        a.clock_drift_ppm
+            .map_or("record too short".into(), |d| format!("{d:.1} ppm")),
+    );
+    let q = a.body_from_imu;
+    html += &row(
+        "IMU → body rotation (w x y z)",
+        format!("{:.5} {:.5} {:.5} {:.5}", q.w, q.i, q.j, q.k),
+    );
+    html += &row("misalignment", format!("{:.3}°", a.misalignment_deg));
+    html += &row(
+        "rate scale x y z",
+        format!(
+            "{:.4} {:.4} {:.4}",
+            a.rate_scale[0], a.rate_scale[1], a.rate_scale[2]
+        ),
+    );
+    html += "</table>\n<h2>Errors against the reference (°)</h2><table><tr><th></th><th>mean</th><th>RMSE</th><th>max</th><th>drift °/min</th></tr>\n";
+    for (who, st) in [
+        ("gyro integration", &a.gyro_stats),
+        ("estimator", &a.estimator_stats),
+    ] {
+        for (axis, x) in ["roll", "pitch", "yaw"].iter().zip(st.iter()) {
+            html += &format!(
+                "<tr><th>{who} {axis}</th><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td></tr>\n",
+                x.mean, x.rmse, x.max_abs, x.drift_deg_per_min
+            );
+        }
+    }
+    html += "</table>\n<h2>Diagnosis</h2>\n";
+    if a.diagnosis.is_empty() {
+        html += "<p>Nothing points to a scale, sign or axis error.</p>\n";
+    } else {
+        html += "<ul>\n";
+        for d in &a.diagnosis {
+            html += &format!("<li>{}</li>\n", esc(d));
+        }
+        html += "</ul>\n";
+    }
+    html += "<h2>Noise</h2><table><tr><th>axis</th><th>white noise density (/√Hz)</th><th>bias instability</th><th>at τ (s)</th><th>rate random walk</th></tr>\n";
+    for n in &a.noise {
+        match &n.figures {
+            Some(f) => {
+                html += &format!(
+                    "<tr><th>{}</th><td>{:.3e}</td><td>{:.3e}</td><td>{:.2}</td><td>{}</td></tr>\n",
+                    n.axis,
+                    f.white_density_rthz,
+                    f.bias_instability,
+                    f.bias_instability_tau_s,
+                    f.rate_random_walk
+                        .map_or("—".into(), |k| format!("{k:.3e}"))
+                )
+            }
+            None => {
+                html += &format!(
+                    "<tr><th>{}</th><td colspan=4>not measurable</td></tr>\n",
+                    n.axis
+                )
+            }
+        }
+    }
+    html += &format!(
+        "</table>\n<p>For the configuration:</p><pre>{}</pre>\n<h2>Plots</h2>\n",
+        esc(&a.noise_toml)
+    );
+    let mut written = vec![mpath];
+    for (file, caption, r) in &figures {
+        match r {
+            Ok(()) => {
+                html += &format!(
+                    "<figure><img src=\"{file}\" alt=\"{}\"><figcaption>{}</figcaption></figure>\n",
+                    esc(caption),
+                    esc(caption)
+                );
+                written.push(dir.join(file));
+            }
+            Err(e) => html += &format!("<p>{}: not drawn ({})</p>\n", esc(caption), esc(e)),
+        }
+    }
+    html += "</body></html>\n";
+    let hpath = dir.join("index.html");
+    std::fs::write(&hpath, html).map_err(|e| err(&hpath, &e))?;
+    written.push(hpath);
+    Ok(written)
+}

@@ -1,0 +1,219 @@
+//! `quadstate assess`: the IMU against motion capture (the thesis's chapter 3, done properly).
+//!
+//! Inputs: a BROAD trial (`--input`, gzip or plain), or an IMU log and a motion-capture log
+//! on their own clocks (`--imu`, `--mocap`, schemas in `quadstate_assess::logs`). Output:
+//! `--out DIR` with `index.html`, the PNG plots and `metrics.json`. `--shift-reference-s`
+//! and `--misalign-deg` inject a known offset / IMU rotation and report how well they are
+//! recovered (against the same analysis without them). Exit 2 on an input or argument
+//! problem (the message names the file, the line and the problem), 1 if the analysis fails.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use nalgebra::{Unit, UnitQuaternion, Vector3};
+use quadstate_assess::analysis::{analyse, Analysis, Options, Record};
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct AssessArgs {
+    /// A synchronised IMU + reference CSV (BROAD layout).
+    #[arg(long, conflicts_with_all = ["imu", "mocap"])]
+    input: Option<PathBuf>,
+    /// An IMU log (t_s,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z).
+    #[arg(long, requires = "mocap")]
+    imu: Option<PathBuf>,
+    /// A motion-capture log (t_s,qw,qx,qy,qz,px,py,pz), its own clock.
+    #[arg(long, requires = "imu")]
+    mocap: Option<PathBuf>,
+    /// An IMU log at rest for the Allan deviation (default: the longest still segment).
+    #[arg(long = "static")]
+    static_log: Option<PathBuf>,
+    /// Butterworth low-pass of the IMU before the comparison: cut-off, Hz.
+    #[arg(long)]
+    lowpass_hz: Option<f64>,
+    #[arg(long, default_value_t = 4)]
+    lowpass_order: usize,
+    /// The offset is searched within ±this, s.
+    #[arg(long, default_value_t = 2.0)]
+    max_lag_s: f64,
+    /// Validation: delay the reference by this, s (recovered offset reported).
+    #[arg(long)]
+    shift_reference_s: Option<f64>,
+    /// Validation: rotate the IMU frame by this many degrees about --misalign-axis.
+    #[arg(long)]
+    misalign_deg: Option<f64>,
+    #[arg(long, default_value = "1,2,3", value_delimiter = ',')]
+    misalign_axis: Vec<f64>,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn load(a: &AssessArgs) -> Result<Record, String> {
+    match (&a.input, &a.imu, &a.mocap) {
+        (Some(input), _, _) => quadstate_assess::broad::read(input)
+            .map(|t| Record::from_trial(&t))
+            .map_err(|e| e.to_string()),
+        (None, Some(imu), Some(mocap)) => {
+            quadstate_assess::logs::read_pair(imu, mocap).map_err(|e| e.to_string())
+        }
+        _ => Err("give --input, or --imu and --mocap".into()),
+    }
+}
+
+fn progress(t0: Instant) -> impl FnMut(&str) {
+    move |stage: &str| eprintln!("assess: {:6.2} s  {stage}", t0.elapsed().as_secs_f64())
+}
+
+pub fn run(a: &AssessArgs) -> i32 {
+    let t0 = Instant::now();
+    let base = match load(a) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("quadstate assess: {e}");
+            return 2;
+        }
+    };
+    let mut o = Options {
+        max_lag_s: a.max_lag_s,
+        lowpass: a.lowpass_hz.map(|f| (a.lowpass_order, f)),
+        ..Options::default()
+    };
+    if let Some(p) = &a.static_log {
+        match read_static(p) {
+            Ok(s) => o.static_imu = Some(s),
+            Err(e) => {
+                eprintln!("quadstate assess: {e}");
+                return 2;
+            }
+        }
+    }
+    let injected = inject(&base, a);
+    let record = injected.as_ref().unwrap_or(&base);
+    eprintln!(
+        "assess: {} IMU samples, {} reference samples",
+        record.imu_t_s.len(),
+        record.ref_t_s.len()
+    );
+    let started = Instant::now();
+    let analysis = match analyse(record, &o, &mut progress(t0)) {
+        Ok(x) => x,
+        Err(e) => {
+            eprintln!("quadstate assess: {e}");
+            return 1;
+        }
+    };
+    let elapsed = started.elapsed().as_secs_f64();
+    let mut metrics = quadstate_assess::report::metrics(&analysis, elapsed);
+    if injected.is_some() {
+        match analyse(&base, &o, &mut |_| {}) {
+            Ok(b) => {
+                metrics["injection"] = injection_report(a, &b, &analysis);
+            }
+            Err(e) => {
+                eprintln!("quadstate assess: baseline: {e}");
+                return 1;
+            }
+        }
+    }
+    let title = format!("IMU assessment: {}", record.name);
+    if let Err(e) = quadstate_assess::report::write(&a.out, &title, &analysis, elapsed) {
+        eprintln!("quadstate assess: {e}");
+        return 1;
+    }
+    // The metrics with the injection figures (write() wrote them without).
+    let _ = std::fs::write(
+        a.out.join("metrics.json"),
+        serde_json::to_string_pretty(&metrics).unwrap_or_default(),
+    );
+    print_summary(&analysis, &metrics);
+    println!("report: {}", a.out.join("index.html").display());
+    0
+}
+
+fn read_static(p: &std::path::Path) -> Result<(f64, Vec<Vector3<f64>>, Vec<Vector3<f64>>), String> {
+    let r = quadstate_assess::logs::read_imu(p).map_err(|e| e.to_string())?;
+    Ok((r.imu_period_s(), r.gyro_radps, r.accel_mps2))
+}
+
+fn misalignment(a: &AssessArgs) -> Option<UnitQuaternion<f64>> {
+    let deg = a.misalign_deg?;
+    let v = Vector3::new(
+        a.misalign_axis.first().copied().unwrap_or(1.0),
+        a.misalign_axis.get(1).copied().unwrap_or(0.0),
+        a.misalign_axis.get(2).copied().unwrap_or(0.0),
+    );
+    Some(UnitQuaternion::from_axis_angle(
+        &Unit::new_normalize(v),
+        deg.to_radians(),
+    ))
+}
+
+fn inject(r: &Record, a: &AssessArgs) -> Option<Record> {
+    if a.shift_reference_s.is_none() && a.misalign_deg.is_none() {
+        return None;
+    }
+    let mut x = r.clone();
+    if let Some(s) = a.shift_reference_s {
+        x.ref_t_s.iter_mut().for_each(|t| *t += s);
+    }
+    if let Some(m) = misalignment(a) {
+        // The IMU turned by m in the body: it reads m⁻¹ of what it read.
+        let inv = m.inverse();
+        x.gyro_radps.iter_mut().for_each(|w| *w = inv * *w);
+        x.accel_mps2.iter_mut().for_each(|f| *f = inv * *f);
+    }
+    Some(x)
+}
+
+fn injection_report(a: &AssessArgs, base: &Analysis, with: &Analysis) -> serde_json::Value {
+    let shift = a.shift_reference_s.unwrap_or(0.0);
+    let recovered_shift = with.time_offset_s - base.time_offset_s;
+    let m = misalignment(a).unwrap_or_else(UnitQuaternion::identity);
+    // Expected: body_from_imu' = body_from_imu · m.
+    let expected = base.body_from_imu * m;
+    serde_json::json!({
+        "shift_reference_s": shift,
+        "recovered_shift_s": recovered_shift,
+        "shift_error_ms": (recovered_shift - shift) * 1e3,
+        "misalign_deg": a.misalign_deg.unwrap_or(0.0),
+        "recovered_misalign_deg": (base.body_from_imu.inverse() * with.body_from_imu).angle().to_degrees(),
+        "rotation_error_deg": with.body_from_imu.angle_to(&expected).to_degrees(),
+    })
+}
+
+fn print_summary(a: &Analysis, m: &serde_json::Value) {
+    println!(
+        "time offset {:.4} s (correlation {:.3}), clock drift {}",
+        a.time_offset_s,
+        a.offset_correlation,
+        a.clock_drift_ppm
+            .map_or("—".into(), |d| format!("{d:.1} ppm"))
+    );
+    let q = a.body_from_imu;
+    println!(
+        "IMU → body {:.5} {:.5} {:.5} {:.5} (w x y z), misalignment {:.3}°",
+        q.w, q.i, q.j, q.k, a.misalignment_deg
+    );
+    for (who, st) in [
+        ("gyro integration", &a.gyro_stats),
+        ("estimator", &a.estimator_stats),
+    ] {
+        println!(
+            "{who:<17} pitch RMSE {:.3}°, max {:.3}°, drift {:.3}°/min; roll RMSE {:.3}°; yaw RMSE {:.3}°",
+            st[1].rmse, st[1].max_abs, st[1].drift_deg_per_min, st[0].rmse, st[2].rmse
+        );
+    }
+    for d in &a.diagnosis {
+        println!("diagnosis: {d}");
+    }
+    println!("noise ({}):\n{}", a.static_segment, a.noise_toml.trim_end());
+    if let Some(i) = m.get("injection") {
+        println!("injection: {i}");
+    }
+    println!(
+        "{} samples in {:.2} s: {:.0} samples/s",
+        a.samples,
+        m["analysis_s"].as_f64().unwrap_or(0.0),
+        m["samples_per_s"].as_f64().unwrap_or(0.0)
+    );
+}

@@ -1,0 +1,287 @@
+//! `quadstate assess` end to end with the real binary and real files: a synthetic pair of
+//! records with a known offset, clock drift, IMU misalignment and gyro noise density is
+//! recovered within stated tolerances; the report renders (every PNG decodes and is not
+//! blank, the HTML references them all); malformed inputs are refused naming the file, the
+//! line and the problem, with exit code 2.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use nalgebra::{Unit, UnitQuaternion, Vector3};
+use quadstate_assess::logs::{write_imu, write_mocap};
+
+fn dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("qs-assess-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn assess(args: &[&str], out: &Path) -> (std::process::Output, Option<serde_json::Value>) {
+    let o = Command::new(env!("CARGO_BIN_EXE_quadstate"))
+        .arg("assess")
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap();
+    let m = std::fs::read_to_string(out.join("metrics.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
+    (o, m)
+}
+
+struct Rng(u64);
+impl Rng {
+    fn gauss(&mut self) -> f64 {
+        let mut u = || {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        };
+        let (a, b) = (u(), u());
+        (-2.0 * a.ln()).sqrt() * (2.0 * core::f64::consts::PI * b).cos()
+    }
+}
+
+/// Body rate: rest for 30 s, then smooth rotations about all axes, then rest again.
+fn body_rate(t: f64) -> Vector3<f64> {
+    if !(30.0..210.0).contains(&t) {
+        return Vector3::zeros();
+    }
+    let ramp = ((t - 30.0).min(210.0 - t) / 2.0).min(1.0);
+    // Slow swings and a 1.5–3 Hz component (a gait's), so the rate has sharp features.
+    ramp * Vector3::new(
+        0.8 * (0.9 * t).sin() + 0.3 * (2.3 * t).cos() + 0.4 * (11.0 * t).sin(),
+        0.7 * (0.7 * t + 1.0).sin() + 0.4 * (3.1 * t).sin() + 0.5 * (17.0 * t + 0.3).sin(),
+        0.5 * (0.5 * t).cos() + 0.3 * (1.7 * t).sin() + 0.3 * (9.0 * t).cos(),
+    )
+}
+
+#[test]
+fn a_synthetic_pair_gives_back_its_offset_drift_misalignment_and_noise_density() {
+    let d = dir("synthetic");
+    let (imu_hz, ref_hz, duration) = (200.0, 120.0, 240.0);
+    let (offset0, drift_ppm) = (0.2631, 150.0);
+    let density = 0.0009; // rad/s/√Hz
+    let misalign = UnitQuaternion::from_axis_angle(
+        &Unit::new_normalize(Vector3::new(0.4, -1.0, 0.7)),
+        3f64.to_radians(),
+    );
+    // Truth on a fine grid.
+    let h = 1e-3;
+    let mut q = UnitQuaternion::from_euler_angles(0.1, -0.05, 0.3);
+    let n_fine = (duration / h) as usize;
+    let mut truth = Vec::with_capacity(n_fine);
+    for k in 0..n_fine {
+        let t = k as f64 * h;
+        truth.push(q);
+        q *= UnitQuaternion::from_scaled_axis(body_rate(t + 0.5 * h) * h);
+    }
+    let q_at = |t: f64| truth[((t / h).round() as usize).min(n_fine - 1)];
+    // The IMU (its clock is true time): misaligned by `misalign`, white noise, a bias.
+    let mut rng = Rng(0x5eed_0004);
+    let dt = 1.0 / imu_hz;
+    let (mut ti, mut gy, mut ac) = (vec![], vec![], vec![]);
+    let bias = Vector3::new(0.002, -0.001, 0.0015);
+    let n = (duration * imu_hz) as usize - 10;
+    for k in 0..n {
+        let t = k as f64 * dt;
+        let w = body_rate(t);
+        let noise = Vector3::new(rng.gauss(), rng.gauss(), rng.gauss()) * (density / dt.sqrt());
+        ti.push(t);
+        gy.push(misalign.inverse() * w + bias + noise);
+        let f = q_at(t).inverse() * Vector3::new(0.0, 0.0, 9.81);
+        let an = Vector3::new(rng.gauss(), rng.gauss(), rng.gauss()) * (0.002 / dt.sqrt());
+        ac.push(misalign.inverse() * f + an);
+    }
+    // The reference on its own clock: t_ref = t·(1 + drift) + offset0, some frames lost.
+    let (mut tr, mut qr, mut pr) = (vec![], vec![], vec![]);
+    let m = (duration * ref_hz) as usize - 10;
+    for k in 0..m {
+        let t = k as f64 / ref_hz;
+        tr.push(t * (1.0 + drift_ppm * 1e-6) + offset0);
+        let lost = (k / 60) % 17 == 5;
+        qr.push((!lost).then(|| q_at(t)));
+        pr.push((!lost).then(|| Vector3::new(0.1 * t.sin(), 0.0, 0.3)));
+    }
+    let (imu, mocap) = (d.join("imu.csv"), d.join("mocap.csv"));
+    write_imu(&imu, &ti, &gy, &ac).unwrap();
+    write_mocap(&mocap, &tr, &qr, &pr).unwrap();
+    let out = d.join("report");
+    let (o, metrics) = assess(
+        &[
+            "--imu",
+            imu.to_str().unwrap(),
+            "--mocap",
+            mocap.to_str().unwrap(),
+        ],
+        &out,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j = metrics.unwrap();
+    eprintln!(
+        "offset {} drift {} misalignment {}",
+        j["time_offset_s"], j["clock_drift_ppm"], j["misalignment_deg"]
+    );
+    // The offset is the one at the middle of the record (the drift moves it along).
+    let expected = offset0 + drift_ppm * 1e-6 * duration / 2.0;
+    let off = j["time_offset_s"].as_f64().unwrap();
+    assert!((off - expected).abs() < 1e-3, "offset {off} vs {expected}");
+    let drift = j["clock_drift_ppm"].as_f64().expect("no drift estimate");
+    assert!(
+        (drift - drift_ppm).abs() < 20.0,
+        "drift {drift} ppm vs {drift_ppm}"
+    );
+    let qj = &j["imu_to_body_quat_wxyz"];
+    let got = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        qj[0].as_f64().unwrap(),
+        qj[1].as_f64().unwrap(),
+        qj[2].as_f64().unwrap(),
+        qj[3].as_f64().unwrap(),
+    ));
+    let rot_err = got.angle_to(&misalign).to_degrees();
+    assert!(rot_err < 0.1, "IMU-to-body off by {rot_err}°");
+    assert!((j["misalignment_deg"].as_f64().unwrap() - 3.0).abs() < 0.1);
+    for axis in ["gyro_x", "gyro_y", "gyro_z"] {
+        let nd = j["allan"][axis]["white_noise_density_rthz"]
+            .as_f64()
+            .unwrap();
+        assert!(
+            (nd / density - 1.0).abs() < 0.1,
+            "{axis}: {nd} vs {density}"
+        );
+    }
+    // The estimator beats plain integration of a biased gyro.
+    let (g, e) = (
+        j["gyro_integration_pitch_rmse_deg"].as_f64().unwrap(),
+        j["estimator_pitch_rmse_deg"].as_f64().unwrap(),
+    );
+    assert!(e < g, "estimator {e}° vs gyro integration {g}°");
+    assert!(
+        j["diagnosis"].as_array().unwrap().is_empty(),
+        "{}",
+        j["diagnosis"]
+    );
+    std::fs::write(
+        std::env::temp_dir().join("qs-assess-synthetic-metrics.json"),
+        serde_json::to_string_pretty(&j).unwrap(),
+    )
+    .unwrap();
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn the_report_renders_every_plot_and_a_scale_error_is_diagnosed() {
+    let d = dir("report");
+    let trial = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/broad/04_undisturbed_slow_rotation_with_breaks_A.csv.gz");
+    // A trial read with a wrong gyro scale: an IMU log 2.67× too large, against its reference.
+    let t = quadstate_assess::broad::read(&trial).unwrap();
+    let gyro: Vec<Vector3<f64>> = t.gyro_radps.iter().map(|w| w * 2.67).collect();
+    let (imu, mocap) = (d.join("imu.csv"), d.join("mocap.csv"));
+    write_imu(&imu, &t.t_s, &gyro, &t.accel_mps2).unwrap();
+    write_mocap(&mocap, &t.t_s, &t.reference, &t.ref_pos_m).unwrap();
+    let out = d.join("report");
+    let (o, metrics) = assess(
+        &[
+            "--imu",
+            imu.to_str().unwrap(),
+            "--mocap",
+            mocap.to_str().unwrap(),
+            "--lowpass-hz",
+            "20",
+        ],
+        &out,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j = metrics.unwrap();
+    let diagnosis = j["diagnosis"].to_string();
+    assert!(
+        diagnosis.contains("2.67×") && diagnosis.contains("scale error"),
+        "{diagnosis}"
+    );
+    let html = std::fs::read_to_string(out.join("index.html")).unwrap();
+    for png in [
+        "pitch.png",
+        "pitch_error.png",
+        "pitch_ratio.png",
+        "trajectory.png",
+        "allan.png",
+    ] {
+        assert!(
+            html.contains(&format!("src=\"{png}\"")),
+            "{png} not in the page"
+        );
+        let img = image::open(out.join(png)).unwrap().to_rgb8();
+        let ink = img.pixels().filter(|p| p.0 != [255, 255, 255]).count();
+        assert!(ink > 5_000, "{png} looks blank");
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn malformed_inputs_name_the_file_the_line_and_the_problem() {
+    let d = dir("bad");
+    let good_imu =
+        "t_s,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z\n0.0,0,0,0,0,0,9.8\n0.01,0,0,0,0,0,9.8\n";
+    let mocap = d.join("mocap.csv");
+    std::fs::write(&mocap, "t_s,qw,qx,qy,qz,px,py,pz\n0.0,1,0,0,0,0,0,0\n").unwrap();
+    let cases: Vec<(&str, String, &str)> = vec![
+        (
+            "missing.csv",
+            "t_s,gyr_x,gyr_y,acc_x\n0,0,0,0\n".into(),
+            ":1: column 4 should be \"gyr_z\"",
+        ),
+        (
+            "backwards.csv",
+            format!("{good_imu}0.005,0,0,0,0,0,9.8\n"),
+            ":4: time 0.005 does not increase",
+        ),
+        (
+            "nan.csv",
+            format!("{good_imu}0.02,NaN,0,0,0,0,9.8\n0.03,NaN,0,0,0,0,9.8\n"),
+            ":4: column \"gyr_x\" is not finite",
+        ),
+        ("empty.csv", String::new(), ":0: empty file"),
+        (
+            "text.csv",
+            format!("{good_imu}0.02,zero,0,0,0,0,9.8\n"),
+            ":4: column \"gyr_x\": \"zero\" is not a number",
+        ),
+    ];
+    for (name, text, needle) in cases {
+        let p = d.join(name);
+        std::fs::write(&p, text).unwrap();
+        let (o, _) = assess(
+            &[
+                "--imu",
+                p.to_str().unwrap(),
+                "--mocap",
+                mocap.to_str().unwrap(),
+            ],
+            &d.join("out"),
+        );
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{name}: {e}");
+        assert!(
+            e.contains(p.to_str().unwrap()) && e.contains(needle),
+            "{name}: {needle:?} not in {e}"
+        );
+    }
+    // A truncated gzip of a BROAD trial.
+    let trial = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/broad/02_undisturbed_slow_rotation_B.csv.gz");
+    let bytes = std::fs::read(trial).unwrap();
+    let gz = d.join("cut.csv.gz");
+    std::fs::write(&gz, &bytes[..bytes.len() / 2]).unwrap();
+    let (o, _) = assess(&["--input", gz.to_str().unwrap()], &d.join("out"));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(
+        e.contains("cut.csv.gz:") && e.contains("truncated or corrupt"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&d);
+}
