@@ -22,8 +22,26 @@ pub struct AssessArgs {
     #[arg(long, requires = "mocap")]
     imu: Option<PathBuf>,
     /// A motion-capture log (t_s,qw,qx,qy,qz,px,py,pz), its own clock.
-    #[arg(long, requires = "imu")]
+    #[arg(long, requires = "imu", conflicts_with = "markers")]
     mocap: Option<PathBuf>,
+    /// A marker export of the camera system (one row per frame, x y z per marker), with
+    /// `--columns`; the marker model and calibration come from `--config`.
+    #[arg(long, requires_all = ["imu", "columns"])]
+    markers: Option<PathBuf>,
+    /// The export's column map (TOML, see `quadstate_mocap_wire::text_export`).
+    #[arg(long)]
+    columns: Option<PathBuf>,
+    /// Configuration with the marker model and the camera calibration (`[mocap]`).
+    #[arg(long, default_value = "config/sim.toml")]
+    config: PathBuf,
+    /// Markers (indices) of the export laid along the world's x axis (the thesis's treadmill
+    /// LEDs): the camera-to-world rotation is found from them in the first frame that sees
+    /// them all, instead of the configuration's.
+    #[arg(long, value_delimiter = ',')]
+    line_markers: Option<Vec<usize>>,
+    /// The two markers (indices, front then back) for the thesis's pitch/yaw fallback.
+    #[arg(long, value_delimiter = ',')]
+    fallback_markers: Option<Vec<usize>>,
     /// An IMU log at rest for the Allan deviation (default: the longest still segment).
     #[arg(long = "static")]
     static_log: Option<PathBuf>,
@@ -49,6 +67,72 @@ pub struct AssessArgs {
 }
 
 fn load(a: &AssessArgs) -> Result<Record, String> {
+    if let (Some(export), Some(columns), Some(imu)) = (&a.markers, &a.columns, &a.imu) {
+        use quadstate_mocap_wire::text_export;
+        let config = quadstate_config::Config::load(&a.config).map_err(|e| e.to_string())?;
+        let map = text_export::ColumnMap::load(columns).map_err(|e| e.to_string())?;
+        let frames = text_export::read(export, &map).map_err(|e| e.to_string())?;
+        let mut record = quadstate_assess::logs::read_imu(imu).map_err(|e| e.to_string())?;
+        record.name = format!(
+            "{} + {}",
+            imu.file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_default(),
+            export
+                .file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_default()
+        );
+        let model = quadstate_proc_mocap::marker_model(&config);
+        let mut calib = quadstate_proc_mocap::calibration(&config);
+        if let Some(line) = &a.line_markers {
+            let pts = frames
+                .iter()
+                .find_map(|f| {
+                    line.iter()
+                        .map(|i| {
+                            f.markers_camera_m
+                                .get(*i)
+                                .copied()
+                                .flatten()
+                                .map(Vector3::from)
+                        })
+                        .collect::<Option<Vec<_>>>()
+                })
+                .ok_or_else(|| {
+                    format!(
+                        "--line-markers {line:?}: no frame of {} sees them all",
+                        export.display()
+                    )
+                })?;
+            let r = quadstate_assess::align::camera_from_line(&pts)
+                .ok_or_else(|| "--line-markers: the markers do not define a line".to_string())?;
+            let (roll, pitch, yaw) = r.euler_angles();
+            eprintln!("assess: camera-to-world from the line markers: roll {roll:.4} pitch {pitch:.4} yaw {yaw:.4} rad");
+            calib.world_from_camera = r;
+        }
+        let fallback = a
+            .fallback_markers
+            .as_ref()
+            .and_then(|v| (v.len() == 2).then(|| (v[0], v[1])));
+        let st = quadstate_assess::markers::reference_from_markers(
+            &mut record,
+            &frames,
+            &model,
+            &calib,
+            config.mocap.max_fit_rms_m,
+            fallback,
+        );
+        eprintln!(
+            "assess: markers: {} frames, {} fitted (median residual {:.2} mm), {} two-marker, {} lost",
+            st.frames,
+            st.fitted,
+            st.median_fit_rms_m * 1e3,
+            st.two_marker,
+            st.lost
+        );
+        return Ok(record);
+    }
     match (&a.input, &a.imu, &a.mocap) {
         (Some(input), _, _) => quadstate_assess::broad::read(input)
             .map(|t| Record::from_trial(&t))

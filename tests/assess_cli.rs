@@ -164,6 +164,75 @@ fn a_synthetic_pair_gives_back_its_offset_drift_misalignment_and_noise_density()
         "{}",
         j["diagnosis"]
     );
+    // The same motion seen as a marker export: the default marker model through the
+    // default (tilted) camera, in mm, marker 2 occluded now and then, on the reference clock.
+    let config = quadstate_config::Config::load(Path::new("config/sim.toml")).unwrap();
+    let model = quadstate_proc_mocap::marker_model(&config);
+    let calib = quadstate_proc_mocap::calibration(&config);
+    let mut export = String::from("frame,time");
+    for i in 0..model.len() {
+        export += &format!(",m{i}x,m{i}y,m{i}z");
+    }
+    export.push('\n');
+    let mut cols = Vec::new();
+    for i in 0..model.len() {
+        cols.push(format!("[{}, {}, {}]", 2 + 3 * i, 3 + 3 * i, 4 + 3 * i));
+    }
+    for k in 0..m {
+        let t = k as f64 / ref_hz;
+        let q = q_at(t);
+        export += &format!("{},{:.6}", k + 1, tr[k]);
+        for (i, mk) in model.iter().enumerate() {
+            if i == 2 && k % 7 == 0 {
+                export += ",,,";
+                continue;
+            }
+            let c = calib.to_camera(&(q * mk + Vector3::new(0.0, 0.0, 0.3))) * 1e3;
+            export += &format!(",{:.4},{:.4},{:.4}", c.x, c.y, c.z);
+        }
+        export.push('\n');
+    }
+    let (ex, map) = (d.join("export.csv"), d.join("columns.toml"));
+    std::fs::write(&ex, export).unwrap();
+    std::fs::write(
+        &map,
+        format!(
+            "delimiter = \",\"\nheader_lines = 1\nframe_column = 0\ntime_column = 1\nrate_hz = {ref_hz}\nunits_per_m = 1000.0\nmarkers = [{}]\n",
+            cols.join(", ")
+        ),
+    )
+    .unwrap();
+    let out2 = d.join("report-markers");
+    let (o, metrics) = assess(
+        &[
+            "--imu",
+            imu.to_str().unwrap(),
+            "--markers",
+            ex.to_str().unwrap(),
+            "--columns",
+            map.to_str().unwrap(),
+            "--config",
+            "config/sim.toml",
+        ],
+        &out2,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let k = metrics.unwrap();
+    let off_m = k["time_offset_s"].as_f64().unwrap();
+    assert!(
+        (off_m - expected).abs() < 1e-3,
+        "markers: offset {off_m} vs {expected}"
+    );
+    assert!(
+        (k["misalignment_deg"].as_f64().unwrap() - 3.0).abs() < 0.1,
+        "{}",
+        k["misalignment_deg"]
+    );
+    std::fs::write(
+        std::env::temp_dir().join("qs-assess-synthetic-markers-metrics.json"),
+        serde_json::to_string_pretty(&k).unwrap(),
+    )
+    .unwrap();
     std::fs::write(
         std::env::temp_dir().join("qs-assess-synthetic-metrics.json"),
         serde_json::to_string_pretty(&j).unwrap(),

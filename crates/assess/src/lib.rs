@@ -13,5 +13,6 @@ pub mod analysis;
 pub mod broad;
 pub mod butter;
 pub mod logs;
+pub mod markers;
 pub mod report;
 pub mod sync;

@@ -61,7 +61,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
 /// alarms seen.
 fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
     use quadstate_adis16354::{
-        diag, simulated::SimulatedAdis, Adis16354, Scales, SpiTransport, StartConfig,
+        simulated::SimulatedAdis, Adis16354, Scales, SpiTransport, StartConfig,
     };
     let c = &config.imu;
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
@@ -115,17 +115,9 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
                 .map_err(|e| ExitError::hardware(format!("ADIS16354 on {}: {e}", c.spi_device)))?;
             diag_word = u64::from(word);
         }
-        if diag_word & u64::from(diag::FAULTS) != 0 {
-            h.flags |= health_flags::HARDWARE_FAULT;
-        }
+        h.flags |= health_flags_of_diag(diag_word as u16);
         if r.new_data {
-            let mut flags = imu_flags::NEW_DATA;
-            if r.alarm {
-                flags |= imu_flags::SENSOR_ERROR;
-            }
-            if r.saturated {
-                flags |= imu_flags::SATURATED;
-            }
+            let flags = sample_flags(&r);
             let sample = ImuSample {
                 header: Header {
                     stamp_ns: t,
@@ -153,6 +145,31 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
     }
     link.stopping();
     Ok(())
+}
+
+/// `health/imu` flags of a DIAG_STAT word: a fault bit (self-test, over range, SPI, supply)
+/// is a hardware fault.
+pub fn health_flags_of_diag(word: u16) -> u32 {
+    if word & quadstate_adis16354::diag::FAULTS != 0 {
+        health_flags::HARDWARE_FAULT
+    } else {
+        0
+    }
+}
+
+/// The `imu` sample flags of a reading.
+pub fn sample_flags(r: &quadstate_adis16354::Reading) -> u32 {
+    let mut flags = 0;
+    if r.new_data {
+        flags |= imu_flags::NEW_DATA;
+    }
+    if r.alarm {
+        flags |= imu_flags::SENSOR_ERROR;
+    }
+    if r.saturated {
+        flags |= imu_flags::SATURATED;
+    }
+    flags
 }
 
 #[cfg(target_os = "linux")]
@@ -224,4 +241,52 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     }
     link.stopping();
     Ok(())
+}
+
+#[cfg(test)]
+mod adis_health_tests {
+    use super::*;
+    use quadstate_adis16354::{diag, simulated::SimulatedAdis, Adis16354, Scales, StartConfig};
+
+    #[test]
+    fn diag_stat_faults_and_reading_flags_map_to_health_and_sample_flags() {
+        assert_eq!(health_flags_of_diag(0), 0);
+        for bit in [
+            diag::POWER_LOW,
+            diag::OVERRANGE,
+            diag::SPI_FAIL,
+            diag::XGYRO_FAIL,
+        ] {
+            assert_eq!(
+                health_flags_of_diag(bit),
+                health_flags::HARDWARE_FAULT,
+                "{bit:#x}"
+            );
+        }
+        // Alarms 1 and 2 are user-configured thresholds, not faults of the part.
+        assert_eq!(health_flags_of_diag(diag::ALARM1 | diag::ALARM2), 0);
+        let mut d = Adis16354::new(SimulatedAdis::new(3), Scales::default(), 3);
+        let start = StartConfig {
+            rate_hz: 819.2,
+            gyro_range_dps: 300.0,
+            filter_taps_log2: 2,
+            self_test: true,
+        };
+        d.start(&start, || {}).unwrap();
+        d.transport_mut().advance_ns(2_000_000);
+        let r = d.read().unwrap();
+        assert_eq!(sample_flags(&r), imu_flags::NEW_DATA);
+        d.transport_mut().raise_diag(diag::POWER_HIGH);
+        d.transport_mut().set_rest_rate_dps([0.0, 0.0, -500.0]);
+        d.transport_mut().advance_ns(2_000_000);
+        let r = d.read().unwrap();
+        assert_eq!(
+            sample_flags(&r),
+            imu_flags::NEW_DATA | imu_flags::SENSOR_ERROR | imu_flags::SATURATED
+        );
+        assert_eq!(
+            health_flags_of_diag(d.diag_stat().unwrap()),
+            health_flags::HARDWARE_FAULT
+        );
+    }
 }
