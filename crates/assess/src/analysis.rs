@@ -244,6 +244,96 @@ fn static_segment(rec: &Record) -> Option<(usize, usize)> {
     best.filter(|(a, b)| (b - a) as f64 * dt >= 10.0)
 }
 
+/// The Allan deviation of every axis over the static segment, and the settings read off it.
+fn noise_of(rec: &Record, o: &Options) -> (String, Vec<AxisNoise>, String) {
+    let dt = rec.imu_period_s();
+    let (static_segment, sdt, sg, sa) = match &o.static_imu {
+        Some((sdt, g, a)) => (
+            format!("static file, {:.1} s", g.len() as f64 * sdt),
+            *sdt,
+            g.clone(),
+            a.clone(),
+        ),
+        None => match static_segment(rec) {
+            Some((a0, b0)) => (
+                format!(
+                    "longest still segment of the record, {:.1} s from t = {:.1} s",
+                    (b0 - a0) as f64 * dt,
+                    rec.imu_t_s[a0]
+                ),
+                dt,
+                rec.gyro_radps[a0..b0].to_vec(),
+                rec.accel_mps2[a0..b0].to_vec(),
+            ),
+            None => (
+                "none (no still segment of 10 s; give --static)".into(),
+                dt,
+                vec![],
+                vec![],
+            ),
+        },
+    };
+    let mut noise = Vec::new();
+    for (name, data, i) in [
+        ("gyro_x", &sg, 0),
+        ("gyro_y", &sg, 1),
+        ("gyro_z", &sg, 2),
+        ("accel_x", &sa, 0),
+        ("accel_y", &sa, 1),
+        ("accel_z", &sa, 2),
+    ] {
+        let v: Vec<f64> = data.iter().map(|x| x[i]).collect();
+        let curve = allan_deviation(&v, sdt);
+        let figures = read_off(&curve);
+        noise.push(AxisNoise {
+            axis: name,
+            curve,
+            figures,
+        });
+    }
+    let worst = |range: core::ops::Range<usize>, f: &dyn Fn(&NoiseFigures) -> Option<f64>| {
+        noise[range]
+            .iter()
+            .filter_map(|a| a.figures.as_ref().and_then(f))
+            .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
+    };
+    let mut noise_toml = String::from("[estimator.filter]\n# From the Allan deviation of the static segment (the worst axis of each sensor).\n");
+    let line = |k: &str, v: Option<f64>, what: &str| match v {
+        Some(v) => format!("{k} = {v:.3e}   # {what}\n"),
+        None => format!("# {k}: not measurable from this segment ({what})\n"),
+    };
+    noise_toml += &line(
+        "gyro_noise_radps_rthz",
+        worst(0..3, &|f| Some(f.white_density_rthz)),
+        "angle random walk",
+    );
+    noise_toml += &line(
+        "accel_noise_mps2_rthz",
+        worst(3..6, &|f| Some(f.white_density_rthz)),
+        "velocity random walk",
+    );
+    // Bias walk: the rising part of the curve when the segment shows it; else the bias
+    // instability spread over its τ (a bias that wanders B within τ_B).
+    let walk = |f: &NoiseFigures| {
+        Some(
+            f.rate_random_walk
+                .unwrap_or(f.bias_instability / f.bias_instability_tau_s.sqrt()),
+        )
+    };
+    noise_toml += &line(
+        "gyro_bias_walk_radps2_rthz",
+        worst(0..3, &walk),
+        "rate random walk, or bias instability / √τ",
+    );
+    noise_toml += &line(
+        "accel_bias_walk_mps3_rthz",
+        worst(3..6, &walk),
+        "acceleration random walk, or bias instability / √τ",
+    );
+
+    (static_segment, noise, noise_toml)
+}
+
 pub fn analyse(
     rec: &Record,
     o: &Options,
@@ -329,207 +419,132 @@ pub fn analyse(
         *s = if den > 0.0 { num / den } else { f64::NAN };
     }
 
-    progress("comparison");
-    let (mut gyro, mut accel) = (rec.gyro_radps.clone(), rec.accel_mps2.clone());
-    if let Some((order, cutoff)) = o.lowpass {
-        let f = Butterworth::low_pass(order, cutoff, 1.0 / dt)?;
-        gyro = lowpassed(&gyro, &f);
-        accel = lowpassed(&accel, &f);
-    }
-    let gyro_body: Vec<Vector3<f64>> = gyro.iter().map(|w| body_from_imu * w).collect();
-    let accel_body: Vec<Vector3<f64>> = accel.iter().map(|f| body_from_imu * f).collect();
-    let mut hint = 0;
-    let reference: Vec<Option<UnitQuaternion<f64>>> = rec
-        .imu_t_s
-        .iter()
-        .map(|t| ref_at(rec, t + offset_at(*t), &mut hint))
-        .collect();
-    // Plain gyro integration from the first reference orientation.
-    let first = reference.iter().position(|q| q.is_some()).unwrap_or(0);
-    let mut q = reference[first].unwrap_or_else(UnitQuaternion::identity);
-    let mut gyro_q = vec![UnitQuaternion::identity(); n];
-    gyro_q[first] = q;
-    for k in first + 1..n {
-        let h = rec.imu_t_s[k] - rec.imu_t_s[k - 1];
-        q *= UnitQuaternion::from_scaled_axis(0.5 * (gyro_body[k - 1] + gyro_body[k]) * h);
-        gyro_q[k] = q;
-    }
-    // The estimator on the aligned IMU (its heading is its own: turned onto the reference's
-    // at the first reference sample).
-    let trial = Trial {
-        name: rec.name.clone(),
-        t_s: rec.imu_t_s.clone(),
-        gyro_radps: gyro_body.clone(),
-        accel_mps2: accel_body,
-        mag_ut: vec![Vector3::zeros(); n],
-        reference: reference.clone(),
-        movement: vec![true; n],
-        ref_pos_m: vec![None; n],
-    };
-    let est = estimate(&trial, &o.orientation);
-    let heading = reference[first].map_or(UnitQuaternion::identity(), |r| {
-        let d = r * est[first].inverse();
-        UnitQuaternion::from_euler_angles(0.0, 0.0, d.euler_angles().2)
-    });
-    let mut s = Series::default();
-    let mut hint_p = 0;
-    for k in 0..n {
-        let t = rec.imu_t_s[k];
-        let nan3 = [f64::NAN; 3];
-        let r = reference[k].map_or(nan3, |q| rpy_deg(&q));
-        let g = rpy_deg(&gyro_q[k]);
-        let e = rpy_deg(&(heading * est[k]));
-        let err = |x: [f64; 3]| [0, 1, 2].map(|i| wrap180(x[i] - r[i]));
-        s.t_s.push(t);
-        s.reference_rpy_deg.push(r);
-        s.gyro_rpy_deg.push(g);
-        s.estimator_rpy_deg.push(e);
-        s.gyro_error_deg.push(err(g));
-        s.estimator_error_deg.push(err(e));
-        s.pitch_ratio.push(if r[1].abs() > 2.0 {
-            g[1] / r[1]
-        } else {
-            f64::NAN
-        });
-        let tr = t + offset_at(t);
-        while hint_p + 1 < rec.ref_t_s.len() && rec.ref_t_s[hint_p + 1] <= tr {
-            hint_p += 1;
+    progress("comparison (the Allan deviation beside it)");
+    std::thread::scope(|scope| {
+        let allan = std::thread::Builder::new()
+            .name("assess-allan".into())
+            .spawn_scoped(scope, || noise_of(rec, o))
+            .ok();
+        let (mut gyro, mut accel) = (rec.gyro_radps.clone(), rec.accel_mps2.clone());
+        if let Some((order, cutoff)) = o.lowpass {
+            let f = Butterworth::low_pass(order, cutoff, 1.0 / dt)?;
+            gyro = lowpassed(&gyro, &f);
+            accel = lowpassed(&accel, &f);
         }
-        let p = rec.ref_pos_m.get(hint_p).copied().flatten();
-        s.ref_pos_xz_m
-            .push(p.map_or((f64::NAN, f64::NAN), |p| (p.x, p.z)));
-    }
-    let axis_stats = |e: &[[f64; 3]]| {
-        [0, 1, 2].map(|i| Stats::of(&s.t_s, &e.iter().map(|x| x[i]).collect::<Vec<_>>()))
-    };
-    let gyro_stats = axis_stats(&s.gyro_error_deg);
-    let estimator_stats = axis_stats(&s.estimator_error_deg);
+        let gyro_body: Vec<Vector3<f64>> = gyro.iter().map(|w| body_from_imu * w).collect();
+        let accel_body: Vec<Vector3<f64>> = accel.iter().map(|f| body_from_imu * f).collect();
+        let mut hint = 0;
+        let reference: Vec<Option<UnitQuaternion<f64>>> = rec
+            .imu_t_s
+            .iter()
+            .map(|t| ref_at(rec, t + offset_at(*t), &mut hint))
+            .collect();
+        // Plain gyro integration from the first reference orientation.
+        let first = reference.iter().position(|q| q.is_some()).unwrap_or(0);
+        let mut q = reference[first].unwrap_or_else(UnitQuaternion::identity);
+        let mut gyro_q = vec![UnitQuaternion::identity(); n];
+        gyro_q[first] = q;
+        for k in first + 1..n {
+            let h = rec.imu_t_s[k] - rec.imu_t_s[k - 1];
+            q *= UnitQuaternion::from_scaled_axis(0.5 * (gyro_body[k - 1] + gyro_body[k]) * h);
+            gyro_q[k] = q;
+        }
+        // The estimator on the aligned IMU (its heading is its own: turned onto the reference's
+        // at the first reference sample).
+        let trial = Trial {
+            name: rec.name.clone(),
+            t_s: rec.imu_t_s.clone(),
+            gyro_radps: gyro_body.clone(),
+            accel_mps2: accel_body,
+            mag_ut: vec![Vector3::zeros(); n],
+            reference: reference.clone(),
+            movement: vec![true; n],
+            ref_pos_m: vec![None; n],
+        };
+        let est = estimate(&trial, &o.orientation);
+        let heading = reference[first].map_or(UnitQuaternion::identity(), |r| {
+            let d = r * est[first].inverse();
+            UnitQuaternion::from_euler_angles(0.0, 0.0, d.euler_angles().2)
+        });
+        let mut s = Series::default();
+        let mut hint_p = 0;
+        for k in 0..n {
+            let t = rec.imu_t_s[k];
+            let nan3 = [f64::NAN; 3];
+            let r = reference[k].map_or(nan3, |q| rpy_deg(&q));
+            let g = rpy_deg(&gyro_q[k]);
+            let e = rpy_deg(&(heading * est[k]));
+            let err = |x: [f64; 3]| [0, 1, 2].map(|i| wrap180(x[i] - r[i]));
+            s.t_s.push(t);
+            s.reference_rpy_deg.push(r);
+            s.gyro_rpy_deg.push(g);
+            s.estimator_rpy_deg.push(e);
+            s.gyro_error_deg.push(err(g));
+            s.estimator_error_deg.push(err(e));
+            s.pitch_ratio.push(if r[1].abs() > 2.0 {
+                g[1] / r[1]
+            } else {
+                f64::NAN
+            });
+            let tr = t + offset_at(t);
+            while hint_p + 1 < rec.ref_t_s.len() && rec.ref_t_s[hint_p + 1] <= tr {
+                hint_p += 1;
+            }
+            let p = rec.ref_pos_m.get(hint_p).copied().flatten();
+            s.ref_pos_xz_m
+                .push(p.map_or((f64::NAN, f64::NAN), |p| (p.x, p.z)));
+        }
+        let axis_stats = |e: &[[f64; 3]]| {
+            [0, 1, 2].map(|i| Stats::of(&s.t_s, &e.iter().map(|x| x[i]).collect::<Vec<_>>()))
+        };
+        let gyro_stats = axis_stats(&s.gyro_error_deg);
+        let estimator_stats = axis_stats(&s.estimator_error_deg);
 
-    let misalignment_deg = body_from_imu.angle().to_degrees();
-    let mut diagnosis = Vec::new();
-    for (i, k) in rate_scale.iter().enumerate() {
-        let axis = ["x", "y", "z"][i];
-        if *k < -0.5 {
-            diagnosis.push(format!(
-                "the {axis} gyro reads {k:.2}× the reference rate: a sign error on {axis}"
-            ));
-        } else if (k - 1.0).abs() > 0.1 && k.is_finite() {
-            diagnosis.push(format!(
+        let misalignment_deg = body_from_imu.angle().to_degrees();
+        let mut diagnosis = Vec::new();
+        for (i, k) in rate_scale.iter().enumerate() {
+            let axis = ["x", "y", "z"][i];
+            if *k < -0.5 {
+                diagnosis.push(format!(
+                    "the {axis} gyro reads {k:.2}× the reference rate: a sign error on {axis}"
+                ));
+            } else if (k - 1.0).abs() > 0.1 && k.is_finite() {
+                diagnosis.push(format!(
                 "the {axis} gyro reads {k:.2}× the reference rate: a scale error (wrong scale factor or range setting, degrees taken for radians: 57.3×, or the 2.67× the thesis could not explain)"
             ));
+            }
         }
-    }
-    if misalignment_deg > 20.0 {
-        diagnosis.push(format!(
+        if misalignment_deg > 20.0 {
+            diagnosis.push(format!(
             "the IMU frame is {misalignment_deg:.1}° from the marker body: an axis error (swapped or mislabelled axes, or the IMU mounted turned)"
         ));
-    }
-    if off.correlation < 0.8 {
-        diagnosis.push(format!(
+        }
+        if off.correlation < 0.8 {
+            diagnosis.push(format!(
             "the angular rates correlate only {:.2} at the best offset: the records may not show the same motion",
             off.correlation
         ));
-    }
+        }
 
-    progress("Allan deviation");
-    let (static_segment, sdt, sg, sa) = match &o.static_imu {
-        Some((sdt, g, a)) => (
-            format!("static file, {:.1} s", g.len() as f64 * sdt),
-            *sdt,
-            g.clone(),
-            a.clone(),
-        ),
-        None => match static_segment(rec) {
-            Some((a0, b0)) => (
-                format!(
-                    "longest still segment of the record, {:.1} s from t = {:.1} s",
-                    (b0 - a0) as f64 * dt,
-                    rec.imu_t_s[a0]
-                ),
-                dt,
-                rec.gyro_radps[a0..b0].to_vec(),
-                rec.accel_mps2[a0..b0].to_vec(),
-            ),
-            None => (
-                "none (no still segment of 10 s; give --static)".into(),
-                dt,
-                vec![],
-                vec![],
-            ),
-        },
-    };
-    let mut noise = Vec::new();
-    for (name, data, i) in [
-        ("gyro_x", &sg, 0),
-        ("gyro_y", &sg, 1),
-        ("gyro_z", &sg, 2),
-        ("accel_x", &sa, 0),
-        ("accel_y", &sa, 1),
-        ("accel_z", &sa, 2),
-    ] {
-        let v: Vec<f64> = data.iter().map(|x| x[i]).collect();
-        let curve = allan_deviation(&v, sdt);
-        let figures = read_off(&curve);
-        noise.push(AxisNoise {
-            axis: name,
-            curve,
-            figures,
-        });
-    }
-    let worst = |range: core::ops::Range<usize>, f: &dyn Fn(&NoiseFigures) -> Option<f64>| {
-        noise[range]
-            .iter()
-            .filter_map(|a| a.figures.as_ref().and_then(f))
-            .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
-    };
-    let mut noise_toml = String::from("[estimator.filter]\n# From the Allan deviation of the static segment (the worst axis of each sensor).\n");
-    let line = |k: &str, v: Option<f64>, what: &str| match v {
-        Some(v) => format!("{k} = {v:.3e}   # {what}\n"),
-        None => format!("# {k}: not measurable from this segment ({what})\n"),
-    };
-    noise_toml += &line(
-        "gyro_noise_radps_rthz",
-        worst(0..3, &|f| Some(f.white_density_rthz)),
-        "angle random walk",
-    );
-    noise_toml += &line(
-        "accel_noise_mps2_rthz",
-        worst(3..6, &|f| Some(f.white_density_rthz)),
-        "velocity random walk",
-    );
-    // Bias walk: the rising part of the curve when the segment shows it; else the bias
-    // instability spread over its τ (a bias that wanders B within τ_B).
-    let walk = |f: &NoiseFigures| {
-        Some(
-            f.rate_random_walk
-                .unwrap_or(f.bias_instability / f.bias_instability_tau_s.sqrt()),
-        )
-    };
-    noise_toml += &line(
-        "gyro_bias_walk_radps2_rthz",
-        worst(0..3, &walk),
-        "rate random walk, or bias instability / √τ",
-    );
-    noise_toml += &line(
-        "accel_bias_walk_mps3_rthz",
-        worst(3..6, &walk),
-        "acceleration random walk, or bias instability / √τ",
-    );
-
-    Ok(Analysis {
-        time_offset_s: offset_at(t_mid),
-        offset_correlation: off.correlation,
-        clock_drift_ppm: drift,
-        body_from_imu,
-        misalignment_deg,
-        rate_scale,
-        series: s,
-        gyro_stats,
-        estimator_stats,
-        diagnosis,
-        static_segment,
-        noise,
-        noise_toml,
-        samples: n,
+        let (static_segment, noise, noise_toml) = match allan {
+            Some(h) => h.join().unwrap_or_else(|_| noise_of(rec, o)),
+            None => noise_of(rec, o),
+        };
+        Ok(Analysis {
+            time_offset_s: offset_at(t_mid),
+            offset_correlation: off.correlation,
+            clock_drift_ppm: drift,
+            body_from_imu,
+            misalignment_deg,
+            rate_scale,
+            series: s,
+            gyro_stats,
+            estimator_stats,
+            diagnosis,
+            static_segment,
+            noise,
+            noise_toml,
+            samples: n,
+        })
     })
 }

@@ -151,7 +151,7 @@ pub fn time_offset_in(
     let center = center_s + best_d.0 as f64 * imu_d.dt_s;
     let mut best = (0i64, f64::NEG_INFINITY);
     for s in -(d as i64)..=(d as i64) {
-        let c = correlation(imu, reference, center + s as f64 * imu.dt_s, range, 2);
+        let c = correlation(imu, reference, center + s as f64 * imu.dt_s, range, 4);
         if c > best.1 {
             best = (s, c);
         }
@@ -166,7 +166,7 @@ pub fn time_offset_in(
     let mut x2 = lo + g * (hi - lo);
     let mut f1 = correlation(imu, reference, x1, range, 1);
     let mut f2 = correlation(imu, reference, x2, range, 1);
-    for _ in 0..30 {
+    for _ in 0..22 {
         if f1 < f2 {
             lo = x1;
             x1 = x2;
