@@ -561,6 +561,11 @@ impl Estimator {
         }
     }
 
+    /// The filter (state and full covariance) after the last cycle; `None` while aligning.
+    pub fn filter(&self) -> Option<&Eskf> {
+        self.filter.as_ref()
+    }
+
     pub fn gate_rejections(&self) -> u64 {
         self.filter.as_ref().map_or(0, |f| f.rejected)
     }

@@ -89,13 +89,16 @@ impl Scenario {
 
 /// Everything of one simulated millisecond.
 #[derive(Debug, Clone, Copy)]
-pub struct Step {
+pub struct Step<'a> {
     pub truth: SimTruth,
     pub imu: ImuSample,
     pub mocap: Option<MocapSample>,
     pub legs: LegState,
     pub estimate: Option<StateEstimate>,
     pub gait_mode: Mode,
+    /// The filter after this step's updates (state and full covariance), for consistency
+    /// checks; `None` while aligning.
+    pub filter: Option<&'a quadstate_ekf::Eskf>,
 }
 
 /// Summary of a run.
@@ -242,6 +245,7 @@ pub fn run(
             legs: legs_sample,
             estimate,
             gait_mode: controller.mode(),
+            filter: estimator.filter(),
         });
         if estimate.is_some() {
             last_estimate = estimate;

@@ -1,0 +1,131 @@
+//! Invariants of the filter over random inputs (proptest): after any sequence of predictions
+//! and updates the covariance is symmetric positive definite and the attitude a unit
+//! quaternion; an update whose measurement equals the prediction leaves the state unchanged
+//! and never increases any variance.
+
+use nalgebra::{UnitQuaternion, Vector3};
+use proptest::prelude::*;
+use quadstate_ekf::{Eskf, FilterParams, NominalState, StanceLeg, Vec15};
+
+fn filter(roll: f64, pitch: f64, yaw: f64) -> Eskf {
+    let x = NominalState {
+        world_from_body: UnitQuaternion::from_euler_angles(roll, pitch, yaw),
+        pos_world_m: Vector3::new(0.1, -0.2, 0.33),
+        vel_world_mps: Vector3::new(0.3, 0.0, 0.05),
+        gyro_bias_radps: Vector3::new(0.001, -0.002, 0.0005),
+        accel_bias_mps2: Vector3::zeros(),
+    };
+    let mut sigma = Vec15::repeat(0.01);
+    for i in 3..6 {
+        sigma[i] = 0.005;
+    }
+    Eskf::new(FilterParams::default(), x, &sigma)
+}
+
+fn spd(f: &Eskf) -> Result<(), String> {
+    let p = f.p;
+    let asym = (p - p.transpose()).abs().max();
+    if asym > 1e-12 * p.abs().max().max(1e-12) {
+        return Err(format!("asymmetric by {asym}"));
+    }
+    if p.cholesky().is_none() {
+        return Err("not positive definite".into());
+    }
+    Ok(())
+}
+
+#[derive(Debug, Clone)]
+enum Step {
+    Predict {
+        gyro: [f64; 3],
+        accel: [f64; 3],
+        dt: f64,
+        saturated: bool,
+    },
+    Mocap {
+        dp: [f64; 3],
+        dq: [f64; 3],
+    },
+    Gravity {
+        accel: [f64; 3],
+    },
+    Leg {
+        angle: f64,
+        length: f64,
+        rate: f64,
+    },
+}
+
+fn step() -> impl Strategy<Value = Step> {
+    let v = |r: f64| prop::array::uniform3(-r..r);
+    prop_oneof![
+        4 => (v(6.0), v(30.0), 0.0002f64..0.02, any::<bool>())
+            .prop_map(|(gyro, accel, dt, saturated)| Step::Predict { gyro, accel, dt, saturated }),
+        1 => (v(0.5), v(0.5)).prop_map(|(dp, dq)| Step::Mocap { dp, dq }),
+        1 => v(20.0).prop_map(|accel| Step::Gravity { accel }),
+        1 => (-0.6f64..0.6, 0.2f64..0.34, -3.0f64..3.0)
+            .prop_map(|(angle, length, rate)| Step::Leg { angle, length, rate }),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+
+    #[test]
+    fn any_sequence_keeps_the_covariance_spd_and_the_quaternion_unit(
+        start in prop::array::uniform3(-1.0f64..1.0),
+        steps in prop::collection::vec(step(), 1..200),
+    ) {
+        let mut f = filter(start[0], start[1], start[2]);
+        for s in steps {
+            match s {
+                Step::Predict { gyro, accel, dt, saturated } => {
+                    f.predict_with(&Vector3::from(gyro), &Vector3::from(accel), dt, saturated)
+                }
+                Step::Mocap { dp, dq } => {
+                    let p = f.x.pos_world_m + Vector3::from(dp);
+                    let q = f.x.world_from_body * UnitQuaternion::from_scaled_axis(Vector3::from(dq));
+                    let _ = f.update_mocap_position(&p);
+                    let _ = f.update_mocap_attitude(&q);
+                }
+                Step::Gravity { accel } => { let _ = f.update_gravity(&Vector3::from(accel)); }
+                Step::Leg { angle, length, rate } => {
+                    let _ = f.update_stance_leg(&StanceLeg {
+                        hip_body_m: Vector3::new(0.27, 0.0, 0.0),
+                        angle_body_rad: angle,
+                        angle_rate_body_radps: rate,
+                        length_m: length,
+                        length_rate_mps: 0.0,
+                    });
+                }
+            }
+            prop_assert!(spd(&f).is_ok(), "{:?}", spd(&f));
+            let n = f.x.world_from_body.quaternion().norm();
+            prop_assert!((n - 1.0).abs() < 1e-12, "quaternion norm {}", n);
+            prop_assert!(f.x.pos_world_m.iter().all(|v| v.is_finite()));
+        }
+    }
+
+    #[test]
+    fn a_measurement_equal_to_the_prediction_changes_no_state_and_no_variance_grows(
+        start in prop::array::uniform3(-1.0f64..1.0),
+        predicts in prop::collection::vec((prop::array::uniform3(-3.0f64..3.0), prop::array::uniform3(-15.0f64..15.0)), 0..50),
+    ) {
+        let mut f = filter(start[0], start[1], start[2]);
+        for (g, a) in predicts {
+            f.predict(&Vector3::from(g), &Vector3::from(a), 0.001);
+        }
+        let before = f.clone();
+        let p = f.x.pos_world_m;
+        let q = f.x.world_from_body;
+        prop_assert!(f.update_mocap_position(&p).is_ok());
+        prop_assert!(f.update_mocap_attitude(&q).is_ok());
+        prop_assert!((f.x.pos_world_m - before.x.pos_world_m).norm() < 1e-12);
+        prop_assert!(f.x.world_from_body.angle_to(&before.x.world_from_body) < 1e-12);
+        prop_assert!((f.x.vel_world_mps - before.x.vel_world_mps).norm() < 1e-12);
+        prop_assert!((f.x.gyro_bias_radps - before.x.gyro_bias_radps).norm() < 1e-12);
+        for i in 0..15 {
+            prop_assert!(f.p[(i, i)] <= before.p[(i, i)] * (1.0 + 1e-9) + 1e-18, "variance {} grew", i);
+        }
+    }
+}
