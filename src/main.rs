@@ -81,6 +81,9 @@ struct EstimateArgs {
     /// BROAD: also use the magnetometer for heading (9D).
     #[arg(long)]
     mag: bool,
+    /// Scenario logs: also run the RTS smoother and score it beside the one pass.
+    #[arg(long)]
+    smooth: bool,
     /// Write the estimate (t_s, qw, qx, qy, qz) as CSV here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -191,6 +194,7 @@ fn main() -> ExitCode {
             &a.input,
             &a.config,
             a.mag,
+            a.smooth,
             a.out.as_deref(),
             a.metrics.as_deref(),
         ),

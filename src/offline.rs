@@ -168,12 +168,13 @@ pub fn estimate(
     input: &Path,
     config: &Path,
     mag: bool,
+    smooth: bool,
     out: Option<&Path>,
     metrics: Option<&Path>,
 ) -> i32 {
     use quadstate_assess::broad;
     if quadstate_scenario::log::is_log(input) {
-        return estimate_log(input, config, out, metrics);
+        return estimate_log(input, config, smooth, out, metrics);
     }
     let trial = match broad::read(input) {
         Ok(t) => t,
@@ -230,7 +231,35 @@ struct LogScores {
 }
 
 /// `quadstate estimate --input LOG`: the estimator replayed on a scenario log.
-fn estimate_log(input: &Path, config: &Path, out: Option<&Path>, metrics: Option<&Path>) -> i32 {
+/// Pitch, height and position RMSE of a sequence of states against the truth at the same
+/// stamps (after `skip` samples).
+fn score_states(
+    t_ns: &[u64],
+    states: &[quadstate_ekf::NominalState],
+    truth: &std::collections::HashMap<u64, quadstate_messages::SimTruth>,
+    skip: usize,
+) -> (f64, f64, f64) {
+    let (mut p, mut h, mut d, mut n) = (0.0, 0.0, 0.0, 0.0);
+    for (t, x) in t_ns.iter().zip(states).skip(skip) {
+        let Some(tr) = truth.get(t) else { continue };
+        let q = quadstate_sim::rotation::from_wxyz(tr.world_from_body);
+        let e = (q.inverse() * x.world_from_body).scaled_axis();
+        let dp = x.pos_world_m - nalgebra::Vector3::from(tr.pos_world_m);
+        p += e.y.to_degrees().powi(2);
+        h += (dp.z * 1e3).powi(2);
+        d += (dp.norm() * 1e3).powi(2);
+        n += 1.0;
+    }
+    ((p / n).sqrt(), (h / n).sqrt(), (d / n).sqrt())
+}
+
+fn estimate_log(
+    input: &Path,
+    config: &Path,
+    smooth: bool,
+    out: Option<&Path>,
+    metrics: Option<&Path>,
+) -> i32 {
     let cfg = match quadstate_config::Config::load(config) {
         Ok(c) => c,
         Err(e) => {
@@ -315,7 +344,7 @@ fn estimate_log(input: &Path, config: &Path, out: Option<&Path>, metrics: Option
         }
     }
     let wall_s = started.elapsed().as_secs_f64();
-    let json = serde_json::json!({
+    let mut json = serde_json::json!({
         "input": input.display().to_string(),
         "imu_samples": imu_samples,
         "scored_samples": scores.pitch.n,
@@ -330,6 +359,28 @@ fn estimate_log(input: &Path, config: &Path, out: Option<&Path>, metrics: Option
         "nees_note": "attitude and position (6 dof) with the diagonal of the published covariance",
         "samples_per_s": imu_samples as f64 / wall_s,
     });
+    if smooth {
+        let t0 = std::time::Instant::now();
+        let run = quadstate_scenario::smooth::rts(&records, &cfg.estimator);
+        let smooth_s = t0.elapsed().as_secs_f64();
+        let truth: std::collections::HashMap<u64, quadstate_messages::SimTruth> = records
+            .iter()
+            .filter_map(|r| match r {
+                Record::Truth(t) => Some((t.header.stamp_ns, *t)),
+                _ => None,
+            })
+            .collect();
+        // Skip the first second of the smoother's run (the alignment's hand-over).
+        let (fp, fh, fd) = score_states(&run.t_ns, &run.forward, &truth, 1000);
+        let (sp, sh, sd) = score_states(&run.t_ns, &run.smoothed, &truth, 1000);
+        json["rts"] = serde_json::json!({
+            "forward_pitch_rmse_deg": fp, "forward_height_rmse_mm": fh, "forward_pos_rmse_mm": fd,
+            "smoothed_pitch_rmse_deg": sp, "smoothed_height_rmse_mm": sh, "smoothed_pos_rmse_mm": sd,
+            "pitch_improvement": fp / sp, "height_improvement": fh / sh,
+            "samples": run.t_ns.len(), "seconds": smooth_s,
+            "note": "forward = the smoother's own forward pass (every frame fused at its capture step); smoothed = RTS over it",
+        });
+    }
     let report = serde_json::to_string_pretty(&json).unwrap_or_default();
     println!("{report}");
     if let Some(path) = out {
