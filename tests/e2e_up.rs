@@ -92,6 +92,12 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
     assert_eq!(s["processes_alive_at_end"], 5, "{s}");
     assert_eq!(s["leftover_processes"], 0);
 
+    // One estimate per IMU sample: the IMU-stale ones the estimator adds while the IMU is
+    // late (the fault contract: it keeps publishing, flagged, stamped now) are not counted.
+    let estimates: Vec<_> = estimates
+        .into_iter()
+        .filter(|e| e.flags & quadstate_messages::estimate_flags::IMU_STALE == 0)
+        .collect();
     // Estimates arrive at the IMU rate (±5 %), measured on the estimates' own stamps.
     let first = estimates.first().unwrap();
     let last = estimates.last().unwrap();
