@@ -1,6 +1,5 @@
 //! BROAD trials (Laidig et al., 2021), in the CSV layout of `shared/data/broad/README.md`.
 
-use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
@@ -55,17 +54,8 @@ impl Trial {
 
 /// Reads a trial; `.gz` files are decompressed.
 pub fn read(path: &Path) -> Result<Trial, ReadError> {
-    let err = |line: usize, problem: String| ReadError {
-        file: path.to_path_buf(),
-        line,
-        problem,
-    };
-    let file = std::fs::File::open(path).map_err(|e| err(0, format!("cannot open: {e}")))?;
-    let reader: Box<dyn Read> = if path.extension().is_some_and(|e| e == "gz") {
-        Box::new(flate2::read::GzDecoder::new(file))
-    } else {
-        Box::new(file)
-    };
+    // The IMU and magnetometer columns must be finite; the reference may be NaN (lost).
+    let rows = crate::logs::rows(path, &COLUMNS, 10)?;
     let mut trial = Trial {
         name: path
             .file_name()
@@ -73,60 +63,7 @@ pub fn read(path: &Path) -> Result<Trial, ReadError> {
             .unwrap_or_default(),
         ..Trial::default()
     };
-    let mut header_seen = false;
-    let mut fields: Vec<f64> = Vec::with_capacity(COLUMNS.len());
-    for (i, line) in BufReader::new(reader).lines().enumerate() {
-        let n = i + 1;
-        let line =
-            line.map_err(|e| err(n, format!("cannot read (truncated or corrupt file?): {e}")))?;
-        if line.starts_with('#') || line.trim().is_empty() {
-            continue;
-        }
-        if !header_seen {
-            let names: Vec<&str> = line.split(',').map(str::trim).collect();
-            for (k, want) in COLUMNS.iter().enumerate() {
-                if names.get(k) != Some(want) {
-                    return Err(err(
-                        n,
-                        format!(
-                            "column {} should be {want:?}, found {:?}",
-                            k + 1,
-                            names.get(k)
-                        ),
-                    ));
-                }
-            }
-            header_seen = true;
-            continue;
-        }
-        fields.clear();
-        for (k, f) in line.split(',').enumerate() {
-            let v: f64 = f.trim().parse().map_err(|_| {
-                err(
-                    n,
-                    format!(
-                        "column {:?}: {f:?} is not a number",
-                        COLUMNS.get(k).unwrap_or(&"?")
-                    ),
-                )
-            })?;
-            fields.push(v);
-        }
-        if fields.len() != COLUMNS.len() {
-            return Err(err(
-                n,
-                format!("{} fields, expected {}", fields.len(), COLUMNS.len()),
-            ));
-        }
-        let f = &fields;
-        for (k, v) in f.iter().enumerate().take(10) {
-            if !v.is_finite() {
-                return Err(err(n, format!("column {:?} is not finite", COLUMNS[k])));
-            }
-        }
-        if trial.t_s.last().is_some_and(|&t| f[0] <= t) {
-            return Err(err(n, format!("time {} does not increase", f[0])));
-        }
+    for f in &rows {
         trial.t_s.push(f[0]);
         trial.gyro_radps.push(Vector3::new(f[1], f[2], f[3]));
         trial.accel_mps2.push(Vector3::new(f[4], f[5], f[6]));
@@ -143,12 +80,6 @@ pub fn read(path: &Path) -> Result<Trial, ReadError> {
         trial
             .ref_pos_m
             .push(p.iter().all(|v| v.is_finite()).then_some(p));
-    }
-    if !header_seen {
-        return Err(err(0, "empty file: no header".into()));
-    }
-    if trial.is_empty() {
-        return Err(err(0, "no samples".into()));
     }
     Ok(trial)
 }

@@ -20,7 +20,13 @@ use crate::broad::ReadError;
 pub const IMU_COLUMNS: [&str; 7] = ["t_s", "gyr_x", "gyr_y", "gyr_z", "acc_x", "acc_y", "acc_z"];
 pub const MOCAP_COLUMNS: [&str; 8] = ["t_s", "qw", "qx", "qy", "qz", "px", "py", "pz"];
 
-fn rows(path: &Path, columns: &[&str], finite_from: usize) -> Result<Vec<Vec<f64>>, ReadError> {
+/// The rows of a CSV with exactly `columns` (header checked), the first `finite_from` of them
+/// finite, the first (time) strictly increasing; `#` lines are comments; `.gz` decompressed.
+pub(crate) fn rows(
+    path: &Path,
+    columns: &[&str],
+    finite_from: usize,
+) -> Result<Vec<Vec<f64>>, ReadError> {
     let err = |line: usize, problem: String| ReadError {
         file: path.to_path_buf(),
         line,
