@@ -256,6 +256,9 @@ impl Default for OrientationOptions {
             filter: quadstate_ekf::FilterParams {
                 gyro_noise_radps_rthz: 0.003,
                 accel_noise_mps2_rthz: 0.006,
+                // BROAD's IMU reads rates past the ADIS16354's 300 °/s (unclipped), which the
+                // filter's default would treat as clipped: ±2000 °/s, a consumer IMU's range.
+                gyro_range_radps: 2000f64.to_radians(),
                 ..quadstate_ekf::FilterParams::default()
             },
             zero_velocity_sigma_mps: 2.0,

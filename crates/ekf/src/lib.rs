@@ -55,6 +55,11 @@ pub struct FilterParams {
     /// Velocity uncertainty added per saturated accelerometer sample, m/s² (1σ): the true
     /// specific force is unknown beyond the range; an impact can reach tens of g.
     pub saturated_accel_sigma_mps2: f64,
+    /// The gyro's range, rad/s: a reading at its end is clipped.
+    pub gyro_range_radps: f64,
+    /// Attitude-rate uncertainty added per sample with a clipped gyro axis, rad/s (1σ): the
+    /// true rate is unknown beyond the range (a fall can spin the body past it).
+    pub saturated_gyro_sigma_radps: f64,
     /// Chi-square gate probability mass (0.999 → 99.9 %), used per measurement dimension.
     pub gate_chi2_3: f64,
     pub gate_chi2_6: f64,
@@ -81,6 +86,8 @@ impl Default for FilterParams {
             gravity_sigma_per_rate: 2.0,
             gravity_max_dev_mps2: 1.5,
             saturated_accel_sigma_mps2: 500.0,
+            gyro_range_radps: 300.0 * core::f64::consts::PI / 180.0,
+            saturated_gyro_sigma_radps: 5.0,
             gate_chi2_1: 10.83,
             gate_chi2_2: 13.82,
             gate_chi2_3: 16.27,
@@ -221,6 +228,14 @@ impl Eskf {
         } else {
             qa
         };
+        // A clipped gyro axis: the angle about it is uncertain by (unknown excess rate)·dt.
+        let clip = 0.999 * pr.gyro_range_radps;
+        for i in 0..3 {
+            if libm::fabs(gyro_radps[i]) >= clip {
+                let q = pr.saturated_gyro_sigma_radps * dt_s;
+                self.p[(TH + i, TH + i)] += q * q;
+            }
+        }
         for i in 0..3 {
             self.p[(TH + i, TH + i)] += qg;
             self.p[(VEL + i, VEL + i)] += qa;

@@ -270,3 +270,24 @@ fn the_magnetic_heading_jacobian_matches_finite_differences() {
         "{numeric} vs {analytic}"
     );
 }
+
+#[test]
+fn a_clipped_gyro_axis_makes_the_angle_about_it_uncertain() {
+    let mut clipped = Eskf::new(FilterParams::default(), at_rest(), &sigma0());
+    let mut normal = clipped.clone();
+    let range = clipped.params.gyro_range_radps;
+    let accel = Vector3::new(0.0, 0.0, GRAVITY_MPS2);
+    for _ in 0..100 {
+        clipped.predict(&Vector3::new(0.0, range, 0.0), &accel, 0.001);
+        normal.predict(&Vector3::new(0.0, 0.9 * range, 0.0), &accel, 0.001);
+    }
+    // About y: 100 samples of 5 rad/s · 1 ms of unknown rate add (0.005 rad)² each.
+    let extra = clipped.p[(1, 1)] - normal.p[(1, 1)];
+    assert!(
+        (extra / (100.0 * 0.005f64.powi(2)) - 1.0).abs() < 0.2,
+        "{extra}"
+    );
+    // About x and z: nothing clipped, nothing added beyond the coupling of the motion.
+    assert!((clipped.p[(0, 0)] - normal.p[(0, 0)]).abs() < 0.1 * extra);
+    assert!((clipped.p[(2, 2)] - normal.p[(2, 2)]).abs() < 0.1 * extra);
+}
