@@ -376,27 +376,39 @@ mod tests {
         }
     }
 
+    // The schedule's arithmetic on a manual clock: its deadlines are long past on the real
+    // clock, so the sleeps return at once and nothing depends on how busy the machine is.
     #[test]
     fn a_periodic_schedule_advances_by_exactly_one_period_per_cycle() {
-        let clock = MonotonicClock;
-        let start = clock.now_ns();
-        let mut p = Periodic::new(start, 1_000_000);
+        let clock = ManualClock::new(1_000);
+        let mut p = Periodic::new(1_000, 1_000_000);
         let a = p.wait(&clock);
+        clock.set(a + 200_000);
         let b = p.wait(&clock);
-        assert_eq!(a, start + 1_000_000);
+        assert_eq!(a, 1_000 + 1_000_000);
         assert_eq!(b - a, 1_000_000);
-        assert!(clock.now_ns() >= b);
+        assert_eq!(p.late_cycles(), 0);
     }
 
     #[test]
     fn a_periodic_schedule_that_fell_behind_counts_late_cycles_instead_of_bursting() {
-        let clock = MonotonicClock;
-        let start = clock.now_ns() - 10_000_000; // pretend we started 10 ms ago
-        let mut p = Periodic::new(start, 1_000_000);
+        let clock = ManualClock::new(0);
+        let mut p = Periodic::new(0, 1_000_000);
+        clock.set(10_500_000); // 10.5 ms later: deadlines 1 … 10 ms were missed
         let t = p.wait(&clock);
-        assert!(p.late_cycles() >= 8, "late {}", p.late_cycles());
+        assert_eq!(p.late_cycles(), 9, "late {}", p.late_cycles());
+        assert_eq!(t, 10_000_000);
+        clock.set(t + 100_000);
         let t2 = p.wait(&clock);
         assert_eq!(t2 - t, 1_000_000);
+    }
+
+    #[test]
+    fn sleeping_to_an_absolute_deadline_does_not_return_early() {
+        let clock = MonotonicClock;
+        let deadline = clock.now_ns() + 2_000_000;
+        sleep_until_ns(deadline);
+        assert!(clock.now_ns() >= deadline);
     }
 
     #[test]
