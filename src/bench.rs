@@ -179,9 +179,7 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
         }
     }
 
-    let mut cycle_range = figures.len()..figures.len();
     if parts.contains(&"cycle") {
-        let start = figures.len();
         let parts = cycle::run(sizes.cycle_calls, &ns);
         let _ = quadstate_bus::remove_namespace_leftovers(&ns);
         for p in parts? {
@@ -191,7 +189,6 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
                 p.ns,
             ));
         }
-        cycle_range = start..figures.len();
         eprintln!("bench: estimator cycle parts done");
     }
 
@@ -330,7 +327,6 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
     plot("e2e.png", "End to end, real process set", &|f| {
         f.name.starts_with("e2e_") || f.name.starts_with("age_at_use_")
     });
-    let _ = cycle_range;
     let elapsed = started.elapsed().as_secs_f64();
     println!(
         "\nhistograms: {}  plots: {}  ({elapsed:.1} s)",

@@ -333,6 +333,7 @@ impl Probe {
         })
     }
 
+    /// Stops the probe and joins its thread (what dropping it does, said where it happens).
     fn stop(self) {}
 }
 
