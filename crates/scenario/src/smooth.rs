@@ -10,9 +10,10 @@
 //! errors in the body frame. It returns both passes on the IMU stamps. Memory: ≈4 KB per IMU
 //! sample.
 
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Vector3};
 use quadstate_config::EstimatorSection;
-use quadstate_ekf::{skew, Eskf, Mat15, NominalState, StanceLeg, Vec15};
+use quadstate_ekf::smoothing::{backward_step, transition};
+use quadstate_ekf::{Eskf, Mat15, NominalState, StanceLeg};
 use quadstate_messages::{imu_flags, LegState, MocapSample};
 use quadstate_proc_estimator::Estimator;
 use quadstate_sim::rotation::from_wxyz;
@@ -38,52 +39,6 @@ struct StepStore {
     p_prior: Mat15,
     x_post: NominalState,
     p_post: Mat15,
-}
-
-fn transition(w: &Vector3<f64>, a: &Vector3<f64>, r: &Matrix3<f64>, dt: f64) -> Mat15 {
-    let mut phi = Mat15::identity();
-    let ws = skew(w);
-    let vth = -(r * skew(a));
-    for i in 0..3 {
-        for j in 0..3 {
-            phi[(i, j)] -= ws[(i, j)] * dt; // θ ← θ
-            phi[(6 + i, j)] += vth[(i, j)] * dt; // v ← θ
-            phi[(6 + i, 12 + j)] -= r[(i, j)] * dt; // v ← b_a
-        }
-        phi[(i, 9 + i)] -= dt; // θ ← b_g
-        phi[(3 + i, 6 + i)] += dt; // p ← v
-    }
-    phi
-}
-
-/// x_b ⊟ x_a as an error state (attitude in x_a's body frame).
-fn minus(b: &NominalState, a: &NominalState) -> Vec15 {
-    let mut d = Vec15::zeros();
-    let th = (a.world_from_body.inverse() * b.world_from_body).scaled_axis();
-    let parts = [
-        th,
-        b.pos_world_m - a.pos_world_m,
-        b.vel_world_mps - a.vel_world_mps,
-        b.gyro_bias_radps - a.gyro_bias_radps,
-        b.accel_bias_mps2 - a.accel_bias_mps2,
-    ];
-    for (k, v) in parts.iter().enumerate() {
-        for i in 0..3 {
-            d[3 * k + i] = v[i];
-        }
-    }
-    d
-}
-
-fn plus(x: &NominalState, d: &Vec15) -> NominalState {
-    let v = |k: usize| Vector3::new(d[3 * k], d[3 * k + 1], d[3 * k + 2]);
-    NominalState {
-        world_from_body: x.world_from_body * UnitQuaternion::from_scaled_axis(v(0)),
-        pos_world_m: x.pos_world_m + v(1),
-        vel_world_mps: x.vel_world_mps + v(2),
-        gyro_bias_radps: x.gyro_bias_radps + v(3),
-        accel_bias_mps2: x.accel_bias_mps2 + v(4),
-    }
 }
 
 fn legs_update(f: &mut Eskf, cfg: &EstimatorSection, l: &LegState) {
@@ -210,14 +165,16 @@ pub fn rts(records: &[Record], cfg: &EstimatorSection) -> SmoothRun {
     for k in (0..n - 1).rev() {
         let next = &steps[k + 1];
         let phi = transition(&next.w, &next.a, &next.r, next.dt);
-        // C = P⁺ Φᵀ (P⁻)⁻¹, i.e. Cᵀ = (P⁻)⁻¹ Φ P⁺ (both P symmetric).
-        let rhs = phi * steps[k].p_post;
-        let c = match next.p_prior.cholesky() {
-            Some(ch) => ch.solve(&rhs).transpose(),
-            None => Mat15::zeros(),
-        };
-        let d = minus(&run.smoothed[k + 1], &next.x_prior);
-        run.smoothed[k] = plus(&steps[k].x_post, &(c * d));
+        if let Some(x) = backward_step(
+            &steps[k].x_post,
+            &steps[k].p_post,
+            &phi,
+            &next.x_prior,
+            &next.p_prior,
+            &run.smoothed[k + 1],
+        ) {
+            run.smoothed[k] = x;
+        }
     }
     run
 }
