@@ -282,6 +282,8 @@ fn estimate_log(
     let mut estimates = Vec::new();
     let mut scores = LogScores::default();
     let mut imu_samples = 0u64;
+    let mut smoothed: Vec<quadstate_messages::StateEstimate> = Vec::new();
+    let mut smoothing_s = 0.0;
     let started = std::time::Instant::now();
     let score = |e: &quadstate_messages::StateEstimate,
                  t: &quadstate_messages::SimTruth,
@@ -316,6 +318,11 @@ fn estimate_log(
                         pending.push_back(e);
                     }
                 }
+                let t_sm = std::time::Instant::now();
+                if let Some(sm) = estimator.smooth_lagged() {
+                    smoothed.push(sm);
+                }
+                smoothing_s += t_sm.elapsed().as_secs_f64();
             }
             Record::Truth(t) => {
                 truths.push_back(*t);
@@ -357,8 +364,49 @@ fn estimate_log(
         "height_mae_mm": scores.height.mae(),
         "nees_mean": scores.nees_sum / scores.nees_n.max(1) as f64,
         "nees_note": "attitude and position (6 dof) with the diagonal of the published covariance",
-        "samples_per_s": imu_samples as f64 / wall_s,
+        // The one pass; the fixed-lag smoother is timed apart.
+        "samples_per_s": imu_samples as f64 / (wall_s - smoothing_s).max(1e-9),
+        "samples_per_s_with_fixed_lag": imu_samples as f64 / wall_s.max(1e-9),
     });
+    // The fixed-lag smoothed stream (what `estimate/smoothed` carries), scored the same way.
+    {
+        let mut truth_by_ms: std::collections::HashMap<u64, quadstate_messages::SimTruth> =
+            std::collections::HashMap::new();
+        for r in &records {
+            if let Record::Truth(t) = r {
+                truth_by_ms.insert((t.header.stamp_ns + 500_000) / 1_000_000, *t);
+            }
+        }
+        let one_pass_by_ms: std::collections::HashMap<u64, &quadstate_messages::StateEstimate> =
+            estimates
+                .iter()
+                .filter(|e| e.flags & estimate_flags::VALID != 0)
+                .map(|e| ((e.header.stamp_ns + 500_000) / 1_000_000, e))
+                .collect();
+        // The one pass scored at the same instants, for a like-for-like comparison.
+        let (mut fl, mut op) = (LogScores::default(), LogScores::default());
+        for e in &smoothed {
+            let ms = (e.header.stamp_ns + 500_000) / 1_000_000;
+            if let (Some(t), Some(o)) = (truth_by_ms.get(&ms), one_pass_by_ms.get(&ms)) {
+                score(e, t, &mut fl);
+                score(o, t, &mut op);
+            }
+        }
+        json["fixed_lag"] = serde_json::json!({
+            "lag_ms": cfg.estimator.fixed_lag_ms,
+            "every_ms": cfg.estimator.fixed_lag_every_ms,
+            "estimates": smoothed.len(),
+            "pitch_rmse_deg": fl.pitch.rms(),
+            "height_rmse_mm": fl.height.rms(),
+            "pos_rmse_mm": fl.pos.rms(),
+            "one_pass_at_same_stamps": {
+                "pitch_rmse_deg": op.pitch.rms(),
+                "height_rmse_mm": op.height.rms(),
+                "pos_rmse_mm": op.pos.rms(),
+            },
+            "seconds": smoothing_s,
+        });
+    }
     if smooth {
         let t0 = std::time::Instant::now();
         let run = quadstate_scenario::smooth::rts(&records, &cfg.estimator);

@@ -350,6 +350,13 @@ fn observe(
     let mut last_health: [Option<Health>; 5] = [None; 5];
     let mut next_status = start + 1_000_000_000;
     let mut first_valid_ns: Option<u64> = None;
+    // When the first estimate arrived: the rate is measured from there, not from the spawn,
+    // so a slow start-up on a busy machine does not read as a slow estimator.
+    let mut first_estimate_at_ns: Option<u64> = None;
+    // Estimates this monitor did not see (its buffer overflowed while it was descheduled),
+    // from the gaps in their sequence numbers: counted in the rate, reported apart.
+    let mut last_estimate_seq: Option<u64> = None;
+    let mut estimates_missed = 0u64;
     let mut pending_imu: VecDeque<quadstate_messages::ImuSample> = VecDeque::new();
     loop {
         std::thread::sleep(Duration::from_millis(5));
@@ -419,6 +426,18 @@ fn observe(
         }
         while let Ok(Some(e)) = est_sub.receive() {
             counts[5] += 1;
+            if first_estimate_at_ns.is_none() {
+                // This first batch arrived within the 5 ms poll before `now`: a bias of at
+                // most 5 ms over the run.
+                first_estimate_at_ns = Some(now);
+            }
+            if let Some(prev) = last_estimate_seq {
+                // A restarted estimator starts its sequence again: no gap to count then.
+                if e.header.seq > prev {
+                    estimates_missed += e.header.seq - prev - 1;
+                }
+            }
+            last_estimate_seq = Some(e.header.seq);
             last_estimate = Some(e);
             if e.flags & estimate_flags::IMU_STALE != 0 {
                 // A re-publication while the IMU is silent, not a cycle: no latency to score.
@@ -498,7 +517,8 @@ fn observe(
             break;
         }
     }
-    let elapsed_s = (monotonic_now_ns() - start) as f64 * 1e-9;
+    let end_ns = monotonic_now_ns();
+    let elapsed_s = (end_ns - start) as f64 * 1e-9;
     let est_health = last_health[Role::Estimator as usize];
     let gait = last_health[Role::Gait as usize];
     let valid_span_s = first_valid_ns.map_or(0.0, |t| {
@@ -507,7 +527,11 @@ fn observe(
     let _ = config;
     Ok(serde_json::json!({
         "duration_s": (elapsed_s * 10.0).round() / 10.0,
-        "estimates_per_s": (counts[5] - stale_estimates) as f64 / elapsed_s,
+        "estimates_per_s": first_estimate_at_ns.map_or(0.0, |t0| {
+            let span_s = (end_ns.saturating_sub(t0)) as f64 * 1e-9;
+            (counts[5] + estimates_missed - stale_estimates) as f64 / span_s.max(1e-3)
+        }),
+        "estimates_missed_by_monitor": estimates_missed,
         "imu_stale_estimates": stale_estimates,
         "valid_estimates_per_s": if valid_span_s > 0.0 { estimates_valid as f64 / valid_span_s } else { 0.0 },
         "topic_rates_per_s": {

@@ -57,10 +57,12 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
 
     // Wait for the estimator to publish valid estimates, then listen for a window.
     std::thread::sleep(Duration::from_millis(1500));
-    let (estimates, truth, nodes_alive) = {
+    let (estimates, truth, nodes_alive, smoothed) = {
         let bus = Bus::open(&ns, "e2e-client").unwrap();
         let est_sub = bus.subscriber(topics::ESTIMATE).unwrap();
         let truth_sub = bus.subscriber(topics::SIM_TRUTH).unwrap();
+        let smoothed_sub = bus.subscriber(topics::ESTIMATE_SMOOTHED).unwrap();
+        let mut smoothed = Vec::new();
         let mut estimates = Vec::new();
         let mut truth: Vec<SimTruth> = Vec::new();
         let t0 = Instant::now();
@@ -72,12 +74,15 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
             while let Some(t) = truth_sub.receive().unwrap() {
                 truth.push(t);
             }
+            while let Some(e) = smoothed_sub.receive().unwrap() {
+                smoothed.push(e);
+            }
             if t0.elapsed() > Duration::from_secs(4) && nodes_alive == 0 {
                 nodes_alive = bus.count_nodes().0;
             }
             std::thread::sleep(Duration::from_millis(2));
         }
-        (estimates, truth, nodes_alive)
+        (estimates, truth, nodes_alive, smoothed)
     };
     let status = up.wait().unwrap();
     assert!(status.success(), "quadstate up exited with {status}");
@@ -137,6 +142,37 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
     assert!(
         rms < PITCH_RMS_BOUND_DEG,
         "pitch RMS error {rms}° over {n} estimates"
+    );
+
+    // The fixed-lag stream (`estimator.fixed_lag_ms` = 50 every 20 ms in the fixture): about
+    // 50 per second, flagged, each the state 50 ms before the newest estimate of its time,
+    // and as close to the truth as the one pass.
+    let n_sm = smoothed.len() as f64;
+    assert!(
+        (n_sm / 5.0 / 50.0 - 1.0).abs() < 0.1,
+        "{n_sm} smoothed in 5 s"
+    );
+    let (mut sq_sm, mut n_matched) = (0.0, 0);
+    for e in &smoothed {
+        assert_eq!(e.flags & estimate_flags::SMOOTHED, estimate_flags::SMOOTHED);
+        assert!(e.header.sent_ns - e.header.stamp_ns >= 45_000_000, "{e:?}");
+        if let Some(t) = truth
+            .iter()
+            .find(|t| t.header.stamp_ns.abs_diff(e.header.stamp_ns) < 500_000)
+        {
+            let err = pitch_error_rad(e.world_from_body, t.world_from_body).to_degrees();
+            sq_sm += err * err;
+            n_matched += 1;
+        }
+    }
+    assert!(
+        n_matched > 200,
+        "only {n_matched} smoothed estimates matched to truth"
+    );
+    let rms_sm = (sq_sm / n_matched as f64).sqrt();
+    assert!(
+        rms_sm < PITCH_RMS_BOUND_DEG,
+        "smoothed pitch RMS error {rms_sm}° (one pass {rms}°)"
     );
 
     // Nothing left in /dev/shm for the namespace.

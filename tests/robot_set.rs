@@ -335,7 +335,10 @@ fn the_robot_set_runs_under_up_with_the_simulated_imu_and_the_test_sender() {
     assert_eq!(j["leftover_processes"], 0, "{j}");
     assert_eq!(j["leftover_shm_files"], 0, "{j}");
     let rate = j["estimates_per_s"].as_f64().unwrap();
-    assert!((rate - 819.2).abs() < 0.05 * 819.2, "{rate} estimates/s");
+    assert!(
+        (rate - 819.2).abs() < 0.05 * 819.2,
+        "{rate} estimates/s: {j}"
+    );
 }
 
 #[test]

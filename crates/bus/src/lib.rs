@@ -149,6 +149,8 @@ pub mod topics {
     pub const LEGS: Topic<LegState> = Topic::new("legs", QOS_STREAM);
     pub const COMMAND: Topic<LegCommand> = Topic::new("command", QOS_STREAM);
     pub const ESTIMATE: Topic<StateEstimate> = Topic::new("estimate", QOS_STREAM);
+    /// The fixed-lag smoothed estimate (every `estimator.fixed_lag_every_ms`).
+    pub const ESTIMATE_SMOOTHED: Topic<StateEstimate> = Topic::new("estimate/smoothed", QOS_STREAM);
     pub const SIM_TRUTH: Topic<SimTruth> = Topic::new("sim/truth", QOS_STREAM);
     /// Event service the IMU reader notifies after each sample (the estimator's event mode).
     pub const IMU_EVENT: &str = "imu/event";

@@ -202,6 +202,9 @@ pub struct EstimatorSection {
     pub init_samples: u32,
     /// Exit 70 after this many deadline misses in a row (0 = never).
     pub max_consecutive_misses: u64,
+    /// Fixed-lag smoother: the lag (0 = off) and how often it runs and publishes, ms.
+    pub fixed_lag_ms: f64,
+    pub fixed_lag_every_ms: f64,
     /// Robot geometry the leg update needs: hip separation (2d) and leg free length, m.
     pub hip_separation_m: f64,
     pub leg_free_length_m: f64,
@@ -225,6 +228,8 @@ impl Default for EstimatorSection {
             seq_gap_tolerance: 2,
             init_samples: 500,
             max_consecutive_misses: 0,
+            fixed_lag_ms: 50.0,
+            fixed_lag_every_ms: 20.0,
             hip_separation_m: 0.54,
             leg_free_length_m: 0.33,
             filter: FilterSection::default(),
@@ -580,6 +585,14 @@ impl Config {
         if es.init_samples == 0 {
             return Err(err("estimator.init_samples", "must be at least 1".into()));
         }
+        // The history holds 64 cycles: the lag must fit in it.
+        if !(0.0..=60.0).contains(&es.fixed_lag_ms) {
+            return Err(err(
+                "estimator.fixed_lag_ms",
+                format!("must be 0 (off) ..= 60, got {}", es.fixed_lag_ms),
+            ));
+        }
+        positive("estimator.fixed_lag_every_ms", es.fixed_lag_every_ms)?;
         let f = &es.filter;
         for (k, v) in [
             (

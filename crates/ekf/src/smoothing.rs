@@ -70,5 +70,8 @@ pub fn backward_step(
 ) -> Option<NominalState> {
     // C = P⁺ Φᵀ (P⁻)⁻¹, i.e. Cᵀ = (P⁻)⁻¹ Φ P⁺ (both P symmetric).
     let c = p_prior.cholesky()?.solve(&(phi * p_post)).transpose();
-    Some(apply_error(x_post, &(c * error_between(x_smoothed_next, x_prior))))
+    Some(apply_error(
+        x_post,
+        &(c * error_between(x_smoothed_next, x_prior)),
+    ))
 }

@@ -152,6 +152,9 @@ pub mod estimate_flags {
     pub const MEAS_REJECTED: u32 = 1 << 5;
     /// The filter is still initialising (static alignment).
     pub const INITIALISING: u32 = 1 << 6;
+    /// A fixed-lag smoothed estimate (topic `estimate/smoothed`): the state at its stamp,
+    /// `estimator.fixed_lag_ms` in the past, with every measurement up to now.
+    pub const SMOOTHED: u32 = 1 << 7;
     /// Any input stale.
     pub const DEGRADED: u32 = IMU_STALE | MOCAP_STALE | LEGS_STALE;
 }

@@ -84,6 +84,8 @@ pub struct Estimator {
     pending: Option<PendingCorrection>,
     /// Gate rejections already reported in an estimate's flags.
     rejections_reported: u64,
+    /// Cycles since the fixed-lag smoother last ran.
+    since_smoothed: u32,
 }
 
 /// A sample stamped further ahead of the estimator's clock than this is rejected, ns.
@@ -177,6 +179,7 @@ impl Estimator {
             reset_pending: false,
             pending: None,
             rejections_reported: 0,
+            since_smoothed: 0,
         }
     }
 
@@ -561,6 +564,69 @@ impl Estimator {
         }
     }
 
+    /// The fixed-lag smoother: every `fixed_lag_every_ms` worth of cycles, an RTS pass over
+    /// the last `fixed_lag_ms` of the history (priors re-predicted from the stored posteriors
+    /// and inputs), returning the smoothed state of the oldest cycle of that window, stamped
+    /// with that cycle's time and flagged `SMOOTHED`. `None` in between, while aligning, with
+    /// the smoother off, or before the history is long enough. Allocation-free; a few hundred
+    /// µs per run (the process calls it after publishing).
+    pub fn smooth_lagged(&mut self) -> Option<StateEstimate> {
+        use quadstate_ekf::smoothing::{backward_step, transition};
+        let n = self.history.len();
+        if self.cfg.fixed_lag_ms <= 0.0 || n < 2 {
+            return None;
+        }
+        // Lag and interval in cycles, at the IMU's rate as the history shows it.
+        let (first, newest) = (self.history.front()?, self.history.back()?);
+        let period_ms = (newest.stamp_ns - first.stamp_ns) as f64 * 1e-6 / (n - 1) as f64;
+        let lag = (self.cfg.fixed_lag_ms / period_ms).round() as usize;
+        let every = (self.cfg.fixed_lag_every_ms / period_ms).round().max(1.0) as u32;
+        self.since_smoothed += 1;
+        if lag == 0 || self.since_smoothed < every || n <= lag {
+            return None;
+        }
+        self.since_smoothed = 0;
+        let mut x_s = newest.after.x;
+        // Walk back from the newest cycle to the one `lag` cycles before it.
+        let mut later = newest;
+        for k in (n - 1 - lag..n - 1).rev() {
+            let c = self.history.iter().nth(k)?;
+            // The prior of the later cycle, from this cycle's posterior and the later inputs.
+            let mut f = c.after.clone();
+            let gyro = Vector3::from(later.imu.gyro_radps);
+            let accel = Vector3::from(later.imu.accel_mps2);
+            let w = gyro - f.x.gyro_bias_radps;
+            let a = accel - f.x.accel_bias_mps2;
+            let r = f.x.world_from_body.to_rotation_matrix().into_inner();
+            predict(&mut f, &later.imu, later.dt_s);
+            let phi = transition(&w, &a, &r, later.dt_s);
+            // A prior that is not positive definite (a diverged stretch): start over from
+            // this cycle's posterior rather than give up the window.
+            x_s =
+                backward_step(&c.after.x, &c.after.p, &phi, &f.x, &f.p, &x_s).unwrap_or(c.after.x);
+            later = c;
+        }
+        let oldest = later;
+        let sigma2 = oldest.after.p.diagonal();
+        Some(StateEstimate {
+            header: Header {
+                stamp_ns: oldest.stamp_ns,
+                ..Default::default()
+            },
+            world_from_body: wxyz(&x_s.world_from_body),
+            pos_world_m: x_s.pos_world_m.into(),
+            vel_world_mps: x_s.vel_world_mps.into(),
+            gyro_body_radps: (Vector3::from(oldest.imu.gyro_radps) - x_s.gyro_bias_radps).into(),
+            gyro_bias_radps: x_s.gyro_bias_radps.into(),
+            accel_bias_mps2: x_s.accel_bias_mps2.into(),
+            cov_diag: core::array::from_fn(|i| sigma2[i]),
+            imu_seq: oldest.imu.header.seq,
+            flags: ef::VALID | ef::SMOOTHED,
+            resets: self.resets,
+            ..Default::default()
+        })
+    }
+
     /// The filter (state and full covariance) after the last cycle; `None` while aligning.
     pub fn filter(&self) -> Option<&Eskf> {
         self.filter.as_ref()
@@ -599,6 +665,9 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let mocap_sub = bus.subscriber(topics::MOCAP).map_err(ExitError::bus)?;
     let legs_sub = bus.subscriber(topics::LEGS).map_err(ExitError::bus)?;
     let mut est_pub = bus.publisher(topics::ESTIMATE).map_err(ExitError::bus)?;
+    let mut smooth_pub = bus
+        .publisher(topics::ESTIMATE_SMOOTHED)
+        .map_err(ExitError::bus)?;
     let mut health =
         HealthReporter::new(&bus, Role::Estimator, (1e9 / config.health.rate_hz) as u64)
             .map_err(ExitError::bus)?;
@@ -756,6 +825,9 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                     break;
                 }
             }
+        }
+        if let Some(sm) = est.smooth_lagged() {
+            let _ = smooth_pub.publish_now(sm, || clock.now_ns());
         }
         h.cycles += 1;
         if health.due(clock.now_ns(), health_flags::RUNNING) {

@@ -26,7 +26,7 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-fn cycle(e: &mut Estimator, k: u64) {
+fn cycle(e: &mut Estimator, k: u64) -> bool {
     let t = 1_000_000_000 + k * 1_000_000;
     let h = |seq| Header {
         seq,
@@ -55,6 +55,8 @@ fn cycle(e: &mut Estimator, k: u64) {
         ..Default::default()
     };
     assert!(e.step(&imu).is_some());
+    // The fixed-lag smoother, as the process runs it after each cycle.
+    e.smooth_lagged().is_some()
 }
 
 #[test]
@@ -64,9 +66,12 @@ fn the_estimators_steady_state_does_not_allocate() {
         cycle(&mut e, k);
     }
     let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let mut smoothed = 0;
     for k in 1000..2000 {
-        cycle(&mut e, k);
+        smoothed += usize::from(cycle(&mut e, k));
     }
+    // Every 20 ms: the smoother ran in the measured stretch too.
+    assert_eq!(smoothed, 50);
     let after = ALLOCATIONS.load(Ordering::Relaxed);
     assert_eq!(
         after - before,

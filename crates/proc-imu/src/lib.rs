@@ -55,8 +55,8 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
 }
 
 /// The ADIS16354 on SPI (or its register-level model, `imu.spi_device = "simulated"`): start
-/// it up, then read it every `1 / imu.rate_hz` on absolute deadlines, stamping each sample at
-/// the read. Any SPI failure beyond the retries, a failed start-up or self-test: exit 4.
+/// it up, then read it every `1 / imu.rate_hz` on absolute deadlines phase-locked to the
+/// part's own sample clock (see the loop), stamping each sample at the read. Any SPI failure beyond the retries, a failed start-up or self-test: exit 4.
 /// `health/imu` counters: last DIAG_STAT word, retried transfers, reads without new data,
 /// alarms seen.
 fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
@@ -101,7 +101,7 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
     link.ready("imu: ADIS16354 started, loop starting");
     while !shutdown.requested() {
         link.tick();
-        periodic.wait(&clock);
+        let this_deadline_ns = periodic.wait(&clock);
         let t = clock.now_ns();
         let r = dev
             .read()
@@ -133,8 +133,15 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
                 h.published += 1;
             }
             imu_event.notify();
+            // Phase lock on the part's own sample clock (spidev has no data-ready line):
+            // creep earlier by 1/128 period per read until a read comes too early, so the reads
+            // sit just after the part's updates and a wake-up late by up to ~¾ of a period
+            // loses no sample (reading on an unlocked grid lost one at every jitter).
+            periodic.set_next_deadline_ns(periodic.next_deadline_ns() - period_ns / 128);
         } else {
+            // Too early: the sample is not there yet; read again a quarter period later.
             stale_reads += 1;
+            periodic.set_next_deadline_ns(this_deadline_ns + period_ns / 4);
         }
         h.overruns = periodic.late_cycles();
         h.counters = [diag_word, dev.retried, stale_reads, alarms];

@@ -180,6 +180,12 @@ impl Periodic {
     pub fn late_cycles(&self) -> u64 {
         self.late_cycles
     }
+
+    /// Moves the next deadline (the schedule goes on from there, one period at a time): for a
+    /// loop that locks its phase to a device's own sample clock.
+    pub fn set_next_deadline_ns(&mut self, next_ns: u64) {
+        self.next_ns = next_ns;
+    }
 }
 
 /// SIGINT / SIGTERM as a flag the main loop polls.
