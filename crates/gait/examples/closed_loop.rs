@@ -30,6 +30,9 @@ fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) 
         std::collections::VecDeque::new();
     let mut prev = plant.truth();
     let (mut apex_sum, mut apex_n, mut prev_vz) = (0.0f64, 0.0f64, 0.0f64);
+    // The controller's measure: the highest CoM of each stride (back-pair touchdown to the next).
+    let (mut td_max, mut td_sum, mut td_sq, mut td_n) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let mut was_contact = [true, true];
     let (mut k_n, mut sv, mut sp) = (0.0, 0.0, 0.0);
     for k in 0..(seconds * 1000.0) as usize {
         let t = plant.truth();
@@ -65,17 +68,43 @@ fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) 
         if std::env::var("TRACE").is_ok() && k % 20 == 0 {
             println!("tgt={:.3} t={:.2} z={:.3} th={:+.1}° w={:+.2} vx={:+.2} vz={:+.2} c={}{} thr={:.3}/{:.3} tau={:+.1}/{:+.1} ang={:+.2}/{:+.2}", c.hip_apex_target_m(), t.t_s, t.pos_world_m.z, t.pitch_rad.to_degrees(), t.gyro_body_radps.y, t.vel_world_mps.x, t.vel_world_mps.z, t.contact[0] as u8, t.contact[1] as u8, out[0].rest_length_offset_m, out[1].rest_length_offset_m, out[0].hip_torque_nm, out[1].hip_torque_nm, t.leg_angle_body_rad[0], t.leg_angle_body_rad[1]);
         }
-        prev_vz = t.vel_world_mps.z;
         prev = t;
         if k > 5000 {
             k_n += 1.0;
             sv += t.vel_world_mps.x;
             sp += t.pitch_rad.powi(2);
+            td_max = td_max.max(t.pos_world_m.z);
+            if t.contact[0] && !was_contact[0] {
+                if std::env::var("TDSEQ").is_ok() && k > 30000 && k < 34000 {
+                    let pair = if t.contact[0] && !was_contact[0] {
+                        0
+                    } else {
+                        1
+                    };
+                    println!("t {:.3} td pair {pair} apex before {:.3}", t.t_s, td_max);
+                }
+                if td_max > 0.0 {
+                    td_sum += td_max;
+                    td_sq += td_max * td_max;
+                    td_n += 1.0;
+                }
+                td_max = 0.0;
+            }
             if prev_vz > 0.0 && t.vel_world_mps.z <= 0.0 && !t.contact[0] && !t.contact[1] {
                 apex_sum += t.pos_world_m.z;
                 apex_n += 1.0;
             }
         }
+        prev_vz = t.vel_world_mps.z;
+        was_contact = t.contact;
+    }
+    if std::env::var("TD").is_ok() {
+        let m = td_sum / td_n.max(1.0);
+        println!(
+            "seed {seed}: per-stride apex mean {m:.3} sd {:.3} n {td_n} speed {:.2}",
+            (td_sq / td_n.max(1.0) - m * m).max(0.0).sqrt(),
+            sv / k_n
+        );
     }
     (None, sv / k_n, apex_sum / apex_n.max(1.0), c.strides)
 }
@@ -85,7 +114,26 @@ fn main() {
         .skip(1)
         .filter_map(|a| a.parse().ok())
         .collect();
-    let base = GaitParams::default();
+    let mut base = GaitParams::default();
+    let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
+    if let Some(h) = env("HOP") {
+        base.hop_height_m = h;
+    }
+    if let Some(v) = env("KV") {
+        base.speed_gain_s = v;
+    }
+    if let Some(v) = env("KI") {
+        base.speed_integral_gain = v;
+    }
+    if let Some(v) = env("KVT") {
+        base.speed_torque_gain_nms_per_m = v;
+    }
+    if let Some(v) = env("RETRACT") {
+        base.retract_m = v;
+    }
+    if let Some(v) = env("VDES") {
+        base.forward_speed_mps = v;
+    }
     let sets: Vec<GaitParams> = if std::env::var("AKP").is_ok() {
         let g = |k: &str| std::env::var(k).ok().and_then(|v| v.parse().ok());
         vec![GaitParams {
@@ -127,7 +175,7 @@ fn main() {
     for gp in sets {
         let mut falls = 0;
         let mut first_fall = f64::INFINITY;
-        let (mut v, mut p, mut s) = (0.0, 0.0, 0);
+        let (mut v, mut p, mut s, mut ok) = (0.0, 0.0, 0, 0.0);
         for seed in std::env::var("SEED0")
             .ok()
             .and_then(|v| v.parse().ok())
@@ -142,13 +190,15 @@ fn main() {
                 falls += 1;
                 first_fall = first_fall.min(t);
             } else {
-                v += speed / 6.0;
-                p += pitch / 6.0;
+                v += speed;
+                p += pitch;
+                ok += 1.0;
             }
             s += strides;
         }
+        let (v, p) = (v / f64::max(ok, 1.0), p / f64::max(ok, 1.0));
         println!(
-            "brake {} band {} kvt {} fmax {} lead {} tau {} kt {} kd {} kv {} kh {} kp {} hop {} | falls {falls}/6 first {first_fall:.1}s | mean speed {v:.2} apex {p:.3} m strides {s}",
+            "brake {} band {} kvt {} fmax {} lead {} tau {} kt {} kd {} kv {} kh {} kp {} hop {} | falls {falls} first {first_fall:.1}s | mean speed {v:.2} apex {p:.3} m strides {s}",
             gp.brake_m, gp.brake_band_m, gp.speed_torque_gain_nms_per_m, gp.foot_offset_max_m, gp.apex_lead_m, gp.pitch_mean_tau_s, gp.pitch_thrust_gain_m_per_rad, gp.pitch_kd_nms_per_rad, gp.speed_gain_s, gp.height_gain, gp.pitch_kp_nm_per_rad, gp.hop_height_m
         );
     }

@@ -4,8 +4,9 @@
 //! retracted (its thrust actuator shortens it) and swung to its touchdown angle; when the
 //! stance pair lifts off, the other pair is extended ("armed") and lands. Three loops, after
 //! Raibert:
-//! - hopping height: the stance pair's thrust during decompression, adapted once per stance
-//!   from the last flight's apex height against `hop_height_m`;
+//! - hopping height: the stance pair thrusts during decompression until its hip's predicted
+//!   apex reaches a target (a brake above it), and that target is adapted once per stride
+//!   (back-pair touchdown to the next) from the stride's CoM apex against `hop_height_m`;
 //! - forward speed: the touchdown angle places the foot at `vx·T_s/2 + k_v·(vx − v_des)`;
 //! - pitch: the stance pair's hip torque is a PD on pitch and pitch rate.
 //!
@@ -80,12 +81,12 @@ impl Default for GaitParams {
             forward_speed_mps: 0.5,
             hop_height_m: 0.38,
             stand_time_s: 1.5,
-            speed_gain_s: 0.03,
+            speed_gain_s: 0.0,
             speed_integral_gain: 0.0,
             foot_offset_max_m: 0.15,
             height_gain: 0.1,
             thrust_max_m: 0.05,
-            retract_m: 0.06,
+            retract_m: 0.07,
             pitch_thrust_gain_m_per_rad: 0.0,
             pitch_mean_tau_s: 0.4,
             pitch_kp_nm_per_rad: 0.0,
@@ -95,7 +96,7 @@ impl Default for GaitParams {
             attitude_kp_nm_per_rad: 100.0,
             attitude_kd_nms_per_rad: 20.0,
             launch_thrust_m: 0.03,
-            speed_torque_gain_nms_per_m: 40.0,
+            speed_torque_gain_nms_per_m: 80.0,
             brake_band_m: 0.02,
             brake_m: 0.04,
             hip_half_separation_m: 0.27,
@@ -295,13 +296,17 @@ impl Controller {
         for i in 0..2 {
             let c = legs[i].contact;
             if c && !self.was_contact[i] {
-                // Touchdown: adapt the thrust from the apex of the flight just ended.
                 self.stance_start_s[i] = t_s;
-                // Outer height loop: move the hips' apex target by the CoM apex error.
-                let err = self.p.hop_height_m - self.apex_m;
-                self.hip_apex_target_m = (self.hip_apex_target_m + self.p.height_gain * err)
-                    .clamp(self.leg_free_length_m - 0.1, self.leg_free_length_m + 0.1);
-                self.apex_m = fb.height_m;
+                if i == 0 {
+                    // A back-pair touchdown ends a stride. Outer height loop: move the hips'
+                    // apex target by the stride's CoM apex error. (Per stride, not per
+                    // touchdown: the pairs often land a few ms apart, and the "apex" between
+                    // two such touchdowns is just the landing height.)
+                    let err = self.p.hop_height_m - self.apex_m;
+                    self.hip_apex_target_m = (self.hip_apex_target_m + self.p.height_gain * err)
+                        .clamp(self.leg_free_length_m - 0.1, self.leg_free_length_m + 0.15);
+                    self.apex_m = fb.height_m;
+                }
             }
             if !c && self.was_contact[i] {
                 // Lift-off: the other pair lands next.
@@ -414,7 +419,7 @@ mod tests {
         let (mut n, mut speed, mut single, mut flight) = (0.0, 0.0, 0.0, 0.0);
         let (mut touchdowns, mut alternating, mut last_pair) = (0u32, 0u32, None::<usize>);
         let mut was = [true, true];
-        let (mut apex_sum, mut apexes, mut apex, mut prev_vz) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        let (mut apex_sum, mut apexes, mut apex, mut apex_open) = (0.0f64, 0.0f64, 0.0f64, false);
         let steps = (seconds * 1000.0) as usize;
         for k in 0..steps {
             let t = plant.truth();
@@ -464,14 +469,17 @@ mod tests {
                         last_pair = Some(i);
                     }
                 }
+                // The stride's apex: the highest CoM from one back-pair touchdown to the next.
                 apex = apex.max(t.pos_world_m.z);
-                if prev_vz > 0.0 && t.vel_world_mps.z <= 0.0 && !t.contact[0] && !t.contact[1] {
-                    apex_sum += apex;
-                    apexes += 1.0;
+                if t.contact[0] && !was[0] {
+                    if apex_open {
+                        apex_sum += apex;
+                        apexes += 1.0;
+                    }
+                    apex_open = true;
                     apex = 0.0;
                 }
             }
-            prev_vz = t.vel_world_mps.z;
             was = t.contact;
         }
         Run {
@@ -491,7 +499,7 @@ mod tests {
         assert_eq!(r.fell_at_s, None);
         // Bounding: the pairs take turns landing, with flight phases, at about 2 Hz.
         assert!(r.strides > 50, "strides {}", r.strides);
-        // Mostly the other pair lands next (measured ≈ 0.74; the rest are re-bounces).
+        // Mostly the other pair lands next (measured ≈ 0.95; the rest are re-bounces).
         assert!(r.alternation > 0.6, "alternation {}", r.alternation);
         assert!(
             r.single_stance_fraction > 0.2,
@@ -506,9 +514,38 @@ mod tests {
             "speed {}",
             r.mean_speed_mps
         );
-        // Real flight phases: the CoM's apex is above its standing height. (The apex is not
-        // yet held at `hop_height_m`: see docs/decisions.md, "Gait controller".)
-        assert!(r.mean_apex_m > 0.33, "apex {}", r.mean_apex_m);
+        // Hopping height regulated: the strides' mean apex at its target.
+        assert!(
+            (r.mean_apex_m - gp.hop_height_m).abs() < 0.01,
+            "apex {}",
+            r.mean_apex_m
+        );
+    }
+
+    #[test]
+    fn the_stride_apex_follows_the_hop_height_target() {
+        // Two targets 4 cm apart: each is met within 1 cm (measured: 0.360 and 0.397 m), and
+        // the bound goes on at both.
+        for hop_height_m in [0.36, 0.40] {
+            let r = run_with(
+                GaitParams {
+                    hop_height_m,
+                    ..GaitParams::default()
+                },
+                30.0,
+            );
+            assert_eq!(r.fell_at_s, None, "target {hop_height_m}");
+            assert!(
+                r.strides > 50,
+                "target {hop_height_m}: strides {}",
+                r.strides
+            );
+            assert!(
+                (r.mean_apex_m - hop_height_m).abs() < 0.01,
+                "target {hop_height_m}: apex {}",
+                r.mean_apex_m
+            );
+        }
     }
 
     #[test]
