@@ -128,6 +128,9 @@ fn main() {
     if let Some(v) = env("KVT") {
         base.speed_torque_gain_nms_per_m = v;
     }
+    if let Some(v) = env("KH") {
+        base.height_gain = v;
+    }
     if let Some(v) = env("RETRACT") {
         base.retract_m = v;
     }

@@ -34,7 +34,7 @@ pub struct GaitParams {
     pub speed_integral_gain: f64,
     /// Limit of the foot's touchdown offset from under the hip, m.
     pub foot_offset_max_m: f64,
-    /// Apex-height integral gain (thrust m per m of apex error per stance).
+    /// Apex-height integral gain (hip-apex target m per m of the stride's apex error).
     pub height_gain: f64,
     pub thrust_max_m: f64,
     /// Retraction of the waiting pair, m (negative offset).
@@ -70,6 +70,9 @@ pub struct GaitParams {
     pub fall_height_m: f64,
     /// Hip torque limit, N·m.
     pub torque_limit_nm: f64,
+    /// A bound interrupted by a lost estimate resumes if the estimate is back within this;
+    /// after a longer loss the robot stands first (`stand_time_s`), s.
+    pub resume_within_s: f64,
     /// Standing leg-angle PD gains (safe posture), N·m/rad and N·m·s/rad.
     pub stand_kp_nm_per_rad: f64,
     pub stand_kd_nms_per_rad: f64,
@@ -84,7 +87,7 @@ impl Default for GaitParams {
             speed_gain_s: 0.0,
             speed_integral_gain: 0.0,
             foot_offset_max_m: 0.15,
-            height_gain: 0.1,
+            height_gain: 0.05,
             thrust_max_m: 0.05,
             retract_m: 0.07,
             pitch_thrust_gain_m_per_rad: 0.0,
@@ -103,6 +106,7 @@ impl Default for GaitParams {
             fall_pitch_rad: 0.6,
             fall_height_m: 0.2,
             torque_limit_nm: 80.0,
+            resume_within_s: 0.05,
             stand_kp_nm_per_rad: 120.0,
             stand_kd_nms_per_rad: 6.0,
         }
@@ -153,6 +157,8 @@ pub struct Controller {
     leg_free_length_m: f64,
     mode: Mode,
     stand_since_s: Option<f64>,
+    /// When the estimate was lost while bounding (cleared once it is back).
+    interrupted_at_s: Option<f64>,
     /// Leg pair allowed to land next.
     armed: usize,
     was_contact: [bool; 2],
@@ -175,6 +181,7 @@ impl Controller {
             leg_free_length_m,
             mode: Mode::Stand,
             stand_since_s: None,
+            interrupted_at_s: None,
             armed: 0,
             was_contact: [true, true],
             hip_apex_target_m: leg_free_length_m - 0.01,
@@ -208,10 +215,28 @@ impl Controller {
         legs: &[LegReading; 2],
     ) -> [LegOutput; 2] {
         let Some(fb) = feedback else {
+            if matches!(self.mode, Mode::Bound | Mode::Launch) {
+                self.interrupted_at_s = Some(t_s);
+            }
+            if self.interrupted_at_s.is_some() {
+                // Moving when the estimate went: standing starts over once the robot has
+                // settled. Standing still, a lost estimate does not restart the wait.
+                self.stand_since_s = None;
+            }
             self.mode = Mode::Safe;
-            self.stand_since_s = None;
             return self.stand(legs, None);
         };
+        if self.mode == Mode::Safe {
+            if let Some(at) = self.interrupted_at_s.take() {
+                // A short loss mid-bound (a late estimate on a busy machine): the legs took
+                // the safe posture meanwhile; the bound goes on. A long one: stand first.
+                if t_s - at <= self.p.resume_within_s {
+                    self.mode = Mode::Bound;
+                    self.last_t_s = t_s;
+                    return self.bound(t_s, fb, legs);
+                }
+            }
+        }
         match self.mode {
             Mode::Safe | Mode::Stand => {
                 let since = *self.stand_since_s.get_or_insert(t_s);
@@ -524,7 +549,7 @@ mod tests {
 
     #[test]
     fn the_stride_apex_follows_the_hop_height_target() {
-        // Two targets 4 cm apart: each is met within 1 cm (measured: 0.360 and 0.397 m), and
+        // Two targets 4 cm apart: each is met within 1 cm (measured: 0.367 and 0.399 m), and
         // the bound goes on at both.
         for hop_height_m in [0.36, 0.40] {
             let r = run_with(
@@ -546,6 +571,69 @@ mod tests {
                 r.mean_apex_m
             );
         }
+    }
+
+    /// Bounds on the plant for `seconds`, the estimate lost from `loss_at_s` for `loss_s`;
+    /// returns the controller's mode each cycle.
+    fn modes_with_a_loss(seconds: f64, loss_at_s: f64, loss_s: f64) -> Vec<(f64, Mode)> {
+        let pp = PlantParams::default();
+        let mut plant = Plant::standing(pp, 1);
+        let mut c = Controller::new(GaitParams::default(), pp.leg_free_length_m);
+        let mut modes = Vec::new();
+        for _ in 0..(seconds * 1000.0) as usize {
+            let t = plant.truth();
+            let fb = BodyFeedback {
+                pitch_rad: t.pitch_rad,
+                pitch_rate_radps: t.gyro_body_radps.y,
+                vel_x_mps: t.vel_world_mps.x,
+                height_m: t.pos_world_m.z,
+                vel_z_mps: t.vel_world_mps.z,
+            };
+            let legs = [0, 1].map(|i| LegReading {
+                contact: t.contact[i],
+                angle_body_rad: t.leg_angle_body_rad[i],
+                angle_rate_body_radps: t.leg_angle_rate_body_radps[i],
+                length_m: t.leg_length_m[i],
+                length_rate_mps: t.leg_length_rate_mps[i],
+            });
+            let lost = t.t_s >= loss_at_s && t.t_s < loss_at_s + loss_s;
+            let out = c.step(t.t_s, (!lost).then_some(&fb), &legs);
+            modes.push((t.t_s, c.mode()));
+            plant.set_input(out.map(|o| LegInput {
+                hip_torque_nm: o.hip_torque_nm,
+                angle_target_body_rad: o.angle_target_body_rad,
+                rest_length_offset_m: o.rest_length_offset_m,
+            }));
+            plant.advance(0.001);
+        }
+        modes
+    }
+
+    #[test]
+    fn a_short_loss_of_the_estimate_mid_bound_is_safe_meanwhile_and_the_bound_resumes() {
+        let modes = modes_with_a_loss(8.0, 5.0, 0.01);
+        let at = |t: f64| modes.iter().find(|(s, _)| *s >= t).map(|m| m.1);
+        assert_eq!(at(4.99), Some(Mode::Bound));
+        assert_eq!(at(5.005), Some(Mode::Safe));
+        assert_eq!(at(5.02), Some(Mode::Bound));
+        assert!(modes
+            .iter()
+            .filter(|(s, _)| *s > 5.02)
+            .all(|m| m.1 == Mode::Bound));
+    }
+
+    #[test]
+    fn a_long_loss_mid_bound_stands_first_and_a_blip_while_standing_keeps_the_wait() {
+        // 0.2 s without an estimate while bounding: the robot stands before relaunching.
+        let modes = modes_with_a_loss(6.0, 4.0, 0.2);
+        let at = |t: f64| modes.iter().find(|(s, _)| *s >= t).map(|m| m.1);
+        assert_eq!(at(4.1), Some(Mode::Safe));
+        assert_eq!(at(4.25), Some(Mode::Stand));
+        // A 5 ms loss at 1 s, while standing before the launch at `stand_time_s` = 1.5 s:
+        // the launch is not delayed.
+        let modes = modes_with_a_loss(2.0, 1.0, 0.005);
+        let launch = modes.iter().find(|m| m.1 == Mode::Launch).map(|m| m.0);
+        assert!(launch.is_some_and(|t| (t - 1.5).abs() < 0.01), "{launch:?}");
     }
 
     #[test]
