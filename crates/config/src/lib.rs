@@ -208,7 +208,63 @@ pub struct EstimatorSection {
     /// Robot geometry the leg update needs: hip separation (2d) and leg free length, m.
     pub hip_separation_m: f64,
     pub leg_free_length_m: f64,
+    /// The process model of the published estimate: "eskf" (the 3D error-state EKF) or
+    /// "planar" (the thesis's planar bounding model, `[estimator.planar]`).
+    pub model: String,
     pub filter: FilterSection,
+    pub planar: PlanarSection,
+}
+
+/// The planar model's robot constants and noise (the thesis's table by default).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlanarSection {
+    pub mass_kg: f64,
+    pub inertia_kgm2: f64,
+    pub leg_stiffness_npm: f64,
+    pub leg_damping_nspm: f64,
+    pub accel_noise_mps2_rthz: f64,
+    pub angular_accel_noise_radps2_rthz: f64,
+    pub gyro_sigma_radps: f64,
+    pub mocap_pos_sigma_m: f64,
+    pub mocap_pitch_sigma_rad: f64,
+}
+
+impl Default for PlanarSection {
+    fn default() -> Self {
+        let p = quadstate_ekf::planar::PlanarParams::default();
+        Self {
+            mass_kg: p.mass_kg,
+            inertia_kgm2: p.inertia_kgm2,
+            leg_stiffness_npm: p.leg_stiffness_npm,
+            leg_damping_nspm: p.leg_damping_nspm,
+            accel_noise_mps2_rthz: p.accel_noise_mps2_rthz,
+            angular_accel_noise_radps2_rthz: p.angular_accel_noise_radps2_rthz,
+            gyro_sigma_radps: p.gyro_sigma_radps,
+            mocap_pos_sigma_m: p.mocap_pos_sigma_m,
+            mocap_pitch_sigma_rad: p.mocap_pitch_sigma_rad,
+        }
+    }
+}
+
+impl EstimatorSection {
+    /// The planar model's parameters (geometry from the estimator section).
+    pub fn planar_params(&self) -> quadstate_ekf::planar::PlanarParams {
+        let p = &self.planar;
+        quadstate_ekf::planar::PlanarParams {
+            mass_kg: p.mass_kg,
+            inertia_kgm2: p.inertia_kgm2,
+            leg_stiffness_npm: p.leg_stiffness_npm,
+            leg_damping_nspm: p.leg_damping_nspm,
+            leg_free_length_m: self.leg_free_length_m,
+            hip_half_separation_m: self.hip_separation_m / 2.0,
+            accel_noise_mps2_rthz: p.accel_noise_mps2_rthz,
+            angular_accel_noise_radps2_rthz: p.angular_accel_noise_radps2_rthz,
+            gyro_sigma_radps: p.gyro_sigma_radps,
+            mocap_pos_sigma_m: p.mocap_pos_sigma_m,
+            mocap_pitch_sigma_rad: p.mocap_pitch_sigma_rad,
+        }
+    }
 }
 
 impl Default for EstimatorSection {
@@ -232,7 +288,9 @@ impl Default for EstimatorSection {
             fixed_lag_every_ms: 20.0,
             hip_separation_m: 0.54,
             leg_free_length_m: 0.33,
+            model: "eskf".into(),
             filter: FilterSection::default(),
+            planar: PlanarSection::default(),
         }
     }
 }
@@ -593,6 +651,40 @@ impl Config {
             ));
         }
         positive("estimator.fixed_lag_every_ms", es.fixed_lag_every_ms)?;
+        if es.model != "eskf" && es.model != "planar" {
+            return Err(err(
+                "estimator.model",
+                format!("must be \"eskf\" or \"planar\", got \"{}\"", es.model),
+            ));
+        }
+        let pl = &es.planar;
+        for (k, v) in [
+            ("estimator.planar.mass_kg", pl.mass_kg),
+            ("estimator.planar.inertia_kgm2", pl.inertia_kgm2),
+            ("estimator.planar.leg_stiffness_npm", pl.leg_stiffness_npm),
+            (
+                "estimator.planar.accel_noise_mps2_rthz",
+                pl.accel_noise_mps2_rthz,
+            ),
+            (
+                "estimator.planar.angular_accel_noise_radps2_rthz",
+                pl.angular_accel_noise_radps2_rthz,
+            ),
+            ("estimator.planar.gyro_sigma_radps", pl.gyro_sigma_radps),
+            ("estimator.planar.mocap_pos_sigma_m", pl.mocap_pos_sigma_m),
+            (
+                "estimator.planar.mocap_pitch_sigma_rad",
+                pl.mocap_pitch_sigma_rad,
+            ),
+        ] {
+            positive(k, v)?;
+        }
+        if !(pl.leg_damping_nspm >= 0.0 && pl.leg_damping_nspm.is_finite()) {
+            return Err(err(
+                "estimator.planar.leg_damping_nspm",
+                format!("must be ≥ 0, got {}", pl.leg_damping_nspm),
+            ));
+        }
         let f = &es.filter;
         for (k, v) in [
             (
@@ -691,6 +783,16 @@ mod tests {
         let e = parse("[bus]\nnamespace = \"t\"\n[estimator]\ncore = 4096\n").unwrap_err();
         assert_eq!(e.key, "estimator.core");
         assert!(e.problem.contains("does not exist"));
+    }
+
+    #[test]
+    fn an_unknown_process_model_and_a_negative_planar_inertia_are_refused() {
+        let e = parse(&format!("{MIN}model = \"kalman\"\n")).unwrap_err();
+        assert_eq!(e.key, "estimator.model");
+        let c = parse(&format!("{MIN}model = \"planar\"\n")).unwrap();
+        assert_eq!(c.estimator.model, "planar");
+        let e = parse(&format!("{MIN}[estimator.planar]\ninertia_kgm2 = -1.0\n")).unwrap_err();
+        assert_eq!(e.key, "estimator.planar.inertia_kgm2");
     }
 
     #[test]

@@ -602,6 +602,7 @@ pub fn align_from_accel(mean_accel_mps2: &Vector3<f64>, yaw_rad: f64) -> UnitQua
     UnitQuaternion::from_euler_angles(roll, pitch, yaw_rad)
 }
 
+pub mod planar;
 pub mod smoothing;
 
 #[cfg(test)]

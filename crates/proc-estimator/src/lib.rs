@@ -24,6 +24,7 @@ use heapless::Deque;
 use nalgebra::Vector3;
 use quadstate_bus::{topics, Bus, Listen, Sub};
 use quadstate_config::Config;
+use quadstate_ekf::planar::{PlanarEkf, PlanarLeg};
 use quadstate_ekf::{align_from_accel, Eskf, NominalState, StanceLeg, UpdateError, Vec15};
 use quadstate_messages::{
     estimate_flags as ef, health_flags, reject_reason as reason, Header, Health, ImuSample,
@@ -86,6 +87,20 @@ pub struct Estimator {
     rejections_reported: u64,
     /// Cycles since the fixed-lag smoother last ran.
     since_smoothed: u32,
+    /// The thesis's planar model, when `estimator.model = "planar"` (it then gives the
+    /// published pose; the ESKF still runs for the checks, flags and its own history).
+    planar: Option<PlanarEkf>,
+}
+
+/// The planar model's inputs from a `legs` sample.
+pub fn planar_legs(l: &LegState) -> [PlanarLeg; 2] {
+    core::array::from_fn(|i| PlanarLeg {
+        stance: l.contact[i] != 0,
+        angle_body_rad: l.angle_body_rad[i],
+        length_m: l.length_m[i],
+        length_rate_mps: l.length_rate_mps[i],
+        hip_torque_nm: l.hip_torque_nm[i],
+    })
 }
 
 /// A sample stamped further ahead of the estimator's clock than this is rejected, ns.
@@ -180,6 +195,7 @@ impl Estimator {
             pending: None,
             rejections_reported: 0,
             since_smoothed: 0,
+            planar: None,
         }
     }
 
@@ -249,6 +265,16 @@ impl Estimator {
             return;
         }
         self.latest_mocap = Some(m);
+        if let Some(p) = self.planar.as_mut() {
+            // The thesis's filter: the frame fused on arrival.
+            let q = from_wxyz(m.world_from_body);
+            let pitch = quadstate_sim::rotation::pitch_of(&q);
+            if p.update_pose(m.pos_world_m[0], m.pos_world_m[2], pitch)
+                .is_err()
+            {
+                self.rejections.count(reason::GATED);
+            }
+        }
         if self.filter.is_none() {
             return;
         }
@@ -523,7 +549,62 @@ impl Estimator {
             flags |= ef::MEAS_REJECTED;
             self.rejections_reported = f.rejected;
         }
-        Some(self.estimate(s, flags))
+        let mut e = self.estimate(s, flags);
+        if self.cfg.model == "planar" {
+            self.planar_cycle(s, dt_s, legs.as_ref(), &mut e);
+        }
+        Some(e)
+    }
+
+    /// The planar model's cycle: started from the ESKF's first valid estimate, then
+    /// predicted with the legs and corrected with the gyro's pitch rate; its state replaces
+    /// the published pose, velocity and their variances (roll, yaw and y stay 0: a plane).
+    fn planar_cycle(
+        &mut self,
+        s: &ImuSample,
+        dt_s: f64,
+        legs: Option<&LegState>,
+        e: &mut StateEstimate,
+    ) {
+        use quadstate_ekf::planar::{Vec6, THETA, VX, VZ, W, X, Z};
+        match self.planar.as_mut() {
+            None => {
+                if e.flags & ef::VALID == 0 {
+                    return;
+                }
+                let q = from_wxyz(e.world_from_body);
+                let x0 = Vec6::new(
+                    e.pos_world_m[0],
+                    e.pos_world_m[2],
+                    quadstate_sim::rotation::pitch_of(&q),
+                    e.vel_world_mps[0],
+                    e.vel_world_mps[2],
+                    e.gyro_body_radps[1],
+                );
+                let sigma = Vec6::new(0.003, 0.003, 0.003, 0.05, 0.05, 0.05);
+                self.planar = Some(PlanarEkf::new(self.cfg.planar_params(), x0, sigma));
+            }
+            Some(p) => {
+                let inputs = legs.map_or([PlanarLeg::default(); 2], planar_legs);
+                p.predict(&inputs, dt_s);
+                if p.update_pitch_rate(s.gyro_radps[1]).is_err() {
+                    self.rejections.count(reason::GATED);
+                }
+            }
+        }
+        if let Some(p) = self.planar.as_ref() {
+            let q = nalgebra::UnitQuaternion::from_axis_angle(&Vector3::y_axis(), p.x[THETA]);
+            e.world_from_body = wxyz(&q);
+            e.pos_world_m = [p.x[X], 0.0, p.x[Z]];
+            e.vel_world_mps = [p.x[VX], 0.0, p.x[VZ]];
+            e.gyro_body_radps = [0.0, p.x[W], 0.0];
+            e.cov_diag[0] = 0.0;
+            e.cov_diag[1] = p.p[(THETA, THETA)];
+            e.cov_diag[2] = 0.0;
+            e.cov_diag[3] = p.p[(X, X)];
+            e.cov_diag[4] = 0.0;
+            e.cov_diag[5] = p.p[(Z, Z)];
+        }
     }
 
     /// The estimate of the filter as it is now, for sample `s`.
@@ -881,6 +962,28 @@ mod tests {
             last = e.step(&imu(k + 1, t));
         }
         last
+    }
+
+    #[test]
+    fn with_the_planar_model_selected_the_published_pose_is_the_planar_filters() {
+        let cfg = quadstate_config::EstimatorSection {
+            model: "planar".into(),
+            ..Default::default()
+        };
+        let mut e = Estimator::new(cfg);
+        let est = feed(&mut e, 0, 1000).unwrap();
+        assert!(est.is_valid());
+        let p = e.planar.as_ref().expect("planar filter started");
+        // The plane's state, as published: pitch only, y = 0, its own variances.
+        assert_eq!(est.pos_world_m, [p.x[0], 0.0, p.x[1]]);
+        assert_eq!(est.cov_diag[0], 0.0);
+        assert_eq!(est.cov_diag[1], p.p[(2, 2)]);
+        // At rest where motion capture sees it (no legs: the model is ballistic between
+        // frames, and the frames hold it).
+        assert!((est.pos_world_m[2] - 0.32).abs() < 0.002, "{est:?}");
+        assert!(from_wxyz(est.world_from_body).angle() < 0.002, "{est:?}");
+        // The 3D filter still runs underneath (its alignment, flags and history).
+        assert!(e.filter.is_some());
     }
 
     #[test]

@@ -57,7 +57,8 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
 /// The ADIS16354 on SPI (or its register-level model, `imu.spi_device = "simulated"`): start
 /// it up, then read it every `1 / imu.rate_hz` on absolute deadlines phase-locked to the
 /// part's own sample clock (see the loop), stamping each sample at the read. Any SPI failure beyond the retries, a failed start-up or self-test: exit 4.
-/// `health/imu` counters: last DIAG_STAT word, retried transfers, reads without new data,
+/// `health/imu` overruns: samples lost to late reads; counters: last DIAG_STAT word, retried
+/// transfers, reads without new data,
 /// alarms seen.
 fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
     use quadstate_adis16354::{
@@ -98,6 +99,9 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
     let mut periodic = Periodic::new(clock.now_ns(), period_ns);
     let mut h = Health::default();
     let (mut diag_word, mut stale_reads, mut alarms) = (0u64, 0u64, 0u64);
+    // Samples the part produced that no read saw (it holds only the newest): from the gaps
+    // between new-data reads. Reported as `overruns`, so every sample is published or counted.
+    let (mut last_new_data_ns, mut lost) = (None::<u64>, 0u64);
     link.ready("imu: ADIS16354 started, loop starting");
     while !shutdown.requested() {
         link.tick();
@@ -117,6 +121,10 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
         }
         h.flags |= health_flags_of_diag(diag_word as u16);
         if r.new_data {
+            if let Some(prev) = last_new_data_ns {
+                lost += ((t - prev + period_ns / 2) / period_ns).saturating_sub(1);
+            }
+            last_new_data_ns = Some(t);
             let flags = sample_flags(&r);
             let sample = ImuSample {
                 header: Header {
@@ -143,7 +151,7 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
             stale_reads += 1;
             periodic.set_next_deadline_ns(this_deadline_ns + period_ns / 4);
         }
-        h.overruns = periodic.late_cycles();
+        h.overruns = lost;
         h.counters = [diag_word, dev.retried, stale_reads, alarms];
         let now = clock.now_ns();
         if health.due(now, h.flags) {

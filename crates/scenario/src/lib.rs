@@ -8,6 +8,7 @@
 //! previous step (as the live controller reads the newest estimate on its own tick).
 
 pub mod log;
+pub mod planar;
 pub mod smooth;
 
 use std::collections::VecDeque;

@@ -1,0 +1,404 @@
+//! The thesis's planar bounding model as a second process model (seed-notes.md, chapter 5).
+//!
+//! Contract:
+//! - State (6): CoM `x`, CoM height `z` (world, m), pitch `θ` (rad, positive nose down, as
+//!   about the world +y axis), and their rates. No biases: the thesis's model had none.
+//! - Process model: the sagittal rigid body under gravity and, per leg pair in stance, the
+//!   pair's spring-damper force along the leg, `2K(L − l) − 2b·l̇`, with the leg's length,
+//!   length rate and angle measured by the encoders (the inputs from `legs`, as in the thesis:
+//!   back and front leg lengths and angles, hip torques), plus the hip torque's tangential
+//!   force at the foot and its reaction `−τ` on the body. The thrust actuator's rest-length
+//!   offset is not an input (the thesis's equations use the free length `L`): its force is
+//!   model error, covered by the acceleration process noise. Flight is ballistic.
+//! - Measurements: the gyro's pitch rate (every IMU sample) and the motion-capture pose
+//!   projected on the sagittal plane (x, z, pitch). Joseph-form updates with a χ² gate, a
+//!   symmetrised covariance; the Jacobian of the process model by central differences.
+//! - Pure math, allocation-free, `no_std`; the clock comes in as each step's `dt_s`.
+
+use nalgebra::{SMatrix, SVector};
+
+pub type Mat6 = SMatrix<f64, 6, 6>;
+pub type Vec6 = SVector<f64, 6>;
+
+const GRAVITY_MPS2: f64 = crate::GRAVITY_MPS2;
+/// χ² 99.9 % for 1 and 3 degrees of freedom.
+const CHI2_1: f64 = 10.83;
+const CHI2_3: f64 = 16.27;
+
+/// Index of each state.
+pub const X: usize = 0;
+pub const Z: usize = 1;
+pub const THETA: usize = 2;
+pub const VX: usize = 3;
+pub const VZ: usize = 4;
+pub const W: usize = 5;
+
+/// Robot constants and noise (config section `[estimator.planar]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlanarParams {
+    pub mass_kg: f64,
+    /// Pitch inertia about the CoM, kg·m².
+    pub inertia_kgm2: f64,
+    /// Per leg (a pair has two), N/m and N·s/m.
+    pub leg_stiffness_npm: f64,
+    pub leg_damping_nspm: f64,
+    pub leg_free_length_m: f64,
+    /// Half the hip separation (d), m.
+    pub hip_half_separation_m: f64,
+    /// Process noise on the linear and angular accelerations, m/s²/√Hz and rad/s²/√Hz.
+    pub accel_noise_mps2_rthz: f64,
+    pub angular_accel_noise_radps2_rthz: f64,
+    /// Gyro pitch-rate noise (1σ per sample), rad/s.
+    pub gyro_sigma_radps: f64,
+    /// Motion-capture position and pitch noise (1σ), m and rad.
+    pub mocap_pos_sigma_m: f64,
+    pub mocap_pitch_sigma_rad: f64,
+}
+
+impl Default for PlanarParams {
+    fn default() -> Self {
+        // The thesis's parameter table (seed-notes.md); noise set by replaying scenario logs.
+        Self {
+            mass_kg: 11.0,
+            inertia_kgm2: 2.917,
+            leg_stiffness_npm: 3349.0,
+            leg_damping_nspm: 15.0,
+            leg_free_length_m: 0.33,
+            hip_half_separation_m: 0.27,
+            accel_noise_mps2_rthz: 3.0,
+            angular_accel_noise_radps2_rthz: 3.0,
+            gyro_sigma_radps: 0.01,
+            mocap_pos_sigma_m: 0.003,
+            mocap_pitch_sigma_rad: 0.003,
+        }
+    }
+}
+
+/// One leg pair's encoder readings, the model's input.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PlanarLeg {
+    pub stance: bool,
+    /// Leg angle relative to the body's −z axis, about +y (positive: foot behind), rad.
+    pub angle_body_rad: f64,
+    pub length_m: f64,
+    pub length_rate_mps: f64,
+    /// Hip torque on the leg, about +y, N·m.
+    pub hip_torque_nm: f64,
+}
+
+/// Why a measurement was not fused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PlanarRejection {
+    /// Outside the χ² gate.
+    Gated,
+    /// A non-finite value.
+    NonFinite,
+}
+
+/// The planar EKF: state and covariance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanarEkf {
+    pub x: Vec6,
+    pub p: Mat6,
+    params: PlanarParams,
+    /// Motion-capture poses gated in a row; at [`RESET_AFTER_GATED`] the pose is reset.
+    gated_in_row: u32,
+    /// Resets so far.
+    pub resets: u32,
+}
+
+/// The thesis's reset, done properly: this many motion-capture poses gated in a row
+/// re-initialise the pose from the newest one (velocities kept), with the pose's
+/// covariance re-inflated to the measurement's and decorrelated from the rest.
+pub const RESET_AFTER_GATED: u32 = 24;
+
+impl PlanarEkf {
+    /// Starts at `x` with the standard deviations `sigma` on the diagonal of the covariance.
+    pub fn new(params: PlanarParams, x: Vec6, sigma: Vec6) -> Self {
+        Self {
+            x,
+            p: Mat6::from_diagonal(&sigma.component_mul(&sigma)),
+            params,
+            gated_in_row: 0,
+            resets: 0,
+        }
+    }
+
+    /// ẋ = f(x, legs).
+    pub fn derivative(&self, x: &Vec6, legs: &[PlanarLeg; 2]) -> Vec6 {
+        let p = &self.params;
+        let (s_th, c_th) = (libm::sin(x[THETA]), libm::cos(x[THETA]));
+        let (mut fx, mut fz, mut ty) = (0.0, -p.mass_kg * GRAVITY_MPS2, 0.0);
+        for (i, leg) in legs.iter().enumerate() {
+            if !leg.stance {
+                continue;
+            }
+            let d = p.hip_half_separation_m * if i == 0 { -1.0 } else { 1.0 };
+            // CoM → hip, world (x, z); the leg's world angle and its foot → hip unit vector.
+            let (ax, az) = (d * c_th, -d * s_th);
+            let phi = leg.angle_body_rad + x[THETA];
+            let (ux, uz) = (libm::sin(phi), libm::cos(phi));
+            let l = leg.length_m.max(1e-3);
+            let spring = (2.0 * p.leg_stiffness_npm * (p.leg_free_length_m - l)
+                - 2.0 * p.leg_damping_nspm * leg.length_rate_mps)
+                .max(0.0);
+            let g_t = leg.hip_torque_nm / l;
+            let f_x = spring * ux + g_t * uz;
+            let f_z = spring * uz - g_t * ux;
+            fx += f_x;
+            fz += f_z;
+            ty += az * f_x - ax * f_z - leg.hip_torque_nm;
+        }
+        Vec6::new(
+            x[VX],
+            x[VZ],
+            x[W],
+            fx / p.mass_kg,
+            fz / p.mass_kg,
+            ty / p.inertia_kgm2,
+        )
+    }
+
+    /// Propagates by `dt_s` (second-order Runge–Kutta) with the legs held over the step.
+    pub fn predict(&mut self, legs: &[PlanarLeg; 2], dt_s: f64) {
+        if !(dt_s > 0.0 && dt_s.is_finite()) {
+            return;
+        }
+        let step = |x: &Vec6| {
+            let k1 = self.derivative(x, legs);
+            let mid = x + k1 * (dt_s / 2.0);
+            x + self.derivative(&mid, legs) * dt_s
+        };
+        // Jacobian of the step by central differences (6 states: cheap, and exact enough).
+        let mut phi = Mat6::zeros();
+        for j in 0..6 {
+            let h = 1e-6 * (1.0 + libm::fabs(self.x[j]));
+            let mut plus = self.x;
+            let mut minus = self.x;
+            plus[j] += h;
+            minus[j] -= h;
+            phi.set_column(j, &((step(&plus) - step(&minus)) / (2.0 * h)));
+        }
+        let x_next = step(&self.x);
+        let p = &self.params;
+        let qa = p.accel_noise_mps2_rthz * p.accel_noise_mps2_rthz * dt_s;
+        let qw = p.angular_accel_noise_radps2_rthz * p.angular_accel_noise_radps2_rthz * dt_s;
+        let mut q = Mat6::zeros();
+        q[(VX, VX)] = qa;
+        q[(VZ, VZ)] = qa;
+        q[(W, W)] = qw;
+        self.x = x_next;
+        self.p = phi * self.p * phi.transpose() + q;
+        self.symmetrise();
+    }
+
+    /// The gyro's pitch rate (body y; in the plane the body rate is the pitch rate).
+    pub fn update_pitch_rate(&mut self, rate_radps: f64) -> Result<(), PlanarRejection> {
+        let mut h = SMatrix::<f64, 1, 6>::zeros();
+        h[(0, W)] = 1.0;
+        let s = self.params.gyro_sigma_radps;
+        self.update::<1>(
+            &h,
+            &SVector::<f64, 1>::new(rate_radps - self.x[W]),
+            &SMatrix::<f64, 1, 1>::new(s * s),
+            CHI2_1,
+        )
+    }
+
+    /// The motion-capture pose in the plane: CoM x and height, m, and pitch, rad.
+    pub fn update_pose(
+        &mut self,
+        x_m: f64,
+        z_m: f64,
+        pitch_rad: f64,
+    ) -> Result<(), PlanarRejection> {
+        let mut h = SMatrix::<f64, 3, 6>::zeros();
+        h[(0, X)] = 1.0;
+        h[(1, Z)] = 1.0;
+        h[(2, THETA)] = 1.0;
+        let (sp, sa) = (
+            self.params.mocap_pos_sigma_m,
+            self.params.mocap_pitch_sigma_rad,
+        );
+        let r =
+            SMatrix::<f64, 3, 3>::from_diagonal(&SVector::<f64, 3>::new(sp * sp, sp * sp, sa * sa));
+        let y = SVector::<f64, 3>::new(x_m - self.x[X], z_m - self.x[Z], pitch_rad - self.x[THETA]);
+        let result = self.update::<3>(&h, &y, &r, CHI2_3);
+        match result {
+            Err(PlanarRejection::Gated) => {
+                self.gated_in_row += 1;
+                if self.gated_in_row >= RESET_AFTER_GATED {
+                    self.reset_pose(x_m, z_m, pitch_rad);
+                }
+            }
+            Ok(()) => self.gated_in_row = 0,
+            Err(PlanarRejection::NonFinite) => {}
+        }
+        result
+    }
+
+    fn reset_pose(&mut self, x_m: f64, z_m: f64, pitch_rad: f64) {
+        let (sp, sa) = (
+            self.params.mocap_pos_sigma_m,
+            self.params.mocap_pitch_sigma_rad,
+        );
+        for (i, v, s) in [(X, x_m, sp), (Z, z_m, sp), (THETA, pitch_rad, sa)] {
+            self.x[i] = v;
+            for j in 0..6 {
+                self.p[(i, j)] = 0.0;
+                self.p[(j, i)] = 0.0;
+            }
+            self.p[(i, i)] = s * s;
+        }
+        self.gated_in_row = 0;
+        self.resets += 1;
+    }
+
+    fn update<const M: usize>(
+        &mut self,
+        h: &SMatrix<f64, M, 6>,
+        innovation: &SVector<f64, M>,
+        r: &SMatrix<f64, M, M>,
+        gate: f64,
+    ) -> Result<(), PlanarRejection> {
+        if innovation.iter().any(|v| !v.is_finite()) {
+            return Err(PlanarRejection::NonFinite);
+        }
+        let s = h * self.p * h.transpose() + r;
+        let Some(s_inv) = s.try_inverse() else {
+            return Err(PlanarRejection::NonFinite);
+        };
+        if (innovation.transpose() * s_inv * innovation)[(0, 0)] > gate {
+            return Err(PlanarRejection::Gated);
+        }
+        let k = self.p * h.transpose() * s_inv;
+        self.x += k * innovation;
+        let i_kh = Mat6::identity() - k * h;
+        self.p = i_kh * self.p * i_kh.transpose() + k * r * k.transpose();
+        self.symmetrise();
+        Ok(())
+    }
+
+    fn symmetrise(&mut self) {
+        self.p = (self.p + self.p.transpose()) * 0.5;
+        for i in 0..6 {
+            self.p[(i, i)] = self.p[(i, i)].max(1e-12);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn flight() -> [PlanarLeg; 2] {
+        [PlanarLeg::default(); 2]
+    }
+
+    #[test]
+    fn in_flight_the_model_is_ballistic_and_the_pitch_rate_constant() {
+        let x0 = Vec6::new(0.0, 0.4, 0.1, 0.5, 1.0, 0.3);
+        let mut f = PlanarEkf::new(PlanarParams::default(), x0, Vec6::repeat(0.01));
+        for _ in 0..200 {
+            f.predict(&flight(), 0.001);
+        }
+        let t: f64 = 0.2;
+        assert!((f.x[X] - 0.5 * t).abs() < 1e-9);
+        assert!((f.x[Z] - (0.4 + 1.0 * t - 0.5 * GRAVITY_MPS2 * t * t)).abs() < 1e-9);
+        assert!((f.x[THETA] - (0.1 + 0.3 * t)).abs() < 1e-9);
+        assert!((f.x[VZ] - (1.0 - GRAVITY_MPS2 * t)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn standing_at_the_spring_equilibrium_the_body_stays_put() {
+        let p = PlanarParams::default();
+        // Both pairs vertical, compressed so that 4K·(L − l) = m·g.
+        let l = p.leg_free_length_m - p.mass_kg * GRAVITY_MPS2 / (4.0 * p.leg_stiffness_npm);
+        let leg = PlanarLeg {
+            stance: true,
+            length_m: l,
+            ..Default::default()
+        };
+        let f = PlanarEkf::new(p, Vec6::new(0.0, l, 0.0, 0.0, 0.0, 0.0), Vec6::repeat(0.01));
+        let d = f.derivative(&f.x, &[leg; 2]);
+        assert!(d.norm() < 1e-9, "{d}");
+        // A hip torque on the back leg pitches the body the other way (reaction −τ) and
+        // pushes it along (the foot's tangential force).
+        let mut back = leg;
+        back.hip_torque_nm = 10.0;
+        let d = f.derivative(&f.x, &[back, leg]);
+        assert!(d[W] < 0.0 && d[VX] > 0.0, "{d}");
+    }
+
+    #[test]
+    fn the_step_jacobian_matches_a_finite_difference_of_the_model() {
+        let p = PlanarParams::default();
+        let leg = PlanarLeg {
+            stance: true,
+            angle_body_rad: 0.2,
+            length_m: 0.3,
+            length_rate_mps: 0.4,
+            hip_torque_nm: 5.0,
+        };
+        let x0 = Vec6::new(0.1, 0.32, 0.05, 0.6, -0.2, 0.4);
+        // P = I: the predicted covariance is Φ·Φᵀ + Q, with Φ the filter's Jacobian.
+        let mut f = PlanarEkf::new(p, x0, Vec6::repeat(1.0));
+        let legs = [leg, PlanarLeg::default()];
+        let dt = 0.001;
+        f.predict(&legs, dt);
+        // Φ of the true flow, independently: central differences of the model integrated
+        // over dt in 1000 Euler substeps (RK2's Φ agrees to O(dt³)).
+        let g = PlanarEkf::new(p, x0, Vec6::repeat(1.0));
+        let flow = |mut x: Vec6| {
+            for _ in 0..1000 {
+                x += g.derivative(&x, &legs) * (dt / 1000.0);
+            }
+            x
+        };
+        let mut phi = Mat6::zeros();
+        for j in 0..6 {
+            let (mut xp, mut xm) = (x0, x0);
+            xp[j] += 1e-5;
+            xm[j] -= 1e-5;
+            phi.set_column(j, &((flow(xp) - flow(xm)) / 2e-5));
+        }
+        let mut q = Mat6::zeros();
+        q[(VX, VX)] = p.accel_noise_mps2_rthz.powi(2) * dt;
+        q[(VZ, VZ)] = q[(VX, VX)];
+        q[(W, W)] = p.angular_accel_noise_radps2_rthz.powi(2) * dt;
+        let expected = phi * phi.transpose() + q;
+        assert!((f.p - expected).abs().max() < 1e-6, "{}", f.p - expected);
+    }
+
+    #[test]
+    fn motion_capture_pulls_the_state_the_gate_refuses_a_30_cm_jump_and_a_lasting_one_resets() {
+        let x0 = Vec6::new(0.0, 0.35, 0.0, 0.0, 0.0, 0.0);
+        let mut f = PlanarEkf::new(PlanarParams::default(), x0, Vec6::repeat(0.01));
+        assert!(f.update_pose(0.005, 0.352, 0.004).is_ok());
+        assert!(f.x[X] > 0.0 && f.x[Z] > 0.35 && f.x[THETA] > 0.0);
+        let before = f.clone();
+        assert_eq!(
+            f.update_pose(0.305, 0.352, 0.004),
+            Err(PlanarRejection::Gated)
+        );
+        assert_eq!((f.x, f.p), (before.x, before.p));
+        assert_eq!(
+            f.update_pitch_rate(f64::NAN),
+            Err(PlanarRejection::NonFinite)
+        );
+        assert_eq!((f.x, f.p), (before.x, before.p));
+        // Poses that keep disagreeing (the state went wrong, not the camera): the reset.
+        for k in 1..RESET_AFTER_GATED {
+            assert_eq!(f.resets, 0, "after {k}");
+            let _ = f.update_pose(0.305, 0.352, 0.004);
+        }
+        assert_eq!(f.resets, 1);
+        assert!((f.x[X] - 0.305).abs() < 1e-12 && f.p[(X, X)] <= 0.003f64.powi(2) + 1e-15);
+        assert!(f.update_pose(0.306, 0.352, 0.004).is_ok());
+        // A zero innovation changes no state.
+        let before = f.clone();
+        let (x, z, th) = (f.x[X], f.x[Z], f.x[THETA]);
+        assert!(f.update_pose(x, z, th).is_ok());
+        assert!((f.x - before.x).norm() < 1e-15);
+    }
+}
