@@ -19,26 +19,7 @@ fn write_file(path: Option<&Path>, text: &str, tool: &str) -> bool {
     }
 }
 
-#[derive(Default)]
-struct Rms {
-    sum_sq: f64,
-    abs: f64,
-    n: u64,
-}
-
-impl Rms {
-    fn add(&mut self, e: f64) {
-        self.sum_sq += e * e;
-        self.abs += e.abs();
-        self.n += 1;
-    }
-    fn rms(&self) -> f64 {
-        (self.sum_sq / self.n.max(1) as f64).sqrt()
-    }
-    fn mae(&self) -> f64 {
-        self.abs / self.n.max(1) as f64
-    }
-}
+use quadstate_scenario::stats::ErrorStats as Rms;
 
 pub fn run_scenario(
     name: &str,
@@ -151,7 +132,7 @@ pub fn run_scenario(
         "height_rmse_mm": height.rms(),
         "height_mae_mm": height.mae(),
         "pos_rmse_mm": pos.rms(),
-        "scored_samples": pitch.n,
+        "scored_samples": pitch.count(),
         "steps_per_s": summary.steps as f64 / wall_s,
     });
     let report = serde_json::to_string_pretty(&json).unwrap_or_default();
@@ -354,7 +335,7 @@ fn estimate_log(
     let mut json = serde_json::json!({
         "input": input.display().to_string(),
         "imu_samples": imu_samples,
-        "scored_samples": scores.pitch.n,
+        "scored_samples": scores.pitch.count(),
         "pitch_rmse_deg": scores.pitch.rms(),
         "roll_rmse_deg": scores.roll.rms(),
         "yaw_rmse_deg": scores.yaw.rms(),

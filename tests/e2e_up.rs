@@ -145,7 +145,7 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
     );
 
     // The fixed-lag stream (`estimator.fixed_lag_ms` = 50 every 20 ms in the fixture): about
-    // 50 per second, flagged, each the state 50 ms before the newest estimate of its time,
+    // 50 per second, flagged, each the state at least 50 ms before it was sent,
     // and as close to the truth as the one pass.
     let n_sm = smoothed.len() as f64;
     assert!(
@@ -155,7 +155,7 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
     let (mut sq_sm, mut n_matched) = (0.0, 0);
     for e in &smoothed {
         assert_eq!(e.flags & estimate_flags::SMOOTHED, estimate_flags::SMOOTHED);
-        assert!(e.header.sent_ns - e.header.stamp_ns >= 45_000_000, "{e:?}");
+        assert!(e.header.sent_ns - e.header.stamp_ns >= 50_000_000, "{e:?}");
         if let Some(t) = truth
             .iter()
             .find(|t| t.header.stamp_ns.abs_diff(e.header.stamp_ns) < 500_000)

@@ -432,6 +432,33 @@ mod tests {
         flight_fraction: f64,
     }
 
+    /// The truth as the controller's feedback, and the leg readings.
+    fn feedback_and_legs(t: &quadstate_sim::plant::Truth) -> (BodyFeedback, [LegReading; 2]) {
+        let fb = BodyFeedback {
+            pitch_rad: t.pitch_rad,
+            pitch_rate_radps: t.gyro_body_radps.y,
+            vel_x_mps: t.vel_world_mps.x,
+            height_m: t.pos_world_m.z,
+            vel_z_mps: t.vel_world_mps.z,
+        };
+        let legs = [0, 1].map(|i| LegReading {
+            contact: t.contact[i],
+            angle_body_rad: t.leg_angle_body_rad[i],
+            angle_rate_body_radps: t.leg_angle_rate_body_radps[i],
+            length_m: t.leg_length_m[i],
+            length_rate_mps: t.leg_length_rate_mps[i],
+        });
+        (fb, legs)
+    }
+
+    fn leg_input(o: LegOutput) -> LegInput {
+        LegInput {
+            hip_torque_nm: o.hip_torque_nm,
+            angle_target_body_rad: o.angle_target_body_rad,
+            rest_length_offset_m: o.rest_length_offset_m,
+        }
+    }
+
     /// Closed loop on the plant with the truth as feedback (the estimator is tested elsewhere).
     fn run(seconds: f64) -> Run {
         run_with(GaitParams::default(), seconds)
@@ -459,26 +486,9 @@ mod tests {
                     flight_fraction: 0.0,
                 };
             }
-            let fb = BodyFeedback {
-                pitch_rad: t.pitch_rad,
-                pitch_rate_radps: t.gyro_body_radps.y,
-                vel_x_mps: t.vel_world_mps.x,
-                height_m: t.pos_world_m.z,
-                vel_z_mps: t.vel_world_mps.z,
-            };
-            let legs = [0, 1].map(|i| LegReading {
-                contact: t.contact[i],
-                angle_body_rad: t.leg_angle_body_rad[i],
-                angle_rate_body_radps: t.leg_angle_rate_body_radps[i],
-                length_m: t.leg_length_m[i],
-                length_rate_mps: t.leg_length_rate_mps[i],
-            });
+            let (fb, legs) = feedback_and_legs(&t);
             let out = c.step(t.t_s, Some(&fb), &legs);
-            plant.set_input(out.map(|o| LegInput {
-                hip_torque_nm: o.hip_torque_nm,
-                angle_target_body_rad: o.angle_target_body_rad,
-                rest_length_offset_m: o.rest_length_offset_m,
-            }));
+            plant.set_input(out.map(leg_input));
             plant.advance(0.001);
             if k > 5000 {
                 n += 1.0;
@@ -582,28 +592,11 @@ mod tests {
         let mut modes = Vec::new();
         for _ in 0..(seconds * 1000.0) as usize {
             let t = plant.truth();
-            let fb = BodyFeedback {
-                pitch_rad: t.pitch_rad,
-                pitch_rate_radps: t.gyro_body_radps.y,
-                vel_x_mps: t.vel_world_mps.x,
-                height_m: t.pos_world_m.z,
-                vel_z_mps: t.vel_world_mps.z,
-            };
-            let legs = [0, 1].map(|i| LegReading {
-                contact: t.contact[i],
-                angle_body_rad: t.leg_angle_body_rad[i],
-                angle_rate_body_radps: t.leg_angle_rate_body_radps[i],
-                length_m: t.leg_length_m[i],
-                length_rate_mps: t.leg_length_rate_mps[i],
-            });
+            let (fb, legs) = feedback_and_legs(&t);
             let lost = t.t_s >= loss_at_s && t.t_s < loss_at_s + loss_s;
             let out = c.step(t.t_s, (!lost).then_some(&fb), &legs);
             modes.push((t.t_s, c.mode()));
-            plant.set_input(out.map(|o| LegInput {
-                hip_torque_nm: o.hip_torque_nm,
-                angle_target_body_rad: o.angle_target_body_rad,
-                rest_length_offset_m: o.rest_length_offset_m,
-            }));
+            plant.set_input(out.map(leg_input));
             plant.advance(0.001);
         }
         modes

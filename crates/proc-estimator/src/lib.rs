@@ -24,7 +24,7 @@ use heapless::Deque;
 use nalgebra::Vector3;
 use quadstate_bus::{topics, Bus, Listen, Sub};
 use quadstate_config::Config;
-use quadstate_ekf::planar::{PlanarEkf, PlanarLeg};
+use quadstate_ekf::planar::{PlanarEkf, PlanarLeg, PlanarParams};
 use quadstate_ekf::{align_from_accel, Eskf, NominalState, StanceLeg, UpdateError, Vec15};
 use quadstate_messages::{
     estimate_flags as ef, health_flags, reject_reason as reason, Header, Health, ImuSample,
@@ -85,11 +85,28 @@ pub struct Estimator {
     pending: Option<PendingCorrection>,
     /// Gate rejections already reported in an estimate's flags.
     rejections_reported: u64,
-    /// Cycles since the fixed-lag smoother last ran.
-    since_smoothed: u32,
+    /// The newest cycle's stamp when the fixed-lag smoother last ran.
+    last_smoothed_ns: Option<u64>,
     /// The thesis's planar model, when `estimator.model = "planar"` (it then gives the
     /// published pose; the ESKF still runs for the checks, flags and its own history).
     planar: Option<PlanarEkf>,
+}
+
+/// The planar model started from a (valid) 3D estimate: its sagittal pose and rates, with
+/// the start's uncertainty (3 mm / 3 mrad, 0.05 m/s / 0.05 rad/s).
+pub fn planar_from_estimate(params: PlanarParams, e: &StateEstimate) -> PlanarEkf {
+    use quadstate_ekf::planar::Vec6;
+    let q = from_wxyz(e.world_from_body);
+    let x0 = Vec6::new(
+        e.pos_world_m[0],
+        e.pos_world_m[2],
+        quadstate_sim::rotation::pitch_of(&q),
+        e.vel_world_mps[0],
+        e.vel_world_mps[2],
+        e.gyro_body_radps[1],
+    );
+    let sigma = Vec6::new(0.003, 0.003, 0.003, 0.05, 0.05, 0.05);
+    PlanarEkf::new(params, x0, sigma)
 }
 
 /// The planar model's inputs from a `legs` sample.
@@ -194,7 +211,7 @@ impl Estimator {
             reset_pending: false,
             pending: None,
             rejections_reported: 0,
-            since_smoothed: 0,
+            last_smoothed_ns: None,
             planar: None,
         }
     }
@@ -566,23 +583,13 @@ impl Estimator {
         legs: Option<&LegState>,
         e: &mut StateEstimate,
     ) {
-        use quadstate_ekf::planar::{Vec6, THETA, VX, VZ, W, X, Z};
+        use quadstate_ekf::planar::{THETA, VX, VZ, W, X, Z};
         match self.planar.as_mut() {
             None => {
                 if e.flags & ef::VALID == 0 {
                     return;
                 }
-                let q = from_wxyz(e.world_from_body);
-                let x0 = Vec6::new(
-                    e.pos_world_m[0],
-                    e.pos_world_m[2],
-                    quadstate_sim::rotation::pitch_of(&q),
-                    e.vel_world_mps[0],
-                    e.vel_world_mps[2],
-                    e.gyro_body_radps[1],
-                );
-                let sigma = Vec6::new(0.003, 0.003, 0.003, 0.05, 0.05, 0.05);
-                self.planar = Some(PlanarEkf::new(self.cfg.planar_params(), x0, sigma));
+                self.planar = Some(planar_from_estimate(self.cfg.planar_params(), e));
             }
             Some(p) => {
                 let inputs = legs.map_or([PlanarLeg::default(); 2], planar_legs);
@@ -645,9 +652,9 @@ impl Estimator {
         }
     }
 
-    /// The fixed-lag smoother: every `fixed_lag_every_ms` worth of cycles, an RTS pass over
-    /// the last `fixed_lag_ms` of the history (priors re-predicted from the stored posteriors
-    /// and inputs), returning the smoothed state of the oldest cycle of that window, stamped
+    /// The fixed-lag smoother: every `fixed_lag_every_ms` of IMU time, an RTS pass over the
+    /// history back to the newest cycle at least `fixed_lag_ms` old (priors re-predicted from
+    /// the stored posteriors and inputs), returning the smoothed state of that cycle, stamped
     /// with that cycle's time and flagged `SMOOTHED`. `None` in between, while aligning, with
     /// the smoother off, or before the history is long enough. Allocation-free; a few hundred
     /// µs per run (the process calls it after publishing).
@@ -657,20 +664,28 @@ impl Estimator {
         if self.cfg.fixed_lag_ms <= 0.0 || n < 2 {
             return None;
         }
-        // Lag and interval in cycles, at the IMU's rate as the history shows it.
-        let (first, newest) = (self.history.front()?, self.history.back()?);
-        let period_ms = (newest.stamp_ns - first.stamp_ns) as f64 * 1e-6 / (n - 1) as f64;
-        let lag = (self.cfg.fixed_lag_ms / period_ms).round() as usize;
-        let every = (self.cfg.fixed_lag_every_ms / period_ms).round().max(1.0) as u32;
-        self.since_smoothed += 1;
-        if lag == 0 || self.since_smoothed < every || n <= lag {
+        // Every `fixed_lag_every_ms` of IMU time, back to the newest cycle at least
+        // `fixed_lag_ms` older than the newest one (so the published lag is never shorter).
+        let newest = self.history.back()?;
+        let lag_ns = (self.cfg.fixed_lag_ms * 1e6) as u64;
+        let every_ns = (self.cfg.fixed_lag_every_ms * 1e6) as u64;
+        if self
+            .last_smoothed_ns
+            .is_some_and(|last| newest.stamp_ns < last.saturating_add(every_ns))
+        {
             return None;
         }
-        self.since_smoothed = 0;
+        let oldest = (0..n - 1).rev().find(|&k| {
+            self.history
+                .iter()
+                .nth(k)
+                .is_some_and(|c| newest.stamp_ns.saturating_sub(c.stamp_ns) >= lag_ns)
+        })?;
+        self.last_smoothed_ns = Some(newest.stamp_ns);
         let mut x_s = newest.after.x;
-        // Walk back from the newest cycle to the one `lag` cycles before it.
+        // Walk back from the newest cycle to that one.
         let mut later = newest;
-        for k in (n - 1 - lag..n - 1).rev() {
+        for k in (oldest..n - 1).rev() {
             let c = self.history.iter().nth(k)?;
             // The prior of the later cycle, from this cycle's posterior and the later inputs.
             let mut f = c.after.clone();

@@ -10,6 +10,7 @@
 pub mod log;
 pub mod planar;
 pub mod smooth;
+pub mod stats;
 
 use std::collections::VecDeque;
 

@@ -9,29 +9,13 @@
 //! instant: pitch (against the truth's planar pitch), CoM height and forward position.
 
 use quadstate_config::EstimatorSection;
-use quadstate_ekf::planar::{PlanarEkf, PlanarLeg, Vec6, THETA, X, Z};
+use quadstate_ekf::planar::{PlanarEkf, PlanarLeg, THETA, X, Z};
 use quadstate_messages::estimate_flags;
-use quadstate_proc_estimator::{planar_legs, Estimator};
+use quadstate_proc_estimator::{planar_from_estimate, planar_legs, Estimator};
 use quadstate_sim::rotation::{from_wxyz, pitch_of};
 
 use crate::log::Record;
-
-/// RMS of a stream of errors.
-#[derive(Debug, Clone, Copy, Default)]
-struct Rms {
-    sum_sq: f64,
-    n: u64,
-}
-
-impl Rms {
-    fn add(&mut self, e: f64) {
-        self.sum_sq += e * e;
-        self.n += 1;
-    }
-    fn value(&self) -> f64 {
-        (self.sum_sq / self.n.max(1) as f64).sqrt()
-    }
-}
+use crate::stats::ErrorStats;
 
 /// The planar run's scores.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -59,7 +43,11 @@ pub fn run(records: &[Record], es: &EstimatorSection) -> Option<PlanarScores> {
             truth_by_ms.insert((t.header.stamp_ns + 500_000) / 1_000_000, *t);
         }
     }
-    let (mut pitch, mut height, mut x) = (Rms::default(), Rms::default(), Rms::default());
+    let (mut pitch, mut height, mut x) = (
+        ErrorStats::default(),
+        ErrorStats::default(),
+        ErrorStats::default(),
+    );
     let mut scores = PlanarScores::default();
     for r in records {
         match r {
@@ -88,17 +76,7 @@ pub fn run(records: &[Record], es: &EstimatorSection) -> Option<PlanarScores> {
                         if e.flags & estimate_flags::VALID == 0 {
                             continue;
                         }
-                        let q = from_wxyz(e.world_from_body);
-                        let x0 = Vec6::new(
-                            e.pos_world_m[0],
-                            e.pos_world_m[2],
-                            pitch_of(&q),
-                            e.vel_world_mps[0],
-                            e.vel_world_mps[2],
-                            e.gyro_body_radps[1],
-                        );
-                        let sigma = Vec6::new(0.003, 0.003, 0.003, 0.05, 0.05, 0.05);
-                        filter = Some(PlanarEkf::new(es.planar_params(), x0, sigma));
+                        filter = Some(planar_from_estimate(es.planar_params(), &e));
                     }
                     Some(f) => {
                         f.predict(&legs, t_ns.saturating_sub(last_imu_ns) as f64 * 1e-9);
@@ -121,10 +99,10 @@ pub fn run(records: &[Record], es: &EstimatorSection) -> Option<PlanarScores> {
         }
     }
     scores.resets = filter.as_ref()?.resets;
-    scores.pitch_rmse_deg = pitch.value();
-    scores.height_rmse_mm = height.value();
-    scores.x_rmse_mm = x.value();
-    scores.scored_samples = pitch.n;
+    scores.pitch_rmse_deg = pitch.rms();
+    scores.height_rmse_mm = height.rms();
+    scores.x_rmse_mm = x.rms();
+    scores.scored_samples = pitch.count();
     Some(scores)
 }
 
