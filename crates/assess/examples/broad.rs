@@ -1,5 +1,6 @@
 //! The 6D orientation estimate on the four BROAD trials with the default options.
-//! (`BA=`, `ZV=`, `RS=`, `GN=`, `BW=` override options for exploration.)
+//! (`BA=`, `ZV=`, `RS=`, `GN=`, `BW=`, `GW=`, `RG=`, `RA=`, `RT=`, `AN=` override options for
+//! exploration.)
 fn main() {
     let dir = std::path::Path::new("../shared/data/broad");
     let files = [
@@ -30,6 +31,18 @@ fn main() {
     }
     if let Some(v) = env("MAG") {
         o.magnetometer_heading_sigma_rad = Some(v);
+    }
+    if let Some(v) = env("RG") {
+        o.rest_gyro_radps = v;
+    }
+    if let Some(v) = env("RA") {
+        o.rest_accel_dev_mps2 = v;
+    }
+    if let Some(v) = env("RT") {
+        o.rest_s = v;
+    }
+    if let Some(v) = env("AN") {
+        o.filter.accel_noise_mps2_rthz = v;
     }
     if let Some(v) = env("GATE1") {
         o.filter.gate_chi2_1 = v;
