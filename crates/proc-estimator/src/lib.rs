@@ -90,6 +90,8 @@ pub struct Estimator {
     /// The thesis's planar model, when `estimator.model = "planar"` (it then gives the
     /// published pose; the ESKF still runs for the checks, flags and its own history).
     planar: Option<PlanarEkf>,
+    /// `estimator.model == "planar"`, read once (not a string compare per cycle).
+    planar_model: bool,
 }
 
 /// The planar model started from a (valid) 3D estimate: its sagittal pose and rates, with
@@ -191,6 +193,7 @@ struct PendingCorrection {
 
 impl Estimator {
     pub fn new(cfg: quadstate_config::EstimatorSection) -> Self {
+        let cfg_model_is_planar = cfg.model == "planar";
         Self {
             cfg,
             filter: None,
@@ -213,6 +216,7 @@ impl Estimator {
             rejections_reported: 0,
             last_smoothed_ns: None,
             planar: None,
+            planar_model: cfg_model_is_planar,
         }
     }
 
@@ -567,7 +571,7 @@ impl Estimator {
             self.rejections_reported = f.rejected;
         }
         let mut e = self.estimate(s, flags);
-        if self.cfg.model == "planar" {
+        if self.planar_model {
             self.planar_cycle(s, dt_s, legs.as_ref(), &mut e);
         }
         Some(e)
