@@ -391,13 +391,11 @@ fn estimate_log(
     // The thesis's planar model on the same log, beside the 3D filter (issue 3).
     if let Some(p) = quadstate_scenario::planar::run(&records, &cfg.estimator) {
         json["planar"] = serde_json::json!({
-            "note": "the thesis's planar bounding model ([estimator.planar]), started from the 3D filter's first valid estimate; motion capture fused on arrival",
+            "note": "the estimator with estimator.model = \"planar\": the thesis's planar bounding model ([estimator.planar]), started from the 3D filter's first valid estimate; motion capture fused on arrival",
             "pitch_rmse_deg": p.pitch_rmse_deg,
             "height_rmse_mm": p.height_rmse_mm,
             "x_rmse_mm": p.x_rmse_mm,
             "scored_samples": p.scored_samples,
-            "gated_pitch_rates": p.gated_pitch_rates,
-            "gated_poses": p.gated_poses,
             "resets": p.resets,
         });
     }

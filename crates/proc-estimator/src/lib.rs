@@ -96,7 +96,7 @@ pub struct Estimator {
 
 /// The planar model started from a (valid) 3D estimate: its sagittal pose and rates, with
 /// the start's uncertainty (3 mm / 3 mrad, 0.05 m/s / 0.05 rad/s).
-pub fn planar_from_estimate(params: PlanarParams, e: &StateEstimate) -> PlanarEkf {
+fn planar_from_estimate(params: PlanarParams, e: &StateEstimate) -> PlanarEkf {
     use quadstate_ekf::planar::Vec6;
     let q = from_wxyz(e.world_from_body);
     let x0 = Vec6::new(
@@ -112,7 +112,7 @@ pub fn planar_from_estimate(params: PlanarParams, e: &StateEstimate) -> PlanarEk
 }
 
 /// The planar model's inputs from a `legs` sample.
-pub fn planar_legs(l: &LegState) -> [PlanarLeg; 2] {
+fn planar_legs(l: &LegState) -> [PlanarLeg; 2] {
     core::array::from_fn(|i| PlanarLeg {
         stance: l.contact[i] != 0,
         angle_body_rad: l.angle_body_rad[i],
@@ -725,6 +725,11 @@ impl Estimator {
             resets: self.resets,
             ..Default::default()
         })
+    }
+
+    /// The planar model, once started (`estimator.model = "planar"`).
+    pub fn planar(&self) -> Option<&PlanarEkf> {
+        self.planar.as_ref()
     }
 
     /// The filter (state and full covariance) after the last cycle; `None` while aligning.

@@ -1,17 +1,16 @@
 //! The thesis's planar model (`quadstate_ekf::planar`) over a scenario log, scored against
 //! the log's truth beside the 3D filter.
 //!
-//! Contract: [`run`] starts the planar EKF from the 3D estimator's first valid estimate (its
-//! static alignment and motion-capture start: both models start from the same state), then
-//! in log order predicts with each IMU sample's interval and the newest `legs` record,
-//! fuses the gyro's pitch rate, and fuses each motion-capture frame when it arrives (the
-//! thesis compensated no latency). Scores every IMU step against the truth of the same
-//! instant: pitch (against the truth's planar pitch), CoM height and forward position.
+//! Contract: [`run`] replays the log through the estimator with `estimator.model =
+//! "planar"`, the same code as the live process: the planar EKF starts from the 3D
+//! filter's first valid estimate, predicts with each IMU sample and the fresh `legs`, fuses
+//! the gyro's pitch rate and each motion-capture frame on arrival (the thesis compensated no
+//! latency). Scores each valid estimate against the truth of the same instant: pitch, CoM
+//! height and forward position.
 
 use quadstate_config::EstimatorSection;
-use quadstate_ekf::planar::{PlanarEkf, PlanarLeg, THETA, X, Z};
 use quadstate_messages::estimate_flags;
-use quadstate_proc_estimator::{planar_from_estimate, planar_legs, Estimator};
+use quadstate_proc_estimator::Estimator;
 use quadstate_sim::rotation::{from_wxyz, pitch_of};
 
 use crate::log::Record;
@@ -24,8 +23,6 @@ pub struct PlanarScores {
     pub height_rmse_mm: f64,
     pub x_rmse_mm: f64,
     pub scored_samples: u64,
-    pub gated_pitch_rates: u64,
-    pub gated_poses: u64,
     /// Pose resets after motion capture was gated too long in a row.
     pub resets: u32,
 }
@@ -33,10 +30,10 @@ pub struct PlanarScores {
 /// Runs the planar model over `records`; `None` when the 3D estimator never became valid
 /// (nothing to start from).
 pub fn run(records: &[Record], es: &EstimatorSection) -> Option<PlanarScores> {
-    let mut estimator = Estimator::new(es.clone());
-    let mut filter: Option<PlanarEkf> = None;
-    let mut legs = [PlanarLeg::default(); 2];
-    let mut last_imu_ns = 0u64;
+    let mut estimator = Estimator::new(EstimatorSection {
+        model: "planar".into(),
+        ..es.clone()
+    });
     let mut truth_by_ms = std::collections::HashMap::new();
     for r in records {
         if let Record::Truth(t) = r {
@@ -48,62 +45,36 @@ pub fn run(records: &[Record], es: &EstimatorSection) -> Option<PlanarScores> {
         ErrorStats::default(),
         ErrorStats::default(),
     );
-    let mut scores = PlanarScores::default();
     for r in records {
         match r {
-            Record::Legs(l) => {
-                legs = planar_legs(l);
-                if filter.is_none() {
-                    estimator.offer_legs(*l);
-                }
-            }
-            Record::Mocap(m) => match filter.as_mut() {
-                None => estimator.offer_mocap(*m),
-                Some(f) => {
-                    let q = from_wxyz(m.world_from_body);
-                    if f.update_pose(m.pos_world_m[0], m.pos_world_m[2], pitch_of(&q))
-                        .is_err()
-                    {
-                        scores.gated_poses += 1;
-                    }
-                }
-            },
+            Record::Legs(l) => estimator.offer_legs(*l),
+            Record::Mocap(m) => estimator.offer_mocap(*m),
             Record::Imu(s) => {
-                let t_ns = s.header.stamp_ns;
-                match filter.as_mut() {
-                    None => {
-                        let Some(e) = estimator.step(s) else { continue };
-                        if e.flags & estimate_flags::VALID == 0 {
-                            continue;
-                        }
-                        filter = Some(planar_from_estimate(es.planar_params(), &e));
-                    }
-                    Some(f) => {
-                        f.predict(&legs, t_ns.saturating_sub(last_imu_ns) as f64 * 1e-9);
-                        if f.update_pitch_rate(s.gyro_radps[1]).is_err() {
-                            scores.gated_pitch_rates += 1;
-                        }
-                        if let Some(t) = truth_by_ms.get(&((t_ns + 500_000) / 1_000_000)) {
-                            // The truth's pitch from its attitude (a log keeps the
-                            // attitude, not the plant's own pitch field).
-                            let truth_pitch = pitch_of(&from_wxyz(t.world_from_body));
-                            pitch.add((f.x[THETA] - truth_pitch).to_degrees());
-                            height.add((f.x[Z] - t.pos_world_m[2]) * 1e3);
-                            x.add((f.x[X] - t.pos_world_m[0]) * 1e3);
-                        }
-                    }
+                let Some(e) = estimator.step(s) else { continue };
+                if e.flags & estimate_flags::VALID == 0 || estimator.planar().is_none() {
+                    continue;
                 }
-                last_imu_ns = t_ns;
+                let ms = (e.header.stamp_ns + 500_000) / 1_000_000;
+                if let Some(t) = truth_by_ms.get(&ms) {
+                    // The truth's pitch from its attitude (a log keeps the attitude, not the
+                    // plant's own pitch field).
+                    let truth_pitch = pitch_of(&from_wxyz(t.world_from_body));
+                    let est_pitch = pitch_of(&from_wxyz(e.world_from_body));
+                    pitch.add((est_pitch - truth_pitch).to_degrees());
+                    height.add((e.pos_world_m[2] - t.pos_world_m[2]) * 1e3);
+                    x.add((e.pos_world_m[0] - t.pos_world_m[0]) * 1e3);
+                }
             }
             Record::Truth(_) => {}
         }
     }
-    scores.resets = filter.as_ref()?.resets;
-    scores.pitch_rmse_deg = pitch.rms();
-    scores.height_rmse_mm = height.rms();
-    scores.x_rmse_mm = x.rms();
-    scores.scored_samples = pitch.count();
-    Some(scores)
+    Some(PlanarScores {
+        pitch_rmse_deg: pitch.rms(),
+        height_rmse_mm: height.rms(),
+        x_rmse_mm: x.rms(),
+        scored_samples: pitch.count(),
+        resets: estimator.planar()?.resets,
+    })
 }
 
 #[cfg(test)]
