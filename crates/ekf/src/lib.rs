@@ -250,6 +250,11 @@ impl Eskf {
     fn condition(&mut self) {
         let pt = self.p.transpose();
         self.p = (self.p + pt) * 0.5;
+        self.clamp_diagonal();
+    }
+
+    /// Clamps P's diagonal into [floor, ceiling].
+    fn clamp_diagonal(&mut self) {
         for i in 0..15 {
             let v = self.p[(i, i)];
             if !(v >= self.params.var_floor) {
@@ -271,8 +276,19 @@ impl Eskf {
         if !r.iter().all(|v| v.is_finite()) {
             return Err(UpdateError::Singular);
         }
-        let pht = self.p * h.transpose();
-        let s = h * pht + rn;
+        // G = P Hᵀ from H's non-zero entries (every model here has a sparse H; P symmetric, so
+        // column m of G is Σ_c H[m,c]·P[:,c]).
+        let mut g = SMatrix::<f64, 15, M>::zeros();
+        for m in 0..M {
+            for c in 0..15 {
+                let hv = h[(m, c)];
+                if hv != 0.0 {
+                    let mut col = g.column_mut(m);
+                    col.axpy(hv, &self.p.column(c), 1.0);
+                }
+            }
+        }
+        let s = h * g + rn;
         let s_inv = s.try_inverse().ok_or(UpdateError::Singular)?;
         let nis = (r.transpose() * s_inv * r)[(0, 0)];
         if !nis.is_finite() {
@@ -282,13 +298,11 @@ impl Eskf {
             self.rejected += 1;
             return Err(UpdateError::Gated { nis });
         }
-        let k = pht * s_inv;
+        let k = g * s_inv;
         let dx = k * r;
-        // Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, as B = P − K(HP), then B − (BHᵀ)Kᵀ.
-        let b = self.p - k * pht.transpose();
-        self.p = b - (b * h.transpose()) * k.transpose() + k * rn * k.transpose();
+        self.p = joseph(&self.p, &k, &g, &s);
         self.inject(&dx);
-        self.condition();
+        self.clamp_diagonal();
         Ok(nis)
     }
 
@@ -539,6 +553,32 @@ impl Eskf {
     pub fn sigma(&self) -> Vec15 {
         Vec15::from_fn(|i, _| libm::sqrt(self.p[(i, i)]))
     }
+}
+
+/// The Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, for any gain K, from G = P Hᵀ and
+/// S = H P Hᵀ + R: expanded, it is P − K Gᵀ − G Kᵀ + K S Kᵀ = P − K Gᵀ + (K S − G) Kᵀ.
+/// Only the upper triangle is computed and mirrored (the result is symmetric by
+/// construction), 15·16/2 elements of O(M) each instead of three dense 15×15 products.
+pub fn joseph<const M: usize>(
+    p: &Mat15,
+    k: &SMatrix<f64, 15, M>,
+    g: &SMatrix<f64, 15, M>,
+    s: &SMatrix<f64, M, M>,
+) -> Mat15 {
+    // W = K S − G: zero for the optimal gain up to rounding, kept so the form holds for any K.
+    let w = k * s - g;
+    let mut out = Mat15::zeros();
+    for j in 0..15 {
+        for i in 0..=j {
+            let mut v = p[(i, j)];
+            for m in 0..M {
+                v += w[(i, m)] * k[(j, m)] - k[(i, m)] * g[(j, m)];
+            }
+            out[(i, j)] = v;
+            out[(j, i)] = v;
+        }
+    }
+    out
 }
 
 /// Φ P Φᵀ for Φ = I + F·dt with the error-state F of this filter:
