@@ -216,7 +216,7 @@ impl Eskf {
         );
 
         // Φ = I + F·dt (first order is ample at 1 kHz); Φ P Φᵀ by blocks, F being sparse.
-        self.p = propagate_covariance(&self.p, &skew(&w), &(-r * skew(&a)), &(-r), dt_s);
+        propagate_covariance(&mut self.p, &skew(&w), &(-r * skew(&a)), &(-r), dt_s);
 
         let pr = &self.params;
         let qg = pr.gyro_noise_radps_rthz * pr.gyro_noise_radps_rthz * dt_s;
@@ -248,8 +248,13 @@ impl Eskf {
 
     /// Symmetrises P and clamps its diagonal into [floor, ceiling].
     fn condition(&mut self) {
-        let pt = self.p.transpose();
-        self.p = (self.p + pt) * 0.5;
+        for j in 1..15 {
+            for i in 0..j {
+                let v = 0.5 * (self.p[(i, j)] + self.p[(j, i)]);
+                self.p[(i, j)] = v;
+                self.p[(j, i)] = v;
+            }
+        }
         self.clamp_diagonal();
     }
 
@@ -300,7 +305,7 @@ impl Eskf {
         }
         let k = g * s_inv;
         let dx = k * r;
-        self.p = joseph(&self.p, &k, &g, &s);
+        joseph(&mut self.p, &k, &g, &s);
         self.inject(&dx);
         self.clamp_diagonal();
         Ok(nis)
@@ -557,81 +562,90 @@ impl Eskf {
 
 /// The Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, for any gain K, from G = P Hᵀ and
 /// S = H P Hᵀ + R: expanded, it is P − K Gᵀ − G Kᵀ + K S Kᵀ = P − K Gᵀ + (K S − G) Kᵀ.
-/// Only the upper triangle is computed and mirrored (the result is symmetric by
-/// construction), 15·16/2 elements of O(M) each instead of three dense 15×15 products.
+/// Two rank-M updates of P instead of three dense 15×15 products; the upper triangle is
+/// mirrored so the result is exactly symmetric.
+/// In place: element (i, j) needs only P[i, j] besides K, G, S.
 pub fn joseph<const M: usize>(
-    p: &Mat15,
+    p: &mut Mat15,
     k: &SMatrix<f64, 15, M>,
     g: &SMatrix<f64, 15, M>,
     s: &SMatrix<f64, M, M>,
-) -> Mat15 {
+) {
     // W = K S − G: zero for the optimal gain up to rounding, kept so the form holds for any K.
     let w = k * s - g;
-    let mut out = Mat15::zeros();
+    // Whole columns of fixed length (unrolled and vectorised; cheaper than the triangle's
+    // ragged loops), then the upper triangle mirrored so the result is exactly symmetric.
     for j in 0..15 {
-        for i in 0..=j {
-            let mut v = p[(i, j)];
-            for m in 0..M {
-                v += w[(i, m)] * k[(j, m)] - k[(i, m)] * g[(j, m)];
+        for m in 0..M {
+            let (kj, gj) = (k[(j, m)], g[(j, m)]);
+            let (wm, km) = (w.column(m), k.column(m));
+            let mut col = p.column_mut(j);
+            for i in 0..15 {
+                col[i] += wm[i] * kj - km[i] * gj;
             }
-            out[(i, j)] = v;
-            out[(j, i)] = v;
         }
     }
-    out
+    for j in 0..15 {
+        for i in 0..j {
+            p[(j, i)] = p[(i, j)];
+        }
+    }
 }
 
 /// Φ P Φᵀ for Φ = I + F·dt with the error-state F of this filter:
 /// F[θ,θ] = −[ω]×, F[θ,b_g] = −I, F[p,v] = I, F[v,θ] = `v_th` (−R[a]×), F[v,b_a] = `v_ba` (−R).
-/// Computed by 3×15 blocks instead of two dense 15×15 products.
+/// Only the blocks F touches are computed: first the rows θ, p, v of A = Φ P (column by
+/// column), then the columns θ, p, v of A Φᵀ (row by row); everything else is copied.
+/// In place: each column (then row) is read before it is written, so no copy is made.
 pub fn propagate_covariance(
-    p: &Mat15,
+    p: &mut Mat15,
     w_skew: &Matrix3<f64>,
     v_th: &Matrix3<f64>,
     v_ba: &Matrix3<f64>,
     dt: f64,
-) -> Mat15 {
-    // A = Φ P = P + dt·F·P (rows of F·P from the rows of P).
-    let mut a = *p;
-    let p_th = p.fixed_rows::<3>(TH);
-    let p_v = p.fixed_rows::<3>(VEL);
-    let p_bg = p.fixed_rows::<3>(BG);
-    let p_ba = p.fixed_rows::<3>(BA);
-    let fp_th = -(w_skew * p_th) - p_bg;
-    let fp_v = v_th * p_th + v_ba * p_ba;
-    {
-        let mut view = a.fixed_rows_mut::<3>(TH);
-        view += fp_th * dt;
+) {
+    let ws = w_skew * dt;
+    let vt = v_th * dt;
+    let vb = v_ba * dt;
+    let a = p;
+    for c in 0..15 {
+        let pt = [a[(TH, c)], a[(TH + 1, c)], a[(TH + 2, c)]];
+        let pv = [a[(VEL, c)], a[(VEL + 1, c)], a[(VEL + 2, c)]];
+        let pbg = [a[(BG, c)], a[(BG + 1, c)], a[(BG + 2, c)]];
+        let pba = [a[(BA, c)], a[(BA + 1, c)], a[(BA + 2, c)]];
+        for r in 0..3 {
+            let wp = ws[(r, 0)] * pt[0] + ws[(r, 1)] * pt[1] + ws[(r, 2)] * pt[2];
+            a[(TH + r, c)] = pt[r] - wp - dt * pbg[r];
+            a[(POS + r, c)] += dt * pv[r];
+            a[(VEL + r, c)] = pv[r]
+                + vt[(r, 0)] * pt[0]
+                + vt[(r, 1)] * pt[1]
+                + vt[(r, 2)] * pt[2]
+                + vb[(r, 0)] * pba[0]
+                + vb[(r, 1)] * pba[1]
+                + vb[(r, 2)] * pba[2];
+        }
     }
-    {
-        let mut view = a.fixed_rows_mut::<3>(POS);
-        view += p_v * dt;
+    let out = a;
+    for r in 0..15 {
+        let at = [out[(r, TH)], out[(r, TH + 1)], out[(r, TH + 2)]];
+        let av = [out[(r, VEL)], out[(r, VEL + 1)], out[(r, VEL + 2)]];
+        let abg = [out[(r, BG)], out[(r, BG + 1)], out[(r, BG + 2)]];
+        let aba = [out[(r, BA)], out[(r, BA + 1)], out[(r, BA + 2)]];
+        for j in 0..3 {
+            // (A Φᵀ)[r, θ_j] = a_θ[j] − Σ_i a_θ[i]·(ω×)[j,i]·dt − a_bg[j]·dt
+            let wa = ws[(j, 0)] * at[0] + ws[(j, 1)] * at[1] + ws[(j, 2)] * at[2];
+            out[(r, TH + j)] = at[j] - wa - dt * abg[j];
+            out[(r, POS + j)] += dt * av[j];
+            out[(r, VEL + j)] = av[j]
+                + vt[(j, 0)] * at[0]
+                + vt[(j, 1)] * at[1]
+                + vt[(j, 2)] * at[2]
+                + vb[(j, 0)] * aba[0]
+                + vb[(j, 1)] * aba[1]
+                + vb[(j, 2)] * aba[2];
+        }
     }
-    {
-        let mut view = a.fixed_rows_mut::<3>(VEL);
-        view += fp_v * dt;
-    }
-    // Φ P Φᵀ = A + dt·A·Fᵀ (columns of A·Fᵀ from the columns of A).
-    let mut out = a;
-    let a_th = a.fixed_columns::<3>(TH);
-    let a_v = a.fixed_columns::<3>(VEL);
-    let a_bg = a.fixed_columns::<3>(BG);
-    let a_ba = a.fixed_columns::<3>(BA);
-    let aft_th = a_th * w_skew - a_bg; // (−[ω]×)ᵀ = [ω]×
-    let aft_v = a_th * v_th.transpose() + a_ba * v_ba.transpose();
-    {
-        let mut view = out.fixed_columns_mut::<3>(TH);
-        view += aft_th * dt;
-    }
-    {
-        let mut view = out.fixed_columns_mut::<3>(POS);
-        view += a_v * dt;
-    }
-    {
-        let mut view = out.fixed_columns_mut::<3>(VEL);
-        view += aft_v * dt;
-    }
-    out
 }
 
 /// Static alignment: attitude (roll, pitch) from the mean specific force, yaw given.

@@ -227,7 +227,8 @@ fn the_block_covariance_propagation_equals_the_dense_product() {
         .copy_from(&(-r * skew(&a) * dt));
     phi.fixed_view_mut::<3, 3>(VEL, BA).copy_from(&(-r * dt));
     let dense = phi * p * phi.transpose();
-    let blocks = propagate_covariance(&p, &skew(&w), &(-r * skew(&a)), &(-r), dt);
+    let mut blocks = p;
+    propagate_covariance(&mut blocks, &skew(&w), &(-r * skew(&a)), &(-r), dt);
     assert!(
         (dense - blocks).abs().max() < 1e-12,
         "{}",
