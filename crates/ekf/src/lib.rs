@@ -293,7 +293,46 @@ impl Eskf {
                 }
             }
         }
-        let s = h * g + rn;
+        // S = H G + R, again from H's non-zero entries.
+        let mut s = *rn;
+        for m in 0..M {
+            for c in 0..15 {
+                let hv = h[(m, c)];
+                if hv != 0.0 {
+                    for m2 in 0..M {
+                        s[(m, m2)] += hv * g[(c, m2)];
+                    }
+                }
+            }
+        }
+        self.gated_update(r, &g, &s, gate)
+    }
+
+    /// The update for a measurement of three consecutive error-state elements from `start`
+    /// (H = [0 I 0]): G and S are slices of P, no product at all.
+    pub fn update_block3(
+        &mut self,
+        start: usize,
+        r: &Vector3<f64>,
+        rn: &Matrix3<f64>,
+        gate: f64,
+    ) -> Result<f64, UpdateError> {
+        if !r.iter().all(|v| v.is_finite()) {
+            return Err(UpdateError::Singular);
+        }
+        let g: SMatrix<f64, 15, 3> = self.p.fixed_columns::<3>(start).into_owned();
+        let s = g.fixed_rows::<3>(start).into_owned() + rn;
+        self.gated_update(r, &g, &s, gate)
+    }
+
+    /// Gate, gain, Joseph-form covariance and injection, from G = P Hᵀ and S = H P Hᵀ + R.
+    fn gated_update<const M: usize>(
+        &mut self,
+        r: &SVector<f64, M>,
+        g: &SMatrix<f64, 15, M>,
+        s: &SMatrix<f64, M, M>,
+        gate: f64,
+    ) -> Result<f64, UpdateError> {
         let s_inv = s.try_inverse().ok_or(UpdateError::Singular)?;
         let nis = (r.transpose() * s_inv * r)[(0, 0)];
         if !nis.is_finite() {
@@ -305,7 +344,7 @@ impl Eskf {
         }
         let k = g * s_inv;
         let dx = k * r;
-        joseph(&mut self.p, &k, &g, &s);
+        joseph(&mut self.p, &k, g, s);
         self.inject(&dx);
         self.clamp_diagonal();
         Ok(nis)
@@ -345,13 +384,10 @@ impl Eskf {
         world_from_body: &UnitQuaternion<f64>,
     ) -> Result<f64, UpdateError> {
         let att = (self.x.world_from_body.inverse() * world_from_body).scaled_axis();
-        let mut h = SMatrix::<f64, 3, 15>::zeros();
-        h.fixed_view_mut::<3, 3>(0, TH)
-            .copy_from(&Matrix3::identity());
         let sa = self.params.mocap_att_sigma_rad * self.params.mocap_att_sigma_rad;
-        self.update(
+        self.update_block3(
+            TH,
             &att,
-            &h,
             &(Matrix3::identity() * sa),
             self.params.gate_chi2_3,
         )
@@ -362,13 +398,10 @@ impl Eskf {
         pos_world_m: &Vector3<f64>,
     ) -> Result<f64, UpdateError> {
         let dp = pos_world_m - self.x.pos_world_m;
-        let mut h = SMatrix::<f64, 3, 15>::zeros();
-        h.fixed_view_mut::<3, 3>(0, POS)
-            .copy_from(&Matrix3::identity());
         let sp = self.params.mocap_pos_sigma_m * self.params.mocap_pos_sigma_m;
-        self.update(
+        self.update_block3(
+            POS,
             &dp,
-            &h,
             &(Matrix3::identity() * sp),
             self.params.gate_chi2_3,
         )
@@ -461,11 +494,8 @@ impl Eskf {
         sigma_mps: f64,
     ) -> Result<f64, UpdateError> {
         let r = vel_world_mps - self.x.vel_world_mps;
-        let mut h = SMatrix::<f64, 3, 15>::zeros();
-        h.fixed_view_mut::<3, 3>(0, VEL)
-            .copy_from(&Matrix3::identity());
         let rn = Matrix3::identity() * (sigma_mps * sigma_mps);
-        self.update(&r, &h, &rn, f64::INFINITY)
+        self.update_block3(VEL, &r, &rn, f64::INFINITY)
     }
 
     /// Gravity-direction update from the accelerometer, weighted by how far the body is from
@@ -575,13 +605,16 @@ pub fn joseph<const M: usize>(
     let w = k * s - g;
     // Whole columns of fixed length (unrolled and vectorised; cheaper than the triangle's
     // ragged loops), then the upper triangle mirrored so the result is exactly symmetric.
-    for j in 0..15 {
-        for m in 0..M {
-            let (kj, gj) = (k[(j, m)], g[(j, m)]);
-            let (wm, km) = (w.column(m), k.column(m));
-            let mut col = p.column_mut(j);
-            for i in 0..15 {
-                col[i] += wm[i] * kj - km[i] * gj;
+    let (ks, gs, ws) = (k.as_slice(), g.as_slice(), w.as_slice());
+    for (j, col) in p.as_mut_slice().chunks_exact_mut(15).enumerate() {
+        for ((wm, km), gm) in ws
+            .chunks_exact(15)
+            .zip(ks.chunks_exact(15))
+            .zip(gs.chunks_exact(15))
+        {
+            let (kj, gj) = (km[j], gm[j]);
+            for ((c, wi), ki) in col.iter_mut().zip(wm).zip(km) {
+                *c += wi * kj - ki * gj;
             }
         }
     }

@@ -292,3 +292,21 @@ fn a_clipped_gyro_axis_makes_the_angle_about_it_uncertain() {
     assert!((clipped.p[(0, 0)] - normal.p[(0, 0)]).abs() < 0.1 * extra);
     assert!((clipped.p[(2, 2)] - normal.p[(2, 2)]).abs() < 0.1 * extra);
 }
+
+#[test]
+fn the_block_update_equals_the_generic_update_with_a_selection_jacobian() {
+    let base = Eskf::new(FilterParams::default(), some_state(), &sigma0());
+    for start in [TH, POS, VEL] {
+        let (mut a, mut b) = (base.clone(), base.clone());
+        let mut h = SMatrix::<f64, 3, 15>::zeros();
+        h.fixed_view_mut::<3, 3>(0, start)
+            .copy_from(&Matrix3::identity());
+        let rn = Matrix3::identity() * 2e-4;
+        let r = Vector3::new(0.004, -0.001, 0.002);
+        let na = a.update(&r, &h, &rn, f64::INFINITY).unwrap();
+        let nb = b.update_block3(start, &r, &rn, f64::INFINITY).unwrap();
+        assert!((na - nb).abs() < 1e-12);
+        assert!((a.p - b.p).abs().max() < 1e-15, "{}", (a.p - b.p).abs().max());
+        assert_eq!(a.x, b.x);
+    }
+}
