@@ -1,6 +1,8 @@
 //! The 6D orientation estimate on the four BROAD trials with the default options.
 //! (`BA=`, `ZV=`, `RS=`, `GN=`, `BW=`, `GW=`, `RG=`, `RA=`, `RT=`, `AN=` override options for
-//! exploration.)
+//! exploration.) Diagnostics that change the data, not the filter: `GSX=`/`GSY=`/`GSZ=` scale
+//! a gyro axis by (1 + value), `LAG=n` delays the IMU by n samples against the reference.
+//! `INC=1` prints the mean inclination instead of the mean total RMSE.
 fn main() {
     let dir = std::path::Path::new("../shared/data/broad");
     let files = [
@@ -50,9 +52,22 @@ fn main() {
     let mut sum = 0.0;
     let mut line = String::new();
     for f in files {
-        let Ok(t) = quadstate_assess::broad::read(&dir.join(f)) else {
+        let Ok(mut t) = quadstate_assess::broad::read(&dir.join(f)) else {
             continue;
         };
+        for (i, k) in ["GSX", "GSY", "GSZ"].iter().enumerate() {
+            if let Some(v) = env(k) {
+                for g in t.gyro_radps.iter_mut() {
+                    g[i] *= 1.0 + v;
+                }
+            }
+        }
+        if let Some(n) = env("LAG").map(|v| v as usize) {
+            for k in (n..t.gyro_radps.len()).rev() {
+                t.gyro_radps[k] = t.gyro_radps[k - n];
+                t.accel_mps2[k] = t.accel_mps2[k - n];
+            }
+        }
         let est = quadstate_assess::broad::estimate(&t, &o);
         if std::env::var("DEBUG0").is_ok() {
             if let Some(r) = t.reference[0] {
@@ -67,7 +82,11 @@ fn main() {
             "{:.3}/{:.2}/{:.2} ",
             s.inclination_rmse_deg, s.heading_rmse_deg, s.total_rmse_deg
         );
-        sum += s.total_rmse_deg;
+        sum += if std::env::var("INC").is_ok() {
+            s.inclination_rmse_deg
+        } else {
+            s.total_rmse_deg
+        };
     }
     println!("{line}| mean total {:.3}°", sum / 4.0);
 }
