@@ -246,13 +246,13 @@ impl Eskf {
         self.condition();
     }
 
-    /// Symmetrises P and clamps its diagonal into [floor, ceiling].
+    /// Makes P exactly symmetric and clamps its diagonal into [floor, ceiling].
     fn condition(&mut self) {
+        // The upper triangle mirrored into the lower (the two differ by rounding only).
+        let ps = self.p.as_mut_slice();
         for j in 1..15 {
             for i in 0..j {
-                let v = 0.5 * (self.p[(i, j)] + self.p[(j, i)]);
-                self.p[(i, j)] = v;
-                self.p[(j, i)] = v;
+                ps[i * 15 + j] = ps[j * 15 + i];
             }
         }
         self.clamp_diagonal();
