@@ -81,7 +81,8 @@ struct EstimateArgs {
     /// BROAD: also use the magnetometer for heading (9D).
     #[arg(long)]
     mag: bool,
-    /// Scenario logs: also run the RTS smoother and score it beside the one pass.
+    /// Also run the offline RTS smoother and score it beside the one pass (scenario logs and
+    /// BROAD trials).
     #[arg(long)]
     smooth: bool,
     /// Write the estimate (t_s, qw, qx, qy, qz) as CSV here.

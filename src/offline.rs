@@ -172,7 +172,7 @@ pub fn estimate(
     let est = broad::estimate(&trial, &options);
     let wall_s = started.elapsed().as_secs_f64();
     let s = broad::score(&trial, &est);
-    let json = serde_json::json!({
+    let mut json = serde_json::json!({
         "input": input.display().to_string(),
         "samples": trial.len(),
         "scored_samples": s.samples,
@@ -182,6 +182,19 @@ pub fn estimate(
         "samples_per_s": trial.len() as f64 / wall_s,
         "mode": if mag { "9D (gyro + accelerometer + magnetometer heading)" } else { "6D (gyro + accelerometer)" },
     });
+    if smooth {
+        let t0 = std::time::Instant::now();
+        let sm = broad::smooth(&trial, &options);
+        let seconds = t0.elapsed().as_secs_f64();
+        let ss = broad::score(&trial, &sm);
+        json["rts"] = serde_json::json!({
+            "inclination_rmse_deg": ss.inclination_rmse_deg,
+            "heading_rmse_deg": ss.heading_rmse_deg,
+            "total_rmse_deg": ss.total_rmse_deg,
+            "seconds": seconds,
+            "note": "offline Rauch-Tung-Striebel smoother over the same forward pass: every sample's estimate uses the whole recording, so it is not comparable with a causal filter's score",
+        });
+    }
     let report = serde_json::to_string_pretty(&json).unwrap_or_default();
     println!("{report}");
     if let Some(path) = out {

@@ -279,6 +279,64 @@ impl Default for OrientationOptions {
 /// gravity direction at detected rest. The first samples at rest (up to `init_max_s`) give
 /// the initial tilt and gyro bias; heading starts at zero (inclination does not depend on it).
 pub fn estimate(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64>> {
+    let mut out = Vec::with_capacity(trial.len());
+    run_filter(trial, o, |_, f| out.push(f.x.world_from_body));
+    out
+}
+
+/// One step of the forward pass as the RTS smoother needs it.
+struct Step {
+    x_prior: quadstate_ekf::NominalState,
+    p_prior: quadstate_ekf::Mat15,
+    x_post: quadstate_ekf::NominalState,
+    p_post: quadstate_ekf::Mat15,
+}
+
+/// The Rauch–Tung–Striebel smoothed orientation of a trial (offline: every sample's estimate
+/// uses the whole recording): the forward pass of [`estimate`], then the backward pass over
+/// its priors and posteriors (`quadstate_ekf::smoothing`). Memory ≈ 3.7 KB per sample.
+pub fn smooth(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64>> {
+    use quadstate_ekf::smoothing::{backward_step, transition};
+    let mut steps: Vec<Step> = Vec::with_capacity(trial.len());
+    run_filter(trial, o, |prior, f| {
+        let (x_prior, p_prior) = prior.unwrap_or((f.x, f.p));
+        steps.push(Step {
+            x_prior,
+            p_prior,
+            x_post: f.x,
+            p_post: f.p,
+        });
+    });
+    let n = steps.len();
+    let mut smoothed: Vec<quadstate_ekf::NominalState> = steps.iter().map(|s| s.x_post).collect();
+    for k in (0..n.saturating_sub(1)).rev() {
+        let (post, next) = (&steps[k], &steps[k + 1]);
+        let w = trial.gyro_radps[k + 1] - post.x_post.gyro_bias_radps;
+        let a = trial.accel_mps2[k + 1] - post.x_post.accel_bias_mps2;
+        let r = post.x_post.world_from_body.to_rotation_matrix().into_inner();
+        let dt = trial.t_s[k + 1] - trial.t_s[k];
+        let phi = transition(&w, &a, &r, dt);
+        if let Some(x) = backward_step(
+            &post.x_post,
+            &post.p_post,
+            &phi,
+            &next.x_prior,
+            &next.p_prior,
+            &smoothed[k + 1],
+        ) {
+            smoothed[k] = x;
+        }
+    }
+    smoothed.iter().map(|x| x.world_from_body).collect()
+}
+
+/// The 6D/9D forward pass; `each(prior, filter)` sees every sample's prior (state and
+/// covariance after the prediction; `None` at the first sample) and its posterior.
+fn run_filter(
+    trial: &Trial,
+    o: &OrientationOptions,
+    mut each: impl FnMut(Option<(quadstate_ekf::NominalState, quadstate_ekf::Mat15)>, &quadstate_ekf::Eskf),
+) {
     use quadstate_ekf::{align_from_accel, Eskf, NominalState, Vec15, GRAVITY_MPS2};
     let dt = trial.period_s();
     let max_init = ((o.init_max_s / dt.max(1e-6)) as usize).clamp(1, trial.len());
@@ -318,13 +376,14 @@ pub fn estimate(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64
         sigma[12 + i] = o.accel_bias_sigma_mps2;
     }
     let mut f = Eskf::new(o.filter, x, &sigma);
-    let mut out = Vec::with_capacity(trial.len());
     let rest_samples = (o.rest_s / dt.max(1e-6)) as usize;
     let mut rest_run = 0usize;
     for k in 0..trial.len() {
+        let mut prior = None;
         if k > 0 {
             let dt_k = trial.t_s[k] - trial.t_s[k - 1];
             f.predict(&trial.gyro_radps[k], &trial.accel_mps2[k], dt_k);
+            prior = Some((f.x, f.p));
             let _ = f.update_velocity(&Vector3::zeros(), o.zero_velocity_sigma_mps);
             // Position is not observable here; keep it from growing without bound.
             f.x.pos_world_m = Vector3::zeros();
@@ -339,9 +398,8 @@ pub fn estimate(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64
                 let _ = f.update_heading_from_magnetometer(&trial.mag_ut[k], sigma);
             }
         }
-        out.push(f.x.world_from_body);
+        each(prior, &f);
     }
-    out
 }
 
 #[cfg(test)]
@@ -350,6 +408,21 @@ mod trial_tests {
 
     /// Documented bound for the offline estimate of BROAD trial 02 (measured 0.39°; VQF 0.43°).
     const TRIAL_02_INCLINATION_BOUND_DEG: f64 = 0.5;
+
+    #[test]
+    fn the_rts_smoothed_orientation_of_broad_trial_02_beats_the_one_pass() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/data/broad/02_undisturbed_slow_rotation_B.csv.gz");
+        let trial = read(&path).unwrap();
+        let o = OrientationOptions::default();
+        let one = score(&trial, &estimate(&trial, &o));
+        let rts = score(&trial, &smooth(&trial, &o));
+        assert_eq!(one.samples, rts.samples);
+        assert!(
+            rts.inclination_rmse_deg < one.inclination_rmse_deg,
+            "{rts:?} vs {one:?}"
+        );
+    }
 
     #[test]
     fn the_offline_estimate_of_broad_trial_02_stays_under_its_bound() {
