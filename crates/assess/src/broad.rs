@@ -313,7 +313,11 @@ pub fn smooth(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64>>
         let (post, next) = (&steps[k], &steps[k + 1]);
         let w = trial.gyro_radps[k + 1] - post.x_post.gyro_bias_radps;
         let a = trial.accel_mps2[k + 1] - post.x_post.accel_bias_mps2;
-        let r = post.x_post.world_from_body.to_rotation_matrix().into_inner();
+        let r = post
+            .x_post
+            .world_from_body
+            .to_rotation_matrix()
+            .into_inner();
         let dt = trial.t_s[k + 1] - trial.t_s[k];
         let phi = transition(&w, &a, &r, dt);
         if let Some(x) = backward_step(
@@ -335,7 +339,10 @@ pub fn smooth(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64>>
 fn run_filter(
     trial: &Trial,
     o: &OrientationOptions,
-    mut each: impl FnMut(Option<(quadstate_ekf::NominalState, quadstate_ekf::Mat15)>, &quadstate_ekf::Eskf),
+    mut each: impl FnMut(
+        Option<(quadstate_ekf::NominalState, quadstate_ekf::Mat15)>,
+        &quadstate_ekf::Eskf,
+    ),
 ) {
     use quadstate_ekf::{align_from_accel, Eskf, NominalState, Vec15, GRAVITY_MPS2};
     let dt = trial.period_s();

@@ -306,7 +306,11 @@ fn the_block_update_equals_the_generic_update_with_a_selection_jacobian() {
         let na = a.update(&r, &h, &rn, f64::INFINITY).unwrap();
         let nb = b.update_block3(start, &r, &rn, f64::INFINITY).unwrap();
         assert!((na - nb).abs() < 1e-12);
-        assert!((a.p - b.p).abs().max() < 1e-15, "{}", (a.p - b.p).abs().max());
+        assert!(
+            (a.p - b.p).abs().max() < 1e-15,
+            "{}",
+            (a.p - b.p).abs().max()
+        );
         assert_eq!(a.x, b.x);
     }
 }
