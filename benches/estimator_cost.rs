@@ -1,7 +1,8 @@
 //! Cost of the estimator's parts (`cargo bench --bench estimator_cost`): one prediction, one
 //! motion-capture update, one stance-leg update, one gravity update, and one whole 1 kHz cycle
 //! of the estimator process's logic (legs every cycle, motion capture every other cycle with
-//! 4 ms latency, so fused in the past and re-propagated).
+//! 4 ms latency, so fused in the past and re-propagated), also with the gravity and leg
+//! updates on every second cycle only (`estimator.updates_every_cycles = 2`).
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use nalgebra::{UnitQuaternion, Vector3};
@@ -63,7 +64,16 @@ fn parts(c: &mut Criterion) {
 }
 
 fn whole_cycle(c: &mut Criterion) {
-    let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+    whole_cycle_with(c, "whole_cycle_1khz", 1);
+    whole_cycle_with(c, "whole_cycle_1khz_updates_every_2", 2);
+}
+
+/// The whole cycle with the gravity and leg updates on one cycle in `updates_every_cycles`.
+fn whole_cycle_with(c: &mut Criterion, name: &str, updates_every_cycles: u32) {
+    let mut e = Estimator::new(quadstate_config::EstimatorSection {
+        updates_every_cycles,
+        ..Default::default()
+    });
     let mut k = 0u64;
     let mut step = |e: &mut Estimator| {
         let t = 1_000_000_000 + k * 1_000_000;
@@ -99,7 +109,7 @@ fn whole_cycle(c: &mut Criterion) {
     for _ in 0..1000 {
         step(&mut e);
     }
-    c.bench_function("whole_cycle_1khz", |b| b.iter(|| step(&mut e)));
+    c.bench_function(name, |b| b.iter(|| step(&mut e)));
 }
 
 criterion_group!(benches, parts, whole_cycle);

@@ -205,6 +205,9 @@ pub struct EstimatorSection {
     /// Fixed-lag smoother: the lag (0 = off) and how often it runs and publishes, ms.
     pub fixed_lag_ms: f64,
     pub fixed_lag_every_ms: f64,
+    /// The gravity and stance-leg updates run on one cycle in this many (1 = every cycle);
+    /// the prediction runs on every one.
+    pub updates_every_cycles: u32,
     /// Robot geometry the leg update needs: hip separation (2d) and leg free length, m.
     pub hip_separation_m: f64,
     pub leg_free_length_m: f64,
@@ -286,6 +289,7 @@ impl Default for EstimatorSection {
             max_consecutive_misses: 0,
             fixed_lag_ms: 50.0,
             fixed_lag_every_ms: 20.0,
+            updates_every_cycles: 1,
             hip_separation_m: 0.54,
             leg_free_length_m: 0.33,
             model: "eskf".into(),
@@ -651,6 +655,12 @@ impl Config {
             ));
         }
         positive("estimator.fixed_lag_every_ms", es.fixed_lag_every_ms)?;
+        if es.updates_every_cycles == 0 {
+            return Err(err(
+                "estimator.updates_every_cycles",
+                "must be at least 1, got 0".into(),
+            ));
+        }
         if es.model != "eskf" && es.model != "planar" {
             return Err(err(
                 "estimator.model",
@@ -783,6 +793,13 @@ mod tests {
         let e = parse("[bus]\nnamespace = \"t\"\n[estimator]\ncore = 4096\n").unwrap_err();
         assert_eq!(e.key, "estimator.core");
         assert!(e.problem.contains("does not exist"));
+    }
+
+    #[test]
+    fn updates_on_no_cycle_at_all_are_refused() {
+        let e = parse(&format!("{MIN}updates_every_cycles = 0\n")).unwrap_err();
+        assert_eq!(e.key, "estimator.updates_every_cycles");
+        assert!(parse(&format!("{MIN}updates_every_cycles = 2\n")).is_ok());
     }
 
     #[test]

@@ -53,6 +53,8 @@ struct Cycle {
     dt_s: f64,
     imu: ImuSample,
     legs: Option<LegState>,
+    /// Whether the gravity and leg updates ran on this cycle (`updates_every_cycles`).
+    updates: bool,
     after: Eskf,
 }
 
@@ -92,6 +94,8 @@ pub struct Estimator {
     planar: Option<PlanarEkf>,
     /// `estimator.model == "planar"`, read once (not a string compare per cycle).
     planar_model: bool,
+    /// Cycles predicted since start (`updates_every_cycles` counts on it).
+    cycles: u64,
 }
 
 /// The planar model started from a (valid) 3D estimate: its sagittal pose and rates, with
@@ -170,16 +174,19 @@ fn correct(
     }
 }
 
-/// Prediction and the per-cycle updates of one IMU sample.
+/// Prediction and the per-cycle updates of one IMU sample (the updates when `updates`).
 fn cycle(
     f: &mut Eskf,
     cfg: &quadstate_config::EstimatorSection,
     imu: &ImuSample,
     dt_s: f64,
     legs: Option<&LegState>,
+    updates: bool,
 ) {
     predict(f, imu, dt_s);
-    correct(f, cfg, imu, legs);
+    if updates {
+        correct(f, cfg, imu, legs);
+    }
 }
 
 /// The corrections of the last predicted cycle, still to be applied.
@@ -189,6 +196,7 @@ struct PendingCorrection {
     dt_s: f64,
     imu: ImuSample,
     legs: Option<LegState>,
+    updates: bool,
 }
 
 impl Estimator {
@@ -217,6 +225,7 @@ impl Estimator {
             last_smoothed_ns: None,
             planar: None,
             planar_model: cfg_model_is_planar,
+            cycles: 0,
         }
     }
 
@@ -372,7 +381,7 @@ impl Estimator {
         let pos = f.update_mocap_position(&p_m);
         first.after = f.clone();
         for c in iter {
-            cycle(&mut f, cfg, &c.imu, c.dt_s, c.legs.as_ref());
+            cycle(&mut f, cfg, &c.imu, c.dt_s, c.legs.as_ref(), c.updates);
             c.after = f.clone();
         }
         self.filter = Some(f);
@@ -417,7 +426,9 @@ impl Estimator {
         let Some(f) = self.filter.as_mut() else {
             return;
         };
-        correct(f, &self.cfg, &p.imu, p.legs.as_ref());
+        if p.updates {
+            correct(f, &self.cfg, &p.imu, p.legs.as_ref());
+        }
         if self.history.is_full() {
             self.history.pop_front();
         }
@@ -426,6 +437,7 @@ impl Estimator {
             dt_s: p.dt_s,
             imu: p.imu,
             legs: p.legs,
+            updates: p.updates,
             after: f.clone(),
         });
     }
@@ -559,11 +571,13 @@ impl Estimator {
         let dt_s = gap_ns as f64 * 1e-9;
         let legs = if legs_fresh { self.latest_legs } else { None };
         predict(f, s, dt_s);
+        self.cycles += 1;
         self.pending = Some(PendingCorrection {
             stamp_ns: now,
             dt_s,
             imu: *s,
             legs,
+            updates: self.cycles % u64::from(self.cfg.updates_every_cycles.max(1)) == 0,
         });
         // Rejections since the last estimate (updates of the previous cycle, motion capture).
         if f.rejected > self.rejections_reported {
@@ -986,6 +1000,46 @@ mod tests {
             last = e.step(&imu(k + 1, t));
         }
         last
+    }
+
+    #[test]
+    fn with_updates_every_second_cycle_the_legs_and_gravity_update_every_other_cycle() {
+        let legs = |k: u64| LegState {
+            header: Header {
+                seq: k + 1,
+                stamp_ns: 1_000_000_000 + k * 1_000_000,
+                sent_ns: 1_000_000_000 + k * 1_000_000,
+            },
+            length_m: [0.32; 2],
+            contact: [1, 1],
+            ..Default::default()
+        };
+        let run = |n: u32| {
+            let mut cfg = quadstate_config::EstimatorSection {
+                updates_every_cycles: n,
+                ..Default::default()
+            };
+            cfg.init_samples = 100;
+            let mut e = Estimator::new(cfg);
+            for k in 0..400 {
+                e.offer_legs(legs(k));
+                e.step(&imu(k + 1, 1_000_000_000 + k * 1_000_000));
+            }
+            e
+        };
+        let (every, second) = (run(1), run(2));
+        let flags: Vec<bool> = second.history.iter().map(|c| c.updates).collect();
+        assert!(flags.len() > 10);
+        assert!(flags.windows(2).all(|w| w[0] != w[1]), "{flags:?}");
+        assert!(every.history.iter().all(|c| c.updates));
+        // Half the stance-leg height updates: the height is less certain.
+        let var_z = |e: &Estimator| e.filter().map(|f| f.p[(5, 5)]).unwrap_or(0.0);
+        assert!(
+            var_z(&second) > var_z(&every) * 1.2,
+            "{} vs {}",
+            var_z(&second),
+            var_z(&every)
+        );
     }
 
     #[test]

@@ -75,6 +75,7 @@ pub fn rts(records: &[Record], cfg: &EstimatorSection) -> SmoothRun {
     let mut mocap: std::collections::VecDeque<MocapSample> = all.into();
     let mut legs: Option<LegState> = None;
     let mut last_t: Option<u64> = None;
+    let mut cycles = 0u64;
     for r in records {
         match r {
             Record::Mocap(m) => {
@@ -127,11 +128,18 @@ pub fn rts(records: &[Record], cfg: &EstimatorSection) -> SmoothRun {
                 let rmat = f.x.world_from_body.to_rotation_matrix().into_inner();
                 f.predict_with(&gyro, &accel, dt, saturated);
                 let (x_prior, p_prior) = (f.x, f.p);
-                if !saturated {
-                    let _ = f.update_gravity(&accel);
-                }
-                if let Some(l) = legs.filter(|l| t.saturating_sub(l.header.stamp_ns) < 20_000_000) {
-                    legs_update(f, cfg, &l);
+                // As the estimator: the gravity and leg updates on one cycle in
+                // `updates_every_cycles`.
+                cycles += 1;
+                if cycles % u64::from(cfg.updates_every_cycles.max(1)) == 0 {
+                    if !saturated {
+                        let _ = f.update_gravity(&accel);
+                    }
+                    if let Some(l) =
+                        legs.filter(|l| t.saturating_sub(l.header.stamp_ns) < 20_000_000)
+                    {
+                        legs_update(f, cfg, &l);
+                    }
                 }
                 while mocap.front().is_some_and(|m| m.header.stamp_ns <= t) {
                     if let Some(m) = mocap.pop_front() {
