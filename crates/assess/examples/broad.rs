@@ -1,5 +1,5 @@
 //! The 6D orientation estimate on the four BROAD trials with the default options.
-//! (`BA=`, `ZV=`, `RS=`, `GN=`, `BW=`, `GW=`, `RG=`, `RA=`, `RT=`, `AN=` override options for
+//! (`BA=`, `ZV=`, `ZVN=`, `RS=`, `GN=`, `BW=`, `GW=`, `RG=`, `RA=`, `RT=`, `AN=` override options for
 //! exploration.) Diagnostics that change the data, not the filter: `GSX=`/`GSY=`/`GSZ=` scale
 //! a gyro axis by (1 + value), `LAG=n` delays the IMU by n samples against the reference.
 //! `INC=1` prints the mean inclination instead of the mean total RMSE.
@@ -15,6 +15,9 @@ fn main() {
     let mut o = quadstate_assess::broad::OrientationOptions::default();
     if let Some(v) = env("BA") {
         o.accel_bias_sigma_mps2 = v;
+    }
+    if let Some(v) = env("ZVN") {
+        o.zero_velocity_every = v as usize;
     }
     if let Some(v) = env("ZV") {
         o.zero_velocity_sigma_mps = v;
