@@ -205,8 +205,8 @@ pub struct EstimatorSection {
     /// Fixed-lag smoother: the lag (0 = off) and how often it runs and publishes, ms.
     pub fixed_lag_ms: f64,
     pub fixed_lag_every_ms: f64,
-    /// The gravity and stance-leg updates run on one cycle in this many (1 = every cycle);
-    /// the prediction runs on every one.
+    /// The gravity and stance-leg updates run on one cycle in this many (1 = every cycle),
+    /// their noise divided by √n; the prediction runs on every one.
     pub updates_every_cycles: u32,
     /// Robot geometry the leg update needs: hip separation (2d) and leg free length, m.
     pub hip_separation_m: f64,

@@ -229,6 +229,20 @@ impl Estimator {
         }
     }
 
+    /// The filter's parameters from the config. With the gravity and leg updates on one cycle
+    /// in n, their noise is divided by √n: the same information per second from n times
+    /// fewer updates (the measurements' noise is white at these rates).
+    fn filter_params(&self) -> quadstate_ekf::FilterParams {
+        let mut p = self.cfg.filter.params();
+        let k = 1.0 / f64::from(self.cfg.updates_every_cycles.max(1)).sqrt();
+        p.gravity_sigma_mps2 *= k;
+        p.gravity_sigma_per_dev *= k;
+        p.gravity_sigma_per_rate *= k;
+        p.leg_height_sigma_m *= k;
+        p.leg_vel_sigma_mps *= k;
+        p
+    }
+
     /// Inputs rejected since start.
     pub fn rejected_inputs(&self) -> u64 {
         self.rejections.total()
@@ -519,7 +533,7 @@ impl Estimator {
                 sigma[9 + i] = 0.005;
                 sigma[12 + i] = 0.1;
             }
-            self.filter = Some(Eskf::new(self.cfg.filter.params(), x, &sigma));
+            self.filter = Some(Eskf::new(self.filter_params(), x, &sigma));
             self.history.clear();
             return Some(self.estimate(s, flags));
         }
@@ -551,7 +565,7 @@ impl Estimator {
                     sigma[9 + i] = 0.002;
                     sigma[12 + i] = 0.05;
                 }
-                self.filter = Some(Eskf::new(self.cfg.filter.params(), x, &sigma));
+                self.filter = Some(Eskf::new(self.filter_params(), x, &sigma));
                 self.history.clear();
             }
             return Some(StateEstimate {
@@ -1003,7 +1017,7 @@ mod tests {
     }
 
     #[test]
-    fn with_updates_every_second_cycle_the_legs_and_gravity_update_every_other_cycle() {
+    fn with_updates_every_second_cycle_they_run_every_other_cycle_with_the_same_information() {
         let legs = |k: u64| LegState {
             header: Header {
                 seq: k + 1,
@@ -1032,14 +1046,12 @@ mod tests {
         assert!(flags.len() > 10);
         assert!(flags.windows(2).all(|w| w[0] != w[1]), "{flags:?}");
         assert!(every.history.iter().all(|c| c.updates));
-        // Half the stance-leg height updates: the height is less certain.
+        // Half the stance-leg height updates, each with its noise divided by √2: the same
+        // information per second, so the height is as certain (and not the same run twice).
         let var_z = |e: &Estimator| e.filter().map(|f| f.p[(5, 5)]).unwrap_or(0.0);
-        assert!(
-            var_z(&second) > var_z(&every) * 1.2,
-            "{} vs {}",
-            var_z(&second),
-            var_z(&every)
-        );
+        let (a, b) = (var_z(&every), var_z(&second));
+        assert!(a > 0.0 && (b / a - 1.0).abs() < 0.05, "{b} vs {a}");
+        assert!(a != b);
     }
 
     #[test]
