@@ -248,13 +248,8 @@ impl Eskf {
 
     /// Makes P exactly symmetric and clamps its diagonal into [floor, ceiling].
     fn condition(&mut self) {
-        // The upper triangle mirrored into the lower (the two differ by rounding only).
-        let ps = self.p.as_mut_slice();
-        for j in 1..15 {
-            for i in 0..j {
-                ps[i * 15 + j] = ps[j * 15 + i];
-            }
-        }
+        // The two triangles differ by rounding only.
+        mirror_upper(&mut self.p);
         self.clamp_diagonal();
     }
 
@@ -603,8 +598,8 @@ pub fn joseph<const M: usize>(
 ) {
     // W = K S − G: zero for the optimal gain up to rounding, kept so the form holds for any K.
     let w = k * s - g;
-    // Whole columns of fixed length (unrolled and vectorised; cheaper than the triangle's
-    // ragged loops), then the upper triangle mirrored so the result is exactly symmetric.
+    // Whole columns of fixed length: they vectorise, and measured cheaper than the upper
+    // triangle's ragged columns.
     let (ks, gs, ws) = (k.as_slice(), g.as_slice(), w.as_slice());
     for (j, col) in p.as_mut_slice().chunks_exact_mut(15).enumerate() {
         for ((wm, km), gm) in ws
@@ -618,7 +613,12 @@ pub fn joseph<const M: usize>(
             }
         }
     }
-    for j in 0..15 {
+    mirror_upper(p);
+}
+
+/// Copies the upper triangle of `p` onto the lower: exactly symmetric afterwards.
+fn mirror_upper(p: &mut Mat15) {
+    for j in 1..15 {
         for i in 0..j {
             p[(j, i)] = p[(i, j)];
         }
