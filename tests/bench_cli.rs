@@ -66,7 +66,7 @@ fn a_quick_bench_writes_every_figure_histogram_and_plot_and_leaves_nothing_behin
     // Every figure has its histogram file, and the file's count is the figure's count.
     let figures = j["figures"].as_object().unwrap();
     assert!(
-        figures.len() >= 4 * 2 * 2 * 2 + 9 + 4 * 4,
+        figures.len() >= 4 * 2 * 2 * 2 + 8 + 4 * 4,
         "{}",
         figures.len()
     );

@@ -907,6 +907,14 @@ fn mocap_at(seq: u64, stamp_ns: u64) -> MocapSample {
         fit_rms_m: 0.0005,
         markers_used: 4,
         flags: 0,
+        // About what a four-marker fit with 0.5 mm marker noise reports.
+        pose_covariance: core::array::from_fn(|i| {
+            core::array::from_fn(|j| match (i == j, i < 3) {
+                (true, true) => 2e-3f64.powi(2),
+                (true, false) => 3e-4f64.powi(2),
+                _ => 0.0,
+            })
+        }),
     }
 }
 

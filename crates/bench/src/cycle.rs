@@ -59,8 +59,7 @@ pub fn run(n: u64, ns: &Namespace) -> Result<Vec<Part>, CycleBenchError> {
         "predict",
         "update_gravity",
         "update_stance_leg",
-        "update_mocap_attitude",
-        "update_mocap_position",
+        "update_mocap_pose",
         "estimate_path",
         "correct",
         "mocap_fusion_in_past",
@@ -83,9 +82,7 @@ pub fn run(n: u64, ns: &Namespace) -> Result<Vec<Part>, CycleBenchError> {
         let mut g = base.clone();
         let _ = time(&mut parts[2].ns, || g.update_stance_leg(&leg));
         let mut g = base.clone();
-        let _ = time(&mut parts[3].ns, || g.update_mocap_attitude(&q));
-        let mut g = base.clone();
-        let _ = time(&mut parts[4].ns, || g.update_mocap_position(&p));
+        let _ = time(&mut parts[3].ns, || g.update_mocap(&p, &q));
         if f.p.diagonal().iter().any(|v| !v.is_finite() || *v > 1e3) {
             f = base.clone();
         }
@@ -130,9 +127,9 @@ pub fn run(n: u64, ns: &Namespace) -> Result<Vec<Part>, CycleBenchError> {
         e.correct();
         let t3 = monotonic_now_ns();
         if record {
-            let _ = parts[5].ns.record((t1 - t0).max(1));
-            let _ = parts[8].ns.record((t2 - t1).max(1));
-            let _ = parts[6].ns.record((t3 - t2).max(1));
+            let _ = parts[4].ns.record((t1 - t0).max(1));
+            let _ = parts[7].ns.record((t2 - t1).max(1));
+            let _ = parts[5].ns.record((t3 - t2).max(1));
         }
         let _ = est_sub.latest();
         if k % 2 == 0 {
@@ -149,7 +146,7 @@ pub fn run(n: u64, ns: &Namespace) -> Result<Vec<Part>, CycleBenchError> {
             let t4 = monotonic_now_ns();
             e.offer_mocap(m);
             if record {
-                let _ = parts[7].ns.record((monotonic_now_ns() - t4).max(1));
+                let _ = parts[6].ns.record((monotonic_now_ns() - t4).max(1));
             }
         }
     }

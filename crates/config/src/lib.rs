@@ -150,6 +150,8 @@ pub struct MocapSection {
     pub camera_origin_world_m: [f64; 3],
     /// Fits with a larger RMS residual are rejected (marker swap, reflections), m.
     pub max_fit_rms_m: f64,
+    /// Marker position noise per coordinate (1σ), m: scales each fit's covariance.
+    pub marker_sigma_m: f64,
 }
 
 impl Default for MocapSection {
@@ -170,6 +172,7 @@ impl Default for MocapSection {
             world_from_camera_rpy_rad: [0.0, 0.053, 0.0],
             camera_origin_world_m: [0.0, 0.0, 0.0],
             max_fit_rms_m: 0.005,
+            marker_sigma_m: 0.0005,
         }
     }
 }
@@ -299,15 +302,26 @@ impl Default for EstimatorSection {
     }
 }
 
+/// What one IMU sample is (`estimator.filter.imu_samples`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImuSamples {
+    /// The mean over the interval before it (an IMU that averages internally).
+    IntervalMean,
+    /// The value at its instant (the simulator's IMU model).
+    Instant,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FilterSection {
+    pub imu_samples: ImuSamples,
     pub gyro_noise_radps_rthz: f64,
     pub accel_noise_mps2_rthz: f64,
     pub gyro_bias_walk_radps2_rthz: f64,
     pub accel_bias_walk_mps3_rthz: f64,
-    pub mocap_pos_sigma_m: f64,
-    pub mocap_att_sigma_rad: f64,
+    pub mocap_pos_extra_sigma_m: f64,
+    pub mocap_att_extra_sigma_rad: f64,
     pub leg_height_sigma_m: f64,
     pub leg_vel_sigma_mps: f64,
     pub gravity_sigma_mps2: f64,
@@ -318,12 +332,16 @@ impl Default for FilterSection {
     fn default() -> Self {
         let f = FilterParams::default();
         Self {
+            imu_samples: match f.imu_sampling {
+                quadstate_ekf::ImuSampling::IntervalMean => ImuSamples::IntervalMean,
+                quadstate_ekf::ImuSampling::Instantaneous => ImuSamples::Instant,
+            },
             gyro_noise_radps_rthz: f.gyro_noise_radps_rthz,
             accel_noise_mps2_rthz: f.accel_noise_mps2_rthz,
             gyro_bias_walk_radps2_rthz: f.gyro_bias_walk_radps2_rthz,
             accel_bias_walk_mps3_rthz: f.accel_bias_walk_mps3_rthz,
-            mocap_pos_sigma_m: f.mocap_pos_sigma_m,
-            mocap_att_sigma_rad: f.mocap_att_sigma_rad,
+            mocap_pos_extra_sigma_m: f.mocap_pos_extra_sigma_m,
+            mocap_att_extra_sigma_rad: f.mocap_att_extra_sigma_rad,
             leg_height_sigma_m: f.leg_height_sigma_m,
             leg_vel_sigma_mps: f.leg_vel_sigma_mps,
             gravity_sigma_mps2: f.gravity_sigma_mps2,
@@ -335,12 +353,16 @@ impl Default for FilterSection {
 impl FilterSection {
     pub fn params(&self) -> FilterParams {
         FilterParams {
+            imu_sampling: match self.imu_samples {
+                ImuSamples::IntervalMean => quadstate_ekf::ImuSampling::IntervalMean,
+                ImuSamples::Instant => quadstate_ekf::ImuSampling::Instantaneous,
+            },
             gyro_noise_radps_rthz: self.gyro_noise_radps_rthz,
             accel_noise_mps2_rthz: self.accel_noise_mps2_rthz,
             gyro_bias_walk_radps2_rthz: self.gyro_bias_walk_radps2_rthz,
             accel_bias_walk_mps3_rthz: self.accel_bias_walk_mps3_rthz,
-            mocap_pos_sigma_m: self.mocap_pos_sigma_m,
-            mocap_att_sigma_rad: self.mocap_att_sigma_rad,
+            mocap_pos_extra_sigma_m: self.mocap_pos_extra_sigma_m,
+            mocap_att_extra_sigma_rad: self.mocap_att_extra_sigma_rad,
             leg_height_sigma_m: self.leg_height_sigma_m,
             leg_vel_sigma_mps: self.leg_vel_sigma_mps,
             gravity_sigma_mps2: self.gravity_sigma_mps2,
@@ -605,6 +627,7 @@ impl Config {
             ));
         }
         positive("mocap.max_fit_rms_m", self.mocap.max_fit_rms_m)?;
+        positive("mocap.marker_sigma_m", self.mocap.marker_sigma_m)?;
         let es = &self.estimator;
         let cores = quadstate_rt::available_cores();
         if !cores.contains(&es.core) {
@@ -705,10 +728,13 @@ impl Config {
                 "estimator.filter.accel_noise_mps2_rthz",
                 f.accel_noise_mps2_rthz,
             ),
-            ("estimator.filter.mocap_pos_sigma_m", f.mocap_pos_sigma_m),
             (
-                "estimator.filter.mocap_att_sigma_rad",
-                f.mocap_att_sigma_rad,
+                "estimator.filter.mocap_pos_extra_sigma_m",
+                f.mocap_pos_extra_sigma_m,
+            ),
+            (
+                "estimator.filter.mocap_att_extra_sigma_rad",
+                f.mocap_att_extra_sigma_rad,
             ),
             ("estimator.filter.leg_height_sigma_m", f.leg_height_sigma_m),
             ("estimator.filter.leg_vel_sigma_mps", f.leg_vel_sigma_mps),
@@ -793,6 +819,31 @@ mod tests {
         let e = parse("[bus]\nnamespace = \"t\"\n[estimator]\ncore = 4096\n").unwrap_err();
         assert_eq!(e.key, "estimator.core");
         assert!(e.problem.contains("does not exist"));
+    }
+
+    #[test]
+    fn the_imu_sample_kind_is_read_and_an_unknown_one_is_refused() {
+        let with = |v: &str| {
+            parse(&format!(
+                "[bus]\nnamespace = \"t\"\n[estimator.filter]\nimu_samples = \"{v}\"\n"
+            ))
+        };
+        assert_eq!(
+            with("instant").unwrap().estimator.filter.imu_samples,
+            ImuSamples::Instant
+        );
+        assert_eq!(
+            with("interval_mean")
+                .unwrap()
+                .estimator
+                .filter
+                .params()
+                .imu_sampling,
+            quadstate_ekf::ImuSampling::IntervalMean
+        );
+        let e = with("averaged").unwrap_err();
+        assert_eq!(e.key, "estimator.filter.imu_samples");
+        assert!(e.problem.contains("unknown variant"), "{e}");
     }
 
     #[test]

@@ -20,6 +20,7 @@ use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
 pub type Mat15 = SMatrix<f64, 15, 15>;
 pub type Vec15 = SVector<f64, 15>;
+pub type Mat6 = SMatrix<f64, 6, 6>;
 
 pub const GRAVITY_MPS2: f64 = 9.80665;
 
@@ -29,9 +30,24 @@ const VEL: usize = 6;
 const BG: usize = 9;
 const BA: usize = 12;
 
+/// What one IMU sample is, which decides how the interval before it is integrated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ImuSampling {
+    /// The mean over the interval that ends at the sample (a sensor that averages or
+    /// integrates internally): the interval is integrated with the sample alone.
+    IntervalMean,
+    /// The value at the sample's instant: the interval is integrated with the mean of its
+    /// two ends (trapezoid). Integrated with the new sample alone it would lag by dt/2 —
+    /// in a bound's stance, with the pitch rate changing by rad/s within 0.1 s, mrad of
+    /// attitude.
+    Instantaneous,
+}
+
 /// Noise and gating parameters (config section `[estimator.filter]`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FilterParams {
+    /// What an IMU sample is (config `imu_samples`).
+    pub imu_sampling: ImuSampling,
     /// Gyro white noise, rad/s/√Hz.
     pub gyro_noise_radps_rthz: f64,
     /// Accelerometer white noise, m/s²/√Hz.
@@ -40,9 +56,10 @@ pub struct FilterParams {
     pub gyro_bias_walk_radps2_rthz: f64,
     /// Accelerometer bias random walk, m/s³/√Hz.
     pub accel_bias_walk_mps3_rthz: f64,
-    /// Motion-capture position and orientation noise (1σ), m and rad.
-    pub mocap_pos_sigma_m: f64,
-    pub mocap_att_sigma_rad: f64,
+    /// Motion-capture noise beyond the covariance each sample carries (1σ, added in
+    /// quadrature; alone for a sample without one): position m, orientation rad.
+    pub mocap_pos_extra_sigma_m: f64,
+    pub mocap_att_extra_sigma_rad: f64,
     /// Stance-foot height and velocity noise (1σ), m and m/s.
     pub leg_height_sigma_m: f64,
     pub leg_vel_sigma_mps: f64,
@@ -52,9 +69,12 @@ pub struct FilterParams {
     pub gravity_sigma_per_dev: f64,
     pub gravity_sigma_per_rate: f64,
     pub gravity_max_dev_mps2: f64,
-    /// Velocity uncertainty added per saturated accelerometer sample, m/s² (1σ): the true
-    /// specific force is unknown beyond the range; an impact can reach tens of g.
+    /// Velocity uncertainty added per saturated accelerometer sample along each clipped
+    /// axis, m/s² (1σ): the true specific force is unknown beyond the range; an impact can
+    /// reach tens of g.
     pub saturated_accel_sigma_mps2: f64,
+    /// The accelerometer's range, m/s²: a reading at its end is clipped.
+    pub accel_range_mps2: f64,
     /// The gyro's range, rad/s: a reading at its end is clipped.
     pub gyro_range_radps: f64,
     /// Attitude-rate uncertainty added per sample with a clipped gyro axis, rad/s (1σ): the
@@ -73,12 +93,13 @@ pub struct FilterParams {
 impl Default for FilterParams {
     fn default() -> Self {
         Self {
+            imu_sampling: ImuSampling::IntervalMean,
             gyro_noise_radps_rthz: 0.0009,
             accel_noise_mps2_rthz: 0.006,
             gyro_bias_walk_radps2_rthz: 2e-5,
             accel_bias_walk_mps3_rthz: 2e-4,
-            mocap_pos_sigma_m: 0.003,
-            mocap_att_sigma_rad: 0.003,
+            mocap_pos_extra_sigma_m: 0.00005,
+            mocap_att_extra_sigma_rad: 0.0002,
             leg_height_sigma_m: 0.004,
             leg_vel_sigma_mps: 0.05,
             gravity_sigma_mps2: 0.3,
@@ -86,6 +107,7 @@ impl Default for FilterParams {
             gravity_sigma_per_rate: 2.0,
             gravity_max_dev_mps2: 1.5,
             saturated_accel_sigma_mps2: 500.0,
+            accel_range_mps2: 1.7 * GRAVITY_MPS2,
             gyro_range_radps: 300.0 * core::f64::consts::PI / 180.0,
             saturated_gyro_sigma_radps: 5.0,
             gate_chi2_1: 10.83,
@@ -165,6 +187,8 @@ pub struct Eskf {
     pub p: Mat15,
     /// Last bias-corrected body rate, rad/s (used by the leg update).
     pub last_gyro_body_radps: Vector3<f64>,
+    /// The last sample's raw rate and specific force (for [`ImuSampling::Instantaneous`]).
+    pub last_input: Option<(Vector3<f64>, Vector3<f64>)>,
     /// Updates rejected by the gate since start.
     pub rejected: u64,
 }
@@ -181,6 +205,7 @@ impl Eskf {
             x,
             p,
             last_gyro_body_radps: Vector3::zeros(),
+            last_input: None,
             rejected: 0,
         }
     }
@@ -190,9 +215,12 @@ impl Eskf {
         self.predict_with(gyro_radps, accel_mps2, dt_s, false);
     }
 
-    /// As [`Eskf::predict`]; `accel_saturated` marks a specific force clipped at the sensor's
-    /// range: the true value is unknown beyond it, so the velocity uncertainty grows by
-    /// `saturated_accel_sigma_mps2` for that sample.
+    /// As [`Eskf::predict`]; `accel_saturated` marks a sample the sensor flagged as clipped:
+    /// along each accelerometer axis at the end of its range (`accel_range_mps2`) the true
+    /// specific force is unknown, so the velocity uncertainty along that axis grows by
+    /// `saturated_accel_sigma_mps2` for that sample; the axes within range are still
+    /// measured. A flagged sample with no axis at either range (a range misconfigured) gets
+    /// it along all three.
     pub fn predict_with(
         &mut self,
         gyro_radps: &Vector3<f64>,
@@ -203,9 +231,17 @@ impl Eskf {
         if !(dt_s > 0.0 && dt_s < 1.0) {
             return;
         }
-        let w = gyro_radps - self.x.gyro_bias_radps;
-        let a = accel_mps2 - self.x.accel_bias_mps2;
-        self.last_gyro_body_radps = w;
+        // The rate and specific force over the interval (see [`ImuSampling`]).
+        let (gyro_mean, accel_mean) = match (self.params.imu_sampling, self.last_input) {
+            (ImuSampling::Instantaneous, Some((g0, a0))) => {
+                ((g0 + gyro_radps) * 0.5, (a0 + accel_mps2) * 0.5)
+            }
+            _ => (*gyro_radps, *accel_mps2),
+        };
+        self.last_input = Some((*gyro_radps, *accel_mps2));
+        self.last_gyro_body_radps = gyro_radps - self.x.gyro_bias_radps;
+        let w = gyro_mean - self.x.gyro_bias_radps;
+        let a = accel_mean - self.x.accel_bias_mps2;
         let r = self.x.world_from_body.to_rotation_matrix().into_inner();
         let g = Vector3::new(0.0, 0.0, -GRAVITY_MPS2);
         let acc_world = r * a + g;
@@ -223,17 +259,34 @@ impl Eskf {
         let qa = pr.accel_noise_mps2_rthz * pr.accel_noise_mps2_rthz * dt_s;
         let qbg = pr.gyro_bias_walk_radps2_rthz * pr.gyro_bias_walk_radps2_rthz * dt_s;
         let qba = pr.accel_bias_walk_mps3_rthz * pr.accel_bias_walk_mps3_rthz * dt_s;
-        let qa = if accel_saturated {
-            qa + pr.saturated_accel_sigma_mps2 * pr.saturated_accel_sigma_mps2 * dt_s * dt_s
-        } else {
-            qa
-        };
         // A clipped gyro axis: the angle about it is uncertain by (unknown excess rate)·dt.
         let clip = 0.999 * pr.gyro_range_radps;
+        let mut gyro_clipped = false;
         for i in 0..3 {
             if libm::fabs(gyro_radps[i]) >= clip {
                 let q = pr.saturated_gyro_sigma_radps * dt_s;
                 self.p[(TH + i, TH + i)] += q * q;
+                gyro_clipped = true;
+            }
+        }
+        // A clipped accelerometer axis: the velocity along it (world: R eᵢ) is uncertain by
+        // (unknown excess specific force)·dt.
+        if accel_saturated {
+            let clip = 0.999 * pr.accel_range_mps2;
+            let at_range = |i: usize| libm::fabs(accel_mps2[i]) >= clip;
+            let none_at_range = !(at_range(0) || at_range(1) || at_range(2));
+            let qs = pr.saturated_accel_sigma_mps2 * pr.saturated_accel_sigma_mps2 * dt_s * dt_s;
+            for i in 0..3 {
+                if at_range(i) || (none_at_range && !gyro_clipped) {
+                    let col = r.column(i);
+                    for a in 0..3 {
+                        for b in 0..3 {
+                            let v = qs * col[a] * col[b];
+                            self.p[(VEL + a, VEL + b)] += v;
+                            self.p[(POS + a, POS + b)] += v * dt_s * dt_s * 0.25;
+                        }
+                    }
+                }
             }
         }
         for i in 0..3 {
@@ -337,12 +390,23 @@ impl Eskf {
             self.rejected += 1;
             return Err(UpdateError::Gated { nis });
         }
+        self.apply_update(r, g, s, &s_inv);
+        Ok(nis)
+    }
+
+    /// Gain, Joseph-form covariance and injection of an accepted measurement.
+    fn apply_update<const M: usize>(
+        &mut self,
+        r: &SVector<f64, M>,
+        g: &SMatrix<f64, 15, M>,
+        s: &SMatrix<f64, M, M>,
+        s_inv: &SMatrix<f64, M, M>,
+    ) {
         let k = g * s_inv;
         let dx = k * r;
         joseph(&mut self.p, &k, g, s);
         self.inject(&dx);
         self.clamp_diagonal();
-        Ok(nis)
     }
 
     /// Folds an error-state correction into the nominal state.
@@ -359,47 +423,103 @@ impl Eskf {
         // correction to P is below the floor, so it is left out.
     }
 
-    /// Motion-capture pose update (world frame): position and orientation, each with its own
-    /// gate, so a bad position (a jump) does not take a good orientation with it.
+    /// A pose measured `dt_s` after the state's time, moved back to it with the state's
+    /// velocity and body rate. Motion-capture frames (480 Hz) fall between IMU cycles (1 kHz):
+    /// fused unshifted, a frame up to 1 ms off carries v·dt of position (0.5 mm at 0.5 m/s)
+    /// and ω·dt of attitude (2 mrad at 2 rad/s), more than the fit's own error.
+    pub fn pose_at_state_time(
+        &self,
+        pos_world_m: &Vector3<f64>,
+        world_from_body: &UnitQuaternion<f64>,
+        dt_s: f64,
+    ) -> (Vector3<f64>, UnitQuaternion<f64>) {
+        (
+            pos_world_m - self.x.vel_world_mps * dt_s,
+            world_from_body * UnitQuaternion::from_scaled_axis(-self.last_gyro_body_radps * dt_s),
+        )
+    }
+
+    /// Motion-capture pose update (world frame) with no covariance of its own: the configured
+    /// extra noise alone. See [`Eskf::update_mocap_pose`].
     pub fn update_mocap(
         &mut self,
         pos_world_m: &Vector3<f64>,
         world_from_body: &UnitQuaternion<f64>,
     ) -> Result<f64, UpdateError> {
-        let att = self.update_mocap_attitude(world_from_body);
-        let pos = self.update_mocap_position(pos_world_m);
-        match (att, pos) {
+        match self.update_mocap_pose(pos_world_m, world_from_body, &Mat6::zeros()) {
             (Ok(a), Ok(p)) => Ok(a + p),
             (Err(e), _) | (_, Err(e)) => Err(e),
         }
     }
 
-    pub fn update_mocap_attitude(
-        &mut self,
-        world_from_body: &UnitQuaternion<f64>,
-    ) -> Result<f64, UpdateError> {
-        let att = (self.x.world_from_body.inverse() * world_from_body).scaled_axis();
-        let sa = self.params.mocap_att_sigma_rad * self.params.mocap_att_sigma_rad;
-        self.update_block3(
-            TH,
-            &att,
-            &(Matrix3::identity() * sa),
-            self.params.gate_chi2_3,
-        )
-    }
-
-    pub fn update_mocap_position(
+    /// Motion-capture pose update (world frame). `fit_cov` is the sample's own covariance
+    /// (attitude error in the body frame, then position; zero when not given); the
+    /// configured extra noise is added to it. Orientation and position are gated apart, each
+    /// on its marginal innovation, so a bad position (a jump) does not take a good
+    /// orientation with it; when both pass they are fused together, with their correlation
+    /// (the fit's attitude error moves the CoM it reports through the markers' lever arm).
+    /// Returns (orientation, position), each its NIS or why it was not applied.
+    pub fn update_mocap_pose(
         &mut self,
         pos_world_m: &Vector3<f64>,
-    ) -> Result<f64, UpdateError> {
+        world_from_body: &UnitQuaternion<f64>,
+        fit_cov: &Mat6,
+    ) -> (Result<f64, UpdateError>, Result<f64, UpdateError>) {
+        let att = (self.x.world_from_body.inverse() * world_from_body).scaled_axis();
         let dp = pos_world_m - self.x.pos_world_m;
-        let sp = self.params.mocap_pos_sigma_m * self.params.mocap_pos_sigma_m;
-        self.update_block3(
-            POS,
-            &dp,
-            &(Matrix3::identity() * sp),
-            self.params.gate_chi2_3,
-        )
+        let r = SVector::<f64, 6>::new(att.x, att.y, att.z, dp.x, dp.y, dp.z);
+        if !r.iter().chain(fit_cov.iter()).all(|v| v.is_finite()) {
+            return (Err(UpdateError::Singular), Err(UpdateError::Singular));
+        }
+        let mut rn = *fit_cov;
+        let ea = self.params.mocap_att_extra_sigma_rad * self.params.mocap_att_extra_sigma_rad;
+        let ep = self.params.mocap_pos_extra_sigma_m * self.params.mocap_pos_extra_sigma_m;
+        for i in 0..3 {
+            rn[(TH + i, TH + i)] += ea;
+            rn[(POS + i, POS + i)] += ep;
+        }
+        // Attitude and position are the error state's first six elements: H = [I 0].
+        let g: SMatrix<f64, 15, 6> = self.p.fixed_columns::<6>(TH).into_owned();
+        let s = g.fixed_rows::<6>(TH).into_owned() + rn;
+        let gate = self.params.gate_chi2_3;
+        let marginal = |start: usize| {
+            let sb: Matrix3<f64> = s.fixed_view::<3, 3>(start, start).into_owned();
+            let rb: Vector3<f64> = r.fixed_rows::<3>(start).into_owned();
+            gate_nis(&rb, &sb, gate)
+        };
+        let (att_nis, pos_nis) = (marginal(TH), marginal(POS));
+        for v in [&att_nis, &pos_nis] {
+            if matches!(v, Err(UpdateError::Gated { .. })) {
+                self.rejected += 1;
+            }
+        }
+        let applied = match (&att_nis, &pos_nis) {
+            (Ok(_), Ok(_)) => match s.cholesky() {
+                Some(c) => {
+                    self.apply_update(&r, &g, &s, &c.inverse());
+                    Ok(())
+                }
+                None => Err(UpdateError::Singular),
+            },
+            (Ok(_), Err(_)) | (Err(_), Ok(_)) => {
+                let start = if att_nis.is_ok() { TH } else { POS };
+                let g3: SMatrix<f64, 15, 3> = g.fixed_columns::<3>(start).into_owned();
+                let s3: Matrix3<f64> = s.fixed_view::<3, 3>(start, start).into_owned();
+                let r3: Vector3<f64> = r.fixed_rows::<3>(start).into_owned();
+                match s3.try_inverse() {
+                    Some(s_inv) => {
+                        self.apply_update(&r3, &g3, &s3, &s_inv);
+                        Ok(())
+                    }
+                    None => Err(UpdateError::Singular),
+                }
+            }
+            (Err(_), Err(_)) => Ok(()),
+        };
+        match applied {
+            Ok(()) => (att_nis, pos_nis),
+            Err(e) => (Err(e), Err(e)),
+        }
     }
 
     /// Re-initialises the attitude from a trusted one (motion capture), with its covariance
@@ -582,6 +702,19 @@ impl Eskf {
     /// 1σ of the error state (square root of P's diagonal).
     pub fn sigma(&self) -> Vec15 {
         Vec15::from_fn(|i, _| libm::sqrt(self.p[(i, i)]))
+    }
+}
+
+/// The NIS of residual `r` with innovation covariance `s`, or why it fails the gate.
+fn gate_nis(r: &Vector3<f64>, s: &Matrix3<f64>, gate: f64) -> Result<f64, UpdateError> {
+    let s_inv = s.try_inverse().ok_or(UpdateError::Singular)?;
+    let nis = (r.transpose() * s_inv * r)[(0, 0)];
+    if !nis.is_finite() {
+        Err(UpdateError::Singular)
+    } else if nis > gate {
+        Err(UpdateError::Gated { nis })
+    } else {
+        Ok(nis)
     }
 }
 

@@ -174,6 +174,8 @@ fn the_filter_tracks_the_simulated_plant_from_a_perfect_imu_and_mocap() {
         accel_bias_mps2: Vector3::zeros(),
     };
     let mut f = Eskf::new(FilterParams::default(), x0, &sigma0());
+    let four_marker_fit =
+        Mat6::from_diagonal(&SVector::<f64, 6>::new(4e-6, 4e-6, 4e-6, 9e-8, 9e-8, 9e-8));
     let mut worst_pitch: f64 = 0.0;
     for k in 0..3000 {
         let before = plant.truth();
@@ -186,7 +188,10 @@ fn the_filter_tracks_the_simulated_plant_from_a_perfect_imu_and_mocap() {
         let f_body = q_mid.inverse() * (a_mid + Vector3::new(0.0, 0.0, GRAVITY_MPS2));
         f.predict(&g_mid, &f_body, 0.001);
         if k % 2 == 0 {
-            let _ = f.update_mocap(&t.pos_world_m, &t.world_from_body);
+            // Declared as a four-marker fit with 0.5 mm marker noise would (the sample's
+            // covariance): the midpoint samples do not represent a touchdown's interval
+            // exactly, and a 0.05 mm claim would gate its 0.15 mm.
+            let _ = f.update_mocap_pose(&t.pos_world_m, &t.world_from_body, &four_marker_fit);
         }
         let err = (f.x.world_from_body.inverse() * t.world_from_body).angle();
         worst_pitch = worst_pitch.max(err);
@@ -313,4 +318,123 @@ fn the_block_update_equals_the_generic_update_with_a_selection_jacobian() {
         );
         assert_eq!(a.x, b.x);
     }
+}
+
+/// A pose covariance with attitude–position correlation, as a marker fit gives.
+fn correlated_pose_covariance() -> Mat6 {
+    let a =
+        Mat6::from_fn(|i, j| 1e-4 * (1.0 + ((3 * i + 5 * j) % 7) as f64) / (1.0 + (i + j) as f64));
+    a * a.transpose() + Mat6::identity() * 1e-9
+}
+
+#[test]
+fn the_pose_update_is_one_six_dimensional_update_with_the_sample_covariance_plus_the_extra_noise() {
+    let base = Eskf::new(FilterParams::default(), some_state(), &sigma0());
+    let cov = correlated_pose_covariance();
+    let dth = Vector3::new(0.002, -0.001, 0.003);
+    let dp = Vector3::new(0.001, 0.002, -0.0015);
+    let q = base.x.world_from_body * UnitQuaternion::from_scaled_axis(dth);
+    let p = base.x.pos_world_m + dp;
+
+    let mut joint = base.clone();
+    let (att, pos) = joint.update_mocap_pose(&p, &q, &cov);
+    assert!(att.is_ok() && pos.is_ok());
+
+    let mut generic = base.clone();
+    let mut h = SMatrix::<f64, 6, 15>::zeros();
+    h.fixed_view_mut::<6, 6>(0, 0).copy_from(&Mat6::identity());
+    let mut rn = cov;
+    let pr = FilterParams::default();
+    for i in 0..3 {
+        rn[(i, i)] += pr.mocap_att_extra_sigma_rad.powi(2);
+        rn[(3 + i, 3 + i)] += pr.mocap_pos_extra_sigma_m.powi(2);
+    }
+    let r = SVector::<f64, 6>::new(dth.x, dth.y, dth.z, dp.x, dp.y, dp.z);
+    generic.update(&r, &h, &rn, f64::INFINITY).unwrap();
+    assert!((joint.p - generic.p).abs().max() < 1e-15);
+    assert!((joint.x.pos_world_m - generic.x.pos_world_m).norm() < 1e-15);
+    assert!(joint.x.world_from_body.angle_to(&generic.x.world_from_body) < 1e-12);
+
+    // The correlation is used: without it the result differs.
+    let mut uncorrelated = base.clone();
+    let diagonal = Mat6::from_diagonal(&cov.diagonal());
+    let _ = uncorrelated.update_mocap_pose(&p, &q, &diagonal);
+    assert!((uncorrelated.x.pos_world_m - joint.x.pos_world_m).norm() > 1e-6);
+}
+
+#[test]
+fn a_gated_position_leaves_the_orientation_update_with_its_marginal_noise() {
+    let mut f = Eskf::new(FilterParams::default(), at_rest(), &sigma0());
+    let cov = correlated_pose_covariance();
+    for _ in 0..200 {
+        f.predict(
+            &Vector3::zeros(),
+            &Vector3::new(0.0, 0.0, GRAVITY_MPS2),
+            0.001,
+        );
+        let (a, p) = f.update_mocap_pose(
+            &Vector3::new(0.0, 0.0, 0.32),
+            &UnitQuaternion::identity(),
+            &cov,
+        );
+        assert!(a.is_ok() && p.is_ok());
+    }
+    let dth = Vector3::new(0.0005, -0.0003, 0.0002);
+    let q = f.x.world_from_body * UnitQuaternion::from_scaled_axis(dth);
+    let jump = f.x.pos_world_m + Vector3::new(0.3, 0.0, 0.0);
+    let mut attitude_only = f.clone();
+    let (att, pos) = f.update_mocap_pose(&jump, &q, &cov);
+    assert!(att.is_ok());
+    assert!(matches!(pos, Err(UpdateError::Gated { .. })));
+    assert_eq!(f.rejected, 1);
+    let mut rn: Matrix3<f64> = cov.fixed_view::<3, 3>(0, 0).into_owned();
+    rn += Matrix3::identity() * FilterParams::default().mocap_att_extra_sigma_rad.powi(2);
+    attitude_only
+        .update_block3(TH, &dth, &rn, f64::INFINITY)
+        .unwrap();
+    assert!((f.p - attitude_only.p).abs().max() < 1e-15);
+    assert!(
+        f.x.world_from_body
+            .angle_to(&attitude_only.x.world_from_body)
+            < 1e-14
+    );
+    assert!((f.x.pos_world_m - attitude_only.x.pos_world_m).norm() < 1e-15);
+}
+
+#[test]
+fn a_clipped_accelerometer_axis_makes_the_velocity_along_it_uncertain_and_no_other() {
+    // Pitched by 0.5 rad: the body z axis is not the world's, so the added velocity
+    // uncertainty must follow it.
+    let x = NominalState {
+        world_from_body: UnitQuaternion::from_euler_angles(0.0, 0.5, 0.0),
+        ..at_rest()
+    };
+    let base = Eskf::new(FilterParams::default(), x, &sigma0());
+    let range = base.params.accel_range_mps2;
+    let after = |az: f64, flagged: bool| {
+        let mut f = base.clone();
+        f.predict_with(
+            &Vector3::zeros(),
+            &Vector3::new(0.1, 0.0, az),
+            0.001,
+            flagged,
+        );
+        f.p.fixed_view::<3, 3>(6, 6).into_owned()
+    };
+    let per_axis = (500.0f64 * 0.001).powi(2);
+    // z at the end of its range, flagged: the velocity along the body z axis only.
+    let added = after(range, true) - after(range, false);
+    let body_z = x.world_from_body * Vector3::z();
+    let expected = body_z * body_z.transpose() * per_axis;
+    assert!(
+        (added - expected).abs().max() < 1e-12,
+        "{added}\nvs\n{expected}"
+    );
+    // Flagged with no axis at either range (a range misconfigured): all three axes.
+    let added = after(0.5 * range, true) - after(0.5 * range, false);
+    let expected = Matrix3::identity() * per_axis;
+    assert!(
+        (added - expected).abs().max() < 1e-12,
+        "{added}\nvs\n{expected}"
+    );
 }

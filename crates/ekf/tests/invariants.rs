@@ -5,7 +5,7 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 use proptest::prelude::*;
-use quadstate_ekf::{Eskf, FilterParams, NominalState, StanceLeg, Vec15};
+use quadstate_ekf::{Eskf, FilterParams, Mat6, NominalState, StanceLeg, Vec15};
 
 fn filter(roll: f64, pitch: f64, yaw: f64) -> Eskf {
     let x = NominalState {
@@ -45,6 +45,8 @@ enum Step {
     Mocap {
         dp: [f64; 3],
         dq: [f64; 3],
+        /// The sample's covariance is A Aᵀ (any positive semi-definite 6×6).
+        cov_factor: [f64; 36],
     },
     Gravity {
         accel: [f64; 3],
@@ -61,7 +63,8 @@ fn step() -> impl Strategy<Value = Step> {
     prop_oneof![
         4 => (v(6.0), v(30.0), 0.0002f64..0.02, any::<bool>())
             .prop_map(|(gyro, accel, dt, saturated)| Step::Predict { gyro, accel, dt, saturated }),
-        1 => (v(0.5), v(0.5)).prop_map(|(dp, dq)| Step::Mocap { dp, dq }),
+        1 => (v(0.5), v(0.5), prop::array::uniform::<_, 36>(-3e-3f64..3e-3))
+            .prop_map(|(dp, dq, cov_factor)| Step::Mocap { dp, dq, cov_factor }),
         1 => v(20.0).prop_map(|accel| Step::Gravity { accel }),
         1 => (-0.6f64..0.6, 0.2f64..0.34, -3.0f64..3.0)
             .prop_map(|(angle, length, rate)| Step::Leg { angle, length, rate }),
@@ -82,11 +85,11 @@ proptest! {
                 Step::Predict { gyro, accel, dt, saturated } => {
                     f.predict_with(&Vector3::from(gyro), &Vector3::from(accel), dt, saturated)
                 }
-                Step::Mocap { dp, dq } => {
+                Step::Mocap { dp, dq, cov_factor } => {
                     let p = f.x.pos_world_m + Vector3::from(dp);
                     let q = f.x.world_from_body * UnitQuaternion::from_scaled_axis(Vector3::from(dq));
-                    let _ = f.update_mocap_position(&p);
-                    let _ = f.update_mocap_attitude(&q);
+                    let a = Mat6::from_row_slice(&cov_factor);
+                    let _ = f.update_mocap_pose(&p, &q, &(a * a.transpose()));
                 }
                 Step::Gravity { accel } => { let _ = f.update_gravity(&Vector3::from(accel)); }
                 Step::Leg { angle, length, rate } => {
@@ -110,6 +113,7 @@ proptest! {
     fn a_measurement_equal_to_the_prediction_changes_no_state_and_no_variance_grows(
         start in prop::array::uniform3(-1.0f64..1.0),
         predicts in prop::collection::vec((prop::array::uniform3(-3.0f64..3.0), prop::array::uniform3(-15.0f64..15.0)), 0..50),
+        cov_factor in prop::array::uniform::<_, 36>(-3e-3f64..3e-3),
     ) {
         let mut f = filter(start[0], start[1], start[2]);
         for (g, a) in predicts {
@@ -118,8 +122,9 @@ proptest! {
         let before = f.clone();
         let p = f.x.pos_world_m;
         let q = f.x.world_from_body;
-        prop_assert!(f.update_mocap_position(&p).is_ok());
-        prop_assert!(f.update_mocap_attitude(&q).is_ok());
+        let a = Mat6::from_row_slice(&cov_factor);
+        let (att, pos) = f.update_mocap_pose(&p, &q, &(a * a.transpose()));
+        prop_assert!(att.is_ok() && pos.is_ok(), "{:?} {:?}", att, pos);
         prop_assert!((f.x.pos_world_m - before.x.pos_world_m).norm() < 1e-12);
         prop_assert!(f.x.world_from_body.angle_to(&before.x.world_from_body) < 1e-12);
         prop_assert!((f.x.vel_world_mps - before.x.vel_world_mps).norm() < 1e-12);

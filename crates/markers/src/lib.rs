@@ -4,12 +4,14 @@
 //! - [`fit_rigid_body`]: least-squares rigid-body pose (rotation and translation) that maps
 //!   the body's marker model onto the observed markers (Kabsch/Horn via SVD, with the
 //!   reflection guard). Needs three or more non-collinear markers; occluded markers are
-//!   `None`. Returns the RMS residual so outliers and marker swaps can be rejected.
+//!   `None`. Returns the RMS residual so outliers and marker swaps can be rejected, and the
+//!   covariance of the pose's error for unit marker noise (the geometry of the markers
+//!   used: with isotropic noise σ per coordinate the pose covariance is σ² times it).
 //! - [`two_marker_pitch_yaw`]: the thesis's two-marker fallback.
 //! - [`CameraCalibration`]: the camera-to-world transform (`world_from_camera`).
 //! - No allocation for up to [`MAX_MARKERS`] markers.
 
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Matrix6, UnitQuaternion, Vector3};
 
 pub const MAX_MARKERS: usize = 8;
 
@@ -22,6 +24,11 @@ pub struct Pose {
     /// RMS distance between the fitted model and the observed markers, m.
     pub rms_residual_m: f64,
     pub markers_used: usize,
+    /// Covariance of the fit's error per m² of marker noise (isotropic, per coordinate):
+    /// rows and columns 0–2 the attitude error in the body frame (`q_true = q ⊗ exp(δθ)`),
+    /// 3–5 the position in the target frame. The inverse of Σᵢ JᵢᵀJᵢ with
+    /// Jᵢ = [−R[mᵢ]×, I], the linearised marker position.
+    pub unit_covariance: Matrix6<f64>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
@@ -92,12 +99,43 @@ pub fn fit_rigid_body(
             sq += (q * m + pos - o).norm_squared();
         }
     }
+    let unit_covariance =
+        unit_covariance(model_body, observed, &rot).ok_or(FitError::Degenerate)?;
     Ok(Pose {
         world_from_body: q,
         pos_m: pos,
         rms_residual_m: (sq / n as f64).sqrt(),
         markers_used: n,
+        unit_covariance,
     })
+}
+
+/// (Σᵢ JᵢᵀJᵢ)⁻¹ over the observed markers, Jᵢ = [−R[mᵢ]×, I] (see [`Pose::unit_covariance`]).
+fn unit_covariance(
+    model_body: &[Vector3<f64>],
+    observed: &[Option<Vector3<f64>>],
+    target_from_body: &Matrix3<f64>,
+) -> Option<Matrix6<f64>> {
+    let mut info = Matrix6::zeros();
+    for (m, o) in model_body.iter().zip(observed) {
+        if o.is_some() {
+            let mx = m.cross_matrix();
+            let a = mx.transpose() * mx;
+            // Jᵀ J = [[mₓᵀmₓ, −mₓᵀRᵀ], [−R mₓ, I]] (RᵀR = I).
+            let b = -mx.transpose() * target_from_body.transpose();
+            let mut aa = info.fixed_view_mut::<3, 3>(0, 0);
+            aa += a;
+            let mut ab = info.fixed_view_mut::<3, 3>(0, 3);
+            ab += b;
+            let mut ba = info.fixed_view_mut::<3, 3>(3, 0);
+            ba += b.transpose();
+            let mut bb = info.fixed_view_mut::<3, 3>(3, 3);
+            bb += Matrix3::identity();
+        }
+    }
+    let cov = info.cholesky()?.inverse();
+    // Exactly symmetric for the consumers' Cholesky factorisations.
+    Some((cov + cov.transpose()) * 0.5)
 }
 
 /// The thesis's two-marker estimate: pitch and yaw (rad) of the line from marker B to
@@ -213,6 +251,73 @@ mod tests {
             rms_pos < 1.3 * allowed_pos,
             "rms position {rms_pos} vs {allowed_pos}"
         );
+    }
+
+    /// The fit's error, 6-dof: attitude in the body frame (q_true = q ⊗ exp(δθ)), position.
+    fn fit_error(pose: &Pose, q: &UnitQuaternion<f64>, t: &Vector3<f64>) -> nalgebra::Vector6<f64> {
+        let d = (pose.world_from_body.inverse() * q).scaled_axis();
+        let p = t - pose.pos_m;
+        nalgebra::Vector6::new(d.x, d.y, d.z, p.x, p.y, p.z)
+    }
+
+    #[test]
+    fn the_fit_error_has_the_covariance_the_fit_reports() {
+        let sigma = 0.0005;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let noise = Normal::new(0.0, sigma).unwrap();
+        let q = UnitQuaternion::from_euler_angles(0.3, -0.2, 2.0);
+        let t = Vector3::new(0.5, -0.3, 0.32);
+        for occluded in [None, Some(2)] {
+            let trials = 4000;
+            let mut nees = 0.0;
+            let mut second_moment = Matrix6::zeros();
+            let mut reported = Matrix6::zeros();
+            for _ in 0..trials {
+                let obs: Vec<_> = model()
+                    .iter()
+                    .enumerate()
+                    .map(|(i, m)| {
+                        (Some(i) != occluded)
+                            .then(|| q * m + t + Vector3::from_fn(|_, _| noise.sample(&mut rng)))
+                    })
+                    .collect();
+                let pose = fit_rigid_body(&model(), &obs).unwrap();
+                let cov = pose.unit_covariance * (sigma * sigma);
+                let e = fit_error(&pose, &q, &t);
+                nees += (e.transpose() * cov.try_inverse().unwrap() * e)[(0, 0)];
+                second_moment += e * e.transpose();
+                reported = cov;
+            }
+            // χ²(6) has variance 12: the mean of 4000 is within ±0.17 of 6 at 3σ.
+            let mean = nees / trials as f64;
+            assert!((mean - 6.0).abs() < 0.17, "{occluded:?}: mean NEES {mean}");
+            let measured = second_moment / trials as f64;
+            for i in 0..6 {
+                let ratio = measured[(i, i)] / reported[(i, i)];
+                assert!(
+                    (0.9..1.1).contains(&ratio),
+                    "{occluded:?}: variance {i}: {ratio}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn an_occluded_marker_makes_the_reported_covariance_larger() {
+        let q = UnitQuaternion::from_euler_angles(0.0, 0.1, 0.0);
+        let t = Vector3::new(0.0, 0.0, 0.3);
+        let mut obs: Vec<_> = model().iter().map(|m| Some(q * m + t)).collect();
+        let all = fit_rigid_body(&model(), &obs).unwrap().unit_covariance;
+        obs[3] = None;
+        let three = fit_rigid_body(&model(), &obs).unwrap().unit_covariance;
+        for i in 0..6 {
+            assert!(
+                three[(i, i)] > all[(i, i)],
+                "element {i}: {} vs {}",
+                three[(i, i)],
+                all[(i, i)]
+            );
+        }
     }
 
     #[test]

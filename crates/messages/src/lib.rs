@@ -74,7 +74,7 @@ pub mod mocap_flags {
 /// One motion-capture body pose, already mapped from the camera frame into the world frame.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("quadstate.MocapSample.v1")]
+#[type_name("quadstate.MocapSample.v2")]
 pub struct MocapSample {
     pub header: Header,
     /// Frame number of the camera system.
@@ -89,6 +89,10 @@ pub struct MocapSample {
     pub markers_used: u32,
     /// Bits of [`mocap_flags`].
     pub flags: u32,
+    /// Covariance of the pose's error, from the fit's marker geometry and the configured
+    /// marker noise: rows and columns 0–2 the attitude error in the body frame (rad,
+    /// `q_true = q ⊗ exp(δθ)`), 3–5 the position in the world frame (m). All zero: not given.
+    pub pose_covariance: [[f64; 6]; 6],
 }
 
 /// Leg pair index: 0 = back, 1 = front.
@@ -367,7 +371,7 @@ pub struct SimTruth {
 // Pin every layout: a change here means a new `.vN` in the type name.
 const _: () = assert!(core::mem::size_of::<Header>() == 24);
 const _: () = assert!(core::mem::size_of::<ImuSample>() == 24 + 48 + 8 + 8);
-const _: () = assert!(core::mem::size_of::<MocapSample>() == 24 + 8 + 24 + 32 + 8 + 8);
+const _: () = assert!(core::mem::size_of::<MocapSample>() == 24 + 8 + 24 + 32 + 8 + 8 + 288);
 const _: () = assert!(core::mem::size_of::<LegState>() == 24 + 5 * 16 + 8);
 const _: () = assert!(core::mem::size_of::<LegCommand>() == 24 + 8 + 3 * 16 + 8);
 const _: () = assert!(core::mem::size_of::<StateEstimate>() == 24 + 32 + 5 * 24 + 120 + 24 + 16);

@@ -25,7 +25,7 @@ use nalgebra::Vector3;
 use quadstate_bus::{topics, Bus, Listen, Sub};
 use quadstate_config::Config;
 use quadstate_ekf::planar::{PlanarEkf, PlanarLeg, PlanarParams};
-use quadstate_ekf::{align_from_accel, Eskf, NominalState, StanceLeg, UpdateError, Vec15};
+use quadstate_ekf::{align_from_accel, Eskf, Mat6, NominalState, StanceLeg, UpdateError, Vec15};
 use quadstate_messages::{
     estimate_flags as ef, health_flags, reject_reason as reason, Header, Health, ImuSample,
     LegState, MocapSample, Rejections, Role, StateEstimate,
@@ -100,6 +100,11 @@ pub struct Estimator {
 
 /// The planar model started from a (valid) 3D estimate: its sagittal pose and rates, with
 /// the start's uncertainty (3 mm / 3 mrad, 0.05 m/s / 0.05 rad/s).
+/// The covariance a motion-capture sample carries, as the filter takes it.
+pub fn mocap_covariance(m: &MocapSample) -> Mat6 {
+    Mat6::from_fn(|i, j| m.pose_covariance[i][j])
+}
+
 fn planar_from_estimate(params: PlanarParams, e: &StateEstimate) -> PlanarEkf {
     use quadstate_ekf::planar::Vec6;
     let q = from_wxyz(e.world_from_body);
@@ -368,6 +373,7 @@ impl Estimator {
     ) -> (Result<f64, UpdateError>, Result<f64, UpdateError>) {
         let q_m = from_wxyz(m.world_from_body);
         let p_m = Vector3::from(m.pos_world_m);
+        let cov = mocap_covariance(m);
         let Some(idx) = self
             .history
             .iter()
@@ -380,7 +386,7 @@ impl Estimator {
                     Err(UpdateError::NotApplicable),
                 );
             };
-            return (f.update_mocap_attitude(&q_m), f.update_mocap_position(&p_m));
+            return f.update_mocap_pose(&p_m, &q_m, &cov);
         };
         let cfg = &self.cfg;
         let mut iter = self.history.iter_mut().skip(idx);
@@ -391,8 +397,10 @@ impl Estimator {
             );
         };
         let mut f = first.after.clone();
-        let att = f.update_mocap_attitude(&q_m);
-        let pos = f.update_mocap_position(&p_m);
+        // The frame falls between two cycles: moved back to this one's time.
+        let dt_s = m.header.stamp_ns.saturating_sub(first.stamp_ns) as f64 * 1e-9;
+        let (p_c, q_c) = f.pose_at_state_time(&p_m, &q_m, dt_s);
+        let (att, pos) = f.update_mocap_pose(&p_c, &q_c, &cov);
         first.after = f.clone();
         for c in iter {
             cycle(&mut f, cfg, &c.imu, c.dt_s, c.legs.as_ref(), c.updates);

@@ -50,7 +50,9 @@ pub fn sample_from_pose(
     pose: &quadstate_markers::Pose,
     capture_ns: u64,
     frame: u64,
+    marker_sigma_m: f64,
 ) -> MocapSample {
+    let cov = pose.unit_covariance * (marker_sigma_m * marker_sigma_m);
     MocapSample {
         header: Header {
             stamp_ns: capture_ns,
@@ -62,6 +64,7 @@ pub fn sample_from_pose(
         fit_rms_m: pose.rms_residual_m,
         markers_used: pose.markers_used as u32,
         flags: mocap_flags::FULL_POSE,
+        pose_covariance: core::array::from_fn(|i| core::array::from_fn(|j| cov[(i, j)])),
     }
 }
 
@@ -150,6 +153,7 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                                     &pose,
                                     now.saturating_sub(latency_ns),
                                     p.frame,
+                                    config.mocap.marker_sigma_m,
                                 );
                                 if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
                                     h.published += 1;
@@ -232,7 +236,7 @@ fn run_replay(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Resul
             };
             match solve_frame(&calib, &model_body, &frame, config.mocap.max_fit_rms_m) {
                 Ok(pose) => {
-                    let s = sample_from_pose(&pose, stamp, f.frame);
+                    let s = sample_from_pose(&pose, stamp, f.frame, config.mocap.marker_sigma_m);
                     if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
                         h.published += 1;
                     }
@@ -364,7 +368,7 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             };
             match solve_frame(&calib, &model_body, &markers, config.mocap.max_fit_rms_m) {
                 Ok(pose) => {
-                    let s = sample_from_pose(&pose, stamp, frame);
+                    let s = sample_from_pose(&pose, stamp, frame, config.mocap.marker_sigma_m);
                     if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
                         h.published += 1;
                     }

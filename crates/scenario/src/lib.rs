@@ -7,6 +7,7 @@
 //! for the motion-capture latency queue. The gait controller sees the estimate of the
 //! previous step (as the live controller reads the newest estimate on its own tick).
 
+pub mod consistency;
 pub mod log;
 pub mod planar;
 pub mod smooth;
@@ -189,7 +190,12 @@ pub fn run(
                 quadstate_proc_mocap::solve_frame(&calib, &markers, &f, config.mocap.max_fit_rms_m)
             {
                 mocap_seq += 1;
-                let mut m = quadstate_proc_mocap::sample_from_pose(&pose, capture, frame);
+                let mut m = quadstate_proc_mocap::sample_from_pose(
+                    &pose,
+                    capture,
+                    frame,
+                    config.mocap.marker_sigma_m,
+                );
                 m.header.seq = mocap_seq;
                 m.header.sent_ns = t_ns;
                 mocap = Some(m);

@@ -2,19 +2,25 @@
 //! estimator would receive them (by delivery time `sent_ns`), so `quadstate estimate` replays
 //! exactly what the live system sees.
 //!
-//! Format (version 1): line 1 `# quadstate log v1 <scenario> seed <n>`, then one record per
+//! Format (version 2): line 1 `# quadstate log v2 <scenario> seed <n>`, then one record per
 //! line, first field the record type:
 //! - `imu,sent_ns,stamp_ns,seq,gx,gy,gz,ax,ay,az,flags`
-//! - `mocap,sent_ns,stamp_ns,seq,frame,px,py,pz,qw,qx,qy,qz`
+//! - `mocap,sent_ns,stamp_ns,seq,frame,px,py,pz,qw,qx,qy,qz,c00,c01,…,c05,c11,…,c55`: the
+//!   pose covariance's upper triangle by rows (21 values; see `MocapSample::pose_covariance`)
 //! - `legs,sent_ns,stamp_ns,seq,angle0,angle1,rate0,rate1,len0,len1,lenrate0,lenrate1,contact0,contact1`
 //! - `truth,stamp_ns,qw,qx,qy,qz,px,py,pz,vx,vy,vz,fallen`
+//!
+//! Version 1 had no motion-capture covariance; such a log is refused (re-record it), since
+//! the estimator would weigh its frames wrongly.
 
 use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use quadstate_messages::{Header, ImuSample, LegState, MocapSample, SimTruth};
 
-pub const HEADER_PREFIX: &str = "# quadstate log v1";
+pub const HEADER_PREFIX: &str = "# quadstate log v2";
+/// Any version's first line starts with this.
+const ANY_VERSION_PREFIX: &str = "# quadstate log v";
 
 /// One record of a log.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -61,21 +67,29 @@ impl<W: Write> LogWriter<W> {
                 s.accel_mps2[2],
                 s.flags
             ),
-            Record::Mocap(m) => writeln!(
-                self.out,
-                "mocap,{},{},{},{},{},{},{},{},{},{},{}",
-                m.header.sent_ns,
-                m.header.stamp_ns,
-                m.header.seq,
-                m.frame,
-                m.pos_world_m[0],
-                m.pos_world_m[1],
-                m.pos_world_m[2],
-                m.world_from_body[0],
-                m.world_from_body[1],
-                m.world_from_body[2],
-                m.world_from_body[3]
-            ),
+            Record::Mocap(m) => {
+                write!(
+                    self.out,
+                    "mocap,{},{},{},{},{},{},{},{},{},{},{}",
+                    m.header.sent_ns,
+                    m.header.stamp_ns,
+                    m.header.seq,
+                    m.frame,
+                    m.pos_world_m[0],
+                    m.pos_world_m[1],
+                    m.pos_world_m[2],
+                    m.world_from_body[0],
+                    m.world_from_body[1],
+                    m.world_from_body[2],
+                    m.world_from_body[3]
+                )?;
+                for i in 0..6 {
+                    for j in i..6 {
+                        write!(self.out, ",{}", m.pose_covariance[i][j])?;
+                    }
+                }
+                writeln!(self.out)
+            }
             Record::Legs(l) => writeln!(
                 self.out,
                 "legs,{},{},{},{},{},{},{},{},{},{},{},{},{}",
@@ -123,7 +137,7 @@ pub fn is_log(path: &Path) -> bool {
         .ok()
         .and_then(|f| BufReader::new(f).lines().next())
         .and_then(Result::ok)
-        .is_some_and(|l| l.starts_with(HEADER_PREFIX))
+        .is_some_and(|l| l.starts_with(ANY_VERSION_PREFIX))
 }
 
 /// Reads a whole log.
@@ -140,17 +154,23 @@ pub fn read(path: &Path) -> Result<Vec<Record>, LogError> {
         let line = line.map_err(|e| err(n, format!("cannot read: {e}")))?;
         if n == 1 {
             if !line.starts_with(HEADER_PREFIX) {
-                return Err(err(
-                    1,
-                    format!("not a quadstate log (expected {HEADER_PREFIX:?})"),
-                ));
+                let problem = if line.starts_with(ANY_VERSION_PREFIX) {
+                    format!(
+                        "log format {:?} is not {HEADER_PREFIX:?} (version 1 has no motion-capture \
+                         covariance): re-record it with `quadstate sim`",
+                        line.split_whitespace().nth(3).unwrap_or("")
+                    )
+                } else {
+                    format!("not a quadstate log (expected {HEADER_PREFIX:?})")
+                };
+                return Err(err(1, problem));
             }
             continue;
         }
         let fields: Vec<&str> = line.split(',').collect();
         let want = match fields[0] {
             "imu" => 11,
-            "mocap" => 12,
+            "mocap" => 12 + 21,
             "legs" => 14,
             "truth" => 13,
             other => return Err(err(n, format!("unknown record type {other:?}"))),
@@ -203,6 +223,18 @@ pub fn read(path: &Path) -> Result<Vec<Record>, LogError> {
                 frame: u(4)?,
                 pos_world_m: [f(5)?, f(6)?, f(7)?],
                 world_from_body: [f(8)?, f(9)?, f(10)?, f(11)?],
+                pose_covariance: {
+                    let mut c = [[0.0; 6]; 6];
+                    let mut k = 12;
+                    for i in 0..6 {
+                        for j in i..6 {
+                            c[i][j] = f(k)?;
+                            c[j][i] = c[i][j];
+                            k += 1;
+                        }
+                    }
+                    c
+                },
                 ..Default::default()
             }),
             "legs" => Record::Legs(LegState {
@@ -233,4 +265,53 @@ pub fn read(path: &Path) -> Result<Vec<Record>, LogError> {
         records.push(rec);
     }
     Ok(records)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn temp(name: &str) -> PathBuf {
+        std::env::temp_dir().join(format!("quadstate-log-{}-{name}", std::process::id()))
+    }
+
+    #[test]
+    fn a_mocap_record_keeps_its_pose_covariance_through_the_log() {
+        let mut m = MocapSample {
+            frame: 7,
+            pos_world_m: [0.1, -0.2, 0.33],
+            world_from_body: [1.0, 0.0, 0.0, 0.0],
+            ..Default::default()
+        };
+        for i in 0..6 {
+            for j in 0..6 {
+                m.pose_covariance[i][j] =
+                    1e-7 * (1.0 + (i * j) as f64) + if i == j { 1e-6 } else { 0.0 };
+            }
+        }
+        let path = temp("cov");
+        let mut w = LogWriter::new(std::fs::File::create(&path).unwrap(), "bound-60s", 3).unwrap();
+        w.write(&Record::Mocap(m)).unwrap();
+        w.finish().unwrap();
+        let back = read(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        match back.as_slice() {
+            [Record::Mocap(r)] => assert_eq!(r.pose_covariance, m.pose_covariance),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_version_one_log_is_refused_with_a_reason() {
+        let path = temp("v1");
+        std::fs::write(&path, "# quadstate log v1 bound-60s seed 1\n").unwrap();
+        let e = read(&path).unwrap_err();
+        std::fs::remove_file(&path).unwrap();
+        assert_eq!(e.line, 1);
+        assert!(
+            e.problem.contains("v1") && e.problem.contains("re-record"),
+            "{}",
+            e.problem
+        );
+    }
 }

@@ -143,8 +143,18 @@ pub fn rts(records: &[Record], cfg: &EstimatorSection) -> SmoothRun {
                 }
                 while mocap.front().is_some_and(|m| m.header.stamp_ns <= t) {
                     if let Some(m) = mocap.pop_front() {
-                        let _ = f.update_mocap_attitude(&from_wxyz(m.world_from_body));
-                        let _ = f.update_mocap_position(&Vector3::from(m.pos_world_m));
+                        // Taken at or before this step: moved forward to its time.
+                        let dt_s = -(t.saturating_sub(m.header.stamp_ns) as f64 * 1e-9);
+                        let (p_t, q_t) = f.pose_at_state_time(
+                            &Vector3::from(m.pos_world_m),
+                            &from_wxyz(m.world_from_body),
+                            dt_s,
+                        );
+                        let _ = f.update_mocap_pose(
+                            &p_t,
+                            &q_t,
+                            &quadstate_proc_estimator::mocap_covariance(&m),
+                        );
                     }
                 }
                 steps.push(StepStore {

@@ -1,0 +1,128 @@
+//! Monte-Carlo consistency of the estimator on the simulator.
+//!
+//! Contract: [`measure`] runs `seeds` runs of `bound-60s` (motion capture on), each
+//! `seconds` long, and after the first `skip_s` compares the filter's error against the truth
+//! with its own covariance: the NEES (normalised estimation error squared) of the attitude
+//! (3 dof, the error in the body frame as the filter defines it), the position (3) and both
+//! together (6, with their cross-covariance). Per time step the NEES is averaged over the
+//! runs; for a consistent filter that average of M runs is χ²(n·M)/M-distributed, so it lies
+//! inside that distribution's two-sided 95 % band on ≈95 % of the steps, and its mean over
+//! the steps (the ANEES) lies well inside the band.
+
+use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
+use quadstate_config::Config;
+use quadstate_sim::rotation::from_wxyz;
+
+use crate::{run, Scenario};
+
+/// One group of error states (attitude, position, or both).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Group {
+    /// Degrees of freedom.
+    pub dof: usize,
+    /// Mean over the judged steps of the runs' mean NEES.
+    pub anees: f64,
+    /// The two-sided 95 % band of χ²(dof·M)/M.
+    pub band: (f64, f64),
+    /// Share of the judged steps whose runs' mean NEES is inside the band.
+    pub share_inside: f64,
+}
+
+impl Group {
+    pub fn anees_inside(&self) -> bool {
+        (self.band.0..=self.band.1).contains(&self.anees)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Consistency {
+    pub runs: usize,
+    pub judged_steps: usize,
+    pub attitude: Group,
+    pub position: Group,
+    pub pose: Group,
+}
+
+/// The p-quantile of χ²(k) (Wilson–Hilferty: within 0.2 % of the exact value for k ≥ 24).
+pub fn chi2_quantile(k: f64, z_p: f64) -> f64 {
+    let c = 2.0 / (9.0 * k);
+    k * (1.0 - c + z_p * c.sqrt()).powi(3)
+}
+
+/// The standard normal's 97.5 % quantile.
+const Z_975: f64 = 1.959_964;
+
+/// Runs the Monte-Carlo (see the module doc). Seeds 1..=`seeds`.
+pub fn measure(base: &Config, seeds: u64, seconds: f64, skip_s: f64) -> Consistency {
+    let steps = (seconds * 1000.0).round() as usize;
+    let skip = (skip_s * 1000.0).round() as usize;
+    // Per step: sums over the runs of the three NEES, and how many runs had a filter.
+    let mut sums = vec![[0.0f64; 3]; steps];
+    let mut count = vec![0u64; steps];
+    for seed in 1..=seeds {
+        let mut c = Scenario::Bound60s.configure(base);
+        c.scenario.seed = seed;
+        let mut k = 0usize;
+        run(Scenario::Bound60s, &c, seconds, |s| {
+            if let (Some(f), Some(slot)) = (s.filter, sums.get_mut(k)) {
+                let q_true = from_wxyz(s.truth.world_from_body);
+                let dtheta = (f.x.world_from_body.inverse() * q_true).scaled_axis();
+                let dp = Vector3::from(s.truth.pos_world_m) - f.x.pos_world_m;
+                let e = Vector6::new(dtheta.x, dtheta.y, dtheta.z, dp.x, dp.y, dp.z);
+                let p6: Matrix6<f64> = f.p.fixed_view::<6, 6>(0, 0).into_owned();
+                let pa: Matrix3<f64> = f.p.fixed_view::<3, 3>(0, 0).into_owned();
+                let pp: Matrix3<f64> = f.p.fixed_view::<3, 3>(3, 3).into_owned();
+                if let (Some(ia), Some(ip), Some(i6)) = (
+                    pa.try_inverse(),
+                    pp.try_inverse(),
+                    p6.cholesky().map(|c| c.inverse()),
+                ) {
+                    slot[0] += (dtheta.transpose() * ia * dtheta)[(0, 0)];
+                    slot[1] += (dp.transpose() * ip * dp)[(0, 0)];
+                    slot[2] += (e.transpose() * i6 * e)[(0, 0)];
+                    count[k] += 1;
+                }
+            }
+            k += 1;
+        });
+    }
+    let m = seeds as f64;
+    let judged: Vec<usize> = (skip..steps).filter(|&k| count[k] == seeds).collect();
+    let group = |i: usize, dof: usize| {
+        let n = (dof as f64) * m;
+        let band = (chi2_quantile(n, -Z_975) / m, chi2_quantile(n, Z_975) / m);
+        let means: Vec<f64> = judged.iter().map(|&k| sums[k][i] / m).collect();
+        let len = means.len().max(1) as f64;
+        Group {
+            dof,
+            anees: means.iter().sum::<f64>() / len,
+            band,
+            share_inside: means
+                .iter()
+                .filter(|v| (band.0..=band.1).contains(*v))
+                .count() as f64
+                / len,
+        }
+    };
+    Consistency {
+        runs: seeds as usize,
+        judged_steps: judged.len(),
+        attitude: group(0, 3),
+        position: group(1, 3),
+        pose: group(2, 6),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_chi_square_quantiles_match_the_tables() {
+        // χ²(48): 30.755 and 69.023; χ²(96): 70.783 and 125.000 (tables).
+        assert!((chi2_quantile(48.0, -Z_975) - 30.755).abs() < 0.05);
+        assert!((chi2_quantile(48.0, Z_975) - 69.023).abs() < 0.05);
+        assert!((chi2_quantile(96.0, -Z_975) - 70.783).abs() < 0.05);
+        assert!((chi2_quantile(96.0, Z_975) - 125.000).abs() < 0.05);
+    }
+}
