@@ -3,8 +3,9 @@
 //! frames at `mocap.rate_hz` from the camera model (markers in the camera frame, noise,
 //! occlusion, drops), holds each for the configured latency, then runs the real pipeline —
 //! camera-to-world calibration, least-squares rigid-body fit — and publishes `mocap` stamped
-//! at the capture time. Fits with too few markers or a residual above `mocap.max_fit_rms_m`
-//! are rejected and counted in `health/mocap`.
+//! at the capture time, with the fit's pose covariance (its marker geometry ×
+//! `mocap.marker_sigma_m`²). Fits with too few markers or a residual above
+//! `mocap.max_fit_rms_m` are rejected and counted in `health/mocap`.
 
 use core::time::Duration;
 use std::collections::VecDeque;
