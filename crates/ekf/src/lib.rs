@@ -7,7 +7,9 @@
 //!   frame, gyro bias and accelerometer bias in the body frame (the IMU is at the CoM, its
 //!   axes the body's). Error state (15): attitude error in the body frame
 //!   (`q_true = q ⊗ exp(δθ)`), δp, δv, δb_g, δb_a.
-//! - Prediction from each IMU sample; updates: motion-capture pose, stance-leg kinematics
+//! - Prediction from each IMU sample (a sample is an interval mean or an instant value:
+//!   [`ImuSampling`]); updates: motion-capture pose (one 6-D update with the sample's own
+//!   covariance, attitude and position gated apart), stance-leg kinematics
 //!   (the stance foot is on the ground and does not move), gravity direction from the
 //!   accelerometer weighted by how far the body is from quasi-static.
 //! - Numerical health: Joseph-form update, symmetrised covariance, variance floors and
