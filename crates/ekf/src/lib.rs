@@ -383,17 +383,18 @@ impl Eskf {
         s: &SMatrix<f64, M, M>,
         gate: f64,
     ) -> Result<f64, UpdateError> {
-        let s_inv = s.try_inverse().ok_or(UpdateError::Singular)?;
-        let nis = (r.transpose() * s_inv * r)[(0, 0)];
-        if !nis.is_finite() {
-            return Err(UpdateError::Singular);
+        match gate_nis(r, s, gate) {
+            Ok((nis, s_inv)) => {
+                self.apply_update(r, g, s, &s_inv);
+                Ok(nis)
+            }
+            Err(e) => {
+                if matches!(e, UpdateError::Gated { .. }) {
+                    self.rejected += 1;
+                }
+                Err(e)
+            }
         }
-        if nis > gate {
-            self.rejected += 1;
-            return Err(UpdateError::Gated { nis });
-        }
-        self.apply_update(r, g, s, &s_inv);
-        Ok(nis)
     }
 
     /// Gain, Joseph-form covariance and injection of an accepted measurement.
@@ -487,7 +488,7 @@ impl Eskf {
         let marginal = |start: usize| {
             let sb: Matrix3<f64> = s.fixed_view::<3, 3>(start, start).into_owned();
             let rb: Vector3<f64> = r.fixed_rows::<3>(start).into_owned();
-            gate_nis(&rb, &sb, gate)
+            gate_nis(&rb, &sb, gate).map(|(nis, _)| nis)
         };
         let (att_nis, pos_nis) = (marginal(TH), marginal(POS));
         for v in [&att_nis, &pos_nis] {
@@ -707,8 +708,12 @@ impl Eskf {
     }
 }
 
-/// The NIS of residual `r` with innovation covariance `s`, or why it fails the gate.
-fn gate_nis(r: &Vector3<f64>, s: &Matrix3<f64>, gate: f64) -> Result<f64, UpdateError> {
+/// The NIS of residual `r` with innovation covariance `s` and S⁻¹, or why it fails the gate.
+fn gate_nis<const M: usize>(
+    r: &SVector<f64, M>,
+    s: &SMatrix<f64, M, M>,
+    gate: f64,
+) -> Result<(f64, SMatrix<f64, M, M>), UpdateError> {
     let s_inv = s.try_inverse().ok_or(UpdateError::Singular)?;
     let nis = (r.transpose() * s_inv * r)[(0, 0)];
     if !nis.is_finite() {
@@ -716,7 +721,7 @@ fn gate_nis(r: &Vector3<f64>, s: &Matrix3<f64>, gate: f64) -> Result<f64, Update
     } else if nis > gate {
         Err(UpdateError::Gated { nis })
     } else {
-        Ok(nis)
+        Ok((nis, s_inv))
     }
 }
 
