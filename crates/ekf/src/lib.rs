@@ -485,18 +485,19 @@ impl Eskf {
         let g: SMatrix<f64, 15, 6> = self.p.fixed_columns::<6>(TH).into_owned();
         let s = g.fixed_rows::<6>(TH).into_owned() + rn;
         let gate = self.params.gate_chi2_3;
+        // Each half's gate on its marginal; its S⁻¹ is kept for a half fused alone.
         let marginal = |start: usize| {
             let sb: Matrix3<f64> = s.fixed_view::<3, 3>(start, start).into_owned();
             let rb: Vector3<f64> = r.fixed_rows::<3>(start).into_owned();
-            gate_nis(&rb, &sb, gate).map(|(nis, _)| nis)
+            gate_nis(&rb, &sb, gate)
         };
-        let (att_nis, pos_nis) = (marginal(TH), marginal(POS));
-        for v in [&att_nis, &pos_nis] {
+        let (att, pos) = (marginal(TH), marginal(POS));
+        for v in [&att, &pos] {
             if matches!(v, Err(UpdateError::Gated { .. })) {
                 self.rejected += 1;
             }
         }
-        let applied = match (&att_nis, &pos_nis) {
+        let applied = match (&att, &pos) {
             (Ok(_), Ok(_)) => match s.cholesky() {
                 Some(c) => {
                     self.apply_update(&r, &g, &s, &c.inverse());
@@ -504,21 +505,17 @@ impl Eskf {
                 }
                 None => Err(UpdateError::Singular),
             },
-            (Ok(_), Err(_)) | (Err(_), Ok(_)) => {
-                let start = if att_nis.is_ok() { TH } else { POS };
+            (Ok((_, s_inv)), Err(_)) | (Err(_), Ok((_, s_inv))) => {
+                let start = if att.is_ok() { TH } else { POS };
                 let g3: SMatrix<f64, 15, 3> = g.fixed_columns::<3>(start).into_owned();
                 let s3: Matrix3<f64> = s.fixed_view::<3, 3>(start, start).into_owned();
                 let r3: Vector3<f64> = r.fixed_rows::<3>(start).into_owned();
-                match s3.try_inverse() {
-                    Some(s_inv) => {
-                        self.apply_update(&r3, &g3, &s3, &s_inv);
-                        Ok(())
-                    }
-                    None => Err(UpdateError::Singular),
-                }
+                self.apply_update(&r3, &g3, &s3, s_inv);
+                Ok(())
             }
             (Err(_), Err(_)) => Ok(()),
         };
+        let (att_nis, pos_nis) = (att.map(|(n, _)| n), pos.map(|(n, _)| n));
         match applied {
             Ok(()) => (att_nis, pos_nis),
             Err(e) => (Err(e), Err(e)),

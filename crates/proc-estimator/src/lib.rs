@@ -98,13 +98,13 @@ pub struct Estimator {
     cycles: u64,
 }
 
-/// The planar model started from a (valid) 3D estimate: its sagittal pose and rates, with
-/// the start's uncertainty (3 mm / 3 mrad, 0.05 m/s / 0.05 rad/s).
 /// The covariance a motion-capture sample carries, as the filter takes it.
 pub fn mocap_covariance(m: &MocapSample) -> Mat6 {
     Mat6::from_fn(|i, j| m.pose_covariance[i][j])
 }
 
+/// The planar model started from a (valid) 3D estimate: its sagittal pose and rates, with
+/// the start's uncertainty (3 mm / 3 mrad, 0.05 m/s / 0.05 rad/s).
 fn planar_from_estimate(params: PlanarParams, e: &StateEstimate) -> PlanarEkf {
     use quadstate_ekf::planar::Vec6;
     let q = from_wxyz(e.world_from_body);
