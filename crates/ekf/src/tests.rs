@@ -438,3 +438,41 @@ fn a_clipped_accelerometer_axis_makes_the_velocity_along_it_uncertain_and_no_oth
         "{added}\nvs\n{expected}"
     );
 }
+
+/// Both instruction-set variants of the covariance kernels give bit-identical results (no
+/// fused multiply-add is introduced), so a log's estimate does not depend on the CPU.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[test]
+fn the_wide_kernels_give_the_portable_kernels_results_bit_for_bit() {
+    if !simd::wide() {
+        eprintln!("this CPU has no AVX2 + FMA: only the portable kernels run here");
+        return;
+    }
+    let mut seed = 11u64;
+    let mut rnd = || {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+    };
+    for _ in 0..20 {
+        let m = Mat15::from_fn(|_, _| rnd());
+        let p = m * m.transpose();
+        let w = skew(&Vector3::new(rnd(), rnd(), rnd()));
+        let v_th = Matrix3::from_fn(|_, _| rnd());
+        let v_ba = Matrix3::from_fn(|_, _| rnd());
+        let (mut portable, mut wide) = (p, p);
+        propagate_covariance_kernel(&mut portable, &w, &v_th, &v_ba, 0.001);
+        // SAFETY: `simd::wide` returned true above.
+        unsafe { simd::propagate_covariance(&mut wide, &w, &v_th, &v_ba, 0.001) };
+        assert_eq!(portable, wide);
+        let k = SMatrix::<f64, 15, 6>::from_fn(|_, _| rnd());
+        let g = SMatrix::<f64, 15, 6>::from_fn(|_, _| rnd());
+        let s = SMatrix::<f64, 6, 6>::from_fn(|_, _| rnd());
+        let (mut portable, mut wide) = (p, p);
+        joseph_kernel(&mut portable, &k, &g, &s);
+        // SAFETY: as above.
+        unsafe { simd::joseph(&mut wide, &k, &g, &s) };
+        assert_eq!(portable, wide);
+    }
+}
