@@ -193,6 +193,8 @@ pub fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
 pub struct Eskf {
     pub params: FilterParams,
     pub x: NominalState,
+    /// The error-state covariance, exactly symmetric: every method keeps it so (and the
+    /// prediction relies on it), so one set from outside must be too.
     pub p: Mat15,
     /// Last bias-corrected body rate, rad/s (used by the leg update).
     pub last_gyro_body_radps: Vector3<f64>,
@@ -305,7 +307,11 @@ impl Eskf {
             self.p[(BG + i, BG + i)] += qbg;
             self.p[(BA + i, BA + i)] += qba;
         }
-        self.condition();
+        // Only the block (θ, p, v) × (θ, p, v) has two triangles computed apart (they differ
+        // by rounding): the propagation leaves the rest exactly symmetric, and every noise
+        // term off the diagonal lands in this block.
+        mirror_upper_block::<9>(&mut self.p);
+        self.clamp_diagonal();
     }
 
     /// Makes P exactly symmetric and clamps its diagonal into [floor, ceiling].
@@ -779,7 +785,13 @@ fn joseph_kernel<const M: usize>(
 
 /// Copies the upper triangle of `p` onto the lower: exactly symmetric afterwards.
 fn mirror_upper(p: &mut Mat15) {
-    for j in 1..15 {
+    mirror_upper_block::<15>(p);
+}
+
+/// Copies the upper triangle of `p`'s leading N × N block onto its lower triangle.
+#[inline]
+fn mirror_upper_block<const N: usize>(p: &mut Mat15) {
+    for j in 1..N {
         for i in 0..j {
             p[(j, i)] = p[(i, j)];
         }

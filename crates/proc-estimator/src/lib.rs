@@ -396,12 +396,11 @@ impl Estimator {
                 Err(UpdateError::NotApplicable),
             );
         };
-        let mut f = first.after.clone();
         // The frame falls between two cycles: moved back to this one's time.
         let dt_s = m.header.stamp_ns.saturating_sub(first.stamp_ns) as f64 * 1e-9;
-        let (p_c, q_c) = f.pose_at_state_time(&p_m, &q_m, dt_s);
-        let (att, pos) = f.update_mocap_pose(&p_c, &q_c, &cov);
-        first.after = f.clone();
+        let (p_c, q_c) = first.after.pose_at_state_time(&p_m, &q_m, dt_s);
+        let (att, pos) = first.after.update_mocap_pose(&p_c, &q_c, &cov);
+        let mut f = first.after.clone();
         for c in iter {
             cycle(&mut f, cfg, &c.imu, c.dt_s, c.legs.as_ref(), c.updates);
             c.after = f.clone();
