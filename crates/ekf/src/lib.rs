@@ -765,22 +765,43 @@ fn joseph_kernel<const M: usize>(
 ) {
     // W = K S − G: zero for the optimal gain up to rounding, kept so the form holds for any K.
     let w = k * s - g;
-    // Whole columns of fixed length: they vectorise, and measured cheaper than the upper
-    // triangle's ragged columns.
+    // The upper triangle, column j from row 0 down to the diagonal rounded up to whole
+    // 4-row blocks (141 of 225 elements): fixed lengths vectorise, where the triangle's exact
+    // ragged columns measured slower than whole ones. What falls below the diagonal is
+    // overwritten by the mirror.
     let (ks, gs, ws) = (k.as_slice(), g.as_slice(), w.as_slice());
     for (j, col) in p.as_mut_slice().chunks_exact_mut(15).enumerate() {
-        for ((wm, km), gm) in ws
-            .chunks_exact(15)
-            .zip(ks.chunks_exact(15))
-            .zip(gs.chunks_exact(15))
-        {
-            let (kj, gj) = (km[j], gm[j]);
-            for ((c, wi), ki) in col.iter_mut().zip(wm).zip(km) {
-                *c += wi * kj - ki * gj;
-            }
+        match j {
+            0..=3 => joseph_column::<4, M>(col, j, ws, ks, gs),
+            4..=7 => joseph_column::<8, M>(col, j, ws, ks, gs),
+            8..=11 => joseph_column::<12, M>(col, j, ws, ks, gs),
+            _ => joseph_column::<15, M>(col, j, ws, ks, gs),
         }
     }
     mirror_upper(p);
+}
+
+/// Rows 0..N of column j of the Joseph update: P[i, j] += Σ_m W[i, m] K[j, m] − K[i, m] G[j, m]
+/// (the sum in the order m = 0, 1, …), from the column-major slices of W, K and G.
+#[inline(always)]
+fn joseph_column<const N: usize, const M: usize>(
+    col: &mut [f64],
+    j: usize,
+    ws: &[f64],
+    ks: &[f64],
+    gs: &[f64],
+) {
+    let col = &mut col[..N];
+    for ((wm, km), gm) in ws
+        .chunks_exact(15)
+        .zip(ks.chunks_exact(15))
+        .zip(gs.chunks_exact(15))
+    {
+        let (kj, gj) = (km[j], gm[j]);
+        for ((c, wi), ki) in col.iter_mut().zip(&wm[..N]).zip(&km[..N]) {
+            *c += wi * kj - ki * gj;
+        }
+    }
 }
 
 /// Copies the upper triangle of `p` onto the lower: exactly symmetric afterwards.
