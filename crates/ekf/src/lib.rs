@@ -307,10 +307,12 @@ impl Eskf {
             self.p[(BG + i, BG + i)] += qbg;
             self.p[(BA + i, BA + i)] += qba;
         }
-        // Only the block (θ, p, v) × (θ, p, v) has two triangles computed apart (they differ
-        // by rounding): the propagation leaves the rest exactly symmetric, and every noise
-        // term off the diagonal lands in this block.
-        mirror_upper_block::<9>(&mut self.p);
+        // The propagation leaves P exactly symmetric; of the noise terms only the clipped
+        // accelerometer's are off the diagonal (in the block (θ, p, v) × (θ, p, v)), and
+        // their two triangles may differ by rounding.
+        if accel_saturated {
+            mirror_upper_block::<9>(&mut self.p);
+        }
         self.clamp_diagonal();
     }
 
@@ -822,9 +824,9 @@ fn mirror_upper_block<const N: usize>(p: &mut Mat15) {
 /// Φ P Φᵀ for Φ = I + F·dt with the error-state F of this filter:
 /// F[θ,θ] = −[ω]×, F[θ,b_g] = −I, F[p,v] = I, F[v,θ] = `v_th` (−R[a]×), F[v,b_a] = `v_ba` (−R).
 /// Only the blocks F touches are computed: first the rows θ, p, v of A = Φ P (column by
-/// column), then the block (θ, p, v) × (θ, p, v) of A Φᵀ (row by row); the bias rows of
-/// those columns are the transpose of the bias columns just computed, everything else is
-/// copied.
+/// column), then the upper 3×3 blocks of (θ, p, v) × (θ, p, v) of A Φᵀ (row by row); the
+/// rest of that block and the bias rows of its columns are mirrored (the result is exactly
+/// symmetric for a symmetric P), everything else is copied.
 /// In place: each column (then row) is read before it is written, so no copy is made.
 pub fn propagate_covariance(
     p: &mut Mat15,
@@ -875,17 +877,23 @@ fn propagate_covariance_kernel(
     }
     let out = a;
     // Rows θ, p, v only: the bias rows of columns θ, p, v are the bias columns of rows θ, p,
-    // v (P' symmetric, and Φ leaves the bias rows alone), copied after.
+    // v (P' symmetric, and Φ leaves the bias rows alone), copied after; and of the block
+    // (θ, p, v) × (θ, p, v) its upper part by 3×3 blocks, the rest mirrored.
     for r in 0..9 {
         let at = [out[(r, TH)], out[(r, TH + 1)], out[(r, TH + 2)]];
         let av = [out[(r, VEL)], out[(r, VEL + 1)], out[(r, VEL + 2)]];
         let abg = [out[(r, BG)], out[(r, BG + 1)], out[(r, BG + 2)]];
         let aba = [out[(r, BA)], out[(r, BA + 1)], out[(r, BA + 2)]];
+        let block_row = r / 3;
         for j in 0..3 {
-            // (A Φᵀ)[r, θ_j] = a_θ[j] − Σ_i a_θ[i]·(ω×)[j,i]·dt − a_bg[j]·dt
-            let wa = ws[(j, 0)] * at[0] + ws[(j, 1)] * at[1] + ws[(j, 2)] * at[2];
-            out[(r, TH + j)] = at[j] - wa - dt * abg[j];
-            out[(r, POS + j)] += dt * av[j];
+            if block_row == 0 {
+                // (A Φᵀ)[r, θ_j] = a_θ[j] − Σ_i a_θ[i]·(ω×)[j,i]·dt − a_bg[j]·dt
+                let wa = ws[(j, 0)] * at[0] + ws[(j, 1)] * at[1] + ws[(j, 2)] * at[2];
+                out[(r, TH + j)] = at[j] - wa - dt * abg[j];
+            }
+            if block_row <= 1 {
+                out[(r, POS + j)] += dt * av[j];
+            }
             out[(r, VEL + j)] = av[j]
                 + vt[(j, 0)] * at[0]
                 + vt[(j, 1)] * at[1]
@@ -895,6 +903,7 @@ fn propagate_covariance_kernel(
                 + vb[(j, 2)] * aba[2];
         }
     }
+    mirror_upper_block::<9>(out);
     for r in BG..15 {
         for c in 0..9 {
             out[(r, c)] = out[(c, r)];
