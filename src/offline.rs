@@ -164,9 +164,10 @@ pub fn estimate(
             return exit_code::CONFIG;
         }
     };
-    let options = broad::OrientationOptions {
-        magnetometer_heading_sigma_rad: mag.then_some(broad::MAGNETOMETER_HEADING_SIGMA_RAD),
-        ..broad::OrientationOptions::default()
+    let options = if mag {
+        broad::OrientationOptions::nine_d()
+    } else {
+        broad::OrientationOptions::default()
     };
     let started = std::time::Instant::now();
     let est = broad::estimate(&trial, &options);

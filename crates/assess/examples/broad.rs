@@ -1,6 +1,6 @@
 //! The 6D orientation estimate on the four BROAD trials with the default options.
-//! (`BA=`, `ZV=`, `ZVN=`, `RS=`, `GN=`, `BW=`, `GW=`, `RG=`, `RA=`, `RT=`, `AN=` override options for
-//! exploration.) Diagnostics that change the data, not the filter: `GSX=`/`GSY=`/`GSZ=` scale
+//! (`BA=`, `ZV=`, `ZVN=`, `RS=`, `GN=`, `BW=`, `GW=`, `RG=`, `RA=`, `RT=`, `AN=`, `SCALE=` (the
+//! gyro scale prior σ; 0 = off) override options for exploration.) Diagnostics that change the data, not the filter: `GSX=`/`GSY=`/`GSZ=` scale
 //! a gyro axis by (1 + value), `LAG=n` delays the IMU by n samples against the reference.
 //! `INC=1` prints the mean inclination instead of the mean total RMSE.
 fn main() {
@@ -36,6 +36,7 @@ fn main() {
     }
     if let Some(v) = env("MAG") {
         o.magnetometer_heading_sigma_rad = Some(v);
+        o.gyro_scale_sigma = quadstate_assess::broad::OrientationOptions::nine_d().gyro_scale_sigma;
     }
     if let Some(v) = env("RG") {
         o.rest_gyro_radps = v;
@@ -48,6 +49,9 @@ fn main() {
     }
     if let Some(v) = env("AN") {
         o.filter.accel_noise_mps2_rthz = v;
+    }
+    if let Some(v) = env("SCALE") {
+        o.gyro_scale_sigma = (v > 0.0).then_some(v);
     }
     if let Some(v) = env("GATE1") {
         o.filter.gate_chi2_1 = v;

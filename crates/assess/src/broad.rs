@@ -252,6 +252,9 @@ pub struct OrientationOptions {
     pub init_max_s: f64,
     /// 9D: heading from the magnetometer with this noise (1σ, rad); `None` = 6D.
     pub magnetometer_heading_sigma_rad: Option<f64>,
+    /// Gyro scale factors estimated beside the filter, with this prior 1σ per axis
+    /// (fraction); `None` = not estimated. See [`GyroScale`].
+    pub gyro_scale_sigma: Option<f64>,
 }
 
 impl Default for OrientationOptions {
@@ -274,7 +277,99 @@ impl Default for OrientationOptions {
             accel_bias_sigma_mps2: 0.01,
             init_max_s: 1.0,
             magnetometer_heading_sigma_rad: None,
+            // 0.5 %: a MEMS gyro's scale-factor error after calibration, as a prior.
+            gyro_scale_sigma: Some(0.005),
         }
+    }
+}
+
+impl OrientationOptions {
+    /// The 9D settings: heading from the magnetometer (`MAGNETOMETER_HEADING_SIGMA_RAD`), and
+    /// no gyro scale stage: with it the four trials' inclination improves (mean 0.512° →
+    /// 0.448°) but trial 04's heading doubles (1.16° → 2.31°), and heading is what 9D is for.
+    pub fn nine_d() -> Self {
+        Self {
+            magnetometer_heading_sigma_rad: Some(MAGNETOMETER_HEADING_SIGMA_RAD),
+            gyro_scale_sigma: None,
+            ..Self::default()
+        }
+    }
+}
+
+/// Gyro scale factors s (ω_measured ≈ (1 + s)·ω + b), estimated beside the 15-state filter
+/// as the second stage of a two-stage filter (Friedland's separate-bias form): the filter
+/// runs on the rates corrected by the current ŝ; `sens` is the sensitivity of its error
+/// state to the remaining scale error (propagated with the filter's Φ, driven by the rate,
+/// and passed through (I − KH) at each update); each update's innovation, which the filter
+/// takes as its own, also updates ŝ through H·sens, and the state moves by sens·Δŝ. For a
+/// constant s this is the augmented 18-state filter split in two, so the filter's own states
+/// and code stay as they are.
+#[derive(Debug, Clone)]
+struct GyroScale {
+    scale: Vector3<f64>,
+    cov: nalgebra::Matrix3<f64>,
+    sens: nalgebra::SMatrix<f64, 15, 3>,
+}
+
+impl GyroScale {
+    fn new(sigma: f64) -> Self {
+        Self {
+            scale: Vector3::zeros(),
+            cov: nalgebra::Matrix3::identity() * (sigma * sigma),
+            sens: nalgebra::SMatrix::zeros(),
+        }
+    }
+
+    /// The measured rate with the estimated scale taken out.
+    fn corrected(&self, gyro_radps: &Vector3<f64>) -> Vector3<f64> {
+        gyro_radps - gyro_radps.component_mul(&self.scale)
+    }
+
+    /// The sensitivity through one prediction with transition `phi` and measured rate.
+    fn predict(&mut self, phi: &quadstate_ekf::Mat15, gyro_radps: &Vector3<f64>, dt_s: f64) {
+        self.sens = phi * self.sens;
+        // δθ̇ = … − diag(ω_m)·δs: the scale error enters the attitude as the bias does, ×ω.
+        for i in 0..3 {
+            self.sens[(i, i)] -= gyro_radps[i] * dt_s;
+        }
+    }
+
+    /// The sensitivity through an update the filter applied (Jacobian `h`, noise `rn`, its
+    /// covariance before the update `p`) whose innovation is not used for the scale.
+    fn pass<const M: usize>(
+        &mut self,
+        p: &quadstate_ekf::Mat15,
+        h: &nalgebra::SMatrix<f64, M, 15>,
+        rn: &nalgebra::SMatrix<f64, M, M>,
+    ) {
+        let g = p * h.transpose();
+        if let Some(s_inv) = (h * g + rn).try_inverse() {
+            self.sens -= g * s_inv * (h * self.sens);
+        }
+    }
+
+    /// One update the filter applied: its residual `r`, Jacobian `h`, noise `rn` and its
+    /// covariance before the update `p`. Returns the state correction sens·Δŝ.
+    fn update<const M: usize>(
+        &mut self,
+        p: &quadstate_ekf::Mat15,
+        r: &nalgebra::SVector<f64, M>,
+        h: &nalgebra::SMatrix<f64, M, 15>,
+        rn: &nalgebra::SMatrix<f64, M, M>,
+    ) -> Option<quadstate_ekf::Vec15> {
+        let g = p * h.transpose();
+        let s = h * g + rn;
+        let k = g * s.try_inverse()?;
+        let hs = h * self.sens;
+        self.sens -= k * hs;
+        let ss = hs * self.cov * hs.transpose() + s;
+        let ks = self.cov * hs.transpose() * ss.try_inverse()?;
+        let ds = ks * r;
+        let ikh = nalgebra::Matrix3::identity() - ks * hs;
+        self.cov = ikh * self.cov * ikh.transpose() + ks * s * ks.transpose();
+        self.cov = (self.cov + self.cov.transpose()) * 0.5;
+        self.scale += ds;
+        Some(self.sens * ds)
     }
 }
 
@@ -285,7 +380,7 @@ impl Default for OrientationOptions {
 /// the initial tilt and gyro bias; heading starts at zero (inclination does not depend on it).
 pub fn estimate(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64>> {
     let mut out = Vec::with_capacity(trial.len());
-    run_filter(trial, o, |_, f| out.push(f.x.world_from_body));
+    run_filter(trial, o, None, |_, f| out.push(f.x.world_from_body));
     out
 }
 
@@ -302,8 +397,15 @@ struct Step {
 /// its priors and posteriors (`quadstate_ekf::smoothing`). Memory ≈ 3.7 KB per sample.
 pub fn smooth(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64>> {
     use quadstate_ekf::smoothing::{backward_step, transition};
+    // With the scale estimated, a first pass gives its value at the end of the recording, and
+    // the smoothed pass runs on the rates corrected by it: the smoother then works on the
+    // 15-state filter it is exact for.
+    let scale = o
+        .gyro_scale_sigma
+        .and_then(|_| run_filter(trial, o, None, |_, _| {}));
     let mut steps: Vec<Step> = Vec::with_capacity(trial.len());
-    run_filter(trial, o, |prior, f| {
+    let scale = scale.unwrap_or_else(Vector3::zeros);
+    run_filter(trial, o, Some(scale), |prior, f| {
         let (x_prior, p_prior) = prior.unwrap_or((f.x, f.p));
         steps.push(Step {
             x_prior,
@@ -316,7 +418,8 @@ pub fn smooth(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64>>
     let mut smoothed: Vec<quadstate_ekf::NominalState> = steps.iter().map(|s| s.x_post).collect();
     for k in (0..n.saturating_sub(1)).rev() {
         let (post, next) = (&steps[k], &steps[k + 1]);
-        let w = trial.gyro_radps[k + 1] - post.x_post.gyro_bias_radps;
+        let gyro = trial.gyro_radps[k + 1];
+        let w = gyro - gyro.component_mul(&scale) - post.x_post.gyro_bias_radps;
         let a = trial.accel_mps2[k + 1] - post.x_post.accel_bias_mps2;
         let r = post
             .x_post
@@ -344,11 +447,12 @@ pub fn smooth(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64>>
 fn run_filter(
     trial: &Trial,
     o: &OrientationOptions,
+    fixed_gyro_scale: Option<Vector3<f64>>,
     mut each: impl FnMut(
         Option<(quadstate_ekf::NominalState, quadstate_ekf::Mat15)>,
         &quadstate_ekf::Eskf,
     ),
-) {
+) -> Option<Vector3<f64>> {
     use quadstate_ekf::{align_from_accel, Eskf, NominalState, Vec15, GRAVITY_MPS2};
     let dt = trial.period_s();
     let max_init = ((o.init_max_s / dt.max(1e-6)) as usize).clamp(1, trial.len());
@@ -388,18 +492,55 @@ fn run_filter(
         sigma[12 + i] = o.accel_bias_sigma_mps2;
     }
     let mut f = Eskf::new(o.filter, x, &sigma);
+    // A given scale is applied as it is; otherwise one is estimated when configured.
+    let mut scale = match fixed_gyro_scale {
+        Some(_) => None,
+        None => o.gyro_scale_sigma.map(GyroScale::new),
+    };
+    let fixed = fixed_gyro_scale.map(|s| GyroScale {
+        scale: s,
+        ..GyroScale::new(0.0)
+    });
     let rest_samples = (o.rest_s / dt.max(1e-6)) as usize;
     let mut rest_run = 0usize;
     for k in 0..trial.len() {
         let mut prior = None;
         if k > 0 {
             let dt_k = trial.t_s[k] - trial.t_s[k - 1];
-            f.predict(&trial.gyro_radps[k], &trial.accel_mps2[k], dt_k);
+            let gyro_m = trial.gyro_radps[k];
+            let gyro = scale
+                .as_ref()
+                .or(fixed.as_ref())
+                .map_or(gyro_m, |s| s.corrected(&gyro_m));
+            if let Some(s) = scale.as_mut() {
+                let w = gyro - f.x.gyro_bias_radps;
+                let a = trial.accel_mps2[k] - f.x.accel_bias_mps2;
+                let r = f.x.world_from_body.to_rotation_matrix().into_inner();
+                s.predict(
+                    &quadstate_ekf::smoothing::transition(&w, &a, &r, dt_k),
+                    &gyro_m,
+                    dt_k,
+                );
+            }
+            f.predict(&gyro, &trial.accel_mps2[k], dt_k);
             prior = Some((f.x, f.p));
             let every = o.zero_velocity_every.max(1);
             if k % every == 0 {
                 let sigma = o.zero_velocity_sigma_mps / (every as f64).sqrt();
-                let _ = f.update_velocity(&Vector3::zeros(), sigma);
+                let p_before = f.p;
+                let r = -f.x.vel_world_mps;
+                if f.update_velocity(&Vector3::zeros(), sigma).is_ok() {
+                    if let Some(s) = scale.as_mut() {
+                        let mut h = nalgebra::SMatrix::<f64, 3, 15>::zeros();
+                        for i in 0..3 {
+                            h[(i, 6 + i)] = 1.0;
+                        }
+                        let rn = nalgebra::Matrix3::identity() * (sigma * sigma);
+                        if let Some(dx) = s.update(&p_before, &r, &h, &rn) {
+                            f.x = quadstate_ekf::smoothing::apply_error(&f.x, &dx);
+                        }
+                    }
+                }
             }
             // Position is not observable here; keep it from growing without bound.
             f.x.pos_world_m = Vector3::zeros();
@@ -407,15 +548,39 @@ fn run_filter(
                 && (trial.accel_mps2[k].norm() - GRAVITY_MPS2).abs() < o.rest_accel_dev_mps2;
             rest_run = if at_rest { rest_run + 1 } else { 0 };
             if rest_run >= rest_samples {
-                let _ =
-                    f.update_gravity_with_sigma(&trial.accel_mps2[k], o.rest_gravity_sigma_mps2);
+                let (predicted, h) = f.gravity_model();
+                let r = trial.accel_mps2[k] - predicted;
+                let p_before = f.p;
+                let sigma = o.rest_gravity_sigma_mps2;
+                if f.update_gravity_with_sigma(&trial.accel_mps2[k], sigma)
+                    .is_ok()
+                {
+                    if let Some(s) = scale.as_mut() {
+                        let rn = nalgebra::Matrix3::identity() * (sigma * sigma);
+                        if let Some(dx) = s.update(&p_before, &r, &h, &rn) {
+                            f.x = quadstate_ekf::smoothing::apply_error(&f.x, &dx);
+                        }
+                    }
+                }
             }
             if let Some(sigma) = o.magnetometer_heading_sigma_rad {
-                let _ = f.update_heading_from_magnetometer(&trial.mag_ut[k], sigma);
+                let measured = f.magnetic_heading_measurement(&trial.mag_ut[k]);
+                let p_before = f.p;
+                if f.update_heading_from_magnetometer(&trial.mag_ut[k], sigma)
+                    .is_ok()
+                {
+                    // A disturbed indoor field would teach the scale a wrong z: its
+                    // innovation corrects the heading only.
+                    if let (Some(s), Some((_, h))) = (scale.as_mut(), measured) {
+                        let rn = nalgebra::SMatrix::<f64, 1, 1>::new(sigma * sigma);
+                        s.pass(&p_before, &h, &rn);
+                    }
+                }
             }
         }
         each(prior, &f);
     }
+    scale.map(|s| s.scale)
 }
 
 #[cfg(test)]
@@ -477,5 +642,118 @@ mod trial_tests {
             s.inclination_rmse_deg < TRIAL_02_INCLINATION_BOUND_DEG,
             "{s:?}"
         );
+    }
+}
+
+#[cfg(test)]
+mod gyro_scale_tests {
+    use super::*;
+
+    /// A synthetic trial: rests and 1.5 rad/s turns about the body axes and their diagonals
+    /// (no translation, the IMU at the centre of rotation), the gyro scaled by `1 + scale`
+    /// per axis, both sensors with a little deterministic noise; the reference is the truth.
+    fn turning_trial(scale: Vector3<f64>) -> Trial {
+        let rate_hz = 200.0;
+        let dt = 1.0 / rate_hz;
+        let mut seed = 3u64;
+        let mut noise = move |sigma: f64| {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2.0 * sigma
+        };
+        let axes = [
+            Vector3::x(),
+            Vector3::y(),
+            Vector3::new(1.0, 1.0, 0.0).normalize(),
+            Vector3::new(0.0, 1.0, -1.0).normalize(),
+            Vector3::new(1.0, 0.0, 1.0).normalize(),
+            -Vector3::y(),
+        ];
+        // (rate, seconds): 1.5 s of rest first (the alignment), then turn, rest, turn…
+        let mut segments = vec![(Vector3::zeros(), 1.5)];
+        for _ in 0..4 {
+            for a in &axes {
+                segments.push((a * 1.5, 2.0));
+                segments.push((Vector3::zeros(), 1.0));
+            }
+        }
+        let g_world = Vector3::new(0.0, 0.0, quadstate_ekf::GRAVITY_MPS2);
+        let mut q = UnitQuaternion::identity();
+        let mut t = Trial {
+            name: "turning".into(),
+            t_s: Vec::new(),
+            gyro_radps: Vec::new(),
+            accel_mps2: Vec::new(),
+            mag_ut: Vec::new(),
+            reference: Vec::new(),
+            movement: Vec::new(),
+            ref_pos_m: Vec::new(),
+        };
+        let mut time = 0.0;
+        for (w, seconds) in segments {
+            for _ in 0..(seconds * rate_hz) as usize {
+                // The sample is the rate over the interval that ends at its time.
+                q *= UnitQuaternion::from_scaled_axis(w * dt);
+                time += dt;
+                let gyro = w + w.component_mul(&scale);
+                t.t_s.push(time);
+                t.gyro_radps
+                    .push(gyro + Vector3::new(noise(0.003), noise(0.003), noise(0.003)));
+                let f = q.inverse() * g_world;
+                t.accel_mps2
+                    .push(f + Vector3::new(noise(0.02), noise(0.02), noise(0.02)));
+                t.mag_ut.push(Vector3::zeros());
+                t.reference.push(Some(q));
+                t.movement.push(true);
+                t.ref_pos_m.push(None);
+            }
+        }
+        t
+    }
+
+    #[test]
+    fn the_scale_stage_learns_a_gyro_scale_error_and_removes_most_of_its_tilt_error() {
+        let truth = Vector3::new(0.004, 0.008, -0.005);
+        let trial = turning_trial(truth);
+        let on = OrientationOptions::default();
+        assert!(on.gyro_scale_sigma.is_some());
+        let off = OrientationOptions {
+            gyro_scale_sigma: None,
+            ..on
+        };
+        let with = score(&trial, &estimate(&trial, &on));
+        let without = score(&trial, &estimate(&trial, &off));
+        let learned = run_filter(&trial, &on, None, |_, _| {}).unwrap();
+        eprintln!("with {with:?}\nwithout {without:?}\nlearned {learned:?}");
+        assert!(
+            with.inclination_rmse_deg < 0.5 * without.inclination_rmse_deg,
+            "{with:?} vs {without:?}"
+        );
+        for i in 0..3 {
+            assert!(
+                (learned[i] - truth[i]).abs() < 0.25 * truth[i].abs(),
+                "axis {i}: learned {learned:?}, true {truth:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn without_a_scale_error_the_scale_stage_learns_almost_none_and_the_tilt_stays_small() {
+        let trial = turning_trial(Vector3::zeros());
+        let on = OrientationOptions::default();
+        let off = OrientationOptions {
+            gyro_scale_sigma: None,
+            ..on
+        };
+        let with = score(&trial, &estimate(&trial, &on));
+        let without = score(&trial, &estimate(&trial, &off));
+        let learned = run_filter(&trial, &on, None, |_, _| {}).unwrap();
+        eprintln!("with {with:?}\nwithout {without:?}\nlearned {learned:?}");
+        assert!(learned.amax() < 0.001, "{learned:?}");
+        // Three more unknowns are not free: on this ideal gyro the tilt error was 0.030° without
+        // the stage and 0.055° with it (the estimate wanders by ~3e-4 before it settles), far
+        // below what a real gyro's scale error costs (the test above: 0.54° → 0.18°).
+        assert!(with.inclination_rmse_deg < 0.1, "{with:?} vs {without:?}");
     }
 }

@@ -675,11 +675,22 @@ impl Eskf {
         mag_body: &Vector3<f64>,
         sigma_rad: f64,
     ) -> Result<f64, UpdateError> {
-        let (psi, h) = self
-            .magnetic_heading_model(mag_body)
+        let (r, h) = self
+            .magnetic_heading_measurement(mag_body)
             .ok_or(UpdateError::NotApplicable)?;
-        // Use the heading information only: the Jacobian projected onto rotations about the
-        // world vertical (in the body frame, Rᵀ e_z), so the field cannot tilt the estimate.
+        let rn = SMatrix::<f64, 1, 1>::new(sigma_rad * sigma_rad);
+        self.update(&r, &h, &rn, self.params.gate_chi2_1)
+    }
+
+    /// The residual and Jacobian [`Eskf::update_heading_from_magnetometer`] applies: the
+    /// heading information only, the Jacobian projected onto rotations about the world
+    /// vertical (in the body frame, Rᵀ e_z), so the field cannot tilt the estimate. `None`
+    /// when the field is (nearly) vertical.
+    pub fn magnetic_heading_measurement(
+        &self,
+        mag_body: &Vector3<f64>,
+    ) -> Option<(SVector<f64, 1>, SMatrix<f64, 1, 15>)> {
+        let (psi, h) = self.magnetic_heading_model(mag_body)?;
         let up_body = self.x.world_from_body.inverse() * Vector3::z();
         let h_th = Vector3::new(h[(0, TH)], h[(0, TH + 1)], h[(0, TH + 2)]);
         let h_yaw = up_body * h_th.dot(&up_body);
@@ -687,9 +698,7 @@ impl Eskf {
         for j in 0..3 {
             h[(0, TH + j)] = h_yaw[j];
         }
-        let r = SVector::<f64, 1>::new(-psi);
-        let rn = SMatrix::<f64, 1, 1>::new(sigma_rad * sigma_rad);
-        self.update(&r, &h, &rn, self.params.gate_chi2_1)
+        Some((SVector::<f64, 1>::new(-psi), h))
     }
 
     /// The magnetic heading model: the angle of the field's horizontal part from north
