@@ -7,7 +7,7 @@
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use nalgebra::{UnitQuaternion, Vector3};
 use quadstate_ekf::{Eskf, FilterParams, NominalState, StanceLeg, Vec15};
-use quadstate_messages::{Header, ImuSample, LegState, MocapSample, GRAVITY_MPS2};
+use quadstate_proc_estimator::workload::run_cycle;
 use quadstate_proc_estimator::Estimator;
 
 fn filter() -> Eskf {
@@ -76,35 +76,9 @@ fn whole_cycle_with(c: &mut Criterion, name: &str, updates_every_cycles: u32) {
     });
     let mut k = 0u64;
     let mut step = |e: &mut Estimator| {
-        let t = 1_000_000_000 + k * 1_000_000;
-        let h = |seq| Header {
-            seq,
-            stamp_ns: t,
-            sent_ns: t,
-        };
-        if k % 2 == 0 {
-            let mut m = MocapSample {
-                header: h(k / 2 + 1),
-                pos_world_m: [0.0, 0.0, 0.32],
-                world_from_body: [1.0, 0.0, 0.0, 0.0],
-                ..Default::default()
-            };
-            m.header.stamp_ns = t - 4_000_000;
-            e.offer_mocap(m);
-        }
-        e.offer_legs(LegState {
-            header: h(k + 1),
-            length_m: [0.322; 2],
-            contact: [1, 0],
-            ..Default::default()
-        });
-        let imu = ImuSample {
-            header: h(k + 1),
-            accel_mps2: [0.0, 0.0, GRAVITY_MPS2],
-            ..Default::default()
-        };
+        let est = run_cycle(e, k, [1, 0]);
         k += 1;
-        black_box(e.step(&imu))
+        black_box(est)
     };
     for _ in 0..1000 {
         step(&mut e);

@@ -9,7 +9,8 @@ use hdrhistogram::Histogram;
 use nalgebra::{UnitQuaternion, Vector3};
 use quadstate_bus::{topics, Bus, Namespace};
 use quadstate_ekf::{Eskf, FilterParams, NominalState, StanceLeg, Vec15};
-use quadstate_messages::{Header, ImuSample, LegState, MocapSample, StateEstimate, GRAVITY_MPS2};
+use quadstate_messages::StateEstimate;
+use quadstate_proc_estimator::workload::cycle_inputs;
 use quadstate_proc_estimator::Estimator;
 use quadstate_rt::monitor::new_histogram;
 use quadstate_rt::monotonic_now_ns;
@@ -99,23 +100,9 @@ pub fn run(n: u64, ns: &Namespace) -> Result<Vec<Part>, CycleBenchError> {
         .map_err(|e| CycleBenchError::Bus(e.to_string()))?;
     let warmup = 1000;
     for k in 0..(warmup + n) {
-        let t = 1_000_000_000 + k * 1_000_000;
-        let h = |seq| Header {
-            seq,
-            stamp_ns: t,
-            sent_ns: t,
-        };
-        e.offer_legs(LegState {
-            header: h(k + 1),
-            length_m: [0.322; 2],
-            contact: [1, 0],
-            ..Default::default()
-        });
-        let imu = ImuSample {
-            header: h(k + 1),
-            accel_mps2: [0.0, 0.0, GRAVITY_MPS2],
-            ..Default::default()
-        };
+        let inputs = cycle_inputs(k, [1, 0]);
+        e.offer_legs(inputs.legs);
+        let imu = inputs.imu;
         let record = k >= warmup;
         let t0 = monotonic_now_ns();
         let est: Option<StateEstimate> = e.predict_estimate(&imu);
@@ -132,17 +119,7 @@ pub fn run(n: u64, ns: &Namespace) -> Result<Vec<Part>, CycleBenchError> {
             let _ = parts[5].ns.record((t3 - t2).max(1));
         }
         let _ = est_sub.latest();
-        if k % 2 == 0 {
-            let m = MocapSample {
-                header: Header {
-                    seq: k / 2 + 1,
-                    stamp_ns: t - 4_000_000,
-                    sent_ns: t,
-                },
-                pos_world_m: [0.0, 0.0, 0.32],
-                world_from_body: [1.0, 0.0, 0.0, 0.0],
-                ..Default::default()
-            };
+        if let Some(m) = inputs.mocap {
             let t4 = monotonic_now_ns();
             e.offer_mocap(m);
             if record {

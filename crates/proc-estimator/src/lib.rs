@@ -18,6 +18,8 @@
 //!   sequence numbers) are rejected and counted, never fused.
 //! - Steady state allocates nothing; no logging on the loop.
 
+pub mod workload;
+
 use core::time::Duration;
 
 use heapless::Deque;

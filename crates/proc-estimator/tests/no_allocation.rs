@@ -4,7 +4,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use quadstate_messages::{Header, ImuSample, LegState, MocapSample, GRAVITY_MPS2};
+use quadstate_proc_estimator::workload::run_cycle;
 use quadstate_proc_estimator::Estimator;
 
 struct Counting;
@@ -27,34 +27,8 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 fn cycle(e: &mut Estimator, k: u64) -> bool {
-    let t = 1_000_000_000 + k * 1_000_000;
-    let h = |seq| Header {
-        seq,
-        stamp_ns: t,
-        sent_ns: t,
-    };
-    if k % 2 == 0 {
-        let mut m = MocapSample {
-            header: h(k / 2 + 1),
-            pos_world_m: [0.0, 0.0, 0.32],
-            world_from_body: [1.0, 0.0, 0.0, 0.0],
-            ..Default::default()
-        };
-        m.header.stamp_ns = t - 4_000_000; // 4 ms latency: fused in the past, re-propagated
-        e.offer_mocap(m);
-    }
-    e.offer_legs(LegState {
-        header: h(k + 1),
-        length_m: [0.322; 2],
-        contact: [1, 1],
-        ..Default::default()
-    });
-    let imu = ImuSample {
-        header: h(k + 1),
-        accel_mps2: [0.0, 0.0, GRAVITY_MPS2],
-        ..Default::default()
-    };
-    assert!(e.step(&imu).is_some());
+    // Motion capture 4 ms late: fused in the past, re-propagated; both legs in stance.
+    assert!(run_cycle(e, k, [1, 1]).is_some());
     // The fixed-lag smoother, as the process runs it after each cycle.
     e.smooth_lagged().is_some()
 }
