@@ -296,6 +296,11 @@ impl OrientationOptions {
     }
 }
 
+/// A measured rate with the scale factors `scale` taken out (to first order).
+fn unscaled(gyro_radps: &Vector3<f64>, scale: &Vector3<f64>) -> Vector3<f64> {
+    gyro_radps - gyro_radps.component_mul(scale)
+}
+
 /// Gyro scale factors s (ω_measured ≈ (1 + s)·ω + b), estimated beside the 15-state filter
 /// as the second stage of a two-stage filter (Friedland's separate-bias form): the filter
 /// runs on the rates corrected by the current ŝ; `sens` is the sensitivity of its error
@@ -318,11 +323,6 @@ impl GyroScale {
             cov: nalgebra::Matrix3::identity() * (sigma * sigma),
             sens: nalgebra::SMatrix::zeros(),
         }
-    }
-
-    /// The measured rate with the estimated scale taken out.
-    fn corrected(&self, gyro_radps: &Vector3<f64>) -> Vector3<f64> {
-        gyro_radps - gyro_radps.component_mul(&self.scale)
     }
 
     /// The sensitivity through one prediction with transition `phi` and measured rate.
@@ -418,8 +418,7 @@ pub fn smooth(trial: &Trial, o: &OrientationOptions) -> Vec<UnitQuaternion<f64>>
     let mut smoothed: Vec<quadstate_ekf::NominalState> = steps.iter().map(|s| s.x_post).collect();
     for k in (0..n.saturating_sub(1)).rev() {
         let (post, next) = (&steps[k], &steps[k + 1]);
-        let gyro = trial.gyro_radps[k + 1];
-        let w = gyro - gyro.component_mul(&scale) - post.x_post.gyro_bias_radps;
+        let w = unscaled(&trial.gyro_radps[k + 1], &scale) - post.x_post.gyro_bias_radps;
         let a = trial.accel_mps2[k + 1] - post.x_post.accel_bias_mps2;
         let r = post
             .x_post
@@ -497,10 +496,6 @@ fn run_filter(
         Some(_) => None,
         None => o.gyro_scale_sigma.map(GyroScale::new),
     };
-    let fixed = fixed_gyro_scale.map(|s| GyroScale {
-        scale: s,
-        ..GyroScale::new(0.0)
-    });
     let rest_samples = (o.rest_s / dt.max(1e-6)) as usize;
     let mut rest_run = 0usize;
     for k in 0..trial.len() {
@@ -510,8 +505,9 @@ fn run_filter(
             let gyro_m = trial.gyro_radps[k];
             let gyro = scale
                 .as_ref()
-                .or(fixed.as_ref())
-                .map_or(gyro_m, |s| s.corrected(&gyro_m));
+                .map(|s| s.scale)
+                .or(fixed_gyro_scale)
+                .map_or(gyro_m, |s| unscaled(&gyro_m, &s));
             if let Some(s) = scale.as_mut() {
                 let w = gyro - f.x.gyro_bias_radps;
                 let a = trial.accel_mps2[k] - f.x.accel_bias_mps2;
@@ -712,20 +708,26 @@ mod gyro_scale_tests {
         t
     }
 
-    #[test]
-    fn the_scale_stage_learns_a_gyro_scale_error_and_removes_most_of_its_tilt_error() {
-        let truth = Vector3::new(0.004, 0.008, -0.005);
-        let trial = turning_trial(truth);
+    /// The trial's scores with the default options (the stage on) and with the stage off,
+    /// and the scale the stage ends with.
+    fn with_and_without_the_stage(trial: &Trial) -> (Scores, Scores, Vector3<f64>) {
         let on = OrientationOptions::default();
         assert!(on.gyro_scale_sigma.is_some());
         let off = OrientationOptions {
             gyro_scale_sigma: None,
             ..on
         };
-        let with = score(&trial, &estimate(&trial, &on));
-        let without = score(&trial, &estimate(&trial, &off));
-        let learned = run_filter(&trial, &on, None, |_, _| {}).unwrap();
+        let with = score(trial, &estimate(trial, &on));
+        let without = score(trial, &estimate(trial, &off));
+        let learned = run_filter(trial, &on, None, |_, _| {}).unwrap();
         eprintln!("with {with:?}\nwithout {without:?}\nlearned {learned:?}");
+        (with, without, learned)
+    }
+
+    #[test]
+    fn the_scale_stage_learns_a_gyro_scale_error_and_removes_most_of_its_tilt_error() {
+        let truth = Vector3::new(0.004, 0.008, -0.005);
+        let (with, without, learned) = with_and_without_the_stage(&turning_trial(truth));
         assert!(
             with.inclination_rmse_deg < 0.5 * without.inclination_rmse_deg,
             "{with:?} vs {without:?}"
@@ -740,16 +742,7 @@ mod gyro_scale_tests {
 
     #[test]
     fn without_a_scale_error_the_scale_stage_learns_almost_none_and_the_tilt_stays_small() {
-        let trial = turning_trial(Vector3::zeros());
-        let on = OrientationOptions::default();
-        let off = OrientationOptions {
-            gyro_scale_sigma: None,
-            ..on
-        };
-        let with = score(&trial, &estimate(&trial, &on));
-        let without = score(&trial, &estimate(&trial, &off));
-        let learned = run_filter(&trial, &on, None, |_, _| {}).unwrap();
-        eprintln!("with {with:?}\nwithout {without:?}\nlearned {learned:?}");
+        let (with, without, learned) = with_and_without_the_stage(&turning_trial(Vector3::zeros()));
         assert!(learned.amax() < 0.001, "{learned:?}");
         // Three more unknowns are not free: on this ideal gyro the tilt error was 0.030° without
         // the stage and 0.055° with it (the estimate wanders by ~3e-4 before it settles), far

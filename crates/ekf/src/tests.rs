@@ -11,6 +11,16 @@ fn at_rest() -> NominalState {
     }
 }
 
+/// A seeded stream of uniform values in [−1, 1) (a 64-bit LCG): the tests' random inputs.
+fn uniform(mut seed: u64) -> impl FnMut() -> f64 {
+    move || {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+    }
+}
+
 fn sigma0() -> Vec15 {
     let mut s = Vec15::zeros();
     for i in 0..3 {
@@ -130,13 +140,7 @@ fn a_zero_innovation_leaves_the_state_unchanged_and_shrinks_the_covariance() {
 #[test]
 fn the_covariance_stays_symmetric_positive_definite_and_the_quaternion_unit() {
     let mut f = Eskf::new(FilterParams::default(), some_state(), &sigma0());
-    let mut seed = 12345u64;
-    let mut rnd = || {
-        seed = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-    };
+    let mut rnd = uniform(12345);
     for k in 0..5000 {
         let g = Vector3::new(rnd(), rnd(), rnd()) * 3.0;
         let a = Vector3::new(rnd() * 20.0, rnd() * 20.0, 9.8 + rnd() * 20.0);
@@ -206,13 +210,7 @@ fn the_filter_tracks_the_simulated_plant_from_a_perfect_imu_and_mocap() {
 
 #[test]
 fn the_block_covariance_propagation_equals_the_dense_product() {
-    let mut seed = 7u64;
-    let mut rnd = || {
-        seed = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-    };
+    let mut rnd = uniform(7);
     let m = Mat15::from_fn(|_, _| rnd());
     let p = m * m.transpose();
     let w = Vector3::new(rnd(), rnd(), rnd());
@@ -448,13 +446,7 @@ fn the_wide_kernels_give_the_portable_kernels_results_bit_for_bit() {
         eprintln!("this CPU has no AVX2 + FMA: only the portable kernels run here");
         return;
     }
-    let mut seed = 11u64;
-    let mut rnd = || {
-        seed = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-    };
+    let mut rnd = uniform(11);
     for _ in 0..20 {
         let m = Mat15::from_fn(|_, _| rnd());
         let p = m * m.transpose();
