@@ -335,41 +335,44 @@ impl GyroScale {
     }
 
     /// The sensitivity through an update the filter applied (Jacobian `h`, noise `rn`, its
-    /// covariance before the update `p`) whose innovation is not used for the scale.
+    /// covariance before the update `p`): sens ← (I − KH)·sens. Returns the update's S and
+    /// H·sens from before it, or `None` when S is singular (the filter then applied nothing).
     fn pass<const M: usize>(
         &mut self,
         p: &quadstate_ekf::Mat15,
         h: &nalgebra::SMatrix<f64, M, 15>,
         rn: &nalgebra::SMatrix<f64, M, M>,
-    ) {
+    ) -> Option<(nalgebra::SMatrix<f64, M, M>, nalgebra::SMatrix<f64, M, 3>)> {
         let g = p * h.transpose();
-        if let Some(s_inv) = (h * g + rn).try_inverse() {
-            self.sens -= g * s_inv * (h * self.sens);
-        }
+        let s = h * g + rn;
+        let hs = h * self.sens;
+        self.sens -= g * s.try_inverse()? * hs;
+        Some((s, hs))
     }
 
-    /// One update the filter applied: its residual `r`, Jacobian `h`, noise `rn` and its
-    /// covariance before the update `p`. Returns the state correction sens·Δŝ.
+    /// One update the filter `f` applied, with its residual `r` (see [`GyroScale::pass`] for
+    /// the rest): its innovation also updates ŝ, and the state moves by sens·Δŝ.
     fn update<const M: usize>(
         &mut self,
+        f: &mut quadstate_ekf::Eskf,
         p: &quadstate_ekf::Mat15,
         r: &nalgebra::SVector<f64, M>,
         h: &nalgebra::SMatrix<f64, M, 15>,
         rn: &nalgebra::SMatrix<f64, M, M>,
-    ) -> Option<quadstate_ekf::Vec15> {
-        let g = p * h.transpose();
-        let s = h * g + rn;
-        let k = g * s.try_inverse()?;
-        let hs = h * self.sens;
-        self.sens -= k * hs;
-        let ss = hs * self.cov * hs.transpose() + s;
-        let ks = self.cov * hs.transpose() * ss.try_inverse()?;
+    ) {
+        let Some((s, hs)) = self.pass(p, h, rn) else {
+            return;
+        };
+        let Some(ss_inv) = (hs * self.cov * hs.transpose() + s).try_inverse() else {
+            return;
+        };
+        let ks = self.cov * hs.transpose() * ss_inv;
         let ds = ks * r;
         let ikh = nalgebra::Matrix3::identity() - ks * hs;
         self.cov = ikh * self.cov * ikh.transpose() + ks * s * ks.transpose();
         self.cov = (self.cov + self.cov.transpose()) * 0.5;
         self.scale += ds;
-        Some(self.sens * ds)
+        f.x = quadstate_ekf::smoothing::apply_error(&f.x, &(self.sens * ds));
     }
 }
 
@@ -532,9 +535,7 @@ fn run_filter(
                             h[(i, 6 + i)] = 1.0;
                         }
                         let rn = nalgebra::Matrix3::identity() * (sigma * sigma);
-                        if let Some(dx) = s.update(&p_before, &r, &h, &rn) {
-                            f.x = quadstate_ekf::smoothing::apply_error(&f.x, &dx);
-                        }
+                        s.update(&mut f, &p_before, &r, &h, &rn);
                     }
                 }
             }
@@ -553,9 +554,7 @@ fn run_filter(
                 {
                     if let Some(s) = scale.as_mut() {
                         let rn = nalgebra::Matrix3::identity() * (sigma * sigma);
-                        if let Some(dx) = s.update(&p_before, &r, &h, &rn) {
-                            f.x = quadstate_ekf::smoothing::apply_error(&f.x, &dx);
-                        }
+                        s.update(&mut f, &p_before, &r, &h, &rn);
                     }
                 }
             }
@@ -569,7 +568,7 @@ fn run_filter(
                     // innovation corrects the heading only.
                     if let (Some(s), Some((_, h))) = (scale.as_mut(), measured) {
                         let rn = nalgebra::SMatrix::<f64, 1, 1>::new(sigma * sigma);
-                        s.pass(&p_before, &h, &rn);
+                        let _ = s.pass(&p_before, &h, &rn);
                     }
                 }
             }
