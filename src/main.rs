@@ -148,7 +148,12 @@ fn run_role(role: Role, args: &RoleArgs) -> i32 {
         }
     };
     // READY / WATCHDOG / STOPPING for systemd (a no-op when not started by it).
-    let link = quadstate_rt::systemd::SystemdLink::from_env();
+    let link = quadstate_rt::systemd::SystemdLink::from_env_avoiding(
+        config
+            .estimator
+            .exclusive_core
+            .then_some(config.estimator.core),
+    );
     let result: Result<(), ExitError> = match role {
         Role::Sim => quadstate_proc_sim::run(&config, &shutdown, &link),
         Role::Imu => quadstate_proc_imu::run(&config, &shutdown, &link),

@@ -43,6 +43,39 @@ pub struct Config {
     pub gait: GaitSection,
     #[serde(default)]
     pub health: HealthSection,
+    #[serde(default)]
+    pub fault_injection: FaultInjectionSection,
+}
+
+/// The test hook that stalls a process's real-time loop (`quadstate_rt::fault`): off
+/// (`stall_ms = 0`) on the robot.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FaultInjectionSection {
+    /// With a positive value, SIGUSR1 makes the loop sleep this long, ms.
+    pub stall_ms: f64,
+    /// Turns of the loop stalled per SIGUSR1.
+    pub stall_cycles: u32,
+}
+
+impl FaultInjectionSection {
+    /// The loop's stall hook (SIGUSR1 armed only when `stall_ms > 0`).
+    pub fn hook(&self) -> Result<quadstate_rt::fault::StallHook, quadstate_rt::ExitError> {
+        quadstate_rt::fault::StallHook::from_config(self.stall_ms, self.stall_cycles).map_err(|e| {
+            quadstate_rt::ExitError::config(format!(
+                "fault_injection.stall_ms: cannot arm SIGUSR1: {e}"
+            ))
+        })
+    }
+}
+
+impl Default for FaultInjectionSection {
+    fn default() -> Self {
+        Self {
+            stall_ms: 0.0,
+            stall_cycles: 1,
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -205,6 +238,8 @@ pub struct EstimatorSection {
     pub init_samples: u32,
     /// Exit 70 after this many deadline misses in a row (0 = never).
     pub max_consecutive_misses: u64,
+    /// Exit 70 after this many compute-budget overruns in a row (0 = never).
+    pub max_consecutive_overruns: u64,
     /// Fixed-lag smoother: the lag (0 = off) and how often it runs and publishes, ms.
     pub fixed_lag_ms: f64,
     pub fixed_lag_every_ms: f64,
@@ -290,6 +325,7 @@ impl Default for EstimatorSection {
             seq_gap_tolerance: 2,
             init_samples: 500,
             max_consecutive_misses: 0,
+            max_consecutive_overruns: 0,
             fixed_lag_ms: 50.0,
             fixed_lag_every_ms: 20.0,
             updates_every_cycles: 1,
@@ -629,7 +665,9 @@ impl Config {
         positive("mocap.max_fit_rms_m", self.mocap.max_fit_rms_m)?;
         positive("mocap.marker_sigma_m", self.mocap.marker_sigma_m)?;
         let es = &self.estimator;
-        let cores = quadstate_rt::available_cores();
+        // The machine's cores, not this process's affinity: a unit pinned to core 0 still
+        // reads the estimator's core 1 from the same file.
+        let cores = quadstate_rt::online_cores();
         if !cores.contains(&es.core) {
             return Err(err(
                 "estimator.core",
@@ -770,6 +808,13 @@ impl Config {
             self.gait.controller.torque_limit_nm,
         )?;
         positive("health.rate_hz", self.health.rate_hz)?;
+        non_negative("fault_injection.stall_ms", self.fault_injection.stall_ms)?;
+        if self.fault_injection.stall_cycles == 0 {
+            return Err(err(
+                "fault_injection.stall_cycles",
+                "must be at least 1".into(),
+            ));
+        }
         Ok(())
     }
 }

@@ -159,6 +159,10 @@ pub mod estimate_flags {
     /// A fixed-lag smoothed estimate (topic `estimate/smoothed`): the state at its stamp,
     /// `estimator.fixed_lag_ms` in the past, with every measurement up to now.
     pub const SMOOTHED: u32 = 1 << 7;
+    /// This cycle broke the deadline contract: its compute time (IMU sample received →
+    /// estimate ready) was over `estimator.compute_budget_us`, or its IMU sample came after
+    /// a missed input deadline.
+    pub const DEADLINE_TROUBLE: u32 = 1 << 8;
     /// Any input stale.
     pub const DEGRADED: u32 = IMU_STALE | MOCAP_STALE | LEGS_STALE;
 }

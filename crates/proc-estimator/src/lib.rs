@@ -839,12 +839,14 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     });
     let mut est = Estimator::new(es.clone());
     let mut h = Health::default();
-    let mut consecutive_misses = 0u64;
+    let mut stall = config.fault_injection.hook()?;
     let mut last_rx_ns = clock.now_ns();
     let mut last_published: Option<StateEstimate> = None;
     let mut stale_published_at = 0u64;
     let mut last_sweep_ns = 0u64;
     let mut held_mocap: Option<MocapSample> = None;
+    // A miss or an overrun since the last health report: DEADLINE_TROUBLE in it.
+    let mut trouble = false;
     link.ready("estimator: ports open, loop starting");
     while !shutdown.requested() {
         link.tick();
@@ -867,12 +869,14 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         };
         let Some(s) = sample else {
             if monitor.check_imu_deadline(now) {
-                consecutive_misses += 1;
+                trouble = true;
                 h.deadline_misses = monitor.deadline_misses;
-                if es.max_consecutive_misses > 0 && consecutive_misses >= es.max_consecutive_misses
+                if es.max_consecutive_misses > 0
+                    && monitor.consecutive_misses >= es.max_consecutive_misses
                 {
                     return Err(ExitError::deadline(format!(
-                        "{consecutive_misses} consecutive IMU deadline misses"
+                        "{} consecutive IMU deadline misses (estimator.max_consecutive_misses = {})",
+                        monitor.consecutive_misses, es.max_consecutive_misses
                     )));
                 }
             }
@@ -888,7 +892,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                 && now - stale_published_at > monitor.limits().imu_deadline_ns
             {
                 if let Some(mut e) = last_published {
-                    e.flags |= ef::IMU_STALE;
+                    e.flags |= ef::IMU_STALE | ef::DEADLINE_TROUBLE;
                     if silent_ns as f64 > es.invalid_after_ms * 1e6 {
                         e.flags &= !ef::VALID;
                     }
@@ -897,15 +901,18 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                     stale_published_at = now;
                 }
             }
-            let flags = if silent_ns > monitor.limits().imu_deadline_ns {
-                health_flags::RUNNING | health_flags::INPUT_STALE
-            } else {
-                health_flags::RUNNING
-            };
+            let mut flags = health_flags::RUNNING;
+            if silent_ns > monitor.limits().imu_deadline_ns {
+                flags |= health_flags::INPUT_STALE;
+            }
+            if trouble {
+                flags |= health_flags::DEADLINE_TROUBLE;
+            }
             if health.due(now, flags) {
                 h.flags = flags;
                 fill_health(&mut h, &est, &mut monitor);
                 let _ = health.publish(h, now);
+                trouble = false;
             }
             // Motion capture goes on while the IMU is silent: hold the newest frame, so a
             // reader that comes back after a long gap is re-initialised from a fresh pose.
@@ -927,8 +934,11 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         if let Some(m) = held_mocap.take() {
             est.offer_mocap(m);
         }
-        consecutive_misses = 0;
+        // The sample that ends a silence comes after a missed deadline.
+        let late = monitor.consecutive_misses > 0;
         monitor.imu_received(rx_ns);
+        // A test's stall of the cycle (off on the robot): inside the compute budget's span.
+        stall.poll();
         loop {
             match legs_sub.receive() {
                 Ok(Some(l)) if l.header.stamp_ns > rx_ns + FUTURE_TOLERANCE_NS => {
@@ -943,13 +953,27 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             }
         }
         if let Some(mut e) = est.predict_estimate(&s) {
-            e.compute_ns = (clock.now_ns() - rx_ns) as u32;
+            let done_ns = clock.now_ns();
+            e.compute_ns = (done_ns - rx_ns).min(u64::from(u32::MAX)) as u32;
+            let over = monitor.check_compute(rx_ns, done_ns);
+            if over || late {
+                e.flags |= ef::DEADLINE_TROUBLE;
+                trouble = true;
+            }
             if est_pub.publish_now(e, || clock.now_ns()).is_ok() {
                 h.published += 1;
             }
             let publish_ns = clock.now_ns();
             monitor.cycle(s.header.stamp_ns, rx_ns, publish_ns);
             last_published = Some(e);
+            if es.max_consecutive_overruns > 0
+                && monitor.consecutive_overruns >= es.max_consecutive_overruns
+            {
+                return Err(ExitError::deadline(format!(
+                    "{} consecutive compute-budget overruns (estimator.max_consecutive_overruns = {}, budget {} µs)",
+                    monitor.consecutive_overruns, es.max_consecutive_overruns, es.compute_budget_us
+                )));
+            }
         }
         // The updates are applied after the estimate is out: the IMU → estimate path holds
         // only the prediction. Motion capture, fused in the past, re-runs the cycles since the
@@ -972,10 +996,16 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             let _ = smooth_pub.publish_now(sm, || clock.now_ns());
         }
         h.cycles += 1;
-        if health.due(clock.now_ns(), health_flags::RUNNING) {
-            h.flags = health_flags::RUNNING;
+        let flags = if trouble {
+            health_flags::RUNNING | health_flags::DEADLINE_TROUBLE
+        } else {
+            health_flags::RUNNING
+        };
+        if health.due(clock.now_ns(), flags) {
+            h.flags = flags;
             fill_health(&mut h, &est, &mut monitor);
             let _ = health.publish(h, clock.now_ns());
+            trouble = false;
         }
     }
     link.stopping();

@@ -62,9 +62,11 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let mut h = Health::default();
     let mut safe_entries = 0u64;
     let mut was_safe = false;
+    let mut stall = config.fault_injection.hook()?;
     link.ready("gait: ports open, loop starting");
     while !shutdown.requested() {
         link.tick();
+        stall.poll();
         let t_ns = periodic.wait(&clock);
         if let Ok((Some(e), _)) = est_sub.latest() {
             latest = Some(e);

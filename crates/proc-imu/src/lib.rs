@@ -102,9 +102,11 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
     // Samples the part produced that no read saw (it holds only the newest): from the gaps
     // between new-data reads. Reported as `overruns`, so every sample is published or counted.
     let (mut last_new_data_ns, mut lost) = (None::<u64>, 0u64);
+    let mut stall = config.fault_injection.hook()?;
     link.ready("imu: ADIS16354 started, loop starting");
     while !shutdown.requested() {
         link.tick();
+        stall.poll();
         let this_deadline_ns = periodic.wait(&clock);
         let t = clock.now_ns();
         let r = dev
@@ -225,9 +227,11 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let mut h = Health::default();
     let mut n_truth = 0u64;
     let mut last_truth_ns = clock.now_ns();
+    let mut stall = config.fault_injection.hook()?;
     link.ready("imu: ports open, loop starting");
     while !shutdown.requested() {
         link.tick();
+        stall.poll();
         truth_wake.wait(Duration::from_millis(5));
         while let Ok(Some(t)) = truth_sub.receive() {
             last_truth_ns = clock.now_ns();

@@ -134,9 +134,11 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let mut rejections = Rejections::default();
     let mut h = Health::default();
     let mut buf = [0u8; 2048];
+    let mut stall = config.fault_injection.hook()?;
     link.ready("mocap: listening for the marker stream");
     while !shutdown.requested() {
         link.tick();
+        stall.poll();
         let got = socket.recv(&mut buf);
         let now = clock.now_ns();
         h.cycles += 1;
@@ -214,9 +216,11 @@ fn run_replay(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Resul
     let t0 = clock.now_ns();
     let first_s = frames.first().map_or(0.0, |f| f.time_s);
     let mut next = 0usize;
+    let mut stall = config.fault_injection.hook()?;
     link.ready("mocap: replaying the text export");
     while !shutdown.requested() {
         link.tick();
+        stall.poll();
         let now = clock.now_ns();
         while let Some(f) = frames.get(next) {
             let stamp = t0 + ((f.time_s - first_s).max(0.0) * 1e9) as u64;
@@ -333,9 +337,11 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let mut in_flight: VecDeque<(u64, u64, MarkerFrame)> = VecDeque::with_capacity(64);
     let mut h = Health::default();
     let mut rejections = Rejections::default();
+    let mut stall = config.fault_injection.hook()?;
     link.ready("mocap: ports open, loop starting");
     while !shutdown.requested() {
         link.tick();
+        stall.poll();
         truth_wake.wait(Duration::from_millis(5));
         while let Ok(Some(t)) = truth_sub.receive() {
             if next_frame_ns == 0 {

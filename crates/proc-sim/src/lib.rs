@@ -66,9 +66,11 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let mut last_ns = start_ns;
     let mut h = Health::default();
     let mut rejections = Rejections::default();
+    let mut stall = config.fault_injection.hook()?;
     link.ready("sim: ports open, loop starting");
     while !shutdown.requested() {
         link.tick();
+        stall.poll();
         let t_ns = periodic.wait(&clock);
         // After a stall the plant catches up over the whole interval (capped), so the truth's
         // motion always matches its stamps; the sensors then see a gap, as they would.

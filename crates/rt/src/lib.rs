@@ -10,10 +10,15 @@
 //!   returned [`RtReport`]; whether that is fatal is the caller's decision (config).
 //! - [`DeadlineMonitor`] records into preallocated HdrHistograms: recording never allocates.
 //! - [`exit_code`] is the one table of exit codes of every binary.
+//! - A helper thread (watchdog, reporting) calls [`become_helper`] first: it leaves the
+//!   real-time policy and core it inherited (systemd applies a unit's `CPUAffinity=` and
+//!   `CPUSchedulingPolicy=` to the whole process before exec), so a spinning SCHED_FIFO loop
+//!   can never starve it.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
+pub mod fault;
 pub mod health;
 pub mod monitor;
 pub mod systemd;
@@ -224,6 +229,61 @@ pub fn available_cores() -> Vec<usize> {
         .collect()
 }
 
+/// Cores the machine has online (not only those this process may run on now).
+pub fn online_cores() -> Vec<usize> {
+    // SAFETY: plain sysconf.
+    let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+    (0..n.max(1) as usize).collect()
+}
+
+/// What [`become_helper`] achieved.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct HelperReport {
+    /// The default scheduler (SCHED_OTHER) set on the calling thread.
+    pub normal_policy: Result<(), String>,
+    /// The cores the thread now runs on.
+    pub cores: Result<Vec<usize>, String>,
+}
+
+/// Makes the calling thread a normal-priority helper: SCHED_OTHER, on every online core but
+/// `avoid` (all online cores when `avoid` is the only one). Only this thread changes.
+pub fn become_helper(avoid: Option<usize>) -> HelperReport {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: param is valid; 0 = the calling thread.
+    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) };
+    let normal_policy = if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error().to_string())
+    };
+    let online = online_cores();
+    let mut keep: Vec<usize> = online
+        .iter()
+        .copied()
+        .filter(|c| Some(*c) != avoid)
+        .collect();
+    if keep.is_empty() {
+        keep = online;
+    }
+    // SAFETY: a zeroed cpu_set_t is the empty set; ids are below the online count.
+    let rc = unsafe {
+        let mut set: libc::cpu_set_t = core::mem::zeroed();
+        for c in &keep {
+            libc::CPU_SET(*c, &mut set);
+        }
+        libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set)
+    };
+    let cores = if rc == 0 {
+        Ok(keep)
+    } else {
+        Err(std::io::Error::last_os_error().to_string())
+    };
+    HelperReport {
+        normal_policy,
+        cores,
+    }
+}
+
 /// Restricts the calling thread (and the threads it starts later) to every available core
 /// but `core`; returns the cores kept. With no other core it changes nothing and says so.
 pub fn avoid_core(core: usize) -> Result<Vec<usize>, String> {
@@ -423,6 +483,35 @@ mod tests {
         assert_eq!(c.now_ns(), 5);
         c.advance(10);
         assert_eq!(c.now_ns(), 15);
+    }
+
+    #[test]
+    fn a_helper_thread_leaves_the_core_and_policy_it_inherited() {
+        let cores = available_cores();
+        let avoid = cores.first().copied();
+        let r = std::thread::spawn(move || {
+            // SAFETY: plain syscall on the calling thread.
+            let fifo = unsafe {
+                libc::sched_setscheduler(
+                    0,
+                    libc::SCHED_FIFO,
+                    &libc::sched_param { sched_priority: 1 },
+                )
+            } == 0;
+            let report = become_helper(avoid);
+            // SAFETY: as above.
+            let policy = unsafe { libc::sched_getscheduler(0) };
+            (report, available_cores(), fifo, policy)
+        })
+        .join()
+        .unwrap();
+        let (report, now, _was_fifo, policy) = r;
+        assert_eq!(report.normal_policy, Ok(()));
+        if online_cores().len() > 1 {
+            assert!(!now.contains(&avoid.unwrap()), "{now:?}");
+            assert_eq!(report.cores.unwrap(), now);
+        }
+        assert_eq!(policy, libc::SCHED_OTHER);
     }
 
     #[test]

@@ -72,6 +72,9 @@ pub struct DeadlineMonitor {
     pub compute_window: Histogram<u64>,
     pub deadline_misses: u64,
     pub overruns: u64,
+    /// Misses since the last IMU sample; overruns since the last cycle within budget.
+    pub consecutive_misses: u64,
+    pub consecutive_overruns: u64,
     last_imu_rx_ns: Option<u64>,
 }
 
@@ -85,6 +88,8 @@ impl DeadlineMonitor {
             compute_window: new_histogram(),
             deadline_misses: 0,
             overruns: 0,
+            consecutive_misses: 0,
+            consecutive_overruns: 0,
             last_imu_rx_ns: None,
         }
     }
@@ -99,6 +104,7 @@ impl DeadlineMonitor {
         match self.last_imu_rx_ns {
             Some(last) if now_ns > last + self.limits.imu_deadline_ns => {
                 self.deadline_misses += 1;
+                self.consecutive_misses += 1;
                 // Re-arm so a long silence counts one miss per deadline, not per poll.
                 self.last_imu_rx_ns = Some(now_ns);
                 true
@@ -110,22 +116,31 @@ impl DeadlineMonitor {
     /// Records one IMU arrival.
     pub fn imu_received(&mut self, rx_ns: u64) {
         self.last_imu_rx_ns = Some(rx_ns);
+        self.consecutive_misses = 0;
     }
 
-    /// Records one cycle: IMU stamp, receive time and publish time, ns. Returns true on an
-    /// overrun of the compute budget.
-    pub fn cycle(&mut self, imu_stamp_ns: u64, rx_ns: u64, publish_ns: u64) -> bool {
+    /// Judges the compute time of one cycle, from receiving its IMU sample to having its
+    /// estimate ready (`done_ns`, just before publishing, so the estimate can carry the
+    /// verdict): true on an overrun of the budget, which is counted.
+    pub fn check_compute(&mut self, rx_ns: u64, done_ns: u64) -> bool {
+        let over = done_ns.saturating_sub(rx_ns) > self.limits.compute_budget_ns;
+        if over {
+            self.overruns += 1;
+            self.consecutive_overruns += 1;
+        } else {
+            self.consecutive_overruns = 0;
+        }
+        over
+    }
+
+    /// Records one cycle's times: IMU stamp, receive time and publish time, ns.
+    pub fn cycle(&mut self, imu_stamp_ns: u64, rx_ns: u64, publish_ns: u64) {
         let e2e = publish_ns.saturating_sub(imu_stamp_ns).max(1);
         let compute = publish_ns.saturating_sub(rx_ns).max(1);
         self.e2e.saturating_record(e2e);
         self.e2e_window.saturating_record(e2e);
         self.compute.saturating_record(compute);
         self.compute_window.saturating_record(compute);
-        let over = compute > self.limits.compute_budget_ns;
-        if over {
-            self.overruns += 1;
-        }
-        over
     }
 
     /// Percentiles of the report window, then clears it.
@@ -160,14 +175,30 @@ mod tests {
         assert!(!m.check_imu_deadline(2_000_000));
         assert!(m.check_imu_deadline(3_200_000));
         assert_eq!(m.deadline_misses, 2);
+        assert_eq!(m.consecutive_misses, 2);
+        m.imu_received(3_300_000);
+        assert_eq!(m.consecutive_misses, 0);
+        assert_eq!(m.deadline_misses, 2);
     }
 
     #[test]
-    fn a_cycle_over_budget_is_an_overrun_and_both_times_are_recorded() {
+    fn overruns_are_counted_in_total_and_in_a_row_and_a_cycle_in_budget_ends_the_row() {
         let mut m = monitor();
-        assert!(!m.cycle(1_000, 2_000, 10_000));
-        assert!(m.cycle(1_000, 2_000, 300_000));
-        assert_eq!(m.overruns, 1);
+        assert!(m.check_compute(0, 200_001));
+        assert!(m.check_compute(1_000_000, 1_300_000));
+        assert_eq!((m.overruns, m.consecutive_overruns), (2, 2));
+        assert!(
+            !m.check_compute(2_000_000, 2_200_000),
+            "at the budget is within it"
+        );
+        assert_eq!((m.overruns, m.consecutive_overruns), (2, 0));
+    }
+
+    #[test]
+    fn both_times_of_a_cycle_are_recorded_in_the_run_and_in_the_window() {
+        let mut m = monitor();
+        m.cycle(1_000, 2_000, 10_000);
+        m.cycle(1_000, 2_000, 300_000);
         assert_eq!(m.e2e.len(), 2);
         let (e2e, compute) = m.take_window();
         assert_eq!(e2e.count, 2);

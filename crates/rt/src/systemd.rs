@@ -5,9 +5,12 @@
 //! - [`SystemdLink::ready`] sends `READY=1` (with a `STATUS=`); a process calls it once its
 //!   ports are open and its real-time setup (memory locked, loop pinned) is done.
 //! - The watchdog (`WATCHDOG_USEC` set, and `WATCHDOG_PID` unset or ours) is fed by a thread
-//!   named `watchdog`, every half period, and only while the loop's cycle counter advances:
+//!   named `watchdog`, every quarter period, and only while the loop's cycle counter advances:
 //!   the loop calls [`SystemdLink::tick`] (one relaxed atomic add, no syscall); a stalled loop
-//!   stops the `WATCHDOG=1` messages and systemd restarts the unit.
+//!   stops the `WATCHDOG=1` messages and systemd restarts the unit. The thread first leaves
+//!   the real-time policy and core the process was started with ([`crate::become_helper`]):
+//!   a unit that runs the whole process at SCHED_FIFO on the loop's core would otherwise
+//!   give it the priority of a loop that never yields, and it would never run.
 //! - [`SystemdLink::stopping`] sends `STOPPING=1` (on SIGTERM/SIGINT, before the ports close).
 //! - Notification errors are counted, never fatal: a missing manager must not stop the robot.
 
@@ -44,8 +47,13 @@ fn send(states: &[NotifyState], errors: &AtomicU64) {
 
 impl SystemdLink {
     /// Reads the environment and, with a watchdog asked for, starts the `watchdog` thread
-    /// (it feeds nothing before [`SystemdLink::ready`]).
+    /// (it feeds nothing before [`SystemdLink::ready`]) at normal priority on any core.
     pub fn from_env() -> Self {
+        Self::from_env_avoiding(None)
+    }
+
+    /// As [`SystemdLink::from_env`], the `watchdog` thread kept off `realtime_core`.
+    pub fn from_env_avoiding(realtime_core: Option<usize>) -> Self {
         let enabled = std::env::var_os("NOTIFY_SOCKET").is_some();
         let cycles = Arc::new(AtomicU64::new(0));
         let ready = Arc::new(AtomicBool::new(false));
@@ -62,9 +70,12 @@ impl SystemdLink {
                 std::thread::Builder::new()
                     .name("watchdog".into())
                     .spawn(move || {
+                        // Refusal leaves the inherited settings: nothing better to do here,
+                        // and a starved watchdog then shows as the restart it causes.
+                        let _ = crate::become_helper(realtime_core);
                         let mut last = c.load(Ordering::Relaxed);
                         while !s.load(Ordering::Relaxed) {
-                            std::thread::sleep(period / 2);
+                            std::thread::sleep(period / 4);
                             let now = c.load(Ordering::Relaxed);
                             if r.load(Ordering::Relaxed) && now != last {
                                 send(&[NotifyState::Watchdog], &e);

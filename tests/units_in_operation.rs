@@ -1,0 +1,460 @@
+//! Every role run as its systemd unit runs it, with the robot's own configuration.
+//!
+//! The test plays systemd: it reads each unit in `config/systemd/` (so a unit and this test
+//! cannot drift apart), applies the unit's CPU affinity, scheduling policy and priority and
+//! its resource limits before exec, hands the process a `NOTIFY_SOCKET` and `WATCHDOG_USEC`,
+//! and runs it with `config/robot.toml` itself, changed only where the hardware is missing
+//! (the simulated ADIS16354 register device, the UDP test sender on loopback), in a namespace
+//! of its own, with the fault-injection hook on (SIGUSR1 stalls a role's loop).
+//!
+//! The test runs as the user that runs it (systemd would switch to `User=quadstate`); the
+//! resource limits are applied where the machine lets it raise them (here root holds
+//! CAP_SYS_NICE and CAP_IPC_LOCK, which make `LimitRTPRIO=` and `LimitMEMLOCK=` moot, but
+//! not CAP_SYS_RESOURCE to raise them).
+//!
+//! It asserts systemd's contract: `READY=1` within `TimeoutStartSec`, then `WATCHDOG=1` never
+//! more than `WatchdogSec` apart for 10 s while the samples flow, and none for longer than
+//! `WatchdogSec` while a role's loop is stalled (systemd would restart it).
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::os::unix::process::CommandExt;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use common::NotifySocket;
+use quadstate_bus::{topics, Bus, Namespace};
+use quadstate_messages::StateEstimate;
+
+/// What a unit's `[Service]` section asks of the process it starts.
+#[derive(Debug, Clone)]
+struct Unit {
+    role: String,
+    cpu_affinity: Vec<usize>,
+    fifo_priority: Option<i32>,
+    watchdog: Duration,
+    start_timeout: Duration,
+    memlock_infinity: bool,
+    rtprio_limit: Option<u64>,
+}
+
+fn seconds(v: &str) -> Duration {
+    let v = v.trim();
+    let (num, scale) = if let Some(ms) = v.strip_suffix("ms") {
+        (ms, 1e-3)
+    } else if let Some(s) = v.strip_suffix('s') {
+        (s, 1.0)
+    } else {
+        (v, 1.0)
+    };
+    Duration::from_secs_f64(num.parse::<f64>().expect("a time span") * scale)
+}
+
+fn unit(role: &str) -> Unit {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("config/systemd")
+        .join(format!("quadstate-{role}.service"));
+    let text = std::fs::read_to_string(&path).expect("unit file");
+    let kv: BTreeMap<String, String> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.starts_with('#') && l.contains('='))
+        .filter_map(|l| l.split_once('='))
+        .map(|(k, v)| (k.trim().to_string(), v.trim().to_string()))
+        .collect();
+    assert_eq!(
+        kv.get("Type").map(String::as_str),
+        Some("notify"),
+        "{path:?}"
+    );
+    assert!(
+        kv["ExecStart"].contains(&format!("quadstate-{role} ")),
+        "{path:?}: ExecStart {}",
+        kv["ExecStart"]
+    );
+    let fifo = match kv.get("CPUSchedulingPolicy").map(String::as_str) {
+        Some("fifo") => Some(
+            kv.get("CPUSchedulingPriority")
+                .expect("a FIFO unit names its priority")
+                .parse()
+                .expect("a priority"),
+        ),
+        None | Some("other") => None,
+        Some(p) => panic!("{path:?}: policy {p} not handled by this test"),
+    };
+    Unit {
+        role: role.to_string(),
+        cpu_affinity: kv
+            .get("CPUAffinity")
+            .map(|v| {
+                v.split_whitespace()
+                    .map(|c| c.parse().expect("a core"))
+                    .collect()
+            })
+            .unwrap_or_default(),
+        fifo_priority: fifo,
+        watchdog: seconds(&kv["WatchdogSec"]),
+        start_timeout: seconds(&kv["TimeoutStartSec"]),
+        memlock_infinity: kv.get("LimitMEMLOCK").map(String::as_str) == Some("infinity"),
+        rtprio_limit: kv.get("LimitRTPRIO").map(|v| v.parse().expect("a limit")),
+    }
+}
+
+/// `config/robot.toml` with only what this machine lacks replaced; every replacement must
+/// hit, so a change of the shipped file cannot silently bypass the test.
+fn robot_config(ns: &str, port: u16) -> String {
+    let shipped = include_str!("../config/robot.toml");
+    let mut text = shipped.to_string();
+    for (from, to) in [
+        ("namespace = \"robot\"", format!("namespace = \"{ns}\"")),
+        (
+            "spi_device = \"/dev/spidev0.0\"",
+            "spi_device = \"simulated\"".to_string(),
+        ),
+        (
+            "udp_bind = \"0.0.0.0:7801\"",
+            format!("udp_bind = \"127.0.0.1:{port}\""),
+        ),
+        ("stall_ms = 0.0", "stall_ms = 4500.0".to_string()),
+    ] {
+        assert!(text.contains(from), "robot.toml no longer has {from:?}");
+        text = text.replace(from, &to);
+    }
+    text
+}
+
+/// Starts `quadstate-<role>` the way systemd starts the unit: limits, affinity and
+/// scheduling applied in the child before exec, the notify environment set.
+fn spawn_as_unit(u: &Unit, config: &PathBuf, notify: &PathBuf) -> Child {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_quadstate"));
+    cmd.arg0(format!("quadstate-{}", u.role))
+        .arg("--config")
+        .arg(config)
+        .env("NOTIFY_SOCKET", notify)
+        .env("WATCHDOG_USEC", u.watchdog.as_micros().to_string())
+        .env_remove("WATCHDOG_PID")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null());
+    let u = u.clone();
+    // SAFETY: only async-signal-safe syscalls between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            if u.memlock_infinity {
+                let inf = libc::rlimit {
+                    rlim_cur: libc::RLIM_INFINITY,
+                    rlim_max: libc::RLIM_INFINITY,
+                };
+                // Raising a hard limit needs CAP_SYS_RESOURCE, which this machine's root
+                // lacks; its CAP_IPC_LOCK makes the limit moot for mlockall anyway.
+                let _ = libc::setrlimit(libc::RLIMIT_MEMLOCK, &inf);
+            }
+            if let Some(n) = u.rtprio_limit {
+                let l = libc::rlimit {
+                    rlim_cur: n,
+                    rlim_max: n,
+                };
+                // As above (CAP_SYS_NICE makes it moot for SCHED_FIFO).
+                let _ = libc::setrlimit(libc::RLIMIT_RTPRIO, &l);
+            }
+            if !u.cpu_affinity.is_empty() {
+                let mut set: libc::cpu_set_t = core::mem::zeroed();
+                for c in &u.cpu_affinity {
+                    libc::CPU_SET(*c, &mut set);
+                }
+                if libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+            }
+            if let Some(p) = u.fifo_priority {
+                let param = libc::sched_param { sched_priority: p };
+                if libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+            }
+            Ok(())
+        });
+    }
+    cmd.spawn().expect("spawn a role as its unit")
+}
+
+/// Every thread of `pid`: (name, scheduling policy, allowed cores).
+fn threads(pid: u32) -> Vec<(String, i32, String)> {
+    let mut out = Vec::new();
+    let Ok(dir) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return out;
+    };
+    for t in dir.flatten() {
+        let base = t.path();
+        let name = std::fs::read_to_string(base.join("comm")).unwrap_or_default();
+        let stat = std::fs::read_to_string(base.join("stat")).unwrap_or_default();
+        // Fields after the parenthesised name; policy is field 41 (index 38 after it).
+        let after = stat.rsplit_once(')').map_or("", |(_, r)| r);
+        let policy = after
+            .split_whitespace()
+            .nth(38)
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(-1);
+        let status = std::fs::read_to_string(base.join("status")).unwrap_or_default();
+        let cpus = status
+            .lines()
+            .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+            .unwrap_or("")
+            .trim()
+            .to_string();
+        out.push((name.trim().to_string(), policy, cpus));
+    }
+    out
+}
+
+/// Whether a kernel CPU list ("0", "0-1", "0,2-3") holds `core`.
+fn cpu_list_contains(list: &str, core: usize) -> bool {
+    list.split(',').any(|part| match part.split_once('-') {
+        Some((a, b)) => (a.parse().unwrap_or(usize::MAX)..=b.parse().unwrap_or(0)).contains(&core),
+        None => part.parse() == Ok(core),
+    })
+}
+
+type Log = Arc<Mutex<Vec<(Instant, String)>>>;
+
+/// Collects a notify socket's messages on a thread until `stop`.
+fn collect(
+    sock: NotifySocket,
+    stop: Arc<std::sync::atomic::AtomicBool>,
+) -> (Log, std::thread::JoinHandle<()>) {
+    let log: Log = Arc::default();
+    let l = Arc::clone(&log);
+    let h = std::thread::spawn(move || {
+        while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+            let got = sock.recv_for(20);
+            l.lock().unwrap_or_else(|e| e.into_inner()).extend(got);
+        }
+    });
+    (log, h)
+}
+
+/// The longest time without `WATCHDOG=1` in [from, to] (the ends count as boundaries).
+fn longest_silence(log: &Log, from: Instant, to: Instant) -> (Duration, usize) {
+    let log = log.lock().unwrap_or_else(|e| e.into_inner());
+    let mut last = from;
+    let mut longest = Duration::ZERO;
+    let mut n = 0;
+    for (t, m) in log.iter().filter(|(t, _)| *t >= from && *t <= to) {
+        if m.contains("WATCHDOG=1") {
+            longest = longest.max(*t - last);
+            last = *t;
+            n += 1;
+        }
+    }
+    (longest.max(to - last), n)
+}
+
+fn latest_estimate_seq(sub: &quadstate_bus::Sub<StateEstimate>) -> u64 {
+    let mut seq = 0;
+    while let Ok(Some(e)) = sub.receive() {
+        seq = e.header.seq;
+    }
+    seq
+}
+
+#[test]
+fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_starved_when_its_loop_stalls(
+) {
+    let _serial = common::serial();
+    let name = format!("unit-{}", std::process::id());
+    let ns = Namespace::new(&name).expect("namespace");
+    let dir = std::env::temp_dir().join(&name);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let port = common::free_udp_port();
+    let config = dir.join("robot.toml");
+    std::fs::write(&config, robot_config(&name, port)).expect("config");
+    let roles = ["imu", "mocap", "estimator", "gait"];
+    let units: Vec<Unit> = roles.iter().map(|r| unit(r)).collect();
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut children = Vec::new();
+    let mut logs = Vec::new();
+    let mut collectors = Vec::new();
+    let t_spawn = Instant::now();
+    for u in &units {
+        let path = dir.join(format!("{}.sock", u.role));
+        let sock = NotifySocket::bind(&path);
+        let (log, h) = collect(sock, Arc::clone(&stop));
+        logs.push(log);
+        collectors.push(h);
+        children.push(spawn_as_unit(u, &config, &path));
+    }
+    let mut sender = Command::new(env!("CARGO_BIN_EXE_quadstate"))
+        .args(["mocap-send", "--config"])
+        .arg(&config)
+        .args(["--to", &format!("127.0.0.1:{port}"), "--duration", "40"])
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("sender");
+    let cleanup = |children: &mut Vec<Child>, sender: &mut Child| {
+        for c in children.iter_mut() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        let _ = sender.kill();
+        let _ = sender.wait();
+    };
+
+    // READY=1 within TimeoutStartSec, each.
+    for (u, log) in units.iter().zip(&logs) {
+        let ready = loop {
+            let found = log
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .iter()
+                .find(|(_, m)| m.contains("READY=1"))
+                .map(|(t, _)| *t);
+            if let Some(t) = found {
+                break Some(t);
+            }
+            if t_spawn.elapsed() > u.start_timeout {
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        };
+        if ready.is_none() {
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            cleanup(&mut children, &mut sender);
+            panic!(
+                "quadstate-{}: no READY=1 within {:?}",
+                u.role, u.start_timeout
+            );
+        }
+    }
+    // The unit's settings are in force on the loop's thread (the main thread).
+    for (u, c) in units.iter().zip(&children) {
+        let th = threads(c.id());
+        let main = th
+            .iter()
+            .find(|(n, _, _)| n.starts_with("qs-"))
+            .cloned()
+            .unwrap_or_default();
+        let want_policy = if u.fifo_priority.is_some() {
+            libc::SCHED_FIFO
+        } else {
+            libc::SCHED_OTHER
+        };
+        assert_eq!(main.1, want_policy, "quadstate-{}: {th:?}", u.role);
+        if let [core] = u.cpu_affinity[..] {
+            assert_eq!(main.2, core.to_string(), "quadstate-{}: {th:?}", u.role);
+        }
+        // The watchdog thread left the loop's policy and the estimator's core.
+        let dog = th
+            .iter()
+            .find(|(n, _, _)| n == "watchdog")
+            .cloned()
+            .unwrap_or_else(|| panic!("quadstate-{}: no watchdog thread: {th:?}", u.role));
+        assert_eq!(dog.1, libc::SCHED_OTHER, "quadstate-{}: {th:?}", u.role);
+        assert!(
+            !cpu_list_contains(&dog.2, 1),
+            "quadstate-{}: watchdog on the estimator's core: {th:?}",
+            u.role
+        );
+    }
+
+    // 10 s running: fed, never longer apart than WatchdogSec, while estimates flow.
+    let bus = Bus::open(&ns, "unit-probe").expect("probe");
+    let est = bus.subscriber(topics::ESTIMATE).expect("estimate");
+    let from = Instant::now();
+    let seq0 = latest_estimate_seq(&est);
+    std::thread::sleep(Duration::from_secs(10));
+    let seq1 = latest_estimate_seq(&est);
+    let to = Instant::now();
+    let mut failures = Vec::new();
+    for (u, log) in units.iter().zip(&logs) {
+        let (silence, n) = longest_silence(log, from, to);
+        eprintln!(
+            "quadstate-{}: {n} WATCHDOG=1 in 10 s, longest silence {silence:?} (WatchdogSec {:?})",
+            u.role, u.watchdog
+        );
+        if silence >= u.watchdog {
+            failures.push(format!(
+                "quadstate-{}: {n} WATCHDOG=1 in 10 s, {silence:?} without one (WatchdogSec={:?}): systemd would kill it",
+                u.role, u.watchdog
+            ));
+        }
+    }
+    let estimates = seq1.saturating_sub(seq0);
+    eprintln!("{estimates} estimates in 10 s");
+    if estimates < 7_000 {
+        failures.push(format!("{estimates} estimates in 10 s at 819.2 Hz"));
+    }
+    if !failures.is_empty() {
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        cleanup(&mut children, &mut sender);
+        let _ = quadstate_bus::remove_namespace_leftovers(&ns);
+        panic!("{}", failures.join("\n"));
+    }
+
+    // Stalled loops: the estimator, the gait controller and the receiver at once (none feeds
+    // another's watchdog), then the IMU reader alone. Each stall is 4.5 s (stall_ms), longer
+    // than WatchdogSec: no WATCHDOG=1 for longer than WatchdogSec, then fed again.
+    let stall = Duration::from_millis(4500);
+    let mut stalls = Vec::new();
+    for group in [&[1usize, 2, 3][..], &[0][..]] {
+        let t = Instant::now();
+        for &i in group {
+            common::signal(&children[i], libc::SIGUSR1);
+        }
+        std::thread::sleep(stall + Duration::from_millis(1500));
+        for &i in group {
+            stalls.push((i, t));
+        }
+    }
+    let end = Instant::now();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    for h in collectors {
+        let _ = h.join();
+    }
+    let exits: Vec<Option<std::process::ExitStatus>> = children
+        .iter_mut()
+        .map(|c| c.try_wait().ok().flatten())
+        .collect();
+    for (i, t) in stalls {
+        let u = &units[i];
+        let (silence, _) = longest_silence(&logs[i], t, t + stall + Duration::from_millis(1500));
+        assert!(
+            silence > u.watchdog,
+            "quadstate-{}: its loop stalled {stall:?} but WATCHDOG=1 never paused longer than {silence:?}",
+            u.role
+        );
+        let resumed = logs[i]
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+            .any(|(at, m)| *at > t + stall && *at <= end && m.contains("WATCHDOG=1"));
+        // A role that exited on purpose (the estimator's deadline contract) is not resumed.
+        if exits[i].is_none() {
+            assert!(
+                resumed,
+                "quadstate-{}: not fed again after its stall",
+                u.role
+            );
+        }
+    }
+    for (i, c) in children.iter_mut().enumerate() {
+        if exits[i].is_none() {
+            let s = common::term_and_wait(c);
+            assert_eq!(s.code(), Some(0), "quadstate-{}: {s:?}", units[i].role);
+        }
+    }
+    let _ = sender.kill();
+    let _ = sender.wait();
+    drop((est, bus));
+    let _ = quadstate_bus::remove_namespace_leftovers(&ns);
+    let _ = std::fs::remove_dir_all(&dir);
+    // The estimator, whose IMU went silent for 4.5 s, broke its deadline contract on purpose
+    // (estimator.max_consecutive_misses) and exited 70 for systemd to restart it.
+    assert_eq!(
+        exits[2].and_then(|s| s.code()),
+        Some(70),
+        "estimator during the IMU reader's stall: {:?}",
+        exits[2]
+    );
+}
