@@ -257,8 +257,15 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
             ));
             figures.push(Figure::new(
                 format!("age_at_use_{label}"),
-                format!("gait command sent_ns − stamp of the estimate it used, {wait}, {place}"),
+                format!("gait command sent_ns − sent_ns of the estimate it used, {wait}, {place}"),
                 r.age_at_use_ns,
+            ));
+            figures.push(Figure::new(
+                format!("stamp_to_command_{label}"),
+                format!(
+                    "gait command sent_ns − IMU stamp of the estimate it used, {wait}, {place}"
+                ),
+                r.stamp_to_command_ns,
             ));
             if let Some(s) = r.up_summary {
                 up_summaries.insert(label.clone(), s);
@@ -325,7 +332,9 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
         f.name.starts_with("cycle_")
     });
     plot("e2e.png", "End to end, real process set", &|f| {
-        f.name.starts_with("e2e_") || f.name.starts_with("age_at_use_")
+        f.name.starts_with("e2e_")
+            || f.name.starts_with("age_at_use_")
+            || f.name.starts_with("stamp_to_command_")
     });
     let elapsed = started.elapsed().as_secs_f64();
     println!(

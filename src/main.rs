@@ -137,6 +137,7 @@ fn run_role(role: Role, args: &RoleArgs) -> i32 {
         // Keep off the estimator's core; with a single core there is nowhere else to go.
         let _ = quadstate_rt::avoid_core(config.estimator.core);
     }
+    apply_realtime(role, &config);
     let shutdown = match Shutdown::install() {
         Ok(s) => s,
         Err(e) => {
@@ -167,6 +168,38 @@ fn run_role(role: Role, args: &RoleArgs) -> i32 {
             eprintln!("quadstate-{}: {e}", role.name());
             e.code
         }
+    }
+}
+
+/// The real-time settings of `[realtime]` for the 1 kHz roles besides the estimator (which
+/// applies its own on its loop's thread), and the timer slack of every role. A refusal is
+/// said once and the process runs on (`quadstate up` reports what was in force).
+fn apply_realtime(role: Role, config: &quadstate_config::Config) {
+    let rt = &config.realtime;
+    if rt.timer_slack_ns > 0 {
+        if let Err(e) = quadstate_rt::set_timer_slack_ns(rt.timer_slack_ns) {
+            eprintln!(
+                "quadstate-{}: warning: timer slack not set: {e}",
+                role.name()
+            );
+        }
+    }
+    let fifo = match role {
+        Role::Sim => rt.sim_fifo_priority,
+        Role::Imu => rt.imu_fifo_priority,
+        Role::Gait => rt.gait_fifo_priority,
+        Role::Mocap | Role::Estimator => return,
+    };
+    let report = quadstate_rt::setup_realtime(&quadstate_rt::RtRequest {
+        core: None,
+        fifo_priority: (fifo > 0).then_some(fifo),
+        lock_memory: rt.lock_memory,
+    });
+    for w in report.warnings() {
+        eprintln!(
+            "quadstate-{}: warning: {w}; running on without it",
+            role.name()
+        );
     }
 }
 

@@ -81,6 +81,30 @@ fn spawn(role: Role, config: &PathBuf) -> std::io::Result<Child> {
         .spawn()
 }
 
+/// The scheduling of a child's main thread as the kernel reports it: "fifo 60", "other".
+fn scheduling_of(pid: u32) -> String {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    let after = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    // Fields 40 and 41 of stat(5): rt_priority, policy (indices after the name).
+    let prio = fields.get(37).and_then(|v| v.parse::<i32>().ok());
+    let policy = fields.get(38).and_then(|v| v.parse::<i32>().ok());
+    let cpus = std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .unwrap_or_default()
+        .lines()
+        .find_map(|l| {
+            l.strip_prefix("Cpus_allowed_list:")
+                .map(|v| v.trim().to_string())
+        })
+        .unwrap_or_default();
+    match (policy, prio) {
+        (Some(libc::SCHED_FIFO), Some(p)) => format!("fifo {p}, cores {cpus}"),
+        (Some(libc::SCHED_RR), Some(p)) => format!("rr {p}, cores {cpus}"),
+        (Some(_), _) => format!("other, cores {cpus}"),
+        _ => "unknown".into(),
+    }
+}
+
 fn signal(child: &Child, sig: i32) {
     // SAFETY: plain kill(2) on our own child's pid.
     unsafe { libc::kill(child.id() as libc::pid_t, sig) };
@@ -275,7 +299,25 @@ fn print_summary(s: &serde_json::Value) {
         l("p999"),
         l("max")
     );
+    for (label, key) in [
+        ("estimate age at use (µs)", "estimate_age_at_use_us"),
+        (
+            "reader send → estimator send (µs)",
+            "reader_to_published_us",
+        ),
+    ] {
+        let v = g(key);
+        let f = |k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
+        println!(
+            "{label:<34} p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}",
+            f("p50"),
+            f("p99"),
+            f("p999"),
+            f("max")
+        );
+    }
     println!("{:<34} {}", "deadline misses", g("deadline_misses"));
+    println!("{:<34} {}", "gait safe entries", g("gait_safe_entries"));
     println!(
         "{:<34} {}",
         "pitch RMSE, estimator (°)",
@@ -336,6 +378,12 @@ fn observe(
     let end = args.duration.map(|d| start + (d * 1e9) as u64);
     let mut e2e: Histogram<u64> = new_histogram();
     let mut e2e_window: Histogram<u64> = new_histogram();
+    // The gait's command sent_ns − the estimate's sent_ns; the reader's send → the estimator's.
+    let mut age_at_use: Histogram<u64> = new_histogram();
+    let mut age_window: Histogram<u64> = new_histogram();
+    let mut reader_to_published: Histogram<u64> = new_histogram();
+    const IMU_SENT_SLOTS: u64 = 256;
+    let mut imu_sent = [(0u64, 0u64); IMU_SENT_SLOTS as usize];
     let mut truth: VecDeque<SimTruth> = VecDeque::with_capacity(512);
     let (mut pitch, mut height, mut base_pitch) = (Rms::default(), Rms::default(), Rms::default());
     let (mut w_pitch, mut w_height) = (Rms::default(), Rms::default());
@@ -358,6 +406,8 @@ fn observe(
     let mut last_estimate_seq: Option<u64> = None;
     let mut estimates_missed = 0u64;
     let mut pending_imu: VecDeque<quadstate_messages::ImuSample> = VecDeque::new();
+    // What each child's loop runs at, read once it has set itself up.
+    let mut scheduling: Option<serde_json::Map<String, serde_json::Value>> = None;
     loop {
         std::thread::sleep(Duration::from_millis(5));
         let now = monotonic_now_ns();
@@ -380,6 +430,7 @@ fn observe(
         };
         while let Ok(Some(s)) = imu_sub.receive() {
             counts[1] += 1;
+            imu_sent[(s.header.seq % IMU_SENT_SLOTS) as usize] = (s.header.seq, s.header.sent_ns);
             pending_imu.push_back(s);
         }
         // Plain gyro integration from the truth attitude at the moment the estimator is valid.
@@ -421,8 +472,14 @@ fn observe(
         while let Ok(Some(_)) = legs_sub.receive() {
             counts[3] += 1;
         }
-        while let Ok(Some(_)) = cmd_sub.receive() {
+        while let Ok(Some(k)) = cmd_sub.receive() {
             counts[4] += 1;
+            if k.estimate_sent_ns > 0 {
+                age_at_use
+                    .saturating_record(k.header.sent_ns.saturating_sub(k.estimate_sent_ns).max(1));
+                age_window
+                    .saturating_record(k.header.sent_ns.saturating_sub(k.estimate_sent_ns).max(1));
+            }
         }
         while let Ok(Some(e)) = est_sub.receive() {
             counts[5] += 1;
@@ -443,6 +500,10 @@ fn observe(
                 // A re-publication while the IMU is silent, not a cycle: no latency to score.
                 stale_estimates += 1;
                 continue;
+            }
+            let (seq, sent) = imu_sent[(e.imu_seq % IMU_SENT_SLOTS) as usize];
+            if seq == e.imu_seq && sent > 0 {
+                reader_to_published.saturating_record(e.header.sent_ns.saturating_sub(sent).max(1));
             }
             let lat = e.header.sent_ns.saturating_sub(e.header.stamp_ns).max(1);
             e2e.saturating_record(lat);
@@ -478,6 +539,25 @@ fn observe(
                 }
             }
         }
+        if scheduling.is_none() && now >= start + 2_000_000_000 {
+            let m: serde_json::Map<String, serde_json::Value> = procs
+                .iter()
+                .map(|p| {
+                    (
+                        p.role.name().to_string(),
+                        scheduling_of(p.child.id()).into(),
+                    )
+                })
+                .collect();
+            println!(
+                "scheduling in force: {}",
+                m.iter()
+                    .map(|(k, v)| format!("{k} {}", v.as_str().unwrap_or("")))
+                    .collect::<Vec<_>>()
+                    .join(" | ")
+            );
+            scheduling = Some(m);
+        }
         if now >= next_status {
             next_status += 1_000_000_000;
             let rates: Vec<u64> = counts
@@ -488,13 +568,15 @@ fn observe(
             window_counts = counts;
             let w = Percentiles::of(&e2e_window);
             e2e_window.reset();
+            let age = Percentiles::of(&age_window);
+            age_window.reset();
             let misses = last_health[Role::Estimator as usize].map_or(0, |h| h.deadline_misses);
             let gait = last_health[Role::Gait as usize];
             let safe = gait.is_some_and(|h| h.flags & health_flags::SAFE_MODE != 0);
             println!(
-                "t={:>5.1}s truth {:>4}/s imu {:>4}/s mocap {:>3}/s legs {:>4}/s cmd {:>4}/s est {:>4}/s | e2e p50 {:>6.1}µs p99 {:>6.1}µs | misses {} resets {} gated {} | pitch err {:.3}° height err {:.2}mm | gait {} strides {} safe×{}{}",
+                "t={:>5.1}s truth {:>4}/s imu {:>4}/s mocap {:>3}/s legs {:>4}/s cmd {:>4}/s est {:>4}/s | e2e p50 {:>6.1}µs p99 {:>6.1}µs | age at use p50 {:>5.1}µs | misses {} resets {} gated {} | pitch err {:.3}° height err {:.2}mm | gait {} strides {} safe×{}{}",
                 (now - start) as f64 * 1e-9, rates[0], rates[1], rates[2], rates[3], rates[4], rates[5],
-                w.p50 as f64 / 1e3, w.p99 as f64 / 1e3, misses,
+                w.p50 as f64 / 1e3, w.p99 as f64 / 1e3, age.p50 as f64 / 1e3, misses,
                 last_health[Role::Estimator as usize].map_or(0, |h| h.counters[0]),
                 last_health[Role::Estimator as usize].map_or(0, |h| h.counters[1]),
                 w_pitch.value(), w_height.value(),
@@ -540,6 +622,10 @@ fn observe(
             "command": counts[4] as f64 / elapsed_s, "estimate": counts[5] as f64 / elapsed_s,
         },
         "e2e_latency_us": json_percentiles_us(&Percentiles::of(&e2e)),
+        "estimate_age_at_use_us": json_percentiles_us(&Percentiles::of(&age_at_use)),
+        "reader_to_published_us": json_percentiles_us(&Percentiles::of(&reader_to_published)),
+        "gait_cycle": config.gait.cycle,
+        "scheduling_in_force": scheduling.unwrap_or_default(),
         "deadline_misses": est_health.map_or(0, |h| h.deadline_misses),
         "compute_budget_overruns": est_health.map_or(0, |h| h.overruns),
         "rejected_inputs": est_health.map_or(0, |h| h.rejected_inputs),

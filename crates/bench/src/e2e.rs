@@ -10,8 +10,10 @@
 //!   wake-up on its shared core);
 //! - `reader_to_published`: the estimate's `sent_ns` − the reader's `sent_ns` (the same
 //!   without the last hop and the probe);
-//! - `age_at_use`: the gait controller's `command.sent_ns − estimate_stamp_ns` (how old the
-//!   state was when the controller used it).
+//! - `age_at_use`: the gait controller's `command.sent_ns − estimate_sent_ns` (how long the
+//!   estimate waited for the controller: its age when used);
+//! - `stamp_to_command`: `command.sent_ns − estimate_stamp_ns` (the state's age from the IMU
+//!   sample's time of validity to the command that acts on it).
 //!
 //! The probe runs pinned to `probe_core` and yields between empty polls (the other processes
 //! share that core). Recording starts `warmup` after the first valid estimate. The probe's
@@ -56,6 +58,7 @@ pub struct E2eResult {
     /// without the probe's own wake-up.
     pub reader_to_published_ns: Histogram<u64>,
     pub age_at_use_ns: Histogram<u64>,
+    pub stamp_to_command_ns: Histogram<u64>,
     /// Estimates seen while recording, and how many were valid.
     pub estimates_seen: u64,
     /// `up`'s summary JSON (rates, its own latency figures, misses), when it wrote one.
@@ -150,6 +153,7 @@ struct Probe {
     reader_to_received: Histogram<u64>,
     reader_to_published: Histogram<u64>,
     age_at_use: Histogram<u64>,
+    stamp_to_command: Histogram<u64>,
     seen: u64,
 }
 
@@ -186,6 +190,7 @@ fn probe(ns: &Namespace, c: &E2eConfig, log: &Path) -> Result<Probe, E2eError> {
         reader_to_received: new_histogram(),
         reader_to_published: new_histogram(),
         age_at_use: new_histogram(),
+        stamp_to_command: new_histogram(),
         seen: 0,
     };
     let start = monotonic_now_ns();
@@ -235,9 +240,12 @@ fn probe(ns: &Namespace, c: &E2eConfig, log: &Path) -> Result<Probe, E2eError> {
         }
         while let Ok(Some(k)) = cmd.receive() {
             idle = false;
-            if record_from.is_some_and(|f| k.header.sent_ns >= f) && k.estimate_stamp_ns > 0 {
+            if record_from.is_some_and(|f| k.header.sent_ns >= f) && k.estimate_sent_ns > 0 {
                 let _ = out
                     .age_at_use
+                    .record(k.header.sent_ns.saturating_sub(k.estimate_sent_ns).max(1));
+                let _ = out
+                    .stamp_to_command
                     .record(k.header.sent_ns.saturating_sub(k.estimate_stamp_ns).max(1));
             }
         }
@@ -316,6 +324,7 @@ pub fn run(c: &E2eConfig) -> Result<E2eResult, E2eError> {
         reader_to_received_ns: p.reader_to_received,
         reader_to_published_ns: p.reader_to_published,
         age_at_use_ns: p.age_at_use,
+        stamp_to_command_ns: p.stamp_to_command,
         estimates_seen: p.seen,
         up_summary,
     })

@@ -45,6 +45,39 @@ pub struct Config {
     pub health: HealthSection,
     #[serde(default)]
     pub fault_injection: FaultInjectionSection,
+    #[serde(default)]
+    pub realtime: RealtimeSection,
+}
+
+/// Real-time settings of the 1 kHz processes besides the estimator (whose own are in
+/// `[estimator]`): they run off the estimator's core (`estimator.exclusive_core`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RealtimeSection {
+    /// SCHED_FIFO priorities, 1..=99; 0 = the default scheduler. The producer above its
+    /// consumer on the shared core: the simulator (a stand-in for hardware) above the IMU
+    /// reader above the gait controller, so a controller polling for its estimate never
+    /// holds off the processes that make it.
+    pub sim_fifo_priority: i32,
+    pub imu_fifo_priority: i32,
+    pub gait_fifo_priority: i32,
+    /// `mlockall` in those processes.
+    pub lock_memory: bool,
+    /// Timer slack of every process of the set, ns (1 = the kernel's minimum; 0 keeps the
+    /// default 50 µs).
+    pub timer_slack_ns: u64,
+}
+
+impl Default for RealtimeSection {
+    fn default() -> Self {
+        Self {
+            sim_fifo_priority: 0,
+            imu_fifo_priority: 0,
+            gait_fifo_priority: 0,
+            lock_memory: false,
+            timer_slack_ns: 1,
+        }
+    }
 }
 
 /// The test hook that stalls a process's real-time loop (`quadstate_rt::fault`): off
@@ -414,7 +447,14 @@ pub struct GaitSection {
     /// Leg encoders: "sim" (the joint readings of `sim/truth`) or "none" (no leg hardware
     /// interface: the controller holds its safe behaviour and publishes no `legs`).
     pub legs_source: String,
+    /// The controller's own rate: its timer when `cycle = "timer"`, and its fallback when
+    /// estimates stop with `cycle = "estimate"`.
     pub rate_hz: f64,
+    /// What starts a cycle.
+    pub cycle: GaitCycle,
+    /// With `cycle = "estimate"`: the controller sleeps until this long before the next
+    /// estimate is due (a timer phase-locked to the estimate stream), then polls, µs.
+    pub wake_guard_us: f64,
     /// An estimate older than this (or invalid) sends the controller to its safe behaviour.
     pub estimate_stale_ms: f64,
     /// 1σ of the leg-angle encoder noise, rad.
@@ -422,11 +462,24 @@ pub struct GaitSection {
     pub controller: GaitParams,
 }
 
+/// What starts a gait-controller cycle (`gait.cycle`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GaitCycle {
+    /// Each fresh estimate (woken `wake_guard_us` before it is due, then polling); the
+    /// controller's own `rate_hz` timer when estimates stop.
+    Estimate,
+    /// The controller's own `rate_hz` timer, unsynchronised with the estimates.
+    Timer,
+}
+
 impl Default for GaitSection {
     fn default() -> Self {
         Self {
             legs_source: "sim".into(),
             rate_hz: 1000.0,
+            cycle: GaitCycle::Estimate,
+            wake_guard_us: 150.0,
             estimate_stale_ms: 4.0,
             encoder_noise_rad: 0.0005,
             controller: GaitParams::default(),
@@ -808,6 +861,28 @@ impl Config {
             self.gait.controller.torque_limit_nm,
         )?;
         positive("health.rate_hz", self.health.rate_hz)?;
+        non_negative("gait.wake_guard_us", self.gait.wake_guard_us)?;
+        for (key, p) in [
+            (
+                "realtime.sim_fifo_priority",
+                self.realtime.sim_fifo_priority,
+            ),
+            (
+                "realtime.imu_fifo_priority",
+                self.realtime.imu_fifo_priority,
+            ),
+            (
+                "realtime.gait_fifo_priority",
+                self.realtime.gait_fifo_priority,
+            ),
+        ] {
+            if !(0..=99).contains(&p) {
+                return Err(err(
+                    key,
+                    format!("must be 0 (default scheduler) or 1..=99, got {p}"),
+                ));
+            }
+        }
         non_negative("fault_injection.stall_ms", self.fault_injection.stall_ms)?;
         if self.fault_injection.stall_cycles == 0 {
             return Err(err(

@@ -123,12 +123,16 @@ pub struct LegState {
 /// Actuator command from the gait controller.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("quadstate.LegCommand.v2")]
+#[type_name("quadstate.LegCommand.v3")]
 pub struct LegCommand {
     pub header: Header,
-    /// `stamp_ns` of the estimate the command was computed from (0: none, safe behaviour).
-    /// `header.sent_ns − estimate_stamp_ns` is the estimate's age when the controller used it.
+    /// `stamp_ns` of the estimate the command was computed from (0: none, safe behaviour):
+    /// `header.sent_ns − estimate_stamp_ns` is the age of the state (from the IMU sample's
+    /// time of validity) when the command goes out.
     pub estimate_stamp_ns: u64,
+    /// `sent_ns` of that estimate (0: none): `header.sent_ns − estimate_sent_ns` is how long
+    /// the estimate waited for the controller (its age at use).
+    pub estimate_sent_ns: u64,
     /// Hip torque on the leg (reaction on the body), about +y, N·m.
     pub hip_torque_nm: [f64; 2],
     /// Leg angle target in flight, relative to the body's −z axis, rad.
@@ -377,7 +381,7 @@ const _: () = assert!(core::mem::size_of::<Header>() == 24);
 const _: () = assert!(core::mem::size_of::<ImuSample>() == 24 + 48 + 8 + 8);
 const _: () = assert!(core::mem::size_of::<MocapSample>() == 24 + 8 + 24 + 32 + 8 + 8 + 288);
 const _: () = assert!(core::mem::size_of::<LegState>() == 24 + 5 * 16 + 8);
-const _: () = assert!(core::mem::size_of::<LegCommand>() == 24 + 8 + 3 * 16 + 8);
+const _: () = assert!(core::mem::size_of::<LegCommand>() == 24 + 16 + 3 * 16 + 8);
 const _: () = assert!(core::mem::size_of::<StateEstimate>() == 24 + 32 + 5 * 24 + 120 + 24 + 16);
 const _: () = assert!(core::mem::size_of::<Health>() == 24 + 8 + 6 * 8 + 32 + 32 + 32 + 64);
 const _: () = assert!(core::mem::size_of::<SimTruth>() == 24 + 32 + 4 * 24 + 8 + 32 + 4 * 16 + 8);

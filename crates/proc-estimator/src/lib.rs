@@ -831,6 +831,18 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         }
         eprintln!("quadstate-estimator: warning: {w}");
     }
+    // A loop that never sleeps at SCHED_FIFO is taken off its core by the kernel's real-time
+    // throttling (up to 1 s − sched_rt_runtime_us every second: 50 ms by default).
+    if matches!(waiter, Waiter::Spin) && es.fifo_priority > 0 {
+        match quadstate_rt::rt_runtime_us() {
+            Some(-1) => {}
+            other => eprintln!(
+                "quadstate-estimator: warning: estimator.wait = \"spin\" at SCHED_FIFO with kernel.sched_rt_runtime_us = {}: the kernel stalls the loop for up to {} ms a second; set it to -1 on the robot (docs/decisions.md) or use wait = \"event\"",
+                other.map_or("unknown".to_string(), |v| v.to_string()),
+                other.map_or(50, |v| (1_000_000 - v).max(0) / 1000)
+            ),
+        }
+    }
     let clock = MonotonicClock;
     let period_ns = 1e9 / config.imu.rate_hz;
     let mut monitor = DeadlineMonitor::new(DeadlineLimits {

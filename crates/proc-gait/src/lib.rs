@@ -1,20 +1,33 @@
-//! `quadstate-gait`: the gait controller process. Every `gait.rate_hz` tick (absolute
-//! deadlines) it takes the newest `estimate` and the leg encoders (sim: the joint readings of
-//! `sim/truth` plus encoder noise), runs the bounding law of `quadstate-gait`, and publishes
-//! `command` and `legs`. With `gait.legs_source = "none"` (no leg hardware interface) it
-//! only holds the safe behaviour. An estimate older than `gait.estimate_stale_ms` or not flagged valid
-//! sends the controller to its safe behaviour, reported in `health/gait` (`SAFE_MODE`).
+//! `quadstate-gait`: the gait controller process.
+//!
+//! Contract:
+//! - With `gait.cycle = "estimate"` (the default) a cycle runs on each fresh `estimate`: the
+//!   loop sleeps on an absolute timer phase-locked to the estimate stream
+//!   (`quadstate_rt::phase`) until `gait.wake_guard_us` before the next one is due, then polls
+//!   for it, so the state it acts on is microseconds old (the gait's rate is the estimator's:
+//!   the IMU's, 819.2 Hz on the robot). When none comes within 1.5 estimate periods, the
+//!   controller's own `gait.rate_hz` timer runs its cycles (counted in `health/gait`
+//!   `overruns`), so its safe behaviour is on time when estimates stop. `"timer"`: the
+//!   `gait.rate_hz` timer alone (absolute deadlines), taking the newest estimate.
+//! - Each cycle takes the leg encoders (sim: the joint readings of `sim/truth` plus encoder
+//!   noise), runs the bounding law of `quadstate-gait`, and publishes `command` (with the
+//!   estimate's stamp and send time) and `legs`. With `gait.legs_source = "none"` (no leg
+//!   hardware interface) it only holds the safe behaviour.
+//! - An estimate older than `gait.estimate_stale_ms`, flagged IMU-stale or not flagged valid
+//!   sends the controller to its safe behaviour, reported in `health/gait` (`SAFE_MODE`).
 
 use nalgebra::UnitQuaternion;
 use quadstate_bus::{topics, Bus};
 use quadstate_config::Config;
+use quadstate_config::GaitCycle;
 use quadstate_gait::{BodyFeedback, Controller, LegReading, Mode};
 use quadstate_messages::{
     health_flags, Header, Health, LegCommand, LegState, Role, SimTruth, StateEstimate,
 };
 use quadstate_rt::health::HealthReporter;
+use quadstate_rt::phase::PhaseLock;
 use quadstate_rt::systemd::SystemdLink;
-use quadstate_rt::{Clock, ExitError, MonotonicClock, Periodic, Shutdown};
+use quadstate_rt::{sleep_until_ns, Clock, ExitError, MonotonicClock, Periodic, Shutdown};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 
@@ -33,6 +46,9 @@ pub fn feedback_from(e: &StateEstimate) -> BodyFeedback {
         vel_z_mps: e.vel_world_mps[2],
     }
 }
+
+/// Once an estimate is later than its guard, the loop polls in sleeps of this long, ns.
+const POLL_SLEEP_NS: u64 = 50_000;
 
 pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
@@ -56,6 +72,16 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let period_ns = (1e9 / config.gait.rate_hz) as u64;
     let start_ns = clock.now_ns();
     let mut periodic = Periodic::new(start_ns, period_ns);
+    // One estimate per IMU sample: the stream's nominal period is the IMU's.
+    let estimate_period_ns = (1e9 / config.imu.rate_hz) as u64;
+    let guard_ns = (config.gait.wake_guard_us * 1e3) as u64;
+    let mut lock = PhaseLock::new(estimate_period_ns, guard_ns);
+    // With estimates flowing, a cycle waits for the next one up to 1.5 of its periods; once
+    // none came, the controller's own period paces its (safe) cycles until one does.
+    let expect_within_ns = estimate_period_ns * 3 / 2;
+    let mut last_cycle_ns = start_ns;
+    let mut fed = false;
+    let mut timer_cycles = 0u64;
     let stale_ns = (config.gait.estimate_stale_ms * 1e6) as u64;
     let mut latest: Option<StateEstimate> = None;
     let mut truth: Option<SimTruth> = None;
@@ -67,10 +93,50 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     while !shutdown.requested() {
         link.tick();
         stall.poll();
-        let t_ns = periodic.wait(&clock);
-        if let Ok((Some(e), _)) = est_sub.latest() {
-            latest = Some(e);
-        }
+        let t_ns = match config.gait.cycle {
+            GaitCycle::Timer => {
+                let t = periodic.wait(&clock);
+                if let Ok((Some(e), _)) = est_sub.latest() {
+                    latest = Some(e);
+                }
+                t
+            }
+            GaitCycle::Estimate => {
+                let deadline = last_cycle_ns + if fed { expect_within_ns } else { period_ns };
+                // Sleep on the timer until shortly before the next estimate is due (never
+                // past the fallback deadline), poll for it busily up to a guard after it is
+                // due, then in short sleeps: a late estimate must not have this loop take the
+                // core from the processes that produce it (the IMU reader, the simulator).
+                let wake = lock.wake_at_ns().map_or(deadline, |w| w.min(deadline));
+                let spin_until = lock
+                    .next_expected_ns()
+                    .map_or(deadline, |t| (t + guard_ns).min(deadline));
+                if wake > clock.now_ns() {
+                    sleep_until_ns(wake);
+                }
+                loop {
+                    if let Ok((Some(e), _)) = est_sub.latest() {
+                        lock.sample(e.header.sent_ns);
+                        latest = Some(e);
+                        fed = true;
+                        break clock.now_ns();
+                    }
+                    let now = clock.now_ns();
+                    if now >= deadline {
+                        // No estimate in time: the timer's cycle (its safe behaviour is due).
+                        fed = false;
+                        timer_cycles += 1;
+                        break now;
+                    }
+                    if now < spin_until {
+                        core::hint::spin_loop();
+                    } else {
+                        sleep_until_ns((now + POLL_SLEEP_NS).min(deadline));
+                    }
+                }
+            }
+        };
+        last_cycle_ns = t_ns;
         if let Ok((Some(t), _)) = truth_sub.latest() {
             truth = Some(t);
         }
@@ -84,6 +150,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                         ..Default::default()
                     },
                     estimate_stamp_ns: 0,
+                    estimate_sent_ns: 0,
                     safe_mode: 1,
                     ..Default::default()
                 };
@@ -127,6 +194,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         let cmd = LegCommand {
             header,
             estimate_stamp_ns: usable.map_or(0, |e| e.header.stamp_ns),
+            estimate_sent_ns: usable.map_or(0, |e| e.header.sent_ns),
             hip_torque_nm: out.map(|o| o.hip_torque_nm),
             angle_target_body_rad: out.map(|o| o.angle_target_body_rad),
             rest_length_offset_m: out.map(|o| o.rest_length_offset_m),
@@ -148,7 +216,8 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             h.published += 1;
         }
         h.cycles += 1;
-        h.overruns = periodic.late_cycles();
+        // Timer mode: late timer cycles; estimate mode: cycles the timer ran for lack of one.
+        h.overruns = periodic.late_cycles() + timer_cycles;
         h.flags = health_flags::RUNNING | if safe { health_flags::SAFE_MODE } else { 0 };
         h.counters = [controller.strides, safe_entries, controller.falls, 0];
         if health.due(now, h.flags) {

@@ -21,6 +21,7 @@ use std::sync::Arc;
 pub mod fault;
 pub mod health;
 pub mod monitor;
+pub mod phase;
 pub mod systemd;
 
 pub use monitor::{DeadlineMonitor, Percentiles};
@@ -410,6 +411,27 @@ pub fn setup_realtime(req: &RtRequest) -> RtReport {
         pinned,
         fifo,
     }
+}
+
+/// Sets the calling thread's timer slack (how late the kernel may fire its timers to batch
+/// wake-ups), ns; threads started later inherit it.
+pub fn set_timer_slack_ns(ns: u64) -> Result<(), String> {
+    // SAFETY: plain prctl.
+    let rc = unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, ns as libc::c_ulong, 0, 0, 0) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error().to_string())
+    }
+}
+
+/// `kernel.sched_rt_runtime_us` (−1: real-time throttling off), when readable.
+pub fn rt_runtime_us() -> Option<i64> {
+    std::fs::read_to_string("/proc/sys/kernel/sched_rt_runtime_us")
+        .ok()?
+        .trim()
+        .parse()
+        .ok()
 }
 
 /// Sets the calling process's name as `ps`/`pgrep` show it (`comm`, 15 bytes max).
