@@ -217,6 +217,25 @@ fn cpu_list_contains(list: &str, core: usize) -> bool {
     })
 }
 
+/// Kills every child and removes the namespace's files however the test ends (a panicking
+/// assertion must not leave a SCHED_FIFO spinner on a core of this machine).
+struct Guard {
+    children: Vec<Child>,
+    ns: Namespace,
+    dir: PathBuf,
+}
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        for c in self.children.iter_mut() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        let _ = quadstate_bus::remove_namespace_leftovers(&self.ns);
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
 type Log = Arc<Mutex<Vec<(Instant, String)>>>;
 
 /// Collects a notify socket's messages on a thread until `stop`.
@@ -285,21 +304,20 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
         collectors.push(h);
         children.push(spawn_as_unit(u, &config, &path));
     }
-    let mut sender = Command::new(env!("CARGO_BIN_EXE_quadstate"))
+    let sender = Command::new(env!("CARGO_BIN_EXE_quadstate"))
         .args(["mocap-send", "--config"])
         .arg(&config)
         .args(["--to", &format!("127.0.0.1:{port}"), "--duration", "40"])
         .stdout(Stdio::null())
         .spawn()
         .expect("sender");
-    let cleanup = |children: &mut Vec<Child>, sender: &mut Child| {
-        for c in children.iter_mut() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-        let _ = sender.kill();
-        let _ = sender.wait();
+    children.push(sender);
+    let mut guard = Guard {
+        children,
+        ns: ns.clone(),
+        dir: dir.clone(),
     };
+    let children = &mut guard.children;
 
     // READY=1 within TimeoutStartSec, each.
     for (u, log) in units.iter().zip(&logs) {
@@ -320,7 +338,6 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
         };
         if ready.is_none() {
             stop.store(true, std::sync::atomic::Ordering::Relaxed);
-            cleanup(&mut children, &mut sender);
             panic!(
                 "quadstate-{}: no READY=1 within {:?}",
                 u.role, u.start_timeout
@@ -328,7 +345,7 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
         }
     }
     // The unit's settings are in force on the loop's thread (the main thread).
-    for (u, c) in units.iter().zip(&children) {
+    for (u, c) in units.iter().zip(children.iter()) {
         let th = threads(c.id());
         let main = th
             .iter()
@@ -387,8 +404,6 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
     }
     if !failures.is_empty() {
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        cleanup(&mut children, &mut sender);
-        let _ = quadstate_bus::remove_namespace_leftovers(&ns);
         panic!("{}", failures.join("\n"));
     }
 
@@ -412,7 +427,7 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
     for h in collectors {
         let _ = h.join();
     }
-    let exits: Vec<Option<std::process::ExitStatus>> = children
+    let exits: Vec<Option<std::process::ExitStatus>> = children[..4]
         .iter_mut()
         .map(|c| c.try_wait().ok().flatten())
         .collect();
@@ -438,17 +453,14 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
             );
         }
     }
-    for (i, c) in children.iter_mut().enumerate() {
+    for (i, c) in children[..4].iter_mut().enumerate() {
         if exits[i].is_none() {
             let s = common::term_and_wait(c);
             assert_eq!(s.code(), Some(0), "quadstate-{}: {s:?}", units[i].role);
         }
     }
-    let _ = sender.kill();
-    let _ = sender.wait();
     drop((est, bus));
-    let _ = quadstate_bus::remove_namespace_leftovers(&ns);
-    let _ = std::fs::remove_dir_all(&dir);
+    drop(guard);
     // The estimator, whose IMU went silent for 4.5 s, broke its deadline contract on purpose
     // (estimator.max_consecutive_misses) and exited 70 for systemd to restart it.
     assert_eq!(
