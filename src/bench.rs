@@ -27,12 +27,18 @@ pub struct BenchArgs {
     /// Process-set configuration of the end-to-end runs.
     #[arg(long, default_value = "config/sim.toml")]
     config: PathBuf,
-    /// Comma-separated subset of: hop, cycle, e2e.
-    #[arg(long, default_value = "hop,cycle,e2e")]
+    /// Comma-separated subset of: floor, hop, cycle, e2e.
+    #[arg(long, default_value = "floor,hop,cycle,e2e")]
     only: String,
 }
 
 struct Sizes {
+    /// Each floor variant's share of one round, and the rounds.
+    floor_slice: Duration,
+    floor_rounds: u32,
+    /// Round trips of each variant in one round of the interleaved hop comparison.
+    ratio_round_trips: u64,
+    ratio_rounds: u32,
     busy_round_trips: u64,
     event_round_trips: u64,
     warmup: u64,
@@ -85,12 +91,16 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let parts: Vec<&str> = args.only.split(',').map(str::trim).collect();
     for p in &parts {
-        if !["hop", "cycle", "e2e"].contains(p) {
-            anyhow::bail!("--only: unknown part `{p}` (hop, cycle, e2e)");
+        if !["floor", "hop", "cycle", "e2e"].contains(p) {
+            anyhow::bail!("--only: unknown part `{p}` (floor, hop, cycle, e2e)");
         }
     }
     let sizes = if args.quick {
         Sizes {
+            floor_slice: Duration::from_millis(150),
+            floor_rounds: 2,
+            ratio_round_trips: 1_000,
+            ratio_rounds: 4,
             busy_round_trips: 5_000,
             event_round_trips: 1_500,
             warmup: 200,
@@ -100,6 +110,10 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
         }
     } else {
         Sizes {
+            floor_slice: Duration::from_secs(1),
+            floor_rounds: 3,
+            ratio_round_trips: 5_000,
+            ratio_rounds: 10,
             busy_round_trips: 50_000,
             event_round_trips: 10_000,
             warmup: 2_000,
@@ -116,6 +130,159 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
     let ns = Namespace::new(&format!("bench-{pid}"))?;
     let mut figures: Vec<Figure> = Vec::new();
     let mut hop_keys: Vec<(&str, usize)> = Vec::new();
+    // Per-core floors: JSON key → [(core name, figure index)].
+    let mut floor_keys: Vec<(&str, Vec<(String, usize)>)> = Vec::new();
+    let mut hop_ratio_rounds = serde_json::Value::Null;
+    let run_config =
+        quadstate_config::Config::load(&args.config).map_err(|e| anyhow::anyhow!("{e}"))?;
+
+    if parts.contains(&"floor") {
+        use quadstate_bench::floor::{self, Sched};
+        let hop = floor::atomic_hop((first, second), sizes.busy_round_trips, sizes.warmup)?;
+        hop_keys.push(("atomic_floor_hop_ns", figures.len()));
+        figures.push(Figure::new(
+            "floor_atomic_hop",
+            format!("bare shared-memory atomic ping-pong / 2, cores {first}↔{second}"),
+            hop,
+        ));
+        // The schedulings the processes use: the timer-driven ones at the IMU reader's FIFO
+        // priority, the estimator's loop at its own (normal when 0).
+        let sched = |p: i32| if p > 0 { Sched::Fifo(p) } else { Sched::Normal };
+        let timer_sched = sched(
+            run_config
+                .realtime
+                .imu_fifo_priority
+                .max(run_config.realtime.gait_fifo_priority),
+        );
+        let est_core = run_config.estimator.core;
+        let est_sched = sched(run_config.estimator.fifo_priority);
+        let mut stall_variants: Vec<(usize, Sched)> =
+            cores.iter().map(|c| (*c, Sched::Normal)).collect();
+        if est_sched != Sched::Normal {
+            stall_variants.push((est_core, est_sched));
+        }
+        // Fifo 80 on the estimator's core as well, the robot's own setting, for the choice of
+        // its wait mode.
+        if !stall_variants.contains(&(est_core, Sched::Fifo(80))) && cores.contains(&est_core) {
+            stall_variants.push((est_core, Sched::Fifo(80)));
+        }
+        let mut timer_variants: Vec<(usize, Sched)> =
+            cores.iter().map(|c| (*c, timer_sched)).collect();
+        if timer_sched != Sched::Normal {
+            timer_variants.extend(cores.iter().map(|c| (*c, Sched::Normal)));
+        }
+        let mut stall_h: Vec<hdrhistogram::Histogram<u64>> = stall_variants
+            .iter()
+            .map(|_| quadstate_rt::monitor::new_histogram())
+            .collect();
+        let mut timer_h: Vec<hdrhistogram::Histogram<u64>> = timer_variants
+            .iter()
+            .map(|_| quadstate_rt::monitor::new_histogram())
+            .collect();
+        // Rounds: every variant once per round (A B C … A B C …), so a drift of the machine
+        // over the run reaches every variant alike.
+        for _ in 0..sizes.floor_rounds {
+            for (i, (core, sc)) in stall_variants.iter().enumerate() {
+                stall_h[i].add(floor::stall(*core, *sc, sizes.floor_slice)?)?;
+            }
+            for (i, (core, sc)) in timer_variants.iter().enumerate() {
+                timer_h[i].add(floor::timer(*core, *sc, sizes.floor_slice)?)?;
+            }
+        }
+        let mut stall_keys = Vec::new();
+        let mut stall_fifo_keys = Vec::new();
+        for ((core, sc), h) in stall_variants.iter().zip(stall_h) {
+            let entry = (format!("core{core}"), figures.len());
+            if *sc == Sched::Normal {
+                stall_keys.push(entry);
+            } else {
+                stall_fifo_keys.push((format!("core{core}_{}", sc.name()), figures.len()));
+            }
+            figures.push(Figure::new(
+                format!("floor_stall_core{core}_{}", sc.name()),
+                format!(
+                    "busy loop on core {core} at {}: longest gap in each 1 ms",
+                    sc.name()
+                ),
+                h,
+            ));
+        }
+        let mut timer_keys = Vec::new();
+        let mut timer_normal_keys = Vec::new();
+        for ((core, sc), h) in timer_variants.iter().zip(timer_h) {
+            let entry = (format!("core{core}"), figures.len());
+            if *sc == timer_sched {
+                timer_keys.push(entry);
+            } else {
+                timer_normal_keys.push(entry);
+            }
+            figures.push(Figure::new(
+                format!("floor_timer_core{core}_{}", sc.name()),
+                format!(
+                    "1 kHz absolute timer on core {core} at {}: wake-up lateness",
+                    sc.name()
+                ),
+                h,
+            ));
+        }
+        floor_keys.push(("stall_floor_ns", stall_keys));
+        floor_keys.push(("stall_floor_fifo_ns", stall_fifo_keys));
+        floor_keys.push(("timer_floor_ns", timer_keys));
+        if !timer_normal_keys.is_empty() {
+            floor_keys.push(("timer_floor_normal_ns", timer_normal_keys));
+        }
+        eprintln!("bench: floors done");
+    }
+
+    if parts.contains(&"hop") && second != first {
+        // Ours against raw iceoryx2, interleaved in rounds (A B A B …): the ratio of the
+        // medians per round, and its median and spread over the rounds.
+        let mut ratios_per_round = Vec::new();
+        for _ in 0..sizes.ratio_rounds {
+            let mut p50 = [0u64; 2];
+            for (j, transport) in [Transport::Ours, Transport::RawIceoryx2]
+                .into_iter()
+                .enumerate()
+            {
+                let config = HopConfig {
+                    transport,
+                    wake: Wake::BusyPoll,
+                    placement: Placement {
+                        pinger_core: first,
+                        ponger_core: second,
+                    },
+                    round_trips: sizes.ratio_round_trips,
+                    warmup: sizes.warmup / 4,
+                };
+                let r = hop::run(config, &ns);
+                let _ = quadstate_bus::remove_namespace_leftovers(&ns);
+                let r = r.map_err(|e| anyhow::anyhow!("hop round {}: {e}", config.name()))?;
+                p50[j] = r.half_round_trip_ns.value_at_quantile(0.5);
+            }
+            ratios_per_round.push(if p50[1] > 0 {
+                p50[0] as f64 / p50[1] as f64
+            } else {
+                f64::NAN
+            });
+        }
+        let mut sorted = ratios_per_round.clone();
+        sorted.sort_by(|a, b| a.total_cmp(b));
+        let median = sorted.get(sorted.len() / 2).copied().unwrap_or(f64::NAN);
+        println!(
+            "hop ours / raw iceoryx2 per round (p50 ratio, {} rounds): median {median:.2}, min {:.2}, max {:.2}",
+            sorted.len(),
+            sorted.first().copied().unwrap_or(f64::NAN),
+            sorted.last().copied().unwrap_or(f64::NAN)
+        );
+        hop_ratio_rounds = serde_json::json!({
+            "per_round": ratios_per_round,
+            "median": median,
+            "min": sorted.first(),
+            "max": sorted.last(),
+            "round_trips_per_variant_per_round": sizes.ratio_round_trips,
+        });
+        eprintln!("bench: interleaved hop rounds done");
+    }
 
     if parts.contains(&"hop") {
         let mut placements = vec![Placement {
@@ -196,9 +363,7 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
     let mut up_summaries = serde_json::Map::new();
     if parts.contains(&"e2e") {
         let exe = std::env::current_exe()?;
-        let config =
-            quadstate_config::Config::load(&args.config).map_err(|e| anyhow::anyhow!("{e}"))?;
-        let estimator_core = config.estimator.core;
+        let estimator_core = run_config.estimator.core;
         let other = cores
             .iter()
             .copied()
@@ -328,6 +493,9 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
         "One hop, event wake-up (round trip / 2)",
         &|f| f.name.starts_with("hop_") && f.name.contains("_event_"),
     );
+    plot("floor.png", "The machine's floors", &|f| {
+        f.name.starts_with("floor_")
+    });
     plot("cycle.png", "Estimator cycle by part", &|f| {
         f.name.starts_with("cycle_")
     });
@@ -353,6 +521,14 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
         }
         let all: serde_json::Map<String, serde_json::Value> =
             figures.iter().map(|f| (f.name.clone(), f.json())).collect();
+        for (k, per_core) in &floor_keys {
+            let m: serde_json::Map<String, serde_json::Value> = per_core
+                .iter()
+                .map(|(core, i)| (core.clone(), figures[*i].json()))
+                .collect();
+            j.insert((*k).into(), serde_json::Value::Object(m));
+        }
+        j.insert("hop_ratio_rounds".into(), hop_ratio_rounds);
         j.insert("figures".into(), serde_json::Value::Object(all));
         j.insert("ratios".into(), serde_json::Value::Object(ratios));
         j.insert("machine".into(), machine());

@@ -43,6 +43,7 @@ fn a_quick_bench_writes_every_figure_histogram_and_plot_and_leaves_nothing_behin
         "e2e_from_reader_ns",
         "e2e_reader_to_published_ns",
         "estimate_age_at_use_ns",
+        "atomic_floor_hop_ns",
     ] {
         let f = &j[key];
         for field in ["p50", "p90", "p99", "p999", "max", "count"] {
@@ -56,6 +57,28 @@ fn a_quick_bench_writes_every_figure_histogram_and_plot_and_leaves_nothing_behin
         );
         assert!(0 < p50 && p50 <= p99 && p99 <= max, "{key}: {f}");
     }
+    // The machine's floors, per core: a busy loop's longest gap in each millisecond and a
+    // 1 kHz timer's lateness, on every core the bench may use.
+    let cores = quadstate_rt::available_cores();
+    for key in ["stall_floor_ns", "timer_floor_ns"] {
+        for core in &cores {
+            let f = &j[key][format!("core{core}")];
+            for field in ["p50", "p99", "p999", "max", "count"] {
+                assert!(f[field].as_u64().is_some(), "{key}.core{core}.{field}: {f}");
+            }
+            assert!(f["count"].as_u64().unwrap() >= 250, "{key}.core{core}: {f}");
+        }
+    }
+    // Ours against raw iceoryx2 in interleaved rounds (4 with --quick).
+    let rounds = j["hop_ratio_rounds"]["per_round"].as_array().unwrap();
+    assert_eq!(rounds.len(), 4, "{}", j["hop_ratio_rounds"]);
+    assert!(rounds.iter().all(|r| r.as_f64().is_some_and(|r| r > 0.0)));
+    let median = j["hop_ratio_rounds"]["median"].as_f64().unwrap();
+    let (lo, hi) = (
+        j["hop_ratio_rounds"]["min"].as_f64().unwrap(),
+        j["hop_ratio_rounds"]["max"].as_f64().unwrap(),
+    );
+    assert!(lo <= median && median <= hi, "{}", j["hop_ratio_rounds"]);
     for key in [
         "ours_over_raw_iceoryx2_p50",
         "udp_over_ours_p50",

@@ -15,6 +15,7 @@
 
 pub mod cycle;
 pub mod e2e;
+pub mod floor;
 pub mod hgrm;
 pub mod hop;
 
