@@ -190,9 +190,11 @@ mod tests {
         let (a, b) = (cores[0], *cores.last().unwrap());
         let hop = atomic_hop((a, b), 2_000, 100).unwrap();
         assert_eq!(hop.len(), 2_000);
-        // 200 ms of busy loop: one record per millisecond.
+        // 200 ms of busy loop: one record per millisecond it ran, a stall spanning several
+        // counted once (so fewer when the machine took the core; never more).
         let s = stall(a, Sched::Normal, Duration::from_millis(200)).unwrap();
-        assert!((190..=201).contains(&s.len()), "{}", s.len());
+        assert!((20..=201).contains(&s.len()), "{}", s.len());
+        assert!(s.max() < 200_000_000);
         // A timer never wakes before its deadline.
         let t = timer(a, Sched::Normal, Duration::from_millis(50)).unwrap();
         assert_eq!(t.len(), 50);
