@@ -8,6 +8,8 @@
 //! measured and written to `target/faults/<test>.json` (and printed), not asserted: these
 //! machines are shared and noisy. The figures are quoted in `docs/results.md`.
 
+mod common;
+
 use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
@@ -16,6 +18,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use common::{assert_timing, serial, wait_with_timeout, TimerFloor};
 use quadstate_bus::{topics, Bus, Namespace};
 use quadstate_messages::{
     estimate_flags as ef, reject_reason, Header, Health, ImuSample, MocapSample, Role,
@@ -32,13 +35,6 @@ const ROLES: [Role; 5] = [
     Role::Gait,
 ];
 const MS: u64 = 1_000_000;
-
-/// The tests run one at a time: each is a whole process set on a 2-core machine.
-static SERIAL: Mutex<()> = Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 // ---------------------------------------------------------------------------------------
 // The process set under test.
@@ -149,20 +145,6 @@ impl Drop for Set {
     }
 }
 
-fn wait_with_timeout(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
-    let t0 = now_ns();
-    loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            return s;
-        }
-        if now_ns() - t0 > limit.as_nanos() as u64 {
-            let _ = child.kill();
-            panic!("process did not exit within {limit:?}");
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
-
 fn rss_kib(pid: u32) -> Option<u64> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
     status
@@ -179,8 +161,6 @@ fn rss_kib(pid: u32) -> Option<u64> {
 struct Est {
     rx: u64,
     e: StateEstimate,
-    /// Pitch error against the simulator's truth at the estimate's stamp, degrees.
-    pitch_err_deg: Option<f64>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -197,6 +177,73 @@ struct Record {
     imu: Vec<(u64, Header)>,
     mocap: Vec<(u64, Header)>,
     health: Vec<(u64, Health)>,
+    /// The simulator's truth: (stamp, world_from_body), stamps increasing.
+    truth: Vec<(u64, [f64; 4])>,
+}
+
+/// An estimate's stamp is its IMU sample's, which the reader takes from the truth sample it
+/// read (plus the reader's own jitter): a truth farther than this is another cycle's.
+const TRUTH_MATCH_NS: u64 = 200_000;
+
+impl Record {
+    /// Pitch errors (degrees, against the truth of the nearest stamp) of the valid estimates
+    /// received in (from, to). An empty window, an estimate without truth near its stamp or
+    /// a non-finite error is an error that says which: a statistic of it would be NaN.
+    fn pitch_errors_deg(&self, from: u64, to: u64) -> Result<Vec<f64>, String> {
+        let window: Vec<&Est> = self
+            .estimates
+            .iter()
+            .filter(|x| x.rx > from && x.rx < to && x.e.is_valid())
+            .collect();
+        if window.is_empty() {
+            return Err(format!(
+                "no valid estimate received in the {:.1} ms window",
+                ms(to.saturating_sub(from))
+            ));
+        }
+        let mut errs = Vec::with_capacity(window.len());
+        let mut unmatched = 0;
+        for x in window {
+            let stamp = x.e.header.stamp_ns;
+            let i = self.truth.partition_point(|t| t.0 < stamp);
+            let nearest = [i.checked_sub(1), Some(i)]
+                .into_iter()
+                .flatten()
+                .filter_map(|k| self.truth.get(k))
+                .min_by_key(|t| t.0.abs_diff(stamp));
+            match nearest {
+                Some((ts, q)) if ts.abs_diff(stamp) <= TRUTH_MATCH_NS => {
+                    let err = (from_wxyz(*q).inverse() * from_wxyz(x.e.world_from_body))
+                        .scaled_axis()
+                        .y
+                        .to_degrees();
+                    if !err.is_finite() {
+                        return Err(format!(
+                            "a valid estimate with a non-finite pitch: {:?}",
+                            x.e
+                        ));
+                    }
+                    errs.push(err);
+                }
+                _ => unmatched += 1,
+            }
+        }
+        // Truth at 1 kHz brackets every estimate stamp but those at the window's very end.
+        if unmatched * 100 > errs.len() + unmatched {
+            return Err(format!(
+                "{unmatched} of {} valid estimates without truth within {} µs",
+                errs.len() + unmatched,
+                TRUTH_MATCH_NS / 1000
+            ));
+        }
+        Ok(errs)
+    }
+}
+
+/// Root mean square of a non-empty set.
+fn rmse(errs: &[f64]) -> f64 {
+    assert!(!errs.is_empty(), "RMSE of an empty set");
+    (errs.iter().map(|e| e * e).sum::<f64>() / errs.len() as f64).sqrt()
 }
 
 struct Probe {
@@ -225,32 +272,18 @@ impl Probe {
                     .map(|r| bus.subscriber(topics::health(*r)).unwrap())
                     .collect();
                 ready_tx.send(()).unwrap();
-                // Truth by stamp (1 ms grid), for the pitch error.
-                let mut truth_ring = vec![(0u64, [1.0, 0.0, 0.0, 0.0]); 4096];
                 while !s.load(Ordering::Relaxed) {
                     let mut idle = true;
-                    while let Ok(Some(t)) = truth.receive() {
-                        let k = (t.header.stamp_ns / MS) as usize % truth_ring.len();
-                        truth_ring[k] = (t.header.stamp_ns, t.world_from_body);
-                    }
                     let mut rec = r.lock().unwrap();
+                    // Truth is matched to estimates when a test scores them
+                    // (`Record::pitch_errors_deg`), not here: the order in which the two
+                    // arrive must not decide whether an estimate is scored.
+                    while let Ok(Some(t)) = truth.receive() {
+                        rec.truth.push((t.header.stamp_ns, t.world_from_body));
+                    }
                     while let Ok(Some(e)) = est.receive() {
                         idle = false;
-                        let rx = now_ns();
-                        let k = ((e.header.stamp_ns + MS / 2) / MS) as usize % truth_ring.len();
-                        let (ts, q) = truth_ring[k];
-                        let pitch_err_deg = (ts.abs_diff(e.header.stamp_ns) < MS && e.is_valid())
-                            .then(|| {
-                                (from_wxyz(q).inverse() * from_wxyz(e.world_from_body))
-                                    .scaled_axis()
-                                    .y
-                                    .to_degrees()
-                            });
-                        rec.estimates.push(Est {
-                            rx,
-                            e,
-                            pitch_err_deg,
-                        });
+                        rec.estimates.push(Est { rx: now_ns(), e });
                     }
                     while let Ok(Some(c)) = cmd.receive() {
                         idle = false;
@@ -363,13 +396,11 @@ fn ms(ns: u64) -> f64 {
     ns as f64 / 1e6
 }
 
+/// Median of a non-empty set (an empty one is a test that measured nothing).
 fn median(v: &mut [f64]) -> f64 {
+    assert!(!v.is_empty(), "median of an empty set");
     v.sort_by(|a, b| a.total_cmp(b));
-    if v.is_empty() {
-        f64::NAN
-    } else {
-        v[v.len() / 2]
-    }
+    v[v.len() / 2]
 }
 
 fn report(test: &str, figures: serde_json::Value) {
@@ -382,7 +413,7 @@ fn report(test: &str, figures: serde_json::Value) {
 
 fn summary(v: &[f64]) -> serde_json::Value {
     let mut s = v.to_vec();
-    let max = s.iter().copied().fold(f64::NAN, f64::max);
+    let max = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     serde_json::json!({ "p50": median(&mut s), "max": max, "n": v.len(), "all": v })
 }
 
@@ -396,9 +427,10 @@ fn a_killed_imu_reader_is_flagged_at_once_the_gait_goes_safe_and_a_restart_resum
     set.start_all();
     let probe = Probe::start(&set.ns);
     wait_until_bounding(&probe);
+    let floor = TimerFloor::start();
 
     let (mut detect, mut safe, mut recover, mut gap_ms) = (vec![], vec![], vec![], vec![]);
-    for _ in 0..3 {
+    for _ in 0..5 {
         let resets_before = probe.with(|r| r.estimates.last().unwrap().e.resets);
         let t_kill = set.kill(Role::Imu);
         let t_stale = probe
@@ -455,9 +487,9 @@ fn a_killed_imu_reader_is_flagged_at_once_the_gait_goes_safe_and_a_restart_resum
                 ms(gap)
             );
         }
-        detect.push(ms(t_stale - t_kill));
-        safe.push(ms(t_safe - t_kill));
-        recover.push(ms(t_valid - t_start));
+        detect.push((t_kill, t_stale));
+        safe.push((t_kill, t_safe));
+        recover.push((t_start, t_valid));
         gap_ms.push(ms(gap));
         std::thread::sleep(Duration::from_millis(1500));
     }
@@ -478,12 +510,16 @@ fn a_killed_imu_reader_is_flagged_at_once_the_gait_goes_safe_and_a_restart_resum
         .expect("no valid estimate after a long IMU silence");
     let first_sample = probe.with(|r| r.imu.iter().find(|(rx, _)| *rx > t_start).unwrap().0);
     assert!(set.exited().is_empty(), "{:?}", set.exited());
+    // The timing contract, at its numbers (IMU stale ≤ 3 ms, the gait safe ≤ 5 ms, valid
+    // again ≤ 50 ms after the restart), against the machine's timer floor.
+    let (wakeups, over_1ms) = floor.summary();
     report(
         "imu_kill",
         serde_json::json!({
-            "imu_stale_detect_ms": summary(&detect),
-            "gait_safe_ms": summary(&safe),
-            "restart_to_valid_ms": summary(&recover),
+            "imu_stale_detect": assert_timing("IMU stale flagged after the kill", &detect, 3.0, &floor),
+            "gait_safe": assert_timing("gait safe after the IMU reader's kill", &safe, 5.0, &floor),
+            "restart_to_valid": assert_timing("valid estimate after the reader's restart", &recover, 50.0, &floor),
+            "timer_floor": { "wakeups": wakeups, "over_1ms": over_1ms },
             "gap_ms": summary(&gap_ms),
             "long_gap_invalid_after_ms": ms(t_invalid - t_kill),
             "long_gap_restart_to_valid_ms": ms(t_valid - t_start),
@@ -514,19 +550,29 @@ fn a_killed_motion_capture_receiver_leaves_imu_and_legs_and_its_flag_clears_on_r
             p.first_estimate(t_start, |e| e.flags & ef::MOCAP_STALE == 0)
         })
         .expect("MOCAP_STALE never cleared");
-    let (rmse, invalid, first_frame) = probe.with(|r| {
+    let (errs, received, invalid, first_frame) = probe.with(|r| {
         let window: Vec<&Est> = r
             .estimates
             .iter()
             .filter(|x| x.rx > t_stale && x.rx < t_start)
             .collect();
-        let errs: Vec<f64> = window.iter().filter_map(|x| x.pitch_err_deg).collect();
-        let rmse = (errs.iter().map(|e| e * e).sum::<f64>() / errs.len() as f64).sqrt();
         let invalid = window.iter().filter(|x| !x.e.is_valid()).count();
         let first_frame = r.mocap.iter().find(|(rx, _)| *rx > t_start).map(|m| m.0);
-        (rmse, invalid, first_frame)
+        (
+            r.pitch_errors_deg(t_stale, t_start),
+            window.len(),
+            invalid,
+            first_frame,
+        )
     });
+    // 3 s of estimates at 1 kHz: a window that is not is a probe that did not see them.
+    assert!(
+        received > 2_000,
+        "{received} estimates in the 3 s without motion capture"
+    );
     assert_eq!(invalid, 0, "estimates went invalid without motion capture");
+    let errs = errs.unwrap_or_else(|e| panic!("scoring the 3 s without motion capture: {e}"));
+    let rmse = rmse(&errs);
     // The no-mocap bound: offline bound-60s-no-mocap is 0.12° over 60 s; 3 s here.
     assert!(rmse < 0.5, "pitch RMSE {rmse}° without motion capture");
     let first_frame = first_frame.expect("no motion-capture frame after the restart");
@@ -550,9 +596,11 @@ fn a_killed_estimator_sends_the_gait_safe_and_after_a_restart_it_resumes() {
     set.start_all();
     let probe = Probe::start(&set.ns);
     wait_until_bounding(&probe);
+    let floor = TimerFloor::start();
     let mut safe = vec![];
+    let mut valid = vec![];
     let mut resume = vec![];
-    for _ in 0..2 {
+    for _ in 0..3 {
         let t_kill = set.kill(Role::Estimator);
         let t_safe = probe
             .wait_for(Duration::from_secs(1), |p| {
@@ -571,14 +619,21 @@ fn a_killed_estimator_sends_the_gait_safe_and_after_a_restart_it_resumes() {
                 p.first_command(t_valid, |c| !c.safe && c.estimate_stamp_ns > 0)
             })
             .expect("the gait controller did not resume");
-        safe.push(ms(t_safe - t_kill));
+        safe.push((t_kill, t_safe));
+        valid.push((t_start, t_valid));
         resume.push(ms(t_resume - t_start));
         std::thread::sleep(Duration::from_secs(2));
     }
     assert!(set.exited().is_empty(), "{:?}", set.exited());
+    let (wakeups, over_1ms) = floor.summary();
     report(
         "estimator_kill",
-        serde_json::json!({ "gait_safe_ms": summary(&safe), "restart_to_gait_resumed_ms": summary(&resume) }),
+        serde_json::json!({
+            "gait_safe": assert_timing("gait safe after the estimator's kill", &safe, 5.0, &floor),
+            "restart_to_valid": assert_timing("valid estimate after the estimator's restart", &valid, 50.0, &floor),
+            "restart_to_gait_resumed_ms": summary(&resume),
+            "timer_floor": { "wakeups": wakeups, "over_1ms": over_1ms },
+        }),
     );
     probe.stop();
     set.stop_all();

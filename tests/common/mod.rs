@@ -102,3 +102,115 @@ impl NotifySocket {
         out
     }
 }
+
+/// The machine's own floor beside a timing test: a thread sleeping to absolute 1 ms
+/// deadlines records every wake-up more than 200 µs late (when, and how late), so a test can
+/// tell a contract broken by the code from a window in which the machine itself stalled.
+pub struct TimerFloor {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    late: std::sync::Arc<Mutex<Vec<(u64, u64)>>>,
+    wakeups: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl TimerFloor {
+    pub fn start() -> Self {
+        use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+        use std::sync::Arc;
+        let stop = Arc::new(AtomicBool::new(false));
+        let late: Arc<Mutex<Vec<(u64, u64)>>> = Arc::default();
+        let wakeups = Arc::new(AtomicU64::new(0));
+        let (s, l, w) = (Arc::clone(&stop), Arc::clone(&late), Arc::clone(&wakeups));
+        let thread = std::thread::Builder::new()
+            .name("timer-floor".into())
+            .spawn(move || {
+                let _ = quadstate_rt::set_timer_slack_ns(1);
+                let mut deadline = now_ns() + 1_000_000;
+                while !s.load(Ordering::Relaxed) {
+                    quadstate_rt::sleep_until_ns(deadline);
+                    let now = now_ns();
+                    let lateness = now.saturating_sub(deadline);
+                    if lateness > 200_000 {
+                        l.lock()
+                            .unwrap_or_else(|e| e.into_inner())
+                            .push((now, lateness));
+                    }
+                    w.fetch_add(1, Ordering::Relaxed);
+                    // Never a burst after a stall: the next deadline from now.
+                    deadline = (deadline + 1_000_000).max(now + 500_000);
+                }
+            })
+            .ok();
+        Self {
+            stop,
+            late,
+            wakeups,
+            thread,
+        }
+    }
+
+    /// The longest lateness of a wake-up in [from, to] (ns; 0 when none was over 200 µs).
+    pub fn worst_in(&self, from: u64, to: u64) -> u64 {
+        self.late
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+            .filter(|(t, l)| *t >= from && t.saturating_sub(*l) <= to)
+            .map(|(_, l)| *l)
+            .max()
+            .unwrap_or(0)
+    }
+
+    /// Wake-ups so far and how many were more than 1 ms late.
+    pub fn summary(&self) -> (u64, usize) {
+        let late = self.late.lock().unwrap_or_else(|e| e.into_inner());
+        (
+            self.wakeups.load(std::sync::atomic::Ordering::Relaxed),
+            late.iter().filter(|(_, l)| *l > 1_000_000).count(),
+        )
+    }
+}
+
+impl Drop for TimerFloor {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The timing contract of a repeated case: the median of the durations at most `target`,
+/// and each at most 3× the target unless the machine itself stalled at least the excess
+/// during that case (`floor`). Returns a report of the figures against the floor.
+pub fn assert_timing(
+    what: &str,
+    cases: &[(u64, u64)],
+    target_ms: f64,
+    floor: &TimerFloor,
+) -> serde_json::Value {
+    assert!(!cases.is_empty(), "{what}: no case measured");
+    let mut d: Vec<f64> = cases.iter().map(|(a, b)| (b - a) as f64 / 1e6).collect();
+    let stalls: Vec<f64> = cases
+        .iter()
+        .map(|(a, b)| floor.worst_in(*a, *b) as f64 / 1e6)
+        .collect();
+    let all = d.clone();
+    d.sort_by(|a, b| a.total_cmp(b));
+    let median = d[d.len() / 2];
+    let max = d[d.len() - 1];
+    assert!(
+        median <= target_ms,
+        "{what}: median {median:.2} ms over the {target_ms} ms target (cases {all:?} ms, the machine's timer stalls in them {stalls:?} ms)"
+    );
+    for (x, stall) in all.iter().zip(&stalls) {
+        assert!(
+            *x <= 3.0 * target_ms || *stall >= *x - 3.0 * target_ms,
+            "{what}: a case took {x:.2} ms, over 3× the {target_ms} ms target, and the machine's timer stalled only {stall:.2} ms in it (cases {all:?})"
+        );
+    }
+    serde_json::json!({
+        "target_ms": target_ms, "median_ms": median, "max_ms": max, "cases_ms": all,
+        "timer_floor_worst_in_case_ms": stalls,
+    })
+}
