@@ -23,6 +23,12 @@ pub struct UpArgs {
     /// Write the summary as JSON to this file.
     #[arg(long)]
     pub summary: Option<PathBuf>,
+    /// Restart a child that died or hung (instead of stopping the set and exiting 1).
+    #[arg(long)]
+    pub restart: bool,
+    /// A child whose `health/<role>` has been silent this long is hung, ms.
+    #[arg(long, default_value_t = 1000.0)]
+    pub hang_after_ms: f64,
 }
 
 impl Default for UpArgs {
@@ -31,14 +37,24 @@ impl Default for UpArgs {
             config: PathBuf::from("config/sim.toml"),
             duration: None,
             summary: None,
+            restart: false,
+            hang_after_ms: 1000.0,
         }
     }
 }
+
+/// A child that has not reported its health this long after its start is hung, ns.
+const START_TIMEOUT_NS: u64 = 15_000_000_000;
 
 struct Proc {
     role: Role,
     child: Child,
     exit: Option<std::process::ExitStatus>,
+    /// When it was (re)started and when its health last arrived, ns.
+    started_ns: u64,
+    last_health_ns: Option<u64>,
+    restarts: u64,
+    hangs: u64,
 }
 
 /// Running sums of squared errors.
@@ -73,12 +89,37 @@ fn pitch_error_rad(estimate: [f64; 4], truth: [f64; 4]) -> f64 {
 
 fn spawn(role: Role, config: &PathBuf) -> std::io::Result<Child> {
     let exe = std::env::current_exe()?;
-    Command::new(exe)
-        .arg0(format!("quadstate-{}", role.name()))
+    // SAFETY: getpid is async-signal-safe; called before the fork.
+    let parent = unsafe { libc::getpid() };
+    let mut cmd = Command::new(exe);
+    cmd.arg0(format!("quadstate-{}", role.name()))
         .arg("--config")
         .arg(config)
-        .stdin(Stdio::null())
-        .spawn()
+        .stdin(Stdio::null());
+    // SAFETY: only async-signal-safe calls between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            // The child stops (SIGTERM: a clean stop) when `up` dies, however it dies.
+            if libc::prctl(
+                libc::PR_SET_PDEATHSIG,
+                libc::SIGTERM as libc::c_ulong,
+                0,
+                0,
+                0,
+            ) != 0
+            {
+                return Err(std::io::Error::last_os_error());
+            }
+            // `up` died before the prctl took effect: nobody is left to signal us.
+            if libc::getppid() != parent {
+                return Err(std::io::Error::other(
+                    "quadstate up died while starting this role",
+                ));
+            }
+            Ok(())
+        });
+    }
+    cmd.spawn()
 }
 
 /// The scheduling of a child's main thread as the kernel reports it: "fifo 60", "other".
@@ -182,6 +223,10 @@ fn supervise(
                 role,
                 child,
                 exit: None,
+                started_ns: monotonic_now_ns(),
+                last_health_ns: None,
+                restarts: 0,
+                hangs: 0,
             }),
             Err(e) => {
                 eprintln!("quadstate up: cannot start quadstate-{}: {e}", role.name());
@@ -525,16 +570,69 @@ fn observe(
         for (i, sub) in health_subs.iter().enumerate() {
             while let Ok(Some(h)) = sub.receive() {
                 last_health[i] = Some(h);
+                if let Some(p) = procs.iter_mut().find(|p| p.role as usize == i) {
+                    p.last_health_ns = Some(now);
+                }
             }
         }
+        let hang_ns = (args.hang_after_ms * 1e6) as u64;
         for p in procs.iter_mut() {
-            if p.exit.is_none() {
-                if let Ok(Some(status)) = p.child.try_wait() {
+            if p.exit.is_some() {
+                continue;
+            }
+            let died = match p.child.try_wait() {
+                Ok(Some(status)) => {
                     eprintln!(
                         "quadstate up: quadstate-{} died unexpectedly: {status}",
                         p.role.name()
                     );
-                    p.exit = Some(status);
+                    Some(status)
+                }
+                _ => None,
+            };
+            // A live process whose health has been silent too long since its last report is
+            // hung: its loop no longer runs. One that never reported gets the start-up time
+            // a unit gets (TimeoutStartSec).
+            let (silent_since, limit) = match p.last_health_ns {
+                Some(t) => (t, hang_ns.max(1)),
+                None => (p.started_ns, START_TIMEOUT_NS),
+            };
+            let hung = died.is_none() && now.saturating_sub(silent_since) > limit;
+            if hung {
+                p.hangs += 1;
+                eprintln!(
+                    "quadstate up: quadstate-{} hung: no health/{} for {:.0} ms{}",
+                    p.role.name(),
+                    p.role.name(),
+                    now.saturating_sub(silent_since) as f64 / 1e6,
+                    if args.restart { "; restarting it" } else { "" }
+                );
+            }
+            if died.is_none() && !hung {
+                continue;
+            }
+            if !args.restart {
+                p.exit = died;
+                *failed = true;
+                continue;
+            }
+            if hung {
+                let _ = p.child.kill();
+            }
+            let _ = p.child.wait();
+            match spawn(p.role, &args.config) {
+                Ok(child) => {
+                    p.child = child;
+                    p.started_ns = monotonic_now_ns();
+                    p.last_health_ns = None;
+                    p.restarts += 1;
+                }
+                Err(e) => {
+                    eprintln!(
+                        "quadstate up: cannot restart quadstate-{}: {e}",
+                        p.role.name()
+                    );
+                    p.exit = died;
                     *failed = true;
                 }
             }
@@ -626,6 +724,8 @@ fn observe(
         "reader_to_published_us": json_percentiles_us(&Percentiles::of(&reader_to_published)),
         "gait_cycle": config.gait.cycle,
         "scheduling_in_force": scheduling.unwrap_or_default(),
+        "hangs": procs.iter().map(|p| (p.role.name().to_string(), serde_json::json!(p.hangs))).collect::<serde_json::Map<_, _>>(),
+        "restarts": procs.iter().map(|p| (p.role.name().to_string(), serde_json::json!(p.restarts))).collect::<serde_json::Map<_, _>>(),
         "deadline_misses": est_health.map_or(0, |h| h.deadline_misses),
         "compute_budget_overruns": est_health.map_or(0, |h| h.overruns),
         "rejected_inputs": est_health.map_or(0, |h| h.rejected_inputs),

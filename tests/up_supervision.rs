@@ -189,3 +189,132 @@ fn a_bad_config_stops_every_role_with_exit_code_2_naming_file_and_key() {
     assert!(quadstate_bus::shm_files(&s.ns).is_empty());
     let _ = std::fs::remove_dir_all(&s.dir);
 }
+
+fn up(s: &Setup, extra: &[&str], summary: Option<&PathBuf>) -> std::process::Child {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_quadstate"));
+    c.arg("up").arg("--config").arg(&s.config).args(extra);
+    if let Some(f) = summary {
+        c.arg("--summary").arg(f);
+    }
+    c.stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn roles_running(s: &Setup) -> Vec<(String, i32)> {
+    ["sim", "imu", "mocap", "estimator", "gait"]
+        .iter()
+        .flat_map(|r| {
+            pids_of(&format!("quadstate-{r}"), s.config.to_str().unwrap())
+                .into_iter()
+                .map(move |p| (r.to_string(), p))
+        })
+        .collect()
+}
+
+#[test]
+fn killing_up_with_sigkill_leaves_nothing_running_and_the_next_up_starts() {
+    let s = setup("pdeath");
+    let mut first = up(&s, &["--duration", "30"], None);
+    let t0 = Instant::now();
+    while roles_running(&s).len() < 5 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "{:?}",
+            roles_running(&s)
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    unsafe { libc::kill(first.id() as i32, libc::SIGKILL) };
+    let _ = first.wait();
+    // Every role got the parent-death signal and stopped by itself.
+    let t_kill = Instant::now();
+    while !roles_running(&s).is_empty() {
+        assert!(
+            t_kill.elapsed() < Duration::from_secs(5),
+            "left running after up was killed: {:?}",
+            roles_running(&s)
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // And the next `up` in the same namespace starts and runs to the end.
+    let summary = s.dir.join("second.json");
+    let mut second = up(&s, &["--duration", "3"], Some(&summary));
+    let status = wait_with_timeout(&mut second, Duration::from_secs(20));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(second.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "second up: {status:?}: {stderr}");
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert_eq!(j["processes_alive_at_end"], 5, "{j}");
+    assert_eq!(j["leftover_shm_files"], 0, "{j}");
+    let _ = std::fs::remove_dir_all(&s.dir);
+}
+
+#[test]
+fn a_hung_child_is_reported_from_its_silent_health_and_restarted_with_the_flag() {
+    // Without --restart: reported as hung, and the run fails.
+    let s = setup("hang");
+    let mut plain = up(&s, &["--duration", "30", "--hang-after-ms", "500"], None);
+    std::thread::sleep(Duration::from_secs(3));
+    let pids = pids_of("quadstate-gait", s.config.to_str().unwrap());
+    assert_eq!(pids.len(), 1);
+    // Its loop stalls 2.5 s (the config's stall hook); the process stays alive.
+    unsafe { libc::kill(pids[0], libc::SIGUSR1) };
+    let status = wait_with_timeout(&mut plain, Duration::from_secs(15));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(plain.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(!status.success(), "{stderr}");
+    assert!(
+        stderr.contains("quadstate-gait hung: no health/gait for"),
+        "{stderr}"
+    );
+    assert!(roles_running(&s).is_empty(), "{:?}", roles_running(&s));
+
+    // With --restart: the hung child is killed and started again, the others untouched.
+    let summary = s.dir.join("restart.json");
+    let mut sup = up(
+        &s,
+        &["--duration", "9", "--hang-after-ms", "500", "--restart"],
+        Some(&summary),
+    );
+    std::thread::sleep(Duration::from_secs(3));
+    let before = roles_running(&s);
+    let gait = pids_of("quadstate-gait", s.config.to_str().unwrap());
+    assert_eq!(gait.len(), 1);
+    let t_stall = Instant::now();
+    unsafe { libc::kill(gait[0], libc::SIGUSR1) };
+    let mut restarted = None;
+    while t_stall.elapsed() < Duration::from_secs(4) {
+        let now = pids_of("quadstate-gait", s.config.to_str().unwrap());
+        if now.len() == 1 && now[0] != gait[0] {
+            restarted = Some(t_stall.elapsed());
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let restarted = restarted.expect("the hung gait controller was not restarted");
+    // Detected from 500 ms of silent health (10 Hz reports), well before the 2.5 s stall ends.
+    assert!(
+        restarted < Duration::from_millis(2000),
+        "restarted after {restarted:?}"
+    );
+    let others: Vec<_> = before.iter().filter(|(r, _)| r != "gait").collect();
+    let after = roles_running(&s);
+    for o in &others {
+        assert!(after.contains(o), "{o:?} was restarted too: {after:?}");
+    }
+    let status = wait_with_timeout(&mut sup, Duration::from_secs(20));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(sup.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "{status:?}: {stderr}");
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert_eq!(j["hangs"]["gait"], 1, "{j}");
+    assert_eq!(j["restarts"]["gait"], 1, "{j}");
+    assert_eq!(j["restarts"]["estimator"], 0, "{j}");
+    assert_eq!(j["processes_alive_at_end"], 5, "{j}");
+    let _ = std::fs::remove_dir_all(&s.dir);
+}
