@@ -27,6 +27,10 @@ pub struct BenchArgs {
     /// Process-set configuration of the end-to-end runs.
     #[arg(long, default_value = "config/sim.toml")]
     config: PathBuf,
+    /// Print the README's markdown table from a JSON this command wrote, and exit (nothing is
+    /// measured): the table comes from one run, never from several.
+    #[arg(long)]
+    table_from: Option<PathBuf>,
     /// Comma-separated subset of: floor, hop, cycle, e2e.
     #[arg(long, default_value = "floor,hop,cycle,e2e")]
     only: String,
@@ -76,7 +80,77 @@ fn ratio(a: &Figure, b: &Figure) -> f64 {
     }
 }
 
+/// The markdown table of one run's JSON: every figure, in the run's order, in µs.
+fn table_from(path: &Path) -> anyhow::Result<()> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let j: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let figures = j["figures"]
+        .as_object()
+        .ok_or_else(|| anyhow::anyhow!("{}: no `figures` object", path.display()))?;
+    let order = j["figure_order"].as_array();
+    let names: Vec<String> = match order {
+        Some(o) => o
+            .iter()
+            .filter_map(|v| v.as_str().map(String::from))
+            .collect(),
+        None => figures.keys().cloned().collect(),
+    };
+    println!("| figure | what | p50 µs | p90 | p99 | p99.9 | max | count |");
+    println!("|---|---|---|---|---|---|---|---|");
+    let us = |v: &serde_json::Value| v.as_f64().map_or("–".into(), |x| format!("{:.2}", x / 1e3));
+    for name in names {
+        let f = &figures[&name];
+        println!(
+            "| `{name}` | {} | {} | {} | {} | {} | {} | {} |",
+            f["what"].as_str().unwrap_or(""),
+            us(&f["p50"]),
+            us(&f["p90"]),
+            us(&f["p99"]),
+            us(&f["p999"]),
+            us(&f["max"]),
+            f["count"]
+        );
+    }
+    if let Some(r) = j["ratios"].as_object() {
+        let parts: Vec<String> = r
+            .iter()
+            .map(|(k, v)| format!("{k} = {:.2}", v.as_f64().unwrap_or(f64::NAN)))
+            .collect();
+        println!("\nRatios of one window each: {}.", parts.join(", "));
+    }
+    let h = &j["hop_ratio_rounds"];
+    if let Some(m) = h["median"].as_f64() {
+        println!(
+            "Ours / raw iceoryx2 over {} interleaved rounds: median {m:.2}, min {:.2}, max {:.2}.",
+            h["per_round"].as_array().map_or(0, |a| a.len()),
+            h["min"].as_f64().unwrap_or(f64::NAN),
+            h["max"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
+    println!(
+        "Whole run: {:.0} s{}.",
+        j["duration_s"].as_f64().unwrap_or(f64::NAN),
+        if j["quick"].as_bool() == Some(true) {
+            ", --quick"
+        } else {
+            ""
+        }
+    );
+    Ok(())
+}
+
 pub fn run(args: &BenchArgs) -> i32 {
+    if let Some(path) = &args.table_from {
+        return match table_from(path) {
+            Ok(()) => 0,
+            Err(e) => {
+                eprintln!("quadstate bench: {e:#}");
+                2
+            }
+        };
+    }
     match run_inner(args) {
         Ok(()) => 0,
         Err(e) => {
@@ -530,6 +604,10 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
         }
         j.insert("hop_ratio_rounds".into(), hop_ratio_rounds);
         j.insert("figures".into(), serde_json::Value::Object(all));
+        j.insert(
+            "figure_order".into(),
+            serde_json::json!(figures.iter().map(|f| f.name.clone()).collect::<Vec<_>>()),
+        );
         j.insert("ratios".into(), serde_json::Value::Object(ratios));
         j.insert("machine".into(), machine());
         j.insert("quick".into(), serde_json::json!(args.quick));

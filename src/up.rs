@@ -43,8 +43,15 @@ impl Default for UpArgs {
     }
 }
 
-/// A child that has not reported its health this long after its start is hung, ns.
+/// A child that has not reported its health this long after its start is hung, ns (the
+/// units' TimeoutStartSec).
 const START_TIMEOUT_NS: u64 = 15_000_000_000;
+/// `--restart` waits this long before starting a child again (the units' RestartSec), ns.
+const RESTART_DELAY_NS: u64 = 200_000_000;
+/// … and gives up (the run fails) after this many restarts of one role within
+/// RESTART_WINDOW_NS (the units' StartLimitBurst in StartLimitIntervalSec).
+const RESTART_BURST: usize = 20;
+const RESTART_WINDOW_NS: u64 = 30_000_000_000;
 
 struct Proc {
     role: Role,
@@ -55,6 +62,10 @@ struct Proc {
     last_health_ns: Option<u64>,
     restarts: u64,
     hangs: u64,
+    /// When it died or was killed for a hang and is to be started again (`--restart`).
+    restart_at_ns: Option<u64>,
+    /// Start times of its recent restarts.
+    recent_restarts: VecDeque<u64>,
 }
 
 /// Running sums of squared errors.
@@ -99,10 +110,11 @@ fn spawn(role: Role, config: &PathBuf) -> std::io::Result<Child> {
     // SAFETY: only async-signal-safe calls between fork and exec.
     unsafe {
         cmd.pre_exec(move || {
-            // The child stops (SIGTERM: a clean stop) when `up` dies, however it dies.
+            // The child dies with `up`, however `up` dies: SIGKILL, which a hung child cannot
+            // ignore (the next `up` removes what it leaves in the namespace).
             if libc::prctl(
                 libc::PR_SET_PDEATHSIG,
-                libc::SIGTERM as libc::c_ulong,
+                libc::SIGKILL as libc::c_ulong,
                 0,
                 0,
                 0,
@@ -227,6 +239,8 @@ fn supervise(
                 last_health_ns: None,
                 restarts: 0,
                 hangs: 0,
+                restart_at_ns: None,
+                recent_restarts: VecDeque::new(),
             }),
             Err(e) => {
                 eprintln!("quadstate up: cannot start quadstate-{}: {e}", role.name());
@@ -303,7 +317,8 @@ fn supervise(
 
 fn stop_all(procs: &mut [Proc]) {
     for p in procs.iter_mut() {
-        if p.exit.is_none() {
+        // Not one already reaped (its pid may be another process's by now).
+        if p.exit.is_none() && matches!(p.child.try_wait(), Ok(None)) {
             signal(&p.child, libc::SIGTERM);
         }
     }
@@ -580,6 +595,46 @@ fn observe(
             if p.exit.is_some() {
                 continue;
             }
+            // A restart that is due (after the delay, within the limit).
+            if let Some(at) = p.restart_at_ns {
+                if now < at {
+                    continue;
+                }
+                p.restart_at_ns = None;
+                while p
+                    .recent_restarts
+                    .front()
+                    .is_some_and(|t| now.saturating_sub(*t) > RESTART_WINDOW_NS)
+                {
+                    p.recent_restarts.pop_front();
+                }
+                if p.recent_restarts.len() >= RESTART_BURST {
+                    eprintln!(
+                        "quadstate up: quadstate-{} restarted {RESTART_BURST} times in {} s; giving up",
+                        p.role.name(),
+                        RESTART_WINDOW_NS / 1_000_000_000
+                    );
+                    *failed = true;
+                    continue;
+                }
+                match spawn(p.role, &args.config) {
+                    Ok(child) => {
+                        p.child = child;
+                        p.started_ns = monotonic_now_ns();
+                        p.last_health_ns = None;
+                        p.restarts += 1;
+                        p.recent_restarts.push_back(now);
+                    }
+                    Err(e) => {
+                        eprintln!(
+                            "quadstate up: cannot restart quadstate-{}: {e}",
+                            p.role.name()
+                        );
+                        *failed = true;
+                    }
+                }
+                continue;
+            }
             let died = match p.child.try_wait() {
                 Ok(Some(status)) => {
                     eprintln!(
@@ -611,31 +666,20 @@ fn observe(
             if died.is_none() && !hung {
                 continue;
             }
+            let status = match died {
+                Some(s) => Some(s),
+                None => {
+                    let _ = p.child.kill();
+                    p.child.wait().ok()
+                }
+            };
             if !args.restart {
-                p.exit = died;
+                // Reaped: its status is kept, so nothing signals its pid again.
+                p.exit = status;
                 *failed = true;
                 continue;
             }
-            if hung {
-                let _ = p.child.kill();
-            }
-            let _ = p.child.wait();
-            match spawn(p.role, &args.config) {
-                Ok(child) => {
-                    p.child = child;
-                    p.started_ns = monotonic_now_ns();
-                    p.last_health_ns = None;
-                    p.restarts += 1;
-                }
-                Err(e) => {
-                    eprintln!(
-                        "quadstate up: cannot restart quadstate-{}: {e}",
-                        p.role.name()
-                    );
-                    p.exit = died;
-                    *failed = true;
-                }
-            }
+            p.restart_at_ns = Some(now + RESTART_DELAY_NS);
         }
         if scheduling.is_none() && now >= start + 2_000_000_000 {
             let m: serde_json::Map<String, serde_json::Value> = procs

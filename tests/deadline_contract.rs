@@ -136,8 +136,11 @@ fn an_overrun_is_flagged_and_counted_and_the_configured_number_in_a_row_exits_70
         trouble_in_health,
         "health/estimator never said DEADLINE_TROUBLE"
     );
+    // The stalled cycles, each counted once (a late wake-up of this shared machine may add
+    // one or two of its own, never remove one).
+    let counted = overruns_after - overruns_before;
     assert!(
-        overruns_after >= overruns_before + u64::from(max - 1),
+        (u64::from(max - 1)..=u64::from(max + 1)).contains(&counted),
         "overruns {overruns_before} → {overruns_after}"
     );
     let s = common::term_and_wait(&mut est);

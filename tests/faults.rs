@@ -228,8 +228,10 @@ impl Record {
                 _ => unmatched += 1,
             }
         }
-        // Truth at 1 kHz brackets every estimate stamp but those at the window's very end.
-        if unmatched * 100 > errs.len() + unmatched {
+        // Truth at 1 kHz brackets every estimate's stamp, but the probe itself loses some
+        // when it is descheduled longer than its subscriber buffer (≈1 % here). A matching
+        // bug unmatches half or more.
+        if unmatched * 20 > errs.len() + unmatched {
             return Err(format!(
                 "{unmatched} of {} valid estimates without truth within {} µs",
                 errs.len() + unmatched,

@@ -105,7 +105,7 @@ fn unit(role: &str) -> Unit {
 
 /// `config/robot.toml` with only what this machine lacks replaced; every replacement must
 /// hit, so a change of the shipped file cannot silently bypass the test.
-fn robot_config(ns: &str, port: u16) -> String {
+fn robot_config(ns: &str, port: u16, stall_ms: u32) -> String {
     let shipped = include_str!("../config/robot.toml");
     let mut text = shipped.to_string();
     for (from, to) in [
@@ -118,7 +118,7 @@ fn robot_config(ns: &str, port: u16) -> String {
             "udp_bind = \"0.0.0.0:7801\"",
             format!("udp_bind = \"127.0.0.1:{port}\""),
         ),
-        ("stall_ms = 0.0", "stall_ms = 4500.0".to_string()),
+        ("stall_ms = 0.0", format!("stall_ms = {stall_ms}.0")),
     ] {
         assert!(text.contains(from), "robot.toml no longer has {from:?}");
         text = text.replace(from, &to);
@@ -180,8 +180,8 @@ fn spawn_as_unit(u: &Unit, config: &PathBuf, notify: &PathBuf) -> Child {
     cmd.spawn().expect("spawn a role as its unit")
 }
 
-/// Every thread of `pid`: (name, scheduling policy, allowed cores).
-fn threads(pid: u32) -> Vec<(String, i32, String)> {
+/// Every thread of `pid`: (name, scheduling policy, allowed cores, real-time priority).
+fn threads(pid: u32) -> Vec<(String, i32, String, i32)> {
     let mut out = Vec::new();
     let Ok(dir) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
         return out;
@@ -192,11 +192,15 @@ fn threads(pid: u32) -> Vec<(String, i32, String)> {
         let stat = std::fs::read_to_string(base.join("stat")).unwrap_or_default();
         // Fields after the parenthesised name; policy is field 41 (index 38 after it).
         let after = stat.rsplit_once(')').map_or("", |(_, r)| r);
-        let policy = after
-            .split_whitespace()
-            .nth(38)
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(-1);
+        let field = |i: usize| -> i32 {
+            after
+                .split_whitespace()
+                .nth(i)
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(-1)
+        };
+        // stat(5) fields 40 and 41: rt_priority, policy.
+        let (prio, policy) = (field(37), field(38));
         let status = std::fs::read_to_string(base.join("status")).unwrap_or_default();
         let cpus = status
             .lines()
@@ -204,7 +208,7 @@ fn threads(pid: u32) -> Vec<(String, i32, String)> {
             .unwrap_or("")
             .trim()
             .to_string();
-        out.push((name.trim().to_string(), policy, cpus));
+        out.push((name.trim().to_string(), policy, cpus, prio));
     }
     out
 }
@@ -287,8 +291,13 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
     let dir = std::env::temp_dir().join(&name);
     std::fs::create_dir_all(&dir).expect("dir");
     let port = common::free_udp_port();
+    // The IMU reader's loop stalls 12 s (past the estimator's 5000 misses ≈ 9.2 s); the
+    // others' 3 s (past WatchdogSec).
     let config = dir.join("robot.toml");
-    std::fs::write(&config, robot_config(&name, port)).expect("config");
+    std::fs::write(&config, robot_config(&name, port, 3000)).expect("config");
+    let imu_config = dir.join("robot-imu.toml");
+    std::fs::write(&imu_config, robot_config(&name, port, 12_000)).expect("config");
+    let shipped = quadstate_config::Config::load(&config).expect("robot.toml loads");
     let roles = ["imu", "mocap", "estimator", "gait"];
     let units: Vec<Unit> = roles.iter().map(|r| unit(r)).collect();
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -302,7 +311,12 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
         let (log, h) = collect(sock, Arc::clone(&stop));
         logs.push(log);
         collectors.push(h);
-        children.push(spawn_as_unit(u, &config, &path));
+        let cfg = if u.role == "imu" {
+            &imu_config
+        } else {
+            &config
+        };
+        children.push(spawn_as_unit(u, cfg, &path));
     }
     let sender = Command::new(env!("CARGO_BIN_EXE_quadstate"))
         .args(["mocap-send", "--config"])
@@ -349,27 +363,43 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
         let th = threads(c.id());
         let main = th
             .iter()
-            .find(|(n, _, _)| n.starts_with("qs-"))
+            .find(|t| t.0.starts_with("qs-"))
             .cloned()
-            .unwrap_or_default();
+            .unwrap_or_else(|| panic!("quadstate-{}: no loop thread: {th:?}", u.role));
         let want_policy = if u.fifo_priority.is_some() {
             libc::SCHED_FIFO
         } else {
             libc::SCHED_OTHER
         };
         assert_eq!(main.1, want_policy, "quadstate-{}: {th:?}", u.role);
+        // The priority systemd gives is the one robot.toml asks the process for.
+        let configured = match u.role.as_str() {
+            "estimator" => shipped.estimator.fifo_priority,
+            "imu" => shipped.realtime.imu_fifo_priority,
+            "gait" => shipped.realtime.gait_fifo_priority,
+            _ => 0,
+        };
+        assert_eq!(
+            u.fifo_priority.unwrap_or(0),
+            configured,
+            "quadstate-{}: the unit's CPUSchedulingPriority and robot.toml disagree",
+            u.role
+        );
+        if let Some(p) = u.fifo_priority {
+            assert_eq!(main.3, p, "quadstate-{}: {th:?}", u.role);
+        }
         if let [core] = u.cpu_affinity[..] {
             assert_eq!(main.2, core.to_string(), "quadstate-{}: {th:?}", u.role);
         }
         // The watchdog thread left the loop's policy and the estimator's core.
         let dog = th
             .iter()
-            .find(|(n, _, _)| n == "watchdog")
+            .find(|t| t.0 == "watchdog")
             .cloned()
             .unwrap_or_else(|| panic!("quadstate-{}: no watchdog thread: {th:?}", u.role));
         assert_eq!(dog.1, libc::SCHED_OTHER, "quadstate-{}: {th:?}", u.role);
         assert!(
-            !cpu_list_contains(&dog.2, 1),
+            !cpu_list_contains(&dog.2, shipped.estimator.core),
             "quadstate-{}: watchdog on the estimator's core: {th:?}",
             u.role
         );
@@ -407,20 +437,38 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
         panic!("{}", failures.join("\n"));
     }
 
-    // Stalled loops: the estimator, the gait controller and the receiver at once (none feeds
-    // another's watchdog), then the IMU reader alone. Each stall is 4.5 s (stall_ms), longer
-    // than WatchdogSec: no WATCHDOG=1 for longer than WatchdogSec, then fed again.
-    let stall = Duration::from_millis(4500);
+    // Stalled loops: the estimator, the gait controller and the receiver at once for 3 s
+    // (none feeds another's watchdog), then the IMU reader alone for 12 s. Each stall is
+    // longer than WatchdogSec: no WATCHDOG=1 for longer than WatchdogSec, then fed again
+    // (but the estimator: 9.2 s into the reader's silence it exits 70).
+    let short = Duration::from_millis(3000);
+    let long = Duration::from_millis(12_000);
     let mut stalls = Vec::new();
-    for group in [&[1usize, 2, 3][..], &[0][..]] {
-        let t = Instant::now();
-        for &i in group {
-            common::signal(&children[i], libc::SIGUSR1);
+    let t_group = Instant::now();
+    for &i in &[1usize, 2, 3] {
+        common::signal(&children[i], libc::SIGUSR1);
+        stalls.push((i, t_group, short));
+    }
+    std::thread::sleep(short + Duration::from_millis(1500));
+    let early: Vec<_> = children[..4]
+        .iter_mut()
+        .map(|c| c.try_wait().ok().flatten())
+        .collect();
+    assert!(
+        early.iter().all(Option::is_none),
+        "a role exited during its own stall: {early:?}"
+    );
+    let t_imu = Instant::now();
+    common::signal(&children[0], libc::SIGUSR1);
+    stalls.push((0, t_imu, long));
+    let mut estimator_exit = None;
+    while t_imu.elapsed() < long + Duration::from_millis(1500) {
+        if estimator_exit.is_none() {
+            if let Ok(Some(s)) = children[2].try_wait() {
+                estimator_exit = Some((s, t_imu.elapsed()));
+            }
         }
-        std::thread::sleep(stall + Duration::from_millis(1500));
-        for &i in group {
-            stalls.push((i, t));
-        }
+        std::thread::sleep(Duration::from_millis(10));
     }
     let end = Instant::now();
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
@@ -431,7 +479,7 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
         .iter_mut()
         .map(|c| c.try_wait().ok().flatten())
         .collect();
-    for (i, t) in stalls {
+    for (i, t, stall) in stalls {
         let u = &units[i];
         let (silence, _) = longest_silence(&logs[i], t, t + stall + Duration::from_millis(1500));
         assert!(
@@ -444,14 +492,12 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
             .unwrap_or_else(|e| e.into_inner())
             .iter()
             .any(|(at, m)| *at > t + stall && *at <= end && m.contains("WATCHDOG=1"));
-        // A role that exited on purpose (the estimator's deadline contract) is not resumed.
-        if exits[i].is_none() {
-            assert!(
-                resumed,
-                "quadstate-{}: not fed again after its stall",
-                u.role
-            );
-        }
+        // Every role, the estimator too: its own stall ended well before it exited 70.
+        assert!(
+            resumed,
+            "quadstate-{}: not fed again after its stall",
+            u.role
+        );
     }
     for (i, c) in children[..4].iter_mut().enumerate() {
         if exits[i].is_none() {
@@ -461,12 +507,18 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
     }
     drop((est, bus));
     drop(guard);
-    // The estimator, whose IMU went silent for 4.5 s, broke its deadline contract on purpose
-    // (estimator.max_consecutive_misses) and exited 70 for systemd to restart it.
-    assert_eq!(
-        exits[2].and_then(|s| s.code()),
-        Some(70),
-        "estimator during the IMU reader's stall: {:?}",
-        exits[2]
+    // The estimator, whose IMU went silent for 12 s, broke its deadline contract on purpose
+    // (estimator.max_consecutive_misses = 5000, 9.2 s at 1.83 ms a miss) and exited 70 for
+    // systemd to restart it: not before, and not long after.
+    let (status, at) =
+        estimator_exit.expect("the estimator did not exit during the reader's silence");
+    assert_eq!(status.code(), Some(70), "{status:?}");
+    let want = Duration::from_secs_f64(
+        shipped.estimator.max_consecutive_misses as f64 * shipped.estimator.imu_deadline_periods
+            / shipped.imu.rate_hz,
+    );
+    assert!(
+        at >= want && at <= want + Duration::from_millis(1500),
+        "exit 70 {at:?} into the silence, the contract says {want:?}"
     );
 }

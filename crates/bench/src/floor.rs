@@ -5,7 +5,8 @@
 //!   to two cores (ping-pong ÷ 2): what any shared-memory transport pays at least.
 //! - [`stall`]: a busy loop pinned to one core, at a given scheduling, reading the clock as
 //!   fast as it can; for each 1 ms of its run, the longest gap between two consecutive reads
-//!   (the longest the core was taken from it in that millisecond). Its percentiles are what a
+//!   (the longest the core was taken from it in that millisecond; a millisecond a stall took
+//!   whole counts 1 ms). Its percentiles are what a
 //!   1 kHz cycle on that core can lose to the machine, whatever runs it (a hwlatdetect-style
 //!   floor: on this VM the core is now and then gone for milliseconds).
 //! - [`timer`]: a thread pinned to one core, at a given scheduling, sleeping to absolute
@@ -146,10 +147,15 @@ pub fn stall(core: usize, sched: Sched, run: Duration) -> Result<Histogram<u64>,
                 longest = longest.max(now - last);
                 last = now;
                 if now >= window_end {
+                    // A stall that took whole windows took all of each of them: one record
+                    // per millisecond of the run, so the percentiles are fractions of time.
+                    let skipped = (now - window_end) / 1_000_000;
+                    for _ in 0..skipped {
+                        let _ = h.record(1_000_000);
+                    }
                     let _ = h.record(longest.max(1));
                     longest = 0;
-                    // A stall that spans windows counts once, in the window it ends in.
-                    window_end = now + 1_000_000;
+                    window_end += (skipped + 1) * 1_000_000;
                 }
                 if now >= end {
                     return Ok(h);
@@ -190,11 +196,9 @@ mod tests {
         let (a, b) = (cores[0], *cores.last().unwrap());
         let hop = atomic_hop((a, b), 2_000, 100).unwrap();
         assert_eq!(hop.len(), 2_000);
-        // 200 ms of busy loop: one record per millisecond it ran, a stall spanning several
-        // counted once (so fewer when the machine took the core; never more).
+        // 200 ms of busy loop: one record per millisecond, stalled or not.
         let s = stall(a, Sched::Normal, Duration::from_millis(200)).unwrap();
-        assert!((20..=201).contains(&s.len()), "{}", s.len());
-        assert!(s.max() < 200_000_000);
+        assert!((199..=201).contains(&s.len()), "{}", s.len());
         // A timer never wakes before its deadline.
         let t = timer(a, Sched::Normal, Duration::from_millis(50)).unwrap();
         assert_eq!(t.len(), 50);

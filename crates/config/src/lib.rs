@@ -883,6 +883,56 @@ impl Config {
                 ));
             }
         }
+        // On the shared core the producer runs above its consumer (a controller polling for
+        // its estimate must not hold off what makes it), and all below the estimator's loop.
+        let rt = &self.realtime;
+        let fifo: Vec<(&str, i32)> = [
+            ("realtime.sim_fifo_priority", rt.sim_fifo_priority),
+            ("realtime.imu_fifo_priority", rt.imu_fifo_priority),
+            ("realtime.gait_fifo_priority", rt.gait_fifo_priority),
+        ]
+        .into_iter()
+        .filter(|(_, p)| *p > 0)
+        .collect();
+        for w in fifo.windows(2) {
+            if w[0].1 <= w[1].1 {
+                return Err(err(
+                    w[1].0,
+                    format!(
+                        "must be below {} ({}): the producer runs above its consumer on the shared core",
+                        w[0].0, w[0].1
+                    ),
+                ));
+            }
+        }
+        if self.estimator.fifo_priority > 0 {
+            if let Some((key, p)) = fifo
+                .iter()
+                .find(|(_, p)| *p >= self.estimator.fifo_priority)
+            {
+                return Err(err(
+                    key,
+                    format!(
+                        "must be below estimator.fifo_priority ({}), got {p}",
+                        self.estimator.fifo_priority
+                    ),
+                ));
+            }
+        }
+        // A guard of half an estimate period or more has the controller busy-poll most of
+        // every period: on the shared core that starves the processes that make the estimate.
+        let estimate_period_us = 1e6 / self.imu.rate_hz;
+        if self.gait.wake_guard_us >= estimate_period_us / 2.0 {
+            return Err(err(
+                "gait.wake_guard_us",
+                format!(
+                    "must be under half the estimate period ({:.0} µs at imu.rate_hz = {}), got {}",
+                    estimate_period_us / 2.0,
+                    self.imu.rate_hz,
+                    self.gait.wake_guard_us
+                ),
+            ));
+        }
         non_negative("fault_injection.stall_ms", self.fault_injection.stall_ms)?;
         if self.fault_injection.stall_cycles == 0 {
             return Err(err(
@@ -902,6 +952,23 @@ mod tests {
 
     fn parse(text: &str) -> Result<Config, ConfigError> {
         Config::parse(text, Path::new("test.toml"))
+    }
+
+    #[test]
+    fn real_time_priorities_out_of_data_order_and_a_guard_of_half_a_period_are_refused() {
+        let e = parse(&format!(
+            "{MIN}[realtime]\nimu_fifo_priority = 40\ngait_fifo_priority = 50\n"
+        ))
+        .unwrap_err();
+        assert_eq!(e.key, "realtime.gait_fifo_priority", "{e}");
+        let e = parse(
+            "[bus]\nnamespace = \"t\"\n[estimator]\ncore = 0\nfifo_priority = 55\n[realtime]\nimu_fifo_priority = 60\n",
+        )
+        .unwrap_err();
+        assert_eq!(e.key, "realtime.imu_fifo_priority", "{e}");
+        let e = parse(&format!("{MIN}[gait]\nwake_guard_us = 500.0\n")).unwrap_err();
+        assert_eq!(e.key, "gait.wake_guard_us", "{e}");
+        assert!(parse(&format!("{MIN}[gait]\nwake_guard_us = 150.0\n")).is_ok());
     }
 
     #[test]

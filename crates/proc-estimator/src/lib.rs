@@ -17,34 +17,28 @@
 //!   `estimator.invalid_after_ms`. Bad samples (non-finite, stamps going backwards, duplicate
 //!   sequence numbers) are rejected and counted, never fused.
 //! - Steady state allocates nothing; no logging on the loop.
+//!
+//! Layout: this file is the filter's orchestration around the EKF ([`Estimator`]: checks,
+//! initialisation, delayed fusion, the history, the fixed-lag smoother's window and pass),
+//! clock-free and shared with the offline tools; `process` is the real-time loop; `helper`
+//! the thread that publishes health and the smoothed estimate, records the latency
+//! histograms and sweeps dead nodes.
 
+mod helper;
+mod process;
 pub mod workload;
 
-use core::time::Duration;
+pub use process::run;
 
 use heapless::Deque;
 use nalgebra::Vector3;
-use quadstate_bus::{topics, Bus, Listen, Sub};
-use quadstate_config::Config;
 use quadstate_ekf::planar::{PlanarEkf, PlanarLeg, PlanarParams};
 use quadstate_ekf::{align_from_accel, Eskf, Mat6, NominalState, StanceLeg, UpdateError, Vec15};
 use quadstate_messages::{
-    estimate_flags as ef, health_flags, reject_reason as reason, Header, Health, ImuSample,
-    LegState, MocapSample, Rejections, Role, StateEstimate,
-};
-use quadstate_rt::health::HealthReporter;
-use quadstate_rt::monitor::DeadlineLimits;
-use quadstate_rt::systemd::SystemdLink;
-use quadstate_rt::{
-    setup_realtime, Clock, DeadlineMonitor, ExitError, MonotonicClock, RtRequest, Shutdown,
+    estimate_flags as ef, reject_reason as reason, Header, ImuSample, LegState, MocapSample,
+    Rejections, StateEstimate,
 };
 use quadstate_sim::rotation::{from_wxyz, wxyz};
-
-/// How the loop waits for the next IMU sample.
-enum Waiter {
-    Spin,
-    Event(Listen),
-}
 
 /// One filter cycle kept for delayed measurements: the filter after the cycle, and the
 /// inputs of the cycle, so a late motion-capture frame can be fused at its own time and the
@@ -62,6 +56,63 @@ struct Cycle {
 
 /// Cycles kept: 64 ms at 1 kHz, above the motion-capture latency of every scenario.
 const HISTORY: usize = 64;
+
+/// The cycles one fixed-lag smoothing pass needs, oldest first (the smoothed cycle is the
+/// first), copied out of the history so the pass can run on another thread.
+#[derive(Clone, Default)]
+pub struct SmoothingWindow {
+    cycles: heapless::Vec<Cycle, HISTORY>,
+    resets: u32,
+}
+
+/// The RTS pass over a window: the smoothed state of its oldest cycle (`None` for a window
+/// of fewer than two cycles).
+pub fn smooth_window(w: &SmoothingWindow) -> Option<StateEstimate> {
+    use quadstate_ekf::smoothing::{backward_step, transition};
+    let n = w.cycles.len();
+    if n < 2 {
+        return None;
+    }
+    let newest = &w.cycles[n - 1];
+    let mut x_s = newest.after.x;
+    // Walk back from the newest cycle to the oldest.
+    let mut later = newest;
+    for k in (0..n - 1).rev() {
+        let c = &w.cycles[k];
+        // The prior of the later cycle, from this cycle's posterior and the later inputs.
+        let mut f = c.after.clone();
+        let gyro = Vector3::from(later.imu.gyro_radps);
+        let accel = Vector3::from(later.imu.accel_mps2);
+        let wb = gyro - f.x.gyro_bias_radps;
+        let a = accel - f.x.accel_bias_mps2;
+        let r = f.x.world_from_body.to_rotation_matrix().into_inner();
+        predict(&mut f, &later.imu, later.dt_s);
+        let phi = transition(&wb, &a, &r, later.dt_s);
+        // A prior that is not positive definite (a diverged stretch): start over from
+        // this cycle's posterior rather than give up the window.
+        x_s = backward_step(&c.after.x, &c.after.p, &phi, &f.x, &f.p, &x_s).unwrap_or(c.after.x);
+        later = c;
+    }
+    let oldest = later;
+    let sigma2 = oldest.after.p.diagonal();
+    Some(StateEstimate {
+        header: Header {
+            stamp_ns: oldest.stamp_ns,
+            ..Default::default()
+        },
+        world_from_body: wxyz(&x_s.world_from_body),
+        pos_world_m: x_s.pos_world_m.into(),
+        vel_world_mps: x_s.vel_world_mps.into(),
+        gyro_body_radps: (Vector3::from(oldest.imu.gyro_radps) - x_s.gyro_bias_radps).into(),
+        gyro_bias_radps: x_s.gyro_bias_radps.into(),
+        accel_bias_mps2: x_s.accel_bias_mps2.into(),
+        cov_diag: core::array::from_fn(|i| sigma2[i]),
+        imu_seq: oldest.imu.header.seq,
+        flags: ef::VALID | ef::SMOOTHED,
+        resets: w.resets,
+        ..Default::default()
+    })
+}
 
 /// The estimator's filter logic around the EKF, clock-free (times come with the samples).
 pub struct Estimator {
@@ -98,6 +149,9 @@ pub struct Estimator {
     planar_model: bool,
     /// Cycles predicted since start (`updates_every_cycles` counts on it).
     cycles: u64,
+    /// The smoother's window when it runs in place ([`Estimator::smooth_lagged`]), boxed
+    /// (it is as large as the history) and taken out while in use.
+    window: Option<Box<SmoothingWindow>>,
 }
 
 /// The covariance a motion-capture sample carries, as the filter takes it.
@@ -132,14 +186,6 @@ fn planar_legs(l: &LegState) -> [PlanarLeg; 2] {
         hip_torque_nm: l.hip_torque_nm[i],
     })
 }
-
-/// A sample stamped further ahead of the estimator's clock than this is rejected, ns.
-const FUTURE_TOLERANCE_NS: u64 = 2_000_000;
-
-/// IMU silence after which the estimator sweeps the namespace's dead nodes, ns.
-const SWEEP_AFTER_SILENCE_NS: u64 = 10_000_000;
-/// At most one sweep per this long, ns.
-const SWEEP_EVERY_NS: u64 = 100_000_000;
 
 /// Consecutive gated motion-capture frames that trigger a position reset.
 const RESET_AFTER_REJECTIONS: u32 = 24;
@@ -233,6 +279,7 @@ impl Estimator {
             planar: None,
             planar_model: cfg_model_is_planar,
             cycles: 0,
+            window: Some(Box::default()),
         }
     }
 
@@ -698,70 +745,55 @@ impl Estimator {
     /// the stored posteriors and inputs), returning the smoothed state of that cycle, stamped
     /// with that cycle's time and flagged `SMOOTHED`. `None` in between, while aligning, with
     /// the smoother off, or before the history is long enough. Allocation-free; a few hundred
-    /// µs per run (the process calls it after publishing).
+    /// µs per run. The same as [`Estimator::take_smoothing_window`] then [`smooth_window`]
+    /// (what the process does, the pass on its helper thread).
     pub fn smooth_lagged(&mut self) -> Option<StateEstimate> {
-        use quadstate_ekf::smoothing::{backward_step, transition};
+        let mut w = self.window.take()?;
+        let out = if self.take_smoothing_window(&mut w) {
+            smooth_window(&w)
+        } else {
+            None
+        };
+        self.window = Some(w);
+        out
+    }
+
+    /// When the fixed-lag smoother is due (see [`Estimator::smooth_lagged`]), copies the
+    /// cycles it needs (from the newest one at least `fixed_lag_ms` old to the newest) into
+    /// `w` and returns true; else leaves `w` alone and returns false.
+    pub fn take_smoothing_window(&mut self, w: &mut SmoothingWindow) -> bool {
         let n = self.history.len();
         if self.cfg.fixed_lag_ms <= 0.0 || n < 2 {
-            return None;
+            return false;
         }
-        // Every `fixed_lag_every_ms` of IMU time, back to the newest cycle at least
-        // `fixed_lag_ms` older than the newest one (so the published lag is never shorter).
-        let newest = self.history.back()?;
+        let Some(newest) = self.history.back() else {
+            return false;
+        };
         let lag_ns = (self.cfg.fixed_lag_ms * 1e6) as u64;
         let every_ns = (self.cfg.fixed_lag_every_ms * 1e6) as u64;
         if self
             .last_smoothed_ns
             .is_some_and(|last| newest.stamp_ns < last.saturating_add(every_ns))
         {
-            return None;
+            return false;
         }
-        let oldest = (0..n - 1).rev().find(|&k| {
+        let newest_ns = newest.stamp_ns;
+        let Some(oldest) = (0..n - 1).rev().find(|&k| {
             self.history
                 .iter()
                 .nth(k)
-                .is_some_and(|c| newest.stamp_ns.saturating_sub(c.stamp_ns) >= lag_ns)
-        })?;
-        self.last_smoothed_ns = Some(newest.stamp_ns);
-        let mut x_s = newest.after.x;
-        // Walk back from the newest cycle to that one.
-        let mut later = newest;
-        for k in (oldest..n - 1).rev() {
-            let c = self.history.iter().nth(k)?;
-            // The prior of the later cycle, from this cycle's posterior and the later inputs.
-            let mut f = c.after.clone();
-            let gyro = Vector3::from(later.imu.gyro_radps);
-            let accel = Vector3::from(later.imu.accel_mps2);
-            let w = gyro - f.x.gyro_bias_radps;
-            let a = accel - f.x.accel_bias_mps2;
-            let r = f.x.world_from_body.to_rotation_matrix().into_inner();
-            predict(&mut f, &later.imu, later.dt_s);
-            let phi = transition(&w, &a, &r, later.dt_s);
-            // A prior that is not positive definite (a diverged stretch): start over from
-            // this cycle's posterior rather than give up the window.
-            x_s =
-                backward_step(&c.after.x, &c.after.p, &phi, &f.x, &f.p, &x_s).unwrap_or(c.after.x);
-            later = c;
+                .is_some_and(|c| newest_ns.saturating_sub(c.stamp_ns) >= lag_ns)
+        }) else {
+            return false;
+        };
+        self.last_smoothed_ns = Some(newest_ns);
+        w.cycles.clear();
+        for c in self.history.iter().skip(oldest) {
+            // The window holds as many cycles as the history.
+            let _ = w.cycles.push(c.clone());
         }
-        let oldest = later;
-        let sigma2 = oldest.after.p.diagonal();
-        Some(StateEstimate {
-            header: Header {
-                stamp_ns: oldest.stamp_ns,
-                ..Default::default()
-            },
-            world_from_body: wxyz(&x_s.world_from_body),
-            pos_world_m: x_s.pos_world_m.into(),
-            vel_world_mps: x_s.vel_world_mps.into(),
-            gyro_body_radps: (Vector3::from(oldest.imu.gyro_radps) - x_s.gyro_bias_radps).into(),
-            gyro_bias_radps: x_s.gyro_bias_radps.into(),
-            accel_bias_mps2: x_s.accel_bias_mps2.into(),
-            cov_diag: core::array::from_fn(|i| sigma2[i]),
-            imu_seq: oldest.imu.header.seq,
-            flags: ef::VALID | ef::SMOOTHED,
-            resets: self.resets,
-            ..Default::default()
-        })
+        w.resets = self.resets;
+        true
     }
 
     /// The planar model, once started (`estimator.model = "planar"`).
@@ -777,251 +809,6 @@ impl Estimator {
     pub fn gate_rejections(&self) -> u64 {
         self.filter.as_ref().map_or(0, |f| f.rejected)
     }
-}
-
-/// Everything `health/estimator` reports besides the flags; takes the monitor's window.
-fn fill_health(h: &mut Health, est: &Estimator, monitor: &mut DeadlineMonitor) {
-    let (e2e, compute) = monitor.take_window();
-    est.rejections.fill(h);
-    h.deadline_misses = monitor.deadline_misses;
-    h.overruns = monitor.overruns;
-    h.counters = [
-        u64::from(est.resets),
-        est.gate_rejections(),
-        est.seq_gaps,
-        est.saturated_samples,
-    ];
-    // An empty window (the IMU silent) keeps the last figures.
-    if e2e.count > 0 {
-        h.latency_ns = e2e.as_array();
-        h.compute_ns = compute.as_array();
-    }
-}
-
-pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
-    let es = &config.estimator;
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
-        .map_err(|e| ExitError::config(e.to_string()))?;
-    let bus = Bus::for_role(&ns, Role::Estimator).map_err(ExitError::bus)?;
-    let imu_sub: Sub<ImuSample> = bus.subscriber(topics::IMU).map_err(ExitError::bus)?;
-    let mocap_sub = bus.subscriber(topics::MOCAP).map_err(ExitError::bus)?;
-    let legs_sub = bus.subscriber(topics::LEGS).map_err(ExitError::bus)?;
-    let mut est_pub = bus.publisher(topics::ESTIMATE).map_err(ExitError::bus)?;
-    let mut smooth_pub = bus
-        .publisher(topics::ESTIMATE_SMOOTHED)
-        .map_err(ExitError::bus)?;
-    let mut health =
-        HealthReporter::new(&bus, Role::Estimator, (1e9 / config.health.rate_hz) as u64)
-            .map_err(ExitError::bus)?;
-    let waiter = if es.wait == "event" {
-        Waiter::Event(bus.listener(topics::IMU_EVENT).map_err(ExitError::bus)?)
-    } else {
-        Waiter::Spin
-    };
-    let report = setup_realtime(&RtRequest {
-        core: Some(es.core),
-        fifo_priority: (es.fifo_priority > 0).then_some(es.fifo_priority),
-        lock_memory: es.lock_memory,
-    });
-    for w in report.warnings() {
-        if es.require_realtime {
-            return Err(ExitError::config(format!(
-                "estimator.require_realtime is set and {w}"
-            )));
-        }
-        eprintln!("quadstate-estimator: warning: {w}");
-    }
-    // A loop that never sleeps at SCHED_FIFO is taken off its core by the kernel's real-time
-    // throttling (up to 1 s − sched_rt_runtime_us every second: 50 ms by default).
-    if matches!(waiter, Waiter::Spin) && es.fifo_priority > 0 {
-        match quadstate_rt::rt_runtime_us() {
-            Some(-1) => {}
-            other => eprintln!(
-                "quadstate-estimator: warning: estimator.wait = \"spin\" at SCHED_FIFO with kernel.sched_rt_runtime_us = {}: the kernel stalls the loop for up to {} ms a second; set it to -1 on the robot (docs/decisions.md) or use wait = \"event\"",
-                other.map_or("unknown".to_string(), |v| v.to_string()),
-                other.map_or(50, |v| (1_000_000 - v).max(0) / 1000)
-            ),
-        }
-    }
-    let clock = MonotonicClock;
-    let period_ns = 1e9 / config.imu.rate_hz;
-    let mut monitor = DeadlineMonitor::new(DeadlineLimits {
-        imu_deadline_ns: (period_ns * es.imu_deadline_periods) as u64,
-        compute_budget_ns: (es.compute_budget_us * 1e3) as u64,
-    });
-    let mut est = Estimator::new(es.clone());
-    let mut h = Health::default();
-    let mut stall = config.fault_injection.hook()?;
-    let mut last_rx_ns = clock.now_ns();
-    let mut last_published: Option<StateEstimate> = None;
-    let mut stale_published_at = 0u64;
-    let mut last_sweep_ns = 0u64;
-    let mut held_mocap: Option<MocapSample> = None;
-    // A miss or an overrun since the last health report: DEADLINE_TROUBLE in it.
-    let mut trouble = false;
-    link.ready("estimator: ports open, loop starting");
-    while !shutdown.requested() {
-        link.tick();
-        let sample = match imu_sub.receive() {
-            Ok(s) => s,
-            Err(_) => {
-                est.reject(reason::MALFORMED);
-                None
-            }
-        };
-        let now = clock.now_ns();
-        // A stamp ahead of our own clock is a jump forward: fusing it would make every later,
-        // honest sample look like it went backwards.
-        let sample = match sample {
-            Some(s) if s.header.stamp_ns > now + FUTURE_TOLERANCE_NS => {
-                est.reject(reason::STAMP_IN_FUTURE);
-                None
-            }
-            other => other,
-        };
-        let Some(s) = sample else {
-            if monitor.check_imu_deadline(now) {
-                trouble = true;
-                h.deadline_misses = monitor.deadline_misses;
-                if es.max_consecutive_misses > 0
-                    && monitor.consecutive_misses >= es.max_consecutive_misses
-                {
-                    return Err(ExitError::deadline(format!(
-                        "{} consecutive IMU deadline misses (estimator.max_consecutive_misses = {})",
-                        monitor.consecutive_misses, es.max_consecutive_misses
-                    )));
-                }
-            }
-            // IMU silent: keep publishing the last state, flagged, every input deadline.
-            let silent_ns = now.saturating_sub(last_rx_ns);
-            // A sweep walks the namespace's files (≈0.1–1 ms): only for a real silence, not
-            // for a late sample, and not more than every SWEEP_EVERY_NS.
-            if silent_ns > SWEEP_AFTER_SILENCE_NS && now - last_sweep_ns > SWEEP_EVERY_NS {
-                h.dead_nodes_swept += bus.sweep_dead_nodes();
-                last_sweep_ns = now;
-            }
-            if silent_ns > monitor.limits().imu_deadline_ns
-                && now - stale_published_at > monitor.limits().imu_deadline_ns
-            {
-                if let Some(mut e) = last_published {
-                    e.flags |= ef::IMU_STALE | ef::DEADLINE_TROUBLE;
-                    if silent_ns as f64 > es.invalid_after_ms * 1e6 {
-                        e.flags &= !ef::VALID;
-                    }
-                    e.header.stamp_ns = now;
-                    let _ = est_pub.publish_now(e, || clock.now_ns());
-                    stale_published_at = now;
-                }
-            }
-            let mut flags = health_flags::RUNNING;
-            if silent_ns > monitor.limits().imu_deadline_ns {
-                flags |= health_flags::INPUT_STALE;
-            }
-            if trouble {
-                flags |= health_flags::DEADLINE_TROUBLE;
-            }
-            if health.due(now, flags) {
-                h.flags = flags;
-                fill_health(&mut h, &est, &mut monitor);
-                let _ = health.publish(h, now);
-                trouble = false;
-            }
-            // Motion capture goes on while the IMU is silent: hold the newest frame, so a
-            // reader that comes back after a long gap is re-initialised from a fresh pose.
-            if silent_ns > monitor.limits().imu_deadline_ns {
-                if let Ok((Some(m), _)) = mocap_sub.latest() {
-                    held_mocap = Some(m);
-                }
-            }
-            match &waiter {
-                Waiter::Spin => core::hint::spin_loop(),
-                Waiter::Event(l) => {
-                    l.wait(Duration::from_micros(500));
-                }
-            }
-            continue;
-        };
-        let rx_ns = now;
-        last_rx_ns = rx_ns;
-        if let Some(m) = held_mocap.take() {
-            est.offer_mocap(m);
-        }
-        // The sample that ends a silence comes after a missed deadline.
-        let late = monitor.consecutive_misses > 0;
-        monitor.imu_received(rx_ns);
-        // A test's stall of the cycle (off on the robot): inside the compute budget's span.
-        stall.poll();
-        loop {
-            match legs_sub.receive() {
-                Ok(Some(l)) if l.header.stamp_ns > rx_ns + FUTURE_TOLERANCE_NS => {
-                    est.reject(reason::STAMP_IN_FUTURE)
-                }
-                Ok(Some(l)) => est.offer_legs(l),
-                Ok(None) => break,
-                Err(_) => {
-                    est.reject(reason::MALFORMED);
-                    break;
-                }
-            }
-        }
-        if let Some(mut e) = est.predict_estimate(&s) {
-            let done_ns = clock.now_ns();
-            e.compute_ns = (done_ns - rx_ns).min(u64::from(u32::MAX)) as u32;
-            let over = monitor.check_compute(rx_ns, done_ns);
-            if over || late {
-                e.flags |= ef::DEADLINE_TROUBLE;
-                trouble = true;
-            }
-            if est_pub.publish_now(e, || clock.now_ns()).is_ok() {
-                h.published += 1;
-            }
-            let publish_ns = clock.now_ns();
-            monitor.cycle(s.header.stamp_ns, rx_ns, publish_ns);
-            last_published = Some(e);
-            if es.max_consecutive_overruns > 0
-                && monitor.consecutive_overruns >= es.max_consecutive_overruns
-            {
-                return Err(ExitError::deadline(format!(
-                    "{} consecutive compute-budget overruns (estimator.max_consecutive_overruns = {}, budget {} µs)",
-                    monitor.consecutive_overruns, es.max_consecutive_overruns, es.compute_budget_us
-                )));
-            }
-        }
-        // The updates are applied after the estimate is out: the IMU → estimate path holds
-        // only the prediction. Motion capture, fused in the past, re-runs the cycles since the
-        // frame's stamp (tens of µs). Both corrections reach the next cycle's estimate.
-        est.correct();
-        loop {
-            match mocap_sub.receive() {
-                Ok(Some(m)) if m.header.stamp_ns > rx_ns + FUTURE_TOLERANCE_NS => {
-                    est.reject(reason::STAMP_IN_FUTURE)
-                }
-                Ok(Some(m)) => est.offer_mocap(m),
-                Ok(None) => break,
-                Err(_) => {
-                    est.reject(reason::MALFORMED);
-                    break;
-                }
-            }
-        }
-        if let Some(sm) = est.smooth_lagged() {
-            let _ = smooth_pub.publish_now(sm, || clock.now_ns());
-        }
-        h.cycles += 1;
-        let flags = if trouble {
-            health_flags::RUNNING | health_flags::DEADLINE_TROUBLE
-        } else {
-            health_flags::RUNNING
-        };
-        if health.due(clock.now_ns(), flags) {
-            h.flags = flags;
-            fill_health(&mut h, &est, &mut monitor);
-            let _ = health.publish(h, clock.now_ns());
-            trouble = false;
-        }
-    }
-    link.stopping();
-    Ok(())
 }
 
 #[cfg(test)]

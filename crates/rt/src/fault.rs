@@ -55,8 +55,8 @@ impl StallHook {
         let Some(flag) = &self.armed else {
             return false;
         };
-        if flag.load(Ordering::Relaxed) {
-            flag.store(false, Ordering::Relaxed);
+        // One atomic read while unarmed; a swap, so a signal between read and reset is kept.
+        if flag.load(Ordering::Relaxed) && flag.swap(false, Ordering::Relaxed) {
             self.left = self.cycles;
         }
         if self.left == 0 {

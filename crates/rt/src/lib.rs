@@ -230,11 +230,38 @@ pub fn available_cores() -> Vec<usize> {
         .collect()
 }
 
-/// Cores the machine has online (not only those this process may run on now).
+/// Cores the machine has online (not only those this process may run on now), from
+/// `/sys/devices/system/cpu/online` ("0-3,6"); the count from sysconf where that is missing.
 pub fn online_cores() -> Vec<usize> {
+    if let Ok(text) = std::fs::read_to_string("/sys/devices/system/cpu/online") {
+        let cores = parse_cpu_list(text.trim());
+        if !cores.is_empty() {
+            return cores;
+        }
+    }
     // SAFETY: plain sysconf.
     let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
     (0..n.max(1) as usize).collect()
+}
+
+/// A kernel CPU list ("0", "0-3,6") as core ids; malformed parts are skipped.
+pub fn parse_cpu_list(list: &str) -> Vec<usize> {
+    let mut out = Vec::new();
+    for part in list.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        match part.split_once('-') {
+            Some((a, b)) => {
+                if let (Ok(a), Ok(b)) = (a.parse::<usize>(), b.parse::<usize>()) {
+                    out.extend(a..=b);
+                }
+            }
+            None => {
+                if let Ok(c) = part.parse() {
+                    out.push(c);
+                }
+            }
+        }
+    }
+    out
 }
 
 /// What [`become_helper`] achieved.
@@ -425,13 +452,17 @@ pub fn set_timer_slack_ns(ns: u64) -> Result<(), String> {
     }
 }
 
-/// `kernel.sched_rt_runtime_us` (−1: real-time throttling off), when readable.
-pub fn rt_runtime_us() -> Option<i64> {
-    std::fs::read_to_string("/proc/sys/kernel/sched_rt_runtime_us")
-        .ok()?
-        .trim()
-        .parse()
-        .ok()
+/// `kernel.sched_rt_runtime_us` and `kernel.sched_rt_period_us` (runtime −1: real-time
+/// throttling off), when readable.
+pub fn rt_throttling_us() -> Option<(i64, i64)> {
+    let read = |f: &str| -> Option<i64> {
+        std::fs::read_to_string(format!("/proc/sys/kernel/{f}"))
+            .ok()?
+            .trim()
+            .parse()
+            .ok()
+    };
+    Some((read("sched_rt_runtime_us")?, read("sched_rt_period_us")?))
 }
 
 /// Sets the calling process's name as `ps`/`pgrep` show it (`comm`, 15 bytes max).
@@ -534,6 +565,13 @@ mod tests {
             assert_eq!(report.cores.unwrap(), now);
         }
         assert_eq!(policy, libc::SCHED_OTHER);
+    }
+
+    #[test]
+    fn a_kernel_cpu_list_gives_every_core_it_names() {
+        assert_eq!(parse_cpu_list("0"), vec![0]);
+        assert_eq!(parse_cpu_list("0-3,6"), vec![0, 1, 2, 3, 6]);
+        assert_eq!(parse_cpu_list("1,x,3-2"), vec![1]);
     }
 
     #[test]

@@ -50,6 +50,59 @@ fn unreachable_histogram() -> Histogram<u64> {
     Histogram::new(3).expect("sigfig 3 is valid")
 }
 
+/// A histogram for latencies of one loop: 1 ns to 1 s at 2 significant digits (1 %
+/// resolution, ≈24 KB), saturating above; sized to what it records, not to a whole run's
+/// worst case at 3 digits (≈220 KB).
+pub fn new_latency_histogram() -> Histogram<u64> {
+    match Histogram::new_with_bounds(1, 1_000_000_000, 2) {
+        Ok(h) => h,
+        Err(_) => Histogram::new(2).unwrap_or_else(|_| unreachable_histogram()),
+    }
+}
+
+/// The e2e and compute-time histograms of a loop's report window and of its whole run;
+/// kept off the real-time thread (the loop hands it its samples).
+#[derive(Debug)]
+pub struct LatencyWindows {
+    pub e2e: Histogram<u64>,
+    pub compute: Histogram<u64>,
+    e2e_window: Histogram<u64>,
+    compute_window: Histogram<u64>,
+}
+
+impl Default for LatencyWindows {
+    fn default() -> Self {
+        Self {
+            e2e: new_latency_histogram(),
+            compute: new_latency_histogram(),
+            e2e_window: new_latency_histogram(),
+            compute_window: new_latency_histogram(),
+        }
+    }
+}
+
+impl LatencyWindows {
+    /// One cycle's end-to-end and compute times, ns.
+    pub fn record(&mut self, e2e_ns: u64, compute_ns: u64) {
+        let (e, c) = (e2e_ns.max(1), compute_ns.max(1));
+        self.e2e.saturating_record(e);
+        self.e2e_window.saturating_record(e);
+        self.compute.saturating_record(c);
+        self.compute_window.saturating_record(c);
+    }
+
+    /// Percentiles of the report window, then clears it.
+    pub fn take_window(&mut self) -> (Percentiles, Percentiles) {
+        let r = (
+            Percentiles::of(&self.e2e_window),
+            Percentiles::of(&self.compute_window),
+        );
+        self.e2e_window.reset();
+        self.compute_window.reset();
+        r
+    }
+}
+
 /// Limits of the deadline contract.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DeadlineLimits {
@@ -63,13 +116,6 @@ pub struct DeadlineLimits {
 #[derive(Debug)]
 pub struct DeadlineMonitor {
     limits: DeadlineLimits,
-    /// Publish time − IMU stamp, whole run.
-    pub e2e: Histogram<u64>,
-    /// Receive → publish, whole run.
-    pub compute: Histogram<u64>,
-    /// Same two over the current report window (reset by the health reporter).
-    pub e2e_window: Histogram<u64>,
-    pub compute_window: Histogram<u64>,
     pub deadline_misses: u64,
     pub overruns: u64,
     /// Misses since the last IMU sample; overruns since the last cycle within budget.
@@ -82,10 +128,6 @@ impl DeadlineMonitor {
     pub fn new(limits: DeadlineLimits) -> Self {
         Self {
             limits,
-            e2e: new_histogram(),
-            compute: new_histogram(),
-            e2e_window: new_histogram(),
-            compute_window: new_histogram(),
             deadline_misses: 0,
             overruns: 0,
             consecutive_misses: 0,
@@ -103,14 +145,27 @@ impl DeadlineMonitor {
     pub fn check_imu_deadline(&mut self, now_ns: u64) -> bool {
         match self.last_imu_rx_ns {
             Some(last) if now_ns > last + self.limits.imu_deadline_ns => {
-                self.deadline_misses += 1;
-                self.consecutive_misses += 1;
-                // Re-arm so a long silence counts one miss per deadline, not per poll.
-                self.last_imu_rx_ns = Some(now_ns);
+                // Every deadline elapsed since, also those the loop did not see pass (it was
+                // held off its core): a silence counts by its length, not by the polls.
+                let d = self.limits.imu_deadline_ns.max(1);
+                let elapsed = (now_ns - last) / d;
+                self.deadline_misses += elapsed;
+                self.consecutive_misses += elapsed;
+                self.last_imu_rx_ns = Some(last + elapsed * d);
                 true
             }
             _ => false,
         }
+    }
+
+    /// A sample that waited `waited_ns` between its publisher's send and this receive: over
+    /// the input deadline it is late (the loop was held off its core), counted as a miss.
+    pub fn late_sample(&mut self, waited_ns: u64) -> bool {
+        let late = waited_ns > self.limits.imu_deadline_ns;
+        if late {
+            self.deadline_misses += 1;
+        }
+        late
     }
 
     /// Records one IMU arrival.
@@ -133,25 +188,13 @@ impl DeadlineMonitor {
         over
     }
 
-    /// Records one cycle's times: IMU stamp, receive time and publish time, ns.
-    pub fn cycle(&mut self, imu_stamp_ns: u64, rx_ns: u64, publish_ns: u64) {
-        let e2e = publish_ns.saturating_sub(imu_stamp_ns).max(1);
-        let compute = publish_ns.saturating_sub(rx_ns).max(1);
-        self.e2e.saturating_record(e2e);
-        self.e2e_window.saturating_record(e2e);
-        self.compute.saturating_record(compute);
-        self.compute_window.saturating_record(compute);
-    }
-
-    /// Percentiles of the report window, then clears it.
-    pub fn take_window(&mut self) -> (Percentiles, Percentiles) {
-        let r = (
-            Percentiles::of(&self.e2e_window),
-            Percentiles::of(&self.compute_window),
-        );
-        self.e2e_window.reset();
-        self.compute_window.reset();
-        r
+    /// One cycle's times from its IMU stamp, receive time and publish time, ns:
+    /// (end to end = publish − stamp, compute = publish − receive), for [`LatencyWindows`].
+    pub fn cycle(&self, imu_stamp_ns: u64, rx_ns: u64, publish_ns: u64) -> (u64, u64) {
+        (
+            publish_ns.saturating_sub(imu_stamp_ns).max(1),
+            publish_ns.saturating_sub(rx_ns).max(1),
+        )
     }
 }
 
@@ -175,10 +218,22 @@ mod tests {
         assert!(!m.check_imu_deadline(2_000_000));
         assert!(m.check_imu_deadline(3_200_000));
         assert_eq!(m.deadline_misses, 2);
-        assert_eq!(m.consecutive_misses, 2);
-        m.imu_received(3_300_000);
+        // 15 ms unseen (the loop held off its core): ten more deadlines.
+        assert!(m.check_imu_deadline(18_100_000));
+        assert_eq!(m.deadline_misses, 12);
+        assert_eq!(m.consecutive_misses, 12);
+        m.imu_received(18_200_000);
         assert_eq!(m.consecutive_misses, 0);
-        assert_eq!(m.deadline_misses, 2);
+        assert_eq!(m.deadline_misses, 12);
+    }
+
+    #[test]
+    fn a_sample_that_waited_past_the_deadline_is_a_miss() {
+        let mut m = monitor();
+        assert!(!m.late_sample(1_500_000));
+        assert!(m.late_sample(1_500_001));
+        assert_eq!(m.deadline_misses, 1);
+        assert_eq!(m.consecutive_misses, 0, "not a silence");
     }
 
     #[test]
@@ -196,9 +251,14 @@ mod tests {
 
     #[test]
     fn both_times_of_a_cycle_are_recorded_in_the_run_and_in_the_window() {
-        let mut m = monitor();
-        m.cycle(1_000, 2_000, 10_000);
-        m.cycle(1_000, 2_000, 300_000);
+        let m = monitor();
+        let mut w = LatencyWindows::default();
+        let (e, c) = m.cycle(1_000, 2_000, 10_000);
+        assert_eq!((e, c), (9_000, 8_000));
+        w.record(e, c);
+        let (e, c) = m.cycle(1_000, 2_000, 300_000);
+        w.record(e, c);
+        let mut m = w;
         assert_eq!(m.e2e.len(), 2);
         let (e2e, compute) = m.take_window();
         assert_eq!(e2e.count, 2);

@@ -3,9 +3,11 @@
 //! Contract:
 //! - [`PhaseLock`] learns a stream's period and phase from the publisher's own send times
 //!   (`sent_ns` of each sample it is given), so the consumer's polling jitter does not move
-//!   the lock. The period starts at the nominal one and follows the measured one (an
-//!   exponential average of sample intervals within ±20 % of nominal; a gap or a burst is
-//!   ignored).
+//!   the lock; nor does one late sample: the phase is a prediction on the period grid that
+//!   each sample corrects by a quarter of its error (a sample more than half a period off the
+//!   grid, after a gap or a restart, re-locks on it). The period starts at the nominal one and
+//!   follows the measured one (an exponential average of sample intervals within ±20 % of
+//!   nominal).
 //! - [`PhaseLock::wake_at_ns`] is when to stop sleeping: the next sample's predicted send
 //!   time minus the guard (which covers the timer's wake-up lateness). The consumer then
 //!   polls until the sample arrives or its own fallback deadline passes.
@@ -18,6 +20,8 @@ pub struct PhaseLock {
     period_ns: f64,
     guard_ns: u64,
     last_sent_ns: Option<u64>,
+    /// The grid's time of the last sample, ns (its send time less its own jitter).
+    phase_ns: Option<f64>,
 }
 
 impl PhaseLock {
@@ -27,6 +31,7 @@ impl PhaseLock {
             period_ns: nominal_period_ns as f64,
             guard_ns,
             last_sent_ns: None,
+            phase_ns: None,
         }
     }
 
@@ -39,6 +44,21 @@ impl PhaseLock {
             }
         }
         self.last_sent_ns = Some(sent_ns);
+        let t = sent_ns as f64;
+        self.phase_ns = Some(match self.phase_ns {
+            Some(p) => {
+                // The grid point nearest this sample, and its error against it.
+                let k = ((t - p) / self.period_ns).round().max(1.0);
+                let predicted = p + k * self.period_ns;
+                let err = t - predicted;
+                if err.abs() < 0.5 * self.period_ns {
+                    predicted + err / 4.0
+                } else {
+                    t
+                }
+            }
+            None => t,
+        });
     }
 
     /// The measured period, ns.
@@ -48,7 +68,7 @@ impl PhaseLock {
 
     /// When the next sample is expected to be sent; `None` before the first sample.
     pub fn next_expected_ns(&self) -> Option<u64> {
-        self.last_sent_ns.map(|t| t + self.period_ns as u64)
+        self.phase_ns.map(|p| (p + self.period_ns) as u64)
     }
 
     /// When to wake for the next sample (`guard_ns` before it is due); `None` before the
@@ -89,5 +109,22 @@ mod tests {
         assert!((p.period_ns() - period).abs() < 100.0, "{}", p.period_ns());
         let next = p.next_expected_ns().unwrap() as f64;
         assert!((next - (t + period)).abs() < 200.0);
+    }
+
+    #[test]
+    fn one_late_sample_moves_the_lock_by_a_quarter_of_its_lateness_only() {
+        let mut p = PhaseLock::new(1_000_000, 100_000);
+        for k in 0..100u64 {
+            p.sample(k * 1_000_000);
+        }
+        // 400 µs late (a publisher held off its core once).
+        p.sample(100 * 1_000_000 + 400_000);
+        assert_eq!(p.next_expected_ns(), Some(101 * 1_000_000 + 100_000));
+        // Back on the grid, the lock returns towards it.
+        for k in 101..120u64 {
+            p.sample(k * 1_000_000);
+        }
+        let off = p.next_expected_ns().unwrap() as i64 - 120 * 1_000_000;
+        assert!(off.abs() < 1_000, "{off}");
     }
 }

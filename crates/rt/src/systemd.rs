@@ -20,6 +20,8 @@ use std::time::Duration;
 
 use sd_notify::NotifyState;
 
+use crate::HelperReport;
+
 #[derive(Debug)]
 pub struct SystemdLink {
     enabled: bool,
@@ -67,12 +69,14 @@ impl SystemdLink {
                     Arc::clone(&stop),
                     Arc::clone(&send_errors),
                 );
-                std::thread::Builder::new()
+                let (left_tx, left_rx) = std::sync::mpsc::channel();
+                let t = std::thread::Builder::new()
                     .name("watchdog".into())
                     .spawn(move || {
-                        // Refusal leaves the inherited settings: nothing better to do here,
-                        // and a starved watchdog then shows as the restart it causes.
-                        let _ = crate::become_helper(realtime_core);
+                        // Before anything else, and before the caller goes on (it waits for
+                        // this): the loop may spin at the inherited priority on the inherited
+                        // core from its next instruction. A refusal is the caller's to report.
+                        let _ = left_tx.send(crate::become_helper(realtime_core));
                         let mut last = c.load(Ordering::Relaxed);
                         while !s.load(Ordering::Relaxed) {
                             std::thread::sleep(period / 4);
@@ -83,7 +87,20 @@ impl SystemdLink {
                             last = now;
                         }
                     })
-                    .ok()
+                    .ok();
+                if t.is_some() {
+                    match left_rx.recv() {
+                        Ok(HelperReport {
+                            normal_policy: Ok(()),
+                            cores: Ok(_),
+                        }) => {}
+                        Ok(r) => eprintln!(
+                            "quadstate: warning: the watchdog thread kept the loop's settings ({r:?}): a spinning real-time loop can starve it"
+                        ),
+                        Err(_) => {}
+                    }
+                }
+                t
             }
             _ => None,
         };
