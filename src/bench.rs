@@ -448,6 +448,7 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
             ("spin", true),
             ("event", false),
             ("event", true),
+            ("phase", false),
         ]
         .into_iter()
         .enumerate()

@@ -189,6 +189,11 @@ pub fn run(args: &UpArgs) -> i32 {
         eprintln!("quadstate up: invalid namespace");
         return exit_code::CONFIG;
     };
+    // The supervisor is no real-time process: off the estimator's core, like every helper
+    // (its children start from this affinity and set their own).
+    if config.estimator.exclusive_core {
+        let _ = quadstate_rt::avoid_core(config.estimator.core);
+    }
     let shutdown = match Shutdown::install() {
         Ok(s) => s,
         Err(e) => {
@@ -217,9 +222,9 @@ fn supervise(
 ) -> i32 {
     let mut procs: Vec<Proc> = Vec::new();
     // The simulated robot runs only when some input comes from it.
-    let needs_sim = config.imu.source == "sim"
-        || config.mocap.source == "sim"
-        || config.gait.legs_source == "sim";
+    let needs_sim = config.imu.source == quadstate_config::ImuSource::Sim
+        || config.mocap.source == quadstate_config::MocapSource::Sim
+        || config.gait.legs_source == quadstate_config::LegsSource::Sim;
     for role in [
         Role::Sim,
         Role::Imu,

@@ -245,7 +245,7 @@ fn a_synthetic_pair_gives_back_its_offset_drift_misalignment_and_noise_density()
 fn the_report_renders_every_plot_and_a_scale_error_is_diagnosed() {
     let d = dir("report");
     let trial = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data/broad/04_undisturbed_slow_rotation_with_breaks_A.csv.gz");
+        .join("tests/data/broad/04_undisturbed_slow_rotation_with_breaks_A_60s.csv.gz");
     // A trial read with a wrong gyro scale: an IMU log 2.67× too large, against its reference.
     let t = quadstate_assess::broad::read(&trial).unwrap();
     let gyro: Vec<Vector3<f64>> = t.gyro_radps.iter().map(|w| w * 2.67).collect();
@@ -341,7 +341,7 @@ fn malformed_inputs_name_the_file_the_line_and_the_problem() {
     }
     // A truncated gzip of a BROAD trial.
     let trial = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data/broad/02_undisturbed_slow_rotation_B.csv.gz");
+        .join("tests/data/broad/02_undisturbed_slow_rotation_B_60s.csv.gz");
     let bytes = std::fs::read(trial).unwrap();
     let gz = d.join("cut.csv.gz");
     std::fs::write(&gz, &bytes[..bytes.len() / 2]).unwrap();

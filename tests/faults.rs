@@ -21,7 +21,7 @@ use std::time::Duration;
 use common::{assert_timing, serial, wait_with_timeout, TimerFloor};
 use quadstate_bus::{topics, Bus, Namespace};
 use quadstate_messages::{
-    estimate_flags as ef, reject_reason, Header, Health, ImuSample, MocapSample, Role,
+    estimate_flags as ef, Header, Health, ImuSample, MocapSample, RejectReason, Role,
     StateEstimate, GRAVITY_MPS2,
 };
 use quadstate_rt::monotonic_now_ns as now_ns;
@@ -1080,12 +1080,11 @@ fn bad_input_is_rejected_with_its_reason_counted_and_does_not_poison_the_filter(
         .latest_health(Role::Estimator)
         .expect("no health/estimator");
     let by = h.rejected_by_reason;
-    let name = |i: usize| reject_reason::NAMES[i];
-    assert!(by[reject_reason::NON_FINITE] >= 3, "{}: {by:?}", name(0));
-    assert!(by[reject_reason::DUPLICATE_SEQ] >= 1, "{by:?}");
-    assert!(by[reject_reason::STAMP_NOT_INCREASING] >= 1, "{by:?}");
-    assert!(by[reject_reason::STAMP_IN_FUTURE] >= 1, "{by:?}");
-    assert!(by[reject_reason::GATED] >= 2, "{by:?}");
+    assert!(by[RejectReason::NonFinite.index()] >= 3, "{by:?}");
+    assert!(by[RejectReason::DuplicateSeq.index()] >= 1, "{by:?}");
+    assert!(by[RejectReason::StampNotIncreasing.index()] >= 1, "{by:?}");
+    assert!(by[RejectReason::StampInFuture.index()] >= 1, "{by:?}");
+    assert!(by[RejectReason::Gated.index()] >= 2, "{by:?}");
     assert_eq!(h.rejected_inputs, by.iter().sum::<u64>());
     assert!(
         h.counters[2] >= 1,
@@ -1117,8 +1116,9 @@ fn bad_input_is_rejected_with_its_reason_counted_and_does_not_poison_the_filter(
         "position off by {pos_err_mm} mm after the bad input"
     );
     assert!(set.exited().is_empty(), "{:?}", set.exited());
-    let reasons: serde_json::Map<String, serde_json::Value> = (0..reject_reason::COUNT)
-        .map(|i| (name(i).to_string(), serde_json::json!(by[i])))
+    let reasons: serde_json::Map<String, serde_json::Value> = RejectReason::ALL
+        .iter()
+        .map(|r| (r.name().to_string(), serde_json::json!(by[r.index()])))
         .collect();
     report(
         "bad_input",
@@ -1291,7 +1291,8 @@ fn truncated_and_garbled_files_are_refused_naming_the_file_and_the_line() {
 }
 
 fn broad_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/broad")
+    // The excerpts in the repository (a clone alone runs every test).
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/broad")
 }
 
 fn first_broad_trial() -> String {

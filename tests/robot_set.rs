@@ -11,7 +11,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use quadstate_bus::{topics, Bus, Namespace};
-use quadstate_messages::{estimate_flags as ef, reject_reason, Role};
+use quadstate_messages::{estimate_flags as ef, RejectReason, Role};
 
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
@@ -234,13 +234,13 @@ fn the_udp_source_counts_loss_reordering_and_malformed_packets_and_publishes_the
     assert_eq!(rx_lost, lost + reordered, "{h:?} / {line}");
     assert_eq!(restarts, 0);
     assert_eq!(
-        h.rejected_by_reason[reject_reason::MALFORMED],
+        h.rejected_by_reason[RejectReason::Malformed.index()],
         malformed,
         "{h:?}"
     );
     assert_eq!(
         published,
-        accepted - h.rejected_by_reason[reject_reason::BAD_FIT]
+        accepted - h.rejected_by_reason[RejectReason::BadFit.index()]
     );
     // The pose is the sender's body at (0, 0, 0.33), through the configured calibration.
     assert!(

@@ -582,13 +582,15 @@ fn run_filter(
 mod trial_tests {
     use super::*;
 
-    /// Documented bound for the offline estimate of BROAD trial 02 (measured 0.39°; VQF 0.43°).
+    /// Documented bound for the offline estimate of BROAD trial 02, kept for its 60 s excerpt
+    /// in the repository (measured 0.33° over its 5 694 scored samples, 2026-12-16; the whole
+    /// trial 0.36°, VQF 0.43° there).
     const TRIAL_02_INCLINATION_BOUND_DEG: f64 = 0.5;
 
     #[test]
     fn the_zero_velocity_update_on_every_fourth_sample_scores_as_on_every_sample() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/data/broad/04_undisturbed_slow_rotation_with_breaks_A.csv.gz");
+            .join("../../tests/data/broad/04_undisturbed_slow_rotation_with_breaks_A_60s.csv.gz");
         let trial = read(&path).unwrap();
         let every = OrientationOptions {
             zero_velocity_every: 1,
@@ -613,7 +615,7 @@ mod trial_tests {
     #[test]
     fn the_rts_smoothed_orientation_of_broad_trial_02_beats_the_one_pass() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/data/broad/02_undisturbed_slow_rotation_B.csv.gz");
+            .join("../../tests/data/broad/02_undisturbed_slow_rotation_B_60s.csv.gz");
         let trial = read(&path).unwrap();
         let o = OrientationOptions::default();
         let one = score(&trial, &estimate(&trial, &o));
@@ -628,11 +630,12 @@ mod trial_tests {
     #[test]
     fn the_offline_estimate_of_broad_trial_02_stays_under_its_bound() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/data/broad/02_undisturbed_slow_rotation_B.csv.gz");
+            .join("../../tests/data/broad/02_undisturbed_slow_rotation_B_60s.csv.gz");
         let trial = read(&path).unwrap();
         let est = estimate(&trial, &OrientationOptions::default());
         let s = score(&trial, &est);
-        assert!(s.samples > 10_000);
+        // The excerpt's scored samples (movement = 1), all of them.
+        assert_eq!(s.samples, 5_694);
         assert!(
             s.inclination_rmse_deg < TRIAL_02_INCLINATION_BOUND_DEG,
             "{s:?}"

@@ -41,7 +41,7 @@ pub struct E2eConfig {
     /// Where the run's config, `up` log and summary go.
     pub work_dir: PathBuf,
     pub namespace: String,
-    /// `estimator.wait`: "spin" or "event".
+    /// `estimator.wait`: "spin", "event" or "phase".
     pub wait: &'static str,
     /// Spin a CPU hog pinned to this core during the run.
     pub hog_core: Option<usize>,

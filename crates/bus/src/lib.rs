@@ -21,13 +21,18 @@ use core::marker::PhantomData;
 use core::time::Duration;
 use std::path::PathBuf;
 
+use iceoryx2::node::NodeCreationFailure;
 use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::listener::{Listener, ListenerCreateError};
+use iceoryx2::port::notifier::{Notifier, NotifierCreateError};
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
+use iceoryx2::port::LoanError;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::event::EventOpenOrCreateError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use iceoryx2::service::service_name::ServiceNameError;
 use quadstate_messages::{Header, Role};
 
 pub use iceoryx2::prelude::ZeroCopySend;
@@ -180,41 +185,90 @@ pub mod topics {
 pub enum BusOpenError {
     #[error(transparent)]
     Namespace(#[from] InvalidNamespace),
-    #[error("could not create the iceoryx2 node {node:?}: {detail}")]
-    Node { node: String, detail: String },
+    #[error("invalid iceoryx2 node name {node:?}: {source}")]
+    NodeName {
+        node: String,
+        #[source]
+        source: SemanticStringError,
+    },
+    #[error("could not create the iceoryx2 node {node:?}: {source}")]
+    Node {
+        node: String,
+        #[source]
+        source: NodeCreationFailure,
+    },
 }
 
+/// Why a port (and the service it belongs to) could not be made: iceoryx2's own error of
+/// the step that failed, with the service's name.
 #[derive(Debug, thiserror::Error)]
 pub enum PortError {
-    #[error("could not open service {service:?}: {detail}")]
-    Service { service: String, detail: String },
-    #[error("could not create a {kind} on {service:?}: {detail}")]
-    Port {
-        kind: &'static str,
-        service: String,
-        detail: String,
+    #[error("invalid service name {service:?}: {source}")]
+    ServiceName {
+        service: &'static str,
+        #[source]
+        source: ServiceNameError,
+    },
+    #[error("could not open the service {service:?}: {source}")]
+    PublishSubscribe {
+        service: &'static str,
+        #[source]
+        source: PublishSubscribeOpenOrCreateError,
+    },
+    #[error("could not open the event service {service:?}: {source}")]
+    Event {
+        service: &'static str,
+        #[source]
+        source: EventOpenOrCreateError,
+    },
+    #[error("could not create a publisher on {service:?}: {source}")]
+    Publisher {
+        service: &'static str,
+        #[source]
+        source: PublisherCreateError,
+    },
+    #[error("could not create a subscriber on {service:?}: {source}")]
+    Subscriber {
+        service: &'static str,
+        #[source]
+        source: SubscriberCreateError,
+    },
+    #[error("could not create a notifier on {service:?}: {source}")]
+    Notifier {
+        service: &'static str,
+        #[source]
+        source: NotifierCreateError,
+    },
+    #[error("could not create a listener on {service:?}: {source}")]
+    Listener {
+        service: &'static str,
+        #[source]
+        source: ListenerCreateError,
     },
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum SendError {
-    #[error("could not loan a sample on {service:?}: {detail}")]
+    #[error("could not loan a sample on {service:?}: {source}")]
     Loan {
         service: &'static str,
-        detail: String,
+        #[source]
+        source: LoanError,
     },
-    #[error("could not send on {service:?}: {detail}")]
+    #[error("could not send on {service:?}: {source}")]
     Send {
         service: &'static str,
-        detail: String,
+        #[source]
+        source: iceoryx2::port::SendError,
     },
 }
 
 #[derive(Debug, thiserror::Error)]
-#[error("could not receive on {service:?}: {detail}")]
+#[error("could not receive on {service:?}: {source}")]
 pub struct ReceiveError {
     pub service: &'static str,
-    pub detail: String,
+    #[source]
+    pub source: iceoryx2::port::ReceiveError,
 }
 
 /// A process's connection to the bus: one iceoryx2 node in one namespace.
@@ -242,9 +296,9 @@ impl Bus {
     /// Opens a node named `quadstate-<role>` (or `node_name`) in the namespace.
     pub fn open(namespace: &Namespace, node_name: &str) -> Result<Self, BusOpenError> {
         let config = namespace.iceoryx2_config()?;
-        let name = NodeName::new(node_name).map_err(|e| BusOpenError::Node {
+        let name = NodeName::new(node_name).map_err(|source| BusOpenError::NodeName {
             node: node_name.to_string(),
-            detail: format!("{e:?}"),
+            source,
         })?;
         let node = NodeBuilder::new()
             .name(&name)
@@ -252,9 +306,9 @@ impl Bus {
             // The processes handle SIGINT/SIGTERM themselves.
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
-            .map_err(|e| BusOpenError::Node {
+            .map_err(|source| BusOpenError::Node {
                 node: node_name.to_string(),
-                detail: format!("{e:?}"),
+                source,
             })?;
         Ok(Self {
             node,
@@ -275,9 +329,9 @@ impl Bus {
         &self,
         topic: Topic<P>,
     ) -> Result<PortFactory<ipc::Service, P, ()>, PortError> {
-        let name = ServiceName::new(topic.name).map_err(|e| PortError::Service {
-            service: topic.name.to_string(),
-            detail: format!("{e:?}"),
+        let name = ServiceName::new(topic.name).map_err(|source| PortError::ServiceName {
+            service: topic.name,
+            source,
         })?;
         self.node
             .service_builder(&name)
@@ -289,9 +343,9 @@ impl Bus {
             .max_subscribers(topic.qos.max_subscribers)
             .max_nodes(topic.qos.max_nodes)
             .open_or_create()
-            .map_err(|e| PortError::Service {
-                service: topic.name.to_string(),
-                detail: format!("{e:?}"),
+            .map_err(|source| PortError::PublishSubscribe {
+                service: topic.name,
+                source,
             })
     }
 
@@ -305,10 +359,9 @@ impl Bus {
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .max_loaned_samples(2)
             .create()
-            .map_err(|e| PortError::Port {
-                kind: "publisher",
-                service: topic.name.to_string(),
-                detail: format!("{e:?}"),
+            .map_err(|source| PortError::Publisher {
+                service: topic.name,
+                source,
             })?;
         Ok(Pub {
             publisher,
@@ -327,10 +380,9 @@ impl Bus {
             .subscriber_builder()
             .buffer_size(topic.qos.subscriber_buffer)
             .create()
-            .map_err(|e| PortError::Port {
-                kind: "subscriber",
-                service: topic.name.to_string(),
-                detail: format!("{e:?}"),
+            .map_err(|source| PortError::Subscriber {
+                service: topic.name,
+                source,
             })?;
         Ok(Sub {
             subscriber,
@@ -343,9 +395,9 @@ impl Bus {
         &self,
         name: &'static str,
     ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, PortError> {
-        let service_name = ServiceName::new(name).map_err(|e| PortError::Service {
-            service: name.to_string(),
-            detail: format!("{e:?}"),
+        let service_name = ServiceName::new(name).map_err(|source| PortError::ServiceName {
+            service: name,
+            source,
         })?;
         self.node
             .service_builder(&service_name)
@@ -354,35 +406,35 @@ impl Bus {
             .max_listeners(8)
             .max_nodes(16)
             .open_or_create()
-            .map_err(|e| PortError::Service {
-                service: name.to_string(),
-                detail: format!("{e:?}"),
+            .map_err(|source| PortError::Event {
+                service: name,
+                source,
             })
     }
 
     pub fn notifier(&self, name: &'static str) -> Result<Notify, PortError> {
         let service = self.event_service(name)?;
-        let notifier = service
-            .notifier_builder()
-            .create()
-            .map_err(|e| PortError::Port {
-                kind: "notifier",
-                service: name.to_string(),
-                detail: format!("{e:?}"),
-            })?;
+        let notifier =
+            service
+                .notifier_builder()
+                .create()
+                .map_err(|source| PortError::Notifier {
+                    service: name,
+                    source,
+                })?;
         Ok(Notify { notifier })
     }
 
     pub fn listener(&self, name: &'static str) -> Result<Listen, PortError> {
         let service = self.event_service(name)?;
-        let listener = service
-            .listener_builder()
-            .create()
-            .map_err(|e| PortError::Port {
-                kind: "listener",
-                service: name.to_string(),
-                detail: format!("{e:?}"),
-            })?;
+        let listener =
+            service
+                .listener_builder()
+                .create()
+                .map_err(|source| PortError::Listener {
+                    service: name,
+                    source,
+                })?;
         Ok(Listen { listener })
     }
 
@@ -517,14 +569,17 @@ impl<P: Debug + ZeroCopySend + Copy + Stamped + 'static> Pub<P> {
         let header = value.header_mut();
         header.seq = self.seq;
         header.sent_ns = sent_ns;
-        let sample = self.publisher.loan_uninit().map_err(|e| SendError::Loan {
-            service: self.name,
-            detail: format!("{e:?}"),
-        })?;
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|source| SendError::Loan {
+                service: self.name,
+                source,
+            })?;
         let sample = sample.write_payload(value);
-        sample.send().map_err(|e| SendError::Send {
+        sample.send().map_err(|source| SendError::Send {
             service: self.name,
-            detail: format!("{e:?}"),
+            source,
         })?;
         Ok(self.seq)
     }
@@ -533,17 +588,20 @@ impl<P: Debug + ZeroCopySend + Copy + Stamped + 'static> Pub<P> {
     /// loan, so the stamp is as close to the send as possible.
     pub fn publish_now(&mut self, mut value: P, clock: impl Fn() -> u64) -> Result<u64, SendError> {
         self.seq += 1;
-        let sample = self.publisher.loan_uninit().map_err(|e| SendError::Loan {
-            service: self.name,
-            detail: format!("{e:?}"),
-        })?;
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|source| SendError::Loan {
+                service: self.name,
+                source,
+            })?;
         let header = value.header_mut();
         header.seq = self.seq;
         header.sent_ns = clock();
         let sample = sample.write_payload(value);
-        sample.send().map_err(|e| SendError::Send {
+        sample.send().map_err(|source| SendError::Send {
             service: self.name,
-            detail: format!("{e:?}"),
+            source,
         })?;
         Ok(self.seq)
     }
@@ -551,17 +609,20 @@ impl<P: Debug + ZeroCopySend + Copy + Stamped + 'static> Pub<P> {
     /// Sends `value` with its header exactly as given (`seq`, `stamp_ns`, `sent_ns`): for
     /// replaying recorded samples and for fault injection. Never blocks.
     pub fn publish_as_is(&mut self, value: P) -> Result<(), SendError> {
-        let sample = self.publisher.loan_uninit().map_err(|e| SendError::Loan {
-            service: self.name,
-            detail: format!("{e:?}"),
-        })?;
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|source| SendError::Loan {
+                service: self.name,
+                source,
+            })?;
         sample
             .write_payload(value)
             .send()
             .map(|_| ())
-            .map_err(|e| SendError::Send {
+            .map_err(|source| SendError::Send {
                 service: self.name,
-                detail: format!("{e:?}"),
+                source,
             })
     }
 
@@ -583,9 +644,9 @@ impl<P: Debug + ZeroCopySend + Copy + 'static> Sub<P> {
         match self.subscriber.receive() {
             Ok(Some(sample)) => Ok(Some(*sample.payload())),
             Ok(None) => Ok(None),
-            Err(e) => Err(ReceiveError {
+            Err(source) => Err(ReceiveError {
                 service: self.name,
-                detail: format!("{e:?}"),
+                source,
             }),
         }
     }

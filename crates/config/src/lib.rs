@@ -156,11 +156,94 @@ impl Default for SimSection {
     }
 }
 
+/// A config choice: its TOML spelling, one variant per value this build knows. A new
+/// variant fails to compile at every `match` that must handle it; an unknown spelling is a
+/// config error naming the key and the values known.
+macro_rules! choice {
+    ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $var:ident = $text:literal),+ $(,)? }) => {
+        $(#[$m])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+        pub enum $name {
+            $($(#[$vm])* #[serde(rename = $text)] $var),+
+        }
+
+        impl $name {
+            /// The TOML spelling.
+            pub fn as_str(self) -> &'static str {
+                match self {
+                    $(Self::$var => $text),+
+                }
+            }
+        }
+
+        impl core::fmt::Display for $name {
+            fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+    };
+}
+
+choice! {
+    /// Where IMU samples come from (`imu.source`).
+    ImuSource {
+        /// The ADIS16354 model applied to `sim/truth`.
+        Sim = "sim",
+        /// The part on Linux spidev (or its register-level model, `spi_device = "simulated"`).
+        Adis16354 = "adis16354",
+    }
+}
+
+choice! {
+    /// Where motion-capture frames come from (`mocap.source`).
+    MocapSource {
+        /// The camera model applied to `sim/truth`.
+        Sim = "sim",
+        /// The marker stream over UDP (packet format v1 of `quadstate-mocap-wire`).
+        Udp = "udp",
+        /// The camera system's text export.
+        Replay = "replay",
+    }
+}
+
+choice! {
+    /// Where the leg encoders come from (`gait.legs_source`).
+    LegsSource {
+        /// The joint readings of `sim/truth` plus encoder noise.
+        Sim = "sim",
+        /// No leg hardware interface: the controller holds its safe behaviour.
+        None = "none",
+    }
+}
+
+choice! {
+    /// How the estimator waits for the next IMU sample (`estimator.wait`).
+    EstimatorWait {
+        /// Busy-poll `imu` (lowest latency; uses the core).
+        Spin = "spin",
+        /// Sleep on the `imu/event` the reader sends.
+        Event = "event",
+        /// Sleep on a timer phase-locked to the `imu` stream until `wake_guard_us` before
+        /// the next sample is due, then busy-poll: the spin's latency without holding the
+        /// core (nothing for the kernel's real-time throttling to take).
+        Phase = "phase",
+    }
+}
+
+choice! {
+    /// The process model of the published estimate (`estimator.model`).
+    ProcessModel {
+        /// The 3D error-state EKF.
+        Eskf = "eskf",
+        /// The thesis's planar bounding model (`[estimator.planar]`).
+        Planar = "planar",
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ImuSection {
-    /// "sim" (the ADIS16354 model on `sim/truth`) or "adis16354" (the part on SPI).
-    pub source: String,
+    pub source: ImuSource,
     pub rate_hz: f64,
     /// adis16354: the spidev device, or "simulated" for the register-level model.
     pub spi_device: String,
@@ -181,7 +264,7 @@ pub struct ImuSection {
 impl Default for ImuSection {
     fn default() -> Self {
         Self {
-            source: "sim".into(),
+            source: ImuSource::Sim,
             rate_hz: 1000.0,
             spi_device: "/dev/spidev0.0".into(),
             spi_speed_hz: 300_000,
@@ -198,9 +281,7 @@ impl Default for ImuSection {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MocapSection {
-    /// "sim" (the camera model on `sim/truth`), "udp" (the marker stream, packet format v1 of
-    /// `quadstate-mocap-wire`) or "replay" (the camera system's text export).
-    pub source: String,
+    pub source: MocapSource,
     pub rate_hz: f64,
     /// udp: the address to receive on.
     pub udp_bind: String,
@@ -223,7 +304,7 @@ pub struct MocapSection {
 impl Default for MocapSection {
     fn default() -> Self {
         Self {
-            source: "sim".into(),
+            source: MocapSource::Sim,
             rate_hz: 480.0,
             udp_bind: "0.0.0.0:7801".into(),
             latency_s: 0.004,
@@ -251,8 +332,9 @@ pub struct EstimatorSection {
     /// The other processes of the set (and `quadstate up`) keep off `core`, so nothing
     /// time-shares the estimator's core with it (when the machine has another core).
     pub exclusive_core: bool,
-    /// "spin" or "event".
-    pub wait: String,
+    pub wait: EstimatorWait,
+    /// With `wait = "phase"`: how long before the next IMU sample is due the loop wakes, µs.
+    pub wake_guard_us: f64,
     /// SCHED_FIFO priority 1..=99; 0 keeps the default scheduler.
     pub fifo_priority: i32,
     pub lock_memory: bool,
@@ -282,9 +364,8 @@ pub struct EstimatorSection {
     /// Robot geometry the leg update needs: hip separation (2d) and leg free length, m.
     pub hip_separation_m: f64,
     pub leg_free_length_m: f64,
-    /// The process model of the published estimate: "eskf" (the 3D error-state EKF) or
-    /// "planar" (the thesis's planar bounding model, `[estimator.planar]`).
-    pub model: String,
+    /// The process model of the published estimate.
+    pub model: ProcessModel,
     pub filter: FilterSection,
     pub planar: PlanarSection,
 }
@@ -346,7 +427,8 @@ impl Default for EstimatorSection {
         Self {
             core: 1,
             exclusive_core: true,
-            wait: "spin".into(),
+            wait: EstimatorWait::Spin,
+            wake_guard_us: 150.0,
             fifo_priority: 0,
             lock_memory: false,
             require_realtime: false,
@@ -364,7 +446,7 @@ impl Default for EstimatorSection {
             updates_every_cycles: 1,
             hip_separation_m: 0.54,
             leg_free_length_m: 0.33,
-            model: "eskf".into(),
+            model: ProcessModel::Eskf,
             filter: FilterSection::default(),
             planar: PlanarSection::default(),
         }
@@ -444,9 +526,9 @@ impl FilterSection {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GaitSection {
-    /// Leg encoders: "sim" (the joint readings of `sim/truth`) or "none" (no leg hardware
-    /// interface: the controller holds its safe behaviour and publishes no `legs`).
-    pub legs_source: String,
+    /// Leg encoders (with `none` the controller holds its safe behaviour and publishes no
+    /// `legs`).
+    pub legs_source: LegsSource,
     /// The controller's own rate: its timer when `cycle = "timer"`, and its fallback when
     /// estimates stop with `cycle = "estimate"`.
     pub rate_hz: f64,
@@ -476,7 +558,7 @@ pub enum GaitCycle {
 impl Default for GaitSection {
     fn default() -> Self {
         Self {
-            legs_source: "sim".into(),
+            legs_source: LegsSource::Sim,
             rate_hz: 1000.0,
             cycle: GaitCycle::Estimate,
             wake_guard_us: 150.0,
@@ -634,15 +716,6 @@ impl Config {
             "sim.mocap.frame_drop_probability",
             self.sim.mocap.frame_drop_probability,
         )?;
-        if !["sim", "adis16354"].contains(&self.imu.source.as_str()) {
-            return Err(err(
-                "imu.source",
-                format!(
-                    "unknown source {:?}; this build knows \"sim\" and \"adis16354\"",
-                    self.imu.source
-                ),
-            ));
-        }
         if ![75.0, 150.0, 300.0].contains(&self.imu.gyro_range_dps) {
             return Err(err("imu.gyro_range_dps", "must be 75, 150 or 300".into()));
         }
@@ -651,12 +724,12 @@ impl Config {
         }
         positive("imu.gyro_lsb_dps", self.imu.gyro_lsb_dps)?;
         positive("imu.accel_lsb_mg", self.imu.accel_lsb_mg)?;
-        if self.imu.source == "adis16354" && self.imu.spi_speed_hz == 0 {
+        if self.imu.source == ImuSource::Adis16354 && self.imu.spi_speed_hz == 0 {
             return Err(err("imu.spi_speed_hz", "must be positive".into()));
         }
         positive("imu.rate_hz", self.imu.rate_hz)?;
         let ratio = self.sim.rate_hz / self.imu.rate_hz;
-        if self.imu.source == "sim" && (ratio.round() - ratio).abs() > 1e-9 {
+        if self.imu.source == ImuSource::Sim && (ratio.round() - ratio).abs() > 1e-9 {
             return Err(err(
                 "imu.rate_hz",
                 format!(
@@ -665,17 +738,8 @@ impl Config {
                 ),
             ));
         }
-        if !["sim", "udp", "replay"].contains(&self.mocap.source.as_str()) {
-            return Err(err(
-                "mocap.source",
-                format!(
-                    "unknown source {:?}; this build knows \"sim\", \"udp\" and \"replay\"",
-                    self.mocap.source
-                ),
-            ));
-        }
         non_negative("mocap.latency_s", self.mocap.latency_s)?;
-        if self.mocap.source == "udp"
+        if self.mocap.source == MocapSource::Udp
             && self.mocap.udp_bind.parse::<std::net::SocketAddr>().is_err()
         {
             return Err(err(
@@ -683,7 +747,7 @@ impl Config {
                 format!("{:?} is not an address:port", self.mocap.udp_bind),
             ));
         }
-        if self.mocap.source == "replay" {
+        if self.mocap.source == MocapSource::Replay {
             for (k, v) in [
                 ("mocap.replay_file", &self.mocap.replay_file),
                 ("mocap.replay_columns", &self.mocap.replay_columns),
@@ -692,15 +756,6 @@ impl Config {
                     return Err(err(k, format!("{v:?} is not a readable file")));
                 }
             }
-        }
-        if !["sim", "none"].contains(&self.gait.legs_source.as_str()) {
-            return Err(err(
-                "gait.legs_source",
-                format!(
-                    "unknown source {:?}: \"sim\" or \"none\"",
-                    self.gait.legs_source
-                ),
-            ));
         }
         positive("mocap.rate_hz", self.mocap.rate_hz)?;
         if self.mocap.markers_body_m.len() < 3
@@ -728,12 +783,6 @@ impl Config {
                     "core {} does not exist here (available: {cores:?})",
                     es.core
                 ),
-            ));
-        }
-        if !["spin", "event"].contains(&es.wait.as_str()) {
-            return Err(err(
-                "estimator.wait",
-                format!("must be \"spin\" or \"event\", got {:?}", es.wait),
             ));
         }
         if !(0..=99).contains(&es.fifo_priority) {
@@ -773,12 +822,6 @@ impl Config {
             return Err(err(
                 "estimator.updates_every_cycles",
                 "must be at least 1, got 0".into(),
-            ));
-        }
-        if es.model != "eskf" && es.model != "planar" {
-            return Err(err(
-                "estimator.model",
-                format!("must be \"eskf\" or \"planar\", got \"{}\"", es.model),
             ));
         }
         let pl = &es.planar;
@@ -919,6 +962,18 @@ impl Config {
                 ));
             }
         }
+        if !(self.estimator.wake_guard_us >= 0.0
+            && self.estimator.wake_guard_us < 1e6 / self.imu.rate_hz / 2.0)
+        {
+            return Err(err(
+                "estimator.wake_guard_us",
+                format!(
+                    "must be under half the IMU period ({:.0} µs), got {}",
+                    1e6 / self.imu.rate_hz / 2.0,
+                    self.estimator.wake_guard_us
+                ),
+            ));
+        }
         // A guard of half an estimate period or more has the controller busy-poll most of
         // every period: on the shared core that starves the processes that make the estimate.
         let estimate_period_us = 1e6 / self.imu.rate_hz;
@@ -1045,7 +1100,7 @@ mod tests {
         let e = parse(&format!("{MIN}model = \"kalman\"\n")).unwrap_err();
         assert_eq!(e.key, "estimator.model");
         let c = parse(&format!("{MIN}model = \"planar\"\n")).unwrap();
-        assert_eq!(c.estimator.model, "planar");
+        assert_eq!(c.estimator.model, ProcessModel::Planar);
         let e = parse(&format!("{MIN}[estimator.planar]\ninertia_kgm2 = -1.0\n")).unwrap_err();
         assert_eq!(e.key, "estimator.planar.inertia_kgm2");
     }

@@ -262,7 +262,7 @@ pub struct Health {
     pub header: Header,
     /// `Role as u8`.
     pub role: u8,
-    /// The reason of the latest rejected input: a [`reject_reason`] index + 1 (0: none yet).
+    /// The reason of the latest rejected input: a [`RejectReason`] index + 1 (0: none yet).
     pub last_reject_reason: u8,
     pub _pad: [u8; 2],
     /// Bits of [`health_flags`].
@@ -285,28 +285,64 @@ pub struct Health {
     pub latency_ns: [u64; 4],
     /// Cycle/compute-time percentiles over the last report window, ns: p50, p99, p999, max.
     pub compute_ns: [u64; 4],
-    /// Rejected inputs since start, by [`reject_reason`]; they sum to `rejected_inputs`.
+    /// Rejected inputs since start, by [`RejectReason::index`]; they sum to `rejected_inputs`.
     pub rejected_by_reason: [u64; reject_reason::COUNT],
 }
 
-/// Why an input was rejected: the index into [`Health::rejected_by_reason`].
-pub mod reject_reason {
+/// Why an input was rejected; [`RejectReason::index`] is its place in
+/// [`Health::rejected_by_reason`] (the wire keeps counts by index).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum RejectReason {
     /// NaN or ±Inf in a value.
-    pub const NON_FINITE: usize = 0;
+    NonFinite = 0,
     /// A stamp not after the previous sample's.
-    pub const STAMP_NOT_INCREASING: usize = 1;
+    StampNotIncreasing = 1,
     /// A stamp ahead of the receiver's clock (a jump forward).
-    pub const STAMP_IN_FUTURE: usize = 2;
+    StampInFuture = 2,
     /// The sequence number of the previous sample again.
-    pub const DUPLICATE_SEQ: usize = 3;
+    DuplicateSeq = 3,
     /// A value outside what the sensor or the model can produce.
-    pub const OUT_OF_RANGE: usize = 4;
+    OutOfRange = 4,
     /// Rejected by the filter's chi-square innovation gate (an outlier: a jump, a swap).
-    pub const GATED: usize = 5;
+    Gated = 5,
     /// A motion-capture rigid-body fit with too large a residual, or too few markers.
-    pub const BAD_FIT: usize = 6;
+    BadFit = 6,
     /// Undecodable: a receive error, a malformed packet or record.
-    pub const MALFORMED: usize = 7;
+    Malformed = 7,
+}
+
+impl RejectReason {
+    /// Every reason, in index order.
+    pub const ALL: [Self; reject_reason::COUNT] = [
+        Self::NonFinite,
+        Self::StampNotIncreasing,
+        Self::StampInFuture,
+        Self::DuplicateSeq,
+        Self::OutOfRange,
+        Self::Gated,
+        Self::BadFit,
+        Self::Malformed,
+    ];
+
+    /// Its index into [`Health::rejected_by_reason`].
+    pub const fn index(self) -> usize {
+        self as usize
+    }
+
+    /// The reason at an index of [`Health::rejected_by_reason`].
+    pub fn from_index(i: usize) -> Option<Self> {
+        Self::ALL.get(i).copied()
+    }
+
+    /// Its name in reports and JSON.
+    pub const fn name(self) -> &'static str {
+        reject_reason::NAMES[self as usize]
+    }
+}
+
+/// The wire's view of [`RejectReason`]: how many there are and their names by index.
+pub mod reject_reason {
     pub const COUNT: usize = 8;
     pub const NAMES: [&str; COUNT] = [
         "non_finite",
@@ -329,11 +365,16 @@ pub struct Rejections {
 }
 
 impl Rejections {
-    pub fn count(&mut self, reason: usize) {
-        if let Some(c) = self.by_reason.get_mut(reason) {
+    pub fn count(&mut self, reason: RejectReason) {
+        if let Some(c) = self.by_reason.get_mut(reason.index()) {
             *c += 1;
             self.last = reason as u8 + 1;
         }
+    }
+
+    /// Rejections of one reason.
+    pub fn of(&self, reason: RejectReason) -> u64 {
+        self.by_reason[reason.index()]
     }
 
     pub fn total(&self) -> u64 {

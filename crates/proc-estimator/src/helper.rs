@@ -69,6 +69,20 @@ pub(crate) struct Shared {
     pub done: AtomicBool,
     /// Dead nodes swept, for the loop's health record.
     pub swept: AtomicU64,
+    /// Set when the helper thread ends for any reason but [`Shared::done`] (a panic, its
+    /// ports refused): the loop stops the process rather than run on without it.
+    pub helper_gone: AtomicBool,
+}
+
+/// Sets [`Shared::helper_gone`] when dropped, unless the loop had ended first.
+struct Gone<'a>(&'a Shared);
+
+impl Drop for Gone<'_> {
+    fn drop(&mut self) {
+        if !self.0.done.load(Ordering::Acquire) {
+            self.0.helper_gone.store(true, Ordering::Relaxed);
+        }
+    }
 }
 
 /// The loop's ends of the queues.
@@ -142,6 +156,7 @@ pub(crate) fn serve(
     shared: &Shared,
     ready: std::sync::mpsc::Sender<Result<(), ExitError>>,
 ) {
+    let _gone = Gone(shared);
     let _ = quadstate_rt::become_helper(avoid_core);
     let mut ports = match open_ports(ns, health_period_ns) {
         Ok(p) => {

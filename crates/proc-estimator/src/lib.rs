@@ -34,11 +34,11 @@ use heapless::Deque;
 use nalgebra::Vector3;
 use quadstate_ekf::planar::{PlanarEkf, PlanarLeg, PlanarParams};
 use quadstate_ekf::{align_from_accel, Eskf, Mat6, NominalState, StanceLeg, UpdateError, Vec15};
+use quadstate_frames::{from_wxyz, pitch_of, wxyz};
 use quadstate_messages::{
-    estimate_flags as ef, reject_reason as reason, Header, ImuSample, LegState, MocapSample,
-    Rejections, StateEstimate,
+    estimate_flags as ef, Header, ImuSample, LegState, MocapSample, RejectReason, Rejections,
+    StateEstimate,
 };
-use quadstate_sim::rotation::{from_wxyz, wxyz};
 
 /// One filter cycle kept for delayed measurements: the filter after the cycle, and the
 /// inputs of the cycle, so a late motion-capture frame can be fused at its own time and the
@@ -145,7 +145,7 @@ pub struct Estimator {
     /// The thesis's planar model, when `estimator.model = "planar"` (it then gives the
     /// published pose; the ESKF still runs for the checks, flags and its own history).
     planar: Option<PlanarEkf>,
-    /// `estimator.model == "planar"`, read once (not a string compare per cycle).
+    /// `estimator.model = "planar"`, read once.
     planar_model: bool,
     /// Cycles predicted since start (`updates_every_cycles` counts on it).
     cycles: u64,
@@ -167,7 +167,7 @@ fn planar_from_estimate(params: PlanarParams, e: &StateEstimate) -> PlanarEkf {
     let x0 = Vec6::new(
         e.pos_world_m[0],
         e.pos_world_m[2],
-        quadstate_sim::rotation::pitch_of(&q),
+        pitch_of(&q),
         e.vel_world_mps[0],
         e.vel_world_mps[2],
         e.gyro_body_radps[1],
@@ -254,7 +254,7 @@ struct PendingCorrection {
 
 impl Estimator {
     pub fn new(cfg: quadstate_config::EstimatorSection) -> Self {
-        let cfg_model_is_planar = cfg.model == "planar";
+        let cfg_model_is_planar = cfg.model == quadstate_config::ProcessModel::Planar;
         Self {
             cfg,
             filter: None,
@@ -303,11 +303,11 @@ impl Estimator {
     }
 
     /// Counts an input the caller rejected (e.g. a stamp ahead of the process's clock).
-    pub fn reject(&mut self, reason: usize) {
+    pub fn reject(&mut self, reason: RejectReason) {
         self.rejections.count(reason);
     }
 
-    fn imu_check(&mut self, s: &ImuSample) -> Result<(), usize> {
+    fn imu_check(&mut self, s: &ImuSample) -> Result<(), RejectReason> {
         let finite = s
             .gyro_radps
             .iter()
@@ -315,16 +315,16 @@ impl Estimator {
             .chain(core::iter::once(&s.temperature_c))
             .all(|v| v.is_finite());
         if !finite {
-            return Err(reason::NON_FINITE);
+            return Err(RejectReason::NonFinite);
         }
         let Some(l) = self.last_imu else {
             return Ok(());
         };
         if s.header.seq == l.header.seq {
-            return Err(reason::DUPLICATE_SEQ);
+            return Err(RejectReason::DuplicateSeq);
         }
         if s.header.stamp_ns <= l.header.stamp_ns {
-            return Err(reason::STAMP_NOT_INCREASING);
+            return Err(RejectReason::StampNotIncreasing);
         }
         if s.header.seq < l.header.seq {
             // Later stamps, sequence numbers from the start: a restarted reader.
@@ -355,22 +355,22 @@ impl Estimator {
             .latest_mocap
             .is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
         if !finite {
-            self.rejections.count(reason::NON_FINITE);
+            self.rejections.count(RejectReason::NonFinite);
             return;
         }
         if !newer {
-            self.rejections.count(reason::STAMP_NOT_INCREASING);
+            self.rejections.count(RejectReason::StampNotIncreasing);
             return;
         }
         self.latest_mocap = Some(m);
         if let Some(p) = self.planar.as_mut() {
             // The thesis's filter: the frame fused on arrival.
             let q = from_wxyz(m.world_from_body);
-            let pitch = quadstate_sim::rotation::pitch_of(&q);
+            let pitch = pitch_of(&q);
             if p.update_pose(m.pos_world_m[0], m.pos_world_m[2], pitch)
                 .is_err()
             {
-                self.rejections.count(reason::GATED);
+                self.rejections.count(RejectReason::Gated);
             }
         }
         if self.filter.is_none() {
@@ -381,7 +381,7 @@ impl Estimator {
         let (att, pos) = self.fuse_mocap(&m);
         let gated = |r: &Result<f64, UpdateError>| matches!(r, Err(UpdateError::Gated { .. }));
         if gated(&att) || gated(&pos) {
-            self.rejections.count(reason::GATED);
+            self.rejections.count(RejectReason::Gated);
         }
         self.mocap_att_rejections_in_row = if gated(&att) {
             self.mocap_att_rejections_in_row + 1
@@ -469,7 +469,7 @@ impl Estimator {
         if finite {
             self.latest_legs = Some(l);
         } else {
-            self.rejections.count(reason::NON_FINITE);
+            self.rejections.count(RejectReason::NonFinite);
         }
     }
 
@@ -683,7 +683,7 @@ impl Estimator {
                 let inputs = legs.map_or([PlanarLeg::default(); 2], planar_legs);
                 p.predict(&inputs, dt_s);
                 if p.update_pitch_rate(s.gyro_radps[1]).is_err() {
-                    self.rejections.count(reason::GATED);
+                    self.rejections.count(RejectReason::Gated);
                 }
             }
         }
@@ -895,7 +895,7 @@ mod tests {
     #[test]
     fn with_the_planar_model_selected_the_published_pose_is_the_planar_filters() {
         let cfg = quadstate_config::EstimatorSection {
-            model: "planar".into(),
+            model: quadstate_config::ProcessModel::Planar,
             ..Default::default()
         };
         let mut e = Estimator::new(cfg);
@@ -952,9 +952,12 @@ mod tests {
         bad.gyro_radps[1] = f64::NAN;
         assert!(e.step(&bad).is_none());
         assert_eq!(e.rejected_inputs(), 2);
-        assert_eq!(e.rejections.by_reason[reason::STAMP_NOT_INCREASING], 1);
-        assert_eq!(e.rejections.by_reason[reason::NON_FINITE], 1);
-        assert_eq!(e.rejections.last, reason::NON_FINITE as u8 + 1);
+        assert_eq!(
+            e.rejections.by_reason[RejectReason::StampNotIncreasing.index()],
+            1
+        );
+        assert_eq!(e.rejections.by_reason[RejectReason::NonFinite.index()], 1);
+        assert_eq!(e.rejections.last, RejectReason::NonFinite as u8 + 1);
         let est = feed(&mut e, 601, 50).unwrap();
         assert!(est.is_valid());
         assert!(from_wxyz(est.world_from_body).angle() < 1e-3);
@@ -966,7 +969,10 @@ mod tests {
         feed(&mut e, 0, 600);
         let dup = imu(600, 1_000_000_000 + 600 * 1_000_000);
         assert!(e.step(&dup).is_none());
-        assert_eq!(e.rejections.by_reason[reason::DUPLICATE_SEQ], 1);
+        assert_eq!(
+            e.rejections.by_reason[RejectReason::DuplicateSeq.index()],
+            1
+        );
         assert_eq!(e.rejected_inputs(), 1);
     }
 

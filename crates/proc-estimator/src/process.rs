@@ -17,16 +17,18 @@ use core::time::Duration;
 use std::sync::atomic::Ordering;
 
 use quadstate_bus::{topics, Bus, Listen, Sub};
-use quadstate_config::Config;
+use quadstate_config::{Config, EstimatorWait};
 use quadstate_messages::{
-    estimate_flags as ef, health_flags, reject_reason as reason, Health, ImuSample, MocapSample,
-    Role, StateEstimate,
+    estimate_flags as ef, health_flags, Health, ImuSample, MocapSample, RejectReason, Role,
+    StateEstimate,
 };
 use quadstate_rt::health::HealthSchedule;
 use quadstate_rt::monitor::DeadlineLimits;
+use quadstate_rt::phase::PhaseLock;
 use quadstate_rt::systemd::SystemdLink;
 use quadstate_rt::{
-    setup_realtime, Clock, DeadlineMonitor, ExitError, MonotonicClock, RtRequest, Shutdown,
+    setup_realtime, sleep_until_ns, Clock, DeadlineMonitor, ExitError, MonotonicClock, RtRequest,
+    Shutdown,
 };
 
 use crate::helper::{self, LoopSide, Queues, Shared};
@@ -36,7 +38,13 @@ use crate::Estimator;
 enum Waiter {
     Spin,
     Event(Listen),
+    /// Sleep until the lock's wake time, then spin.
+    Phase(PhaseLock),
 }
+
+/// With `wait = "phase"`, once a sample is later than the guard the loop polls in sleeps of
+/// this long (a silent IMU must not have the loop hold the core), ns.
+const PHASE_POLL_SLEEP_NS: u64 = 100_000;
 
 /// A sample stamped further ahead of the estimator's clock than this is rejected, ns.
 pub(crate) const FUTURE_TOLERANCE_NS: u64 = 2_000_000;
@@ -91,8 +99,18 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                 "the helper thread ended before its ports were open",
             ))
         });
-        let result = ready.and_then(|()| run_loop(config, &ns, shutdown, link, loop_side, &shared));
-        shared.done.store(true, Ordering::Release);
+        // However the loop ends (a panic too), the helper is told, or the scope would wait
+        // for it forever.
+        struct Done<'a>(&'a Shared);
+        impl Drop for Done<'_> {
+            fn drop(&mut self) {
+                self.0.done.store(true, Ordering::Release);
+            }
+        }
+        let result = {
+            let _done = Done(&shared);
+            ready.and_then(|()| run_loop(config, &ns, shutdown, link, loop_side, &shared))
+        };
         let _ = helper.join();
         result
     })
@@ -113,10 +131,15 @@ fn run_loop(
     let legs_sub = bus.subscriber(topics::LEGS).map_err(ExitError::bus)?;
     let mut est_pub = bus.publisher(topics::ESTIMATE).map_err(ExitError::bus)?;
     let mut schedule = HealthSchedule::new((1e9 / config.health.rate_hz) as u64);
-    let waiter = if es.wait == "event" {
-        Waiter::Event(bus.listener(topics::IMU_EVENT).map_err(ExitError::bus)?)
-    } else {
-        Waiter::Spin
+    let mut waiter = match es.wait {
+        EstimatorWait::Event => {
+            Waiter::Event(bus.listener(topics::IMU_EVENT).map_err(ExitError::bus)?)
+        }
+        EstimatorWait::Spin => Waiter::Spin,
+        EstimatorWait::Phase => Waiter::Phase(PhaseLock::new(
+            (1e9 / config.imu.rate_hz) as u64,
+            (es.wake_guard_us * 1e3) as u64,
+        )),
     };
     let report = setup_realtime(&RtRequest {
         core: Some(es.core),
@@ -163,6 +186,8 @@ fn run_loop(
     let mut stale_published_at = 0u64;
     let mut held_mocap: Option<MocapSample> = None;
     let mut spare: Option<Box<crate::SmoothingWindow>> = None;
+    // A sample received while confirming a silence, handled on the next turn.
+    let mut stashed: Option<ImuSample> = None;
     // A miss or an overrun since the last health report: DEADLINE_TROUBLE in it.
     let mut trouble = false;
     // Hands the health record to the helper when one is due (no port, no syscall here).
@@ -181,7 +206,9 @@ fn run_loop(
         let mut r = health_record(h, est, monitor, flags);
         r.header.stamp_ns = now;
         if q.health.enqueue(r).is_err() {
+            // Not handed over: the flags stay latched for the next turn.
             q.dropped += 1;
+            return false;
         }
         schedule.sent(now, flags & !health_flags::DEADLINE_TROUBLE);
         true
@@ -189,19 +216,27 @@ fn run_loop(
     link.ready("estimator: ports open, loop starting");
     while !shutdown.requested() {
         link.tick();
-        let sample = match imu_sub.receive() {
+        let sample = match stashed
+            .take()
+            .map_or_else(|| imu_sub.receive(), |s| Ok(Some(s)))
+        {
             Ok(s) => s,
             Err(_) => {
-                est.reject(reason::MALFORMED);
+                est.reject(RejectReason::Malformed);
                 None
             }
         };
+        // The helper gone (it panicked): health and the smoother would go silent while
+        // estimates flow; fail instead, and be restarted whole.
+        if shared.helper_gone.load(Ordering::Relaxed) {
+            return Err(ExitError::bus("the estimator's helper thread stopped"));
+        }
         let now = clock.now_ns();
         // A stamp ahead of our own clock is a jump forward: fusing it would make every later,
         // honest sample look like it went backwards.
         let sample = match sample {
             Some(s) if s.header.stamp_ns > now + FUTURE_TOLERANCE_NS => {
-                est.reject(reason::STAMP_IN_FUTURE);
+                est.reject(RejectReason::StampInFuture);
                 None
             }
             other => other,
@@ -213,6 +248,12 @@ fn run_loop(
                 if es.max_consecutive_misses > 0
                     && monitor.consecutive_misses >= es.max_consecutive_misses
                 {
+                    // The loop may have been held off between its receive and its clock read:
+                    // a sample that came meanwhile ends the silence instead.
+                    if let Ok(Some(s)) = imu_sub.receive() {
+                        stashed = Some(s);
+                        continue;
+                    }
                     return Err(ExitError::deadline(format!(
                         "{} consecutive IMU deadline misses (estimator.max_consecutive_misses = {})",
                         monitor.consecutive_misses, es.max_consecutive_misses
@@ -256,32 +297,51 @@ fn run_loop(
                 Waiter::Event(l) => {
                     l.wait(Duration::from_micros(500));
                 }
+                Waiter::Phase(lock) => match (lock.wake_at_ns(), lock.next_expected_ns()) {
+                    // No sample yet: poll in short sleeps.
+                    (None, None) => sleep_until_ns(now + PHASE_POLL_SLEEP_NS),
+                    // Early: sleep to shortly before the sample is due.
+                    (Some(wake), _) if wake > now => sleep_until_ns(wake),
+                    // Late past the guard: poll in short sleeps until it comes.
+                    (_, Some(due)) if now > due + (es.wake_guard_us * 1e3) as u64 => {
+                        sleep_until_ns(now + PHASE_POLL_SLEEP_NS)
+                    }
+                    _ => core::hint::spin_loop(),
+                },
             }
             continue;
         };
         let rx_ns = now;
         last_rx_ns = rx_ns;
+        if let Waiter::Phase(lock) = &mut waiter {
+            // A restarted reader (sequence numbers from the start) is a new stream.
+            if last_published.is_some_and(|e| s.header.seq < e.imu_seq) {
+                lock.reset();
+            }
+            lock.sample(s.header.sent_ns);
+        }
         shared.last_imu_rx_ns.store(rx_ns, Ordering::Relaxed);
         if let Some(m) = held_mocap.take() {
             est.offer_mocap(m);
         }
-        // The sample that ends a silence the loop watched comes after a missed deadline; so
-        // does one that waited in the queue longer than the deadline while the loop itself
-        // was held off its core (preempted, throttled): that one is counted as a miss here.
+        // Misses are counted in one place, by the time since the last sample (also when the
+        // loop itself was held off its core and finds samples queued). The sample that ends
+        // such a gap is late, and so is one that waited in the queue past the deadline.
+        monitor.check_imu_deadline(rx_ns);
         let waited_ns = rx_ns.saturating_sub(s.header.sent_ns);
-        let late = monitor.consecutive_misses > 0 || monitor.late_sample(waited_ns);
+        let late = monitor.consecutive_misses > 0 || monitor.is_late(waited_ns);
         monitor.imu_received(rx_ns);
         // A test's stall of the cycle (off on the robot): inside the compute budget's span.
         stall.poll();
         loop {
             match legs_sub.receive() {
                 Ok(Some(l)) if l.header.stamp_ns > rx_ns + FUTURE_TOLERANCE_NS => {
-                    est.reject(reason::STAMP_IN_FUTURE)
+                    est.reject(RejectReason::StampInFuture)
                 }
                 Ok(Some(l)) => est.offer_legs(l),
                 Ok(None) => break,
                 Err(_) => {
-                    est.reject(reason::MALFORMED);
+                    est.reject(RejectReason::Malformed);
                     break;
                 }
             }
@@ -321,12 +381,12 @@ fn run_loop(
         loop {
             match mocap_sub.receive() {
                 Ok(Some(m)) if m.header.stamp_ns > rx_ns + FUTURE_TOLERANCE_NS => {
-                    est.reject(reason::STAMP_IN_FUTURE)
+                    est.reject(RejectReason::StampInFuture)
                 }
                 Ok(Some(m)) => est.offer_mocap(m),
                 Ok(None) => break,
                 Err(_) => {
-                    est.reject(reason::MALFORMED);
+                    est.reject(RejectReason::Malformed);
                     break;
                 }
             }

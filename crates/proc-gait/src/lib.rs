@@ -141,7 +141,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             truth = Some(t);
         }
         let Some(t) = truth else {
-            if config.gait.legs_source == "none" {
+            if config.gait.legs_source == quadstate_config::LegsSource::None {
                 // No leg hardware interface: hold the safe behaviour (zero torque, legs at
                 // rest length under the hips) and say so; no `legs`.
                 let cmd = LegCommand {

@@ -8,7 +8,7 @@ use core::time::Duration;
 
 use nalgebra::{UnitQuaternion, Vector3};
 use quadstate_bus::{topics, Bus};
-use quadstate_config::Config;
+use quadstate_config::{Config, ImuSource};
 use quadstate_messages::{
     health_flags, imu_flags, Header, Health, ImuSample, Role, SimTruth, GRAVITY_MPS2,
 };
@@ -48,9 +48,9 @@ pub fn sample_from_truth(model: &mut ImuModel, t: &SimTruth, rate_hz: f64) -> Im
 }
 
 pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
-    match config.imu.source.as_str() {
-        "adis16354" => run_adis(config, shutdown, link),
-        _ => run_sim(config, shutdown, link),
+    match config.imu.source {
+        ImuSource::Adis16354 => run_adis(config, shutdown, link),
+        ImuSource::Sim => run_sim(config, shutdown, link),
     }
 }
 

@@ -12,10 +12,10 @@ use std::collections::VecDeque;
 
 use nalgebra::{UnitQuaternion, Vector3};
 use quadstate_bus::{topics, Bus};
-use quadstate_config::Config;
+use quadstate_config::{Config, MocapSource};
 use quadstate_markers::{fit_rigid_body, CameraCalibration};
 use quadstate_messages::{
-    health_flags, mocap_flags, reject_reason, Header, Health, MocapSample, Rejections, Role,
+    health_flags, mocap_flags, Header, Health, MocapSample, RejectReason, Rejections, Role,
 };
 use quadstate_mocap_wire::{FrameTracker, FrameVerdict, Marker, Packet};
 use quadstate_rt::health::HealthReporter;
@@ -88,10 +88,10 @@ pub fn calibration(config: &Config) -> CameraCalibration {
 }
 
 pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
-    match config.mocap.source.as_str() {
-        "udp" => run_udp(config, shutdown, link),
-        "replay" => run_replay(config, shutdown, link),
-        _ => run_sim(config, shutdown, link),
+    match config.mocap.source {
+        MocapSource::Udp => run_udp(config, shutdown, link),
+        MocapSource::Replay => run_replay(config, shutdown, link),
+        MocapSource::Sim => run_sim(config, shutdown, link),
     }
 }
 
@@ -145,9 +145,9 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         h.flags = health_flags::RUNNING;
         match got {
             Ok(n) => match Packet::decode(&buf[..n], model_body.len()) {
-                Err(_) => rejections.count(reject_reason::MALFORMED),
+                Err(_) => rejections.count(RejectReason::Malformed),
                 Ok(p) => match tracker.accept(p.frame) {
-                    FrameVerdict::Late => rejections.count(reject_reason::STAMP_NOT_INCREASING),
+                    FrameVerdict::Late => rejections.count(RejectReason::StampNotIncreasing),
                     FrameVerdict::Fresh { .. } | FrameVerdict::Restarted => {
                         let frame = frame_from_packet(&p, model_body.len());
                         match solve_frame(&calib, &model_body, &frame, config.mocap.max_fit_rms_m) {
@@ -162,7 +162,7 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                                     h.published += 1;
                                 }
                             }
-                            Err(_) => rejections.count(reject_reason::BAD_FIT),
+                            Err(_) => rejections.count(RejectReason::BadFit),
                         }
                     }
                 },
@@ -175,7 +175,7 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             {
                 h.flags |= health_flags::INPUT_STALE;
             }
-            Err(_) => rejections.count(reject_reason::MALFORMED),
+            Err(_) => rejections.count(RejectReason::Malformed),
         }
         rejections.fill(&mut h);
         h.counters = [
@@ -246,7 +246,7 @@ fn run_replay(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Resul
                         h.published += 1;
                     }
                 }
-                Err(_) => rejections.count(reject_reason::BAD_FIT),
+                Err(_) => rejections.count(RejectReason::BadFit),
             }
         }
         h.cycles += 1;
@@ -381,7 +381,7 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                     }
                 }
                 // Too few markers seen, or a residual that betrays a swap or a reflection.
-                Err(_) => rejections.count(reject_reason::BAD_FIT),
+                Err(_) => rejections.count(RejectReason::BadFit),
             }
         }
         h.cycles += 1;

@@ -6,7 +6,7 @@
 use quadstate_bus::{topics, Bus};
 use quadstate_config::Config;
 use quadstate_messages::{
-    health_flags, reject_reason, Health, LegCommand, Rejections, Role, SimTruth,
+    health_flags, Health, LegCommand, RejectReason, Rejections, Role, SimTruth,
 };
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::systemd::SystemdLink;
@@ -83,9 +83,9 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                     angle_target_body_rad: c.angle_target_body_rad[i],
                     rest_length_offset_m: c.rest_length_offset_m[i],
                 })),
-                Ok(Some(_)) => rejections.count(reject_reason::NON_FINITE),
+                Ok(Some(_)) => rejections.count(RejectReason::NonFinite),
                 Err(_) => {
-                    rejections.count(reject_reason::MALFORMED);
+                    rejections.count(RejectReason::Malformed);
                     break;
                 }
                 Ok(None) => break,

@@ -406,9 +406,11 @@ pub fn setup_realtime(req: &RtRequest) -> RtReport {
     prefault_stack(256 * 1024);
     let pinned = match req.core {
         None => Ok(None),
-        Some(core) if !available_cores().contains(&core) => Err(format!(
-            "core {core} is not one this process may run on ({:?})",
-            available_cores()
+        // The machine's cores, not the inherited affinity: a process started from a launcher
+        // kept off this core (or a unit pinned elsewhere) may still pin itself here.
+        Some(core) if !online_cores().contains(&core) => Err(format!(
+            "core {core} is not online on this machine ({:?})",
+            online_cores()
         )),
         Some(core) => {
             if core_affinity::set_for_current(core_affinity::CoreId { id: core }) {

@@ -158,14 +158,11 @@ impl DeadlineMonitor {
         }
     }
 
-    /// A sample that waited `waited_ns` between its publisher's send and this receive: over
-    /// the input deadline it is late (the loop was held off its core), counted as a miss.
-    pub fn late_sample(&mut self, waited_ns: u64) -> bool {
-        let late = waited_ns > self.limits.imu_deadline_ns;
-        if late {
-            self.deadline_misses += 1;
-        }
-        late
+    /// Whether a sample that waited `waited_ns` between its publisher's send and this
+    /// receive is late (over the input deadline: the loop was held off its core). Counts
+    /// nothing: misses are counted by [`DeadlineMonitor::check_imu_deadline`] alone.
+    pub fn is_late(&self, waited_ns: u64) -> bool {
+        waited_ns > self.limits.imu_deadline_ns
     }
 
     /// Records one IMU arrival.
@@ -228,12 +225,18 @@ mod tests {
     }
 
     #[test]
-    fn a_sample_that_waited_past_the_deadline_is_a_miss() {
+    fn a_sample_that_waited_past_the_deadline_is_late_and_its_gap_counted_once() {
         let mut m = monitor();
-        assert!(!m.late_sample(1_500_000));
-        assert!(m.late_sample(1_500_001));
-        assert_eq!(m.deadline_misses, 1);
-        assert_eq!(m.consecutive_misses, 0, "not a silence");
+        m.imu_received(0);
+        assert!(!m.is_late(1_500_000));
+        assert!(m.is_late(1_500_001));
+        // The loop held off 10 ms finds a queue of samples: the gap since the last one
+        // counts its deadlines once, however many samples waited in it.
+        assert!(m.check_imu_deadline(10_000_000));
+        m.imu_received(10_000_000);
+        assert!(!m.check_imu_deadline(10_000_100));
+        m.imu_received(10_000_100);
+        assert_eq!(m.deadline_misses, 6);
     }
 
     #[test]

@@ -4,8 +4,8 @@
 //! - [`PhaseLock`] learns a stream's period and phase from the publisher's own send times
 //!   (`sent_ns` of each sample it is given), so the consumer's polling jitter does not move
 //!   the lock; nor does one late sample: the phase is a prediction on the period grid that
-//!   each sample corrects by a quarter of its error (a sample more than half a period off the
-//!   grid, after a gap or a restart, re-locks on it). The period starts at the nominal one and
+//!   each sample corrects by a quarter of its error (a sample after a gap, earlier than the
+//!   guard or more than half a period off the grid re-locks on it). The period starts at the nominal one and
 //!   follows the measured one (an exponential average of sample intervals within ±20 % of
 //!   nominal).
 //! - [`PhaseLock::wake_at_ns`] is when to stop sleeping: the next sample's predicted send
@@ -51,14 +51,22 @@ impl PhaseLock {
                 let k = ((t - p) / self.period_ns).round().max(1.0);
                 let predicted = p + k * self.period_ns;
                 let err = t - predicted;
-                if err.abs() < 0.5 * self.period_ns {
-                    predicted + err / 4.0
-                } else {
+                // A sample after a gap, or earlier than the guard (send jitter only makes a
+                // sample late: an early one means the stream's phase moved), re-locks on it.
+                if k > 1.0 || err < -(self.guard_ns as f64) || err.abs() >= 0.5 * self.period_ns {
                     t
+                } else {
+                    predicted + err / 4.0
                 }
             }
             None => t,
         });
+    }
+
+    /// Forgets the phase (a restarted stream); the period learnt is kept.
+    pub fn reset(&mut self) {
+        self.last_sent_ns = None;
+        self.phase_ns = None;
     }
 
     /// The measured period, ns.
@@ -109,6 +117,22 @@ mod tests {
         assert!((p.period_ns() - period).abs() < 100.0, "{}", p.period_ns());
         let next = p.next_expected_ns().unwrap() as f64;
         assert!((next - (t + period)).abs() < 200.0);
+    }
+
+    #[test]
+    fn an_early_sample_or_one_after_a_gap_re_locks_at_once() {
+        let mut p = PhaseLock::new(1_000_000, 100_000);
+        for k in 0..50u64 {
+            p.sample(k * 1_000_000);
+        }
+        // A restarted stream 300 µs earlier on the grid.
+        p.sample(50 * 1_000_000 - 300_000);
+        assert_eq!(p.next_expected_ns(), Some(51 * 1_000_000 - 300_000));
+        // A 5 ms gap, then a sample 200 µs late: the new phase at once.
+        p.sample(55 * 1_000_000 + 200_000);
+        assert_eq!(p.next_expected_ns(), Some(56 * 1_000_000 + 200_000));
+        p.reset();
+        assert_eq!(p.next_expected_ns(), None);
     }
 
     #[test]

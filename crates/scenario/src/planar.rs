@@ -31,7 +31,7 @@ pub struct PlanarScores {
 /// (nothing to start from).
 pub fn run(records: &[Record], es: &EstimatorSection) -> Option<PlanarScores> {
     let mut estimator = Estimator::new(EstimatorSection {
-        model: "planar".into(),
+        model: quadstate_config::ProcessModel::Planar,
         ..es.clone()
     });
     let mut truth_by_ms = std::collections::HashMap::new();
