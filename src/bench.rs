@@ -474,7 +474,8 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
                     String::new()
                 }
             );
-            if label == "spin_idle" {
+            // The headline figures: the configuration's own wait mode, idle.
+            if label == format!("{}_idle", run_config.estimator.wait) {
                 e2e_keys.push(("e2e_ns", figures.len()));
                 e2e_keys.push(("e2e_from_reader_ns", figures.len() + 1));
                 e2e_keys.push(("e2e_reader_to_published_ns", figures.len() + 2));

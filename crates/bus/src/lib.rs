@@ -37,18 +37,24 @@ use quadstate_messages::{Header, Role};
 
 pub use iceoryx2::prelude::ZeroCopySend;
 
-/// A deployment namespace: lowercase letters, digits, `-` and `_`, 1 to 40 characters.
+/// A deployment namespace: lowercase letters, digits, `-` and `_`, 1 to
+/// [`Namespace::MAX_LEN`] characters. The name is in iceoryx2's prefix and root path both,
+/// and an event listener's Unix socket path (108 bytes at most) holds them with hashes:
+/// at 20 characters creating a listener fails (`ResourceCreationFailed`, measured).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Namespace(String);
 
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
-#[error("namespace {0:?} is invalid: use 1 to 40 of a-z, 0-9, '-', '_'")]
+#[error("namespace {0:?} is invalid: use 1 to 19 of a-z, 0-9, '-', '_'")]
 pub struct InvalidNamespace(pub String);
 
 impl Namespace {
+    /// The longest name whose event services can still be made.
+    pub const MAX_LEN: usize = 19;
+
     pub fn new(name: &str) -> Result<Self, InvalidNamespace> {
         let ok = !name.is_empty()
-            && name.len() <= 40
+            && name.len() <= Self::MAX_LEN
             && name
                 .bytes()
                 .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_');
@@ -703,7 +709,28 @@ mod tests {
         assert!(Namespace::new("").is_err());
         assert!(Namespace::new("../x").is_err());
         assert!(Namespace::new("Upper").is_err());
-        assert!(Namespace::new(&"a".repeat(41)).is_err());
+        assert!(Namespace::new(&"a".repeat(Namespace::MAX_LEN + 1)).is_err());
+    }
+
+    #[test]
+    fn a_namespace_of_the_longest_name_allowed_can_make_event_listeners() {
+        // The pid's last digits keep the name at the limit and unique.
+        let pid = format!("{:07}", std::process::id());
+        let name = format!(
+            "lst-{}-{}",
+            "x".repeat(Namespace::MAX_LEN - 4 - 8),
+            &pid[pid.len() - 7..]
+        );
+        assert_eq!(name.len(), Namespace::MAX_LEN);
+        let ns = Namespace::new(&name).unwrap();
+        {
+            let bus = Bus::open(&ns, "test-node").unwrap();
+            let listener = bus.listener(topics::IMU_EVENT);
+            assert!(listener.is_ok(), "{:?}", listener.err());
+            let notifier = bus.notifier(topics::IMU_EVENT);
+            assert!(notifier.is_ok(), "{:?}", notifier.err());
+        }
+        remove_namespace_leftovers(&ns).unwrap();
     }
 
     #[test]
