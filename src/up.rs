@@ -381,6 +381,21 @@ fn print_summary(s: &serde_json::Value) {
             f("max")
         );
     }
+    {
+        let v = g("timer_floor_us");
+        let f = |k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
+        println!(
+            "{:<34} p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}  >1 ms: {}",
+            "timer floor, 1 kHz wake-up (µs)",
+            f("p50"),
+            f("p99"),
+            f("p999"),
+            f("max"),
+            v.get("over_1ms")
+                .cloned()
+                .unwrap_or(serde_json::Value::Null)
+        );
+    }
     println!("{:<34} {}", "deadline misses", g("deadline_misses"));
     println!("{:<34} {}", "gait safe entries", g("gait_safe_entries"));
     println!(
@@ -440,6 +455,31 @@ fn observe(
         })
         .collect::<Result<_, _>>()?;
     let start = monotonic_now_ns();
+    // The machine's timer floor beside the set, in the same run: a 1 kHz absolute timer
+    // thread of this process (off the estimator's core, like `up`), its wake-up lateness.
+    let floor_stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let floor = {
+        let stop = std::sync::Arc::clone(&floor_stop);
+        std::thread::Builder::new()
+            .name("timer-floor".into())
+            .spawn(move || {
+                let _ = quadstate_rt::set_timer_slack_ns(1);
+                let mut h: Histogram<u64> = quadstate_rt::monitor::new_latency_histogram();
+                let mut deadline = monotonic_now_ns() + 1_000_000;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    quadstate_rt::sleep_until_ns(deadline);
+                    let now = monotonic_now_ns();
+                    h.saturating_record(now.saturating_sub(deadline).max(1));
+                    deadline += 1_000_000;
+                    // Never a burst after a stall: the lateness of the stall is recorded once.
+                    if deadline < now {
+                        deadline = now + 1_000_000;
+                    }
+                }
+                h
+            })
+            .ok()
+    };
     let end = args.duration.map(|d| start + (d * 1e9) as u64);
     let mut e2e: Histogram<u64> = new_histogram();
     let mut e2e_window: Histogram<u64> = new_histogram();
@@ -754,6 +794,22 @@ fn observe(
         (monotonic_now_ns().saturating_sub(t)) as f64 * 1e-9
     });
     let _ = config;
+    let timer_floor = {
+        let h = floor.and_then(|t| {
+            floor_stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            t.join().ok()
+        });
+        h.map_or(serde_json::Value::Null, |h| {
+            let mut v = json_percentiles_us(&Percentiles::of(&h));
+            if let Some(o) = v.as_object_mut() {
+                o.insert(
+                    "over_1ms".into(),
+                    serde_json::json!(h.count_between(1_000_001, u64::MAX)),
+                );
+            }
+            v
+        })
+    };
     Ok(serde_json::json!({
         "duration_s": (elapsed_s * 10.0).round() / 10.0,
         "estimates_per_s": first_estimate_at_ns.map_or(0.0, |t0| {
@@ -773,6 +829,7 @@ fn observe(
         "reader_to_published_us": json_percentiles_us(&Percentiles::of(&reader_to_published)),
         "gait_cycle": config.gait.cycle,
         "scheduling_in_force": scheduling.unwrap_or_default(),
+        "timer_floor_us": timer_floor,
         "hangs": procs.iter().map(|p| (p.role.name().to_string(), serde_json::json!(p.hangs))).collect::<serde_json::Map<_, _>>(),
         "restarts": procs.iter().map(|p| (p.role.name().to_string(), serde_json::json!(p.restarts))).collect::<serde_json::Map<_, _>>(),
         "deadline_misses": est_health.map_or(0, |h| h.deadline_misses),
