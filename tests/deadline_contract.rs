@@ -15,26 +15,14 @@ use std::time::{Duration, Instant};
 use quadstate_bus::{topics, Bus, Namespace};
 use quadstate_messages::{estimate_flags as ef, health_flags, Role};
 
+/// robot.toml with the stall hook at 1 ms (five times the 200 µs budget) for `stall_cycles`.
 fn robot_config(ns: &str, port: u16, stall_cycles: u32) -> String {
-    let mut text = include_str!("../config/robot.toml").to_string();
-    for (from, to) in [
-        ("namespace = \"robot\"", format!("namespace = \"{ns}\"")),
-        (
-            "spi_device = \"/dev/spidev0.0\"",
-            "spi_device = \"simulated\"".to_string(),
-        ),
-        (
-            "udp_bind = \"0.0.0.0:7801\"",
-            format!("udp_bind = \"127.0.0.1:{port}\""),
-        ),
-        // 1 ms: five times the 200 µs budget.
-        ("stall_ms = 0.0", "stall_ms = 1.0".to_string()),
-        ("stall_cycles = 1", format!("stall_cycles = {stall_cycles}")),
-    ] {
-        assert!(text.contains(from), "robot.toml no longer has {from:?}");
-        text = text.replace(from, &to);
-    }
-    text
+    common::robot_config(
+        ns,
+        port,
+        1.0,
+        &[("stall_cycles = 1", format!("stall_cycles = {stall_cycles}"))],
+    )
 }
 
 /// `estimator.max_consecutive_overruns` as shipped.

@@ -103,27 +103,8 @@ fn unit(role: &str) -> Unit {
     }
 }
 
-/// `config/robot.toml` with only what this machine lacks replaced; every replacement must
-/// hit, so a change of the shipped file cannot silently bypass the test.
 fn robot_config(ns: &str, port: u16, stall_ms: u32) -> String {
-    let shipped = include_str!("../config/robot.toml");
-    let mut text = shipped.to_string();
-    for (from, to) in [
-        ("namespace = \"robot\"", format!("namespace = \"{ns}\"")),
-        (
-            "spi_device = \"/dev/spidev0.0\"",
-            "spi_device = \"simulated\"".to_string(),
-        ),
-        (
-            "udp_bind = \"0.0.0.0:7801\"",
-            format!("udp_bind = \"127.0.0.1:{port}\""),
-        ),
-        ("stall_ms = 0.0", format!("stall_ms = {stall_ms}.0")),
-    ] {
-        assert!(text.contains(from), "robot.toml no longer has {from:?}");
-        text = text.replace(from, &to);
-    }
-    text
+    common::robot_config(ns, port, f64::from(stall_ms), &[])
 }
 
 /// Starts `quadstate-<role>` the way systemd starts the unit: limits, affinity and
@@ -211,14 +192,6 @@ fn threads(pid: u32) -> Vec<(String, i32, String, i32)> {
         out.push((name.trim().to_string(), policy, cpus, prio));
     }
     out
-}
-
-/// Whether a kernel CPU list ("0", "0-1", "0,2-3") holds `core`.
-fn cpu_list_contains(list: &str, core: usize) -> bool {
-    list.split(',').any(|part| match part.split_once('-') {
-        Some((a, b)) => (a.parse().unwrap_or(usize::MAX)..=b.parse().unwrap_or(0)).contains(&core),
-        None => part.parse() == Ok(core),
-    })
 }
 
 /// Kills every child and removes the namespace's files however the test ends (a panicking
@@ -399,7 +372,7 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
             .unwrap_or_else(|| panic!("quadstate-{}: no watchdog thread: {th:?}", u.role));
         assert_eq!(dog.1, libc::SCHED_OTHER, "quadstate-{}: {th:?}", u.role);
         assert!(
-            !cpu_list_contains(&dog.2, shipped.estimator.core),
+            !quadstate_rt::parse_cpu_list(&dog.2).contains(&shipped.estimator.core),
             "quadstate-{}: watchdog on the estimator's core: {th:?}",
             u.role
         );

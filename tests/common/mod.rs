@@ -214,3 +214,32 @@ pub fn assert_timing(
         "timer_floor_worst_in_case_ms": stalls,
     })
 }
+
+/// `config/robot.toml` as shipped, with only what this machine lacks replaced (the SPI
+/// device by its register-level model, the UDP address by loopback, the namespace) and the
+/// stall hook set: `extra` replaces more. Every replacement must hit, so a change of the
+/// shipped file cannot silently bypass a test.
+pub fn robot_config(ns: &str, port: u16, stall_ms: f64, extra: &[(&str, String)]) -> String {
+    let mut text = include_str!("../../config/robot.toml").to_string();
+    let base = [
+        ("namespace = \"robot\"", format!("namespace = \"{ns}\"")),
+        (
+            "spi_device = \"/dev/spidev0.0\"",
+            "spi_device = \"simulated\"".to_string(),
+        ),
+        (
+            "udp_bind = \"0.0.0.0:7801\"",
+            format!("udp_bind = \"127.0.0.1:{port}\""),
+        ),
+        ("stall_ms = 0.0", format!("stall_ms = {stall_ms:?}")),
+    ];
+    for (from, to) in base
+        .iter()
+        .map(|(f, t)| (*f, t))
+        .chain(extra.iter().map(|(f, t)| (*f, t)))
+    {
+        assert!(text.contains(from), "robot.toml no longer has {from:?}");
+        text = text.replace(from, to);
+    }
+    text
+}
