@@ -57,11 +57,13 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
 
     // Wait for the estimator to publish valid estimates, then listen for a window.
     std::thread::sleep(Duration::from_millis(1500));
-    let (estimates, truth, nodes_alive, smoothed) = {
+    let (estimates, truth, nodes_alive, smoothed, aiding) = {
         let bus = Bus::open(&ns, "e2e-client").unwrap();
         let est_sub = bus.subscriber(topics::ESTIMATE).unwrap();
         let truth_sub = bus.subscriber(topics::SIM_TRUTH).unwrap();
         let smoothed_sub = bus.subscriber(topics::ESTIMATE_SMOOTHED).unwrap();
+        let aiding_sub = bus.subscriber(topics::ESTIMATOR_AIDING).unwrap();
+        let mut aiding = Vec::new();
         let mut smoothed = Vec::new();
         let mut estimates = Vec::new();
         let mut truth: Vec<SimTruth> = Vec::new();
@@ -77,15 +79,47 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
             while let Some(e) = smoothed_sub.receive().unwrap() {
                 smoothed.push(e);
             }
+            while let Some(a) = aiding_sub.receive().unwrap() {
+                aiding.push(a);
+            }
             if t0.elapsed() > Duration::from_secs(4) && nodes_alive == 0 {
                 nodes_alive = bus.count_nodes().0;
             }
             std::thread::sleep(Duration::from_millis(2));
         }
-        (estimates, truth, nodes_alive, smoothed)
+        (estimates, truth, nodes_alive, smoothed, aiding)
     };
     let status = up.wait().unwrap();
     assert!(status.success(), "quadstate up exited with {status}");
+
+    // The aiding status comes with each health record (10 Hz): motion capture, legs and
+    // gravity fused, each record's last fuse within the last health period of its stamp,
+    // its counts only growing.
+    assert!(
+        aiding.len() >= 40,
+        "only {} aiding records in 5 s",
+        aiding.len()
+    );
+    let last = aiding.last().unwrap();
+    for (i, name) in quadstate_messages::aid_source::NAMES.iter().enumerate() {
+        let r = &last.sources[i];
+        match *name {
+            "mocap_attitude" | "mocap_position" | "stance_leg" | "gravity" => {
+                assert!(r.fused > 1000, "{name}: {r:?}");
+                assert!(
+                    last.header.stamp_ns - r.last_fused_ns < 100_000_000,
+                    "{name} last fused {} ns before the record",
+                    last.header.stamp_ns - r.last_fused_ns
+                );
+            }
+            _ => assert_eq!(r.fused + r.gated, 0, "{name} is not configured: {r:?}"),
+        }
+    }
+    for w in aiding.windows(2) {
+        for i in 0..quadstate_messages::aid_source::COUNT {
+            assert!(w[1].sources[i].fused >= w[0].sources[i].fused);
+        }
+    }
 
     // All five processes alive (plus the launcher's node and ours).
     assert!(

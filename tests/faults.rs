@@ -1087,10 +1087,13 @@ fn bad_input_is_rejected_with_its_reason_counted_and_does_not_poison_the_filter(
     assert!(by[RejectReason::Gated.index()] >= 2, "{by:?}");
     assert_eq!(h.rejected_inputs, by.iter().sum::<u64>());
     assert!(
-        h.counters[2] >= 1,
+        h.estimator().seq_gaps >= 1,
         "the skipped sequence numbers were not counted as a gap"
     );
-    assert!(h.counters[3] >= 3, "saturated samples not counted");
+    assert!(
+        h.estimator().saturated_samples >= 3,
+        "saturated samples not counted"
+    );
     // Not poisoned: the estimate at the end is the robot at rest where it is.
     // The last estimate of the feed (after it the IMU is silent and estimates are flagged).
     let last = probe.with(|r| {
@@ -1123,8 +1126,8 @@ fn bad_input_is_rejected_with_its_reason_counted_and_does_not_poison_the_filter(
     report(
         "bad_input",
         serde_json::json!({
-            "rejected_by_reason": reasons, "seq_gaps": h.counters[2], "saturated": h.counters[3],
-            "resets": h.counters[0], "attitude_error_after_deg": tilt_deg,
+            "rejected_by_reason": reasons, "seq_gaps": h.estimator().seq_gaps, "saturated": h.estimator().saturated_samples,
+            "resets": h.estimator().resets, "attitude_error_after_deg": tilt_deg,
             "position_error_after_mm": pos_err_mm,
         }),
     );

@@ -226,7 +226,13 @@ fn the_udp_source_counts_loss_reordering_and_malformed_packets_and_publishes_the
     std::thread::sleep(Duration::from_millis(300));
     let (h, _) = health.latest().unwrap();
     let h = h.expect("no health/mocap");
-    let [accepted, rx_lost, late, restarts] = h.counters;
+    let quadstate_messages::MocapCounters {
+        accepted,
+        lost: rx_lost,
+        late,
+        sender_restarts: restarts,
+        ..
+    } = h.mocap();
     assert!(lost > 0 && reordered > 0 && malformed > 0, "{line}");
     assert_eq!(accepted + late, sent, "{h:?} / {line}");
     assert_eq!(late, reordered, "{h:?} / {line}");
@@ -329,7 +335,7 @@ fn the_robot_set_runs_under_up_with_the_simulated_imu_and_the_test_sender() {
     assert!(q.angle().to_degrees() < 3.0, "{e:?}");
     assert!((e.pos_world_m[2] - 0.33).abs() < 0.01, "{e:?}");
     let ih = ih.expect("no health/imu");
-    assert_eq!(ih.counters[0], 0, "DIAG_STAT {:#x}", ih.counters[0]);
+    assert_eq!(ih.imu().diag_stat, 0, "DIAG_STAT {:#x}", ih.imu().diag_stat);
     let j: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
     assert_eq!(j["processes_alive_at_end"], 4, "{j}");

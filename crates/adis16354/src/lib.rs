@@ -20,6 +20,35 @@
 //!   [`AdisError::Spi`]; the process maps every [`AdisError`] to exit code 4.
 //! - Register addresses and bit positions are those of the family as the Linux IIO driver
 //!   (`adis16400.c`) uses them; check them against the part's datasheet at bring-up.
+//!
+//! # Example
+//!
+//! Start the part (here the simulated one, which needs no hardware) and read one sample of
+//! the robot at rest:
+//!
+//! ```
+//! use quadstate_adis16354::simulated::SimulatedAdis;
+//! use quadstate_adis16354::{reg, Adis16354, Scales, StartConfig};
+//!
+//! let mut imu = Adis16354::new(SimulatedAdis::new(1), Scales::default(), 3);
+//! let config = StartConfig {
+//!     rate_hz: 819.2,
+//!     gyro_range_dps: 300.0,
+//!     filter_taps_log2: 2,
+//!     self_test: true,
+//! };
+//! // On the robot `pause` sleeps between self-test polls; the model needs no wait.
+//! let diag_stat = imu.start(&config, || {})?;
+//! assert_eq!(diag_stat, 0, "no fault after the self-test");
+//! assert_eq!(imu.read_reg(reg::SMPL_PRD)?, 1, "819.2 Hz is SMPL_PRD 1");
+//!
+//! imu.transport_mut().advance_ns(2_000_000); // let the part take a new sample
+//! let r = imu.read()?;
+//! assert!(r.new_data && !r.alarm && !r.saturated);
+//! assert!((r.accel_mps2[2] - 9.80665).abs() < 0.05, "1 g on +z at rest");
+//! assert!(r.gyro_radps.iter().all(|w| w.abs() < 0.02), "no rotation at rest");
+//! # Ok::<(), quadstate_adis16354::AdisError>(())
+//! ```
 
 pub mod simulated;
 #[cfg(target_os = "linux")]

@@ -455,7 +455,7 @@ fn run_filter(
         &quadstate_ekf::Eskf,
     ),
 ) -> Option<Vector3<f64>> {
-    use quadstate_ekf::{align_from_accel, Eskf, NominalState, Vec15, GRAVITY_MPS2};
+    use quadstate_ekf::{align_from_accel, ErrorSigma, Eskf, NominalState, GRAVITY_MPS2};
     let dt = trial.period_s();
     let max_init = ((o.init_max_s / dt.max(1e-6)) as usize).clamp(1, trial.len());
     let mut n = 0usize;
@@ -485,15 +485,14 @@ fn run_filter(
         gyro_bias_radps: bias,
         accel_bias_mps2: Vector3::zeros(),
     };
-    let mut sigma = Vec15::zeros();
-    for i in 0..3 {
-        sigma[i] = 0.02;
-        sigma[3 + i] = 1.0;
-        sigma[6 + i] = 0.1;
-        sigma[9 + i] = if n > 0 { 0.002 } else { 0.02 };
-        sigma[12 + i] = o.accel_bias_sigma_mps2;
-    }
-    let mut f = Eskf::new(o.filter, x, &sigma);
+    let sigma = ErrorSigma {
+        att_rad: 0.02,
+        pos_m: 1.0,
+        vel_mps: 0.1,
+        gyro_bias_radps: if n > 0 { 0.002 } else { 0.02 },
+        accel_bias_mps2: o.accel_bias_sigma_mps2,
+    };
+    let mut f = Eskf::new(o.filter, x, &sigma.into());
     // A given scale is applied as it is; otherwise one is estimated when configured.
     let mut scale = match fixed_gyro_scale {
         Some(_) => None,
@@ -532,7 +531,7 @@ fn run_filter(
                     if let Some(s) = scale.as_mut() {
                         let mut h = nalgebra::SMatrix::<f64, 3, 15>::zeros();
                         for i in 0..3 {
-                            h[(i, 6 + i)] = 1.0;
+                            h[(i, quadstate_ekf::idx::VEL + i)] = 1.0;
                         }
                         let rn = nalgebra::Matrix3::identity() * (sigma * sigma);
                         s.update(&mut f, &p_before, &r, &h, &rn);

@@ -138,29 +138,31 @@ pub fn stall(core: usize, sched: Sched, run: Duration) -> Result<Histogram<u64>,
             setup_thread(core, sched)?;
             let mut h = new_histogram();
             let start = monotonic_now_ns();
-            let end = start + run.as_nanos() as u64;
+            // One record per millisecond of the run, so the percentiles are fractions of
+            // time; a stall past the run's end adds none.
+            let windows = (run.as_nanos() as u64).div_ceil(1_000_000);
+            let mut recorded = 0u64;
             let mut window_end = start + 1_000_000;
             let mut longest = 0u64;
             let mut last = start;
-            loop {
+            while recorded < windows {
                 let now = monotonic_now_ns();
                 longest = longest.max(now - last);
                 last = now;
                 if now >= window_end {
-                    // A stall that took whole windows took all of each of them: one record
-                    // per millisecond of the run, so the percentiles are fractions of time.
+                    // A stall that took whole windows took all of each of them.
                     let skipped = (now - window_end) / 1_000_000;
-                    for _ in 0..skipped {
+                    for _ in 0..skipped.min(windows - recorded - 1) {
                         let _ = h.record(1_000_000);
+                        recorded += 1;
                     }
                     let _ = h.record(longest.max(1));
+                    recorded += 1;
                     longest = 0;
                     window_end += (skipped + 1) * 1_000_000;
                 }
-                if now >= end {
-                    return Ok(h);
-                }
             }
+            Ok(h)
         })
         .map_err(|e| FloorError::Thread(e.to_string()))
         .and_then(join)
@@ -198,7 +200,7 @@ mod tests {
         assert_eq!(hop.len(), 2_000);
         // 200 ms of busy loop: one record per millisecond, stalled or not.
         let s = stall(a, Sched::Normal, Duration::from_millis(200)).unwrap();
-        assert!((199..=201).contains(&s.len()), "{}", s.len());
+        assert_eq!(s.len(), 200);
         // A timer never wakes before its deadline.
         let t = timer(a, Sched::Normal, Duration::from_millis(50)).unwrap();
         assert_eq!(t.len(), 50);

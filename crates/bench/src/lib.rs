@@ -12,6 +12,27 @@
 //!   ([`Figure`]), saved as a `.hgrm` file ([`hgrm`]) and plotted as a percentile
 //!   distribution (PNG).
 //! Nothing here asserts on time: these are measurements, reported, not tests.
+//!
+//! # Example
+//!
+//! A figure is a histogram of nanoseconds, reported in microseconds:
+//!
+//! ```
+//! use hdrhistogram::Histogram;
+//! use quadstate_bench::{table_row, Figure};
+//!
+//! let mut ns = Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).unwrap();
+//! for v in [1_000, 2_000, 3_000, 40_000] {
+//!     ns.record(v).unwrap();
+//! }
+//! let f = Figure::new("hop_example", "one hop, for the example", ns);
+//! // name, p50 p90 p99 p99.9 max (µs, to the histogram's 3 significant digits), count
+//! let row = table_row(&f);
+//! let cells: Vec<&str> = row.split_whitespace().collect();
+//! assert_eq!((cells[0], cells[1], cells[6]), ("hop_example", "2.00", "4"), "{row}");
+//! let max_us: f64 = cells[5].parse().unwrap();
+//! assert!((max_us - 40.0).abs() < 0.05, "{row}");
+//! ```
 
 pub mod cycle;
 pub mod e2e;

@@ -15,6 +15,34 @@
 //!   does, once no node of the namespace is alive (the owner of a namespace calls it).
 //! - Errors are typed per operation ([`BusOpenError`], [`PortError`], [`SendError`]); a process
 //!   maps a setup failure to exit code 3.
+//!
+//! # Example
+//!
+//! The pure parts, which touch no shared memory: namespace validation, where a namespace's
+//! iceoryx2 resources live, and the topics with their QoS. (A process then opens its node
+//! with [`Bus::for_role`] and its ports with [`Bus::publisher`] / [`Bus::subscriber`], which
+//! do create shared memory.)
+//!
+//! ```
+//! use quadstate_bus::{topics, Namespace};
+//! use quadstate_messages::Role;
+//!
+//! let ns = Namespace::new("lab-2")?;
+//! assert_eq!(ns.file_prefix(), "iox2_qs_lab-2_");
+//! assert_eq!(ns.root_path(), std::path::Path::new("/tmp/iceoryx2/quadstate/lab-2/"));
+//!
+//! // Names that could escape the prefix, or make event listeners fail, are refused.
+//! for bad in ["", "../etc", "Lab", "a-namespace-too-long"] {
+//!     assert!(Namespace::new(bad).is_err(), "{bad:?} was accepted");
+//! }
+//!
+//! // Every service name and its QoS comes from `topics`.
+//! assert_eq!(topics::IMU.name(), "imu");
+//! assert_eq!(topics::health(Role::Estimator).name(), "health/estimator");
+//! assert_eq!(topics::health(Role::Estimator).qos.history, 1); // late joiners get the latest
+//! assert_eq!(topics::IMU.qos.history, 0); // a stream: no replay of old samples
+//! # Ok::<(), quadstate_bus::InvalidNamespace>(())
+//! ```
 
 use core::fmt::Debug;
 use core::marker::PhantomData;
@@ -163,6 +191,8 @@ pub mod topics {
     /// The fixed-lag smoothed estimate (every `estimator.fixed_lag_every_ms`).
     pub const ESTIMATE_SMOOTHED: Topic<StateEstimate> = Topic::new("estimate/smoothed", QOS_STREAM);
     pub const SIM_TRUTH: Topic<SimTruth> = Topic::new("sim/truth", QOS_STREAM);
+    /// The estimator's aiding status: one record per aiding source, at the health rate.
+    pub const ESTIMATOR_AIDING: Topic<AidingStatus> = Topic::new("estimator/aiding", QOS_LATEST);
     /// Event service the IMU reader notifies after each sample (the estimator's event mode).
     pub const IMU_EVENT: &str = "imu/event";
     /// Event service the simulator notifies after each `sim/truth` sample (sim sources wake on it).
@@ -564,57 +594,39 @@ stamped!(
     quadstate_messages::LegCommand,
     quadstate_messages::StateEstimate,
     quadstate_messages::Health,
-    quadstate_messages::SimTruth
+    quadstate_messages::SimTruth,
+    quadstate_messages::AidingStatus
 );
 
 impl<P: Debug + ZeroCopySend + Copy + Stamped + 'static> Pub<P> {
     /// Writes `value` into a loaned shared-memory sample with the next `seq` and `sent_ns`,
     /// and sends it. Never blocks. Returns the sequence number used.
-    pub fn publish(&mut self, mut value: P, sent_ns: u64) -> Result<u64, SendError> {
-        self.seq += 1;
-        let header = value.header_mut();
-        header.seq = self.seq;
-        header.sent_ns = sent_ns;
-        let sample = self
-            .publisher
-            .loan_uninit()
-            .map_err(|source| SendError::Loan {
-                service: self.name,
-                source,
-            })?;
-        let sample = sample.write_payload(value);
-        sample.send().map_err(|source| SendError::Send {
-            service: self.name,
-            source,
-        })?;
-        Ok(self.seq)
+    pub fn publish(&mut self, value: P, sent_ns: u64) -> Result<u64, SendError> {
+        self.publish_now(value, || sent_ns)
     }
 
     /// Like [`Pub::publish`], but stamps `sent_ns` from `clock` at the last moment, after the
     /// loan, so the stamp is as close to the send as possible.
-    pub fn publish_now(&mut self, mut value: P, clock: impl Fn() -> u64) -> Result<u64, SendError> {
+    pub fn publish_now(&mut self, value: P, clock: impl Fn() -> u64) -> Result<u64, SendError> {
         self.seq += 1;
-        let sample = self
-            .publisher
-            .loan_uninit()
-            .map_err(|source| SendError::Loan {
-                service: self.name,
-                source,
-            })?;
-        let header = value.header_mut();
-        header.seq = self.seq;
-        header.sent_ns = clock();
-        let sample = sample.write_payload(value);
-        sample.send().map_err(|source| SendError::Send {
-            service: self.name,
-            source,
+        let seq = self.seq;
+        self.loan_and_send(value, |v| {
+            let header = v.header_mut();
+            header.seq = seq;
+            header.sent_ns = clock();
         })?;
-        Ok(self.seq)
+        Ok(seq)
     }
 
     /// Sends `value` with its header exactly as given (`seq`, `stamp_ns`, `sent_ns`): for
     /// replaying recorded samples and for fault injection. Never blocks.
     pub fn publish_as_is(&mut self, value: P) -> Result<(), SendError> {
+        self.loan_and_send(value, |_| {})
+    }
+
+    /// Loans a sample, lets `fill` finish the value (after the loan, so a stamp taken there is
+    /// as late as it can be), writes and sends it.
+    fn loan_and_send(&mut self, mut value: P, fill: impl FnOnce(&mut P)) -> Result<(), SendError> {
         let sample = self
             .publisher
             .loan_uninit()
@@ -622,6 +634,7 @@ impl<P: Debug + ZeroCopySend + Copy + Stamped + 'static> Pub<P> {
                 service: self.name,
                 source,
             })?;
+        fill(&mut value);
         sample
             .write_payload(value)
             .send()

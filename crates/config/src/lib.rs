@@ -6,6 +6,37 @@
 //! - Unknown keys, wrong types and impossible values are refused with a [`ConfigError`] that
 //!   names the file, the key (`section.key`) and the problem; processes exit with code 2.
 //! - Units are in the key names, as in the code.
+//!
+//! # Example
+//!
+//! Parse a minimal configuration (every section left out takes its defaults), then see a
+//! mistake refused with the key it is in:
+//!
+//! ```
+//! use std::path::Path;
+//! use quadstate_config::Config;
+//!
+//! let text = r#"
+//! [bus]
+//! namespace = "lab"
+//!
+//! [estimator]
+//! core = 0
+//!
+//! [imu]
+//! rate_hz = 500.0
+//! "#;
+//! let config = Config::parse(text, Path::new("lab.toml"))?;
+//! assert_eq!(config.bus.namespace, "lab");
+//! assert_eq!(config.imu.rate_hz, 500.0);
+//! assert_eq!(config.mocap.rate_hz, 480.0); // a default
+//!
+//! let error = Config::parse(&text.replace("500.0", "-500.0"), Path::new("lab.toml"))
+//!     .unwrap_err();
+//! assert_eq!(error.key, "imu.rate_hz");
+//! assert!(error.to_string().starts_with("lab.toml: key `imu.rate_hz`"), "{error}");
+//! # Ok::<(), quadstate_config::ConfigError>(())
+//! ```
 
 use std::path::{Path, PathBuf};
 

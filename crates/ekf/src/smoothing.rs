@@ -6,6 +6,8 @@
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
+use crate::state::block3;
+use crate::state::idx::{ACCEL_BIAS, ATT, GYRO_BIAS, POS, VEL};
 use crate::{skew, Mat15, NominalState, Vec15};
 
 /// Φ of one prediction: bias-corrected rate `w` and specific force `a` (body), the attitude
@@ -16,12 +18,12 @@ pub fn transition(w: &Vector3<f64>, a: &Vector3<f64>, r: &Matrix3<f64>, dt: f64)
     let vth = -(r * skew(a));
     for i in 0..3 {
         for j in 0..3 {
-            phi[(i, j)] -= ws[(i, j)] * dt; // θ ← θ
-            phi[(6 + i, j)] += vth[(i, j)] * dt; // v ← θ
-            phi[(6 + i, 12 + j)] -= r[(i, j)] * dt; // v ← b_a
+            phi[(ATT + i, ATT + j)] -= ws[(i, j)] * dt; // θ ← θ
+            phi[(VEL + i, ATT + j)] += vth[(i, j)] * dt; // v ← θ
+            phi[(VEL + i, ACCEL_BIAS + j)] -= r[(i, j)] * dt; // v ← b_a
         }
-        phi[(i, 9 + i)] -= dt; // θ ← b_g
-        phi[(3 + i, 6 + i)] += dt; // p ← v
+        phi[(ATT + i, GYRO_BIAS + i)] -= dt; // θ ← b_g
+        phi[(POS + i, VEL + i)] += dt; // p ← v
     }
     phi
 }
@@ -30,30 +32,27 @@ pub fn transition(w: &Vector3<f64>, a: &Vector3<f64>, r: &Matrix3<f64>, dt: f64)
 pub fn error_between(b: &NominalState, a: &NominalState) -> Vec15 {
     let mut d = Vec15::zeros();
     let th = (a.world_from_body.inverse() * b.world_from_body).scaled_axis();
-    let parts = [
-        th,
-        b.pos_world_m - a.pos_world_m,
-        b.vel_world_mps - a.vel_world_mps,
-        b.gyro_bias_radps - a.gyro_bias_radps,
-        b.accel_bias_mps2 - a.accel_bias_mps2,
-    ];
-    for (k, v) in parts.iter().enumerate() {
-        for i in 0..3 {
-            d[3 * k + i] = v[i];
-        }
+    for (start, v) in [
+        (ATT, th),
+        (POS, b.pos_world_m - a.pos_world_m),
+        (VEL, b.vel_world_mps - a.vel_world_mps),
+        (GYRO_BIAS, b.gyro_bias_radps - a.gyro_bias_radps),
+        (ACCEL_BIAS, b.accel_bias_mps2 - a.accel_bias_mps2),
+    ] {
+        d.fixed_rows_mut::<3>(start).copy_from(&v);
     }
     d
 }
 
 /// `x ⊞ d`.
 pub fn apply_error(x: &NominalState, d: &Vec15) -> NominalState {
-    let v = |k: usize| Vector3::new(d[3 * k], d[3 * k + 1], d[3 * k + 2]);
+    let v = |start: usize| block3(d, start);
     NominalState {
-        world_from_body: x.world_from_body * UnitQuaternion::from_scaled_axis(v(0)),
-        pos_world_m: x.pos_world_m + v(1),
-        vel_world_mps: x.vel_world_mps + v(2),
-        gyro_bias_radps: x.gyro_bias_radps + v(3),
-        accel_bias_mps2: x.accel_bias_mps2 + v(4),
+        world_from_body: x.world_from_body * UnitQuaternion::from_scaled_axis(v(ATT)),
+        pos_world_m: x.pos_world_m + v(POS),
+        vel_world_mps: x.vel_world_mps + v(VEL),
+        gyro_bias_radps: x.gyro_bias_radps + v(GYRO_BIAS),
+        accel_bias_mps2: x.accel_bias_mps2 + v(ACCEL_BIAS),
     }
 }
 

@@ -33,7 +33,7 @@ fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) 
     // The controller's measure: the highest CoM of each stride (back-pair touchdown to the next).
     let (mut td_max, mut td_sum, mut td_sq, mut td_n) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
     let mut was_contact = [true, true];
-    let (mut k_n, mut sv, mut sp) = (0.0, 0.0, 0.0);
+    let (mut k_n, mut sv) = (0.0, 0.0);
     for k in 0..(seconds * 1000.0) as usize {
         let t = plant.truth();
         if std::env::var("NOSTOP").is_err() && (t.fallen || t.pitch_rad.abs() > 0.6) {
@@ -72,7 +72,6 @@ fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) 
         if k > 5000 {
             k_n += 1.0;
             sv += t.vel_world_mps.x;
-            sp += t.pitch_rad.powi(2);
             td_max = td_max.max(t.pos_world_m.z);
             if t.contact[0] && !was_contact[0] {
                 if std::env::var("TDSEQ").is_ok() && k > 30000 && k < 34000 {

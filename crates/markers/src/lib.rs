@@ -10,6 +10,40 @@
 //! - [`two_marker_pitch_yaw`]: the thesis's two-marker fallback.
 //! - [`CameraCalibration`]: the camera-to-world transform (`world_from_camera`).
 //! - No allocation for up to [`MAX_MARKERS`] markers.
+//!
+//! # Example
+//!
+//! Four markers on the body, one of them occluded: the fit recovers the pose the cameras saw.
+//!
+//! ```
+//! use nalgebra::{UnitQuaternion, Vector3};
+//! use quadstate_markers::{fit_rigid_body, FitError};
+//!
+//! // Marker positions in the body frame, m.
+//! let model = [
+//!     Vector3::new(0.30, 0.00, 0.05),
+//!     Vector3::new(-0.30, 0.00, 0.05),
+//!     Vector3::new(0.00, 0.10, 0.08),
+//!     Vector3::new(0.05, -0.10, 0.15),
+//! ];
+//! // The body pitched nose-down by 0.15 rad and turned by 0.5 rad, 0.32 m up; marker 2 is
+//! // hidden from the cameras.
+//! let q = UnitQuaternion::from_euler_angles(0.0, 0.15, 0.5);
+//! let t = Vector3::new(2.0, -0.5, 0.32);
+//! let mut seen: Vec<Option<Vector3<f64>>> = model.iter().map(|m| Some(q * m + t)).collect();
+//! seen[2] = None;
+//!
+//! let pose = fit_rigid_body(&model, &seen)?;
+//! assert_eq!(pose.markers_used, 3);
+//! assert!(pose.world_from_body.angle_to(&q) < 1e-9);
+//! assert!((pose.pos_m - t).norm() < 1e-9);
+//! assert!(pose.rms_residual_m < 1e-9);
+//!
+//! // With a second marker hidden there is no pose to fit.
+//! seen[0] = None;
+//! assert_eq!(fit_rigid_body(&model, &seen), Err(FitError::TooFewMarkers { seen: 2 }));
+//! # Ok::<(), FitError>(())
+//! ```
 
 use nalgebra::{Matrix3, Matrix6, UnitQuaternion, Vector3};
 

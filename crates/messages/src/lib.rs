@@ -12,6 +12,28 @@
 //!   −9.80665 m/s² along z. Rotations are unit quaternions `[w, x, y, z]`; `world_from_body`
 //!   maps body-frame vectors into the world frame. The body frame is x forward, y left, z up,
 //!   so a positive pitch (rotation about +y) lowers the nose.
+//!
+//! # Example
+//!
+//! A health record carries its role's own counters by name, never by position:
+//!
+//! ```
+//! use quadstate_messages::{EstimatorCounters, Health, RejectReason, Rejections, Role, RoleCounters};
+//!
+//! let mut h = Health::of(Role::Estimator);
+//! h.set_counters(RoleCounters::Estimator(EstimatorCounters {
+//!     resets: 1,
+//!     gate_rejections: 4,
+//!     ..Default::default()
+//! }));
+//! let mut rejections = Rejections::default();
+//! rejections.count(RejectReason::StampInFuture);
+//! rejections.fill(&mut h);
+//! assert_eq!(h.estimator().gate_rejections, 4);
+//! assert_eq!(h.gait().strides, 0, "another role's view of this record is empty");
+//! assert_eq!(h.rejected_by_reason[RejectReason::StampInFuture.index()], 1);
+//! assert_eq!(h.rejected_inputs, 1);
+//! ```
 
 #![no_std]
 
@@ -238,6 +260,11 @@ impl Role {
     pub fn from_name(name: &str) -> Option<Role> {
         Role::ALL.into_iter().find(|r| r.name() == name)
     }
+
+    /// The role of a `Role as u8` byte.
+    pub fn from_u8(v: u8) -> Option<Role> {
+        Role::ALL.into_iter().find(|r| *r as u8 == v)
+    }
 }
 
 /// Process state bits of [`Health`].
@@ -257,7 +284,7 @@ pub mod health_flags {
 /// Health of one process, 10 Hz and on every change.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("quadstate.Health.v2")]
+#[type_name("quadstate.Health.v3")]
 pub struct Health {
     pub header: Header,
     /// `Role as u8`.
@@ -279,14 +306,265 @@ pub struct Health {
     pub overruns: u64,
     /// Dead nodes swept since start.
     pub dead_nodes_swept: u64,
-    /// Role-specific counters (estimator: resets, gate rejections, sequence gaps, stale events).
-    pub counters: [u64; 4],
+    /// The role's own counters, by role: read and written through [`Health::counters`] and
+    /// [`Health::set_counters`] ([`RoleCounters`]), never by position.
+    role_words: [u64; ROLE_WORDS],
     /// Latency percentiles over the last report window, ns: p50, p99, p999, max.
     pub latency_ns: [u64; 4],
     /// Cycle/compute-time percentiles over the last report window, ns: p50, p99, p999, max.
     pub compute_ns: [u64; 4],
     /// Rejected inputs since start, by [`RejectReason::index`]; they sum to `rejected_inputs`.
     pub rejected_by_reason: [u64; reject_reason::COUNT],
+}
+
+/// Words of [`Health`] that carry the role's own counters.
+const ROLE_WORDS: usize = 5;
+
+/// `health/sim` has no counters of its own (its rejections are in the common part).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SimCounters {}
+
+/// `health/imu`'s own counters.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ImuCounters {
+    /// The last DIAG_STAT word read (0: no fault bit).
+    pub diag_stat: u64,
+    /// SPI transfers retried.
+    pub retried_transfers: u64,
+    /// Reads that found no new sample.
+    pub stale_reads: u64,
+    /// Alarm bits seen set.
+    pub alarms: u64,
+}
+
+/// `health/mocap`'s own counters.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MocapCounters {
+    /// Frames accepted and published.
+    pub accepted: u64,
+    /// Frames lost (gaps in the sender's frame numbers).
+    pub lost: u64,
+    /// Frames dropped as late (reordered) or duplicate.
+    pub late: u64,
+    /// Sender restarts seen (its frame numbers starting again).
+    pub sender_restarts: u64,
+    /// Source `file`: frames in the file (the replay ends at this many accepted).
+    pub frames_in_file: u64,
+}
+
+/// `health/estimator`'s own counters.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct EstimatorCounters {
+    /// State resets from motion capture.
+    pub resets: u64,
+    /// Measurements refused by the filter's innovation gate.
+    pub gate_rejections: u64,
+    /// Gaps in the IMU's sequence numbers.
+    pub seq_gaps: u64,
+    /// IMU samples flagged saturated (fused with inflated noise).
+    pub saturated_samples: u64,
+}
+
+/// `health/gait`'s own counters.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct GaitCounters {
+    /// Strides completed.
+    pub strides: u64,
+    /// Entries into the safe behaviour.
+    pub safe_entries: u64,
+    /// Falls detected.
+    pub falls: u64,
+}
+
+/// The role-specific part of [`Health`], one variant per role.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RoleCounters {
+    Sim(SimCounters),
+    Imu(ImuCounters),
+    Mocap(MocapCounters),
+    Estimator(EstimatorCounters),
+    Gait(GaitCounters),
+}
+
+impl RoleCounters {
+    /// The role these counters belong to.
+    pub fn role(&self) -> Role {
+        match self {
+            Self::Sim(_) => Role::Sim,
+            Self::Imu(_) => Role::Imu,
+            Self::Mocap(_) => Role::Mocap,
+            Self::Estimator(_) => Role::Estimator,
+            Self::Gait(_) => Role::Gait,
+        }
+    }
+
+    fn to_words(self) -> [u64; ROLE_WORDS] {
+        match self {
+            Self::Sim(SimCounters {}) => [0; ROLE_WORDS],
+            Self::Imu(c) => [c.diag_stat, c.retried_transfers, c.stale_reads, c.alarms, 0],
+            Self::Mocap(c) => [
+                c.accepted,
+                c.lost,
+                c.late,
+                c.sender_restarts,
+                c.frames_in_file,
+            ],
+            Self::Estimator(c) => [
+                c.resets,
+                c.gate_rejections,
+                c.seq_gaps,
+                c.saturated_samples,
+                0,
+            ],
+            Self::Gait(c) => [c.strides, c.safe_entries, c.falls, 0, 0],
+        }
+    }
+
+    fn from_words(role: Role, w: [u64; ROLE_WORDS]) -> Self {
+        match role {
+            Role::Sim => Self::Sim(SimCounters {}),
+            Role::Imu => Self::Imu(ImuCounters {
+                diag_stat: w[0],
+                retried_transfers: w[1],
+                stale_reads: w[2],
+                alarms: w[3],
+            }),
+            Role::Mocap => Self::Mocap(MocapCounters {
+                accepted: w[0],
+                lost: w[1],
+                late: w[2],
+                sender_restarts: w[3],
+                frames_in_file: w[4],
+            }),
+            Role::Estimator => Self::Estimator(EstimatorCounters {
+                resets: w[0],
+                gate_rejections: w[1],
+                seq_gaps: w[2],
+                saturated_samples: w[3],
+            }),
+            Role::Gait => Self::Gait(GaitCounters {
+                strides: w[0],
+                safe_entries: w[1],
+                falls: w[2],
+            }),
+        }
+    }
+}
+
+impl Health {
+    /// A record of `role` with its counters at zero.
+    pub fn of(role: Role) -> Self {
+        Self {
+            role: role as u8,
+            ..Default::default()
+        }
+    }
+
+    /// The sender's role (`None`: a `role` byte no role has).
+    pub fn role(&self) -> Option<Role> {
+        Role::from_u8(self.role)
+    }
+
+    /// The role's own counters (`None`: an unknown role byte).
+    pub fn counters(&self) -> Option<RoleCounters> {
+        self.role()
+            .map(|r| RoleCounters::from_words(r, self.role_words))
+    }
+
+    /// Sets the role's own counters, and the role with them.
+    pub fn set_counters(&mut self, c: RoleCounters) {
+        self.role = c.role() as u8;
+        self.role_words = c.to_words();
+    }
+
+    /// The estimator's counters (zero for another role's record).
+    pub fn estimator(&self) -> EstimatorCounters {
+        match self.counters() {
+            Some(RoleCounters::Estimator(c)) => c,
+            _ => EstimatorCounters::default(),
+        }
+    }
+
+    /// The IMU reader's counters (zero for another role's record).
+    pub fn imu(&self) -> ImuCounters {
+        match self.counters() {
+            Some(RoleCounters::Imu(c)) => c,
+            _ => ImuCounters::default(),
+        }
+    }
+
+    /// The motion-capture receiver's counters (zero for another role's record).
+    pub fn mocap(&self) -> MocapCounters {
+        match self.counters() {
+            Some(RoleCounters::Mocap(c)) => c,
+            _ => MocapCounters::default(),
+        }
+    }
+
+    /// The gait controller's counters (zero for another role's record).
+    pub fn gait(&self) -> GaitCounters {
+        match self.counters() {
+            Some(RoleCounters::Gait(c)) => c,
+            _ => GaitCounters::default(),
+        }
+    }
+}
+
+/// The estimator's aiding sources as `estimator/aiding` carries them: how many there are and
+/// their names by index (the filter's `AidSource` order).
+pub mod aid_source {
+    pub const COUNT: usize = 6;
+    pub const NAMES: [&str; COUNT] = [
+        "mocap_attitude",
+        "mocap_position",
+        "stance_leg",
+        "gravity",
+        "magnetometer",
+        "zero_velocity",
+    ];
+}
+
+/// What became of an aiding source's last measurement ([`AidRecord::last_outcome`]).
+pub mod aid_outcome {
+    pub const NONE: u8 = 0;
+    pub const FUSED: u8 = 1;
+    pub const GATED: u8 = 2;
+    pub const SINGULAR: u8 = 3;
+    pub const NOT_APPLICABLE: u8 = 4;
+}
+
+/// One aiding source's status record.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("quadstate.AidRecord.v1")]
+pub struct AidRecord {
+    /// An [`aid_outcome`] value.
+    pub last_outcome: u8,
+    /// How many elements of `innovation` the last measurement had (0: not computed).
+    pub innovation_dim: u8,
+    pub _pad: [u8; 6],
+    /// The last measurement's innovation z − h(x), in the source's units.
+    pub innovation: [f64; 3],
+    /// Its normalised innovation squared (NaN when not computed).
+    pub nis: f64,
+    /// Measurements by outcome since the filter started.
+    pub fused: u64,
+    pub gated: u64,
+    pub singular: u64,
+    pub not_applicable: u64,
+    /// Filter time of the last fused measurement, CLOCK_MONOTONIC ns (0: none yet).
+    pub last_fused_ns: u64,
+}
+
+/// The estimator's aiding status, one record per source (`estimator/aiding`, at the health
+/// rate).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("quadstate.AidingStatus.v1")]
+pub struct AidingStatus {
+    pub header: Header,
+    /// By [`aid_source`] index.
+    pub sources: [AidRecord; aid_source::COUNT],
 }
 
 /// Why an input was rejected; [`RejectReason::index`] is its place in
@@ -424,7 +702,9 @@ const _: () = assert!(core::mem::size_of::<MocapSample>() == 24 + 8 + 24 + 32 + 
 const _: () = assert!(core::mem::size_of::<LegState>() == 24 + 5 * 16 + 8);
 const _: () = assert!(core::mem::size_of::<LegCommand>() == 24 + 16 + 3 * 16 + 8);
 const _: () = assert!(core::mem::size_of::<StateEstimate>() == 24 + 32 + 5 * 24 + 120 + 24 + 16);
-const _: () = assert!(core::mem::size_of::<Health>() == 24 + 8 + 6 * 8 + 32 + 32 + 32 + 64);
+const _: () = assert!(core::mem::size_of::<Health>() == 24 + 8 + 6 * 8 + 40 + 32 + 32 + 64);
+const _: () = assert!(core::mem::size_of::<AidRecord>() == 8 + 24 + 8 + 5 * 8);
+const _: () = assert!(core::mem::size_of::<AidingStatus>() == 24 + 6 * 80);
 const _: () = assert!(core::mem::size_of::<SimTruth>() == 24 + 32 + 4 * 24 + 8 + 32 + 4 * 16 + 8);
 const _: () = assert!(core::mem::align_of::<ImuSample>() == 8);
 const _: () = assert!(core::mem::align_of::<StateEstimate>() == 8);
@@ -452,6 +732,8 @@ mod tests {
             name_of::<StateEstimate>(),
             name_of::<Health>(),
             name_of::<SimTruth>(),
+            name_of::<AidRecord>(),
+            name_of::<AidingStatus>(),
         ];
         for n in &names {
             assert!(n.starts_with("quadstate."), "{n}");
@@ -477,6 +759,7 @@ mod tests {
         check::<StateEstimate>();
         check::<Health>();
         check::<SimTruth>();
+        check::<AidingStatus>();
     }
 
     #[test]
@@ -494,5 +777,51 @@ mod tests {
             assert_eq!(Role::from_name(r.name()), Some(r));
         }
         assert_eq!(Role::from_name("nope"), None);
+    }
+
+    #[test]
+    fn each_role_reads_back_the_counters_it_wrote_and_another_role_reads_zero() {
+        let cases = [
+            RoleCounters::Sim(SimCounters {}),
+            RoleCounters::Imu(ImuCounters {
+                diag_stat: 0x20,
+                retried_transfers: 2,
+                stale_reads: 3,
+                alarms: 4,
+            }),
+            RoleCounters::Mocap(MocapCounters {
+                accepted: 1,
+                lost: 2,
+                late: 3,
+                sender_restarts: 4,
+                frames_in_file: 5,
+            }),
+            RoleCounters::Estimator(EstimatorCounters {
+                resets: 1,
+                gate_rejections: 2,
+                seq_gaps: 3,
+                saturated_samples: 4,
+            }),
+            RoleCounters::Gait(GaitCounters {
+                strides: 7,
+                safe_entries: 1,
+                falls: 2,
+            }),
+        ];
+        for c in cases {
+            let mut h = Health::default();
+            h.set_counters(c);
+            assert_eq!(h.role(), Some(c.role()));
+            assert_eq!(h.counters(), Some(c));
+        }
+        let mut gait = Health::of(Role::Gait);
+        gait.set_counters(cases[4]);
+        assert_eq!(gait.estimator(), EstimatorCounters::default());
+        assert_eq!(gait.gait().strides, 7);
+        let unknown = Health {
+            role: 99,
+            ..Default::default()
+        };
+        assert_eq!(unknown.counters(), None);
     }
 }

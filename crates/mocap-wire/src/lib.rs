@@ -20,6 +20,39 @@
 //!   number falls back by more than [`RESTART_BACKSTEP`]).
 //! - [`text_export`] reads the camera system's text export (one row per frame, x y z columns
 //!   per marker) with its column map, naming file, line and problem on error.
+//!
+//! # Example
+//!
+//! A sender encodes a frame; the receiver decodes it against its marker model and counts a
+//! lost frame:
+//!
+//! ```
+//! use quadstate_mocap_wire::{FrameTracker, FrameVerdict, Marker, Packet, PacketError};
+//!
+//! let sent = Packet {
+//!     frame: 7,
+//!     capture_ns: 1_000_000,
+//!     markers: vec![Marker { id: 2, quality: 95, pos_camera_m: [0.25, 0.05, 1.40] }],
+//! };
+//! let datagram = sent.encode();
+//! assert_eq!(datagram.len(), 24 + 16); // header + one marker
+//!
+//! // The model has 4 markers (ids 0 ..= 3).
+//! let received = Packet::decode(&datagram, 4)?;
+//! assert_eq!(received, sent);
+//! // A model of 2 markers does not know id 2: the whole packet is refused.
+//! assert!(matches!(
+//!     Packet::decode(&datagram, 2),
+//!     Err(PacketError::UnknownId { id: 2, .. })
+//! ));
+//!
+//! let mut tracker = FrameTracker::default();
+//! assert_eq!(tracker.accept(received.frame), FrameVerdict::Fresh { lost: 0 });
+//! assert_eq!(tracker.accept(9), FrameVerdict::Fresh { lost: 1 }); // frame 8 never came
+//! assert_eq!(tracker.accept(8), FrameVerdict::Late); // ...and arrives too late
+//! assert_eq!((tracker.accepted, tracker.lost, tracker.late), (2, 1, 1));
+//! # Ok::<(), PacketError>(())
+//! ```
 
 pub mod text_export;
 

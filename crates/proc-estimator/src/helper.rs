@@ -3,14 +3,16 @@
 //! Contract:
 //! - It runs at normal priority on every core but the estimator's
 //!   (`quadstate_rt::become_helper`), on a node of its own (iceoryx2 ports stay on the thread
-//!   that made them), and owns the `health/estimator` and `estimate/smoothed` publishers.
+//!   that made them), and owns the `health/estimator`, `estimator/aiding` and
+//!   `estimate/smoothed` publishers.
 //! - The loop hands it, through single-producer single-consumer queues made before either
 //!   thread runs (nothing allocated afterwards): each cycle's end-to-end and compute times,
 //!   the health record when one is due, and the fixed-lag smoother's window when the smoother
 //!   is due (in boxes that circulate between a free and a full queue, so a window moves as a
 //!   pointer). It records the times into report-window histograms, publishes health with
 //!   their percentiles, runs the smoother's RTS pass and publishes its result, and sweeps the
-//!   namespace's dead nodes when the loop reports the IMU silent.
+//!   namespace's dead nodes when the loop reports the IMU silent. With each health record
+//!   it publishes the filter's aiding status (`estimator/aiding`).
 //! - A queue that is full drops what the loop offered and counts it; the loop never waits.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -18,7 +20,7 @@ use std::time::Duration;
 
 use heapless::spsc::{Consumer, Producer, Queue};
 use quadstate_bus::{topics, Bus, Namespace};
-use quadstate_messages::{Health, Role, StateEstimate};
+use quadstate_messages::{AidingStatus, Health, Role, StateEstimate};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::monitor::LatencyWindows;
 use quadstate_rt::ExitError;
@@ -37,10 +39,17 @@ const SWEEP_AFTER_SILENCE_NS: u64 = 10_000_000;
 /// At most one sweep per this long, ns.
 const SWEEP_EVERY_NS: u64 = 100_000_000;
 
+/// What the loop hands over when health is due: the record and the aiding status.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct HealthReport {
+    pub health: Health,
+    pub aiding: AidingStatus,
+}
+
 /// The queues between the loop and the helper, made once at start.
 pub(crate) struct Queues {
     pub times: Queue<(u64, u64), TIMES>,
-    pub health: Queue<Health, HEALTHS>,
+    pub health: Queue<HealthReport, HEALTHS>,
     pub full: Queue<Box<SmoothingWindow>, WINDOWS>,
     pub free: Queue<Box<SmoothingWindow>, WINDOWS>,
 }
@@ -88,7 +97,7 @@ impl Drop for Gone<'_> {
 /// The loop's ends of the queues.
 pub(crate) struct LoopSide<'q> {
     pub times: Producer<'q, (u64, u64), TIMES>,
-    pub health: Producer<'q, Health, HEALTHS>,
+    pub health: Producer<'q, HealthReport, HEALTHS>,
     pub full: Producer<'q, Box<SmoothingWindow>, WINDOWS>,
     pub free: Consumer<'q, Box<SmoothingWindow>, WINDOWS>,
     /// Offers dropped because a queue was full (the helper fell behind).
@@ -98,7 +107,7 @@ pub(crate) struct LoopSide<'q> {
 /// The helper's ends.
 pub(crate) struct HelperSide<'q> {
     pub times: Consumer<'q, (u64, u64), TIMES>,
-    pub health: Consumer<'q, Health, HEALTHS>,
+    pub health: Consumer<'q, HealthReport, HEALTHS>,
     pub full: Consumer<'q, Box<SmoothingWindow>, WINDOWS>,
     pub free: Producer<'q, Box<SmoothingWindow>, WINDOWS>,
 }
@@ -129,6 +138,7 @@ pub(crate) fn split(q: &mut Queues) -> (LoopSide<'_>, HelperSide<'_>) {
 struct Ports {
     bus: Bus,
     health: HealthReporter,
+    aiding: quadstate_bus::Pub<AidingStatus>,
     smoothed: quadstate_bus::Pub<StateEstimate>,
 }
 
@@ -139,9 +149,13 @@ fn open_ports(ns: &Namespace, health_period_ns: u64) -> Result<Ports, ExitError>
     let smoothed = bus
         .publisher(topics::ESTIMATE_SMOOTHED)
         .map_err(ExitError::bus)?;
+    let aiding = bus
+        .publisher(topics::ESTIMATOR_AIDING)
+        .map_err(ExitError::bus)?;
     Ok(Ports {
         bus,
         health,
+        aiding,
         smoothed,
     })
 }
@@ -184,7 +198,14 @@ pub(crate) fn serve(
             // Back to the loop; the queue has room for every box there is.
             let _ = q.free.enqueue(w);
         }
-        while let Some(mut h) = q.health.dequeue() {
+        while let Some(HealthReport {
+            health: mut h,
+            aiding,
+        }) = q.health.dequeue()
+        {
+            let _ = ports
+                .aiding
+                .publish_now(aiding, quadstate_rt::monotonic_now_ns);
             let (e2e, compute) = windows.take_window();
             // An empty window (the IMU silent) keeps the last figures.
             if e2e.count > 0 {

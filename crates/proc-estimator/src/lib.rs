@@ -23,9 +23,49 @@
 //! clock-free and shared with the offline tools; `process` is the real-time loop; `helper`
 //! the thread that publishes health and the smoothed estimate, records the latency
 //! histograms and sweeps dead nodes.
+//!
+//! # Example
+//!
+//! The estimator's orchestration without the process: a robot at rest seen by motion capture
+//! every 2 ms gives valid estimates where the robot is.
+//!
+//! ```
+//! use quadstate_config::EstimatorSection;
+//! use quadstate_messages::{Header, ImuSample, MocapSample, GRAVITY_MPS2};
+//! use quadstate_proc_estimator::Estimator;
+//!
+//! let mut est = Estimator::new(EstimatorSection::default());
+//! let mut last = None;
+//! for k in 0..1000u64 {
+//!     let t_ns = 1_000_000_000 + k * 1_000_000;
+//!     if k % 2 == 0 {
+//!         est.offer_mocap(MocapSample {
+//!             header: Header { seq: k / 2 + 1, stamp_ns: t_ns - 500_000, sent_ns: t_ns },
+//!             pos_world_m: [0.0, 0.0, 0.32],
+//!             world_from_body: [1.0, 0.0, 0.0, 0.0],
+//!             ..Default::default()
+//!         });
+//!     }
+//!     let imu = ImuSample {
+//!         header: Header { seq: k + 1, stamp_ns: t_ns, sent_ns: t_ns },
+//!         accel_mps2: [0.0, 0.0, GRAVITY_MPS2],
+//!         ..Default::default()
+//!     };
+//!     last = est.step(&imu);
+//! }
+//! let e = last.expect("an estimate for a good sample");
+//! assert!(e.is_valid());
+//! assert!((e.pos_world_m[2] - 0.32).abs() < 1e-3, "{:?}", e.pos_world_m);
+//! assert_eq!(est.rejected_inputs(), 0);
+//! ```
 
+mod cycle;
 mod helper;
+mod inputs;
+mod mocap;
+mod planar;
 mod process;
+mod smoother;
 pub mod workload;
 
 pub use process::run;
@@ -33,86 +73,19 @@ pub use process::run;
 use heapless::Deque;
 use nalgebra::Vector3;
 use quadstate_ekf::planar::{PlanarEkf, PlanarLeg, PlanarParams};
-use quadstate_ekf::{align_from_accel, Eskf, Mat6, NominalState, StanceLeg, UpdateError, Vec15};
+use quadstate_ekf::{
+    align_from_accel, ErrorSigma, Eskf, Mat6, NominalState, StanceLeg, UpdateError,
+};
 use quadstate_frames::{from_wxyz, pitch_of, wxyz};
 use quadstate_messages::{
-    estimate_flags as ef, Header, ImuSample, LegState, MocapSample, RejectReason, Rejections,
-    StateEstimate,
+    aid_outcome, estimate_flags as ef, AidRecord, AidingStatus, Header, ImuSample, LegState,
+    MocapSample, RejectReason, Rejections, StateEstimate,
 };
 
-/// One filter cycle kept for delayed measurements: the filter after the cycle, and the
-/// inputs of the cycle, so a late motion-capture frame can be fused at its own time and the
-/// cycles after it re-run.
-#[derive(Clone)]
-struct Cycle {
-    stamp_ns: u64,
-    dt_s: f64,
-    imu: ImuSample,
-    legs: Option<LegState>,
-    /// Whether the gravity and leg updates ran on this cycle (`updates_every_cycles`).
-    updates: bool,
-    after: Eskf,
-}
-
-/// Cycles kept: 64 ms at 1 kHz, above the motion-capture latency of every scenario.
-const HISTORY: usize = 64;
-
-/// The cycles one fixed-lag smoothing pass needs, oldest first (the smoothed cycle is the
-/// first), copied out of the history so the pass can run on another thread.
-#[derive(Clone, Default)]
-pub struct SmoothingWindow {
-    cycles: heapless::Vec<Cycle, HISTORY>,
-    resets: u32,
-}
-
-/// The RTS pass over a window: the smoothed state of its oldest cycle (`None` for a window
-/// of fewer than two cycles).
-pub fn smooth_window(w: &SmoothingWindow) -> Option<StateEstimate> {
-    use quadstate_ekf::smoothing::{backward_step, transition};
-    let n = w.cycles.len();
-    if n < 2 {
-        return None;
-    }
-    let newest = &w.cycles[n - 1];
-    let mut x_s = newest.after.x;
-    // Walk back from the newest cycle to the oldest.
-    let mut later = newest;
-    for k in (0..n - 1).rev() {
-        let c = &w.cycles[k];
-        // The prior of the later cycle, from this cycle's posterior and the later inputs.
-        let mut f = c.after.clone();
-        let gyro = Vector3::from(later.imu.gyro_radps);
-        let accel = Vector3::from(later.imu.accel_mps2);
-        let wb = gyro - f.x.gyro_bias_radps;
-        let a = accel - f.x.accel_bias_mps2;
-        let r = f.x.world_from_body.to_rotation_matrix().into_inner();
-        predict(&mut f, &later.imu, later.dt_s);
-        let phi = transition(&wb, &a, &r, later.dt_s);
-        // A prior that is not positive definite (a diverged stretch): start over from
-        // this cycle's posterior rather than give up the window.
-        x_s = backward_step(&c.after.x, &c.after.p, &phi, &f.x, &f.p, &x_s).unwrap_or(c.after.x);
-        later = c;
-    }
-    let oldest = later;
-    let sigma2 = oldest.after.p.diagonal();
-    Some(StateEstimate {
-        header: Header {
-            stamp_ns: oldest.stamp_ns,
-            ..Default::default()
-        },
-        world_from_body: wxyz(&x_s.world_from_body),
-        pos_world_m: x_s.pos_world_m.into(),
-        vel_world_mps: x_s.vel_world_mps.into(),
-        gyro_body_radps: (Vector3::from(oldest.imu.gyro_radps) - x_s.gyro_bias_radps).into(),
-        gyro_bias_radps: x_s.gyro_bias_radps.into(),
-        accel_bias_mps2: x_s.accel_bias_mps2.into(),
-        cov_diag: core::array::from_fn(|i| sigma2[i]),
-        imu_seq: oldest.imu.header.seq,
-        flags: ef::VALID | ef::SMOOTHED,
-        resets: w.resets,
-        ..Default::default()
-    })
-}
+use cycle::{correct, cycle, predict, PendingCorrection};
+pub use mocap::mocap_covariance;
+pub use smoother::{smooth_window, SmoothingWindow};
+use smoother::{Cycle, HISTORY};
 
 /// The estimator's filter logic around the EKF, clock-free (times come with the samples).
 pub struct Estimator {
@@ -152,104 +125,6 @@ pub struct Estimator {
     /// The smoother's window when it runs in place ([`Estimator::smooth_lagged`]), boxed
     /// (it is as large as the history) and taken out while in use.
     window: Option<Box<SmoothingWindow>>,
-}
-
-/// The covariance a motion-capture sample carries, as the filter takes it.
-pub fn mocap_covariance(m: &MocapSample) -> Mat6 {
-    Mat6::from_fn(|i, j| m.pose_covariance[i][j])
-}
-
-/// The planar model started from a (valid) 3D estimate: its sagittal pose and rates, with
-/// the start's uncertainty (3 mm / 3 mrad, 0.05 m/s / 0.05 rad/s).
-fn planar_from_estimate(params: PlanarParams, e: &StateEstimate) -> PlanarEkf {
-    use quadstate_ekf::planar::Vec6;
-    let q = from_wxyz(e.world_from_body);
-    let x0 = Vec6::new(
-        e.pos_world_m[0],
-        e.pos_world_m[2],
-        pitch_of(&q),
-        e.vel_world_mps[0],
-        e.vel_world_mps[2],
-        e.gyro_body_radps[1],
-    );
-    let sigma = Vec6::new(0.003, 0.003, 0.003, 0.05, 0.05, 0.05);
-    PlanarEkf::new(params, x0, sigma)
-}
-
-/// The planar model's inputs from a `legs` sample.
-fn planar_legs(l: &LegState) -> [PlanarLeg; 2] {
-    core::array::from_fn(|i| PlanarLeg {
-        stance: l.contact[i] != 0,
-        angle_body_rad: l.angle_body_rad[i],
-        length_m: l.length_m[i],
-        length_rate_mps: l.length_rate_mps[i],
-        hip_torque_nm: l.hip_torque_nm[i],
-    })
-}
-
-/// Consecutive gated motion-capture frames that trigger a position reset.
-const RESET_AFTER_REJECTIONS: u32 = 24;
-
-/// The prediction of one IMU sample.
-fn predict(f: &mut Eskf, imu: &ImuSample, dt_s: f64) {
-    let gyro = Vector3::from(imu.gyro_radps);
-    let accel = Vector3::from(imu.accel_mps2);
-    let saturated = imu.flags & quadstate_messages::imu_flags::SATURATED != 0;
-    f.predict_with(&gyro, &accel, dt_s, saturated);
-}
-
-/// The per-cycle updates of one IMU sample: gravity direction, stance legs.
-fn correct(
-    f: &mut Eskf,
-    cfg: &quadstate_config::EstimatorSection,
-    imu: &ImuSample,
-    legs: Option<&LegState>,
-) {
-    let accel = Vector3::from(imu.accel_mps2);
-    let saturated = imu.flags & quadstate_messages::imu_flags::SATURATED != 0;
-    if !saturated {
-        let _ = f.update_gravity(&accel);
-    }
-    if let Some(l) = legs {
-        let d = cfg.hip_separation_m / 2.0;
-        for i in 0..2 {
-            if l.contact[i] != 0 {
-                let leg = StanceLeg {
-                    hip_body_m: Vector3::new(if i == 0 { -d } else { d }, 0.0, 0.0),
-                    angle_body_rad: l.angle_body_rad[i],
-                    angle_rate_body_radps: l.angle_rate_body_radps[i],
-                    length_m: l.length_m[i],
-                    length_rate_mps: l.length_rate_mps[i],
-                };
-                let _ = f.update_stance_leg(&leg);
-            }
-        }
-    }
-}
-
-/// Prediction and the per-cycle updates of one IMU sample (the updates when `updates`).
-fn cycle(
-    f: &mut Eskf,
-    cfg: &quadstate_config::EstimatorSection,
-    imu: &ImuSample,
-    dt_s: f64,
-    legs: Option<&LegState>,
-    updates: bool,
-) {
-    predict(f, imu, dt_s);
-    if updates {
-        correct(f, cfg, imu, legs);
-    }
-}
-
-/// The corrections of the last predicted cycle, still to be applied.
-#[derive(Clone, Copy)]
-struct PendingCorrection {
-    stamp_ns: u64,
-    dt_s: f64,
-    imu: ImuSample,
-    legs: Option<LegState>,
-    updates: bool,
 }
 
 impl Estimator {
@@ -295,182 +170,6 @@ impl Estimator {
         p.leg_height_sigma_m *= k;
         p.leg_vel_sigma_mps *= k;
         p
-    }
-
-    /// Inputs rejected since start.
-    pub fn rejected_inputs(&self) -> u64 {
-        self.rejections.total()
-    }
-
-    /// Counts an input the caller rejected (e.g. a stamp ahead of the process's clock).
-    pub fn reject(&mut self, reason: RejectReason) {
-        self.rejections.count(reason);
-    }
-
-    fn imu_check(&mut self, s: &ImuSample) -> Result<(), RejectReason> {
-        let finite = s
-            .gyro_radps
-            .iter()
-            .chain(&s.accel_mps2)
-            .chain(core::iter::once(&s.temperature_c))
-            .all(|v| v.is_finite());
-        if !finite {
-            return Err(RejectReason::NonFinite);
-        }
-        let Some(l) = self.last_imu else {
-            return Ok(());
-        };
-        if s.header.seq == l.header.seq {
-            return Err(RejectReason::DuplicateSeq);
-        }
-        if s.header.stamp_ns <= l.header.stamp_ns {
-            return Err(RejectReason::StampNotIncreasing);
-        }
-        if s.header.seq < l.header.seq {
-            // Later stamps, sequence numbers from the start: a restarted reader.
-            self.imu_restarts += 1;
-        } else if s.header.seq > l.header.seq + 1 + self.cfg.seq_gap_tolerance {
-            self.seq_gaps += 1;
-        }
-        Ok(())
-    }
-
-    fn imu_ok(&mut self, s: &ImuSample) -> bool {
-        match self.imu_check(s) {
-            Ok(()) => true,
-            Err(r) => {
-                self.rejections.count(r);
-                false
-            }
-        }
-    }
-
-    pub fn offer_mocap(&mut self, m: MocapSample) {
-        let finite = m
-            .pos_world_m
-            .iter()
-            .chain(&m.world_from_body)
-            .all(|v| v.is_finite());
-        let newer = self
-            .latest_mocap
-            .is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
-        if !finite {
-            self.rejections.count(RejectReason::NonFinite);
-            return;
-        }
-        if !newer {
-            self.rejections.count(RejectReason::StampNotIncreasing);
-            return;
-        }
-        self.latest_mocap = Some(m);
-        if let Some(p) = self.planar.as_mut() {
-            // The thesis's filter: the frame fused on arrival.
-            let q = from_wxyz(m.world_from_body);
-            let pitch = pitch_of(&q);
-            if p.update_pose(m.pos_world_m[0], m.pos_world_m[2], pitch)
-                .is_err()
-            {
-                self.rejections.count(RejectReason::Gated);
-            }
-        }
-        if self.filter.is_none() {
-            return;
-        }
-        // The current cycle belongs in the history before anything is fused in the past.
-        self.correct();
-        let (att, pos) = self.fuse_mocap(&m);
-        let gated = |r: &Result<f64, UpdateError>| matches!(r, Err(UpdateError::Gated { .. }));
-        if gated(&att) || gated(&pos) {
-            self.rejections.count(RejectReason::Gated);
-        }
-        self.mocap_att_rejections_in_row = if gated(&att) {
-            self.mocap_att_rejections_in_row + 1
-        } else {
-            0
-        };
-        self.mocap_rejections_in_row = if gated(&pos) {
-            self.mocap_rejections_in_row + 1
-        } else {
-            0
-        };
-        // Consistently rejected: the state, not the camera, is wrong (the thesis's reset, done
-        // properly). Re-initialise from motion capture with re-inflated covariance.
-        let reset_att = self.mocap_att_rejections_in_row >= RESET_AFTER_REJECTIONS;
-        let reset_pos = self.mocap_rejections_in_row >= RESET_AFTER_REJECTIONS;
-        if reset_att || reset_pos {
-            if let Some(f) = self.filter.as_mut() {
-                if reset_att {
-                    f.reset_attitude(&from_wxyz(m.world_from_body), 0.01);
-                }
-                if reset_pos {
-                    f.reset_position(&Vector3::from(m.pos_world_m), 0.002, 0.3);
-                }
-            }
-            self.history.clear();
-            self.mocap_rejections_in_row = 0;
-            self.mocap_att_rejections_in_row = 0;
-            self.resets += 1;
-            self.reset_pending = true;
-        }
-    }
-
-    /// Fuses a motion-capture sample at its own time: from the filter of the last cycle at or
-    /// before its stamp, update, then re-run the later cycles with their stored inputs.
-    fn fuse_mocap(
-        &mut self,
-        m: &MocapSample,
-    ) -> (Result<f64, UpdateError>, Result<f64, UpdateError>) {
-        let q_m = from_wxyz(m.world_from_body);
-        let p_m = Vector3::from(m.pos_world_m);
-        let cov = mocap_covariance(m);
-        let Some(idx) = self
-            .history
-            .iter()
-            .rposition(|c| c.stamp_ns <= m.header.stamp_ns)
-        else {
-            // Older than the history (or no history yet): fuse now.
-            let Some(f) = self.filter.as_mut() else {
-                return (
-                    Err(UpdateError::NotApplicable),
-                    Err(UpdateError::NotApplicable),
-                );
-            };
-            return f.update_mocap_pose(&p_m, &q_m, &cov);
-        };
-        let cfg = &self.cfg;
-        let mut iter = self.history.iter_mut().skip(idx);
-        let Some(first) = iter.next() else {
-            return (
-                Err(UpdateError::NotApplicable),
-                Err(UpdateError::NotApplicable),
-            );
-        };
-        // The frame falls between two cycles: moved back to this one's time.
-        let dt_s = m.header.stamp_ns.saturating_sub(first.stamp_ns) as f64 * 1e-9;
-        let (p_c, q_c) = first.after.pose_at_state_time(&p_m, &q_m, dt_s);
-        let (att, pos) = first.after.update_mocap_pose(&p_c, &q_c, &cov);
-        let mut f = first.after.clone();
-        for c in iter {
-            cycle(&mut f, cfg, &c.imu, c.dt_s, c.legs.as_ref(), c.updates);
-            c.after = f.clone();
-        }
-        self.filter = Some(f);
-        (att, pos)
-    }
-
-    pub fn offer_legs(&mut self, l: LegState) {
-        let finite = l
-            .angle_body_rad
-            .iter()
-            .chain(&l.length_m)
-            .chain(&l.length_rate_mps)
-            .chain(&l.angle_rate_body_radps)
-            .all(|v| v.is_finite());
-        if finite {
-            self.latest_legs = Some(l);
-        } else {
-            self.rejections.count(RejectReason::NonFinite);
-        }
     }
 
     fn fresh(stamp_ns: u64, now_ns: u64, limit_ms: f64) -> bool {
@@ -581,15 +280,14 @@ impl Estimator {
                 gyro_bias_radps: Vector3::zeros(),
                 accel_bias_mps2: Vector3::zeros(),
             };
-            let mut sigma = Vec15::zeros();
-            for i in 0..3 {
-                sigma[i] = 0.01;
-                sigma[3 + i] = 0.005;
-                sigma[6 + i] = 0.5;
-                sigma[9 + i] = 0.005;
-                sigma[12 + i] = 0.1;
-            }
-            self.filter = Some(Eskf::new(self.filter_params(), x, &sigma));
+            let sigma = ErrorSigma {
+                att_rad: 0.01,
+                pos_m: 0.005,
+                vel_mps: 0.5,
+                gyro_bias_radps: 0.005,
+                accel_bias_mps2: 0.1,
+            };
+            self.filter = Some(Eskf::new(self.filter_params(), x, &sigma.into()));
             self.history.clear();
             return Some(self.estimate(s, flags));
         }
@@ -613,15 +311,14 @@ impl Estimator {
                     gyro_bias_radps: self.init_sum_gyro / n,
                     accel_bias_mps2: Vector3::zeros(),
                 };
-                let mut sigma = Vec15::zeros();
-                for i in 0..3 {
-                    sigma[i] = 0.01;
-                    sigma[3 + i] = if mocap_fresh { 0.005 } else { 0.05 };
-                    sigma[6 + i] = 0.02;
-                    sigma[9 + i] = 0.002;
-                    sigma[12 + i] = 0.05;
-                }
-                self.filter = Some(Eskf::new(self.filter_params(), x, &sigma));
+                let sigma = ErrorSigma {
+                    att_rad: 0.01,
+                    pos_m: if mocap_fresh { 0.005 } else { 0.05 },
+                    vel_mps: 0.02,
+                    gyro_bias_radps: 0.002,
+                    accel_bias_mps2: 0.05,
+                };
+                self.filter = Some(Eskf::new(self.filter_params(), x, &sigma.into()));
                 self.history.clear();
             }
             return Some(StateEstimate {
@@ -659,47 +356,6 @@ impl Estimator {
             self.planar_cycle(s, dt_s, legs.as_ref(), &mut e);
         }
         Some(e)
-    }
-
-    /// The planar model's cycle: started from the ESKF's first valid estimate, then
-    /// predicted with the legs and corrected with the gyro's pitch rate; its state replaces
-    /// the published pose, velocity and their variances (roll, yaw and y stay 0: a plane).
-    fn planar_cycle(
-        &mut self,
-        s: &ImuSample,
-        dt_s: f64,
-        legs: Option<&LegState>,
-        e: &mut StateEstimate,
-    ) {
-        use quadstate_ekf::planar::{THETA, VX, VZ, W, X, Z};
-        match self.planar.as_mut() {
-            None => {
-                if e.flags & ef::VALID == 0 {
-                    return;
-                }
-                self.planar = Some(planar_from_estimate(self.cfg.planar_params(), e));
-            }
-            Some(p) => {
-                let inputs = legs.map_or([PlanarLeg::default(); 2], planar_legs);
-                p.predict(&inputs, dt_s);
-                if p.update_pitch_rate(s.gyro_radps[1]).is_err() {
-                    self.rejections.count(RejectReason::Gated);
-                }
-            }
-        }
-        if let Some(p) = self.planar.as_ref() {
-            let q = nalgebra::UnitQuaternion::from_axis_angle(&Vector3::y_axis(), p.x[THETA]);
-            e.world_from_body = wxyz(&q);
-            e.pos_world_m = [p.x[X], 0.0, p.x[Z]];
-            e.vel_world_mps = [p.x[VX], 0.0, p.x[VZ]];
-            e.gyro_body_radps = [0.0, p.x[W], 0.0];
-            e.cov_diag[0] = 0.0;
-            e.cov_diag[1] = p.p[(THETA, THETA)];
-            e.cov_diag[2] = 0.0;
-            e.cov_diag[3] = p.p[(X, X)];
-            e.cov_diag[4] = 0.0;
-            e.cov_diag[5] = p.p[(Z, Z)];
-        }
     }
 
     /// The estimate of the filter as it is now, for sample `s`.
@@ -740,62 +396,6 @@ impl Estimator {
         }
     }
 
-    /// The fixed-lag smoother: every `fixed_lag_every_ms` of IMU time, an RTS pass over the
-    /// history back to the newest cycle at least `fixed_lag_ms` old (priors re-predicted from
-    /// the stored posteriors and inputs), returning the smoothed state of that cycle, stamped
-    /// with that cycle's time and flagged `SMOOTHED`. `None` in between, while aligning, with
-    /// the smoother off, or before the history is long enough. Allocation-free; a few hundred
-    /// µs per run. The same as [`Estimator::take_smoothing_window`] then [`smooth_window`]
-    /// (what the process does, the pass on its helper thread).
-    pub fn smooth_lagged(&mut self) -> Option<StateEstimate> {
-        let mut w = self.window.take()?;
-        let out = if self.take_smoothing_window(&mut w) {
-            smooth_window(&w)
-        } else {
-            None
-        };
-        self.window = Some(w);
-        out
-    }
-
-    /// When the fixed-lag smoother is due (see [`Estimator::smooth_lagged`]), copies the
-    /// cycles it needs (from the newest one at least `fixed_lag_ms` old to the newest) into
-    /// `w` and returns true; else leaves `w` alone and returns false.
-    pub fn take_smoothing_window(&mut self, w: &mut SmoothingWindow) -> bool {
-        let n = self.history.len();
-        if self.cfg.fixed_lag_ms <= 0.0 || n < 2 {
-            return false;
-        }
-        let Some(newest) = self.history.back() else {
-            return false;
-        };
-        let lag_ns = (self.cfg.fixed_lag_ms * 1e6) as u64;
-        let every_ns = (self.cfg.fixed_lag_every_ms * 1e6) as u64;
-        if self
-            .last_smoothed_ns
-            .is_some_and(|last| newest.stamp_ns < last.saturating_add(every_ns))
-        {
-            return false;
-        }
-        let newest_ns = newest.stamp_ns;
-        let Some(oldest) = (0..n - 1).rev().find(|&k| {
-            self.history
-                .iter()
-                .nth(k)
-                .is_some_and(|c| newest_ns.saturating_sub(c.stamp_ns) >= lag_ns)
-        }) else {
-            return false;
-        };
-        self.last_smoothed_ns = Some(newest_ns);
-        w.cycles.clear();
-        for c in self.history.iter().skip(oldest) {
-            // The window holds as many cycles as the history.
-            let _ = w.cycles.push(c.clone());
-        }
-        w.resets = self.resets;
-        true
-    }
-
     /// The planar model, once started (`estimator.model = "planar"`).
     pub fn planar(&self) -> Option<&PlanarEkf> {
         self.planar.as_ref()
@@ -808,6 +408,36 @@ impl Estimator {
 
     pub fn gate_rejections(&self) -> u64 {
         self.filter.as_ref().map_or(0, |f| f.rejected)
+    }
+
+    /// The filter's aiding status as `estimator/aiding` carries it, stamped `now_ns` (every
+    /// record empty before the filter starts).
+    pub fn aiding_status(&self, now_ns: u64) -> AidingStatus {
+        let mut out = AidingStatus {
+            header: Header {
+                stamp_ns: now_ns,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let Some(f) = self.filter.as_ref() else {
+            return out;
+        };
+        for (slot, (_, s)) in out.sources.iter_mut().zip(f.status.iter()) {
+            *slot = AidRecord {
+                last_outcome: s.last_outcome.map_or(aid_outcome::NONE, |o| o as u8),
+                innovation_dim: s.innovation_dim,
+                _pad: [0; 6],
+                innovation: s.innovation,
+                nis: s.nis,
+                fused: s.fused,
+                gated: s.gated,
+                singular: s.singular,
+                not_applicable: s.not_applicable,
+                last_fused_ns: s.last_fused_ns.unwrap_or(0),
+            };
+        }
+        out
     }
 }
 
@@ -940,6 +570,69 @@ mod tests {
             "position still {}",
             est.pos_world_m[0]
         );
+    }
+
+    #[test]
+    fn the_aiding_status_on_the_wire_names_and_codes_each_source_as_the_filter_does() {
+        use quadstate_ekf::{AidOutcome, AidSource};
+        use quadstate_messages::aid_source;
+        assert_eq!(AidSource::COUNT, aid_source::COUNT);
+        for (i, s) in AidSource::ALL.into_iter().enumerate() {
+            assert_eq!((s as usize, s.name()), (i, aid_source::NAMES[i]));
+        }
+        for (o, code) in [
+            (AidOutcome::Fused, aid_outcome::FUSED),
+            (AidOutcome::Gated, aid_outcome::GATED),
+            (AidOutcome::Singular, aid_outcome::SINGULAR),
+            (AidOutcome::NotApplicable, aid_outcome::NOT_APPLICABLE),
+        ] {
+            assert_eq!(o as u8, code, "{o:?}");
+        }
+    }
+
+    #[test]
+    fn a_robot_at_rest_under_motion_capture_reports_each_source_fused_at_its_last_cycle() {
+        let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+        assert_eq!(
+            e.aiding_status(1).sources[0].fused,
+            0,
+            "no filter, no records"
+        );
+        feed(&mut e, 0, 1000);
+        let a = e.aiding_status(7);
+        assert_eq!(a.header.stamp_ns, 7);
+        let last_cycle_ns = 1_000_000_000 + 999 * 1_000_000;
+        let f = e.filter().unwrap();
+        for source in [
+            quadstate_ekf::AidSource::MocapAttitude,
+            quadstate_ekf::AidSource::MocapPosition,
+            quadstate_ekf::AidSource::Gravity,
+        ] {
+            let r = &a.sources[source as usize];
+            let s = f.status.get(source);
+            assert!(r.fused > 100, "{source:?}: {r:?}");
+            assert_eq!((r.fused, r.gated), (s.fused, s.gated), "{source:?}");
+            assert_eq!(r.last_outcome, aid_outcome::FUSED, "{source:?}");
+            // Motion capture every 2 ms: fused within the last two cycles.
+            assert!(
+                last_cycle_ns - r.last_fused_ns <= 2_000_000,
+                "{source:?} last fused at {}",
+                r.last_fused_ns
+            );
+        }
+        // No legs, no magnetometer, no zero-velocity pseudo-measurement here.
+        for source in [
+            quadstate_ekf::AidSource::StanceLeg,
+            quadstate_ekf::AidSource::Magnetometer,
+            quadstate_ekf::AidSource::ZeroVelocity,
+        ] {
+            let r = &a.sources[source as usize];
+            assert_eq!(
+                (r.fused, r.last_outcome),
+                (0, aid_outcome::NONE),
+                "{source:?}"
+            );
+        }
     }
 
     #[test]

@@ -16,22 +16,24 @@
 use core::time::Duration;
 use std::sync::atomic::Ordering;
 
-use quadstate_bus::{topics, Bus, Listen, Sub};
+use quadstate_bus::{topics, Bus, Listen, Stamped, Sub, ZeroCopySend};
 use quadstate_config::{Config, EstimatorWait};
 use quadstate_messages::{
-    estimate_flags as ef, health_flags, Health, ImuSample, MocapSample, RejectReason, Role,
-    StateEstimate,
+    estimate_flags as ef, health_flags, EstimatorCounters, Health, ImuSample, MocapSample,
+    RejectReason, Role, RoleCounters, StateEstimate,
 };
+use quadstate_rt::fault::StallHook;
 use quadstate_rt::health::HealthSchedule;
 use quadstate_rt::monitor::DeadlineLimits;
 use quadstate_rt::phase::PhaseLock;
 use quadstate_rt::systemd::SystemdLink;
+use quadstate_rt::task::{ReportsItself, RoleLoop};
 use quadstate_rt::{
     setup_realtime, sleep_until_ns, Clock, DeadlineMonitor, ExitError, MonotonicClock, RtRequest,
     Shutdown,
 };
 
-use crate::helper::{self, LoopSide, Queues, Shared};
+use crate::helper::{self, HealthReport, LoopSide, Queues, Shared};
 use crate::Estimator;
 
 /// How the loop waits for the next IMU sample.
@@ -49,6 +51,30 @@ const PHASE_POLL_SLEEP_NS: u64 = 100_000;
 /// A sample stamped further ahead of the estimator's clock than this is rejected, ns.
 pub(crate) const FUTURE_TOLERANCE_NS: u64 = 2_000_000;
 
+/// Offers every queued sample of an aiding input to the estimator: one stamped further
+/// ahead of the cycle's receive time than [`FUTURE_TOLERANCE_NS`] is rejected
+/// (`stamp_in_future`), a receive error ends the drain (`malformed`).
+fn drain<T: core::fmt::Debug + ZeroCopySend + Copy + Stamped + 'static>(
+    sub: &Sub<T>,
+    rx_ns: u64,
+    est: &mut Estimator,
+    offer: fn(&mut Estimator, T),
+) {
+    loop {
+        match sub.receive() {
+            Ok(Some(s)) if s.header().stamp_ns > rx_ns + FUTURE_TOLERANCE_NS => {
+                est.reject(RejectReason::StampInFuture)
+            }
+            Ok(Some(s)) => offer(est, s),
+            Ok(None) => break,
+            Err(_) => {
+                est.reject(RejectReason::Malformed);
+                break;
+            }
+        }
+    }
+}
+
 /// The record `health/estimator` carries from the loop (the helper adds the percentiles).
 fn health_record(h: &Health, est: &Estimator, monitor: &DeadlineMonitor, flags: u32) -> Health {
     let mut out = *h;
@@ -56,12 +82,12 @@ fn health_record(h: &Health, est: &Estimator, monitor: &DeadlineMonitor, flags: 
     out.flags = flags;
     out.deadline_misses = monitor.deadline_misses;
     out.overruns = monitor.overruns;
-    out.counters = [
-        u64::from(est.resets),
-        est.gate_rejections(),
-        est.seq_gaps,
-        est.saturated_samples,
-    ];
+    out.set_counters(RoleCounters::Estimator(EstimatorCounters {
+        resets: u64::from(est.resets),
+        gate_rejections: est.gate_rejections(),
+        seq_gaps: est.seq_gaps,
+        saturated_samples: est.saturated_samples,
+    }));
     out
 }
 
@@ -179,7 +205,6 @@ fn run_loop(
         compute_budget_ns: (es.compute_budget_us * 1e3) as u64,
     });
     let mut est = Estimator::new(es.clone());
-    let mut h = Health::default();
     let mut stall = config.fault_injection.hook()?;
     let mut last_rx_ns = clock.now_ns();
     let mut last_published: Option<StateEstimate> = None;
@@ -203,9 +228,13 @@ fn run_loop(
         if !schedule.due(now, flags & !health_flags::DEADLINE_TROUBLE) {
             return false;
         }
-        let mut r = health_record(h, est, monitor, flags);
-        r.header.stamp_ns = now;
-        if q.health.enqueue(r).is_err() {
+        let mut health = health_record(h, est, monitor, flags);
+        health.header.stamp_ns = now;
+        let report = HealthReport {
+            health,
+            aiding: est.aiding_status(now),
+        };
+        if q.health.enqueue(report).is_err() {
             // Not handed over: the flags stay latched for the next turn.
             q.dropped += 1;
             return false;
@@ -213,9 +242,17 @@ fn run_loop(
         schedule.sent(now, flags & !health_flags::DEADLINE_TROUBLE);
         true
     };
-    link.ready("estimator: ports open, loop starting");
-    while !shutdown.requested() {
-        link.tick();
+    // The loop's turn is the role loop's (watchdog, shutdown); its health goes to the helper
+    // from inside the cycle, with the filter's aiding status, and its stall is inside the
+    // cycle's compute span.
+    let role_loop = RoleLoop::new(
+        Role::Estimator,
+        shutdown,
+        link,
+        StallHook::off(),
+        ReportsItself,
+    );
+    let result = role_loop.run("estimator: ports open, loop starting", |h| {
         let sample = match stashed
             .take()
             .map_or_else(|| imu_sub.receive(), |s| Ok(Some(s)))
@@ -252,7 +289,7 @@ fn run_loop(
                     // a sample that came meanwhile ends the silence instead.
                     if let Ok(Some(s)) = imu_sub.receive() {
                         stashed = Some(s);
-                        continue;
+                        return Ok(());
                     }
                     return Err(ExitError::deadline(format!(
                         "{} consecutive IMU deadline misses (estimator.max_consecutive_misses = {})",
@@ -282,7 +319,7 @@ fn run_loop(
             if trouble {
                 flags |= health_flags::DEADLINE_TROUBLE;
             }
-            if report_health(&h, &est, &monitor, flags, now, &mut q) {
+            if report_health(h, &est, &monitor, flags, now, &mut q) {
                 trouble = false;
             }
             // Motion capture goes on while the IMU is silent: hold the newest frame, so a
@@ -309,7 +346,7 @@ fn run_loop(
                     _ => core::hint::spin_loop(),
                 },
             }
-            continue;
+            return Ok(());
         };
         let rx_ns = now;
         last_rx_ns = rx_ns;
@@ -333,19 +370,7 @@ fn run_loop(
         monitor.imu_received(rx_ns);
         // A test's stall of the cycle (off on the robot): inside the compute budget's span.
         stall.poll();
-        loop {
-            match legs_sub.receive() {
-                Ok(Some(l)) if l.header.stamp_ns > rx_ns + FUTURE_TOLERANCE_NS => {
-                    est.reject(RejectReason::StampInFuture)
-                }
-                Ok(Some(l)) => est.offer_legs(l),
-                Ok(None) => break,
-                Err(_) => {
-                    est.reject(RejectReason::Malformed);
-                    break;
-                }
-            }
-        }
+        drain(&legs_sub, rx_ns, &mut est, Estimator::offer_legs);
         if let Some(mut e) = est.predict_estimate(&s) {
             let done_ns = clock.now_ns();
             e.compute_ns = (done_ns - rx_ns).min(u64::from(u32::MAX)) as u32;
@@ -378,19 +403,7 @@ fn run_loop(
         // only the prediction. Motion capture, fused in the past, re-runs the cycles since the
         // frame's stamp (tens of µs). Both corrections reach the next cycle's estimate.
         est.correct();
-        loop {
-            match mocap_sub.receive() {
-                Ok(Some(m)) if m.header.stamp_ns > rx_ns + FUTURE_TOLERANCE_NS => {
-                    est.reject(RejectReason::StampInFuture)
-                }
-                Ok(Some(m)) => est.offer_mocap(m),
-                Ok(None) => break,
-                Err(_) => {
-                    est.reject(RejectReason::Malformed);
-                    break;
-                }
-            }
-        }
+        drain(&mocap_sub, rx_ns, &mut est, Estimator::offer_mocap);
         // The smoother's window to the helper when it is due, in a box from the free queue
         // (none free: the helper is behind, and the pass waits for one).
         if spare.is_none() {
@@ -406,22 +419,21 @@ fn run_loop(
                 }
             }
         }
-        h.cycles += 1;
         let flags = if trouble {
             health_flags::RUNNING | health_flags::DEADLINE_TROUBLE
         } else {
             health_flags::RUNNING
         };
-        if report_health(&h, &est, &monitor, flags, clock.now_ns(), &mut q) {
+        if report_health(h, &est, &monitor, flags, clock.now_ns(), &mut q) {
             trouble = false;
         }
-    }
-    link.stopping();
+        Ok(())
+    });
     if q.dropped > 0 {
         eprintln!(
             "quadstate-estimator: {} hand-offs to the helper thread dropped (its queues were full)",
             q.dropped
         );
     }
-    Ok(())
+    result
 }

@@ -15,6 +15,27 @@
 //!   hardware interface) it only holds the safe behaviour.
 //! - An estimate older than `gait.estimate_stale_ms`, flagged IMU-stale or not flagged valid
 //!   sends the controller to its safe behaviour, reported in `health/gait` (`SAFE_MODE`).
+//!
+//! # Example
+//!
+//! What the controller takes from an estimate:
+//!
+//! ```
+//! use quadstate_messages::StateEstimate;
+//! use quadstate_proc_gait::feedback_from;
+//!
+//! // Pitched by 0.1 rad about +y, at 0.4 m/s forward, 0.33 m high.
+//! let half = 0.05f64;
+//! let e = StateEstimate {
+//!     world_from_body: [half.cos(), 0.0, half.sin(), 0.0],
+//!     vel_world_mps: [0.4, 0.0, 0.0],
+//!     pos_world_m: [0.0, 0.0, 0.33],
+//!     ..Default::default()
+//! };
+//! let fb = feedback_from(&e);
+//! assert!((fb.pitch_rad - 0.1).abs() < 1e-12);
+//! assert_eq!((fb.vel_x_mps, fb.height_m), (0.4, 0.33));
+//! ```
 
 use nalgebra::UnitQuaternion;
 use quadstate_bus::{topics, Bus};
@@ -22,11 +43,13 @@ use quadstate_config::Config;
 use quadstate_config::GaitCycle;
 use quadstate_gait::{BodyFeedback, Controller, LegReading, Mode};
 use quadstate_messages::{
-    health_flags, Header, Health, LegCommand, LegState, Role, SimTruth, StateEstimate,
+    health_flags, GaitCounters, Header, LegCommand, LegState, Role, RoleCounters, SimTruth,
+    StateEstimate,
 };
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::phase::PhaseLock;
 use quadstate_rt::systemd::SystemdLink;
+use quadstate_rt::task::RoleLoop;
 use quadstate_rt::{sleep_until_ns, Clock, ExitError, MonotonicClock, Periodic, Shutdown};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -58,7 +81,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let truth_sub = bus.subscriber(topics::SIM_TRUTH).map_err(ExitError::bus)?;
     let mut cmd_pub = bus.publisher(topics::COMMAND).map_err(ExitError::bus)?;
     let mut legs_pub = bus.publisher(topics::LEGS).map_err(ExitError::bus)?;
-    let mut health = HealthReporter::new(&bus, Role::Gait, (1e9 / config.health.rate_hz) as u64)
+    let health = HealthReporter::new(&bus, Role::Gait, (1e9 / config.health.rate_hz) as u64)
         .map_err(ExitError::bus)?;
     let clock = MonotonicClock;
     let mut params = config.gait.controller;
@@ -85,14 +108,11 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let stale_ns = (config.gait.estimate_stale_ms * 1e6) as u64;
     let mut latest: Option<StateEstimate> = None;
     let mut truth: Option<SimTruth> = None;
-    let mut h = Health::default();
     let mut safe_entries = 0u64;
     let mut was_safe = false;
-    let mut stall = config.fault_injection.hook()?;
-    link.ready("gait: ports open, loop starting");
-    while !shutdown.requested() {
-        link.tick();
-        stall.poll();
+    let stall = config.fault_injection.hook()?;
+    let role_loop = RoleLoop::new(Role::Gait, shutdown, link, stall, health);
+    role_loop.run("gait: ports open, loop starting", |h| {
         let t_ns = match config.gait.cycle {
             GaitCycle::Timer => {
                 let t = periodic.wait(&clock);
@@ -155,14 +175,12 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                     ..Default::default()
                 };
                 let _ = cmd_pub.publish_now(cmd, || clock.now_ns());
-                h.cycles += 1;
                 h.flags = health_flags::RUNNING | health_flags::SAFE_MODE;
-                let now = clock.now_ns();
-                if health.due(now, h.flags) {
-                    let _ = health.publish(h, now);
-                }
+            } else {
+                // The leg encoders (the simulator's joints) not seen yet: nothing to drive.
+                h.flags = health_flags::RUNNING | health_flags::INPUT_STALE;
             }
-            continue;
+            return Ok(());
         };
         let legs = [0, 1].map(|i| LegReading {
             contact: t.contact[i] != 0,
@@ -215,15 +233,14 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         if legs_pub.publish_now(state, || clock.now_ns()).is_ok() {
             h.published += 1;
         }
-        h.cycles += 1;
         // Timer mode: late timer cycles; estimate mode: cycles the timer ran for lack of one.
         h.overruns = periodic.late_cycles() + timer_cycles;
         h.flags = health_flags::RUNNING | if safe { health_flags::SAFE_MODE } else { 0 };
-        h.counters = [controller.strides, safe_entries, controller.falls, 0];
-        if health.due(now, h.flags) {
-            let _ = health.publish(h, now);
-        }
-    }
-    link.stopping();
-    Ok(())
+        h.set_counters(RoleCounters::Gait(GaitCounters {
+            strides: controller.strides,
+            safe_entries,
+            falls: controller.falls,
+        }));
+        Ok(())
+    })
 }

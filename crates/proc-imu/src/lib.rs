@@ -3,6 +3,20 @@
 //! ADIS16354 model to each `sim/truth` sample (decimated to `imu.rate_hz`), publishes `imu`
 //! stamped at the sample's time of validity (truth time + sampling jitter) and notifies
 //! `imu/event` (the estimator's event mode). Reports `health/imu`.
+//!
+//! # Example
+//!
+//! A DIAG_STAT fault bit is a hardware fault in `health/imu`; a user alarm is not:
+//!
+//! ```
+//! use quadstate_adis16354::diag;
+//! use quadstate_messages::health_flags;
+//! use quadstate_proc_imu::health_flags_of_diag;
+//!
+//! assert_eq!(health_flags_of_diag(diag::SPI_FAIL), health_flags::HARDWARE_FAULT);
+//! assert_eq!(health_flags_of_diag(diag::ALARM1), 0);
+//! assert_eq!(health_flags_of_diag(0), 0);
+//! ```
 
 use core::time::Duration;
 
@@ -10,10 +24,12 @@ use nalgebra::{UnitQuaternion, Vector3};
 use quadstate_bus::{topics, Bus};
 use quadstate_config::{Config, ImuSource};
 use quadstate_messages::{
-    health_flags, imu_flags, Header, Health, ImuSample, Role, SimTruth, GRAVITY_MPS2,
+    health_flags, imu_flags, Header, ImuCounters, ImuSample, Role, RoleCounters, SimTruth,
+    GRAVITY_MPS2,
 };
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::systemd::SystemdLink;
+use quadstate_rt::task::RoleLoop;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Periodic, Shutdown};
 use quadstate_sim::imu_model::ImuModel;
 use quadstate_sim::rotation::from_wxyz;
@@ -70,7 +86,7 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
     let bus = Bus::for_role(&ns, Role::Imu).map_err(ExitError::bus)?;
     let mut imu_pub = bus.publisher(topics::IMU).map_err(ExitError::bus)?;
     let imu_event = bus.notifier(topics::IMU_EVENT).map_err(ExitError::bus)?;
-    let mut health = HealthReporter::new(&bus, Role::Imu, (1e9 / config.health.rate_hz) as u64)
+    let health = HealthReporter::new(&bus, Role::Imu, (1e9 / config.health.rate_hz) as u64)
         .map_err(ExitError::bus)?;
     let transport: Box<dyn SpiTransport> = if c.spi_device == "simulated" {
         Box::new(SimulatedAdis::with_clock(
@@ -97,71 +113,69 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
     let clock = MonotonicClock;
     let period_ns = (1e9 / c.rate_hz).round() as u64;
     let mut periodic = Periodic::new(clock.now_ns(), period_ns);
-    let mut h = Health::default();
     let (mut diag_word, mut stale_reads, mut alarms) = (0u64, 0u64, 0u64);
     // Samples the part produced that no read saw (it holds only the newest): from the gaps
     // between new-data reads. Reported as `overruns`, so every sample is published or counted.
     let (mut last_new_data_ns, mut lost) = (None::<u64>, 0u64);
-    let mut stall = config.fault_injection.hook()?;
-    link.ready("imu: ADIS16354 started, loop starting");
-    while !shutdown.requested() {
-        link.tick();
-        stall.poll();
-        let this_deadline_ns = periodic.wait(&clock);
-        let t = clock.now_ns();
-        let r = dev
-            .read()
-            .map_err(|e| ExitError::hardware(format!("ADIS16354 on {}: {e}", c.spi_device)))?;
-        h.cycles += 1;
-        h.flags = health_flags::RUNNING;
-        if r.alarm {
-            alarms += 1;
-            let word = dev
-                .diag_stat()
+    let stall = config.fault_injection.hook()?;
+    RoleLoop::new(Role::Imu, shutdown, link, stall, health).run(
+        "imu: ADIS16354 started, loop starting",
+        |h| {
+            let this_deadline_ns = periodic.wait(&clock);
+            let t = clock.now_ns();
+            let r = dev
+                .read()
                 .map_err(|e| ExitError::hardware(format!("ADIS16354 on {}: {e}", c.spi_device)))?;
-            diag_word = u64::from(word);
-        }
-        h.flags |= health_flags_of_diag(diag_word as u16);
-        if r.new_data {
-            if let Some(prev) = last_new_data_ns {
-                lost += ((t - prev + period_ns / 2) / period_ns).saturating_sub(1);
+            h.flags = health_flags::RUNNING;
+            if r.alarm {
+                alarms += 1;
+                let word = dev.diag_stat().map_err(|e| {
+                    ExitError::hardware(format!("ADIS16354 on {}: {e}", c.spi_device))
+                })?;
+                diag_word = u64::from(word);
             }
-            last_new_data_ns = Some(t);
-            let flags = sample_flags(&r);
-            let sample = ImuSample {
-                header: Header {
-                    stamp_ns: t,
-                    ..Default::default()
-                },
-                gyro_radps: r.gyro_radps,
-                accel_mps2: r.accel_mps2,
-                temperature_c: r.temperature_c,
-                flags,
-                _pad: 0,
-            };
-            if imu_pub.publish_now(sample, || clock.now_ns()).is_ok() {
-                h.published += 1;
+            h.flags |= health_flags_of_diag(diag_word as u16);
+            if r.new_data {
+                if let Some(prev) = last_new_data_ns {
+                    lost += ((t - prev + period_ns / 2) / period_ns).saturating_sub(1);
+                }
+                last_new_data_ns = Some(t);
+                let flags = sample_flags(&r);
+                let sample = ImuSample {
+                    header: Header {
+                        stamp_ns: t,
+                        ..Default::default()
+                    },
+                    gyro_radps: r.gyro_radps,
+                    accel_mps2: r.accel_mps2,
+                    temperature_c: r.temperature_c,
+                    flags,
+                    _pad: 0,
+                };
+                if imu_pub.publish_now(sample, || clock.now_ns()).is_ok() {
+                    h.published += 1;
+                }
+                imu_event.notify();
+                // Phase lock on the part's own sample clock (spidev has no data-ready line):
+                // creep earlier by 1/128 period per read until a read comes too early, so the reads
+                // sit just after the part's updates and a wake-up late by up to ~¾ of a period
+                // loses no sample (reading on an unlocked grid lost one at every jitter).
+                periodic.set_next_deadline_ns(periodic.next_deadline_ns() - period_ns / 128);
+            } else {
+                // Too early: the sample is not there yet; read again a quarter period later.
+                stale_reads += 1;
+                periodic.set_next_deadline_ns(this_deadline_ns + period_ns / 4);
             }
-            imu_event.notify();
-            // Phase lock on the part's own sample clock (spidev has no data-ready line):
-            // creep earlier by 1/128 period per read until a read comes too early, so the reads
-            // sit just after the part's updates and a wake-up late by up to ~¾ of a period
-            // loses no sample (reading on an unlocked grid lost one at every jitter).
-            periodic.set_next_deadline_ns(periodic.next_deadline_ns() - period_ns / 128);
-        } else {
-            // Too early: the sample is not there yet; read again a quarter period later.
-            stale_reads += 1;
-            periodic.set_next_deadline_ns(this_deadline_ns + period_ns / 4);
-        }
-        h.overruns = lost;
-        h.counters = [diag_word, dev.retried, stale_reads, alarms];
-        let now = clock.now_ns();
-        if health.due(now, h.flags) {
-            let _ = health.publish(h, now);
-        }
-    }
-    link.stopping();
-    Ok(())
+            h.overruns = lost;
+            h.set_counters(RoleCounters::Imu(ImuCounters {
+                diag_stat: diag_word,
+                retried_transfers: dev.retried,
+                stale_reads,
+                alarms,
+            }));
+            Ok(())
+        },
+    )
 }
 
 /// `health/imu` flags of a DIAG_STAT word: a fault bit (self-test, over range, SPI, supply)
@@ -219,47 +233,41 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let truth_wake = bus
         .listener(topics::SIM_TRUTH_EVENT)
         .map_err(ExitError::bus)?;
-    let mut health = HealthReporter::new(&bus, Role::Imu, (1e9 / config.health.rate_hz) as u64)
+    let health = HealthReporter::new(&bus, Role::Imu, (1e9 / config.health.rate_hz) as u64)
         .map_err(ExitError::bus)?;
     let clock = MonotonicClock;
     let mut model = ImuModel::new(config.sim.imu, config.scenario.seed);
     let decimation = (config.sim.rate_hz / config.imu.rate_hz).round().max(1.0) as u64;
-    let mut h = Health::default();
     let mut n_truth = 0u64;
     let mut last_truth_ns = clock.now_ns();
-    let mut stall = config.fault_injection.hook()?;
-    link.ready("imu: ports open, loop starting");
-    while !shutdown.requested() {
-        link.tick();
-        stall.poll();
-        truth_wake.wait(Duration::from_millis(5));
-        while let Ok(Some(t)) = truth_sub.receive() {
-            last_truth_ns = clock.now_ns();
-            n_truth += 1;
-            if n_truth % decimation != 0 {
-                continue;
+    let stall = config.fault_injection.hook()?;
+    RoleLoop::new(Role::Imu, shutdown, link, stall, health).run(
+        "imu: ports open, loop starting",
+        |h| {
+            truth_wake.wait(Duration::from_millis(5));
+            while let Ok(Some(t)) = truth_sub.receive() {
+                last_truth_ns = clock.now_ns();
+                n_truth += 1;
+                if n_truth % decimation != 0 {
+                    continue;
+                }
+                let sample = sample_from_truth(&mut model, &t, config.imu.rate_hz);
+                if imu_pub.publish_now(sample, || clock.now_ns()).is_ok() {
+                    h.published += 1;
+                }
+                imu_event.notify();
             }
-            let sample = sample_from_truth(&mut model, &t, config.imu.rate_hz);
-            if imu_pub.publish_now(sample, || clock.now_ns()).is_ok() {
-                h.published += 1;
+            let now = clock.now_ns();
+            h.flags = health_flags::RUNNING;
+            if now.saturating_sub(last_truth_ns) > 20_000_000 {
+                h.flags |= health_flags::INPUT_STALE;
+                h.dead_nodes_swept += bus.sweep_dead_nodes();
+                last_truth_ns = now;
+                h.deadline_misses += 1;
             }
-            imu_event.notify();
-        }
-        let now = clock.now_ns();
-        h.cycles += 1;
-        h.flags = health_flags::RUNNING;
-        if now.saturating_sub(last_truth_ns) > 20_000_000 {
-            h.flags |= health_flags::INPUT_STALE;
-            h.dead_nodes_swept += bus.sweep_dead_nodes();
-            last_truth_ns = now;
-            h.deadline_misses += 1;
-        }
-        if health.due(now, h.flags) {
-            let _ = health.publish(h, now);
-        }
-    }
-    link.stopping();
-    Ok(())
+            Ok(())
+        },
+    )
 }
 
 #[cfg(test)]

@@ -6,6 +6,34 @@
 //! at the capture time, with the fit's pose covariance (its marker geometry ×
 //! `mocap.marker_sigma_m`²). Fits with too few markers or a residual above
 //! `mocap.max_fit_rms_m` are rejected and counted in `health/mocap`.
+//!
+//! # Example
+//!
+//! The marker pipeline on one frame: the configured markers seen by the camera where the body
+//! is, fitted back to the body's pose.
+//!
+//! ```
+//! use nalgebra::Vector3;
+//! use quadstate_config::Config;
+//! use quadstate_sim::mocap_model::MarkerFrame;
+//! use quadstate_proc_mocap::{calibration, marker_model, solve_frame};
+//!
+//! let text = "[bus]\nnamespace = \"lab\"\n[estimator]\ncore = 0\n";
+//! let config = Config::parse(text, std::path::Path::new("lab.toml")).unwrap();
+//! let calib = calibration(&config);
+//! let model_body = marker_model(&config);
+//! // The body at (0.1, 0, 0.3), level: each marker at body position + marker offset, seen by
+//! // the camera.
+//! let body_world = Vector3::new(0.1, 0.0, 0.3);
+//! let frame = MarkerFrame {
+//!     markers_camera_m: model_body
+//!         .iter()
+//!         .map(|m| Some(calib.to_camera(&(body_world + m))))
+//!         .collect(),
+//! };
+//! let pose = solve_frame(&calib, &model_body, &frame, config.mocap.max_fit_rms_m).unwrap();
+//! assert!((pose.pos_m - body_world).norm() < 1e-9);
+//! ```
 
 use core::time::Duration;
 use std::collections::VecDeque;
@@ -15,11 +43,13 @@ use quadstate_bus::{topics, Bus};
 use quadstate_config::{Config, MocapSource};
 use quadstate_markers::{fit_rigid_body, CameraCalibration};
 use quadstate_messages::{
-    health_flags, mocap_flags, Header, Health, MocapSample, RejectReason, Rejections, Role,
+    health_flags, mocap_flags, Header, MocapCounters, MocapSample, RejectReason, Rejections, Role,
+    RoleCounters,
 };
 use quadstate_mocap_wire::{FrameTracker, FrameVerdict, Marker, Packet};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::systemd::SystemdLink;
+use quadstate_rt::task::RoleLoop;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Shutdown};
 use quadstate_sim::mocap_model::{MarkerFrame, MocapModel};
 use quadstate_sim::rotation::{from_wxyz, wxyz};
@@ -30,20 +60,29 @@ pub fn solve_frame(
     model_body: &[Vector3<f64>],
     frame: &MarkerFrame,
     max_rms_m: f64,
-) -> Result<quadstate_markers::Pose, String> {
+) -> Result<quadstate_markers::Pose, SolveError> {
     let world: Vec<Option<Vector3<f64>>> = frame
         .markers_camera_m
         .iter()
         .map(|m| m.map(|p| calibration.to_world(&p)))
         .collect();
-    let pose = fit_rigid_body(model_body, &world).map_err(|e| e.to_string())?;
+    let pose = fit_rigid_body(model_body, &world)?;
     if pose.rms_residual_m > max_rms_m {
-        return Err(format!(
-            "fit residual {:.4} m above the limit",
-            pose.rms_residual_m
-        ));
+        return Err(SolveError::Residual {
+            rms_m: pose.rms_residual_m,
+            limit_m: max_rms_m,
+        });
     }
     Ok(pose)
+}
+
+/// Why a frame gave no pose (counted as `bad_fit`).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SolveError {
+    #[error(transparent)]
+    Fit(#[from] quadstate_markers::FitError),
+    #[error("fit residual {rms_m:.4} m above the limit {limit_m:.4} m")]
+    Residual { rms_m: f64, limit_m: f64 },
 }
 
 /// The sample the receiver publishes for a solved frame.
@@ -119,7 +158,7 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Mocap).map_err(ExitError::bus)?;
     let mut mocap_pub = bus.publisher(topics::MOCAP).map_err(ExitError::bus)?;
-    let mut health = HealthReporter::new(&bus, Role::Mocap, (1e9 / config.health.rate_hz) as u64)
+    let health = HealthReporter::new(&bus, Role::Mocap, (1e9 / config.health.rate_hz) as u64)
         .map_err(ExitError::bus)?;
     let socket = std::net::UdpSocket::bind(&config.mocap.udp_bind)
         .map_err(|e| ExitError::config(format!("mocap.udp_bind {}: {e}", config.mocap.udp_bind)))?;
@@ -132,64 +171,64 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let latency_ns = (config.mocap.latency_s * 1e9) as u64;
     let mut tracker = FrameTracker::default();
     let mut rejections = Rejections::default();
-    let mut h = Health::default();
     let mut buf = [0u8; 2048];
-    let mut stall = config.fault_injection.hook()?;
-    link.ready("mocap: listening for the marker stream");
-    while !shutdown.requested() {
-        link.tick();
-        stall.poll();
-        let got = socket.recv(&mut buf);
-        let now = clock.now_ns();
-        h.cycles += 1;
-        h.flags = health_flags::RUNNING;
-        match got {
-            Ok(n) => match Packet::decode(&buf[..n], model_body.len()) {
-                Err(_) => rejections.count(RejectReason::Malformed),
-                Ok(p) => match tracker.accept(p.frame) {
-                    FrameVerdict::Late => rejections.count(RejectReason::StampNotIncreasing),
-                    FrameVerdict::Fresh { .. } | FrameVerdict::Restarted => {
-                        let frame = frame_from_packet(&p, model_body.len());
-                        match solve_frame(&calib, &model_body, &frame, config.mocap.max_fit_rms_m) {
-                            Ok(pose) => {
-                                let s = sample_from_pose(
-                                    &pose,
-                                    now.saturating_sub(latency_ns),
-                                    p.frame,
-                                    config.mocap.marker_sigma_m,
-                                );
-                                if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
-                                    h.published += 1;
+    let stall = config.fault_injection.hook()?;
+    RoleLoop::new(Role::Mocap, shutdown, link, stall, health).run(
+        "mocap: listening for the marker stream",
+        |h| {
+            let got = socket.recv(&mut buf);
+            let now = clock.now_ns();
+            h.flags = health_flags::RUNNING;
+            match got {
+                Ok(n) => match Packet::decode(&buf[..n], model_body.len()) {
+                    Err(_) => rejections.count(RejectReason::Malformed),
+                    Ok(p) => match tracker.accept(p.frame) {
+                        FrameVerdict::Late => rejections.count(RejectReason::StampNotIncreasing),
+                        FrameVerdict::Fresh { .. } | FrameVerdict::Restarted => {
+                            let frame = frame_from_packet(&p, model_body.len());
+                            match solve_frame(
+                                &calib,
+                                &model_body,
+                                &frame,
+                                config.mocap.max_fit_rms_m,
+                            ) {
+                                Ok(pose) => {
+                                    let s = sample_from_pose(
+                                        &pose,
+                                        now.saturating_sub(latency_ns),
+                                        p.frame,
+                                        config.mocap.marker_sigma_m,
+                                    );
+                                    if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
+                                        h.published += 1;
+                                    }
                                 }
+                                Err(_) => rejections.count(RejectReason::BadFit),
                             }
-                            Err(_) => rejections.count(RejectReason::BadFit),
                         }
-                    }
+                    },
                 },
-            },
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) =>
-            {
-                h.flags |= health_flags::INPUT_STALE;
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) =>
+                {
+                    h.flags |= health_flags::INPUT_STALE;
+                }
+                Err(_) => rejections.count(RejectReason::Malformed),
             }
-            Err(_) => rejections.count(RejectReason::Malformed),
-        }
-        rejections.fill(&mut h);
-        h.counters = [
-            tracker.accepted,
-            tracker.lost,
-            tracker.late,
-            tracker.restarts,
-        ];
-        if health.due(now, h.flags) {
-            let _ = health.publish(h, now);
-        }
-    }
-    link.stopping();
-    Ok(())
+            rejections.fill(h);
+            h.set_counters(RoleCounters::Mocap(MocapCounters {
+                accepted: tracker.accepted,
+                lost: tracker.lost,
+                late: tracker.late,
+                sender_restarts: tracker.restarts,
+                frames_in_file: 0,
+            }));
+            Ok(())
+        },
+    )
 }
 
 /// Source `replay`: the camera system's text export (`mocap.replay_file`, column map
@@ -205,64 +244,63 @@ fn run_replay(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Resul
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Mocap).map_err(ExitError::bus)?;
     let mut mocap_pub = bus.publisher(topics::MOCAP).map_err(ExitError::bus)?;
-    let mut health = HealthReporter::new(&bus, Role::Mocap, (1e9 / config.health.rate_hz) as u64)
+    let health = HealthReporter::new(&bus, Role::Mocap, (1e9 / config.health.rate_hz) as u64)
         .map_err(ExitError::bus)?;
     let clock = MonotonicClock;
     let calib = calibration(config);
     let model_body = marker_model(config);
     let latency_ns = (config.mocap.latency_s * 1e9) as u64;
     let mut rejections = Rejections::default();
-    let mut h = Health::default();
     let t0 = clock.now_ns();
     let first_s = frames.first().map_or(0.0, |f| f.time_s);
     let mut next = 0usize;
-    let mut stall = config.fault_injection.hook()?;
-    link.ready("mocap: replaying the text export");
-    while !shutdown.requested() {
-        link.tick();
-        stall.poll();
-        let now = clock.now_ns();
-        while let Some(f) = frames.get(next) {
-            let stamp = t0 + ((f.time_s - first_s).max(0.0) * 1e9) as u64;
-            if stamp + latency_ns > now {
-                break;
-            }
-            next += 1;
-            let frame = MarkerFrame {
-                markers_camera_m: (0..model_body.len())
-                    .map(|k| {
-                        f.markers_camera_m
-                            .get(k)
-                            .copied()
-                            .flatten()
-                            .map(Vector3::from)
-                    })
-                    .collect(),
-            };
-            match solve_frame(&calib, &model_body, &frame, config.mocap.max_fit_rms_m) {
-                Ok(pose) => {
-                    let s = sample_from_pose(&pose, stamp, f.frame, config.mocap.marker_sigma_m);
-                    if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
-                        h.published += 1;
-                    }
+    let stall = config.fault_injection.hook()?;
+    RoleLoop::new(Role::Mocap, shutdown, link, stall, health).run(
+        "mocap: replaying the text export",
+        |h| {
+            let now = clock.now_ns();
+            while let Some(f) = frames.get(next) {
+                let stamp = t0 + ((f.time_s - first_s).max(0.0) * 1e9) as u64;
+                if stamp + latency_ns > now {
+                    break;
                 }
-                Err(_) => rejections.count(RejectReason::BadFit),
+                next += 1;
+                let frame = MarkerFrame {
+                    markers_camera_m: (0..model_body.len())
+                        .map(|k| {
+                            f.markers_camera_m
+                                .get(k)
+                                .copied()
+                                .flatten()
+                                .map(Vector3::from)
+                        })
+                        .collect(),
+                };
+                match solve_frame(&calib, &model_body, &frame, config.mocap.max_fit_rms_m) {
+                    Ok(pose) => {
+                        let s =
+                            sample_from_pose(&pose, stamp, f.frame, config.mocap.marker_sigma_m);
+                        if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
+                            h.published += 1;
+                        }
+                    }
+                    Err(_) => rejections.count(RejectReason::BadFit),
+                }
             }
-        }
-        h.cycles += 1;
-        h.flags = health_flags::RUNNING;
-        if next >= frames.len() {
-            h.flags |= health_flags::INPUT_STALE;
-        }
-        rejections.fill(&mut h);
-        h.counters = [next as u64, frames.len() as u64, 0, 0];
-        if health.due(now, h.flags) {
-            let _ = health.publish(h, now);
-        }
-        std::thread::sleep(Duration::from_micros(500));
-    }
-    link.stopping();
-    Ok(())
+            h.flags = health_flags::RUNNING;
+            if next >= frames.len() {
+                h.flags |= health_flags::INPUT_STALE;
+            }
+            rejections.fill(h);
+            h.set_counters(RoleCounters::Mocap(MocapCounters {
+                accepted: next as u64,
+                frames_in_file: frames.len() as u64,
+                ..Default::default()
+            }));
+            std::thread::sleep(Duration::from_micros(500));
+            Ok(())
+        },
+    )
 }
 
 /// The test sender of the UDP stream: frames of a body standing at `pos_world_m` with a slow
@@ -319,7 +357,7 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let truth_wake = bus
         .listener(topics::SIM_TRUTH_EVENT)
         .map_err(ExitError::bus)?;
-    let mut health = HealthReporter::new(&bus, Role::Mocap, (1e9 / config.health.rate_hz) as u64)
+    let health = HealthReporter::new(&bus, Role::Mocap, (1e9 / config.health.rate_hz) as u64)
         .map_err(ExitError::bus)?;
     let clock = MonotonicClock;
     let calib = calibration(config);
@@ -335,64 +373,58 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let mut next_frame_ns = 0u64;
     let mut frame_no = 0u64;
     let mut in_flight: VecDeque<(u64, u64, MarkerFrame)> = VecDeque::with_capacity(64);
-    let mut h = Health::default();
     let mut rejections = Rejections::default();
-    let mut stall = config.fault_injection.hook()?;
-    link.ready("mocap: ports open, loop starting");
-    while !shutdown.requested() {
-        link.tick();
-        stall.poll();
-        truth_wake.wait(Duration::from_millis(5));
-        while let Ok(Some(t)) = truth_sub.receive() {
-            if next_frame_ns == 0 {
-                next_frame_ns = t.header.stamp_ns;
-            }
-            if t.header.stamp_ns < next_frame_ns {
-                continue;
-            }
-            next_frame_ns += frame_period_ns;
-            frame_no += 1;
-            let q = from_wxyz(t.world_from_body);
-            if let Some(frame) = camera.frame(
-                &q,
-                &Vector3::from(t.pos_world_m),
-                &model_body,
-                &calib.world_from_camera,
-                &calib.camera_origin_world_m,
-            ) {
-                if in_flight.len() < 64 {
-                    in_flight.push_back((t.header.stamp_ns, frame_no, frame));
+    let stall = config.fault_injection.hook()?;
+    RoleLoop::new(Role::Mocap, shutdown, link, stall, health).run(
+        "mocap: ports open, loop starting",
+        |h| {
+            truth_wake.wait(Duration::from_millis(5));
+            while let Ok(Some(t)) = truth_sub.receive() {
+                if next_frame_ns == 0 {
+                    next_frame_ns = t.header.stamp_ns;
                 }
-            }
-        }
-        let now = clock.now_ns();
-        while in_flight
-            .front()
-            .is_some_and(|(stamp, _, _)| stamp + latency_ns <= now)
-        {
-            let Some((stamp, frame, markers)) = in_flight.pop_front() else {
-                break;
-            };
-            match solve_frame(&calib, &model_body, &markers, config.mocap.max_fit_rms_m) {
-                Ok(pose) => {
-                    let s = sample_from_pose(&pose, stamp, frame, config.mocap.marker_sigma_m);
-                    if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
-                        h.published += 1;
+                if t.header.stamp_ns < next_frame_ns {
+                    continue;
+                }
+                next_frame_ns += frame_period_ns;
+                frame_no += 1;
+                let q = from_wxyz(t.world_from_body);
+                if let Some(frame) = camera.frame(
+                    &q,
+                    &Vector3::from(t.pos_world_m),
+                    &model_body,
+                    &calib.world_from_camera,
+                    &calib.camera_origin_world_m,
+                ) {
+                    if in_flight.len() < 64 {
+                        in_flight.push_back((t.header.stamp_ns, frame_no, frame));
                     }
                 }
-                // Too few markers seen, or a residual that betrays a swap or a reflection.
-                Err(_) => rejections.count(RejectReason::BadFit),
             }
-        }
-        h.cycles += 1;
-        h.flags = health_flags::RUNNING;
-        rejections.fill(&mut h);
-        if health.due(now, h.flags) {
-            let _ = health.publish(h, now);
-        }
-    }
-    link.stopping();
-    Ok(())
+            let now = clock.now_ns();
+            while in_flight
+                .front()
+                .is_some_and(|(stamp, _, _)| stamp + latency_ns <= now)
+            {
+                let Some((stamp, frame, markers)) = in_flight.pop_front() else {
+                    break;
+                };
+                match solve_frame(&calib, &model_body, &markers, config.mocap.max_fit_rms_m) {
+                    Ok(pose) => {
+                        let s = sample_from_pose(&pose, stamp, frame, config.mocap.marker_sigma_m);
+                        if mocap_pub.publish_now(s, || clock.now_ns()).is_ok() {
+                            h.published += 1;
+                        }
+                    }
+                    // Too few markers seen, or a residual that betrays a swap or a reflection.
+                    Err(_) => rejections.count(RejectReason::BadFit),
+                }
+            }
+            h.flags = health_flags::RUNNING;
+            rejections.fill(h);
+            Ok(())
+        },
+    )
 }
 
 #[cfg(test)]

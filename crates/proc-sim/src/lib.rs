@@ -2,14 +2,29 @@
 //! `sim.rate_hz` on absolute deadlines, publishes `sim/truth` stamped with the cycle's nominal
 //! time, notifies `sim/truth/event`, and reports `health/sim`. A non-finite command is
 //! rejected (counted; the previous command stays).
+//!
+//! # Example
+//!
+//! The truth sample of a standing plant:
+//!
+//! ```
+//! use quadstate_proc_sim::truth_sample;
+//! use quadstate_sim::{Plant, PlantParams};
+//!
+//! let mut plant = Plant::standing(PlantParams::default(), 1);
+//! plant.advance(0.5);
+//! let t = truth_sample(&plant, 42);
+//! assert_eq!(t.header.stamp_ns, 42);
+//! assert_eq!((t.contact, t.fallen), ([1, 1], 0));
+//! assert!(t.pos_world_m[2] > 0.2, "standing: {:?}", t.pos_world_m);
+//! ```
 
 use quadstate_bus::{topics, Bus};
 use quadstate_config::Config;
-use quadstate_messages::{
-    health_flags, Health, LegCommand, RejectReason, Rejections, Role, SimTruth,
-};
+use quadstate_messages::{health_flags, LegCommand, RejectReason, Rejections, Role, SimTruth};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::systemd::SystemdLink;
+use quadstate_rt::task::RoleLoop;
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Periodic, Shutdown};
 use quadstate_sim::rotation::wxyz;
 use quadstate_sim::{LegInput, Plant};
@@ -56,7 +71,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         .notifier(topics::SIM_TRUTH_EVENT)
         .map_err(ExitError::bus)?;
     let command_sub = bus.subscriber(topics::COMMAND).map_err(ExitError::bus)?;
-    let mut health = HealthReporter::new(&bus, Role::Sim, (1e9 / config.health.rate_hz) as u64)
+    let health = HealthReporter::new(&bus, Role::Sim, (1e9 / config.health.rate_hz) as u64)
         .map_err(ExitError::bus)?;
     let clock = MonotonicClock;
     let mut plant = Plant::standing(config.sim.plant, config.scenario.seed);
@@ -64,13 +79,10 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let start_ns = clock.now_ns();
     let mut periodic = Periodic::new(start_ns, period_ns);
     let mut last_ns = start_ns;
-    let mut h = Health::default();
     let mut rejections = Rejections::default();
-    let mut stall = config.fault_injection.hook()?;
-    link.ready("sim: ports open, loop starting");
-    while !shutdown.requested() {
-        link.tick();
-        stall.poll();
+    let stall = config.fault_injection.hook()?;
+    let role_loop = RoleLoop::new(Role::Sim, shutdown, link, stall, health);
+    role_loop.run("sim: ports open, loop starting", |h| {
         let t_ns = periodic.wait(&clock);
         // After a stall the plant catches up over the whole interval (capped), so the truth's
         // motion always matches its stamps; the sensors then see a gap, as they would.
@@ -97,15 +109,9 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             h.published += 1;
         }
         notify.notify();
-        h.cycles += 1;
         h.flags = health_flags::RUNNING;
         h.overruns = periodic.late_cycles();
-        rejections.fill(&mut h);
-        let now = clock.now_ns();
-        if health.due(now, h.flags) {
-            let _ = health.publish(h, now);
-        }
-    }
-    link.stopping();
-    Ok(())
+        rejections.fill(h);
+        Ok(())
+    })
 }

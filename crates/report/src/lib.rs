@@ -5,6 +5,38 @@
 //! axis) are dropped, never drawn. Text needs a TrueType font: [`ensure_font`] looks for one
 //! once per process (`QUADSTATE_FONT`, then the usual system paths) and every plot fails with
 //! [`PlotError::NoFont`], naming the places it looked, when there is none.
+//!
+//! # Example
+//!
+//! Plot two series into a PNG in a temporary directory (needs a TrueType font, see above):
+//!
+//! ```
+//! use quadstate_report::{line_plot, Plot, PlotError, Series};
+//!
+//! let dir = std::env::temp_dir().join(format!("quadstate-report-doc-{}", std::process::id()));
+//! std::fs::create_dir_all(&dir)?;
+//! let path = dir.join("pitch.png");
+//!
+//! let t: Vec<f64> = (0..200).map(|i| f64::from(i) * 0.01).collect();
+//! let truth = Series::new("truth", t.iter().map(|&t| (t, (3.0 * t).sin())).collect());
+//! // A NaN (a lost sample) is dropped, not drawn.
+//! let estimate = Series::new(
+//!     "estimate",
+//!     t.iter().map(|&t| (t, if t < 1.0 { 0.98 * (3.0 * t).sin() } else { f64::NAN })).collect(),
+//! );
+//! let mut plot = Plot::new("pitch", "t (s)", "pitch (rad)");
+//! plot.size_px = (640, 360);
+//! line_plot(&path, &plot, &[truth, estimate])?;
+//!
+//! let png = std::fs::read(&path)?;
+//! assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+//!
+//! // Nothing finite to draw is an error, not an empty picture.
+//! let empty = Series::new("lost", vec![(0.0, f64::NAN)]);
+//! assert!(matches!(line_plot(&path, &plot, &[empty]), Err(PlotError::Empty { .. })));
+//! std::fs::remove_dir_all(&dir)?;
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;

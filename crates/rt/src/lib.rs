@@ -14,6 +14,30 @@
 //!   real-time policy and core it inherited (systemd applies a unit's `CPUAffinity=` and
 //!   `CPUSchedulingPolicy=` to the whole process before exec), so a spinning SCHED_FIFO loop
 //!   can never starve it.
+//! - Every role's main loop is a [`task::RoleLoop`]: watchdog, stall hook, the role's cycle,
+//!   the cycle count and health, until shutdown or the cycle's error (its exit).
+//!
+//! # Example
+//!
+//! A loop on absolute deadlines, driven by a manual clock, and the staleness of an input:
+//!
+//! ```
+//! use quadstate_rt::task::InputWatch;
+//! use quadstate_rt::{ManualClock, Periodic};
+//!
+//! let clock = ManualClock::new(0);
+//! let mut periodic = Periodic::new(0, 1_000_000);
+//! assert_eq!(periodic.wait(&clock), 1_000_000); // the cycle's nominal time
+//! // Held off for 5 periods: the schedule moves on from now, the skipped cycles are counted.
+//! clock.set(6_500_000);
+//! let t = periodic.wait(&clock);
+//! assert_eq!((t, periodic.late_cycles()), (6_000_000, 4));
+//!
+//! let mut imu = InputWatch::new(3_000_000);
+//! assert!(imu.is_stale(0), "nothing came yet");
+//! imu.seen(6_000_000);
+//! assert!(!imu.is_stale(9_000_000) && imu.is_stale(9_000_001));
+//! ```
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -23,6 +47,7 @@ pub mod health;
 pub mod monitor;
 pub mod phase;
 pub mod systemd;
+pub mod task;
 
 pub use monitor::{DeadlineMonitor, Percentiles};
 

@@ -9,8 +9,9 @@
 //! inside that distribution's two-sided 95 % band on ≈95 % of the steps, and its mean over
 //! the steps (the ANEES) lies well inside the band.
 
-use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
+use nalgebra::{Matrix6, Vector3, Vector6};
 use quadstate_config::Config;
+use quadstate_ekf::idx;
 use quadstate_sim::rotation::from_wxyz;
 
 use crate::{run, Scenario};
@@ -69,9 +70,10 @@ pub fn measure(base: &Config, seeds: u64, seconds: f64, skip_s: f64) -> Consiste
                 let dtheta = (f.x.world_from_body.inverse() * q_true).scaled_axis();
                 let dp = Vector3::from(s.truth.pos_world_m) - f.x.pos_world_m;
                 let e = Vector6::new(dtheta.x, dtheta.y, dtheta.z, dp.x, dp.y, dp.z);
-                let p6: Matrix6<f64> = f.p.fixed_view::<6, 6>(0, 0).into_owned();
-                let pa: Matrix3<f64> = f.p.fixed_view::<3, 3>(0, 0).into_owned();
-                let pp: Matrix3<f64> = f.p.fixed_view::<3, 3>(3, 3).into_owned();
+                // Attitude then position: the error state's first six elements.
+                let p6: Matrix6<f64> = f.p.fixed_view::<6, 6>(idx::ATT, idx::ATT).into_owned();
+                let pa = f.cov_of(idx::ATT);
+                let pp = f.cov_of(idx::POS);
                 if let (Some(ia), Some(ip), Some(i6)) = (
                     pa.try_inverse(),
                     pp.try_inverse(),

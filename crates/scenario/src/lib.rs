@@ -6,6 +6,40 @@
 //! (truth, IMU, any delivered motion-capture sample, legs, the estimate); it allocates only
 //! for the motion-capture latency queue. The gait controller sees the estimate of the
 //! previous step (as the live controller reads the newest estimate on its own tick).
+//!
+//! # Example
+//!
+//! Four simulated seconds of the bounding scenario (the robot stands while the estimator
+//! aligns, then bounds), checking the estimate against the simulator's truth as it goes:
+//!
+//! ```
+//! use std::path::Path;
+//! use quadstate_config::Config;
+//! use quadstate_scenario::{run, Scenario};
+//!
+//! // Defaults for everything but the required keys.
+//! let text = "[bus]\nnamespace = \"doc\"\n[estimator]\ncore = 0\n";
+//! let base = Config::parse(text, Path::new("doc.toml"))?;
+//! let scenario = Scenario::from_name("bound-60s").ok_or("no such scenario")?;
+//! let config = scenario.configure(&base);
+//!
+//! let (mut valid, mut mocap, mut worst_m) = (0u32, 0u32, 0.0f64);
+//! let summary = run(scenario, &config, 4.0, |step| {
+//!     mocap += u32::from(step.mocap.is_some());
+//!     if let Some(e) = step.estimate.filter(|e| e.is_valid()) {
+//!         valid += 1;
+//!         let (p, truth) = (e.pos_world_m, step.truth.pos_world_m);
+//!         let err = (0..3).map(|i| (p[i] - truth[i]).powi(2)).sum::<f64>().sqrt();
+//!         worst_m = worst_m.max(err);
+//!     }
+//! });
+//! assert_eq!(summary.steps, 4000); // one call per simulated millisecond
+//! assert!(summary.strides > 0 && summary.falls == 0, "{summary:?}");
+//! assert!(mocap > 1000, "{mocap} motion-capture samples");
+//! assert!(valid > 3000, "{valid} valid estimates");
+//! assert!(worst_m < 0.01, "position off by {worst_m} m");
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
 
 pub mod consistency;
 pub mod log;

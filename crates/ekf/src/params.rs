@@ -1,0 +1,93 @@
+//! The filter's noise, range and gating parameters (config section `[estimator.filter]`).
+
+use crate::GRAVITY_MPS2;
+
+/// What one IMU sample is, which decides how the interval before it is integrated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ImuSampling {
+    /// The mean over the interval that ends at the sample (a sensor that averages or
+    /// integrates internally): the interval is integrated with the sample alone.
+    IntervalMean,
+    /// The value at the sample's instant: the interval is integrated with the mean of its
+    /// two ends (trapezoid). Integrated with the new sample alone it would lag by dt/2 —
+    /// in a bound's stance, with the pitch rate changing by rad/s within 0.1 s, mrad of
+    /// attitude.
+    Instantaneous,
+}
+
+/// Noise and gating parameters (config section `[estimator.filter]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FilterParams {
+    /// What an IMU sample is (config `imu_samples`).
+    pub imu_sampling: ImuSampling,
+    /// Gyro white noise, rad/s/√Hz.
+    pub gyro_noise_radps_rthz: f64,
+    /// Accelerometer white noise, m/s²/√Hz.
+    pub accel_noise_mps2_rthz: f64,
+    /// Gyro bias random walk, rad/s²/√Hz.
+    pub gyro_bias_walk_radps2_rthz: f64,
+    /// Accelerometer bias random walk, m/s³/√Hz.
+    pub accel_bias_walk_mps3_rthz: f64,
+    /// Motion-capture noise beyond the covariance each sample carries (1σ, added in
+    /// quadrature; alone for a sample without one): position m, orientation rad.
+    pub mocap_pos_extra_sigma_m: f64,
+    pub mocap_att_extra_sigma_rad: f64,
+    /// Stance-foot height and velocity noise (1σ), m and m/s.
+    pub leg_height_sigma_m: f64,
+    pub leg_vel_sigma_mps: f64,
+    /// Gravity update: base noise (1σ, m/s²) and growth per m/s² of |‖a‖ − g| and per rad/s
+    /// of body rate; above `gravity_max_dev_mps2` the update is skipped.
+    pub gravity_sigma_mps2: f64,
+    pub gravity_sigma_per_dev: f64,
+    pub gravity_sigma_per_rate: f64,
+    pub gravity_max_dev_mps2: f64,
+    /// Velocity uncertainty added per saturated accelerometer sample along each clipped
+    /// axis, m/s² (1σ): the true specific force is unknown beyond the range; an impact can
+    /// reach tens of g.
+    pub saturated_accel_sigma_mps2: f64,
+    /// The accelerometer's range, m/s²: a reading at its end is clipped.
+    pub accel_range_mps2: f64,
+    /// The gyro's range, rad/s: a reading at its end is clipped.
+    pub gyro_range_radps: f64,
+    /// Attitude-rate uncertainty added per sample with a clipped gyro axis, rad/s (1σ): the
+    /// true rate is unknown beyond the range (a fall can spin the body past it).
+    pub saturated_gyro_sigma_radps: f64,
+    /// Chi-square gate probability mass (0.999 → 99.9 %), used per measurement dimension.
+    pub gate_chi2_3: f64,
+    pub gate_chi2_6: f64,
+    pub gate_chi2_1: f64,
+    pub gate_chi2_2: f64,
+    /// Variance floor and ceiling applied to every diagonal element.
+    pub var_floor: f64,
+    pub var_ceiling: f64,
+}
+
+impl Default for FilterParams {
+    fn default() -> Self {
+        Self {
+            imu_sampling: ImuSampling::IntervalMean,
+            gyro_noise_radps_rthz: 0.0009,
+            accel_noise_mps2_rthz: 0.006,
+            gyro_bias_walk_radps2_rthz: 2e-5,
+            accel_bias_walk_mps3_rthz: 2e-4,
+            mocap_pos_extra_sigma_m: 0.00005,
+            mocap_att_extra_sigma_rad: 0.0002,
+            leg_height_sigma_m: 0.004,
+            leg_vel_sigma_mps: 0.05,
+            gravity_sigma_mps2: 0.3,
+            gravity_sigma_per_dev: 4.0,
+            gravity_sigma_per_rate: 2.0,
+            gravity_max_dev_mps2: 1.5,
+            saturated_accel_sigma_mps2: 500.0,
+            accel_range_mps2: 1.7 * GRAVITY_MPS2,
+            gyro_range_radps: 300.0 * core::f64::consts::PI / 180.0,
+            saturated_gyro_sigma_radps: 5.0,
+            gate_chi2_1: 10.83,
+            gate_chi2_2: 13.82,
+            gate_chi2_3: 16.27,
+            gate_chi2_6: 22.46,
+            var_floor: 1e-14,
+            var_ceiling: 1e4,
+        }
+    }
+}

@@ -1,0 +1,174 @@
+//! Prediction: one IMU sample propagates the nominal state and the covariance.
+//!
+//! Contract: the nominal state is integrated over the sample's interval (see
+//! [`ImuSampling`]); the covariance by Φ P Φᵀ + Q with Φ = I + F·dt (first order is ample at
+//! 1 kHz), exactly symmetric afterwards; a clipped gyro or accelerometer axis makes the
+//! state along it uncertain by the configured excess; a step outside (0, 1) s is ignored.
+
+use nalgebra::{UnitQuaternion, Vector3};
+
+use crate::kernels::{mirror_upper_block, propagate_covariance};
+use crate::state::idx::{ACCEL_BIAS, ATT, GYRO_BIAS, POS, VEL};
+use crate::{skew, Eskf, ImuSampling, GRAVITY_MPS2};
+
+impl Eskf {
+    /// Propagates by `dt_s` with one IMU sample (body-frame rate and specific force).
+    pub fn predict(&mut self, gyro_radps: &Vector3<f64>, accel_mps2: &Vector3<f64>, dt_s: f64) {
+        self.predict_with(gyro_radps, accel_mps2, dt_s, false);
+    }
+
+    /// As [`Eskf::predict`]; `accel_saturated` marks a sample the sensor flagged as clipped:
+    /// along each accelerometer axis at the end of its range (`accel_range_mps2`) the true
+    /// specific force is unknown, so the velocity uncertainty along that axis grows by
+    /// `saturated_accel_sigma_mps2` for that sample; the axes within range are still
+    /// measured. A flagged sample with no axis at either range (a range misconfigured) gets
+    /// it along all three.
+    pub fn predict_with(
+        &mut self,
+        gyro_radps: &Vector3<f64>,
+        accel_mps2: &Vector3<f64>,
+        dt_s: f64,
+        accel_saturated: bool,
+    ) {
+        if !(dt_s > 0.0 && dt_s < 1.0) {
+            return;
+        }
+        // The rate and specific force over the interval (see [`ImuSampling`]).
+        let (gyro_mean, accel_mean) = match (self.params.imu_sampling, self.last_input) {
+            (ImuSampling::Instantaneous, Some((g0, a0))) => {
+                ((g0 + gyro_radps) * 0.5, (a0 + accel_mps2) * 0.5)
+            }
+            _ => (*gyro_radps, *accel_mps2),
+        };
+        self.last_input = Some((*gyro_radps, *accel_mps2));
+        self.last_gyro_body_radps = gyro_radps - self.x.gyro_bias_radps;
+        let w = gyro_mean - self.x.gyro_bias_radps;
+        let a = accel_mean - self.x.accel_bias_mps2;
+        let r = self.x.world_from_body.to_rotation_matrix().into_inner();
+        let g = Vector3::new(0.0, 0.0, -GRAVITY_MPS2);
+        let acc_world = r * a + g;
+        self.x.pos_world_m += self.x.vel_world_mps * dt_s + acc_world * (0.5 * dt_s * dt_s);
+        self.x.vel_world_mps += acc_world * dt_s;
+        self.x.world_from_body = UnitQuaternion::new_normalize(
+            *(self.x.world_from_body * UnitQuaternion::from_scaled_axis(w * dt_s)).quaternion(),
+        );
+
+        // Φ = I + F·dt (first order is ample at 1 kHz); Φ P Φᵀ by blocks, F being sparse.
+        propagate_covariance(&mut self.p, &skew(&w), &(-r * skew(&a)), &(-r), dt_s);
+
+        let pr = &self.params;
+        let qg = pr.gyro_noise_radps_rthz * pr.gyro_noise_radps_rthz * dt_s;
+        let qa = pr.accel_noise_mps2_rthz * pr.accel_noise_mps2_rthz * dt_s;
+        let qbg = pr.gyro_bias_walk_radps2_rthz * pr.gyro_bias_walk_radps2_rthz * dt_s;
+        let qba = pr.accel_bias_walk_mps3_rthz * pr.accel_bias_walk_mps3_rthz * dt_s;
+        // A clipped gyro axis: the angle about it is uncertain by (unknown excess rate)·dt.
+        let clip = 0.999 * pr.gyro_range_radps;
+        let mut gyro_clipped = false;
+        for i in 0..3 {
+            if libm::fabs(gyro_radps[i]) >= clip {
+                let q = pr.saturated_gyro_sigma_radps * dt_s;
+                self.p[(ATT + i, ATT + i)] += q * q;
+                gyro_clipped = true;
+            }
+        }
+        // A clipped accelerometer axis: the velocity along it (world: R eᵢ) is uncertain by
+        // (unknown excess specific force)·dt.
+        if accel_saturated {
+            let clip = 0.999 * pr.accel_range_mps2;
+            let at_range = |i: usize| libm::fabs(accel_mps2[i]) >= clip;
+            let none_at_range = !(at_range(0) || at_range(1) || at_range(2));
+            let qs = pr.saturated_accel_sigma_mps2 * pr.saturated_accel_sigma_mps2 * dt_s * dt_s;
+            for i in 0..3 {
+                if at_range(i) || (none_at_range && !gyro_clipped) {
+                    let col = r.column(i);
+                    for a in 0..3 {
+                        for b in 0..3 {
+                            let v = qs * col[a] * col[b];
+                            self.p[(VEL + a, VEL + b)] += v;
+                            self.p[(POS + a, POS + b)] += v * dt_s * dt_s * 0.25;
+                        }
+                    }
+                }
+            }
+        }
+        for i in 0..3 {
+            self.p[(ATT + i, ATT + i)] += qg;
+            self.p[(VEL + i, VEL + i)] += qa;
+            self.p[(POS + i, POS + i)] += qa * dt_s * dt_s * 0.25;
+            self.p[(GYRO_BIAS + i, GYRO_BIAS + i)] += qbg;
+            self.p[(ACCEL_BIAS + i, ACCEL_BIAS + i)] += qba;
+        }
+        // The propagation leaves P exactly symmetric; of the noise terms only the clipped
+        // accelerometer's are off the diagonal (in the block (θ, p, v) × (θ, p, v)), and
+        // their two triangles may differ by rounding.
+        if accel_saturated {
+            mirror_upper_block::<9>(&mut self.p);
+        }
+        self.clamp_diagonal();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::*;
+
+    #[test]
+    fn a_clipped_gyro_axis_makes_the_angle_about_it_uncertain() {
+        let mut clipped = Eskf::new(FilterParams::default(), at_rest(), &sigma0());
+        let mut normal = clipped.clone();
+        let range = clipped.params.gyro_range_radps;
+        let accel = Vector3::new(0.0, 0.0, GRAVITY_MPS2);
+        for _ in 0..100 {
+            clipped.predict(&Vector3::new(0.0, range, 0.0), &accel, 0.001);
+            normal.predict(&Vector3::new(0.0, 0.9 * range, 0.0), &accel, 0.001);
+        }
+        // About y: 100 samples of 5 rad/s · 1 ms of unknown rate add (0.005 rad)² each.
+        let extra = clipped.p[(1, 1)] - normal.p[(1, 1)];
+        assert!(
+            (extra / (100.0 * 0.005f64.powi(2)) - 1.0).abs() < 0.2,
+            "{extra}"
+        );
+        // About x and z: nothing clipped, nothing added beyond the coupling of the motion.
+        assert!((clipped.p[(0, 0)] - normal.p[(0, 0)]).abs() < 0.1 * extra);
+        assert!((clipped.p[(2, 2)] - normal.p[(2, 2)]).abs() < 0.1 * extra);
+    }
+
+    #[test]
+    fn a_clipped_accelerometer_axis_makes_the_velocity_along_it_uncertain_and_no_other() {
+        // Pitched by 0.5 rad: the body z axis is not the world's, so the added velocity
+        // uncertainty must follow it.
+        let x = NominalState {
+            world_from_body: UnitQuaternion::from_euler_angles(0.0, 0.5, 0.0),
+            ..at_rest()
+        };
+        let base = Eskf::new(FilterParams::default(), x, &sigma0());
+        let range = base.params.accel_range_mps2;
+        let after = |az: f64, flagged: bool| {
+            let mut f = base.clone();
+            f.predict_with(
+                &Vector3::zeros(),
+                &Vector3::new(0.1, 0.0, az),
+                0.001,
+                flagged,
+            );
+            f.p.fixed_view::<3, 3>(6, 6).into_owned()
+        };
+        let per_axis = (500.0f64 * 0.001).powi(2);
+        // z at the end of its range, flagged: the velocity along the body z axis only.
+        let added = after(range, true) - after(range, false);
+        let body_z = x.world_from_body * Vector3::z();
+        let expected = body_z * body_z.transpose() * per_axis;
+        assert!(
+            (added - expected).abs().max() < 1e-12,
+            "{added}\nvs\n{expected}"
+        );
+        // Flagged with no axis at either range (a range misconfigured): all three axes.
+        let added = after(0.5 * range, true) - after(0.5 * range, false);
+        let expected = Matrix3::identity() * per_axis;
+        assert!(
+            (added - expected).abs().max() < 1e-12,
+            "{added}\nvs\n{expected}"
+        );
+    }
+}

@@ -1,0 +1,71 @@
+//! The state: the nominal state, the error state's layout by name, and typed views of it.
+//!
+//! Error state (15): attitude error in the body frame (`q_true = q ⊗ exp(δθ)`), δp, δv, δb_g,
+//! δb_a, each three elements from its [`idx`] constant. Nothing outside this module writes an
+//! index as a number.
+
+use nalgebra::{SMatrix, SVector, UnitQuaternion, Vector3};
+
+pub type Mat15 = SMatrix<f64, 15, 15>;
+pub type Vec15 = SVector<f64, 15>;
+/// A covariance of attitude error (body frame) then position: the layout of a pose
+/// measurement (see [`crate::Eskf::update_mocap_pose`]).
+pub type Mat6 = SMatrix<f64, 6, 6>;
+
+/// Where each block of the error state starts; each block is three elements.
+pub mod idx {
+    /// Attitude error, body frame, rad.
+    pub const ATT: usize = 0;
+    /// Position error, world frame, m.
+    pub const POS: usize = 3;
+    /// Velocity error, world frame, m/s.
+    pub const VEL: usize = 6;
+    /// Gyro bias error, body frame, rad/s.
+    pub const GYRO_BIAS: usize = 9;
+    /// Accelerometer bias error, body frame, m/s².
+    pub const ACCEL_BIAS: usize = 12;
+    /// The error state's dimension.
+    pub const DIM: usize = 15;
+}
+
+/// The nominal state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NominalState {
+    pub world_from_body: UnitQuaternion<f64>,
+    pub pos_world_m: Vector3<f64>,
+    pub vel_world_mps: Vector3<f64>,
+    pub gyro_bias_radps: Vector3<f64>,
+    pub accel_bias_mps2: Vector3<f64>,
+}
+
+/// One standard deviation per error-state block, the same on each of its three axes: the
+/// initial uncertainty a filter starts with ([`crate::Eskf::new`] takes it as a [`Vec15`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ErrorSigma {
+    pub att_rad: f64,
+    pub pos_m: f64,
+    pub vel_mps: f64,
+    pub gyro_bias_radps: f64,
+    pub accel_bias_mps2: f64,
+}
+
+impl From<ErrorSigma> for Vec15 {
+    fn from(s: ErrorSigma) -> Self {
+        let mut v = Vec15::zeros();
+        for (start, sigma) in [
+            (idx::ATT, s.att_rad),
+            (idx::POS, s.pos_m),
+            (idx::VEL, s.vel_mps),
+            (idx::GYRO_BIAS, s.gyro_bias_radps),
+            (idx::ACCEL_BIAS, s.accel_bias_mps2),
+        ] {
+            v.fixed_rows_mut::<3>(start).fill(sigma);
+        }
+        v
+    }
+}
+
+/// The three elements of `v` from block start `start` (an [`idx`] constant).
+pub fn block3(v: &Vec15, start: usize) -> Vector3<f64> {
+    v.fixed_rows::<3>(start).into_owned()
+}

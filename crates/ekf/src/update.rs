@@ -1,0 +1,249 @@
+//! The generic measurement update: gate, gain, Joseph-form covariance, injection.
+//!
+//! Contract: a residual that is not finite, or an innovation covariance that cannot be
+//! inverted, is [`UpdateError::Singular`] and changes nothing; one whose normalised squared
+//! size exceeds the gate is [`UpdateError::Gated`], changes nothing but `rejected`; an
+//! accepted one leaves P exactly symmetric with its diagonal in [floor, ceiling] and the
+//! quaternion unit. The aiding sources ([`crate::aiding`]) build their residual and
+//! Jacobian and come here.
+
+use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
+
+use crate::kernels::{joseph, mirror_upper};
+use crate::state::idx::{ACCEL_BIAS, ATT, GYRO_BIAS, POS, VEL};
+use crate::{Eskf, Vec15};
+
+/// Why an update was not applied.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum UpdateError {
+    /// The innovation failed the chi-square gate (its normalised squared size is given).
+    Gated { nis: f64 },
+    /// The innovation covariance could not be inverted, or an input was not finite.
+    Singular,
+    /// Not applicable now (e.g. the body is far from quasi-static for a gravity update).
+    NotApplicable,
+}
+
+impl Eskf {
+    /// Makes P exactly symmetric and clamps its diagonal into [floor, ceiling].
+    pub(crate) fn condition(&mut self) {
+        // The two triangles differ by rounding only.
+        mirror_upper(&mut self.p);
+        self.clamp_diagonal();
+    }
+
+    /// Clamps P's diagonal into [floor, ceiling].
+    pub(crate) fn clamp_diagonal(&mut self) {
+        for i in 0..15 {
+            let v = self.p[(i, i)];
+            if !(v >= self.params.var_floor) {
+                self.p[(i, i)] = self.params.var_floor;
+            } else if v > self.params.var_ceiling {
+                self.p[(i, i)] = self.params.var_ceiling;
+            }
+        }
+    }
+
+    /// Generic gated Joseph-form update: residual `r = z − h(x)`, Jacobian `h`, noise `rn`.
+    pub fn update<const M: usize>(
+        &mut self,
+        r: &SVector<f64, M>,
+        h: &SMatrix<f64, M, 15>,
+        rn: &SMatrix<f64, M, M>,
+        gate: f64,
+    ) -> Result<f64, UpdateError> {
+        if !r.iter().all(|v| v.is_finite()) {
+            return Err(UpdateError::Singular);
+        }
+        // G = P Hᵀ from H's non-zero entries (every model here has a sparse H; P symmetric, so
+        // column m of G is Σ_c H[m,c]·P[:,c]).
+        let mut g = SMatrix::<f64, 15, M>::zeros();
+        for m in 0..M {
+            for c in 0..15 {
+                let hv = h[(m, c)];
+                if hv != 0.0 {
+                    let mut col = g.column_mut(m);
+                    col.axpy(hv, &self.p.column(c), 1.0);
+                }
+            }
+        }
+        // S = H G + R, again from H's non-zero entries.
+        let mut s = *rn;
+        for m in 0..M {
+            for c in 0..15 {
+                let hv = h[(m, c)];
+                if hv != 0.0 {
+                    for m2 in 0..M {
+                        s[(m, m2)] += hv * g[(c, m2)];
+                    }
+                }
+            }
+        }
+        self.gated_update(r, &g, &s, gate)
+    }
+
+    /// The update for a measurement of three consecutive error-state elements from `start`
+    /// (H = [0 I 0]): G and S are slices of P, no product at all.
+    pub fn update_block3(
+        &mut self,
+        start: usize,
+        r: &Vector3<f64>,
+        rn: &Matrix3<f64>,
+        gate: f64,
+    ) -> Result<f64, UpdateError> {
+        if !r.iter().all(|v| v.is_finite()) {
+            return Err(UpdateError::Singular);
+        }
+        let g: SMatrix<f64, 15, 3> = self.p.fixed_columns::<3>(start).into_owned();
+        let s = g.fixed_rows::<3>(start).into_owned() + rn;
+        self.gated_update(r, &g, &s, gate)
+    }
+
+    /// Gate, gain, Joseph-form covariance and injection, from G = P Hᵀ and S = H P Hᵀ + R.
+    fn gated_update<const M: usize>(
+        &mut self,
+        r: &SVector<f64, M>,
+        g: &SMatrix<f64, 15, M>,
+        s: &SMatrix<f64, M, M>,
+        gate: f64,
+    ) -> Result<f64, UpdateError> {
+        match gate_nis(r, s, gate) {
+            Ok((nis, s_inv)) => {
+                self.apply_update(r, g, s, &s_inv);
+                Ok(nis)
+            }
+            Err(e) => {
+                if matches!(e, UpdateError::Gated { .. }) {
+                    self.rejected += 1;
+                }
+                Err(e)
+            }
+        }
+    }
+
+    /// Gain, Joseph-form covariance and injection of an accepted measurement.
+    pub(crate) fn apply_update<const M: usize>(
+        &mut self,
+        r: &SVector<f64, M>,
+        g: &SMatrix<f64, 15, M>,
+        s: &SMatrix<f64, M, M>,
+        s_inv: &SMatrix<f64, M, M>,
+    ) {
+        let k = g * s_inv;
+        let dx = k * r;
+        joseph(&mut self.p, &k, g, s);
+        self.inject(&dx);
+        self.clamp_diagonal();
+    }
+
+    /// Folds an error-state correction into the nominal state.
+    pub(crate) fn inject(&mut self, dx: &Vec15) {
+        let dth = Vector3::new(dx[ATT], dx[ATT + 1], dx[ATT + 2]);
+        self.x.world_from_body = UnitQuaternion::new_normalize(
+            *(self.x.world_from_body * UnitQuaternion::from_scaled_axis(dth)).quaternion(),
+        );
+        self.x.pos_world_m += dx.fixed_rows::<3>(POS);
+        self.x.vel_world_mps += dx.fixed_rows::<3>(VEL);
+        self.x.gyro_bias_radps += dx.fixed_rows::<3>(GYRO_BIAS);
+        self.x.accel_bias_mps2 += dx.fixed_rows::<3>(ACCEL_BIAS);
+        // The reset Jacobian of the attitude error is I − ½[δθ]×; at these step sizes the
+        // correction to P is below the floor, so it is left out.
+    }
+}
+
+/// The NIS of residual `r` with innovation covariance `s` and S⁻¹, or why it fails the gate.
+pub(crate) fn gate_nis<const M: usize>(
+    r: &SVector<f64, M>,
+    s: &SMatrix<f64, M, M>,
+    gate: f64,
+) -> Result<(f64, SMatrix<f64, M, M>), UpdateError> {
+    let s_inv = s.try_inverse().ok_or(UpdateError::Singular)?;
+    let nis = (r.transpose() * s_inv * r)[(0, 0)];
+    if !nis.is_finite() {
+        Err(UpdateError::Singular)
+    } else if nis > gate {
+        Err(UpdateError::Gated { nis })
+    } else {
+        Ok((nis, s_inv))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::*;
+
+    #[test]
+    fn a_zero_innovation_leaves_the_state_unchanged_and_shrinks_the_covariance() {
+        let mut f = Eskf::new(FilterParams::default(), at_rest(), &sigma0());
+        let before = f.x;
+        let trace = f.p.trace();
+        f.update_mocap(&before.pos_world_m, &before.world_from_body)
+            .unwrap();
+        assert!((f.x.pos_world_m - before.pos_world_m).norm() < 1e-15);
+        assert!(f.x.world_from_body.angle_to(&before.world_from_body) < 1e-12);
+        assert!(f.p.trace() < trace);
+    }
+
+    #[test]
+    fn the_covariance_stays_symmetric_positive_definite_and_the_quaternion_unit() {
+        let mut f = Eskf::new(FilterParams::default(), some_state(), &sigma0());
+        let mut rnd = uniform(12345);
+        for k in 0..5000 {
+            let g = Vector3::new(rnd(), rnd(), rnd()) * 3.0;
+            let a = Vector3::new(rnd() * 20.0, rnd() * 20.0, 9.8 + rnd() * 20.0);
+            f.predict(&g, &a, 0.001);
+            if k % 7 == 0 {
+                let q = UnitQuaternion::from_euler_angles(rnd(), rnd(), rnd());
+                let _ = f.update_mocap(&Vector3::new(rnd(), rnd(), rnd()), &q);
+            }
+            if k % 3 == 0 {
+                let _ = f.update_gravity(&a);
+            }
+            assert!((f.p - f.p.transpose()).abs().max() < 1e-12);
+            assert!((f.x.world_from_body.quaternion().norm() - 1.0).abs() < 1e-12);
+        }
+        assert!(f.p.cholesky().is_some(), "P lost positive definiteness");
+    }
+
+    #[test]
+    fn the_update_is_the_joseph_form() {
+        let mut f = Eskf::new(FilterParams::default(), some_state(), &sigma0());
+        let p0 = f.p;
+        let mut h = SMatrix::<f64, 3, 15>::zeros();
+        h.fixed_view_mut::<3, 3>(0, POS)
+            .copy_from(&Matrix3::identity());
+        h[(1, ATT)] = 0.3;
+        let rn = Matrix3::identity() * 1e-4;
+        let r = Vector3::new(0.001, -0.002, 0.0005);
+        f.update(&r, &h, &rn, f64::INFINITY).unwrap();
+        let s = h * p0 * h.transpose() + rn;
+        let k = p0 * h.transpose() * s.try_inverse().unwrap();
+        let ikh = Mat15::identity() - k * h;
+        let joseph = ikh * p0 * ikh.transpose() + k * rn * k.transpose();
+        let sym = (joseph + joseph.transpose()) * 0.5;
+        assert!((f.p - sym).abs().max() < 1e-12);
+    }
+
+    #[test]
+    fn the_block_update_equals_the_generic_update_with_a_selection_jacobian() {
+        let base = Eskf::new(FilterParams::default(), some_state(), &sigma0());
+        for start in [ATT, POS, VEL] {
+            let (mut a, mut b) = (base.clone(), base.clone());
+            let mut h = SMatrix::<f64, 3, 15>::zeros();
+            h.fixed_view_mut::<3, 3>(0, start)
+                .copy_from(&Matrix3::identity());
+            let rn = Matrix3::identity() * 2e-4;
+            let r = Vector3::new(0.004, -0.001, 0.002);
+            let na = a.update(&r, &h, &rn, f64::INFINITY).unwrap();
+            let nb = b.update_block3(start, &r, &rn, f64::INFINITY).unwrap();
+            assert!((na - nb).abs() < 1e-12);
+            assert!(
+                (a.p - b.p).abs().max() < 1e-15,
+                "{}",
+                (a.p - b.p).abs().max()
+            );
+            assert_eq!(a.x, b.x);
+        }
+    }
+}

@@ -1,0 +1,70 @@
+//! One filter cycle: the prediction with an IMU sample, then its updates (gravity
+//! direction, stance legs), and the corrections still pending from the last cycle.
+
+use super::*;
+
+/// The prediction of one IMU sample.
+pub(crate) fn predict(f: &mut Eskf, imu: &ImuSample, dt_s: f64) {
+    let gyro = Vector3::from(imu.gyro_radps);
+    let accel = Vector3::from(imu.accel_mps2);
+    let saturated = imu.flags & quadstate_messages::imu_flags::SATURATED != 0;
+    // The state's time from here on: the cycle's updates are stamped with it.
+    f.set_time_ns(imu.header.stamp_ns);
+    f.predict_with(&gyro, &accel, dt_s, saturated);
+}
+
+/// The per-cycle updates of one IMU sample: gravity direction, stance legs.
+pub(crate) fn correct(
+    f: &mut Eskf,
+    cfg: &quadstate_config::EstimatorSection,
+    imu: &ImuSample,
+    legs: Option<&LegState>,
+) {
+    let accel = Vector3::from(imu.accel_mps2);
+    let saturated = imu.flags & quadstate_messages::imu_flags::SATURATED != 0;
+    // Each update's outcome, fused or refused and why, is in the filter's record for its
+    // source (published on `estimator/aiding`); the cycle goes on either way.
+    if !saturated {
+        let _ = f.update_gravity(&accel);
+    }
+    if let Some(l) = legs {
+        let d = cfg.hip_separation_m / 2.0;
+        for i in 0..2 {
+            if l.contact[i] != 0 {
+                let leg = StanceLeg {
+                    hip_body_m: Vector3::new(if i == 0 { -d } else { d }, 0.0, 0.0),
+                    angle_body_rad: l.angle_body_rad[i],
+                    angle_rate_body_radps: l.angle_rate_body_radps[i],
+                    length_m: l.length_m[i],
+                    length_rate_mps: l.length_rate_mps[i],
+                };
+                let _ = f.update_stance_leg(&leg);
+            }
+        }
+    }
+}
+
+/// Prediction and the per-cycle updates of one IMU sample (the updates when `updates`).
+pub(crate) fn cycle(
+    f: &mut Eskf,
+    cfg: &quadstate_config::EstimatorSection,
+    imu: &ImuSample,
+    dt_s: f64,
+    legs: Option<&LegState>,
+    updates: bool,
+) {
+    predict(f, imu, dt_s);
+    if updates {
+        correct(f, cfg, imu, legs);
+    }
+}
+
+/// The corrections of the last predicted cycle, still to be applied.
+#[derive(Clone, Copy)]
+pub(crate) struct PendingCorrection {
+    pub(crate) stamp_ns: u64,
+    pub(crate) dt_s: f64,
+    pub(crate) imu: ImuSample,
+    pub(crate) legs: Option<LegState>,
+    pub(crate) updates: bool,
+}

@@ -1,0 +1,127 @@
+//! Motion capture: a frame is fused at its own stamp (the history from that cycle is
+//! re-run), its two halves gated apart; frames rejected in a row reset the state to it.
+
+use super::*;
+
+/// The covariance a motion-capture sample carries, as the filter takes it.
+pub fn mocap_covariance(m: &MocapSample) -> Mat6 {
+    Mat6::from_fn(|i, j| m.pose_covariance[i][j])
+}
+
+/// Consecutive gated motion-capture frames that trigger a position reset.
+pub(crate) const RESET_AFTER_REJECTIONS: u32 = 24;
+
+impl Estimator {
+    pub fn offer_mocap(&mut self, m: MocapSample) {
+        let finite = m
+            .pos_world_m
+            .iter()
+            .chain(&m.world_from_body)
+            .all(|v| v.is_finite());
+        let newer = self
+            .latest_mocap
+            .is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
+        if !finite {
+            self.rejections.count(RejectReason::NonFinite);
+            return;
+        }
+        if !newer {
+            self.rejections.count(RejectReason::StampNotIncreasing);
+            return;
+        }
+        self.latest_mocap = Some(m);
+        if let Some(p) = self.planar.as_mut() {
+            // The thesis's filter: the frame fused on arrival.
+            let q = from_wxyz(m.world_from_body);
+            let pitch = pitch_of(&q);
+            if p.update_pose(m.pos_world_m[0], m.pos_world_m[2], pitch)
+                .is_err()
+            {
+                self.rejections.count(RejectReason::Gated);
+            }
+        }
+        if self.filter.is_none() {
+            return;
+        }
+        // The current cycle belongs in the history before anything is fused in the past.
+        self.correct();
+        let (att, pos) = self.fuse_mocap(&m);
+        let gated = |r: &Result<f64, UpdateError>| matches!(r, Err(UpdateError::Gated { .. }));
+        if gated(&att) || gated(&pos) {
+            self.rejections.count(RejectReason::Gated);
+        }
+        self.mocap_att_rejections_in_row = if gated(&att) {
+            self.mocap_att_rejections_in_row + 1
+        } else {
+            0
+        };
+        self.mocap_rejections_in_row = if gated(&pos) {
+            self.mocap_rejections_in_row + 1
+        } else {
+            0
+        };
+        // Consistently rejected: the state, not the camera, is wrong (the thesis's reset, done
+        // properly). Re-initialise from motion capture with re-inflated covariance.
+        let reset_att = self.mocap_att_rejections_in_row >= RESET_AFTER_REJECTIONS;
+        let reset_pos = self.mocap_rejections_in_row >= RESET_AFTER_REJECTIONS;
+        if reset_att || reset_pos {
+            if let Some(f) = self.filter.as_mut() {
+                if reset_att {
+                    f.reset_attitude(&from_wxyz(m.world_from_body), 0.01);
+                }
+                if reset_pos {
+                    f.reset_position(&Vector3::from(m.pos_world_m), 0.002, 0.3);
+                }
+            }
+            self.history.clear();
+            self.mocap_rejections_in_row = 0;
+            self.mocap_att_rejections_in_row = 0;
+            self.resets += 1;
+            self.reset_pending = true;
+        }
+    }
+
+    /// Fuses a motion-capture sample at its own time: from the filter of the last cycle at or
+    /// before its stamp, update, then re-run the later cycles with their stored inputs.
+    pub(crate) fn fuse_mocap(
+        &mut self,
+        m: &MocapSample,
+    ) -> (Result<f64, UpdateError>, Result<f64, UpdateError>) {
+        let q_m = from_wxyz(m.world_from_body);
+        let p_m = Vector3::from(m.pos_world_m);
+        let cov = mocap_covariance(m);
+        let Some(idx) = self
+            .history
+            .iter()
+            .rposition(|c| c.stamp_ns <= m.header.stamp_ns)
+        else {
+            // Older than the history (or no history yet): fuse now.
+            let Some(f) = self.filter.as_mut() else {
+                return (
+                    Err(UpdateError::NotApplicable),
+                    Err(UpdateError::NotApplicable),
+                );
+            };
+            return f.update_mocap_pose(&p_m, &q_m, &cov);
+        };
+        let cfg = &self.cfg;
+        let mut iter = self.history.iter_mut().skip(idx);
+        let Some(first) = iter.next() else {
+            return (
+                Err(UpdateError::NotApplicable),
+                Err(UpdateError::NotApplicable),
+            );
+        };
+        // The frame falls between two cycles: moved back to this one's time.
+        let dt_s = m.header.stamp_ns.saturating_sub(first.stamp_ns) as f64 * 1e-9;
+        let (p_c, q_c) = first.after.pose_at_state_time(&p_m, &q_m, dt_s);
+        let (att, pos) = first.after.update_mocap_pose(&p_c, &q_c, &cov);
+        let mut f = first.after.clone();
+        for c in iter {
+            cycle(&mut f, cfg, &c.imu, c.dt_s, c.legs.as_ref(), c.updates);
+            c.after = f.clone();
+        }
+        self.filter = Some(f);
+        (att, pos)
+    }
+}
