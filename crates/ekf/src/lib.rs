@@ -25,22 +25,22 @@
 //!
 //! # Example
 //!
-//! A filter at rest, one second of a still IMU with gravity updates: the state stays level
-//! and every update is in the gravity source's record.
+//! A filter started 3° off level, one second of a still IMU with gravity updates: the
+//! accelerometer levels it, and every update is in the gravity source's record.
 //!
 //! ```
 //! use nalgebra::{UnitQuaternion, Vector3};
 //! use quadstate_ekf::{AidOutcome, AidSource, ErrorSigma, Eskf, FilterParams, NominalState};
 //!
 //! let x = NominalState {
-//!     world_from_body: UnitQuaternion::identity(),
+//!     world_from_body: UnitQuaternion::from_euler_angles(3f64.to_radians(), 0.0, 0.0),
 //!     pos_world_m: Vector3::new(0.0, 0.0, 0.3),
 //!     vel_world_mps: Vector3::zeros(),
 //!     gyro_bias_radps: Vector3::zeros(),
 //!     accel_bias_mps2: Vector3::zeros(),
 //! };
 //! let sigma = ErrorSigma {
-//!     att_rad: 0.01,
+//!     att_rad: 0.1,
 //!     pos_m: 0.01,
 //!     vel_mps: 0.01,
 //!     gyro_bias_radps: 0.001,
@@ -53,7 +53,8 @@
 //!     f.predict(&Vector3::zeros(), &still, 1e-3);
 //!     f.update_gravity(&still).expect("a still accelerometer is fused");
 //! }
-//! assert!(f.x.world_from_body.angle() < 1e-9);
+//! let tilt_deg = f.x.world_from_body.angle().to_degrees();
+//! assert!(tilt_deg < 0.3, "still {tilt_deg}° off level");
 //! let gravity = f.status.get(AidSource::Gravity);
 //! assert_eq!((gravity.fused, gravity.last_outcome), (1000, Some(AidOutcome::Fused)));
 //! assert_eq!(gravity.last_fused_ns, Some(1_000_000_000));
@@ -83,7 +84,7 @@ pub use aiding::legs::StanceLeg;
 pub use kernels::{joseph, propagate_covariance};
 pub use params::{FilterParams, ImuSampling};
 pub use reset::align_from_accel;
-pub use state::{idx, ErrorSigma, Mat15, Mat6, NominalState, Vec15};
+pub use state::{idx, Block, ErrorSigma, Mat15, Mat6, NominalState, Vec15};
 pub use status::{AidOutcome, AidSource, AidStatus, AidStatusSet};
 pub use update::UpdateError;
 
@@ -148,14 +149,15 @@ impl Eskf {
         Vec15::from_fn(|i, _| libm::sqrt(self.p[(i, i)]))
     }
 
-    /// 1σ of one error-state block (an [`idx`] constant), per axis.
-    pub fn sigma_of(&self, block: usize) -> Vector3<f64> {
+    /// 1σ of one error-state block, per axis.
+    pub fn sigma_of(&self, block: Block) -> Vector3<f64> {
         state::block3(&self.sigma(), block)
     }
 
-    /// The 3 × 3 covariance block of one error-state block (an [`idx`] constant).
-    pub fn cov_of(&self, block: usize) -> Matrix3<f64> {
-        self.p.fixed_view::<3, 3>(block, block).into_owned()
+    /// The 3 × 3 covariance of one error-state block.
+    pub fn cov_of(&self, block: Block) -> Matrix3<f64> {
+        let s = block.start();
+        self.p.fixed_view::<3, 3>(s, s).into_owned()
     }
 }
 

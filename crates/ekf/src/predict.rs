@@ -124,14 +124,14 @@ mod tests {
             normal.predict(&Vector3::new(0.0, 0.9 * range, 0.0), &accel, 0.001);
         }
         // About y: 100 samples of 5 rad/s · 1 ms of unknown rate add (0.005 rad)² each.
-        let extra = clipped.p[(1, 1)] - normal.p[(1, 1)];
+        let extra = clipped.p[(ATT + 1, ATT + 1)] - normal.p[(ATT + 1, ATT + 1)];
         assert!(
             (extra / (100.0 * 0.005f64.powi(2)) - 1.0).abs() < 0.2,
             "{extra}"
         );
         // About x and z: nothing clipped, nothing added beyond the coupling of the motion.
-        assert!((clipped.p[(0, 0)] - normal.p[(0, 0)]).abs() < 0.1 * extra);
-        assert!((clipped.p[(2, 2)] - normal.p[(2, 2)]).abs() < 0.1 * extra);
+        assert!((clipped.p[(ATT, ATT)] - normal.p[(ATT, ATT)]).abs() < 0.1 * extra);
+        assert!((clipped.p[(ATT + 2, ATT + 2)] - normal.p[(ATT + 2, ATT + 2)]).abs() < 0.1 * extra);
     }
 
     #[test]
@@ -152,7 +152,7 @@ mod tests {
                 0.001,
                 flagged,
             );
-            f.p.fixed_view::<3, 3>(6, 6).into_owned()
+            f.cov_of(Block::Vel)
         };
         let per_axis = (500.0f64 * 0.001).powi(2);
         // z at the end of its range, flagged: the velocity along the body z axis only.

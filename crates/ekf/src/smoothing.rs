@@ -6,8 +6,8 @@
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
-use crate::state::block3;
 use crate::state::idx::{ACCEL_BIAS, ATT, GYRO_BIAS, POS, VEL};
+use crate::state::{block3, Block};
 use crate::{skew, Mat15, NominalState, Vec15};
 
 /// Φ of one prediction: bias-corrected rate `w` and specific force `a` (body), the attitude
@@ -46,13 +46,13 @@ pub fn error_between(b: &NominalState, a: &NominalState) -> Vec15 {
 
 /// `x ⊞ d`.
 pub fn apply_error(x: &NominalState, d: &Vec15) -> NominalState {
-    let v = |start: usize| block3(d, start);
+    let v = |block: Block| block3(d, block);
     NominalState {
-        world_from_body: x.world_from_body * UnitQuaternion::from_scaled_axis(v(ATT)),
-        pos_world_m: x.pos_world_m + v(POS),
-        vel_world_mps: x.vel_world_mps + v(VEL),
-        gyro_bias_radps: x.gyro_bias_radps + v(GYRO_BIAS),
-        accel_bias_mps2: x.accel_bias_mps2 + v(ACCEL_BIAS),
+        world_from_body: x.world_from_body * UnitQuaternion::from_scaled_axis(v(Block::Att)),
+        pos_world_m: x.pos_world_m + v(Block::Pos),
+        vel_world_mps: x.vel_world_mps + v(Block::Vel),
+        gyro_bias_radps: x.gyro_bias_radps + v(Block::GyroBias),
+        accel_bias_mps2: x.accel_bias_mps2 + v(Block::AccelBias),
     }
 }
 

@@ -28,6 +28,34 @@ pub mod idx {
     pub const DIM: usize = 15;
 }
 
+/// The error state's blocks, for typed access to them ([`crate::Eskf::sigma_of`],
+/// [`crate::Eskf::cov_of`], [`block3`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Block {
+    Att,
+    Pos,
+    Vel,
+    GyroBias,
+    AccelBias,
+}
+
+impl Block {
+    /// Where the block starts in the error state (its [`idx`] constant).
+    pub const fn start(self) -> usize {
+        match self {
+            Self::Att => idx::ATT,
+            Self::Pos => idx::POS,
+            Self::Vel => idx::VEL,
+            Self::GyroBias => idx::GYRO_BIAS,
+            Self::AccelBias => idx::ACCEL_BIAS,
+        }
+    }
+}
+
+// A pose measurement (attitude then position, `Mat6`) is the error state's first six
+// elements: the motion-capture update and the consistency check rely on it.
+const _: () = assert!(idx::ATT == 0 && idx::POS == idx::ATT + 3);
+
 /// The nominal state.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NominalState {
@@ -65,7 +93,7 @@ impl From<ErrorSigma> for Vec15 {
     }
 }
 
-/// The three elements of `v` from block start `start` (an [`idx`] constant).
-pub fn block3(v: &Vec15, start: usize) -> Vector3<f64> {
-    v.fixed_rows::<3>(start).into_owned()
+/// The three elements of one block of an error-state vector.
+pub fn block3(v: &Vec15, block: Block) -> Vector3<f64> {
+    v.fixed_rows::<3>(block.start()).into_owned()
 }

@@ -7,7 +7,8 @@
 
 use crate::UpdateError;
 
-/// The filter's aiding sources, one record each.
+/// The filter's aiding sources, one record each (both stance legs share one: the record
+/// holds the last leg's measurement, the counts both legs').
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum AidSource {
@@ -82,7 +83,8 @@ pub struct AidStatus {
     /// The last measurement's outcome (`None`: no measurement yet).
     pub last_outcome: Option<AidOutcome>,
     /// The last measurement's innovation `z − h(x)`, its first `innovation_dim` elements (the
-    /// rest zero); not computed for a measurement that was not applicable.
+    /// rest zero); empty (`innovation_dim` 0) for a measurement that was not applicable or
+    /// not finite.
     pub innovation: [f64; 3],
     pub innovation_dim: u8,
     /// The last measurement's normalised innovation squared (NaN when it was not computed).
@@ -92,7 +94,8 @@ pub struct AidStatus {
     pub gated: u64,
     pub singular: u64,
     pub not_applicable: u64,
-    /// The filter's time of the last fused measurement, ns (`None`: none fused yet).
+    /// The filter's time ([`crate::Eskf::set_time_ns`]) when the last measurement was fused,
+    /// ns (`None`: none fused yet; 0 when the owner never set a time).
     pub last_fused_ns: Option<u64>,
 }
 
@@ -119,7 +122,11 @@ impl AidStatus {
         let outcome = AidOutcome::of(result);
         self.last_outcome = Some(outcome);
         self.innovation = [0.0; 3];
-        let n = innovation.len().min(3);
+        let n = if innovation.iter().all(|v| v.is_finite()) {
+            innovation.len().min(3)
+        } else {
+            0
+        };
         self.innovation[..n].copy_from_slice(&innovation[..n]);
         self.innovation_dim = n as u8;
         self.nis = match result {
@@ -161,5 +168,29 @@ impl AidStatusSet {
     /// Every record with its source, in index order.
     pub fn iter(&self) -> impl Iterator<Item = (AidSource, &AidStatus)> {
         AidSource::ALL.into_iter().zip(self.records.iter())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_record_keeps_the_last_outcome_counts_every_one_and_drops_a_non_finite_innovation() {
+        let mut s = AidStatus::default();
+        s.record(&[0.1, 0.2, 0.3], &Ok(1.5), 10);
+        s.record(&[9.0], &Err(UpdateError::Gated { nis: 81.0 }), 20);
+        assert_eq!((s.fused, s.gated, s.total()), (1, 1, 2));
+        assert_eq!(
+            (s.nis, s.innovation_dim, s.innovation),
+            (81.0, 1, [9.0, 0.0, 0.0])
+        );
+        assert_eq!(s.last_fused_ns, Some(10));
+        s.record(&[f64::NAN, 0.0, 0.0], &Err(UpdateError::Singular), 30);
+        assert_eq!(
+            (s.singular, s.innovation_dim, s.last_outcome),
+            (1, 0, Some(AidOutcome::Singular))
+        );
+        assert!(s.nis.is_nan());
     }
 }

@@ -340,7 +340,8 @@ pub struct ImuCounters {
 /// `health/mocap`'s own counters.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct MocapCounters {
-    /// Frames accepted and published.
+    /// Frames taken in, before the fit (source `udp`: with a fresh frame number; `replay`:
+    /// read from the file); a fit refused is counted in `rejected_by_reason` (`bad_fit`).
     pub accepted: u64,
     /// Frames lost (gaps in the sender's frame numbers).
     pub lost: u64,
@@ -533,9 +534,9 @@ pub mod aid_outcome {
     pub const NOT_APPLICABLE: u8 = 4;
 }
 
-/// One aiding source's status record.
+/// One aiding source's status record (the filter's `AidStatus` on the wire).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("quadstate.AidRecord.v1")]
 pub struct AidRecord {
     /// An [`aid_outcome`] value.
@@ -547,17 +548,37 @@ pub struct AidRecord {
     pub innovation: [f64; 3],
     /// Its normalised innovation squared (NaN when not computed).
     pub nis: f64,
-    /// Measurements by outcome since the filter started.
+    /// Measurements by outcome since the filter (re)started.
     pub fused: u64,
     pub gated: u64,
     pub singular: u64,
     pub not_applicable: u64,
-    /// Filter time of the last fused measurement, CLOCK_MONOTONIC ns (0: none yet).
+    /// The filter's state time when the last measurement was fused: the time of validity of
+    /// the IMU sample of that cycle (for motion capture, fused in the past, the cycle at the
+    /// frame's stamp), CLOCK_MONOTONIC ns; 0: none fused yet.
     pub last_fused_ns: u64,
 }
 
-/// The estimator's aiding status, one record per source (`estimator/aiding`, at the health
-/// rate).
+impl Default for AidRecord {
+    /// No measurement yet: outcome none, NIS not computed (NaN).
+    fn default() -> Self {
+        Self {
+            last_outcome: aid_outcome::NONE,
+            innovation_dim: 0,
+            _pad: [0; 6],
+            innovation: [0.0; 3],
+            nis: f64::NAN,
+            fused: 0,
+            gated: 0,
+            singular: 0,
+            not_applicable: 0,
+            last_fused_ns: 0,
+        }
+    }
+}
+
+/// The estimator's aiding status, one record per source (`estimator/aiding`, handed over
+/// with each health record; stamped when the loop hands it over).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("quadstate.AidingStatus.v1")]

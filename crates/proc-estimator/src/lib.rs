@@ -18,11 +18,16 @@
 //!   sequence numbers) are rejected and counted, never fused.
 //! - Steady state allocates nothing; no logging on the loop.
 //!
-//! Layout: this file is the filter's orchestration around the EKF ([`Estimator`]: checks,
-//! initialisation, delayed fusion, the history, the fixed-lag smoother's window and pass),
-//! clock-free and shared with the offline tools; `process` is the real-time loop; `helper`
-//! the thread that publishes health and the smoothed estimate, records the latency
-//! histograms and sweeps dead nodes.
+//! - With each health record it publishes the filter's aiding status (`estimator/aiding`: one
+//!   record per aiding source, from the filter's status records).
+//!
+//! Layout: the filter's orchestration around the EKF ([`Estimator`]), clock-free and shared
+//! with the offline tools — this file (the state, initialisation, the cycle's estimate, the
+//! aiding status), `inputs` (the checks of the IMU and leg samples), `mocap` (delayed fusion
+//! and the reset), `cycle` (prediction and the per-cycle updates), `planar` (the planar
+//! model), `smoother` (the history's window and the fixed-lag pass); `process` is the
+//! real-time loop; `helper` the thread that publishes health, the aiding status and the
+//! smoothed estimate, records the latency histograms and sweeps dead nodes.
 //!
 //! # Example
 //!
@@ -516,7 +521,11 @@ mod tests {
         assert!(every.history.iter().all(|c| c.updates));
         // Half the stance-leg height updates, each with its noise divided by √2: the same
         // information per second, so the height is as certain (and not the same run twice).
-        let var_z = |e: &Estimator| e.filter().map(|f| f.p[(5, 5)]).unwrap_or(0.0);
+        let var_z = |e: &Estimator| {
+            e.filter()
+                .map(|f| f.cov_of(quadstate_ekf::Block::Pos)[(2, 2)])
+                .unwrap_or(0.0)
+        };
         let (a, b) = (var_z(&every), var_z(&second));
         assert!(a > 0.0 && (b / a - 1.0).abs() < 0.05, "{b} vs {a}");
         assert!(a != b);

@@ -27,7 +27,7 @@ use quadstate_rt::health::HealthSchedule;
 use quadstate_rt::monitor::DeadlineLimits;
 use quadstate_rt::phase::PhaseLock;
 use quadstate_rt::systemd::SystemdLink;
-use quadstate_rt::task::{ReportsItself, RoleLoop};
+use quadstate_rt::task::{ReportsItself, RoleLoop, Turn};
 use quadstate_rt::{
     setup_realtime, sleep_until_ns, Clock, DeadlineMonitor, ExitError, MonotonicClock, RtRequest,
     Shutdown,
@@ -289,7 +289,7 @@ fn run_loop(
                     // a sample that came meanwhile ends the silence instead.
                     if let Ok(Some(s)) = imu_sub.receive() {
                         stashed = Some(s);
-                        return Ok(());
+                        return Ok(Turn::Idle);
                     }
                     return Err(ExitError::deadline(format!(
                         "{} consecutive IMU deadline misses (estimator.max_consecutive_misses = {})",
@@ -346,7 +346,7 @@ fn run_loop(
                     _ => core::hint::spin_loop(),
                 },
             }
-            return Ok(());
+            return Ok(Turn::Idle);
         };
         let rx_ns = now;
         last_rx_ns = rx_ns;
@@ -424,10 +424,14 @@ fn run_loop(
         } else {
             health_flags::RUNNING
         };
-        if report_health(h, &est, &monitor, flags, clock.now_ns(), &mut q) {
+        // This turn is a cycle, which the role loop counts when it returns: the record going
+        // out now counts it already.
+        let mut counted = *h;
+        counted.cycles += 1;
+        if report_health(&counted, &est, &monitor, flags, clock.now_ns(), &mut q) {
             trouble = false;
         }
-        Ok(())
+        Ok(Turn::Cycle)
     });
     if q.dropped > 0 {
         eprintln!(

@@ -49,7 +49,7 @@ use quadstate_messages::{
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::phase::PhaseLock;
 use quadstate_rt::systemd::SystemdLink;
-use quadstate_rt::task::RoleLoop;
+use quadstate_rt::task::{InputWatch, RoleLoop, Turn};
 use quadstate_rt::{sleep_until_ns, Clock, ExitError, MonotonicClock, Periodic, Shutdown};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -107,6 +107,8 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let mut timer_cycles = 0u64;
     let stale_ns = (config.gait.estimate_stale_ms * 1e6) as u64;
     let mut latest: Option<StateEstimate> = None;
+    // The latest estimate's age, by its stamp (its time of validity).
+    let mut estimate_age = InputWatch::new(stale_ns);
     let mut truth: Option<SimTruth> = None;
     let mut safe_entries = 0u64;
     let mut was_safe = false;
@@ -118,6 +120,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                 let t = periodic.wait(&clock);
                 if let Ok((Some(e), _)) = est_sub.latest() {
                     latest = Some(e);
+                    estimate_age.seen(e.header.stamp_ns);
                 }
                 t
             }
@@ -138,6 +141,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                     if let Ok((Some(e), _)) = est_sub.latest() {
                         lock.sample(e.header.sent_ns);
                         latest = Some(e);
+                        estimate_age.seen(e.header.stamp_ns);
                         fed = true;
                         break clock.now_ns();
                     }
@@ -176,11 +180,11 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                 };
                 let _ = cmd_pub.publish_now(cmd, || clock.now_ns());
                 h.flags = health_flags::RUNNING | health_flags::SAFE_MODE;
-            } else {
-                // The leg encoders (the simulator's joints) not seen yet: nothing to drive.
-                h.flags = health_flags::RUNNING | health_flags::INPUT_STALE;
+                return Ok(Turn::Cycle);
             }
-            return Ok(());
+            // The leg encoders (the simulator's joints) not seen yet: nothing to drive.
+            h.flags = health_flags::RUNNING | health_flags::INPUT_STALE;
+            return Ok(Turn::Idle);
         };
         let legs = [0, 1].map(|i| LegReading {
             contact: t.contact[i] != 0,
@@ -192,10 +196,9 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         let now = clock.now_ns();
         // An estimate the estimator flags IMU-stale is a frozen state, not a measurement:
         // the controller goes safe as soon as it sees one, as it does on an old or invalid one.
+        let fresh = !estimate_age.is_stale(now);
         let usable = latest.filter(|e| {
-            e.is_valid()
-                && e.flags & quadstate_messages::estimate_flags::IMU_STALE == 0
-                && now.saturating_sub(e.header.stamp_ns) <= stale_ns
+            fresh && e.is_valid() && e.flags & quadstate_messages::estimate_flags::IMU_STALE == 0
         });
         let fb = usable.as_ref().map(feedback_from);
         let t_s = (t_ns - start_ns) as f64 * 1e-9;
@@ -241,6 +244,6 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             safe_entries,
             falls: controller.falls,
         }));
-        Ok(())
+        Ok(Turn::Cycle)
     })
 }

@@ -29,7 +29,7 @@ use quadstate_messages::{
 };
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::systemd::SystemdLink;
-use quadstate_rt::task::RoleLoop;
+use quadstate_rt::task::{InputWatch, RoleLoop, Turn};
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Periodic, Shutdown};
 use quadstate_sim::imu_model::ImuModel;
 use quadstate_sim::rotation::from_wxyz;
@@ -173,7 +173,7 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
                 stale_reads,
                 alarms,
             }));
-            Ok(())
+            Ok(Turn::Cycle)
         },
     )
 }
@@ -239,14 +239,16 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let mut model = ImuModel::new(config.sim.imu, config.scenario.seed);
     let decimation = (config.sim.rate_hz / config.imu.rate_hz).round().max(1.0) as u64;
     let mut n_truth = 0u64;
-    let mut last_truth_ns = clock.now_ns();
+    // The simulator's truth (20 ms of silence: its node may be dead, sweep).
+    let mut truth_watch = InputWatch::new(20_000_000);
+    truth_watch.seen(clock.now_ns());
     let stall = config.fault_injection.hook()?;
     RoleLoop::new(Role::Imu, shutdown, link, stall, health).run(
         "imu: ports open, loop starting",
         |h| {
             truth_wake.wait(Duration::from_millis(5));
             while let Ok(Some(t)) = truth_sub.receive() {
-                last_truth_ns = clock.now_ns();
+                truth_watch.seen(clock.now_ns());
                 n_truth += 1;
                 if n_truth % decimation != 0 {
                     continue;
@@ -259,13 +261,13 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             }
             let now = clock.now_ns();
             h.flags = health_flags::RUNNING;
-            if now.saturating_sub(last_truth_ns) > 20_000_000 {
+            if truth_watch.is_stale(now) {
                 h.flags |= health_flags::INPUT_STALE;
                 h.dead_nodes_swept += bus.sweep_dead_nodes();
-                last_truth_ns = now;
+                truth_watch.seen(now);
                 h.deadline_misses += 1;
             }
-            Ok(())
+            Ok(Turn::Cycle)
         },
     )
 }

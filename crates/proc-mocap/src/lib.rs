@@ -49,7 +49,7 @@ use quadstate_messages::{
 use quadstate_mocap_wire::{FrameTracker, FrameVerdict, Marker, Packet};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::systemd::SystemdLink;
-use quadstate_rt::task::RoleLoop;
+use quadstate_rt::task::{RoleLoop, Turn};
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Shutdown};
 use quadstate_sim::mocap_model::{MarkerFrame, MocapModel};
 use quadstate_sim::rotation::{from_wxyz, wxyz};
@@ -226,7 +226,7 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                 sender_restarts: tracker.restarts,
                 frames_in_file: 0,
             }));
-            Ok(())
+            Ok(Turn::Cycle)
         },
     )
 }
@@ -298,7 +298,7 @@ fn run_replay(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Resul
                 ..Default::default()
             }));
             std::thread::sleep(Duration::from_micros(500));
-            Ok(())
+            Ok(Turn::Cycle)
         },
     )
 }
@@ -422,7 +422,7 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             }
             h.flags = health_flags::RUNNING;
             rejections.fill(h);
-            Ok(())
+            Ok(Turn::Cycle)
         },
     )
 }

@@ -24,7 +24,7 @@ use quadstate_config::Config;
 use quadstate_messages::{health_flags, LegCommand, RejectReason, Rejections, Role, SimTruth};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::systemd::SystemdLink;
-use quadstate_rt::task::RoleLoop;
+use quadstate_rt::task::{RoleLoop, Turn};
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Periodic, Shutdown};
 use quadstate_sim::rotation::wxyz;
 use quadstate_sim::{LegInput, Plant};
@@ -112,6 +112,6 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         h.flags = health_flags::RUNNING;
         h.overruns = periodic.late_cycles();
         rejections.fill(h);
-        Ok(())
+        Ok(Turn::Cycle)
     })
 }

@@ -28,7 +28,9 @@
 //! let clock = ManualClock::new(0);
 //! let mut periodic = Periodic::new(0, 1_000_000);
 //! assert_eq!(periodic.wait(&clock), 1_000_000); // the cycle's nominal time
-//! // Held off for 5 periods: the schedule moves on from now, the skipped cycles are counted.
+//! // (The sleeps are real `clock_nanosleep`s to these instants of CLOCK_MONOTONIC, long past.)
+//! // Held off until 6.5 ms, past the deadlines of 2, 3, 4 and 5 ms: the schedule moves on
+//! // from now, the four skipped cycles are counted.
 //! clock.set(6_500_000);
 //! let t = periodic.wait(&clock);
 //! assert_eq!((t, periodic.late_cycles()), (6_000_000, 4));
@@ -428,7 +430,9 @@ pub fn setup_realtime(req: &RtRequest) -> RtReport {
     } else {
         Ok(false)
     };
-    prefault_stack(256 * 1024);
+    // The estimator keeps its 64-cycle history (≈190 KB) and copies a smoothing window on
+    // its loop's stack: every page of that is touched before the loop starts.
+    prefault_stack(1024 * 1024);
     let pinned = match req.core {
         None => Ok(None),
         // The machine's cores, not the inherited affinity: a process started from a launcher

@@ -1,7 +1,8 @@
 //! The process loop as a shape: every role's main loop is the same turn — feed the
 //! watchdog, take a configured stall, run the role's cycle (it waits for its own tick, takes
-//! its inputs, writes its outputs and fills its part of the health record), count the
-//! cycle, report health when due — until shutdown is asked for or a cycle fails.
+//! its inputs, writes its outputs and fills its part of the health record), count it if it
+//! was a cycle ([`Turn::Cycle`]) and not a wait ([`Turn::Idle`]), report health when due —
+//! until shutdown is asked for or a cycle fails.
 //!
 //! Contract:
 //! - [`RoleLoop::run`] says READY to systemd once, before the first turn, and STOPPING
@@ -9,12 +10,14 @@
 //!   of every turn, so a loop that stops turning stops feeding it.
 //! - A cycle's error ends the loop and is the process's exit ([`ExitError`]); nothing else
 //!   does but shutdown.
-//! - The health record is the role's: the loop fills only `cycles` and the stamp; it is
-//!   published through the role's [`HealthSink`] when the record is due (every report
-//!   period and on every change of flags). A sink that fails is not the loop's business:
-//!   health is best effort, the role's outputs are not.
-//! - [`InputWatch`] is the staleness rule every role uses for an input: stale when nothing
-//!   came for longer than its limit (or nothing came yet).
+//! - The health record is the role's: the loop fills only `cycles` (turns that were
+//!   cycles); it is published through the role's [`HealthSink`] when the record is due
+//!   (every report period and on every change of flags). A sink that fails is not the loop's
+//!   business: health is best effort, the role's outputs are not.
+//! - Any error path still says STOPPING before the process exits.
+//! - [`InputWatch`] is the staleness rule for an input that is not stamped by its own
+//!   sender's clock (the gait's estimate, the simulated IMU's truth): stale when nothing came
+//!   for longer than its limit (or nothing came yet).
 
 use quadstate_messages::{Health, Role};
 
@@ -44,6 +47,15 @@ impl HealthSink for ReportsItself {
     fn offer(&mut self, _health: Health, _now_ns: u64) -> bool {
         false
     }
+}
+
+/// What one turn of a role's loop was.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Turn {
+    /// A cycle of the role (counted in `Health::cycles`).
+    Cycle,
+    /// A wait for input that did not come (not counted).
+    Idle,
 }
 
 /// One role's main loop.
@@ -77,7 +89,7 @@ impl<'a, S: HealthSink> RoleLoop<'a, S> {
     pub fn run(
         mut self,
         ready: &str,
-        mut cycle: impl FnMut(&mut Health) -> Result<(), ExitError>,
+        mut cycle: impl FnMut(&mut Health) -> Result<Turn, ExitError>,
     ) -> Result<(), ExitError> {
         let clock = MonotonicClock;
         self.link.ready(ready);
@@ -87,10 +99,11 @@ impl<'a, S: HealthSink> RoleLoop<'a, S> {
             }
             self.link.tick();
             self.stall.poll();
-            if let Err(e) = cycle(&mut self.health) {
-                break Err(e);
+            match cycle(&mut self.health) {
+                Ok(Turn::Cycle) => self.health.cycles += 1,
+                Ok(Turn::Idle) => {}
+                Err(e) => break Err(e),
             }
-            self.health.cycles += 1;
             self.sink.offer(self.health, clock.now_ns());
         };
         self.link.stopping();
@@ -170,13 +183,14 @@ mod tests {
                 if turns == 3 {
                     shutdown.request();
                 }
-                Ok(())
+                // The second turn waited: not a cycle.
+                Ok(if turns == 2 { Turn::Idle } else { Turn::Cycle })
             },
         );
         assert!(r.is_ok());
         assert_eq!(turns, 3);
         let cycles: std::vec::Vec<_> = rec.0.iter().map(|h| (h.cycles, h.published)).collect();
-        assert_eq!(cycles, [(1, 1), (2, 2), (3, 3)]);
+        assert_eq!(cycles, [(1, 1), (1, 2), (2, 3)]);
         assert!(rec.0.iter().all(|h| h.role == Role::Gait as u8));
 
         let shutdown = Shutdown::manual();

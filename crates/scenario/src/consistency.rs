@@ -11,7 +11,7 @@
 
 use nalgebra::{Matrix6, Vector3, Vector6};
 use quadstate_config::Config;
-use quadstate_ekf::idx;
+use quadstate_ekf::{idx, Block};
 use quadstate_sim::rotation::from_wxyz;
 
 use crate::{run, Scenario};
@@ -72,8 +72,8 @@ pub fn measure(base: &Config, seeds: u64, seconds: f64, skip_s: f64) -> Consiste
                 let e = Vector6::new(dtheta.x, dtheta.y, dtheta.z, dp.x, dp.y, dp.z);
                 // Attitude then position: the error state's first six elements.
                 let p6: Matrix6<f64> = f.p.fixed_view::<6, 6>(idx::ATT, idx::ATT).into_owned();
-                let pa = f.cov_of(idx::ATT);
-                let pp = f.cov_of(idx::POS);
+                let pa = f.cov_of(Block::Att);
+                let pp = f.cov_of(Block::Pos);
                 if let (Some(ia), Some(ip), Some(i6)) = (
                     pa.try_inverse(),
                     pp.try_inverse(),

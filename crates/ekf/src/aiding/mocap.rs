@@ -232,12 +232,13 @@ mod tests {
 
         let mut generic = base.clone();
         let mut h = SMatrix::<f64, 6, 15>::zeros();
-        h.fixed_view_mut::<6, 6>(0, 0).copy_from(&Mat6::identity());
+        h.fixed_view_mut::<6, 6>(0, ATT)
+            .copy_from(&Mat6::identity());
         let mut rn = cov;
         let pr = FilterParams::default();
         for i in 0..3 {
             rn[(i, i)] += pr.mocap_att_extra_sigma_rad.powi(2);
-            rn[(3 + i, 3 + i)] += pr.mocap_pos_extra_sigma_m.powi(2);
+            rn[(POS + i, POS + i)] += pr.mocap_pos_extra_sigma_m.powi(2);
         }
         let r = SVector::<f64, 6>::new(dth.x, dth.y, dth.z, dp.x, dp.y, dp.z);
         generic.update(&r, &h, &rn, f64::INFINITY).unwrap();
