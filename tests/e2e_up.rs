@@ -93,8 +93,9 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
     assert!(status.success(), "quadstate up exited with {status}");
 
     // The aiding status comes with each health record (10 Hz): motion capture, legs and
-    // gravity fused, each record's last fuse within the last health period of its stamp,
-    // its counts only growing.
+    // gravity fused, their counts only growing; motion capture (480 Hz) fused within the
+    // last health period of the record's stamp, the stance legs and gravity (which a bound's
+    // flight and impacts leave out) within a second, two and a half strides.
     assert!(
         aiding.len() >= 40,
         "only {} aiding records in 5 s",
@@ -106,8 +107,13 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
         match *name {
             "mocap_attitude" | "mocap_position" | "stance_leg" | "gravity" => {
                 assert!(r.fused > 1000, "{name}: {r:?}");
+                let within_ns = if name.starts_with("mocap") {
+                    100_000_000
+                } else {
+                    1_000_000_000
+                };
                 assert!(
-                    last.header.stamp_ns - r.last_fused_ns < 100_000_000,
+                    last.header.stamp_ns - r.last_fused_ns < within_ns,
                     "{name} last fused {} ns before the record",
                     last.header.stamp_ns - r.last_fused_ns
                 );
