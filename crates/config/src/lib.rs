@@ -171,6 +171,10 @@ pub const SCENARIOS: [&str; 2] = ["bounding", "rest"];
 #[serde(deny_unknown_fields, default)]
 pub struct SimSection {
     pub rate_hz: f64,
+    /// The simulated actuators' command timeout: with no `command` for this long the plant's
+    /// legs go to their safe state (zero hip torque, rest length, no thrust), as a real
+    /// actuator driver must (docs/decisions.md, "The actuator contract"), ms.
+    pub command_timeout_ms: f64,
     pub plant: PlantParams,
     pub imu: ImuModelParams,
     pub mocap: MocapModelParams,
@@ -180,6 +184,7 @@ impl Default for SimSection {
     fn default() -> Self {
         Self {
             rate_hz: 1000.0,
+            command_timeout_ms: 10.0,
             plant: PlantParams::default(),
             imu: ImuModelParams::default(),
             mocap: MocapModelParams::default(),
@@ -707,6 +712,7 @@ impl Config {
             ));
         }
         positive("sim.rate_hz", self.sim.rate_hz)?;
+        positive("sim.command_timeout_ms", self.sim.command_timeout_ms)?;
         let pl = &self.sim.plant;
         for (k, v) in [
             ("sim.plant.mass_kg", pl.mass_kg),

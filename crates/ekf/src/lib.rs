@@ -70,6 +70,7 @@ extern crate std;
 use nalgebra::{Matrix3, Vector3};
 
 pub mod aiding;
+pub mod check;
 pub mod kernels;
 pub mod params;
 pub mod planar;
@@ -81,6 +82,7 @@ pub mod status;
 pub mod update;
 
 pub use aiding::legs::StanceLeg;
+pub use check::NumericFault;
 pub use kernels::{joseph, propagate_covariance};
 pub use params::{FilterParams, ImuSampling};
 pub use reset::align_from_accel;

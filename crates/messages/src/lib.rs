@@ -225,6 +225,19 @@ impl StateEstimate {
     pub fn is_valid(&self) -> bool {
         self.flags & estimate_flags::VALID != 0
     }
+
+    /// Whether every value a controller acts on is finite (rotation, position, velocity,
+    /// body rate) and the rotation a unit quaternion.
+    pub fn is_finite(&self) -> bool {
+        let q = &self.world_from_body;
+        let norm2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
+        q.iter()
+            .chain(&self.pos_world_m)
+            .chain(&self.vel_world_mps)
+            .chain(&self.gyro_body_radps)
+            .all(|v| v.is_finite())
+            && (norm2 - 1.0).abs() < 1e-6
+    }
 }
 
 /// Process roles, used for `health/<role>` and process names.
@@ -320,9 +333,13 @@ pub struct Health {
 /// Words of [`Health`] that carry the role's own counters.
 const ROLE_WORDS: usize = 5;
 
-/// `health/sim` has no counters of its own (its rejections are in the common part).
+/// `health/sim`'s own counters.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct SimCounters {}
+pub struct SimCounters {
+    /// Lapses of `command` past `sim.command_timeout_ms`, each sending the simulated
+    /// actuators to their safe state.
+    pub command_timeouts: u64,
+}
 
 /// `health/imu`'s own counters.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -364,6 +381,8 @@ pub struct EstimatorCounters {
     pub seq_gaps: u64,
     /// IMU samples flagged saturated (fused with inflated noise).
     pub saturated_samples: u64,
+    /// Times the filter's own state failed its check and the filter was started again.
+    pub numeric_faults: u64,
 }
 
 /// `health/gait`'s own counters.
@@ -401,7 +420,7 @@ impl RoleCounters {
 
     fn to_words(self) -> [u64; ROLE_WORDS] {
         match self {
-            Self::Sim(SimCounters {}) => [0; ROLE_WORDS],
+            Self::Sim(c) => [c.command_timeouts, 0, 0, 0, 0],
             Self::Imu(c) => [c.diag_stat, c.retried_transfers, c.stale_reads, c.alarms, 0],
             Self::Mocap(c) => [
                 c.accepted,
@@ -415,7 +434,7 @@ impl RoleCounters {
                 c.gate_rejections,
                 c.seq_gaps,
                 c.saturated_samples,
-                0,
+                c.numeric_faults,
             ],
             Self::Gait(c) => [c.strides, c.safe_entries, c.falls, 0, 0],
         }
@@ -423,7 +442,9 @@ impl RoleCounters {
 
     fn from_words(role: Role, w: [u64; ROLE_WORDS]) -> Self {
         match role {
-            Role::Sim => Self::Sim(SimCounters {}),
+            Role::Sim => Self::Sim(SimCounters {
+                command_timeouts: w[0],
+            }),
             Role::Imu => Self::Imu(ImuCounters {
                 diag_stat: w[0],
                 retried_transfers: w[1],
@@ -442,6 +463,7 @@ impl RoleCounters {
                 gate_rejections: w[1],
                 seq_gaps: w[2],
                 saturated_samples: w[3],
+                numeric_faults: w[4],
             }),
             Role::Gait => Self::Gait(GaitCounters {
                 strides: w[0],
@@ -793,6 +815,25 @@ mod tests {
     }
 
     #[test]
+    fn an_estimate_with_a_nan_or_a_zero_quaternion_is_not_finite() {
+        let good = StateEstimate {
+            world_from_body: [1.0, 0.0, 0.0, 0.0],
+            ..Default::default()
+        };
+        assert!(good.is_finite());
+        assert!(
+            !StateEstimate::default().is_finite(),
+            "[0, 0, 0, 0] is no rotation"
+        );
+        let mut bad = good;
+        bad.vel_world_mps[2] = f64::NAN;
+        assert!(!bad.is_finite());
+        let mut bad = good;
+        bad.gyro_body_radps[0] = f64::INFINITY;
+        assert!(!bad.is_finite());
+    }
+
+    #[test]
     fn roles_round_trip_through_their_names() {
         for r in Role::ALL {
             assert_eq!(Role::from_name(r.name()), Some(r));
@@ -803,7 +844,9 @@ mod tests {
     #[test]
     fn each_role_reads_back_the_counters_it_wrote_and_another_role_reads_zero() {
         let cases = [
-            RoleCounters::Sim(SimCounters {}),
+            RoleCounters::Sim(SimCounters {
+                command_timeouts: 9,
+            }),
             RoleCounters::Imu(ImuCounters {
                 diag_stat: 0x20,
                 retried_transfers: 2,
@@ -822,6 +865,7 @@ mod tests {
                 gate_rejections: 2,
                 seq_gaps: 3,
                 saturated_samples: 4,
+                numeric_faults: 5,
             }),
             RoleCounters::Gait(GaitCounters {
                 strides: 7,

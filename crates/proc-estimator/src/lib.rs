@@ -114,6 +114,9 @@ pub struct Estimator {
     pub imu_restarts: u64,
     /// IMU samples flagged saturated (used with inflated noise, not rejected).
     pub saturated_samples: u64,
+    /// Times the filter's own state failed its check (non-finite or non-positive variance)
+    /// and the filter was started again.
+    pub numeric_faults: u64,
     reset_pending: bool,
     pending: Option<PendingCorrection>,
     /// Gate rejections already reported in an estimate's flags.
@@ -152,6 +155,7 @@ impl Estimator {
             seq_gaps: 0,
             imu_restarts: 0,
             saturated_samples: 0,
+            numeric_faults: 0,
             reset_pending: false,
             pending: None,
             rejections_reported: 0,
@@ -343,6 +347,11 @@ impl Estimator {
         let dt_s = gap_ns as f64 * 1e-9;
         let legs = if legs_fresh { self.latest_legs } else { None };
         predict(f, s, dt_s);
+        // The filter's own state checked every cycle (after the previous cycle's updates and
+        // this prediction): a broken one is never published as valid.
+        if f.check().is_err() {
+            return Some(self.restart_after_numeric_fault(s, flags, mocap_fresh));
+        }
         self.cycles += 1;
         self.pending = Some(PendingCorrection {
             stamp_ns: now,
@@ -361,6 +370,56 @@ impl Estimator {
             self.planar_cycle(s, dt_s, legs.as_ref(), &mut e);
         }
         Some(e)
+    }
+
+    /// The filter's state failed its check: count it, drop it and start again from the best
+    /// measurement there is — fresh motion capture (its pose, zero velocity and biases, their
+    /// start-up uncertainty), else the static alignment from the next samples. The estimate
+    /// of this cycle is not valid (`RESET`, `INITIALISING`).
+    fn restart_after_numeric_fault(
+        &mut self,
+        s: &ImuSample,
+        flags: u32,
+        mocap_fresh: bool,
+    ) -> StateEstimate {
+        self.numeric_faults += 1;
+        self.resets += 1;
+        self.history.clear();
+        self.pending = None;
+        self.init_n = 0;
+        self.init_sum_accel = Vector3::zeros();
+        self.init_sum_gyro = Vector3::zeros();
+        self.filter = match self.latest_mocap {
+            Some(m) if mocap_fresh => {
+                let x = NominalState {
+                    world_from_body: from_wxyz(m.world_from_body),
+                    pos_world_m: Vector3::from(m.pos_world_m),
+                    vel_world_mps: Vector3::zeros(),
+                    gyro_bias_radps: Vector3::zeros(),
+                    accel_bias_mps2: Vector3::zeros(),
+                };
+                let sigma = ErrorSigma {
+                    att_rad: 0.01,
+                    pos_m: 0.005,
+                    vel_mps: 0.5,
+                    gyro_bias_radps: 0.005,
+                    accel_bias_mps2: 0.1,
+                };
+                Some(Eskf::new(self.filter_params(), x, &sigma.into()))
+            }
+            _ => None,
+        };
+        self.reset_pending = self.filter.is_some();
+        StateEstimate {
+            header: Header {
+                stamp_ns: s.header.stamp_ns,
+                ..Default::default()
+            },
+            imu_seq: s.header.seq,
+            flags: (flags | ef::RESET | ef::INITIALISING) & !ef::VALID,
+            resets: self.resets,
+            ..Default::default()
+        }
     }
 
     /// The estimate of the filter as it is now, for sample `s`.
@@ -642,6 +701,76 @@ mod tests {
                 "{source:?}"
             );
         }
+    }
+
+    #[test]
+    fn a_zero_or_non_unit_quaternion_or_a_position_off_the_volume_is_refused_as_out_of_range() {
+        let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+        feed(&mut e, 0, 600);
+        let before = e.filter().unwrap().x;
+        let t = 1_000_000_000 + 600 * 1_000_000;
+        // A default sample: quaternion [0, 0, 0, 0], which from_wxyz would turn into NaN.
+        let mut zero = MocapSample::default();
+        zero.header.stamp_ns = t;
+        e.offer_mocap(zero);
+        let mut long = mocap(1000, t + 1);
+        long.world_from_body = [1.2, 0.0, 0.0, 0.0];
+        e.offer_mocap(long);
+        let mut far = mocap(1001, t + 2);
+        far.pos_world_m[0] = 1e6;
+        e.offer_mocap(far);
+        assert_eq!(e.rejections.of(RejectReason::OutOfRange), 3);
+        assert_eq!(e.filter().unwrap().x, before, "nothing of them fused");
+        let est = e.step(&imu(601, t + 1_000_000)).unwrap();
+        assert!(est.is_valid() && est.is_finite(), "{est:?}");
+    }
+
+    #[test]
+    fn a_broken_filter_state_is_never_published_valid_and_the_filter_restarts_from_motion_capture()
+    {
+        let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+        feed(&mut e, 0, 600);
+        assert!(e.filter().unwrap().check().is_ok());
+        // What a numerical failure leaves behind.
+        e.filter.as_mut().unwrap().x.vel_world_mps.x = f64::NAN;
+        let t = 1_000_000_000 + 600 * 1_000_000;
+        let est = e.step(&imu(601, t)).unwrap();
+        assert!(!est.is_valid(), "{est:?}");
+        assert!(est.flags & ef::RESET != 0 && est.flags & ef::INITIALISING != 0);
+        assert_eq!((e.numeric_faults, est.resets), (1, 1));
+        // Motion capture was fresh: the filter started again from its pose at once.
+        let f = e.filter().expect("restarted from motion capture");
+        assert!(f.check().is_ok());
+        let after = feed(&mut e, 601, 200).unwrap();
+        assert!(after.is_valid() && after.is_finite(), "{after:?}");
+        assert!((after.pos_world_m[2] - 0.32).abs() < 0.01, "{after:?}");
+        assert_eq!(e.numeric_faults, 1);
+    }
+
+    #[test]
+    fn without_motion_capture_a_broken_filter_starts_again_from_the_static_alignment() {
+        let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+        let mut k = 0u64;
+        let mut step = |e: &mut Estimator| {
+            k += 1;
+            e.step(&imu(k, 1_000_000_000 + k * 1_000_000))
+        };
+        for _ in 0..600 {
+            step(&mut e);
+        }
+        assert!(e.filter().is_some());
+        // (A negative variance alone the prediction's floor repairs; a NaN it cannot.)
+        let f = e.filter.as_mut().unwrap();
+        f.p[(4, 7)] = f64::NAN;
+        f.p[(7, 4)] = f64::NAN;
+        let est = step(&mut e).unwrap();
+        assert!(!est.is_valid() && e.filter().is_none(), "{est:?}");
+        let mut last = None;
+        for _ in 0..e.cfg.init_samples + 10 {
+            last = step(&mut e);
+        }
+        assert!(last.unwrap().is_valid(), "aligned again");
+        assert_eq!(e.numeric_faults, 1);
     }
 
     #[test]

@@ -8,6 +8,13 @@ pub fn mocap_covariance(m: &MocapSample) -> Mat6 {
     Mat6::from_fn(|i, j| m.pose_covariance[i][j])
 }
 
+/// How far from 1 a motion-capture quaternion's norm may be (a fit gives 1 to rounding; a
+/// sender rounding to f32 to 1e-7).
+pub(crate) const UNIT_QUATERNION_TOLERANCE: f64 = 1e-3;
+
+/// The largest position a motion-capture sample may report, m (a capture volume).
+pub(crate) const MAX_MOCAP_POS_M: f64 = 100.0;
+
 /// Consecutive gated motion-capture frames that trigger a position reset.
 pub(crate) const RESET_AFTER_REJECTIONS: u32 = 24;
 
@@ -23,6 +30,15 @@ impl Estimator {
             .is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
         if !finite {
             self.rejections.count(RejectReason::NonFinite);
+            return;
+        }
+        // A rotation must be a unit quaternion ([0, 0, 0, 0], a default sample, would become
+        // NaN), and the body somewhere a capture volume can be.
+        let q = m.world_from_body;
+        let norm = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+        let in_range = m.pos_world_m.iter().all(|v| v.abs() <= MAX_MOCAP_POS_M);
+        if (norm - 1.0).abs() > UNIT_QUATERNION_TOLERANCE || !in_range {
+            self.rejections.count(RejectReason::OutOfRange);
             return;
         }
         if !newer {

@@ -87,6 +87,7 @@ fn health_record(h: &Health, est: &Estimator, monitor: &DeadlineMonitor, flags: 
         gate_rejections: est.gate_rejections(),
         seq_gaps: est.seq_gaps,
         saturated_samples: est.saturated_samples,
+        numeric_faults: est.numeric_faults,
     }));
     out
 }

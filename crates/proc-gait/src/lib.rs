@@ -70,6 +70,12 @@ pub fn feedback_from(e: &StateEstimate) -> BodyFeedback {
     }
 }
 
+/// Whether the controller may act on an estimate: valid, not a frozen state (IMU stale),
+/// every value finite. Anything else sends it to its safe behaviour.
+pub fn usable_estimate(e: &StateEstimate) -> bool {
+    e.is_valid() && e.flags & quadstate_messages::estimate_flags::IMU_STALE == 0 && e.is_finite()
+}
+
 /// Once an estimate is later than its guard, the loop polls in sleeps of this long, ns.
 const POLL_SLEEP_NS: u64 = 50_000;
 
@@ -197,9 +203,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         // An estimate the estimator flags IMU-stale is a frozen state, not a measurement:
         // the controller goes safe as soon as it sees one, as it does on an old or invalid one.
         let fresh = !estimate_age.is_stale(now);
-        let usable = latest.filter(|e| {
-            fresh && e.is_valid() && e.flags & quadstate_messages::estimate_flags::IMU_STALE == 0
-        });
+        let usable = latest.filter(|e| fresh && usable_estimate(e));
         let fb = usable.as_ref().map(feedback_from);
         let t_s = (t_ns - start_ns) as f64 * 1e-9;
         let out = controller.step(t_s, fb.as_ref(), &legs);
@@ -246,4 +250,36 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         }));
         Ok(Turn::Cycle)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use quadstate_messages::estimate_flags;
+
+    #[test]
+    fn the_controller_acts_only_on_a_valid_fresh_finite_estimate() {
+        let good = StateEstimate {
+            world_from_body: [1.0, 0.0, 0.0, 0.0],
+            pos_world_m: [0.0, 0.0, 0.33],
+            flags: estimate_flags::VALID,
+            ..Default::default()
+        };
+        assert!(usable_estimate(&good));
+        let mut nan = good;
+        nan.pos_world_m[2] = f64::NAN;
+        assert!(!usable_estimate(&nan), "a NaN height would reach the legs");
+        let zero_q = StateEstimate {
+            world_from_body: [0.0; 4],
+            ..good
+        };
+        assert!(!usable_estimate(&zero_q));
+        let stale = StateEstimate {
+            flags: estimate_flags::VALID | estimate_flags::IMU_STALE,
+            ..good
+        };
+        assert!(!usable_estimate(&stale));
+        let invalid = StateEstimate { flags: 0, ..good };
+        assert!(!usable_estimate(&invalid));
+    }
 }

@@ -21,13 +21,58 @@
 
 use quadstate_bus::{topics, Bus};
 use quadstate_config::Config;
-use quadstate_messages::{health_flags, LegCommand, RejectReason, Rejections, Role, SimTruth};
+use quadstate_messages::{
+    health_flags, LegCommand, RejectReason, Rejections, Role, RoleCounters, SimCounters, SimTruth,
+};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::systemd::SystemdLink;
-use quadstate_rt::task::{RoleLoop, Turn};
+use quadstate_rt::task::{InputWatch, RoleLoop, Turn};
 use quadstate_rt::{Clock, ExitError, MonotonicClock, Periodic, Shutdown};
 use quadstate_sim::rotation::wxyz;
 use quadstate_sim::{LegInput, Plant};
+
+/// The simulated actuators' side of the command contract: the last finite command holds for
+/// `timeout_ns` after it arrived; after that, and before any came, the legs are in their safe
+/// state (zero hip torque, flight angle 0, no thrust: `LegInput::default()`). Each lapse of
+/// commands into the safe state is counted once.
+#[derive(Debug, Clone)]
+pub struct CommandHold {
+    watch: InputWatch,
+    last: [LegInput; 2],
+    safe: bool,
+    /// Lapses into the safe state since start (after a command had come).
+    pub timeouts: u64,
+}
+
+impl CommandHold {
+    pub fn new(timeout_ns: u64) -> Self {
+        Self {
+            watch: InputWatch::new(timeout_ns),
+            last: [LegInput::default(); 2],
+            safe: true,
+            timeouts: 0,
+        }
+    }
+
+    /// A command arrived at `now_ns`.
+    pub fn command(&mut self, input: [LegInput; 2], now_ns: u64) {
+        self.last = input;
+        self.watch.seen(now_ns);
+        self.safe = false;
+    }
+
+    /// What the actuators apply at `now_ns`.
+    pub fn input_at(&mut self, now_ns: u64) -> [LegInput; 2] {
+        if self.watch.is_stale(now_ns) {
+            if !self.safe && self.watch.last_ns().is_some() {
+                self.timeouts += 1;
+            }
+            self.safe = true;
+            return [LegInput::default(); 2];
+        }
+        self.last
+    }
+}
 
 fn finite_command(c: &LegCommand) -> bool {
     c.hip_torque_nm
@@ -80,6 +125,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let mut periodic = Periodic::new(start_ns, period_ns);
     let mut last_ns = start_ns;
     let mut rejections = Rejections::default();
+    let mut actuators = CommandHold::new((config.sim.command_timeout_ms * 1e6) as u64);
     let stall = config.fault_injection.hook()?;
     let role_loop = RoleLoop::new(Role::Sim, shutdown, link, stall, health);
     role_loop.run("sim: ports open, loop starting", |h| {
@@ -90,11 +136,14 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         last_ns = t_ns;
         loop {
             match command_sub.receive() {
-                Ok(Some(c)) if finite_command(&c) => plant.set_input([0, 1].map(|i| LegInput {
-                    hip_torque_nm: c.hip_torque_nm[i],
-                    angle_target_body_rad: c.angle_target_body_rad[i],
-                    rest_length_offset_m: c.rest_length_offset_m[i],
-                })),
+                Ok(Some(c)) if finite_command(&c) => actuators.command(
+                    [0, 1].map(|i| LegInput {
+                        hip_torque_nm: c.hip_torque_nm[i],
+                        angle_target_body_rad: c.angle_target_body_rad[i],
+                        rest_length_offset_m: c.rest_length_offset_m[i],
+                    }),
+                    clock.now_ns(),
+                ),
                 Ok(Some(_)) => rejections.count(RejectReason::NonFinite),
                 Err(_) => {
                     rejections.count(RejectReason::Malformed);
@@ -103,6 +152,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                 Ok(None) => break,
             }
         }
+        plant.set_input(actuators.input_at(clock.now_ns()));
         plant.advance(dt_s);
         let sample = truth_sample(&plant, t_ns);
         if truth_pub.publish_now(sample, || clock.now_ns()).is_ok() {
@@ -111,7 +161,40 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         notify.notify();
         h.flags = health_flags::RUNNING;
         h.overruns = periodic.late_cycles();
+        h.set_counters(RoleCounters::Sim(SimCounters {
+            command_timeouts: actuators.timeouts,
+        }));
         rejections.fill(h);
         Ok(Turn::Cycle)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_actuators_hold_a_command_for_the_timeout_then_go_safe_once_per_lapse() {
+        let mut a = CommandHold::new(10_000_000);
+        let safe = [LegInput::default(); 2];
+        assert_eq!(a.input_at(0), safe, "no command yet: safe");
+        let thrust = [LegInput {
+            hip_torque_nm: 3.0,
+            angle_target_body_rad: 0.1,
+            rest_length_offset_m: 0.02,
+        }; 2];
+        a.command(thrust, 1_000_000);
+        assert_eq!(
+            a.input_at(11_000_000),
+            thrust,
+            "held for exactly the timeout"
+        );
+        assert_eq!(a.input_at(11_000_001), safe, "then safe");
+        assert_eq!(a.input_at(50_000_000), safe);
+        assert_eq!(a.timeouts, 1, "one lapse, counted once");
+        a.command(thrust, 60_000_000);
+        assert_eq!(a.input_at(61_000_000), thrust);
+        assert_eq!(a.input_at(80_000_000), safe);
+        assert_eq!(a.timeouts, 2);
+    }
 }

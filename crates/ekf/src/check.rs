@@ -1,0 +1,89 @@
+//! The filter's own health: whether its state and covariance can still be used.
+//!
+//! Contract: [`Eskf::check`] refuses a state or covariance with a non-finite element and a
+//! variance that is not positive; it reads every element of P once (a NaN anywhere in P
+//! reaches its diagonal within a cycle, but is refused at once), allocation-free. The owner
+//! decides what to do (the estimator publishes INVALID and starts the filter again from its
+//! best measurement).
+
+use crate::Eskf;
+
+/// Why the filter's state is unusable.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NumericFault {
+    /// An element of the nominal state (attitude, position, velocity, biases) is NaN or ±Inf.
+    NonFiniteState,
+    /// An element of the covariance is NaN or ±Inf.
+    NonFiniteCovariance,
+    /// A variance (a diagonal element of P) is zero or negative.
+    NonPositiveVariance,
+}
+
+impl Eskf {
+    /// Checks the state and the covariance (see the module's contract).
+    pub fn check(&self) -> Result<(), NumericFault> {
+        let x = &self.x;
+        let q = x.world_from_body.quaternion();
+        let state_finite = q.coords.iter().all(|v| v.is_finite())
+            && x.pos_world_m
+                .iter()
+                .chain(x.vel_world_mps.iter())
+                .chain(x.gyro_bias_radps.iter())
+                .chain(x.accel_bias_mps2.iter())
+                .all(|v| v.is_finite());
+        if !state_finite {
+            return Err(NumericFault::NonFiniteState);
+        }
+        if !self.p.iter().all(|v| v.is_finite()) {
+            return Err(NumericFault::NonFiniteCovariance);
+        }
+        if !(0..15).all(|i| self.p[(i, i)] > 0.0) {
+            return Err(NumericFault::NonPositiveVariance);
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::testing::*;
+
+    #[test]
+    fn a_healthy_filter_passes_and_each_kind_of_damage_is_named() {
+        let f = Eskf::new(FilterParams::default(), at_rest(), &sigma0());
+        assert_eq!(f.check(), Ok(()));
+        let mut g = f.clone();
+        g.x.vel_world_mps.y = f64::NAN;
+        assert_eq!(g.check(), Err(NumericFault::NonFiniteState));
+        let mut g = f.clone();
+        g.x.world_from_body =
+            UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(f64::NAN, 0.0, 0.0, 0.0));
+        assert_eq!(g.check(), Err(NumericFault::NonFiniteState));
+        let mut g = f.clone();
+        g.p[(3, 11)] = f64::INFINITY;
+        assert_eq!(g.check(), Err(NumericFault::NonFiniteCovariance));
+        let mut g = f.clone();
+        g.p[(VEL, VEL)] = 0.0;
+        assert_eq!(g.check(), Err(NumericFault::NonPositiveVariance));
+    }
+
+    #[test]
+    fn a_nan_measurement_is_refused_and_leaves_the_filter_healthy() {
+        let mut f = Eskf::new(FilterParams::default(), at_rest(), &sigma0());
+        assert!(f.update_gravity(&Vector3::new(f64::NAN, 0.0, 9.8)).is_err());
+        let leg = StanceLeg {
+            hip_body_m: Vector3::new(0.2, 0.0, 0.0),
+            angle_body_rad: f64::NAN,
+            angle_rate_body_radps: 0.0,
+            length_m: 0.3,
+            length_rate_mps: 0.0,
+        };
+        assert!(f.update_stance_leg(&leg).is_err());
+        f.predict(
+            &Vector3::zeros(),
+            &Vector3::new(0.0, 0.0, GRAVITY_MPS2),
+            0.001,
+        );
+        assert_eq!(f.check(), Ok(()));
+    }
+}
