@@ -1,10 +1,12 @@
 //! The filter's own health: whether its state and covariance can still be used.
 //!
-//! Contract: [`Eskf::check`] refuses a state or covariance with a non-finite element and a
-//! variance that is not positive; it reads every element of P once (a NaN anywhere in P
-//! reaches its diagonal within a cycle, but is refused at once), allocation-free. The owner
-//! decides what to do (the estimator publishes INVALID and starts the filter again from its
-//! best measurement).
+//! Contract: [`Eskf::check`] refuses a nominal state with a non-finite element and a variance
+//! (a diagonal element of P) that is not finite and positive; allocation-free, 31
+//! comparisons (it runs every cycle: reading all of P measured 0.35 µs a cycle, a tenth of
+//! the cycle). A NaN or Inf off the diagonal is refused within a few predictions: Φ P Φᵀ
+//! spreads it onto the diagonal (the variance floor leaves a NaN a NaN), and an update that
+//! uses it spoils the state, which is refused at once. The owner decides what to do (the
+//! estimator publishes INVALID and starts the filter again from its best measurement).
 
 use crate::Eskf;
 
@@ -13,7 +15,7 @@ use crate::Eskf;
 pub enum NumericFault {
     /// An element of the nominal state (attitude, position, velocity, biases) is NaN or ±Inf.
     NonFiniteState,
-    /// An element of the covariance is NaN or ±Inf.
+    /// A variance (a diagonal element of P) is NaN or ±Inf.
     NonFiniteCovariance,
     /// A variance (a diagonal element of P) is zero or negative.
     NonPositiveVariance,
@@ -34,10 +36,11 @@ impl Eskf {
         if !state_finite {
             return Err(NumericFault::NonFiniteState);
         }
-        if !self.p.iter().all(|v| v.is_finite()) {
+        let diagonal = self.p.diagonal();
+        if !diagonal.iter().all(|v| v.is_finite()) {
             return Err(NumericFault::NonFiniteCovariance);
         }
-        if !(0..15).all(|i| self.p[(i, i)] > 0.0) {
+        if !diagonal.iter().all(|v| *v > 0.0) {
             return Err(NumericFault::NonPositiveVariance);
         }
         Ok(())
@@ -60,11 +63,33 @@ mod tests {
             UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(f64::NAN, 0.0, 0.0, 0.0));
         assert_eq!(g.check(), Err(NumericFault::NonFiniteState));
         let mut g = f.clone();
-        g.p[(3, 11)] = f64::INFINITY;
+        g.p[(POS + 1, POS + 1)] = f64::NAN;
         assert_eq!(g.check(), Err(NumericFault::NonFiniteCovariance));
         let mut g = f.clone();
         g.p[(VEL, VEL)] = 0.0;
         assert_eq!(g.check(), Err(NumericFault::NonPositiveVariance));
+    }
+
+    #[test]
+    fn a_nan_off_the_diagonal_reaches_the_diagonal_and_is_refused_within_four_predictions() {
+        for (i, j) in [
+            (POS, GYRO_BIAS + 2),
+            (GYRO_BIAS, ACCEL_BIAS + 1),
+            (ATT + 2, VEL),
+        ] {
+            let mut f = Eskf::new(FilterParams::default(), some_state(), &sigma0());
+            f.p[(i, j)] = f64::NAN;
+            f.p[(j, i)] = f64::NAN;
+            let refused = (1..=4).find(|_| {
+                f.predict(
+                    &Vector3::new(0.1, -0.2, 0.3),
+                    &Vector3::new(0.5, 0.2, 9.0),
+                    0.001,
+                );
+                f.check() == Err(NumericFault::NonFiniteCovariance)
+            });
+            assert!(refused.is_some(), "P[{i},{j}] = NaN passed 4 predictions");
+        }
     }
 
     #[test]

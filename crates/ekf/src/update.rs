@@ -33,10 +33,12 @@ impl Eskf {
     }
 
     /// Clamps P's diagonal into [floor, ceiling].
+    /// A NaN variance stays NaN: the floor must not hide a broken covariance from
+    /// [`Eskf::check`].
     pub(crate) fn clamp_diagonal(&mut self) {
         for i in 0..15 {
             let v = self.p[(i, i)];
-            if !(v >= self.params.var_floor) {
+            if v < self.params.var_floor {
                 self.p[(i, i)] = self.params.var_floor;
             } else if v > self.params.var_ceiling {
                 self.p[(i, i)] = self.params.var_ceiling;
