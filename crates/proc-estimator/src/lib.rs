@@ -282,21 +282,7 @@ impl Estimator {
             moving && mocap_fresh,
             self.latest_mocap,
         ) {
-            let x = NominalState {
-                world_from_body: from_wxyz(m.world_from_body),
-                pos_world_m: Vector3::from(m.pos_world_m),
-                vel_world_mps: Vector3::zeros(),
-                gyro_bias_radps: Vector3::zeros(),
-                accel_bias_mps2: Vector3::zeros(),
-            };
-            let sigma = ErrorSigma {
-                att_rad: 0.01,
-                pos_m: 0.005,
-                vel_mps: 0.5,
-                gyro_bias_radps: 0.005,
-                accel_bias_mps2: 0.1,
-            };
-            self.filter = Some(Eskf::new(self.filter_params(), x, &sigma.into()));
+            self.filter = Some(self.filter_from_mocap(&m));
             self.history.clear();
             return Some(self.estimate(s, flags));
         }
@@ -372,6 +358,26 @@ impl Estimator {
         Some(e)
     }
 
+    /// A filter started from a motion-capture pose (for a start while moving and a restart):
+    /// zero velocity and biases, with their start-up uncertainty.
+    fn filter_from_mocap(&self, m: &MocapSample) -> Eskf {
+        let x = NominalState {
+            world_from_body: from_wxyz(m.world_from_body),
+            pos_world_m: Vector3::from(m.pos_world_m),
+            vel_world_mps: Vector3::zeros(),
+            gyro_bias_radps: Vector3::zeros(),
+            accel_bias_mps2: Vector3::zeros(),
+        };
+        let sigma = ErrorSigma {
+            att_rad: 0.01,
+            pos_m: 0.005,
+            vel_mps: 0.5,
+            gyro_bias_radps: 0.005,
+            accel_bias_mps2: 0.1,
+        };
+        Eskf::new(self.filter_params(), x, &sigma.into())
+    }
+
     /// The filter's state failed its check: count it, drop it and start again from the best
     /// measurement there is — fresh motion capture (its pose, zero velocity and biases, their
     /// start-up uncertainty), else the static alignment from the next samples. The estimate
@@ -390,23 +396,7 @@ impl Estimator {
         self.init_sum_accel = Vector3::zeros();
         self.init_sum_gyro = Vector3::zeros();
         self.filter = match self.latest_mocap {
-            Some(m) if mocap_fresh => {
-                let x = NominalState {
-                    world_from_body: from_wxyz(m.world_from_body),
-                    pos_world_m: Vector3::from(m.pos_world_m),
-                    vel_world_mps: Vector3::zeros(),
-                    gyro_bias_radps: Vector3::zeros(),
-                    accel_bias_mps2: Vector3::zeros(),
-                };
-                let sigma = ErrorSigma {
-                    att_rad: 0.01,
-                    pos_m: 0.005,
-                    vel_mps: 0.5,
-                    gyro_bias_radps: 0.005,
-                    accel_bias_mps2: 0.1,
-                };
-                Some(Eskf::new(self.filter_params(), x, &sigma.into()))
-            }
+            Some(m) if mocap_fresh => Some(self.filter_from_mocap(&m)),
             _ => None,
         };
         self.reset_pending = self.filter.is_some();

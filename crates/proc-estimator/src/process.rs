@@ -217,7 +217,10 @@ fn run_loop(
     // A miss or an overrun since the last health report: DEADLINE_TROUBLE in it.
     let mut trouble = false;
     // Hands the health record to the helper when one is due (no port, no syscall here).
+    // `turn`: this turn, which the role loop counts only when the cycle returns; the record
+    // going out now counts a cycle already.
     let mut report_health = |h: &Health,
+                             turn: Turn,
                              est: &Estimator,
                              monitor: &DeadlineMonitor,
                              flags: u32,
@@ -231,6 +234,9 @@ fn run_loop(
         }
         let mut health = health_record(h, est, monitor, flags);
         health.header.stamp_ns = now;
+        if turn == Turn::Cycle {
+            health.cycles += 1;
+        }
         let report = HealthReport {
             health,
             aiding: est.aiding_status(now),
@@ -320,7 +326,7 @@ fn run_loop(
             if trouble {
                 flags |= health_flags::DEADLINE_TROUBLE;
             }
-            if report_health(h, &est, &monitor, flags, now, &mut q) {
+            if report_health(h, Turn::Idle, &est, &monitor, flags, now, &mut q) {
                 trouble = false;
             }
             // Motion capture goes on while the IMU is silent: hold the newest frame, so a
@@ -425,11 +431,7 @@ fn run_loop(
         } else {
             health_flags::RUNNING
         };
-        // This turn is a cycle, which the role loop counts when it returns: the record going
-        // out now counts it already.
-        let mut counted = *h;
-        counted.cycles += 1;
-        if report_health(&counted, &est, &monitor, flags, clock.now_ns(), &mut q) {
+        if report_health(h, Turn::Cycle, &est, &monitor, flags, clock.now_ns(), &mut q) {
             trouble = false;
         }
         Ok(Turn::Cycle)

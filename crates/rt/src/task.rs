@@ -28,12 +28,15 @@ use crate::{Clock, ExitError, MonotonicClock, Shutdown};
 
 /// Where a role's health records go when due.
 pub trait HealthSink {
-    /// Hands over `health` if a report is due at `now_ns`; true when it went out.
-    fn offer(&mut self, health: Health, now_ns: u64) -> bool;
+    /// Hands over `health` if a report is due now (`now_ns` reads the clock; a sink that
+    /// reports by itself never calls it, so its loop reads no clock for health); true when
+    /// it went out.
+    fn offer(&mut self, health: Health, now_ns: impl FnOnce() -> u64) -> bool;
 }
 
 impl HealthSink for HealthReporter {
-    fn offer(&mut self, health: Health, now_ns: u64) -> bool {
+    fn offer(&mut self, health: Health, now_ns: impl FnOnce() -> u64) -> bool {
+        let now_ns = now_ns();
         self.due(now_ns, health.flags) && self.publish(health, now_ns).is_ok()
     }
 }
@@ -44,7 +47,7 @@ impl HealthSink for HealthReporter {
 pub struct ReportsItself;
 
 impl HealthSink for ReportsItself {
-    fn offer(&mut self, _health: Health, _now_ns: u64) -> bool {
+    fn offer(&mut self, _health: Health, _now_ns: impl FnOnce() -> u64) -> bool {
         false
     }
 }
@@ -104,7 +107,7 @@ impl<'a, S: HealthSink> RoleLoop<'a, S> {
                 Ok(Turn::Idle) => {}
                 Err(e) => break Err(e),
             }
-            self.sink.offer(self.health, clock.now_ns());
+            self.sink.offer(self.health, || clock.now_ns());
         };
         self.link.stopping();
         result
@@ -163,7 +166,7 @@ mod tests {
     struct Recorder(std::vec::Vec<Health>);
 
     impl HealthSink for &mut Recorder {
-        fn offer(&mut self, health: Health, _now_ns: u64) -> bool {
+        fn offer(&mut self, health: Health, _now_ns: impl FnOnce() -> u64) -> bool {
             self.0.push(health);
             true
         }
