@@ -1035,6 +1035,19 @@ fn bad_input_is_rejected_with_its_reason_counted_and_does_not_poison_the_filter(
     inf.accel_mps2[2] = f64::INFINITY;
     f.imu.publish_as_is(inf).unwrap();
     f.good(20);
+    // A sample the sensor flagged (a DIAG_STAT fault) and finite garbage beyond what the
+    // sensor's words can hold.
+    let t = f.good(1);
+    let mut faulted = imu_at(f.seq + 1, t + 1000);
+    faulted.flags |= quadstate_messages::imu_flags::SENSOR_ERROR;
+    f.imu.publish_as_is(faulted).unwrap();
+    let mut garbage = imu_at(f.seq + 1, t + 2000);
+    garbage.gyro_radps[1] = 1e6;
+    f.imu.publish_as_is(garbage).unwrap();
+    let mut heavy = imu_at(f.seq + 1, t + 3000);
+    heavy.accel_mps2[0] = -400.0;
+    f.imu.publish_as_is(heavy).unwrap();
+    f.good(20);
     // A duplicate sequence number, a stamp going backwards, a stamp 10 s ahead.
     let t = f.good(1);
     f.imu.publish_as_is(imu_at(f.seq, t + 500)).unwrap();
@@ -1081,6 +1094,8 @@ fn bad_input_is_rejected_with_its_reason_counted_and_does_not_poison_the_filter(
         .expect("no health/estimator");
     let by = h.rejected_by_reason;
     assert!(by[RejectReason::NonFinite.index()] >= 3, "{by:?}");
+    assert!(by[RejectReason::SensorFault.index()] >= 1, "{by:?}");
+    assert!(by[RejectReason::OutOfRange.index()] >= 2, "{by:?}");
     assert!(by[RejectReason::DuplicateSeq.index()] >= 1, "{by:?}");
     assert!(by[RejectReason::StampNotIncreasing.index()] >= 1, "{by:?}");
     assert!(by[RejectReason::StampInFuture.index()] >= 1, "{by:?}");

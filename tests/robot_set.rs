@@ -285,6 +285,64 @@ fn a_stuck_spi_bus_and_a_missing_device_stop_the_imu_reader_with_exit_code_4() {
 }
 
 #[test]
+fn a_data_line_that_sticks_mid_run_stops_the_imu_reader_with_exit_code_4() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    // MISO stuck high (every word 0xFFFF: new data, the same value on every read) and stuck
+    // low (no new-data bit ever again), each 400 ms after a good start.
+    for (word, says) in [(0xFFFFu16, "same output words"), (0x0000, "no new sample")] {
+        let s = Setup::new(&format!("stuck{word}"), |t| {
+            format!(
+                "{t}\n[fault_injection]\nimu_stuck_miso_after_ms = 400.0\nimu_stuck_miso_word = {word}\n"
+            )
+        });
+        let bus = Bus::open(&s.ns, "stuck-probe").unwrap();
+        let imu = bus.subscriber(topics::IMU).unwrap();
+        let mut child = s.role("imu").stderr(Stdio::piped()).spawn().unwrap();
+        let t0 = Instant::now();
+        let (mut good, mut flagged) = (0u32, 0u32);
+        let status = loop {
+            while let Ok(Some(x)) = imu.receive() {
+                if x.flags & quadstate_messages::imu_flags::SENSOR_ERROR == 0 {
+                    good += 1;
+                } else {
+                    flagged += 1;
+                }
+            }
+            if let Some(st) = child.try_wait().unwrap() {
+                break st;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(10), "still running");
+            std::thread::sleep(Duration::from_millis(1));
+        };
+        let ran_ms = t0.elapsed().as_millis();
+        let mut stderr = String::new();
+        std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+        assert_eq!(status.code(), Some(4), "{word:#06x}: {stderr}");
+        assert!(stderr.contains(says), "{word:#06x}: {stderr}");
+        // It ran (and published) before the line stuck, and stopped soon after.
+        assert!(
+            good > 100,
+            "{word:#06x}: {good} good samples before the fault"
+        );
+        assert!(ran_ms >= 400, "{word:#06x}: exited after {ran_ms} ms");
+        // Stuck high, the error bit is set on every word: what was published after the
+        // fault carries SENSOR_ERROR (the estimator refuses it).
+        if word == 0xFFFF {
+            assert!(
+                flagged <= 20,
+                "{flagged} flagged samples published while stuck"
+            );
+        } else {
+            assert_eq!(flagged, 0);
+        }
+        eprintln!(
+            "{word:#06x}: exit 4 after {ran_ms} ms; {good} good, {flagged} flagged; {}",
+            stderr.trim()
+        );
+    }
+}
+
+#[test]
 fn the_robot_set_runs_under_up_with_the_simulated_imu_and_the_test_sender() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let s = Setup::new("set", |t| t);

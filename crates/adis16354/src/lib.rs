@@ -256,12 +256,84 @@ pub struct Reading {
     pub accel_mps2: [f64; 3],
     pub temperature_c: f64,
     pub supply_v: f64,
+    /// The six motion words as read (gyro x y z, accelerometer x y z), for [`Liveness`].
+    pub motion_words: [u16; 6],
     /// Every output word had its new-data bit.
     pub new_data: bool,
     /// Some output word had its error/alarm bit (read DIAG_STAT).
     pub alarm: bool,
-    /// Some axis at the end of its 14-bit range.
+    /// Some axis outside the part's specified range: a gyro at the end of its SENS_AVG range,
+    /// an accelerometer beyond ±[`ACCEL_RANGE_G`] (the 14-bit word goes to ±3.83 g, but the
+    /// part measures only to ±1.7 g).
     pub saturated: bool,
+}
+
+/// The accelerometers' specified range, g (the ADIS16354 datasheet: ±1.7 g).
+pub const ACCEL_RANGE_G: f64 = 1.7;
+
+/// Why [`Liveness`] calls the part stuck.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum Stuck {
+    /// Reads kept coming back without the new-data bit (a stuck data-ready or sample clock,
+    /// or a MISO line stuck low).
+    #[error("no new sample for {for_ms} ms (the part's sample clock or MISO line is stuck)")]
+    NoNewData { for_ms: u64 },
+    /// New-data reads whose six motion words were identical, bit for bit: a real part's noise
+    /// never repeats that long (a MISO line stuck high, a frozen output register).
+    #[error("{reads} reads in a row returned the same output words (the data line is stuck)")]
+    Frozen { reads: u32 },
+}
+
+/// Detects a part that stopped producing fresh data mid-run, from each read's outcome:
+/// no new-data bit for `stuck_after_ns`, or the same motion words on every new-data read
+/// for that long.
+#[derive(Debug, Clone, Copy)]
+pub struct Liveness {
+    stuck_after_ns: u64,
+    frozen_limit: u32,
+    last_new_data_ns: Option<u64>,
+    last_words: Option<[u16; 6]>,
+    identical: u32,
+}
+
+impl Liveness {
+    /// `period_ns`: the part's sample period (the frozen limit is `stuck_after_ns` of them).
+    pub fn new(stuck_after_ns: u64, period_ns: u64) -> Self {
+        Self {
+            stuck_after_ns,
+            frozen_limit: (stuck_after_ns / period_ns.max(1)).max(2) as u32,
+            last_new_data_ns: None,
+            last_words: None,
+            identical: 0,
+        }
+    }
+
+    /// One read at `t_ns`.
+    pub fn observe(&mut self, t_ns: u64, r: &Reading) -> Result<(), Stuck> {
+        if r.new_data {
+            self.last_new_data_ns = Some(t_ns);
+            if self.last_words == Some(r.motion_words) {
+                self.identical += 1;
+                if self.identical >= self.frozen_limit {
+                    return Err(Stuck::Frozen {
+                        reads: self.identical + 1,
+                    });
+                }
+            } else {
+                self.identical = 0;
+            }
+            self.last_words = Some(r.motion_words);
+            return Ok(());
+        }
+        let since = *self.last_new_data_ns.get_or_insert(t_ns);
+        let for_ns = t_ns.saturating_sub(since);
+        if for_ns > self.stuck_after_ns {
+            return Err(Stuck::NoNewData {
+                for_ms: for_ns / 1_000_000,
+            });
+        }
+        Ok(())
+    }
 }
 
 const STANDARD_GRAVITY: f64 = 9.80665;
@@ -409,12 +481,16 @@ impl<T: SpiTransport> Adis16354<T> {
         let g = gyro_lsb_dps.to_radians();
         let a = self.scales.accel_lsb_mg * 1e-3 * STANDARD_GRAVITY;
         let gyro_radps = [0, 1, 2].map(|i| axis(w[i], gyro_limit) * g);
-        let accel_mps2 = [3, 4, 5].map(|i| axis(w[i], 8191.0) * a);
+        let accel_limit = (ACCEL_RANGE_G * 1e3 / self.scales.accel_lsb_mg).floor();
+        let accel_mps2 = [3, 4, 5].map(|i| axis(w[i], accel_limit) * a);
+        let mut motion_words = [0u16; 6];
+        motion_words.copy_from_slice(&w[..6]);
         Ok(Reading {
             gyro_radps,
             accel_mps2,
             temperature_c: 25.0 + f64::from(decode12_signed(w[6])) * self.scales.temp_lsb_c,
             supply_v: f64::from(decode12_unsigned(w[7])) * self.scales.supply_lsb_mv * 1e-3,
+            motion_words,
             new_data,
             alarm,
             saturated,
@@ -503,6 +579,59 @@ mod tests {
         d.transport_mut().set_rest_rate_dps([400.0, 0.0, 0.0]);
         d.transport_mut().advance_ns(2_000_000);
         assert!(d.read().unwrap().saturated);
+    }
+
+    #[test]
+    fn an_accelerometer_beyond_the_parts_1_7_g_is_saturated_though_the_word_goes_to_3_8_g() {
+        let mut d = device();
+        d.start(&start_config(), || {}).unwrap();
+        for (g, saturated) in [(1.0, false), (1.65, false), (1.75, true), (-2.5, true)] {
+            d.transport_mut().set_rest_accel_g([0.0, 0.0, g]);
+            d.transport_mut().advance_ns(2_000_000);
+            let r = d.read().unwrap();
+            assert_eq!(r.saturated, saturated, "{g} g: {r:?}");
+            assert!(
+                (r.accel_mps2[2] / STANDARD_GRAVITY - g).abs() < 0.01,
+                "{g} g: {r:?}"
+            );
+        }
+    }
+
+    fn run_liveness(d: &mut Adis16354<SimulatedAdis>, reads: u32) -> Result<(), Stuck> {
+        // Reads every 1 ms for a part sampling every 1.22 ms (819.2 Hz): some reads come too
+        // early, as on the robot.
+        let mut live = Liveness::new(20_000_000, 1_220_700);
+        let mut t = 0;
+        for _ in 0..reads {
+            d.transport_mut().advance_ns(1_000_000);
+            t += 1_000_000;
+            live.observe(t, &d.read().unwrap())?;
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn a_healthy_part_is_live_and_a_data_line_stuck_either_way_is_stuck() {
+        let mut d = device();
+        d.start(&start_config(), || {}).unwrap();
+        assert_eq!(run_liveness(&mut d, 2000), Ok(()), "2 s of a healthy part");
+        // MISO stuck high: every word 0xFFFF, new-data bit set, the same value each read.
+        d.transport_mut().stick_miso(0xFFFF);
+        assert!(
+            matches!(run_liveness(&mut d, 40), Err(Stuck::Frozen { reads }) if reads >= 16),
+            "{:?}",
+            run_liveness(&mut d, 40)
+        );
+        // MISO stuck low: no new-data bit ever again.
+        let mut d = device();
+        d.start(&start_config(), || {}).unwrap();
+        d.transport_mut().stick_miso(0x0000);
+        let e = run_liveness(&mut d, 40).unwrap_err();
+        assert!(
+            matches!(e, Stuck::NoNewData { for_ms } if for_ms > 20),
+            "{e}"
+        );
+        assert!(e.to_string().contains("no new sample"), "{e}");
     }
 
     #[test]

@@ -2,8 +2,8 @@
 //! writes, SMPL_PRD-paced samples with the new-data bit (cleared when read), the
 //! error/alarm bit while DIAG_STAT has a bit set (cleared when DIAG_STAT is read), the
 //! self-test through MSC_CTRL, SENS_AVG's range. Readings are a robot at rest (1 g on +z)
-//! with a configurable rate and seeded noise. Faults to inject: a failing self-test, a stuck
-//! MISO line, failing transfers, DIAG_STAT bits.
+//! with a configurable rate and specific force and seeded noise. Faults to inject: a failing
+//! self-test, a stuck MISO line (from the start or from a given time), failing transfers, DIAG_STAT bits.
 //!
 //! Time: [`SimulatedAdis::advance_ns`] (tests), or a clock given with
 //! [`SimulatedAdis::with_clock`] (the IMU process without hardware).
@@ -20,6 +20,8 @@ pub struct SimulatedAdis {
     last_sample_ns: Option<u64>,
     rng: u64,
     rest_rate_dps: [f64; 3],
+    rest_accel_g: [f64; 3],
+    stick_at_ns: Option<(u64, u16)>,
     self_test_polls_left: u32,
     self_test_result: u16,
     stuck: Option<u16>,
@@ -58,6 +60,8 @@ impl SimulatedAdis {
             last_sample_ns: None,
             rng: seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1,
             rest_rate_dps: [0.0; 3],
+            rest_accel_g: [0.0, 0.0, 1.0],
+            stick_at_ns: None,
             self_test_polls_left: 0,
             self_test_result: 0,
             stuck: None,
@@ -79,6 +83,17 @@ impl SimulatedAdis {
     /// The angular rate the part measures, °/s.
     pub fn set_rest_rate_dps(&mut self, rate: [f64; 3]) {
         self.rest_rate_dps = rate;
+    }
+
+    /// The specific force the part measures, g.
+    pub fn set_rest_accel_g(&mut self, accel: [f64; 3]) {
+        self.rest_accel_g = accel;
+    }
+
+    /// From the part's time `at_ns` on, MISO reads `word` whatever is asked (a data line
+    /// that sticks mid-run).
+    pub fn stick_miso_at(&mut self, at_ns: u64, word: u16) {
+        self.stick_at_ns = Some((at_ns, word));
     }
 
     /// Sets DIAG_STAT bits (the output words carry the error/alarm bit until it is read).
@@ -148,7 +163,7 @@ impl SimulatedAdis {
             let rate = self.rest_rate_dps[i] + 0.05 * self.gauss();
             let raw = (rate / lsb).clamp(-limit, limit);
             self.regs[usize::from(reg::XGYRO_OUT / 2) + i] = word14(raw) | NEW_DATA | alarm;
-            let g = if i == 2 { 1.0 } else { 0.0 };
+            let g = self.rest_accel_g[i];
             let accel_lsb = (g + 0.001 * self.gauss()) / 0.4672e-3;
             self.regs[usize::from(reg::XACCL_OUT / 2) + i] = word14(accel_lsb) | NEW_DATA | alarm;
         }
@@ -195,6 +210,11 @@ impl SpiTransport for SimulatedAdis {
             return Err(SpiError("simulated transfer failure".into()));
         }
         self.sample();
+        if let Some((at, word)) = self.stick_at_ns {
+            if self.now() >= at {
+                self.stuck = Some(word);
+            }
+        }
         for (t, r) in tx.iter().zip(rx.iter_mut()) {
             *r = self.stuck.unwrap_or(self.pending);
             let addr = ((t >> 8) & 0x3F) as u8;

@@ -120,6 +120,11 @@ pub struct FaultInjectionSection {
     pub stall_ms: f64,
     /// Turns of the loop stalled per SIGUSR1.
     pub stall_cycles: u32,
+    /// With `imu.spi_device = "simulated"` and a positive value: the modelled part's MISO
+    /// line sticks at `imu_stuck_miso_word` this long after start (a data line stuck
+    /// mid-run), ms.
+    pub imu_stuck_miso_after_ms: f64,
+    pub imu_stuck_miso_word: u16,
 }
 
 impl FaultInjectionSection {
@@ -138,6 +143,8 @@ impl Default for FaultInjectionSection {
         Self {
             stall_ms: 0.0,
             stall_cycles: 1,
+            imu_stuck_miso_after_ms: 0.0,
+            imu_stuck_miso_word: 0,
         }
     }
 }
@@ -295,6 +302,9 @@ pub struct ImuSection {
     /// Scale factors: gyro at ±300 °/s, accelerometer.
     pub gyro_lsb_dps: f64,
     pub accel_lsb_mg: f64,
+    /// adis16354: no new sample (or the same output words on every read) for this long is
+    /// a part that stopped (a stuck data line or sample clock): exit 4, ms.
+    pub stuck_after_ms: f64,
 }
 
 impl Default for ImuSection {
@@ -310,6 +320,7 @@ impl Default for ImuSection {
             self_test: true,
             gyro_lsb_dps: 0.07326,
             accel_lsb_mg: 0.4672,
+            stuck_after_ms: 20.0,
         }
     }
 }
@@ -385,6 +396,11 @@ pub struct EstimatorSection {
     pub invalid_after_ms: f64,
     /// IMU sequence gaps up to this many samples are tolerated silently (counted above it).
     pub seq_gap_tolerance: u64,
+    /// IMU samples with a rate or specific force beyond these are refused (`out_of_range`):
+    /// more than the sensor's words can hold (the ADIS16354's 14-bit words end at ±600 °/s
+    /// and ±3.83 g), rad/s and m/s².
+    pub imu_gyro_limit_radps: f64,
+    pub imu_accel_limit_mps2: f64,
     /// Samples of rest used for the static alignment.
     pub init_samples: u32,
     /// Exit 70 after this many deadline misses in a row (0 = never).
@@ -474,6 +490,8 @@ impl Default for EstimatorSection {
             legs_stale_ms: 20.0,
             invalid_after_ms: 100.0,
             seq_gap_tolerance: 2,
+            imu_gyro_limit_radps: 12.0,
+            imu_accel_limit_mps2: 40.0,
             init_samples: 500,
             max_consecutive_misses: 0,
             max_consecutive_overruns: 0,
@@ -761,6 +779,7 @@ impl Config {
         }
         positive("imu.gyro_lsb_dps", self.imu.gyro_lsb_dps)?;
         positive("imu.accel_lsb_mg", self.imu.accel_lsb_mg)?;
+        positive("imu.stuck_after_ms", self.imu.stuck_after_ms)?;
         if self.imu.source == ImuSource::Adis16354 && self.imu.spi_speed_hz == 0 {
             return Err(err("imu.spi_speed_hz", "must be positive".into()));
         }
@@ -839,6 +858,8 @@ impl Config {
             ("estimator.mocap_stale_ms", es.mocap_stale_ms),
             ("estimator.legs_stale_ms", es.legs_stale_ms),
             ("estimator.invalid_after_ms", es.invalid_after_ms),
+            ("estimator.imu_gyro_limit_radps", es.imu_gyro_limit_radps),
+            ("estimator.imu_accel_limit_mps2", es.imu_accel_limit_mps2),
             ("estimator.hip_separation_m", es.hip_separation_m),
             ("estimator.leg_free_length_m", es.leg_free_length_m),
         ] {

@@ -297,7 +297,7 @@ pub mod health_flags {
 /// Health of one process, 10 Hz and on every change.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("quadstate.Health.v3")]
+#[type_name("quadstate.Health.v4")]
 pub struct Health {
     pub header: Header,
     /// `Role as u8`.
@@ -631,6 +631,15 @@ pub enum RejectReason {
     BadFit = 6,
     /// Undecodable: a receive error, a malformed packet or record.
     Malformed = 7,
+    /// The sensor itself flagged the sample (an IMU sample `SENSOR_ERROR`: a DIAG_STAT
+    /// fault of the part).
+    SensorFault = 8,
+    /// From a source that is not configured: a packet from an address not in
+    /// `mocap.allowed_sources`, a rigid body other than `mocap.rigid_body_id`.
+    ForeignSource = 9,
+    /// A motion-capture stream whose motion disagrees with the IMU's over the
+    /// re-initialisation window: it would take over the state, so it is not obeyed.
+    Inconsistent = 10,
 }
 
 impl RejectReason {
@@ -644,6 +653,9 @@ impl RejectReason {
         Self::Gated,
         Self::BadFit,
         Self::Malformed,
+        Self::SensorFault,
+        Self::ForeignSource,
+        Self::Inconsistent,
     ];
 
     /// Its index into [`Health::rejected_by_reason`].
@@ -664,7 +676,7 @@ impl RejectReason {
 
 /// The wire's view of [`RejectReason`]: how many there are and their names by index.
 pub mod reject_reason {
-    pub const COUNT: usize = 8;
+    pub const COUNT: usize = 11;
     pub const NAMES: [&str; COUNT] = [
         "non_finite",
         "stamp_not_increasing",
@@ -674,6 +686,9 @@ pub mod reject_reason {
         "gated",
         "bad_fit",
         "malformed",
+        "sensor_fault",
+        "foreign_source",
+        "inconsistent",
     ];
 }
 
@@ -745,7 +760,9 @@ const _: () = assert!(core::mem::size_of::<MocapSample>() == 24 + 8 + 24 + 32 + 
 const _: () = assert!(core::mem::size_of::<LegState>() == 24 + 5 * 16 + 8);
 const _: () = assert!(core::mem::size_of::<LegCommand>() == 24 + 16 + 3 * 16 + 8);
 const _: () = assert!(core::mem::size_of::<StateEstimate>() == 24 + 32 + 5 * 24 + 120 + 24 + 16);
-const _: () = assert!(core::mem::size_of::<Health>() == 24 + 8 + 6 * 8 + 40 + 32 + 32 + 64);
+const _: () = assert!(
+    core::mem::size_of::<Health>() == 24 + 8 + 6 * 8 + 40 + 32 + 32 + 8 * reject_reason::COUNT
+);
 const _: () = assert!(core::mem::size_of::<AidRecord>() == 8 + 24 + 8 + 5 * 8);
 const _: () = assert!(core::mem::size_of::<AidingStatus>() == 24 + 6 * 80);
 const _: () = assert!(core::mem::size_of::<SimTruth>() == 24 + 32 + 4 * 24 + 8 + 32 + 4 * 16 + 8);

@@ -1,6 +1,8 @@
-//! The inputs' checks: an IMU sample that is not finite, repeats a sequence number or does
-//! not move forward in time is rejected and counted by reason, never fused; leg readings are
-//! kept for the next cycle.
+//! The inputs' checks: an IMU sample that is not finite, that the sensor flagged
+//! (`SENSOR_ERROR`: a DIAG_STAT fault), that is beyond what the sensor's words can hold
+//! (`estimator.imu_gyro_limit_radps`, `imu_accel_limit_mps2`), repeats a sequence number or
+//! does not move forward in time is rejected and counted by reason, never fused; leg
+//! readings are kept for the next cycle.
 
 use super::*;
 
@@ -24,6 +26,15 @@ impl Estimator {
             .all(|v| v.is_finite());
         if !finite {
             return Err(RejectReason::NonFinite);
+        }
+        if s.flags & quadstate_messages::imu_flags::SENSOR_ERROR != 0 {
+            return Err(RejectReason::SensorFault);
+        }
+        let beyond = |v: &[f64; 3], limit: f64| v.iter().any(|x| x.abs() > limit);
+        if beyond(&s.gyro_radps, self.cfg.imu_gyro_limit_radps)
+            || beyond(&s.accel_mps2, self.cfg.imu_accel_limit_mps2)
+        {
+            return Err(RejectReason::OutOfRange);
         }
         let Some(l) = self.last_imu else {
             return Ok(());

@@ -78,7 +78,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
 /// alarms seen.
 fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
     use quadstate_adis16354::{
-        simulated::SimulatedAdis, Adis16354, Scales, SpiTransport, StartConfig,
+        simulated::SimulatedAdis, Adis16354, Liveness, Scales, SpiTransport, StartConfig,
     };
     let c = &config.imu;
     let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
@@ -89,10 +89,17 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
     let health = HealthReporter::new(&bus, Role::Imu, (1e9 / config.health.rate_hz) as u64)
         .map_err(ExitError::bus)?;
     let transport: Box<dyn SpiTransport> = if c.spi_device == "simulated" {
-        Box::new(SimulatedAdis::with_clock(
+        let mut part = SimulatedAdis::with_clock(
             config.scenario.seed,
             Box::new(quadstate_rt::monotonic_now_ns),
-        ))
+        );
+        let fi = &config.fault_injection;
+        if fi.imu_stuck_miso_after_ms > 0.0 {
+            let at_ns =
+                quadstate_rt::monotonic_now_ns() + (fi.imu_stuck_miso_after_ms * 1e6) as u64;
+            part.stick_miso_at(at_ns, fi.imu_stuck_miso_word);
+        }
+        Box::new(part)
     } else {
         open_spidev(&c.spi_device, c.spi_speed_hz)?
     };
@@ -113,6 +120,7 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
     let clock = MonotonicClock;
     let period_ns = (1e9 / c.rate_hz).round() as u64;
     let mut periodic = Periodic::new(clock.now_ns(), period_ns);
+    let mut liveness = Liveness::new((c.stuck_after_ms * 1e6) as u64, period_ns);
     let (mut diag_word, mut stale_reads, mut alarms) = (0u64, 0u64, 0u64);
     // Samples the part produced that no read saw (it holds only the newest): from the gaps
     // between new-data reads. Reported as `overruns`, so every sample is published or counted.
@@ -126,7 +134,14 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
             let r = dev
                 .read()
                 .map_err(|e| ExitError::hardware(format!("ADIS16354 on {}: {e}", c.spi_device)))?;
+            liveness
+                .observe(t, &r)
+                .map_err(|e| ExitError::hardware(format!("ADIS16354 on {}: {e}", c.spi_device)))?;
             h.flags = health_flags::RUNNING;
+            // The error/alarm bit says DIAG_STAT has news; reading it clears it on the part,
+            // so a fault seen once is reported for this read only, and a lasting one (a supply
+            // out of range) on every read.
+            diag_word = 0;
             if r.alarm {
                 alarms += 1;
                 let word = dev.diag_stat().map_err(|e| {
@@ -140,7 +155,7 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
                     lost += ((t - prev + period_ns / 2) / period_ns).saturating_sub(1);
                 }
                 last_new_data_ns = Some(t);
-                let flags = sample_flags(&r);
+                let flags = sample_flags(&r, diag_word as u16);
                 let sample = ImuSample {
                     header: Header {
                         stamp_ns: t,
@@ -188,13 +203,15 @@ pub fn health_flags_of_diag(word: u16) -> u32 {
     }
 }
 
-/// The `imu` sample flags of a reading.
-pub fn sample_flags(r: &quadstate_adis16354::Reading) -> u32 {
+/// The `imu` sample flags of a reading and the DIAG_STAT word read with it: a DIAG_STAT
+/// fault (the `HARDWARE_FAULT` of `health/imu`) marks the sample `SENSOR_ERROR`, which the
+/// estimator refuses; a user alarm alone does not.
+pub fn sample_flags(r: &quadstate_adis16354::Reading, diag_word: u16) -> u32 {
     let mut flags = 0;
     if r.new_data {
         flags |= imu_flags::NEW_DATA;
     }
-    if r.alarm {
+    if health_flags_of_diag(diag_word) != 0 {
         flags |= imu_flags::SENSOR_ERROR;
     }
     if r.saturated {
@@ -304,18 +321,25 @@ mod adis_health_tests {
         d.start(&start, || {}).unwrap();
         d.transport_mut().advance_ns(2_000_000);
         let r = d.read().unwrap();
-        assert_eq!(sample_flags(&r), imu_flags::NEW_DATA);
+        assert_eq!(sample_flags(&r, 0), imu_flags::NEW_DATA);
         d.transport_mut().raise_diag(diag::POWER_HIGH);
         d.transport_mut().set_rest_rate_dps([0.0, 0.0, -500.0]);
         d.transport_mut().advance_ns(2_000_000);
         let r = d.read().unwrap();
+        assert!(r.alarm);
+        let word = d.diag_stat().unwrap();
+        assert_eq!(health_flags_of_diag(word), health_flags::HARDWARE_FAULT);
         assert_eq!(
-            sample_flags(&r),
+            sample_flags(&r, word),
             imu_flags::NEW_DATA | imu_flags::SENSOR_ERROR | imu_flags::SATURATED
         );
-        assert_eq!(
-            health_flags_of_diag(d.diag_stat().unwrap()),
-            health_flags::HARDWARE_FAULT
-        );
+        // A user alarm raises the alarm bit but is no sensor error.
+        d.transport_mut().set_rest_rate_dps([0.0; 3]);
+        d.transport_mut().raise_diag(diag::ALARM1);
+        d.transport_mut().advance_ns(2_000_000);
+        let r = d.read().unwrap();
+        assert!(r.alarm);
+        let word = d.diag_stat().unwrap();
+        assert_eq!(sample_flags(&r, word), imu_flags::NEW_DATA);
     }
 }
