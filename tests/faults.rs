@@ -697,6 +697,55 @@ fn a_killed_gait_controller_leaves_the_estimator_on_time_and_flags_legs_stale() 
 }
 
 #[test]
+fn a_second_gait_controller_is_refused_its_topics_and_the_first_keeps_driving() {
+    let _serial = serial();
+    let mut set = Set::new("second");
+    set.start_all();
+    let probe = Probe::start(&set.ns);
+    wait_until_bounding(&probe);
+    let t0 = now_ns();
+    let out = Command::new(env!("CARGO_BIN_EXE_quadstate"))
+        .arg0("quadstate-gait")
+        .arg("--config")
+        .arg(&set.config)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let t1 = now_ns();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    // Exit 3 (the bus could not be set up), naming the topic and the live holder.
+    assert_eq!(out.status.code(), Some(3), "{stderr}");
+    assert!(
+        stderr.contains("already has its one publisher") && stderr.contains("quadstate-gait"),
+        "{stderr}"
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    // The first one never stopped: its legs kept the estimator's leg data fresh throughout.
+    let (n, stale) = probe.with(|r| {
+        let during: Vec<_> = r
+            .estimates
+            .iter()
+            .filter(|x| x.rx > t0 && x.rx <= t1 + 300 * MS)
+            .collect();
+        (
+            during.len(),
+            during.iter().filter(|x| x.e.flags & ef::LEGS_STALE != 0).count(),
+        )
+    });
+    assert!(n as f64 > 0.9 * ms(t1 + 300 * MS - t0), "{n} estimates");
+    assert_eq!(stale, 0, "leg data went stale while the second controller tried");
+    let gait = probe.latest_health(Role::Gait).expect("no health/gait");
+    assert_eq!(gait.flags & quadstate_messages::health_flags::SAFE_MODE, 0);
+    assert!(set.exited().is_empty(), "{:?}", set.exited());
+    report(
+        "second_publisher",
+        serde_json::json!({ "refused_after_ms": ms(t1 - t0), "message": stderr.trim() }),
+    );
+    probe.stop();
+    set.stop_all();
+}
+
+#[test]
 fn a_stopped_subscriber_blocks_no_publisher_and_catches_up_with_the_newest_data() {
     let _serial = serial();
     let mut set = Set::new("stop");

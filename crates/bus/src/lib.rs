@@ -49,7 +49,7 @@ use core::marker::PhantomData;
 use core::time::Duration;
 use std::path::PathBuf;
 
-use iceoryx2::node::NodeCreationFailure;
+use iceoryx2::node::{NodeCreationFailure, NodeView};
 use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
 use iceoryx2::port::listener::{Listener, ListenerCreateError};
 use iceoryx2::port::notifier::{Notifier, NotifierCreateError};
@@ -127,7 +127,8 @@ pub struct Qos {
     pub subscriber_buffer: usize,
     /// Samples a late-joining subscriber receives on connect.
     pub history: usize,
-    /// Publishers (2 lets a restarted process connect before the dead one is swept).
+    /// Publishers: one (a topic has exactly one writer; a restarted process sweeps its
+    /// killed predecessor's port first, see [`Bus::publisher`]).
     pub max_publishers: usize,
     pub max_subscribers: usize,
     pub max_nodes: usize,
@@ -136,7 +137,7 @@ pub struct Qos {
 const QOS_STREAM: Qos = Qos {
     subscriber_buffer: 64,
     history: 0,
-    max_publishers: 2,
+    max_publishers: 1,
     max_subscribers: 8,
     max_nodes: 16,
 };
@@ -144,7 +145,7 @@ const QOS_STREAM: Qos = Qos {
 const QOS_LATEST: Qos = Qos {
     subscriber_buffer: 8,
     history: 1,
-    max_publishers: 2,
+    max_publishers: 1,
     max_subscribers: 8,
     max_nodes: 16,
 };
@@ -256,6 +257,15 @@ pub enum PortError {
         service: &'static str,
         #[source]
         source: EventOpenOrCreateError,
+    },
+    #[error(
+        "{service:?} already has its one publisher, alive (after {waited_ms} ms of sweeping dead \
+         nodes): is another process of this role running in the namespace? alive nodes: {alive}"
+    )]
+    PublisherTaken {
+        service: &'static str,
+        waited_ms: u64,
+        alive: String,
     },
     #[error("could not create a publisher on {service:?}: {source}")]
     Publisher {
@@ -385,20 +395,46 @@ impl Bus {
             })
     }
 
+    /// The topic's publisher. Each topic allows exactly one: a killed predecessor still
+    /// holds the slot until its node is cleaned up, so a refused creation sweeps the
+    /// namespace's dead nodes and tries again for up to [`PUBLISHER_WAIT_MS`]; a slot
+    /// still held then belongs to a live process and is [`PortError::PublisherTaken`].
     pub fn publisher<P: Debug + ZeroCopySend + Copy + 'static>(
         &self,
         topic: Topic<P>,
     ) -> Result<Pub<P>, PortError> {
         let service = self.service(topic)?;
-        let publisher = service
-            .publisher_builder()
-            .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .max_loaned_samples(2)
-            .create()
-            .map_err(|source| PortError::Publisher {
-                service: topic.name,
-                source,
-            })?;
+        let mut waited_ms = 0;
+        let publisher = loop {
+            match service
+                .publisher_builder()
+                .backpressure_strategy(BackpressureStrategy::DiscardData)
+                .max_loaned_samples(2)
+                .create()
+            {
+                Ok(p) => break p,
+                Err(PublisherCreateError::ExceedsMaxSupportedPublishers)
+                    if waited_ms < PUBLISHER_WAIT_MS =>
+                {
+                    self.node.try_cleanup_dead_nodes();
+                    std::thread::sleep(Duration::from_millis(PUBLISHER_RETRY_MS));
+                    waited_ms += PUBLISHER_RETRY_MS;
+                }
+                Err(PublisherCreateError::ExceedsMaxSupportedPublishers) => {
+                    return Err(PortError::PublisherTaken {
+                        service: topic.name,
+                        waited_ms,
+                        alive: alive_node_names(&self.config).join(", "),
+                    })
+                }
+                Err(source) => {
+                    return Err(PortError::Publisher {
+                        service: topic.name,
+                        source,
+                    })
+                }
+            }
+        };
         Ok(Pub {
             publisher,
             _service: service,
@@ -484,6 +520,25 @@ impl Bus {
     pub fn count_nodes(&self) -> (usize, usize) {
         count_nodes_in(&self.config)
     }
+}
+
+/// How long [`Bus::publisher`] sweeps and retries while a topic's one publisher slot is
+/// held (a killed process's node shows as dead within tens of ms), ms.
+pub const PUBLISHER_WAIT_MS: u64 = 1000;
+const PUBLISHER_RETRY_MS: u64 = 20;
+
+fn alive_node_names(config: &Config) -> Vec<String> {
+    let mut names = Vec::new();
+    let _ = Node::<ipc::Service>::list(config, |state| {
+        if let NodeState::Alive(view) = state {
+            let name = NodeView::details(&view)
+                .as_ref()
+                .map_or_else(|| "?".to_string(), |d| d.name().to_string());
+            names.push(name);
+        }
+        CallbackProgression::Continue
+    });
+    names
 }
 
 fn count_nodes_in(config: &Config) -> (usize, usize) {
@@ -785,6 +840,30 @@ mod tests {
             // The oldest were overwritten: the first one left is a late one.
             let first = subscriber.receive().unwrap().unwrap();
             assert!(first.header.seq > n - topics::IMU.qos.subscriber_buffer as u64 - 1);
+        }
+        remove_namespace_leftovers(&ns).unwrap();
+    }
+
+    #[test]
+    fn a_second_publisher_of_a_topic_is_refused_and_the_first_keeps_working() {
+        let ns = unique_namespace("one-pub");
+        {
+            let first_bus = Bus::open(&ns, "quadstate-imu").unwrap();
+            let mut first = first_bus.publisher(topics::IMU).unwrap();
+            let reader = Bus::open(&ns, "reader").unwrap();
+            let sub = reader.subscriber(topics::IMU).unwrap();
+            let rogue = Bus::open(&ns, "rogue").unwrap();
+            let e = rogue.publisher(topics::IMU).err().expect("a second publisher");
+            assert!(
+                matches!(e, PortError::PublisherTaken { service: "imu", waited_ms, .. } if waited_ms >= PUBLISHER_WAIT_MS),
+                "{e}"
+            );
+            let text = e.to_string();
+            assert!(text.contains("quadstate-imu") && text.contains("\"imu\""), "{text}");
+            first.publish(ImuSample::default(), 7).unwrap();
+            assert_eq!(sub.receive().unwrap().unwrap().header.seq, 1);
+            // Another topic is free for it.
+            assert!(rogue.publisher(topics::MOCAP).is_ok());
         }
         remove_namespace_leftovers(&ns).unwrap();
     }
