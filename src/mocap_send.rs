@@ -1,5 +1,5 @@
 //! `quadstate mocap-send --to ADDR`: the test sender of the motion-capture UDP stream (packet
-//! format v1): frames of a body standing still with a slow pitch sway, seen through the
+//! format v2): frames of a body standing still with a slow pitch sway, seen through the
 //! configuration's camera calibration, at `--rate`; with seeded loss, reordering and
 //! malformed packets to inject. Prints what it sent.
 
@@ -33,6 +33,15 @@ pub struct MocapSendArgs {
     malformed: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// The local address to send from (a second sender on another loopback address, say).
+    #[arg(long, default_value = "0.0.0.0:0")]
+    from: String,
+    /// The rigid body id the packets carry (default: `mocap.rigid_body_id` of the config).
+    #[arg(long)]
+    rigid_body: Option<u32>,
+    /// Where the body stands, world frame, m: "x,y,z".
+    #[arg(long, default_value = "0,0,0.33")]
+    pos_world_m: String,
 }
 
 pub fn run(a: &MocapSendArgs) -> i32 {
@@ -48,9 +57,20 @@ pub fn run(a: &MocapSendArgs) -> i32 {
 fn send(a: &MocapSendArgs) -> anyhow::Result<()> {
     let config = quadstate_config::Config::load(&a.config).map_err(|e| anyhow::anyhow!("{e}"))?;
     anyhow::ensure!(a.rate > 0.0, "--rate must be positive");
-    let socket = UdpSocket::bind("0.0.0.0:0")?;
+    let pos: Vec<f64> = a
+        .pos_world_m
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| anyhow::anyhow!("--pos-world-m {:?}: {e}", a.pos_world_m))?;
+    anyhow::ensure!(pos.len() == 3, "--pos-world-m needs x,y,z");
+    let socket = UdpSocket::bind(&a.from)?;
     socket.connect(&a.to)?;
     let mut sender = quadstate_proc_mocap::TestSender::new(&config);
+    sender.pos_world_m = nalgebra::Vector3::new(pos[0], pos[1], pos[2]);
+    if let Some(id) = a.rigid_body {
+        sender.rigid_body = id;
+    }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
     let period_ns = (1e9 / a.rate) as u64;
     let start = quadstate_rt::monotonic_now_ns();
@@ -71,7 +91,7 @@ fn send(a: &MocapSendArgs) -> anyhow::Result<()> {
                 0 => bad.truncate(bad.len() - 3),
                 1 => bad[0] = b'X',
                 2 => bad[4] = 9,
-                _ => bad[28..32].copy_from_slice(&f32::NAN.to_le_bytes()),
+                _ => bad[36..40].copy_from_slice(&f32::NAN.to_le_bytes()),
             }
             let _ = socket.send(&bad);
             malformed += 1;

@@ -729,11 +729,17 @@ fn a_second_gait_controller_is_refused_its_topics_and_the_first_keeps_driving() 
             .collect();
         (
             during.len(),
-            during.iter().filter(|x| x.e.flags & ef::LEGS_STALE != 0).count(),
+            during
+                .iter()
+                .filter(|x| x.e.flags & ef::LEGS_STALE != 0)
+                .count(),
         )
     });
     assert!(n as f64 > 0.9 * ms(t1 + 300 * MS - t0), "{n} estimates");
-    assert_eq!(stale, 0, "leg data went stale while the second controller tried");
+    assert_eq!(
+        stale, 0,
+        "leg data went stale while the second controller tried"
+    );
     let gait = probe.latest_health(Role::Gait).expect("no health/gait");
     assert_eq!(gait.flags & quadstate_messages::health_flags::SAFE_MODE, 0);
     assert!(set.exited().is_empty(), "{:?}", set.exited());

@@ -258,6 +258,73 @@ fn the_udp_source_counts_loss_reordering_and_malformed_packets_and_publishes_the
 }
 
 #[test]
+fn only_the_configured_sender_and_rigid_body_reach_the_bus_a_second_stream_is_refused_and_counted()
+{
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let s = Setup::new("foreign", |t| t);
+    let mut mocap = s.role("mocap").spawn().unwrap();
+    let bus = Bus::open(&s.ns, "foreign-probe").unwrap();
+    let sub = bus.subscriber(topics::MOCAP).unwrap();
+    let health = bus.subscriber(topics::health(Role::Mocap)).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let common = ["--duration", "2", "--rate", "200"];
+    // The configured sender (127.0.0.1, rigid body 1) with the body at the origin; a second
+    // sender on another loopback address with the body elsewhere (a replay left running);
+    // the configured address, but another tracked body.
+    let senders = [
+        s.sender(&[&common[..], &["--pos-world-m", "0,0,0.33"]].concat()),
+        s.sender(
+            &[
+                &common[..],
+                &["--from", "127.0.0.2:0", "--pos-world-m", "1,1,0.33"],
+            ]
+            .concat(),
+        ),
+        s.sender(
+            &[
+                &common[..],
+                &["--rigid-body", "2", "--pos-world-m", "2,-1,0.33"],
+            ]
+            .concat(),
+        ),
+    ];
+    let (mut published, mut worst_m) = (0u64, 0.0f64);
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(2600) {
+        while let Ok(Some(m)) = sub.receive() {
+            published += 1;
+            let p = m.pos_world_m;
+            worst_m = worst_m.max((p[0].powi(2) + p[1].powi(2) + (p[2] - 0.33).powi(2)).sqrt());
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let sent: Vec<u64> = senders
+        .into_iter()
+        .map(|c| {
+            let out = c.wait_with_output().unwrap();
+            let line = String::from_utf8_lossy(&out.stdout).to_string();
+            line.split(|c: char| !c.is_ascii_digit())
+                .find_map(|w| w.parse().ok())
+                .unwrap_or_else(|| panic!("{line}"))
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(300));
+    let h = health.latest().unwrap().0.expect("no health/mocap");
+    let foreign = h.rejected_by_reason[RejectReason::ForeignSource.index()];
+    eprintln!("sent {sent:?}; published {published}; foreign {foreign}; worst {worst_m} m");
+    assert!(sent.iter().all(|&n| n > 300), "{sent:?}");
+    assert_eq!(foreign, sent[1] + sent[2], "{h:?}");
+    assert_eq!(h.mocap().accepted, sent[0], "{h:?}");
+    assert_eq!(published, sent[0], "{h:?}");
+    assert!(
+        worst_m < 0.01,
+        "a foreign pose reached the bus: {worst_m} m off"
+    );
+    drop((sub, health, bus));
+    assert_eq!(term_and_wait(&mut mocap).code(), Some(0));
+}
+
+#[test]
 fn a_stuck_spi_bus_and_a_missing_device_stop_the_imu_reader_with_exit_code_4() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let s = Setup::new("spi", |t| {

@@ -231,6 +231,10 @@ pub fn robot_config(ns: &str, port: u16, stall_ms: f64, extra: &[(&str, String)]
             "udp_bind = \"0.0.0.0:7801\"",
             format!("udp_bind = \"127.0.0.1:{port}\""),
         ),
+        (
+            "allowed_sources = [\"192.168.1.2\"]",
+            "allowed_sources = [\"127.0.0.1\"]".to_string(),
+        ),
         ("stall_ms = 0.0", format!("stall_ms = {stall_ms:?}")),
     ];
     for (from, to) in base

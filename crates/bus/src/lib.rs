@@ -853,13 +853,19 @@ mod tests {
             let reader = Bus::open(&ns, "reader").unwrap();
             let sub = reader.subscriber(topics::IMU).unwrap();
             let rogue = Bus::open(&ns, "rogue").unwrap();
-            let e = rogue.publisher(topics::IMU).err().expect("a second publisher");
+            let e = rogue
+                .publisher(topics::IMU)
+                .err()
+                .expect("a second publisher");
             assert!(
                 matches!(e, PortError::PublisherTaken { service: "imu", waited_ms, .. } if waited_ms >= PUBLISHER_WAIT_MS),
                 "{e}"
             );
             let text = e.to_string();
-            assert!(text.contains("quadstate-imu") && text.contains("\"imu\""), "{text}");
+            assert!(
+                text.contains("quadstate-imu") && text.contains("\"imu\""),
+                "{text}"
+            );
             first.publish(ImuSample::default(), 7).unwrap();
             assert_eq!(sub.receive().unwrap().unwrap().header.seq, 1);
             // Another topic is free for it.

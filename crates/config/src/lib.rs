@@ -149,6 +149,41 @@ impl Default for FaultInjectionSection {
     }
 }
 
+/// One entry of `mocap.allowed_sources`: an address, and the port when one is given.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AllowedSource {
+    pub ip: std::net::IpAddr,
+    pub port: Option<u16>,
+}
+
+impl AllowedSource {
+    /// Whether a datagram from `from` is from this source.
+    pub fn admits(&self, from: &std::net::SocketAddr) -> bool {
+        from.ip() == self.ip && self.port.is_none_or(|p| p == from.port())
+    }
+}
+
+impl MocapSection {
+    /// `allowed_sources`, parsed.
+    pub fn allowed_sources(&self) -> Result<Vec<AllowedSource>, String> {
+        self.allowed_sources
+            .iter()
+            .map(|s| {
+                if let Ok(a) = s.parse::<std::net::SocketAddr>() {
+                    Ok(AllowedSource {
+                        ip: a.ip(),
+                        port: Some(a.port()),
+                    })
+                } else if let Ok(ip) = s.parse::<std::net::IpAddr>() {
+                    Ok(AllowedSource { ip, port: None })
+                } else {
+                    Err(format!("{s:?} is not an address (\"ip\" or \"ip:port\")"))
+                }
+            })
+            .collect()
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BusSection {
@@ -332,6 +367,12 @@ pub struct MocapSection {
     pub rate_hz: f64,
     /// udp: the address to receive on.
     pub udp_bind: String,
+    /// udp: the only senders taken, "ip" or "ip:port" each (the motion-capture computer);
+    /// a packet from any other address is refused (`foreign_source`).
+    pub allowed_sources: Vec<String>,
+    /// udp: the tracked body that is this robot (the packet's rigid body id); another
+    /// body's frames are refused (`foreign_source`).
+    pub rigid_body_id: u32,
     /// udp / replay: capture → delivery latency; a frame is stamped receive time − this, s.
     pub latency_s: f64,
     /// replay: the export file and its column map (TOML).
@@ -354,6 +395,8 @@ impl Default for MocapSection {
             source: MocapSource::Sim,
             rate_hz: 480.0,
             udp_bind: "0.0.0.0:7801".into(),
+            allowed_sources: vec!["127.0.0.1".into()],
+            rigid_body_id: 1,
             latency_s: 0.004,
             replay_file: String::new(),
             replay_columns: String::new(),
@@ -802,6 +845,19 @@ impl Config {
                 "mocap.udp_bind",
                 format!("{:?} is not an address:port", self.mocap.udp_bind),
             ));
+        }
+        if self.mocap.source == MocapSource::Udp {
+            let sources = self
+                .mocap
+                .allowed_sources()
+                .map_err(|e| err("mocap.allowed_sources", e))?;
+            if sources.is_empty() {
+                return Err(err(
+                    "mocap.allowed_sources",
+                    "is empty: name the motion-capture computer's address (nothing else is taken)"
+                        .into(),
+                ));
+            }
         }
         if self.mocap.source == MocapSource::Replay {
             for (k, v) in [

@@ -1,20 +1,24 @@
 //! Motion-capture frames on the wire, and from the camera system's text export.
 //!
 //! Contract:
-//! - [`Packet`] is the UDP format, version 1, little-endian, one frame per datagram:
+//! - [`Packet`] is the UDP format, version 2, little-endian, one frame per datagram:
 //!
 //!   | offset | size | field |
 //!   |---|---|---|
 //!   | 0 | 4 | magic `QSMC` |
-//!   | 4 | 2 | version = 1 |
+//!   | 4 | 2 | version = 2 |
 //!   | 6 | 2 | marker count n (0 ..= [`MAX_MARKERS`]) |
 //!   | 8 | 8 | frame number (u64, +1 per camera frame) |
 //!   | 16 | 8 | capture time, ns (u64, the camera system's clock) |
-//!   | 24 | 16·n | per marker: id u16, quality u8 (0 ..= 100), reserved u8 (0), x y z f32, m, camera frame |
+//!   | 24 | 4 | rigid body id (u32: which tracked body the markers belong to) |
+//!   | 28 | 4 | reserved (0) |
+//!   | 32 | 16·n | per marker: id u16, quality u8 (0 ..= 100), reserved u8 (0), x y z f32, m, camera frame |
 //!
-//!   [`Packet::decode`] checks every field (length, magic, version, count, unique ids below
-//!   the model's marker count, quality, finite and plausible coordinates) and names the first
-//!   problem in a [`PacketError`]; nothing is ever partly accepted.
+//!   [`Packet::decode`] checks every field (length, magic, version, count, reserved words,
+//!   unique ids below the model's marker count, quality, finite and plausible coordinates)
+//!   and names the first problem in a [`PacketError`]; nothing is ever partly accepted.
+//!   Version 1 (no rigid body id) is refused: a receiver could not tell whose markers they
+//!   are.
 //! - [`FrameTracker`] accounts for loss (frame numbers skipped), reordering and duplicates
 //!   (a frame not after the newest is dropped and counted) and a sender restart (the frame
 //!   number falls back by more than [`RESTART_BACKSTEP`]).
@@ -32,10 +36,11 @@
 //! let sent = Packet {
 //!     frame: 7,
 //!     capture_ns: 1_000_000,
+//!     rigid_body: 1,
 //!     markers: vec![Marker { id: 2, quality: 95, pos_camera_m: [0.25, 0.05, 1.40] }],
 //! };
 //! let datagram = sent.encode();
-//! assert_eq!(datagram.len(), 24 + 16); // header + one marker
+//! assert_eq!(datagram.len(), 32 + 16); // header + one marker
 //!
 //! // The model has 4 markers (ids 0 ..= 3).
 //! let received = Packet::decode(&datagram, 4)?;
@@ -59,8 +64,8 @@ pub mod text_export;
 /// Markers one packet may carry.
 pub const MAX_MARKERS: usize = 32;
 pub const MAGIC: [u8; 4] = *b"QSMC";
-pub const VERSION: u16 = 1;
-const HEADER_BYTES: usize = 24;
+pub const VERSION: u16 = 2;
+const HEADER_BYTES: usize = 32;
 const MARKER_BYTES: usize = 16;
 /// Coordinates beyond this are not a marker in a lab, m.
 pub const MAX_COORD_M: f32 = 100.0;
@@ -79,17 +84,21 @@ pub struct Marker {
 pub struct Packet {
     pub frame: u64,
     pub capture_ns: u64,
+    /// The tracked body these markers belong to (`mocap.rigid_body_id`).
+    pub rigid_body: u32,
     pub markers: Vec<Marker>,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PacketError {
-    #[error("{0} bytes is shorter than the 24-byte header")]
+    #[error("{0} bytes is shorter than the 32-byte header")]
     Short(usize),
     #[error("bad magic {0:02x?} (expected \"QSMC\")")]
     Magic([u8; 4]),
-    #[error("version {0} (this build reads version 1)")]
+    #[error("version {0} (this build reads version 2, which names the rigid body)")]
     Version(u16),
+    #[error("header reserved word is {0:#x}, must be 0")]
+    HeaderReserved(u32),
     #[error("{0} markers (at most 32)")]
     TooManyMarkers(usize),
     #[error("length {got} bytes for {markers} markers (expected {expected})")]
@@ -118,6 +127,8 @@ impl Packet {
         b.extend_from_slice(&(self.markers.len() as u16).to_le_bytes());
         b.extend_from_slice(&self.frame.to_le_bytes());
         b.extend_from_slice(&self.capture_ns.to_le_bytes());
+        b.extend_from_slice(&self.rigid_body.to_le_bytes());
+        b.extend_from_slice(&0u32.to_le_bytes());
         for m in &self.markers {
             b.extend_from_slice(&m.id.to_le_bytes());
             b.push(m.quality);
@@ -144,9 +155,14 @@ impl Packet {
             a.copy_from_slice(&b[i..i + 8]);
             u64::from_le_bytes(a)
         };
+        let u32_at = |i: usize| u32::from_le_bytes([b[i], b[i + 1], b[i + 2], b[i + 3]]);
         let version = u16_at(4);
         if version != VERSION {
             return Err(PacketError::Version(version));
+        }
+        let reserved = u32_at(28);
+        if reserved != 0 {
+            return Err(PacketError::HeaderReserved(reserved));
         }
         let n = usize::from(u16_at(6));
         if n > MAX_MARKERS {
@@ -202,6 +218,7 @@ impl Packet {
         Ok(Self {
             frame: u64_at(8),
             capture_ns: u64_at(16),
+            rigid_body: u32_at(24),
             markers,
         })
     }
@@ -263,6 +280,7 @@ mod tests {
         Packet {
             frame: 42,
             capture_ns: 123_456_789,
+            rigid_body: 3,
             markers: vec![
                 Marker {
                     id: 0,
@@ -282,7 +300,7 @@ mod tests {
     fn a_packet_survives_encoding_and_decoding() {
         let p = packet();
         let b = p.encode();
-        assert_eq!(b.len(), 24 + 2 * 16);
+        assert_eq!(b.len(), 32 + 2 * 16);
         assert_eq!(Packet::decode(&b, 4).unwrap(), p);
     }
 
@@ -298,28 +316,32 @@ mod tests {
         b[0] = b'X';
         cases.push((b, "magic"));
         let mut b = good.clone();
-        b[4] = 2;
-        cases.push((b, "version 2"));
+        b[4] = 1;
+        cases.push((b, "version 1"));
         let mut b = good.clone();
         b[6] = 33;
         cases.push((b, "33 markers"));
         let mut b = good.clone();
-        b[24] = 9;
+        b[29] = 1;
+        cases.push((b, "header reserved"));
+        let m = 32; // the first marker
+        let mut b = good.clone();
+        b[m] = 9;
         cases.push((b, "id 9"));
         let mut b = good.clone();
-        b[40] = 0;
+        b[m + 16] = 0;
         cases.push((b, "appears twice"));
         let mut b = good.clone();
-        b[26] = 101;
+        b[m + 2] = 101;
         cases.push((b, "quality 101"));
         let mut b = good.clone();
-        b[27] = 1;
-        cases.push((b, "reserved"));
+        b[m + 3] = 1;
+        cases.push((b, "reserved byte"));
         let mut b = good.clone();
-        b[28..32].copy_from_slice(&f32::NAN.to_le_bytes());
+        b[m + 4..m + 8].copy_from_slice(&f32::NAN.to_le_bytes());
         cases.push((b, "coordinate NaN"));
         let mut b = good.clone();
-        b[32..36].copy_from_slice(&500.0f32.to_le_bytes());
+        b[m + 8..m + 12].copy_from_slice(&500.0f32.to_le_bytes());
         cases.push((b, "coordinate 500"));
         for (bytes, needle) in cases {
             let e = Packet::decode(&bytes, 4).unwrap_err().to_string();

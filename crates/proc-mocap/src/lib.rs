@@ -148,8 +148,11 @@ pub fn frame_from_packet(p: &Packet, model_len: usize) -> MarkerFrame {
     MarkerFrame { markers_camera_m }
 }
 
-/// Source `udp`: one packet (format v1 of `quadstate-mocap-wire`) per frame on
-/// `mocap.udp_bind`. Malformed packets are rejected (reason `malformed`), late or duplicate
+/// Source `udp`: one packet (format v2 of `quadstate-mocap-wire`) per frame on
+/// `mocap.udp_bind`. Only packets from `mocap.allowed_sources` that name
+/// `mocap.rigid_body_id` are taken; any other is refused (`foreign_source`: a second
+/// sender, a replay left running, another tracked body). Malformed packets are rejected
+/// (reason `malformed`), late or duplicate
 /// frames dropped, losses counted; a frame is stamped at its receipt − `mocap.latency_s`.
 /// `health/mocap` counters: frames accepted, lost, late (reordered or duplicate), sender
 /// restarts.
@@ -169,6 +172,10 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let calib = calibration(config);
     let model_body = marker_model(config);
     let latency_ns = (config.mocap.latency_s * 1e9) as u64;
+    let allowed = config
+        .mocap
+        .allowed_sources()
+        .map_err(|e| ExitError::config(e.to_string()))?;
     let mut tracker = FrameTracker::default();
     let mut rejections = Rejections::default();
     let mut buf = [0u8; 2048];
@@ -176,12 +183,18 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     RoleLoop::new(Role::Mocap, shutdown, link, stall, health).run(
         "mocap: listening for the marker stream",
         |h| {
-            let got = socket.recv(&mut buf);
+            let got = socket.recv_from(&mut buf);
             let now = clock.now_ns();
             h.flags = health_flags::RUNNING;
             match got {
-                Ok(n) => match Packet::decode(&buf[..n], model_body.len()) {
+                Ok((_, from)) if !allowed.iter().any(|a| a.admits(&from)) => {
+                    rejections.count(RejectReason::ForeignSource)
+                }
+                Ok((n, _)) => match Packet::decode(&buf[..n], model_body.len()) {
                     Err(_) => rejections.count(RejectReason::Malformed),
+                    Ok(p) if p.rigid_body != config.mocap.rigid_body_id => {
+                        rejections.count(RejectReason::ForeignSource)
+                    }
                     Ok(p) => match tracker.accept(p.frame) {
                         FrameVerdict::Late => rejections.count(RejectReason::StampNotIncreasing),
                         FrameVerdict::Fresh { .. } | FrameVerdict::Restarted => {
@@ -310,6 +323,8 @@ pub struct TestSender {
     calib: CameraCalibration,
     model_body: Vec<Vector3<f64>>,
     pub pos_world_m: Vector3<f64>,
+    /// The rigid body id the packets carry (`mocap.rigid_body_id` of the config).
+    pub rigid_body: u32,
     frame: u64,
 }
 
@@ -319,6 +334,7 @@ impl TestSender {
             calib: calibration(config),
             model_body: marker_model(config),
             pos_world_m: Vector3::new(0.0, 0.0, 0.33),
+            rigid_body: config.mocap.rigid_body_id,
             frame: 0,
         }
     }
@@ -343,6 +359,7 @@ impl TestSender {
         Packet {
             frame: self.frame,
             capture_ns,
+            rigid_body: self.rigid_body,
             markers,
         }
     }
