@@ -107,6 +107,8 @@ pub struct Estimator {
     /// Motion-capture positions rejected in a row (the reset trigger).
     mocap_rejections_in_row: u32,
     mocap_att_rejections_in_row: u32,
+    /// The start of the current run of gated frames (the reset's agreement check).
+    takeover: Option<mocap::TakeoverWindow>,
     /// Rejected inputs by reason (what `health/estimator` reports).
     pub rejections: Rejections,
     pub seq_gaps: u64,
@@ -151,6 +153,7 @@ impl Estimator {
             resets: 0,
             mocap_rejections_in_row: 0,
             mocap_att_rejections_in_row: 0,
+            takeover: None,
             rejections: Rejections::default(),
             seq_gaps: 0,
             imu_restarts: 0,
@@ -628,6 +631,47 @@ mod tests {
             "position still {}",
             est.pos_world_m[0]
         );
+    }
+
+    #[test]
+    fn a_stream_that_moves_otherwise_than_the_imu_never_takes_over_the_state() {
+        let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+        assert!(feed(&mut e, 0, 800).unwrap().is_valid());
+        let resets = e.resets;
+        // A foreign stream: 30 cm away and drifting at 0.5 m/s, turning at 20°/s, while the
+        // IMU says the robot stands still.
+        let mut last = None;
+        for k in 800..2800u64 {
+            let t = 1_000_000_000 + k * 1_000_000;
+            if k % 2 == 0 {
+                let dt = (k - 800) as f64 * 1e-3;
+                let mut m = mocap(k / 2 + 1, t - 500_000);
+                m.pos_world_m[0] = 0.3 + 0.5 * dt;
+                let q = nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, 0.35 * dt);
+                m.world_from_body = quadstate_frames::wxyz(&q);
+                e.offer_mocap(m);
+            }
+            last = e.step(&imu(k + 1, t));
+        }
+        let est = last.unwrap();
+        assert_eq!(e.resets, resets, "the foreign stream took over");
+        let refused = e.rejections.of(RejectReason::Inconsistent);
+        assert!(refused >= 10, "{refused} takeovers refused");
+        assert!(est.pos_world_m[0].abs() < 0.05, "{:?}", est.pos_world_m);
+        assert!(from_wxyz(est.world_from_body).angle() < 0.02, "{est:?}");
+        // The same offset without the motion (a camera re-calibrated, a state that drifted)
+        // is taken at once after the run of gated frames.
+        for k in 2800..3000u64 {
+            let t = 1_000_000_000 + k * 1_000_000;
+            if k % 2 == 0 {
+                let mut m = mocap(k / 2 + 1, t - 500_000);
+                m.pos_world_m[0] = 0.3;
+                e.offer_mocap(m);
+            }
+            last = e.step(&imu(k + 1, t));
+        }
+        assert_eq!(e.resets, resets + 1);
+        assert!((last.unwrap().pos_world_m[0] - 0.3).abs() < 0.01);
     }
 
     #[test]

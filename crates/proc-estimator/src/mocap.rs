@@ -1,5 +1,8 @@
 //! Motion capture: a frame is fused at its own stamp (the history from that cycle is
-//! re-run), its two halves gated apart; frames rejected in a row reset the state to it.
+//! re-run), its two halves gated apart; frames rejected in a row reset the state to it, but
+//! only when the stream moved as the IMU-propagated state moved over those frames (a wrong
+//! stream, a replay or another body, must not take over the state: it is refused and counted
+//! `inconsistent`, and the run starts over).
 
 use super::*;
 
@@ -17,6 +20,51 @@ pub(crate) const MAX_MOCAP_POS_M: f64 = 100.0;
 
 /// Consecutive gated motion-capture frames that trigger a position reset.
 pub(crate) const RESET_AFTER_REJECTIONS: u32 = 24;
+
+/// How far the motion-capture stream's motion over a run of gated frames may differ from the
+/// filter's own (IMU-propagated) motion for the reset to be taken: position, m (plus 3σ of
+/// the filter's velocity over the window), and rotation, rad.
+/// Over the ≈50 ms of the run the IMU's own motion is good to millimetres and hundredths of
+/// a degree; the frames' latency shifts the two windows by a few ms (≈2 mm, 0.2° while
+/// bounding).
+pub(crate) const TAKEOVER_POS_TOL_M: f64 = 0.01;
+pub(crate) const TAKEOVER_ATT_TOL_RAD: f64 = 0.01;
+
+/// The first frame of a run of gated frames and the filter's pose when it came.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct TakeoverWindow {
+    stamp_ns: u64,
+    mocap_pos_world_m: Vector3<f64>,
+    mocap_world_from_body: nalgebra::UnitQuaternion<f64>,
+    filter_pos_world_m: Vector3<f64>,
+    filter_world_from_body: nalgebra::UnitQuaternion<f64>,
+}
+
+impl TakeoverWindow {
+    pub(crate) fn open(m: &MocapSample, f: &Eskf) -> Self {
+        Self {
+            stamp_ns: m.header.stamp_ns,
+            mocap_pos_world_m: Vector3::from(m.pos_world_m),
+            mocap_world_from_body: from_wxyz(m.world_from_body),
+            filter_pos_world_m: f.x.pos_world_m,
+            filter_world_from_body: f.x.world_from_body,
+        }
+    }
+
+    /// Whether the stream's motion since the window opened agrees with the filter's: the
+    /// change of position (world frame) and the change of attitude (body frame).
+    pub(crate) fn agrees(&self, m: &MocapSample, f: &Eskf) -> bool {
+        let window_s = m.header.stamp_ns.saturating_sub(self.stamp_ns) as f64 * 1e-9;
+        let moved_mocap = Vector3::from(m.pos_world_m) - self.mocap_pos_world_m;
+        let moved_filter = f.x.pos_world_m - self.filter_pos_world_m;
+        let vel_sigma = f.sigma_of(quadstate_ekf::Block::Vel).max();
+        let pos_tol = TAKEOVER_POS_TOL_M + 3.0 * vel_sigma * window_s;
+        let turned_mocap = self.mocap_world_from_body.inverse() * from_wxyz(m.world_from_body);
+        let turned_filter = self.filter_world_from_body.inverse() * f.x.world_from_body;
+        (moved_mocap - moved_filter).norm() <= pos_tol
+            && turned_mocap.angle_to(&turned_filter) <= TAKEOVER_ATT_TOL_RAD
+    }
+}
 
 impl Estimator {
     pub fn offer_mocap(&mut self, m: MocapSample) {
@@ -76,10 +124,27 @@ impl Estimator {
         } else {
             0
         };
+        if self.mocap_att_rejections_in_row == 0 && self.mocap_rejections_in_row == 0 {
+            self.takeover = None;
+        } else if self.takeover.is_none() {
+            self.takeover = self.filter.as_ref().map(|f| TakeoverWindow::open(&m, f));
+        }
         // Consistently rejected: the state, not the camera, is wrong (the thesis's reset, done
         // properly). Re-initialise from motion capture with re-inflated covariance.
         let reset_att = self.mocap_att_rejections_in_row >= RESET_AFTER_REJECTIONS;
         let reset_pos = self.mocap_rejections_in_row >= RESET_AFTER_REJECTIONS;
+        let agrees = || match (self.takeover, self.filter.as_ref()) {
+            (Some(w), Some(f)) => w.agrees(&m, f),
+            _ => false,
+        };
+        if (reset_att || reset_pos) && !agrees() {
+            // The stream moved otherwise than the robot: not obeyed; the run starts over.
+            self.rejections.count(RejectReason::Inconsistent);
+            self.mocap_rejections_in_row = 0;
+            self.mocap_att_rejections_in_row = 0;
+            self.takeover = None;
+            return;
+        }
         if reset_att || reset_pos {
             if let Some(f) = self.filter.as_mut() {
                 if reset_att {
@@ -92,6 +157,7 @@ impl Estimator {
             self.history.clear();
             self.mocap_rejections_in_row = 0;
             self.mocap_att_rejections_in_row = 0;
+            self.takeover = None;
             self.resets += 1;
             self.reset_pending = true;
         }
