@@ -4,11 +4,20 @@
 //! installed `quadstate` can install itself anywhere.
 //!
 //! Lays out, under DIR:
-//! - `usr/local/bin/quadstate` (this executable) and `quadstate-<role>` links to it;
+//! - `usr/local/bin/quadstate` (this executable without its debug info, which goes to
+//!   `usr/lib/debug/usr/local/bin/quadstate.debug`, where gdb finds it through the
+//!   `.gnu_debuglink` section) and `quadstate-<role>` links to it;
 //! - `etc/quadstate/robot.toml` (kept if it exists, unless `--force`);
 //! - `etc/systemd/system/quadstate.target` and `quadstate-<role>.service`, with the binary
-//!   and configuration paths filled in as seen from the root (`/usr/local/bin`, …).
-//! It does not create the `quadstate` user or enable anything: README.md says how.
+//!   and configuration paths filled in as seen from the root (`/usr/local/bin`, …);
+//! - `etc/sysusers.d/quadstate.conf` (the `quadstate` system user, in group `spi`),
+//!   `etc/tmpfiles.d/quadstate.conf` (`/run/quadstate`, the iceoryx2 root, 0770) and
+//!   `etc/udev/rules.d/60-quadstate-spi.rules` (the SPI device for group `spi`).
+//!
+//! Every file is written beside its destination and renamed over it, so an install while the
+//! services run replaces the binary atomically (the running processes keep the old file; no
+//! `text file busy`), and a failed install leaves the old set whole. It enables nothing:
+//! README.md says how.
 
 use std::path::{Path, PathBuf};
 
@@ -35,6 +44,20 @@ const UNITS: [(&str, &str); 5] = [
     ),
 ];
 const ROBOT_TOML: &str = include_str!("../config/robot.toml");
+const SYSUSERS: &str = "# The quadstate process set's system user (systemd-sysusers).
+g spi -
+u quadstate - \"quadstate process set\" - -
+m quadstate spi
+";
+const TMPFILES: &str =
+    "# The iceoryx2 root of the quadstate set (bus.root_dir in robot.toml): only the set's
+# group may enter it (systemd-tmpfiles --create).
+d /run/quadstate 0770 quadstate quadstate -
+";
+const UDEV_SPI: &str =
+    "# The ADIS16354's spidev (imu.spi_device in robot.toml) for group spi (the IMU reader).
+SUBSYSTEM==\"spidev\", KERNEL==\"spidev0.0\", GROUP=\"spi\", MODE=\"0660\"
+";
 const ROLES: [&str; 5] = ["sim", "imu", "mocap", "estimator", "gait"];
 
 #[derive(clap::Args, Debug, Clone)]
@@ -72,6 +95,71 @@ pub fn run(a: &InstallArgs) -> i32 {
     }
 }
 
+/// Writes `bytes` beside `path` and renames it over `path` (mode `mode`).
+fn write_atomic(path: &Path, bytes: &[u8], mode: u32) -> anyhow::Result<()> {
+    use anyhow::Context;
+    use std::os::unix::fs::PermissionsExt;
+    let tmp = beside(path);
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::set_permissions(&tmp, std::fs::Permissions::from_mode(mode))
+        .with_context(|| format!("setting the mode of {}", tmp.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+}
+
+fn beside(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map_or_else(Default::default, |n| n.to_os_string());
+    let mut tmp = std::ffi::OsString::from(".");
+    tmp.push(name);
+    tmp.push(format!(".new-{}", std::process::id()));
+    path.with_file_name(tmp)
+}
+
+/// Copies the executable beside `target`, moves its debug info to `debug` (objcopy), and
+/// renames the stripped copy over `target`. Without objcopy it installs the copy as it is
+/// and says so.
+fn install_binary(exe: &Path, target: &Path, debug: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    use anyhow::Context;
+    use std::os::unix::fs::PermissionsExt;
+    let tmp = beside(target);
+    std::fs::copy(exe, &tmp)
+        .with_context(|| format!("copying {} to {}", exe.display(), tmp.display()))?;
+    std::fs::set_permissions(&tmp, std::fs::Permissions::from_mode(0o755))?;
+    let objcopy = |args: &[&std::ffi::OsStr]| {
+        std::process::Command::new("objcopy")
+            .args(args)
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    let mut done = Vec::new();
+    if let Some(dir) = debug.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    // The debug link names the file as it will be found (its final name), so the debug
+    // file is written in place; nothing executes it.
+    let link = {
+        let mut a = std::ffi::OsString::from("--add-gnu-debuglink=");
+        a.push(debug);
+        a
+    };
+    if objcopy(&[
+        "--only-keep-debug".as_ref(),
+        tmp.as_os_str(),
+        debug.as_os_str(),
+    ]) && objcopy(&["--strip-debug".as_ref(), link.as_os_str(), tmp.as_os_str()])
+    {
+        done.push(debug.to_path_buf());
+    } else {
+        eprintln!("quadstate install: objcopy failed or missing: installing with debug info");
+    }
+    std::fs::rename(&tmp, target)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), target.display()))?;
+    done.insert(0, target.to_path_buf());
+    Ok(done)
+}
+
 fn install(a: &InstallArgs) -> anyhow::Result<Vec<PathBuf>> {
     use anyhow::Context;
     for (key, v) in [("--bindir", &a.bindir), ("--confdir", &a.confdir)] {
@@ -85,24 +173,33 @@ fn install(a: &InstallArgs) -> anyhow::Result<Vec<PathBuf>> {
     std::fs::create_dir_all(&bin).with_context(|| format!("creating {}", bin.display()))?;
     let exe = std::env::current_exe().context("finding this executable")?;
     let target = bin.join("quadstate");
+    // Where gdb looks: the global debug directory, then the binary's own path.
+    let debug = under(
+        &a.prefix,
+        &format!(
+            "/usr/lib/debug{}/quadstate.debug",
+            a.bindir.trim_end_matches('/')
+        ),
+    );
     if std::fs::canonicalize(&exe).ok() != std::fs::canonicalize(&target).ok() {
-        std::fs::copy(&exe, &target)
-            .with_context(|| format!("copying {} to {}", exe.display(), target.display()))?;
+        done.extend(install_binary(&exe, &target, &debug)?);
+    } else {
+        done.push(target);
     }
-    done.push(target);
     for role in ROLES {
         let link = bin.join(format!("quadstate-{role}"));
-        let _ = std::fs::remove_file(&link);
-        std::os::unix::fs::symlink("quadstate", &link)
-            .with_context(|| format!("linking {}", link.display()))?;
+        let tmp = beside(&link);
+        let _ = std::fs::remove_file(&tmp);
+        std::os::unix::fs::symlink("quadstate", &tmp)
+            .with_context(|| format!("linking {}", tmp.display()))?;
+        std::fs::rename(&tmp, &link).with_context(|| format!("renaming to {}", link.display()))?;
         done.push(link);
     }
     let conf = under(&a.prefix, &a.confdir);
     std::fs::create_dir_all(&conf).with_context(|| format!("creating {}", conf.display()))?;
     let robot = conf.join("robot.toml");
     if a.force || !robot.exists() {
-        std::fs::write(&robot, ROBOT_TOML)
-            .with_context(|| format!("writing {}", robot.display()))?;
+        write_atomic(&robot, ROBOT_TOML.as_bytes(), 0o644)?;
         done.push(robot);
     } else {
         println!("kept {} (use --force to overwrite)", robot.display());
@@ -114,7 +211,18 @@ fn install(a: &InstallArgs) -> anyhow::Result<Vec<PathBuf>> {
         let text = text
             .replace("@BINDIR@", a.bindir.trim_end_matches('/'))
             .replace("@CONFDIR@", a.confdir.trim_end_matches('/'));
-        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+        write_atomic(&path, text.as_bytes(), 0o644)?;
+        done.push(path);
+    }
+    for (dir, name, text) in [
+        ("/etc/sysusers.d", "quadstate.conf", SYSUSERS),
+        ("/etc/tmpfiles.d", "quadstate.conf", TMPFILES),
+        ("/etc/udev/rules.d", "60-quadstate-spi.rules", UDEV_SPI),
+    ] {
+        let dir = under(&a.prefix, dir);
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let path = dir.join(name);
+        write_atomic(&path, text.as_bytes(), 0o644)?;
         done.push(path);
     }
     Ok(done)
@@ -123,6 +231,24 @@ fn install(a: &InstallArgs) -> anyhow::Result<Vec<PathBuf>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn files_are_replaced_by_rename_so_a_running_binary_is_never_written_over() {
+        let dir = std::env::temp_dir().join(format!("qs-install-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let target = dir.join("f");
+        std::fs::write(&target, b"old").unwrap();
+        // A reader holding the old file (as a running process holds its executable).
+        let held = std::fs::File::open(&target).unwrap();
+        write_atomic(&target, b"new", 0o644).unwrap();
+        assert_eq!(std::fs::read(&target).unwrap(), b"new");
+        let mut old = String::new();
+        std::io::Read::read_to_string(&mut &held, &mut old).unwrap();
+        assert_eq!(old, "old", "the open file was changed in place");
+        let left: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().collect();
+        assert_eq!(left.len(), 1, "a temporary file was left: {left:?}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn every_unit_keeps_ipc_and_none_uses_a_dynamic_user() {

@@ -185,7 +185,7 @@ pub fn run(args: &UpArgs) -> i32 {
             return exit_code::CONFIG;
         }
     }
-    let Ok(ns) = Namespace::new(&config.bus.namespace) else {
+    let Ok(ns) = config.bus.namespace() else {
         eprintln!("quadstate up: invalid namespace");
         return exit_code::CONFIG;
     };

@@ -223,6 +223,11 @@ pub fn robot_config(ns: &str, port: u16, stall_ms: f64, extra: &[(&str, String)]
     let mut text = include_str!("../../config/robot.toml").to_string();
     let base = [
         ("namespace = \"robot\"", format!("namespace = \"{ns}\"")),
+        // The tests' probes look in the default root (this machine has no tmpfiles.d run).
+        (
+            "root_dir = \"/run/quadstate\"",
+            format!("root_dir = \"{}\"", quadstate_bus::DEFAULT_ROOT_DIR),
+        ),
         (
             "spi_device = \"/dev/spidev0.0\"",
             "spi_device = \"simulated\"".to_string(),

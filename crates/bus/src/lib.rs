@@ -70,7 +70,7 @@ pub use iceoryx2::prelude::ZeroCopySend;
 /// and an event listener's Unix socket path (108 bytes at most) holds them with hashes:
 /// at 20 characters creating a listener fails (`ResourceCreationFailed`, measured).
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Namespace(String);
+pub struct Namespace(String, PathBuf);
 
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 #[error("namespace {0:?} is invalid: use 1 to 19 of a-z, 0-9, '-', '_'")]
@@ -87,7 +87,7 @@ impl Namespace {
                 .bytes()
                 .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_');
         if ok {
-            Ok(Self(name.to_string()))
+            Ok(Self(name.to_string(), PathBuf::from(DEFAULT_ROOT_DIR)))
         } else {
             Err(InvalidNamespace(name.to_string()))
         }
@@ -97,14 +97,22 @@ impl Namespace {
         &self.0
     }
 
+    /// The same namespace with its iceoryx2 root under `dir` (`bus.root_dir`; the robot's
+    /// is `/run/quadstate`, a directory only the set's group can enter).
+    pub fn with_root_dir(self, dir: &std::path::Path) -> Self {
+        Self(self.0, dir.to_path_buf())
+    }
+
     /// The iceoryx2 file prefix of this namespace (files in /dev/shm start with it).
     pub fn file_prefix(&self) -> String {
         format!("iox2_qs_{}_", self.0)
     }
 
-    /// The iceoryx2 root path of this namespace.
+    /// The iceoryx2 root path of this namespace: `<root dir>/<name>/`.
     pub fn root_path(&self) -> PathBuf {
-        PathBuf::from(format!("/tmp/iceoryx2/quadstate/{}/", self.0))
+        let mut p = self.1.join(&self.0).into_os_string();
+        p.push("/");
+        PathBuf::from(p)
     }
 
     /// The iceoryx2 configuration of this namespace, built in code.
@@ -119,6 +127,9 @@ impl Namespace {
         Ok(config)
     }
 }
+
+/// Where namespaces keep their iceoryx2 root unless `bus.root_dir` says otherwise.
+pub const DEFAULT_ROOT_DIR: &str = "/tmp/iceoryx2/quadstate";
 
 /// Quality of service of one topic.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -188,6 +188,21 @@ impl MocapSection {
 #[serde(deny_unknown_fields)]
 pub struct BusSection {
     pub namespace: String,
+    /// The directory of the namespaces' iceoryx2 roots (the robot's: `/run/quadstate`, made
+    /// by the tmpfiles.d entry `quadstate install` writes, mode 0770 for the set's group).
+    #[serde(default = "default_root_dir")]
+    pub root_dir: PathBuf,
+}
+
+fn default_root_dir() -> PathBuf {
+    PathBuf::from(quadstate_bus::DEFAULT_ROOT_DIR)
+}
+
+impl BusSection {
+    /// The namespace, with its root under `root_dir`.
+    pub fn namespace(&self) -> Result<quadstate_bus::Namespace, quadstate_bus::InvalidNamespace> {
+        Ok(quadstate_bus::Namespace::new(&self.namespace)?.with_root_dir(&self.root_dir))
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -763,6 +778,12 @@ impl Config {
         };
         quadstate_bus::Namespace::new(&self.bus.namespace)
             .map_err(|e| err("bus.namespace", e.to_string()))?;
+        if !self.bus.root_dir.is_absolute() {
+            return Err(err(
+                "bus.root_dir",
+                format!("{:?} must be an absolute path", self.bus.root_dir),
+            ));
+        }
         if !SCENARIOS.contains(&self.scenario.name.as_str()) {
             return Err(err(
                 "scenario.name",

@@ -94,7 +94,9 @@ fn health_record(h: &Health, est: &Estimator, monitor: &DeadlineMonitor, flags: 
 
 pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
     let es = &config.estimator;
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+    let ns = config
+        .bus
+        .namespace()
         .map_err(|e| ExitError::config(e.to_string()))?;
     let mut queues = Queues::new();
     let shared = Shared::default();

@@ -80,7 +80,9 @@ pub fn usable_estimate(e: &StateEstimate) -> bool {
 const POLL_SLEEP_NS: u64 = 50_000;
 
 pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+    let ns = config
+        .bus
+        .namespace()
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Gait).map_err(ExitError::bus)?;
     let est_sub = bus.subscriber(topics::ESTIMATE).map_err(ExitError::bus)?;

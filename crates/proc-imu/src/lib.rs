@@ -81,7 +81,9 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
         simulated::SimulatedAdis, Adis16354, Liveness, Scales, SpiTransport, StartConfig,
     };
     let c = &config.imu;
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+    let ns = config
+        .bus
+        .namespace()
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Imu).map_err(ExitError::bus)?;
     let mut imu_pub = bus.publisher(topics::IMU).map_err(ExitError::bus)?;
@@ -241,7 +243,9 @@ fn open_spidev(
 }
 
 fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+    let ns = config
+        .bus
+        .namespace()
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Imu).map_err(ExitError::bus)?;
     let mut imu_pub = bus.publisher(topics::IMU).map_err(ExitError::bus)?;

@@ -157,7 +157,9 @@ pub fn frame_from_packet(p: &Packet, model_len: usize) -> MarkerFrame {
 /// `health/mocap` counters: frames accepted, lost, late (reordered or duplicate), sender
 /// restarts.
 fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+    let ns = config
+        .bus
+        .namespace()
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Mocap).map_err(ExitError::bus)?;
     let mut mocap_pub = bus.publisher(topics::MOCAP).map_err(ExitError::bus)?;
@@ -253,7 +255,9 @@ fn run_replay(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Resul
         .map_err(|e| ExitError::config(format!("mocap.replay_columns: {e}")))?;
     let frames = text_export::read(std::path::Path::new(&config.mocap.replay_file), &map)
         .map_err(|e| ExitError::config(format!("mocap.replay_file: {e}")))?;
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+    let ns = config
+        .bus
+        .namespace()
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Mocap).map_err(ExitError::bus)?;
     let mut mocap_pub = bus.publisher(topics::MOCAP).map_err(ExitError::bus)?;
@@ -366,7 +370,9 @@ impl TestSender {
 }
 
 fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+    let ns = config
+        .bus
+        .namespace()
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Mocap).map_err(ExitError::bus)?;
     let mut mocap_pub = bus.publisher(topics::MOCAP).map_err(ExitError::bus)?;

@@ -108,7 +108,9 @@ pub fn truth_sample(plant: &Plant, stamp_ns: u64) -> SimTruth {
 }
 
 pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
-    let ns = quadstate_bus::Namespace::new(&config.bus.namespace)
+    let ns = config
+        .bus
+        .namespace()
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Sim).map_err(ExitError::bus)?;
     let mut truth_pub = bus.publisher(topics::SIM_TRUTH).map_err(ExitError::bus)?;
