@@ -357,7 +357,7 @@ fn a_data_line_that_sticks_mid_run_stops_the_imu_reader_with_exit_code_4() {
     // MISO stuck high (every word 0xFFFF: new data, the same value on every read) and stuck
     // low (no new-data bit ever again), each 400 ms after a good start.
     for (word, says) in [(0xFFFFu16, "same output words"), (0x0000, "no new sample")] {
-        let s = Setup::new(&format!("stuck{word}"), |t| {
+        let s = Setup::new(&format!("stk{word:x}"), |t| {
             format!(
                 "{t}\n[fault_injection]\nimu_stuck_miso_after_ms = 400.0\nimu_stuck_miso_word = {word}\n"
             )

@@ -4,7 +4,9 @@
 //! - One file configures the whole process set; every process reads the same file and uses
 //!   its own sections. `config/sim.toml` documents every key with a comment.
 //! - Unknown keys, wrong types and impossible values are refused with a [`ConfigError`] that
-//!   names the file, the key (`section.key`) and the problem; processes exit with code 2.
+//!   names the file (with the key's line and column), the key (`section.key`) and the
+//!   problem; processes exit with code 2. Every numeric key has a range ([`RANGES`]):
+//!   non-finite and out-of-range values are refused with the value and the range.
 //! - Units are in the key names, as in the code.
 //!
 //! # Example
@@ -34,7 +36,11 @@
 //! let error = Config::parse(&text.replace("500.0", "-500.0"), Path::new("lab.toml"))
 //!     .unwrap_err();
 //! assert_eq!(error.key, "imu.rate_hz");
-//! assert!(error.to_string().starts_with("lab.toml: key `imu.rate_hz`"), "{error}");
+//! assert_eq!(error.at, Some((9, 1))); // line and column of the key in the file
+//! assert_eq!(
+//!     error.to_string(),
+//!     "lab.toml:9:1: key `imu.rate_hz`: -500 is outside the allowed range [1, 10000]"
+//! );
 //! # Ok::<(), quadstate_config::ConfigError>(())
 //! ```
 
@@ -47,16 +53,22 @@ use quadstate_sim::mocap_model::MocapModelParams;
 use quadstate_sim::PlantParams;
 use serde::Deserialize;
 
-/// A configuration error: file, key, problem.
+mod ranges;
+pub use ranges::{range_of, Range, RANGES};
+
+/// A configuration error: file (with the key's line and column where the file has it), key,
+/// problem.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{file}: key `{key}`: {problem}")]
+#[error("{}{}: key `{key}`: {problem}", file.display(), at.map_or_else(String::new, |(l, c)| format!(":{l}:{c}")))]
 pub struct ConfigError {
     pub file: PathBuf,
     pub key: String,
     pub problem: String,
+    /// Line and column of the key in the file (1-based), when it is written there.
+    pub at: Option<(usize, usize)>,
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
     pub bus: BusSection,
@@ -82,7 +94,7 @@ pub struct Config {
 
 /// Real-time settings of the 1 kHz processes besides the estimator (whose own are in
 /// `[estimator]`): they run off the estimator's core (`estimator.exclusive_core`).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RealtimeSection {
     /// SCHED_FIFO priorities, 1..=99; 0 = the default scheduler. The producer above its
@@ -113,7 +125,7 @@ impl Default for RealtimeSection {
 
 /// The test hook that stalls a process's real-time loop (`quadstate_rt::fault`): off
 /// (`stall_ms = 0`) on the robot.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FaultInjectionSection {
     /// With a positive value, SIGUSR1 makes the loop sleep this long, ms.
@@ -184,7 +196,7 @@ impl MocapSection {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct BusSection {
     pub namespace: String,
@@ -205,7 +217,7 @@ impl BusSection {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ScenarioSection {
     pub name: String,
@@ -224,7 +236,7 @@ impl Default for ScenarioSection {
 /// Named scenarios the live set can run.
 pub const SCENARIOS: [&str; 2] = ["bounding", "rest"];
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimSection {
     pub rate_hz: f64,
@@ -333,7 +345,7 @@ choice! {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ImuSection {
     pub source: ImuSource,
@@ -375,7 +387,7 @@ impl Default for ImuSection {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MocapSection {
     pub source: MocapSource,
@@ -429,7 +441,7 @@ impl Default for MocapSection {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EstimatorSection {
     /// Core the estimator loop is pinned to.
@@ -481,7 +493,7 @@ pub struct EstimatorSection {
 }
 
 /// The planar model's robot constants and noise (the thesis's table by default).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PlanarSection {
     pub mass_kg: f64,
@@ -566,7 +578,7 @@ impl Default for EstimatorSection {
 }
 
 /// What one IMU sample is (`estimator.filter.imu_samples`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ImuSamples {
     /// The mean over the interval before it (an IMU that averages internally).
@@ -575,7 +587,7 @@ pub enum ImuSamples {
     Instant,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FilterSection {
     pub imu_samples: ImuSamples,
@@ -635,7 +647,7 @@ impl FilterSection {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GaitSection {
     /// Leg encoders (with `none` the controller holds its safe behaviour and publishes no
@@ -681,7 +693,7 @@ impl Default for GaitSection {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct HealthSection {
     pub rate_hz: f64,
@@ -691,6 +703,14 @@ impl Default for HealthSection {
     fn default() -> Self {
         Self { rate_hz: 10.0 }
     }
+}
+
+/// Line and column (1-based) of a byte offset.
+fn line_col(text: &str, offset: usize) -> (usize, usize) {
+    let before = &text[..offset.min(text.len())];
+    let line = before.matches('\n').count() + 1;
+    let col = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+    (line, col)
 }
 
 /// The key a TOML error points at: `section.key` from the span's line and the last header.
@@ -723,6 +743,7 @@ impl Config {
     /// Reads, parses and validates a configuration file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+            at: None,
             file: path.to_path_buf(),
             key: "-".into(),
             problem: format!("cannot read the file: {e}"),
@@ -736,18 +757,58 @@ impl Config {
             let key = e
                 .span()
                 .map_or_else(|| "-".to_string(), |s| key_at(text, s.start));
+            let at = e.span().map(|s| line_col(text, s.start));
             ConfigError {
+                at,
                 file: path.to_path_buf(),
                 key,
                 problem: e.message().to_string(),
             }
         })?;
-        config.validate(path)?;
+        config
+            .check_ranges(path)
+            .and_then(|()| config.validate(path))
+            .map_err(|mut e| {
+                e.at = e.at.or_else(|| ranges::locate(text, &e.key));
+                e
+            })?;
         Ok(config)
+    }
+
+    /// Every number of the configuration (the file over the defaults) against its range
+    /// ([`RANGES`]): non-finite and out-of-range values are refused, naming key, value and
+    /// range.
+    fn check_ranges(&self, path: &Path) -> Result<(), ConfigError> {
+        let err = |key: &str, problem: String| ConfigError {
+            at: None,
+            file: path.to_path_buf(),
+            key: key.to_string(),
+            problem,
+        };
+        let value = toml::Value::try_from(self)
+            .map_err(|e| err("-", format!("cannot be written back as TOML: {e}")))?;
+        let mut leaves = Vec::new();
+        ranges::numeric_leaves("", &value, &mut leaves);
+        for (key, v) in leaves {
+            let range = range_of(&key).ok_or_else(|| {
+                err(
+                    &key,
+                    "has no range in quadstate_config::RANGES (a bug)".into(),
+                )
+            })?;
+            if !range.contains(v) {
+                return Err(err(
+                    &key,
+                    format!("{v} is outside the allowed range {range}"),
+                ));
+            }
+        }
+        Ok(())
     }
 
     fn validate(&self, path: &Path) -> Result<(), ConfigError> {
         let err = |key: &str, problem: String| ConfigError {
+            at: None,
             file: path.to_path_buf(),
             key: key.to_string(),
             problem,
@@ -848,6 +909,10 @@ impl Config {
             return Err(err("imu.spi_speed_hz", "must be positive".into()));
         }
         positive("imu.rate_hz", self.imu.rate_hz)?;
+        if self.imu.source == ImuSource::Adis16354 {
+            quadstate_adis16354::smpl_prd_for(self.imu.rate_hz)
+                .map_err(|e| err("imu.rate_hz", e.to_string()))?;
+        }
         let ratio = self.sim.rate_hz / self.imu.rate_hz;
         if self.imu.source == ImuSource::Sim && (ratio.round() - ratio).abs() > 1e-9 {
             return Err(err(
@@ -1136,6 +1201,113 @@ impl Config {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn every_numeric_key_has_a_range_and_each_is_enforced() {
+        let text = include_str!("../../../config/sim.toml");
+        let base = Config::parse(text, Path::new("sim.toml")).unwrap();
+        // Every number the config structs have (the defaults, written back as TOML).
+        let full = toml::Value::try_from(&base).unwrap();
+        let mut leaves = Vec::new();
+        ranges::numeric_leaves("", &full, &mut leaves);
+        let mut keys: Vec<String> = leaves.iter().map(|(k, _)| k.clone()).collect();
+        keys.dedup();
+        let missing: Vec<_> = keys.iter().filter(|k| range_of(k).is_none()).collect();
+        assert!(missing.is_empty(), "keys without a range: {missing:?}");
+        let stale: Vec<_> = RANGES
+            .iter()
+            .filter(|(k, _)| !keys.iter().any(|x| x == k))
+            .collect();
+        assert!(
+            stale.is_empty(),
+            "ranges of keys that do not exist: {stale:?}"
+        );
+        let mut cases = 0;
+        for key in &keys {
+            let range = range_of(key).unwrap();
+            let path: Vec<&str> = key.split('.').collect();
+            let leaf = {
+                let mut v = &full;
+                for p in &path {
+                    v = &v[*p];
+                }
+                v.clone()
+            };
+            let integer = matches!(&leaf, toml::Value::Integer(_))
+                || matches!(&leaf, toml::Value::Array(a) if a.iter().any(|x| matches!(x, toml::Value::Integer(_))));
+            let mut bad = vec![f64::NAN, f64::INFINITY, f64::NEG_INFINITY];
+            bad.push(if range.min_open {
+                range.min
+            } else {
+                range.min - 1.0
+            });
+            if range.max < 9e18 {
+                bad.push(range.max + range.max.abs().max(1.0));
+            }
+            for v in bad {
+                let value = if integer && v.is_finite() {
+                    toml::Value::Integer(v as i64)
+                } else {
+                    toml::Value::Float(v)
+                };
+                let mut doc = full.clone();
+                let mut slot = &mut doc;
+                for p in &path {
+                    slot = slot.get_mut(*p).unwrap();
+                }
+                // One element of an array key, or the key itself.
+                match slot {
+                    toml::Value::Array(a) => match a.first_mut() {
+                        Some(toml::Value::Array(inner)) => inner[0] = value,
+                        Some(first) => *first = value,
+                        None => unreachable!("{key}: an empty array"),
+                    },
+                    other => *other = value,
+                }
+                let text = toml::to_string(&doc).unwrap();
+                let e = Config::parse(&text, Path::new("t.toml"))
+                    .err()
+                    .unwrap_or_else(|| panic!("{key} = {v} was accepted"));
+                assert_eq!(&e.key, key, "{key} = {v}: {e}");
+                assert!(e.at.is_some(), "{key} = {v}: no line and column: {e}");
+                let said = e.to_string();
+                assert!(said.starts_with("t.toml:"), "{key} = {v}: {said}");
+                if !integer {
+                    assert!(
+                        said.contains(&format!("outside the allowed range {range}")),
+                        "{key} = {v}: {said}"
+                    );
+                }
+                cases += 1;
+            }
+        }
+        eprintln!(
+            "{} keys, {cases} bad values, each refused naming its key",
+            keys.len()
+        );
+        assert!(keys.len() >= 127, "{} keys", keys.len());
+    }
+
+    #[test]
+    fn an_error_names_the_file_line_and_column_of_the_key() {
+        let text = "[bus]\nnamespace = \"lab\"\n\n[gait]\nrate_hz = 2e9\n";
+        let e = Config::parse(text, Path::new("lab.toml")).unwrap_err();
+        assert_eq!(e.key, "gait.rate_hz");
+        assert_eq!(e.at, Some((5, 1)));
+        assert!(
+            e.to_string()
+                .starts_with("lab.toml:5:1: key `gait.rate_hz`: 2000000000 is outside"),
+            "{e}"
+        );
+        // A rate the ADIS16354 cannot give is a config error (exit 2), not a hardware one.
+        let e = Config::parse(
+            "[bus]\nnamespace = \"lab\"\n[imu]\nsource = \"adis16354\"\nrate_hz = 5000.0\n",
+            Path::new("lab.toml"),
+        )
+        .unwrap_err();
+        assert_eq!(e.key, "imu.rate_hz");
+        assert!(e.to_string().contains("SMPL_PRD"), "{e}");
+    }
+
     use super::*;
 
     const MIN: &str = "[bus]\nnamespace = \"t\"\n[estimator]\ncore = 0\n";
@@ -1179,9 +1351,9 @@ mod tests {
         let e = parse(&format!("{MIN}colour = 3\n")).unwrap_err();
         assert_eq!(e.key, "estimator.colour");
         assert!(e.problem.contains("unknown field"), "{e}");
-        assert!(e
-            .to_string()
-            .starts_with("test.toml: key `estimator.colour`"));
+        let said = e.to_string();
+        assert!(said.starts_with("test.toml:"), "{said}");
+        assert!(said.contains(": key `estimator.colour`"), "{said}");
     }
 
     #[test]
@@ -1193,7 +1365,7 @@ mod tests {
 
     #[test]
     fn a_core_that_does_not_exist_is_refused() {
-        let e = parse("[bus]\nnamespace = \"t\"\n[estimator]\ncore = 4096\n").unwrap_err();
+        let e = parse("[bus]\nnamespace = \"t\"\n[estimator]\ncore = 1000\n").unwrap_err();
         assert_eq!(e.key, "estimator.core");
         assert!(e.problem.contains("does not exist"));
     }

@@ -19,7 +19,7 @@ use serde::Deserialize;
 const GRAVITY_MPS2: f64 = 9.80665;
 
 /// Controller gains and targets (config section `[gait]`).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GaitParams {
     /// Forward speed target, m/s.

@@ -9,7 +9,7 @@ use rand_distr::{Distribution, Normal};
 use serde::Deserialize;
 
 /// Sensor-model parameters (config section `[sim.imu]`).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ImuModelParams {
     pub gyro_noise_radps_rthz: f64,

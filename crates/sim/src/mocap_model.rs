@@ -8,7 +8,7 @@ use rand_distr::{Distribution, Normal};
 use serde::Deserialize;
 
 /// Camera-system parameters (config section `[sim.mocap]`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MocapModelParams {
     /// 1σ per coordinate, m.

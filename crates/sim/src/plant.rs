@@ -17,7 +17,7 @@ use serde::Deserialize;
 use crate::rotation::{body_rate_from_euler_rates, world_from_body_euler};
 
 /// Physical parameters; defaults are the thesis's table (seed-notes.md).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PlantParams {
     pub mass_kg: f64,
