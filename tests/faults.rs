@@ -48,6 +48,11 @@ struct Set {
 
 impl Set {
     fn new(tag: &str) -> Self {
+        Self::with(tag, |t| t)
+    }
+
+    /// The fixture with `edit` applied.
+    fn with(tag: &str, edit: impl Fn(String) -> String) -> Self {
         let name = format!("flt-{tag}-{}", std::process::id());
         let ns = Namespace::new(&name).unwrap();
         let dir = std::env::temp_dir().join(&name);
@@ -55,7 +60,7 @@ impl Set {
         let config = dir.join("config.toml");
         std::fs::write(
             &config,
-            include_str!("faults.toml").replace("NAMESPACE", &name),
+            edit(include_str!("faults.toml").replace("NAMESPACE", &name)),
         )
         .unwrap();
         Self {
@@ -1377,4 +1382,264 @@ fn first_broad_trial() -> String {
         .collect();
     names.sort();
     names.remove(0)
+}
+
+// ---------------------------------------------------------------------------------------
+// The soak.
+
+/// Sums a counter over a role's lifetimes (a restarted process counts from zero again): the
+/// sum of each lifetime's largest value.
+fn over_lifetimes(values: impl Iterator<Item = u64>) -> u64 {
+    let (mut total, mut last) = (0, 0);
+    for v in values {
+        if v < last {
+            total += last;
+        }
+        last = v;
+    }
+    total + last
+}
+
+/// The camera system of the soak: sends the simulator's truth as marker packets to the
+/// receiver (from 127.0.0.1, rigid body 1, about 480 Hz), and now and then a malformed
+/// packet, a frame of another rigid body, or a frame from a second sender (127.0.0.2).
+struct Camera {
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<[u64; 4]>>,
+}
+
+impl Camera {
+    fn start(ns: &Namespace, config: &std::path::Path, port: u16) -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let (s, ns) = (Arc::clone(&stop), ns.clone());
+        let config = quadstate_config::Config::load(config).unwrap();
+        let thread = std::thread::Builder::new()
+            .name("soak-camera".into())
+            .spawn(move || {
+                use rand::{Rng, SeedableRng};
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x50a4);
+                let to = std::net::SocketAddr::from(([127, 0, 0, 1], port));
+                let own = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+                let foreign = std::net::UdpSocket::bind("127.0.0.2:0").unwrap();
+                let mut sender = quadstate_proc_mocap::TestSender::new(&config);
+                let bus = Bus::open(&ns, "soak-camera").unwrap();
+                let truth = bus.subscriber(topics::SIM_TRUTH).unwrap();
+                // sent: good, malformed, other body, foreign sender
+                let mut sent = [0u64; 4];
+                let mut next_ns = 0;
+                while !s.load(Ordering::Relaxed) {
+                    let mut got = None;
+                    while let Ok(Some(t)) = truth.receive() {
+                        got = Some(t);
+                    }
+                    let Some(t) = got else {
+                        std::thread::sleep(Duration::from_micros(300));
+                        continue;
+                    };
+                    if t.header.stamp_ns < next_ns {
+                        std::thread::sleep(Duration::from_micros(300));
+                        continue;
+                    }
+                    next_ns = t.header.stamp_ns + 2_083_333;
+                    let q = from_wxyz(t.world_from_body);
+                    let p = nalgebra::Vector3::from(t.pos_world_m);
+                    let packet = sender.packet_of(&q, &p, t.header.stamp_ns);
+                    match rng.gen_range(0..100) {
+                        0 | 1 => {
+                            let mut bad = packet.encode();
+                            bad[rng.gen_range(0..8)] ^= 0x5a;
+                            let _ = own.send_to(&bad, to);
+                            sent[1] += 1;
+                        }
+                        2 => {
+                            let mut other = packet.clone();
+                            other.rigid_body = 2;
+                            let _ = own.send_to(&other.encode(), to);
+                            sent[2] += 1;
+                        }
+                        3 => {
+                            let _ = foreign.send_to(&packet.encode(), to);
+                            sent[3] += 1;
+                            continue;
+                        }
+                        _ => {}
+                    }
+                    let _ = own.send_to(&packet.encode(), to);
+                    sent[0] += 1;
+                }
+                sent
+            })
+            .unwrap();
+        Self {
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    fn stop(mut self) -> [u64; 4] {
+        self.stop.store(true, Ordering::Relaxed);
+        self.thread.take().unwrap().join().unwrap()
+    }
+}
+
+/// The soak: the whole set (motion capture over UDP from a camera stand-in fed by the
+/// simulator's truth, the IMU reader spoiling one sample in a thousand) for
+/// `QUADSTATE_SOAK_S` seconds (600 by default) with random SIGKILLs and restarts, SIGSTOPs,
+/// bad packets, a foreign sender and another rigid body, and attempts to publish `command`
+/// beside the gait controller. Asserted: no survivor ever exits; nothing non-finite is ever
+/// published; every lapse of commands longer than the actuators' timeout sent them to their
+/// safe state (counted); RSS of the processes that were never killed and the namespace's
+/// files in /dev/shm flat; every injected fault counted where it arrived. Not in the default
+/// run (it is long): `QUADSTATE_SOAK_S=600 cargo test --release --test faults -- --ignored
+/// soak --nocapture`; CI runs it for 60 s.
+#[test]
+#[ignore = "long: run with QUADSTATE_SOAK_S and --ignored"]
+fn soak_under_random_kills_stops_and_bad_input() {
+    let _serial = serial();
+    use rand::{Rng, SeedableRng};
+    let soak_s: u64 = std::env::var("QUADSTATE_SOAK_S")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(600);
+    let port = common::free_udp_port();
+    let mut set = Set::with("soak", |t| {
+        let from = "[mocap]\n# \"sim\": applies the camera model to `sim/truth`, then runs the real marker-to-pose code.\nsource = \"sim\"\n";
+        assert!(t.contains(from), "faults.toml's [mocap] changed");
+        t.replace(
+            from,
+            &format!(
+                "[mocap]\nsource = \"udp\"\nudp_bind = \"127.0.0.1:{port}\"\nallowed_sources = [\"127.0.0.1\"]\nrigid_body_id = 1\nlatency_s = 0.0005\n"
+            ),
+        ) + "\n[fault_injection]\nimu_bad_sample_probability = 0.001\n"
+    });
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x50a4_0015);
+    set.start_all();
+    let probe = Probe::start(&set.ns);
+    let camera = Camera::start(&set.ns, &set.config, port);
+    wait_until_bounding(&probe);
+    std::thread::sleep(Duration::from_secs(2));
+    let files_start = set.shm_count();
+    let rss_sim_start = rss_kib(set.pid(Role::Sim)).unwrap();
+    let victims = [Role::Imu, Role::Mocap, Role::Estimator, Role::Gait];
+    let t_end = now_ns() + soak_s * 1000 * MS;
+    let (mut kills, mut stops, mut rogue_refused) = (0u32, 0u32, 0u32);
+    // Gait lapses longer than the actuators' 10 ms timeout (each must be one timeout).
+    let mut gait_lapses = 0u64;
+    while now_ns() < t_end {
+        std::thread::sleep(Duration::from_millis(rng.gen_range(1500..4000)));
+        let victim = victims[rng.gen_range(0..victims.len())];
+        match rng.gen_range(0..5) {
+            0 | 1 => {
+                set.kill(victim);
+                std::thread::sleep(Duration::from_millis(rng.gen_range(10..400)));
+                set.start(victim);
+                kills += 1;
+                gait_lapses += u64::from(victim == Role::Gait);
+            }
+            2 | 3 => {
+                let hold = rng.gen_range(20..300);
+                set.signal(victim, libc::SIGSTOP);
+                std::thread::sleep(Duration::from_millis(hold));
+                set.signal(victim, libc::SIGCONT);
+                stops += 1;
+                gait_lapses += u64::from(victim == Role::Gait);
+            }
+            _ => {
+                let bus = Bus::open(&set.ns, "soak-rogue").unwrap();
+                match bus.publisher(topics::COMMAND) {
+                    Err(quadstate_bus::PortError::PublisherTaken { .. }) => rogue_refused += 1,
+                    Err(e) => panic!("a rogue publisher failed otherwise: {e}"),
+                    // The gait controller was down (killed a moment ago, not yet back).
+                    Ok(_) => {}
+                }
+            }
+        }
+        assert!(set.exited().is_empty(), "{:?}", set.exited());
+    }
+    let wait_since = now_ns();
+    probe
+        .wait_for(Duration::from_secs(20), |p| {
+            p.first_command(wait_since, |c| !c.safe).map(|_| ())
+        })
+        .expect("the set did not come back to bounding after the last fault");
+    std::thread::sleep(Duration::from_secs(1));
+    // Counted with the same nodes as at the start (the camera's subscriber among them).
+    let files_end = set.shm_count();
+    let sent = camera.stop();
+    std::thread::sleep(Duration::from_millis(500));
+    let rss_sim_end = rss_kib(set.pid(Role::Sim)).unwrap();
+    assert!(set.exited().is_empty(), "{:?}", set.exited());
+    let (n_est, non_finite, valid) = probe.with(|r| {
+        (
+            r.estimates.len(),
+            r.estimates.iter().filter(|x| !x.e.is_finite()).count(),
+            r.estimates.iter().filter(|x| x.e.is_valid()).count(),
+        )
+    });
+    let health_of = |role: Role| -> Vec<Health> {
+        probe.with(|r| {
+            r.health
+                .iter()
+                .filter(|(_, h)| h.role() == Some(role))
+                .map(|(_, h)| *h)
+                .collect()
+        })
+    };
+    let total =
+        |role: Role, f: &dyn Fn(&Health) -> u64| over_lifetimes(health_of(role).iter().map(f));
+    let by = |reason: RejectReason| move |h: &Health| h.rejected_by_reason[reason.index()];
+    let injected = total(Role::Imu, &|h| h.imu().injected_bad_samples);
+    let refused_imu = total(Role::Estimator, &by(RejectReason::NonFinite))
+        + total(Role::Estimator, &by(RejectReason::OutOfRange))
+        + total(Role::Estimator, &by(RejectReason::SensorFault));
+    let malformed = total(Role::Mocap, &by(RejectReason::Malformed));
+    let foreign = total(Role::Mocap, &by(RejectReason::ForeignSource));
+    let command_timeouts = total(Role::Sim, &|h| match h.counters() {
+        Some(quadstate_messages::RoleCounters::Sim(c)) => c.command_timeouts,
+        _ => 0,
+    });
+    let figures = serde_json::json!({
+        "soak_s": soak_s, "kills": kills, "stops": stops, "rogue_publishers_refused": rogue_refused,
+        "estimates": n_est, "valid_estimates": valid, "non_finite_estimates": non_finite,
+        "imu_bad_samples_injected": injected, "imu_bad_samples_refused": refused_imu,
+        "packets_sent_good_malformed_otherbody_foreign": sent,
+        "mocap_malformed_counted": malformed, "mocap_foreign_counted": foreign,
+        "gait_lapses": gait_lapses, "sim_command_timeouts": command_timeouts,
+        "shm_files_start": files_start, "shm_files_end": files_end,
+        "sim_rss_kib_start": rss_sim_start, "sim_rss_kib_end": rss_sim_end,
+    });
+    report("soak", figures);
+    assert_eq!(non_finite, 0, "non-finite estimates were published");
+    assert!(kills + stops > 0 && n_est > 0);
+    assert_eq!(
+        files_end,
+        files_start,
+        "{:?}",
+        quadstate_bus::shm_files(&set.ns)
+    );
+    assert!(
+        rss_sim_end < rss_sim_start + 4096,
+        "the simulator's RSS grew from {rss_sim_start} to {rss_sim_end} KiB"
+    );
+    // Faults lost to a stopped or killed receiver are not counted; the rest must be.
+    assert!(
+        injected > 0 && refused_imu * 10 >= injected * 8,
+        "{injected} injected, {refused_imu} refused"
+    );
+    assert!(
+        malformed * 10 >= sent[1] * 8,
+        "{} malformed sent, {malformed} counted",
+        sent[1]
+    );
+    assert!(
+        foreign * 10 >= (sent[2] + sent[3]) * 8,
+        "{} foreign sent, {foreign} counted",
+        sent[2] + sent[3]
+    );
+    assert!(
+        command_timeouts >= gait_lapses,
+        "{gait_lapses} gait lapses, {command_timeouts} actuator timeouts"
+    );
+    probe.stop();
+    set.stop_all();
 }

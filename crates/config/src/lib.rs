@@ -137,6 +137,9 @@ pub struct FaultInjectionSection {
     /// mid-run), ms.
     pub imu_stuck_miso_after_ms: f64,
     pub imu_stuck_miso_word: u16,
+    /// With `imu.source = "sim"`: the probability that the reader spoils a sample it
+    /// publishes (NaN, a value beyond the sensor's words, a `SENSOR_ERROR` flag, in turn).
+    pub imu_bad_sample_probability: f64,
 }
 
 impl FaultInjectionSection {
@@ -157,6 +160,7 @@ impl Default for FaultInjectionSection {
             stall_cycles: 1,
             imu_stuck_miso_after_ms: 0.0,
             imu_stuck_miso_word: 0,
+            imu_bad_sample_probability: 0.0,
         }
     }
 }

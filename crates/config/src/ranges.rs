@@ -210,6 +210,10 @@ pub const RANGES: &[(&str, Range)] = &[
     ("fault_injection.stall_cycles", nonneg(1e6)),
     ("fault_injection.imu_stuck_miso_after_ms", nonneg(1e7)),
     ("fault_injection.imu_stuck_miso_word", nonneg(65_535.0)),
+    (
+        "fault_injection.imu_bad_sample_probability",
+        between(0.0, 1.0),
+    ),
     ("realtime.sim_fifo_priority", nonneg(99.0)),
     ("realtime.imu_fifo_priority", nonneg(99.0)),
     ("realtime.gait_fifo_priority", nonneg(99.0)),

@@ -352,6 +352,9 @@ pub struct ImuCounters {
     pub stale_reads: u64,
     /// Alarm bits seen set.
     pub alarms: u64,
+    /// Bad samples published on purpose (`fault_injection.imu_bad_sample_probability`, a
+    /// test hook; 0 on the robot).
+    pub injected_bad_samples: u64,
 }
 
 /// `health/mocap`'s own counters.
@@ -421,7 +424,13 @@ impl RoleCounters {
     fn to_words(self) -> [u64; ROLE_WORDS] {
         match self {
             Self::Sim(c) => [c.command_timeouts, 0, 0, 0, 0],
-            Self::Imu(c) => [c.diag_stat, c.retried_transfers, c.stale_reads, c.alarms, 0],
+            Self::Imu(c) => [
+                c.diag_stat,
+                c.retried_transfers,
+                c.stale_reads,
+                c.alarms,
+                c.injected_bad_samples,
+            ],
             Self::Mocap(c) => [
                 c.accepted,
                 c.lost,
@@ -450,6 +459,7 @@ impl RoleCounters {
                 retried_transfers: w[1],
                 stale_reads: w[2],
                 alarms: w[3],
+                injected_bad_samples: w[4],
             }),
             Role::Mocap => Self::Mocap(MocapCounters {
                 accepted: w[0],
@@ -869,6 +879,7 @@ mod tests {
                 retried_transfers: 2,
                 stale_reads: 3,
                 alarms: 4,
+                injected_bad_samples: 5,
             }),
             RoleCounters::Mocap(MocapCounters {
                 accepted: 1,

@@ -92,6 +92,23 @@ pub use mocap::mocap_covariance;
 pub use smoother::{smooth_window, SmoothingWindow};
 use smoother::{Cycle, HISTORY};
 
+/// An estimate without a state (initialising, or the cycle of a restart): not `VALID`, and
+/// still a well-formed one, the identity rotation at the origin, so that nothing a consumer
+/// reads of it is NaN or a zero quaternion (which a rotation library turns into NaN).
+fn stateless(stamp_ns: u64, imu_seq: u64, flags: u32, resets: u32) -> StateEstimate {
+    StateEstimate {
+        header: Header {
+            stamp_ns,
+            ..Default::default()
+        },
+        imu_seq,
+        flags: flags & !ef::VALID,
+        resets,
+        world_from_body: [1.0, 0.0, 0.0, 0.0],
+        ..Default::default()
+    }
+}
+
 /// The estimator's filter logic around the EKF, clock-free (times come with the samples).
 pub struct Estimator {
     cfg: quadstate_config::EstimatorSection,
@@ -319,16 +336,12 @@ impl Estimator {
                 self.filter = Some(Eskf::new(self.filter_params(), x, &sigma.into()));
                 self.history.clear();
             }
-            return Some(StateEstimate {
-                header: Header {
-                    stamp_ns: now,
-                    ..Default::default()
-                },
-                imu_seq: s.header.seq,
-                flags: flags | ef::INITIALISING,
-                resets: self.resets,
-                ..Default::default()
-            });
+            return Some(stateless(
+                now,
+                s.header.seq,
+                flags | ef::INITIALISING,
+                self.resets,
+            ));
         };
         if core::mem::take(&mut self.reset_pending) {
             flags |= ef::RESET;
@@ -403,31 +416,23 @@ impl Estimator {
             _ => None,
         };
         self.reset_pending = self.filter.is_some();
-        StateEstimate {
-            header: Header {
-                stamp_ns: s.header.stamp_ns,
-                ..Default::default()
-            },
-            imu_seq: s.header.seq,
-            flags: (flags | ef::RESET | ef::INITIALISING) & !ef::VALID,
-            resets: self.resets,
-            ..Default::default()
-        }
+        stateless(
+            s.header.stamp_ns,
+            s.header.seq,
+            (flags | ef::RESET | ef::INITIALISING) & !ef::VALID,
+            self.resets,
+        )
     }
 
     /// The estimate of the filter as it is now, for sample `s`.
     fn estimate(&self, s: &ImuSample, flags: u32) -> StateEstimate {
         let Some(f) = self.filter.as_ref() else {
-            return StateEstimate {
-                header: Header {
-                    stamp_ns: s.header.stamp_ns,
-                    ..Default::default()
-                },
-                imu_seq: s.header.seq,
-                flags: flags | ef::INITIALISING,
-                resets: self.resets,
-                ..Default::default()
-            };
+            return stateless(
+                s.header.stamp_ns,
+                s.header.seq,
+                flags | ef::INITIALISING,
+                self.resets,
+            );
         };
         let sigma2 = f.p.diagonal();
         let x = f.x;
@@ -631,6 +636,16 @@ mod tests {
             "position still {}",
             est.pos_world_m[0]
         );
+    }
+
+    #[test]
+    fn an_estimate_without_a_state_is_invalid_but_well_formed() {
+        let mut e = Estimator::new(quadstate_config::EstimatorSection::default());
+        let first = e.step(&imu(1, 1_000_000_000)).unwrap();
+        assert_ne!(first.flags & ef::INITIALISING, 0);
+        assert!(!first.is_valid());
+        assert!(first.is_finite(), "{first:?}");
+        assert_eq!(first.world_from_body, [1.0, 0.0, 0.0, 0.0]);
     }
 
     #[test]

@@ -189,6 +189,7 @@ fn run_adis(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<
                 retried_transfers: dev.retried,
                 stale_reads,
                 alarms,
+                injected_bad_samples: 0,
             }));
             Ok(Turn::Cycle)
         },
@@ -220,6 +221,43 @@ pub fn sample_flags(r: &quadstate_adis16354::Reading, diag_word: u16) -> u32 {
         flags |= imu_flags::SATURATED;
     }
     flags
+}
+
+/// The test hook `fault_injection.imu_bad_sample_probability`: spoils a sample now and
+/// then, in turn NaN, a value beyond the sensor's words, and a `SENSOR_ERROR` flag (what a
+/// failing sensor or a broken reader sends), seeded.
+struct BadSamples {
+    probability: f64,
+    rng: u64,
+    injected: u64,
+}
+
+impl BadSamples {
+    fn new(probability: f64, seed: u64) -> Self {
+        Self {
+            probability,
+            rng: seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1,
+            injected: 0,
+        }
+    }
+
+    fn maybe_spoil(&mut self, s: &mut ImuSample) {
+        if self.probability <= 0.0 {
+            return;
+        }
+        self.rng ^= self.rng << 13;
+        self.rng ^= self.rng >> 7;
+        self.rng ^= self.rng << 17;
+        if ((self.rng >> 11) as f64 / (1u64 << 53) as f64) >= self.probability {
+            return;
+        }
+        match self.injected % 3 {
+            0 => s.gyro_radps[0] = f64::NAN,
+            1 => s.accel_mps2[2] = 1e6,
+            _ => s.flags |= imu_flags::SENSOR_ERROR,
+        }
+        self.injected += 1;
+    }
 }
 
 #[cfg(target_os = "linux")]
@@ -260,6 +298,10 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let mut model = ImuModel::new(config.sim.imu, config.scenario.seed);
     let decimation = (config.sim.rate_hz / config.imu.rate_hz).round().max(1.0) as u64;
     let mut n_truth = 0u64;
+    let mut bad = BadSamples::new(
+        config.fault_injection.imu_bad_sample_probability,
+        config.scenario.seed,
+    );
     // The simulator's truth (20 ms of silence: its node may be dead, sweep).
     let mut truth_watch = InputWatch::new(20_000_000);
     truth_watch.seen(clock.now_ns());
@@ -274,7 +316,8 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                 if n_truth % decimation != 0 {
                     continue;
                 }
-                let sample = sample_from_truth(&mut model, &t, config.imu.rate_hz);
+                let mut sample = sample_from_truth(&mut model, &t, config.imu.rate_hz);
+                bad.maybe_spoil(&mut sample);
                 if imu_pub.publish_now(sample, || clock.now_ns()).is_ok() {
                     h.published += 1;
                 }
@@ -282,6 +325,10 @@ fn run_sim(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             }
             let now = clock.now_ns();
             h.flags = health_flags::RUNNING;
+            h.set_counters(RoleCounters::Imu(ImuCounters {
+                injected_bad_samples: bad.injected,
+                ..ImuCounters::default()
+            }));
             if truth_watch.is_stale(now) {
                 h.flags |= health_flags::INPUT_STALE;
                 h.dead_nodes_swept += bus.sweep_dead_nodes();

@@ -226,7 +226,9 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                 Err(e)
                     if matches!(
                         e.kind(),
-                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                        std::io::ErrorKind::WouldBlock
+                            | std::io::ErrorKind::TimedOut
+                            | std::io::ErrorKind::Interrupted
                     ) =>
                 {
                     h.flags |= health_flags::INPUT_STALE;
@@ -345,14 +347,27 @@ impl TestSender {
 
     /// The next frame's packet, at time `t_s`.
     pub fn next_packet(&mut self, t_s: f64, capture_ns: u64) -> Packet {
-        self.frame += 1;
         let q = UnitQuaternion::from_euler_angles(0.0, 0.02 * (t_s * 2.0).sin(), 0.0);
+        let p = self.pos_world_m;
+        self.packet_of(&q, &p, capture_ns)
+    }
+
+    /// The next frame's packet of the body at `world_from_body`, `pos_world_m` (a camera
+    /// system watching a given motion, the simulator's truth say).
+    pub fn packet_of(
+        &mut self,
+        world_from_body: &UnitQuaternion<f64>,
+        pos_world_m: &Vector3<f64>,
+        capture_ns: u64,
+    ) -> Packet {
+        self.frame += 1;
+        let q = world_from_body;
         let markers = self
             .model_body
             .iter()
             .enumerate()
             .map(|(k, m)| {
-                let c = self.calib.to_camera(&(q * m + self.pos_world_m));
+                let c = self.calib.to_camera(&(q * m + pos_world_m));
                 Marker {
                     id: k as u16,
                     quality: 100,
