@@ -14,10 +14,13 @@
 //!   `etc/tmpfiles.d/quadstate.conf` (`/run/quadstate`, the iceoryx2 root, 0770) and
 //!   `etc/udev/rules.d/60-quadstate-spi.rules` (the SPI device for group `spi`).
 //!
-//! Every file is written beside its destination and renamed over it, so an install while the
-//! services run replaces the binary atomically (the running processes keep the old file; no
-//! `text file busy`), and a failed install leaves the old set whole. It enables nothing:
-//! README.md says how.
+//! Every file is written beside its destination, synced, and renamed over it: each file is
+//! replaced atomically, so an install while the services run replaces the binary without
+//! `text file busy` (the running processes keep the old file). The set of files is not one
+//! transaction: an install that fails part way leaves some files new and names the one that
+//! failed. A kept robot.toml is checked first (it must load, and keep the iceoryx2 root off
+//! the units' private /tmp), so an old one stops the install before anything is replaced.
+//! It enables nothing: README.md says how.
 
 use std::path::{Path, PathBuf};
 
@@ -103,8 +106,17 @@ fn write_atomic(path: &Path, bytes: &[u8], mode: u32) -> anyhow::Result<()> {
     std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::set_permissions(&tmp, std::fs::Permissions::from_mode(mode))
         .with_context(|| format!("setting the mode of {}", tmp.display()))?;
+    sync(&tmp)?;
     std::fs::rename(&tmp, path)
         .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+}
+
+/// The file's data on disk before it is renamed into place (a robot loses power).
+fn sync(path: &Path) -> anyhow::Result<()> {
+    use anyhow::Context;
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .with_context(|| format!("syncing {}", path.display()))
 }
 
 fn beside(path: &Path) -> PathBuf {
@@ -126,7 +138,8 @@ fn install_binary(exe: &Path, target: &Path, debug: &Path) -> anyhow::Result<Vec
     let tmp = beside(target);
     std::fs::copy(exe, &tmp)
         .with_context(|| format!("copying {} to {}", exe.display(), tmp.display()))?;
-    std::fs::set_permissions(&tmp, std::fs::Permissions::from_mode(0o755))?;
+    std::fs::set_permissions(&tmp, std::fs::Permissions::from_mode(0o755))
+        .with_context(|| format!("setting the mode of {}", tmp.display()))?;
     let objcopy = |args: &[&std::ffi::OsStr]| {
         std::process::Command::new("objcopy")
             .args(args)
@@ -154,6 +167,7 @@ fn install_binary(exe: &Path, target: &Path, debug: &Path) -> anyhow::Result<Vec
     } else {
         eprintln!("quadstate install: objcopy failed or missing: installing with debug info");
     }
+    sync(&tmp)?;
     std::fs::rename(&tmp, target)
         .with_context(|| format!("renaming {} to {}", tmp.display(), target.display()))?;
     done.insert(0, target.to_path_buf());
@@ -166,6 +180,22 @@ fn install(a: &InstallArgs) -> anyhow::Result<Vec<PathBuf>> {
         anyhow::ensure!(
             v.starts_with('/'),
             "{key} must be an absolute path, got {v}"
+        );
+    }
+    // A kept robot.toml must suit these units before anything is replaced: they run with a
+    // private /tmp, so the iceoryx2 root must be elsewhere (`bus.root_dir`), and it must
+    // pass this version's validation (e.g. `mocap.allowed_sources`).
+    let robot = under(&a.prefix, &a.confdir).join("robot.toml");
+    if !a.force && robot.exists() {
+        let kept = quadstate_config::Config::load(&robot).with_context(|| {
+            "the kept robot.toml does not suit this version (edit it, or --force to replace it)"
+        })?;
+        anyhow::ensure!(
+            !kept.bus.root_dir.starts_with("/tmp"),
+            "{}: bus.root_dir {:?} is under /tmp, which each unit has private (PrivateTmp=yes): \
+             set root_dir = \"/run/quadstate\" as the shipped robot.toml does, or --force",
+            robot.display(),
+            kept.bus.root_dir
         );
     }
     let mut done = Vec::new();

@@ -57,7 +57,7 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Install the binaries, the robot configuration and the systemd units under a root.
     Install(install::InstallArgs),
-    /// Send a test motion-capture UDP stream (packet format v1).
+    /// Send a test motion-capture UDP stream (packet format v2).
     MocapSend(mocap_send::MocapSendArgs),
     /// Run the IMU reader process.
     Imu(RoleArgs),

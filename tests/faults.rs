@@ -1610,6 +1610,21 @@ fn soak_under_random_kills_stops_and_bad_input() {
     });
     report("soak", figures);
     assert_eq!(non_finite, 0, "non-finite estimates were published");
+    // It worked between the faults: most estimates valid, motion capture fused.
+    assert!(
+        valid * 10 >= n_est * 9,
+        "{valid} of {n_est} estimates valid"
+    );
+    let mocap_fresh = probe.with(|r| {
+        r.estimates
+            .iter()
+            .filter(|x| x.e.flags & ef::MOCAP_STALE == 0)
+            .count()
+    });
+    assert!(
+        mocap_fresh * 10 >= n_est * 8,
+        "motion capture fresh in only {mocap_fresh} of {n_est} estimates"
+    );
     assert!(kills + stops > 0 && n_est > 0);
     assert_eq!(
         files_end,

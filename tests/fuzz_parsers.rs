@@ -1,11 +1,13 @@
 //! Every parser of outside input takes arbitrary bytes without panicking: the UDP packet
 //! decoder, the camera system's text export and its column map, the log reader and the config
 //! loader. Each property runs a fixed budget of cases in the normal test run (proptest's
-//! default 256, fixed seeds from proptest's own persistence); for a longer run raise it:
+//! default 256, on fresh random inputs each run; a failing case is written to
+//! `proptest-regressions/` and replayed first from then on); for a longer run raise it:
 //! `PROPTEST_CASES=200000 cargo test --release --test fuzz_parsers`.
 //!
 //! Inputs are both random bytes and mutations of a valid input (a byte overwritten, a span
-//! cut out or repeated), which reach far deeper into a parser than noise does.
+//! cut out or repeated): random bytes rarely pass a packet's magic, so the mutations are
+//! what reach deep into a parser.
 
 use std::path::{Path, PathBuf};
 

@@ -143,3 +143,35 @@ fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
     }
     out
 }
+
+#[test]
+fn a_kept_robot_toml_that_does_not_suit_the_units_stops_the_install_before_anything_is_replaced() {
+    let root = std::env::temp_dir().join(format!("qs-install-old-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let conf = root.join("etc/quadstate");
+    std::fs::create_dir_all(&conf).unwrap();
+    // A robot.toml of the previous version: no bus.root_dir, so its root would be in /tmp,
+    // which every unit now has private.
+    let old = include_str!("../config/robot.toml").replace("root_dir = \"/run/quadstate\"\n", "");
+    std::fs::write(conf.join("robot.toml"), &old).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_quadstate"))
+        .args(["install", "--prefix"])
+        .arg(&root)
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{said}");
+    assert!(
+        said.contains("bus.root_dir") && said.contains("PrivateTmp"),
+        "{said}"
+    );
+    assert!(
+        !root.join("usr/local/bin/quadstate").exists(),
+        "the binary was installed"
+    );
+    assert_eq!(
+        std::fs::read_to_string(conf.join("robot.toml")).unwrap(),
+        old
+    );
+    std::fs::remove_dir_all(&root).unwrap();
+}

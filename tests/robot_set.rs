@@ -396,7 +396,7 @@ fn a_data_line_that_sticks_mid_run_stops_the_imu_reader_with_exit_code_4() {
         // fault carries SENSOR_ERROR (the estimator refuses it).
         if word == 0xFFFF {
             assert!(
-                flagged <= 20,
+                (1..=20).contains(&flagged),
                 "{flagged} flagged samples published while stuck"
             );
         } else {

@@ -125,8 +125,9 @@ pub mod diag {
             .collect()
     }
 
-    /// Bits that make the readings untrustworthy (self-test failures, over range, SPI,
-    /// supply out of range).
+    /// Bits that make the readings untrustworthy (self-test failures, SPI, supply out of
+    /// range). Over range is not among them: a landing's impact beyond the part's range is a
+    /// saturated reading, flagged and fused with inflated noise, not a broken part.
     pub const FAULTS: u16 = ZACCL_FAIL
         | YACCL_FAIL
         | XACCL_FAIL
@@ -134,7 +135,6 @@ pub mod diag {
         | YGYRO_FAIL
         | ZGYRO_FAIL
         | SELF_TEST_FAIL
-        | OVERRANGE
         | SPI_FAIL
         | POWER_HIGH
         | POWER_LOW;
@@ -297,7 +297,8 @@ pub struct Liveness {
 }
 
 impl Liveness {
-    /// `period_ns`: the part's sample period (the frozen limit is `stuck_after_ns` of them).
+    /// `period_ns`: the read period, phase-locked to the part's samples (the frozen limit is
+    /// `stuck_after_ns` of them).
     pub fn new(stuck_after_ns: u64, period_ns: u64) -> Self {
         Self {
             stuck_after_ns,

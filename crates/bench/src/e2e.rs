@@ -98,6 +98,12 @@ fn write_config(c: &E2eConfig) -> Result<PathBuf, E2eError> {
     };
     let mut bus = table(&mut doc, "bus")?;
     bus.insert("namespace".into(), toml::Value::String(c.namespace.clone()));
+    // The bench's probe looks in the default root: the set must too (robot.toml's
+    // /run/quadstate is the units' directory, not the bench's).
+    bus.insert(
+        "root_dir".into(),
+        toml::Value::String(quadstate_bus::DEFAULT_ROOT_DIR.into()),
+    );
     doc.insert("bus".into(), toml::Value::Table(bus));
     let mut est = table(&mut doc, "estimator")?;
     est.insert("wait".into(), toml::Value::String(c.wait.into()));

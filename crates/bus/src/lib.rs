@@ -278,6 +278,14 @@ pub enum PortError {
         waited_ms: u64,
         alive: String,
     },
+    #[error(
+        "{service:?} was made (by an older build?) for {allowed} publishers, not one: stop the \
+         whole set so it is made again"
+    )]
+    TooManyPublishersAllowed {
+        service: &'static str,
+        allowed: usize,
+    },
     #[error("could not create a publisher on {service:?}: {source}")]
     Publisher {
         service: &'static str,
@@ -415,6 +423,16 @@ impl Bus {
         topic: Topic<P>,
     ) -> Result<Pub<P>, PortError> {
         let service = self.service(topic)?;
+        // A service an older build made with more slots (it outlives a rolling upgrade in
+        // /dev/shm) would let a second writer in: refuse it until the set restarts whole.
+        let allowed =
+            iceoryx2::service::port_factory::PortFactory::static_config(&service).max_publishers();
+        if allowed > topic.qos.max_publishers {
+            return Err(PortError::TooManyPublishersAllowed {
+                service: topic.name,
+                allowed,
+            });
+        }
         let mut waited_ms = 0;
         let publisher = loop {
             match service

@@ -179,9 +179,14 @@ impl AllowedSource {
     }
 }
 
+/// An entry of `mocap.allowed_sources` that is not an address.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0:?} is not an address (\"ip\" or \"ip:port\")")]
+pub struct BadSource(pub String);
+
 impl MocapSection {
     /// `allowed_sources`, parsed.
-    pub fn allowed_sources(&self) -> Result<Vec<AllowedSource>, String> {
+    pub fn allowed_sources(&self) -> Result<Vec<AllowedSource>, BadSource> {
         self.allowed_sources
             .iter()
             .map(|s| {
@@ -193,7 +198,7 @@ impl MocapSection {
                 } else if let Ok(ip) = s.parse::<std::net::IpAddr>() {
                     Ok(AllowedSource { ip, port: None })
                 } else {
-                    Err(format!("{s:?} is not an address (\"ip\" or \"ip:port\")"))
+                    Err(BadSource(s.clone()))
                 }
             })
             .collect()
@@ -209,6 +214,10 @@ pub struct BusSection {
     #[serde(default = "default_root_dir")]
     pub root_dir: PathBuf,
 }
+
+/// The longest root directory and namespace together, bytes (see `validate`).
+const ROOT_AND_NAMESPACE_MAX: usize =
+    quadstate_bus::DEFAULT_ROOT_DIR.len() + quadstate_bus::Namespace::MAX_LEN;
 
 fn default_root_dir() -> PathBuf {
     PathBuf::from(quadstate_bus::DEFAULT_ROOT_DIR)
@@ -308,7 +317,7 @@ choice! {
     MocapSource {
         /// The camera model applied to `sim/truth`.
         Sim = "sim",
-        /// The marker stream over UDP (packet format v1 of `quadstate-mocap-wire`).
+        /// The marker stream over UDP (packet format v2 of `quadstate-mocap-wire`).
         Udp = "udp",
         /// The camera system's text export.
         Replay = "replay",
@@ -426,7 +435,7 @@ impl Default for MocapSection {
             source: MocapSource::Sim,
             rate_hz: 480.0,
             udp_bind: "0.0.0.0:7801".into(),
-            allowed_sources: vec!["127.0.0.1".into()],
+            allowed_sources: Vec::new(),
             rigid_body_id: 1,
             latency_s: 0.004,
             replay_file: String::new(),
@@ -843,10 +852,21 @@ impl Config {
         };
         quadstate_bus::Namespace::new(&self.bus.namespace)
             .map_err(|e| err("bus.namespace", e.to_string()))?;
-        if !self.bus.root_dir.is_absolute() {
+        // An event listener's socket path (108 bytes) holds the root, the namespace and
+        // hashes: measured to fit up to the 24-byte default root with a 19-byte namespace.
+        let root = self.bus.root_dir.to_str().unwrap_or("");
+        if !self.bus.root_dir.is_absolute()
+            || root.is_empty()
+            || root.len() + self.bus.namespace.len() > ROOT_AND_NAMESPACE_MAX
+        {
             return Err(err(
                 "bus.root_dir",
-                format!("{:?} must be an absolute path", self.bus.root_dir),
+                format!(
+                    "{:?} must be an absolute UTF-8 path of at most {} bytes with namespace {:?}",
+                    self.bus.root_dir,
+                    ROOT_AND_NAMESPACE_MAX.saturating_sub(self.bus.namespace.len()),
+                    self.bus.namespace
+                ),
             ));
         }
         if !SCENARIOS.contains(&self.scenario.name.as_str()) {
@@ -909,6 +929,18 @@ impl Config {
         positive("imu.gyro_lsb_dps", self.imu.gyro_lsb_dps)?;
         positive("imu.accel_lsb_mg", self.imu.accel_lsb_mg)?;
         positive("imu.stuck_after_ms", self.imu.stuck_after_ms)?;
+        // The reader's early reads find no new sample by design (the phase lock): the limit
+        // must cover several periods, or a slow part is taken for a stuck one.
+        let periods = self.imu.stuck_after_ms * 1e-3 * self.imu.rate_hz;
+        if self.imu.source == ImuSource::Adis16354 && periods < 4.0 {
+            return Err(err(
+                "imu.stuck_after_ms",
+                format!(
+                    "{} ms is {periods:.1} sample periods at imu.rate_hz {}: at least 4",
+                    self.imu.stuck_after_ms, self.imu.rate_hz
+                ),
+            ));
+        }
         if self.imu.source == ImuSource::Adis16354 && self.imu.spi_speed_hz == 0 {
             return Err(err("imu.spi_speed_hz", "must be positive".into()));
         }
@@ -940,7 +972,7 @@ impl Config {
             let sources = self
                 .mocap
                 .allowed_sources()
-                .map_err(|e| err("mocap.allowed_sources", e))?;
+                .map_err(|e| err("mocap.allowed_sources", e.to_string()))?;
             if sources.is_empty() {
                 return Err(err(
                     "mocap.allowed_sources",
@@ -1275,11 +1307,16 @@ mod tests {
                 assert!(e.at.is_some(), "{key} = {v}: no line and column: {e}");
                 let said = e.to_string();
                 assert!(said.starts_with("t.toml:"), "{key} = {v}: {said}");
-                if !integer {
+                let by_range = said.contains(&format!("outside the allowed range {range}"));
+                if integer && v.is_finite() {
+                    // Refused by the range, or by the integer type's own (serde: "invalid
+                    // value"), never for another reason.
                     assert!(
-                        said.contains(&format!("outside the allowed range {range}")),
+                        by_range || said.contains("invalid value"),
                         "{key} = {v}: {said}"
                     );
+                } else if !integer {
+                    assert!(by_range, "{key} = {v}: {said}");
                 }
                 cases += 1;
             }

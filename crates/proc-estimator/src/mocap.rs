@@ -25,8 +25,7 @@ pub(crate) const RESET_AFTER_REJECTIONS: u32 = 24;
 /// filter's own (IMU-propagated) motion for the reset to be taken: position, m (plus 3σ of
 /// the filter's velocity over the window), and rotation, rad.
 /// Over the ≈50 ms of the run the IMU's own motion is good to millimetres and hundredths of
-/// a degree; the frames' latency shifts the two windows by a few ms (≈2 mm, 0.2° while
-/// bounding).
+/// a degree; both windows are taken at the frames' stamps (the filter from its history).
 pub(crate) const TAKEOVER_POS_TOL_M: f64 = 0.01;
 pub(crate) const TAKEOVER_ATT_TOL_RAD: f64 = 0.01;
 
@@ -51,17 +50,22 @@ impl TakeoverWindow {
         }
     }
 
-    /// Whether the stream's motion since the window opened agrees with the filter's: the
-    /// change of position (world frame) and the change of attitude (body frame).
+    /// Whether the stream's motion since the window opened agrees with the filter's, in
+    /// terms a wrong heading does not change (a filter whose yaw drifted must still be
+    /// reset): the distance moved horizontally, the change of height, and the rotation in
+    /// the body frame.
     pub(crate) fn agrees(&self, m: &MocapSample, f: &Eskf) -> bool {
         let window_s = m.header.stamp_ns.saturating_sub(self.stamp_ns) as f64 * 1e-9;
-        let moved_mocap = Vector3::from(m.pos_world_m) - self.mocap_pos_world_m;
-        let moved_filter = f.x.pos_world_m - self.filter_pos_world_m;
-        let vel_sigma = f.sigma_of(quadstate_ekf::Block::Vel).max();
-        let pos_tol = TAKEOVER_POS_TOL_M + 3.0 * vel_sigma * window_s;
+        let moved_mocap_m = Vector3::from(m.pos_world_m) - self.mocap_pos_world_m;
+        let moved_filter_m = f.x.pos_world_m - self.filter_pos_world_m;
+        let vel_sigma_mps = f.sigma_of(quadstate_ekf::Block::Vel).max();
+        let pos_tol_m = TAKEOVER_POS_TOL_M + 3.0 * vel_sigma_mps * window_s;
+        let horizontal_m = (moved_mocap_m.xy().norm() - moved_filter_m.xy().norm()).abs();
+        let vertical_m = (moved_mocap_m.z - moved_filter_m.z).abs();
         let turned_mocap = self.mocap_world_from_body.inverse() * from_wxyz(m.world_from_body);
         let turned_filter = self.filter_world_from_body.inverse() * f.x.world_from_body;
-        (moved_mocap - moved_filter).norm() <= pos_tol
+        horizontal_m <= pos_tol_m
+            && vertical_m <= pos_tol_m
             && turned_mocap.angle_to(&turned_filter) <= TAKEOVER_ATT_TOL_RAD
     }
 }
@@ -127,13 +131,15 @@ impl Estimator {
         if self.mocap_att_rejections_in_row == 0 && self.mocap_rejections_in_row == 0 {
             self.takeover = None;
         } else if self.takeover.is_none() {
-            self.takeover = self.filter.as_ref().map(|f| TakeoverWindow::open(&m, f));
+            self.takeover = self
+                .filter_at(m.header.stamp_ns)
+                .map(|f| TakeoverWindow::open(&m, f));
         }
         // Consistently rejected: the state, not the camera, is wrong (the thesis's reset, done
         // properly). Re-initialise from motion capture with re-inflated covariance.
         let reset_att = self.mocap_att_rejections_in_row >= RESET_AFTER_REJECTIONS;
         let reset_pos = self.mocap_rejections_in_row >= RESET_AFTER_REJECTIONS;
-        let agrees = || match (self.takeover, self.filter.as_ref()) {
+        let agrees = || match (self.takeover, self.filter_at(m.header.stamp_ns)) {
             (Some(w), Some(f)) => w.agrees(&m, f),
             _ => false,
         };
@@ -161,6 +167,17 @@ impl Estimator {
             self.resets += 1;
             self.reset_pending = true;
         }
+    }
+
+    /// The filter as it was at `stamp_ns` (the last cycle of the history at or before it;
+    /// the current filter when the history does not reach back that far).
+    pub(crate) fn filter_at(&self, stamp_ns: u64) -> Option<&Eskf> {
+        self.history
+            .iter()
+            .rev()
+            .find(|c| c.stamp_ns <= stamp_ns)
+            .map(|c| &c.after)
+            .or(self.filter.as_ref())
     }
 
     /// Fuses a motion-capture sample at its own time: from the filter of the last cycle at or

@@ -208,7 +208,7 @@ pub fn health_flags_of_diag(word: u16) -> u32 {
 
 /// The `imu` sample flags of a reading and the DIAG_STAT word read with it: a DIAG_STAT
 /// fault (the `HARDWARE_FAULT` of `health/imu`) marks the sample `SENSOR_ERROR`, which the
-/// estimator refuses; a user alarm alone does not.
+/// estimator refuses; a user alarm alone does not; over range marks it `SATURATED`.
 pub fn sample_flags(r: &quadstate_adis16354::Reading, diag_word: u16) -> u32 {
     let mut flags = 0;
     if r.new_data {
@@ -216,6 +216,9 @@ pub fn sample_flags(r: &quadstate_adis16354::Reading, diag_word: u16) -> u32 {
     }
     if health_flags_of_diag(diag_word) != 0 {
         flags |= imu_flags::SENSOR_ERROR;
+    }
+    if diag_word & quadstate_adis16354::diag::OVERRANGE != 0 {
+        flags |= imu_flags::SATURATED;
     }
     if r.saturated {
         flags |= imu_flags::SATURATED;
@@ -348,20 +351,17 @@ mod adis_health_tests {
     #[test]
     fn diag_stat_faults_and_reading_flags_map_to_health_and_sample_flags() {
         assert_eq!(health_flags_of_diag(0), 0);
-        for bit in [
-            diag::POWER_LOW,
-            diag::OVERRANGE,
-            diag::SPI_FAIL,
-            diag::XGYRO_FAIL,
-        ] {
+        for bit in [diag::POWER_LOW, diag::SPI_FAIL, diag::XGYRO_FAIL] {
             assert_eq!(
                 health_flags_of_diag(bit),
                 health_flags::HARDWARE_FAULT,
                 "{bit:#x}"
             );
         }
-        // Alarms 1 and 2 are user-configured thresholds, not faults of the part.
+        // Alarms 1 and 2 are user-configured thresholds, not faults of the part; over range
+        // is a saturated reading (an impact), flagged as such.
         assert_eq!(health_flags_of_diag(diag::ALARM1 | diag::ALARM2), 0);
+        assert_eq!(health_flags_of_diag(diag::OVERRANGE), 0);
         let mut d = Adis16354::new(SimulatedAdis::new(3), Scales::default(), 3);
         let start = StartConfig {
             rate_hz: 819.2,
