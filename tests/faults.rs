@@ -757,6 +757,60 @@ fn a_second_gait_controller_is_refused_its_topics_and_the_first_keeps_driving() 
 }
 
 #[test]
+fn a_process_of_another_user_cannot_join_the_bus_so_it_cannot_publish_command() {
+    let _serial = serial();
+    // iceoryx2 0.10 makes the bus's files owner-only (docs/decisions.md, "Separate users"):
+    // a process under another uid (here `nobody`, as a network-facing role would run) can
+    // neither open the set's services nor drive the legs. The flip side is measured too: the
+    // set itself must run as one user.
+    let mut set = Set::new("uid");
+    set.start_all();
+    let probe = Probe::start(&set.ns);
+    wait_until_bounding(&probe);
+    let t0 = now_ns();
+    let out = Command::new("setpriv")
+        .args(["--reuid=65534", "--regid=65534", "--clear-groups", "--"])
+        .arg(env!("CARGO_BIN_EXE_quadstate"))
+        .arg("gait")
+        .arg("--config")
+        .arg(&set.config)
+        .stdin(Stdio::null())
+        .output();
+    let Ok(out) = out else {
+        panic!("setpriv is needed (util-linux)");
+    };
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(3), "{stderr}");
+    std::thread::sleep(Duration::from_millis(300));
+    let t1 = now_ns();
+    let (n, stale) = probe.with(|r| {
+        let during: Vec<_> = r
+            .estimates
+            .iter()
+            .filter(|x| x.rx > t0 && x.rx <= t1)
+            .collect();
+        (
+            during.len(),
+            during
+                .iter()
+                .filter(|x| x.e.flags & ef::LEGS_STALE != 0)
+                .count(),
+        )
+    });
+    assert!(
+        n > 0 && stale == 0,
+        "{n} estimates, {stale} with stale legs"
+    );
+    assert!(set.exited().is_empty(), "{:?}", set.exited());
+    report(
+        "other_user",
+        serde_json::json!({ "exit_code": out.status.code(), "message": stderr.trim() }),
+    );
+    probe.stop();
+    set.stop_all();
+}
+
+#[test]
 fn a_stopped_subscriber_blocks_no_publisher_and_catches_up_with_the_newest_data() {
     let _serial = serial();
     let mut set = Set::new("stop");
