@@ -24,7 +24,7 @@
 
 use std::path::{Path, PathBuf};
 
-const UNITS: [(&str, &str); 5] = [
+const UNITS: [(&str, &str); 6] = [
     (
         "quadstate.target",
         include_str!("../config/systemd/quadstate.target"),
@@ -45,17 +45,25 @@ const UNITS: [(&str, &str); 5] = [
         "quadstate-gait.service",
         include_str!("../config/systemd/quadstate-gait.service"),
     ),
+    (
+        "quadstate-mocap-net.service",
+        include_str!("../config/systemd/quadstate-mocap-net.service"),
+    ),
 ];
 const ROBOT_TOML: &str = include_str!("../config/robot.toml");
 const SYSUSERS: &str = "# The quadstate process set's system user (systemd-sysusers).
 g spi -
 u quadstate - \"quadstate process set\" - -
 m quadstate spi
+u quadstate-net - \"quadstate motion-capture network side (no bus)\" - -
 ";
 const TMPFILES: &str =
     "# The iceoryx2 root of the quadstate set (bus.root_dir in robot.toml): only the set's
 # group may enter it (systemd-tmpfiles --create).
 d /run/quadstate 0770 quadstate quadstate -
+# The relay socket of motion-capture source \"relay\": made by the receiver (quadstate),
+# written by the network side (quadstate-net); new files take the directory's group.
+d /run/quadstate-mocap 2770 quadstate quadstate-net -
 ";
 const UDEV_SPI: &str =
     "# The ADIS16354's spidev (imu.spi_device in robot.toml) for group spi (the IMU reader).
@@ -283,6 +291,18 @@ mod tests {
     #[test]
     fn every_unit_keeps_ipc_and_none_uses_a_dynamic_user() {
         for (name, text) in UNITS {
+            if name == "quadstate-mocap-net.service" {
+                // Not a role of the bus: no notify protocol, and no shared memory to keep.
+                assert!(
+                    text.lines().any(|l| l.trim() == "User=quadstate-net"),
+                    "{name}"
+                );
+                assert!(!text.contains("/dev/shm"), "{name}");
+                assert!(text
+                    .lines()
+                    .any(|l| l.trim() == "RestartPreventExitStatus=2"));
+                continue;
+            }
             if name.ends_with(".service") {
                 assert!(text.lines().any(|l| l.trim() == "RemoveIPC=no"), "{name}");
                 assert!(text.lines().any(|l| l.trim() == "Type=notify"), "{name}");

@@ -17,6 +17,7 @@
 mod assess;
 mod bench;
 mod install;
+mod mocap_net;
 mod mocap_send;
 mod offline;
 mod up;
@@ -59,6 +60,8 @@ enum Command {
     Install(install::InstallArgs),
     /// Send a test motion-capture UDP stream (packet format v2).
     MocapSend(mocap_send::MocapSendArgs),
+    /// The network side of motion-capture source `relay` (no bus: run it as its own user).
+    MocapNet(mocap_net::MocapNetArgs),
     /// Run the IMU reader process.
     Imu(RoleArgs),
     /// Run the motion-capture receiver process.
@@ -257,6 +260,7 @@ fn main() -> ExitCode {
         Some(Command::Bench(a)) => bench::run(&a),
         Some(Command::Install(a)) => install::run(&a),
         Some(Command::MocapSend(a)) => mocap_send::run(&a),
+        Some(Command::MocapNet(a)) => mocap_net::run(&a),
         Some(Command::Imu(a)) => run_role(Role::Imu, &a),
         Some(Command::Mocap(a)) => run_role(Role::Mocap, &a),
         Some(Command::Estimator(a)) => run_role(Role::Estimator, &a),

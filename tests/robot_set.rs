@@ -325,6 +325,104 @@ fn only_the_configured_sender_and_rigid_body_reach_the_bus_a_second_stream_is_re
 }
 
 #[test]
+fn the_network_side_runs_as_another_user_without_the_bus_and_the_relay_publishes_what_it_passes() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let relay_dir = std::env::temp_dir().join(format!("rob-relay-sock-{}", std::process::id()));
+    std::fs::create_dir_all(&relay_dir).unwrap();
+    let sock = relay_dir.join("relay.sock");
+    let s = Setup::new("relay", |t| {
+        t.replace(
+            "source = \"udp\"\n# udp: address",
+            &format!(
+                "source = \"relay\"\nrelay_socket = \"{}\"\n# udp: address",
+                sock.display()
+            ),
+        )
+    });
+    let mut mocap = s.role("mocap").spawn().unwrap();
+    let bus = Bus::open(&s.ns, "relay-probe").unwrap();
+    let sub = bus.subscriber(topics::MOCAP).unwrap();
+    let health = bus.subscriber(topics::health(Role::Mocap)).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    // The network side as another user (uid 65534; the socket's group stands for the unit's
+    // quadstate-net group).
+    let mut net = Command::new("setpriv")
+        .args(["--reuid=65534", "--regid=0", "--clear-groups", "--"])
+        .arg(env!("CARGO_BIN_EXE_quadstate"))
+        .args(["mocap-net", "--config"])
+        .arg(&s.config)
+        .stdin(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let status = std::fs::read_to_string(format!("/proc/{}/status", net.id())).unwrap();
+    let uid_line = status
+        .lines()
+        .find(|l| l.starts_with("Uid:"))
+        .unwrap()
+        .to_string();
+    assert!(
+        uid_line.split_whitespace().nth(1) == Some("65534"),
+        "{uid_line}"
+    );
+    let common = ["--duration", "2", "--rate", "200"];
+    let senders = [
+        s.sender(&[&common[..], &["--malformed", "0.05", "--seed", "5"]].concat()),
+        s.sender(&[&common[..], &["--from", "127.0.0.2:0"]].concat()),
+        s.sender(&[&common[..], &["--rigid-body", "2"]].concat()),
+    ];
+    let mut published = 0u64;
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(2600) {
+        while let Ok(Some(_)) = sub.receive() {
+            published += 1;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    // The network side never mapped any of the bus's shared memory.
+    let maps = std::fs::read_to_string(format!("/proc/{}/maps", net.id())).unwrap();
+    assert!(!maps.contains("iox2_"), "mocap-net maps the bus");
+    let lines: Vec<Vec<u64>> = senders
+        .into_iter()
+        .map(|c| {
+            let out = c.wait_with_output().unwrap();
+            String::from_utf8_lossy(&out.stdout)
+                .split(|c: char| !c.is_ascii_digit())
+                .filter_map(|w| w.parse().ok())
+                .collect()
+        })
+        .collect();
+    // "sent N frames, lost L, reordered R, malformed M"
+    let (sent, malformed) = (lines[0][0], lines[0][3]);
+    std::thread::sleep(Duration::from_millis(300));
+    let h = health.latest().unwrap().0.expect("no health/mocap");
+    let by = h.rejected_by_reason;
+    eprintln!(
+        "sent {sent} (+{malformed} malformed), foreign {} + {}; published {published}; {:?}",
+        lines[1][0], lines[2][0], by
+    );
+    assert!(sent > 300 && malformed > 0, "{lines:?}");
+    assert_eq!(by[RejectReason::Malformed.index()], malformed, "{h:?}");
+    assert_eq!(
+        by[RejectReason::ForeignSource.index()],
+        lines[1][0] + lines[2][0],
+        "{h:?}"
+    );
+    assert_eq!(h.mocap().accepted, sent, "{h:?}");
+    assert_eq!(published, sent - by[RejectReason::BadFit.index()]);
+    drop((sub, health, bus));
+    // SAFETY: kill(2) on a child this test started and has not reaped.
+    unsafe { libc::kill(net.id() as i32, libc::SIGTERM) };
+    let net_status = net.wait().unwrap();
+    let mut said = String::new();
+    std::io::Read::read_to_string(net.stderr.as_mut().unwrap(), &mut said).unwrap();
+    assert_eq!(net_status.code(), Some(0), "{said}");
+    assert_eq!(term_and_wait(&mut mocap).code(), Some(0));
+    let _ = std::fs::remove_dir_all(&relay_dir);
+}
+
+#[test]
 fn a_stuck_spi_bus_and_a_missing_device_stop_the_imu_reader_with_exit_code_4() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let s = Setup::new("spi", |t| {

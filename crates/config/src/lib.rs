@@ -321,6 +321,9 @@ choice! {
         Udp = "udp",
         /// The camera system's text export.
         Replay = "replay",
+        /// The marker stream as `quadstate mocap-net` (the network side, another user, no
+        /// bus) hands it over on `mocap.relay_socket`.
+        Relay = "relay",
     }
 }
 
@@ -413,6 +416,8 @@ pub struct MocapSection {
     /// udp: the tracked body that is this robot (the packet's rigid body id); another
     /// body's frames are refused (`foreign_source`).
     pub rigid_body_id: u32,
+    /// relay: the Unix socket `quadstate mocap-net` sends to and the receiver reads.
+    pub relay_socket: String,
     /// udp / replay: capture → delivery latency; a frame is stamped receive time − this, s.
     pub latency_s: f64,
     /// replay: the export file and its column map (TOML).
@@ -437,6 +442,7 @@ impl Default for MocapSection {
             udp_bind: "0.0.0.0:7801".into(),
             allowed_sources: Vec::new(),
             rigid_body_id: 1,
+            relay_socket: "/run/quadstate-mocap/relay.sock".into(),
             latency_s: 0.004,
             replay_file: String::new(),
             replay_columns: String::new(),
@@ -968,7 +974,15 @@ impl Config {
                 format!("{:?} is not an address:port", self.mocap.udp_bind),
             ));
         }
-        if self.mocap.source == MocapSource::Udp {
+        if self.mocap.source == MocapSource::Relay
+            && !Path::new(&self.mocap.relay_socket).is_absolute()
+        {
+            return Err(err(
+                "mocap.relay_socket",
+                format!("{:?} must be an absolute path", self.mocap.relay_socket),
+            ));
+        }
+        if matches!(self.mocap.source, MocapSource::Udp | MocapSource::Relay) {
             let sources = self
                 .mocap
                 .allowed_sources()

@@ -128,7 +128,7 @@ pub fn calibration(config: &Config) -> CameraCalibration {
 
 pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
     match config.mocap.source {
-        MocapSource::Udp => run_udp(config, shutdown, link),
+        MocapSource::Udp | MocapSource::Relay => run_udp(config, shutdown, link),
         MocapSource::Replay => run_replay(config, shutdown, link),
         MocapSource::Sim => run_sim(config, shutdown, link),
     }
@@ -165,19 +165,11 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let mut mocap_pub = bus.publisher(topics::MOCAP).map_err(ExitError::bus)?;
     let health = HealthReporter::new(&bus, Role::Mocap, (1e9 / config.health.rate_hz) as u64)
         .map_err(ExitError::bus)?;
-    let socket = std::net::UdpSocket::bind(&config.mocap.udp_bind)
-        .map_err(|e| ExitError::config(format!("mocap.udp_bind {}: {e}", config.mocap.udp_bind)))?;
-    socket
-        .set_read_timeout(Some(Duration::from_millis(5)))
-        .map_err(|e| ExitError::config(format!("mocap.udp_bind: {e}")))?;
+    let source = Datagrams::open(config)?;
     let clock = MonotonicClock;
     let calib = calibration(config);
     let model_body = marker_model(config);
     let latency_ns = (config.mocap.latency_s * 1e9) as u64;
-    let allowed = config
-        .mocap
-        .allowed_sources()
-        .map_err(|e| ExitError::config(e.to_string()))?;
     let mut tracker = FrameTracker::default();
     let mut rejections = Rejections::default();
     let mut buf = [0u8; 2048];
@@ -185,14 +177,12 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     RoleLoop::new(Role::Mocap, shutdown, link, stall, health).run(
         "mocap: listening for the marker stream",
         |h| {
-            let got = socket.recv_from(&mut buf);
+            let got = source.recv(&mut buf);
             let now = clock.now_ns();
             h.flags = health_flags::RUNNING;
             match got {
-                Ok((_, from)) if !allowed.iter().any(|a| a.admits(&from)) => {
-                    rejections.count(RejectReason::ForeignSource)
-                }
-                Ok((n, _)) => match Packet::decode(&buf[..n], model_body.len()) {
+                Ok(Datagram::Refused(reason)) => rejections.count(reason),
+                Ok(Datagram::Packet(n)) => match Packet::decode(&buf[..n], model_body.len()) {
                     Err(_) => rejections.count(RejectReason::Malformed),
                     Ok(p) if p.rigid_body != config.mocap.rigid_body_id => {
                         rejections.count(RejectReason::ForeignSource)
@@ -246,6 +236,179 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             Ok(Turn::Cycle)
         },
     )
+}
+
+/// What one receive gave.
+enum Datagram {
+    /// A packet of `n` bytes in the buffer, to decode.
+    Packet(usize),
+    /// A datagram refused before decoding (by the network side, for the relay).
+    Refused(RejectReason),
+}
+
+/// Where the receiver's datagrams come from: the UDP socket itself (source `udp`), or the
+/// network side `quadstate mocap-net` over a Unix socket (source `relay`).
+enum Datagrams {
+    Udp {
+        socket: std::net::UdpSocket,
+        allowed: Vec<quadstate_config::AllowedSource>,
+    },
+    Relay(std::os::unix::net::UnixDatagram),
+}
+
+/// A relay datagram: [`RELAY_PACKET`] and a packet (decoded and re-encoded by the network
+/// side), or [`RELAY_REFUSED`] and a reject reason's index.
+pub const RELAY_PACKET: u8 = 0;
+pub const RELAY_REFUSED: u8 = 1;
+
+impl Datagrams {
+    fn open(config: &Config) -> Result<Self, ExitError> {
+        let timeout = Some(Duration::from_millis(5));
+        if config.mocap.source == MocapSource::Relay {
+            let path = std::path::Path::new(&config.mocap.relay_socket);
+            // A socket left by a killed predecessor would make the bind fail.
+            let _ = std::fs::remove_file(path);
+            let socket = std::os::unix::net::UnixDatagram::bind(path).map_err(|e| {
+                ExitError::config(format!("mocap.relay_socket {}: {e}", path.display()))
+            })?;
+            // The network side runs as another user, in the socket directory's group.
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o660))
+                .and_then(|()| socket.set_read_timeout(timeout))
+                .map_err(|e| {
+                    ExitError::config(format!("mocap.relay_socket {}: {e}", path.display()))
+                })?;
+            return Ok(Self::Relay(socket));
+        }
+        let socket = std::net::UdpSocket::bind(&config.mocap.udp_bind).map_err(|e| {
+            ExitError::config(format!("mocap.udp_bind {}: {e}", config.mocap.udp_bind))
+        })?;
+        socket
+            .set_read_timeout(timeout)
+            .map_err(|e| ExitError::config(format!("mocap.udp_bind: {e}")))?;
+        let allowed = config
+            .mocap
+            .allowed_sources()
+            .map_err(|e| ExitError::config(e.to_string()))?;
+        Ok(Self::Udp { socket, allowed })
+    }
+
+    fn recv(&self, buf: &mut [u8]) -> std::io::Result<Datagram> {
+        match self {
+            Self::Udp { socket, allowed } => {
+                let (n, from) = socket.recv_from(buf)?;
+                Ok(if allowed.iter().any(|a| a.admits(&from)) {
+                    Datagram::Packet(n)
+                } else {
+                    Datagram::Refused(RejectReason::ForeignSource)
+                })
+            }
+            Self::Relay(socket) => {
+                let n = socket.recv(buf)?;
+                Ok(match buf.get(..n) {
+                    Some([RELAY_PACKET, ..]) => {
+                        buf.copy_within(1..n, 0);
+                        Datagram::Packet(n - 1)
+                    }
+                    Some([RELAY_REFUSED, reason]) => Datagram::Refused(
+                        RejectReason::from_index(usize::from(*reason))
+                            .unwrap_or(RejectReason::Malformed),
+                    ),
+                    _ => Datagram::Refused(RejectReason::Malformed),
+                })
+            }
+        }
+    }
+}
+
+/// Why the network side stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum NetError {
+    #[error("mocap.udp_bind {addr}: {source}")]
+    Bind {
+        addr: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("mocap.allowed_sources: {0}")]
+    Sources(#[from] quadstate_config::BadSource),
+    #[error("mocap.relay_socket {path}: {source}")]
+    Relay {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// `quadstate mocap-net`: the network side of source `relay`, for a receiver that must not
+/// touch the bus. It opens no iceoryx2 node (run it as its own user: it cannot, since the
+/// bus's files are the set's user's alone), takes UDP packets on `mocap.udp_bind`, and hands
+/// the receiver over `mocap.relay_socket` only packets from `mocap.allowed_sources` that
+/// decode and name `mocap.rigid_body_id`, re-encoded; every other datagram as a refusal with
+/// its reason (counted in `health/mocap`). Runs until `shutdown`; returns the packets
+/// forwarded and refused.
+pub fn run_net(config: &Config, shutdown: &Shutdown) -> Result<(u64, u64), NetError> {
+    let c = &config.mocap;
+    let socket = std::net::UdpSocket::bind(&c.udp_bind).map_err(|source| NetError::Bind {
+        addr: c.udp_bind.clone(),
+        source,
+    })?;
+    let bind_err = |source| NetError::Bind {
+        addr: c.udp_bind.clone(),
+        source,
+    };
+    socket
+        .set_read_timeout(Some(Duration::from_millis(50)))
+        .map_err(bind_err)?;
+    let allowed = c.allowed_sources()?;
+    let relay = std::os::unix::net::UnixDatagram::unbound().map_err(|source| NetError::Relay {
+        path: c.relay_socket.clone(),
+        source,
+    })?;
+    let known = c.markers_body_m.len();
+    let mut buf = [0u8; 2048];
+    let mut out = Vec::with_capacity(2048);
+    let (mut forwarded, mut refused) = (0u64, 0u64);
+    while !shutdown.requested() {
+        let (n, from) = match socket.recv_from(&mut buf) {
+            Ok(got) => got,
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock
+                        | std::io::ErrorKind::TimedOut
+                        | std::io::ErrorKind::Interrupted
+                ) =>
+            {
+                continue
+            }
+            Err(_) => (0, std::net::SocketAddr::from(([0, 0, 0, 0], 0))),
+        };
+        out.clear();
+        let verdict = if !allowed.iter().any(|a| a.admits(&from)) {
+            Err(RejectReason::ForeignSource)
+        } else {
+            match Packet::decode(&buf[..n], known) {
+                Err(_) => Err(RejectReason::Malformed),
+                Ok(p) if p.rigid_body != c.rigid_body_id => Err(RejectReason::ForeignSource),
+                Ok(p) => Ok(p.encode()),
+            }
+        };
+        match verdict {
+            Ok(bytes) => {
+                out.push(RELAY_PACKET);
+                out.extend_from_slice(&bytes);
+                forwarded += 1;
+            }
+            Err(reason) => {
+                out.extend_from_slice(&[RELAY_REFUSED, reason.index() as u8]);
+                refused += 1;
+            }
+        }
+        // The receiver may be restarting: a datagram lost then is lost (UDP would be too).
+        let _ = relay.send_to(&out, &c.relay_socket);
+    }
+    Ok((forwarded, refused))
 }
 
 /// Source `replay`: the camera system's text export (`mocap.replay_file`, column map
