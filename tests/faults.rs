@@ -1559,12 +1559,20 @@ fn soak_under_random_kills_stops_and_bad_input() {
     let mut set = Set::with("soak", |t| {
         let from = "[mocap]\n# \"sim\": applies the camera model to `sim/truth`, then runs the real marker-to-pose code.\nsource = \"sim\"\n";
         assert!(t.contains(from), "faults.toml's [mocap] changed");
+        assert!(
+            t.contains("forward_speed_mps = 0.5"),
+            "faults.toml's gait speed changed"
+        );
         t.replace(
             from,
             &format!(
                 "[mocap]\nsource = \"udp\"\nudp_bind = \"127.0.0.1:{port}\"\nallowed_sources = [\"127.0.0.1\"]\nrigid_body_id = 1\nlatency_s = 0.0005\n"
             ),
-        ) + "\n[fault_injection]\nimu_bad_sample_probability = 0.001\n"
+        )
+        // Bounding in place, as on the thesis's treadmill: at 0.5 m/s the robot would leave
+        // any capture volume (markers beyond ±100 m are refused) within minutes.
+        .replace("forward_speed_mps = 0.5", "forward_speed_mps = 0.0")
+            + "\n[fault_injection]\nimu_bad_sample_probability = 0.001\n"
     });
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x50a4_0015);
     set.start_all();

@@ -168,8 +168,25 @@ fn a_bad_config_stops_every_role_with_exit_code_2_naming_file_and_key() {
             "health.colour",
         ),
         (text.replace("seed = 1", "seed = \"one\""), "scenario.seed"),
+        // Non-finite and out-of-range numbers (every key has a range: crates/config RANGES).
+        (
+            text.replace("rate_hz = 10.0", "rate_hz = nan"),
+            "health.rate_hz",
+        ),
+        (
+            text.replace("hop_height_m = 0.38", "hop_height_m = inf"),
+            "gait.controller.hop_height_m",
+        ),
+        (
+            text.replace("torque_limit_nm = 80.0", "torque_limit_nm = 1e9"),
+            "gait.controller.torque_limit_nm",
+        ),
     ];
     for (i, (bad, key)) in cases.iter().enumerate() {
+        assert_ne!(
+            bad, &text,
+            "the fixture no longer has what case {key} replaces"
+        );
         let path = s.dir.join(format!("bad{i}.toml"));
         std::fs::write(&path, bad).unwrap();
         for role in ["up", "sim", "imu", "mocap", "estimator", "gait"] {
