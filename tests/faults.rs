@@ -1664,6 +1664,7 @@ fn soak_under_random_kills_stops_and_bad_input() {
         "soak_s": soak_s, "kills": kills, "stops": stops, "rogue_publishers_refused": rogue_refused,
         "estimates": n_est, "valid_estimates": valid, "non_finite_estimates": non_finite,
         "imu_bad_samples_injected": injected, "imu_bad_samples_refused": refused_imu,
+        "imu_sensor_faults_refused": total(Role::Estimator, &by(RejectReason::SensorFault)),
         "packets_sent_good_malformed_otherbody_foreign": sent,
         "mocap_malformed_counted": malformed, "mocap_foreign_counted": foreign,
         "gait_lapses": gait_lapses, "sim_command_timeouts": command_timeouts,
@@ -1702,6 +1703,15 @@ fn soak_under_random_kills_stops_and_bad_input() {
     assert!(
         injected > 0 && refused_imu * 10 >= injected * 8,
         "{injected} injected, {refused_imu} refused"
+    );
+    // The reasons above are the estimator's for every input; sensor_fault is the IMU's
+    // alone, and a third of the injected samples carry SENSOR_ERROR (the reader spoils in
+    // turn: NaN, beyond range, SENSOR_ERROR).
+    let sensor_faults = total(Role::Estimator, &by(RejectReason::SensorFault));
+    assert!(
+        sensor_faults * 10 >= (injected / 3) * 8,
+        "{} flagged samples injected, {sensor_faults} refused as sensor_fault",
+        injected / 3
     );
     assert!(
         malformed * 10 >= sent[1] * 8,

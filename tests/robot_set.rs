@@ -484,6 +484,30 @@ fn a_data_line_that_sticks_mid_run_stops_the_imu_reader_with_exit_code_4() {
         std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
         assert_eq!(status.code(), Some(4), "{word:#06x}: {stderr}");
         assert!(stderr.contains(says), "{word:#06x}: {stderr}");
+        // The contract's number, imu.stuck_after_ms = 20 at 819.2 Hz: frozen after exactly
+        // 16 repeats of a read (17 reads alike), and never called stuck before 20 ms
+        // without new data (later, by how late the read that saw it came).
+        // "… N reads in a row returned the same output words …", "… no new sample for N ms …"
+        let figure = if word == 0xFFFF {
+            stderr
+                .split(" reads in a row")
+                .next()
+                .and_then(|head| head.split_whitespace().last())
+        } else {
+            stderr
+                .split("no new sample for ")
+                .nth(1)
+                .and_then(|tail| tail.split_whitespace().next())
+        };
+        let n: u64 = figure
+            .and_then(|w| w.parse().ok())
+            .unwrap_or_else(|| panic!("no figure in {stderr:?}"));
+        if word == 0xFFFF {
+            assert_eq!(n, 17, "{stderr}");
+        } else {
+            // The message truncates to whole ms; the check itself is > 20 ms in ns.
+            assert!(n >= 20, "called stuck after {n} ms: {stderr}");
+        }
         // It ran (and published) before the line stuck, and stopped soon after.
         assert!(
             good > 100,

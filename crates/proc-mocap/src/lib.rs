@@ -213,14 +213,7 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                         }
                     },
                 },
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        std::io::ErrorKind::WouldBlock
-                            | std::io::ErrorKind::TimedOut
-                            | std::io::ErrorKind::Interrupted
-                    ) =>
-                {
+                Err(e) if no_datagram_yet(&e) => {
                     h.flags |= health_flags::INPUT_STALE;
                 }
                 Err(_) => rejections.count(RejectReason::Malformed),
@@ -235,6 +228,16 @@ fn run_udp(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             }));
             Ok(Turn::Cycle)
         },
+    )
+}
+
+/// A receive that found nothing yet (the read timeout, a signal): not an error to count.
+fn no_datagram_yet(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::WouldBlock
+            | std::io::ErrorKind::TimedOut
+            | std::io::ErrorKind::Interrupted
     )
 }
 
@@ -370,29 +373,20 @@ pub fn run_net(config: &Config, shutdown: &Shutdown) -> Result<(u64, u64), NetEr
     let mut out = Vec::with_capacity(2048);
     let (mut forwarded, mut refused) = (0u64, 0u64);
     while !shutdown.requested() {
-        let (n, from) = match socket.recv_from(&mut buf) {
-            Ok(got) => got,
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock
-                        | std::io::ErrorKind::TimedOut
-                        | std::io::ErrorKind::Interrupted
-                ) =>
-            {
-                continue
-            }
-            Err(_) => (0, std::net::SocketAddr::from(([0, 0, 0, 0], 0))),
-        };
+        let got = socket.recv_from(&mut buf);
         out.clear();
-        let verdict = if !allowed.iter().any(|a| a.admits(&from)) {
-            Err(RejectReason::ForeignSource)
-        } else {
-            match Packet::decode(&buf[..n], known) {
+        let verdict = match got {
+            Err(e) if no_datagram_yet(&e) => continue,
+            // A receive error is counted as the receiver counts its own.
+            Err(_) => Err(RejectReason::Malformed),
+            Ok((_, from)) if !allowed.iter().any(|a| a.admits(&from)) => {
+                Err(RejectReason::ForeignSource)
+            }
+            Ok((n, _)) => match Packet::decode(&buf[..n], known) {
                 Err(_) => Err(RejectReason::Malformed),
                 Ok(p) if p.rigid_body != c.rigid_body_id => Err(RejectReason::ForeignSource),
                 Ok(p) => Ok(p.encode()),
-            }
+            },
         };
         match verdict {
             Ok(bytes) => {
