@@ -114,6 +114,19 @@ impl SystemdLink {
         }
     }
 
+    /// A link to no service manager, whatever the environment says (in-process runs, and
+    /// tests that must not talk to another test's `NOTIFY_SOCKET`).
+    pub fn inactive() -> Self {
+        Self {
+            enabled: false,
+            cycles: Arc::new(AtomicU64::new(0)),
+            ready: Arc::new(AtomicBool::new(false)),
+            stop: Arc::new(AtomicBool::new(false)),
+            send_errors: Arc::new(AtomicU64::new(0)),
+            thread: None,
+        }
+    }
+
     /// Whether a service manager listens.
     pub fn enabled(&self) -> bool {
         self.enabled

@@ -175,7 +175,9 @@ mod tests {
     #[test]
     fn the_loop_runs_each_turn_counts_it_and_stops_on_shutdown_or_a_cycles_error() {
         let shutdown = Shutdown::manual();
-        let link = SystemdLink::from_env();
+        // Not from the environment: the systemd test sets NOTIFY_SOCKET for the whole
+        // process, and a link made from it here would feed that test's watchdog.
+        let link = SystemdLink::inactive();
         let mut rec = Recorder::default();
         let mut turns = 0u64;
         let r = RoleLoop::new(Role::Gait, &shutdown, &link, StallHook::off(), &mut rec).run(
