@@ -7,6 +7,7 @@
 //! - `quadstate bench [--quick] [--json FILE] [--out DIR]`: latency and cost benchmarks.
 //! - `quadstate install --prefix DIR`: binaries, robot configuration and systemd units.
 //! - `quadstate mocap-send --to ADDR`: a test motion-capture UDP stream.
+//! - `quadstate schema --python FILE | --json`: the bus's definitions for other languages.
 //! - `quadstate <role> --config FILE` runs one process (`sim`, `imu`, `mocap`, `estimator`,
 //!   `gait`); started as `quadstate-<role>` (argv[0]) it runs that role too, which is how `up`
 //!   spawns them so `ps`/`pgrep` show the roles by name.
@@ -20,6 +21,7 @@ mod install;
 mod mocap_net;
 mod mocap_send;
 mod offline;
+mod schema;
 mod up;
 
 use std::path::PathBuf;
@@ -62,6 +64,9 @@ enum Command {
     MocapSend(mocap_send::MocapSendArgs),
     /// The network side of motion-capture source `relay` (no bus: run it as its own user).
     MocapNet(mocap_net::MocapNetArgs),
+    /// The bus's samples, topics and namespace rules for other languages: `--python FILE`
+    /// writes the Python package's definitions, `--json` prints the Rust layout.
+    Schema(schema::SchemaArgs),
     /// Run the IMU reader process.
     Imu(RoleArgs),
     /// Run the motion-capture receiver process.
@@ -261,6 +266,13 @@ fn main() -> ExitCode {
         Some(Command::Install(a)) => install::run(&a),
         Some(Command::MocapSend(a)) => mocap_send::run(&a),
         Some(Command::MocapNet(a)) => mocap_net::run(&a),
+        Some(Command::Schema(a)) => match schema::run(&a) {
+            Ok(()) => 0,
+            Err(e) => {
+                eprintln!("quadstate schema: {e:#}");
+                1
+            }
+        },
         Some(Command::Imu(a)) => run_role(Role::Imu, &a),
         Some(Command::Mocap(a)) => run_role(Role::Mocap, &a),
         Some(Command::Estimator(a)) => run_role(Role::Estimator, &a),

@@ -235,6 +235,10 @@ fn supervise(
         if role == Role::Sim && !needs_sim {
             continue;
         }
+        // Another program publishes `mocap`: there is no receiver to run.
+        if role == Role::Mocap && config.mocap.source == quadstate_config::MocapSource::External {
+            continue;
+        }
         match spawn(role, &args.config) {
             Ok(child) => procs.push(Proc {
                 role,

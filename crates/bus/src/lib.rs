@@ -79,13 +79,13 @@ pub struct InvalidNamespace(pub String);
 impl Namespace {
     /// The longest name whose event services can still be made.
     pub const MAX_LEN: usize = 19;
+    /// The characters a name may have.
+    pub const ALPHABET: &'static str = "abcdefghijklmnopqrstuvwxyz0123456789-_";
 
     pub fn new(name: &str) -> Result<Self, InvalidNamespace> {
         let ok = !name.is_empty()
             && name.len() <= Self::MAX_LEN
-            && name
-                .bytes()
-                .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_');
+            && name.bytes().all(|b| Self::ALPHABET.as_bytes().contains(&b));
         if ok {
             Ok(Self(name.to_string(), PathBuf::from(DEFAULT_ROOT_DIR)))
         } else {
@@ -103,9 +103,10 @@ impl Namespace {
         Self(self.0, dir.to_path_buf())
     }
 
-    /// The iceoryx2 file prefix of this namespace (files in /dev/shm start with it).
+    /// The iceoryx2 file prefix of this namespace (files in /dev/shm start with it):
+    /// [`FILE_PREFIX_START`], the name, [`FILE_PREFIX_END`].
     pub fn file_prefix(&self) -> String {
-        format!("iox2_qs_{}_", self.0)
+        format!("{FILE_PREFIX_START}{}{FILE_PREFIX_END}", self.0)
     }
 
     /// The iceoryx2 root path of this namespace: `<root dir>/<name>/`.
@@ -127,6 +128,11 @@ impl Namespace {
         Ok(config)
     }
 }
+
+/// What a namespace's iceoryx2 file prefix starts with.
+pub const FILE_PREFIX_START: &str = "iox2_qs_";
+/// What a namespace's iceoryx2 file prefix ends with, after the name.
+pub const FILE_PREFIX_END: &str = "_";
 
 /// Where namespaces keep their iceoryx2 root unless `bus.root_dir` says otherwise.
 pub const DEFAULT_ROOT_DIR: &str = "/tmp/iceoryx2/quadstate";
@@ -215,6 +221,51 @@ pub mod topics {
     pub const BENCH_PONG: Topic<ImuSample> = Topic::new("bench/pong", QOS_STREAM);
     pub const BENCH_PING_EVENT: &str = "bench/ping/event";
     pub const BENCH_PONG_EVENT: &str = "bench/pong/event";
+
+    /// A topic as a binding in another language sees it: its name, its payload's layout and
+    /// its QoS (which a binding must request exactly, so that whichever side makes the
+    /// service first, the other opens it).
+    #[derive(Debug, Clone, Copy)]
+    pub struct TopicInfo {
+        pub name: &'static str,
+        pub payload: &'static quadstate_messages::schema::TypeSchema,
+        pub qos: Qos,
+        /// The type name of the topic's Rust payload type (equal to `payload`'s: tested).
+        pub rust_type_name: &'static str,
+    }
+
+    fn info<P: ZeroCopySend>(
+        t: Topic<P>,
+        payload: &'static quadstate_messages::schema::TypeSchema,
+    ) -> TopicInfo {
+        TopicInfo {
+            name: t.name,
+            payload,
+            qos: t.qos,
+            // SAFETY: `type_name` only returns the static string of `#[type_name]`.
+            rust_type_name: unsafe { <P as ZeroCopySend>::type_name() },
+        }
+    }
+
+    /// Every topic of the process set (the benchmark's ping and pong aside).
+    pub fn all() -> [TopicInfo; 13] {
+        use quadstate_messages::schema as s;
+        [
+            info(IMU, &s::IMU_SAMPLE),
+            info(MOCAP, &s::MOCAP_SAMPLE),
+            info(LEGS, &s::LEG_STATE),
+            info(COMMAND, &s::LEG_COMMAND),
+            info(ESTIMATE, &s::STATE_ESTIMATE),
+            info(ESTIMATE_SMOOTHED, &s::STATE_ESTIMATE),
+            info(SIM_TRUTH, &s::SIM_TRUTH),
+            info(ESTIMATOR_AIDING, &s::AIDING_STATUS),
+            info(health(Role::Sim), &s::HEALTH),
+            info(health(Role::Imu), &s::HEALTH),
+            info(health(Role::Mocap), &s::HEALTH),
+            info(health(Role::Estimator), &s::HEALTH),
+            info(health(Role::Gait), &s::HEALTH),
+        ]
+    }
 
     /// `health/<role>`.
     pub const fn health(role: Role) -> Topic<Health> {
@@ -438,7 +489,7 @@ impl Bus {
             match service
                 .publisher_builder()
                 .backpressure_strategy(BackpressureStrategy::DiscardData)
-                .max_loaned_samples(2)
+                .max_loaned_samples(PUBLISHER_MAX_LOANED_SAMPLES)
                 .create()
             {
                 Ok(p) => break p,
@@ -550,6 +601,9 @@ impl Bus {
         count_nodes_in(&self.config)
     }
 }
+
+/// Samples a publisher may hold on loan at once (one being written, one spare).
+pub const PUBLISHER_MAX_LOANED_SAMPLES: usize = 2;
 
 /// How long [`Bus::publisher`] sweeps and retries while a topic's one publisher slot is
 /// held (a killed process's node shows as dead within tens of ms), ms.
@@ -798,6 +852,22 @@ mod tests {
 
     fn unique_namespace(tag: &str) -> Namespace {
         Namespace::new(&format!("t-{tag}-{}", std::process::id())).unwrap()
+    }
+
+    #[test]
+    fn every_topic_is_listed_once_with_the_layout_of_its_own_payload_type() {
+        let all = topics::all();
+        for (i, t) in all.iter().enumerate() {
+            assert_eq!(t.payload.type_name(), t.rust_type_name, "{}", t.name);
+            assert!(
+                all[..i].iter().all(|o| o.name != t.name),
+                "{} twice",
+                t.name
+            );
+        }
+        for role in Role::ALL {
+            assert!(all.iter().any(|t| t.name == topics::health(role).name()));
+        }
     }
 
     #[test]

@@ -324,6 +324,10 @@ choice! {
         /// The marker stream as `quadstate mocap-net` (the network side, another user, no
         /// bus) hands it over on `mocap.relay_socket`.
         Relay = "relay",
+        /// Another program publishes `mocap` itself (a lab's own camera bridge, e.g. in Python
+        /// with `python/quadstate`): the set runs no motion-capture receiver, and the
+        /// estimator checks those poses as it checks any.
+        External = "external",
     }
 }
 

@@ -39,6 +39,8 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
+pub mod schema;
+
 /// Standard gravity, m/s².
 pub const GRAVITY_MPS2: f64 = 9.80665;
 
@@ -333,70 +335,109 @@ pub struct Health {
 /// Words of [`Health`] that carry the role's own counters.
 const ROLE_WORDS: usize = 5;
 
-/// `health/sim`'s own counters.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct SimCounters {
-    /// Lapses of `command` past `sim.command_timeout_ms`, each sending the simulated
-    /// actuators to their safe state.
-    pub command_timeouts: u64,
+/// Defines a role's counters struct and, from the same list, the order its fields take in
+/// [`Health`]'s role words (`NAMES`), so the wire order and the names never drift apart.
+macro_rules! role_counters {
+    ($(#[$m:meta])* $name:ident { $($(#[$fm:meta])* $field:ident),+ $(,)? }) => {
+        $(#[$m])*
+        #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+        pub struct $name {
+            $($(#[$fm])* pub $field: u64,)+
+        }
+
+        impl $name {
+            /// The counters' names in the order of [`Health`]'s role words.
+            pub const NAMES: &'static [&'static str] = &[$(stringify!($field)),+];
+
+            fn to_words(self) -> [u64; ROLE_WORDS] {
+                let mut w = [0; ROLE_WORDS];
+                let mut i = 0;
+                $(w[i] = self.$field; i += 1;)+
+                let _ = i;
+                w
+            }
+
+            fn from_words(w: [u64; ROLE_WORDS]) -> Self {
+                let mut i = 0;
+                $(let $field = w[i]; i += 1;)+
+                let _ = i;
+                Self { $($field),+ }
+            }
+        }
+
+        const _: () = assert!($name::NAMES.len() <= ROLE_WORDS);
+    };
 }
 
-/// `health/imu`'s own counters.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct ImuCounters {
-    /// The last DIAG_STAT word read (0: no fault bit).
-    pub diag_stat: u64,
-    /// SPI transfers retried.
-    pub retried_transfers: u64,
-    /// Reads that found no new sample.
-    pub stale_reads: u64,
-    /// Alarm bits seen set.
-    pub alarms: u64,
-    /// Bad samples published on purpose (`fault_injection.imu_bad_sample_probability`, a
-    /// test hook; 0 on the robot).
-    pub injected_bad_samples: u64,
+role_counters! {
+    /// `health/sim`'s own counters.
+    SimCounters {
+        /// Lapses of `command` past `sim.command_timeout_ms`, each sending the simulated
+        /// actuators to their safe state.
+        command_timeouts,
+    }
 }
 
-/// `health/mocap`'s own counters.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct MocapCounters {
-    /// Frames taken in, before the fit (source `udp`: with a fresh frame number; `replay`:
-    /// read from the file); a fit refused is counted in `rejected_by_reason` (`bad_fit`).
-    pub accepted: u64,
-    /// Frames lost (gaps in the sender's frame numbers).
-    pub lost: u64,
-    /// Frames dropped as late (reordered) or duplicate.
-    pub late: u64,
-    /// Sender restarts seen (its frame numbers starting again).
-    pub sender_restarts: u64,
-    /// Source `file`: frames in the file (the replay ends at this many accepted).
-    pub frames_in_file: u64,
+role_counters! {
+    /// `health/imu`'s own counters.
+    ImuCounters {
+        /// The last DIAG_STAT word read (0: no fault bit).
+        diag_stat,
+        /// SPI transfers retried.
+        retried_transfers,
+        /// Reads that found no new sample.
+        stale_reads,
+        /// Alarm bits seen set.
+        alarms,
+        /// Bad samples published on purpose (`fault_injection.imu_bad_sample_probability`, a
+        /// test hook; 0 on the robot).
+        injected_bad_samples,
+    }
 }
 
-/// `health/estimator`'s own counters.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct EstimatorCounters {
-    /// State resets from motion capture.
-    pub resets: u64,
-    /// Measurements refused by the filter's innovation gate.
-    pub gate_rejections: u64,
-    /// Gaps in the IMU's sequence numbers.
-    pub seq_gaps: u64,
-    /// IMU samples flagged saturated (fused with inflated noise).
-    pub saturated_samples: u64,
-    /// Times the filter's own state failed its check and the filter was started again.
-    pub numeric_faults: u64,
+role_counters! {
+    /// `health/mocap`'s own counters.
+    MocapCounters {
+        /// Frames taken in, before the fit (source `udp`: with a fresh frame number; `replay`:
+        /// read from the file); a fit refused is counted in `rejected_by_reason` (`bad_fit`).
+        accepted,
+        /// Frames lost (gaps in the sender's frame numbers).
+        lost,
+        /// Frames dropped as late (reordered) or duplicate.
+        late,
+        /// Sender restarts seen (its frame numbers starting again).
+        sender_restarts,
+        /// Source `file`: frames in the file (the replay ends at this many accepted).
+        frames_in_file,
+    }
 }
 
-/// `health/gait`'s own counters.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct GaitCounters {
-    /// Strides completed.
-    pub strides: u64,
-    /// Entries into the safe behaviour.
-    pub safe_entries: u64,
-    /// Falls detected.
-    pub falls: u64,
+role_counters! {
+    /// `health/estimator`'s own counters.
+    EstimatorCounters {
+        /// State resets from motion capture.
+        resets,
+        /// Measurements refused by the filter's innovation gate.
+        gate_rejections,
+        /// Gaps in the IMU's sequence numbers.
+        seq_gaps,
+        /// IMU samples flagged saturated (fused with inflated noise).
+        saturated_samples,
+        /// Times the filter's own state failed its check and the filter was started again.
+        numeric_faults,
+    }
+}
+
+role_counters! {
+    /// `health/gait`'s own counters.
+    GaitCounters {
+        /// Strides completed.
+        strides,
+        /// Entries into the safe behaviour.
+        safe_entries,
+        /// Falls detected.
+        falls,
+    }
 }
 
 /// The role-specific part of [`Health`], one variant per role.
@@ -421,65 +462,34 @@ impl RoleCounters {
         }
     }
 
+    /// The names of `role`'s counters, in the order of [`Health`]'s role words.
+    pub fn names(role: Role) -> &'static [&'static str] {
+        match role {
+            Role::Sim => SimCounters::NAMES,
+            Role::Imu => ImuCounters::NAMES,
+            Role::Mocap => MocapCounters::NAMES,
+            Role::Estimator => EstimatorCounters::NAMES,
+            Role::Gait => GaitCounters::NAMES,
+        }
+    }
+
     fn to_words(self) -> [u64; ROLE_WORDS] {
         match self {
-            Self::Sim(c) => [c.command_timeouts, 0, 0, 0, 0],
-            Self::Imu(c) => [
-                c.diag_stat,
-                c.retried_transfers,
-                c.stale_reads,
-                c.alarms,
-                c.injected_bad_samples,
-            ],
-            Self::Mocap(c) => [
-                c.accepted,
-                c.lost,
-                c.late,
-                c.sender_restarts,
-                c.frames_in_file,
-            ],
-            Self::Estimator(c) => [
-                c.resets,
-                c.gate_rejections,
-                c.seq_gaps,
-                c.saturated_samples,
-                c.numeric_faults,
-            ],
-            Self::Gait(c) => [c.strides, c.safe_entries, c.falls, 0, 0],
+            Self::Sim(c) => c.to_words(),
+            Self::Imu(c) => c.to_words(),
+            Self::Mocap(c) => c.to_words(),
+            Self::Estimator(c) => c.to_words(),
+            Self::Gait(c) => c.to_words(),
         }
     }
 
     fn from_words(role: Role, w: [u64; ROLE_WORDS]) -> Self {
         match role {
-            Role::Sim => Self::Sim(SimCounters {
-                command_timeouts: w[0],
-            }),
-            Role::Imu => Self::Imu(ImuCounters {
-                diag_stat: w[0],
-                retried_transfers: w[1],
-                stale_reads: w[2],
-                alarms: w[3],
-                injected_bad_samples: w[4],
-            }),
-            Role::Mocap => Self::Mocap(MocapCounters {
-                accepted: w[0],
-                lost: w[1],
-                late: w[2],
-                sender_restarts: w[3],
-                frames_in_file: w[4],
-            }),
-            Role::Estimator => Self::Estimator(EstimatorCounters {
-                resets: w[0],
-                gate_rejections: w[1],
-                seq_gaps: w[2],
-                saturated_samples: w[3],
-                numeric_faults: w[4],
-            }),
-            Role::Gait => Self::Gait(GaitCounters {
-                strides: w[0],
-                safe_entries: w[1],
-                falls: w[2],
-            }),
+            Role::Sim => Self::Sim(SimCounters::from_words(w)),
+            Role::Imu => Self::Imu(ImuCounters::from_words(w)),
+            Role::Mocap => Self::Mocap(MocapCounters::from_words(w)),
+            Role::Estimator => Self::Estimator(EstimatorCounters::from_words(w)),
+            Role::Gait => Self::Gait(GaitCounters::from_words(w)),
         }
     }
 }

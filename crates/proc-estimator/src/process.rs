@@ -317,7 +317,10 @@ fn run_loop(
                         e.flags &= !ef::VALID;
                     }
                     e.header.stamp_ns = now;
-                    let _ = est_pub.publish_now(e, || clock.now_ns());
+                    // `published` counts every sample on `estimate`, these included.
+                    if est_pub.publish_now(e, || clock.now_ns()).is_ok() {
+                        h.published += 1;
+                    }
                     stale_published_at = now;
                 }
             }

@@ -131,6 +131,12 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         MocapSource::Udp | MocapSource::Relay => run_udp(config, shutdown, link),
         MocapSource::Replay => run_replay(config, shutdown, link),
         MocapSource::Sim => run_sim(config, shutdown, link),
+        // Two publishers of `mocap` are never allowed; here the other program is the one.
+        MocapSource::External => Err(ExitError::config(
+            "mocap.source = \"external\": another program publishes `mocap`, so this role has \
+             nothing to do; do not start it (`quadstate up` does not; on the robot disable \
+             quadstate-mocap.service)",
+        )),
     }
 }
 

@@ -1,0 +1,446 @@
+//! The bus from Python: the generated definitions are current and laid out as Rust lays out
+//! the types, and a Python program reads a live set and feeds it motion capture through
+//! iceoryx2's own Python binding (real processes, real shared memory).
+//!
+//! The layout tests need only `python3`. The live test needs a Python with the package's
+//! dependencies (`iceoryx2` 0.10, `matplotlib` for the plot example): `$QUADSTATE_PYTHON`
+//! if set (`.ci/run` makes one), else a virtual environment this test makes once under the
+//! target directory with pip (PyPI must be reachable then).
+
+mod common;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use quadstate_bus::{topics, Bus, Namespace, PortError};
+use quadstate_messages::{aid_source, estimate_flags, RejectReason, Role, StateEstimate};
+
+fn repo() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn quadstate() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_quadstate"))
+}
+
+fn ok(out: Output, what: &str) -> String {
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{what}: {}\nstdout:\n{stdout}\nstderr:\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
+/// A Python that imports iceoryx2 and matplotlib.
+fn python() -> &'static Path {
+    static PYTHON: OnceLock<PathBuf> = OnceLock::new();
+    PYTHON.get_or_init(|| {
+        let has_deps = |py: &Path| {
+            Command::new(py)
+                .args(["-c", "import iceoryx2, matplotlib"])
+                .stderr(Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success())
+        };
+        if let Some(py) = std::env::var_os("QUADSTATE_PYTHON") {
+            let py = PathBuf::from(py);
+            assert!(
+                has_deps(&py),
+                "QUADSTATE_PYTHON={} cannot import iceoryx2 and matplotlib: \
+                 pip install './python[plot]' into it",
+                py.display()
+            );
+            return py;
+        }
+        let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("py-venv");
+        let py = venv.join("bin/python");
+        if !has_deps(&py) {
+            ok(
+                Command::new("python3")
+                    .args(["-m", "venv"])
+                    .arg(&venv)
+                    .output()
+                    .expect("python3 runs"),
+                "python3 -m venv",
+            );
+            ok(
+                Command::new(&py)
+                    .args(["-m", "pip", "install", "--quiet"])
+                    .arg(format!("{}[plot]", repo().join("python").display()))
+                    .output()
+                    .expect("pip runs"),
+                "pip install ./python[plot] (needs PyPI)",
+            );
+        }
+        py
+    })
+}
+
+/// A Python command on the source tree's package (never a stale installed copy).
+fn py(script: &str) -> Command {
+    let mut c = Command::new(python());
+    c.arg(repo().join("python").join(script))
+        .env("PYTHONPATH", repo().join("python"));
+    c
+}
+
+#[test]
+fn the_committed_python_definitions_are_what_the_generator_writes() {
+    let out = quadstate()
+        .args(["schema", "--check", "--python"])
+        .arg(repo().join("python/quadstate/messages.py"))
+        .output()
+        .unwrap();
+    ok(
+        out,
+        "python/quadstate/messages.py is stale: run `cargo run --release -- schema --python \
+         python/quadstate/messages.py`",
+    );
+
+    // The check fails on a file that differs.
+    let dir = tempdir("py-stale");
+    let stale = dir.join("messages.py");
+    let text = std::fs::read_to_string(repo().join("python/quadstate/messages.py")).unwrap();
+    std::fs::write(&stale, text.replace("SIZE = 88", "SIZE = 96")).unwrap();
+    let out = quadstate()
+        .args(["schema", "--check", "--python"])
+        .arg(&stale)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is not what"));
+}
+
+fn tempdir(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn python_ctypes_lay_out_every_type_as_the_rust_compiler_does() {
+    let dir = tempdir("py-layout");
+    let layout = dir.join("layout.json");
+    let json = ok(
+        quadstate().args(["schema", "--json"]).output().unwrap(),
+        "schema --json",
+    );
+    std::fs::write(&layout, &json).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    // The JSON is the compiler's layout: spot-check it against offset_of! here too.
+    let est = v["types"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["name"] == "StateEstimate")
+        .unwrap();
+    assert_eq!(est["size"], std::mem::size_of::<StateEstimate>());
+    let flags = est["fields"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|f| f["name"] == "flags")
+        .unwrap();
+    assert_eq!(flags["offset"], std::mem::offset_of!(StateEstimate, flags));
+
+    let check = |layout: &Path| {
+        Command::new("python3")
+            .arg(repo().join("python/tests/check_layout.py"))
+            .arg(layout)
+            .output()
+            .unwrap()
+    };
+    let out = ok(check(&layout), "check_layout.py");
+    assert!(
+        out.contains("10 types, 90 fields, 13 topics, 0 mismatches"),
+        "{out}"
+    );
+
+    // The check can fail: a Rust layout with one offset moved is caught, by name.
+    let moved = json.replacen("\"offset\": 32,", "\"offset\": 40,", 1);
+    assert_ne!(moved, json);
+    let bad = dir.join("moved.json");
+    std::fs::write(&bad, moved).unwrap();
+    let out = check(&bad);
+    assert_eq!(out.status.code(), Some(1));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("offset 32, Rust 40"), "{text}");
+}
+
+/// Drains `sub` into `into` for as long as `child` runs.
+fn collect_while<T: Copy + std::fmt::Debug + quadstate_bus::ZeroCopySend + 'static>(
+    child: &mut std::process::Child,
+    sub: &quadstate_bus::Sub<T>,
+    limit: Duration,
+    mut into: impl FnMut(T),
+) -> std::process::ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        while let Some(s) = sub.receive().unwrap() {
+            into(s);
+        }
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if t0.elapsed() > limit {
+            let _ = child.kill();
+            panic!("{:?} ran past {limit:?}", child.id());
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+fn bytes_of(e: &StateEstimate) -> String {
+    // SAFETY: StateEstimate is repr(C), Copy and fully initialised with explicit padding
+    // fields; reading its bytes is reading its fields.
+    let b = unsafe {
+        std::slice::from_raw_parts(
+            e as *const StateEstimate as *const u8,
+            std::mem::size_of::<StateEstimate>(),
+        )
+    };
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+#[test]
+fn python_reads_a_live_set_and_feeds_it_motion_capture() {
+    let _serial = common::serial();
+    let py_bin = python();
+    let ns_name = format!("py-{}", std::process::id());
+    let ns = Namespace::new(&ns_name).unwrap();
+    let dir = tempdir(&ns_name);
+    let config = dir.join("python.toml");
+    std::fs::write(
+        &config,
+        include_str!("python.toml").replace("NAMESPACE", &ns_name),
+    )
+    .unwrap();
+    let summary = dir.join("summary.json");
+    let mut up = quadstate()
+        .args(["up", "--duration", "60", "--config"])
+        .arg(&config)
+        .arg("--summary")
+        .arg(&summary)
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(dir.join("up.stderr")).unwrap())
+        .spawn()
+        .unwrap();
+    let up_stderr = || std::fs::read_to_string(dir.join("up.stderr")).unwrap_or_default();
+
+    // `up` refuses a namespace with live nodes: join only once its own are there.
+    let t0 = Instant::now();
+    while quadstate_bus::count_nodes(&ns).unwrap().0 < 4 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(15),
+            "the set did not start; up: {:?}\n{}",
+            up.try_wait(),
+            up_stderr()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let bus = Bus::open(&ns, "py-test").unwrap();
+    let est_sub = bus.subscriber(topics::ESTIMATE).unwrap();
+    let aiding_sub = bus.subscriber(topics::ESTIMATOR_AIDING).unwrap();
+    let health_sub = bus.subscriber(topics::health(Role::Estimator)).unwrap();
+    let t0 = Instant::now();
+    let mut latest: Option<StateEstimate> = None;
+    while !latest.is_some_and(|e| e.is_valid()) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(15),
+            "no valid estimate in 15 s; up: {:?}\n{}",
+            up.try_wait(),
+            up_stderr()
+        );
+        latest = est_sub.latest().unwrap().0.or(latest);
+        std::thread::sleep(Duration::from_millis(10));
+    }
+
+    // 1. Python reads `estimate` while this test does: the same samples, bit for bit.
+    let seen_path = dir.join("seen.json");
+    let mut check = py("tests/live_check.py")
+        .args(["--namespace", &ns_name, "--seconds", "4", "--out"])
+        .arg(&seen_path)
+        .spawn()
+        .unwrap();
+    let mut ours: HashMap<u64, StateEstimate> = HashMap::new();
+    let status = collect_while(&mut check, &est_sub, Duration::from_secs(30), |e| {
+        ours.insert(e.header.seq, e);
+    });
+    assert!(status.success(), "live_check.py: {status}");
+    let seen: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&seen_path).unwrap()).unwrap();
+    eprintln!(
+        "python live check: {} estimates in {:.2} s ({:.1}/s; the estimator's health says \
+         {:.1}/s), {} lost, latency sent_ns → Python p50 {:.1} µs p99 {:.1} µs max {:.1} µs",
+        seen["received"],
+        seen["wall_s"].as_f64().unwrap(),
+        seen["received_per_s"].as_f64().unwrap(),
+        seen["health_published_per_s"].as_f64().unwrap_or(f64::NAN),
+        seen["gaps"],
+        seen["latency_us"]["p50"].as_f64().unwrap(),
+        seen["latency_us"]["p99"].as_f64().unwrap(),
+        seen["latency_us"]["max"].as_f64().unwrap(),
+    );
+    let received = seen["received"].as_u64().unwrap();
+    let (first, last) = (
+        seen["first_seq"].as_u64().unwrap(),
+        seen["last_seq"].as_u64().unwrap(),
+    );
+    let gaps = seen["gaps"].as_u64().unwrap();
+    assert!(received > 3000, "{received} estimates in 4 s");
+    assert_eq!(seen["not_increasing"], 0, "sequence numbers went back");
+    assert_eq!(
+        received + gaps,
+        last - first + 1,
+        "received + lost ≠ the span"
+    );
+    assert!(gaps * 100 <= received, "{gaps} of {received} lost");
+    assert_eq!(seen["non_finite"], 0);
+    assert!(seen["worst_quaternion_norm_error"].as_f64().unwrap() < 1e-9);
+    // The estimates of IMU samples come at the IMU's rate by their stamps (1 kHz), and what
+    // Python received per second is what the estimator's own health says it published
+    // (those and the last state republished while the IMU is late).
+    let stamp_rate = seen["stamp_rate_hz"].as_f64().unwrap();
+    assert!((stamp_rate - 1000.0).abs() < 20.0, "{stamp_rate} Hz");
+    let health_rate = seen["health_published_per_s"].as_f64().unwrap();
+    let received_rate = seen["received_per_s"].as_f64().unwrap();
+    assert!(
+        (received_rate - health_rate).abs() < 0.05 * health_rate,
+        "Python {received_rate}/s, health {health_rate}/s"
+    );
+    assert_eq!(seen["health_role"], "estimator");
+    let kept = seen["kept"].as_array().unwrap();
+    assert!(kept.len() > 50, "{} kept", kept.len());
+    let mut compared = 0;
+    for k in kept {
+        let seq = k[0].as_u64().unwrap();
+        if let Some(e) = ours.get(&seq) {
+            assert_eq!(
+                k[1].as_str().unwrap(),
+                bytes_of(e),
+                "estimate {seq} differs"
+            );
+            compared += 1;
+        }
+    }
+    assert!(
+        compared * 10 >= kept.len() * 9,
+        "only {compared} of {} compared",
+        kept.len()
+    );
+
+    // 2. Before a motion-capture source runs, none is fused and the estimate says so.
+    let aiding_before = aiding_sub.latest().unwrap().0.expect("an aiding record");
+    let mocap_pos = aid_source::NAMES
+        .iter()
+        .position(|n| *n == "mocap_position")
+        .unwrap();
+    assert_eq!(aiding_before.sources[mocap_pos].fused, 0);
+    let e = est_sub.latest().unwrap().0.expect("an estimate");
+    assert_ne!(e.flags & estimate_flags::MOCAP_STALE, 0);
+
+    // 3. The Python motion-capture source: its frames are fused, its broken ones refused
+    // by the estimator's checks and counted, and it holds the topic's one publisher slot.
+    let mut source = py("examples/mocap_source.py")
+        .args([
+            "--namespace",
+            &ns_name,
+            "--seconds",
+            "7",
+            "--nan-every",
+            "50",
+        ])
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_secs(2));
+    match bus.publisher(topics::MOCAP) {
+        Err(PortError::PublisherTaken { .. }) => {}
+        other => panic!(
+            "a second mocap publisher beside Python's: {:?}",
+            other.err()
+        ),
+    }
+    let mut fresh = 0;
+    let status = collect_while(&mut source, &est_sub, Duration::from_secs(30), |e| {
+        if e.flags & estimate_flags::MOCAP_STALE == 0 {
+            fresh += 1;
+        }
+    });
+    assert!(status.success(), "mocap_source.py: {status}");
+    let mut out = String::new();
+    std::io::Read::read_to_string(&mut source.stdout.take().unwrap(), &mut out).unwrap();
+    eprintln!("{}", out.trim());
+    let words: Vec<&str> = out.split_whitespace().collect();
+    let sent: u64 = words[2].parse().unwrap();
+    let broken: u64 = words[4].trim_start_matches('(').parse().unwrap();
+    assert!(sent > 500 && broken >= 10, "{out}");
+    std::thread::sleep(Duration::from_millis(300));
+    let aiding_after = aiding_sub.latest().unwrap().0.expect("an aiding record");
+    let fused = aiding_after.sources[mocap_pos].fused;
+    let health = health_sub.latest().unwrap().0.expect("estimator health");
+    let refused_nan = health.rejected_by_reason[RejectReason::NonFinite.index()];
+    eprintln!(
+        "python mocap source: {sent} frames sent, {broken} broken; the estimator fused \
+         {fused} positions, refused {refused_nan} as non_finite; {fresh} estimates with \
+         motion capture fresh"
+    );
+    assert_eq!(
+        refused_nan, broken,
+        "every broken frame refused, and only those"
+    );
+    assert!(
+        fused * 10 >= (sent - broken) * 9,
+        "{fused} fused of {} good",
+        sent - broken
+    );
+    assert!(fresh > 3000, "{fresh} estimates with motion capture fresh");
+
+    // 4. The examples: the estimate printed at 10 Hz, the plot written headless.
+    let out = ok(
+        py("examples/print_estimate.py")
+            .args(["--namespace", &ns_name, "--seconds", "2"])
+            .output()
+            .unwrap(),
+        "print_estimate.py",
+    );
+    let rows = out
+        .lines()
+        .filter(|l| {
+            l.split_whitespace()
+                .next()
+                .is_some_and(|w| w.parse::<u64>().is_ok())
+        })
+        .count();
+    assert!((10..=21).contains(&rows), "{rows} rows in 2 s:\n{out}");
+    let png = dir.join("pitch_height.png");
+    let out = ok(
+        py("examples/plot_pitch_height.py")
+            .args(["--namespace", &ns_name, "--seconds", "3", "--save"])
+            .arg(&png)
+            .output()
+            .unwrap(),
+        "plot_pitch_height.py",
+    );
+    eprintln!("{}", out.trim());
+    let pairs: u64 = out.split_whitespace().nth(1).unwrap().parse().unwrap();
+    assert!(pairs > 2000, "{out}");
+    let bytes = std::fs::read(&png).unwrap();
+    assert!(bytes.starts_with(b"\x89PNG") && bytes.len() > 20_000);
+
+    drop((est_sub, aiding_sub, health_sub, bus));
+    let status = common::term_and_wait(&mut up);
+    assert!(status.success(), "quadstate up: {status}");
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert_eq!(s["leftover_shm_files"], 0, "{s}");
+    assert!(quadstate_bus::shm_files(&ns).is_empty());
+    let _ = py_bin;
+    let _ = std::fs::remove_dir_all(&dir);
+}
