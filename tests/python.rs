@@ -402,10 +402,12 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
     );
     assert!(fresh > 3000, "{fresh} estimates with motion capture fresh");
 
-    // 4. The examples: the estimate printed at 10 Hz, the plot written headless.
+    // 4. The examples: the estimate printed at 10 Hz (the namespace from the set's config
+    // file), the plot written headless.
     let out = ok(
         py("examples/print_estimate.py")
-            .args(["--namespace", &ns_name, "--seconds", "2"])
+            .args(["--seconds", "2", "--config"])
+            .arg(&config)
             .output()
             .unwrap(),
         "print_estimate.py",

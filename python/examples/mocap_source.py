@@ -24,7 +24,7 @@ import sys
 import time
 from typing import Deque, Optional, Tuple
 
-from quadstate import Bus, Namespace, PublisherTaken, messages, monotonic_ns
+from quadstate import Bus, PublisherTaken, add_namespace_args, monotonic_ns, namespace_of
 from quadstate.messages import MocapFlags, MocapSample, SimTruth
 
 
@@ -105,8 +105,7 @@ class Camera:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--namespace", default="sim")
-    ap.add_argument("--root-dir", default=messages.DEFAULT_ROOT_DIR)
+    add_namespace_args(ap)
     ap.add_argument("--rate-hz", type=float, default=120.0)
     ap.add_argument("--noise-m", type=float, default=0.0005)
     ap.add_argument("--noise-rad", type=float, default=0.002)
@@ -116,7 +115,7 @@ def main() -> int:
     ap.add_argument("--nan-every", type=int, default=0, help="every N-th frame broken (NaN), 0: never")
     args = ap.parse_args()
 
-    bus = Bus(Namespace(args.namespace, args.root_dir), node_name="quadstate-py-mocap")
+    bus = Bus(namespace_of(args), node_name="quadstate-py-mocap")
     try:
         pub = bus.publisher("mocap")
     except PublisherTaken as e:

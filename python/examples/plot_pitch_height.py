@@ -20,7 +20,7 @@ import sys
 import time
 from typing import Deque, List, Optional, Tuple
 
-from quadstate import Bus, Namespace, messages, pitch_rad
+from quadstate import Bus, add_namespace_args, namespace_of, pitch_rad
 
 
 class Pairs:
@@ -108,8 +108,7 @@ def draw(axes, lines, rows) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--namespace", default="sim")
-    ap.add_argument("--root-dir", default=messages.DEFAULT_ROOT_DIR)
+    add_namespace_args(ap)
     ap.add_argument("--window-s", type=float, default=10.0, help="seconds shown")
     ap.add_argument("--seconds", type=float, default=None, help="stop after this long")
     ap.add_argument("--save", default=None, help="headless: collect, then write this PNG")
@@ -121,7 +120,7 @@ def main() -> int:
         matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    bus = Bus(Namespace(args.namespace, args.root_dir), node_name="quadstate-py-plot")
+    bus = Bus(namespace_of(args), node_name="quadstate-py-plot")
     pairs = Pairs(bus, args.window_s)
     fig, (ax_p, ax_z, ax_e) = plt.subplots(3, 1, sharex=True, figsize=(9, 8))
     (le_p,) = ax_p.plot([], [], label="estimate", lw=1.5)

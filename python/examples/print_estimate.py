@@ -11,7 +11,7 @@ import argparse
 import math
 import time
 
-from quadstate import Bus, Namespace, messages, roll_pitch_yaw_rad
+from quadstate import Bus, add_namespace_args, namespace_of, messages, roll_pitch_yaw_rad
 
 
 def flag_names(flags: int) -> str:
@@ -21,13 +21,12 @@ def flag_names(flags: int) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--namespace", default="sim", help="the set's bus.namespace")
-    ap.add_argument("--root-dir", default=messages.DEFAULT_ROOT_DIR, help="the set's bus.root_dir")
+    add_namespace_args(ap)
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--seconds", type=float, default=None, help="stop after this long")
     args = ap.parse_args()
 
-    bus = Bus(Namespace(args.namespace, args.root_dir), node_name="quadstate-print-estimate")
+    bus = Bus(namespace_of(args), node_name="quadstate-print-estimate")
     estimates = bus.subscribe("estimate")
     period = 1.0 / args.rate_hz
     start = time.monotonic()

@@ -16,7 +16,9 @@ from .bus import (
     Publisher,
     PublisherTaken,
     Subscriber,
+    add_namespace_args,
     monotonic_ns,
+    namespace_of,
 )
 from .geometry import pitch_rad, roll_pitch_yaw_rad
 
@@ -30,6 +32,8 @@ __all__ = [
     "PublisherTaken",
     "Subscriber",
     "monotonic_ns",
+    "add_namespace_args",
+    "namespace_of",
     "pitch_rad",
     "roll_pitch_yaw_rad",
 ]

@@ -17,6 +17,7 @@ Contract:
 
 from __future__ import annotations
 
+import argparse
 import ctypes
 import time
 from typing import Dict, Iterator, Optional, TypeVar, Union
@@ -37,6 +38,8 @@ __all__ = [
     "Subscriber",
     "Publisher",
     "monotonic_ns",
+    "add_namespace_args",
+    "namespace_of",
 ]
 
 
@@ -77,6 +80,28 @@ class Namespace:
         self.name = name
         self.root_dir = root_dir.rstrip("/") or "/"
 
+    @classmethod
+    def from_config(cls, path: str) -> "Namespace":
+        """The namespace of a set's configuration file (``[bus] namespace`` and ``root_dir``),
+        e.g. ``config/sim.toml`` or ``/etc/quadstate/robot.toml``. Needs Python 3.11+
+        (``tomllib``) or the ``tomli`` package."""
+        try:
+            import tomllib as toml  # type: ignore[import-not-found]
+        except ModuleNotFoundError:  # Python < 3.11
+            import tomli as toml  # type: ignore[import-not-found, no-redef]
+        with open(path, "rb") as f:
+            try:
+                config = toml.load(f)
+            except toml.TOMLDecodeError as e:
+                raise BusError(f"{path}: not TOML: {e}") from e
+        bus = config.get("bus")
+        if not isinstance(bus, dict) or not isinstance(bus.get("namespace"), str):
+            raise BusError(f"{path}: no [bus] namespace")
+        root_dir = bus.get("root_dir", messages.DEFAULT_ROOT_DIR)
+        if not isinstance(root_dir, str):
+            raise BusError(f"{path}: bus.root_dir is not a string")
+        return cls(bus["namespace"], root_dir)
+
     @property
     def file_prefix(self) -> str:
         """The iceoryx2 file prefix (files in /dev/shm start with it)."""
@@ -96,6 +121,25 @@ class Namespace:
 
     def __repr__(self) -> str:
         return f"Namespace({self.name!r}, root_dir={self.root_dir!r})"
+
+
+def add_namespace_args(parser: argparse.ArgumentParser, default: str = "sim") -> None:
+    """Adds ``--namespace``, ``--root-dir`` and ``--config`` (the set's config file, which
+    gives both) to a command line; :func:`namespace_of` reads them back."""
+    parser.add_argument("--namespace", default=default, help="the set's bus.namespace")
+    parser.add_argument(
+        "--root-dir", default=messages.DEFAULT_ROOT_DIR, help="the set's bus.root_dir"
+    )
+    parser.add_argument(
+        "--config", default=None, help="the set's config file: its namespace and root dir"
+    )
+
+
+def namespace_of(args: argparse.Namespace) -> Namespace:
+    """The namespace the arguments of :func:`add_namespace_args` name."""
+    if args.config is not None:
+        return Namespace.from_config(args.config)
+    return Namespace(args.namespace, args.root_dir)
 
 
 def _topic(topic: Union[str, Topic]) -> Topic:
