@@ -92,7 +92,7 @@ fn layout_json() -> serde_json::Value {
         .collect();
     let topics: Vec<_> = topics::all()
         .iter()
-        .map(|t| serde_json::json!({"name": t.name, "payload": t.payload.name}))
+        .map(|t| serde_json::json!({"name": t.name, "payload": t.payload.name, "owner": t.owner.name()}))
         .collect();
     serde_json::json!({ "types": types, "topics": topics })
 }
@@ -229,16 +229,27 @@ MAX_MARKERS = {}"#,
         };
         let _ = writeln!(w, "\n\nclass {}({base}):", camel(g.name));
         let _ = writeln!(w, "    \"\"\"{doc} of `{}`.\"\"\"\n", g.name);
-        for (n, v) in g.values {
+        for (n, v) in g.values.iter() {
             let _ = writeln!(w, "    {n} = {v}");
         }
-        if g.name == "Role" {
-            let _ = writeln!(
-                w,
-                "\n    @property\n    def wire_name(self) -> str:\n        \"\"\"The role's name in topics and process names.\"\"\"\n        return ROLE_NAMES[self]"
-            );
-        }
     }
+    let _ = writeln!(
+        w,
+        "\n\nclass Role(enum.IntEnum):\n    \"\"\"The process roles (`Health.role`, `health/<role>`).\"\"\"\n"
+    );
+    for r in Role::ALL {
+        let _ = writeln!(w, "    {} = {}", r.name().to_uppercase(), r as u8);
+    }
+    let _ = writeln!(
+        w,
+        "\n    @property\n    def wire_name(self) -> str:\n        \"\"\"The role's name in topics and process names.\"\"\"\n        return ROLE_NAMES[self]"
+    );
+    let _ = writeln!(
+        w,
+        "\n\nclass Leg(enum.IntEnum):\n    \"\"\"Leg pair indices of the per-leg arrays.\"\"\"\n\n    BACK = {}\n    FRONT = {}",
+        quadstate_messages::LEG_BACK,
+        quadstate_messages::LEG_FRONT
+    );
     let role_names: Vec<String> = Role::ALL
         .iter()
         .map(|r| format!("Role.{}: {:?}", r.name().to_uppercase(), r.name()))
@@ -321,7 +332,10 @@ MAX_MARKERS = {}"#,
 # build of this package, not something to run with.
 for _t in ({}):
     if ctypes.sizeof(_t) != _t.SIZE or ctypes.alignment(_t) != _t.ALIGN:
-        raise ImportError(f"{{_t.__name__}}: ctypes lays it out in {{ctypes.sizeof(_t)}} bytes, Rust in {{_t.SIZE}}")
+        raise ImportError(
+            f"{{_t.__name__}}: ctypes lays it out in {{ctypes.sizeof(_t)}} bytes aligned to "
+            f"{{ctypes.alignment(_t)}}, Rust in {{_t.SIZE}} aligned to {{_t.ALIGN}}"
+        )
 "#,
         TYPES.iter().map(|t| t.name).collect::<Vec<_>>().join(", ")
     );
@@ -340,11 +354,13 @@ class Qos(NamedTuple):
 
 
 class Topic(NamedTuple):
-    """A service of the process set: its name, payload type and QoS."""
+    """A service of the process set: its name, payload type, QoS and the role that
+    publishes it."""
 
     name: str
     payload: Type[ctypes.Structure]
     qos: Qos
+    owner: Role
 
 
 TOPICS: Dict[str, Topic] = {{"#
@@ -353,7 +369,7 @@ TOPICS: Dict[str, Topic] = {{"#
         let q = t.qos;
         let _ = writeln!(
             w,
-            "    {:?}: Topic({:?}, {}, Qos({}, {}, {}, {}, {})),",
+            "    {:?}: Topic({:?}, {}, Qos({}, {}, {}, {}, {}), Role.{}),",
             t.name,
             t.name,
             t.payload.name,
@@ -361,7 +377,8 @@ TOPICS: Dict[str, Topic] = {{"#
             q.history,
             q.max_publishers,
             q.max_subscribers,
-            q.max_nodes
+            q.max_nodes,
+            t.owner.name().to_uppercase()
         );
     }
     let _ = writeln!(w, "}}");
@@ -389,4 +406,65 @@ PUBLISHER_WAIT_MS = {}"#,
         quadstate_bus::PUBLISHER_WAIT_MS,
     );
     o
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use quadstate_messages::schema::SchemaField;
+
+    #[test]
+    fn a_rank_two_array_is_written_innermost_length_first() {
+        #[repr(C)]
+        struct Two {
+            m: [[f64; 3]; 2],
+        }
+        let f = Field::of("m", 0, |s: &Two| &s.m);
+        assert_eq!(ctype(&f), "((ctypes.c_double * 3) * 2)");
+        assert_eq!(<[[f64; 3]; 2] as SchemaField>::DIMS, [2, 3]);
+    }
+
+    #[test]
+    fn every_type_is_a_topics_payload_or_inside_one_and_every_payload_is_listed() {
+        let topics = topics::all();
+        for t in &topics {
+            assert!(
+                TYPES.contains(&t.payload),
+                "{} not in TYPES",
+                t.payload.name
+            );
+        }
+        for ty in TYPES {
+            let carried = topics.iter().any(|t| t.payload == ty)
+                || TYPES
+                    .iter()
+                    .any(|o| o.fields.iter().any(|f| f.elem == Elem::Struct(ty)));
+            assert!(carried, "{} is on no topic", ty.name);
+        }
+    }
+
+    #[test]
+    fn the_python_module_carries_every_constant_and_the_helper_methods() {
+        let py = python();
+        for g in CONSTANTS {
+            for (n, v) in g.values.iter() {
+                assert!(py.contains(&format!("    {n} = {v}\n")), "{}.{n}", g.name);
+            }
+        }
+        assert!(py.contains("    DEGRADED = 14\n"));
+        for r in Role::ALL {
+            assert!(py.contains(&format!("    {} = {}\n", r.name().to_uppercase(), r as u8)));
+        }
+        for method in [
+            "def counters(",
+            "def rejections(",
+            "def by_source(",
+            "def is_valid(",
+        ] {
+            assert!(py.contains(method), "{method}");
+        }
+        for t in topics::all() {
+            assert!(py.contains(&format!("    {:?}: Topic({:?}, ", t.name, t.name)));
+        }
+    }
 }

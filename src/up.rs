@@ -201,16 +201,26 @@ pub fn run(args: &UpArgs) -> i32 {
             return exit_code::BUS;
         }
     };
-    // A namespace with live nodes belongs to another running set.
-    match quadstate_bus::count_nodes(&ns) {
-        Ok((alive, _)) if alive > 0 => {
-            eprintln!("quadstate up: namespace {:?} already has {alive} live node(s); is another set running?", ns.as_str());
-            return exit_code::BUS;
-        }
-        _ => {
-            let _ = quadstate_bus::remove_namespace_leftovers(&ns);
-        }
+    // A namespace where a role's node is alive belongs to another running set. Other nodes
+    // (a Python client, a test's subscriber) may be there before the set, and stay.
+    let role_nodes: Vec<String> = quadstate_bus::alive_nodes(&ns)
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|n| {
+            n.strip_prefix("quadstate-")
+                .and_then(Role::from_name)
+                .is_some()
+        })
+        .collect();
+    if !role_nodes.is_empty() {
+        eprintln!(
+            "quadstate up: namespace {:?} already has live role nodes ({}); is another set running?",
+            ns.as_str(),
+            role_nodes.join(", ")
+        );
+        return exit_code::BUS;
     }
+    let _ = quadstate_bus::remove_namespace_leftovers(&ns);
     supervise(args, &config, &ns, &shutdown)
 }
 

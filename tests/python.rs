@@ -3,7 +3,8 @@
 //! iceoryx2's own Python binding (real processes, real shared memory).
 //!
 //! The layout tests need only `python3`. The live test needs a Python with the package's
-//! dependencies (`iceoryx2` 0.10, `matplotlib` for the plot example): `$QUADSTATE_PYTHON`
+//! dependencies (`iceoryx2` 0.10, `matplotlib` for the plot example, `mypy` for the type
+//! hints): `$QUADSTATE_PYTHON`
 //! if set (`.ci/run` makes one), else a virtual environment this test makes once under the
 //! target directory with pip (PyPI must be reachable then).
 
@@ -37,13 +38,13 @@ fn ok(out: Output, what: &str) -> String {
     stdout
 }
 
-/// A Python that imports iceoryx2 and matplotlib.
+/// A Python that imports iceoryx2, matplotlib and mypy.
 fn python() -> &'static Path {
     static PYTHON: OnceLock<PathBuf> = OnceLock::new();
     PYTHON.get_or_init(|| {
         let has_deps = |py: &Path| {
             Command::new(py)
-                .args(["-c", "import iceoryx2, matplotlib"])
+                .args(["-c", "import iceoryx2, matplotlib, mypy"])
                 .stderr(Stdio::null())
                 .status()
                 .is_ok_and(|s| s.success())
@@ -52,8 +53,8 @@ fn python() -> &'static Path {
             let py = PathBuf::from(py);
             assert!(
                 has_deps(&py),
-                "QUADSTATE_PYTHON={} cannot import iceoryx2 and matplotlib: \
-                 pip install './python[plot]' into it",
+                "QUADSTATE_PYTHON={} cannot import iceoryx2, matplotlib and mypy: \
+                 pip install './python[plot,dev]' into it",
                 py.display()
             );
             return py;
@@ -72,10 +73,10 @@ fn python() -> &'static Path {
             ok(
                 Command::new(&py)
                     .args(["-m", "pip", "install", "--quiet"])
-                    .arg(format!("{}[plot]", repo().join("python").display()))
+                    .arg(format!("{}[plot,dev]", repo().join("python").display()))
                     .output()
                     .expect("pip runs"),
-                "pip install ./python[plot] (needs PyPI)",
+                "pip install ./python[plot,dev] (needs PyPI)",
             );
         }
         py
@@ -173,6 +174,17 @@ fn python_ctypes_lay_out_every_type_as_the_rust_compiler_does() {
     assert!(text.contains("offset 32, Rust 40"), "{text}");
 }
 
+#[test]
+fn the_package_examples_and_scripts_type_check() {
+    let out = Command::new(python())
+        .current_dir(repo().join("python"))
+        .args(["-m", "mypy", "quadstate", "examples", "tests"])
+        .output()
+        .unwrap();
+    let text = ok(out, "mypy (config in python/pyproject.toml)");
+    assert!(text.contains("Success: no issues found"), "{text}");
+}
+
 /// Drains `sub` into `into` for as long as `child` runs.
 fn collect_while<T: Copy + std::fmt::Debug + quadstate_bus::ZeroCopySend + 'static>(
     child: &mut std::process::Child,
@@ -222,6 +234,8 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
     )
     .unwrap();
     let summary = dir.join("summary.json");
+    // A client's node may be in the namespace before the set: `up` starts beside it.
+    let bus = Bus::open(&ns, "py-test").unwrap();
     let mut up = quadstate()
         .args(["up", "--duration", "60", "--config"])
         .arg(&config)
@@ -233,18 +247,6 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
         .unwrap();
     let up_stderr = || std::fs::read_to_string(dir.join("up.stderr")).unwrap_or_default();
 
-    // `up` refuses a namespace with live nodes: join only once its own are there.
-    let t0 = Instant::now();
-    while quadstate_bus::count_nodes(&ns).unwrap().0 < 4 {
-        assert!(
-            t0.elapsed() < Duration::from_secs(15),
-            "the set did not start; up: {:?}\n{}",
-            up.try_wait(),
-            up_stderr()
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let bus = Bus::open(&ns, "py-test").unwrap();
     let est_sub = bus.subscriber(topics::ESTIMATE).unwrap();
     let aiding_sub = bus.subscriber(topics::ESTIMATOR_AIDING).unwrap();
     let health_sub = bus.subscriber(topics::health(Role::Estimator)).unwrap();
@@ -252,8 +254,8 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
     let mut latest: Option<StateEstimate> = None;
     while !latest.is_some_and(|e| e.is_valid()) {
         assert!(
-            t0.elapsed() < Duration::from_secs(15),
-            "no valid estimate in 15 s; up: {:?}\n{}",
+            t0.elapsed() < Duration::from_secs(20),
+            "no valid estimate in 20 s; up: {:?}\n{}",
             up.try_wait(),
             up_stderr()
         );
@@ -308,10 +310,12 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
     // (those and the last state republished while the IMU is late).
     let stamp_rate = seen["stamp_rate_hz"].as_f64().unwrap();
     assert!((stamp_rate - 1000.0).abs() < 20.0, "{stamp_rate} Hz");
-    let health_rate = seen["health_published_per_s"].as_f64().unwrap();
+    let health_rate = seen["health_published_per_s"]
+        .as_f64()
+        .expect("live_check.py read two health records of the estimator");
     let received_rate = seen["received_per_s"].as_f64().unwrap();
     assert!(
-        (received_rate - health_rate).abs() < 0.05 * health_rate,
+        (received_rate - health_rate).abs() < 0.02 * health_rate,
         "Python {received_rate}/s, health {health_rate}/s"
     );
     assert_eq!(seen["health_role"], "estimator");
@@ -359,7 +363,22 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_secs(2));
+    // Once its frames are fused it holds the slot: a Rust publisher and a second Python
+    // source are both refused.
+    let t0 = Instant::now();
+    while aiding_sub
+        .latest()
+        .unwrap()
+        .0
+        .map_or(0, |a| a.sources[mocap_pos].fused)
+        == 0
+    {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "no Python frame fused"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
     match bus.publisher(topics::MOCAP) {
         Err(PortError::PublisherTaken { .. }) => {}
         other => panic!(
@@ -367,6 +386,29 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
             other.err()
         ),
     }
+    let second = py("examples/mocap_source.py")
+        .args(["--namespace", &ns_name, "--seconds", "1"])
+        .output()
+        .unwrap();
+    assert_eq!(second.status.code(), Some(3), "a second Python source");
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(err.contains("already has its one publisher"), "{err}");
+    // A topic whose role runs is never Python's, even for the asking.
+    let taken = Command::new(python())
+        .env("PYTHONPATH", repo().join("python"))
+        .args([
+            "-c",
+            &format!(
+                "import sys\nfrom quadstate import Bus, Namespace, PublisherTaken\n\
+                 try:\n    Bus(Namespace({ns_name:?})).publisher('estimate')\n\
+                 except PublisherTaken as e:\n    print(e)\n    sys.exit(3)\n"
+            ),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(taken.status.code(), Some(3), "Python took `estimate`");
+    let text = String::from_utf8_lossy(&taken.stdout);
+    assert!(text.contains("belongs to quadstate-estimator"), "{text}");
     let mut fresh = 0;
     let status = collect_while(&mut source, &est_sub, Duration::from_secs(30), |e| {
         if e.flags & estimate_flags::MOCAP_STALE == 0 {

@@ -22,13 +22,15 @@ import math
 import random
 import sys
 import time
-from typing import Deque, Optional, Tuple
+from typing import Deque, List, Optional, Tuple
 
 from quadstate import Bus, PublisherTaken, add_namespace_args, monotonic_ns, namespace_of
 from quadstate.messages import MocapFlags, MocapSample, SimTruth
 
+Quat = Tuple[float, float, float, float]
 
-def quat_mul(a, b):
+
+def quat_mul(a: Quat, b: Quat) -> Quat:
     aw, ax, ay, az = a
     bw, bx, by, bz = b
     return (
@@ -39,7 +41,7 @@ def quat_mul(a, b):
     )
 
 
-def exp_half(v):
+def exp_half(v: List[float]) -> Quat:
     """The unit quaternion of the rotation vector v (rad)."""
     angle = math.sqrt(sum(c * c for c in v))
     if angle < 1e-12:
@@ -53,7 +55,7 @@ class Camera:
     attitude (rad, body frame) and a delivery latency (s)."""
 
     def __init__(self, bus: Bus, rate_hz: float, noise_m: float, noise_rad: float, latency_s: float, seed: int):
-        self.truth = bus.subscribe("sim/truth")
+        self.truth = bus.subscribe("sim/truth", SimTruth)
         self.period_ns = int(1e9 / rate_hz)
         self.noise_m = noise_m
         self.noise_rad = noise_rad
@@ -80,7 +82,11 @@ class Camera:
             self.next_frame_ns = stamp
         if stamp < self.next_frame_ns:
             return
+        # After a stall, frames the camera would have taken meanwhile are lost, not sent in
+        # a burst.
         self.next_frame_ns += self.period_ns
+        if self.next_frame_ns <= stamp:
+            self.next_frame_ns = stamp + self.period_ns
         self.frame += 1
         g = self.rng.gauss
         m = MocapSample()
@@ -89,7 +95,8 @@ class Camera:
         for i in range(3):
             m.pos_world_m[i] = t.pos_world_m[i] + g(0.0, self.noise_m)
         dq = exp_half([g(0.0, self.noise_rad) for _ in range(3)])
-        q = quat_mul(tuple(t.world_from_body), dq)
+        w, x, y, z = t.world_from_body
+        q = quat_mul((w, x, y, z), dq)
         n = math.sqrt(sum(c * c for c in q))
         for i in range(4):
             m.world_from_body[i] = q[i] / n
@@ -117,7 +124,7 @@ def main() -> int:
 
     bus = Bus(namespace_of(args), node_name="quadstate-py-mocap")
     try:
-        pub = bus.publisher("mocap")
+        pub = bus.publisher("mocap", MocapSample)
     except PublisherTaken as e:
         print(f"mocap_source: {e}", file=sys.stderr)
         return 3

@@ -18,9 +18,13 @@ import collections
 import math
 import sys
 import time
-from typing import Deque, List, Optional, Tuple
+from typing import Any, Deque, List, Optional, Tuple
+
+# stamp (s), estimated pitch, true pitch (rad), estimated height, true height (m)
+Row = Tuple[float, float, float, float, float]
 
 from quadstate import Bus, add_namespace_args, namespace_of, pitch_rad
+from quadstate.messages import SimTruth, StateEstimate
 
 
 class Pairs:
@@ -28,12 +32,12 @@ class Pairs:
     linearly at each estimate's stamp."""
 
     def __init__(self, bus: Bus, window_s: float):
-        self.est = bus.subscribe("estimate")
-        self.truth = bus.subscribe("sim/truth")
+        self.est = bus.subscribe("estimate", StateEstimate)
+        self.truth = bus.subscribe("sim/truth", SimTruth)
         self.truth_stamps: List[int] = []
         self.truth_values: List[Tuple[float, float]] = []
         self.pending: Deque[Tuple[int, float, float]] = collections.deque()
-        self.rows: Deque[Tuple[float, float, float, float, float]] = collections.deque()
+        self.rows: Deque[Row] = collections.deque()
         self.window_s = window_s
         self.matched = 0
         self.sq_pitch = 0.0
@@ -85,7 +89,7 @@ class Pairs:
         )
 
 
-def draw(axes, lines, rows) -> None:
+def draw(axes: Any, lines: Any, rows: List[Row]) -> None:
     if not rows:
         return
     t0 = rows[0][0]
@@ -120,7 +124,8 @@ def main() -> int:
         matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    bus = Bus(namespace_of(args), node_name="quadstate-py-plot")
+    ns = namespace_of(args)
+    bus = Bus(ns, node_name="quadstate-py-plot")
     pairs = Pairs(bus, args.window_s)
     fig, (ax_p, ax_z, ax_e) = plt.subplots(3, 1, sharex=True, figsize=(9, 8))
     (le_p,) = ax_p.plot([], [], label="estimate", lw=1.5)
@@ -140,25 +145,40 @@ def main() -> int:
     ax_p.legend(loc="upper right")
     ax_z.legend(loc="upper right")
     ax_e.legend(handles=[lerr_p, lerr_z], loc="upper right")
-    fig.suptitle(f"quadstate estimate against the simulator's truth (namespace {args.namespace})")
+    fig.suptitle(f"quadstate estimate against the simulator's truth (namespace {ns.name})")
     fig.tight_layout()
     axes = (ax_p, ax_z, ax_e, ax_h)
     lines = (le_p, lt_p, le_z, lt_z, lerr_p, lerr_z)
 
     start = time.monotonic()
+
+    def running() -> bool:
+        return args.seconds is None or time.monotonic() - start < args.seconds
+
     if args.save:
-        while args.seconds is None or time.monotonic() - start < args.seconds:
-            pairs.pump()
-            time.sleep(0.002)
+        # Collect until --seconds (or Ctrl-C), then draw once and write the file.
+        try:
+            while running():
+                pairs.pump()
+                time.sleep(0.002)
+        except KeyboardInterrupt:
+            pass
         draw(axes, lines, list(pairs.rows))
         fig.savefig(args.save, dpi=100)
     else:
+        # Pump every 2 ms (both streams are 1 kHz into 64-sample buffers) and redraw at
+        # 10 Hz, so no sample is overwritten while the window is drawn.
         plt.ion()
         plt.show(block=False)
-        while plt.fignum_exists(fig.number) and (args.seconds is None or time.monotonic() - start < args.seconds):
+        drawn = 0.0
+        while plt.fignum_exists(fig.number) and running():
             pairs.pump()
-            draw(axes, lines, list(pairs.rows))
-            plt.pause(0.1)
+            if time.monotonic() - drawn > 0.1:
+                draw(axes, lines, list(pairs.rows))
+                fig.canvas.draw_idle()
+                drawn = time.monotonic()
+            fig.canvas.flush_events()
+            time.sleep(0.002)
     print(pairs.summary(), flush=True)
     return 0 if pairs.matched else 1
 

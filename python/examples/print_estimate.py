@@ -27,7 +27,7 @@ def main() -> None:
     args = ap.parse_args()
 
     bus = Bus(namespace_of(args), node_name="quadstate-print-estimate")
-    estimates = bus.subscribe("estimate")
+    estimates = bus.subscribe("estimate", messages.StateEstimate)
     period = 1.0 / args.rate_hz
     start = time.monotonic()
     next_at = start

@@ -10,8 +10,13 @@ Contract:
   returns stays valid, and it never holds the publisher's memory.
 - A :class:`Publisher` writes the header as the Rust bus does: ``seq`` +1 per sample from 1,
   ``sent_ns`` on CLOCK_MONOTONIC after the loan, ``stamp_ns`` as given. A topic has one
-  publisher: a second (Python or Rust) is refused with :class:`PublisherTaken`. What a Python
-  program publishes goes through the same checks in its consumers as any Rust publisher's.
+  publisher: a second (Python or Rust) is refused with :class:`PublisherTaken`, and so is a
+  topic whose own role has a node in the namespace, alive or dead (a role restarting after a
+  crash gets its slot back, never a Python program). What a Python program publishes goes
+  through the same checks in its consumers as any Rust publisher's.
+- A Python node is a node of the namespace: ``quadstate up`` starts beside it (it only
+  refuses a namespace where a node of one of its roles is alive), but the namespace's last
+  leftovers in /dev/shm are removed only once every node, Python's too, is gone.
 - Errors are :class:`BusError` subclasses naming the topic and the cause.
 """
 
@@ -20,7 +25,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import time
-from typing import Dict, Iterator, Optional, TypeVar, Union
+from typing import Any, Dict, Generic, Iterator, Optional, Type, TypeVar, Union, overload
 
 import iceoryx2 as iox2
 
@@ -77,8 +82,13 @@ class Namespace:
                 f"namespace {name!r} is invalid: use 1 to {messages.NAMESPACE_MAX_LEN} of "
                 "a-z, 0-9, '-', '_'"
             )
+        if not root_dir.startswith("/"):
+            raise InvalidNamespace(f"root dir {root_dir!r} is not an absolute path")
         self.name = name
         self.root_dir = root_dir.rstrip("/") or "/"
+        # iceoryx2's paths hold 255 bytes; its own file names go below the root.
+        if len(self.root_path.encode()) > 200:
+            raise InvalidNamespace(f"root path {self.root_path!r} is too long for iceoryx2")
 
     @classmethod
     def from_config(cls, path: str) -> "Namespace":
@@ -142,6 +152,13 @@ def namespace_of(args: argparse.Namespace) -> Namespace:
     return Namespace(args.namespace, args.root_dir)
 
 
+def _check_payload(topic: Topic, payload: Optional[type]) -> None:
+    if payload is not None and payload is not topic.payload:
+        raise BusError(
+            f"{topic.name!r} carries {topic.payload.__name__}, not {payload.__name__}"
+        )
+
+
 def _topic(topic: Union[str, Topic]) -> Topic:
     if isinstance(topic, Topic):
         return topic
@@ -153,17 +170,17 @@ def _topic(topic: Union[str, Topic]) -> Topic:
         ) from None
 
 
-class Subscriber:
-    """A subscriber of one topic. Samples come oldest first; a full buffer (the topic's
+class Subscriber(Generic[T]):
+    """A subscriber of one topic, whose samples are of the topic's payload class ``T``. Samples come oldest first; a full buffer (the topic's
     ``subscriber_buffer``) overwrites its oldest sample, which shows as a gap in ``header.seq``.
     """
 
-    def __init__(self, topic: Topic, service: object, port: iox2.Subscriber) -> None:
+    def __init__(self, topic: Topic, service: Any, port: Any) -> None:
         self.topic = topic
         self._service = service
         self._port = port
 
-    def receive(self) -> Optional[ctypes.Structure]:
+    def receive(self) -> Optional[T]:
         """The oldest sample not yet received, copied out of shared memory (None: none)."""
         try:
             sample = self._port.receive()
@@ -172,13 +189,14 @@ class Subscriber:
         if sample is None:
             return None
         try:
-            return self.topic.payload.from_buffer_copy(
+            copy: T = self.topic.payload.from_buffer_copy(  # type: ignore[assignment]
                 ctypes.string_at(sample.payload_ptr, ctypes.sizeof(self.topic.payload))
             )
+            return copy
         finally:
             sample.delete()
 
-    def latest(self) -> Optional[ctypes.Structure]:
+    def latest(self) -> Optional[T]:
         """Drains the buffer; the newest sample (None: none arrived since the last call)."""
         newest = None
         while True:
@@ -189,7 +207,7 @@ class Subscriber:
 
     def samples(
         self, timeout_s: Optional[float] = None, poll_s: float = 0.0005
-    ) -> Iterator[ctypes.Structure]:
+    ) -> Iterator[T]:
         """Every sample as it arrives, polling every ``poll_s`` while none is waiting; ends
         after ``timeout_s`` (None: never)."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
@@ -200,7 +218,7 @@ class Subscriber:
                 continue
             yield s
 
-    def __iter__(self) -> Iterator[ctypes.Structure]:
+    def __iter__(self) -> Iterator[T]:
         return self.samples()
 
     def close(self) -> None:
@@ -208,32 +226,34 @@ class Subscriber:
         self._port.delete()
 
 
-class Publisher:
+class Publisher(Generic[T]):
     """The one publisher of a topic; stamps ``header.seq`` and ``header.sent_ns``."""
 
-    def __init__(self, topic: Topic, service: object, port: iox2.Publisher) -> None:
+    def __init__(self, topic: Topic, service: Any, port: Any) -> None:
         self.topic = topic
         self._service = service
         self._port = port
         self.seq = 0
 
-    def publish(self, value: ctypes.Structure, stamp_ns: Optional[int] = None) -> int:
-        """Sends ``value`` with the next sequence number; ``stamp_ns`` (the time of validity,
-        CLOCK_MONOTONIC ns) overrides ``value.header.stamp_ns`` when given. Returns the
-        sequence number used. Never blocks: a full subscriber loses its oldest sample."""
-        if not isinstance(value, self.topic.payload):
+    def publish(self, value: T, stamp_ns: Optional[int] = None) -> int:
+        """Sends a copy of ``value`` with the next sequence number and ``sent_ns`` (``value``
+        itself is left as it is); ``stamp_ns`` (the time of validity, CLOCK_MONOTONIC ns)
+        overrides ``value.header.stamp_ns`` when given. Returns the sequence number used.
+        Never blocks: a full subscriber loses its oldest sample."""
+        if type(value) is not self.topic.payload:
             raise BusError(
                 f"{self.topic.name!r} carries {self.topic.payload.__name__}, "
                 f"not {type(value).__name__}"
             )
+        out: Any = self.topic.payload.from_buffer_copy(value)  # type: ignore[arg-type]
         self.seq += 1
-        value.header.seq = self.seq
+        out.header.seq = self.seq
         if stamp_ns is not None:
-            value.header.stamp_ns = stamp_ns
+            out.header.stamp_ns = stamp_ns
         try:
             sample = self._port.loan_uninit()
-            value.header.sent_ns = monotonic_ns()
-            ctypes.memmove(sample.payload_ptr, ctypes.byref(value), ctypes.sizeof(value))
+            out.header.sent_ns = monotonic_ns()
+            ctypes.memmove(sample.payload_ptr, ctypes.byref(out), ctypes.sizeof(out))
             sample.assume_init().send()
         except Exception as e:
             raise BusError(f"could not send on {self.topic.name!r}: {e}") from e
@@ -255,7 +275,7 @@ class Bus:
     def __init__(self, namespace: Namespace, node_name: str = "quadstate-python") -> None:
         self.namespace = namespace
         try:
-            self._node = (
+            self._node: Any = (
                 iox2.NodeBuilder.new()
                 .name(iox2.NodeName.new(node_name))
                 .config(namespace.iceoryx2_config())
@@ -267,10 +287,10 @@ class Bus:
             raise BusError(
                 f"could not create the iceoryx2 node {node_name!r} in {namespace!r}: {e}"
             ) from e
-        self._health_subs: Dict[Role, Subscriber] = {}
+        self._health_subs: Dict[Role, Subscriber[Health]] = {}
         self._health_last: Dict[Role, Health] = {}
 
-    def _service(self, topic: Topic) -> object:
+    def _service(self, topic: Topic) -> Any:
         q = topic.qos
         try:
             return (
@@ -289,9 +309,20 @@ class Bus:
                 f"could not open the service {topic.name!r} ({topic.payload.TYPE_NAME}): {e}"
             ) from e
 
-    def subscribe(self, topic: Union[str, Topic]) -> Subscriber:
-        """A subscriber of ``topic`` (a name of ``messages.TOPICS`` or a :class:`Topic`)."""
+    @overload
+    def subscribe(self, topic: Union[str, Topic]) -> Subscriber[Any]: ...
+
+    @overload
+    def subscribe(self, topic: Union[str, Topic], payload: Type[T]) -> Subscriber[T]: ...
+
+    def subscribe(
+        self, topic: Union[str, Topic], payload: Optional[Type[T]] = None
+    ) -> Subscriber[Any]:
+        """A subscriber of ``topic`` (a name of ``messages.TOPICS`` or a :class:`Topic`).
+        Name the payload class (``bus.subscribe("estimate", StateEstimate)``) for a typed
+        subscriber; it must be the topic's."""
         t = _topic(topic)
+        _check_payload(t, payload)
         service = self._service(t)
         try:
             port = service.subscriber_builder().buffer_size(t.qos.subscriber_buffer).create()
@@ -299,12 +330,49 @@ class Bus:
             raise BusError(f"could not create a subscriber on {t.name!r}: {e}") from e
         return Subscriber(t, service, port)
 
-    def publisher(self, topic: Union[str, Topic]) -> Publisher:
-        """The publisher of ``topic``. A killed predecessor's slot is freed by sweeping dead
-        nodes for up to ``messages.PUBLISHER_WAIT_MS``; a slot still held then belongs to a
-        live process: :class:`PublisherTaken`."""
+    def _role_nodes(self, role: Role) -> list:
+        """(state, name) of the namespace's nodes of ``role`` (``quadstate-<role>``)."""
+        wanted = f"quadstate-{role.wire_name}"
+        found = []
+        try:
+            states = iox2.Node.list(iox2.ServiceType.Ipc, self.namespace.iceoryx2_config())
+        except Exception as e:
+            raise BusError(f"could not list the nodes of {self.namespace!r}: {e}") from e
+        for st in states:
+            details = getattr(st._0, "details", None) if hasattr(st, "_0") else None
+            if details is not None and details.name.as_str() == wanted:
+                found.append((type(st).__name__.lower(), wanted))
+        return found
+
+    @overload
+    def publisher(self, topic: Union[str, Topic]) -> Publisher[Any]: ...
+
+    @overload
+    def publisher(self, topic: Union[str, Topic], payload: Type[T]) -> Publisher[T]: ...
+
+    def publisher(
+        self, topic: Union[str, Topic], payload: Optional[Type[T]] = None
+    ) -> Publisher[Any]:
+        """The publisher of ``topic``: refused (:class:`PublisherTaken`) while a node of the
+        role that owns the topic is in the namespace, alive or dead, or when another program
+        holds the slot. A slot held by a dead non-role node (a killed Python source) is freed
+        by sweeping dead nodes for up to ``messages.PUBLISHER_WAIT_MS``."""
         t = _topic(topic)
+        _check_payload(t, payload)
+        owners = self._role_nodes(t.owner)
+        if owners:
+            state, name = owners[0]
+            raise PublisherTaken(
+                f"{t.name!r} belongs to {name}, which has a node here ({state}): stop that "
+                f"role first (for `mocap`, run the set with mocap.source = \"external\")"
+            )
         service = self._service(t)
+        allowed = service.static_config.max_publishers
+        if allowed > t.qos.max_publishers:
+            raise BusError(
+                f"{t.name!r} was made (by an older build?) for {allowed} publishers, not "
+                f"{t.qos.max_publishers}: stop the whole set so it is made again"
+            )
         waited_ms = 0
         retry_ms = 20
         while True:
@@ -328,27 +396,44 @@ class Bus:
                 time.sleep(retry_ms / 1000)
                 waited_ms += retry_ms
 
-    def health(self, role: Union[Role, str], wait_s: float = 0.5) -> Optional[Health]:
-        """The latest health record of ``role`` (a :class:`Role` or its name). Health comes at
-        10 Hz: between records the last one is kept; before the first, this waits up to
-        ``wait_s`` for it (None: none came)."""
-        r = Role[role.upper()] if isinstance(role, str) else Role(role)
+    def health(
+        self, role: Union[Role, str], wait_s: float = 0.5, max_age_s: float = 1.0
+    ) -> Optional[Health]:
+        """The latest health record of ``role`` (a :class:`Role` or its name), or None when
+        there is none younger than ``max_age_s`` (by its ``sent_ns``: the role is not
+        running, or has stopped). Health comes at 10 Hz; before the first record this waits
+        up to ``wait_s``."""
+        if isinstance(role, str):
+            try:
+                r = Role[role.upper()]
+            except KeyError:
+                raise BusError(
+                    f"no role {role!r}; the roles are {', '.join(x.wire_name for x in Role)}"
+                ) from None
+        else:
+            r = Role(role)
         if r not in self._health_subs:
-            self._health_subs[r] = self.subscribe(f"health/{r.wire_name}")
+            self._health_subs[r] = self.subscribe(f"health/{r.wire_name}", Health)
         deadline = time.monotonic() + wait_s
         while True:
             newest = self._health_subs[r].latest()
             if newest is not None:
                 self._health_last[r] = newest
-            if r in self._health_last or time.monotonic() >= deadline:
-                return self._health_last.get(r)
+            last = self._health_last.get(r)
+            if last is not None or time.monotonic() >= deadline:
+                break
             time.sleep(0.005)
+        if last is None or monotonic_ns() - last.header.sent_ns > max_age_s * 1e9:
+            return None
+        return last
 
     def close(self) -> None:
-        """Releases the health subscribers; the node goes when the object is collected."""
+        """Releases the health subscribers and this object's hold on the node (the node
+        goes once the subscribers and publishers made from it are gone too)."""
         for sub in self._health_subs.values():
             sub.close()
         self._health_subs.clear()
+        self._node = None
 
     def __enter__(self) -> "Bus":
         return self

@@ -6,10 +6,10 @@ World frame x forward, y left, z up; a positive pitch (about +y) lowers the nose
 from __future__ import annotations
 
 import math
-from typing import Sequence, Tuple
+from typing import Iterable, Tuple
 
 
-def roll_pitch_yaw_rad(world_from_body: Sequence[float]) -> Tuple[float, float, float]:
+def roll_pitch_yaw_rad(world_from_body: Iterable[float]) -> Tuple[float, float, float]:
     """Z-Y-X Euler angles (roll about x, pitch about y, yaw about z), rad: a view for plots and
     prints, singular at ±90° pitch."""
     w, x, y, z = (float(v) for v in world_from_body)
@@ -20,6 +20,6 @@ def roll_pitch_yaw_rad(world_from_body: Sequence[float]) -> Tuple[float, float, 
     return roll, pitch, yaw
 
 
-def pitch_rad(world_from_body: Sequence[float]) -> float:
+def pitch_rad(world_from_body: Iterable[float]) -> float:
     """The pitch angle (about +y), rad."""
     return roll_pitch_yaw_rad(world_from_body)[1]

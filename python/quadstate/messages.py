@@ -43,6 +43,7 @@ class EstimateFlags(enum.IntFlag):
     INITIALISING = 64
     SMOOTHED = 128
     DEADLINE_TROUBLE = 256
+    DEGRADED = 14
 
 
 class HealthFlags(enum.IntFlag):
@@ -55,8 +56,18 @@ class HealthFlags(enum.IntFlag):
     HARDWARE_FAULT = 16
 
 
+class AidOutcome(enum.IntEnum):
+    """Values of `aid_outcome`."""
+
+    NONE = 0
+    FUSED = 1
+    GATED = 2
+    SINGULAR = 3
+    NOT_APPLICABLE = 4
+
+
 class Role(enum.IntEnum):
-    """Values of `Role`."""
+    """The process roles (`Health.role`, `health/<role>`)."""
 
     SIM = 0
     IMU = 1
@@ -70,18 +81,8 @@ class Role(enum.IntEnum):
         return ROLE_NAMES[self]
 
 
-class AidOutcome(enum.IntEnum):
-    """Values of `aid_outcome`."""
-
-    NONE = 0
-    FUSED = 1
-    GATED = 2
-    SINGULAR = 3
-    NOT_APPLICABLE = 4
-
-
 class Leg(enum.IntEnum):
-    """Values of `leg`."""
+    """Leg pair indices of the per-leg arrays."""
 
     BACK = 0
     FRONT = 1
@@ -517,7 +518,10 @@ class SimTruth(ctypes.Structure):
 # build of this package, not something to run with.
 for _t in (Header, ImuSample, MocapSample, LegState, LegCommand, StateEstimate, Health, AidRecord, AidingStatus, SimTruth):
     if ctypes.sizeof(_t) != _t.SIZE or ctypes.alignment(_t) != _t.ALIGN:
-        raise ImportError(f"{_t.__name__}: ctypes lays it out in {ctypes.sizeof(_t)} bytes, Rust in {_t.SIZE}")
+        raise ImportError(
+            f"{_t.__name__}: ctypes lays it out in {ctypes.sizeof(_t)} bytes aligned to "
+            f"{ctypes.alignment(_t)}, Rust in {_t.SIZE} aligned to {_t.ALIGN}"
+        )
 
 
 class Qos(NamedTuple):
@@ -531,27 +535,29 @@ class Qos(NamedTuple):
 
 
 class Topic(NamedTuple):
-    """A service of the process set: its name, payload type and QoS."""
+    """A service of the process set: its name, payload type, QoS and the role that
+    publishes it."""
 
     name: str
     payload: Type[ctypes.Structure]
     qos: Qos
+    owner: Role
 
 
 TOPICS: Dict[str, Topic] = {
-    "imu": Topic("imu", ImuSample, Qos(64, 0, 1, 8, 16)),
-    "mocap": Topic("mocap", MocapSample, Qos(64, 0, 1, 8, 16)),
-    "legs": Topic("legs", LegState, Qos(64, 0, 1, 8, 16)),
-    "command": Topic("command", LegCommand, Qos(64, 0, 1, 8, 16)),
-    "estimate": Topic("estimate", StateEstimate, Qos(64, 0, 1, 8, 16)),
-    "estimate/smoothed": Topic("estimate/smoothed", StateEstimate, Qos(64, 0, 1, 8, 16)),
-    "sim/truth": Topic("sim/truth", SimTruth, Qos(64, 0, 1, 8, 16)),
-    "estimator/aiding": Topic("estimator/aiding", AidingStatus, Qos(8, 1, 1, 8, 16)),
-    "health/sim": Topic("health/sim", Health, Qos(8, 1, 1, 8, 16)),
-    "health/imu": Topic("health/imu", Health, Qos(8, 1, 1, 8, 16)),
-    "health/mocap": Topic("health/mocap", Health, Qos(8, 1, 1, 8, 16)),
-    "health/estimator": Topic("health/estimator", Health, Qos(8, 1, 1, 8, 16)),
-    "health/gait": Topic("health/gait", Health, Qos(8, 1, 1, 8, 16)),
+    "imu": Topic("imu", ImuSample, Qos(64, 0, 1, 8, 16), Role.IMU),
+    "mocap": Topic("mocap", MocapSample, Qos(64, 0, 1, 8, 16), Role.MOCAP),
+    "legs": Topic("legs", LegState, Qos(64, 0, 1, 8, 16), Role.GAIT),
+    "command": Topic("command", LegCommand, Qos(64, 0, 1, 8, 16), Role.GAIT),
+    "estimate": Topic("estimate", StateEstimate, Qos(64, 0, 1, 8, 16), Role.ESTIMATOR),
+    "estimate/smoothed": Topic("estimate/smoothed", StateEstimate, Qos(64, 0, 1, 8, 16), Role.ESTIMATOR),
+    "sim/truth": Topic("sim/truth", SimTruth, Qos(64, 0, 1, 8, 16), Role.SIM),
+    "estimator/aiding": Topic("estimator/aiding", AidingStatus, Qos(8, 1, 1, 8, 16), Role.ESTIMATOR),
+    "health/sim": Topic("health/sim", Health, Qos(8, 1, 1, 8, 16), Role.SIM),
+    "health/imu": Topic("health/imu", Health, Qos(8, 1, 1, 8, 16), Role.IMU),
+    "health/mocap": Topic("health/mocap", Health, Qos(8, 1, 1, 8, 16), Role.MOCAP),
+    "health/estimator": Topic("health/estimator", Health, Qos(8, 1, 1, 8, 16), Role.ESTIMATOR),
+    "health/gait": Topic("health/gait", Health, Qos(8, 1, 1, 8, 16), Role.GAIT),
 }
 
 # Namespaces: a name of 1 to NAMESPACE_MAX_LEN characters of NAMESPACE_ALPHABET; its iceoryx2

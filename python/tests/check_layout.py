@@ -18,6 +18,8 @@ import importlib.util
 import json
 import pathlib
 import sys
+from types import ModuleType
+from typing import Any, List, Tuple
 
 SCALARS = {
     ctypes.c_uint8: "u8",
@@ -27,15 +29,17 @@ SCALARS = {
 }
 
 
-def load_messages():
+def load_messages() -> ModuleType:
     path = pathlib.Path(__file__).resolve().parent.parent / "quadstate" / "messages.py"
     spec = importlib.util.spec_from_file_location("quadstate_messages_under_test", path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load {path}")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
-def elem_and_dims(ctype):
+def elem_and_dims(ctype: Any) -> Tuple[str, List[int]]:
     dims = []
     while hasattr(ctype, "_length_") and hasattr(ctype, "_type_"):
         dims.append(ctype._length_)
@@ -44,7 +48,7 @@ def elem_and_dims(ctype):
     return name, dims
 
 
-def check(layout, m) -> list:
+def check(layout: Any, m: ModuleType) -> List[str]:
     problems = []
     for t in layout["types"]:
         cls = getattr(m, t["name"], None)

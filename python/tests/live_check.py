@@ -12,14 +12,15 @@ import ctypes
 import json
 import math
 import time
+from typing import Any, Dict, List, Optional
 
 from quadstate import Bus, Namespace, messages, monotonic_ns
 
 
-def percentile(sorted_values, q):
-    if not sorted_values:
+def percentile_us(sorted_ns: List[int], q: float) -> Optional[float]:
+    if not sorted_ns:
         return None
-    return sorted_values[min(len(sorted_values) - 1, int(q * len(sorted_values)))]
+    return sorted_ns[min(len(sorted_ns) - 1, int(q * len(sorted_ns)))] / 1e3
 
 
 def main() -> None:
@@ -34,7 +35,6 @@ def main() -> None:
 
     bus = Bus(Namespace(args.namespace, args.root_dir), node_name="quadstate-py-check")
     h0 = bus.health("estimator", wait_s=2.0)
-    t_h0 = monotonic_ns()
     # Subscribed only now, so no sample waits in the buffer while health is awaited.
     sub = bus.subscribe("estimate")
     received = gaps = not_increasing = non_finite = 0
@@ -43,8 +43,8 @@ def main() -> None:
     # Estimates of an IMU sample (not the last state republished while the IMU is silent).
     cycle_count = 0
     cycle_first_stamp = cycle_last_stamp = None
-    latencies_ns = []
-    kept = []
+    latencies_ns: List[int] = []
+    kept: List[List[Any]] = []
     start = monotonic_ns()
     for e in sub.samples(timeout_s=args.seconds, poll_s=args.poll_us * 1e-6):
         now = monotonic_ns()
@@ -73,9 +73,8 @@ def main() -> None:
             kept.append([seq, bytes(e).hex()])
     wall_s = (monotonic_ns() - start) * 1e-9
     h1 = bus.health("estimator")
-    t_h1 = monotonic_ns()
     latencies_ns.sort()
-    out = {
+    out: Dict[str, Any] = {
         "received": received,
         "wall_s": wall_s,
         "received_per_s": received / wall_s,
@@ -88,16 +87,21 @@ def main() -> None:
         "imu_cycle_estimates": cycle_count,
         "stamp_rate_hz": (
             (cycle_count - 1) / ((cycle_last_stamp - cycle_first_stamp) * 1e-9)
-            if cycle_count > 1 and cycle_last_stamp > cycle_first_stamp
+            if cycle_first_stamp is not None
+            and cycle_last_stamp is not None
+            and cycle_last_stamp > cycle_first_stamp
             else None
         ),
         "latency_us": {
-            "p50": percentile(latencies_ns, 0.50) / 1e3 if latencies_ns else None,
-            "p99": percentile(latencies_ns, 0.99) / 1e3 if latencies_ns else None,
-            "max": latencies_ns[-1] / 1e3 if latencies_ns else None,
+            "p50": percentile_us(latencies_ns, 0.50),
+            "p99": percentile_us(latencies_ns, 0.99),
+            "max": percentile_us(latencies_ns, 1.0),
         },
+        # Between the two records' own publish times, so their age when read does not count.
         "health_published_per_s": (
-            (h1.published - h0.published) / ((t_h1 - t_h0) * 1e-9) if h0 and h1 else None
+            (h1.published - h0.published) / ((h1.header.sent_ns - h0.header.sent_ns) * 1e-9)
+            if h0 and h1 and h1.header.sent_ns > h0.header.sent_ns
+            else None
         ),
         "health_role": h1.role_name() if h1 else None,
         "health_counters": h1.counters() if h1 else None,
@@ -108,8 +112,8 @@ def main() -> None:
         json.dump(out, f)
     print(
         f"live_check: {received} estimates in {wall_s:.2f} s ({out['received_per_s']:.1f}/s), "
-        f"{gaps} lost, latency sent_ns → Python p50 {out['latency_us']['p50']:.1f} µs, "
-        f"p99 {out['latency_us']['p99']:.1f} µs",
+        f"{gaps} lost, latency sent_ns → Python p50 {out['latency_us']['p50']} µs, "
+        f"p99 {out['latency_us']['p99']} µs",
         flush=True,
     )
 

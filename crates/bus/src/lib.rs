@@ -201,16 +201,35 @@ pub mod topics {
     use super::*;
     use quadstate_messages::*;
 
-    pub const IMU: Topic<ImuSample> = Topic::new("imu", QOS_STREAM);
-    pub const MOCAP: Topic<MocapSample> = Topic::new("mocap", QOS_STREAM);
-    pub const LEGS: Topic<LegState> = Topic::new("legs", QOS_STREAM);
-    pub const COMMAND: Topic<LegCommand> = Topic::new("command", QOS_STREAM);
-    pub const ESTIMATE: Topic<StateEstimate> = Topic::new("estimate", QOS_STREAM);
-    /// The fixed-lag smoothed estimate (every `estimator.fixed_lag_every_ms`).
-    pub const ESTIMATE_SMOOTHED: Topic<StateEstimate> = Topic::new("estimate/smoothed", QOS_STREAM);
-    pub const SIM_TRUTH: Topic<SimTruth> = Topic::new("sim/truth", QOS_STREAM);
-    /// The estimator's aiding status: one record per aiding source, at the health rate.
-    pub const ESTIMATOR_AIDING: Topic<AidingStatus> = Topic::new("estimator/aiding", QOS_LATEST);
+    /// Declares the set's topics and, from the same list, [`all`]: a topic added here is
+    /// in every binding's table without another list to keep.
+    macro_rules! set_topics {
+        ($($(#[$m:meta])* $c:ident: $p:ty = $name:literal, $qos:expr, by $owner:ident;)+) => {
+            $($(#[$m])* pub const $c: Topic<$p> = Topic::new($name, $qos);)+
+
+            /// Every topic of the process set (the benchmark's ping and pong aside), with
+            /// the role that publishes it; `health/<role>` for each role last.
+            pub fn all() -> std::vec::Vec<TopicInfo> {
+                let mut v = std::vec![$(info($c, Role::$owner)),+];
+                v.extend(Role::ALL.iter().map(|r| info(health(*r), *r)));
+                v
+            }
+        };
+    }
+
+    set_topics! {
+        IMU: ImuSample = "imu", QOS_STREAM, by Imu;
+        MOCAP: MocapSample = "mocap", QOS_STREAM, by Mocap;
+        LEGS: LegState = "legs", QOS_STREAM, by Gait;
+        COMMAND: LegCommand = "command", QOS_STREAM, by Gait;
+        ESTIMATE: StateEstimate = "estimate", QOS_STREAM, by Estimator;
+        /// The fixed-lag smoothed estimate (every `estimator.fixed_lag_every_ms`).
+        ESTIMATE_SMOOTHED: StateEstimate = "estimate/smoothed", QOS_STREAM, by Estimator;
+        SIM_TRUTH: SimTruth = "sim/truth", QOS_STREAM, by Sim;
+        /// The estimator's aiding status: one record per aiding source, at the health rate.
+        ESTIMATOR_AIDING: AidingStatus = "estimator/aiding", QOS_LATEST, by Estimator;
+    }
+
     /// Event service the IMU reader notifies after each sample (the estimator's event mode).
     pub const IMU_EVENT: &str = "imu/event";
     /// Event service the simulator notifies after each `sim/truth` sample (sim sources wake on it).
@@ -222,49 +241,24 @@ pub mod topics {
     pub const BENCH_PING_EVENT: &str = "bench/ping/event";
     pub const BENCH_PONG_EVENT: &str = "bench/pong/event";
 
-    /// A topic as a binding in another language sees it: its name, its payload's layout and
+    /// A topic as a binding in another language sees it: its name, its payload's layout,
     /// its QoS (which a binding must request exactly, so that whichever side makes the
-    /// service first, the other opens it).
+    /// service first, the other opens it) and the role that publishes it.
     #[derive(Debug, Clone, Copy)]
     pub struct TopicInfo {
         pub name: &'static str,
         pub payload: &'static quadstate_messages::schema::TypeSchema,
         pub qos: Qos,
-        /// The type name of the topic's Rust payload type (equal to `payload`'s: tested).
-        pub rust_type_name: &'static str,
+        pub owner: Role,
     }
 
-    fn info<P: ZeroCopySend>(
-        t: Topic<P>,
-        payload: &'static quadstate_messages::schema::TypeSchema,
-    ) -> TopicInfo {
+    fn info<P: quadstate_messages::schema::HasSchema>(t: Topic<P>, owner: Role) -> TopicInfo {
         TopicInfo {
             name: t.name,
-            payload,
+            payload: P::SCHEMA,
             qos: t.qos,
-            // SAFETY: `type_name` only returns the static string of `#[type_name]`.
-            rust_type_name: unsafe { <P as ZeroCopySend>::type_name() },
+            owner,
         }
-    }
-
-    /// Every topic of the process set (the benchmark's ping and pong aside).
-    pub fn all() -> [TopicInfo; 13] {
-        use quadstate_messages::schema as s;
-        [
-            info(IMU, &s::IMU_SAMPLE),
-            info(MOCAP, &s::MOCAP_SAMPLE),
-            info(LEGS, &s::LEG_STATE),
-            info(COMMAND, &s::LEG_COMMAND),
-            info(ESTIMATE, &s::STATE_ESTIMATE),
-            info(ESTIMATE_SMOOTHED, &s::STATE_ESTIMATE),
-            info(SIM_TRUTH, &s::SIM_TRUTH),
-            info(ESTIMATOR_AIDING, &s::AIDING_STATUS),
-            info(health(Role::Sim), &s::HEALTH),
-            info(health(Role::Imu), &s::HEALTH),
-            info(health(Role::Mocap), &s::HEALTH),
-            info(health(Role::Estimator), &s::HEALTH),
-            info(health(Role::Gait), &s::HEALTH),
-        ]
     }
 
     /// `health/<role>`.
@@ -638,6 +632,11 @@ fn count_nodes_in(config: &Config) -> (usize, usize) {
     (alive, dead)
 }
 
+/// The names of a namespace's live nodes, without opening a node of one's own.
+pub fn alive_nodes(namespace: &Namespace) -> Result<Vec<String>, InvalidNamespace> {
+    Ok(alive_node_names(&namespace.iceoryx2_config()?))
+}
+
 /// Nodes of a namespace: (alive, dead), without opening a node of one's own.
 pub fn count_nodes(namespace: &Namespace) -> Result<(usize, usize), InvalidNamespace> {
     Ok(count_nodes_in(&namespace.iceoryx2_config()?))
@@ -855,10 +854,9 @@ mod tests {
     }
 
     #[test]
-    fn every_topic_is_listed_once_with_the_layout_of_its_own_payload_type() {
+    fn every_topic_is_listed_once_with_its_owner() {
         let all = topics::all();
         for (i, t) in all.iter().enumerate() {
-            assert_eq!(t.payload.type_name(), t.rust_type_name, "{}", t.name);
             assert!(
                 all[..i].iter().all(|o| o.name != t.name),
                 "{} twice",
@@ -866,8 +864,14 @@ mod tests {
             );
         }
         for role in Role::ALL {
-            assert!(all.iter().any(|t| t.name == topics::health(role).name()));
+            let h = all.iter().find(|t| t.name == topics::health(role).name());
+            assert_eq!(h.map(|t| t.owner), Some(role));
         }
+        let est = all
+            .iter()
+            .find(|t| t.name == "estimate")
+            .map(|t| (t.owner, t.payload.name));
+        assert_eq!(est, Some((Role::Estimator, "StateEstimate")));
     }
 
     #[test]

@@ -41,6 +41,22 @@ use iceoryx2::prelude::ZeroCopySend;
 
 pub mod schema;
 
+/// Declares a module of named constants (flag bits or values) and, from the same list,
+/// its `ALL` table (name, value), which `schema` exports to other languages: a constant
+/// added here reaches them without another list to keep.
+macro_rules! constants {
+    ($(#[$m:meta])* pub mod $module:ident: $t:ty {
+        $($(#[$cm:meta])* $name:ident = $value:expr;)+
+    }) => {
+        $(#[$m])*
+        pub mod $module {
+            $($(#[$cm])* pub const $name: $t = $value;)+
+            /// Every constant of this module, by name, in declaration order.
+            pub const ALL: &[(&str, $t)] = &[$((stringify!($name), $name)),+];
+        }
+    };
+}
+
 /// Standard gravity, m/s².
 pub const GRAVITY_MPS2: f64 = 9.80665;
 
@@ -60,14 +76,16 @@ pub struct Header {
     pub sent_ns: u64,
 }
 
-/// Status bits of an [`ImuSample`].
-pub mod imu_flags {
-    /// The sensor reported fresh data for this sample.
-    pub const NEW_DATA: u32 = 1 << 0;
-    /// The sensor raised its error/alarm bit.
-    pub const SENSOR_ERROR: u32 = 1 << 1;
-    /// At least one axis is at the end of its range.
-    pub const SATURATED: u32 = 1 << 2;
+constants! {
+    /// Status bits of an [`ImuSample`].
+    pub mod imu_flags: u32 {
+        /// The sensor reported fresh data for this sample.
+        NEW_DATA = 1 << 0;
+        /// The sensor raised its error/alarm bit.
+        SENSOR_ERROR = 1 << 1;
+        /// At least one axis is at the end of its range.
+        SATURATED = 1 << 2;
+    }
 }
 
 /// One IMU sample in the IMU frame (which the calibration maps to the body frame).
@@ -87,12 +105,14 @@ pub struct ImuSample {
     pub _pad: u32,
 }
 
-/// Status bits of a [`MocapSample`].
-pub mod mocap_flags {
-    /// The pose was solved from three or more markers (full 6-DoF pose).
-    pub const FULL_POSE: u32 = 1 << 0;
-    /// The pose came from the two-marker fallback (pitch/yaw only).
-    pub const TWO_MARKER_FALLBACK: u32 = 1 << 1;
+constants! {
+    /// Status bits of a [`MocapSample`].
+    pub mod mocap_flags: u32 {
+        /// The pose was solved from three or more markers (full 6-DoF pose).
+        FULL_POSE = 1 << 0;
+        /// The pose came from the two-marker fallback (pitch/yaw only).
+        TWO_MARKER_FALLBACK = 1 << 1;
+    }
 }
 
 /// One motion-capture body pose, already mapped from the camera frame into the world frame.
@@ -168,31 +188,33 @@ pub struct LegCommand {
     pub _pad: [u8; 7],
 }
 
-/// Flag bits of a [`StateEstimate`].
-pub mod estimate_flags {
-    /// The estimate may be used for control.
-    pub const VALID: u32 = 1 << 0;
-    /// No IMU sample within the input deadline: prediction only.
-    pub const IMU_STALE: u32 = 1 << 1;
-    /// No motion-capture frame within its staleness limit.
-    pub const MOCAP_STALE: u32 = 1 << 2;
-    /// No leg data within its staleness limit.
-    pub const LEGS_STALE: u32 = 1 << 3;
-    /// The filter was re-initialised this cycle.
-    pub const RESET: u32 = 1 << 4;
-    /// A measurement was rejected by the innovation gate this cycle.
-    pub const MEAS_REJECTED: u32 = 1 << 5;
-    /// The filter is still initialising (static alignment).
-    pub const INITIALISING: u32 = 1 << 6;
-    /// A fixed-lag smoothed estimate (topic `estimate/smoothed`): the state at its stamp,
-    /// `estimator.fixed_lag_ms` in the past, with every measurement up to now.
-    pub const SMOOTHED: u32 = 1 << 7;
-    /// This cycle broke the deadline contract: its compute time (IMU sample received →
-    /// estimate ready) was over `estimator.compute_budget_us`, or its IMU sample came after
-    /// a missed input deadline.
-    pub const DEADLINE_TROUBLE: u32 = 1 << 8;
-    /// Any input stale.
-    pub const DEGRADED: u32 = IMU_STALE | MOCAP_STALE | LEGS_STALE;
+constants! {
+    /// Flag bits of a [`StateEstimate`].
+    pub mod estimate_flags: u32 {
+        /// The estimate may be used for control.
+        VALID = 1 << 0;
+        /// No IMU sample within the input deadline: prediction only.
+        IMU_STALE = 1 << 1;
+        /// No motion-capture frame within its staleness limit.
+        MOCAP_STALE = 1 << 2;
+        /// No leg data within its staleness limit.
+        LEGS_STALE = 1 << 3;
+        /// The filter was re-initialised this cycle.
+        RESET = 1 << 4;
+        /// A measurement was rejected by the innovation gate this cycle.
+        MEAS_REJECTED = 1 << 5;
+        /// The filter is still initialising (static alignment).
+        INITIALISING = 1 << 6;
+        /// A fixed-lag smoothed estimate (topic `estimate/smoothed`): the state at its stamp,
+        /// `estimator.fixed_lag_ms` in the past, with every measurement up to now.
+        SMOOTHED = 1 << 7;
+        /// This cycle broke the deadline contract: its compute time (IMU sample received →
+        /// estimate ready) was over `estimator.compute_budget_us`, or its IMU sample came after
+        /// a missed input deadline.
+        DEADLINE_TROUBLE = 1 << 8;
+        /// Any input stale.
+        DEGRADED = IMU_STALE | MOCAP_STALE | LEGS_STALE;
+    }
 }
 
 /// The estimator's body state, one per IMU sample.
@@ -282,18 +304,20 @@ impl Role {
     }
 }
 
-/// Process state bits of [`Health`].
-pub mod health_flags {
-    /// The process's main loop is running.
-    pub const RUNNING: u32 = 1 << 0;
-    /// An input is stale.
-    pub const INPUT_STALE: u32 = 1 << 1;
-    /// The gait controller is in its safe behaviour.
-    pub const SAFE_MODE: u32 = 1 << 2;
-    /// The deadline contract is being broken.
-    pub const DEADLINE_TROUBLE: u32 = 1 << 3;
-    /// The hardware reports a fault (IMU: a DIAG_STAT fault bit; the word is in the counters).
-    pub const HARDWARE_FAULT: u32 = 1 << 4;
+constants! {
+    /// Process state bits of [`Health`].
+    pub mod health_flags: u32 {
+        /// The process's main loop is running.
+        RUNNING = 1 << 0;
+        /// An input is stale.
+        INPUT_STALE = 1 << 1;
+        /// The gait controller is in its safe behaviour.
+        SAFE_MODE = 1 << 2;
+        /// The deadline contract is being broken.
+        DEADLINE_TROUBLE = 1 << 3;
+        /// The hardware reports a fault (IMU: a DIAG_STAT fault bit; the word is in the counters).
+        HARDWARE_FAULT = 1 << 4;
+    }
 }
 
 /// Health of one process, 10 Hz and on every change.
@@ -567,13 +591,15 @@ pub mod aid_source {
     ];
 }
 
-/// What became of an aiding source's last measurement ([`AidRecord::last_outcome`]).
-pub mod aid_outcome {
-    pub const NONE: u8 = 0;
-    pub const FUSED: u8 = 1;
-    pub const GATED: u8 = 2;
-    pub const SINGULAR: u8 = 3;
-    pub const NOT_APPLICABLE: u8 = 4;
+constants! {
+    /// What became of an aiding source's last measurement ([`AidRecord::last_outcome`]).
+    pub mod aid_outcome: u8 {
+        NONE = 0;
+        FUSED = 1;
+        GATED = 2;
+        SINGULAR = 3;
+        NOT_APPLICABLE = 4;
+    }
 }
 
 /// One aiding source's status record (the filter's `AidStatus` on the wire).

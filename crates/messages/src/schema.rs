@@ -175,6 +175,10 @@ macro_rules! layout {
             fields: &[$(Field::of(stringify!($f), offset_of!($t, $f), |s: &$t| &s.$f)),+],
             type_name: type_name_of::<$t>,
         };
+
+        impl HasSchema for $t {
+            const SCHEMA: &'static TypeSchema = &$const_name;
+        }
     };
 }
 
@@ -234,11 +238,11 @@ pub const TYPES: [&TypeSchema; 10] = [
 /// A group of named constants (flag bits, enum values) as a binding exports them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ConstGroup {
-    /// The Rust module or enum (`imu_flags`, `Role`).
+    /// The Rust module (`imu_flags`).
     pub name: &'static str,
     /// Bit flags (combinable) or plain values.
     pub kind: ConstKind,
-    pub values: &'static [(&'static str, u64)],
+    pub values: ConstValues,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -247,85 +251,64 @@ pub enum ConstKind {
     Values,
 }
 
-/// Every flag set and enum a sample's fields take.
-pub const CONSTANTS: [ConstGroup; 7] = [
+/// A module's `ALL` table, in the module's own integer type.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConstValues {
+    U8(&'static [(&'static str, u8)]),
+    U32(&'static [(&'static str, u32)]),
+}
+
+impl ConstValues {
+    /// Name and value of each constant, in declaration order.
+    pub fn iter(&self) -> impl Iterator<Item = (&'static str, u64)> + '_ {
+        let (a, b) = match self {
+            Self::U8(v) => (Some(v.iter().map(|(n, x)| (*n, u64::from(*x)))), None),
+            Self::U32(v) => (None, Some(v.iter().map(|(n, x)| (*n, u64::from(*x))))),
+        };
+        a.into_iter().flatten().chain(b.into_iter().flatten())
+    }
+}
+
+/// Every flag set and value set a sample's fields take, from the modules' own `ALL` tables
+/// (roles, reject reasons and aiding sources have their own tables: `Role::ALL`,
+/// `reject_reason::NAMES`, `aid_source::NAMES`).
+pub const CONSTANTS: [ConstGroup; 5] = [
     ConstGroup {
         name: "imu_flags",
         kind: ConstKind::Flags,
-        values: &[
-            ("NEW_DATA", imu_flags::NEW_DATA as u64),
-            ("SENSOR_ERROR", imu_flags::SENSOR_ERROR as u64),
-            ("SATURATED", imu_flags::SATURATED as u64),
-        ],
+        values: ConstValues::U32(imu_flags::ALL),
     },
     ConstGroup {
         name: "mocap_flags",
         kind: ConstKind::Flags,
-        values: &[
-            ("FULL_POSE", mocap_flags::FULL_POSE as u64),
-            (
-                "TWO_MARKER_FALLBACK",
-                mocap_flags::TWO_MARKER_FALLBACK as u64,
-            ),
-        ],
+        values: ConstValues::U32(mocap_flags::ALL),
     },
     ConstGroup {
         name: "estimate_flags",
         kind: ConstKind::Flags,
-        values: &[
-            ("VALID", estimate_flags::VALID as u64),
-            ("IMU_STALE", estimate_flags::IMU_STALE as u64),
-            ("MOCAP_STALE", estimate_flags::MOCAP_STALE as u64),
-            ("LEGS_STALE", estimate_flags::LEGS_STALE as u64),
-            ("RESET", estimate_flags::RESET as u64),
-            ("MEAS_REJECTED", estimate_flags::MEAS_REJECTED as u64),
-            ("INITIALISING", estimate_flags::INITIALISING as u64),
-            ("SMOOTHED", estimate_flags::SMOOTHED as u64),
-            ("DEADLINE_TROUBLE", estimate_flags::DEADLINE_TROUBLE as u64),
-        ],
+        values: ConstValues::U32(estimate_flags::ALL),
     },
     ConstGroup {
         name: "health_flags",
         kind: ConstKind::Flags,
-        values: &[
-            ("RUNNING", health_flags::RUNNING as u64),
-            ("INPUT_STALE", health_flags::INPUT_STALE as u64),
-            ("SAFE_MODE", health_flags::SAFE_MODE as u64),
-            ("DEADLINE_TROUBLE", health_flags::DEADLINE_TROUBLE as u64),
-            ("HARDWARE_FAULT", health_flags::HARDWARE_FAULT as u64),
-        ],
-    },
-    ConstGroup {
-        name: "Role",
-        kind: ConstKind::Values,
-        values: &[
-            ("SIM", Role::Sim as u64),
-            ("IMU", Role::Imu as u64),
-            ("MOCAP", Role::Mocap as u64),
-            ("ESTIMATOR", Role::Estimator as u64),
-            ("GAIT", Role::Gait as u64),
-        ],
+        values: ConstValues::U32(health_flags::ALL),
     },
     ConstGroup {
         name: "aid_outcome",
         kind: ConstKind::Values,
-        values: &[
-            ("NONE", aid_outcome::NONE as u64),
-            ("FUSED", aid_outcome::FUSED as u64),
-            ("GATED", aid_outcome::GATED as u64),
-            ("SINGULAR", aid_outcome::SINGULAR as u64),
-            ("NOT_APPLICABLE", aid_outcome::NOT_APPLICABLE as u64),
-        ],
-    },
-    ConstGroup {
-        name: "leg",
-        kind: ConstKind::Values,
-        values: &[("BACK", LEG_BACK as u64), ("FRONT", LEG_FRONT as u64)],
+        values: ConstValues::U8(aid_outcome::ALL),
     },
 ];
 
+/// The Rust type whose layout a [`TypeSchema`] describes: what ties a topic's payload type
+/// to its layout, so the two cannot be paired wrongly.
+pub trait HasSchema {
+    const SCHEMA: &'static TypeSchema;
+}
+
 #[cfg(test)]
 mod tests {
+    extern crate std;
     use super::*;
 
     #[test]
@@ -389,6 +372,16 @@ mod tests {
         assert_eq!(STATE_ESTIMATE.type_name(), "quadstate.StateEstimate.v1");
         assert_eq!(HEALTH.type_name(), "quadstate.Health.v4");
         assert_eq!(MOCAP_SAMPLE.type_name(), "quadstate.MocapSample.v2");
+    }
+
+    #[test]
+    fn the_constant_tables_are_the_modules_own() {
+        let est: std::vec::Vec<_> = CONSTANTS[2].values.iter().collect();
+        assert!(est.contains(&("VALID", 1)));
+        assert!(est.contains(&("DEGRADED", u64::from(estimate_flags::DEGRADED))));
+        assert_eq!(est.len(), estimate_flags::ALL.len());
+        let outcomes: std::vec::Vec<_> = CONSTANTS[4].values.iter().collect();
+        assert_eq!(outcomes[2], ("GATED", u64::from(aid_outcome::GATED)));
     }
 
     #[test]
