@@ -144,6 +144,31 @@ pub mod diag {
 #[error("SPI transfer failed: {0}")]
 pub struct SpiError(pub String);
 
+/// How one transfer of a message is framed, in Linux spidev's terms.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Framing {
+    /// Linux's `cs_change`: on a transfer that is not the message's last, chip select is
+    /// released after it (a frame boundary); on the last, chip select is *kept* asserted
+    /// after the message (so it must be clear there, or the next message's first word joins
+    /// this frame).
+    pub cs_change: bool,
+    /// Wait after the transfer (the part's stall time), µs.
+    pub delay_us: u16,
+}
+
+/// Chip-select-high time the ADIS1635x needs between frames, µs.
+pub const STALL_US: u16 = 9;
+
+/// The framing of transfer `i` of an `n`-word message: every word its own frame, chip select
+/// released between words and at the end (as Linux's adis library frames the family's
+/// reads: `cs_change` on every transfer but the last).
+pub const fn framing(i: usize, n: usize) -> Framing {
+    Framing {
+        cs_change: i + 1 < n,
+        delay_us: STALL_US,
+    }
+}
+
 /// One 16-bit word per chip-select frame; `rx[i]` is what came back during `tx[i]`.
 pub trait SpiTransport {
     fn transfer(&mut self, tx: &[u16], rx: &mut [u16]) -> Result<(), SpiError>;
@@ -508,6 +533,62 @@ impl<T: SpiTransport> Adis16354<T> {
 mod tests {
     use super::simulated::SimulatedAdis;
     use super::*;
+
+    #[test]
+    fn linux_framing_releases_chip_select_between_words_and_not_after_the_message() {
+        let n = 4;
+        let f: Vec<bool> = (0..n).map(|i| framing(i, n).cs_change).collect();
+        assert_eq!(f, [true, true, true, false]);
+        assert!(
+            !framing(0, 1).cs_change,
+            "a one-word message ends with chip select high"
+        );
+        assert!((0..n).all(|i| framing(i, n).delay_us == STALL_US));
+    }
+
+    #[test]
+    fn the_simulated_part_reads_right_with_the_transports_framing_and_wrong_with_chip_select_held()
+    {
+        let read = |part: &mut SimulatedAdis, addr: u8, last_cs_change: bool| {
+            let tx = [
+                (u16::from(addr) << 8, framing(0, 2)),
+                (
+                    0,
+                    Framing {
+                        cs_change: last_cs_change,
+                        ..framing(1, 2)
+                    },
+                ),
+            ];
+            let mut rx = [0u16; 2];
+            part.transfer_framed(&tx, &mut rx).unwrap();
+            rx[1]
+        };
+        // The transport's framing: SMPL_PRD and SENS_AVG read back as they are, every time.
+        let mut part = SimulatedAdis::new(1);
+        for _ in 0..3 {
+            assert_eq!(read(&mut part, reg::SMPL_PRD, false), 0x0001);
+            assert_eq!(read(&mut part, reg::SENS_AVG, false), 0x0402);
+        }
+        assert_eq!(part.misframed(), 0);
+        // `cs_change` on the last transfer too (chip select kept asserted after each
+        // message): the next message's command joins the previous frame and is lost.
+        let mut part = SimulatedAdis::new(1);
+        let first = read(&mut part, reg::SMPL_PRD, true);
+        let second = read(&mut part, reg::SENS_AVG, true);
+        assert_eq!(
+            first, 0x0001,
+            "the first message starts with chip select high"
+        );
+        assert_ne!(second, 0x0402, "a misframed read still answered right");
+        assert_eq!(part.misframed(), 1);
+        // Through the trait, as the reader uses it, the framing is the transport's.
+        let mut imu = Adis16354::new(SimulatedAdis::new(1), Scales::default(), 0);
+        for _ in 0..5 {
+            assert_eq!(imu.read_reg(reg::SENS_AVG).unwrap(), 0x0402);
+        }
+        assert_eq!(imu.transport_mut().misframed(), 0);
+    }
 
     #[test]
     fn known_words_decode_to_known_values() {

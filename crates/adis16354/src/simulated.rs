@@ -5,11 +5,19 @@
 //! with a configurable rate and specific force and seeded noise. Faults to inject: a failing
 //! self-test, a stuck MISO line (from the start or from a given time), failing transfers, DIAG_STAT bits.
 //!
+//! Chip select is modelled: [`SimulatedAdis::transfer_framed`] takes each transfer with its
+//! Linux framing ([`Framing`]) and the part acts on a word only in a frame of its own (16
+//! clocks between chip-select edges); a longer frame is misframed: the part shifts out
+//! nothing sensible (0x0000) and latches no command, as the real part with chip select held,
+//! and it is counted ([`SimulatedAdis::misframed`]). [`SpiTransport`] goes through it with
+//! [`framing`], the spidev transport's own, so the model checks the framing the robot uses.
+//!
 //! Time: [`SimulatedAdis::advance_ns`] (tests), or a clock given with
 //! [`SimulatedAdis::with_clock`] (the IMU process without hardware).
 
 use super::{
-    reg, SpiError, SpiTransport, ERROR_ALARM, MSC_CTRL_SELF_TEST, NEW_DATA, SMPL_PRD_BASE_S,
+    framing, reg, Framing, SpiError, SpiTransport, ERROR_ALARM, MSC_CTRL_SELF_TEST, NEW_DATA,
+    SMPL_PRD_BASE_S,
 };
 
 pub struct SimulatedAdis {
@@ -26,6 +34,11 @@ pub struct SimulatedAdis {
     self_test_result: u16,
     stuck: Option<u16>,
     fail_next: u32,
+    /// Chip select is asserted (kept from the previous message when its last transfer had
+    /// `cs_change`), and how many words the current frame has had.
+    cs_asserted: bool,
+    frame_words: u32,
+    misframed: u64,
 }
 
 impl core::fmt::Debug for SimulatedAdis {
@@ -66,7 +79,68 @@ impl SimulatedAdis {
             self_test_result: 0,
             stuck: None,
             fail_next: 0,
+            cs_asserted: false,
+            frame_words: 0,
+            misframed: 0,
         }
+    }
+
+    /// Words that arrived in a frame not their own (chip select held across them).
+    pub fn misframed(&self) -> u64 {
+        self.misframed
+    }
+
+    /// One SPI message as Linux spidev carries it: each word with its [`Framing`].
+    pub fn transfer_framed(
+        &mut self,
+        tx: &[(u16, Framing)],
+        rx: &mut [u16],
+    ) -> Result<(), SpiError> {
+        if rx.len() < tx.len() {
+            return Err(SpiError(format!(
+                "{} words, room for {}",
+                tx.len(),
+                rx.len()
+            )));
+        }
+        if self.fail_next > 0 {
+            self.fail_next -= 1;
+            return Err(SpiError("simulated transfer failure".into()));
+        }
+        self.sample();
+        if let Some((at, word)) = self.stick_at_ns {
+            if self.now() >= at {
+                self.stuck = Some(word);
+            }
+        }
+        let n = tx.len();
+        for (i, ((t, f), r)) in tx.iter().zip(rx.iter_mut()).enumerate() {
+            if !self.cs_asserted {
+                self.cs_asserted = true;
+                self.frame_words = 0;
+            }
+            self.frame_words += 1;
+            if self.frame_words == 1 {
+                *r = self.stuck.unwrap_or(self.pending);
+                let addr = ((t >> 8) & 0x3F) as u8;
+                if t & 0x8000 != 0 {
+                    self.write_byte(addr, (t & 0xFF) as u8);
+                    self.pending = 0;
+                } else {
+                    self.pending = self.read_reg(addr);
+                }
+            } else {
+                // Chip select held past 16 clocks: the part latches nothing and its output
+                // is not a register's.
+                *r = self.stuck.unwrap_or(0);
+                self.misframed += 1;
+            }
+            // Linux: `cs_change` releases chip select between transfers, but on the last
+            // one keeps it asserted after the message.
+            let last = i + 1 == n;
+            self.cs_asserted = if last { f.cs_change } else { !f.cs_change };
+        }
+        Ok(())
     }
 
     /// Samples follow this clock (ns) instead of [`SimulatedAdis::advance_ns`].
@@ -205,26 +279,17 @@ impl SimulatedAdis {
 
 impl SpiTransport for SimulatedAdis {
     fn transfer(&mut self, tx: &[u16], rx: &mut [u16]) -> Result<(), SpiError> {
-        if self.fail_next > 0 {
-            self.fail_next -= 1;
-            return Err(SpiError("simulated transfer failure".into()));
+        const MAX: usize = 16;
+        if tx.len() > MAX {
+            return Err(SpiError(format!(
+                "{} words in one message (at most {MAX})",
+                tx.len()
+            )));
         }
-        self.sample();
-        if let Some((at, word)) = self.stick_at_ns {
-            if self.now() >= at {
-                self.stuck = Some(word);
-            }
+        let mut framed = [(0u16, framing(0, 1)); MAX];
+        for (i, (slot, word)) in framed.iter_mut().zip(tx).enumerate() {
+            *slot = (*word, framing(i, tx.len()));
         }
-        for (t, r) in tx.iter().zip(rx.iter_mut()) {
-            *r = self.stuck.unwrap_or(self.pending);
-            let addr = ((t >> 8) & 0x3F) as u8;
-            if t & 0x8000 != 0 {
-                self.write_byte(addr, (t & 0xFF) as u8);
-                self.pending = 0;
-            } else {
-                self.pending = self.read_reg(addr);
-            }
-        }
-        Ok(())
+        self.transfer_framed(&framed[..tx.len()], rx)
     }
 }

@@ -1,14 +1,12 @@
 //! The Linux spidev transport: SPI mode 3, the configured clock, 8-bit words sent as pairs
-//! (MSB first) with chip select released between 16-bit frames and the part's stall time.
+//! (MSB first) with chip select released between 16-bit frames and the part's stall time,
+//! each transfer framed by [`framing`] (which the simulated part checks).
 
 use std::io;
 
 use spidev::{SpiModeFlags, Spidev, SpidevOptions, SpidevTransfer};
 
-use super::{SpiError, SpiTransport};
-
-/// Chip-select-high time the ADIS1635x needs between frames, µs.
-const STALL_US: u16 = 9;
+use super::{framing, SpiError, SpiTransport};
 
 pub struct SpidevTransport {
     dev: Spidev,
@@ -42,13 +40,16 @@ impl SpiTransport for SpidevTransport {
             *b = w.to_be_bytes();
         }
         {
-            let mut transfers: Vec<SpidevTransfer> = tx_bytes[..tx.len()]
+            let n = tx.len();
+            let mut transfers: Vec<SpidevTransfer> = tx_bytes[..n]
                 .iter()
-                .zip(rx_bytes[..tx.len()].iter_mut())
-                .map(|(t, r)| {
+                .zip(rx_bytes[..n].iter_mut())
+                .enumerate()
+                .map(|(i, (t, r))| {
+                    let f = framing(i, n);
                     let mut x = SpidevTransfer::read_write(t, r);
-                    x.cs_change = 1;
-                    x.delay_usecs = STALL_US;
+                    x.cs_change = u8::from(f.cs_change);
+                    x.delay_usecs = f.delay_us;
                     x
                 })
                 .collect();
