@@ -288,7 +288,7 @@ fn print_summary(a: &Analysis, m: &serde_json::Value) {
         );
     }
     for d in &a.diagnosis {
-        println!("diagnosis: {d}");
+        println!("diagnosis: {} ({})", d.text(), d.code());
     }
     println!("noise ({}):\n{}", a.static_segment, a.noise_toml.trim_end());
     if let Some(i) = m.get("injection") {

@@ -241,6 +241,113 @@ fn a_synthetic_pair_gives_back_its_offset_drift_misalignment_and_noise_density()
     let _ = std::fs::remove_dir_all(&d);
 }
 
+/// A fault of the IMU's readings: what it does to each (gyro, accelerometer) vector.
+type Fault = fn(Vector3<f64>) -> Vector3<f64>;
+
+#[test]
+fn every_fault_class_injected_into_a_broad_trial_is_diagnosed_by_name() {
+    let d = dir("faults");
+    let trial = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/broad/02_undisturbed_slow_rotation_B_60s.csv.gz");
+    let t = quadstate_assess::broad::read(&trial).unwrap();
+    let deg = 180.0 / std::f64::consts::PI;
+    let cases: [(&str, Fault, Fault, &[&str]); 7] = [
+        ("none", |v| v, |v| v, &[]),
+        (
+            "z inverted",
+            |v| Vector3::new(v.x, v.y, -v.z),
+            |v| Vector3::new(v.x, v.y, -v.z),
+            &["axis_inverted_z"],
+        ),
+        (
+            "x and y swapped",
+            |v| Vector3::new(v.y, v.x, v.z),
+            |v| Vector3::new(v.y, v.x, v.z),
+            &["axes_swapped_xy"],
+        ),
+        (
+            "axes permuted",
+            |v| Vector3::new(v.y, v.z, v.x),
+            |v| Vector3::new(v.y, v.z, v.x),
+            &["axes_permuted"],
+        ),
+        (
+            "°/s read as rad/s",
+            |v| v * (180.0 / std::f64::consts::PI),
+            |v| v,
+            &["deg_read_as_rad"],
+        ),
+        (
+            "2.67× on all axes",
+            |v| v * 2.67,
+            |v| v,
+            &["scale_all_axes"],
+        ),
+        (
+            "y reads 1.3×",
+            |v| Vector3::new(v.x, 1.3 * v.y, v.z),
+            |v| v,
+            &["scale_y"],
+        ),
+    ];
+    let mut table = String::new();
+    for (name, gyro_fault, accel_fault, expected) in cases {
+        let gyro: Vec<_> = t.gyro_radps.iter().map(|w| gyro_fault(*w)).collect();
+        let accel: Vec<_> = t.accel_mps2.iter().map(|f| accel_fault(*f)).collect();
+        let (imu, mocap) = (d.join("imu.csv"), d.join("mocap.csv"));
+        write_imu(&imu, &t.t_s, &gyro, &accel).unwrap();
+        write_mocap(&mocap, &t.t_s, &t.reference, &t.ref_pos_m).unwrap();
+        let (o, metrics) = assess(
+            &[
+                "--imu",
+                imu.to_str().unwrap(),
+                "--mocap",
+                mocap.to_str().unwrap(),
+            ],
+            &d.join("out"),
+        );
+        assert!(
+            o.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let j = metrics.unwrap();
+        let codes: Vec<String> = j["diagnosis"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c.as_str().unwrap().to_string())
+            .collect();
+        let row = format!(
+            "{name:<20} → {codes:?}: {}\n    scales {} misalignment {:.3}°\n",
+            j["diagnosis_text"],
+            j["rate_scale"],
+            j["misalignment_deg"].as_f64().unwrap()
+        );
+        eprint!("{row}");
+        table += &row;
+        assert_eq!(codes, expected, "{name}: {}", j["diagnosis_text"]);
+        // Corrected, the axes' mounting is what it was without the fault (0.22°: under 1°;
+        // one axis's scale error bends the rotation fit, under 2°), and a scale fault's size
+        // comes back within 3 %.
+        let bound = if name.starts_with("y reads") {
+            2.0
+        } else {
+            1.0
+        };
+        assert!(j["misalignment_deg"].as_f64().unwrap() < bound, "{name}");
+        if name == "2.67× on all axes" || name == "°/s read as rad/s" {
+            let k = if name.starts_with('2') { 2.67 } else { deg };
+            for axis in ["x", "y", "z"] {
+                let v = j["rate_scale"][axis]["value"].as_f64().unwrap();
+                assert!((v / k - 1.0).abs() < 0.03, "{name} {axis}: {v}");
+            }
+        }
+    }
+    eprintln!("{table}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
 #[test]
 fn the_report_renders_every_plot_and_a_scale_error_is_diagnosed() {
     let d = dir("report");
@@ -266,11 +373,9 @@ fn the_report_renders_every_plot_and_a_scale_error_is_diagnosed() {
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let j = metrics.unwrap();
-    let diagnosis = j["diagnosis"].to_string();
-    assert!(
-        diagnosis.contains("2.67×") && diagnosis.contains("scale error"),
-        "{diagnosis}"
-    );
+    assert_eq!(j["diagnosis"], serde_json::json!(["scale_all_axes"]));
+    let text = j["diagnosis_text"].to_string();
+    assert!(text.contains("scale ×2.67 on all axes"), "{text}");
     let html = std::fs::read_to_string(out.join("index.html")).unwrap();
     for png in [
         "pitch.png",

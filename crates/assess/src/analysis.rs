@@ -12,10 +12,12 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::align::rotation_from_pairs;
 use crate::allan::{allan_deviation, read_off, AllanCurve, NoiseFigures};
 use crate::broad::{estimate, OrientationOptions, Trial};
 use crate::butter::{filtfilt, ButterError, Butterworth};
+use crate::diagnose::{
+    fit_axes, noise_variance, rate_scales, scale_findings, AxisMap, Diagnosis, RateScale,
+};
 use crate::sync::{clock_drift, resample, time_offset, Uniform};
 
 /// Two records, each on its own clock.
@@ -155,14 +157,18 @@ pub struct Analysis {
     pub time_offset_s: f64,
     pub offset_correlation: f64,
     pub clock_drift_ppm: Option<f64>,
+    /// The IMU's reported axes are first corrected by this (identity: nothing mislabelled) ...
+    pub axis_correction: AxisMap,
+    /// ... then rotated into the body by this.
     pub body_from_imu: UnitQuaternion<f64>,
     pub misalignment_deg: f64,
-    /// Per axis (x, y, z): IMU rate / reference rate regression slope after alignment.
-    pub rate_scale: [f64; 3],
+    /// Per axis (x, y, z): IMU rate / reference rate after the correction and the rotation,
+    /// errors-in-variables, with its interval and the axis's excitation.
+    pub rate_scales: [RateScale; 3],
     pub series: Series,
     pub gyro_stats: [Stats; 3],
     pub estimator_stats: [Stats; 3],
-    pub diagnosis: Vec<String>,
+    pub diagnosis: Vec<Diagnosis>,
     /// Where the static segment came from, and its length, s.
     pub static_segment: String,
     pub noise: Vec<AxisNoise>,
@@ -409,15 +415,16 @@ pub fn analyse(
             }
         }
     }
-    let body_from_imu = rotation_from_pairs(&a, &b).ok_or(AnalysisError::NoRotation)?;
-    let mut rate_scale = [0.0; 3];
-    for (i, s) in rate_scale.iter_mut().enumerate() {
-        let (num, den) = a.iter().zip(&b).fold((0.0, 0.0), |(nu, de), (ai, bi)| {
-            let ai = body_from_imu * ai;
-            (nu + ai[i] * bi[i], de + bi[i] * bi[i])
-        });
-        *s = if den > 0.0 { num / den } else { f64::NAN };
-    }
+    let fit = fit_axes(&a, &b).ok_or(AnalysisError::NoRotation)?;
+    let (correction, body_from_imu) = (fit.correction, fit.body_from_imu);
+    let to_body = |w: &Vector3<f64>| body_from_imu * correction.apply(w);
+    // The noise of each signal per axis, for the errors-in-variables scale.
+    let gyro_body_raw: Vec<Vector3<f64>> = rec.gyro_radps.iter().map(to_body).collect();
+    let noise_imu =
+        [0, 1, 2].map(|i| noise_variance(&gyro_body_raw.iter().map(|w| w[i]).collect::<Vec<_>>()));
+    let noise_ref = [0, 1, 2].map(|i| noise_variance(&ref_axes[i].v));
+    let a_body: Vec<Vector3<f64>> = a.iter().map(to_body).collect();
+    let scales = rate_scales(&a_body, &b, noise_imu, noise_ref);
 
     progress("comparison (the Allan deviation beside it)");
     std::thread::scope(|scope| {
@@ -431,8 +438,8 @@ pub fn analyse(
             gyro = lowpassed(&gyro, &f);
             accel = lowpassed(&accel, &f);
         }
-        let gyro_body: Vec<Vector3<f64>> = gyro.iter().map(|w| body_from_imu * w).collect();
-        let accel_body: Vec<Vector3<f64>> = accel.iter().map(|f| body_from_imu * f).collect();
+        let gyro_body: Vec<Vector3<f64>> = gyro.iter().map(to_body).collect();
+        let accel_body: Vec<Vector3<f64>> = accel.iter().map(to_body).collect();
         let mut hint = 0;
         let reference: Vec<Option<UnitQuaternion<f64>>> = rec
             .imu_t_s
@@ -502,28 +509,19 @@ pub fn analyse(
 
         let misalignment_deg = body_from_imu.angle().to_degrees();
         let mut diagnosis = Vec::new();
-        for (i, k) in rate_scale.iter().enumerate() {
-            let axis = ["x", "y", "z"][i];
-            if *k < -0.5 {
-                diagnosis.push(format!(
-                    "the {axis} gyro reads {k:.2}× the reference rate: a sign error on {axis}"
-                ));
-            } else if (k - 1.0).abs() > 0.1 && k.is_finite() {
-                diagnosis.push(format!(
-                "the {axis} gyro reads {k:.2}× the reference rate: a scale error (wrong scale factor or range setting, degrees taken for radians: 57.3×, or the 2.67× the thesis could not explain)"
-            ));
-            }
+        if let Some((code, text)) = correction.fault() {
+            diagnosis.push(Diagnosis::Axes { code, text });
         }
+        diagnosis.extend(scale_findings(&scales));
         if misalignment_deg > 20.0 {
-            diagnosis.push(format!(
-            "the IMU frame is {misalignment_deg:.1}° from the marker body: an axis error (swapped or mislabelled axes, or the IMU mounted turned)"
-        ));
+            diagnosis.push(Diagnosis::Misaligned {
+                deg: misalignment_deg,
+            });
         }
         if off.correlation < 0.8 {
-            diagnosis.push(format!(
-            "the angular rates correlate only {:.2} at the best offset: the records may not show the same motion",
-            off.correlation
-        ));
+            diagnosis.push(Diagnosis::LowCorrelation {
+                correlation: off.correlation,
+            });
         }
 
         let (static_segment, noise, noise_toml) = match allan {
@@ -534,9 +532,10 @@ pub fn analyse(
             time_offset_s: offset_at(t_mid),
             offset_correlation: off.correlation,
             clock_drift_ppm: drift,
+            axis_correction: correction,
             body_from_imu,
             misalignment_deg,
-            rate_scale,
+            rate_scales: scales,
             series: s,
             gyro_stats,
             estimator_stats,

@@ -56,6 +56,7 @@ pub mod allan;
 pub mod analysis;
 pub mod broad;
 pub mod butter;
+pub mod diagnose;
 pub mod logs;
 pub mod markers;
 pub mod report;

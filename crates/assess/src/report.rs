@@ -72,13 +72,18 @@ pub fn metrics(a: &Analysis, elapsed_s: f64) -> serde_json::Value {
         "clock_drift_ppm": a.clock_drift_ppm,
         "imu_to_body_quat_wxyz": [q.w, q.i, q.j, q.k],
         "misalignment_deg": a.misalignment_deg,
-        "rate_scale_xyz": a.rate_scale,
+        "rate_scale_xyz": a.rate_scales.map(|r| r.scale),
+        "rate_scale": a.rate_scales.iter().zip(["x", "y", "z"]).map(|(r, k)| (k.to_string(), serde_json::json!({
+            "value": r.scale, "ci95": r.ci95, "excitation_radps": r.excitation_radps,
+        }))).collect::<serde_json::Map<_, _>>(),
+        "imu_axis_correction": a.axis_correction.matrix().row_iter().map(|r| [r[0], r[1], r[2]]).collect::<Vec<_>>(),
         "gyro_integration_pitch_rmse_deg": a.gyro_stats[1].rmse,
         "estimator_pitch_rmse_deg": a.estimator_stats[1].rmse,
         "gyro_integration": per_axis(&a.gyro_stats),
         "estimator": per_axis(&a.estimator_stats),
         "pitch_ratio_median": sorted.get(sorted.len() / 2),
-        "diagnosis": a.diagnosis,
+        "diagnosis": a.diagnosis.iter().map(|d| d.code()).collect::<Vec<_>>(),
+        "diagnosis_text": a.diagnosis.iter().map(|d| d.text()).collect::<Vec<_>>(),
         "static_segment": a.static_segment,
         "allan": allan,
         "noise_toml": a.noise_toml,
@@ -204,12 +209,18 @@ pub fn write(
         format!("{:.5} {:.5} {:.5} {:.5}", q.w, q.i, q.j, q.k),
     );
     html += &row("misalignment", format!("{:.3}°", a.misalignment_deg));
+    let scale = |r: &crate::diagnose::RateScale| match (r.scale, r.ci95) {
+        (Some(k), Some(c)) => format!("{k:.4} ± {c:.4}"),
+        (Some(k), None) => format!("{k:.4}"),
+        _ => format!("not excited (σ {:.3} rad/s)", r.excitation_radps),
+    };
     html += &row(
-        "rate scale x y z",
-        format!(
-            "{:.4} {:.4} {:.4}",
-            a.rate_scale[0], a.rate_scale[1], a.rate_scale[2]
-        ),
+        "rate scale x / y / z (IMU ÷ reference, 95 %)",
+        a.rate_scales
+            .iter()
+            .map(scale)
+            .collect::<Vec<_>>()
+            .join(" / "),
     );
     html += "</table>\n<h2>Errors against the reference (°)</h2><table><tr><th></th><th>mean</th><th>RMSE</th><th>max</th><th>drift °/min</th></tr>\n";
     for (who, st) in [
@@ -229,7 +240,7 @@ pub fn write(
     } else {
         html += "<ul>\n";
         for d in &a.diagnosis {
-            html += &format!("<li>{}</li>\n", esc(d));
+            html += &format!("<li>{}</li>\n", esc(&d.text()));
         }
         html += "</ul>\n";
     }
