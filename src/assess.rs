@@ -278,13 +278,13 @@ fn print_summary(a: &Analysis, m: &serde_json::Value) {
         "IMU → body {:.5} {:.5} {:.5} {:.5} (w x y z), misalignment {:.3}°",
         q.w, q.i, q.j, q.k, a.misalignment_deg
     );
-    for (who, st) in [
-        ("gyro integration", &a.gyro_stats),
-        ("estimator", &a.estimator_stats),
+    for (who, e) in [
+        ("gyro integration", &a.gyro_error),
+        ("estimator", &a.estimator_error),
     ] {
         println!(
-            "{who:<17} pitch RMSE {:.3}°, max {:.3}°, drift {:.3}°/min; roll RMSE {:.3}°; yaw RMSE {:.3}°",
-            st[1].rmse, st[1].max_abs, st[1].drift_deg_per_min, st[0].rmse, st[2].rmse
+            "{who:<17} attitude error RMSE {:.3}° (inclination {:.3}°, heading {:.3}°); body x/y/z {:.3}° {:.3}° {:.3}°, y drift {:.3}°/min",
+            e.total.rmse, e.inclination.rmse, e.heading.rmse, e.body[0].rmse, e.body[1].rmse, e.body[2].rmse, e.body[1].drift_deg_per_min
         );
     }
     for d in &a.diagnosis {

@@ -13,7 +13,7 @@
 use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::allan::{allan_deviation, read_off, AllanCurve, NoiseFigures};
-use crate::broad::{estimate, OrientationOptions, Trial};
+use crate::broad::{errors_deg, estimate, OrientationOptions, Trial};
 use crate::butter::{filtfilt, ButterError, Butterworth};
 use crate::diagnose::{
     fit_axes, noise_variance, rate_scales, scale_findings, AxisMap, Diagnosis, RateScale,
@@ -127,6 +127,22 @@ impl Stats {
     }
 }
 
+/// Statistics of an attitude error without singularities.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ErrorStats {
+    /// Of the body-frame rotation vector's x, y, z components.
+    pub body: [Stats; 3],
+    pub total: Stats,
+    pub heading: Stats,
+    pub inclination: Stats,
+}
+
+/// The body-frame rotation vector of `reference⁻¹ ⊗ q`, degrees.
+fn body_error_deg(q: &UnitQuaternion<f64>, reference: &UnitQuaternion<f64>) -> [f64; 3] {
+    let v = (reference.inverse() * q).scaled_axis();
+    [v.x.to_degrees(), v.y.to_degrees(), v.z.to_degrees()]
+}
+
 /// The comparison series on the IMU's time base (after the offset).
 #[derive(Debug, Clone, Default)]
 pub struct Series {
@@ -135,8 +151,16 @@ pub struct Series {
     pub reference_rpy_deg: Vec<[f64; 3]>,
     pub gyro_rpy_deg: Vec<[f64; 3]>,
     pub estimator_rpy_deg: Vec<[f64; 3]>,
+    /// Per-axis Euler differences (a labelled view only: they have gimbal artefacts).
     pub gyro_error_deg: Vec<[f64; 3]>,
     pub estimator_error_deg: Vec<[f64; 3]>,
+    /// The attitude error as a rotation vector in the body frame,
+    /// `log(q_reference⁻¹ ⊗ q)`, degrees (x, y, z); NaN where the reference is missing.
+    pub gyro_error_body_deg: Vec<[f64; 3]>,
+    pub estimator_error_body_deg: Vec<[f64; 3]>,
+    /// The same error as the benchmark splits it: total angle, heading, inclination, degrees.
+    pub gyro_error_split_deg: Vec<[f64; 3]>,
+    pub estimator_error_split_deg: Vec<[f64; 3]>,
     /// Gyro-integration pitch / reference pitch where |reference pitch| > 2° (else NaN).
     pub pitch_ratio: Vec<f64>,
     /// Reference position (x, z) of the body, m (NaN where missing).
@@ -166,8 +190,13 @@ pub struct Analysis {
     /// errors-in-variables, with its interval and the axis's excitation.
     pub rate_scales: [RateScale; 3],
     pub series: Series,
+    /// Statistics of the errors: Euler view (roll, pitch, yaw) ...
     pub gyro_stats: [Stats; 3],
     pub estimator_stats: [Stats; 3],
+    /// ... and without singularities: the body-frame rotation vector (x, y, z) and the
+    /// total / heading / inclination split.
+    pub gyro_error: ErrorStats,
+    pub estimator_error: ErrorStats,
     pub diagnosis: Vec<Diagnosis>,
     /// Where the static segment came from, and its length, s.
     pub static_segment: String,
@@ -488,6 +517,24 @@ pub fn analyse(
             s.estimator_rpy_deg.push(e);
             s.gyro_error_deg.push(err(g));
             s.estimator_error_deg.push(err(e));
+            let est_q = heading * est[k];
+            let (body, split) = match reference[k] {
+                Some(rq) => {
+                    let split = |q: &UnitQuaternion<f64>| {
+                        let (t, h, i) = errors_deg(q, &rq);
+                        [t, h, i]
+                    };
+                    (
+                        [body_error_deg(&gyro_q[k], &rq), body_error_deg(&est_q, &rq)],
+                        [split(&gyro_q[k]), split(&est_q)],
+                    )
+                }
+                None => ([nan3; 2], [nan3; 2]),
+            };
+            s.gyro_error_body_deg.push(body[0]);
+            s.estimator_error_body_deg.push(body[1]);
+            s.gyro_error_split_deg.push(split[0]);
+            s.estimator_error_split_deg.push(split[1]);
             s.pitch_ratio.push(if r[1].abs() > 2.0 {
                 g[1] / r[1]
             } else {
@@ -506,6 +553,18 @@ pub fn analyse(
         };
         let gyro_stats = axis_stats(&s.gyro_error_deg);
         let estimator_stats = axis_stats(&s.estimator_error_deg);
+        let error_stats = |body: &[[f64; 3]], split: &[[f64; 3]]| {
+            let [total, heading, inclination] = axis_stats(split);
+            ErrorStats {
+                body: axis_stats(body),
+                total,
+                heading,
+                inclination,
+            }
+        };
+        let gyro_error = error_stats(&s.gyro_error_body_deg, &s.gyro_error_split_deg);
+        let estimator_error =
+            error_stats(&s.estimator_error_body_deg, &s.estimator_error_split_deg);
 
         let misalignment_deg = body_from_imu.angle().to_degrees();
         let mut diagnosis = Vec::new();
@@ -539,6 +598,8 @@ pub fn analyse(
             series: s,
             gyro_stats,
             estimator_stats,
+            gyro_error,
+            estimator_error,
             diagnosis,
             static_segment,
             noise,
@@ -546,4 +607,29 @@ pub fn analyse(
             samples: n,
         })
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn near_ninety_degrees_pitch_a_small_error_stays_small_in_the_body_frame_not_in_euler_angles() {
+        // The reference pitched to 89.8°, the estimate 0.5° further about the body's y axis:
+        // past 90°, where the Euler angles flip roll and yaw by 180°.
+        let reference = UnitQuaternion::from_euler_angles(0.0, 89.8f64.to_radians(), 0.0);
+        let q = reference * UnitQuaternion::from_scaled_axis(Vector3::y() * 0.5f64.to_radians());
+        let body = body_error_deg(&q, &reference);
+        assert!((body[1] - 0.5).abs() < 1e-9 && body[0].abs() < 1e-9 && body[2].abs() < 1e-9);
+        let (e, r) = (rpy_deg(&q), rpy_deg(&reference));
+        let euler_worst = (0..3)
+            .map(|i| wrap180(e[i] - r[i]).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            euler_worst > 170.0,
+            "Euler differences {euler_worst}° (the artefact)"
+        );
+        let (total, _, _) = errors_deg(&q, &reference);
+        assert!((total - 0.5).abs() < 1e-9);
+    }
 }

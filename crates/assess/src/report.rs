@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 use quadstate_report::{line_plot, Plot, Series};
 
-use crate::analysis::{Analysis, Stats};
+use crate::analysis::{Analysis, ErrorStats, Stats};
 
 #[derive(Debug, thiserror::Error)]
 #[error("writing {path}: {detail}")]
@@ -25,6 +25,25 @@ fn stats_json(s: &Stats) -> serde_json::Value {
     serde_json::json!({
         "mean_deg": s.mean, "rmse_deg": s.rmse, "max_abs_deg": s.max_abs,
         "drift_deg_per_min": s.drift_deg_per_min,
+    })
+}
+
+/// An attitude error's statistics: body-frame rotation vector, the split, and the Euler view.
+fn error_json(e: &ErrorStats, euler: &[Stats; 3]) -> serde_json::Value {
+    let per = |names: [&str; 3], st: &[Stats; 3]| -> serde_json::Value {
+        names
+            .iter()
+            .zip(st)
+            .map(|(k, s)| (k.to_string(), stats_json(s)))
+            .collect::<serde_json::Map<_, _>>()
+            .into()
+    };
+    serde_json::json!({
+        "error_body": per(["x", "y", "z"], &e.body),
+        "total": stats_json(&e.total),
+        "heading": stats_json(&e.heading),
+        "inclination": stats_json(&e.inclination),
+        "euler_view": per(["roll", "pitch", "yaw"], euler),
     })
 }
 
@@ -46,14 +65,6 @@ pub fn metrics(a: &Analysis, elapsed_s: f64) -> serde_json::Value {
             (n.axis.to_string(), v)
         })
         .collect();
-    let axes = ["roll", "pitch", "yaw"];
-    let per_axis = |st: &[Stats; 3]| -> serde_json::Value {
-        axes.iter()
-            .zip(st)
-            .map(|(k, s)| (k.to_string(), stats_json(s)))
-            .collect::<serde_json::Map<_, _>>()
-            .into()
-    };
     let ratio: Vec<f64> = a
         .series
         .pitch_ratio
@@ -77,10 +88,11 @@ pub fn metrics(a: &Analysis, elapsed_s: f64) -> serde_json::Value {
             "value": r.scale, "ci95": r.ci95, "excitation_radps": r.excitation_radps,
         }))).collect::<serde_json::Map<_, _>>(),
         "imu_axis_correction": a.axis_correction.matrix().row_iter().map(|r| [r[0], r[1], r[2]]).collect::<Vec<_>>(),
-        "gyro_integration_pitch_rmse_deg": a.gyro_stats[1].rmse,
-        "estimator_pitch_rmse_deg": a.estimator_stats[1].rmse,
-        "gyro_integration": per_axis(&a.gyro_stats),
-        "estimator": per_axis(&a.estimator_stats),
+        // Pitch: the body-frame rotation vector's y component (no gimbal singularity).
+        "gyro_integration_pitch_rmse_deg": a.gyro_error.body[1].rmse,
+        "estimator_pitch_rmse_deg": a.estimator_error.body[1].rmse,
+        "gyro_integration": error_json(&a.gyro_error, &a.gyro_stats),
+        "estimator": error_json(&a.estimator_error, &a.estimator_stats),
         "pitch_ratio_median": sorted.get(sorted.len() / 2),
         "diagnosis": a.diagnosis.iter().map(|d| d.code()).collect::<Vec<_>>(),
         "diagnosis_text": a.diagnosis.iter().map(|d| d.text()).collect::<Vec<_>>(),
@@ -222,7 +234,27 @@ pub fn write(
             .collect::<Vec<_>>()
             .join(" / "),
     );
-    html += "</table>\n<h2>Errors against the reference (°)</h2><table><tr><th></th><th>mean</th><th>RMSE</th><th>max</th><th>drift °/min</th></tr>\n";
+    html += "</table>\n<h2>Errors against the reference (°)</h2>\n<p>The attitude error as a rotation vector in the body frame (log of reference⁻¹ ⊗ estimate: no gimbal singularity), its angle split into heading and inclination; the Euler angles' differences below only as a view.</p><table><tr><th></th><th>mean</th><th>RMSE</th><th>max</th><th>drift °/min</th></tr>\n";
+    for (who, e) in [
+        ("gyro integration", &a.gyro_error),
+        ("estimator", &a.estimator_error),
+    ] {
+        let rows = [
+            ("body x", &e.body[0]),
+            ("body y", &e.body[1]),
+            ("body z", &e.body[2]),
+            ("total angle", &e.total),
+            ("heading", &e.heading),
+            ("inclination", &e.inclination),
+        ];
+        for (what, x) in rows {
+            html += &format!(
+                "<tr><th>{who} {what}</th><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td></tr>\n",
+                x.mean, x.rmse, x.max_abs, x.drift_deg_per_min
+            );
+        }
+    }
+    html += "</table>\n<h3>Euler view (roll, pitch, yaw differences; near ±90° pitch they are not errors)</h3><table><tr><th></th><th>mean</th><th>RMSE</th><th>max</th><th>drift °/min</th></tr>\n";
     for (who, st) in [
         ("gyro integration", &a.gyro_stats),
         ("estimator", &a.estimator_stats),
