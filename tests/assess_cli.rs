@@ -59,6 +59,182 @@ fn body_rate(t: f64) -> Vector3<f64> {
     )
 }
 
+/// How the synthetic IMU's stamps and the reference's clock are spoiled.
+#[derive(Clone, Copy)]
+struct Timing {
+    drift_ppm: f64,
+    /// Drop bursts of 12 samples every 4 s (1.5 % at 200 Hz).
+    drop_bursts: bool,
+    /// White jitter of the IMU's stamps, s (1σ).
+    jitter_s: f64,
+    /// The reference stamped at receipt (4 ms + exponential jitter, mean 5 ms) with the
+    /// camera's capture time beside it, its clock 50 ppm fast and 12.3 s ahead.
+    camera: bool,
+}
+
+/// The synthetic rotation seen by a noisy IMU (true time, up to the stamps' jitter) and by
+/// motion capture on its own clock (`t_ref = t·(1 + drift) + offset0`): the two logs, and
+/// the offset at the middle of the record.
+fn synthetic_timing(d: &Path, tm: Timing) -> (PathBuf, PathBuf, f64) {
+    let (imu_hz, ref_hz, duration, offset0) = (200.0, 120.0, 240.0, 0.2631);
+    let h = 1e-3;
+    let mut q = UnitQuaternion::from_euler_angles(0.1, -0.05, 0.3);
+    let n_fine = (duration / h) as usize;
+    let mut truth = Vec::with_capacity(n_fine);
+    for k in 0..n_fine {
+        truth.push(q);
+        q *= UnitQuaternion::from_scaled_axis(body_rate(k as f64 * h + 0.5 * h) * h);
+    }
+    // Interpolated: a nearest-sample lookup would shift the reference by up to half a step.
+    let q_at = |t: f64| {
+        let x = (t / h).clamp(0.0, (n_fine - 2) as f64);
+        let i = x.floor() as usize;
+        truth[i].slerp(&truth[i + 1], x - i as f64)
+    };
+    let mut rng = Rng(0x5eed_0022);
+    let dt = 1.0 / imu_hz;
+    let (mut ti, mut gy, mut ac) = (vec![], vec![], vec![]);
+    for k in 0..(duration * imu_hz) as usize - 10 {
+        if tm.drop_bursts && k % 800 < 12 && k > 800 {
+            continue;
+        }
+        let t = k as f64 * dt;
+        ti.push(t + tm.jitter_s * rng.gauss());
+        gy.push(
+            body_rate(t)
+                + Vector3::new(rng.gauss(), rng.gauss(), rng.gauss()) * (0.0009 / dt.sqrt()),
+        );
+        ac.push(q_at(t).inverse() * Vector3::new(0.0, 0.0, 9.81));
+    }
+    let (mut tr, mut cap, mut qr) = (vec![], vec![], vec![]);
+    for k in 0..(duration * ref_hz) as usize - 10 {
+        let t = k as f64 / ref_hz;
+        if tm.camera {
+            // Received in order: a frame held up holds up the ones behind it.
+            let u: f64 = (rng.gauss().abs() * 0.7).min(4.0);
+            let after = tr.last().map_or(f64::MIN, |p: &f64| p + 1e-6);
+            tr.push((t + 0.004 + 0.005 * u).max(after));
+            cap.push(t * (1.0 + 50e-6) + 12.3);
+        } else {
+            tr.push(t * (1.0 + tm.drift_ppm * 1e-6) + offset0);
+        }
+        qr.push(q_at(t));
+    }
+    let (imu, mocap) = (d.join("imu.csv"), d.join("mocap.csv"));
+    write_imu(&imu, &ti, &gy, &ac).unwrap();
+    let mut text = String::from("t_s,qw,qx,qy,qz,px,py,pz");
+    text += if tm.camera { ",capture_t_s\n" } else { "\n" };
+    for k in 0..tr.len() {
+        let q = qr[k];
+        text += &format!(
+            "{:.9},{:e},{:e},{:e},{:e},0,0,0.3",
+            tr[k], q.w, q.i, q.j, q.k
+        );
+        text += &if tm.camera {
+            format!(",{:.9}\n", cap[k])
+        } else {
+            "\n".into()
+        };
+    }
+    std::fs::write(&mocap, text).unwrap();
+    let expected = if tm.camera {
+        0.004
+    } else {
+        offset0 + tm.drift_ppm * 1e-6 * duration / 2.0
+    };
+    (imu, mocap, expected)
+}
+
+#[test]
+fn dropped_bursts_and_jitter_move_neither_the_offset_nor_the_drift_and_the_camera_clock_is_found() {
+    let d = dir("timing");
+    let cases = [
+        (
+            "bursts and jitter, no drift",
+            Timing {
+                drift_ppm: 0.0,
+                drop_bursts: true,
+                jitter_s: 100e-6,
+                camera: false,
+            },
+        ),
+        (
+            "bursts and jitter, 150 ppm",
+            Timing {
+                drift_ppm: 150.0,
+                drop_bursts: true,
+                jitter_s: 100e-6,
+                camera: false,
+            },
+        ),
+        (
+            "camera capture times",
+            Timing {
+                drift_ppm: 0.0,
+                drop_bursts: false,
+                jitter_s: 0.0,
+                camera: true,
+            },
+        ),
+    ];
+    for (name, tm) in cases {
+        let (imu, mocap, expected) = synthetic_timing(&d, tm);
+        let (o, metrics) = assess(
+            &[
+                "--imu",
+                imu.to_str().unwrap(),
+                "--mocap",
+                mocap.to_str().unwrap(),
+            ],
+            &d.join("out"),
+        );
+        assert!(
+            o.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let j = metrics.unwrap();
+        let off = j["time_offset_s"].as_f64().unwrap();
+        let drift = j["clock_drift_ppm"].as_f64().unwrap_or(f64::NAN);
+        eprintln!(
+            "{name}: offset {:+.3} ms from the truth, drift {drift:.2} ppm, gaps {}, camera clock {} s / {} ppm",
+            (off - expected) * 1e3,
+            j["imu_time_gaps"],
+            j["camera_clock_offset_s"],
+            j["camera_clock_drift_ppm"]
+        );
+        assert!(
+            (off - expected).abs() < 1e-3,
+            "{name}: offset {off} vs {expected}"
+        );
+        if tm.camera {
+            let cd = j["camera_clock_drift_ppm"].as_f64().unwrap();
+            assert!((cd - 50.0).abs() < 5.0, "{name}: camera drift {cd}");
+            // The reference is on the host's clock once re-stamped: no drift left.
+            assert!(drift.abs() < 10.0, "{name}: drift {drift}");
+        } else {
+            assert!(
+                (drift - tm.drift_ppm).abs() < 10.0,
+                "{name}: drift {drift} vs {}",
+                tm.drift_ppm
+            );
+            assert_eq!(j["camera_clock_drift_ppm"], serde_json::Value::Null);
+            let gaps = &j["imu_time_gaps"];
+            assert_eq!(gaps["count"], 59, "{name}: {gaps}");
+            // 12 a gap, give or take one where the jitter rounds a gap's length down.
+            let missing = gaps["missing_samples"].as_i64().unwrap();
+            assert!((missing - 59 * 12).abs() <= 3, "{name}: {gaps}");
+            let jitter = gaps["jitter_us"].as_f64().unwrap();
+            assert!(
+                (jitter / (100.0 * 2f64.sqrt()) - 1.0).abs() < 0.1,
+                "{name}: {gaps}"
+            );
+            assert!(j["diagnosis"].to_string().contains("imu_time_gaps"));
+        }
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}
+
 #[test]
 fn a_synthetic_pair_gives_back_its_offset_drift_misalignment_and_noise_density() {
     let d = dir("synthetic");

@@ -19,6 +19,7 @@ use crate::diagnose::{
     fit_axes, noise_variance, rate_scales, scale_findings, AxisMap, Diagnosis, RateScale,
 };
 use crate::sync::{clock_drift, resample, time_offset, Uniform};
+use crate::timing::{camera_clock, imu_time_quality, CameraClock, TimeQuality};
 
 /// Two records, each on its own clock.
 #[derive(Debug, Clone, Default)]
@@ -31,6 +32,11 @@ pub struct Record {
     /// world_from_body (the marker body); None where the markers were lost.
     pub ref_q: Vec<Option<UnitQuaternion<f64>>>,
     pub ref_pos_m: Vec<Option<Vector3<f64>>>,
+    /// IMU samples dropped at reading for repeating the previous stamp.
+    pub imu_duplicates: usize,
+    /// The camera's own capture time of each reference frame, on its clock (`ref_t_s` is then
+    /// the host's receive time); None when the stream has none.
+    pub ref_capture_t_s: Option<Vec<f64>>,
 }
 
 impl Record {
@@ -44,15 +50,15 @@ impl Record {
             ref_t_s: t.t_s.clone(),
             ref_q: t.reference.clone(),
             ref_pos_m: t.ref_pos_m.clone(),
+            imu_duplicates: 0,
+            ref_capture_t_s: None,
         }
     }
 
+    /// The IMU's nominal sample period: the median spacing of its stamps (gaps and jitter
+    /// do not move it; the mean would).
     pub fn imu_period_s(&self) -> f64 {
-        let n = self.imu_t_s.len();
-        if n < 2 {
-            return 0.0;
-        }
-        (self.imu_t_s[n - 1] - self.imu_t_s[0]) / (n - 1) as f64
+        crate::timing::median_period_s(&self.imu_t_s)
     }
 }
 
@@ -198,6 +204,10 @@ pub struct Analysis {
     pub gyro_error: ErrorStats,
     pub estimator_error: ErrorStats,
     pub diagnosis: Vec<Diagnosis>,
+    /// What the IMU's stamps show.
+    pub imu_time: TimeQuality,
+    /// The camera's clock against the host's (None: the stream has no capture times).
+    pub camera_clock: Option<CameraClock>,
     /// Where the static segment came from, and its length, s.
     pub static_segment: String,
     pub noise: Vec<AxisNoise>,
@@ -382,6 +392,23 @@ pub fn analyse(
             reference: valid_ref,
         });
     }
+    let imu_time = imu_time_quality(&rec.imu_t_s, rec.imu_duplicates);
+    // With the camera's own capture times, the frames are stamped by them, mapped to the
+    // host's clock (the receive jitter then does not enter the comparison).
+    let camera = rec
+        .ref_capture_t_s
+        .as_ref()
+        .and_then(|c| camera_clock(&rec.ref_t_s, c));
+    let restamped;
+    let rec = match (&camera, &rec.ref_capture_t_s) {
+        (Some(clock), Some(capture)) => {
+            let mut r = rec.clone();
+            r.ref_t_s = capture.iter().map(|c| clock.to_host(*c)).collect();
+            restamped = r;
+            &restamped
+        }
+        _ => rec,
+    };
     let dt = rec.imu_period_s();
     progress("angular rates");
     // The reference's body rate, at the midpoints of consecutive valid orientations.
@@ -400,11 +427,12 @@ pub fn analyse(
     let ref_axes: Vec<Uniform> = (0..3)
         .map(|i| resample(&rt, &rw.iter().map(|w| w[i]).collect::<Vec<_>>(), dt))
         .collect();
-    let imu_mag = Uniform {
-        t0_s: rec.imu_t_s[0],
-        dt_s: dt,
-        v: rec.gyro_radps.iter().map(|w| w.norm()).collect(),
-    };
+    // On the IMU's real stamps (gaps stay gaps), not k · period.
+    let imu_mag = resample(
+        &rec.imu_t_s,
+        &rec.gyro_radps.iter().map(|w| w.norm()).collect::<Vec<_>>(),
+        dt,
+    );
     progress("time offset");
     let off = time_offset(&imu_mag, &ref_mag, o.max_lag_s);
     if off.correlation < 0.3 {
@@ -582,6 +610,13 @@ pub fn analyse(
                 correlation: off.correlation,
             });
         }
+        if imu_time.gaps > 0 || imu_time.duplicates > 0 {
+            diagnosis.push(Diagnosis::ImuTimeGaps {
+                gaps: imu_time.gaps,
+                missing: imu_time.missing_samples,
+                duplicates: imu_time.duplicates,
+            });
+        }
 
         let (static_segment, noise, noise_toml) = match allan {
             Some(h) => h.join().unwrap_or_else(|_| noise_of(rec, o)),
@@ -601,6 +636,8 @@ pub fn analyse(
             gyro_error,
             estimator_error,
             diagnosis,
+            imu_time,
+            camera_clock: camera,
             static_segment,
             noise,
             noise_toml,

@@ -309,6 +309,12 @@ pub enum Diagnosis {
     Misaligned { deg: f64 },
     /// The rates correlate poorly at the best offset.
     LowCorrelation { correlation: f64 },
+    /// The IMU's stamps have gaps or repeats (the analysis uses the stamps as they are).
+    ImuTimeGaps {
+        gaps: usize,
+        missing: usize,
+        duplicates: usize,
+    },
 }
 
 impl Diagnosis {
@@ -322,6 +328,7 @@ impl Diagnosis {
             Self::NotExcited { axis, .. } => format!("not_excited_{}", AXES[*axis]),
             Self::Misaligned { .. } => "misaligned".into(),
             Self::LowCorrelation { .. } => "low_correlation".into(),
+            Self::ImuTimeGaps { .. } => "imu_time_gaps".into(),
         }
     }
 
@@ -354,6 +361,13 @@ impl Diagnosis {
             ),
             Self::LowCorrelation { correlation } => format!(
                 "the angular rates correlate only {correlation:.2} at the best offset: the records may not show the same motion"
+            ),
+            Self::ImuTimeGaps {
+                gaps,
+                missing,
+                duplicates,
+            } => format!(
+                "the IMU's stamps have {gaps} gaps ({missing} samples missing) and {duplicates} repeated stamps (dropped): the analysis uses the stamps as recorded, so the offset and drift are right, but the record lost data"
             ),
         }
     }

@@ -61,3 +61,4 @@ pub mod logs;
 pub mod markers;
 pub mod report;
 pub mod sync;
+pub mod timing;

@@ -1,10 +1,13 @@
 //! Separate IMU and motion-capture records, each on its own clock (our CSV schemas):
 //!
 //! - IMU log: header `t_s,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z` (s, rad/s, m/s²; IMU frame);
-//!   every value finite, time strictly increasing.
+//!   every value finite, time never decreasing: a sample stamped like the one before is a
+//!   duplicate, dropped and counted ([`Record::imu_duplicates`]); gaps are kept as they are.
 //! - Motion-capture log: header `t_s,qw,qx,qy,qz,px,py,pz` (s, world_from_body unit
-//!   quaternion w first, position m); a frame whose markers were lost is NaN in every
-//!   orientation (and position) field; time strictly increasing.
+//!   quaternion w first, position m), optionally a last column `capture_t_s`: the camera's
+//!   own capture time of the frame, on the camera's clock (then `t_s` is the receive time on
+//!   the host); a frame whose markers were lost is NaN in every orientation (and position)
+//!   field; time strictly increasing.
 //!
 //! Lines starting with `#` are comments; `.gz` files are decompressed. Every problem is a
 //! [`crate::broad::ReadError`] naming the file, the line and the problem.
@@ -19,6 +22,25 @@ use crate::broad::ReadError;
 
 pub const IMU_COLUMNS: [&str; 7] = ["t_s", "gyr_x", "gyr_y", "gyr_z", "acc_x", "acc_y", "acc_z"];
 pub const MOCAP_COLUMNS: [&str; 8] = ["t_s", "qw", "qx", "qy", "qz", "px", "py", "pz"];
+/// The motion-capture log's optional last column.
+pub const MOCAP_CAPTURE_COLUMN: &str = "capture_t_s";
+
+/// What a repeated time stamp is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Repeats {
+    /// An error (the time must strictly increase).
+    Refused,
+    /// A duplicate sample: dropped and counted.
+    Dropped,
+}
+
+/// A CSV's rows, and how many repeated stamps were dropped.
+pub(crate) struct Rows {
+    pub rows: Vec<Vec<f64>>,
+    pub repeats: usize,
+    /// Whether the optional last column was there.
+    pub has_optional: bool,
+}
 
 /// The rows of a CSV with exactly `columns` (header checked), the first `finite_from` of them
 /// finite, the first (time) strictly increasing; `#` lines are comments; `.gz` decompressed.
@@ -27,6 +49,20 @@ pub(crate) fn rows(
     columns: &[&str],
     finite_from: usize,
 ) -> Result<Vec<Vec<f64>>, ReadError> {
+    rows_with(path, columns, None, finite_from, Repeats::Refused).map(|r| r.rows)
+}
+
+/// [`rows`], with an optional last column and a policy for repeated stamps.
+pub(crate) fn rows_with(
+    path: &Path,
+    columns: &[&str],
+    optional: Option<&str>,
+    finite_from: usize,
+    repeats: Repeats,
+) -> Result<Rows, ReadError> {
+    let mut width = columns.len();
+    let mut has_optional = false;
+    let mut repeated = 0;
     let err = |line: usize, problem: String| ReadError {
         file: path.to_path_buf(),
         line,
@@ -61,6 +97,12 @@ pub(crate) fn rows(
                     ));
                 }
             }
+            if let Some(extra) = optional {
+                if names.get(columns.len()) == Some(&extra) {
+                    has_optional = true;
+                    width += 1;
+                }
+            }
             header = true;
             continue;
         }
@@ -79,19 +121,23 @@ pub(crate) fn rows(
                 })
             })
             .collect::<Result<_, _>>()?;
-        if f.len() != columns.len() {
-            return Err(err(
-                n,
-                format!("{} fields, expected {}", f.len(), columns.len()),
-            ));
+        if f.len() != width {
+            return Err(err(n, format!("{} fields, expected {width}", f.len())));
         }
         for (k, v) in f.iter().enumerate().take(finite_from) {
             if !v.is_finite() {
                 return Err(err(n, format!("column {:?} is not finite", columns[k])));
             }
         }
-        if out.last().is_some_and(|p: &Vec<f64>| f[0] <= p[0]) {
-            return Err(err(n, format!("time {} does not increase", f[0])));
+        if let Some(p) = out.last() {
+            let p: &Vec<f64> = p;
+            if f[0] == p[0] && repeats == Repeats::Dropped {
+                repeated += 1;
+                continue;
+            }
+            if f[0] <= p[0] {
+                return Err(err(n, format!("time {} does not increase", f[0])));
+            }
         }
         out.push(f);
     }
@@ -101,14 +147,21 @@ pub(crate) fn rows(
     if out.is_empty() {
         return Err(err(0, "no samples".into()));
     }
-    Ok(out)
+    Ok(Rows {
+        rows: out,
+        repeats: repeated,
+        has_optional,
+    })
 }
 
 /// Reads an IMU log alone (a static record for the Allan deviation).
 pub fn read_imu(imu: &Path) -> Result<Record, ReadError> {
-    let i = rows(imu, &IMU_COLUMNS, IMU_COLUMNS.len())?;
-    let mut r = Record::default();
-    for f in &i {
+    let i = rows_with(imu, &IMU_COLUMNS, None, IMU_COLUMNS.len(), Repeats::Dropped)?;
+    let mut r = Record {
+        imu_duplicates: i.repeats,
+        ..Record::default()
+    };
+    for f in &i.rows {
         r.imu_t_s.push(f[0]);
         r.gyro_radps.push(Vector3::new(f[1], f[2], f[3]));
         r.accel_mps2.push(Vector3::new(f[4], f[5], f[6]));
@@ -118,9 +171,17 @@ pub fn read_imu(imu: &Path) -> Result<Record, ReadError> {
 
 /// Reads an IMU log and a motion-capture log into a [`Record`].
 pub fn read_pair(imu: &Path, mocap: &Path) -> Result<Record, ReadError> {
-    let i = rows(imu, &IMU_COLUMNS, IMU_COLUMNS.len())?;
-    let m = rows(mocap, &MOCAP_COLUMNS, 1)?;
+    let i = rows_with(imu, &IMU_COLUMNS, None, IMU_COLUMNS.len(), Repeats::Dropped)?;
+    let m = rows_with(
+        mocap,
+        &MOCAP_COLUMNS,
+        Some(MOCAP_CAPTURE_COLUMN),
+        1,
+        Repeats::Refused,
+    )?;
     let mut r = Record {
+        imu_duplicates: i.repeats,
+        ref_capture_t_s: m.has_optional.then(Vec::new),
         name: format!(
             "{} + {}",
             imu.file_name()
@@ -133,13 +194,16 @@ pub fn read_pair(imu: &Path, mocap: &Path) -> Result<Record, ReadError> {
         ),
         ..Record::default()
     };
-    for f in &i {
+    for f in &i.rows {
         r.imu_t_s.push(f[0]);
         r.gyro_radps.push(Vector3::new(f[1], f[2], f[3]));
         r.accel_mps2.push(Vector3::new(f[4], f[5], f[6]));
     }
-    for f in &m {
+    for f in &m.rows {
         r.ref_t_s.push(f[0]);
+        if let (Some(c), Some(t)) = (r.ref_capture_t_s.as_mut(), f.get(8)) {
+            c.push(*t);
+        }
         let q = Quaternion::new(f[1], f[2], f[3], f[4]);
         r.ref_q.push(
             (q.coords.iter().all(|v| v.is_finite()) && q.norm() > 0.5)

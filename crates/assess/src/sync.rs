@@ -89,8 +89,12 @@ fn correlation(
     let (mut n, mut sa, mut sb, mut saa, mut sbb, mut sab) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     for k in (range.0..range.1).step_by(stride.max(1)) {
         let t = imu.t0_s + k as f64 * imu.dt_s;
+        // A gap (NaN) in either signal is left out, never bridged.
         if let Some(b) = reference.at(t + lag_s).filter(|b| b.is_finite()) {
             let a = imu.v[k];
+            if !a.is_finite() {
+                continue;
+            }
             n += 1.0;
             sa += a;
             sb += b;
