@@ -321,14 +321,36 @@ fn a_synthetic_pair_gives_back_its_offset_drift_misalignment_and_noise_density()
     assert!(rot_err < 0.1, "IMU-to-body off by {rot_err}°");
     assert!((j["misalignment_deg"].as_f64().unwrap() - 3.0).abs() < 0.1);
     for axis in ["gyro_x", "gyro_y", "gyro_z"] {
-        let nd = j["allan"][axis]["white_noise_density_rthz"]
+        let nd = j["allan"][axis]["white_noise_density_rthz"]["value"]
             .as_f64()
             .unwrap();
+        let ci = &j["allan"][axis]["white_noise_density_rthz"]["ci95"];
+        let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
+        assert!(
+            lo < density && density < hi,
+            "{axis}: {density} outside {lo}–{hi}"
+        );
+        // The 30 s rests cannot show the long-τ terms, and say so.
+        assert_eq!(j["allan"][axis]["rate_random_walk"]["observable"], false);
         assert!(
             (nd / density - 1.0).abs() < 0.1,
             "{axis}: {nd} vs {density}"
         );
     }
+    // The same as a Kalibr / OpenVINS imu.yaml: the density, and the walk left out.
+    let yaml = std::fs::read_to_string(out.join("imu.yaml")).unwrap();
+    let gyro_nd: f64 = yaml
+        .lines()
+        .find_map(|l| l.strip_prefix("gyroscope_noise_density: "))
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no gyroscope_noise_density in\n{yaml}"));
+    assert!((gyro_nd / density - 1.0).abs() < 0.1, "{yaml}");
+    assert!(
+        yaml.contains("# gyroscope_random_walk: not observable in this record"),
+        "{yaml}"
+    );
+    assert!(yaml.contains("update_rate: 200.0"), "{yaml}");
     // The estimator beats plain integration of a biased gyro.
     let (g, e) = (
         j["gyro_integration_pitch_rmse_deg"].as_f64().unwrap(),
@@ -528,7 +550,7 @@ fn every_fault_class_injected_into_a_broad_trial_is_diagnosed_by_name() {
 fn the_report_renders_every_plot_and_a_scale_error_is_diagnosed() {
     let d = dir("report");
     let trial = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/data/broad/04_undisturbed_slow_rotation_with_breaks_A_60s.csv.gz");
+        .join("tests/data/broad/02_undisturbed_slow_rotation_B_60s.csv.gz");
     // A trial read with a wrong gyro scale: an IMU log 2.67× too large, against its reference.
     let t = quadstate_assess::broad::read(&trial).unwrap();
     let gyro: Vec<Vector3<f64>> = t.gyro_radps.iter().map(|w| w * 2.67).collect();

@@ -1,18 +1,42 @@
-//! Overlapping Allan deviation and what is read off it.
+//! Overlapping Allan deviation, its confidence intervals, and the noise terms read off it.
 //!
 //! Contract: [`allan_deviation`] of a rate signal (gyro rad/s, accelerometer m/s²) sampled at
-//! `dt_s`, at cluster times τ = m·dt on a grid of ~10 per decade up to a ninth of the record
-//! (fewer clusters are not worth plotting). [`read_off`]:
-//! - white noise density N (angle / velocity random walk, unit/√Hz): σ(τ)·√τ on the short-τ
-//!   part of the curve where its slope is −½ (median over those points);
-//! - bias instability B = σ_min / 0.664 (the flicker floor), and the τ of the minimum;
-//! - rate random walk K (unit/s/√Hz) from the rising +½ part after the minimum, σ(τ)·√(3/τ),
-//!   when the record is long enough to show it (`None` otherwise).
+//! `dt_s`, at cluster times τ = m·dt on a grid of ~10 per decade up to a ninth of the record,
+//! each with a 95 % interval from the overlapping estimator's equivalent degrees of freedom
+//! (the white-noise approximation, chi-square quantiles by Wilson–Hilferty). [`terms`]:
+//! - white noise density N (angle / velocity random walk, unit/√Hz): a line of slope −½
+//!   fitted (in log-log) over the leading points whose local slope is −½ (within ±0.15),
+//!   read at τ = 1 s; its fit range is kept;
+//! - rate random walk K (unit/s/√Hz): a line of slope +½ over the points after the minimum
+//!   whose local slope is +½ (within ±0.15), read at τ = 3 s — only with three such points;
+//! - bias instability B = σ_min / 0.664 at the curve's minimum — only when the minimum is
+//!   inside the curve (two points or more after it, the curve rising again);
+//! - a term the record cannot show is **not observable**, with the record length it would
+//!   need, never a number taken from the curve's end.
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct AllanCurve {
     pub tau_s: Vec<f64>,
     pub sigma: Vec<f64>,
+    /// 95 % interval of each σ: (low, high).
+    pub ci95: Vec<(f64, f64)>,
+    /// The record's length, s.
+    pub record_s: f64,
+}
+
+/// Equivalent degrees of freedom of the overlapping Allan variance at cluster size `m` of
+/// `n` rate samples (white noise; Howe, Allan & Barnes' approximation).
+pub fn edf(n: usize, m: usize) -> f64 {
+    let (n, m) = (n as f64 + 1.0, m as f64);
+    ((3.0 * (n - 1.0) / (2.0 * m) - 2.0 * (n - 2.0) / n) * 4.0 * m * m / (4.0 * m * m + 5.0))
+        .max(1.0)
+}
+
+/// The chi-square quantile with `nu` degrees of freedom at the normal quantile `z`
+/// (Wilson–Hilferty).
+fn chi2_quantile(nu: f64, z: f64) -> f64 {
+    let a = 2.0 / (9.0 * nu);
+    nu * (1.0 - a + z * a.sqrt()).powi(3).max(1e-12)
 }
 
 pub fn allan_deviation(rate: &[f64], dt_s: f64) -> AllanCurve {
@@ -36,6 +60,8 @@ pub fn allan_deviation(rate: &[f64], dt_s: f64) -> AllanCurve {
     let mut curve = AllanCurve {
         tau_s: Vec::with_capacity(ms.len()),
         sigma: Vec::with_capacity(ms.len()),
+        ci95: Vec::with_capacity(ms.len()),
+        record_s: n as f64 * dt_s,
     };
     for m in ms {
         let tau = m as f64 * dt_s;
@@ -45,50 +71,165 @@ pub fn allan_deviation(rate: &[f64], dt_s: f64) -> AllanCurve {
             let d = theta[k + 2 * m] - 2.0 * theta[k + m] + theta[k];
             s += d * d;
         }
+        let sigma = (s / (2.0 * tau * tau * count as f64)).sqrt();
+        let nu = edf(n, m);
         curve.tau_s.push(tau);
-        curve
-            .sigma
-            .push((s / (2.0 * tau * tau * count as f64)).sqrt());
+        curve.sigma.push(sigma);
+        curve.ci95.push((
+            sigma * (nu / chi2_quantile(nu, 1.959_964)).sqrt(),
+            sigma * (nu / chi2_quantile(nu, -1.959_964)).sqrt(),
+        ));
     }
     curve
 }
 
+/// One noise term as read off a curve.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct NoiseFigures {
-    pub white_density_rthz: f64,
-    pub bias_instability: f64,
-    pub bias_instability_tau_s: f64,
-    pub rate_random_walk: Option<f64>,
+pub struct Term {
+    /// The value (None: not observable in this record).
+    pub value: Option<f64>,
+    /// Its 95 % interval, from the intervals of the points it was read from.
+    pub ci95: Option<(f64, f64)>,
+    /// The τ range it was read from (a fit range, or the minimum's τ twice), s.
+    pub tau_range_s: Option<(f64, f64)>,
+    /// When not observable: how long a record would show it, s.
+    pub needs_record_s: Option<f64>,
 }
 
-pub fn read_off(c: &AllanCurve) -> Option<NoiseFigures> {
-    if c.tau_s.len() < 5 {
+impl Term {
+    fn unobservable(needs_record_s: f64) -> Self {
+        Self {
+            value: None,
+            ci95: None,
+            tau_range_s: None,
+            needs_record_s: Some(needs_record_s),
+        }
+    }
+
+    pub fn observable(&self) -> bool {
+        self.value.is_some()
+    }
+}
+
+/// The noise terms of one axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NoiseTerms {
+    /// White noise density N, unit/√Hz (σ of the −½ line at τ = 1 s).
+    pub white: Term,
+    /// Bias instability B, unit (σ_min / 0.664).
+    pub bias_instability: Term,
+    /// Rate random walk K, unit/s/√Hz (σ of the +½ line at τ = 3 s).
+    pub rate_random_walk: Term,
+}
+
+/// Local log-log slope between points i and i + 1.
+fn slope(c: &AllanCurve, i: usize) -> f64 {
+    (c.sigma[i + 1] / c.sigma[i]).ln() / (c.tau_s[i + 1] / c.tau_s[i]).ln()
+}
+
+/// A line of fixed slope `k` through points `idx` (log-log) of `sigma` (the curve, or the
+/// curve with another term's variance taken out), read at `tau_at`. Its interval is the one
+/// of the fit-range point nearest `tau_at` (the points are correlated, so averaging them
+/// narrows nothing), scaled to the line.
+fn fixed_slope_fit(c: &AllanCurve, sigma: &[f64], idx: &[usize], k: f64, tau_at: f64) -> Term {
+    let mean = idx
+        .iter()
+        .map(|&i| sigma[i].ln() - k * (c.tau_s[i] / tau_at).ln())
+        .sum::<f64>()
+        / idx.len() as f64;
+    let value = mean.exp();
+    let nearest = idx
+        .iter()
+        .copied()
+        .min_by(|&a, &b| {
+            (c.tau_s[a] / tau_at)
+                .ln()
+                .abs()
+                .total_cmp(&(c.tau_s[b] / tau_at).ln().abs())
+        })
+        .unwrap_or(idx[0]);
+    let (lo, hi) = (
+        c.ci95[nearest].0 / c.sigma[nearest],
+        c.ci95[nearest].1 / c.sigma[nearest],
+    );
+    Term {
+        value: Some(value),
+        ci95: Some((value * lo, value * hi)),
+        tau_range_s: Some((c.tau_s[idx[0]], c.tau_s[idx[idx.len() - 1]])),
+        needs_record_s: None,
+    }
+}
+
+/// The curve with a term's variance `f(τ)` taken out (floored at a tenth of the curve).
+fn without(c: &AllanCurve, f: impl Fn(f64) -> f64) -> Vec<f64> {
+    c.tau_s
+        .iter()
+        .zip(&c.sigma)
+        .map(|(t, s)| (s * s - f(*t)).max(0.01 * s * s).sqrt())
+        .collect()
+}
+
+pub fn terms(c: &AllanCurve) -> Option<NoiseTerms> {
+    let n = c.tau_s.len();
+    if n < 5 {
         return None;
     }
+    let slopes: Vec<f64> = (0..n - 1).map(|i| slope(c, i)).collect();
+    let near = |s: f64, k: f64| (s - k).abs() <= 0.15;
+    // White: the leading run of −½ segments (both ends of each segment in the fit).
+    let lead: Vec<usize> = (0..n - 1).take_while(|&i| near(slopes[i], -0.5)).collect();
+    let white_idx: Vec<usize> = if lead.is_empty() {
+        // No −½ stretch at all: the first point still gives the level of the fastest noise.
+        vec![0]
+    } else {
+        let mut idx = lead.clone();
+        idx.push(lead[lead.len() - 1] + 1);
+        idx
+    };
+    let mut white = fixed_slope_fit(c, &c.sigma, &white_idx, -0.5, 1.0);
     let (i_min, sigma_min) = c
         .sigma
         .iter()
         .enumerate()
         .min_by(|a, b| a.1.total_cmp(b.1))
         .map(|(i, s)| (i, *s))?;
-    // Slope −½ points: log-log slope between neighbours within [−0.65, −0.35], before the min.
-    let slope = |i: usize| (c.sigma[i + 1] / c.sigma[i]).ln() / (c.tau_s[i + 1] / c.tau_s[i]).ln();
-    let mut white: Vec<f64> = (0..i_min.max(1).min(c.tau_s.len() - 1))
-        .filter(|&i| (-0.65..=-0.35).contains(&slope(i)))
-        .map(|i| c.sigma[i] * c.tau_s[i].sqrt())
-        .collect();
-    if white.is_empty() {
-        white.push(c.sigma[0] * c.tau_s[0].sqrt());
-    }
-    white.sort_by(|a, b| a.total_cmp(b));
-    let white_density_rthz = white[white.len() / 2];
-    let last = c.tau_s.len() - 1;
-    let rising = last > i_min + 2 && slope(last - 1) > 0.3;
-    let rate_random_walk = rising.then(|| c.sigma[last] * (3.0 / c.tau_s[last]).sqrt());
-    Some(NoiseFigures {
-        white_density_rthz,
-        bias_instability: sigma_min / 0.664,
-        bias_instability_tau_s: c.tau_s[i_min],
+    // The record must reach well past a minimum to show it, and further to show the rise.
+    let tau_max = c.tau_s[n - 1];
+    let interior = i_min + 2 < n && slopes[i_min + 1..].iter().any(|s| *s > 0.15);
+    let bias_instability = if interior {
+        let (lo, hi) = c.ci95[i_min];
+        Term {
+            value: Some(sigma_min / 0.664),
+            ci95: Some((lo / 0.664, hi / 0.664)),
+            tau_range_s: Some((c.tau_s[i_min], c.tau_s[i_min])),
+            needs_record_s: None,
+        }
+    } else {
+        // The curve is still falling (or flat) at its end: the minimum lies beyond.
+        Term::unobservable(10.0 * c.record_s)
+    };
+    let rising: Vec<usize> = (i_min..n - 1).filter(|&i| near(slopes[i], 0.5)).collect();
+    let rate_random_walk = if interior && rising.len() >= 3 {
+        let mut idx = rising.clone();
+        idx.push(rising[rising.len() - 1] + 1);
+        idx.dedup();
+        // The white noise still adds N²/τ there: take it out before the +½ fit, then the
+        // random walk's K²τ/3 out of the white noise's points and fit N again.
+        let n0 = white.value.unwrap_or(0.0);
+        let rrw = fixed_slope_fit(c, &without(c, |t| n0 * n0 / t), &idx, 0.5, 3.0);
+        let k = rrw.value.unwrap_or(0.0);
+        white = fixed_slope_fit(c, &without(c, |t| k * k * t / 3.0), &white_idx, -0.5, 1.0);
+        let n1 = white.value.unwrap_or(0.0);
+        fixed_slope_fit(c, &without(c, |t| n1 * n1 / t), &idx, 0.5, 3.0)
+    } else {
+        // A +½ stretch a decade long past the minimum: τ up to 10 τ_min (or beyond this
+        // record's end), and the record nine times that.
+        let tau_min = if interior { c.tau_s[i_min] } else { tau_max };
+        Term::unobservable(9.0 * 10.0 * tau_min)
+    };
+    Some(NoiseTerms {
+        white,
+        bias_instability,
         rate_random_walk,
     })
 }
@@ -113,6 +254,64 @@ mod tests {
     }
 
     #[test]
+    fn an_hour_at_rest_of_known_noise_gives_its_terms_within_ten_percent() {
+        // A simulated static hour at 100 Hz: white noise N and a rate random walk K.
+        let dt: f64 = 0.01;
+        let n = 360_000;
+        let (density, k_rrw) = (0.0009, 1e-4);
+        let mut rng = Rng(0x0a11_a4de_u64);
+        let mut bias = 0.0;
+        let rate: Vec<f64> = (0..n)
+            .map(|_| {
+                bias += k_rrw * dt.sqrt() * rng.gauss();
+                density / dt.sqrt() * rng.gauss() + bias
+            })
+            .collect();
+        let c = allan_deviation(&rate, dt);
+        let f = terms(&c).unwrap();
+        let nd = f.white.value.unwrap();
+        let k = f
+            .rate_random_walk
+            .value
+            .expect("an hour shows the random walk");
+        eprintln!(
+            "1 h at rest: N {nd:.4e} ({:+.1} %, 95 % {:?}), K {k:.4e} ({:+.1} %, 95 % {:?}, τ {:?} s)",
+            (nd / density - 1.0) * 100.0,
+            f.white.ci95,
+            (k / k_rrw - 1.0) * 100.0,
+            f.rate_random_walk.ci95,
+            f.rate_random_walk.tau_range_s
+        );
+        assert!(
+            (nd / density - 1.0).abs() < 0.1,
+            "N {nd} vs {density}: {f:?}"
+        );
+        assert!((k / k_rrw - 1.0).abs() < 0.1, "K {k} vs {k_rrw}: {f:?}");
+        // The intervals hold the truth, and the fit ranges are where the slopes are.
+        let (lo, hi) = f.white.ci95.unwrap();
+        assert!(lo < density && density < hi, "{f:?}");
+        let (lo, hi) = f.rate_random_walk.ci95.unwrap();
+        assert!(lo < k_rrw && k_rrw < hi, "{f:?}");
+        let (a, b) = f.rate_random_walk.tau_range_s.unwrap();
+        assert!(a > 10.0 && b <= 400.0, "{f:?}");
+    }
+
+    #[test]
+    fn a_short_record_reports_what_it_cannot_show_instead_of_its_last_point() {
+        // 20 s of white noise: the curve falls to its end; no minimum, no random walk.
+        let dt: f64 = 0.005;
+        let mut rng = Rng(0x5107_7e57);
+        let rate: Vec<f64> = (0..4000).map(|_| 0.001 / dt.sqrt() * rng.gauss()).collect();
+        let f = terms(&allan_deviation(&rate, dt)).unwrap();
+        assert!(f.white.observable());
+        assert!(
+            !f.bias_instability.observable() && !f.rate_random_walk.observable(),
+            "{f:?}"
+        );
+        assert!(f.bias_instability.needs_record_s.unwrap() >= 200.0, "{f:?}");
+    }
+
+    #[test]
     fn white_noise_and_a_random_walk_are_read_off_at_their_known_levels() {
         let dt: f64 = 0.005;
         let n = 400_000; // 2000 s
@@ -127,9 +326,13 @@ mod tests {
             })
             .collect();
         let c = allan_deviation(&rate, dt);
-        let f = read_off(&c).unwrap();
-        assert!((f.white_density_rthz / density - 1.0).abs() < 0.05, "{f:?}");
-        let k = f.rate_random_walk.expect("the random walk shows at long τ");
+        let f = terms(&c).unwrap();
+        let nd = f.white.value.unwrap();
+        assert!((nd / density - 1.0).abs() < 0.05, "{f:?}");
+        let k = f
+            .rate_random_walk
+            .value
+            .expect("the random walk shows at long τ");
         assert!((k / k_rrw - 1.0).abs() < 0.35, "{f:?}");
     }
 
@@ -160,11 +363,12 @@ mod tests {
             .map(|(_, s)| *s)
             .fold(0.0, f64::max);
         assert!((peak / (0.618 * sigma_b) - 1.0).abs() < 0.3, "peak {peak}");
-        let f = read_off(&c).unwrap();
-        assert!((f.white_density_rthz / 0.0002 - 1.0).abs() < 0.1, "{f:?}");
-        assert!(
-            f.bias_instability > 0.0 && f.bias_instability < peak / 0.664 * 1.01,
-            "{f:?}"
-        );
+        let f = terms(&c).unwrap();
+        assert!((f.white.value.unwrap() / 0.0002 - 1.0).abs() < 0.1, "{f:?}");
+        let b = f
+            .bias_instability
+            .value
+            .expect("the minimum is inside the curve");
+        assert!(b > 0.0 && b < peak / 0.664 * 1.01, "{f:?}");
     }
 }

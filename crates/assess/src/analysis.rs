@@ -12,7 +12,7 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::allan::{allan_deviation, read_off, AllanCurve, NoiseFigures};
+use crate::allan::{allan_deviation, terms, AllanCurve, NoiseTerms, Term};
 use crate::broad::{errors_deg, estimate, OrientationOptions, Trial};
 use crate::butter::{filtfilt, ButterError, Butterworth};
 use crate::diagnose::{
@@ -177,7 +177,7 @@ pub struct Series {
 pub struct AxisNoise {
     pub axis: &'static str,
     pub curve: AllanCurve,
-    pub figures: Option<NoiseFigures>,
+    pub terms: Option<NoiseTerms>,
 }
 
 #[derive(Debug, Clone)]
@@ -212,6 +212,8 @@ pub struct Analysis {
     pub static_segment: String,
     pub noise: Vec<AxisNoise>,
     pub noise_toml: String,
+    /// The same noise as a Kalibr / OpenVINS `imu.yaml`.
+    pub kalibr_yaml: String,
     pub samples: usize,
 }
 
@@ -262,35 +264,60 @@ fn lowpassed(v: &[Vector3<f64>], f: &Butterworth) -> Vec<Vector3<f64>> {
         .collect()
 }
 
-/// The longest stretch of at least 10 s where the IMU is still.
+/// A static segment shorter than this is not used for the Allan deviation, s: at 200 Hz and
+/// τ = 1 s the overlapping estimate then has about 45 degrees of freedom (±20 % at 95 %, as
+/// the report's interval says); the long-τ terms need far longer and say so.
+pub const MIN_STATIC_S: f64 = 30.0;
+
+/// The longest stretch of at least [`MIN_STATIC_S`] where the IMU is still, with hysteresis
+/// (still once |ω| < 0.05 rad/s and ||a| − g| < 0.5 m/s² for 1 s; moving again only past
+/// 0.08 rad/s or 0.8 m/s²) and never across a gap in the stamps.
 fn static_segment(rec: &Record) -> Option<(usize, usize)> {
     let g = 9.81;
-    let still: Vec<bool> = rec
-        .gyro_radps
-        .iter()
-        .zip(&rec.accel_mps2)
-        .map(|(w, a)| w.norm() < 0.05 && (a.norm() - g).abs() < 0.5)
-        .collect();
     let dt = rec.imu_period_s();
+    let settle = (1.0 / dt.max(1e-6)).ceil() as usize;
     let mut best: Option<(usize, usize)> = None;
-    let mut start = None;
-    for (k, s) in still.iter().chain(core::iter::once(&false)).enumerate() {
-        match (s, start) {
-            (true, None) => start = Some(k),
-            (false, Some(s0)) => {
-                if best.is_none_or(|(a, b)| k - s0 > b - a) {
-                    best = Some((s0, k));
+    let (mut calm_since, mut start): (Option<usize>, Option<usize>) = (None, None);
+    let n = rec.gyro_radps.len();
+    for k in 0..=n {
+        let (calm, moving) = if k < n {
+            let (w, a) = (
+                rec.gyro_radps[k].norm(),
+                (rec.accel_mps2[k].norm() - g).abs(),
+            );
+            let gap = k > 0 && rec.imu_t_s[k] - rec.imu_t_s[k - 1] > 1.5 * dt;
+            (w < 0.05 && a < 0.5 && !gap, w > 0.08 || a > 0.8 || gap)
+        } else {
+            (false, true)
+        };
+        match start {
+            None => {
+                if calm {
+                    let s0 = *calm_since.get_or_insert(k);
+                    if k + 1 - s0 >= settle {
+                        start = Some(s0);
+                    }
+                } else {
+                    calm_since = None;
                 }
-                start = None;
             }
-            _ => {}
+            Some(s0) => {
+                if moving {
+                    let len_s = rec.imu_t_s[k - 1] - rec.imu_t_s[s0];
+                    if best.is_none_or(|(a, b)| len_s > rec.imu_t_s[b - 1] - rec.imu_t_s[a]) {
+                        best = Some((s0, k));
+                    }
+                    start = None;
+                    calm_since = if calm { Some(k) } else { None };
+                }
+            }
         }
     }
-    best.filter(|(a, b)| (b - a) as f64 * dt >= 10.0)
+    best.filter(|(a, b)| rec.imu_t_s[b - 1] - rec.imu_t_s[*a] >= MIN_STATIC_S)
 }
 
 /// The Allan deviation of every axis over the static segment, and the settings read off it.
-fn noise_of(rec: &Record, o: &Options) -> (String, Vec<AxisNoise>, String) {
+fn noise_of(rec: &Record, o: &Options) -> (String, Vec<AxisNoise>, String, String) {
     let dt = rec.imu_period_s();
     let (static_segment, sdt, sg, sa) = match &o.static_imu {
         Some((sdt, g, a)) => (
@@ -311,7 +338,7 @@ fn noise_of(rec: &Record, o: &Options) -> (String, Vec<AxisNoise>, String) {
                 rec.accel_mps2[a0..b0].to_vec(),
             ),
             None => (
-                "none (no still segment of 10 s; give --static)".into(),
+                format!("none (no still segment of {MIN_STATIC_S} s; give --static)"),
                 dt,
                 vec![],
                 vec![],
@@ -329,54 +356,106 @@ fn noise_of(rec: &Record, o: &Options) -> (String, Vec<AxisNoise>, String) {
     ] {
         let v: Vec<f64> = data.iter().map(|x| x[i]).collect();
         let curve = allan_deviation(&v, sdt);
-        let figures = read_off(&curve);
+        let terms = terms(&curve);
         noise.push(AxisNoise {
             axis: name,
             curve,
-            figures,
+            terms,
         });
     }
-    let worst = |range: core::ops::Range<usize>, f: &dyn Fn(&NoiseFigures) -> Option<f64>| {
-        noise[range]
+    // The worst axis of each sensor, of the terms the segment shows.
+    let worst = |range: core::ops::Range<usize>, f: &dyn Fn(&NoiseTerms) -> Term| {
+        let ts: Vec<Term> = noise[range]
             .iter()
-            .filter_map(|a| a.figures.as_ref().and_then(f))
-            .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
+            .filter_map(|a| a.terms.as_ref().map(f))
+            .collect();
+        let best = ts
+            .iter()
+            .filter(|t| t.observable())
+            .max_by(|a, b| a.value.unwrap_or(0.0).total_cmp(&b.value.unwrap_or(0.0)))
+            .copied();
+        best.or_else(|| ts.first().copied())
     };
     let mut noise_toml = String::from("[estimator.filter]\n# From the Allan deviation of the static segment (the worst axis of each sensor).\n");
-    let line = |k: &str, v: Option<f64>, what: &str| match v {
-        Some(v) => format!("{k} = {v:.3e}   # {what}\n"),
-        None => format!("# {k}: not measurable from this segment ({what})\n"),
+    let line = |k: &str, t: Option<Term>, what: &str| match t {
+        Some(Term {
+            value: Some(v),
+            ci95: Some((lo, hi)),
+            ..
+        }) => format!("{k} = {v:.3e}   # {what} (95 %: {lo:.2e} to {hi:.2e})\n"),
+        Some(Term {
+            needs_record_s: Some(needs),
+            ..
+        }) => {
+            format!("# {k}: {what} not observable in this record (needs ≥ {needs:.0} s at rest)\n")
+        }
+        _ => format!("# {k}: {what} not measurable (no static segment)\n"),
     };
     noise_toml += &line(
         "gyro_noise_radps_rthz",
-        worst(0..3, &|f| Some(f.white_density_rthz)),
+        worst(0..3, &|f| f.white),
         "angle random walk",
     );
     noise_toml += &line(
         "accel_noise_mps2_rthz",
-        worst(3..6, &|f| Some(f.white_density_rthz)),
+        worst(3..6, &|f| f.white),
         "velocity random walk",
     );
-    // Bias walk: the rising part of the curve when the segment shows it; else the bias
-    // instability spread over its τ (a bias that wanders B within τ_B).
-    let walk = |f: &NoiseFigures| {
-        Some(
-            f.rate_random_walk
-                .unwrap_or(f.bias_instability / f.bias_instability_tau_s.sqrt()),
-        )
-    };
     noise_toml += &line(
         "gyro_bias_walk_radps2_rthz",
-        worst(0..3, &walk),
-        "rate random walk, or bias instability / √τ",
+        worst(0..3, &|f| f.rate_random_walk),
+        "rate random walk",
     );
     noise_toml += &line(
         "accel_bias_walk_mps3_rthz",
-        worst(3..6, &walk),
-        "acceleration random walk, or bias instability / √τ",
+        worst(3..6, &|f| f.rate_random_walk),
+        "acceleration random walk",
+    );
+    let kalibr = kalibr_yaml(
+        1.0 / sdt.max(1e-9),
+        [
+            worst(0..3, &|f| f.white),
+            worst(0..3, &|f| f.rate_random_walk),
+            worst(3..6, &|f| f.white),
+            worst(3..6, &|f| f.rate_random_walk),
+        ],
     );
 
-    (static_segment, noise, noise_toml)
+    (static_segment, noise, noise_toml, kalibr)
+}
+
+/// The noise as a Kalibr / OpenVINS `imu.yaml` (continuous-time densities: rad/s/√Hz,
+/// rad/s²/√Hz, m/s²/√Hz, m/s³/√Hz). A term the record cannot show is left commented out.
+fn kalibr_yaml(rate_hz: f64, t: [Option<Term>; 4]) -> String {
+    let line = |k: &str, t: Option<Term>, what: &str| match t.and_then(|t| t.value) {
+        Some(v) => format!("{k}: {v:.6e}   # {what}\n"),
+        None => format!(
+            "# {k}: not observable in this record{}   # {what}\n",
+            t.and_then(|t| t.needs_record_s)
+                .map_or(String::new(), |s| format!(" (needs ≥ {s:.0} s at rest)"))
+        ),
+    };
+    let mut y = String::from("# IMU noise from the Allan deviation of a static segment (quadstate assess).\n#Accelerometers\n");
+    y += &line(
+        "accelerometer_noise_density",
+        t[2],
+        "noise density, m/s²/√Hz",
+    );
+    y += &line(
+        "accelerometer_random_walk",
+        t[3],
+        "bias random walk, m/s³/√Hz",
+    );
+    y += "#Gyroscopes\n";
+    y += &line("gyroscope_noise_density", t[0], "noise density, rad/s/√Hz");
+    y += &line(
+        "gyroscope_random_walk",
+        t[1],
+        "bias random walk, rad/s²/√Hz",
+    );
+    y += "rostopic: /imu0\n";
+    y += &format!("update_rate: {rate_hz:.1}   # Hz\n");
+    y
 }
 
 pub fn analyse(
@@ -618,7 +697,7 @@ pub fn analyse(
             });
         }
 
-        let (static_segment, noise, noise_toml) = match allan {
+        let (static_segment, noise, noise_toml, kalibr_yaml) = match allan {
             Some(h) => h.join().unwrap_or_else(|_| noise_of(rec, o)),
             None => noise_of(rec, o),
         };
@@ -641,6 +720,7 @@ pub fn analyse(
             static_segment,
             noise,
             noise_toml,
+            kalibr_yaml,
             samples: n,
         })
     })

@@ -28,6 +28,31 @@ fn stats_json(s: &Stats) -> serde_json::Value {
     })
 }
 
+/// A noise term: its value, interval, where it was read, whether the record shows it.
+fn term_json(t: &crate::allan::Term) -> serde_json::Value {
+    serde_json::json!({
+        "value": t.value,
+        "ci95": t.ci95.map(|(a, b)| [a, b]),
+        "observable": t.observable(),
+        "tau_range_s": t.tau_range_s.map(|(a, b)| [a, b]),
+        "needs_record_s": t.needs_record_s,
+    })
+}
+
+fn term_cell(t: &crate::allan::Term) -> String {
+    match (t.value, t.ci95, t.tau_range_s) {
+        (Some(v), Some((lo, hi)), Some((a, b))) => {
+            format!("{v:.3e} ({lo:.2e} – {hi:.2e}; τ {a:.3}–{b:.3} s)")
+        }
+        (Some(v), _, _) => format!("{v:.3e}"),
+        _ => format!(
+            "not observable in this record{}",
+            t.needs_record_s
+                .map_or(String::new(), |s| format!(" (needs ≥ {s:.0} s)"))
+        ),
+    }
+}
+
 /// An attitude error's statistics: body-frame rotation vector, the split, and the Euler view.
 fn error_json(e: &ErrorStats, euler: &[Stats; 3]) -> serde_json::Value {
     let per = |names: [&str; 3], st: &[Stats; 3]| -> serde_json::Value {
@@ -53,12 +78,11 @@ pub fn metrics(a: &Analysis, elapsed_s: f64) -> serde_json::Value {
         .noise
         .iter()
         .map(|n| {
-            let v = match &n.figures {
+            let v = match &n.terms {
                 Some(f) => serde_json::json!({
-                    "white_noise_density_rthz": f.white_density_rthz,
-                    "bias_instability": f.bias_instability,
-                    "bias_instability_tau_s": f.bias_instability_tau_s,
-                    "rate_random_walk": f.rate_random_walk,
+                    "white_noise_density_rthz": term_json(&f.white),
+                    "bias_instability": term_json(&f.bias_instability),
+                    "rate_random_walk": term_json(&f.rate_random_walk),
                 }),
                 None => serde_json::Value::Null,
             };
@@ -110,6 +134,7 @@ pub fn metrics(a: &Analysis, elapsed_s: f64) -> serde_json::Value {
         "static_segment": a.static_segment,
         "allan": allan,
         "noise_toml": a.noise_toml,
+        "kalibr_imu_yaml": a.kalibr_yaml,
     })
 }
 
@@ -140,6 +165,8 @@ pub fn write(
     let mpath = dir.join("metrics.json");
     std::fs::write(&mpath, serde_json::to_string_pretty(&m).unwrap_or_default())
         .map_err(|e| err(&mpath, &e))?;
+    let ypath = dir.join("imu.yaml");
+    std::fs::write(&ypath, &a.kalibr_yaml).map_err(|e| err(&ypath, &e))?;
     let s = &a.series;
     let t = &s.t_s;
     let col = |v: &[[f64; 3]], i: usize| thin(t.iter().zip(v).map(|(t, x)| (*t, x[i])).collect());
@@ -287,23 +314,21 @@ pub fn write(
         }
         html += "</ul>\n";
     }
-    html += "<h2>Noise</h2><table><tr><th>axis</th><th>white noise density (/√Hz)</th><th>bias instability</th><th>at τ (s)</th><th>rate random walk</th></tr>\n";
+    html += "<h2>Noise</h2><p>Overlapping Allan deviation; each term with its 95 % interval and the τ range it was read from.</p><table><tr><th>axis</th><th>white noise density (/√Hz)</th><th>bias instability</th><th>rate random walk (/s/√Hz)</th></tr>\n";
     for n in &a.noise {
-        match &n.figures {
+        match &n.terms {
             Some(f) => {
                 html += &format!(
-                    "<tr><th>{}</th><td>{:.3e}</td><td>{:.3e}</td><td>{:.2}</td><td>{}</td></tr>\n",
+                    "<tr><th>{}</th><td>{}</td><td>{}</td><td>{}</td></tr>\n",
                     n.axis,
-                    f.white_density_rthz,
-                    f.bias_instability,
-                    f.bias_instability_tau_s,
-                    f.rate_random_walk
-                        .map_or("—".into(), |k| format!("{k:.3e}"))
+                    esc(&term_cell(&f.white)),
+                    esc(&term_cell(&f.bias_instability)),
+                    esc(&term_cell(&f.rate_random_walk)),
                 )
             }
             None => {
                 html += &format!(
-                    "<tr><th>{}</th><td colspan=4>not measurable</td></tr>\n",
+                    "<tr><th>{}</th><td colspan=3>not measurable</td></tr>\n",
                     n.axis
                 )
             }
