@@ -1,4 +1,4 @@
-//! `quadstate assess`: the IMU against motion capture (the thesis's chapter 3, done properly).
+//! `quadstate assess`: the IMU against motion capture.
 //!
 //! Inputs: a BROAD trial (`--input`, gzip or plain), or an IMU log and a motion-capture log
 //! on their own clocks (`--imu`, `--mocap`, schemas in `quadstate_assess::logs`). Output:
@@ -34,12 +34,12 @@ pub struct AssessArgs {
     /// Configuration with the marker model and the camera calibration (`[mocap]`).
     #[arg(long, default_value = "config/sim.toml")]
     config: PathBuf,
-    /// Markers (indices) of the export laid along the world's x axis (the thesis's treadmill
+    /// Markers (indices) of the export laid along the world's x axis (e.g. LEDs on a treadmill
     /// LEDs): the camera-to-world rotation is found from them in the first frame that sees
     /// them all, instead of the configuration's.
     #[arg(long, value_delimiter = ',')]
     line_markers: Option<Vec<usize>>,
-    /// The two markers (indices, front then back) for the thesis's pitch/yaw fallback.
+    /// The two markers (indices, front then back) for the two-marker pitch/yaw fallback.
     #[arg(long, value_delimiter = ',')]
     fallback_markers: Option<Vec<usize>>,
     /// An IMU log at rest for the Allan deviation (default: the longest still segment).

@@ -575,12 +575,27 @@ fn the_report_renders_every_plot_and_a_scale_error_is_diagnosed() {
     let text = j["diagnosis_text"].to_string();
     assert!(text.contains("scale ×2.67 on all axes"), "{text}");
     let html = std::fs::read_to_string(out.join("index.html")).unwrap();
+    // The summary comes first, and the page speaks of the data only.
+    let summary = html.find("<h2>Summary</h2>").expect("a summary");
+    assert!(summary < html.find("<h2>Alignment</h2>").unwrap());
+    assert!(
+        !html.to_lowercase().contains("thesis"),
+        "history words in the page"
+    );
     for png in [
+        "roll.png",
         "pitch.png",
-        "pitch_error.png",
+        "yaw.png",
+        "attitude_error.png",
+        "gyro_attitude_error.png",
+        "rate_x.png",
+        "rate_y.png",
+        "rate_z.png",
+        "xcorr.png",
         "pitch_ratio.png",
         "trajectory.png",
-        "allan.png",
+        "allan_gyro.png",
+        "allan_accel.png",
     ] {
         assert!(
             html.contains(&format!("src=\"{png}\"")),

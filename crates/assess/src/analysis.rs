@@ -18,7 +18,7 @@ use crate::butter::{filtfilt, ButterError, Butterworth};
 use crate::diagnose::{
     fit_axes, noise_variance, rate_scales, scale_findings, AxisMap, Diagnosis, RateScale,
 };
-use crate::sync::{clock_drift, resample, time_offset, Uniform};
+use crate::sync::{clock_drift, correlation_curve, resample, time_offset, Uniform};
 use crate::timing::{camera_clock, imu_time_quality, CameraClock, TimeQuality};
 
 /// Two records, each on its own clock.
@@ -171,6 +171,13 @@ pub struct Series {
     pub pitch_ratio: Vec<f64>,
     /// Reference position (x, z) of the body, m (NaN where missing).
     pub ref_pos_xz_m: Vec<(f64, f64)>,
+    /// Angular rate in the body frame, rad/s: the IMU's (corrected, rotated, low-passed as
+    /// compared) and the reference's at the same instants (NaN where missing).
+    pub imu_rate_body_radps: Vec<[f64; 3]>,
+    pub ref_rate_body_radps: Vec<[f64; 3]>,
+    /// The rate magnitudes' correlation against the lag (reference − IMU time, s), around
+    /// the offset found.
+    pub correlation_vs_lag: Vec<(f64, f64)>,
 }
 
 #[derive(Debug, Clone)]
@@ -517,6 +524,7 @@ pub fn analyse(
     if off.correlation < 0.3 {
         return Err(AnalysisError::NoOverlap(off.correlation));
     }
+    let correlation_vs_lag = correlation_curve(&imu_mag, &ref_mag, off.offset_s, 0.5, 201);
     let duration = rec.imu_t_s[n - 1] - rec.imu_t_s[0];
     let drift = (duration > 60.0)
         .then(|| clock_drift(&imu_mag, &ref_mag, off.offset_s, 8))
@@ -651,6 +659,10 @@ pub fn analyse(
             while hint_p + 1 < rec.ref_t_s.len() && rec.ref_t_s[hint_p + 1] <= tr {
                 hint_p += 1;
             }
+            let w = gyro_body[k];
+            s.imu_rate_body_radps.push([w.x, w.y, w.z]);
+            s.ref_rate_body_radps
+                .push([0, 1, 2].map(|i| ref_axes[i].at(tr).unwrap_or(f64::NAN)));
             let p = rec.ref_pos_m.get(hint_p).copied().flatten();
             s.ref_pos_xz_m
                 .push(p.map_or((f64::NAN, f64::NAN), |p| (p.x, p.z)));
@@ -669,6 +681,7 @@ pub fn analyse(
                 inclination,
             }
         };
+        s.correlation_vs_lag = correlation_vs_lag;
         let gyro_error = error_stats(&s.gyro_error_body_deg, &s.gyro_error_split_deg);
         let estimator_error =
             error_stats(&s.estimator_error_body_deg, &s.estimator_error_split_deg);

@@ -1,16 +1,23 @@
-//! The assessment's files: `metrics.json`, the PNG plots and `index.html` that shows them.
+//! The assessment's files: `metrics.json`, `imu.yaml`, the PNG plots and `index.html` that
+//! shows them.
 //!
 //! Contract: [`write`] creates `dir` and writes `metrics.json` (keys at least `time_offset_s`,
-//! `clock_drift_ppm`, `imu_to_body_quat_wxyz`, `misalignment_deg`,
-//! `gyro_integration_pitch_rmse_deg`, `estimator_pitch_rmse_deg`, `allan` per axis), the
-//! plots `pitch.png`, `pitch_error.png`, `pitch_ratio.png`, `trajectory.png` (when the
-//! reference has positions) and `allan.png`, and `index.html` referencing every plot it
-//! wrote. A plot that cannot be drawn (no font, no data) is left out of the page with the
-//! reason written in its place; the metrics are always written.
+//! `clock_drift_ppm`, `imu_to_body_quat_wxyz`, `misalignment_deg`, `diagnosis` (codes),
+//! `imu_time_gaps`, `camera_clock_offset_s`, `camera_clock_drift_ppm`, the attitude errors,
+//! `allan` per axis with each term's `value`, `ci95` and `observable`), the Kalibr-style
+//! `imu.yaml`, the plots `roll.png`, `pitch.png`, `yaw.png` (Euler view, the reference drawn
+//! over the estimates), `attitude_error.png` and `gyro_attitude_error.png` (body-frame error
+//! vector and angle), `rate_x.png`, `rate_y.png`, `rate_z.png` (the IMU's rate over the
+//! reference's), `xcorr.png` (correlation against lag, the offset marked), `pitch_ratio.png`,
+//! `trajectory.png` (when the reference has positions), `allan_gyro.png` and
+//! `allan_accel.png` (with slope guides and the read-off points), and `index.html`: a summary
+//! table first, then the details and every plot it wrote, each with units and a legend. A
+//! plot that cannot be drawn (no font, no data) is left out of the page with the reason
+//! written in its place; the metrics are always written.
 
 use std::path::{Path, PathBuf};
 
-use quadstate_report::{line_plot, Plot, Series};
+use quadstate_report::{line_plot, Plot, Series, Style};
 
 use crate::analysis::{Analysis, ErrorStats, Stats};
 
@@ -176,28 +183,81 @@ pub fn write(
         let r = line_plot(&path, &p, &series).map_err(|e| e.to_string());
         figures.push((file.to_string(), caption.to_string(), r));
     };
+    let ref_col = |v: &[[f64; 3]], i: usize| col(v, i);
+    for (i, axis) in ["roll", "pitch", "yaw"].iter().enumerate() {
+        plot(
+            &format!("{axis}.png"),
+            &format!("{axis} (Euler view): reference, plain gyro integration, estimator, degrees against time on the IMU's clock"),
+            Plot::new(&format!("{axis} (Euler view)"), "t (s, IMU clock)", &format!("{axis} (°)")),
+            vec![
+                Series::new("gyro integration", col(&s.gyro_rpy_deg, i)),
+                Series::new("estimator", col(&s.estimator_rpy_deg, i)),
+                Series::new("reference", ref_col(&s.reference_rpy_deg, i)).styled(Style::Reference),
+            ],
+        );
+    }
+    for (file, who, body, split) in [
+        (
+            "attitude_error.png",
+            "estimator",
+            &s.estimator_error_body_deg,
+            &s.estimator_error_split_deg,
+        ),
+        (
+            "gyro_attitude_error.png",
+            "gyro integration",
+            &s.gyro_error_body_deg,
+            &s.gyro_error_split_deg,
+        ),
+    ] {
+        plot(
+            file,
+            &format!("Attitude error of the {who}: the rotation vector from the reference to it, in the body frame (x, y, z) and its angle, degrees"),
+            Plot::new(&format!("Attitude error, {who} (body frame)"), "t (s)", "error (°)"),
+            vec![
+                Series::new("body x", col(body, 0)),
+                Series::new("body y", col(body, 1)),
+                Series::new("body z", col(body, 2)),
+                Series::new("total angle", col(split, 0)).styled(Style::Reference),
+            ],
+        );
+    }
+    for (i, axis) in ["x", "y", "z"].iter().enumerate() {
+        plot(
+            &format!("rate_{axis}.png"),
+            &format!("Angular rate about the body's {axis} axis: the IMU (axes corrected, rotated into the body) and the reference's (differentiated orientation), rad/s"),
+            Plot::new(&format!("Angular rate, body {axis}"), "t (s)", "rate (rad/s)"),
+            vec![
+                Series::new("IMU", col(&s.imu_rate_body_radps, i)),
+                Series::new("reference", col(&s.ref_rate_body_radps, i)).styled(Style::Reference),
+            ],
+        );
+    }
+    let (lo, hi) = s
+        .correlation_vs_lag
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+            (lo.min(p.1), hi.max(p.1))
+        });
     plot(
-        "pitch.png",
-        "Pitch: reference, plain gyro integration, estimator",
-        Plot::new("Pitch", "t (s, IMU clock)", "pitch (°)"),
+        "xcorr.png",
+        &format!(
+            "Correlation of the angular-rate magnitudes against the lag (reference − IMU time); the offset found, {:.4} s, marked",
+            a.time_offset_s
+        ),
+        Plot::new("Cross-correlation of |ω|", "lag (s)", "correlation"),
         vec![
-            Series::new("reference", col(&s.reference_rpy_deg, 1)),
-            Series::new("gyro integration", col(&s.gyro_rpy_deg, 1)),
-            Series::new("estimator", col(&s.estimator_rpy_deg, 1)),
-        ],
-    );
-    plot(
-        "pitch_error.png",
-        "Pitch error against the reference",
-        Plot::new("Pitch error", "t (s)", "error (°)"),
-        vec![
-            Series::new("gyro integration", col(&s.gyro_error_deg, 1)),
-            Series::new("estimator", col(&s.estimator_error_deg, 1)),
+            Series::new("correlation", s.correlation_vs_lag.clone()),
+            Series::new(
+                format!("offset {:.4} s", a.time_offset_s),
+                vec![(a.time_offset_s, lo), (a.time_offset_s, hi)],
+            )
+            .styled(Style::Guide),
         ],
     );
     plot(
         "pitch_ratio.png",
-        "IMU (gyro integration) pitch / reference pitch where |reference| > 2° (the thesis's figure 25)",
+        "Gyro-integration pitch / reference pitch (Euler view) where |reference pitch| > 2°: 1 is a right scale",
         Plot::new("Pitch ratio IMU / reference", "t (s)", "ratio"),
         vec![Series::new(
             "ratio",
@@ -207,40 +267,174 @@ pub fn write(
     if s.ref_pos_xz_m.iter().any(|p| p.0.is_finite()) {
         plot(
             "trajectory.png",
-            "Reference trajectory of the body, x against z (world)",
+            "Reference trajectory of the body, x against z (world frame), metres",
             Plot::new("Trajectory", "x (m)", "z (m)"),
             vec![Series::new("body", thin(s.ref_pos_xz_m.clone()))],
         );
     }
-    let mut allan_plot = Plot::new("Allan deviation", "τ (s)", "σ (rad/s or m/s²)");
-    allan_plot.log_x = true;
-    allan_plot.log_y = true;
-    plot(
-        "allan.png",
-        &format!("Allan deviation of every axis ({})", a.static_segment),
-        allan_plot,
-        a.noise
-            .iter()
-            .map(|n| {
-                Series::new(
-                    n.axis,
-                    n.curve
-                        .tau_s
-                        .iter()
-                        .copied()
-                        .zip(n.curve.sigma.iter().copied())
-                        .collect(),
-                )
-            })
-            .collect(),
-    );
+    for (file, sensor, unit, range) in [
+        ("allan_gyro.png", "gyroscope", "rad/s", 0..3),
+        ("allan_accel.png", "accelerometer", "m/s²", 3..6),
+    ] {
+        let mut p = Plot::new(
+            if sensor == "gyroscope" {
+                "Allan deviation, gyroscope"
+            } else {
+                "Allan deviation, accelerometer"
+            },
+            "τ (s)",
+            if sensor == "gyroscope" {
+                "σ (rad/s)"
+            } else {
+                "σ (m/s²)"
+            },
+        );
+        p.log_x = true;
+        p.log_y = true;
+        let mut series = Vec::new();
+        let mut marks = Vec::new();
+        for n in &a.noise[range] {
+            let c = &n.curve;
+            series.push(Series::new(
+                n.axis,
+                c.tau_s
+                    .iter()
+                    .copied()
+                    .zip(c.sigma.iter().copied())
+                    .collect(),
+            ));
+            if let Some(t) = &n.terms {
+                if let Some(v) = t.white.value {
+                    marks.push((1.0, v));
+                    // The −½ guide over the curve's τ range.
+                    if let (Some(a0), Some(a1)) = (c.tau_s.first(), c.tau_s.last()) {
+                        series.push(
+                            Series::new(
+                                format!("{} N/√τ (slope −½)", n.axis),
+                                vec![(*a0, v / a0.sqrt()), (*a1, v / a1.sqrt())],
+                            )
+                            .styled(Style::Guide),
+                        );
+                    }
+                }
+                if let (Some(b), Some((tb, _))) =
+                    (t.bias_instability.value, t.bias_instability.tau_range_s)
+                {
+                    marks.push((tb, 0.664 * b));
+                }
+                if let (Some(k), Some((r0, r1))) =
+                    (t.rate_random_walk.value, t.rate_random_walk.tau_range_s)
+                {
+                    marks.push((3.0, k));
+                    series.push(
+                        Series::new(
+                            format!("{} K√(τ/3) (slope +½)", n.axis),
+                            vec![(r0, k * (r0 / 3.0).sqrt()), (r1, k * (r1 / 3.0).sqrt())],
+                        )
+                        .styled(Style::Guide),
+                    );
+                }
+            }
+        }
+        series.push(
+            Series::new(
+                "read-off points (N at 1 s, B at its minimum, K at 3 s)",
+                marks,
+            )
+            .styled(Style::Points),
+        );
+        plot(
+            file,
+            &format!("Overlapping Allan deviation of the {sensor} axes ({unit}), with the slope guides and the points the noise terms are read at ({})", a.static_segment),
+            p,
+            series,
+        );
+    }
     // The page.
     let row = |k: &str, v: String| format!("<tr><th>{}</th><td>{}</td></tr>\n", esc(k), esc(&v));
     let mut html = format!(
         "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>{0}</title>\n<style>body{{font-family:sans-serif;max-width:1250px;margin:auto}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:4px 8px;text-align:left}}img{{max-width:100%}}</style></head><body>\n<h1>{0}</h1>\n",
         esc(title)
     );
-    html += "<h2>Alignment</h2><table>\n";
+    let best_white = |range: core::ops::Range<usize>| {
+        a.noise[range]
+            .iter()
+            .filter_map(|n| n.terms.and_then(|t| t.white.value))
+            .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
+    };
+    html += "<h2>Summary</h2><table>\n";
+    html += &row(
+        "diagnosis",
+        if a.diagnosis.is_empty() {
+            "nothing points to an axis, scale or timing fault".into()
+        } else {
+            a.diagnosis
+                .iter()
+                .map(|d| d.code())
+                .collect::<Vec<_>>()
+                .join(", ")
+        },
+    );
+    html += &row(
+        "time offset, clock drift",
+        format!(
+            "{:.4} s (correlation {:.3}), {}",
+            a.time_offset_s,
+            a.offset_correlation,
+            a.clock_drift_ppm.map_or(
+                "drift not measured (record under 60 s)".into(),
+                |d| format!("{d:.1} ppm")
+            )
+        ),
+    );
+    html += &row(
+        "IMU to body",
+        format!("{:.3}° after the axis correction", a.misalignment_deg),
+    );
+    for (who, e) in [
+        ("estimator", &a.estimator_error),
+        ("gyro integration", &a.gyro_error),
+    ] {
+        html += &row(
+            &format!("{who}: attitude error RMSE"),
+            format!(
+                "{:.3}° (inclination {:.3}°, heading {:.3}°)",
+                e.total.rmse, e.inclination.rmse, e.heading.rmse
+            ),
+        );
+    }
+    html += &row(
+        "noise density, gyroscope / accelerometer",
+        format!(
+            "{} / {}",
+            best_white(0..3).map_or("—".into(), |v| format!("{v:.3e} rad/s/√Hz")),
+            best_white(3..6).map_or("—".into(), |v| format!("{v:.3e} m/s²/√Hz"))
+        ),
+    );
+    html += &row(
+        "IMU stamps",
+        format!(
+            "period {:.4} ms, {} gaps ({} samples missing), {} repeated, jitter {:.1} µs",
+            a.imu_time.period_s * 1e3,
+            a.imu_time.gaps,
+            a.imu_time.missing_samples,
+            a.imu_time.duplicates,
+            a.imu_time.jitter_s * 1e6
+        ),
+    );
+    if let Some(c) = &a.camera_clock {
+        html += &row(
+            "camera clock",
+            format!(
+                "host − camera {:.4} s, camera {:+.1} ppm fast; receive delay above the floor median {:.1} ms, p95 {:.1} ms",
+                c.offset_s,
+                c.drift_ppm,
+                c.delay_median_s * 1e3,
+                c.delay_p95_s * 1e3
+            ),
+        );
+    }
+    html += "</table>\n<h2>Alignment</h2><table>\n";
     html += &row(
         "time offset (reference − IMU)",
         format!(
@@ -335,8 +529,9 @@ pub fn write(
         }
     }
     html += &format!(
-        "</table>\n<p>For the configuration:</p><pre>{}</pre>\n<h2>Plots</h2>\n",
-        esc(&a.noise_toml)
+        "</table>\n<p>For the configuration:</p><pre>{}</pre>\n<p>For Kalibr / OpenVINS (<a href=\"imu.yaml\">imu.yaml</a>):</p><pre>{}</pre>\n<h2>Plots</h2>\n",
+        esc(&a.noise_toml),
+        esc(&a.kalibr_yaml)
     );
     let mut written = vec![mpath];
     for (file, caption, r) in &figures {

@@ -193,6 +193,25 @@ pub fn time_offset_in(
 }
 
 /// The offset over the whole IMU record.
+/// The correlation against the lag, `points` lags evenly over `center_s ± half_span_s`
+/// (for the report's plot; every 4th sample).
+pub fn correlation_curve(
+    imu: &Uniform,
+    reference: &Uniform,
+    center_s: f64,
+    half_span_s: f64,
+    points: usize,
+) -> Vec<(f64, f64)> {
+    (0..points)
+        .map(|i| {
+            let lag =
+                center_s - half_span_s + 2.0 * half_span_s * i as f64 / (points - 1).max(1) as f64;
+            (lag, correlation(imu, reference, lag, (0, imu.v.len()), 4))
+        })
+        .filter(|p| p.1.is_finite())
+        .collect()
+}
+
 pub fn time_offset(imu: &Uniform, reference: &Uniform, max_lag_s: f64) -> Offset {
     time_offset_in(imu, reference, 0.0, max_lag_s, (0, imu.v.len()))
 }

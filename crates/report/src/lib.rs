@@ -91,11 +91,26 @@ pub fn ensure_font() -> Result<(), PlotError> {
     .map_err(|looked| PlotError::NoFont { looked })
 }
 
+/// How a series is drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Style {
+    /// A coloured line (the palette in order).
+    #[default]
+    Line,
+    /// The reference: a thin black line drawn over the others, so it is never hidden.
+    Reference,
+    /// A guide (a slope, a chosen value): a thin grey line.
+    Guide,
+    /// Marked points (read-off values), drawn last.
+    Points,
+}
+
 /// One named series of a plot.
 #[derive(Debug, Clone)]
 pub struct Series {
     pub name: String,
     pub points: Vec<(f64, f64)>,
+    pub style: Style,
 }
 
 impl Series {
@@ -103,7 +118,13 @@ impl Series {
         Self {
             name: name.into(),
             points,
+            style: Style::Line,
         }
+    }
+
+    pub fn styled(mut self, style: Style) -> Self {
+        self.style = style;
+        self
     }
 }
 
@@ -162,6 +183,7 @@ pub fn line_plot(path: &Path, plot: &Plot, series: &[Series]) -> Result<(), Plot
                 s.name.clone(),
                 s.points.iter().copied().filter(|p| keep(p, plot)).collect(),
             )
+            .styled(s.style)
         })
         .collect();
     let all = || series.iter().flat_map(|s| s.points.iter().copied());
@@ -224,18 +246,50 @@ where
         .label_style(("sans-serif", 16))
         .draw()
         .map_err(|e| format!("{e:?}"))?;
-    for (i, s) in series.iter().enumerate() {
-        let color = Palette99::pick(i).to_rgba();
-        chart
-            .draw_series(LineSeries::new(
-                s.points.iter().copied(),
-                color.stroke_width(2),
-            ))
-            .map_err(|e| format!("{e:?}"))?
-            .label(s.name.clone())
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3))
-            });
+    // Lines first, then guides, the reference over them, the marked points on top.
+    let layer = |st: Style| match st {
+        Style::Line => 0,
+        Style::Guide => 1,
+        Style::Reference => 2,
+        Style::Points => 3,
+    };
+    let mut order: Vec<usize> = (0..series.len()).collect();
+    order.sort_by_key(|&i| layer(series[i].style));
+    let mut palette = 0;
+    let colours: Vec<RGBAColor> = series
+        .iter()
+        .map(|s| match s.style {
+            Style::Line | Style::Points => {
+                palette += 1;
+                Palette99::pick(palette - 1).to_rgba()
+            }
+            Style::Reference => BLACK.to_rgba(),
+            Style::Guide => RGBColor(140, 140, 140).to_rgba(),
+        })
+        .collect();
+    for i in order {
+        let s = &series[i];
+        let color = colours[i];
+        let drawn = match s.style {
+            Style::Points => chart
+                .draw_series(s.points.iter().map(|p| Circle::new(*p, 6, color.filled())))
+                .map_err(|e| format!("{e:?}"))?,
+            _ => {
+                let width = match s.style {
+                    Style::Line => 2,
+                    _ => 1,
+                };
+                chart
+                    .draw_series(LineSeries::new(
+                        s.points.iter().copied(),
+                        color.stroke_width(width),
+                    ))
+                    .map_err(|e| format!("{e:?}"))?
+            }
+        };
+        drawn.label(s.name.clone()).legend(move |(x, y)| {
+            PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3))
+        });
     }
     if series.len() > 1 {
         chart
