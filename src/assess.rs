@@ -34,8 +34,8 @@ pub struct AssessArgs {
     /// Configuration with the marker model and the camera calibration (`[mocap]`).
     #[arg(long, default_value = "config/sim.toml")]
     config: PathBuf,
-    /// Markers (indices) of the export laid along the world's x axis (e.g. LEDs on a treadmill
-    /// LEDs): the camera-to-world rotation is found from them in the first frame that sees
+    /// Markers (indices) of the export laid along the world's x axis (e.g. LEDs along a
+    /// treadmill): the camera-to-world rotation is found from them in the first frame that sees
     /// them all, instead of the configuration's.
     #[arg(long, value_delimiter = ',')]
     line_markers: Option<Vec<usize>>,

@@ -5,8 +5,8 @@
 //! each with a 95 % interval from the overlapping estimator's equivalent degrees of freedom
 //! (the white-noise approximation, chi-square quantiles by Wilson–Hilferty). [`terms`]:
 //! - white noise density N (angle / velocity random walk, unit/√Hz): a line of slope −½
-//!   fitted (in log-log) over the leading points whose local slope is −½ (within ±0.15),
-//!   read at τ = 1 s; its fit range is kept;
+//!   fitted (in log-log) over the run of points whose local slope is −½ (within ±0.15)
+//!   nearest τ = 1 s, read at τ = 1 s; its fit range is kept;
 //! - rate random walk K (unit/s/√Hz): a line of slope +½ over the points after the minimum
 //!   whose local slope is +½ (within ±0.15), read at τ = 3 s — only with three such points;
 //! - bias instability B = σ_min / 0.664 at the curve's minimum — only when the minimum is
@@ -176,15 +176,40 @@ pub fn terms(c: &AllanCurve) -> Option<NoiseTerms> {
     }
     let slopes: Vec<f64> = (0..n - 1).map(|i| slope(c, i)).collect();
     let near = |s: f64, k: f64| (s - k).abs() <= 0.15;
-    // White: the leading run of −½ segments (both ends of each segment in the fit).
-    let lead: Vec<usize> = (0..n - 1).take_while(|&i| near(slopes[i], -0.5)).collect();
-    let white_idx: Vec<usize> = if lead.is_empty() {
+    // White: the run of −½ segments nearest τ = 1 s (containing it if one does; a sensor's
+    // own filtering bends the shortest τ), both ends of each segment in the fit.
+    let mut runs: Vec<Vec<usize>> = Vec::new();
+    for i in 0..n - 1 {
+        if near(slopes[i], -0.5) {
+            match runs.last_mut() {
+                Some(r) if r.last() == Some(&(i - 1)) => r.push(i),
+                _ => runs.push(vec![i]),
+            }
+        }
+    }
+    let distance = |r: &Vec<usize>| {
+        let (a, b) = (c.tau_s[r[0]], c.tau_s[r[r.len() - 1] + 1]);
+        if a <= 1.0 && 1.0 <= b {
+            0.0
+        } else {
+            a.ln().abs().min(b.ln().abs())
+        }
+    };
+    let white_idx: Vec<usize> = match runs
+        .iter()
+        .filter(|r| r.len() >= 2)
+        .min_by(|x, y| distance(x).total_cmp(&distance(y)))
+        .or_else(|| {
+            runs.iter()
+                .min_by(|x, y| distance(x).total_cmp(&distance(y)))
+        }) {
+        Some(r) => {
+            let mut idx = r.clone();
+            idx.push(r[r.len() - 1] + 1);
+            idx
+        }
         // No −½ stretch at all: the first point still gives the level of the fastest noise.
-        vec![0]
-    } else {
-        let mut idx = lead.clone();
-        idx.push(lead[lead.len() - 1] + 1);
-        idx
+        None => vec![0],
     };
     let mut white = fixed_slope_fit(c, &c.sigma, &white_idx, -0.5, 1.0);
     let (i_min, sigma_min) = c
