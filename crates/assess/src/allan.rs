@@ -5,8 +5,8 @@
 //! each with a 95 % interval from the overlapping estimator's equivalent degrees of freedom
 //! (the white-noise approximation, chi-square quantiles by Wilson–Hilferty). [`terms`]:
 //! - white noise density N (angle / velocity random walk, unit/√Hz): a line of slope −½
-//!   fitted (in log-log) over the run of points whose local slope is −½ (within ±0.15)
-//!   nearest τ = 1 s, read at τ = 1 s; its fit range is kept;
+//!   fitted (in log-log) over the longest run of points whose local slope is −½ (within
+//!   ±0.15; the nearer τ = 1 s on a tie), read at τ = 1 s; its fit range is kept;
 //! - rate random walk K (unit/s/√Hz): a line of slope +½ over the points after the minimum
 //!   whose local slope is +½ (within ±0.15), read at τ = 3 s — only with three such points;
 //! - bias instability B = σ_min / 0.664 at the curve's minimum — only when the minimum is
@@ -176,8 +176,8 @@ pub fn terms(c: &AllanCurve) -> Option<NoiseTerms> {
     }
     let slopes: Vec<f64> = (0..n - 1).map(|i| slope(c, i)).collect();
     let near = |s: f64, k: f64| (s - k).abs() <= 0.15;
-    // White: the run of −½ segments nearest τ = 1 s (containing it if one does; a sensor's
-    // own filtering bends the shortest τ), both ends of each segment in the fit.
+    // White: the longest run of −½ segments (a sensor's own filtering can bend the shortest
+    // τ, so it need not be the leading one), both ends of each segment in the fit.
     let mut runs: Vec<Vec<usize>> = Vec::new();
     for i in 0..n - 1 {
         if near(slopes[i], -0.5) {
@@ -195,14 +195,12 @@ pub fn terms(c: &AllanCurve) -> Option<NoiseTerms> {
             a.ln().abs().min(b.ln().abs())
         }
     };
-    let white_idx: Vec<usize> = match runs
-        .iter()
-        .filter(|r| r.len() >= 2)
-        .min_by(|x, y| distance(x).total_cmp(&distance(y)))
-        .or_else(|| {
-            runs.iter()
-                .min_by(|x, y| distance(x).total_cmp(&distance(y)))
-        }) {
+    // The longest run (most points: the best-determined line), the nearer 1 s on a tie.
+    let white_idx: Vec<usize> = match runs.iter().max_by(|x, y| {
+        x.len()
+            .cmp(&y.len())
+            .then(distance(y).total_cmp(&distance(x)))
+    }) {
         Some(r) => {
             let mut idx = r.clone();
             idx.push(r[r.len() - 1] + 1);

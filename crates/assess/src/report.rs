@@ -370,9 +370,9 @@ pub fn write(
         } else {
             a.diagnosis
                 .iter()
-                .map(|d| d.code())
+                .map(|d| format!("{} [{}]", d.text(), d.code()))
                 .collect::<Vec<_>>()
-                .join(", ")
+                .join("; ")
         },
     );
     html += &row(
@@ -446,6 +446,20 @@ pub fn write(
         "clock drift",
         a.clock_drift_ppm
             .map_or("record too short".into(), |d| format!("{d:.1} ppm")),
+    );
+    html += &row(
+        "axis correction (applied first)",
+        match a.axis_correction.fault() {
+            Some((_, text)) => format!(
+                "{text}: {:?}",
+                a.axis_correction
+                    .matrix()
+                    .row_iter()
+                    .map(|r| [r[0], r[1], r[2]])
+                    .collect::<Vec<_>>()
+            ),
+            None => "none (the IMU's axes are the body's, up to the rotation below)".into(),
+        },
     );
     let q = a.body_from_imu;
     html += &row(
