@@ -214,9 +214,41 @@ pub fn run(a: &AssessArgs) -> i32 {
     0
 }
 
+/// A static log for the Allan deviation: its longest stretch without a gap in the stamps
+/// (the deviation needs evenly spaced samples), with what was left out said.
 fn read_static(p: &std::path::Path) -> Result<(f64, Vec<Vector3<f64>>, Vec<Vector3<f64>>), String> {
     let r = quadstate_assess::logs::read_imu(p).map_err(|e| e.to_string())?;
-    Ok((r.imu_period_s(), r.gyro_radps, r.accel_mps2))
+    let dt = r.imu_period_s();
+    let limit = quadstate_assess::timing::GAP_FACTOR * dt;
+    let (mut best, mut start) = ((0, 0), 0);
+    for k in 1..=r.imu_t_s.len() {
+        if k == r.imu_t_s.len() || r.imu_t_s[k] - r.imu_t_s[k - 1] > limit {
+            if k - start > best.1 - best.0 {
+                best = (start, k);
+            }
+            start = k;
+        }
+    }
+    if best.1 - best.0 < r.imu_t_s.len() {
+        eprintln!(
+            "assess: {}: gaps in the stamps; the Allan deviation uses its longest stretch without one ({} of {} samples)",
+            p.display(),
+            best.1 - best.0,
+            r.imu_t_s.len()
+        );
+    }
+    if r.imu_duplicates > 0 {
+        eprintln!(
+            "assess: {}: {} repeated stamps dropped",
+            p.display(),
+            r.imu_duplicates
+        );
+    }
+    Ok((
+        dt,
+        r.gyro_radps[best.0..best.1].to_vec(),
+        r.accel_mps2[best.0..best.1].to_vec(),
+    ))
 }
 
 fn misalignment(a: &AssessArgs) -> Option<UnitQuaternion<f64>> {

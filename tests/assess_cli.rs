@@ -209,7 +209,15 @@ fn dropped_bursts_and_jitter_move_neither_the_offset_nor_the_drift_and_the_camer
         );
         if tm.camera {
             let cd = j["camera_clock_drift_ppm"].as_f64().unwrap();
-            assert!((cd - 50.0).abs() < 5.0, "{name}: camera drift {cd}");
+            assert!((cd - 50.0).abs() < 2.0, "{name}: camera drift {cd}");
+            // Host − camera at the middle (≈120 s of true time): −12.3 s, the camera's 50 ppm
+            // over that, plus the smallest transport latency (4 ms).
+            let co = j["camera_clock_offset_s"].as_f64().unwrap();
+            let expected_co = -12.3 - 50e-6 * 119.9 + 0.004;
+            assert!(
+                (co - expected_co).abs() < 0.5e-3,
+                "{name}: camera offset {co} vs {expected_co}"
+            );
             // The reference is on the host's clock once re-stamped: no drift left.
             assert!(drift.abs() < 10.0, "{name}: drift {drift}");
         } else {
@@ -224,7 +232,8 @@ fn dropped_bursts_and_jitter_move_neither_the_offset_nor_the_drift_and_the_camer
             // 12 a gap, give or take one where the jitter rounds a gap's length down.
             let missing = gaps["missing_samples"].as_i64().unwrap();
             assert!((missing - 59 * 12).abs() <= 3, "{name}: {gaps}");
-            let jitter = gaps["jitter_us"].as_f64().unwrap();
+            // The spacings' jitter: √2 the stamps' own 100 µs.
+            let jitter = gaps["spacing_jitter_us"].as_f64().unwrap();
             assert!(
                 (jitter / (100.0 * 2f64.sqrt()) - 1.0).abs() < 0.1,
                 "{name}: {gaps}"
@@ -449,7 +458,7 @@ fn every_fault_class_injected_into_a_broad_trial_is_diagnosed_by_name() {
         .join("tests/data/broad/02_undisturbed_slow_rotation_B_60s.csv.gz");
     let t = quadstate_assess::broad::read(&trial).unwrap();
     let deg = 180.0 / std::f64::consts::PI;
-    let cases: [(&str, Fault, Fault, &[&str]); 7] = [
+    let cases: [(&str, Fault, Fault, &[&str]); 8] = [
         ("none", |v| v, |v| v, &[]),
         (
             "z inverted",
@@ -474,6 +483,12 @@ fn every_fault_class_injected_into_a_broad_trial_is_diagnosed_by_name() {
             |v| v * (180.0 / std::f64::consts::PI),
             |v| v,
             &["deg_read_as_rad"],
+        ),
+        (
+            "rad/s read as °/s",
+            |v| v * (std::f64::consts::PI / 180.0),
+            |v| v,
+            &["rad_read_as_deg"],
         ),
         (
             "2.67× on all axes",
@@ -525,6 +540,18 @@ fn every_fault_class_injected_into_a_broad_trial_is_diagnosed_by_name() {
         eprint!("{row}");
         table += &row;
         assert_eq!(codes, expected, "{name}: {}", j["diagnosis_text"]);
+        if name == "none" {
+            // The trial's 40 s rest: the gyro's white noise (the part's ≈1e-4 rad/s/√Hz) with
+            // an interval, the long-τ terms not observable in so short a rest.
+            for axis in ["gyro_x", "gyro_y", "gyro_z"] {
+                let w = &j["allan"][axis]["white_noise_density_rthz"];
+                let v = w["value"].as_f64().unwrap();
+                assert!((0.8e-4..2e-4).contains(&v), "{axis}: {w}");
+                assert!(w["ci95"][0].as_f64().unwrap() < v && v < w["ci95"][1].as_f64().unwrap());
+                assert_eq!(j["allan"][axis]["rate_random_walk"]["observable"], false);
+                assert_eq!(j["allan"][axis]["bias_instability"]["observable"], false);
+            }
+        }
         // Corrected, the axes' mounting is what it was without the fault (0.22°: under 1°;
         // one axis's scale error bends the rotation fit, under 2°), and a scale fault's size
         // comes back within 3 %.
@@ -534,8 +561,12 @@ fn every_fault_class_injected_into_a_broad_trial_is_diagnosed_by_name() {
             1.0
         };
         assert!(j["misalignment_deg"].as_f64().unwrap() < bound, "{name}");
-        if name == "2.67× on all axes" || name == "°/s read as rad/s" {
-            let k = if name.starts_with('2') { 2.67 } else { deg };
+        if name == "2.67× on all axes" || name.contains("read as") {
+            let k = match name {
+                "2.67× on all axes" => 2.67,
+                "°/s read as rad/s" => deg,
+                _ => 1.0 / deg,
+            };
             for axis in ["x", "y", "z"] {
                 let v = j["rate_scale"][axis]["value"].as_f64().unwrap();
                 assert!((v / k - 1.0).abs() < 0.03, "{name} {axis}: {v}");

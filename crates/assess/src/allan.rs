@@ -11,6 +11,9 @@
 //!   whose local slope is +½ (within ±0.15), read at τ = 3 s — only with three such points;
 //! - bias instability B = σ_min / 0.664 at the curve's minimum — only when the minimum is
 //!   inside the curve (two points or more after it, the curve rising again);
+//! - the intervals use the white-noise degrees of freedom at every τ, which overstates them
+//!   where a random walk dominates; the random walk's interval is therefore the widest of its
+//!   fit range's points (a conservative stand-in, not an exact one);
 //! - a term the record cannot show is **not observable**, with the record length it would
 //!   need, never a number taken from the curve's end.
 
@@ -132,22 +135,39 @@ fn slope(c: &AllanCurve, i: usize) -> f64 {
 /// of the fit-range point nearest `tau_at` (the points are correlated, so averaging them
 /// narrows nothing), scaled to the line.
 fn fixed_slope_fit(c: &AllanCurve, sigma: &[f64], idx: &[usize], k: f64, tau_at: f64) -> Term {
+    if idx.is_empty() {
+        return Term {
+            value: None,
+            ci95: None,
+            tau_range_s: None,
+            needs_record_s: None,
+        };
+    }
     let mean = idx
         .iter()
         .map(|&i| sigma[i].ln() - k * (c.tau_s[i] / tau_at).ln())
         .sum::<f64>()
         / idx.len() as f64;
     let value = mean.exp();
-    let nearest = idx
-        .iter()
-        .copied()
-        .min_by(|&a, &b| {
-            (c.tau_s[a] / tau_at)
-                .ln()
-                .abs()
-                .total_cmp(&(c.tau_s[b] / tau_at).ln().abs())
-        })
-        .unwrap_or(idx[0]);
+    // For a +½ line the long-τ points weigh as much as the short ones but have far fewer
+    // degrees of freedom (and the white-noise ones the interval uses understate them there):
+    // the widest interval of the fit range, not the nearest point's.
+    let nearest = if k > 0.0 {
+        idx.iter()
+            .copied()
+            .max_by(|&a, &b| (c.ci95[a].1 / c.ci95[a].0).total_cmp(&(c.ci95[b].1 / c.ci95[b].0)))
+            .unwrap_or(idx[0])
+    } else {
+        idx.iter()
+            .copied()
+            .min_by(|&a, &b| {
+                (c.tau_s[a] / tau_at)
+                    .ln()
+                    .abs()
+                    .total_cmp(&(c.tau_s[b] / tau_at).ln().abs())
+            })
+            .unwrap_or(idx[0])
+    };
     let (lo, hi) = (
         c.ci95[nearest].0 / c.sigma[nearest],
         c.ci95[nearest].1 / c.sigma[nearest],
@@ -206,10 +226,19 @@ pub fn terms(c: &AllanCurve) -> Option<NoiseTerms> {
             idx.push(r[r.len() - 1] + 1);
             idx
         }
-        // No −½ stretch at all: the first point still gives the level of the fastest noise.
-        None => vec![0],
+        None => vec![],
     };
-    let mut white = fixed_slope_fit(c, &c.sigma, &white_idx, -0.5, 1.0);
+    // No −½ stretch at all: the record does not show a white noise (say so, no number).
+    let mut white = if white_idx.is_empty() {
+        Term {
+            value: None,
+            ci95: None,
+            tau_range_s: None,
+            needs_record_s: None,
+        }
+    } else {
+        fixed_slope_fit(c, &c.sigma, &white_idx, -0.5, 1.0)
+    };
     let (i_min, sigma_min) = c
         .sigma
         .iter()

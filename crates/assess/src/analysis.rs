@@ -176,8 +176,9 @@ pub struct Series {
     pub imu_rate_body_radps: Vec<[f64; 3]>,
     pub ref_rate_body_radps: Vec<[f64; 3]>,
     /// The rate magnitudes' correlation against the lag (reference − IMU time, s), around
-    /// the offset found.
+    /// the peak found, and that peak's lag (the offset over the whole record).
     pub correlation_vs_lag: Vec<(f64, f64)>,
+    pub correlation_peak_s: f64,
 }
 
 #[derive(Debug, Clone)]
@@ -272,13 +273,14 @@ fn lowpassed(v: &[Vector3<f64>], f: &Butterworth) -> Vec<Vector3<f64>> {
 }
 
 /// A static segment shorter than this is not used for the Allan deviation, s: at 200 Hz and
-/// τ = 1 s the overlapping estimate then has about 45 degrees of freedom (±20 % at 95 %, as
+/// τ = 1 s the overlapping estimate then has about 30 degrees of freedom (±25 % at 95 %, as
 /// the report's interval says); the long-τ terms need far longer and say so.
-pub const MIN_STATIC_S: f64 = 30.0;
+pub const MIN_STATIC_S: f64 = 20.0;
 
 /// The longest stretch of at least [`MIN_STATIC_S`] where the IMU is still, with hysteresis
 /// (still once |ω| < 0.05 rad/s and ||a| − g| < 0.5 m/s² for 1 s; moving again only past
-/// 0.08 rad/s or 0.8 m/s²) and never across a gap in the stamps.
+/// 0.08 rad/s or 0.8 m/s², the second before that left out as the ramp into motion) and
+/// never across a gap in the stamps.
 fn static_segment(rec: &Record) -> Option<(usize, usize)> {
     let g = 9.81;
     let dt = rec.imu_period_s();
@@ -310,9 +312,11 @@ fn static_segment(rec: &Record) -> Option<(usize, usize)> {
             }
             Some(s0) => {
                 if moving {
-                    let len_s = rec.imu_t_s[k - 1] - rec.imu_t_s[s0];
+                    // The last second before "moving" may already be the ramp into motion.
+                    let end = k.saturating_sub(settle).max(s0 + 1);
+                    let len_s = rec.imu_t_s[end - 1] - rec.imu_t_s[s0];
                     if best.is_none_or(|(a, b)| len_s > rec.imu_t_s[b - 1] - rec.imu_t_s[a]) {
-                        best = Some((s0, k));
+                        best = Some((s0, end));
                     }
                     start = None;
                     calm_since = if calm { Some(k) } else { None };
@@ -479,6 +483,7 @@ pub fn analyse(
         });
     }
     let imu_time = imu_time_quality(&rec.imu_t_s, rec.imu_duplicates);
+    let rec_in_capture = rec.ref_capture_t_s.is_some();
     // With the camera's own capture times, the frames are stamped by them, mapped to the
     // host's clock (the receive jitter then does not enter the comparison).
     let camera = rec
@@ -547,13 +552,12 @@ pub fn analyse(
     for k in (0..n).step_by(stride) {
         let t = rec.imu_t_s[k] + offset_at(rec.imu_t_s[k]);
         let w = rec.gyro_radps[k];
-        if w.norm() < 0.2 {
-            continue;
-        }
         if let (Some(x), Some(y), Some(z)) =
             (ref_axes[0].at(t), ref_axes[1].at(t), ref_axes[2].at(t))
         {
-            if x.is_finite() && y.is_finite() && z.is_finite() {
+            // Moving by the reference (its units are right; the IMU's may not be).
+            let moving = (x * x + y * y + z * z).sqrt() >= 0.2;
+            if moving && x.is_finite() && y.is_finite() && z.is_finite() {
                 a.push(w);
                 b.push(Vector3::new(x, y, z));
             }
@@ -682,6 +686,7 @@ pub fn analyse(
             }
         };
         s.correlation_vs_lag = correlation_vs_lag;
+        s.correlation_peak_s = off.offset_s;
         let gyro_error = error_stats(&s.gyro_error_body_deg, &s.gyro_error_split_deg);
         let estimator_error =
             error_stats(&s.estimator_error_body_deg, &s.estimator_error_split_deg);
@@ -700,6 +705,16 @@ pub fn analyse(
         if off.correlation < 0.8 {
             diagnosis.push(Diagnosis::LowCorrelation {
                 correlation: off.correlation,
+            });
+        }
+        if rec_in_capture && camera.is_none() {
+            diagnosis.push(Diagnosis::NoCameraClock);
+        }
+        if fit.residual_improper < 0.8 * fit.residual_proper
+            && fit.residual_improper >= crate::diagnose::REFLECTION_RATIO * fit.residual_proper
+        {
+            diagnosis.push(Diagnosis::AxesAmbiguous {
+                ratio: fit.residual_improper / fit.residual_proper,
             });
         }
         if imu_time.gaps > 0 || imu_time.duplicates > 0 {

@@ -12,7 +12,7 @@
 //! - [`rate_scales`]: per axis, the IMU rate against the reference rate by an errors-in-
 //!   variables (Deming) fit with the two noise variances estimated from each signal, a 95 %
 //!   interval from a block jackknife, and the excitation (the reference rate's standard
-//!   deviation on that axis); an axis that barely moved gets no scale.
+//!   deviation on that axis, its noise taken out); an axis that barely moved gets no scale.
 //! - [`Diagnosis`]: each finding as a code (`metrics.json`) and a sentence (the report).
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
@@ -116,7 +116,7 @@ impl AxisMap {
         Some((
             "axes_permuted".into(),
             format!(
-                "axes permuted: the IMU's x, y, z read the body's {}, {}, {}",
+                "axes permuted: the IMU's x, y, z read the body's {}, {}, {} (or it is mounted turned by that much)",
                 reads[0], reads[1], reads[2]
             ),
         ))
@@ -189,7 +189,7 @@ pub struct RateScale {
     pub scale: Option<f64>,
     /// Half-width of its 95 % interval.
     pub ci95: Option<f64>,
-    /// The reference rate's standard deviation on the axis, rad/s.
+    /// The reference rate's standard deviation on the axis, its noise taken out, rad/s.
     pub excitation_radps: f64,
 }
 
@@ -243,7 +243,11 @@ pub fn rate_scales(
         let y: Vec<f64> = imu.iter().map(|v| v[i]).collect();
         let n = x.len().max(1) as f64;
         let mean = x.iter().sum::<f64>() / n;
-        let excitation = (x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+        // The motion's own spread: the reference's noise variance taken out.
+        let excitation = (x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n
+            - noise_reference[i])
+            .max(0.0)
+            .sqrt();
         if excitation < MIN_EXCITATION_RADPS {
             return RateScale {
                 scale: None,
@@ -275,7 +279,8 @@ pub fn rate_scales(
             let k = leave_out.len() as f64;
             let m = leave_out.iter().sum::<f64>() / k;
             let var = (k - 1.0) / k * leave_out.iter().map(|v| (v - m).powi(2)).sum::<f64>();
-            1.96 * var.sqrt()
+            // Student's t for 19 degrees of freedom (20 blocks), 97.5 %.
+            2.093 * var.sqrt()
         });
         RateScale {
             scale,
@@ -309,6 +314,11 @@ pub enum Diagnosis {
     Misaligned { deg: f64 },
     /// The rates correlate poorly at the best offset.
     LowCorrelation { correlation: f64 },
+    /// The improper class fits better, but not clearly: an axis may be inverted and the
+    /// motion too little to tell.
+    AxesAmbiguous { ratio: f64 },
+    /// The log has capture times, but no camera clock could be fitted to them.
+    NoCameraClock,
     /// The IMU's stamps have gaps or repeats (the analysis uses the stamps as they are).
     ImuTimeGaps {
         gaps: usize,
@@ -329,6 +339,8 @@ impl Diagnosis {
             Self::Misaligned { .. } => "misaligned".into(),
             Self::LowCorrelation { .. } => "low_correlation".into(),
             Self::ImuTimeGaps { .. } => "imu_time_gaps".into(),
+            Self::AxesAmbiguous { .. } => "axes_ambiguous".into(),
+            Self::NoCameraClock => "no_camera_clock".into(),
         }
     }
 
@@ -367,8 +379,12 @@ impl Diagnosis {
                 missing,
                 duplicates,
             } => format!(
-                "the IMU's stamps have {gaps} gaps ({missing} samples missing) and {duplicates} repeated stamps (dropped): the analysis uses the stamps as recorded, so the offset and drift are right, but the record lost data"
+                "the IMU's stamps have {gaps} gaps ({missing} samples missing) and {duplicates} repeated stamps (dropped): the offset and drift are found on the stamps as recorded, gaps left as gaps; the record lost data"
             ),
+            Self::AxesAmbiguous { ratio } => format!(
+                "the axes fit nearly as well with one inverted as without (residual ratio {ratio:.2}): too little motion to tell an inverted axis; check the sign of each axis"
+            ),
+            Self::NoCameraClock => "the log has capture times, but no camera clock could be fitted to them (too few frames): the frames keep their receive times".into(),
         }
     }
 }
@@ -509,6 +525,34 @@ mod tests {
         assert!((k - 1.0).abs() < 0.02, "{k}");
         assert!(s[1].ci95.unwrap() < 0.05);
         assert!((k - 1.0).abs() < 3.0 * s[1].ci95.unwrap());
+    }
+
+    #[test]
+    fn an_axis_that_only_shows_noise_is_not_excited_and_gets_no_scale() {
+        let truth = rates();
+        let mut seed = 3u64;
+        let mut noise = |s: f64| {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (((seed >> 11) as f64) / (1u64 << 53) as f64 - 0.5) * s * 12f64.sqrt()
+        };
+        // z still (0.02 rad/s of motion under 0.06 of reference noise).
+        let reference: Vec<_> = truth
+            .iter()
+            .map(|w| {
+                Vector3::new(w.x, w.y, 0.02 * w.z)
+                    + Vector3::new(noise(0.06), noise(0.06), noise(0.06))
+            })
+            .collect();
+        let imu: Vec<_> = truth
+            .iter()
+            .map(|w| Vector3::new(w.x, w.y, 0.02 * w.z))
+            .collect();
+        let s = rate_scales(&imu, &reference, [1e-6; 3], [0.0036; 3]);
+        assert!(s[0].scale.is_some() && s[1].scale.is_some());
+        assert_eq!(s[2].scale, None, "{:?}", s[2]);
+        assert!(s[2].excitation_radps < MIN_EXCITATION_RADPS, "{:?}", s[2]);
     }
 
     #[test]

@@ -202,6 +202,13 @@ pub fn read_pair(imu: &Path, mocap: &Path) -> Result<Record, ReadError> {
     for f in &m.rows {
         r.ref_t_s.push(f[0]);
         if let (Some(c), Some(t)) = (r.ref_capture_t_s.as_mut(), f.get(8)) {
+            if !t.is_finite() {
+                return Err(ReadError {
+                    file: mocap.to_path_buf(),
+                    line: 0,
+                    problem: format!("frame at t_s = {}: capture_t_s is not finite", f[0]),
+                });
+            }
             c.push(*t);
         }
         let q = Quaternion::new(f[1], f[2], f[3], f[4]);

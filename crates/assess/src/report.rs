@@ -132,7 +132,7 @@ pub fn metrics(a: &Analysis, elapsed_s: f64) -> serde_json::Value {
             "missing_samples": a.imu_time.missing_samples,
             "longest_s": a.imu_time.longest_gap_s,
             "duplicates": a.imu_time.duplicates,
-            "jitter_us": a.imu_time.jitter_s * 1e6,
+            "spacing_jitter_us": a.imu_time.jitter_s * 1e6,
             "period_s": a.imu_time.period_s,
         },
         "camera_clock_offset_s": a.camera_clock.map(|c| c.offset_s),
@@ -242,15 +242,15 @@ pub fn write(
     plot(
         "xcorr.png",
         &format!(
-            "Correlation of the angular-rate magnitudes against the lag (reference − IMU time); the offset found, {:.4} s, marked",
-            a.time_offset_s
+            "Correlation of the angular-rate magnitudes against the lag (reference − IMU time) over the whole record; its peak, {:.4} s, marked (with drift the offset then moves along the record: {:.4} s at its middle)",
+            s.correlation_peak_s, a.time_offset_s
         ),
         Plot::new("Cross-correlation of |ω|", "lag (s)", "correlation"),
         vec![
             Series::new("correlation", s.correlation_vs_lag.clone()),
             Series::new(
-                format!("offset {:.4} s", a.time_offset_s),
-                vec![(a.time_offset_s, lo), (a.time_offset_s, hi)],
+                format!("peak {:.4} s", s.correlation_peak_s),
+                vec![(s.correlation_peak_s, lo), (s.correlation_peak_s, hi)],
             )
             .styled(Style::Guide),
         ],
@@ -382,7 +382,8 @@ pub fn write(
             a.time_offset_s,
             a.offset_correlation,
             a.clock_drift_ppm.map_or(
-                "drift not measured (record under 60 s)".into(),
+                "drift not measured (a record under 60 s, or windows that did not correlate)"
+                    .into(),
                 |d| format!("{d:.1} ppm")
             )
         ),
@@ -414,7 +415,7 @@ pub fn write(
     html += &row(
         "IMU stamps",
         format!(
-            "period {:.4} ms, {} gaps ({} samples missing), {} repeated, jitter {:.1} µs",
+            "period {:.4} ms, {} gaps ({} samples missing), {} repeated, spacing jitter {:.1} µs RMS",
             a.imu_time.period_s * 1e3,
             a.imu_time.gaps,
             a.imu_time.missing_samples,

@@ -192,7 +192,6 @@ pub fn time_offset_in(
     }
 }
 
-/// The offset over the whole IMU record.
 /// The correlation against the lag, `points` lags evenly over `center_s ± half_span_s`
 /// (for the report's plot; every 4th sample).
 pub fn correlation_curve(
@@ -212,6 +211,7 @@ pub fn correlation_curve(
         .collect()
 }
 
+/// The offset over the whole IMU record.
 pub fn time_offset(imu: &Uniform, reference: &Uniform, max_lag_s: f64) -> Offset {
     time_offset_in(imu, reference, 0.0, max_lag_s, (0, imu.v.len()))
 }

@@ -9,8 +9,8 @@
 //! - [`camera_clock`]: with each frame's receive time on the host and its capture time on the
 //!   camera's clock, the delay `receive − capture` is the clock offset plus a transport
 //!   latency that is never negative; the offset and the drift are the line under the delays
-//!   (through the smallest delay of each of [`CLOCK_WINDOWS`] windows, by least squares), so
-//!   the receive jitter does not enter. The offset therefore includes the smallest transport
+//!   (fitted by least squares to the smallest delay of each of [`CLOCK_WINDOWS`] windows,
+//!   then lowered until none of them is under it), so the receive jitter does not enter. The offset therefore includes the smallest transport
 //!   latency (the two cannot be told apart from one stream), which is what re-stamping the
 //!   frames by their capture time needs.
 
@@ -41,7 +41,8 @@ pub struct TimeQuality {
     pub missing_samples: usize,
     pub longest_gap_s: f64,
     pub duplicates: usize,
-    /// RMS deviation of the spacings (gaps aside) from their mean, s.
+    /// RMS deviation of the spacings (gaps aside) from their mean, s (white jitter of the
+    /// stamps themselves shows here √2 larger).
     pub jitter_s: f64,
 }
 
@@ -104,6 +105,10 @@ pub fn camera_clock(receive_s: &[f64], capture_s: &[f64]) -> Option<CameraClock>
         return None;
     }
     let delay: Vec<f64> = (0..n).map(|k| receive_s[k] - capture_s[k]).collect();
+    let finite: Vec<usize> = (0..n).filter(|&k| delay[k].is_finite()).collect();
+    if finite.len() < CLOCK_WINDOWS * 4 {
+        return None;
+    }
     let per = n / CLOCK_WINDOWS;
     let floor: Vec<(f64, f64)> = (0..CLOCK_WINDOWS)
         .filter_map(|w| {
@@ -122,12 +127,20 @@ pub fn camera_clock(receive_s: &[f64], capture_s: &[f64]) -> Option<CameraClock>
         return None;
     }
     let slope = sxy / sxx;
-    let mid = 0.5 * (capture_s[0] + capture_s[n - 1]);
-    let offset = my + slope * (mid - mx);
+    let mid = 0.5 * (capture_s[finite[0]] + capture_s[finite[finite.len() - 1]]);
+    // Lowered until no window's smallest delay is under it: the line under the delays.
+    let below = floor
+        .iter()
+        .map(|p| p.1 - (my + slope * (p.0 - mx)))
+        .fold(0.0, f64::min);
+    let offset = my + below + slope * (mid - mx);
     let mut above: Vec<f64> = (0..n)
         .map(|k| delay[k] - (offset + slope * (capture_s[k] - mid)))
         .filter(|v| v.is_finite())
         .collect();
+    if above.is_empty() {
+        return None;
+    }
     above.sort_by(|a, b| a.total_cmp(b));
     let pct = |q: f64| above[((above.len() - 1) as f64 * q) as usize];
     Some(CameraClock {

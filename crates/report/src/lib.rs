@@ -291,7 +291,7 @@ where
             PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3))
         });
     }
-    if series.len() > 1 {
+    if !series.is_empty() {
         chart
             .configure_series_labels()
             .position(SeriesLabelPosition::UpperLeft)
