@@ -817,18 +817,21 @@ fn a_stopped_subscriber_blocks_no_publisher_and_catches_up_with_the_newest_data(
     set.start_all();
     let probe = Probe::start(&set.ns);
     wait_until_bounding(&probe);
+    // Counted by the publisher's own send stamps, once the probe has caught up: what was
+    // published in the window, not what the (equally scheduled) probe took in during it.
     let interval_p99 = |from: u64, to: u64, imu: bool| -> (usize, f64) {
+        std::thread::sleep(Duration::from_millis(200));
         probe.with(|r| {
             let sent: Vec<u64> = if imu {
                 r.imu
                     .iter()
-                    .filter(|(rx, _)| *rx > from && *rx <= to)
+                    .filter(|(_, x)| x.sent_ns > from && x.sent_ns <= to)
                     .map(|x| x.1.sent_ns)
                     .collect()
             } else {
                 r.estimates
                     .iter()
-                    .filter(|x| x.rx > from && x.rx <= to)
+                    .filter(|x| x.e.header.sent_ns > from && x.e.header.sent_ns <= to)
                     .map(|x| x.e.header.sent_ns)
                     .collect()
             };
