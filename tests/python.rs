@@ -346,7 +346,15 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
         .position(|n| *n == "mocap_position")
         .unwrap();
     assert_eq!(aiding_before.sources[mocap_pos].fused, 0);
-    let e = est_sub.latest().unwrap().0.expect("an estimate");
+    // (The subscriber was drained a moment ago: wait for the next estimate.)
+    let t0 = Instant::now();
+    let e = loop {
+        if let (Some(e), _) = est_sub.latest().unwrap() {
+            break e;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(2), "no estimate in 2 s");
+        std::thread::sleep(Duration::from_millis(2));
+    };
     assert_ne!(e.flags & estimate_flags::MOCAP_STALE, 0);
 
     // 3. The Python motion-capture source: its frames are fused, its broken ones refused
