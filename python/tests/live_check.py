@@ -35,6 +35,7 @@ def main() -> None:
 
     bus = Bus(Namespace(args.namespace, args.root_dir), node_name="quadstate-py-check")
     h0 = bus.health("estimator", wait_s=2.0)
+    i0 = bus.health("imu", wait_s=2.0)
     # Subscribed only now, so no sample waits in the buffer while health is awaited.
     sub = bus.subscribe("estimate")
     received = gaps = not_increasing = non_finite = 0
@@ -73,6 +74,7 @@ def main() -> None:
             kept.append([seq, bytes(e).hex()])
     wall_s = (monotonic_ns() - start) * 1e-9
     h1 = bus.health("estimator")
+    i1 = bus.health("imu")
     latencies_ns.sort()
     out: Dict[str, Any] = {
         "received": received,
@@ -101,6 +103,11 @@ def main() -> None:
         "health_published_per_s": (
             (h1.published - h0.published) / ((h1.header.sent_ns - h0.header.sent_ns) * 1e-9)
             if h0 and h1 and h1.header.sent_ns > h0.header.sent_ns
+            else None
+        ),
+        "imu_health_published_per_s": (
+            (i1.published - i0.published) / ((i1.header.sent_ns - i0.header.sent_ns) * 1e-9)
+            if i0 and i1 and i1.header.sent_ns > i0.header.sent_ns
             else None
         ),
         "health_role": h1.role_name() if h1 else None,
