@@ -187,12 +187,14 @@ fn the_package_examples_and_scripts_type_check() {
 
 /// The set's `up`, stopped (SIGTERM, then its children with it) if the test fails, so a
 /// failed run leaves no set loading the machine for the next.
-struct SetGuard(std::process::Child);
+struct SetGuard(std::process::Child, Namespace);
 
 impl Drop for SetGuard {
     fn drop(&mut self) {
         if matches!(self.0.try_wait(), Ok(None)) {
             let _ = common::term_and_wait(&mut self.0);
+            // Declared before the test's own node, so that node is gone by now.
+            let _ = quadstate_bus::remove_namespace_leftovers(&self.1);
         }
     }
 }
@@ -246,9 +248,11 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
     )
     .unwrap();
     let summary = dir.join("summary.json");
-    // A client's node may be in the namespace before the set: `up` starts beside it.
+    // A client's node may be in the namespace before the set: `up` starts beside it. (The
+    // guard is declared first so that it drops last, after the test's node.)
+    let mut up: SetGuard;
     let bus = Bus::open(&ns, "py-test").unwrap();
-    let mut up = SetGuard(
+    up = SetGuard(
         quadstate()
             .args(["up", "--duration", "60", "--config"])
             .arg(&config)
@@ -258,6 +262,7 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
             .stderr(std::fs::File::create(dir.join("up.stderr")).unwrap())
             .spawn()
             .unwrap(),
+        ns.clone(),
     );
     let up_stderr = || std::fs::read_to_string(dir.join("up.stderr")).unwrap_or_default();
 
