@@ -31,6 +31,25 @@ fn assess(args: &[&str], out: &Path) -> (std::process::Output, Option<serde_json
     (o, m)
 }
 
+/// `assess` on an IMU log and a motion-capture log; its metrics (it must succeed).
+fn assess_pair(imu: &Path, mocap: &Path, out: &Path, what: &str) -> serde_json::Value {
+    let (o, metrics) = assess(
+        &[
+            "--imu",
+            imu.to_str().unwrap(),
+            "--mocap",
+            mocap.to_str().unwrap(),
+        ],
+        out,
+    );
+    assert!(
+        o.status.success(),
+        "{what}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    metrics.unwrap()
+}
+
 struct Rng(u64);
 impl Rng {
     fn gauss(&mut self) -> f64 {
@@ -179,21 +198,7 @@ fn dropped_bursts_and_jitter_move_neither_the_offset_nor_the_drift_and_the_camer
     ];
     for (name, tm) in cases {
         let (imu, mocap, expected) = synthetic_timing(&d, tm);
-        let (o, metrics) = assess(
-            &[
-                "--imu",
-                imu.to_str().unwrap(),
-                "--mocap",
-                mocap.to_str().unwrap(),
-            ],
-            &d.join("out"),
-        );
-        assert!(
-            o.status.success(),
-            "{name}: {}",
-            String::from_utf8_lossy(&o.stderr)
-        );
-        let j = metrics.unwrap();
+        let j = assess_pair(&imu, &mocap, &d.join("out"), name);
         let off = j["time_offset_s"].as_f64().unwrap();
         let drift = j["clock_drift_ppm"].as_f64().unwrap_or(f64::NAN);
         eprintln!(
@@ -510,21 +515,7 @@ fn every_fault_class_injected_into_a_broad_trial_is_diagnosed_by_name() {
         let (imu, mocap) = (d.join("imu.csv"), d.join("mocap.csv"));
         write_imu(&imu, &t.t_s, &gyro, &accel).unwrap();
         write_mocap(&mocap, &t.t_s, &t.reference, &t.ref_pos_m).unwrap();
-        let (o, metrics) = assess(
-            &[
-                "--imu",
-                imu.to_str().unwrap(),
-                "--mocap",
-                mocap.to_str().unwrap(),
-            ],
-            &d.join("out"),
-        );
-        assert!(
-            o.status.success(),
-            "{name}: {}",
-            String::from_utf8_lossy(&o.stderr)
-        );
-        let j = metrics.unwrap();
+        let j = assess_pair(&imu, &mocap, &d.join("out"), name);
         let codes: Vec<String> = j["diagnosis"]
             .as_array()
             .unwrap()

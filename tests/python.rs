@@ -242,11 +242,25 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
     let ns = Namespace::new(&ns_name).unwrap();
     let dir = tempdir(&ns_name);
     let config = dir.join("python.toml");
+    // The shipped configuration for an external motion-capture source, in a namespace of
+    // this test's own.
+    let shipped = include_str!("../config/sim-external-mocap.toml");
+    assert!(shipped.contains("namespace = \"sim\""));
     std::fs::write(
         &config,
-        include_str!("python.toml").replace("NAMESPACE", &ns_name),
+        shipped.replace("namespace = \"sim\"", &format!("namespace = {ns_name:?}")),
     )
     .unwrap();
+    // With it the receiver role has nothing to do, and refuses to start (never a second
+    // writer of `mocap`).
+    let refused = quadstate()
+        .arg("mocap")
+        .arg("--config")
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert_eq!(refused.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("mocap.source = \"external\""));
     let summary = dir.join("summary.json");
     // A client's node may be in the namespace before the set: `up` starts beside it. (The
     // guard is declared first so that it drops last, after the test's node.)

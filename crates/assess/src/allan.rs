@@ -305,20 +305,25 @@ mod tests {
         }
     }
 
+    /// A rate at rest: white noise of density `density` plus a random walk of `k_rrw`.
+    fn white_and_walk(n: usize, dt: f64, density: f64, k_rrw: f64, seed: u64) -> Vec<f64> {
+        let mut rng = Rng(seed);
+        let mut bias = 0.0;
+        (0..n)
+            .map(|_| {
+                bias += k_rrw * dt.sqrt() * rng.gauss();
+                density / dt.sqrt() * rng.gauss() + bias
+            })
+            .collect()
+    }
+
     #[test]
     fn an_hour_at_rest_of_known_noise_gives_its_terms_within_ten_percent() {
         // A simulated static hour at 100 Hz: white noise N and a rate random walk K.
         let dt: f64 = 0.01;
         let n = 360_000;
         let (density, k_rrw) = (0.0009, 1e-4);
-        let mut rng = Rng(0x0a11_a4de_u64);
-        let mut bias = 0.0;
-        let rate: Vec<f64> = (0..n)
-            .map(|_| {
-                bias += k_rrw * dt.sqrt() * rng.gauss();
-                density / dt.sqrt() * rng.gauss() + bias
-            })
-            .collect();
+        let rate = white_and_walk(n, dt, density, k_rrw, 0x0a11_a4de);
         let c = allan_deviation(&rate, dt);
         let f = terms(&c).unwrap();
         let nd = f.white.value.unwrap();
@@ -369,14 +374,7 @@ mod tests {
         let n = 400_000; // 2000 s
         let density = 0.0009; // rad/s/√Hz
         let k_rrw = 2e-5; // rad/s²/√Hz
-        let mut rng = Rng(0x1234_5678_9abc);
-        let mut bias = 0.0;
-        let rate: Vec<f64> = (0..n)
-            .map(|_| {
-                bias += k_rrw * dt.sqrt() * rng.gauss();
-                density / dt.sqrt() * rng.gauss() + bias
-            })
-            .collect();
+        let rate = white_and_walk(n, dt, density, k_rrw, 0x1234_5678_9abc);
         let c = allan_deviation(&rate, dt);
         let f = terms(&c).unwrap();
         let nd = f.white.value.unwrap();

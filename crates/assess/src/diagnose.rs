@@ -439,6 +439,16 @@ pub fn scale_findings(scales: &[RateScale; 3]) -> Vec<Diagnosis> {
 mod tests {
     use super::*;
 
+    /// Zero-mean uniform noise of standard deviation `s` (xorshift from `seed`).
+    fn uniform_noise(mut seed: u64) -> impl FnMut(f64) -> f64 {
+        move |s: f64| {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (((seed >> 11) as f64) / (1u64 << 53) as f64 - 0.5) * s * 12f64.sqrt()
+        }
+    }
+
     fn rates() -> Vec<Vector3<f64>> {
         (0..3000)
             .map(|k| {
@@ -497,13 +507,7 @@ mod tests {
     #[test]
     fn the_errors_in_variables_scale_is_not_pulled_to_zero_by_a_noisy_reference() {
         let truth = rates();
-        let mut seed = 7u64;
-        let mut noise = |s: f64| {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (((seed >> 11) as f64) / (1u64 << 53) as f64 - 0.5) * s * 12f64.sqrt()
-        };
+        let mut noise = uniform_noise(7);
         let reference: Vec<_> = truth
             .iter()
             .map(|w| w + Vector3::new(noise(0.2), noise(0.2), noise(0.2)))
@@ -530,13 +534,7 @@ mod tests {
     #[test]
     fn an_axis_that_only_shows_noise_is_not_excited_and_gets_no_scale() {
         let truth = rates();
-        let mut seed = 3u64;
-        let mut noise = |s: f64| {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (((seed >> 11) as f64) / (1u64 << 53) as f64 - 0.5) * s * 12f64.sqrt()
-        };
+        let mut noise = uniform_noise(3);
         // z still (0.02 rad/s of motion under 0.06 of reference noise).
         let reference: Vec<_> = truth
             .iter()
