@@ -31,9 +31,14 @@ pub struct BenchArgs {
     /// measured): the table comes from one run, never from several.
     #[arg(long)]
     table_from: Option<PathBuf>,
-    /// Comma-separated subset of: floor, hop, cycle, e2e.
-    #[arg(long, default_value = "floor,hop,cycle,e2e")]
+    /// Comma-separated subset of: floor, hop, cycle, e2e, record (the set with and without
+    /// the recorder, in interleaved rounds).
+    #[arg(long, default_value = "floor,hop,cycle,e2e,record")]
     only: String,
+    /// Rounds of the recorder comparison (each runs the set without and with it); default 4,
+    /// 2 with --quick.
+    #[arg(long)]
+    record_rounds: Option<u32>,
 }
 
 struct Sizes {
@@ -165,8 +170,8 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let parts: Vec<&str> = args.only.split(',').map(str::trim).collect();
     for p in &parts {
-        if !["floor", "hop", "cycle", "e2e"].contains(p) {
-            anyhow::bail!("--only: unknown part `{p}` (floor, hop, cycle, e2e)");
+        if !["floor", "hop", "cycle", "e2e", "record"].contains(p) {
+            anyhow::bail!("--only: unknown part `{p}` (floor, hop, cycle, e2e, record)");
         }
     }
     let sizes = if args.quick {
@@ -464,6 +469,7 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
                 probe_core: other,
                 warmup: sizes.e2e_warmup,
                 measure: sizes.e2e_measure,
+                record_dir: None,
             };
             let r = e2e::run(&c).map_err(|e| anyhow::anyhow!("e2e {label}: {e}"))?;
             let place = format!(
@@ -513,6 +519,84 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
             }
             eprintln!("bench: e2e {label} done ({} estimates)", r.estimates_seen);
         }
+    }
+
+    // The recorder's cost to the estimator: the set in the configuration's wait mode, idle,
+    // without and with `quadstate-record`, in rounds that alternate which goes first.
+    let mut recorder_rounds = serde_json::Value::Null;
+    if parts.contains(&"record") {
+        let exe = std::env::current_exe()?;
+        let other = cores
+            .iter()
+            .copied()
+            .find(|c| *c != run_config.estimator.core)
+            .unwrap_or(run_config.estimator.core);
+        let rounds = args.record_rounds.unwrap_or(if args.quick { 2 } else { 4 });
+        let mut merged = [
+            quadstate_rt::monitor::new_histogram(),
+            quadstate_rt::monitor::new_histogram(),
+        ];
+        let mut per_round = Vec::new();
+        let record_dir = args.out.join("record-bench");
+        for round in 0..rounds {
+            let mut p = [(0.0, 0.0); 2];
+            let order = if round % 2 == 0 {
+                [false, true]
+            } else {
+                [true, false]
+            };
+            for with in order {
+                let c = E2eConfig {
+                    exe: exe.clone(),
+                    base_config: args.config.clone(),
+                    work_dir: args.out.clone(),
+                    namespace: format!("bench-r-{pid}-{round}{}", u8::from(with)),
+                    wait: run_config.estimator.wait.as_str(),
+                    hog_core: None,
+                    probe_core: other,
+                    warmup: sizes.e2e_warmup,
+                    measure: sizes.e2e_measure,
+                    record_dir: with.then(|| record_dir.clone()),
+                };
+                let r = e2e::run(&c).map_err(|e| anyhow::anyhow!("e2e record {with}: {e}"))?;
+                let h = &r.reader_to_published_ns;
+                p[usize::from(with)] = (
+                    h.value_at_quantile(0.5) as f64 / 1e3,
+                    h.value_at_quantile(0.99) as f64 / 1e3,
+                );
+                merged[usize::from(with)].add(h).ok();
+            }
+            per_round.push(serde_json::json!({
+                "without_p50_us": p[0].0, "with_p50_us": p[1].0,
+                "without_p99_us": p[0].1, "with_p99_us": p[1].1,
+                "p50_delta_us": p[1].0 - p[0].0, "p99_delta_us": p[1].1 - p[0].1,
+            }));
+            eprintln!("bench: recorder round {} of {rounds} done", round + 1);
+        }
+        let _ = std::fs::remove_dir_all(&record_dir);
+        let median = |key: &str| {
+            let mut v: Vec<f64> = per_round.iter().filter_map(|r| r[key].as_f64()).collect();
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+        };
+        recorder_rounds = serde_json::json!({
+            "what": "IMU reader sent_ns → estimator sent_ns with and without quadstate-record, interleaved rounds",
+            "wait": run_config.estimator.wait.as_str(),
+            "median_p50_delta_us": median("p50_delta_us"),
+            "median_p99_delta_us": median("p99_delta_us"),
+            "per_round": per_round,
+        });
+        let [without, with] = merged;
+        figures.push(Figure::new(
+            "e2e_published_recorder_off",
+            "IMU reader sent_ns → estimator sent_ns, without the recorder (all rounds)",
+            without,
+        ));
+        figures.push(Figure::new(
+            "e2e_published_recorder_on",
+            "IMU reader sent_ns → estimator sent_ns, with quadstate-record (all rounds)",
+            with,
+        ));
     }
 
     // Table, files, plots.
@@ -605,6 +689,7 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
             j.insert((*k).into(), serde_json::Value::Object(m));
         }
         j.insert("hop_ratio_rounds".into(), hop_ratio_rounds);
+        j.insert("recorder_rounds".into(), recorder_rounds);
         j.insert("figures".into(), serde_json::Value::Object(all));
         j.insert(
             "figure_order".into(),

@@ -24,7 +24,7 @@
 
 use std::path::{Path, PathBuf};
 
-const UNITS: [(&str, &str); 6] = [
+const UNITS: [(&str, &str); 8] = [
     (
         "quadstate.target",
         include_str!("../config/systemd/quadstate.target"),
@@ -49,6 +49,14 @@ const UNITS: [(&str, &str); 6] = [
         "quadstate-mocap-net.service",
         include_str!("../config/systemd/quadstate-mocap-net.service"),
     ),
+    (
+        "quadstate-record.service",
+        include_str!("../config/systemd/quadstate-record.service"),
+    ),
+    (
+        "quadstate-bridge.service",
+        include_str!("../config/systemd/quadstate-bridge.service"),
+    ),
 ];
 const ROBOT_TOML: &str = include_str!("../config/robot.toml");
 const SYSUSERS: &str = "# The quadstate process set's system user (systemd-sysusers).
@@ -69,7 +77,15 @@ const UDEV_SPI: &str =
     "# The ADIS16354's spidev (imu.spi_device in robot.toml) for group spi (the IMU reader).
 SUBSYSTEM==\"spidev\", KERNEL==\"spidev0.0\", GROUP=\"spi\", MODE=\"0660\"
 ";
-const ROLES: [&str; 5] = ["sim", "imu", "mocap", "estimator", "gait"];
+const ROLES: [&str; 7] = [
+    "sim",
+    "imu",
+    "mocap",
+    "estimator",
+    "gait",
+    "record",
+    "bridge",
+];
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct InstallArgs {

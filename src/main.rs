@@ -21,7 +21,9 @@ mod install;
 mod mocap_net;
 mod mocap_send;
 mod offline;
+mod replay;
 mod schema;
+mod top;
 mod up;
 
 use std::path::PathBuf;
@@ -67,6 +69,12 @@ enum Command {
     /// The bus's samples, topics and namespace rules for other languages: `--python FILE`
     /// writes the Python package's definitions, `--json` prints the Rust layout.
     Schema(schema::SchemaArgs),
+    /// Republish a recording's sensor topics (imu, mocap, legs) on the bus at their
+    /// recorded timing, for live processes to run on.
+    Replay(replay::ReplayArgs),
+    /// Watch a running namespace: per topic rate, publishers/subscribers and latency, per
+    /// role its health; refreshed each second (`--once --json` for scripts).
+    Top(top::TopArgs),
     /// Run the IMU reader process.
     Imu(RoleArgs),
     /// Run the motion-capture receiver process.
@@ -75,17 +83,37 @@ enum Command {
     Estimator(RoleArgs),
     /// Run the gait controller process.
     Gait(RoleArgs),
+    /// Run the recorder: every topic of the namespace to MCAP files (`record.dir`, or
+    /// `--out DIR`).
+    Record(RecordArgs),
+    /// Run the live view: a Foxglove WebSocket server (`view.listen`) streaming every topic.
+    View(RoleArgs),
+    /// Run the Zenoh bridge: `bridge.out_topics` out to Zenoh, motion capture in
+    /// (`bridge.mocap_in`); in a binary built with `--features bridge`.
+    Bridge(RoleArgs),
+}
+
+#[derive(clap::Args, Debug, Clone)]
+struct RecordArgs {
+    /// Configuration file.
+    #[arg(long, default_value = "config/sim.toml")]
+    config: PathBuf,
+    /// Directory of the files (default: the config's `record.dir`).
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug, Clone)]
 struct EstimateArgs {
-    /// Recorded data: a log of `quadstate sim --out`, or a BROAD trial
-    /// (`shared/data/broad/*.csv.gz`).
+    /// Recorded data: a recording of `quadstate record` (`.mcap`, replayed in the live
+    /// order and compared estimate by estimate), a log of `quadstate sim --out`, or a BROAD
+    /// trial (`shared/data/broad/*.csv.gz`).
     #[arg(long)]
     input: PathBuf,
-    /// Configuration (the estimator's settings) for logs.
-    #[arg(long, default_value = "config/sim.toml")]
-    config: PathBuf,
+    /// Configuration (the estimator's settings) for logs (default `config/sim.toml`); a
+    /// recording (`.mcap`) brings its own, which this replaces.
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// BROAD: also use the magnetometer for heading (9D).
     #[arg(long)]
     mag: bool,
@@ -99,6 +127,10 @@ struct EstimateArgs {
     /// Write the metrics as JSON here.
     #[arg(long)]
     metrics: Option<PathBuf>,
+    /// Write an HTML report with plots here (recordings and scenario logs): estimate and
+    /// reference per axis, errors with ±3σ, NEES, innovations, resets and gated updates.
+    #[arg(long)]
+    report: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -119,9 +151,14 @@ struct SimArgs {
     /// Write the run's metrics as JSON here.
     #[arg(long)]
     metrics: Option<PathBuf>,
-    /// Write every sample of the run (sensor streams and truth) to this log.
+    /// Write every sample of the run (sensor streams, estimates and truth): `RUN.mcap` in
+    /// the recording format (what `estimate` replays bit for bit, what Foxglove opens), any
+    /// other name as the CSV log.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Write an HTML report with plots of the run against its truth here.
+    #[arg(long)]
+    report: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -132,6 +169,10 @@ struct RoleArgs {
 }
 
 fn run_role(role: Role, args: &RoleArgs) -> i32 {
+    run_role_with(role, args, None)
+}
+
+fn run_role_with(role: Role, args: &RoleArgs, record_dir: Option<PathBuf>) -> i32 {
     quadstate_rt::set_process_name(&format!("qs-{}", role.name()));
     quadstate_bus::quiet_iceoryx2_logs();
     let config = match quadstate_config::Config::load(&args.config) {
@@ -169,6 +210,18 @@ fn run_role(role: Role, args: &RoleArgs) -> i32 {
         Role::Mocap => quadstate_proc_mocap::run(&config, &shutdown, &link),
         Role::Estimator => quadstate_proc_estimator::run(&config, &shutdown, &link),
         Role::Gait => quadstate_proc_gait::run(&config, &shutdown, &link),
+        Role::Record => {
+            let dir = record_dir.unwrap_or_else(|| config.record.dir.clone());
+            quadstate_proc_record::run_into(&config, dir, &shutdown, &link)
+        }
+        Role::View => quadstate_proc_view::run(&config, &shutdown, &link),
+        #[cfg(feature = "bridge")]
+        Role::Bridge => quadstate_proc_bridge::run(&config, &shutdown, &link),
+        #[cfg(not(feature = "bridge"))]
+        Role::Bridge => Err(ExitError::config(
+            "this binary was built without the Zenoh bridge: \
+             cargo build --release --features bridge",
+        )),
     };
     match result {
         Ok(()) => exit_code::OK,
@@ -196,7 +249,7 @@ fn apply_realtime(role: Role, config: &quadstate_config::Config) {
         Role::Sim => rt.sim_fifo_priority,
         Role::Imu => rt.imu_fifo_priority,
         Role::Gait => rt.gait_fifo_priority,
-        Role::Mocap | Role::Estimator => return,
+        Role::Mocap | Role::Estimator | Role::Record | Role::View | Role::Bridge => return,
     };
     let report = quadstate_rt::setup_realtime(&quadstate_rt::RtRequest {
         core: None,
@@ -239,11 +292,12 @@ fn main() -> ExitCode {
         Some(Command::Up(a)) => up::run(&a),
         Some(Command::Estimate(a)) => offline::estimate(
             &a.input,
-            &a.config,
+            a.config.as_deref(),
             a.mag,
             a.smooth,
             a.out.as_deref(),
             a.metrics.as_deref(),
+            a.report.as_deref(),
         ),
         Some(Command::Sim(a)) => match &a.scenario {
             Some(name) => offline::run_scenario(
@@ -253,6 +307,7 @@ fn main() -> ExitCode {
                 a.duration,
                 a.metrics.as_deref(),
                 a.out.as_deref(),
+                a.report.as_deref(),
             ),
             None => run_role(
                 Role::Sim,
@@ -273,10 +328,21 @@ fn main() -> ExitCode {
                 1
             }
         },
+        Some(Command::Top(a)) => top::run(&a),
+        Some(Command::Replay(a)) => replay::run(&a),
         Some(Command::Imu(a)) => run_role(Role::Imu, &a),
         Some(Command::Mocap(a)) => run_role(Role::Mocap, &a),
         Some(Command::Estimator(a)) => run_role(Role::Estimator, &a),
         Some(Command::Gait(a)) => run_role(Role::Gait, &a),
+        Some(Command::View(a)) => run_role(Role::View, &a),
+        Some(Command::Bridge(a)) => run_role(Role::Bridge, &a),
+        Some(Command::Record(a)) => run_role_with(
+            Role::Record,
+            &RoleArgs {
+                config: a.config.clone(),
+            },
+            a.out.clone(),
+        ),
     };
     ExitCode::from(code.clamp(0, 255) as u8)
 }

@@ -19,6 +19,22 @@ fn write_file(path: Option<&Path>, text: &str, tool: &str) -> bool {
     }
 }
 
+/// What `estimate` prints and writes of a run: the metrics JSON on stdout and to
+/// `--metrics`, the estimates as CSV to `--out`; false once a file could not be written.
+fn emit_estimate(
+    json: &serde_json::Value,
+    estimates_csv_text: impl FnOnce() -> String,
+    out: Option<&Path>,
+    metrics: Option<&Path>,
+) -> bool {
+    let report_text = serde_json::to_string_pretty(json).unwrap_or_default();
+    println!("{report_text}");
+    if out.is_some() && !write_file(out, &estimates_csv_text(), "estimate") {
+        return false;
+    }
+    write_file(metrics, &report_text, "estimate")
+}
+
 use quadstate_scenario::stats::ErrorStats as Rms;
 
 pub fn run_scenario(
@@ -28,6 +44,7 @@ pub fn run_scenario(
     duration: Option<f64>,
     metrics: Option<&Path>,
     out: Option<&Path>,
+    report: Option<&Path>,
 ) -> i32 {
     let Some(scenario) = Scenario::from_name(name) else {
         let known: Vec<&str> = Scenario::ALL.iter().map(|s| s.name()).collect();
@@ -54,6 +71,32 @@ pub fn run_scenario(
     // CoM apex of each flight (both pairs off the ground, vertical speed crossing zero).
     let (mut apex_sum, mut apexes, mut prev_vz) = (0.0f64, 0u64, 0.0f64);
     let (mut speed_sum, mut speed_n) = (0.0f64, 0u64);
+    // `--out RUN.mcap`: the recording format of `quadstate record` (what `estimate` replays
+    // and compares, what Foxglove opens); any other name: the CSV log.
+    let is_mcap_name = |p: &&Path| p.extension().is_some_and(|x| x == "mcap");
+    let mut recording = out.filter(is_mcap_name).map(|path| {
+        let mut about = std::collections::BTreeMap::new();
+        about.insert("namespace".to_string(), "offline".to_string());
+        about.insert("scenario".to_string(), scenario.name().to_string());
+        about.insert("seed".to_string(), cfg.scenario.seed.to_string());
+        about.insert(
+            "config".to_string(),
+            toml::to_string(&cfg).unwrap_or_default(),
+        );
+        about.insert(
+            "times".to_string(),
+            "simulated time, ns; log_time = publish_time = the sample's sent_ns".to_string(),
+        );
+        quadstate_recording::RecordingWriter::new(
+            quadstate_recording::RecordingOptions::single_file(
+                path,
+                vec![("quadstate".to_string(), about)],
+            ),
+            0,
+        )
+    });
+    let mut estimate_seq = 0u64;
+    let out = out.filter(|p| !is_mcap_name(p));
     let mut writer = match out.map(std::fs::File::create).transpose() {
         Ok(file) => match file
             .map(|f| LogWriter::new(f, scenario.name(), cfg.scenario.seed))
@@ -72,7 +115,52 @@ pub fn run_scenario(
     };
     let mut write_failed = None;
     let started = std::time::Instant::now();
+    let mut points: Vec<quadstate_report::estimate::Point> = Vec::new();
+    let mut aiding: Vec<(f64, quadstate_messages::AidingStatus)> = Vec::new();
     let summary = run(scenario, &cfg, duration_s, |s| {
+        if report.is_some() {
+            let t_s = s.truth.header.stamp_ns as f64 * 1e-9;
+            if let Some(e) = s.estimate {
+                points.push(quadstate_report::estimate::Point {
+                    t_s,
+                    estimate: e,
+                    reference: Some(quadstate_report::estimate::Reference {
+                        world_from_body: s.truth.world_from_body,
+                        pos_world_m: s.truth.pos_world_m,
+                    }),
+                });
+            }
+            if s.truth.header.stamp_ns % 100_000_000 == 0 {
+                aiding.push((t_s, s.estimator.aiding_status(s.truth.header.stamp_ns)));
+            }
+        }
+        if let Some(w) = recording.as_mut() {
+            use quadstate_recording::{Captured, Payload};
+            let mut payloads = Vec::with_capacity(5);
+            if let Some(m) = s.mocap {
+                payloads.push(Payload::Mocap(m));
+            }
+            payloads.push(Payload::Legs(s.legs));
+            payloads.push(Payload::Imu(s.imu));
+            if let Some(mut e) = s.estimate {
+                // Numbered as a publisher numbers them: how a replay tells runs apart.
+                estimate_seq += 1;
+                e.header.seq = estimate_seq;
+                e.header.sent_ns = s.imu.header.sent_ns;
+                payloads.push(Payload::Estimate(e));
+            }
+            payloads.push(Payload::Truth(s.truth));
+            for payload in payloads {
+                let t = payload.header().sent_ns;
+                let c = Captured { rx_ns: t, payload };
+                if let Err(e) = w
+                    .write(&c, t)
+                    .and_then(|()| w.tick(t, &quadstate_recording::Losses::default))
+                {
+                    write_failed.get_or_insert(std::io::Error::other(e.to_string()));
+                }
+            }
+        }
         if let Some(w) = writer.as_mut() {
             // In delivery order: what the estimator takes before the IMU sample of this step.
             let mut records = Vec::with_capacity(4);
@@ -110,6 +198,11 @@ pub fn run_scenario(
         pos.add(d.norm() * 1e3);
     });
     let wall_s = started.elapsed().as_secs_f64();
+    if let Some(mut w) = recording {
+        if let Err(e) = w.close(&quadstate_recording::Losses::default()) {
+            write_failed.get_or_insert(std::io::Error::other(e.to_string()));
+        }
+    }
     if let Some(w) = writer {
         if let Err(e) = w.finish() {
             write_failed.get_or_insert(e);
@@ -135,27 +228,106 @@ pub fn run_scenario(
         "scored_samples": pitch.count(),
         "steps_per_s": summary.steps as f64 / wall_s,
     });
-    let report = serde_json::to_string_pretty(&json).unwrap_or_default();
-    println!("{report}");
-    if !write_file(metrics, &report, "sim") {
+    let text = serde_json::to_string_pretty(&json).unwrap_or_default();
+    println!("{text}");
+    if !write_file(metrics, &text, "sim") {
         return 1;
     }
+    if let Some(dir) = report {
+        let title = format!(
+            "quadstate sim --scenario {} (seed {})",
+            scenario.name(),
+            cfg.scenario.seed
+        );
+        if !write_report(
+            dir,
+            &title,
+            "simulator truth",
+            &points,
+            &aiding,
+            &json,
+            "sim",
+        ) {
+            return 1;
+        }
+    }
     exit_code::OK
+}
+
+/// The estimate report of a run (`--report DIR`), its summary from the run's metrics.
+fn write_report(
+    dir: &Path,
+    title: &str,
+    reference_name: &str,
+    points: &[quadstate_report::estimate::Point],
+    aiding: &[(f64, quadstate_messages::AidingStatus)],
+    metrics: &serde_json::Value,
+    tool: &str,
+) -> bool {
+    // Every scalar figure of the run's metrics, as the summary table.
+    let summary = metrics
+        .as_object()
+        .map(|m| {
+            m.iter()
+                .filter_map(|(k, v)| match v {
+                    serde_json::Value::Number(n) => n.as_f64().map(|x| {
+                        (
+                            k.clone(),
+                            if x.fract() == 0.0 && x.abs() < 1e15 {
+                                format!("{x:.0}")
+                            } else {
+                                format!("{x:.4}")
+                            },
+                        )
+                    }),
+                    serde_json::Value::String(t) => Some((k.clone(), t.clone())),
+                    serde_json::Value::Bool(b) => Some((k.clone(), b.to_string())),
+                    _ => None,
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let r = quadstate_report::estimate::RunReport {
+        title,
+        reference_name,
+        points,
+        aiding,
+        summary,
+    };
+    match quadstate_report::estimate::write(dir, &r) {
+        Ok(index) => {
+            eprintln!("quadstate {tool}: report in {}", index.display());
+            true
+        }
+        Err(e) => {
+            eprintln!("quadstate {tool}: the report failed: {e}");
+            false
+        }
+    }
 }
 
 /// `quadstate estimate --input TRIAL`: the 6D orientation estimate of a BROAD trial, scored
 /// with the benchmark's metric.
 pub fn estimate(
     input: &Path,
-    config: &Path,
+    config_given: Option<&Path>,
     mag: bool,
     smooth: bool,
     out: Option<&Path>,
     metrics: Option<&Path>,
+    report: Option<&Path>,
 ) -> i32 {
     use quadstate_assess::broad;
+    let config = config_given.unwrap_or(Path::new("config/sim.toml"));
+    if input.is_dir() || is_mcap(input) {
+        return estimate_recording(input, config_given, out, metrics, report);
+    }
     if quadstate_scenario::log::is_log(input) {
-        return estimate_log(input, config, smooth, out, metrics);
+        return estimate_log(input, config, smooth, out, metrics, report);
+    }
+    if report.is_some() {
+        eprintln!("quadstate estimate: --report is for recordings and scenario logs (a BROAD trial's orientation is scored, not reported)");
+        return exit_code::CONFIG;
     }
     let trial = match broad::read(input) {
         Ok(t) => t,
@@ -254,6 +426,7 @@ fn estimate_log(
     smooth: bool,
     out: Option<&Path>,
     metrics: Option<&Path>,
+    report: Option<&Path>,
 ) -> i32 {
     let cfg = match quadstate_config::Config::load(config) {
         Ok(c) => c,
@@ -279,6 +452,7 @@ fn estimate_log(
     let mut imu_samples = 0u64;
     let mut smoothed: Vec<quadstate_messages::StateEstimate> = Vec::new();
     let mut smoothing_s = 0.0;
+    let mut log_aiding: Vec<(f64, quadstate_messages::AidingStatus)> = Vec::new();
     let started = std::time::Instant::now();
     let score = |e: &quadstate_messages::StateEstimate,
                  t: &quadstate_messages::SimTruth,
@@ -307,6 +481,12 @@ fn estimate_log(
             Record::Legs(l) => estimator.offer_legs(*l),
             Record::Imu(s) => {
                 imu_samples += 1;
+                if report.is_some() && s.header.stamp_ns % 100_000_000 < 1_000_000 {
+                    log_aiding.push((
+                        s.header.stamp_ns as f64 * 1e-9,
+                        estimator.aiding_status(s.header.stamp_ns),
+                    ));
+                }
                 if let Some(e) = estimator.step(s) {
                     estimates.push(e);
                     if e.flags & estimate_flags::VALID != 0 {
@@ -435,36 +615,309 @@ fn estimate_log(
             "note": "forward = the smoother's own forward pass (every frame fused at its capture step); smoothed = RTS over it",
         });
     }
-    let report = serde_json::to_string_pretty(&json).unwrap_or_default();
-    println!("{report}");
-    if let Some(path) = out {
-        let mut text = String::from("stamp_ns,flags,qw,qx,qy,qz,px,py,pz,vx,vy,vz\n");
-        for e in &estimates {
-            let q = e.world_from_body;
-            let p = e.pos_world_m;
-            let v = e.vel_world_mps;
-            text += &format!(
-                "{},{},{},{},{},{},{},{},{},{},{},{}\n",
-                e.header.stamp_ns,
-                e.flags,
-                q[0],
-                q[1],
-                q[2],
-                q[3],
-                p[0],
-                p[1],
-                p[2],
-                v[0],
-                v[1],
-                v[2]
-            );
-        }
-        if !write_file(Some(path), &text, "estimate") {
+    if !emit_estimate(&json, || estimates_csv(&estimates), out, metrics) {
+        return 1;
+    }
+    if let Some(dir) = report {
+        let truth: std::collections::HashMap<u64, quadstate_messages::SimTruth> = records
+            .iter()
+            .filter_map(|r| match r {
+                Record::Truth(t) => Some((t.header.stamp_ns, *t)),
+                _ => None,
+            })
+            .collect();
+        let points = points_with_truth(&estimates, &truth);
+        let title = format!("quadstate estimate --input {}", input.display());
+        if !write_report(
+            dir,
+            &title,
+            "simulator truth",
+            &points,
+            &log_aiding,
+            &json,
+            "estimate",
+        ) {
             return 1;
         }
     }
-    if !write_file(metrics, &report, "estimate") {
+    exit_code::OK
+}
+
+/// Estimates with the truth nearest their stamp (within 0.6 ms: the simulator's truth and
+/// the IMU's samples are stamped on their own ticks).
+fn points_with_truth(
+    estimates: &[quadstate_messages::StateEstimate],
+    truth: &std::collections::HashMap<u64, quadstate_messages::SimTruth>,
+) -> Vec<quadstate_report::estimate::Point> {
+    let mut sorted: Vec<&quadstate_messages::SimTruth> = truth.values().collect();
+    sorted.sort_by_key(|t| t.header.stamp_ns);
+    estimates
+        .iter()
+        .map(|e| {
+            let at = sorted.partition_point(|t| t.header.stamp_ns < e.header.stamp_ns);
+            let nearest = [at.checked_sub(1), Some(at)]
+                .into_iter()
+                .flatten()
+                .filter_map(|i| sorted.get(i))
+                .min_by_key(|t| t.header.stamp_ns.abs_diff(e.header.stamp_ns))
+                .filter(|t| t.header.stamp_ns.abs_diff(e.header.stamp_ns) < 600_000);
+            quadstate_report::estimate::Point {
+                t_s: e.header.stamp_ns as f64 * 1e-9,
+                estimate: *e,
+                reference: nearest.map(|t| quadstate_report::estimate::Reference {
+                    world_from_body: t.world_from_body,
+                    pos_world_m: t.pos_world_m,
+                }),
+            }
+        })
+        .collect()
+}
+
+/// Estimates as `estimate --out` writes them: stamp, flags, attitude, position, velocity.
+fn estimates_csv(estimates: &[quadstate_messages::StateEstimate]) -> String {
+    let mut text = String::from("stamp_ns,flags,qw,qx,qy,qz,px,py,pz,vx,vy,vz\n");
+    for e in estimates {
+        let (q, p, v) = (e.world_from_body, e.pos_world_m, e.vel_world_mps);
+        text += &format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            e.header.stamp_ns, e.flags, q[0], q[1], q[2], q[3], p[0], p[1], p[2], v[0], v[1], v[2]
+        );
+    }
+    text
+}
+
+/// Whether `path` is an MCAP file (its magic bytes).
+fn is_mcap(path: &Path) -> bool {
+    use std::io::Read;
+    let mut magic = [0u8; 8];
+    std::fs::File::open(path)
+        .and_then(|mut f| f.read_exact(&mut magic))
+        .is_ok()
+        && magic == *mcap::MAGIC
+}
+
+/// `quadstate estimate --input RUN.mcap`: the estimator on a recording of a live run, in the
+/// live order (`quadstate_recording::order`), every estimate compared with the one the live
+/// estimator published. The configuration is the recording's own unless `--config` names one.
+fn estimate_recording(
+    input: &Path,
+    config: Option<&Path>,
+    out: Option<&Path>,
+    metrics: Option<&Path>,
+    report: Option<&Path>,
+) -> i32 {
+    use quadstate_recording::order::{self, Input};
+    // A directory: its files in name order (a rotated recording), read as one.
+    let files = crate::replay::recording_files(input);
+    if files.is_empty() {
+        eprintln!(
+            "quadstate estimate: {} holds no .mcap file",
+            input.display()
+        );
+        return exit_code::CONFIG;
+    }
+    let mut rec = quadstate_recording::Recording::default();
+    let mut damaged = Vec::new();
+    for f in &files {
+        match quadstate_recording::read(f) {
+            Ok(r) => {
+                if let Some(d) = r.damage {
+                    damaged.push(format!("{}: {d}", f.display()));
+                }
+                rec.samples.extend(r.samples);
+                // The first file's configuration, the last file's losses.
+                for (name, m) in r.metadata {
+                    if name != "quadstate" || !rec.metadata.contains_key(&name) {
+                        rec.metadata.insert(name, m);
+                    }
+                }
+            }
+            Err(e) => {
+                eprintln!("quadstate estimate: {e}");
+                return exit_code::CONFIG;
+            }
+        }
+    }
+    let cfg = match config {
+        Some(path) => quadstate_config::Config::load(path),
+        None => match rec.metadata.get("quadstate").and_then(|m| m.get("config")) {
+            Some(text) => quadstate_config::Config::parse(text, &input.join("#config")),
+            None => {
+                eprintln!(
+                    "quadstate estimate: {} has no recorded configuration; name one with --config",
+                    input.display()
+                );
+                return exit_code::CONFIG;
+            }
+        },
+    };
+    let cfg = match cfg {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("quadstate estimate: {e}");
+            return exit_code::CONFIG;
+        }
+    };
+    let runs = match order::rebuild(&rec.samples) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("quadstate estimate: {}: {e}", input.display());
+            return exit_code::CONFIG;
+        }
+    };
+    let started = std::time::Instant::now();
+    let (mut identical, mut different, mut missing, mut extra) = (0u64, 0u64, 0u64, 0u64);
+    let mut first_mismatch = serde_json::Value::Null;
+    let mut replayed_all = Vec::new();
+    let mut imu_samples = 0u64;
+    let mut rec_aiding: Vec<(f64, quadstate_messages::AidingStatus)> = Vec::new();
+    let mut next_aiding_ns = 0u64;
+    for (r, run) in runs.iter().enumerate() {
+        let mut estimator = quadstate_proc_estimator::Estimator::new(cfg.estimator.clone());
+        let mut live = run.estimates.iter().peekable();
+        for input in &run.inputs {
+            match input {
+                Input::Legs(l) => estimator.offer_legs(*l),
+                Input::Mocap(m) => estimator.offer_mocap(*m),
+                Input::Imu(s) => {
+                    imu_samples += 1;
+                    if report.is_some() && s.header.stamp_ns >= next_aiding_ns {
+                        next_aiding_ns = s.header.stamp_ns + 100_000_000;
+                        rec_aiding.push((
+                            s.header.stamp_ns as f64 * 1e-9,
+                            estimator.aiding_status(s.header.stamp_ns),
+                        ));
+                    }
+                    let Some(e) = estimator.step(s) else { continue };
+                    replayed_all.push(e);
+                    // Live estimates of samples the replay refused are missing from it.
+                    while live.peek().is_some_and(|l| {
+                        l.imu_seq != e.imu_seq && l.header.stamp_ns < e.header.stamp_ns
+                    }) {
+                        live.next();
+                        missing += 1;
+                    }
+                    match live.peek() {
+                        Some(l) if l.imu_seq == e.imu_seq => {
+                            match order::first_difference(l, &e) {
+                                None => identical += 1,
+                                Some(field) => {
+                                    different += 1;
+                                    if first_mismatch.is_null() {
+                                        first_mismatch = serde_json::json!({
+                                            "run": r, "imu_seq": e.imu_seq, "field": field,
+                                            "live": format!("{l:?}"), "replayed": format!("{e:?}"),
+                                        });
+                                    }
+                                }
+                            }
+                            live.next();
+                        }
+                        _ => extra += 1,
+                    }
+                }
+            }
+        }
+        missing += live.count() as u64;
+    }
+    let wall_s = started.elapsed().as_secs_f64();
+    let live_estimates: usize = runs.iter().map(|r| r.estimates.len()).sum();
+    let losses = rec
+        .metadata
+        .get("quadstate.losses")
+        .cloned()
+        .unwrap_or_default();
+    // Scored against the simulator's truth when the recording has it, else against motion
+    // capture (the newest frame at or before each estimate, within 20 ms).
+    let truth: std::collections::HashMap<u64, quadstate_messages::SimTruth> = rec
+        .samples
+        .iter()
+        .filter_map(|c| match c.payload {
+            quadstate_recording::Payload::Truth(t) => Some((t.header.stamp_ns, t)),
+            _ => None,
+        })
+        .collect();
+    let (reference_name, points) = if truth.is_empty() {
+        let mut frames: Vec<quadstate_messages::MocapSample> = rec
+            .samples
+            .iter()
+            .filter_map(|c| match c.payload {
+                quadstate_recording::Payload::Mocap(m) => Some(m),
+                _ => None,
+            })
+            .collect();
+        frames.sort_by_key(|m| m.header.stamp_ns);
+        let points = replayed_all
+            .iter()
+            .map(|e| {
+                let at = frames.partition_point(|m| m.header.stamp_ns <= e.header.stamp_ns);
+                let reference = at
+                    .checked_sub(1)
+                    .map(|i| frames[i])
+                    .filter(|m| e.header.stamp_ns - m.header.stamp_ns < 20_000_000)
+                    .map(|m| quadstate_report::estimate::Reference {
+                        world_from_body: m.world_from_body,
+                        pos_world_m: m.pos_world_m,
+                    });
+                quadstate_report::estimate::Point {
+                    t_s: e.header.stamp_ns as f64 * 1e-9,
+                    estimate: *e,
+                    reference,
+                }
+            })
+            .collect::<Vec<_>>();
+        ("motion capture", points)
+    } else {
+        ("simulator truth", points_with_truth(&replayed_all, &truth))
+    };
+    let (mut pitch, mut height) = (Rms::default(), Rms::default());
+    for p in points.iter().filter(|p| p.estimate.is_valid()) {
+        if let Some(r) = p.reference {
+            let q_r = quadstate_sim::rotation::from_wxyz(r.world_from_body);
+            let q_e = quadstate_sim::rotation::from_wxyz(p.estimate.world_from_body);
+            pitch.add((q_r.inverse() * q_e).scaled_axis().y.to_degrees());
+            height.add((p.estimate.pos_world_m[2] - r.pos_world_m[2]) * 1e3);
+        }
+    }
+    let json = serde_json::json!({
+        "input": input.display().to_string(),
+        "reference": reference_name,
+        "pitch_rmse_deg": pitch.rms(),
+        "height_rmse_mm": height.rms(),
+        "scored_samples": pitch.count(),
+        "files": files.len(),
+        "damaged_files": damaged,
+        "estimator_runs": runs.len(),
+        "imu_samples": imu_samples,
+        "live_estimates": live_estimates,
+        "replayed_estimates": replayed_all.len(),
+        "bit_identical": identical,
+        "different": different,
+        "missing_from_replay": missing,
+        "imu_samples_without_live_estimate": runs.iter().map(|r| r.imu_not_taken).sum::<u64>(),
+        "estimates_whose_imu_sample_was_not_recorded": runs.iter().map(|r| r.imu_missing).sum::<u64>(),
+        "extra_in_replay": extra,
+        "first_mismatch": first_mismatch,
+        "compared": "every field but the live publisher's seq and sent_ns, compute_ns and the DEADLINE_TROUBLE flag, bit for bit",
+        "recording_losses": losses,
+        "samples_per_s": imu_samples as f64 / wall_s.max(1e-9),
+    });
+    if !emit_estimate(&json, || estimates_csv(&replayed_all), out, metrics) {
         return 1;
+    }
+    if let Some(dir) = report {
+        let title = format!("quadstate estimate --input {}", input.display());
+        if !write_report(
+            dir,
+            &title,
+            reference_name,
+            &points,
+            &rec_aiding,
+            &json,
+            "estimate",
+        ) {
+            return 1;
+        }
     }
     exit_code::OK
 }

@@ -29,6 +29,17 @@ pub struct UpArgs {
     /// A child whose `health/<role>` has been silent this long is hung, ms.
     #[arg(long, default_value_t = 1000.0)]
     pub hang_after_ms: f64,
+    /// Record every topic to MCAP files in this directory (`quadstate-record`, started
+    /// before the others so the recording holds every sample the estimator takes).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Run the live view too (`quadstate-view`: a Foxglove WebSocket server on `view.listen`).
+    #[arg(long)]
+    pub view: bool,
+    /// Run the Zenoh bridge too (`quadstate-bridge`: `[bridge]` of the config; a binary
+    /// built with `--features bridge`).
+    #[arg(long)]
+    pub bridge: bool,
 }
 
 impl Default for UpArgs {
@@ -39,6 +50,9 @@ impl Default for UpArgs {
             summary: None,
             restart: false,
             hang_after_ms: 1000.0,
+            record: None,
+            view: false,
+            bridge: false,
         }
     }
 }
@@ -98,15 +112,18 @@ fn pitch_error_rad(estimate: [f64; 4], truth: [f64; 4]) -> f64 {
         .y
 }
 
-fn spawn(role: Role, config: &PathBuf) -> std::io::Result<Child> {
+fn spawn(role: Role, args: &UpArgs) -> std::io::Result<Child> {
     let exe = std::env::current_exe()?;
     // SAFETY: getpid is async-signal-safe; called before the fork.
     let parent = unsafe { libc::getpid() };
     let mut cmd = Command::new(exe);
     cmd.arg0(format!("quadstate-{}", role.name()))
         .arg("--config")
-        .arg(config)
+        .arg(&args.config)
         .stdin(Stdio::null());
+    if let (Role::Record, Some(dir)) = (role, &args.record) {
+        cmd.arg("--out").arg(dir);
+    }
     // SAFETY: only async-signal-safe calls between fork and exec.
     unsafe {
         cmd.pre_exec(move || {
@@ -185,6 +202,13 @@ pub fn run(args: &UpArgs) -> i32 {
             return exit_code::CONFIG;
         }
     }
+    if args.bridge && !cfg!(feature = "bridge") {
+        eprintln!(
+            "quadstate up: --bridge: this binary was built without the Zenoh bridge \
+             (cargo build --release --features bridge)"
+        );
+        return exit_code::CONFIG;
+    }
     let Ok(ns) = config.bus.namespace() else {
         eprintln!("quadstate up: invalid namespace");
         return exit_code::CONFIG;
@@ -235,13 +259,20 @@ fn supervise(
     let needs_sim = config.imu.source == quadstate_config::ImuSource::Sim
         || config.mocap.source == quadstate_config::MocapSource::Sim
         || config.gait.legs_source == quadstate_config::LegsSource::Sim;
-    for role in [
-        Role::Sim,
-        Role::Imu,
-        Role::Mocap,
-        Role::Estimator,
-        Role::Gait,
-    ] {
+    // The recorder first, so that it has subscribed before any sample it should hold is sent.
+    let recorder_first = args.record.is_some().then_some(Role::Record);
+    for role in recorder_first
+        .into_iter()
+        .chain([
+            Role::Sim,
+            Role::Imu,
+            Role::Mocap,
+            Role::Estimator,
+            Role::Gait,
+        ])
+        .chain(args.view.then_some(Role::View))
+        .chain(args.bridge.then_some(Role::Bridge))
+    {
         if role == Role::Sim && !needs_sim {
             continue;
         }
@@ -249,7 +280,7 @@ fn supervise(
         if role == Role::Mocap && config.mocap.source == quadstate_config::MocapSource::External {
             continue;
         }
-        match spawn(role, &args.config) {
+        match spawn(role, args) {
             Ok(child) => procs.push(Proc {
                 role,
                 child,
@@ -263,6 +294,13 @@ fn supervise(
             }),
             Err(e) => {
                 eprintln!("quadstate up: cannot start quadstate-{}: {e}", role.name());
+                stop_all(&mut procs);
+                return exit_code::BUS;
+            }
+        }
+        if role == Role::Record {
+            if let Err(e) = wait_for_health(ns, Role::Record, &mut procs, shutdown) {
+                eprintln!("quadstate up: {e}");
                 stop_all(&mut procs);
                 return exit_code::BUS;
             }
@@ -303,6 +341,7 @@ fn supervise(
     let mut summary = summary;
     if let Some(obj) = summary.as_object_mut() {
         obj.insert("processes_alive_at_end".into(), alive_at_end.into());
+        obj.insert("processes".into(), procs.len().into());
         obj.insert("leftover_processes".into(), leftover_processes.into());
         obj.insert("leftover_shm_files".into(), leftover_shm.into());
         obj.insert("shm_files_removed_at_exit".into(), removed.into());
@@ -331,6 +370,45 @@ fn supervise(
         1
     } else {
         exit_code::OK
+    }
+}
+
+/// Waits until `role` (the last started) reports its health: its ports are open.
+fn wait_for_health(
+    ns: &Namespace,
+    role: Role,
+    procs: &mut [Proc],
+    shutdown: &Shutdown,
+) -> Result<(), String> {
+    let bus = Bus::open(ns, "quadstate-up-start").map_err(|e| e.to_string())?;
+    let sub = bus
+        .subscriber(topics::health(role))
+        .map_err(|e| e.to_string())?;
+    let deadline = monotonic_now_ns() + START_TIMEOUT_NS;
+    loop {
+        if let Ok(Some(_)) = sub.receive() {
+            return Ok(());
+        }
+        if let Some(p) = procs.iter_mut().find(|p| p.role == role) {
+            if let Ok(Some(status)) = p.child.try_wait() {
+                p.exit = Some(status);
+                return Err(format!(
+                    "quadstate-{} ended at start: {status}",
+                    role.name()
+                ));
+            }
+        }
+        if shutdown.requested() {
+            return Err("stopped while starting".into());
+        }
+        if monotonic_now_ns() > deadline {
+            return Err(format!(
+                "quadstate-{} did not report its health within {} s",
+                role.name(),
+                START_TIMEOUT_NS / 1_000_000_000
+            ));
+        }
+        std::thread::sleep(Duration::from_millis(5));
     }
 }
 
@@ -363,82 +441,129 @@ fn stop_all(procs: &mut [Proc]) {
     }
 }
 
+/// A float to `digits` decimals, or "–" when the run did not measure it.
+fn num(v: &serde_json::Value, digits: usize) -> String {
+    match v.as_f64() {
+        Some(x) if x.is_finite() => format!("{x:.digits$}"),
+        _ => "–".to_string(),
+    }
+}
+
+/// The human summary: figures to the digits that mean something, with their units, and how
+/// the run ended. (`--summary FILE` has every figure at full precision.)
 fn print_summary(s: &serde_json::Value) {
     println!("\n── quadstate up: summary ──────────────────────────────");
     let g = |k: &str| s.get(k).cloned().unwrap_or(serde_json::Value::Null);
-    let lat = g("e2e_latency_us");
-    let l = |k: &str| lat.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
-    println!("{:<34} {}", "run seconds", g("duration_s"));
-    println!("{:<34} {}", "estimates per second", g("estimates_per_s"));
-    println!(
-        "{:<34} p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}",
-        "end-to-end latency (µs)",
-        l("p50"),
-        l("p99"),
-        l("p999"),
-        l("max")
+    let row = |label: &str, value: String| println!("{label:<34} {value}");
+    let pct = |k: &str| {
+        let v = g(k);
+        format!(
+            "p50 {}  p99 {}  p99.9 {}  max {} µs",
+            num(&v["p50"], 1),
+            num(&v["p99"], 1),
+            num(&v["p999"], 1),
+            num(&v["max"], 1)
+        )
+    };
+    row(
+        "ended",
+        g("ended")["detail"].as_str().unwrap_or("–").to_string(),
     );
-    for (label, key) in [
-        ("estimate age at use (µs)", "estimate_age_at_use_us"),
-        (
-            "reader send → estimator send (µs)",
-            "reader_to_published_us",
+    row("run", format!("{} s", num(&g("duration_s"), 1)));
+    let missed = g("estimates_missed_by_monitor").as_u64().unwrap_or(0);
+    row(
+        "estimates",
+        format!(
+            "{} /s{}",
+            num(&g("estimates_per_s"), 1),
+            if missed > 0 {
+                format!(" ({missed} not seen by this monitor, counted by their sequence numbers)")
+            } else {
+                String::new()
+            }
         ),
-    ] {
-        let v = g(key);
-        let f = |k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
-        println!(
-            "{label:<34} p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}",
-            f("p50"),
-            f("p99"),
-            f("p999"),
-            f("max")
+    );
+    row("end-to-end latency", pct("e2e_latency_us"));
+    row("estimate age at use", pct("estimate_age_at_use_us"));
+    row(
+        "reader send → estimator send",
+        pct("reader_to_published_us"),
+    );
+    let floor = g("timer_floor_us");
+    row(
+        "timer floor, 1 kHz wake-up",
+        format!(
+            "p50 {}  p99 {}  max {} µs, {} wake-ups over 1 ms late",
+            num(&floor["p50"], 1),
+            num(&floor["p99"], 1),
+            num(&floor["max"], 1),
+            floor["over_1ms"].as_u64().unwrap_or(0)
+        ),
+    );
+    row(
+        "deadline misses, budget overruns",
+        format!("{}, {}", g("deadline_misses"), g("compute_budget_overruns")),
+    );
+    row(
+        "inputs the estimator refused",
+        g("rejected_inputs").to_string(),
+    );
+    row(
+        "pitch RMSE",
+        format!(
+            "{}° estimator, {}° gyro integration",
+            num(&g("pitch_rmse_deg"), 4),
+            num(&g("baseline_pitch_rmse_deg"), 3)
+        ),
+    );
+    row(
+        "CoM height RMSE",
+        format!("{} mm estimator", num(&g("height_rmse_mm"), 3)),
+    );
+    row(
+        "gait",
+        format!(
+            "{} strides, {} safe entries, {} falls",
+            g("strides"),
+            g("gait_safe_entries"),
+            g("falls")
+        ),
+    );
+    let restarts: u64 = g("restarts")
+        .as_object()
+        .map_or(0, |m| m.values().filter_map(|v| v.as_u64()).sum());
+    let hangs: u64 = g("hangs")
+        .as_object()
+        .map_or(0, |m| m.values().filter_map(|v| v.as_u64()).sum());
+    row("restarts, hangs", format!("{restarts}, {hangs}"));
+    let rec = g("record");
+    if rec.is_object() {
+        row(
+            "recorder",
+            format!(
+                "{} samples written in {} files; lost {} in gaps, {} dropped, {} unwritten{}",
+                rec["written"],
+                rec["files"],
+                rec["lost_in_gaps"],
+                rec["queue_drops"],
+                rec["unwritten"],
+                if rec["io_fault"] == true {
+                    ", I/O FAULT"
+                } else {
+                    ""
+                }
+            ),
         );
     }
-    {
-        let v = g("timer_floor_us");
-        let f = |k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
-        println!(
-            "{:<34} p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}  >1 ms: {}",
-            "timer floor, 1 kHz wake-up (µs)",
-            f("p50"),
-            f("p99"),
-            f("p999"),
-            f("max"),
-            v.get("over_1ms")
-                .cloned()
-                .unwrap_or(serde_json::Value::Null)
-        );
-    }
-    println!("{:<34} {}", "deadline misses", g("deadline_misses"));
-    println!("{:<34} {}", "gait safe entries", g("gait_safe_entries"));
-    println!(
-        "{:<34} {}",
-        "pitch RMSE, estimator (°)",
-        g("pitch_rmse_deg")
-    );
-    println!(
-        "{:<34} {}",
-        "pitch RMSE, gyro integration (°)",
-        g("baseline_pitch_rmse_deg")
-    );
-    println!(
-        "{:<34} {}",
-        "CoM height RMSE, estimator (mm)",
-        g("height_rmse_mm")
-    );
-    println!("{:<34} {}", "strides", g("strides"));
-    println!("{:<34} {}", "falls (robot on the floor)", g("falls"));
-    println!(
-        "{:<34} {}",
-        "processes alive at end",
-        g("processes_alive_at_end")
-    );
-    println!("{:<34} {}", "leftover processes", g("leftover_processes"));
-    println!(
-        "{:<34} {}",
-        "leftover /dev/shm files",
-        g("leftover_shm_files")
+    row(
+        "processes running at the end",
+        format!(
+            "{} of {} (then stopped); {} left over, {} /dev/shm files left over",
+            g("processes_alive_at_end"),
+            g("processes"),
+            g("leftover_processes"),
+            g("leftover_shm_files")
+        ),
     );
 }
 
@@ -514,7 +639,7 @@ fn observe(
     let mut falls = 0u64;
     let mut last_estimate: Option<quadstate_messages::StateEstimate> = None;
     let mut last_mocap: Option<quadstate_messages::MocapSample> = None;
-    let mut last_health: [Option<Health>; 5] = [None; 5];
+    let mut last_health: [Option<Health>; Role::ALL.len()] = [None; Role::ALL.len()];
     let mut next_status = start + 1_000_000_000;
     let mut first_valid_ns: Option<u64> = None;
     // When the first estimate arrived: the rate is measured from there, not from the spawn,
@@ -527,6 +652,10 @@ fn observe(
     let mut pending_imu: VecDeque<quadstate_messages::ImuSample> = VecDeque::new();
     // What each child's loop runs at, read once it has set itself up.
     let mut scheduling: Option<serde_json::Map<String, serde_json::Value>> = None;
+    // Why the run ends, when a child's fate ends it: (kind, what happened).
+    let mut ended: Option<(&'static str, String)> = None;
+    // Optional roles (recorder, view) that died or hung, left down.
+    let mut optional_down: Vec<&'static str> = Vec::new();
     loop {
         std::thread::sleep(Duration::from_millis(5));
         let now = monotonic_now_ns();
@@ -668,15 +797,17 @@ fn observe(
                     p.recent_restarts.pop_front();
                 }
                 if p.recent_restarts.len() >= RESTART_BURST {
-                    eprintln!(
-                        "quadstate up: quadstate-{} restarted {RESTART_BURST} times in {} s; giving up",
+                    let detail = format!(
+                        "quadstate-{} restarted {RESTART_BURST} times in {} s; giving up",
                         p.role.name(),
                         RESTART_WINDOW_NS / 1_000_000_000
                     );
+                    eprintln!("quadstate up: {detail}");
+                    ended.get_or_insert(("restart_limit", detail));
                     *failed = true;
                     continue;
                 }
-                match spawn(p.role, &args.config) {
+                match spawn(p.role, args) {
                     Ok(child) => {
                         p.child = child;
                         p.started_ns = monotonic_now_ns();
@@ -685,10 +816,9 @@ fn observe(
                         p.recent_restarts.push_back(now);
                     }
                     Err(e) => {
-                        eprintln!(
-                            "quadstate up: cannot restart quadstate-{}: {e}",
-                            p.role.name()
-                        );
+                        let detail = format!("cannot restart quadstate-{}: {e}", p.role.name());
+                        eprintln!("quadstate up: {detail}");
+                        ended.get_or_insert(("restart_failed", detail));
                         *failed = true;
                     }
                 }
@@ -732,9 +862,28 @@ fn observe(
                     p.child.wait().ok()
                 }
             };
+            // The recorder and the live view serve people, not the robot: one that dies or
+            // hangs is reported and left down (or restarted with --restart); the set runs on.
+            let optional = matches!(p.role, Role::Record | Role::View | Role::Bridge);
+            if optional && !args.restart {
+                p.exit = status;
+                eprintln!(
+                    "quadstate up: quadstate-{} is down; the set runs on without it",
+                    p.role.name()
+                );
+                optional_down.push(p.role.name());
+                continue;
+            }
             if !args.restart {
                 // Reaped: its status is kept, so nothing signals its pid again.
                 p.exit = status;
+                let how = if hung { "hung" } else { "died" };
+                let detail = format!(
+                    "quadstate-{} {how} ({}); the set was stopped",
+                    p.role.name(),
+                    status.map_or("status unknown".to_string(), |s| s.to_string())
+                );
+                ended.get_or_insert(("child_died", detail));
                 *failed = true;
                 continue;
             }
@@ -800,6 +949,16 @@ fn observe(
             break;
         }
     }
+    let ended = ended.unwrap_or_else(|| match shutdown.signal() {
+        Some(libc::SIGINT) => ("signal", "stopped by SIGINT (Ctrl-C)".to_string()),
+        Some(libc::SIGTERM) => ("signal", "stopped by SIGTERM".to_string()),
+        Some(sig) => ("signal", format!("stopped by signal {sig}")),
+        None if shutdown.requested() => ("signal", "stopped on request".to_string()),
+        None => (
+            "duration",
+            format!("ran its --duration of {} s", args.duration.unwrap_or(0.0)),
+        ),
+    });
     let end_ns = monotonic_now_ns();
     let elapsed_s = (end_ns - start) as f64 * 1e-9;
     let est_health = last_health[Role::Estimator as usize];
@@ -825,7 +984,9 @@ fn observe(
         })
     };
     Ok(serde_json::json!({
-        "duration_s": (elapsed_s * 10.0).round() / 10.0,
+        "ended": { "reason": ended.0, "detail": ended.1 },
+        "optional_roles_down": optional_down,
+        "duration_s": elapsed_s,
         "estimates_per_s": first_estimate_at_ns.map_or(0.0, |t0| {
             let span_s = (end_ns.saturating_sub(t0)) as f64 * 1e-9;
             (counts[5] + estimates_missed - stale_estimates) as f64 / span_s.max(1e-3)
@@ -857,6 +1018,14 @@ fn observe(
         "gait_safe_entries": gait.map_or(0, |h| h.gait().safe_entries),
         "falls": falls,
         "estimator_wait": config.estimator.wait,
+        "record": last_health[Role::Record as usize].map_or(serde_json::Value::Null, |h| {
+            let c = h.record();
+            serde_json::json!({
+                "written": h.published, "files": c.files, "lost_in_gaps": c.lost_in_gaps,
+                "queue_drops": c.queue_drops, "unwritten": c.unwritten, "io_errors": c.io_errors,
+                "io_fault": h.flags & health_flags::IO_FAULT != 0,
+            })
+        }),
         "scenario": config.scenario.name,
     }))
 }

@@ -79,6 +79,24 @@ fn a_quick_bench_writes_every_figure_histogram_and_plot_and_leaves_nothing_behin
         j["hop_ratio_rounds"]["max"].as_f64().unwrap(),
     );
     assert!(lo <= median && median <= hi, "{}", j["hop_ratio_rounds"]);
+    // The set without and with the recorder, in rounds alternating which goes first.
+    let rec = &j["recorder_rounds"];
+    let rounds = rec["per_round"].as_array().unwrap();
+    assert_eq!(rounds.len(), 2, "{rec}");
+    for r in rounds {
+        for k in [
+            "without_p50_us",
+            "with_p50_us",
+            "without_p99_us",
+            "with_p99_us",
+        ] {
+            assert!(r[k].as_f64().is_some_and(|v| v > 0.0), "{k}: {r}");
+        }
+    }
+    assert!(rec["median_p50_delta_us"].as_f64().is_some(), "{rec}");
+    for key in ["e2e_published_recorder_off", "e2e_published_recorder_on"] {
+        assert!(j["figures"][key]["count"].as_u64().unwrap() > 100, "{key}");
+    }
     for key in [
         "ours_over_raw_iceoryx2_p50",
         "udp_over_ours_p50",

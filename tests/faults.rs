@@ -437,6 +437,9 @@ fn a_killed_imu_reader_is_flagged_at_once_the_gait_goes_safe_and_a_restart_resum
     let floor = TimerFloor::start();
 
     let (mut detect, mut safe, mut recover, mut gap_ms) = (vec![], vec![], vec![], vec![]);
+    // Of each restart, the part that is the reader's process starting (spawn → its first
+    // sample on the bus), reported beside the contract's figure.
+    let mut start_to_first_sample_ms = vec![];
     for _ in 0..5 {
         let resets_before = probe.with(|r| r.estimates.last().unwrap().e.resets);
         let t_kill = set.kill(Role::Imu);
@@ -471,7 +474,8 @@ fn a_killed_imu_reader_is_flagged_at_once_the_gait_goes_safe_and_a_restart_resum
                 .last()
                 .unwrap()
                 .1;
-            let first_after = r.imu.iter().find(|(rx, _)| *rx > t_start).unwrap().1;
+            let (first_rx, first_after) = *r.imu.iter().find(|(rx, _)| *rx > t_start).unwrap();
+            start_to_first_sample_ms.push(ms(first_rx - t_start));
             let gap = first_after.stamp_ns - last_before.stamp_ns;
             let resets = r
                 .estimates
@@ -525,7 +529,10 @@ fn a_killed_imu_reader_is_flagged_at_once_the_gait_goes_safe_and_a_restart_resum
         serde_json::json!({
             "imu_stale_detect": assert_timing("IMU stale flagged after the kill", &detect, 3.0, &floor),
             "gait_safe": assert_timing("gait safe after the IMU reader's kill", &safe, 5.0, &floor),
-            "restart_to_valid": assert_timing("valid estimate after the reader's restart", &recover, 50.0, &floor),
+            "restart_to_valid": assert_timing(
+                &format!("valid estimate after the reader's restart (of it, spawn → first IMU sample: {start_to_first_sample_ms:.1?} ms)"),
+                &recover, 50.0, &floor),
+            "restart_to_first_sample_ms": summary(&start_to_first_sample_ms),
             "timer_floor": { "wakeups": wakeups, "over_1ms": over_1ms },
             "gap_ms": summary(&gap_ms),
             "long_gap_invalid_after_ms": ms(t_invalid - t_kill),

@@ -13,7 +13,6 @@ mod common;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
-use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use quadstate_bus::{topics, Bus, Namespace, PortError};
@@ -38,49 +37,8 @@ fn ok(out: Output, what: &str) -> String {
     stdout
 }
 
-/// A Python that imports iceoryx2, matplotlib and mypy.
 fn python() -> &'static Path {
-    static PYTHON: OnceLock<PathBuf> = OnceLock::new();
-    PYTHON.get_or_init(|| {
-        let has_deps = |py: &Path| {
-            Command::new(py)
-                .args(["-c", "import iceoryx2, matplotlib, mypy"])
-                .stderr(Stdio::null())
-                .status()
-                .is_ok_and(|s| s.success())
-        };
-        if let Some(py) = std::env::var_os("QUADSTATE_PYTHON") {
-            let py = PathBuf::from(py);
-            assert!(
-                has_deps(&py),
-                "QUADSTATE_PYTHON={} cannot import iceoryx2, matplotlib and mypy: \
-                 pip install './python[plot,dev]' into it",
-                py.display()
-            );
-            return py;
-        }
-        let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("py-venv");
-        let py = venv.join("bin/python");
-        if !has_deps(&py) {
-            ok(
-                Command::new("python3")
-                    .args(["-m", "venv"])
-                    .arg(&venv)
-                    .output()
-                    .expect("python3 runs"),
-                "python3 -m venv",
-            );
-            ok(
-                Command::new(&py)
-                    .args(["-m", "pip", "install", "--quiet"])
-                    .arg(format!("{}[plot,dev]", repo().join("python").display()))
-                    .output()
-                    .expect("pip runs"),
-                "pip install ./python[plot,dev] (needs PyPI)",
-            );
-        }
-        py
-    })
+    common::python()
 }
 
 /// A Python command on the source tree's package (never a stale installed copy).
@@ -159,7 +117,7 @@ fn python_ctypes_lay_out_every_type_as_the_rust_compiler_does() {
     };
     let out = ok(check(&layout), "check_layout.py");
     assert!(
-        out.contains("10 types, 90 fields, 13 topics, 0 mismatches"),
+        out.contains("10 types, 90 fields, 16 topics, 0 mismatches"),
         "{out}"
     );
 

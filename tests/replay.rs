@@ -11,6 +11,17 @@ fn quadstate(args: &[&str]) -> std::process::Output {
         .unwrap()
 }
 
+/// `quadstate ARGS`, which must succeed (its stderr is the failure's message).
+fn quadstate_ok(args: &[&str]) -> std::process::Output {
+    let out = quadstate(args);
+    assert!(
+        out.status.success(),
+        "quadstate {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 #[test]
 fn a_replayed_scenario_log_scores_exactly_like_the_run_that_wrote_it() {
     let dir = std::env::temp_dir().join(format!("qs-replay-{}", std::process::id()));
@@ -18,7 +29,7 @@ fn a_replayed_scenario_log_scores_exactly_like_the_run_that_wrote_it() {
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/replay.toml");
     let log = dir.join("bound.log");
     let (a, b) = (dir.join("run.json"), dir.join("replay.json"));
-    let run = quadstate(&[
+    quadstate_ok(&[
         "sim",
         "--config",
         config,
@@ -31,12 +42,7 @@ fn a_replayed_scenario_log_scores_exactly_like_the_run_that_wrote_it() {
         "--metrics",
         a.to_str().unwrap(),
     ]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-    let replay = quadstate(&[
+    quadstate_ok(&[
         "estimate",
         "--config",
         config,
@@ -45,11 +51,6 @@ fn a_replayed_scenario_log_scores_exactly_like_the_run_that_wrote_it() {
         "--metrics",
         b.to_str().unwrap(),
     ]);
-    assert!(
-        replay.status.success(),
-        "{}",
-        String::from_utf8_lossy(&replay.stderr)
-    );
     let a: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&a).unwrap()).unwrap();
     let b: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&b).unwrap()).unwrap();
     assert!(a["scored_samples"].as_u64().unwrap() > 4000);
@@ -77,5 +78,72 @@ fn a_replayed_scenario_log_scores_exactly_like_the_run_that_wrote_it() {
         stderr.contains("damaged.log:101:") && stderr.contains("fields"),
         "{stderr}"
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_scenario_written_as_mcap_replays_bit_for_bit_and_reports_in_html() {
+    let dir = std::env::temp_dir().join(format!("qs-replay-mcap-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/replay.toml");
+    let run_mcap = dir.join("bound.mcap");
+    let (sim_report, est_report, metrics) = (dir.join("sim"), dir.join("est"), dir.join("m.json"));
+    let run = quadstate_ok(&[
+        "sim",
+        "--config",
+        config,
+        "--scenario",
+        "bound-60s",
+        "--duration",
+        "8",
+        "--out",
+        run_mcap.to_str().unwrap(),
+        "--report",
+        sim_report.to_str().unwrap(),
+    ]);
+    let sim: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    quadstate_ok(&[
+        "estimate",
+        "--input",
+        run_mcap.to_str().unwrap(),
+        "--report",
+        est_report.to_str().unwrap(),
+        "--metrics",
+        metrics.to_str().unwrap(),
+    ]);
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&metrics).unwrap()).unwrap();
+    // One estimate per simulated millisecond, every one reproduced bit for bit.
+    assert_eq!(r["live_estimates"], 8000, "{r}");
+    assert_eq!(r["bit_identical"], 8000, "{r}");
+    assert_eq!(r["reference"], "simulator truth");
+    // Scored against the same truth: the in-process run's pitch RMSE within its rounding
+    // (the run scores every valid estimate, the replay those with a truth within 0.6 ms).
+    let (a, b) = (
+        sim["pitch_rmse_deg"].as_f64().unwrap(),
+        r["pitch_rmse_deg"].as_f64().unwrap(),
+    );
+    assert!((a - b).abs() < 0.05 * a, "run {a}, replay {b}");
+    for report in [&sim_report, &est_report] {
+        let html = std::fs::read_to_string(report.join("index.html")).unwrap();
+        for png in [
+            "attitude_pitch.png",
+            "position_z.png",
+            "attitude_error_1.png",
+            "position_error_2.png",
+            "nees.png",
+            "nis.png",
+        ] {
+            assert!(
+                html.contains(&format!("src=\"{png}\"")),
+                "{png} not on the page"
+            );
+            let img = image::open(report.join(png)).unwrap().to_rgb8();
+            let drawn = img.pixels().filter(|p| p.0 != [255, 255, 255]).count();
+            assert!(drawn > 5_000, "{png} looks blank");
+        }
+        assert!(html.contains("pitch_rmse_deg"), "no summary");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

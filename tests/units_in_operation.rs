@@ -103,8 +103,16 @@ fn unit(role: &str) -> Unit {
     }
 }
 
-fn robot_config(ns: &str, port: u16, stall_ms: u32) -> String {
-    common::robot_config(ns, port, f64::from(stall_ms), &[])
+fn robot_config(ns: &str, port: u16, stall_ms: u32, record_dir: &std::path::Path) -> String {
+    common::robot_config(
+        ns,
+        port,
+        f64::from(stall_ms),
+        &[(
+            "dir = \"/var/lib/quadstate/recordings\"",
+            format!("dir = \"{}\"", record_dir.display()),
+        )],
+    )
 }
 
 /// Starts `quadstate-<role>` the way systemd starts the unit: limits, affinity and
@@ -267,11 +275,12 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
     // The IMU reader's loop stalls 12 s (past the estimator's 5000 misses ≈ 9.2 s); the
     // others' 3 s (past WatchdogSec).
     let config = dir.join("robot.toml");
-    std::fs::write(&config, robot_config(&name, port, 3000)).expect("config");
+    let record_dir = dir.join("recordings");
+    std::fs::write(&config, robot_config(&name, port, 3000, &record_dir)).expect("config");
     let imu_config = dir.join("robot-imu.toml");
-    std::fs::write(&imu_config, robot_config(&name, port, 12_000)).expect("config");
+    std::fs::write(&imu_config, robot_config(&name, port, 12_000, &record_dir)).expect("config");
     let shipped = quadstate_config::Config::load(&config).expect("robot.toml loads");
-    let roles = ["imu", "mocap", "estimator", "gait"];
+    let roles = ["imu", "mocap", "estimator", "gait", "record"];
     let units: Vec<Unit> = roles.iter().map(|r| unit(r)).collect();
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let mut children = Vec::new();
@@ -410,7 +419,7 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
         panic!("{}", failures.join("\n"));
     }
 
-    // Stalled loops: the estimator, the gait controller and the receiver at once for 3 s
+    // Stalled loops: the estimator, the gait controller, the receiver and the recorder at once for 3 s
     // (none feeds another's watchdog), then the IMU reader alone for 12 s. Each stall is
     // longer than WatchdogSec: no WATCHDOG=1 for longer than WatchdogSec, then fed again
     // (but the estimator: 9.2 s into the reader's silence it exits 70).
@@ -418,12 +427,12 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
     let long = Duration::from_millis(12_000);
     let mut stalls = Vec::new();
     let t_group = Instant::now();
-    for &i in &[1usize, 2, 3] {
+    for &i in &[1usize, 2, 3, 4] {
         common::signal(&children[i], libc::SIGUSR1);
         stalls.push((i, t_group, short));
     }
     std::thread::sleep(short + Duration::from_millis(1500));
-    let early: Vec<_> = children[..4]
+    let early: Vec<_> = children[..units.len()]
         .iter_mut()
         .map(|c| c.try_wait().ok().flatten())
         .collect();
@@ -448,7 +457,7 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
     for h in collectors {
         let _ = h.join();
     }
-    let exits: Vec<Option<std::process::ExitStatus>> = children[..4]
+    let exits: Vec<Option<std::process::ExitStatus>> = children[..units.len()]
         .iter_mut()
         .map(|c| c.try_wait().ok().flatten())
         .collect();
@@ -472,7 +481,7 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
             u.role
         );
     }
-    for (i, c) in children[..4].iter_mut().enumerate() {
+    for (i, c) in children[..units.len()].iter_mut().enumerate() {
         if exits[i].is_none() {
             let s = common::term_and_wait(c);
             assert_eq!(s.code(), Some(0), "quadstate-{}: {s:?}", units[i].role);

@@ -63,6 +63,18 @@ fn wait_with_timeout(child: &mut std::process::Child, limit: Duration) -> std::p
     }
 }
 
+/// What an exited `up` printed on its (piped) stdout.
+fn stdout_of(up: &mut std::process::Child) -> String {
+    let mut stdout = String::new();
+    std::io::Read::read_to_string(up.stdout.as_mut().unwrap(), &mut stdout).unwrap();
+    stdout
+}
+
+/// The first line of `text` that starts with `prefix` ("" when none does).
+fn line_of<'a>(text: &'a str, prefix: &str) -> &'a str {
+    text.lines().find(|l| l.starts_with(prefix)).unwrap_or("")
+}
+
 #[test]
 fn sigterm_stops_the_set_cleanly_with_exit_code_zero() {
     let s = setup("term");
@@ -70,7 +82,7 @@ fn sigterm_stops_the_set_cleanly_with_exit_code_zero() {
         .arg("up")
         .arg("--config")
         .arg(&s.config)
-        .stdout(Stdio::null())
+        .stdout(Stdio::piped())
         .spawn()
         .unwrap();
     std::thread::sleep(Duration::from_secs(3));
@@ -85,6 +97,17 @@ fn sigterm_stops_the_set_cleanly_with_exit_code_zero() {
     unsafe { libc::kill(up.id() as i32, libc::SIGTERM) };
     let status = wait_with_timeout(&mut up, Duration::from_secs(10));
     assert_eq!(status.code(), Some(0));
+    // The summary says how the run ended, and prints figures a person reads.
+    let stdout = stdout_of(&mut up);
+    let ended = line_of(&stdout, "ended ");
+    assert!(ended.ends_with("stopped by SIGTERM"), "{stdout}");
+    let rate = line_of(&stdout, "estimates ");
+    assert!(
+        rate.split_whitespace()
+            .nth(1)
+            .is_some_and(|v| v.split('.').nth(1).is_some_and(|d| d.len() == 1)),
+        "one decimal: {rate:?}"
+    );
     for r in roles {
         assert!(
             pids_of(&format!("quadstate-{r}"), s.config.to_str().unwrap()).is_empty(),
@@ -108,7 +131,7 @@ fn a_child_that_dies_is_reported_with_its_status_and_fails_the_run() {
         .arg(&s.config)
         .arg("--duration")
         .arg("30")
-        .stdout(Stdio::null())
+        .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
@@ -125,6 +148,12 @@ fn a_child_that_dies_is_reported_with_its_status_and_fails_the_run() {
         "{stderr}"
     );
     assert!(stderr.contains("signal: 9"), "{stderr}");
+    let stdout = stdout_of(&mut up);
+    let ended = line_of(&stdout, "ended ");
+    assert!(
+        ended.contains("quadstate-mocap died (signal: 9") && ended.ends_with("the set was stopped"),
+        "{stdout}"
+    );
     // The others were stopped, and the dead process's shared memory cleaned up.
     for r in ["sim", "imu", "estimator", "gait"] {
         assert!(

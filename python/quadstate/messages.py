@@ -54,6 +54,7 @@ class HealthFlags(enum.IntFlag):
     SAFE_MODE = 4
     DEADLINE_TROUBLE = 8
     HARDWARE_FAULT = 16
+    IO_FAULT = 32
 
 
 class AidOutcome(enum.IntEnum):
@@ -74,6 +75,9 @@ class Role(enum.IntEnum):
     MOCAP = 2
     ESTIMATOR = 3
     GAIT = 4
+    RECORD = 5
+    VIEW = 6
+    BRIDGE = 7
 
     @property
     def wire_name(self) -> str:
@@ -88,7 +92,7 @@ class Leg(enum.IntEnum):
     FRONT = 1
 
 
-ROLE_NAMES: Dict[Role, str] = {Role.SIM: "sim", Role.IMU: "imu", Role.MOCAP: "mocap", Role.ESTIMATOR: "estimator", Role.GAIT: "gait"}
+ROLE_NAMES: Dict[Role, str] = {Role.SIM: "sim", Role.IMU: "imu", Role.MOCAP: "mocap", Role.ESTIMATOR: "estimator", Role.GAIT: "gait", Role.RECORD: "record", Role.VIEW: "view", Role.BRIDGE: "bridge"}
 
 # Each role's own counters in `Health.role_words`, in word order.
 ROLE_COUNTERS: Dict[str, Tuple[str, ...]] = {
@@ -97,6 +101,9 @@ ROLE_COUNTERS: Dict[str, Tuple[str, ...]] = {
     "mocap": ("accepted", "lost", "late", "sender_restarts", "frames_in_file"),
     "estimator": ("resets", "gate_rejections", "seq_gaps", "saturated_samples", "numeric_faults"),
     "gait": ("strides", "safe_entries", "falls"),
+    "record": ("lost_in_gaps", "queue_drops", "unwritten", "io_errors", "files"),
+    "view": ("clients", "subscriptions", "dropped", "connections", "connection_errors"),
+    "bridge": ("dropped", "in_received", "in_refused", "put_errors", "peers"),
 }
 
 REJECT_REASON_NAMES: Tuple[str, ...] = ("non_finite", "stamp_not_increasing", "stamp_in_future", "duplicate_seq", "out_of_range", "gated", "bad_fit", "malformed", "sensor_fault", "foreign_source", "inconsistent")
@@ -558,6 +565,9 @@ TOPICS: Dict[str, Topic] = {
     "health/mocap": Topic("health/mocap", Health, Qos(8, 1, 1, 8, 16), Role.MOCAP),
     "health/estimator": Topic("health/estimator", Health, Qos(8, 1, 1, 8, 16), Role.ESTIMATOR),
     "health/gait": Topic("health/gait", Health, Qos(8, 1, 1, 8, 16), Role.GAIT),
+    "health/record": Topic("health/record", Health, Qos(8, 1, 1, 8, 16), Role.RECORD),
+    "health/view": Topic("health/view", Health, Qos(8, 1, 1, 8, 16), Role.VIEW),
+    "health/bridge": Topic("health/bridge", Health, Qos(8, 1, 1, 8, 16), Role.BRIDGE),
 }
 
 # Namespaces: a name of 1 to NAMESPACE_MAX_LEN characters of NAMESPACE_ALPHABET; its iceoryx2

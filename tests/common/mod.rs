@@ -4,9 +4,9 @@
 #![allow(dead_code)]
 
 use std::os::unix::net::UnixDatagram;
-use std::path::Path;
-use std::process::{Child, ExitStatus};
-use std::sync::{Mutex, MutexGuard};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
+use std::sync::{Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
 
 static SERIAL: Mutex<()> = Mutex::new(());
@@ -55,6 +55,24 @@ pub fn free_udp_port() -> u16 {
         .and_then(|s| s.local_addr())
         .map(|a| a.port())
         .expect("a free loopback port")
+}
+
+/// A loopback TCP port that was free a moment ago (bound and released).
+pub fn free_tcp_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|s| s.local_addr())
+        .map(|a| a.port())
+        .expect("a free loopback port")
+}
+
+/// `quadstate up --duration S --config C` with its status lines discarded: the caller adds
+/// its own flags and spawns it (or waits for its status).
+pub fn up_command(config: &Path, duration_s: u32) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_quadstate"));
+    c.args(["up", "--duration", &duration_s.to_string(), "--config"])
+        .arg(config)
+        .stdout(Stdio::null());
+    c
 }
 
 /// The socket a test listens on as systemd would (`NOTIFY_SOCKET`).
@@ -161,6 +179,22 @@ impl TimerFloor {
             .unwrap_or(0)
     }
 
+    /// The total lateness of the wake-ups overlapping [from, to], clipped to it (ns): the
+    /// time the machine kept a ready thread off the CPU in that window. A case made of many
+    /// steps (a process starting: exec, linking, opening the bus) is delayed by the sum of
+    /// such stalls, not only by the longest.
+    pub fn stalled_in(&self, from: u64, to: u64) -> u64 {
+        self.late
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+            .map(|(t, l)| {
+                let start = t.saturating_sub(*l).max(from);
+                (*t).min(to).saturating_sub(start)
+            })
+            .sum()
+    }
+
     /// Wake-ups so far and how many were more than 1 ms late.
     pub fn summary(&self) -> (u64, usize) {
         let late = self.late.lock().unwrap_or_else(|e| e.into_inner());
@@ -181,8 +215,9 @@ impl Drop for TimerFloor {
 }
 
 /// The timing contract of a repeated case: the median of the durations at most `target`,
-/// and each at most 3× the target unless the machine itself stalled at least the excess
-/// during that case (`floor`). Returns a report of the figures against the floor.
+/// and each at most 3× the target unless the machine itself kept a ready thread off the CPU
+/// for at least the excess during that case (`floor`, the total of its stalls in the case).
+/// Returns a report of the figures against the floor.
 pub fn assert_timing(
     what: &str,
     cases: &[(u64, u64)],
@@ -195,6 +230,10 @@ pub fn assert_timing(
         .iter()
         .map(|(a, b)| floor.worst_in(*a, *b) as f64 / 1e6)
         .collect();
+    let stalled: Vec<f64> = cases
+        .iter()
+        .map(|(a, b)| floor.stalled_in(*a, *b) as f64 / 1e6)
+        .collect();
     let all = d.clone();
     d.sort_by(|a, b| a.total_cmp(b));
     let median = d[d.len() / 2];
@@ -203,15 +242,16 @@ pub fn assert_timing(
         median <= target_ms,
         "{what}: median {median:.2} ms over the {target_ms} ms target (cases {all:?} ms, the machine's timer stalls in them {stalls:?} ms)"
     );
-    for (x, stall) in all.iter().zip(&stalls) {
+    for ((x, stall), total) in all.iter().zip(&stalls).zip(&stalled) {
         assert!(
-            *x <= 3.0 * target_ms || *stall >= *x - 3.0 * target_ms,
-            "{what}: a case took {x:.2} ms, over 3× the {target_ms} ms target, and the machine's timer stalled only {stall:.2} ms in it (cases {all:?})"
+            *x <= 3.0 * target_ms || *total >= *x - 3.0 * target_ms,
+            "{what}: a case took {x:.2} ms, over 3× the {target_ms} ms target, and the machine's timer was held off the CPU only {total:.2} ms in it (longest stall {stall:.2} ms; cases {all:?} ms, held off {stalled:?} ms)"
         );
     }
     serde_json::json!({
         "target_ms": target_ms, "median_ms": median, "max_ms": max, "cases_ms": all,
         "timer_floor_worst_in_case_ms": stalls,
+        "timer_floor_total_in_case_ms": stalled,
     })
 }
 
@@ -251,4 +291,87 @@ pub fn robot_config(ns: &str, port: u16, stall_ms: f64, extra: &[(&str, String)]
         text = text.replace(from, to);
     }
     text
+}
+
+fn ok_output(out: Output, what: &str) {
+    assert!(
+        out.status.success(),
+        "{what}: {}\nstdout:\n{}\nstderr:\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// A Python with the package's dependencies and extras (`iceoryx2`, `matplotlib`, `mypy`,
+/// `mcap`, `mcap-ros2-support`): `$QUADSTATE_PYTHON` if set (`.ci/run` makes one), else a
+/// virtual environment made once under the target directory with pip (PyPI must be
+/// reachable then).
+pub fn python() -> &'static Path {
+    static PYTHON: OnceLock<PathBuf> = OnceLock::new();
+    const IMPORTS: &str = "import iceoryx2, matplotlib, mypy, mcap, mcap_ros2";
+    const EXTRAS: &str = "[plot,dev,mcap]";
+    PYTHON.get_or_init(|| {
+        let has_deps = |py: &Path| {
+            Command::new(py)
+                .args(["-c", IMPORTS])
+                .stderr(Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success())
+        };
+        let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
+        if let Some(py) = std::env::var_os("QUADSTATE_PYTHON") {
+            let py = PathBuf::from(py);
+            assert!(
+                has_deps(&py),
+                "QUADSTATE_PYTHON={} cannot `{IMPORTS}`: pip install './python{EXTRAS}' into it",
+                py.display()
+            );
+            return py;
+        }
+        let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("py-venv");
+        let py = venv.join("bin/python");
+        if !has_deps(&py) {
+            ok_output(
+                Command::new("python3")
+                    .args(["-m", "venv"])
+                    .arg(&venv)
+                    .output()
+                    .expect("python3 runs"),
+                "python3 -m venv",
+            );
+            ok_output(
+                Command::new(&py)
+                    .args(["-m", "pip", "install", "--quiet"])
+                    .arg(format!("{}{EXTRAS}", repo.join("python").display()))
+                    .output()
+                    .expect("pip runs"),
+                "pip install ./python[plot,dev,mcap] (needs PyPI)",
+            );
+        }
+        py
+    })
+}
+
+/// A directory of a test's own (emptied) and in it `config/sim.toml` as shipped with its
+/// namespace set to `ns` and `extra` replaced: every replacement must hit, so a change of the
+/// shipped file cannot silently bypass a test.
+pub fn sim_config(ns: &str, extra: &[(&str, String)]) -> (PathBuf, PathBuf) {
+    let dir = std::env::temp_dir().join(format!("qs-{ns}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("test dir");
+    let mut text = include_str!("../../config/sim.toml").to_string();
+    let namespace = ("namespace = \"sim\"", format!("namespace = \"{ns}\""));
+    for (from, to) in
+        std::iter::once((namespace.0, &namespace.1)).chain(extra.iter().map(|(f, t)| (*f, t)))
+    {
+        assert!(
+            text.contains(from),
+            "config/sim.toml no longer has {from:?}"
+        );
+        text = text.replace(from, to);
+    }
+    let config = dir.join("config.toml");
+    std::fs::write(&config, text).expect("config");
+    (dir, config)
 }

@@ -151,11 +151,7 @@ fn thin(pts: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
     pts.into_iter().step_by(step).collect()
 }
 
-fn esc(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-}
+use quadstate_report::html::esc;
 
 pub fn write(
     dir: &Path,
@@ -352,10 +348,7 @@ pub fn write(
     }
     // The page.
     let row = |k: &str, v: String| format!("<tr><th>{}</th><td>{}</td></tr>\n", esc(k), esc(&v));
-    let mut html = format!(
-        "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>{0}</title>\n<style>body{{font-family:sans-serif;max-width:1250px;margin:auto}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:4px 8px;text-align:left}}img{{max-width:100%}}</style></head><body>\n<h1>{0}</h1>\n",
-        esc(title)
-    );
+    let mut html = quadstate_report::html::page_start(title);
     let best_white = |range: core::ops::Range<usize>| {
         a.noise[range]
             .iter()

@@ -48,6 +48,8 @@ pub struct E2eConfig {
     pub probe_core: usize,
     pub warmup: Duration,
     pub measure: Duration,
+    /// Run the recorder too (`up --record DIR`).
+    pub record_dir: Option<PathBuf>,
 }
 
 #[derive(Debug)]
@@ -289,6 +291,11 @@ pub fn run(c: &E2eConfig) -> Result<E2eResult, E2eError> {
         .arg(&config_path)
         .arg("--summary")
         .arg(&summary)
+        .args(
+            c.record_dir
+                .iter()
+                .flat_map(|d| [std::ffi::OsStr::new("--record"), d.as_os_str()]),
+        )
         .stdin(Stdio::null())
         .stdout(log_file)
         .stderr(log_err)

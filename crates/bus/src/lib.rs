@@ -269,6 +269,9 @@ pub mod topics {
             Role::Mocap => "health/mocap",
             Role::Estimator => "health/estimator",
             Role::Gait => "health/gait",
+            Role::Record => "health/record",
+            Role::View => "health/view",
+            Role::Bridge => "health/bridge",
         };
         Topic::new(name, QOS_LATEST)
     }
@@ -808,6 +811,13 @@ impl<P: Debug + ZeroCopySend + Copy + 'static> Sub<P> {
     }
 
     /// Drains the buffer; returns the newest sample and how many were drained.
+    /// The publishers and subscribers the topic has now (every process's, this one's too).
+    pub fn ports(&self) -> (usize, usize) {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        let d = self._service.dynamic_config();
+        (d.number_of_publishers(), d.number_of_subscribers())
+    }
+
     pub fn latest(&self) -> Result<(Option<P>, usize), ReceiveError> {
         let mut newest = None;
         let mut n = 0;

@@ -90,6 +90,114 @@ pub struct Config {
     pub fault_injection: FaultInjectionSection,
     #[serde(default)]
     pub realtime: RealtimeSection,
+    #[serde(default)]
+    pub record: RecordSection,
+    #[serde(default)]
+    pub view: ViewSection,
+    #[serde(default)]
+    pub bridge: BridgeSection,
+}
+
+/// The Zenoh bridge (`quadstate bridge`, started by `quadstate up --bridge` or its systemd
+/// unit; only in a binary built with the `bridge` feature): chosen topics of the bus out to
+/// Zenoh as `<key_prefix>/<namespace>/<topic>`, and motion capture in.
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BridgeSection {
+    /// The Zenoh session: a peer or a client.
+    pub mode: ZenohMode,
+    /// Endpoints this side listens on (`tcp/ADDRESS:PORT`).
+    pub listen: Vec<String>,
+    /// Endpoints this side connects to, retried until they answer.
+    pub connect: Vec<String>,
+    /// Multicast scouting (peers finding each other on the LAN); off: only the endpoints.
+    pub multicast_scouting: bool,
+    /// The first part of every key expression.
+    pub key_prefix: String,
+    /// Bus topics forwarded out (`health/*` is every role's health; `ros/imu`, `ros/mocap`,
+    /// `ros/odometry` are the standard ROS 2 views of `imu`, `mocap`, `estimate`).
+    pub out_topics: Vec<String>,
+    /// Take motion capture from Zenoh (`<key_prefix>/<namespace>/mocap`) and publish it as
+    /// `mocap` on the bus; needs `mocap.source = "external"` (the set then runs no receiver).
+    pub mocap_in: bool,
+    /// Outbound messages waiting for the Zenoh side at most; past that the oldest is dropped
+    /// (and counted).
+    pub queue_messages: u64,
+    /// The bus subscribers are drained every this long, ms (in a batch, as the recorder
+    /// does: a sample taken in a batch costs its publisher least).
+    pub drain_ms: f64,
+}
+
+impl Default for BridgeSection {
+    fn default() -> Self {
+        Self {
+            mode: ZenohMode::Peer,
+            listen: vec!["tcp/127.0.0.1:7447".into()],
+            connect: vec![],
+            multicast_scouting: false,
+            key_prefix: "quadstate".into(),
+            out_topics: vec!["estimate".into(), "legs".into(), "health/*".into()],
+            mocap_in: false,
+            queue_messages: 4096,
+            drain_ms: 10.0,
+        }
+    }
+}
+
+/// The live view (`quadstate view`, started by `quadstate up --view`): every topic to
+/// Foxglove over WebSocket.
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ViewSection {
+    /// Address the WebSocket server listens on (Foxglove: "Open connection", ws://ADDR).
+    pub listen: String,
+    /// Messages a client's queue holds; past that a new message is dropped (and counted).
+    pub queue_messages: u64,
+}
+
+impl Default for ViewSection {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:8765".into(),
+            queue_messages: 4096,
+        }
+    }
+}
+
+/// The recorder (`quadstate record`, started by `quadstate up --record DIR` or its systemd
+/// unit): every topic of the namespace to MCAP files.
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordSection {
+    /// Where the files go (`up --record DIR` overrides it).
+    pub dir: std::path::PathBuf,
+    /// A file is closed and the next one opened past this size, MB (10⁶ bytes).
+    pub rotate_mb: f64,
+    /// … or this long after it was opened, s.
+    pub rotate_s: f64,
+    /// A chunk is written at least this often, ms: the most a SIGKILL of the recorder loses.
+    pub flush_ms: f64,
+    /// Chunk compression: "zstd" or "none".
+    pub compression: RecordCompression,
+    /// Also write the standard ROS 2 views (`sensor_msgs/msg/Imu`,
+    /// `geometry_msgs/msg/PoseWithCovarianceStamped`, `nav_msgs/msg/Odometry`).
+    pub ros_views: bool,
+    /// Samples the receiving thread may hand to the writer before it drops (and counts) them.
+    pub queue_samples: u64,
+}
+
+impl Default for RecordSection {
+    fn default() -> Self {
+        Self {
+            dir: std::path::PathBuf::from("recordings"),
+            rotate_mb: 512.0,
+            rotate_s: 600.0,
+            flush_ms: 500.0,
+            compression: RecordCompression::Zstd,
+            ros_views: true,
+            queue_samples: 16_384,
+        }
+    }
 }
 
 /// Real-time settings of the 1 kHz processes besides the estimator (whose own are in
@@ -303,6 +411,14 @@ macro_rules! choice {
 }
 
 choice! {
+    /// How the recorder compresses its chunks (`record.compression`).
+    RecordCompression {
+        Zstd = "zstd",
+        None = "none",
+    }
+}
+
+choice! {
     /// Where IMU samples come from (`imu.source`).
     ImuSource {
         /// The ADIS16354 model applied to `sim/truth`.
@@ -329,6 +445,27 @@ choice! {
         /// estimator checks those poses as it checks any.
         External = "external",
     }
+}
+
+choice! {
+    /// The Zenoh session's mode (`bridge.mode`).
+    ZenohMode {
+        /// A peer: it listens and connects as configured, and talks to other peers directly.
+        Peer = "peer",
+        /// A client of one router (`bridge.connect`).
+        Client = "client",
+    }
+}
+
+/// The ROS 2 views the bridge can forward besides the bus topics (the recorder's
+/// `/ros/...` channels, without the leading slash).
+pub const BRIDGE_VIEWS: [&str; 3] = ["ros/imu", "ros/mocap", "ros/odometry"];
+
+/// Whether `t` is a name `bridge.out_topics` takes: a bus topic, `health/*`, or a view.
+pub fn bridge_out_topic_known(t: &str) -> bool {
+    t == "health/*"
+        || BRIDGE_VIEWS.contains(&t)
+        || quadstate_bus::topics::all().iter().any(|x| x.name == t)
 }
 
 choice! {
@@ -862,6 +999,15 @@ impl Config {
         };
         quadstate_bus::Namespace::new(&self.bus.namespace)
             .map_err(|e| err("bus.namespace", e.to_string()))?;
+        self.view
+            .listen
+            .parse::<std::net::SocketAddr>()
+            .map_err(|e| {
+                err(
+                    "view.listen",
+                    format!("{:?} is not an address:port ({e})", self.view.listen),
+                )
+            })?;
         // An event listener's socket path (108 bytes) holds the root, the namespace and
         // hashes: measured to fit up to the 24-byte default root with a 19-byte namespace.
         let root = self.bus.root_dir.to_str().unwrap_or("");
@@ -1008,6 +1154,36 @@ impl Config {
                     return Err(err(k, format!("{v:?} is not a readable file")));
                 }
             }
+        }
+        if self.bridge.mocap_in && self.mocap.source != MocapSource::External {
+            return Err(err(
+                "bridge.mocap_in",
+                format!(
+                    "needs mocap.source = \"external\" (it is {:?}): one publisher per topic",
+                    self.mocap.source.as_str()
+                ),
+            ));
+        }
+        for t in &self.bridge.out_topics {
+            if !bridge_out_topic_known(t) {
+                return Err(err(
+                    "bridge.out_topics",
+                    format!("{t:?} is not a bus topic, `health/*` or a ros/ view"),
+                ));
+            }
+        }
+        if self.bridge.key_prefix.is_empty()
+            || self.bridge.key_prefix.contains(['*', '$', '?', '#'])
+            || self.bridge.key_prefix.starts_with('/')
+            || self.bridge.key_prefix.ends_with('/')
+        {
+            return Err(err(
+                "bridge.key_prefix",
+                format!(
+                    "{:?} is not a plain key expression (no wildcards, no leading or trailing /)",
+                    self.bridge.key_prefix
+                ),
+            ));
         }
         positive("mocap.rate_hz", self.mocap.rate_hz)?;
         if self.mocap.markers_body_m.len() < 3

@@ -218,6 +218,13 @@ pub const RANGES: &[(&str, Range)] = &[
     ("realtime.imu_fifo_priority", nonneg(99.0)),
     ("realtime.gait_fifo_priority", nonneg(99.0)),
     ("realtime.timer_slack_ns", nonneg(1e9)),
+    ("record.rotate_mb", between(1.0, 1e6)),
+    ("record.rotate_s", between(1.0, 86_400.0 * 7.0)),
+    ("record.flush_ms", between(10.0, 1000.0)),
+    ("record.queue_samples", between(16.0, 1e7)),
+    ("view.queue_messages", between(16.0, 1e7)),
+    ("bridge.queue_messages", between(16.0, 1e7)),
+    ("bridge.drain_ms", between(0.1, 1000.0)),
 ];
 
 /// The range of a key.

@@ -37,6 +37,7 @@
 
 #![no_std]
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::ZeroCopySend;
 
 pub mod schema;
@@ -65,7 +66,7 @@ pub const MAX_MARKERS: usize = 8;
 
 /// Common header of every sample.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("quadstate.Header.v1")]
 pub struct Header {
     /// Per-publisher sequence number, +1 per sample.
@@ -90,7 +91,7 @@ constants! {
 
 /// One IMU sample in the IMU frame (which the calibration maps to the body frame).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("quadstate.ImuSample.v1")]
 pub struct ImuSample {
     pub header: Header,
@@ -117,7 +118,7 @@ constants! {
 
 /// One motion-capture body pose, already mapped from the camera frame into the world frame.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("quadstate.MocapSample.v2")]
 pub struct MocapSample {
     pub header: Header,
@@ -145,7 +146,7 @@ pub const LEG_FRONT: usize = 1;
 
 /// Measured leg data from the gait controller (per leg pair: back, front).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("quadstate.LegState.v1")]
 pub struct LegState {
     pub header: Header,
@@ -166,7 +167,7 @@ pub struct LegState {
 
 /// Actuator command from the gait controller.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("quadstate.LegCommand.v3")]
 pub struct LegCommand {
     pub header: Header,
@@ -219,7 +220,7 @@ constants! {
 
 /// The estimator's body state, one per IMU sample.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("quadstate.StateEstimate.v1")]
 pub struct StateEstimate {
     /// `stamp_ns` is the time of validity (the IMU sample's stamp).
@@ -273,15 +274,24 @@ pub enum Role {
     Mocap = 2,
     Estimator = 3,
     Gait = 4,
+    /// The recorder (`quadstate record`): every topic to MCAP files.
+    Record = 5,
+    /// The live view (`quadstate view`): every topic to Foxglove over WebSocket.
+    View = 6,
+    /// The Zenoh bridge (`quadstate bridge`): chosen topics to and from other computers.
+    Bridge = 7,
 }
 
 impl Role {
-    pub const ALL: [Role; 5] = [
+    pub const ALL: [Role; 8] = [
         Role::Sim,
         Role::Imu,
         Role::Mocap,
         Role::Estimator,
         Role::Gait,
+        Role::Record,
+        Role::View,
+        Role::Bridge,
     ];
 
     pub fn name(self) -> &'static str {
@@ -291,6 +301,9 @@ impl Role {
             Role::Mocap => "mocap",
             Role::Estimator => "estimator",
             Role::Gait => "gait",
+            Role::Record => "record",
+            Role::View => "view",
+            Role::Bridge => "bridge",
         }
     }
 
@@ -317,12 +330,14 @@ constants! {
         DEADLINE_TROUBLE = 1 << 3;
         /// The hardware reports a fault (IMU: a DIAG_STAT fault bit; the word is in the counters).
         HARDWARE_FAULT = 1 << 4;
+        /// The process's output cannot be written (the recorder: a full disk, an I/O error).
+        IO_FAULT = 1 << 5;
     }
 }
 
 /// Health of one process, 10 Hz and on every change.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("quadstate.Health.v4")]
 pub struct Health {
     pub header: Header,
@@ -464,6 +479,57 @@ role_counters! {
     }
 }
 
+role_counters! {
+    /// `health/record`'s own counters (`published` counts the messages written).
+    RecordCounters {
+        /// Samples the publishers sent that the recorder never saw (gaps in their sequence
+        /// numbers: its subscriber buffer overflowed, or the publisher restarted mid-gap).
+        lost_in_gaps,
+        /// Samples received but dropped because the writer thread was behind (its queue full).
+        queue_drops,
+        /// Samples received but not written because the file could not be (full disk, I/O
+        /// error); each such failure also sets `IO_FAULT` until a chunk reaches the disk again.
+        unwritten,
+        /// I/O errors (opening, writing, flushing or closing a file).
+        io_errors,
+        /// Files opened (rotation by size and duration).
+        files,
+    }
+}
+
+role_counters! {
+    /// `health/view`'s own counters (`published` counts the messages sent to clients).
+    ViewCounters {
+        /// Clients connected now.
+        clients,
+        /// Their subscriptions now.
+        subscriptions,
+        /// Messages dropped because a client's queue was full (a slow client).
+        dropped,
+        /// Clients that connected since start.
+        connections,
+        /// Connections refused or ended by an error (a bad handshake, a broken socket).
+        connection_errors,
+    }
+}
+
+role_counters! {
+    /// `health/bridge`'s own counters (`published` counts the messages put to Zenoh).
+    BridgeCounters {
+        /// Messages dropped because their queue was full, the oldest first (outbound: the
+        /// Zenoh side behind; inbound: the bus side behind).
+        dropped,
+        /// Inbound messages received from Zenoh (motion capture).
+        in_received,
+        /// Inbound messages refused: not decodable as their type, or the wrong size.
+        in_refused,
+        /// Puts that Zenoh refused (an error from the session).
+        put_errors,
+        /// Zenoh peers (or routers) connected now.
+        peers,
+    }
+}
+
 /// The role-specific part of [`Health`], one variant per role.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RoleCounters {
@@ -472,6 +538,9 @@ pub enum RoleCounters {
     Mocap(MocapCounters),
     Estimator(EstimatorCounters),
     Gait(GaitCounters),
+    Record(RecordCounters),
+    View(ViewCounters),
+    Bridge(BridgeCounters),
 }
 
 impl RoleCounters {
@@ -483,7 +552,16 @@ impl RoleCounters {
             Self::Mocap(_) => Role::Mocap,
             Self::Estimator(_) => Role::Estimator,
             Self::Gait(_) => Role::Gait,
+            Self::Record(_) => Role::Record,
+            Self::View(_) => Role::View,
+            Self::Bridge(_) => Role::Bridge,
         }
+    }
+
+    /// The counters' values in the order of [`RoleCounters::names`] (the words past the
+    /// role's names are 0).
+    pub fn values(&self) -> [u64; ROLE_WORDS] {
+        self.to_words()
     }
 
     /// The names of `role`'s counters, in the order of [`Health`]'s role words.
@@ -494,6 +572,9 @@ impl RoleCounters {
             Role::Mocap => MocapCounters::NAMES,
             Role::Estimator => EstimatorCounters::NAMES,
             Role::Gait => GaitCounters::NAMES,
+            Role::Record => RecordCounters::NAMES,
+            Role::View => ViewCounters::NAMES,
+            Role::Bridge => BridgeCounters::NAMES,
         }
     }
 
@@ -504,6 +585,9 @@ impl RoleCounters {
             Self::Mocap(c) => c.to_words(),
             Self::Estimator(c) => c.to_words(),
             Self::Gait(c) => c.to_words(),
+            Self::Record(c) => c.to_words(),
+            Self::View(c) => c.to_words(),
+            Self::Bridge(c) => c.to_words(),
         }
     }
 
@@ -514,6 +598,9 @@ impl RoleCounters {
             Role::Mocap => Self::Mocap(MocapCounters::from_words(w)),
             Role::Estimator => Self::Estimator(EstimatorCounters::from_words(w)),
             Role::Gait => Self::Gait(GaitCounters::from_words(w)),
+            Role::Record => Self::Record(RecordCounters::from_words(w)),
+            Role::View => Self::View(ViewCounters::from_words(w)),
+            Role::Bridge => Self::Bridge(BridgeCounters::from_words(w)),
         }
     }
 }
@@ -575,6 +662,30 @@ impl Health {
             _ => GaitCounters::default(),
         }
     }
+
+    /// The live view's counters (zero for another role's record).
+    pub fn view(&self) -> ViewCounters {
+        match self.counters() {
+            Some(RoleCounters::View(c)) => c,
+            _ => ViewCounters::default(),
+        }
+    }
+
+    /// The bridge's counters (zero for another role's record).
+    pub fn bridge(&self) -> BridgeCounters {
+        match self.counters() {
+            Some(RoleCounters::Bridge(c)) => c,
+            _ => BridgeCounters::default(),
+        }
+    }
+
+    /// The recorder's counters (zero for another role's record).
+    pub fn record(&self) -> RecordCounters {
+        match self.counters() {
+            Some(RoleCounters::Record(c)) => c,
+            _ => RecordCounters::default(),
+        }
+    }
 }
 
 /// The estimator's aiding sources as `estimator/aiding` carries them: how many there are and
@@ -604,7 +715,7 @@ constants! {
 
 /// One aiding source's status record (the filter's `AidStatus` on the wire).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("quadstate.AidRecord.v1")]
 pub struct AidRecord {
     /// An [`aid_outcome`] value.
@@ -648,7 +759,7 @@ impl Default for AidRecord {
 /// The estimator's aiding status, one record per source (`estimator/aiding`, handed over
 /// with each health record; stamped when the loop hands it over).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("quadstate.AidingStatus.v1")]
 pub struct AidingStatus {
     pub header: Header,
@@ -773,7 +884,7 @@ impl Rejections {
 
 /// Ground-truth of the simulated robot (sim only).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("quadstate.SimTruth.v1")]
 pub struct SimTruth {
     pub header: Header,
@@ -819,6 +930,7 @@ const _: () = assert!(core::mem::align_of::<StateEstimate>() == 8);
 mod tests {
     extern crate std;
     use super::*;
+    use bytemuck::{Pod, Zeroable};
     use iceoryx2::prelude::ZeroCopySend;
     use std::string::ToString;
 

@@ -302,7 +302,7 @@ pub const CONSTANTS: [ConstGroup; 5] = [
 
 /// The Rust type whose layout a [`TypeSchema`] describes: what ties a topic's payload type
 /// to its layout, so the two cannot be paired wrongly.
-pub trait HasSchema {
+pub trait HasSchema: bytemuck::Pod {
     const SCHEMA: &'static TypeSchema;
 }
 

@@ -94,14 +94,23 @@ use smoother::{Cycle, HISTORY};
 
 /// An estimate without a state (initialising, or the cycle of a restart): not `VALID`, and
 /// still a well-formed one, the identity rotation at the origin, so that nothing a consumer
-/// reads of it is NaN or a zero quaternion (which a rotation library turns into NaN).
-fn stateless(stamp_ns: u64, imu_seq: u64, flags: u32, resets: u32) -> StateEstimate {
+/// reads of it is NaN or a zero quaternion (which a rotation library turns into NaN). It
+/// names the inputs held, as every estimate does: what a replay rebuilds the live order from.
+fn stateless(
+    stamp_ns: u64,
+    imu_seq: u64,
+    flags: u32,
+    resets: u32,
+    held: (Option<MocapSample>, Option<LegState>),
+) -> StateEstimate {
     StateEstimate {
         header: Header {
             stamp_ns,
             ..Default::default()
         },
         imu_seq,
+        mocap_seq: held.0.map_or(0, |m| m.header.seq),
+        legs_seq: held.1.map_or(0, |l| l.header.seq),
         flags: flags & !ef::VALID,
         resets,
         world_from_body: [1.0, 0.0, 0.0, 0.0],
@@ -341,6 +350,7 @@ impl Estimator {
                 s.header.seq,
                 flags | ef::INITIALISING,
                 self.resets,
+                (self.latest_mocap, self.latest_legs),
             ));
         };
         if core::mem::take(&mut self.reset_pending) {
@@ -421,6 +431,7 @@ impl Estimator {
             s.header.seq,
             (flags | ef::RESET | ef::INITIALISING) & !ef::VALID,
             self.resets,
+            (self.latest_mocap, self.latest_legs),
         )
     }
 
@@ -432,6 +443,7 @@ impl Estimator {
                 s.header.seq,
                 flags | ef::INITIALISING,
                 self.resets,
+                (self.latest_mocap, self.latest_legs),
             );
         };
         let sigma2 = f.p.diagonal();
@@ -466,6 +478,11 @@ impl Estimator {
     /// The filter (state and full covariance) after the last cycle; `None` while aligning.
     pub fn filter(&self) -> Option<&Eskf> {
         self.filter.as_ref()
+    }
+
+    /// The sequence number of the newest motion-capture frame taken (0: none yet).
+    pub fn newest_mocap_seq(&self) -> u64 {
+        self.latest_mocap.map_or(0, |m| m.header.seq)
     }
 
     pub fn gate_rejections(&self) -> u64 {

@@ -317,6 +317,9 @@ fn run_loop(
                         e.flags &= !ef::VALID;
                     }
                     e.header.stamp_ns = now;
+                    // The newest frame taken: a replay rebuilds from it which frames the
+                    // cycle before the silence took, before the loop started holding them.
+                    e.mocap_seq = est.newest_mocap_seq();
                     // `published` counts every sample on `estimate`, these included.
                     if est_pub.publish_now(e, || clock.now_ns()).is_ok() {
                         h.published += 1;

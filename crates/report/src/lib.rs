@@ -38,6 +38,9 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+pub mod estimate;
+pub mod html;
+
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -62,6 +65,11 @@ pub enum PlotError {
     Draw { path: PathBuf, detail: String },
     #[error("plot {path}: no finite points to draw")]
     Empty { path: PathBuf },
+    #[error("report {path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
 }
 
 static FONT: OnceLock<Result<(), String>> = OnceLock::new();

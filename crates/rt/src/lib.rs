@@ -41,7 +41,7 @@
 //! assert!(!imu.is_stale(9_000_000) && imu.is_stale(9_000_001));
 //! ```
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
 pub mod fault;
@@ -221,30 +221,47 @@ impl Periodic {
     }
 }
 
-/// SIGINT / SIGTERM as a flag the main loop polls.
+/// SIGINT / SIGTERM as a flag the main loop polls, with the signal that set it.
 #[derive(Debug, Clone)]
-pub struct Shutdown(Arc<AtomicBool>);
+pub struct Shutdown(Arc<AtomicUsize>);
+
+/// What [`Shutdown::request`] stores: a stop asked for in the process, no signal.
+const REQUESTED_IN_PROCESS: usize = usize::MAX;
 
 impl Shutdown {
     /// Registers the handlers. Fails only if the OS refuses a signal handler.
     pub fn install() -> std::io::Result<Self> {
-        let flag = Arc::new(AtomicBool::new(false));
-        signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&flag))?;
-        signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&flag))?;
+        let flag = Arc::new(AtomicUsize::new(0));
+        for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+            signal_hook::flag::register_usize(sig, Arc::clone(&flag), sig as usize)?;
+        }
         Ok(Self(flag))
     }
 
     /// A flag no signal sets (tests, in-process runs).
     pub fn manual() -> Self {
-        Self(Arc::new(AtomicBool::new(false)))
+        Self(Arc::new(AtomicUsize::new(0)))
     }
 
     pub fn requested(&self) -> bool {
-        self.0.load(Ordering::Relaxed)
+        self.0.load(Ordering::Relaxed) != 0
+    }
+
+    /// The signal that asked for the stop (`None`: none yet, or [`Shutdown::request`]).
+    pub fn signal(&self) -> Option<i32> {
+        match self.0.load(Ordering::Relaxed) {
+            0 | REQUESTED_IN_PROCESS => None,
+            s => i32::try_from(s).ok(),
+        }
     }
 
     pub fn request(&self) {
-        self.0.store(true, Ordering::Relaxed)
+        let _ = self.0.compare_exchange(
+            0,
+            REQUESTED_IN_PROCESS,
+            Ordering::Relaxed,
+            Ordering::Relaxed,
+        );
     }
 }
 

@@ -126,7 +126,7 @@ impl Scenario {
 }
 
 /// Everything of one simulated millisecond.
-#[derive(Debug, Clone, Copy)]
+#[derive(Clone, Copy)]
 pub struct Step<'a> {
     pub truth: SimTruth,
     pub imu: ImuSample,
@@ -137,6 +137,8 @@ pub struct Step<'a> {
     /// The filter after this step's updates (state and full covariance), for consistency
     /// checks; `None` while aligning.
     pub filter: Option<&'a quadstate_ekf::Eskf>,
+    /// The estimator itself (its aiding status, for reports).
+    pub estimator: &'a quadstate_proc_estimator::Estimator,
 }
 
 /// Summary of a run.
@@ -289,6 +291,7 @@ pub fn run(
             estimate,
             gait_mode: controller.mode(),
             filter: estimator.filter(),
+            estimator: &estimator,
         });
         if estimate.is_some() {
             last_estimate = estimate;

@@ -1,0 +1,398 @@
+//! `quadstate-bridge`: chosen topics of the bus out to Zenoh, and motion capture in, so the
+//! motion-capture PC, people's laptops and ROS 2 software on other computers reach the set.
+//!
+//! Contract:
+//! - **Keys and payloads** ([`keys`]): bus topic `t` of namespace `ns` is the key
+//!   `<bridge.key_prefix>/<ns>/<t>`, carrying the recorder's CDR message
+//!   (`quadstate_msgs/msg/<Type>`, every field, header included) with the encoding
+//!   `application/cdr;quadstate_msgs/msg/<Type>`; `ros/imu`, `ros/mocap`, `ros/odometry` carry
+//!   the recorder's standard ROS 2 views. Which topics go out is `bridge.out_topics`.
+//! - **Motion capture in** (`bridge.mocap_in`, with `mocap.source = "external"`): a
+//!   `quadstate_msgs/msg/MocapSample` put on `<prefix>/<ns>/mocap` is published as `mocap` on
+//!   the bus, stamped at its receipt here − `mocap.latency_s` (the sender's clock is another
+//!   computer's: it is not used), its frame number and pose as sent; the estimator checks it
+//!   as it checks any pose. A message that does not decode is refused and counted.
+//! - **Never in the way**: one more subscriber on the bus (only the topics it forwards),
+//!   drained in a batch every `bridge.drain_ms` at normal priority off the estimator's core.
+//!   What goes out waits in one bounded queue (`bridge.queue_messages`) for the Zenoh thread;
+//!   a full queue drops the oldest message and counts it. Zenoh publishers drop rather than
+//!   block on congestion, so a slow or absent network never reaches the bus.
+//! - **Reconnects on its own**: the session keeps retrying its `bridge.connect` endpoints and
+//!   accepts peers on `bridge.listen` for as long as it runs.
+//! - `health/bridge` counts what was put (`published`), dropped, received, refused, the
+//!   puts Zenoh refused and the peers connected now; `INPUT_STALE` while motion capture in
+//!   is on and nothing came for a second.
+
+pub mod keys;
+
+/// The Zenoh crate this bridge is built with (for tests and benchmarks that need the far side).
+pub use zenoh;
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
+use std::time::Duration;
+
+use keys::{Carries, OutKey};
+use quadstate_bus::{topics, Bus};
+use quadstate_config::{BridgeSection, Config};
+use quadstate_messages::{health_flags, BridgeCounters, Health, MocapSample, Role, RoleCounters};
+use quadstate_recording::views::{self, View};
+use quadstate_recording::{codec, tap::Tap, Payload};
+use quadstate_rt::health::HealthReporter;
+use quadstate_rt::systemd::SystemdLink;
+use quadstate_rt::task::{RoleLoop, Turn};
+use quadstate_rt::{monotonic_now_ns, ExitError, Shutdown};
+use zenoh::Wait;
+
+/// Inbound motion-capture frames waiting for the bus side at most (a second at 256 Hz;
+/// more only if the bus loop stalls): past that the oldest goes, counted.
+const IN_QUEUE: usize = 256;
+/// Motion capture in is stale (`INPUT_STALE`) after this long without a frame, ns.
+const IN_STALE_NS: u64 = 1_000_000_000;
+/// How often the Zenoh thread counts its peers, ns.
+const PEERS_EVERY_NS: u64 = 200_000_000;
+
+/// Why the bridge could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum BridgeError {
+    #[error("bridge.{key}: Zenoh does not take it: {detail}")]
+    Config { key: &'static str, detail: String },
+    #[error("cannot open the Zenoh session (listen {listen:?}, connect {connect:?}): {cause}")]
+    Open {
+        listen: Vec<String>,
+        connect: Vec<String>,
+        cause: zenoh::Error,
+    },
+    #[error("cannot declare the Zenoh {what} of {key}: {cause}")]
+    Declare {
+        what: &'static str,
+        key: String,
+        cause: zenoh::Error,
+    },
+    #[error("cannot start the bridge's Zenoh thread: {0}")]
+    Thread(std::io::Error),
+}
+
+/// The Zenoh configuration of `[bridge]`: its mode and endpoints, multicast scouting as
+/// configured, connection retries from 0.2 s up to 2 s, and never an exit because a peer
+/// is absent.
+pub fn zenoh_config(b: &BridgeSection) -> Result<zenoh::Config, BridgeError> {
+    let mut c = zenoh::Config::default();
+    let json = |v: serde_json::Value| v.to_string();
+    let entries: [(&'static str, String); 7] = [
+        ("mode", json(serde_json::json!(b.mode.as_str()))),
+        ("listen/endpoints", json(serde_json::json!(b.listen))),
+        ("connect/endpoints", json(serde_json::json!(b.connect))),
+        (
+            "scouting/multicast/enabled",
+            json(serde_json::json!(b.multicast_scouting)),
+        ),
+        (
+            "connect/retry",
+            "{period_init_ms: 200, period_max_ms: 2000, period_increase_factor: 2}".into(),
+        ),
+        ("connect/exit_on_failure", "false".into()),
+        // Retry for ever (0 would try each endpoint once). A peer's open returns at once
+        // anyway and connects in the background; a client's waits for its router.
+        ("connect/timeout_ms", "-1".into()),
+    ];
+    for (key, value) in entries {
+        c.insert_json5(key, &value)
+            .map_err(|e| BridgeError::Config {
+                key,
+                detail: e.to_string(),
+            })?;
+    }
+    Ok(c)
+}
+
+/// A bounded queue that drops its oldest entry when full (and says so).
+struct DropOldest<T> {
+    items: Mutex<VecDeque<T>>,
+    ready: Condvar,
+    cap: usize,
+}
+
+impl<T> DropOldest<T> {
+    fn new(cap: usize) -> Self {
+        Self {
+            items: Mutex::new(VecDeque::with_capacity(cap.min(1 << 16))),
+            ready: Condvar::new(),
+            cap: cap.max(1),
+        }
+    }
+
+    /// Adds `item`; true when the oldest had to go for it.
+    fn push(&self, item: T) -> bool {
+        let mut q = self.items.lock().unwrap_or_else(PoisonError::into_inner);
+        let dropped = q.len() >= self.cap && q.pop_front().is_some();
+        q.push_back(item);
+        drop(q);
+        self.ready.notify_one();
+        dropped
+    }
+
+    /// Everything queued, waiting up to `timeout` for something.
+    fn take_all(&self, timeout: Duration, into: &mut Vec<T>) {
+        let q = self.items.lock().unwrap_or_else(PoisonError::into_inner);
+        let (mut q, _) = self
+            .ready
+            .wait_timeout_while(q, timeout, |q| q.is_empty())
+            .unwrap_or_else(PoisonError::into_inner);
+        into.extend(q.drain(..));
+    }
+}
+
+/// What both sides count, shared.
+#[derive(Default)]
+struct Counts {
+    put: AtomicU64,
+    dropped: AtomicU64,
+    in_received: AtomicU64,
+    in_refused: AtomicU64,
+    put_errors: AtomicU64,
+    peers: AtomicU64,
+    last_in_ns: AtomicU64,
+    done: AtomicBool,
+}
+
+/// One frame that came in: when, and what.
+type Inbound = (u64, MocapSample);
+
+/// The Zenoh thread: puts what the bus side queued, in order, and counts the peers.
+fn put_loop(
+    session: &zenoh::Session,
+    publishers: &[zenoh::pubsub::Publisher<'static>],
+    out: &DropOldest<(usize, Vec<u8>)>,
+    counts: &Counts,
+) {
+    let mut batch = Vec::new();
+    let mut peers_at = 0u64;
+    while !counts.done.load(Ordering::Relaxed) {
+        out.take_all(Duration::from_millis(50), &mut batch);
+        for (k, bytes) in batch.drain(..) {
+            let Some(p) = publishers.get(k) else { continue };
+            match p.put(bytes).wait() {
+                Ok(()) => counts.put.fetch_add(1, Ordering::Relaxed),
+                Err(_) => counts.put_errors.fetch_add(1, Ordering::Relaxed),
+            };
+        }
+        let now = monotonic_now_ns();
+        if now.saturating_sub(peers_at) >= PEERS_EVERY_NS {
+            peers_at = now;
+            let info = session.info();
+            let n = info.peers_zid().wait().count() + info.routers_zid().wait().count();
+            counts.peers.store(n as u64, Ordering::Relaxed);
+        }
+    }
+}
+
+/// The session, its publishers (one per outbound key) and the inbound subscriber.
+struct Zenoh {
+    session: zenoh::Session,
+    publishers: Vec<zenoh::pubsub::Publisher<'static>>,
+    _mocap_in: Option<zenoh::pubsub::Subscriber<()>>,
+}
+
+fn open_zenoh(
+    b: &BridgeSection,
+    ns: &str,
+    out_keys: &[OutKey],
+    inbound: &Arc<DropOldest<Inbound>>,
+    counts: &Arc<Counts>,
+) -> Result<Zenoh, BridgeError> {
+    let session = zenoh::open(zenoh_config(b)?)
+        .wait()
+        .map_err(|cause| BridgeError::Open {
+            listen: b.listen.clone(),
+            connect: b.connect.clone(),
+            cause,
+        })?;
+    let mut publishers = Vec::with_capacity(out_keys.len());
+    for k in out_keys {
+        let p = session
+            .declare_publisher(k.key.clone())
+            .encoding(zenoh::bytes::Encoding::from(keys::encoding(&k.type_name)))
+            .congestion_control(zenoh::qos::CongestionControl::Drop)
+            .wait()
+            .map_err(|cause| BridgeError::Declare {
+                what: "publisher",
+                key: k.key.clone(),
+                cause,
+            })?;
+        publishers.push(p);
+    }
+    let mocap_in = if b.mocap_in {
+        let key = keys::mocap_in_key(&b.key_prefix, ns);
+        let (q, c) = (Arc::clone(inbound), Arc::clone(counts));
+        let sub = session
+            .declare_subscriber(key.clone())
+            .callback(move |sample| {
+                let rx_ns = monotonic_now_ns();
+                c.in_received.fetch_add(1, Ordering::Relaxed);
+                match codec::decode::<MocapSample>(&sample.payload().to_bytes()) {
+                    Ok(m) => {
+                        c.last_in_ns.store(rx_ns, Ordering::Relaxed);
+                        if q.push((rx_ns, m)) {
+                            c.dropped.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                    Err(_) => {
+                        c.in_refused.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+            })
+            .wait()
+            .map_err(|cause| BridgeError::Declare {
+                what: "subscriber",
+                key,
+                cause,
+            })?;
+        Some(sub)
+    } else {
+        None
+    };
+    Ok(Zenoh {
+        session,
+        publishers,
+        _mocap_in: mocap_in,
+    })
+}
+
+/// The outbound message of `payload` for key `k` (a buffer of its own: Zenoh takes it).
+fn encode(k: &OutKey, payload: &Payload) -> Option<Vec<u8>> {
+    let buf = Vec::new();
+    Some(match (k.carries, payload) {
+        (Carries::Full, p) => p.encode_into(buf),
+        (Carries::View(View::Imu), Payload::Imu(s)) => views::imu(s, buf),
+        (Carries::View(View::Pose), Payload::Mocap(m)) => views::pose(m, buf),
+        (Carries::View(View::Odometry), Payload::Estimate(e)) => views::odometry(e, buf),
+        _ => return None,
+    })
+}
+
+pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
+    let b = &config.bridge;
+    let ns = config
+        .bus
+        .namespace()
+        .map_err(|e| ExitError::config(e.to_string()))?;
+    let bus = Bus::for_role(&ns, Role::Bridge).map_err(ExitError::bus)?;
+    let out_keys = keys::out_keys(&b.key_prefix, ns.as_str(), &b.out_topics);
+    let tap = Tap::open_only(&bus, |t| out_keys.iter().any(|k| k.bus_topic == t))
+        .map_err(ExitError::bus)?;
+    let mut mocap_pub = if b.mocap_in {
+        Some(bus.publisher(topics::MOCAP).map_err(ExitError::bus)?)
+    } else {
+        None
+    };
+    let reporter = HealthReporter::new(&bus, Role::Bridge, (1e9 / config.health.rate_hz) as u64)
+        .map_err(ExitError::bus)?;
+    let counts = Arc::new(Counts::default());
+    let inbound = Arc::new(DropOldest::<Inbound>::new(IN_QUEUE));
+    let out = DropOldest::<(usize, Vec<u8>)>::new(
+        usize::try_from(b.queue_messages).unwrap_or(usize::MAX),
+    );
+    let zenoh = open_zenoh(b, ns.as_str(), &out_keys, &inbound, &counts)
+        .map_err(|e| ExitError::bus(e.to_string()))?;
+    let stall = config.fault_injection.hook()?;
+    let latency_ns = (config.mocap.latency_s * 1e9) as u64;
+    let drain_ns = (b.drain_ms * 1e6).round().max(1.0) as u64;
+    let started_ns = monotonic_now_ns();
+    std::thread::scope(|scope| {
+        let (z, o, c) = (&zenoh, &out, &*counts);
+        let putter = std::thread::Builder::new()
+            .name("bridge-zenoh".into())
+            .spawn_scoped(scope, move || put_loop(&z.session, &z.publishers, o, c))
+            .map_err(|e| ExitError::bus(BridgeError::Thread(e).to_string()))?;
+        let mut drains = quadstate_rt::Periodic::new(monotonic_now_ns(), drain_ns);
+        let mut frames = Vec::new();
+        let role_loop = RoleLoop::new(Role::Bridge, shutdown, link, stall, reporter);
+        let result = role_loop.run(
+            "bridge: subscribed, Zenoh session open",
+            |h: &mut Health| {
+                let n = tap.take_all(&mut |payload, _rx_ns| {
+                    for (i, k) in out_keys.iter().enumerate() {
+                        if k.bus_topic != payload.topic() {
+                            continue;
+                        }
+                        if let Some(bytes) = encode(k, &payload) {
+                            if out.push((i, bytes)) {
+                                counts.dropped.fetch_add(1, Ordering::Relaxed);
+                            }
+                        }
+                    }
+                });
+                if let Some(p) = mocap_pub.as_mut() {
+                    inbound.take_all(Duration::ZERO, &mut frames);
+                    for (rx_ns, mut m) in frames.drain(..) {
+                        m.header.stamp_ns = rx_ns.saturating_sub(latency_ns);
+                        let _ = p.publish_now(m, monotonic_now_ns);
+                    }
+                }
+                let now = monotonic_now_ns();
+                h.flags = health_flags::RUNNING;
+                if b.mocap_in {
+                    let last = counts.last_in_ns.load(Ordering::Relaxed).max(started_ns);
+                    if now.saturating_sub(last) > IN_STALE_NS {
+                        h.flags |= health_flags::INPUT_STALE;
+                    }
+                }
+                h.published = counts.put.load(Ordering::Relaxed);
+                h.set_counters(RoleCounters::Bridge(BridgeCounters {
+                    dropped: counts.dropped.load(Ordering::Relaxed),
+                    in_received: counts.in_received.load(Ordering::Relaxed),
+                    in_refused: counts.in_refused.load(Ordering::Relaxed),
+                    put_errors: counts.put_errors.load(Ordering::Relaxed),
+                    peers: counts.peers.load(Ordering::Relaxed),
+                }));
+                // On absolute deadlines; after a stall, no burst of drains.
+                drains.wait(&quadstate_rt::MonotonicClock);
+                Ok(if n == 0 { Turn::Idle } else { Turn::Cycle })
+            },
+        );
+        counts.done.store(true, Ordering::Relaxed);
+        out.ready.notify_all();
+        let _ = putter.join();
+        result
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_full_queue_drops_its_oldest_entry_and_says_so() {
+        let q = DropOldest::new(2);
+        assert!(!q.push(1));
+        assert!(!q.push(2));
+        assert!(q.push(3));
+        let mut v = Vec::new();
+        q.take_all(Duration::ZERO, &mut v);
+        assert_eq!(v, [2, 3]);
+    }
+
+    #[test]
+    fn the_zenoh_config_takes_every_setting_of_the_section() {
+        let b = BridgeSection {
+            listen: vec!["tcp/127.0.0.1:7999".into()],
+            connect: vec!["tcp/127.0.0.1:7998".into()],
+            ..BridgeSection::default()
+        };
+        let c = zenoh_config(&b).unwrap();
+        let text = format!("{c}");
+        assert!(text.contains("tcp/127.0.0.1:7999"), "{text}");
+        assert!(text.contains("tcp/127.0.0.1:7998"), "{text}");
+        let mut bad = b.clone();
+        bad.listen = vec!["not an endpoint".into()];
+        assert!(matches!(
+            zenoh_config(&bad),
+            Err(BridgeError::Config {
+                key: "listen/endpoints",
+                ..
+            })
+        ));
+    }
+}

@@ -1,0 +1,357 @@
+//! The Zenoh bridge with the real processes and two Zenoh sessions on loopback (peer mode,
+//! explicit endpoints, multicast scouting off): a live set's estimates reach a remote
+//! subscriber and decode; a remote motion-capture publisher drives the set, whose estimator
+//! then reports motion capture fresh; a payload that does not decode is refused and counted;
+//! the bridge is SIGKILLed and restarted and the remote side gets estimates again; the remote
+//! side is stopped and the bus runs on unaffected. Built with `--features bridge` only.
+
+mod common;
+
+use std::collections::VecDeque;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use quadstate_bus::{topics, Bus, Namespace};
+use quadstate_messages::{estimate_flags as ef, MocapSample, Role, StateEstimate};
+use quadstate_proc_bridge::zenoh::{self, Wait};
+use quadstate_recording::codec;
+
+/// The remote side: a peer that connects to the bridge's endpoint only.
+fn remote_session(port: u16) -> zenoh::Session {
+    let mut c = zenoh::Config::default();
+    for (k, v) in [
+        ("mode", "\"peer\"".to_string()),
+        ("listen/endpoints", "[]".to_string()),
+        ("connect/endpoints", format!("[\"tcp/127.0.0.1:{port}\"]")),
+        ("scouting/multicast/enabled", "false".to_string()),
+        // Retry until the bridge listens (0 would try once).
+        ("connect/timeout_ms", "-1".to_string()),
+        ("connect/exit_on_failure", "false".to_string()),
+        (
+            "connect/retry",
+            "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 2}".to_string(),
+        ),
+    ] {
+        c.insert_json5(k, &v).unwrap();
+    }
+    zenoh::open(c).wait().unwrap()
+}
+
+/// A child of the test, killed if the test ends without stopping it (a failed assertion).
+struct Kid(Child);
+
+impl Drop for Kid {
+    fn drop(&mut self) {
+        if self.0.try_wait().ok().flatten().is_none() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+/// The namespace's files, removed however the test ends.
+struct Leftovers(Namespace);
+
+impl Drop for Leftovers {
+    fn drop(&mut self) {
+        let _ = quadstate_bus::sweep_dead_nodes(&self.0);
+        let _ = quadstate_bus::remove_namespace_leftovers(&self.0);
+    }
+}
+
+/// Starts a bridge whose stderr goes to `log` (appended: what a failure shows).
+fn spawn_bridge(config: &std::path::Path, log: &std::path::Path) -> Kid {
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .unwrap();
+    Kid(Command::new(env!("CARGO_BIN_EXE_quadstate"))
+        .arg("bridge")
+        .arg("--config")
+        .arg(config)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(log)
+        .spawn()
+        .unwrap())
+}
+
+/// What the remote subscriber received: (receive time, estimate).
+type Received = Arc<Mutex<Vec<(u64, StateEstimate)>>>;
+
+/// The newest record of a health topic, waiting up to 2 s for one.
+fn newest(sub: &quadstate_bus::Sub<quadstate_messages::Health>) -> quadstate_messages::Health {
+    let mut last = None;
+    wait_for(Duration::from_secs(2), || {
+        while let Ok(Some(h)) = sub.receive() {
+            last = Some(h);
+        }
+        last.is_some()
+    });
+    last.expect("no health record within 2 s")
+}
+
+fn wait_for(limit: Duration, mut f: impl FnMut() -> bool) -> bool {
+    let t0 = common::now_ns();
+    while common::now_ns() - t0 < limit.as_nanos() as u64 {
+        if f() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    false
+}
+
+/// The remote motion-capture PC: the simulator's truth as a camera with the configured
+/// latency sees it (each pose sent `latency` after the instant it shows), every 10 ms,
+/// put over Zenoh as `quadstate_msgs/msg/MocapSample`.
+fn mocap_sender(
+    ns: Namespace,
+    session: zenoh::Session,
+    key: String,
+    latency_ns: u64,
+    stop: Arc<AtomicBool>,
+    sent: Arc<AtomicU64>,
+) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        let bus = Bus::open(&ns, "bridge-test-mocap-pc").unwrap();
+        let truth = bus.subscriber(topics::SIM_TRUTH).unwrap();
+        let publisher = session.declare_publisher(key).wait().unwrap();
+        let mut held: VecDeque<quadstate_messages::SimTruth> = VecDeque::new();
+        let (mut frame, mut next_ns) = (0u64, 0u64);
+        while !stop.load(Ordering::Relaxed) {
+            while let Ok(Some(t)) = truth.receive() {
+                held.push_back(t);
+            }
+            let now = common::now_ns();
+            // The newest truth at least `latency` old is what the camera delivers now.
+            let mut due = None;
+            while held
+                .front()
+                .is_some_and(|t| t.header.stamp_ns + latency_ns <= now)
+            {
+                due = held.pop_front();
+            }
+            if let (Some(t), true) = (due, now >= next_ns) {
+                next_ns = now + 10_000_000;
+                frame += 1;
+                let m = MocapSample {
+                    frame,
+                    pos_world_m: t.pos_world_m,
+                    world_from_body: t.world_from_body,
+                    fit_rms_m: 0.0005,
+                    markers_used: 4,
+                    ..Default::default()
+                };
+                if publisher.put(codec::encode(&m)).wait().is_ok() {
+                    sent.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    })
+}
+
+#[test]
+fn estimates_reach_a_remote_peer_and_its_motion_capture_drives_the_set_through_a_bridge_restart_and_an_unplug(
+) {
+    let _serial = common::serial();
+    let name = format!("brg-{}", std::process::id());
+    let ns = Namespace::new(&name).unwrap();
+    let port = common::free_tcp_port();
+    let (dir, config) = common::sim_config(
+        &name,
+        &[
+            (
+                "source = \"sim\"\n# Frame rate, Hz.",
+                "source = \"external\"\n# Frame rate, Hz.".to_string(),
+            ),
+            ("mocap_in = false", "mocap_in = true".to_string()),
+            (
+                "listen = [\"tcp/127.0.0.1:7447\"]",
+                format!("listen = [\"tcp/127.0.0.1:{port}\"]"),
+            ),
+        ],
+    );
+    let latency_ns = {
+        let c = quadstate_config::Config::load(&config).unwrap();
+        (c.mocap.latency_s * 1e9) as u64
+    };
+    // Dropped last: after the processes (declared after it) are gone.
+    let _leftovers = Leftovers(ns.clone());
+    let mut up = Kid(common::up_command(&config, 90).spawn().unwrap());
+    let bridge_log = dir.join("bridge.log");
+    let mut bridge = spawn_bridge(&config, &bridge_log);
+
+    // The remote peer: a subscriber on the estimate, and the motion-capture PC.
+    let remote = remote_session(port);
+    let received: Received = Arc::default();
+    let r = Arc::clone(&received);
+    let _estimates = remote
+        .declare_subscriber(format!("quadstate/{name}/estimate"))
+        .callback(move |s| {
+            let e: StateEstimate = codec::decode(&s.payload().to_bytes()).expect("decodes");
+            r.lock().unwrap().push((common::now_ns(), e));
+        })
+        .wait()
+        .unwrap();
+    let (stop, sent) = (
+        Arc::new(AtomicBool::new(false)),
+        Arc::new(AtomicU64::new(0)),
+    );
+    let sender = mocap_sender(
+        ns.clone(),
+        remote.clone(),
+        format!("quadstate/{name}/mocap"),
+        latency_ns,
+        Arc::clone(&stop),
+        Arc::clone(&sent),
+    );
+
+    // 1. Estimates arrive, decode, in order, and say motion capture is fresh.
+    let fresh = |from_ns: u64| {
+        let r = received.lock().unwrap();
+        let after: Vec<&StateEstimate> = r
+            .iter()
+            .filter(|(t, _)| *t > from_ns)
+            .map(|(_, e)| e)
+            .collect();
+        // Two seconds of estimates, the last half second valid and fresh.
+        after.len() >= 2000
+            && after[after.len() - 500..]
+                .iter()
+                .all(|e| e.is_valid() && e.flags & ef::MOCAP_STALE == 0)
+    };
+    assert!(
+        wait_for(Duration::from_secs(30), || fresh(0)),
+        "no run of valid, motion-capture-fresh estimates at the remote peer ({} received, {} mocap frames sent)",
+        received.lock().unwrap().len(),
+        sent.load(Ordering::Relaxed)
+    );
+    {
+        let r = received.lock().unwrap();
+        let seqs: Vec<u64> = r.iter().map(|(_, e)| e.header.seq).collect();
+        assert!(seqs.windows(2).all(|w| w[1] > w[0]), "out of order");
+        // Nothing lost on loopback once connected (the last 500 in a row).
+        let tail = &seqs[seqs.len() - 500..];
+        assert_eq!(tail[499] - tail[0], 499, "estimates lost on loopback");
+    }
+    let bus = Bus::open(&ns, "bridge-test").unwrap();
+    let bridge_health = bus.subscriber(topics::health(Role::Bridge)).unwrap();
+    let estimator_health = bus.subscriber(topics::health(Role::Estimator)).unwrap();
+    let h = newest(&bridge_health);
+    assert!(h.bridge().in_received > 100, "{:?}", h.bridge());
+    assert_eq!(h.bridge().in_refused, 0, "{:?}", h.bridge());
+    assert_eq!(h.bridge().peers, 1, "{:?}", h.bridge());
+    assert!(h.published > 500, "{h:?}");
+
+    // 2. A payload that is no MocapSample is refused and counted; the frames go on.
+    let garbage = remote
+        .declare_publisher(format!("quadstate/{name}/mocap"))
+        .wait()
+        .unwrap();
+    for _ in 0..3 {
+        garbage.put(vec![0u8, 1, 0, 0, 42]).wait().unwrap();
+    }
+    assert!(
+        wait_for(Duration::from_secs(3), || newest(&bridge_health)
+            .bridge()
+            .in_refused
+            == 3),
+        "the bad payloads were not counted"
+    );
+    drop(garbage);
+
+    // 3. SIGKILL the bridge: the set runs on with motion capture stale; a new bridge picks
+    //    up and the remote peer, reconnecting on its own, gets estimates again.
+    let _ = bridge.0.kill();
+    let _ = bridge.0.wait();
+    let t_kill = common::now_ns();
+    let est = bus.subscriber(topics::ESTIMATE).unwrap();
+    let mut stale_seen = false;
+    let mut on_bus = 0;
+    while common::now_ns() - t_kill < 1_000_000_000 {
+        while let Ok(Some(e)) = est.receive() {
+            on_bus += 1;
+            stale_seen |= e.flags & ef::MOCAP_STALE != 0;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(
+        stale_seen,
+        "motion capture never went stale without the bridge"
+    );
+    assert!(
+        on_bus > 800,
+        "{on_bus} estimates on the bus in the second after the kill"
+    );
+    let mut bridge = spawn_bridge(&config, &bridge_log);
+    let t_restart = common::now_ns();
+    // As its unit would be (Restart=on-failure): a bridge that exits is started again, up
+    // to 3 times. (iceoryx2 has been seen to hold the killed bridge's `mocap` publisher slot
+    // for over the 1 s a new publisher waits; the new bridge then exits 3.)
+    let mut restarts = 0;
+    assert!(
+        wait_for(Duration::from_secs(20), || {
+            if restarts < 3 && bridge.0.try_wait().ok().flatten().is_some() {
+                restarts += 1;
+                bridge = spawn_bridge(&config, &bridge_log);
+            }
+            fresh(t_restart)
+        }),
+        "the remote peer got no run of fresh estimates after the bridge's restart: {} received \
+         since, the bridge {:?}, its log {:?}",
+        received
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(t, _)| *t > t_restart)
+            .count(),
+        bridge.0.try_wait(),
+        std::fs::read_to_string(&bridge_log),
+    );
+    eprintln!(
+        "bridge restart → estimates at the remote peer again with motion capture fresh: {:.0} ms \
+         ({restarts} more starts)",
+        (common::now_ns() - t_restart) as f64 / 1e6
+    );
+
+    // 4. Unplug the remote side: the bus is unaffected (the estimator at its rate, no new
+    //    deadline miss), the bridge runs on and counts no peer.
+    stop.store(true, Ordering::Relaxed);
+    sender.join().unwrap();
+    drop(_estimates);
+    remote.close().wait().unwrap();
+    let e0 = newest(&estimator_health);
+    std::thread::sleep(Duration::from_secs(2));
+    let e1 = newest(&estimator_health);
+    let rate = (e1.published - e0.published) as f64
+        / ((e1.header.stamp_ns - e0.header.stamp_ns) as f64 * 1e-9);
+    assert!(
+        (950.0..1050.0).contains(&rate),
+        "estimator at {rate}/s after the remote side left"
+    );
+    assert_eq!(
+        e1.deadline_misses, e0.deadline_misses,
+        "deadline misses while the remote side left"
+    );
+    let h = newest(&bridge_health);
+    assert_eq!(h.bridge().peers, 0, "{:?}", h.bridge());
+    assert!(
+        h.flags & quadstate_messages::health_flags::INPUT_STALE != 0,
+        "motion capture in not stale without the remote side: {h:?}"
+    );
+    assert!(bridge.0.try_wait().unwrap().is_none(), "the bridge exited");
+
+    drop((est, bridge_health, estimator_health, bus));
+    let status = common::term_and_wait(&mut bridge.0);
+    assert!(status.success(), "bridge: {status}");
+    let status = common::term_and_wait(&mut up.0);
+    let _ = quadstate_bus::sweep_dead_nodes(&ns);
+    let _ = quadstate_bus::remove_namespace_leftovers(&ns);
+    assert!(status.success(), "up: {status}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
