@@ -17,6 +17,8 @@
 
 mod assess;
 mod bench;
+#[cfg(feature = "bridge")]
+mod bench_bridge;
 mod install;
 mod mocap_net;
 mod mocap_send;

@@ -61,22 +61,83 @@ impl Drop for Leftovers {
     }
 }
 
-/// Starts a bridge whose stderr goes to `log` (appended: what a failure shows).
+/// What the bridge's systemd unit asks of its process: its cores and its niceness.
+fn unit_settings() -> (Vec<usize>, i32) {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("config/systemd/quadstate-bridge.service");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let value = |key: &str| {
+        text.lines()
+            .map(str::trim)
+            .filter(|l| !l.starts_with('#'))
+            .find_map(|l| l.strip_prefix(key)?.strip_prefix('='))
+            .unwrap_or_else(|| panic!("{path:?} has no {key}="))
+            .trim()
+            .to_string()
+    };
+    let cores = value("CPUAffinity")
+        .split_whitespace()
+        .map(|c| c.parse().unwrap())
+        .collect();
+    (cores, value("Nice").parse().unwrap())
+}
+
+/// Starts a bridge as its unit would (the unit's CPU affinity and niceness applied before
+/// exec), its stderr to `log` (appended: what a failure shows).
 fn spawn_bridge(config: &std::path::Path, log: &std::path::Path) -> Kid {
+    use std::os::unix::process::CommandExt;
     let log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(log)
         .unwrap();
-    Kid(Command::new(env!("CARGO_BIN_EXE_quadstate"))
-        .arg("bridge")
+    let (cores, nice) = unit_settings();
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_quadstate"));
+    cmd.arg("bridge")
         .arg("--config")
         .arg(config)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
-        .stderr(log)
-        .spawn()
-        .unwrap())
+        .stderr(log);
+    let in_child = cores.clone();
+    // SAFETY: only async-signal-safe syscalls between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            let mut set: libc::cpu_set_t = core::mem::zeroed();
+            for c in &in_child {
+                libc::CPU_SET(*c, &mut set);
+            }
+            if libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) != 0
+                || libc::setpriority(libc::PRIO_PROCESS, 0, nice) != 0
+            {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    let kid = Kid(cmd.spawn().unwrap());
+    let status = std::fs::read_to_string(format!("/proc/{}/status", kid.0.id())).unwrap();
+    let stat = std::fs::read_to_string(format!("/proc/{}/stat", kid.0.id())).unwrap();
+    // Field 19 of stat (counted after the command's closing parenthesis: the 17th) is nice.
+    let nice_now: i32 = stat
+        .rsplit_once(')')
+        .and_then(|(_, rest)| rest.split_whitespace().nth(16))
+        .and_then(|n| n.parse().ok())
+        .unwrap();
+    assert_eq!(nice_now, nice, "the bridge's niceness");
+    let allowed = status
+        .lines()
+        .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+        .map(str::trim)
+        .unwrap()
+        .to_string();
+    let want = cores
+        .iter()
+        .map(|c| c.to_string())
+        .collect::<Vec<_>>()
+        .join(",");
+    assert_eq!(allowed, want, "the bridge's cores");
+    kid
 }
 
 /// What the remote subscriber received: (receive time, estimate).
@@ -319,24 +380,75 @@ fn estimates_reach_a_remote_peer_and_its_motion_capture_drives_the_set_through_a
         (common::now_ns() - t_restart) as f64 / 1e6
     );
 
-    // 4. Unplug the remote side: the bus is unaffected (the estimator at its rate, no new
-    //    deadline miss), the bridge runs on and counts no peer.
+    // 4. Unplug the remote side: the bus is unaffected. Two seconds with the remote side
+    //    connected, then two seconds after it left, side by side: the estimator at its
+    //    rate, every estimate on the bus in the second window (a bus subscriber sees no
+    //    sequence gap), and no more deadline misses than the window before had plus those
+    //    the machine's own stalls explain (a wake-up of the floor's 1 ms timer more than
+    //    0.5 ms late: what holds the IMU reader past the estimator's 1.5 ms deadline).
+    let floor = common::TimerFloor::start();
+    let window = |est: &quadstate_bus::Sub<StateEstimate>| {
+        let h0 = newest(&estimator_health);
+        let (t0, mut seqs) = (common::now_ns(), Vec::new());
+        while let Ok(Some(_)) = est.receive() {}
+        while common::now_ns() - t0 < 2_000_000_000 {
+            while let Ok(Some(e)) = est.receive() {
+                seqs.push(e.header.seq);
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let h1 = newest(&estimator_health);
+        let rate = (h1.published - h0.published) as f64
+            / ((h1.header.stamp_ns - h0.header.stamp_ns) as f64 * 1e-9);
+        let gaps = seqs.windows(2).filter(|w| w[1] != w[0] + 1).count();
+        let stalls = floor.late_over_in(t0, common::now_ns(), 500_000);
+        (
+            rate,
+            h1.deadline_misses - h0.deadline_misses,
+            gaps,
+            seqs.len(),
+            stalls,
+        )
+    };
+    let before = window(&est);
     stop.store(true, Ordering::Relaxed);
     sender.join().unwrap();
     drop(_estimates);
     remote.close().wait().unwrap();
-    let e0 = newest(&estimator_health);
-    std::thread::sleep(Duration::from_secs(2));
-    let e1 = newest(&estimator_health);
-    let rate = (e1.published - e0.published) as f64
-        / ((e1.header.stamp_ns - e0.header.stamp_ns) as f64 * 1e-9);
-    assert!(
-        (950.0..1050.0).contains(&rate),
-        "estimator at {rate}/s after the remote side left"
+    let after = window(&est);
+    eprintln!(
+        "remote side connected → left: estimator {:.1} → {:.1} estimates/s, deadline misses \
+         {} → {}, bus sequence gaps {} → {} in {} → {} estimates, machine stalls > 0.5 ms \
+         {} → {}",
+        before.0,
+        after.0,
+        before.1,
+        after.1,
+        before.2,
+        after.2,
+        before.3,
+        after.3,
+        before.4,
+        after.4
     );
+    for (what, w) in [("connected", before), ("after the remote side left", after)] {
+        assert!(
+            (950.0..1050.0).contains(&w.0),
+            "estimator at {}/s, {what}",
+            w.0
+        );
+    }
     assert_eq!(
-        e1.deadline_misses, e0.deadline_misses,
-        "deadline misses while the remote side left"
+        after.2, 0,
+        "estimates missing on the bus after the remote side left"
+    );
+    assert!(after.3 > 1800, "{} estimates on the bus in 2 s", after.3);
+    assert!(
+        after.1 <= before.1 + after.4 as u64,
+        "deadline misses after the remote side left: {} (before {}, machine stalls {})",
+        after.1,
+        before.1,
+        after.4
     );
     let h = newest(&bridge_health);
     assert_eq!(h.bridge().peers, 0, "{:?}", h.bridge());

@@ -195,6 +195,16 @@ impl TimerFloor {
             .sum()
     }
 
+    /// How many wake-ups in [from, to] were more than `min_ns` late.
+    pub fn late_over_in(&self, from: u64, to: u64, min_ns: u64) -> usize {
+        self.late
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+            .filter(|(t, l)| *t >= from && *t <= to && *l > min_ns)
+            .count()
+    }
+
     /// Wake-ups so far and how many were more than 1 ms late.
     pub fn summary(&self) -> (u64, usize) {
         let late = self.late.lock().unwrap_or_else(|e| e.into_inner());

@@ -48,8 +48,11 @@ pub struct E2eConfig {
     pub probe_core: usize,
     pub warmup: Duration,
     pub measure: Duration,
-    /// Run the recorder too (`up --record DIR`).
-    pub record_dir: Option<PathBuf>,
+    /// More arguments of `up` (`--record DIR`, `--bridge`: the optional roles).
+    pub up_args: Vec<std::ffi::OsString>,
+    /// Keys of the run's config replaced after the namespace and wait mode: (table, key,
+    /// value), e.g. `("mocap", "source", "udp")`.
+    pub overrides: Vec<(String, String, toml::Value)>,
 }
 
 #[derive(Debug)]
@@ -81,6 +84,12 @@ pub enum E2eError {
     UpFailed { status: String, log: PathBuf },
 }
 
+/// The config file of a run: `base_config` with the namespace, the wait mode and the
+/// overrides replaced.
+pub fn config_path(c: &E2eConfig) -> PathBuf {
+    c.work_dir.join(format!("{}.toml", c.namespace))
+}
+
 /// Writes the run's config: `base_config` with the namespace and wait mode replaced.
 fn write_config(c: &E2eConfig) -> Result<PathBuf, E2eError> {
     let err = |detail: String| E2eError::Config {
@@ -110,7 +119,12 @@ fn write_config(c: &E2eConfig) -> Result<PathBuf, E2eError> {
     let mut est = table(&mut doc, "estimator")?;
     est.insert("wait".into(), toml::Value::String(c.wait.into()));
     doc.insert("estimator".into(), toml::Value::Table(est));
-    let path = c.work_dir.join(format!("{}.toml", c.namespace));
+    for (t, key, value) in &c.overrides {
+        let mut section = table(&mut doc, t)?;
+        section.insert(key.clone(), value.clone());
+        doc.insert(t.clone(), toml::Value::Table(section));
+    }
+    let path = config_path(c);
     std::fs::write(&path, doc.to_string()).map_err(|e| E2eError::Config {
         path: path.clone(),
         detail: e.to_string(),
@@ -291,11 +305,7 @@ pub fn run(c: &E2eConfig) -> Result<E2eResult, E2eError> {
         .arg(&config_path)
         .arg("--summary")
         .arg(&summary)
-        .args(
-            c.record_dir
-                .iter()
-                .flat_map(|d| [std::ffi::OsStr::new("--record"), d.as_os_str()]),
-        )
+        .args(&c.up_args)
         .stdin(Stdio::null())
         .stdout(log_file)
         .stderr(log_err)

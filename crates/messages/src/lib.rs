@@ -930,7 +930,6 @@ const _: () = assert!(core::mem::align_of::<StateEstimate>() == 8);
 mod tests {
     extern crate std;
     use super::*;
-    use bytemuck::{Pod, Zeroable};
     use iceoryx2::prelude::ZeroCopySend;
     use std::string::ToString;
 
