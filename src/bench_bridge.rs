@@ -225,6 +225,7 @@ fn side(
     zenoh_port: u16,
     udp_port: u16,
     warmup: Duration,
+    measure: Duration,
     stop: &AtomicBool,
 ) -> anyhow::Result<Side> {
     let mut out = Side::default();
@@ -232,7 +233,13 @@ fn side(
         return Ok(out);
     }
     wait_for_set(ns, stop)?;
+    // The window: from a second after the probe's warm-up would start to the end of its
+    // measurement (the set is stopped after it: nothing of the stopping is counted).
     let measure_from = monotonic_now_ns() + warmup.as_nanos() as u64 + 1_000_000_000;
+    let measure_until = measure_from
+        + (measure.as_nanos() as u64)
+            .saturating_sub(1_000_000_000)
+            .max(500_000_000);
     let bus = Bus::open(ns, "bench-bridge-side")?;
     let mocap_sub = bus.subscriber(topics::MOCAP)?;
     let health_sub = bus.subscriber(topics::health(Role::Bridge))?;
@@ -254,7 +261,7 @@ fn side(
                         let now = monotonic_now_ns();
                         let key = sample.key_expr().as_str();
                         let topic = key.strip_prefix(&p).unwrap_or(key).to_string();
-                        if topic == "estimate" && now >= measure_from {
+                        if topic == "estimate" && now >= measure_from && now < measure_until {
                             let bytes = sample.payload().to_bytes();
                             if let Ok(e) = codec::decode::<StateEstimate>(&bytes) {
                                 let _ = h
@@ -300,8 +307,8 @@ fn side(
     let start = monotonic_now_ns();
     let mut next_send = start;
     let mut frame = 0u64;
-    // (time, remote count, bridge CPU) at the start of the window and at the newest tick.
-    let mut first: Option<(u64, u64, Option<f64>, u64)> = None;
+    // (time, remote count, bridge CPU, the bridge's health (stamp, put)) at the start of the window and at the newest tick.
+    let mut first: Option<(u64, u64, Option<f64>, (u64, u64))> = None;
     let mut last = first;
     let mut next_tick = start;
     let total = |c: &Mutex<BTreeMap<String, u64>>| -> u64 {
@@ -341,15 +348,15 @@ fn side(
         }
         while let Ok(Some(m)) = mocap_sub.receive() {
             let (f, t) = sent_at[(m.frame as usize) % RING];
-            if f == m.frame && t >= measure_from {
+            if f == m.frame && t >= measure_from && t < measure_until {
                 let _ = mocap_hist.record(m.header.sent_ns.saturating_sub(t).max(1));
             }
         }
         while let Ok(Some(h)) = health_sub.receive() {
             health_put = Some((h.header.stamp_ns, h.published, h.bridge().dropped));
         }
-        if now >= measure_from && now >= next_tick {
-            next_tick = now + 500_000_000;
+        if now >= measure_from && now >= next_tick && now <= measure_until {
+            next_tick = now + 250_000_000;
             let sample = (
                 now,
                 total(&counts),
@@ -379,8 +386,10 @@ fn side(
         if let (Some(c0), Some(c1)) = (a.2, b.2) {
             out.bridge_cpu = Some((c1 - c0) / span_s);
         }
-        if variant.has_bridge() {
-            out.bridge_put_per_s = Some((b.3.saturating_sub(a.3)) as f64 / span_s);
+        // The bridge's own count, over the span of its own health records.
+        if variant.has_bridge() && b.3 .0 > a.3 .0 {
+            out.bridge_put_per_s =
+                Some(b.3 .1.saturating_sub(a.3 .1) as f64 / ((b.3 .0 - a.3 .0) as f64 * 1e-9));
         }
     }
     out.bridge_dropped = health_put.map(|h| h.2);
@@ -445,12 +454,14 @@ pub fn run(b: &BridgeBench) -> anyhow::Result<serde_json::Value> {
             };
             let config = e2e::config_path(&c);
             let stop = AtomicBool::new(false);
-            let (warmup, done) = (b.warmup, AtomicU64::new(0));
+            let (warmup, measure, done) = (b.warmup, b.measure, AtomicU64::new(0));
             let (result, side) = std::thread::scope(|s| {
                 let side = std::thread::Builder::new()
                     .name("bench-bridge-side".into())
                     .spawn_scoped(s, || {
-                        let r = side(v, &ns, &config, zenoh_port, udp_port, warmup, &stop);
+                        let r = side(
+                            v, &ns, &config, zenoh_port, udp_port, warmup, measure, &stop,
+                        );
                         done.store(1, Ordering::Relaxed);
                         r
                     });

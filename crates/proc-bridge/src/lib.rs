@@ -324,13 +324,6 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                         }
                     }
                 });
-                if let Some(p) = mocap_pub.as_mut() {
-                    inbound.take_all(Duration::ZERO, &mut frames);
-                    for (rx_ns, mut m) in frames.drain(..) {
-                        m.header.stamp_ns = rx_ns.saturating_sub(latency_ns);
-                        let _ = p.publish_now(m, monotonic_now_ns);
-                    }
-                }
                 let now = monotonic_now_ns();
                 h.flags = health_flags::RUNNING;
                 if b.mocap_in {
@@ -347,6 +340,24 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                     put_errors: counts.put_errors.load(Ordering::Relaxed),
                     peers: counts.peers.load(Ordering::Relaxed),
                 }));
+                // Motion capture waits for no drain: until the next one, a frame that comes
+                // in is published at once (its latency is Zenoh's, not the drain period's).
+                if let Some(p) = mocap_pub.as_mut() {
+                    let deadline = drains.next_deadline_ns();
+                    loop {
+                        inbound.take_all(
+                            Duration::from_nanos(deadline.saturating_sub(monotonic_now_ns())),
+                            &mut frames,
+                        );
+                        for (rx_ns, mut m) in frames.drain(..) {
+                            m.header.stamp_ns = rx_ns.saturating_sub(latency_ns);
+                            let _ = p.publish_now(m, monotonic_now_ns);
+                        }
+                        if monotonic_now_ns() >= deadline {
+                            break;
+                        }
+                    }
+                }
                 // On absolute deadlines; after a stall, no burst of drains.
                 drains.wait(&quadstate_rt::MonotonicClock);
                 Ok(if n == 0 { Turn::Idle } else { Turn::Cycle })
