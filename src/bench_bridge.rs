@@ -361,7 +361,7 @@ fn side(
                 now,
                 total(&counts),
                 bridge_cpu_s(config),
-                health_put.map_or(0, |h| h.1),
+                health_put.map_or((0, 0), |h| (h.0, h.1)),
             );
             if first.is_none() {
                 first = Some(sample);
