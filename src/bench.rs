@@ -39,11 +39,6 @@ pub struct BenchArgs {
     /// 2 with --quick.
     #[arg(long)]
     record_rounds: Option<u32>,
-    /// Rounds of the bridge comparison (part `bridge`, in a binary built with `--features
-    /// bridge`: the set plain, with the recorder, with the bridge on every topic, with motion
-    /// capture in over Zenoh and over UDP); default 4, 2 with --quick.
-    #[arg(long)]
-    bridge_rounds: Option<u32>,
 }
 
 struct Sizes {
@@ -130,10 +125,6 @@ fn table_from(path: &Path) -> anyhow::Result<()> {
             .collect();
         println!("\nRatios of one window each: {}.", parts.join(", "));
     }
-    #[cfg(feature = "bridge")]
-    if j["bridge_rounds"].is_object() {
-        println!("\n{}", crate::bench_bridge::tables(&j["bridge_rounds"]));
-    }
     let h = &j["hop_ratio_rounds"];
     if let Some(m) = h["median"].as_f64() {
         println!(
@@ -179,14 +170,14 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let parts: Vec<&str> = args.only.split(',').map(str::trim).collect();
     for p in &parts {
-        if !["floor", "hop", "cycle", "e2e", "record", "bridge"].contains(p) {
-            anyhow::bail!("--only: unknown part `{p}` (floor, hop, cycle, e2e, record, bridge)");
-        }
-        if *p == "bridge" && !cfg!(feature = "bridge") {
+        if *p == "bridge" {
             anyhow::bail!(
-                "--only bridge: this binary has no Zenoh bridge; build it with \
-                 `cargo build --release --features bridge`"
+                "--only bridge: the bridge's benchmark is `cargo bench --bench bridge` (it needs \
+                 a Zenoh session, which this binary does not link)"
             );
+        }
+        if !["floor", "hop", "cycle", "e2e", "record"].contains(p) {
+            anyhow::bail!("--only: unknown part `{p}` (floor, hop, cycle, e2e, record)");
         }
     }
     let sizes = if args.quick {
@@ -620,29 +611,6 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
         ));
     }
 
-    // The Zenoh bridge: its cost beside the recorder's, its latency beside the UDP input's.
-    #[allow(unused_mut)]
-    let mut bridge_rounds = serde_json::Value::Null;
-    #[cfg(feature = "bridge")]
-    if parts.contains(&"bridge") {
-        let other = cores
-            .iter()
-            .copied()
-            .find(|c| *c != run_config.estimator.core)
-            .unwrap_or(run_config.estimator.core);
-        bridge_rounds = crate::bench_bridge::run(&crate::bench_bridge::BridgeBench {
-            exe: std::env::current_exe()?,
-            base_config: args.config.clone(),
-            work_dir: args.out.clone(),
-            wait: run_config.estimator.wait.as_str(),
-            probe_core: other,
-            warmup: sizes.e2e_warmup,
-            measure: sizes.e2e_measure,
-            rounds: args.bridge_rounds.unwrap_or(if args.quick { 2 } else { 4 }),
-        })?;
-        println!("{}", crate::bench_bridge::tables(&bridge_rounds));
-    }
-
     // Table, files, plots.
     println!("{}", table_header());
     for f in &figures {
@@ -734,7 +702,6 @@ fn run_inner(args: &BenchArgs) -> anyhow::Result<()> {
         }
         j.insert("hop_ratio_rounds".into(), hop_ratio_rounds);
         j.insert("recorder_rounds".into(), recorder_rounds);
-        j.insert("bridge_rounds".into(), bridge_rounds);
         j.insert("figures".into(), serde_json::Value::Object(all));
         j.insert(
             "figure_order".into(),

@@ -77,15 +77,10 @@ const UDEV_SPI: &str =
     "# The ADIS16354's spidev (imu.spi_device in robot.toml) for group spi (the IMU reader).
 SUBSYSTEM==\"spidev\", KERNEL==\"spidev0.0\", GROUP=\"spi\", MODE=\"0660\"
 ";
-const ROLES: [&str; 7] = [
-    "sim",
-    "imu",
-    "mocap",
-    "estimator",
-    "gait",
-    "record",
-    "bridge",
-];
+/// The roles of the multi-call binary, each a link `quadstate-<role>` to it. The bridge is
+/// its own binary (installed from beside this one when it was built; otherwise a link, which
+/// exits 2 naming the build command, so its unit is not restarted).
+const ROLES: [&str; 6] = ["sim", "imu", "mocap", "estimator", "gait", "record"];
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct InstallArgs {
@@ -240,7 +235,36 @@ fn install(a: &InstallArgs) -> anyhow::Result<Vec<PathBuf>> {
     } else {
         done.push(target);
     }
-    for role in ROLES {
+    let bridge_built = exe.with_file_name("quadstate-bridge");
+    let bridge_is_own = match (
+        std::fs::canonicalize(&bridge_built),
+        std::fs::canonicalize(&exe),
+    ) {
+        (Ok(b), Ok(me)) => b != me && b.is_file(),
+        _ => false,
+    };
+    let mut links: Vec<&str> = ROLES.to_vec();
+    if bridge_is_own {
+        let debug = under(
+            &a.prefix,
+            &format!(
+                "/usr/lib/debug{}/quadstate-bridge.debug",
+                a.bindir.trim_end_matches('/')
+            ),
+        );
+        done.extend(install_binary(
+            &bridge_built,
+            &bin.join("quadstate-bridge"),
+            &debug,
+        )?);
+    } else {
+        println!(
+            "the Zenoh bridge was not built (cargo build --release -p quadstate-proc-bridge): \
+             quadstate-bridge is a link that says so"
+        );
+        links.push("bridge");
+    }
+    for role in links {
         let link = bin.join(format!("quadstate-{role}"));
         let tmp = beside(&link);
         let _ = std::fs::remove_file(&tmp);

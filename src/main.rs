@@ -17,8 +17,6 @@
 
 mod assess;
 mod bench;
-#[cfg(feature = "bridge")]
-mod bench_bridge;
 mod install;
 mod mocap_net;
 mod mocap_send;
@@ -91,7 +89,8 @@ enum Command {
     /// Run the live view: a Foxglove WebSocket server (`view.listen`) streaming every topic.
     View(RoleArgs),
     /// Run the Zenoh bridge: `bridge.out_topics` out to Zenoh, motion capture in
-    /// (`bridge.mocap_in`); in a binary built with `--features bridge`.
+    /// (`bridge.mocap_in`); hands over to the `quadstate-bridge` binary beside this one
+    /// (`cargo build --release -p quadstate-proc-bridge`).
     Bridge(RoleArgs),
 }
 
@@ -171,7 +170,30 @@ struct RoleArgs {
 }
 
 fn run_role(role: Role, args: &RoleArgs) -> i32 {
+    if role == Role::Bridge {
+        return exec_bridge(args);
+    }
     run_role_with(role, args, None)
+}
+
+/// `quadstate bridge` (or `quadstate-bridge` linked to this binary by an older install):
+/// becomes the bridge's own binary, which holds Zenoh so that this one does not.
+fn exec_bridge(args: &RoleArgs) -> i32 {
+    use std::os::unix::process::CommandExt;
+    match up::bridge_exe() {
+        Ok(exe) => {
+            let e = std::process::Command::new(&exe)
+                .arg("--config")
+                .arg(&args.config)
+                .exec();
+            eprintln!("quadstate bridge: cannot run {}: {e}", exe.display());
+            exit_code::CONFIG
+        }
+        Err(e) => {
+            eprintln!("quadstate bridge: {e}");
+            exit_code::CONFIG
+        }
+    }
 }
 
 fn run_role_with(role: Role, args: &RoleArgs, record_dir: Option<PathBuf>) -> i32 {
@@ -217,12 +239,9 @@ fn run_role_with(role: Role, args: &RoleArgs, record_dir: Option<PathBuf>) -> i3
             quadstate_proc_record::run_into(&config, dir, &shutdown, &link)
         }
         Role::View => quadstate_proc_view::run(&config, &shutdown, &link),
-        #[cfg(feature = "bridge")]
-        Role::Bridge => quadstate_proc_bridge::run(&config, &shutdown, &link),
-        #[cfg(not(feature = "bridge"))]
+        // Its own binary (`up::bridge_exe`); run_role hands over to it before this.
         Role::Bridge => Err(ExitError::config(
-            "this binary was built without the Zenoh bridge: \
-             cargo build --release --features bridge",
+            "the Zenoh bridge is its own binary, quadstate-bridge",
         )),
     };
     match result {

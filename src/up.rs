@@ -36,8 +36,8 @@ pub struct UpArgs {
     /// Run the live view too (`quadstate-view`: a Foxglove WebSocket server on `view.listen`).
     #[arg(long)]
     pub view: bool,
-    /// Run the Zenoh bridge too (`quadstate-bridge`: `[bridge]` of the config; a binary
-    /// built with `--features bridge`).
+    /// Run the Zenoh bridge too (`[bridge]` of the config): the `quadstate-bridge` binary
+    /// beside this one (`cargo build --release -p quadstate-proc-bridge`).
     #[arg(long)]
     pub bridge: bool,
 }
@@ -112,8 +112,32 @@ fn pitch_error_rad(estimate: [f64; 4], truth: [f64; 4]) -> f64 {
         .y
 }
 
+/// The bridge's own binary, `quadstate-bridge` beside this executable (a link back to this
+/// multi-call binary, from an older install, is not it).
+pub fn bridge_exe() -> Result<std::path::PathBuf, String> {
+    let me = std::env::current_exe().map_err(|e| format!("finding this executable: {e}"))?;
+    let exe = me.with_file_name("quadstate-bridge");
+    let hint = "build it with `cargo build --release -p quadstate-proc-bridge` (on the robot, \
+                then `quadstate install` again)";
+    match (std::fs::canonicalize(&exe), std::fs::canonicalize(&me)) {
+        (Ok(b), Ok(m)) if b != m && b.is_file() => Ok(exe),
+        (Ok(_), Ok(_)) => Err(format!(
+            "{} is this binary, not the Zenoh bridge's own: {hint}",
+            exe.display()
+        )),
+        _ => Err(format!(
+            "the Zenoh bridge is its own binary, and {} is not there: {hint}",
+            exe.display()
+        )),
+    }
+}
+
 fn spawn(role: Role, args: &UpArgs) -> std::io::Result<Child> {
-    let exe = std::env::current_exe()?;
+    let exe = if role == Role::Bridge {
+        bridge_exe().map_err(std::io::Error::other)?
+    } else {
+        std::env::current_exe()?
+    };
     // SAFETY: getpid is async-signal-safe; called before the fork.
     let parent = unsafe { libc::getpid() };
     let mut cmd = Command::new(exe);
@@ -202,12 +226,11 @@ pub fn run(args: &UpArgs) -> i32 {
             return exit_code::CONFIG;
         }
     }
-    if args.bridge && !cfg!(feature = "bridge") {
-        eprintln!(
-            "quadstate up: --bridge: this binary was built without the Zenoh bridge \
-             (cargo build --release --features bridge)"
-        );
-        return exit_code::CONFIG;
+    if args.bridge {
+        if let Err(e) = bridge_exe() {
+            eprintln!("quadstate up: --bridge: {e}");
+            return exit_code::CONFIG;
+        }
     }
     let Ok(ns) = config.bus.namespace() else {
         eprintln!("quadstate up: invalid namespace");

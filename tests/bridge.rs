@@ -3,7 +3,9 @@
 //! subscriber and decode; a remote motion-capture publisher drives the set, whose estimator
 //! then reports motion capture fresh; a payload that does not decode is refused and counted;
 //! the bridge is SIGKILLed and restarted and the remote side gets estimates again; the remote
-//! side is stopped and the bus runs on unaffected. Built with `--features bridge` only.
+//! side is stopped and the bus runs on unaffected. The bridge is its own binary,
+//! `quadstate-bridge` beside `quadstate` (`cargo build --release -p quadstate-proc-bridge`,
+//! which the README's test command does first).
 
 mod common;
 
@@ -92,9 +94,15 @@ fn spawn_bridge(config: &std::path::Path, log: &std::path::Path) -> Kid {
         .open(log)
         .unwrap();
     let (cores, nice) = unit_settings();
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_quadstate"));
-    cmd.arg("bridge")
-        .arg("--config")
+    let exe =
+        std::path::Path::new(env!("CARGO_BIN_EXE_quadstate")).with_file_name("quadstate-bridge");
+    assert!(
+        exe.is_file(),
+        "{} is not there: cargo build --release -p quadstate-proc-bridge",
+        exe.display()
+    );
+    let mut cmd = Command::new(exe);
+    cmd.arg("--config")
         .arg(config)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
@@ -465,5 +473,85 @@ fn estimates_reach_a_remote_peer_and_its_motion_capture_drives_the_set_through_a
     let _ = quadstate_bus::sweep_dead_nodes(&ns);
     let _ = quadstate_bus::remove_namespace_leftovers(&ns);
     assert!(status.success(), "up: {status}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn up_runs_the_bridges_own_binary_and_without_it_up_and_quadstate_bridge_name_the_build_command() {
+    let _serial = common::serial();
+    let name = format!("brgup-{}", std::process::id());
+    let ns = Namespace::new(&name).unwrap();
+    let port = common::free_tcp_port();
+    let (dir, config) = common::sim_config(
+        &name,
+        &[(
+            "listen = [\"tcp/127.0.0.1:7447\"]",
+            format!("listen = [\"tcp/127.0.0.1:{port}\"]"),
+        )],
+    );
+    let _leftovers = Leftovers(ns.clone());
+
+    // `up --bridge` starts quadstate-bridge beside it: its health appears on the bus, with
+    // the Zenoh session's listener open on the configured port.
+    let mut up = Kid(common::up_command(&config, 30)
+        .arg("--bridge")
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap());
+    let t0 = common::now_ns();
+    let mut health = None;
+    let mut bus = None;
+    while health.is_none() && common::now_ns() - t0 < 20_000_000_000 {
+        if bus.is_none() && quadstate_bus::count_nodes(&ns).unwrap().0 >= 5 {
+            let b = Bus::open(&ns, "bridge-up-test").unwrap();
+            let sub = b.subscriber(topics::health(Role::Bridge)).unwrap();
+            bus = Some((b, sub));
+        }
+        if let Some((_, sub)) = &bus {
+            while let Ok(Some(h)) = sub.receive() {
+                health = Some(h);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let h = health.expect("no health/bridge within 20 s of `up --bridge`");
+    assert!(
+        h.flags & quadstate_messages::health_flags::RUNNING != 0,
+        "{h:?}"
+    );
+    assert!(
+        std::net::TcpListener::bind(("127.0.0.1", port)).is_err(),
+        "nothing listens on the bridge's port {port}"
+    );
+    drop(bus);
+    let status = common::term_and_wait(&mut up.0);
+    assert!(status.success(), "up --bridge: {status}");
+
+    // The same `quadstate` in a directory without the bridge's binary (a hard link: the
+    // executable's own path is where `up` looks).
+    let exe = std::path::Path::new(env!("CARGO_BIN_EXE_quadstate"));
+    let alone = exe.with_file_name(format!("alone-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&alone);
+    std::fs::create_dir_all(&alone).unwrap();
+    let linked = alone.join("quadstate");
+    std::fs::hard_link(exe, &linked).unwrap();
+    for args in [
+        vec!["up", "--bridge", "--duration", "5", "--config"],
+        vec!["bridge", "--config"],
+    ] {
+        let out = Command::new(&linked)
+            .args(&args)
+            .arg(&config)
+            .stdin(Stdio::null())
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(
+            stderr.contains("cargo build --release -p quadstate-proc-bridge"),
+            "{args:?}: {stderr}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&alone);
     let _ = std::fs::remove_dir_all(&dir);
 }

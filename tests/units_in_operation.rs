@@ -39,6 +39,8 @@ struct Unit {
     start_timeout: Duration,
     memlock_infinity: bool,
     rtprio_limit: Option<u64>,
+    /// `Nice=` (0 when the unit sets none).
+    nice: i32,
 }
 
 fn seconds(v: &str) -> Duration {
@@ -100,25 +102,51 @@ fn unit(role: &str) -> Unit {
         start_timeout: seconds(&kv["TimeoutStartSec"]),
         memlock_infinity: kv.get("LimitMEMLOCK").map(String::as_str) == Some("infinity"),
         rtprio_limit: kv.get("LimitRTPRIO").map(|v| v.parse().expect("a limit")),
+        nice: kv.get("Nice").map_or(0, |v| v.parse().expect("a niceness")),
     }
 }
 
-fn robot_config(ns: &str, port: u16, stall_ms: u32, record_dir: &std::path::Path) -> String {
+fn robot_config(
+    ns: &str,
+    port: u16,
+    stall_ms: u32,
+    record_dir: &std::path::Path,
+    bridge_port: u16,
+) -> String {
     common::robot_config(
         ns,
         port,
         f64::from(stall_ms),
-        &[(
-            "dir = \"/var/lib/quadstate/recordings\"",
-            format!("dir = \"{}\"", record_dir.display()),
-        )],
+        &[
+            (
+                "dir = \"/var/lib/quadstate/recordings\"",
+                format!("dir = \"{}\"", record_dir.display()),
+            ),
+            (
+                "listen = [\"tcp/127.0.0.1:7447\"]",
+                format!("listen = [\"tcp/127.0.0.1:{bridge_port}\"]"),
+            ),
+        ],
     )
 }
 
 /// Starts `quadstate-<role>` the way systemd starts the unit: limits, affinity and
 /// scheduling applied in the child before exec, the notify environment set.
 fn spawn_as_unit(u: &Unit, config: &PathBuf, notify: &PathBuf) -> Child {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_quadstate"));
+    // The bridge is its own binary, beside `quadstate` (installed there by `quadstate install`).
+    let exe = if u.role == "bridge" {
+        let b = std::path::Path::new(env!("CARGO_BIN_EXE_quadstate"))
+            .with_file_name("quadstate-bridge");
+        assert!(
+            b.is_file(),
+            "{} is not there: cargo build --release -p quadstate-proc-bridge",
+            b.display()
+        );
+        b
+    } else {
+        PathBuf::from(env!("CARGO_BIN_EXE_quadstate"))
+    };
+    let mut cmd = Command::new(exe);
     cmd.arg0(format!("quadstate-{}", u.role))
         .arg("--config")
         .arg(config)
@@ -157,6 +185,9 @@ fn spawn_as_unit(u: &Unit, config: &PathBuf, notify: &PathBuf) -> Child {
                     return Err(std::io::Error::last_os_error());
                 }
             }
+            if u.nice != 0 && libc::setpriority(libc::PRIO_PROCESS, 0, u.nice) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
             if let Some(p) = u.fifo_priority {
                 let param = libc::sched_param { sched_priority: p };
                 if libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) != 0 {
@@ -167,6 +198,15 @@ fn spawn_as_unit(u: &Unit, config: &PathBuf, notify: &PathBuf) -> Child {
         });
     }
     cmd.spawn().expect("spawn a role as its unit")
+}
+
+/// The niceness of process `pid` (field 19 of its stat).
+fn nice_of(pid: u32) -> i32 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).expect("stat");
+    stat.rsplit_once(')')
+        .and_then(|(_, rest)| rest.split_whitespace().nth(16))
+        .and_then(|n| n.parse().ok())
+        .expect("a niceness in stat")
 }
 
 /// Every thread of `pid`: (name, scheduling policy, allowed cores, real-time priority).
@@ -272,15 +312,24 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
     let dir = std::env::temp_dir().join(&name);
     std::fs::create_dir_all(&dir).expect("dir");
     let port = common::free_udp_port();
+    let bridge_port = common::free_tcp_port();
     // The IMU reader's loop stalls 12 s (past the estimator's 5000 misses ≈ 9.2 s); the
     // others' 3 s (past WatchdogSec).
     let config = dir.join("robot.toml");
     let record_dir = dir.join("recordings");
-    std::fs::write(&config, robot_config(&name, port, 3000, &record_dir)).expect("config");
+    std::fs::write(
+        &config,
+        robot_config(&name, port, 3000, &record_dir, bridge_port),
+    )
+    .expect("config");
     let imu_config = dir.join("robot-imu.toml");
-    std::fs::write(&imu_config, robot_config(&name, port, 12_000, &record_dir)).expect("config");
+    std::fs::write(
+        &imu_config,
+        robot_config(&name, port, 12_000, &record_dir, bridge_port),
+    )
+    .expect("config");
     let shipped = quadstate_config::Config::load(&config).expect("robot.toml loads");
-    let roles = ["imu", "mocap", "estimator", "gait", "record"];
+    let roles = ["imu", "mocap", "estimator", "gait", "record", "bridge"];
     let units: Vec<Unit> = roles.iter().map(|r| unit(r)).collect();
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let mut children = Vec::new();
@@ -373,6 +422,7 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
         if let [core] = u.cpu_affinity[..] {
             assert_eq!(main.2, core.to_string(), "quadstate-{}: {th:?}", u.role);
         }
+        assert_eq!(nice_of(c.id()), u.nice, "quadstate-{}: niceness", u.role);
         // The watchdog thread left the loop's policy and the estimator's core.
         let dog = th
             .iter()
@@ -419,7 +469,8 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
         panic!("{}", failures.join("\n"));
     }
 
-    // Stalled loops: the estimator, the gait controller, the receiver and the recorder at once for 3 s
+    // Stalled loops: the estimator, the gait controller, the receiver, the recorder and the
+    // bridge at once for 3 s
     // (none feeds another's watchdog), then the IMU reader alone for 12 s. Each stall is
     // longer than WatchdogSec: no WATCHDOG=1 for longer than WatchdogSec, then fed again
     // (but the estimator: 9.2 s into the reader's silence it exits 70).
@@ -427,7 +478,7 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
     let long = Duration::from_millis(12_000);
     let mut stalls = Vec::new();
     let t_group = Instant::now();
-    for &i in &[1usize, 2, 3, 4] {
+    for &i in &[1usize, 2, 3, 4, 5] {
         common::signal(&children[i], libc::SIGUSR1);
         stalls.push((i, t_group, short));
     }

@@ -1,5 +1,7 @@
-//! `quadstate bench --only bridge` (a binary built with `--features bridge`): the Zenoh
-//! bridge measured against the set without it, in rounds that rotate the variants' order.
+//! `cargo bench --bench bridge [-- --rounds N --json F --out DIR --config F --quick]` (after
+//! `cargo build --release -p quadstate-proc-bridge`), or `-- --table-from F` to print the
+//! tables of a JSON it wrote: the Zenoh bridge measured against the set without it, in rounds
+//! that rotate the variants' order.
 //!
 //! Variants, each a fresh `quadstate up` on the simulated robot in a namespace of its own:
 //! - `plain`: the set alone;
@@ -34,8 +36,8 @@ use quadstate_recording::codec;
 use quadstate_rt::monitor::new_histogram;
 use quadstate_rt::monotonic_now_ns;
 
-/// What one bridge bench run needs from `quadstate bench`.
-pub struct BridgeBench {
+/// What one bridge bench run needs.
+struct BridgeBench {
     pub exe: PathBuf,
     pub base_config: PathBuf,
     pub work_dir: PathBuf,
@@ -411,7 +413,7 @@ fn q_us(h: &Histogram<u64>, q: f64) -> f64 {
 }
 
 /// Runs the rounds; returns the JSON of every round and the pooled figures.
-pub fn run(b: &BridgeBench) -> anyhow::Result<serde_json::Value> {
+fn run(b: &BridgeBench) -> anyhow::Result<serde_json::Value> {
     let pid = std::process::id();
     let record_dir = b.work_dir.join("bridge-bench-record");
     let mut per_round = Vec::new();
@@ -475,6 +477,9 @@ pub fn run(b: &BridgeBench) -> anyhow::Result<serde_json::Value> {
                 };
                 (result, side)
             });
+            // The side's node was the last in the namespace: its files go now.
+            let _ = quadstate_bus::sweep_dead_nodes(&ns);
+            let _ = quadstate_bus::remove_namespace_leftovers(&ns);
             let result = result.map_err(|e| anyhow::anyhow!("bridge bench {}: {e}", v.name()))?;
             let side = side.unwrap_or_else(|e| Side {
                 error: Some(format!("{e:#}")),
@@ -593,8 +598,8 @@ pub fn run(b: &BridgeBench) -> anyhow::Result<serde_json::Value> {
     }))
 }
 
-/// The markdown tables of a bridge bench JSON (`bridge_rounds` of `quadstate bench --json`).
-pub fn tables(j: &serde_json::Value) -> String {
+/// The markdown tables of a JSON this benchmark wrote.
+fn tables(j: &serde_json::Value) -> String {
     use std::fmt::Write;
     let mut s = String::new();
     let f = |v: &serde_json::Value| v.as_f64().map_or("–".into(), |x| format!("{x:.1}"));
@@ -667,4 +672,92 @@ pub fn tables(j: &serde_json::Value) -> String {
             .map_or("–".into(), |x| format!("{:.1}", x * 100.0)),
     );
     s
+}
+
+struct Args {
+    rounds: u32,
+    json: Option<PathBuf>,
+    out: PathBuf,
+    config: PathBuf,
+    quick: bool,
+    table_from: Option<PathBuf>,
+}
+
+fn args() -> anyhow::Result<Args> {
+    let mut a = Args {
+        rounds: 4,
+        json: None,
+        out: PathBuf::from("target/bench-bridge"),
+        config: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sim.toml")),
+        quick: false,
+        table_from: None,
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(k) = it.next() {
+        let mut value = || {
+            it.next()
+                .ok_or_else(|| anyhow::anyhow!("{k} needs a value"))
+        };
+        match k.as_str() {
+            // What `cargo bench` passes to every benchmark.
+            "--bench" => {}
+            "--rounds" => a.rounds = value()?.parse()?,
+            "--json" => a.json = Some(value()?.into()),
+            "--out" => a.out = value()?.into(),
+            "--config" => a.config = value()?.into(),
+            "--table-from" => a.table_from = Some(value()?.into()),
+            "--quick" => a.quick = true,
+            other => anyhow::bail!(
+                "unknown argument {other:?} (--rounds N, --json F, --out DIR, --config F, --quick, \
+                 --table-from F)"
+            ),
+        }
+    }
+    Ok(a)
+}
+
+fn main() -> anyhow::Result<()> {
+    let a = args()?;
+    if let Some(path) = &a.table_from {
+        let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path)?)?;
+        print!("{}", tables(&j));
+        return Ok(());
+    }
+    quadstate_bus::quiet_iceoryx2_logs();
+    let exe = PathBuf::from(env!("CARGO_BIN_EXE_quadstate"));
+    let bridge = exe.with_file_name("quadstate-bridge");
+    anyhow::ensure!(
+        bridge.is_file(),
+        "{} is not there: cargo build --release -p quadstate-proc-bridge",
+        bridge.display()
+    );
+    let config = quadstate_config::Config::load(&a.config).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let probe_core = quadstate_rt::available_cores()
+        .into_iter()
+        .find(|c| *c != config.estimator.core)
+        .unwrap_or(config.estimator.core);
+    std::fs::create_dir_all(&a.out)?;
+    let started = std::time::Instant::now();
+    let (warmup, measure) = if a.quick {
+        (Duration::from_millis(500), Duration::from_secs(3))
+    } else {
+        (Duration::from_secs(1), Duration::from_secs(12))
+    };
+    let mut j = run(&BridgeBench {
+        exe,
+        base_config: a.config.clone(),
+        work_dir: a.out.clone(),
+        wait: config.estimator.wait.as_str(),
+        probe_core,
+        warmup,
+        measure,
+        rounds: a.rounds,
+    })?;
+    j["duration_s"] = serde_json::json!(started.elapsed().as_secs_f64());
+    j["quick"] = serde_json::json!(a.quick);
+    print!("{}", tables(&j));
+    if let Some(path) = &a.json {
+        std::fs::write(path, serde_json::to_string_pretty(&j)?)?;
+    }
+    Ok(())
 }
