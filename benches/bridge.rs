@@ -11,6 +11,8 @@
 //!   to all of them: the estimator's cost, the estimate's latency from its `sent_ns` to the
 //!   remote callback, the messages per second the remote side receives, the bridge's drops
 //!   and its CPU (utime + stime of its process);
+//! - `bridge_1ms`: with `--bridge` on its default topics and `bridge.drain_ms = 1` (the knob
+//!   between the estimate's latency to the far side and the bus's cost): the same figures;
 //! - `zenoh_mocap`: with `--bridge` taking motion capture in (`mocap.source = "external"`,
 //!   `bridge.mocap_in`): the remote session puts a frame every 1/480 s; each frame's latency
 //!   is its put time to the bus `mocap` sample's `sent_ns`, matched by frame number;
@@ -53,15 +55,17 @@ enum Variant {
     Plain,
     Recorder,
     BridgeAll,
+    Bridge1ms,
     ZenohMocap,
     UdpMocap,
 }
 
 impl Variant {
-    const ALL: [Variant; 5] = [
+    const ALL: [Variant; 6] = [
         Variant::Plain,
         Variant::Recorder,
         Variant::BridgeAll,
+        Variant::Bridge1ms,
         Variant::ZenohMocap,
         Variant::UdpMocap,
     ];
@@ -71,13 +75,17 @@ impl Variant {
             Variant::Plain => "plain",
             Variant::Recorder => "recorder",
             Variant::BridgeAll => "bridge_all",
+            Variant::Bridge1ms => "bridge_1ms",
             Variant::ZenohMocap => "zenoh_mocap",
             Variant::UdpMocap => "udp_mocap",
         }
     }
 
     fn has_bridge(self) -> bool {
-        matches!(self, Variant::BridgeAll | Variant::ZenohMocap)
+        matches!(
+            self,
+            Variant::BridgeAll | Variant::Bridge1ms | Variant::ZenohMocap
+        )
     }
 }
 
@@ -185,6 +193,10 @@ fn overrides(
                 "out_topics",
                 toml::Value::Array(all_out_topics().iter().map(|t| s(t)).collect()),
             ),
+        ],
+        Variant::Bridge1ms => vec![
+            o("bridge", "listen", listen),
+            o("bridge", "drain_ms", toml::Value::Float(1.0)),
         ],
         Variant::ZenohMocap => vec![
             o("bridge", "listen", listen),
@@ -491,6 +503,7 @@ fn run(b: &BridgeBench) -> anyhow::Result<serde_json::Value> {
                     Variant::Plain => "reader_to_published_plain",
                     Variant::Recorder => "reader_to_published_recorder",
                     Variant::BridgeAll => "reader_to_published_bridge_all",
+                    Variant::Bridge1ms => "reader_to_published_bridge_1ms",
                     Variant::ZenohMocap => "reader_to_published_zenoh_mocap",
                     Variant::UdpMocap => "reader_to_published_udp_mocap",
                 },
@@ -498,10 +511,10 @@ fn run(b: &BridgeBench) -> anyhow::Result<serde_json::Value> {
             );
             if let Some(e) = &side.estimate_ns {
                 pool(
-                    if v == Variant::BridgeAll {
-                        "estimate_to_remote_all_topics"
-                    } else {
-                        "estimate_to_remote_default_topics"
+                    match v {
+                        Variant::BridgeAll => "estimate_to_remote_all_topics",
+                        Variant::Bridge1ms => "estimate_to_remote_drain_1ms",
+                        _ => "estimate_to_remote_default_topics",
                     },
                     e,
                 );
@@ -583,16 +596,17 @@ fn run(b: &BridgeBench) -> anyhow::Result<serde_json::Value> {
         "measure_s": b.measure.as_secs_f64(),
         "median_p50_delta_us": {
             "recorder": delta("recorder", "p50"), "bridge_all": delta("bridge_all", "p50"),
-            "zenoh_mocap": delta("zenoh_mocap", "p50"),
+            "bridge_1ms": delta("bridge_1ms", "p50"), "zenoh_mocap": delta("zenoh_mocap", "p50"),
         },
         "median_p99_delta_us": {
             "recorder": delta("recorder", "p99"), "bridge_all": delta("bridge_all", "p99"),
-            "zenoh_mocap": delta("zenoh_mocap", "p99"),
+            "bridge_1ms": delta("bridge_1ms", "p99"), "zenoh_mocap": delta("zenoh_mocap", "p99"),
         },
         "median_remote_messages_per_s": median_of("bridge_all", "remote_messages_per_s"),
         "median_bridge_put_per_s": median_of("bridge_all", "bridge_put_per_s"),
         "median_bridge_cpu_fraction_of_a_core": median_of("bridge_all", "bridge_cpu_fraction_of_a_core"),
-        "median_bridge_cpu_default_topics": median_of("zenoh_mocap", "bridge_cpu_fraction_of_a_core"),
+        "median_bridge_cpu_mocap_in": median_of("zenoh_mocap", "bridge_cpu_fraction_of_a_core"),
+        "median_bridge_cpu_drain_1ms": median_of("bridge_1ms", "bridge_cpu_fraction_of_a_core"),
         "pooled": pooled_json,
         "per_round": per_round,
     }))
@@ -613,6 +627,10 @@ fn tables(j: &serde_json::Value) -> String {
         (
             "estimate_to_remote_all_topics",
             "estimate: estimator send → remote Zenoh subscriber (every topic)",
+        ),
+        (
+            "estimate_to_remote_drain_1ms",
+            "estimate: estimator send → remote Zenoh subscriber (default topics, drain_ms 1)",
         ),
         (
             "mocap_zenoh_to_bus",
@@ -636,38 +654,47 @@ fn tables(j: &serde_json::Value) -> String {
     }
     let _ = writeln!(
         s,
-        "\n| round | plain p50 | recorder p50 | bridge (all) p50 | plain p99 | recorder p99 | bridge (all) p99 |"
+        "\n| round | plain p50 | recorder p50 | bridge (all) p50 | bridge (1 ms) p50 | plain p99 | recorder p99 | bridge (all) p99 | bridge (1 ms) p99 |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
     let g = |v: &serde_json::Value| v.as_f64().map_or("–".into(), |x| format!("{x:.2}"));
     for (i, r) in j["per_round"].as_array().into_iter().flatten().enumerate() {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             i + 1,
             g(&r["plain"]["reader_to_published_p50_us"]),
             g(&r["recorder"]["reader_to_published_p50_us"]),
             g(&r["bridge_all"]["reader_to_published_p50_us"]),
+            g(&r["bridge_1ms"]["reader_to_published_p50_us"]),
             g(&r["plain"]["reader_to_published_p99_us"]),
             g(&r["recorder"]["reader_to_published_p99_us"]),
             g(&r["bridge_all"]["reader_to_published_p99_us"]),
+            g(&r["bridge_1ms"]["reader_to_published_p99_us"]),
         );
     }
     let _ = writeln!(
         s,
-        "\nMedian Δ against plain, p50: recorder {} µs, bridge (all topics) {} µs; p99: recorder {} \
-         µs, bridge {} µs. Remote side: {} messages/s (the bridge put {}/s); bridge CPU {} % of \
-         a core with every topic, {} % with the default topics.",
+        "\nMedian Δ against plain (reader sent_ns → estimator sent_ns), p50: recorder {} µs, bridge \
+         (every topic) {} µs, bridge (drain_ms 1) {} µs; p99: recorder {} µs, bridge (every \
+         topic) {} µs, bridge (drain_ms 1) {} µs. Every topic: the remote side received {} \
+         messages/s (the bridge put {}/s); bridge CPU {} % of a core with every topic, {} % with \
+         the default topics and motion capture in at 480 Hz, {} % with drain_ms 1.",
         g(&j["median_p50_delta_us"]["recorder"]),
         g(&j["median_p50_delta_us"]["bridge_all"]),
+        g(&j["median_p50_delta_us"]["bridge_1ms"]),
         g(&j["median_p99_delta_us"]["recorder"]),
         g(&j["median_p99_delta_us"]["bridge_all"]),
+        g(&j["median_p99_delta_us"]["bridge_1ms"]),
         f(&j["median_remote_messages_per_s"]),
         f(&j["median_bridge_put_per_s"]),
         j["median_bridge_cpu_fraction_of_a_core"]
             .as_f64()
             .map_or("–".into(), |x| format!("{:.1}", x * 100.0)),
-        j["median_bridge_cpu_default_topics"]
+        j["median_bridge_cpu_mocap_in"]
+            .as_f64()
+            .map_or("–".into(), |x| format!("{:.1}", x * 100.0)),
+        j["median_bridge_cpu_drain_1ms"]
             .as_f64()
             .map_or("–".into(), |x| format!("{:.1}", x * 100.0)),
     );
