@@ -759,6 +759,11 @@ fn main() -> anyhow::Result<()> {
         bridge.display()
     );
     let config = quadstate_config::Config::load(&a.config).map_err(|e| anyhow::anyhow!("{e}"))?;
+    // The far side lives on another computer: here its Zenoh threads (spawned later, they
+    // inherit this) at least stay off the estimator's core, as the set's own processes do.
+    if config.estimator.exclusive_core {
+        quadstate_rt::avoid_core(config.estimator.core).map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
     let probe_core = quadstate_rt::available_cores()
         .into_iter()
         .find(|c| *c != config.estimator.core)

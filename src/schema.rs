@@ -7,6 +7,9 @@
 //!   rules); `--check` compares instead of writing and fails when the file is out of date.
 //! - `--json` prints every type's size, alignment and field offsets as the Rust compiler laid
 //!   them out: what the Python layout test checks ctypes against.
+//! - `--ros2msg TYPE` prints the ROS 2 message definition of `quadstate_msgs/msg/TYPE` with
+//!   its dependencies, as the recorder writes it into MCAP and the bridge's payloads follow
+//!   it (what a Python or ROS 2 reader of those payloads decodes with).
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -28,15 +31,30 @@ pub struct SchemaArgs {
     /// Print the Rust layout of every type as JSON.
     #[arg(long)]
     json: bool,
+    /// Print the ROS 2 message definition of this type (`StateEstimate`, or
+    /// `quadstate_msgs/msg/StateEstimate`), dependencies included.
+    #[arg(long, value_name = "TYPE", conflicts_with_all = ["json", "python"])]
+    ros2msg: Option<String>,
 }
 
 pub fn run(args: &SchemaArgs) -> anyhow::Result<()> {
+    if let Some(name) = &args.ros2msg {
+        let short = name.rsplit('/').next().unwrap_or(name);
+        let Some(t) = TYPES.iter().find(|t| t.name == short) else {
+            bail!(
+                "no message type {name:?} (one of: {})",
+                TYPES.iter().map(|t| t.name).collect::<Vec<_>>().join(", ")
+            );
+        };
+        print!("{}", quadstate_recording::codec::definition(t));
+        return Ok(());
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&layout_json())?);
         return Ok(());
     }
     let Some(path) = &args.python else {
-        bail!("say what to generate: --python FILE or --json");
+        bail!("say what to generate: --python FILE, --json or --ros2msg TYPE");
     };
     let text = python();
     if args.check {

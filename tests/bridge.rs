@@ -1,6 +1,7 @@
 //! The Zenoh bridge with the real processes and two Zenoh sessions on loopback (peer mode,
 //! explicit endpoints, multicast scouting off): a live set's estimates reach a remote
-//! subscriber and decode; a remote motion-capture publisher drives the set, whose estimator
+//! subscriber and decode (in Rust, and in Python with eclipse-zenoh and mcap-ros2-support); a
+//! remote motion-capture publisher drives the set, whose estimator
 //! then reports motion capture fresh; a payload that does not decode is refused and counted;
 //! the bridge is SIGKILLed and restarted and the remote side gets estimates again; the remote
 //! side is stopped and the bus runs on unaffected. The bridge is its own binary,
@@ -184,8 +185,9 @@ fn mocap_sender(
     latency_ns: u64,
     stop: Arc<AtomicBool>,
     sent: Arc<AtomicU64>,
-) -> std::thread::JoinHandle<()> {
-    std::thread::spawn(move || {
+) -> Sender {
+    let flag = Arc::clone(&stop);
+    let thread = std::thread::spawn(move || {
         let bus = Bus::open(&ns, "bridge-test-mocap-pc").unwrap();
         let truth = bus.subscriber(topics::SIM_TRUTH).unwrap();
         let publisher = session.declare_publisher(key).wait().unwrap();
@@ -221,7 +223,27 @@ fn mocap_sender(
             }
             std::thread::sleep(Duration::from_millis(1));
         }
-    })
+    });
+    Sender {
+        stop: flag,
+        thread: Some(thread),
+    }
+}
+
+/// The motion-capture PC's thread: stopped and joined however the test ends, so that its bus
+/// node is gone before the namespace's files are removed.
+struct Sender {
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for Sender {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
 }
 
 #[test]
@@ -263,7 +285,9 @@ fn estimates_reach_a_remote_peer_and_its_motion_capture_drives_the_set_through_a
         .declare_subscriber(format!("quadstate/{name}/estimate"))
         .callback(move |s| {
             let e: StateEstimate = codec::decode(&s.payload().to_bytes()).expect("decodes");
-            r.lock().unwrap().push((common::now_ns(), e));
+            r.lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .push((common::now_ns(), e));
         })
         .wait()
         .unwrap();
@@ -308,10 +332,86 @@ fn estimates_reach_a_remote_peer_and_its_motion_capture_drives_the_set_through_a
         let tail = &seqs[seqs.len() - 500..];
         assert_eq!(tail[499] - tail[0], 499, "estimates lost on loopback");
     }
+    // A Python Zenoh subscriber (eclipse-zenoh) on another peer decodes them by the
+    // recorder's ROS 2 definition (mcap-ros2-support), the same values to the bit.
+    {
+        use quadstate_messages::schema::HasSchema;
+        let definition = dir.join("StateEstimate.msg");
+        let type_name = codec::message_name(StateEstimate::SCHEMA);
+        // The definition as a user gets it: `quadstate schema --ros2msg`.
+        let text = Command::new(env!("CARGO_BIN_EXE_quadstate"))
+            .args(["schema", "--ros2msg", &type_name])
+            .output()
+            .unwrap();
+        assert!(text.status.success(), "{text:?}");
+        assert_eq!(
+            String::from_utf8_lossy(&text.stdout),
+            codec::definition(StateEstimate::SCHEMA)
+        );
+        std::fs::write(&definition, &text.stdout).unwrap();
+        let out = Command::new(common::python())
+            .arg(
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("python/tests/read_bridge.py"),
+            )
+            .arg(format!("tcp/127.0.0.1:{port}"))
+            .arg(format!("quadstate/{name}/estimate"))
+            .arg(&type_name)
+            .arg(&definition)
+            .args(["200", "20"])
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "read_bridge.py: {}\n{stdout}\n{}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+        assert_eq!(v["received"], 200, "{v}");
+        assert_eq!(v["undecoded"], 0, "{v}");
+        assert_eq!(
+            v["encodings"][format!("application/cdr;{type_name}")],
+            200,
+            "{v}"
+        );
+        assert_eq!(v["in_order"], true, "{v}");
+        assert_eq!(v["valid"], 200, "{v}");
+        let seq = v["first"]["seq"].as_u64().unwrap();
+        let r = received.lock().unwrap();
+        let same = r
+            .iter()
+            .map(|(_, e)| e)
+            .find(|e| e.header.seq == seq)
+            .unwrap_or_else(|| panic!("estimate {seq} not at the Rust peer"));
+        let bits = |k: &str| -> Vec<u64> {
+            v["first"][k]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_u64().unwrap())
+                .collect()
+        };
+        let own = |x: &[f64]| x.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits("pos_world_m_bits"), own(&same.pos_world_m), "{v}");
+        assert_eq!(
+            bits("world_from_body_bits"),
+            own(&same.world_from_body),
+            "{v}"
+        );
+        assert_eq!(v["first"]["stamp_ns"].as_u64(), Some(same.header.stamp_ns));
+        eprintln!("Python Zenoh subscriber: {v}");
+    }
     let bus = Bus::open(&ns, "bridge-test").unwrap();
     let bridge_health = bus.subscriber(topics::health(Role::Bridge)).unwrap();
     let estimator_health = bus.subscriber(topics::health(Role::Estimator)).unwrap();
-    let h = newest(&bridge_health);
+    // The Python peer has left (the bridge counts its peers every 200 ms): one peer again.
+    let mut h = newest(&bridge_health);
+    wait_for(Duration::from_secs(3), || {
+        h = newest(&bridge_health);
+        h.bridge().peers == 1
+    });
     assert!(h.bridge().in_received > 100, "{:?}", h.bridge());
     assert_eq!(h.bridge().in_refused, 0, "{:?}", h.bridge());
     assert_eq!(h.bridge().peers, 1, "{:?}", h.bridge());
@@ -420,7 +520,7 @@ fn estimates_reach_a_remote_peer_and_its_motion_capture_drives_the_set_through_a
     };
     let before = window(&est);
     stop.store(true, Ordering::Relaxed);
-    sender.join().unwrap();
+    drop(sender);
     drop(_estimates);
     remote.close().wait().unwrap();
     let after = window(&est);
@@ -553,5 +653,91 @@ fn up_runs_the_bridges_own_binary_and_without_it_up_and_quadstate_bridge_name_th
         );
     }
     let _ = std::fs::remove_dir_all(&alone);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A remote side that listens (the motion-capture PC, say) and that the bridge connects to.
+fn listening_session(port: u16) -> zenoh::Session {
+    let mut c = zenoh::Config::default();
+    for (k, v) in [
+        ("mode", "\"peer\"".to_string()),
+        ("listen/endpoints", format!("[\"tcp/127.0.0.1:{port}\"]")),
+        ("connect/endpoints", "[]".to_string()),
+        ("scouting/multicast/enabled", "false".to_string()),
+    ] {
+        c.insert_json5(k, &v).unwrap();
+    }
+    zenoh::open(c).wait().unwrap()
+}
+
+#[test]
+fn a_bridge_that_connects_out_reconnects_on_its_own_when_the_far_side_comes_back() {
+    let _serial = common::serial();
+    let name = format!("brgcn-{}", std::process::id());
+    let ns = Namespace::new(&name).unwrap();
+    let port = common::free_tcp_port();
+    let (dir, config) = common::sim_config(
+        &name,
+        &[
+            (
+                "listen = [\"tcp/127.0.0.1:7447\"]",
+                "listen = []".to_string(),
+            ),
+            (
+                "connect = []",
+                format!("connect = [\"tcp/127.0.0.1:{port}\"]"),
+            ),
+        ],
+    );
+    let _leftovers = Leftovers(ns.clone());
+    let mut up = Kid(common::up_command(&config, 60).spawn().unwrap());
+    let mut bridge = spawn_bridge(&config, &dir.join("bridge.log"));
+    let count = Arc::new(AtomicU64::new(0));
+    let subscribe = |s: &zenoh::Session| {
+        let c = Arc::clone(&count);
+        s.declare_subscriber(format!("quadstate/{name}/estimate"))
+            .callback(move |_| {
+                c.fetch_add(1, Ordering::Relaxed);
+            })
+            .wait()
+            .unwrap()
+    };
+    // The far side comes up after the bridge: the bridge's retries find it.
+    std::thread::sleep(Duration::from_millis(1500));
+    let far = listening_session(port);
+    let sub = subscribe(&far);
+    let t0 = common::now_ns();
+    assert!(
+        wait_for(Duration::from_secs(20), || count.load(Ordering::Relaxed)
+            >= 500),
+        "no estimates from a bridge that connects out ({} received)",
+        count.load(Ordering::Relaxed)
+    );
+    let first_ms = (common::now_ns() - t0) as f64 / 1e6;
+    // It goes away and comes back on the same endpoint: the bridge connects again by itself.
+    drop(sub);
+    far.close().wait().unwrap();
+    std::thread::sleep(Duration::from_secs(1));
+    let far = listening_session(port);
+    count.store(0, Ordering::Relaxed);
+    let _sub = subscribe(&far);
+    let t1 = common::now_ns();
+    assert!(
+        wait_for(Duration::from_secs(20), || count.load(Ordering::Relaxed)
+            >= 500),
+        "the bridge did not reconnect ({} received)",
+        count.load(Ordering::Relaxed)
+    );
+    let again_ms = (common::now_ns() - t1) as f64 / 1e6;
+    eprintln!(
+        "bridge connecting out: estimates at the far side {first_ms:.0} ms after it came up, \
+         {again_ms:.0} ms after it came back (500 estimates each)"
+    );
+    assert!(bridge.0.try_wait().unwrap().is_none(), "the bridge exited");
+    far.close().wait().unwrap();
+    let status = common::term_and_wait(&mut bridge.0);
+    assert!(status.success(), "bridge: {status}");
+    let status = common::term_and_wait(&mut up.0);
+    assert!(status.success(), "up: {status}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -319,8 +319,8 @@ fn ok_output(out: Output, what: &str) {
 /// reachable then).
 pub fn python() -> &'static Path {
     static PYTHON: OnceLock<PathBuf> = OnceLock::new();
-    const IMPORTS: &str = "import iceoryx2, matplotlib, mypy, mcap, mcap_ros2";
-    const EXTRAS: &str = "[plot,dev,mcap]";
+    const IMPORTS: &str = "import iceoryx2, matplotlib, mypy, mcap, mcap_ros2, zenoh";
+    const EXTRAS: &str = "[plot,dev,mcap,zenoh]";
     PYTHON.get_or_init(|| {
         let has_deps = |py: &Path| {
             Command::new(py)
@@ -356,7 +356,7 @@ pub fn python() -> &'static Path {
                     .arg(format!("{}{EXTRAS}", repo.join("python").display()))
                     .output()
                     .expect("pip runs"),
-                "pip install ./python[plot,dev,mcap] (needs PyPI)",
+                "pip install ./python[plot,dev,mcap,zenoh] (needs PyPI)",
             );
         }
         py
