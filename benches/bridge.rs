@@ -622,7 +622,7 @@ fn tables(j: &serde_json::Value) -> String {
     for (k, what) in [
         (
             "estimate_to_remote_default_topics",
-            "estimate: estimator send → remote Zenoh subscriber (default topics)",
+            "estimate: estimator send → remote Zenoh subscriber (default topics, motion capture in)",
         ),
         (
             "estimate_to_remote_all_topics",

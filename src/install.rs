@@ -244,7 +244,13 @@ fn install(a: &InstallArgs) -> anyhow::Result<Vec<PathBuf>> {
         _ => false,
     };
     let mut links: Vec<&str> = ROLES.to_vec();
-    if bridge_is_own {
+    let bridge_target = bin.join("quadstate-bridge");
+    if bridge_is_own
+        && std::fs::canonicalize(&bridge_built).ok() == std::fs::canonicalize(&bridge_target).ok()
+    {
+        // Installing from the installed binaries: the bridge is in place already.
+        done.push(bridge_target);
+    } else if bridge_is_own {
         let debug = under(
             &a.prefix,
             &format!(
@@ -252,11 +258,7 @@ fn install(a: &InstallArgs) -> anyhow::Result<Vec<PathBuf>> {
                 a.bindir.trim_end_matches('/')
             ),
         );
-        done.extend(install_binary(
-            &bridge_built,
-            &bin.join("quadstate-bridge"),
-            &debug,
-        )?);
+        done.extend(install_binary(&bridge_built, &bridge_target, &debug)?);
     } else {
         println!(
             "the Zenoh bridge was not built (cargo build --release -p quadstate-proc-bridge): \

@@ -88,6 +88,16 @@ fn unit_settings() -> (Vec<usize>, i32) {
 /// Starts a bridge as its unit would (the unit's CPU affinity and niceness applied before
 /// exec), its stderr to `log` (appended: what a failure shows).
 fn spawn_bridge(config: &std::path::Path, log: &std::path::Path) -> Kid {
+    spawn_bridge_with(config, log, None)
+}
+
+/// [`spawn_bridge`], with systemd's `NOTIFY_SOCKET` (and `WATCHDOG_USEC` of the unit, 2 s)
+/// when `notify` is given.
+fn spawn_bridge_with(
+    config: &std::path::Path,
+    log: &std::path::Path,
+    notify: Option<&std::path::Path>,
+) -> Kid {
     use std::os::unix::process::CommandExt;
     let log = std::fs::OpenOptions::new()
         .create(true)
@@ -103,6 +113,11 @@ fn spawn_bridge(config: &std::path::Path, log: &std::path::Path) -> Kid {
         exe.display()
     );
     let mut cmd = Command::new(exe);
+    if let Some(path) = notify {
+        cmd.env("NOTIFY_SOCKET", path)
+            .env("WATCHDOG_USEC", "2000000")
+            .env_remove("WATCHDOG_PID");
+    }
     cmd.arg("--config")
         .arg(config)
         .stdin(Stdio::null())
@@ -281,13 +296,19 @@ fn estimates_reach_a_remote_peer_and_its_motion_capture_drives_the_set_through_a
     let remote = remote_session(port);
     let received: Received = Arc::default();
     let r = Arc::clone(&received);
+    let undecodable = Arc::new(AtomicU64::new(0));
+    let u = Arc::clone(&undecodable);
     let _estimates = remote
         .declare_subscriber(format!("quadstate/{name}/estimate"))
-        .callback(move |s| {
-            let e: StateEstimate = codec::decode(&s.payload().to_bytes()).expect("decodes");
-            r.lock()
+        .callback(move |s| match codec::decode(&s.payload().to_bytes()) {
+            Ok(e) => r
+                .lock()
                 .unwrap_or_else(|e| e.into_inner())
-                .push((common::now_ns(), e));
+                .push((common::now_ns(), e)),
+            // Counted, and asserted to stay at zero (a panic here would be a Zenoh thread's).
+            Err(_) => {
+                u.fetch_add(1, Ordering::Relaxed);
+            }
         })
         .wait()
         .unwrap();
@@ -328,6 +349,11 @@ fn estimates_reach_a_remote_peer_and_its_motion_capture_drives_the_set_through_a
         let r = received.lock().unwrap();
         let seqs: Vec<u64> = r.iter().map(|(_, e)| e.header.seq).collect();
         assert!(seqs.windows(2).all(|w| w[1] > w[0]), "out of order");
+        assert_eq!(
+            undecodable.load(Ordering::Relaxed),
+            0,
+            "estimates that did not decode"
+        );
         // Nothing lost on loopback once connected (the last 500 in a row).
         let tail = &seqs[seqs.len() - 500..];
         assert_eq!(tail[499] - tail[0], 499, "estimates lost on loopback");
@@ -735,6 +761,101 @@ fn a_bridge_that_connects_out_reconnects_on_its_own_when_the_far_side_comes_back
     );
     assert!(bridge.0.try_wait().unwrap().is_none(), "the bridge exited");
     far.close().wait().unwrap();
+    let status = common::term_and_wait(&mut bridge.0);
+    assert!(status.success(), "bridge: {status}");
+    let status = common::term_and_wait(&mut up.0);
+    assert!(status.success(), "up: {status}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_client_bridge_is_ready_without_its_router_stops_on_request_and_forwards_once_the_router_is_there(
+) {
+    let _serial = common::serial();
+    let name = format!("brgcl-{}", std::process::id());
+    let ns = Namespace::new(&name).unwrap();
+    let port = common::free_tcp_port();
+    let (dir, config) = common::sim_config(
+        &name,
+        &[
+            ("mode = \"peer\"", "mode = \"client\"".to_string()),
+            (
+                "listen = [\"tcp/127.0.0.1:7447\"]",
+                "listen = []".to_string(),
+            ),
+            (
+                "connect = []",
+                format!("connect = [\"tcp/127.0.0.1:{port}\"]"),
+            ),
+        ],
+    );
+    let _leftovers = Leftovers(ns.clone());
+    let mut up = Kid(common::up_command(&config, 60).spawn().unwrap());
+    let log = dir.join("bridge.log");
+    let ready = |notify: &common::NotifySocket, within_ms: u64| {
+        let t0 = std::time::Instant::now();
+        notify
+            .recv_for(within_ms)
+            .iter()
+            .find(|(_, m)| m.contains("READY=1"))
+            .map(|(t, _)| t.duration_since(t0))
+    };
+
+    // 1. No router: the bridge is ready (its bus side runs) and stops when asked, within the
+    //    unit's TimeoutStopSec (5 s), although its Zenoh session never opened.
+    let socket = dir.join("notify-1.sock");
+    let notify = common::NotifySocket::bind(&socket);
+    let mut bridge = spawn_bridge_with(&config, &log, Some(&socket));
+    let at = ready(&notify, 5000).expect("no READY=1 within 5 s without a router");
+    let t_stop = common::now_ns();
+    let status = common::term_and_wait(&mut bridge.0);
+    let stop_ms = (common::now_ns() - t_stop) as f64 / 1e6;
+    assert!(
+        status.success(),
+        "bridge without its router, stopped: {status}"
+    );
+    assert!(stop_ms < 5000.0, "the bridge took {stop_ms:.0} ms to stop");
+
+    // 2. Started again, still without a router; the router comes: estimates reach it.
+    let socket = dir.join("notify-2.sock");
+    let notify = common::NotifySocket::bind(&socket);
+    let mut bridge = spawn_bridge_with(&config, &log, Some(&socket));
+    assert!(ready(&notify, 5000).is_some(), "no READY=1 the second time");
+    std::thread::sleep(Duration::from_millis(1500));
+    let mut c = zenoh::Config::default();
+    for (k, v) in [
+        ("mode", "\"router\"".to_string()),
+        ("listen/endpoints", format!("[\"tcp/127.0.0.1:{port}\"]")),
+        ("connect/endpoints", "[]".to_string()),
+        ("scouting/multicast/enabled", "false".to_string()),
+    ] {
+        c.insert_json5(k, &v).unwrap();
+    }
+    let router = zenoh::open(c).wait().unwrap();
+    let count = Arc::new(AtomicU64::new(0));
+    let n = Arc::clone(&count);
+    let _sub = router
+        .declare_subscriber(format!("quadstate/{name}/estimate"))
+        .callback(move |_| {
+            n.fetch_add(1, Ordering::Relaxed);
+        })
+        .wait()
+        .unwrap();
+    let t_router = common::now_ns();
+    assert!(
+        wait_for(Duration::from_secs(20), || count.load(Ordering::Relaxed)
+            >= 500),
+        "no estimates at the router ({}); the bridge's log: {:?}",
+        count.load(Ordering::Relaxed),
+        std::fs::read_to_string(&log)
+    );
+    eprintln!(
+        "client bridge: READY=1 {:.0} ms after its start without a router, stopped in \
+         {stop_ms:.0} ms; 500 estimates at the router {:.0} ms after it came up",
+        at.as_secs_f64() * 1e3,
+        (common::now_ns() - t_router) as f64 / 1e6
+    );
+    router.close().wait().unwrap();
     let status = common::term_and_wait(&mut bridge.0);
     assert!(status.success(), "bridge: {status}");
     let status = common::term_and_wait(&mut up.0);

@@ -98,8 +98,8 @@ pub struct Config {
     pub bridge: BridgeSection,
 }
 
-/// The Zenoh bridge (`quadstate bridge`, started by `quadstate up --bridge` or its systemd
-/// unit; only in a binary built with the `bridge` feature): chosen topics of the bus out to
+/// The Zenoh bridge (its own binary `quadstate-bridge`, started by `quadstate up --bridge`,
+/// `quadstate bridge` or its systemd unit): chosen topics of the bus out to
 /// Zenoh as `<key_prefix>/<namespace>/<topic>`, and motion capture in.
 #[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]

@@ -516,8 +516,11 @@ role_counters! {
 role_counters! {
     /// `health/bridge`'s own counters (`published` counts the messages put to Zenoh).
     BridgeCounters {
-        /// Messages dropped because their queue was full, the oldest first (outbound: the
-        /// Zenoh side behind; inbound: the bus side behind).
+        /// Messages lost in the bridge: dropped by a full queue, the oldest first (outbound:
+        /// the Zenoh side behind; inbound: the bus side behind), missed by its bus
+        /// subscribers (sequence gaps), refused by the bus (inbound), or discarded while a
+        /// client's session waits for its router. (Zenoh's own drops under congestion are
+        /// not reported to the putter: they are not in here.)
         dropped,
         /// Inbound messages received from Zenoh (motion capture).
         in_received,

@@ -52,6 +52,9 @@ const IN_QUEUE: usize = 256;
 const IN_STALE_NS: u64 = 1_000_000_000;
 /// How often the Zenoh thread counts its peers, ns.
 const PEERS_EVERY_NS: u64 = 200_000_000;
+/// How long one attempt of a client to open its session waits for its router, ms (the
+/// Zenoh thread tries again until it is there or the bridge stops).
+const CLIENT_OPEN_TIMEOUT_MS: u64 = 1000;
 
 /// Why the bridge could not start.
 #[derive(Debug, thiserror::Error)]
@@ -80,7 +83,13 @@ pub enum BridgeError {
 pub fn zenoh_config(b: &BridgeSection) -> Result<zenoh::Config, BridgeError> {
     let mut c = zenoh::Config::default();
     let json = |v: serde_json::Value| v.to_string();
-    let entries: [(&'static str, String); 7] = [
+    // A client waits in `open` for its router: a bounded wait, retried by the Zenoh thread
+    // (which can then stop), instead of one that never returns.
+    let open_timeout_ms = match b.mode {
+        quadstate_config::ZenohMode::Client => CLIENT_OPEN_TIMEOUT_MS.to_string(),
+        quadstate_config::ZenohMode::Peer => "-1".to_string(),
+    };
+    let entries: [(&'static str, String); 8] = [
         ("mode", json(serde_json::json!(b.mode.as_str()))),
         ("listen/endpoints", json(serde_json::json!(b.listen))),
         ("connect/endpoints", json(serde_json::json!(b.connect))),
@@ -88,14 +97,17 @@ pub fn zenoh_config(b: &BridgeSection) -> Result<zenoh::Config, BridgeError> {
             "scouting/multicast/enabled",
             json(serde_json::json!(b.multicast_scouting)),
         ),
+        // Only the configured endpoints (and multicast when asked): no peer learns of
+        // others through this bridge, nor this bridge of them.
+        ("scouting/gossip/enabled", "false".into()),
         (
             "connect/retry",
             "{period_init_ms: 200, period_max_ms: 2000, period_increase_factor: 2}".into(),
         ),
         ("connect/exit_on_failure", "false".into()),
-        // Retry for ever (0 would try each endpoint once). A peer's open returns at once
-        // anyway and connects in the background; a client's waits for its router.
-        ("connect/timeout_ms", "-1".into()),
+        // A peer retries for ever (0 would try each endpoint once), and its open returns at
+        // once and connects in the background.
+        ("connect/timeout_ms", open_timeout_ms),
     ];
     for (key, value) in entries {
         c.insert_json5(key, &value)
@@ -160,14 +172,36 @@ struct Counts {
 /// One frame that came in: when, and what.
 type Inbound = (u64, MocapSample);
 
-/// The Zenoh thread: puts what the bus side queued, in order, and counts the peers.
+/// The Zenoh thread: opens the session first if it is not open yet (a client whose router
+/// is not there: until then what the bus side queues is dropped and counted), then puts
+/// what the bus side queued, in order, and counts the peers.
 fn put_loop(
-    session: &zenoh::Session,
-    publishers: &[zenoh::pubsub::Publisher<'static>],
+    opened: Option<Zenoh>,
+    open: impl Fn() -> Result<Zenoh, BridgeError>,
     out: &DropOldest<(usize, Vec<u8>)>,
     counts: &Counts,
 ) {
     let mut batch = Vec::new();
+    let z = match opened {
+        Some(z) => z,
+        None => loop {
+            if counts.done.load(Ordering::Relaxed) {
+                return;
+            }
+            match open() {
+                Ok(z) => break z,
+                Err(_) => {
+                    // Nothing waits for a session that is not there: the queue goes.
+                    out.take_all(Duration::ZERO, &mut batch);
+                    counts
+                        .dropped
+                        .fetch_add(batch.len() as u64, Ordering::Relaxed);
+                    batch.clear();
+                }
+            }
+        },
+    };
+    let (session, publishers) = (&z.session, &z.publishers);
     let mut peers_at = 0u64;
     while !counts.done.load(Ordering::Relaxed) {
         out.take_all(Duration::from_millis(50), &mut batch);
@@ -294,25 +328,49 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let out = DropOldest::<(usize, Vec<u8>)>::new(
         usize::try_from(b.queue_messages).unwrap_or(usize::MAX),
     );
-    let zenoh = open_zenoh(b, ns.as_str(), &out_keys, &inbound, &counts)
-        .map_err(|e| ExitError::bus(e.to_string()))?;
+    // A setting Zenoh does not take is a bad config (exit 2, not restarted).
+    zenoh_config(b).map_err(|e| ExitError::config(e.to_string()))?;
+    let open = || open_zenoh(b, ns.as_str(), &out_keys, &inbound, &counts);
+    // A peer's session opens at once (and connects in the background): a failure, say a
+    // port already taken, is the bus side's too (exit 3). A client's waits for its router,
+    // which the Zenoh thread does, so the bus side runs (and is ready) meanwhile.
+    let opened = match b.mode {
+        quadstate_config::ZenohMode::Peer => {
+            Some(open().map_err(|e| ExitError::bus(e.to_string()))?)
+        }
+        quadstate_config::ZenohMode::Client => None,
+    };
     let stall = config.fault_injection.hook()?;
     let latency_ns = (config.mocap.latency_s * 1e9) as u64;
     let drain_ns = (b.drain_ms * 1e6).round().max(1.0) as u64;
     let started_ns = monotonic_now_ns();
     std::thread::scope(|scope| {
-        let (z, o, c) = (&zenoh, &out, &*counts);
+        let (o, c) = (&out, &*counts);
         let putter = std::thread::Builder::new()
             .name("bridge-zenoh".into())
-            .spawn_scoped(scope, move || put_loop(&z.session, &z.publishers, o, c))
+            .spawn_scoped(scope, move || put_loop(opened, open, o, c))
             .map_err(|e| ExitError::bus(BridgeError::Thread(e).to_string()))?;
         let mut drains = quadstate_rt::Periodic::new(monotonic_now_ns(), drain_ns);
         let mut frames = Vec::new();
+        // The newest sequence number per bus topic: a jump is samples the bridge's
+        // subscriber missed (its buffer overflowed), counted as dropped; a step back is the
+        // publisher's restart.
+        let mut last_seq: Vec<(&'static str, u64)> = Vec::new();
         let role_loop = RoleLoop::new(Role::Bridge, shutdown, link, stall, reporter);
         let result = role_loop.run(
-            "bridge: subscribed, Zenoh session open",
+            "bridge: subscribed, Zenoh session open (a client's opens when its router answers)",
             |h: &mut Health| {
                 let n = tap.take_all(&mut |payload, _rx_ns| {
+                    let (topic, seq) = (payload.topic(), payload.header().seq);
+                    match last_seq.iter_mut().find(|(t, _)| *t == topic) {
+                        Some((_, last)) => {
+                            if seq > *last + 1 {
+                                counts.dropped.fetch_add(seq - *last - 1, Ordering::Relaxed);
+                            }
+                            *last = seq;
+                        }
+                        None => last_seq.push((topic, seq)),
+                    }
                     for (i, k) in out_keys.iter().enumerate() {
                         if k.bus_topic != payload.topic() {
                             continue;
@@ -351,7 +409,9 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                         );
                         for (rx_ns, mut m) in frames.drain(..) {
                             m.header.stamp_ns = rx_ns.saturating_sub(latency_ns);
-                            let _ = p.publish_now(m, monotonic_now_ns);
+                            if p.publish_now(m, monotonic_now_ns).is_err() {
+                                counts.dropped.fetch_add(1, Ordering::Relaxed);
+                            }
                         }
                         if monotonic_now_ns() >= deadline {
                             break;
