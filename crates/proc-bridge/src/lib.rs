@@ -314,13 +314,15 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Bridge).map_err(ExitError::bus)?;
     let out_keys = keys::out_keys(&b.key_prefix, ns.as_str(), &b.out_topics);
-    let tap = Tap::open_only(&bus, |t| out_keys.iter().any(|k| k.bus_topic == t))
-        .map_err(ExitError::bus)?;
+    // The one publisher slot first, before this node opens (and so cleans up after a killed
+    // predecessor in) a dozen other services.
     let mut mocap_pub = if b.mocap_in {
         Some(bus.publisher(topics::MOCAP).map_err(ExitError::bus)?)
     } else {
         None
     };
+    let tap = Tap::open_only(&bus, |t| out_keys.iter().any(|k| k.bus_topic == t))
+        .map_err(ExitError::bus)?;
     let reporter = HealthReporter::new(&bus, Role::Bridge, (1e9 / config.health.rate_hz) as u64)
         .map_err(ExitError::bus)?;
     let counts = Arc::new(Counts::default());
