@@ -742,15 +742,25 @@ fn listening_session(port: u16) -> zenoh::Session {
     zenoh::open(c).wait().unwrap()
 }
 
-#[test]
-fn a_bridge_that_connects_out_reconnects_on_its_own_when_the_far_side_comes_back() {
-    let _serial = common::serial();
-    let name = format!("brgcn-{}", std::process::id());
+/// A set whose bridge connects out to `port` on loopback (no listener of its own), in
+/// `mode`: the namespace's processes (dropped first) and its files (removed after).
+struct ConnectingSet {
+    name: String,
+    port: u16,
+    dir: std::path::PathBuf,
+    config: std::path::PathBuf,
+    up: Kid,
+    _leftovers: Leftovers,
+}
+
+fn connecting_set(tag: &str, mode: &str) -> ConnectingSet {
+    let name = format!("{tag}-{}", std::process::id());
     let ns = Namespace::new(&name).unwrap();
     let port = common::free_tcp_port();
     let (dir, config) = common::sim_config(
         &name,
         &[
+            ("mode = \"peer\"", format!("mode = \"{mode}\"")),
             (
                 "listen = [\"tcp/127.0.0.1:7447\"]",
                 "listen = []".to_string(),
@@ -761,19 +771,42 @@ fn a_bridge_that_connects_out_reconnects_on_its_own_when_the_far_side_comes_back
             ),
         ],
     );
-    let _leftovers = Leftovers(ns.clone());
-    let mut up = Kid(common::up_command(&config, 60).spawn().unwrap());
-    let mut bridge = spawn_bridge(&config, &dir.join("bridge.log"));
+    let leftovers = Leftovers(ns);
+    let up = Kid(common::up_command(&config, 60).spawn().unwrap());
+    ConnectingSet {
+        name,
+        port,
+        dir,
+        config,
+        up,
+        _leftovers: leftovers,
+    }
+}
+
+/// A subscriber on the set's estimate at `session`, and how many it has received.
+fn count_estimates(
+    session: &zenoh::Session,
+    name: &str,
+    count: &Arc<AtomicU64>,
+) -> zenoh::pubsub::Subscriber<()> {
+    let c = Arc::clone(count);
+    session
+        .declare_subscriber(format!("quadstate/{name}/estimate"))
+        .callback(move |_| {
+            c.fetch_add(1, Ordering::Relaxed);
+        })
+        .wait()
+        .unwrap()
+}
+
+#[test]
+fn a_bridge_that_connects_out_reconnects_on_its_own_when_the_far_side_comes_back() {
+    let _serial = common::serial();
+    let set = connecting_set("brgcn", "peer");
+    let (name, port, dir, config) = (&set.name, set.port, &set.dir, &set.config);
+    let mut bridge = spawn_bridge(config, &dir.join("bridge.log"));
     let count = Arc::new(AtomicU64::new(0));
-    let subscribe = |s: &zenoh::Session| {
-        let c = Arc::clone(&count);
-        s.declare_subscriber(format!("quadstate/{name}/estimate"))
-            .callback(move |_| {
-                c.fetch_add(1, Ordering::Relaxed);
-            })
-            .wait()
-            .unwrap()
-    };
+    let subscribe = |s: &zenoh::Session| count_estimates(s, name, &count);
     // The far side comes up after the bridge: the bridge's retries find it.
     std::thread::sleep(Duration::from_millis(1500));
     let far = listening_session(port);
@@ -809,34 +842,18 @@ fn a_bridge_that_connects_out_reconnects_on_its_own_when_the_far_side_comes_back
     far.close().wait().unwrap();
     let status = common::term_and_wait(&mut bridge.0);
     assert!(status.success(), "bridge: {status}");
-    let status = common::term_and_wait(&mut up.0);
+    let mut set = set;
+    let status = common::term_and_wait(&mut set.up.0);
     assert!(status.success(), "up: {status}");
-    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&set.dir);
 }
 
 #[test]
 fn a_client_bridge_is_ready_without_its_router_stops_on_request_and_forwards_once_the_router_is_there(
 ) {
     let _serial = common::serial();
-    let name = format!("brgcl-{}", std::process::id());
-    let ns = Namespace::new(&name).unwrap();
-    let port = common::free_tcp_port();
-    let (dir, config) = common::sim_config(
-        &name,
-        &[
-            ("mode = \"peer\"", "mode = \"client\"".to_string()),
-            (
-                "listen = [\"tcp/127.0.0.1:7447\"]",
-                "listen = []".to_string(),
-            ),
-            (
-                "connect = []",
-                format!("connect = [\"tcp/127.0.0.1:{port}\"]"),
-            ),
-        ],
-    );
-    let _leftovers = Leftovers(ns.clone());
-    let mut up = Kid(common::up_command(&config, 60).spawn().unwrap());
+    let set = connecting_set("brgcl", "client");
+    let (name, port, dir, config) = (&set.name, set.port, &set.dir, &set.config);
     let log = dir.join("bridge.log");
     let ready = |notify: &common::NotifySocket, within_ms: u64| {
         let t0 = std::time::Instant::now();
@@ -851,7 +868,7 @@ fn a_client_bridge_is_ready_without_its_router_stops_on_request_and_forwards_onc
     //    unit's TimeoutStopSec (5 s), although its Zenoh session never opened.
     let socket = dir.join("notify-1.sock");
     let notify = common::NotifySocket::bind(&socket);
-    let mut bridge = spawn_bridge_with(&config, &log, Some(&socket));
+    let mut bridge = spawn_bridge_with(config, &log, Some(&socket));
     let at = ready(&notify, 5000).expect("no READY=1 within 5 s without a router");
     let t_stop = common::now_ns();
     let status = common::term_and_wait(&mut bridge.0);
@@ -865,7 +882,7 @@ fn a_client_bridge_is_ready_without_its_router_stops_on_request_and_forwards_onc
     // 2. Started again, still without a router; the router comes: estimates reach it.
     let socket = dir.join("notify-2.sock");
     let notify = common::NotifySocket::bind(&socket);
-    let mut bridge = spawn_bridge_with(&config, &log, Some(&socket));
+    let mut bridge = spawn_bridge_with(config, &log, Some(&socket));
     assert!(ready(&notify, 5000).is_some(), "no READY=1 the second time");
     std::thread::sleep(Duration::from_millis(1500));
     let mut c = zenoh::Config::default();
@@ -879,14 +896,7 @@ fn a_client_bridge_is_ready_without_its_router_stops_on_request_and_forwards_onc
     }
     let router = zenoh::open(c).wait().unwrap();
     let count = Arc::new(AtomicU64::new(0));
-    let n = Arc::clone(&count);
-    let _sub = router
-        .declare_subscriber(format!("quadstate/{name}/estimate"))
-        .callback(move |_| {
-            n.fetch_add(1, Ordering::Relaxed);
-        })
-        .wait()
-        .unwrap();
+    let _sub = count_estimates(&router, name, &count);
     let t_router = common::now_ns();
     assert!(
         wait_for(Duration::from_secs(20), || count.load(Ordering::Relaxed)
@@ -904,7 +914,8 @@ fn a_client_bridge_is_ready_without_its_router_stops_on_request_and_forwards_onc
     router.close().wait().unwrap();
     let status = common::term_and_wait(&mut bridge.0);
     assert!(status.success(), "bridge: {status}");
-    let status = common::term_and_wait(&mut up.0);
+    let mut set = set;
+    let status = common::term_and_wait(&mut set.up.0);
     assert!(status.success(), "up: {status}");
-    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&set.dir);
 }
