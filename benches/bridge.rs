@@ -25,7 +25,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -468,7 +468,7 @@ fn run(b: &BridgeBench) -> anyhow::Result<serde_json::Value> {
             };
             let config = e2e::config_path(&c);
             let stop = AtomicBool::new(false);
-            let (warmup, measure, done) = (b.warmup, b.measure, AtomicU64::new(0));
+            let (warmup, measure) = (b.warmup, b.measure);
             let (result, side) = std::thread::scope(|s| {
                 let side = std::thread::Builder::new()
                     .name("bench-bridge-side".into())
@@ -476,7 +476,6 @@ fn run(b: &BridgeBench) -> anyhow::Result<serde_json::Value> {
                         let r = side(
                             v, &ns, &config, zenoh_port, udp_port, warmup, measure, &stop,
                         );
-                        done.store(1, Ordering::Relaxed);
                         r
                     });
                 let result = e2e::run(&c);
@@ -548,7 +547,6 @@ fn run(b: &BridgeBench) -> anyhow::Result<serde_json::Value> {
                     "bridge_dropped": side.bridge_dropped,
                     "bridge_cpu_fraction_of_a_core": side.bridge_cpu,
                     "side_error": side.error,
-                    "side_done": done.load(Ordering::Relaxed) == 1,
                 }),
             );
             eprintln!("bench: bridge round {} {} done", round + 1, v.name());

@@ -78,10 +78,14 @@ fn unit_settings() -> (Vec<usize>, i32) {
             .trim()
             .to_string()
     };
-    let cores = value("CPUAffinity")
-        .split_whitespace()
-        .map(|c| c.parse().unwrap())
-        .collect();
+    // No CPUAffinity= is every core.
+    let cores = text
+        .lines()
+        .map(str::trim)
+        .find_map(|l| l.strip_prefix("CPUAffinity="))
+        .map_or_else(quadstate_rt::available_cores, |v| {
+            v.split_whitespace().map(|c| c.parse().unwrap()).collect()
+        });
     (cores, value("Nice").parse().unwrap())
 }
 
