@@ -202,19 +202,29 @@ fn install(a: &InstallArgs) -> anyhow::Result<Vec<PathBuf>> {
         );
     }
     // A kept robot.toml must suit these units before anything is replaced: they run with a
-    // private /tmp, so the iceoryx2 root must be elsewhere (`bus.root_dir`), and it must
-    // pass this version's validation (e.g. `mocap.allowed_sources`).
+    // private /tmp, so the iceoryx2 root must be elsewhere (`bus.root_dir`), and not the
+    // default either (a directory in /dev/shm any user may enter, for runs off the robot);
+    // and it must pass this version's validation (e.g. `mocap.allowed_sources`).
     let robot = under(&a.prefix, &a.confdir).join("robot.toml");
     if !a.force && robot.exists() {
         let kept = quadstate_config::Config::load(&robot).with_context(|| {
             "the kept robot.toml does not suit this version (edit it, or --force to replace it)"
         })?;
+        let root = &kept.bus.root_dir;
         anyhow::ensure!(
-            !kept.bus.root_dir.starts_with("/tmp"),
+            !root.starts_with("/tmp"),
             "{}: bus.root_dir {:?} is under /tmp, which each unit has private (PrivateTmp=yes): \
              set root_dir = \"/run/quadstate\" as the shipped robot.toml does, or --force",
             robot.display(),
-            kept.bus.root_dir
+            root
+        );
+        anyhow::ensure!(
+            root.as_path() != std::path::Path::new(quadstate_bus::DEFAULT_ROOT_DIR),
+            "{}: bus.root_dir is the default {:?}, a directory any user may enter (for runs off \
+             the robot): set root_dir = \"/run/quadstate\" as the shipped robot.toml does, or \
+             --force",
+            robot.display(),
+            root
         );
     }
     let mut done = Vec::new();

@@ -150,21 +150,37 @@ fn a_kept_robot_toml_that_does_not_suit_the_units_stops_the_install_before_anyth
     let _ = std::fs::remove_dir_all(&root);
     let conf = root.join("etc/quadstate");
     std::fs::create_dir_all(&conf).unwrap();
-    // A robot.toml of the previous version: no bus.root_dir, so its root would be in /tmp,
-    // which every unit now has private.
-    let old = include_str!("../config/robot.toml").replace("root_dir = \"/run/quadstate\"\n", "");
-    std::fs::write(conf.join("robot.toml"), &old).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_quadstate"))
-        .args(["install", "--prefix"])
-        .arg(&root)
-        .output()
-        .unwrap();
-    let said = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "{said}");
-    assert!(
-        said.contains("bus.root_dir") && said.contains("PrivateTmp"),
-        "{said}"
+    // A robot.toml of an older version: no bus.root_dir, so its root would be the default
+    // (/dev/shm/quadstate, any user may enter), or one under /tmp, which every unit has
+    // private.
+    let shipped = include_str!("../config/robot.toml");
+    let under_tmp = shipped.replace(
+        "root_dir = \"/run/quadstate\"",
+        "root_dir = \"/tmp/iceoryx2/quadstate\"",
     );
+    assert_ne!(under_tmp, shipped);
+    for (kept, why) in [
+        (&under_tmp, "PrivateTmp"),
+        (
+            &shipped.replace("root_dir = \"/run/quadstate\"\n", ""),
+            "/dev/shm/quadstate",
+        ),
+    ] {
+        std::fs::write(conf.join("robot.toml"), kept).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_quadstate"))
+            .args(["install", "--prefix"])
+            .arg(&root)
+            .output()
+            .unwrap();
+        let said = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{said}");
+        assert!(
+            said.contains("bus.root_dir") && said.contains(why),
+            "{said}"
+        );
+    }
+    let old = shipped.replace("root_dir = \"/run/quadstate\"\n", "");
+    assert_ne!(old, shipped);
     assert!(
         !root.join("usr/local/bin/quadstate").exists(),
         "the binary was installed"

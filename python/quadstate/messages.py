@@ -577,7 +577,7 @@ NAMESPACE_MAX_LEN = 19
 NAMESPACE_ALPHABET = "abcdefghijklmnopqrstuvwxyz0123456789-_"
 FILE_PREFIX_START = "iox2_qs_"
 FILE_PREFIX_END = "_"
-DEFAULT_ROOT_DIR = "/tmp/iceoryx2/quadstate"
+DEFAULT_ROOT_DIR = "/dev/shm/quadstate"
 # Publishers: at most this many samples on loan; a taken slot is retried this long while
 # dead nodes are swept.
 PUBLISHER_MAX_LOANED_SAMPLES = 2

@@ -4,7 +4,7 @@
 //! - **One place for names and QoS.** [`topics`] lists every service with its payload type and
 //!   QoS; nothing else in the project spells a service name.
 //! - **Isolation.** A [`Namespace`] maps to its own iceoryx2 file prefix (`iox2_qs_<ns>_`) and
-//!   root path (`/tmp/iceoryx2/quadstate/<ns>/`), built in code from `Config::default()` (no
+//!   root path (`/dev/shm/quadstate/<ns>/`), built in code from `Config::default()` (no
 //!   config-file lookup), so two deployments or two tests on one machine never see each other.
 //! - **No publisher ever blocks.** Every service is created with safe overflow (a full
 //!   subscriber buffer overwrites its oldest sample) and every publisher discards rather than
@@ -29,7 +29,7 @@
 //!
 //! let ns = Namespace::new("lab-2")?;
 //! assert_eq!(ns.file_prefix(), "iox2_qs_lab-2_");
-//! assert_eq!(ns.root_path(), std::path::Path::new("/tmp/iceoryx2/quadstate/lab-2/"));
+//! assert_eq!(ns.root_path(), std::path::Path::new("/dev/shm/quadstate/lab-2/"));
 //!
 //! // Names that could escape the prefix, or make event listeners fail, are refused.
 //! for bad in ["", "../etc", "Lab", "a-namespace-too-long"] {
@@ -134,8 +134,15 @@ pub const FILE_PREFIX_START: &str = "iox2_qs_";
 /// What a namespace's iceoryx2 file prefix ends with, after the name.
 pub const FILE_PREFIX_END: &str = "_";
 
-/// Where namespaces keep their iceoryx2 root unless `bus.root_dir` says otherwise.
-pub const DEFAULT_ROOT_DIR: &str = "/tmp/iceoryx2/quadstate";
+/// Where namespaces keep their iceoryx2 root unless `bus.root_dir` says otherwise: a tmpfs,
+/// as the robot's `/run/quadstate` is. iceoryx2 fsyncs a file for every node and port it
+/// makes (22 when the estimator starts); on a disk-backed /tmp that is ≈0.5 ms each here
+/// and more on a busy disk, paid by every restart (docs/decisions.md).
+pub const DEFAULT_ROOT_DIR: &str = "/dev/shm/quadstate";
+
+/// The longest root directory (bytes) with which a [`Namespace::MAX_LEN`] name can still
+/// make event listeners: their socket path (108 bytes) holds the root, the name and hashes.
+pub const ROOT_DIR_MAX_LEN: usize = 23;
 
 /// Quality of service of one topic.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -482,6 +489,8 @@ impl Bus {
             });
         }
         let mut waited_ms = 0;
+        let mut retried_at_once = 0;
+        let mut retry_ms = 1;
         let publisher = loop {
             match service
                 .publisher_builder()
@@ -493,9 +502,18 @@ impl Bus {
                 Err(PublisherCreateError::ExceedsMaxSupportedPublishers)
                     if waited_ms < PUBLISHER_WAIT_MS =>
                 {
-                    self.node.try_cleanup_dead_nodes();
-                    std::thread::sleep(Duration::from_millis(PUBLISHER_RETRY_MS));
-                    waited_ms += PUBLISHER_RETRY_MS;
+                    // A sweep that removed a dead node has freed its slots: try again at
+                    // once. Otherwise wait, from 1 ms growing to the retry period: the
+                    // holder may be alive, or being swept right now by another thread of
+                    // this process (iceoryx2 lets one at a time), done within milliseconds.
+                    let swept = self.node.try_cleanup_dead_nodes().cleanups;
+                    if swept > 0 && retried_at_once < PUBLISHER_RETRIES_AT_ONCE {
+                        retried_at_once += 1;
+                    } else {
+                        std::thread::sleep(Duration::from_millis(retry_ms));
+                        waited_ms += retry_ms;
+                        retry_ms = (retry_ms * 2).min(PUBLISHER_RETRY_MS);
+                    }
                 }
                 Err(PublisherCreateError::ExceedsMaxSupportedPublishers) => {
                     return Err(PortError::PublisherTaken {
@@ -605,7 +623,11 @@ pub const PUBLISHER_MAX_LOANED_SAMPLES: usize = 2;
 /// How long [`Bus::publisher`] sweeps and retries while a topic's one publisher slot is
 /// held (a killed process's node shows as dead within tens of ms), ms.
 pub const PUBLISHER_WAIT_MS: u64 = 1000;
+/// The longest wait between two tries, ms.
 const PUBLISHER_RETRY_MS: u64 = 20;
+/// Retries without a wait after sweeps that removed a node (bounded, so a namespace whose
+/// nodes keep dying cannot keep it from waiting).
+const PUBLISHER_RETRIES_AT_ONCE: u32 = 4;
 
 fn alive_node_names(config: &Config) -> Vec<String> {
     let mut names = Vec::new();
@@ -903,15 +925,27 @@ mod tests {
             &pid[pid.len() - 7..]
         );
         assert_eq!(name.len(), Namespace::MAX_LEN);
-        let ns = Namespace::new(&name).unwrap();
-        {
-            let bus = Bus::open(&ns, "test-node").unwrap();
-            let listener = bus.listener(topics::IMU_EVENT);
-            assert!(listener.is_ok(), "{:?}", listener.err());
-            let notifier = bus.notifier(topics::IMU_EVENT);
-            assert!(notifier.is_ok(), "{:?}", notifier.err());
+        // The default root, and the longest root a config may name.
+        let longest_root = format!("/dev/shm/qs-{}", &pid[pid.len() - 7..]);
+        let longest_root = format!(
+            "{longest_root}{}",
+            "r".repeat(ROOT_DIR_MAX_LEN - longest_root.len())
+        );
+        assert_eq!(longest_root.len(), ROOT_DIR_MAX_LEN);
+        for root in [DEFAULT_ROOT_DIR, longest_root.as_str()] {
+            let ns = Namespace::new(&name)
+                .unwrap()
+                .with_root_dir(std::path::Path::new(root));
+            {
+                let bus = Bus::open(&ns, "test-node").unwrap();
+                let listener = bus.listener(topics::IMU_EVENT);
+                assert!(listener.is_ok(), "root {root}: {:?}", listener.err());
+                let notifier = bus.notifier(topics::IMU_EVENT);
+                assert!(notifier.is_ok(), "root {root}: {:?}", notifier.err());
+            }
+            remove_namespace_leftovers(&ns).unwrap();
         }
-        remove_namespace_leftovers(&ns).unwrap();
+        let _ = std::fs::remove_dir_all(&longest_root);
     }
 
     #[test]

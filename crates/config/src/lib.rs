@@ -325,7 +325,7 @@ pub struct BusSection {
 
 /// The longest root directory and namespace together, bytes (see `validate`).
 const ROOT_AND_NAMESPACE_MAX: usize =
-    quadstate_bus::DEFAULT_ROOT_DIR.len() + quadstate_bus::Namespace::MAX_LEN;
+    quadstate_bus::ROOT_DIR_MAX_LEN + quadstate_bus::Namespace::MAX_LEN;
 
 fn default_root_dir() -> PathBuf {
     PathBuf::from(quadstate_bus::DEFAULT_ROOT_DIR)
@@ -1009,7 +1009,7 @@ impl Config {
                 )
             })?;
         // An event listener's socket path (108 bytes) holds the root, the namespace and
-        // hashes: measured to fit up to the 24-byte default root with a 19-byte namespace.
+        // hashes: measured to fit up to a 23-byte root with a 19-byte namespace.
         let root = self.bus.root_dir.to_str().unwrap_or("");
         if !self.bus.root_dir.is_absolute()
             || root.is_empty()

@@ -8,6 +8,9 @@
 //!   past. It hands its cycle times, its health record and the smoother's window to the
 //!   helper through preallocated queues; it publishes nothing but `estimate`, sweeps nothing,
 //!   records no histogram and never logs.
+//! - At start the loop opens its ports while the helper opens its own (a restart's first node
+//!   also sweeps a killed predecessor's nodes, unless the gait controller did already); the
+//!   loop's first turn waits for the helper's ports, so no turn runs without them.
 //! - The deadline contract: a cycle over `compute_budget_us`, or whose sample came after a
 //!   missed input deadline, is flagged `DEADLINE_TROUBLE` (estimate and health) and counted;
 //!   `max_consecutive_misses` misses or `max_consecutive_overruns` overruns in a row stop the
@@ -123,11 +126,16 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                 )
             })
             .map_err(|e| ExitError::bus(format!("cannot start the helper thread: {e}")))?;
-        let ready = ready_rx.recv().unwrap_or_else(|_| {
-            Err(ExitError::bus(
-                "the helper thread ended before its ports were open",
-            ))
-        });
+        // The loop opens its own ports while the helper opens its (and sweeps a killed
+        // predecessor's nodes, the longest step of a restart); it waits for the helper
+        // only before its first turn.
+        let helper_ready = || {
+            ready_rx.recv().unwrap_or_else(|_| {
+                Err(ExitError::bus(
+                    "the helper thread ended before its ports were open",
+                ))
+            })
+        };
         // However the loop ends (a panic too), the helper is told, or the scope would wait
         // for it forever.
         struct Done<'a>(&'a Shared);
@@ -138,7 +146,15 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         }
         let result = {
             let _done = Done(&shared);
-            ready.and_then(|()| run_loop(config, &ns, shutdown, link, loop_side, &shared))
+            run_loop(
+                config,
+                &ns,
+                shutdown,
+                link,
+                loop_side,
+                &shared,
+                helper_ready,
+            )
         };
         let _ = helper.join();
         result
@@ -152,6 +168,7 @@ fn run_loop(
     link: &SystemdLink,
     mut q: LoopSide<'_>,
     shared: &Shared,
+    helper_ready: impl FnOnce() -> Result<(), ExitError>,
 ) -> Result<(), ExitError> {
     let es = &config.estimator;
     let bus = Bus::for_role(ns, Role::Estimator).map_err(ExitError::bus)?;
@@ -170,6 +187,7 @@ fn run_loop(
             (es.wake_guard_us * 1e3) as u64,
         )),
     };
+    helper_ready()?;
     let report = setup_realtime(&RtRequest {
         core: Some(es.core),
         fifo_priority: (es.fifo_priority > 0).then_some(es.fifo_priority),

@@ -15,6 +15,9 @@
 //!   hardware interface) it only holds the safe behaviour.
 //! - An estimate older than `gait.estimate_stale_ms`, flagged IMU-stale or not flagged valid
 //!   sends the controller to its safe behaviour, reported in `health/gait` (`SAFE_MODE`).
+//! - After 10 ms without an estimate a helper thread sweeps the namespace's dead nodes (every
+//!   100 ms while the silence lasts; counted in `health/gait` `dead_nodes_swept`), so a killed
+//!   estimator is cleaned up before its restart, which then opens its ports at once.
 //!
 //! # Example
 //!
@@ -48,6 +51,7 @@ use quadstate_messages::{
 };
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::phase::PhaseLock;
+use quadstate_rt::sweeper::SilenceSweeper;
 use quadstate_rt::systemd::SystemdLink;
 use quadstate_rt::task::{InputWatch, RoleLoop, Turn};
 use quadstate_rt::{sleep_until_ns, Clock, ExitError, MonotonicClock, Periodic, Shutdown};
@@ -78,6 +82,10 @@ pub fn usable_estimate(e: &StateEstimate) -> bool {
 
 /// Once an estimate is later than its guard, the loop polls in sleeps of this long, ns.
 const POLL_SLEEP_NS: u64 = 50_000;
+/// Estimate silence after which the namespace's dead nodes are swept, ns.
+const SWEEP_AFTER_SILENCE_NS: u64 = 10_000_000;
+/// At most one sweep per this long while the silence lasts, ns.
+const SWEEP_EVERY_NS: u64 = 100_000_000;
 
 pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(), ExitError> {
     let ns = config
@@ -92,6 +100,18 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let health = HealthReporter::new(&bus, Role::Gait, (1e9 / config.health.rate_hz) as u64)
         .map_err(ExitError::bus)?;
     let clock = MonotonicClock;
+    let sweeper = SilenceSweeper::spawn(
+        "gait-sweeper",
+        ns.clone(),
+        SWEEP_AFTER_SILENCE_NS,
+        SWEEP_EVERY_NS,
+        config
+            .estimator
+            .exclusive_core
+            .then_some(config.estimator.core),
+        clock.now_ns(),
+    )
+    .map_err(|e| ExitError::bus(format!("cannot start the sweeper thread: {e}")))?;
     let mut params = config.gait.controller;
     if config.scenario.name == "rest" {
         params.stand_time_s = f64::INFINITY;
@@ -129,6 +149,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                 if let Ok((Some(e), _)) = est_sub.latest() {
                     latest = Some(e);
                     estimate_age.seen(e.header.stamp_ns);
+                    sweeper.seen(t);
                 }
                 t
             }
@@ -151,7 +172,9 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                         latest = Some(e);
                         estimate_age.seen(e.header.stamp_ns);
                         fed = true;
-                        break clock.now_ns();
+                        let now = clock.now_ns();
+                        sweeper.seen(now);
+                        break now;
                     }
                     let now = clock.now_ns();
                     if now >= deadline {
@@ -169,6 +192,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             }
         };
         last_cycle_ns = t_ns;
+        h.dead_nodes_swept = sweeper.swept();
         if let Ok((Some(t), _)) = truth_sub.latest() {
             truth = Some(t);
         }

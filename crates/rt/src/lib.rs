@@ -14,6 +14,8 @@
 //!   real-time policy and core it inherited (systemd applies a unit's `CPUAffinity=` and
 //!   `CPUSchedulingPolicy=` to the whole process before exec), so a spinning SCHED_FIFO loop
 //!   can never starve it.
+//! - A consumer sweeps the namespace's dead nodes once its input falls silent, on a
+//!   [`sweeper::SilenceSweeper`] thread, never in its loop.
 //! - Every role's main loop is a [`task::RoleLoop`]: watchdog, stall hook, the role's cycle,
 //!   the cycle count and health, until shutdown or the cycle's error (its exit).
 //!
@@ -48,6 +50,7 @@ pub mod fault;
 pub mod health;
 pub mod monitor;
 pub mod phase;
+pub mod sweeper;
 pub mod systemd;
 pub mod task;
 

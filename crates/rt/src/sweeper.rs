@@ -1,0 +1,175 @@
+//! The consumer's half of the fault contract: once an input falls silent, sweep the
+//! namespace's dead nodes, off the real-time loop.
+//!
+//! Contract:
+//! - [`SilenceSweeper::spawn`] starts a named helper thread ([`crate::become_helper`]: normal
+//!   policy, off the avoided core). The loop only stores the time it last saw its input
+//!   ([`SilenceSweeper::seen`], one relaxed atomic store: no syscall, no lock).
+//! - After `silence_ns` without the input the thread sweeps (`quadstate_bus::sweep_dead_nodes`,
+//!   which opens no node), and again every `every_ns` while the silence lasts. A killed
+//!   publisher's node is so removed within `silence_ns` plus one poll of its death, and its
+//!   restart (systemd's `RestartSec=` is 200 ms) finds its slots free instead of sweeping its
+//!   predecessor itself, the longest step of a restart.
+//! - [`SilenceSweeper::swept`] is the count of nodes removed, for the role's health.
+//! - Dropping it stops and joins the thread.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use quadstate_bus::Namespace;
+
+/// How often the thread looks at the silence.
+const POLL: Duration = Duration::from_millis(2);
+
+#[derive(Default)]
+struct Shared {
+    last_seen_ns: AtomicU64,
+    swept: AtomicU64,
+    stop: AtomicBool,
+}
+
+/// A helper thread that sweeps dead nodes while an input is silent.
+pub struct SilenceSweeper {
+    shared: Arc<Shared>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl SilenceSweeper {
+    /// Starts the thread `name`; the input counts as seen now (`now_ns`).
+    pub fn spawn(
+        name: &str,
+        namespace: Namespace,
+        silence_ns: u64,
+        every_ns: u64,
+        avoid_core: Option<usize>,
+        now_ns: u64,
+    ) -> std::io::Result<Self> {
+        let shared = Arc::new(Shared::default());
+        shared.last_seen_ns.store(now_ns, Ordering::Relaxed);
+        let s = Arc::clone(&shared);
+        let thread = std::thread::Builder::new()
+            .name(name.into())
+            .spawn(move || {
+                let _ = crate::become_helper(avoid_core);
+                let mut last_sweep_ns: Option<u64> = None;
+                while !s.stop.load(Ordering::Relaxed) {
+                    std::thread::sleep(POLL);
+                    let now = crate::monotonic_now_ns();
+                    let silent = now.saturating_sub(s.last_seen_ns.load(Ordering::Relaxed));
+                    let due = last_sweep_ns.is_none_or(|t| now.saturating_sub(t) >= every_ns);
+                    if silent > silence_ns && due {
+                        if let Ok(n) = quadstate_bus::sweep_dead_nodes(&namespace) {
+                            s.swept.fetch_add(n, Ordering::Relaxed);
+                        }
+                        last_sweep_ns = Some(now);
+                    }
+                }
+            })?;
+        Ok(Self {
+            shared,
+            thread: Some(thread),
+        })
+    }
+
+    /// The input arrived at `now_ns`.
+    pub fn seen(&self, now_ns: u64) {
+        self.shared.last_seen_ns.store(now_ns, Ordering::Relaxed);
+    }
+
+    /// Dead nodes removed so far.
+    pub fn swept(&self) -> u64 {
+        self.shared.swept.load(Ordering::Relaxed)
+    }
+}
+
+impl Drop for SilenceSweeper {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use quadstate_bus::{remove_namespace_leftovers, topics, Bus};
+
+    fn namespace(tag: &str) -> Namespace {
+        Namespace::new(&format!("sw-{tag}-{}", std::process::id())).unwrap()
+    }
+
+    /// A node whose process died: a child process opens a node with a publisher, then is
+    /// SIGKILLed (a node of this process cannot die while the process lives).
+    fn dead_node(ns: &Namespace) {
+        let exe = std::env::current_exe().unwrap();
+        let mut child = std::process::Command::new(exe)
+            .args([
+                "--exact",
+                "sweeper::tests::child_opens_a_node_and_waits",
+                "--nocapture",
+                "--include-ignored",
+            ])
+            .env("QUADSTATE_SWEEPER_CHILD_NS", ns.as_str())
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut out = child.stdout.take().unwrap();
+        let mut seen = Vec::new();
+        let mut buf = [0u8; 256];
+        while !String::from_utf8_lossy(&seen).contains("NODE OPEN") {
+            let n = std::io::Read::read(&mut out, &mut buf).unwrap();
+            assert!(n > 0, "the child ended before opening its node");
+            seen.extend_from_slice(&buf[..n]);
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+    }
+
+    #[test]
+    #[ignore = "run by the sweeper's tests as the process that dies"]
+    fn child_opens_a_node_and_waits() {
+        let Ok(name) = std::env::var("QUADSTATE_SWEEPER_CHILD_NS") else {
+            return;
+        };
+        let ns = Namespace::new(&name).unwrap();
+        let bus = Bus::open(&ns, "doomed").unwrap();
+        let _publisher = bus.publisher(topics::ESTIMATE).unwrap();
+        println!("NODE OPEN");
+        std::thread::sleep(Duration::from_secs(30));
+    }
+
+    #[test]
+    fn a_silent_input_has_its_dead_publisher_swept_and_a_fed_one_does_not() {
+        let ns = namespace("silent");
+        dead_node(&ns);
+        assert_eq!(quadstate_bus::count_nodes(&ns).unwrap(), (0, 1));
+        let now = crate::monotonic_now_ns();
+        // Fed every millisecond: never silent for 20 ms, so nothing is swept.
+        let fed = SilenceSweeper::spawn("test-fed", ns.clone(), 20_000_000, 0, None, now).unwrap();
+        for _ in 0..100 {
+            fed.seen(crate::monotonic_now_ns());
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        assert_eq!(fed.swept(), 0);
+        assert_eq!(quadstate_bus::count_nodes(&ns).unwrap(), (0, 1));
+        drop(fed);
+        // Silent: swept once the 20 ms have passed.
+        let silent =
+            SilenceSweeper::spawn("test-silent", ns.clone(), 20_000_000, 0, None, now).unwrap();
+        let t0 = std::time::Instant::now();
+        while silent.swept() == 0 && t0.elapsed() < Duration::from_secs(2) {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        assert_eq!(silent.swept(), 1);
+        assert_eq!(quadstate_bus::count_nodes(&ns).unwrap(), (0, 0));
+        // The dead node's publisher slot is free again.
+        let bus = Bus::open(&ns, "successor").unwrap();
+        assert!(bus.publisher(topics::ESTIMATE).is_ok());
+        drop(bus);
+        drop(silent);
+        remove_namespace_leftovers(&ns).unwrap();
+    }
+}
