@@ -184,6 +184,21 @@ fn newest(sub: &quadstate_bus::Sub<quadstate_messages::Health>) -> quadstate_mes
     last.expect("no health record within 2 s")
 }
 
+/// Waits until `up` has started the set (its estimator's node is alive): `up` refuses a
+/// namespace where a role's node (the bridge's too) is alive already, so the bridge starts
+/// after it.
+fn wait_for_set(ns: &Namespace) {
+    assert!(
+        wait_for(Duration::from_secs(10), || {
+            quadstate_bus::alive_nodes(ns)
+                .unwrap_or_default()
+                .iter()
+                .any(|n| n == "quadstate-estimator")
+        }),
+        "the set's estimator did not come up within 10 s"
+    );
+}
+
 fn wait_for(limit: Duration, mut f: impl FnMut() -> bool) -> bool {
     let t0 = common::now_ns();
     while common::now_ns() - t0 < limit.as_nanos() as u64 {
@@ -292,6 +307,7 @@ fn bridge_scenario(tag: &str, restart: bool) {
     // Dropped last: after the processes (declared after it) are gone.
     let _leftovers = Leftovers(ns.clone());
     let mut up = Kid(common::up_command(&config, 90).spawn().unwrap());
+    wait_for_set(&ns);
     let bridge_log = dir.join("bridge.log");
     let mut bridge = spawn_bridge(&config, &bridge_log);
 
@@ -775,8 +791,9 @@ fn connecting_set(tag: &str, mode: &str) -> ConnectingSet {
             ),
         ],
     );
-    let leftovers = Leftovers(ns);
+    let leftovers = Leftovers(ns.clone());
     let up = Kid(common::up_command(&config, 60).spawn().unwrap());
+    wait_for_set(&ns);
     ConnectingSet {
         name,
         port,

@@ -626,26 +626,22 @@ fn a_killed_estimator_sends_the_gait_safe_and_after_a_restart_it_resumes() {
                 p.first_command(t_kill, |c| c.safe)
             })
             .expect("the gait controller did not go safe");
-        // systemd restarts it after RestartSec=200ms; the consumer of its estimates has
-        // swept its two nodes (loop and helper) by then, so the restart sweeps nothing.
-        // (Health goes out at 10 Hz: the record that shows the sweep may come a little later.)
-        std::thread::sleep(Duration::from_millis(200));
-        let swept_by_gait = probe
-            .wait_for(Duration::from_millis(300), |p| {
-                p.latest_health(Role::Gait)
-                    .map(|h| h.dead_nodes_swept - swept_before)
-                    .filter(|n| *n >= 2)
-            })
-            .unwrap_or_else(|| {
-                probe
-                    .latest_health(Role::Gait)
-                    .map_or(0, |h| h.dead_nodes_swept - swept_before)
-            });
+        // systemd restarts it after RestartSec=200ms; by then the consumer of its estimates
+        // has swept its nodes (loop and helper), so the restart sweeps nothing.
+        let restart_at = t_kill + 200 * MS;
+        std::thread::sleep(Duration::from_nanos(restart_at.saturating_sub(now_ns())));
+        let (_, dead) = quadstate_bus::count_nodes(&set.ns).unwrap();
         assert_eq!(
-            swept_by_gait, 2,
-            "the gait controller swept {swept_by_gait} dead nodes in the 200 ms after the estimator's kill"
+            dead, 0,
+            "{dead} dead nodes left 200 ms after the estimator's kill: the gait controller did not sweep them"
         );
-        swept.push(swept_by_gait);
+        swept.push(
+            probe
+                .latest_health(Role::Gait)
+                .expect("no health/gait")
+                .dead_nodes_swept
+                .saturating_sub(swept_before),
+        );
         let t_start = set.start(Role::Estimator);
         let t_valid = probe
             .wait_for(Duration::from_secs(5), |p| {
@@ -670,7 +666,7 @@ fn a_killed_estimator_sends_the_gait_safe_and_after_a_restart_it_resumes() {
             "gait_safe": assert_timing("gait safe after the estimator's kill", &safe, 5.0, &floor),
             "restart_to_valid": assert_timing("valid estimate after the estimator's restart", &valid, 50.0, &floor),
             "restart_to_gait_resumed_ms": summary(&resume),
-            "dead_nodes_swept_by_the_gait_before_each_restart": swept,
+            "dead_nodes_swept_by_the_gait_by_its_latest_health_at_each_restart": swept,
             "timer_floor": { "wakeups": wakeups, "over_1ms": over_1ms },
         }),
     );

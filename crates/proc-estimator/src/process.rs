@@ -109,6 +109,10 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let (loop_side, helper_side) = helper::split(&mut queues);
     let health_period_ns = (1e9 / config.health.rate_hz) as u64;
     let avoid = es.exclusive_core.then_some(es.core);
+    // systemd starts the process pinned at SCHED_FIFO: until the loop's set-up below, this
+    // thread too is a normal one off the core, or it would keep the helper (same core, same
+    // priority) from running while it opens its ports, and the two would not overlap.
+    let _ = quadstate_rt::become_helper(avoid);
     std::thread::scope(|scope| {
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let shared_ref = &shared;

@@ -7,7 +7,8 @@
 //!   ([`SilenceSweeper::seen`], one relaxed atomic store: no syscall, no lock).
 //! - After `silence_ns` without the input the thread sweeps (`quadstate_bus::sweep_dead_nodes`,
 //!   which opens no node), and again every `every_ns` while the silence lasts. A killed
-//!   publisher's node is so removed within `silence_ns` plus one poll of its death, and its
+//!   publisher's node is so removed within `silence_ns`, a 5 ms poll and the sweep's own
+//!   time (≈10–20 ms for an estimator's nodes here) of its death, and its
 //!   restart (systemd's `RestartSec=` is 200 ms) finds its slots free instead of sweeping its
 //!   predecessor itself, the longest step of a restart.
 //! - [`SilenceSweeper::swept`] is the count of nodes removed, for the role's health.
@@ -20,7 +21,7 @@ use std::time::Duration;
 use quadstate_bus::Namespace;
 
 /// How often the thread looks at the silence.
-const POLL: Duration = Duration::from_millis(2);
+const POLL: Duration = Duration::from_millis(5);
 
 #[derive(Default)]
 struct Shared {
@@ -147,23 +148,36 @@ mod tests {
         dead_node(&ns);
         assert_eq!(quadstate_bus::count_nodes(&ns).unwrap(), (0, 1));
         let now = crate::monotonic_now_ns();
-        // Fed every millisecond: never silent for 20 ms, so nothing is swept.
-        let fed = SilenceSweeper::spawn("test-fed", ns.clone(), 20_000_000, 0, None, now).unwrap();
-        for _ in 0..100 {
+        // Fed every millisecond for 0.3 s: never silent for 200 ms (a margin for a loaded
+        // machine's oversleeps), so nothing is swept.
+        let fed = SilenceSweeper::spawn("test-fed", ns.clone(), 200_000_000, 0, None, now).unwrap();
+        for _ in 0..300 {
             fed.seen(crate::monotonic_now_ns());
             std::thread::sleep(Duration::from_millis(1));
         }
         assert_eq!(fed.swept(), 0);
         assert_eq!(quadstate_bus::count_nodes(&ns).unwrap(), (0, 1));
         drop(fed);
-        // Silent: swept once the 20 ms have passed.
-        let silent =
-            SilenceSweeper::spawn("test-silent", ns.clone(), 20_000_000, 0, None, now).unwrap();
+        // Silent from now on: swept once the 20 ms have passed, not before.
         let t0 = std::time::Instant::now();
+        let silent = SilenceSweeper::spawn(
+            "test-silent",
+            ns.clone(),
+            20_000_000,
+            0,
+            None,
+            crate::monotonic_now_ns(),
+        )
+        .unwrap();
         while silent.swept() == 0 && t0.elapsed() < Duration::from_secs(2) {
             std::thread::sleep(Duration::from_millis(1));
         }
         assert_eq!(silent.swept(), 1);
+        assert!(
+            t0.elapsed() >= Duration::from_millis(20),
+            "swept after {:?} of silence",
+            t0.elapsed()
+        );
         assert_eq!(quadstate_bus::count_nodes(&ns).unwrap(), (0, 0));
         // The dead node's publisher slot is free again.
         let bus = Bus::open(&ns, "successor").unwrap();
