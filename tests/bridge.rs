@@ -657,12 +657,11 @@ fn estimates_reach_a_remote_peer_and_its_motion_capture_drives_the_set_which_run
     bridge_scenario("brg", false);
 }
 
-/// The bridge's restart after a SIGKILL: in about a third of the runs here iceoryx2 leaves the
-/// killed bridge's `mocap` publisher port held with no node left dead to clean, so every new
-/// bridge exits 3 (docs/decisions.md, "The Zenoh bridge"). Not in the suite until that is
-/// solved: `cargo test --release --test bridge -- --ignored`.
+/// The bridge's restart after a SIGKILL, as its unit restarts it. Until f519eac iceoryx2 left
+/// the killed bridge's `mocap` publisher port held in about a third of the runs here, so every
+/// new bridge exited 3; since then 22 of 22 runs passed, the cause not established
+/// (docs/decisions.md, "The Zenoh bridge"), so it is in the suite to say so if it comes back.
 #[test]
-#[ignore = "iceoryx2 leaves a SIGKILLed bridge's mocap publisher port held in about a third of runs"]
 fn a_killed_bridge_is_restarted_and_the_remote_peer_gets_estimates_with_motion_capture_fresh_again()
 {
     bridge_scenario("brgrs", true);
