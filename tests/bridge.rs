@@ -747,11 +747,12 @@ fn up_runs_the_bridges_own_binary_and_without_it_up_and_quadstate_bridge_name_th
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A remote side that listens (the motion-capture PC, say) and that the bridge connects to.
-fn listening_session(port: u16) -> zenoh::Session {
+/// A remote side that listens (the motion-capture PC as a peer, say, or a router) and that
+/// the bridge connects to; `mode` is Zenoh's ("peer", "router").
+fn listening_session(port: u16, mode: &str) -> zenoh::Session {
     let mut c = zenoh::Config::default();
     for (k, v) in [
-        ("mode", "\"peer\"".to_string()),
+        ("mode", format!("\"{mode}\"")),
         ("listen/endpoints", format!("[\"tcp/127.0.0.1:{port}\"]")),
         ("connect/endpoints", "[]".to_string()),
         ("scouting/multicast/enabled", "false".to_string()),
@@ -829,7 +830,7 @@ fn a_bridge_that_connects_out_reconnects_on_its_own_when_the_far_side_comes_back
     let subscribe = |s: &zenoh::Session| count_estimates(s, name, &count);
     // The far side comes up after the bridge: the bridge's retries find it.
     std::thread::sleep(Duration::from_millis(1500));
-    let far = listening_session(port);
+    let far = listening_session(port, "peer");
     let sub = subscribe(&far);
     let t0 = common::now_ns();
     assert!(
@@ -843,7 +844,7 @@ fn a_bridge_that_connects_out_reconnects_on_its_own_when_the_far_side_comes_back
     drop(sub);
     far.close().wait().unwrap();
     std::thread::sleep(Duration::from_secs(1));
-    let far = listening_session(port);
+    let far = listening_session(port, "peer");
     count.store(0, Ordering::Relaxed);
     let _sub = subscribe(&far);
     let t1 = common::now_ns();
@@ -905,16 +906,7 @@ fn a_client_bridge_is_ready_without_its_router_stops_on_request_and_forwards_onc
     let mut bridge = spawn_bridge_with(config, &log, Some(&socket));
     assert!(ready(&notify, 5000).is_some(), "no READY=1 the second time");
     std::thread::sleep(Duration::from_millis(1500));
-    let mut c = zenoh::Config::default();
-    for (k, v) in [
-        ("mode", "\"router\"".to_string()),
-        ("listen/endpoints", format!("[\"tcp/127.0.0.1:{port}\"]")),
-        ("connect/endpoints", "[]".to_string()),
-        ("scouting/multicast/enabled", "false".to_string()),
-    ] {
-        c.insert_json5(k, &v).unwrap();
-    }
-    let router = zenoh::open(c).wait().unwrap();
+    let router = listening_session(port, "router");
     let count = Arc::new(AtomicU64::new(0));
     let _sub = count_estimates(&router, name, &count);
     let t_router = common::now_ns();

@@ -423,18 +423,32 @@ fn every_role_started_as_its_unit_is_ready_fed_for_10_s_while_samples_flow_and_s
             assert_eq!(main.2, core.to_string(), "quadstate-{}: {th:?}", u.role);
         }
         assert_eq!(nice_of(c.id()), u.nice, "quadstate-{}: niceness", u.role);
-        // The watchdog thread left the loop's policy and the estimator's core.
-        let dog = th
-            .iter()
-            .find(|t| t.0 == "watchdog")
-            .cloned()
-            .unwrap_or_else(|| panic!("quadstate-{}: no watchdog thread: {th:?}", u.role));
-        assert_eq!(dog.1, libc::SCHED_OTHER, "quadstate-{}: {th:?}", u.role);
-        assert!(
-            !quadstate_rt::parse_cpu_list(&dog.2).contains(&shipped.estimator.core),
-            "quadstate-{}: watchdog on the estimator's core: {th:?}",
-            u.role
-        );
+        // The watchdog thread, and the helper threads of the estimator (ports, health,
+        // smoother) and of the gait controller (its sweeps), left the loop's policy and the
+        // estimator's core.
+        let helpers: &[&str] = match u.role.as_str() {
+            "estimator" => &["watchdog", "est-helper"],
+            "gait" => &["watchdog", "gait-sweeper"],
+            _ => &["watchdog"],
+        };
+        for name in helpers {
+            let t = th
+                .iter()
+                .find(|t| t.0 == *name)
+                .cloned()
+                .unwrap_or_else(|| panic!("quadstate-{}: no {name} thread: {th:?}", u.role));
+            assert_eq!(
+                t.1,
+                libc::SCHED_OTHER,
+                "quadstate-{} {name}: {th:?}",
+                u.role
+            );
+            assert!(
+                !quadstate_rt::parse_cpu_list(&t.2).contains(&shipped.estimator.core),
+                "quadstate-{}: {name} on the estimator's core: {th:?}",
+                u.role
+            );
+        }
     }
 
     // 10 s running: fed, never longer apart than WatchdogSec, while estimates flow.

@@ -38,7 +38,11 @@ use quadstate_bus::{topics, Bus};
 use quadstate_config::{BridgeSection, Config};
 use quadstate_messages::{health_flags, BridgeCounters, Health, MocapSample, Role, RoleCounters};
 use quadstate_recording::views::{self, View};
-use quadstate_recording::{codec, tap::Tap, Payload};
+use quadstate_recording::{
+    codec,
+    tap::{SeqGaps, Tap},
+    Payload,
+};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::systemd::SystemdLink;
 use quadstate_rt::task::{RoleLoop, Turn};
@@ -354,25 +358,15 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             .map_err(|e| ExitError::bus(BridgeError::Thread(e).to_string()))?;
         let mut drains = quadstate_rt::Periodic::new(monotonic_now_ns(), drain_ns);
         let mut frames = Vec::new();
-        // The newest sequence number per bus topic: a jump is samples the bridge's
-        // subscriber missed (its buffer overflowed), counted as dropped; a step back is the
-        // publisher's restart.
-        let mut last_seq: Vec<(&'static str, u64)> = Vec::new();
+        // Samples the bridge's subscribers missed count as dropped.
+        let mut gaps = SeqGaps::default();
         let role_loop = RoleLoop::new(Role::Bridge, shutdown, link, stall, reporter);
         let result = role_loop.run(
             "bridge: subscribed, Zenoh session open (a client's opens when its router answers)",
             |h: &mut Health| {
                 let n = tap.take_all(&mut |payload, _rx_ns| {
-                    let (topic, seq) = (payload.topic(), payload.header().seq);
-                    match last_seq.iter_mut().find(|(t, _)| *t == topic) {
-                        Some((_, last)) => {
-                            if seq > *last + 1 {
-                                counts.dropped.fetch_add(seq - *last - 1, Ordering::Relaxed);
-                            }
-                            *last = seq;
-                        }
-                        None => last_seq.push((topic, seq)),
-                    }
+                    let lost = gaps.lost_before(payload.topic(), payload.header().seq);
+                    counts.dropped.fetch_add(lost, Ordering::Relaxed);
                     for (i, k) in out_keys.iter().enumerate() {
                         if k.bus_topic != payload.topic() {
                             continue;

@@ -26,7 +26,7 @@ use std::time::Duration;
 use quadstate_bus::Bus;
 use quadstate_config::{Config, RecordCompression};
 use quadstate_messages::{health_flags, Health, RecordCounters, Role, RoleCounters};
-use quadstate_recording::tap::Tap;
+use quadstate_recording::tap::{SeqGaps, Tap};
 use quadstate_recording::{Captured, Compression, Losses, RecordingOptions, RecordingWriter};
 use quadstate_rt::health::HealthReporter;
 use quadstate_rt::systemd::SystemdLink;
@@ -54,7 +54,7 @@ struct WriterState {
 /// The receiving side's per-topic state.
 #[derive(Debug, Default)]
 struct Receiving {
-    last_seq: BTreeMap<&'static str, u64>,
+    gaps: SeqGaps,
     lost_in_gaps: u64,
     queue_drops: u64,
     received: u64,
@@ -70,13 +70,9 @@ impl Receiving {
             let seq = payload.header().seq;
             let t = table.topic(topic);
             t.received += 1;
-            if let Some(last) = self.last_seq.insert(topic, seq) {
-                // A publisher that restarted starts its numbers again: no gap to count.
-                if seq > last.saturating_add(1) {
-                    t.lost_in_gaps += seq - last - 1;
-                    self.lost_in_gaps += seq - last - 1;
-                }
-            }
+            let lost = self.gaps.lost_before(topic, seq);
+            t.lost_in_gaps += lost;
+            self.lost_in_gaps += lost;
             match tx.try_send(Captured { rx_ns, payload }) {
                 Ok(()) => {}
                 Err(TrySendError::Full(_)) => {

@@ -105,3 +105,37 @@ impl Tap {
             + self.health.iter().map(|p| p.take(f)).sum::<usize>()
     }
 }
+
+/// Samples a tap's subscriber missed, by the sequence numbers each topic's publisher stamps:
+/// a jump of more than one is that many lost (its buffer overflowed); a step back is the
+/// publisher's restart, which numbers from 1 again, not a loss.
+#[derive(Debug, Default)]
+pub struct SeqGaps {
+    last_seq: std::collections::BTreeMap<&'static str, u64>,
+}
+
+impl SeqGaps {
+    /// Records `seq` of `topic`; returns how many samples of it were missed just before.
+    pub fn lost_before(&mut self, topic: &'static str, seq: u64) -> u64 {
+        match self.last_seq.insert(topic, seq) {
+            Some(last) if seq > last.saturating_add(1) => seq - last - 1,
+            _ => 0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod seq_gap_tests {
+    use super::SeqGaps;
+
+    #[test]
+    fn a_jump_counts_the_missed_samples_and_a_restart_counts_none() {
+        let mut g = SeqGaps::default();
+        assert_eq!(g.lost_before("imu", 1), 0, "the first sample");
+        assert_eq!(g.lost_before("imu", 2), 0);
+        assert_eq!(g.lost_before("imu", 6), 3);
+        assert_eq!(g.lost_before("estimate", 9), 0, "topics apart");
+        assert_eq!(g.lost_before("imu", 1), 0, "the publisher restarted");
+        assert_eq!(g.lost_before("imu", 3), 1);
+    }
+}
