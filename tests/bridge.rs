@@ -931,3 +931,236 @@ fn a_client_bridge_is_ready_without_its_router_stops_on_request_and_forwards_onc
     assert!(status.success(), "up: {status}");
     let _ = std::fs::remove_dir_all(&set.dir);
 }
+
+/// A far side that takes nothing: a peer whose subscriber (on every key of the set) stops
+/// returning from its callback, with a small receive buffer, as a laptop on a stalled link.
+/// The bridge's puts wait for it, what the bus side queues meanwhile goes oldest first and is
+/// counted, the link is closed after `bridge.stalled_peer_close_ms`, and the bus runs on (the
+/// estimator at its rate, no sequence gap at a bus subscriber). Let go, the far side
+/// reconnects and gets estimates again, and a healthy far side costs no drop.
+#[test]
+fn a_far_side_that_takes_nothing_makes_the_bridge_drop_its_oldest_messages_counted_while_the_bus_runs_on(
+) {
+    let _serial = common::serial();
+    let name = format!("brgcg-{}", std::process::id());
+    let ns = Namespace::new(&name).unwrap();
+    let port = common::free_tcp_port();
+    let every_topic: Vec<String> = topics::all()
+        .iter()
+        .map(|t| format!("{:?}", t.name))
+        .chain(
+            quadstate_config::BRIDGE_VIEWS
+                .iter()
+                .map(|v| format!("{v:?}")),
+        )
+        .collect();
+    let (dir, config) = common::sim_config(
+        &name,
+        &[
+            (
+                "listen = [\"tcp/127.0.0.1:7447\"]",
+                format!("listen = [\"tcp/127.0.0.1:{port}\"]"),
+            ),
+            (
+                "out_topics = [\"estimate\", \"legs\", \"health/*\"]",
+                format!("out_topics = [{}]", every_topic.join(", ")),
+            ),
+            ("queue_messages = 4096", "queue_messages = 1024".to_string()),
+        ],
+    );
+    let close_ms = quadstate_config::Config::load(&config)
+        .unwrap()
+        .bridge
+        .stalled_peer_close_ms;
+    let _leftovers = Leftovers(ns.clone());
+    let mut up = Kid(common::up_command(&config, 60).spawn().unwrap());
+    wait_for_set(&ns);
+    let mut bridge = spawn_bridge(&config, &dir.join("bridge.log"));
+    let bus = Bus::open(&ns, "bridge-test").unwrap();
+    let bridge_health = bus.subscriber(topics::health(Role::Bridge)).unwrap();
+    let estimator_health = bus.subscriber(topics::health(Role::Estimator)).unwrap();
+    let est = bus.subscriber(topics::ESTIMATE).unwrap();
+
+    // The far side: a peer with an 8 KiB socket receive buffer.
+    let mut c = zenoh::Config::default();
+    for (k, v) in [
+        ("mode", "\"peer\"".to_string()),
+        ("listen/endpoints", "[]".to_string()),
+        (
+            "connect/endpoints",
+            format!("[\"tcp/127.0.0.1:{port}#so_rcvbuf=8192\"]"),
+        ),
+        ("scouting/multicast/enabled", "false".to_string()),
+        ("connect/timeout_ms", "-1".to_string()),
+        ("connect/exit_on_failure", "false".to_string()),
+        (
+            "connect/retry",
+            "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 2}".to_string(),
+        ),
+    ] {
+        c.insert_json5(k, &v).unwrap();
+    }
+    let far = zenoh::open(c).wait().unwrap();
+    let (stuck, messages, estimates) = (
+        Arc::new(AtomicBool::new(false)),
+        Arc::new(AtomicU64::new(0)),
+        Arc::new(AtomicU64::new(0)),
+    );
+    let (s, m, e) = (
+        Arc::clone(&stuck),
+        Arc::clone(&messages),
+        Arc::clone(&estimates),
+    );
+    let estimate_key = format!("quadstate/{name}/estimate");
+    let _sub = far
+        .declare_subscriber(format!("quadstate/{name}/**"))
+        .callback(move |sample| {
+            m.fetch_add(1, Ordering::Relaxed);
+            if sample.key_expr().as_str() == estimate_key {
+                e.fetch_add(1, Ordering::Relaxed);
+            }
+            while s.load(Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        })
+        .wait()
+        .unwrap();
+    // A second far side that keeps up: what the stalled one costs it.
+    let healthy = remote_session(port);
+    let arrivals: Arc<Mutex<Vec<u64>>> = Arc::default();
+    let a = Arc::clone(&arrivals);
+    let _healthy_sub = healthy
+        .declare_subscriber(format!("quadstate/{name}/estimate"))
+        .callback(move |_| {
+            a.lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .push(common::now_ns())
+        })
+        .wait()
+        .unwrap();
+    assert!(
+        wait_for(Duration::from_secs(20), || estimates
+            .load(Ordering::Relaxed)
+            >= 1000
+            && arrivals.lock().unwrap().len() >= 1000),
+        "no estimates at the far sides ({} messages, {} at the healthy one)",
+        messages.load(Ordering::Relaxed),
+        arrivals.lock().unwrap().len()
+    );
+
+    // A window of the bus and the bridge: estimator rate, bus gaps, what the bridge put and
+    // dropped, its fewest peers, and the healthy far side's longest wait between estimates, ms.
+    let window = |secs: u64| {
+        let (h0, b0) = (newest(&estimator_health), newest(&bridge_health));
+        let (t0, mut seqs, mut peers) = (common::now_ns(), Vec::new(), u64::MAX);
+        let mut b1 = b0;
+        while let Ok(Some(_)) = est.receive() {}
+        while common::now_ns() - t0 < secs * 1_000_000_000 {
+            while let Ok(Some(e)) = est.receive() {
+                seqs.push(e.header.seq);
+            }
+            while let Ok(Some(h)) = bridge_health.receive() {
+                peers = peers.min(h.bridge().peers);
+                b1 = h;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let t1 = common::now_ns();
+        let h1 = newest(&estimator_health);
+        let rate = (h1.published - h0.published) as f64
+            / ((h1.header.stamp_ns - h0.header.stamp_ns) as f64 * 1e-9);
+        let gaps = seqs.windows(2).filter(|w| w[1] != w[0] + 1).count();
+        let longest_wait_ms = {
+            let a = arrivals.lock().unwrap();
+            let mut times = vec![t0];
+            times.extend(a.iter().copied().filter(|t| (t0..t1).contains(t)));
+            times.push(t1);
+            times.windows(2).map(|w| w[1] - w[0]).max().unwrap_or(0) as f64 / 1e6
+        };
+        (
+            rate,
+            gaps,
+            b1.published - b0.published,
+            b1.bridge().dropped - b0.bridge().dropped,
+            peers,
+            longest_wait_ms,
+        )
+    };
+    let flowing = window(2);
+    stuck.store(true, Ordering::Relaxed);
+    let stalled = window(3);
+    let taken_while_stuck = messages.load(Ordering::Relaxed);
+    stuck.store(false, Ordering::Relaxed);
+    let let_go = common::now_ns();
+    let before = estimates.load(Ordering::Relaxed);
+    assert!(
+        wait_for(Duration::from_secs(20), || estimates
+            .load(Ordering::Relaxed)
+            >= before + 1000),
+        "the far side got no estimates again after it was let go ({} more)",
+        estimates.load(Ordering::Relaxed) - before
+    );
+    let again_ms = (common::now_ns() - let_go) as f64 / 1e6;
+    let recovered = window(2);
+    eprintln!(
+        "far side flowing → taking nothing for 3 s → let go: estimator {:.1} / {:.1} / {:.1} \
+         estimates/s, bus gaps {} / {} / {}, bridge put {} / {} / {}, dropped (counted) {} / {} / \
+         {}, fewest peers {} / {} / {}, longest wait at the healthy far side {:.0} / {:.0} / {:.0} ms; 1000 estimates at the far side again {again_ms:.0} ms \
+         after it was let go (stalled_peer_close_ms {close_ms}); far side took {taken_while_stuck} \
+         messages in all by the stall's end",
+        flowing.0,
+        stalled.0,
+        recovered.0,
+        flowing.1,
+        stalled.1,
+        recovered.1,
+        flowing.2,
+        stalled.2,
+        recovered.2,
+        flowing.3,
+        stalled.3,
+        recovered.3,
+        flowing.4,
+        stalled.4,
+        recovered.4,
+        flowing.5,
+        stalled.5,
+        recovered.5
+    );
+    for (what, w) in [
+        ("flowing", flowing),
+        ("stalled", stalled),
+        ("recovered", recovered),
+    ] {
+        assert!(
+            (950.0..1050.0).contains(&w.0),
+            "estimator at {}/s, {what}",
+            w.0
+        );
+        assert_eq!(w.1, 0, "estimates missing on the bus, {what}");
+    }
+    assert_eq!(flowing.3, 0, "drops with a far side that keeps up");
+    assert_eq!(recovered.3, 0, "drops after the far side recovered");
+    assert!(
+        stalled.3 > 0,
+        "a far side that took nothing cost no counted drop"
+    );
+    // The stalled peer holds the others up for as long as Zenoh waits before closing its
+    // link, and no longer: a healthy far side waits at most that, plus the drain period and
+    // its own loopback hop (half a second allowed for both).
+    assert!(
+        stalled.5 < close_ms + 500.0,
+        "the healthy far side waited {:.0} ms for an estimate while the other stalled \
+         (stalled_peer_close_ms {close_ms})",
+        stalled.5
+    );
+    assert!(bridge.0.try_wait().unwrap().is_none(), "the bridge exited");
+
+    drop((est, bridge_health, estimator_health, bus));
+    far.close().wait().unwrap();
+    let status = common::term_and_wait(&mut bridge.0);
+    assert!(status.success(), "bridge: {status}");
+    let status = common::term_and_wait(&mut up.0);
+    assert!(status.success(), "up: {status}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

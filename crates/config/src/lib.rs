@@ -126,6 +126,10 @@ pub struct BridgeSection {
     /// The bus subscribers are drained every this long, ms (in a batch, as the recorder
     /// does: a sample taken in a batch costs its publisher least).
     pub drain_ms: f64,
+    /// A peer whose link takes nothing for this long is disconnected, ms (it reconnects on
+    /// its own). Until then the Zenoh thread waits for it, and what the bus side queues
+    /// meanwhile goes through `queue_messages`, oldest first, counted.
+    pub stalled_peer_close_ms: f64,
 }
 
 impl Default for BridgeSection {
@@ -140,6 +144,7 @@ impl Default for BridgeSection {
             mocap_in: false,
             queue_messages: 4096,
             drain_ms: 10.0,
+            stalled_peer_close_ms: 1000.0,
         }
     }
 }

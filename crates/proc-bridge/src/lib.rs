@@ -15,8 +15,12 @@
 //! - **Never in the way**: one more subscriber on the bus (only the topics it forwards),
 //!   drained in a batch every `bridge.drain_ms` at normal priority off the estimator's core.
 //!   What goes out waits in one bounded queue (`bridge.queue_messages`) for the Zenoh thread;
-//!   a full queue drops the oldest message and counts it. Zenoh publishers drop rather than
-//!   block on congestion, so a slow or absent network never reaches the bus.
+//!   a full queue drops the oldest message and counts it. The Zenoh thread's puts wait
+//!   (`CongestionControl::Block`) when the network does not take them, so congestion backs
+//!   up into that queue, where every drop is the oldest and counted (Zenoh's own drop
+//!   mode would drop the newest, uncounted); a peer whose link takes nothing for
+//!   `bridge.stalled_peer_close_ms` is disconnected, and reconnects. The bus side waits for
+//!   neither, so a slow or absent network never reaches the bus.
 //! - **Reconnects on its own**: the session keeps retrying its `bridge.connect` endpoints and
 //!   accepts peers on `bridge.listen` for as long as it runs.
 //! - `health/bridge` counts what was put (`published`), dropped, received, refused, the
@@ -93,7 +97,8 @@ pub fn zenoh_config(b: &BridgeSection) -> Result<zenoh::Config, BridgeError> {
         quadstate_config::ZenohMode::Client => CLIENT_OPEN_TIMEOUT_MS.to_string(),
         quadstate_config::ZenohMode::Peer => "-1".to_string(),
     };
-    let entries: [(&'static str, String); 8] = [
+    let close_us = (b.stalled_peer_close_ms * 1e3).round().max(1.0) as u64;
+    let entries: [(&'static str, String); 9] = [
         ("mode", json(serde_json::json!(b.mode.as_str()))),
         ("listen/endpoints", json(serde_json::json!(b.listen))),
         ("connect/endpoints", json(serde_json::json!(b.connect))),
@@ -112,6 +117,10 @@ pub fn zenoh_config(b: &BridgeSection) -> Result<zenoh::Config, BridgeError> {
         // A peer retries for ever (0 would try each endpoint once), and its open returns at
         // once and connects in the background.
         ("connect/timeout_ms", open_timeout_ms),
+        (
+            "transport/link/tx/queue/congestion_control/block/wait_before_close",
+            close_us.to_string(),
+        ),
     ];
     for (key, value) in entries {
         c.insert_json5(key, &value)
@@ -252,7 +261,8 @@ fn open_zenoh(
         let p = session
             .declare_publisher(k.key.clone())
             .encoding(zenoh::bytes::Encoding::from(keys::encoding(&k.type_name)))
-            .congestion_control(zenoh::qos::CongestionControl::Drop)
+            // Congestion waits here, off the bus, and backs up into the counted queue.
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
             .map_err(|cause| BridgeError::Declare {
                 what: "publisher",
@@ -452,6 +462,22 @@ mod tests {
         let text = format!("{c}");
         assert!(text.contains("tcp/127.0.0.1:7999"), "{text}");
         assert!(text.contains("tcp/127.0.0.1:7998"), "{text}");
+        // A stalled peer is closed after the section's time, in µs.
+        let close = c
+            .get_json("transport/link/tx/queue/congestion_control/block/wait_before_close")
+            .unwrap();
+        assert_eq!(close, "1000000");
+        let quick = zenoh_config(&BridgeSection {
+            stalled_peer_close_ms: 250.0,
+            ..b.clone()
+        })
+        .unwrap();
+        assert_eq!(
+            quick
+                .get_json("transport/link/tx/queue/congestion_control/block/wait_before_close")
+                .unwrap(),
+            "250000"
+        );
         let mut bad = b.clone();
         bad.listen = vec!["not an endpoint".into()];
         assert!(matches!(
