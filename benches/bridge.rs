@@ -1,7 +1,8 @@
 //! `cargo bench --bench bridge [-- --rounds N --json F --out DIR --config F --quick]` (after
 //! `cargo build --release -p quadstate-proc-bridge`), or `-- --table-from F` to print the
 //! tables of a JSON it wrote: the Zenoh bridge measured against the set without it, in rounds
-//! that rotate the variants' order.
+//! that rotate the variants' order. `-- --saturation [--json F]`: one bridge alone at offered
+//! rates above the set's ([`saturation`]).
 //!
 //! Variants, each a fresh `quadstate up` on the simulated robot in a namespace of its own:
 //! - `plain`: the set alone;
@@ -699,6 +700,205 @@ fn tables(j: &serde_json::Value) -> String {
     s
 }
 
+/// The bus topics the saturation run offers: the set's five streams.
+const SATURATION_TOPICS: [&str; 5] = ["imu", "legs", "command", "estimate", "sim/truth"];
+
+/// `--saturation`: one bridge alone (no set) forwarding the five stream topics, fed by this
+/// process's own publishers at offered rates far above the set's, with a far side in this
+/// process that counts what arrives; the bridge drains every 1 ms (its 64-sample
+/// subscriber buffers hold 64 k samples/s per topic at that period). Per offered rate:
+/// what the far side received per second, the bridge's puts, its counted drops (bus-side
+/// sequence gaps and its queue's) and its CPU. What one bridge sustains is the highest
+/// offered rate the far side receives in full (≥ 99 %).
+fn saturation(
+    exe: &Path,
+    base_config: &Path,
+    work_dir: &Path,
+    rates: &[f64],
+    step: Duration,
+) -> anyhow::Result<serde_json::Value> {
+    use quadstate_messages::{ImuSample, LegCommand, LegState, SimTruth};
+    let pid = std::process::id();
+    let name = format!("bsat-{pid}");
+    let ns = Namespace::new(&name)?;
+    let port = free_port(false)?;
+    let text = std::fs::read_to_string(base_config)?;
+    let mut doc: toml::Table = text.parse()?;
+    let mut set = |t: &str, k: &str, v: toml::Value| {
+        let mut section = match doc.get(t) {
+            Some(toml::Value::Table(x)) => x.clone(),
+            _ => toml::Table::new(),
+        };
+        section.insert(k.into(), v);
+        doc.insert(t.into(), toml::Value::Table(section));
+    };
+    let s = |v: &str| toml::Value::String(v.into());
+    set("bus", "namespace", s(&name));
+    set("bus", "root_dir", s(quadstate_bus::DEFAULT_ROOT_DIR));
+    set(
+        "bridge",
+        "listen",
+        toml::Value::Array(vec![s(&format!("tcp/127.0.0.1:{port}"))]),
+    );
+    set(
+        "bridge",
+        "out_topics",
+        toml::Value::Array(SATURATION_TOPICS.iter().map(|t| s(t)).collect()),
+    );
+    set("bridge", "drain_ms", toml::Value::Float(1.0));
+    let config = work_dir.join(format!("{name}.toml"));
+    std::fs::write(&config, doc.to_string())?;
+    // This process's publishers (the bus's topics have no set here to own them).
+    let bus = Bus::open(&ns, "bench-saturation")?;
+    let mut imu = bus.publisher(topics::IMU)?;
+    let mut legs = bus.publisher(topics::LEGS)?;
+    let mut command = bus.publisher(topics::COMMAND)?;
+    let mut estimate = bus.publisher(topics::ESTIMATE)?;
+    let mut truth = bus.publisher(topics::SIM_TRUTH)?;
+    let log = std::fs::File::create(work_dir.join(format!("{name}-bridge.log")))?;
+    let mut bridge = std::process::Command::new(exe.with_file_name("quadstate-bridge"))
+        .arg("--config")
+        .arg(&config)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(log)
+        .spawn()?;
+    let result = (|| -> anyhow::Result<serde_json::Value> {
+        let remote = remote_session(port)?;
+        let received = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let r = Arc::clone(&received);
+        let _sub = remote
+            .declare_subscriber(format!("quadstate/{name}/**"))
+            .callback(move |_| {
+                r.fetch_add(1, Ordering::Relaxed);
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("far side subscriber: {e}"))?;
+        let health = bus.subscriber(topics::health(Role::Bridge))?;
+        let newest = || {
+            let mut last = None;
+            let t0 = monotonic_now_ns();
+            while monotonic_now_ns() - t0 < 2_000_000_000 {
+                while let Ok(Some(h)) = health.receive() {
+                    last = Some(h);
+                }
+                if last.is_some() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            last.ok_or_else(|| anyhow::anyhow!("no bridge health within 2 s"))
+        };
+        // Until the far side gets what is offered.
+        let t0 = monotonic_now_ns();
+        while received.load(Ordering::Relaxed) == 0 {
+            anyhow::ensure!(
+                monotonic_now_ns() - t0 < 20_000_000_000,
+                "the far side received nothing in 20 s"
+            );
+            imu.publish_now(ImuSample::default(), monotonic_now_ns).ok();
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let mut steps = Vec::new();
+        for &rate in rates {
+            // Batches every 1 ms, the topics in turn.
+            let per_ms = rate / 1000.0;
+            let mut owed = 0.0;
+            let mut offered = 0u64;
+            let (h0, cpu0, got0) = (
+                newest()?,
+                bridge_cpu_s(&config),
+                received.load(Ordering::Relaxed),
+            );
+            let start = monotonic_now_ns();
+            let mut next = start;
+            let mut k = 0usize;
+            while monotonic_now_ns() - start < step.as_nanos() as u64 {
+                owed += per_ms;
+                while owed >= 1.0 {
+                    owed -= 1.0;
+                    let now = monotonic_now_ns;
+                    let sent = match k % SATURATION_TOPICS.len() {
+                        0 => imu.publish_now(ImuSample::default(), now).is_ok(),
+                        1 => legs.publish_now(LegState::default(), now).is_ok(),
+                        2 => command.publish_now(LegCommand::default(), now).is_ok(),
+                        3 => estimate.publish_now(StateEstimate::default(), now).is_ok(),
+                        _ => truth.publish_now(SimTruth::default(), now).is_ok(),
+                    };
+                    offered += u64::from(sent);
+                    k += 1;
+                }
+                next += 1_000_000;
+                let wait = next.saturating_sub(monotonic_now_ns());
+                std::thread::sleep(Duration::from_nanos(wait));
+            }
+            let secs = (monotonic_now_ns() - start) as f64 * 1e-9;
+            // What is in flight arrives.
+            std::thread::sleep(Duration::from_millis(300));
+            let (h1, cpu1, got1) = (
+                newest()?,
+                bridge_cpu_s(&config),
+                received.load(Ordering::Relaxed),
+            );
+            let got = (got1 - got0) as f64;
+            let row = serde_json::json!({
+                "offered_per_s": offered as f64 / secs,
+                "received_per_s": got / secs,
+                "received_fraction": got / (offered.max(1) as f64),
+                "bridge_put_per_s": (h1.published - h0.published) as f64 / secs,
+                "bridge_dropped": h1.bridge().dropped - h0.bridge().dropped,
+                "bridge_cpu": match (cpu0, cpu1) {
+                    (Some(a), Some(b)) => Some((b - a) / (secs + 0.3)),
+                    _ => None,
+                },
+            });
+            eprintln!("bench: bridge saturation {row}");
+            steps.push(row);
+        }
+        let sustained = steps
+            .iter()
+            .filter(|r| r["received_fraction"].as_f64().unwrap_or(0.0) >= 0.99)
+            .filter_map(|r| r["received_per_s"].as_f64())
+            .fold(0.0, f64::max);
+        Ok(serde_json::json!({
+            "topics": SATURATION_TOPICS,
+            "drain_ms": 1.0,
+            "step_s": step.as_secs_f64(),
+            "steps": steps,
+            "sustained_per_s": sustained,
+        }))
+    })();
+    let _ = bridge.kill();
+    let _ = bridge.wait();
+    drop((imu, legs, command, estimate, truth, bus));
+    let _ = quadstate_bus::sweep_dead_nodes(&ns);
+    let _ = quadstate_bus::remove_namespace_leftovers(&ns);
+    result
+}
+
+fn saturation_table(j: &serde_json::Value) -> String {
+    let mut t = String::from(
+        "| offered msg/s | received at the far side msg/s | received | bridge put msg/s | dropped (counted) | bridge CPU |\n|---|---|---|---|---|---|\n",
+    );
+    for r in j["steps"].as_array().into_iter().flatten() {
+        let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
+        t += &format!(
+            "| {:.0} | {:.0} | {:.1} % | {:.0} | {} | {:.1} % |\n",
+            f("offered_per_s"),
+            f("received_per_s"),
+            100.0 * f("received_fraction"),
+            f("bridge_put_per_s"),
+            r["bridge_dropped"],
+            100.0 * f("bridge_cpu"),
+        );
+    }
+    t += &format!(
+        "\nSustained (received ≥ 99 % of what was offered): {:.0} messages/s.\n",
+        j["sustained_per_s"].as_f64().unwrap_or(0.0)
+    );
+    t
+}
+
 struct Args {
     rounds: u32,
     json: Option<PathBuf>,
@@ -706,6 +906,7 @@ struct Args {
     config: PathBuf,
     quick: bool,
     table_from: Option<PathBuf>,
+    saturation: bool,
 }
 
 fn args() -> anyhow::Result<Args> {
@@ -716,6 +917,7 @@ fn args() -> anyhow::Result<Args> {
         config: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sim.toml")),
         quick: false,
         table_from: None,
+        saturation: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(k) = it.next() {
@@ -732,9 +934,10 @@ fn args() -> anyhow::Result<Args> {
             "--config" => a.config = value()?.into(),
             "--table-from" => a.table_from = Some(value()?.into()),
             "--quick" => a.quick = true,
+            "--saturation" => a.saturation = true,
             other => anyhow::bail!(
                 "unknown argument {other:?} (--rounds N, --json F, --out DIR, --config F, --quick, \
-                 --table-from F)"
+                 --table-from F, --saturation)"
             ),
         }
     }
@@ -745,7 +948,11 @@ fn main() -> anyhow::Result<()> {
     let a = args()?;
     if let Some(path) = &a.table_from {
         let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path)?)?;
-        print!("{}", tables(&j));
+        if j.get("steps").is_some() {
+            print!("{}", saturation_table(&j));
+        } else {
+            print!("{}", tables(&j));
+        }
         return Ok(());
     }
     quadstate_bus::quiet_iceoryx2_logs();
@@ -767,6 +974,20 @@ fn main() -> anyhow::Result<()> {
         .find(|c| *c != config.estimator.core)
         .unwrap_or(config.estimator.core);
     std::fs::create_dir_all(&a.out)?;
+    if a.saturation {
+        let rates = [8_000.0, 16_000.0, 32_000.0, 64_000.0, 128_000.0, 256_000.0];
+        let step = if a.quick {
+            Duration::from_secs(1)
+        } else {
+            Duration::from_secs(4)
+        };
+        let j = saturation(&exe, &a.config, &a.out, &rates, step)?;
+        print!("{}", saturation_table(&j));
+        if let Some(path) = &a.json {
+            std::fs::write(path, serde_json::to_string_pretty(&j)?)?;
+        }
+        return Ok(());
+    }
     let started = std::time::Instant::now();
     let (warmup, measure) = if a.quick {
         (Duration::from_millis(500), Duration::from_secs(3))
