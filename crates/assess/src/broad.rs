@@ -227,8 +227,8 @@ mod tests {
 }
 
 /// Heading noise of the magnetometer update for 9D runs (1σ): loose, since indoor fields are
-/// disturbed; chosen on the four shared BROAD trials.
-pub const MAGNETOMETER_HEADING_SIGMA_RAD: f64 = 0.3;
+/// disturbed; chosen by leave-one-trial-out cross-validation over the eight BROAD trials.
+pub const MAGNETOMETER_HEADING_SIGMA_RAD: f64 = 0.5;
 
 /// Settings of the 6D orientation estimate on recorded data (one set for every trial).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -255,6 +255,25 @@ pub struct OrientationOptions {
     /// Gyro scale factors estimated beside the filter, with this prior 1σ per axis
     /// (fraction); `None` = not estimated. See [`GyroScale`].
     pub gyro_scale_sigma: Option<f64>,
+    /// The magnetometer's reading lags the gyro's by this much, s: each reading is turned by
+    /// the attitude change since (from the filter's own recent attitudes) before it is fused.
+    pub magnetometer_delay_s: f64,
+    /// A reading equal to the one before is not fused again (a magnetometer slower than the
+    /// IMU repeats its last value).
+    pub magnetometer_skip_repeated: bool,
+    /// Magnetic disturbance rejection for the heading update (9D), seeded with the field of
+    /// the initial rest; `None`: every reading is used.
+    pub mag_disturbance: Option<quadstate_ekf::aiding::magnetic_disturbance::MagDisturbanceParams>,
+    /// Velocity noise per unit of linear (non-gravity) acceleration, √s: the velocity's
+    /// variance grows by (k·‖R·a + g‖)²·dt more per step, so that a translation's
+    /// accelerations, which the zero-velocity pseudo-measurement would read as tilt, weigh less.
+    pub linear_accel_velocity_noise_rts: f64,
+    /// The gyro scale stage learns from a zero-velocity update only while the linear
+    /// acceleration (‖R·a + g‖, low-passed over 0.5 s) is below this, m/s²: in a translation
+    /// the update's innovation is the body's own velocity, not a scale error (it still
+    /// passes the stage's sensitivity through the update). Infinite: always; 0: from rests
+    /// only.
+    pub gyro_scale_max_linear_accel_mps2: f64,
 }
 
 impl Default for OrientationOptions {
@@ -279,6 +298,13 @@ impl Default for OrientationOptions {
             magnetometer_heading_sigma_rad: None,
             // 0.5 %: a MEMS gyro's scale-factor error after calibration, as a prior.
             gyro_scale_sigma: Some(0.005),
+            magnetometer_delay_s: 0.0,
+            magnetometer_skip_repeated: false,
+            mag_disturbance: None,
+            // Both chosen by leave-one-trial-out cross-validation over the eight BROAD
+            // trials (docs/results.md, "BROAD, 6D").
+            linear_accel_velocity_noise_rts: 0.005,
+            gyro_scale_max_linear_accel_mps2: 2.0,
         }
     }
 }
@@ -287,10 +313,21 @@ impl OrientationOptions {
     /// The 9D settings: heading from the magnetometer (`MAGNETOMETER_HEADING_SIGMA_RAD`), and
     /// no gyro scale stage: with it the four trials' inclination improves (mean 0.512° →
     /// 0.448°) but trial 04's heading doubles (1.16° → 2.31°), and heading is what 9D is for.
+    /// The magnetometer's settings were chosen by leave-one-trial-out cross-validation over
+    /// the eight BROAD trials (docs/results.md, "BROAD, 9D"): BROAD's magnetometer lags its
+    /// gyro by 14 ms (4 samples); it repeats about a third of its readings, which fused
+    /// again score a little better than skipped (a heading noise chosen with them in).
     pub fn nine_d() -> Self {
+        use quadstate_ekf::aiding::magnetic_disturbance::MagDisturbanceParams;
         Self {
             magnetometer_heading_sigma_rad: Some(MAGNETOMETER_HEADING_SIGMA_RAD),
             gyro_scale_sigma: None,
+            magnetometer_delay_s: 0.014,
+            magnetometer_skip_repeated: false,
+            mag_disturbance: Some(MagDisturbanceParams {
+                norm_rel_threshold: 0.2,
+                ..MagDisturbanceParams::default()
+            }),
             ..Self::default()
         }
     }
@@ -470,14 +507,28 @@ fn run_filter(
     } else {
         (a_sum / n as f64, g_sum / n as f64)
     };
-    // 9D: start with the heading that points the field's horizontal part north.
+    // 9D: start with the heading that points the field's horizontal part north (the field
+    // averaged over the initial rest).
     let tilt = align_from_accel(&a0, 0.0);
+    let mag0 = trial.mag_ut[..n.max(1)].iter().sum::<Vector3<f64>>() / n.max(1) as f64;
     let yaw0 = if o.magnetometer_heading_sigma_rad.is_some() {
-        let h = tilt * trial.mag_ut[0];
+        let h = tilt * mag0;
         h.x.atan2(h.y)
     } else {
         0.0
     };
+    let mut disturbance = o.mag_disturbance.map(|p| {
+        use quadstate_ekf::aiding::magnetic_disturbance::{FieldShape, MagDisturbance};
+        let mut d = MagDisturbance::new(p);
+        if let (true, Some(shape)) = (n > 0, FieldShape::of(&(tilt * mag0))) {
+            d.seed(shape);
+        }
+        d
+    });
+    // The magnetometer's lag in samples, and the attitudes of the last that many samples.
+    let mag_lag = (o.magnetometer_delay_s / dt.max(1e-6)).round().max(0.0) as usize;
+    let mut recent: std::collections::VecDeque<UnitQuaternion<f64>> =
+        std::collections::VecDeque::with_capacity(mag_lag + 1);
     let x = NominalState {
         world_from_body: UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw0) * tilt,
         pos_world_m: Vector3::zeros(),
@@ -499,6 +550,7 @@ fn run_filter(
         None => o.gyro_scale_sigma.map(GyroScale::new),
     };
     let rest_samples = (o.rest_s / dt.max(1e-6)) as usize;
+    let mut linear_lp_mps2 = 0.0f64;
     let mut rest_run = 0usize;
     for k in 0..trial.len() {
         let mut prior = None;
@@ -521,6 +573,16 @@ fn run_filter(
                 );
             }
             f.predict(&gyro, &trial.accel_mps2[k], dt_k);
+            let linear_mps2 = (f.x.world_from_body * (trial.accel_mps2[k] - f.x.accel_bias_mps2)
+                - Vector3::z() * GRAVITY_MPS2)
+                .norm();
+            linear_lp_mps2 += (linear_mps2 - linear_lp_mps2) * dt_k / (0.5 + dt_k);
+            if o.linear_accel_velocity_noise_rts > 0.0 {
+                let q = (o.linear_accel_velocity_noise_rts * linear_mps2).powi(2) * dt_k;
+                for i in 0..3 {
+                    f.p[(quadstate_ekf::idx::VEL + i, quadstate_ekf::idx::VEL + i)] += q;
+                }
+            }
             prior = Some((f.x, f.p));
             let every = o.zero_velocity_every.max(1);
             if k % every == 0 {
@@ -534,7 +596,11 @@ fn run_filter(
                             h[(i, quadstate_ekf::idx::VEL + i)] = 1.0;
                         }
                         let rn = nalgebra::Matrix3::identity() * (sigma * sigma);
-                        s.update(&mut f, &p_before, &r, &h, &rn);
+                        if linear_lp_mps2 < o.gyro_scale_max_linear_accel_mps2 {
+                            s.update(&mut f, &p_before, &r, &h, &rn);
+                        } else {
+                            let _ = s.pass(&p_before, &h, &rn);
+                        }
                     }
                 }
             }
@@ -557,12 +623,36 @@ fn run_filter(
                     }
                 }
             }
-            if let Some(sigma) = o.magnetometer_heading_sigma_rad {
-                let measured = f.magnetic_heading_measurement(&trial.mag_ut[k]);
+            if recent.len() > mag_lag {
+                recent.pop_front();
+            }
+            recent.push_back(f.x.world_from_body);
+            let repeated = o.magnetometer_skip_repeated && trial.mag_ut[k] == trial.mag_ut[k - 1];
+            if let (Some(sigma), false) = (o.magnetometer_heading_sigma_rad, repeated) {
+                use quadstate_ekf::aiding::magnetic_disturbance::MagVerdict;
+                // The reading is the field at the body's attitude `mag_lag` samples ago.
+                let mag = match recent.front() {
+                    Some(then) if mag_lag > 0 => {
+                        (f.x.world_from_body.inverse() * then) * trial.mag_ut[k]
+                    }
+                    _ => trial.mag_ut[k],
+                };
+                let verdict = match disturbance.as_mut() {
+                    Some(d) => d.step(
+                        &(f.x.world_from_body * mag),
+                        (gyro - f.x.gyro_bias_radps).norm(),
+                        dt_k,
+                    ),
+                    None => MagVerdict::Use { sigma_factor: 1.0 },
+                };
+                let sigma = match verdict {
+                    MagVerdict::Use { sigma_factor } => Some(sigma * sigma_factor),
+                    MagVerdict::Reject => None,
+                };
+                let measured = f.magnetic_heading_measurement(&mag);
                 let p_before = f.p;
-                if f.update_heading_from_magnetometer(&trial.mag_ut[k], sigma)
-                    .is_ok()
-                {
+                let fused = sigma.filter(|s| f.update_heading_from_magnetometer(&mag, *s).is_ok());
+                if let Some(sigma) = fused {
                     // A disturbed indoor field would teach the scale a wrong z: its
                     // innovation corrects the heading only.
                     if let (Some(s), Some((_, h))) = (scale.as_mut(), measured) {
@@ -749,5 +839,104 @@ mod gyro_scale_tests {
         // the stage and 0.055° with it (the estimate wanders by ~3e-4 before it settles), far
         // below what a real gyro's scale error costs (the test above: 0.54° → 0.18°).
         assert!(with.inclination_rmse_deg < 0.1, "{with:?} vs {without:?}");
+    }
+
+    /// A spinning sensor with a magnetometer: 1.5 s at rest, then 30 s turning about the
+    /// vertical at 3 rad/s, sampled at 285.7 Hz (BROAD's rate). The magnetometer reads the
+    /// field `lag` samples late; from `magnet_s.0` to `magnet_s.1` a magnet adds a field of
+    /// its own (30 µT, fixed in the world) to it.
+    fn spinning_trial(lag: usize, magnet_s: (f64, f64)) -> Trial {
+        let rate_hz = 2000.0 / 7.0;
+        let dt = 1.0 / rate_hz;
+        let mut seed = 7u64;
+        let mut noise = move |sigma: f64| {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2.0 * sigma
+        };
+        let g_world = Vector3::new(0.0, 0.0, quadstate_ekf::GRAVITY_MPS2);
+        let earth_ut = Vector3::new(0.0, 20.0, -40.0);
+        let magnet_ut = Vector3::new(30.0, 0.0, 10.0);
+        let mut t = Trial {
+            name: "spinning".into(),
+            ..Trial::default()
+        };
+        let mut attitudes: Vec<UnitQuaternion<f64>> = Vec::new();
+        let mut q = UnitQuaternion::identity();
+        let n = ((1.5 + 30.0) * rate_hz) as usize;
+        for k in 0..n {
+            let time = (k + 1) as f64 * dt;
+            let w = if time < 1.5 {
+                Vector3::zeros()
+            } else {
+                Vector3::new(0.0, 0.0, 3.0)
+            };
+            q *= UnitQuaternion::from_scaled_axis(w * dt);
+            attitudes.push(q);
+            t.t_s.push(time);
+            t.gyro_radps
+                .push(w + Vector3::new(noise(0.003), noise(0.003), noise(0.003)));
+            t.accel_mps2
+                .push(q.inverse() * g_world + Vector3::new(noise(0.02), noise(0.02), noise(0.02)));
+            let seen = attitudes[k.saturating_sub(lag)];
+            let magnet = if (magnet_s.0..magnet_s.1).contains(&time) {
+                magnet_ut
+            } else {
+                Vector3::zeros()
+            };
+            t.mag_ut.push(
+                seen.inverse() * (earth_ut + magnet)
+                    + Vector3::new(noise(0.3), noise(0.3), noise(0.3)),
+            );
+            t.reference.push(Some(q));
+            t.movement.push(time >= 1.5);
+            t.ref_pos_m.push(None);
+        }
+        t
+    }
+
+    #[test]
+    fn a_late_magnetometer_turned_by_the_attitude_change_since_gives_the_heading_without_lag() {
+        // 4 samples late at 3 rad/s: the field is 2.4° behind.
+        let trial = spinning_trial(4, (0.0, 0.0));
+        let heading = |delay_s: f64| {
+            let o = OrientationOptions {
+                magnetometer_delay_s: delay_s,
+                mag_disturbance: None,
+                ..OrientationOptions::nine_d()
+            };
+            score(&trial, &estimate(&trial, &o)).heading_rmse_deg
+        };
+        let (late, compensated) = (heading(0.0), heading(4.0 * 0.0035));
+        eprintln!(
+            "heading RMSE, 4 samples late: {late:.3}° uncompensated, {compensated:.3}° compensated"
+        );
+        assert!(late > 1.5, "uncompensated {late}°");
+        assert!(
+            compensated < 0.3 && compensated < late / 5.0,
+            "compensated {compensated}° against {late}°"
+        );
+    }
+
+    #[test]
+    fn a_magnet_near_the_path_is_rejected_and_the_heading_holds_on_the_gyro() {
+        // 10 s of the 30 s beside a magnet as strong as half the earth's field.
+        let trial = spinning_trial(0, (10.0, 20.0));
+        let run = |rejection: bool| {
+            let o = OrientationOptions {
+                magnetometer_delay_s: 0.0,
+                mag_disturbance: rejection.then(Default::default),
+                ..OrientationOptions::nine_d()
+            };
+            score(&trial, &estimate(&trial, &o)).heading_rmse_deg
+        };
+        let (trusted, rejected) = (run(false), run(true));
+        eprintln!("heading RMSE beside a magnet: {trusted:.3}° trusted, {rejected:.3}° rejected");
+        assert!(trusted > 5.0, "heading with the magnet trusted {trusted}°");
+        assert!(
+            rejected < 1.0 && rejected < trusted / 5.0,
+            "heading with the disturbance rejected {rejected}° against {trusted}°"
+        );
     }
 }

@@ -95,7 +95,7 @@ pub(crate) fn mirror_upper_block<const N: usize>(p: &mut Mat15) {
 }
 
 /// Φ P Φᵀ for Φ = I + F·dt with the error-state F of this filter:
-/// F[θ,θ] = −[ω]×, F[θ,b_g] = −I, F[p,v] = I, F[v,θ] = `v_th` (−R[a]×), F[v,b_a] = `v_ba` (−R).
+/// F[θ,θ] = −`w_skew` (−[ω]× to first order; any 3×3, see [`crate::attitude_rate_matrix`]), F[θ,b_g] = −I, F[p,v] = I, F[v,θ] = `v_th` (−R[a]×), F[v,b_a] = `v_ba` (−R).
 /// Only the blocks F touches are computed: first the rows θ, p, v of A = Φ P (column by
 /// column), then the upper 3×3 blocks of (θ, p, v) × (θ, p, v) of A Φᵀ (row by row); the
 /// rest of that block and the bias rows of its columns are mirrored (the result is exactly

@@ -92,6 +92,16 @@ pub use update::UpdateError;
 
 pub const GRAVITY_MPS2: f64 = 9.80665;
 
+/// The attitude block of the transition as `I − M·dt`, with M = [w]× − [w]×²·dt/2: the
+/// exact exp(−[w·dt]×) to second order. The first order, I − [w·dt]×, grows the attitude
+/// variance across the rate by (1 + |w·dt|²) per step, which is nothing at 1 kHz and 5 rad/s
+/// (+2.5 %/s) but doubles it every second at 14 rad/s and 285 Hz (BROAD's fast rotations),
+/// over-weighting whatever aids the attitude next.
+pub fn attitude_rate_matrix(w: &Vector3<f64>, dt: f64) -> Matrix3<f64> {
+    let s = skew(w);
+    s - s * s * (0.5 * dt)
+}
+
 /// Skew-symmetric matrix: `skew(a) * b == a × b`.
 pub fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)

@@ -1,15 +1,16 @@
 //! Prediction: one IMU sample propagates the nominal state and the covariance.
 //!
 //! Contract: the nominal state is integrated over the sample's interval (see
-//! [`ImuSampling`]); the covariance by Φ P Φᵀ + Q with Φ = I + F·dt (first order is ample at
-//! 1 kHz), exactly symmetric afterwards; a clipped gyro or accelerometer axis makes the
+//! [`ImuSampling`]); the covariance by Φ P Φᵀ + Q with Φ = I + F·dt (first order, but the
+//! attitude block to second order: [`crate::attitude_rate_matrix`]), exactly symmetric
+//! afterwards; a clipped gyro or accelerometer axis makes the
 //! state along it uncertain by the configured excess; a step outside (0, 1) s is ignored.
 
 use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::kernels::{mirror_upper_block, propagate_covariance};
 use crate::state::idx::{ACCEL_BIAS, ATT, GYRO_BIAS, POS, VEL};
-use crate::{skew, Eskf, ImuSampling, GRAVITY_MPS2};
+use crate::{attitude_rate_matrix, skew, Eskf, ImuSampling, GRAVITY_MPS2};
 
 impl Eskf {
     /// Propagates by `dt_s` with one IMU sample (body-frame rate and specific force).
@@ -53,8 +54,15 @@ impl Eskf {
             *(self.x.world_from_body * UnitQuaternion::from_scaled_axis(w * dt_s)).quaternion(),
         );
 
-        // Φ = I + F·dt (first order is ample at 1 kHz); Φ P Φᵀ by blocks, F being sparse.
-        propagate_covariance(&mut self.p, &skew(&w), &(-r * skew(&a)), &(-r), dt_s);
+        // Φ = I + F·dt, its attitude block to second order (`attitude_rate_matrix`); Φ P Φᵀ
+        // by blocks, F being sparse.
+        propagate_covariance(
+            &mut self.p,
+            &attitude_rate_matrix(&w, dt_s),
+            &(-r * skew(&a)),
+            &(-r),
+            dt_s,
+        );
 
         let pr = &self.params;
         let qg = pr.gyro_noise_radps_rthz * pr.gyro_noise_radps_rthz * dt_s;
@@ -112,6 +120,40 @@ impl Eskf {
 mod tests {
     use super::*;
     use crate::testing::*;
+
+    #[test]
+    fn a_fast_rotation_adds_only_the_gyro_noise_to_the_attitude_variance() {
+        // 14 rad/s about a tilted axis at 285 Hz for 2 s, no update: the attitude variance
+        // is the initial one plus the gyro's noise (its trace: 3·σ₀² + 3·q_g·t). The first
+        // order transition made the trace about 3× (the two axes across the rate grow by
+        // (1 + |ω·dt|²) per step).
+        let params = FilterParams {
+            gyro_range_radps: 30.0,
+            ..FilterParams::default()
+        };
+        let mut f = Eskf::new(params, at_rest(), &sigma0());
+        // No bias uncertainty: its coupling into the attitude is not what is checked.
+        for i in 0..3 {
+            for j in 0..15 {
+                f.p[(GYRO_BIAS + i, j)] = 0.0;
+                f.p[(j, GYRO_BIAS + i)] = 0.0;
+            }
+        }
+        f.params.gyro_bias_walk_radps2_rthz = 0.0;
+        let trace0: f64 = (0..3).map(|i| f.p[(ATT + i, ATT + i)]).sum();
+        let (dt, w) = (1.0 / 285.0, Vector3::new(8.0, -6.0, 9.7));
+        let n = 570;
+        for _ in 0..n {
+            f.predict(&w, &Vector3::new(0.0, 0.0, GRAVITY_MPS2), dt);
+        }
+        let trace: f64 = (0..3).map(|i| f.p[(ATT + i, ATT + i)]).sum();
+        let q = params.gyro_noise_radps_rthz.powi(2) * dt * n as f64;
+        let expected = trace0 + 3.0 * q;
+        assert!(
+            (trace / expected - 1.0).abs() < 0.01,
+            "{trace} vs {expected} (σ₀² trace {trace0})"
+        );
+    }
 
     #[test]
     fn a_clipped_gyro_axis_makes_the_angle_about_it_uncertain() {

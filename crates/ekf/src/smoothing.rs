@@ -8,13 +8,13 @@ use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 use crate::state::idx::{ACCEL_BIAS, ATT, GYRO_BIAS, POS, VEL};
 use crate::state::{block3, Block};
-use crate::{skew, Mat15, NominalState, Vec15};
+use crate::{attitude_rate_matrix, skew, Mat15, NominalState, Vec15};
 
 /// Φ of one prediction: bias-corrected rate `w` and specific force `a` (body), the attitude
 /// `r` (world_from_body) they were applied at, the step `dt`.
 pub fn transition(w: &Vector3<f64>, a: &Vector3<f64>, r: &Matrix3<f64>, dt: f64) -> Mat15 {
     let mut phi = Mat15::identity();
-    let ws = skew(w);
+    let ws = attitude_rate_matrix(w, dt);
     let vth = -(r * skew(a));
     for i in 0..3 {
         for j in 0..3 {

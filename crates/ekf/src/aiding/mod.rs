@@ -4,6 +4,7 @@
 
 pub mod gravity;
 pub mod legs;
+pub mod magnetic_disturbance;
 pub mod magnetometer;
 pub mod mocap;
 pub mod zero_velocity;
