@@ -1106,7 +1106,7 @@ fn a_far_side_that_takes_nothing_makes_the_bridge_drop_its_oldest_messages_count
         "far side flowing → taking nothing for 3 s → let go: estimator {:.1} / {:.1} / {:.1} \
          estimates/s, bus gaps {} / {} / {}, bridge put {} / {} / {}, dropped (counted) {} / {} / \
          {}, fewest peers {} / {} / {}, longest wait at the healthy far side {:.0} / {:.0} / {:.0} ms; 1000 estimates at the far side again {again_ms:.0} ms \
-         after it was let go (stalled_peer_close_ms {close_ms}); far side took {taken_while_stuck} \
+         after it was let go (its backlog first) (stalled_peer_close_ms {close_ms}); far side took {taken_while_stuck} \
          messages in all by the stall's end",
         flowing.0,
         stalled.0,
@@ -1141,13 +1141,18 @@ fn a_far_side_that_takes_nothing_makes_the_bridge_drop_its_oldest_messages_count
     }
     assert_eq!(flowing.3, 0, "drops with a far side that keeps up");
     assert_eq!(recovered.3, 0, "drops after the far side recovered");
+    // Blocked for about `stalled_peer_close_ms` at 8 k messages/s over a 1024-message queue:
+    // some 7 000 must go, counted. (The bus side's own sequence gaps count there too, but
+    // its drain waits for no put: 0 in the windows before and after.)
     assert!(
-        stalled.3 > 0,
-        "a far side that took nothing cost no counted drop"
+        stalled.3 >= 2000,
+        "a far side that took nothing cost {} counted drops",
+        stalled.3
     );
     // The stalled peer holds the others up for as long as Zenoh waits before closing its
-    // link, and no longer: a healthy far side waits at most that, plus the drain period and
-    // its own loopback hop (half a second allowed for both).
+    // link, and no longer: a healthy far side waits that, plus the drain period (10 ms), the
+    // queue's backlog put after the close (1024 messages, ~20 ms) and this 2-core machine's
+    // scheduling; half a second is allowed for those (measured: 11 ms over).
     assert!(
         stalled.5 < close_ms + 500.0,
         "the healthy far side waited {:.0} ms for an estimate while the other stalled \
@@ -1156,10 +1161,20 @@ fn a_far_side_that_takes_nothing_makes_the_bridge_drop_its_oldest_messages_count
     );
     assert!(bridge.0.try_wait().unwrap().is_none(), "the bridge exited");
 
+    // Stopped while a put waits for the stalled far side: within the unit's TimeoutStopSec
+    // (5 s), cleanly.
+    stuck.store(true, Ordering::Relaxed);
+    std::thread::sleep(Duration::from_millis(500));
+    let t_stop = common::now_ns();
+    let status = common::term_and_wait(&mut bridge.0);
+    let stop_ms = (common::now_ns() - t_stop) as f64 / 1e6;
+    stuck.store(false, Ordering::Relaxed);
+    eprintln!("bridge stopped during a stall in {stop_ms:.0} ms");
+    assert!(status.success(), "bridge: {status}");
+    assert!(stop_ms < 5000.0, "the bridge took {stop_ms:.0} ms to stop");
+
     drop((est, bridge_health, estimator_health, bus));
     far.close().wait().unwrap();
-    let status = common::term_and_wait(&mut bridge.0);
-    assert!(status.success(), "bridge: {status}");
     let status = common::term_and_wait(&mut up.0);
     assert!(status.success(), "up: {status}");
     let _ = std::fs::remove_dir_all(&dir);

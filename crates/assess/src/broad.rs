@@ -302,7 +302,7 @@ impl Default for OrientationOptions {
             magnetometer_skip_repeated: false,
             mag_disturbance: None,
             // Both chosen by leave-one-trial-out cross-validation over the eight BROAD
-            // trials (docs/results.md, "BROAD, 6D").
+            // trials (docs/results.md, "BROAD, the eight trials").
             linear_accel_velocity_noise_rts: 0.005,
             gyro_scale_max_linear_accel_mps2: 2.0,
         }
@@ -311,12 +311,13 @@ impl Default for OrientationOptions {
 
 impl OrientationOptions {
     /// The 9D settings: heading from the magnetometer (`MAGNETOMETER_HEADING_SIGMA_RAD`), and
-    /// no gyro scale stage: with it the four trials' inclination improves (mean 0.512° →
-    /// 0.448°) but trial 04's heading doubles (1.16° → 2.31°), and heading is what 9D is for.
+    /// no gyro scale stage (it improves the inclination but worsens trial 04's heading, and
+    /// heading is what 9D is for: on the eight trials the cross-validation below chose it off).
     /// The magnetometer's settings were chosen by leave-one-trial-out cross-validation over
-    /// the eight BROAD trials (docs/results.md, "BROAD, 9D"): BROAD's magnetometer lags its
-    /// gyro by 14 ms (4 samples); it repeats about a third of its readings, which fused
-    /// again score a little better than skipped (a heading noise chosen with them in).
+    /// the eight BROAD trials (docs/results.md, "BROAD, the eight trials"): of the lags
+    /// tried (0, 3, 4, 5 samples) 4 (14 ms) scores best; the about one reading in three
+    /// that repeats the one before scores a little better fused again than skipped (each is
+    /// turned by the same 4 samples, though a repeat is older).
     pub fn nine_d() -> Self {
         use quadstate_ekf::aiding::magnetic_disturbance::MagDisturbanceParams;
         Self {
@@ -525,10 +526,13 @@ fn run_filter(
         }
         d
     });
-    // The magnetometer's lag in samples, and the attitudes of the last that many samples.
+    // The magnetometer's lag in samples, and the gyro's own attitude (integrated from the
+    // bias-corrected rate, never corrected by an update) over the last that many samples:
+    // the turn since a reading was taken is the gyro's, not the filter's corrections.
     let mag_lag = (o.magnetometer_delay_s / dt.max(1e-6)).round().max(0.0) as usize;
     let mut recent: std::collections::VecDeque<UnitQuaternion<f64>> =
         std::collections::VecDeque::with_capacity(mag_lag + 1);
+    let mut gyro_attitude = UnitQuaternion::identity();
     let x = NominalState {
         world_from_body: UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw0) * tilt,
         pos_world_m: Vector3::zeros(),
@@ -570,6 +574,13 @@ fn run_filter(
                     &quadstate_ekf::smoothing::transition(&w, &a, &r, dt_k),
                     &gyro_m,
                     dt_k,
+                );
+            }
+            if mag_lag > 0 {
+                gyro_attitude = UnitQuaternion::new_normalize(
+                    *(gyro_attitude
+                        * UnitQuaternion::from_scaled_axis((gyro - f.x.gyro_bias_radps) * dt_k))
+                    .quaternion(),
                 );
             }
             f.predict(&gyro, &trial.accel_mps2[k], dt_k);
@@ -626,15 +637,13 @@ fn run_filter(
             if recent.len() > mag_lag {
                 recent.pop_front();
             }
-            recent.push_back(f.x.world_from_body);
+            recent.push_back(gyro_attitude);
             let repeated = o.magnetometer_skip_repeated && trial.mag_ut[k] == trial.mag_ut[k - 1];
             if let (Some(sigma), false) = (o.magnetometer_heading_sigma_rad, repeated) {
                 use quadstate_ekf::aiding::magnetic_disturbance::MagVerdict;
                 // The reading is the field at the body's attitude `mag_lag` samples ago.
                 let mag = match recent.front() {
-                    Some(then) if mag_lag > 0 => {
-                        (f.x.world_from_body.inverse() * then) * trial.mag_ut[k]
-                    }
+                    Some(then) if mag_lag > 0 => (gyro_attitude.inverse() * then) * trial.mag_ut[k],
                     _ => trial.mag_ut[k],
                 };
                 let verdict = match disturbance.as_mut() {

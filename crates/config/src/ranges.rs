@@ -225,7 +225,8 @@ pub const RANGES: &[(&str, Range)] = &[
     ("view.queue_messages", between(16.0, 1e7)),
     ("bridge.queue_messages", between(16.0, 1e7)),
     ("bridge.drain_ms", between(0.1, 1000.0)),
-    ("bridge.stalled_peer_close_ms", between(10.0, 60000.0)),
+    // A stop waits for one blocked put at most: below the unit's TimeoutStopSec (5 s).
+    ("bridge.stalled_peer_close_ms", between(10.0, 4000.0)),
 ];
 
 /// The range of a key.

@@ -176,7 +176,7 @@ fn propagate_covariance_kernel(
         let block_row = r / 3;
         for j in 0..3 {
             if block_row == 0 {
-                // (A Φᵀ)[r, θ_j] = a_θ[j] − Σ_i a_θ[i]·(ω×)[j,i]·dt − a_bg[j]·dt
+                // (A Φᵀ)[r, θ_j] = a_θ[j] − Σ_i a_θ[i]·W[j,i]·dt − a_bg[j]·dt (W = `w_skew`)
                 let wa = ws[(j, 0)] * at[0] + ws[(j, 1)] * at[1] + ws[(j, 2)] * at[2];
                 out[(r, ATT + j)] = at[j] - wa - dt * abg[j];
             }
@@ -251,10 +251,12 @@ mod tests {
         let r = UnitQuaternion::from_euler_angles(rnd(), rnd(), rnd())
             .to_rotation_matrix()
             .into_inner();
-        let dt = 0.001;
+        // BROAD's step, and the attitude block as the filter passes it (not skew-symmetric).
+        let dt = 0.0035;
+        let w_att = crate::attitude_rate_matrix(&(w * 10.0), dt);
         let mut phi = Mat15::identity();
         phi.fixed_view_mut::<3, 3>(ATT, ATT)
-            .copy_from(&(Matrix3::identity() - skew(&w) * dt));
+            .copy_from(&(Matrix3::identity() - w_att * dt));
         phi.fixed_view_mut::<3, 3>(ATT, GYRO_BIAS)
             .copy_from(&(-Matrix3::identity() * dt));
         phi.fixed_view_mut::<3, 3>(POS, VEL)
@@ -265,7 +267,7 @@ mod tests {
             .copy_from(&(-r * dt));
         let dense = phi * p * phi.transpose();
         let mut blocks = p;
-        propagate_covariance(&mut blocks, &skew(&w), &(-r * skew(&a)), &(-r), dt);
+        propagate_covariance(&mut blocks, &w_att, &(-r * skew(&a)), &(-r), dt);
         assert!(
             (dense - blocks).abs().max() < 1e-12,
             "{}",
@@ -286,7 +288,8 @@ mod tests {
         for _ in 0..20 {
             let m = Mat15::from_fn(|_, _| rnd());
             let p = m * m.transpose();
-            let w = skew(&Vector3::new(rnd(), rnd(), rnd()));
+            // Any 3×3, as `attitude_rate_matrix` gives (not only a skew-symmetric one).
+            let w = Matrix3::from_fn(|_, _| rnd());
             let v_th = Matrix3::from_fn(|_, _| rnd());
             let v_ba = Matrix3::from_fn(|_, _| rnd());
             let (mut portable, mut wide) = (p, p);

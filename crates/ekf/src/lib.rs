@@ -97,9 +97,9 @@ pub const GRAVITY_MPS2: f64 = 9.80665;
 /// variance across the rate by (1 + |w·dt|²) per step, which is nothing at 1 kHz and 5 rad/s
 /// (+2.5 %/s) but doubles it every second at 14 rad/s and 285 Hz (BROAD's fast rotations),
 /// over-weighting whatever aids the attitude next.
-pub fn attitude_rate_matrix(w: &Vector3<f64>, dt: f64) -> Matrix3<f64> {
-    let s = skew(w);
-    s - s * s * (0.5 * dt)
+pub fn attitude_rate_matrix(w_body_radps: &Vector3<f64>, dt_s: f64) -> Matrix3<f64> {
+    let s = skew(w_body_radps);
+    s - s * s * (0.5 * dt_s)
 }
 
 /// Skew-symmetric matrix: `skew(a) * b == a × b`.

@@ -156,6 +156,49 @@ mod tests {
     }
 
     #[test]
+    fn the_prediction_propagates_the_covariance_by_the_transition_the_smoothers_use() {
+        // The smoothers (RTS, fixed lag) and the gyro scale stage rebuild Φ with
+        // `smoothing::transition`: it must be the Φ the prediction applied.
+        let x = NominalState {
+            world_from_body: UnitQuaternion::from_euler_angles(0.3, -0.2, 1.0),
+            vel_world_mps: Vector3::new(0.5, -0.1, 0.2),
+            gyro_bias_radps: Vector3::new(0.01, -0.02, 0.005),
+            accel_bias_mps2: Vector3::new(0.05, 0.0, -0.03),
+            ..at_rest()
+        };
+        let params = FilterParams {
+            gyro_range_radps: 30.0,
+            ..FilterParams::default()
+        };
+        let mut f = Eskf::new(params, x, &sigma0());
+        let p0 = f.p;
+        let (gyro, accel, dt) = (
+            Vector3::new(6.0, -9.0, 4.0),
+            Vector3::new(1.0, 2.0, 9.0),
+            0.0035,
+        );
+        f.predict(&gyro, &accel, dt);
+        let r = x.world_from_body.to_rotation_matrix().into_inner();
+        let phi = crate::smoothing::transition(
+            &(gyro - x.gyro_bias_radps),
+            &(accel - x.accel_bias_mps2),
+            &r,
+            dt,
+        );
+        let mut expected = phi * p0 * phi.transpose();
+        let q = |sigma: f64| sigma * sigma * dt;
+        for i in 0..3 {
+            expected[(ATT + i, ATT + i)] += q(params.gyro_noise_radps_rthz);
+            expected[(VEL + i, VEL + i)] += q(params.accel_noise_mps2_rthz);
+            expected[(POS + i, POS + i)] += q(params.accel_noise_mps2_rthz) * dt * dt * 0.25;
+            expected[(GYRO_BIAS + i, GYRO_BIAS + i)] += q(params.gyro_bias_walk_radps2_rthz);
+            expected[(ACCEL_BIAS + i, ACCEL_BIAS + i)] += q(params.accel_bias_walk_mps3_rthz);
+        }
+        let worst = (f.p - expected).abs().max();
+        assert!(worst < 1e-12, "{worst}");
+    }
+
+    #[test]
     fn a_clipped_gyro_axis_makes_the_angle_about_it_uncertain() {
         let mut clipped = Eskf::new(FilterParams::default(), at_rest(), &sigma0());
         let mut normal = clipped.clone();

@@ -17,10 +17,12 @@
 //!   What goes out waits in one bounded queue (`bridge.queue_messages`) for the Zenoh thread;
 //!   a full queue drops the oldest message and counts it. The Zenoh thread's puts wait
 //!   (`CongestionControl::Block`) when the network does not take them, so congestion backs
-//!   up into that queue, where every drop is the oldest and counted (Zenoh's own drop
-//!   mode would drop the newest, uncounted); a peer whose link takes nothing for
-//!   `bridge.stalled_peer_close_ms` is disconnected, and reconnects. The bus side waits for
-//!   neither, so a slow or absent network never reaches the bus.
+//!   up into that queue, where the oldest is dropped and counted (Zenoh's own drop mode
+//!   drops the newest, uncounted). The price: the slowest peer paces every peer. A peer
+//!   whose link takes nothing for `bridge.stalled_peer_close_ms` is disconnected (what
+//!   Zenoh still held for that link, at most its two 64 KiB batches, goes with it
+//!   uncounted), and reconnects. The bus side waits for neither, so a slow or absent
+//!   network never reaches the bus.
 //! - **Reconnects on its own**: the session keeps retrying its `bridge.connect` endpoints and
 //!   accepts peers on `bridge.listen` for as long as it runs.
 //! - `health/bridge` counts what was put (`published`), dropped, received, refused, the
@@ -58,6 +60,8 @@ use zenoh::Wait;
 const IN_QUEUE: usize = 256;
 /// Motion capture in is stale (`INPUT_STALE`) after this long without a frame, ns.
 const IN_STALE_NS: u64 = 1_000_000_000;
+/// Messages the Zenoh thread takes from the queue at a time.
+const PUT_BATCH: usize = 32;
 /// How often the Zenoh thread counts its peers, ns.
 const PEERS_EVERY_NS: u64 = 200_000_000;
 /// How long one attempt of a client to open its session waits for its router, ms (the
@@ -160,12 +164,18 @@ impl<T> DropOldest<T> {
 
     /// Everything queued, waiting up to `timeout` for something.
     fn take_all(&self, timeout: Duration, into: &mut Vec<T>) {
+        self.take_up_to(timeout, usize::MAX, into);
+    }
+
+    /// The oldest `max` queued at most, waiting up to `timeout` for something.
+    fn take_up_to(&self, timeout: Duration, max: usize, into: &mut Vec<T>) {
         let q = self.items.lock().unwrap_or_else(PoisonError::into_inner);
         let (mut q, _) = self
             .ready
             .wait_timeout_while(q, timeout, |q| q.is_empty())
             .unwrap_or_else(PoisonError::into_inner);
-        into.extend(q.drain(..));
+        let n = q.len().min(max);
+        into.extend(q.drain(..n));
     }
 }
 
@@ -217,14 +227,22 @@ fn put_loop(
     let (session, publishers) = (&z.session, &z.publishers);
     let mut peers_at = 0u64;
     while !counts.done.load(Ordering::Relaxed) {
-        out.take_all(Duration::from_millis(50), &mut batch);
+        // A few at a time: while a put waits for the network the rest stay in the queue,
+        // whose overflow then drops the oldest (taken all at once, the oldest would wait
+        // here and the newer ones be dropped).
+        out.take_up_to(Duration::from_millis(50), PUT_BATCH, &mut batch);
         for (k, bytes) in batch.drain(..) {
+            // A stop waits for one put at most (≤ `bridge.stalled_peer_close_ms`).
+            if counts.done.load(Ordering::Relaxed) {
+                break;
+            }
             let Some(p) = publishers.get(k) else { continue };
             match p.put(bytes).wait() {
                 Ok(()) => counts.put.fetch_add(1, Ordering::Relaxed),
                 Err(_) => counts.put_errors.fetch_add(1, Ordering::Relaxed),
             };
         }
+        batch.clear();
         let now = monotonic_now_ns();
         if now.saturating_sub(peers_at) >= PEERS_EVERY_NS {
             peers_at = now;

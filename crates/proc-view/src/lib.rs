@@ -424,6 +424,9 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             });
             let subscriptions: usize = clients.values().map(|c| c.subscriptions.len()).sum();
             let client_count = clients.len();
+            // Read under the lock a leaving client removes itself under (and counts its error
+            // after): no record shows a dropped client's error beside the client.
+            let connection_errors = shared.connection_errors.load(Ordering::Relaxed);
             drop(clients);
             h.published = shared.sent.load(Ordering::Relaxed);
             h.flags = health_flags::RUNNING;
@@ -432,7 +435,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                 subscriptions: subscriptions as u64,
                 dropped: shared.dropped.load(Ordering::Relaxed),
                 connections: shared.connections.load(Ordering::Relaxed),
-                connection_errors: shared.connection_errors.load(Ordering::Relaxed),
+                connection_errors,
             }));
             // On absolute deadlines; after a stall, no burst of drains.
             drains.wait(&quadstate_rt::MonotonicClock);

@@ -23,17 +23,26 @@
 //!   `new_field_s` becomes it; until then the field is used at the rejection noise.
 //! - Pure math, `no_std`, no clock: time comes in as each step's `dt_s`.
 
-/// Settings of [`MagDisturbance`].
+/// Settings of [`MagDisturbance`] (see the module's contract).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MagDisturbanceParams {
+    /// Largest difference of the field's norm from the reference's, fraction of it.
     pub norm_rel_threshold: f64,
+    /// Largest difference of the field's dip from the reference's, rad.
     pub dip_threshold_rad: f64,
+    /// Low-pass of the field's norm and dip before they are compared, s.
     pub current_tau_s: f64,
+    /// The reference follows an undisturbed field over this long, s.
     pub reference_tau_s: f64,
+    /// Time within the thresholds before a disturbed field counts as undisturbed again, s.
     pub min_undisturbed_s: f64,
+    /// Longest rejection; past it the field is used at `rejection_sigma_factor`, s.
     pub max_rejection_s: f64,
+    /// The heading noise's factor past the longest rejection and without a reference.
     pub rejection_sigma_factor: f64,
+    /// Rotation time a consistent disturbed field needs to become the reference, s.
     pub new_field_s: f64,
+    /// The rate from which that time counts, rad/s.
     pub new_field_min_rate_radps: f64,
 }
 
