@@ -58,6 +58,7 @@ const SETTINGS: &[(&str, fn(&mut OrientationOptions, f64))] = &[
         o.gyro_scale_max_linear_accel_mps2 = v
     }),
     ("magnetometer_delay_s", |o, v| o.magnetometer_delay_s = v),
+    ("gate_chi2_3", |o, v| o.filter.gate_chi2_3 = v),
     // 1: a repeated reading is not fused again; 0: it is.
     ("magnetometer_skip_repeated", |o, v| {
         o.magnetometer_skip_repeated = v != 0.0
