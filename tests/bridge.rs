@@ -5,8 +5,8 @@
 //! then reports motion capture fresh; a payload that does not decode is refused and counted;
 //! the bridge is SIGKILLed and restarted and the remote side gets estimates again; the remote
 //! side is stopped and the bus runs on unaffected. The bridge is its own binary,
-//! `quadstate-bridge` beside `quadstate` (`cargo build --release -p quadstate-proc-bridge`,
-//! which the README's test command does first).
+//! `quadstate-bridge` beside `quadstate` (`cargo build --release -p quadstate-proc-bridge`;
+//! the README's test command, `cargo test --release --workspace`, builds it with the rest).
 
 mod common;
 

@@ -64,8 +64,19 @@ struct Receiving {
 impl Receiving {
     /// Every queued sample of every topic to the writer's queue, counted.
     fn take(&mut self, tap: &Tap, tx: &SyncSender<Captured>, losses: &Mutex<Losses>) -> usize {
+        self.take_with(tap, tx, losses, false)
+    }
+
+    /// As [`Receiving::take`], of every topic or (`inputs_only`) of the estimator's inputs.
+    fn take_with(
+        &mut self,
+        tap: &Tap,
+        tx: &SyncSender<Captured>,
+        losses: &Mutex<Losses>,
+        inputs_only: bool,
+    ) -> usize {
         let mut table = losses.lock().unwrap_or_else(PoisonError::into_inner);
-        tap.take_all(&mut |payload, rx_ns| {
+        let mut each = |payload: quadstate_recording::Payload, rx_ns: u64| {
             let topic = payload.topic();
             let seq = payload.header().seq;
             let t = table.topic(topic);
@@ -86,7 +97,12 @@ impl Receiving {
                 }
             }
             self.received += 1;
-        })
+        };
+        if inputs_only {
+            tap.take_inputs(&mut each)
+        } else {
+            tap.take_all(&mut each)
+        }
     }
 }
 
@@ -269,6 +285,9 @@ pub fn run_into(
             drains.wait(&quadstate_rt::MonotonicClock);
             Ok(if n == 0 { Turn::Idle } else { Turn::Cycle })
         });
+        // The last drain took the IMU's queue before the estimates': the inputs once more,
+        // so that every estimate written has its IMU sample written (the replay needs it).
+        receiving.take_with(&tap, &tx, &losses, true);
         // The writer drains what is queued, closes the file and ends.
         drop(tx);
         let _ = handle.join();

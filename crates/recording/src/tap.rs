@@ -104,6 +104,19 @@ impl Tap {
             + take(&self.aiding, f)
             + self.health.iter().map(|p| p.take(f)).sum::<usize>()
     }
+
+    /// Every queued sample of the estimator's inputs (IMU, motion capture, legs) only. A
+    /// last drain of [`Tap::take_all`] may take an estimate whose IMU sample was published
+    /// after that drain took the IMU's queue; this, after it, takes that sample too.
+    pub fn take_inputs(&self, f: &mut dyn FnMut(Payload, u64)) -> usize {
+        fn take<P: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
+            p: &Option<Port<P>>,
+            f: &mut dyn FnMut(Payload, u64),
+        ) -> usize {
+            p.as_ref().map_or(0, |p| p.take(f))
+        }
+        take(&self.imu, f) + take(&self.mocap, f) + take(&self.legs, f)
+    }
 }
 
 /// Samples a tap's subscriber missed, by the sequence numbers each topic's publisher stamps:
