@@ -23,11 +23,16 @@ use quadstate_recording::codec;
 
 /// The remote side: a peer that connects to the bridge's endpoint only.
 fn remote_session(port: u16) -> zenoh::Session {
+    remote_session_at(&format!("tcp/127.0.0.1:{port}"))
+}
+
+/// A peer that connects to `endpoint` only (with its options, e.g. `#so_rcvbuf=8192`).
+fn remote_session_at(endpoint: &str) -> zenoh::Session {
     let mut c = zenoh::Config::default();
     for (k, v) in [
         ("mode", "\"peer\"".to_string()),
         ("listen/endpoints", "[]".to_string()),
-        ("connect/endpoints", format!("[\"tcp/127.0.0.1:{port}\"]")),
+        ("connect/endpoints", format!("[\"{endpoint}\"]")),
         ("scouting/multicast/enabled", "false".to_string()),
         // Retry until the bridge listens (0 would try once).
         ("connect/timeout_ms", "-1".to_string()),
@@ -982,25 +987,7 @@ fn a_far_side_that_takes_nothing_makes_the_bridge_drop_its_oldest_messages_count
     let est = bus.subscriber(topics::ESTIMATE).unwrap();
 
     // The far side: a peer with an 8 KiB socket receive buffer.
-    let mut c = zenoh::Config::default();
-    for (k, v) in [
-        ("mode", "\"peer\"".to_string()),
-        ("listen/endpoints", "[]".to_string()),
-        (
-            "connect/endpoints",
-            format!("[\"tcp/127.0.0.1:{port}#so_rcvbuf=8192\"]"),
-        ),
-        ("scouting/multicast/enabled", "false".to_string()),
-        ("connect/timeout_ms", "-1".to_string()),
-        ("connect/exit_on_failure", "false".to_string()),
-        (
-            "connect/retry",
-            "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 2}".to_string(),
-        ),
-    ] {
-        c.insert_json5(k, &v).unwrap();
-    }
-    let far = zenoh::open(c).wait().unwrap();
+    let far = remote_session_at(&format!("tcp/127.0.0.1:{port}#so_rcvbuf=8192"));
     let (stuck, messages, estimates) = (
         Arc::new(AtomicBool::new(false)),
         Arc::new(AtomicU64::new(0)),

@@ -745,19 +745,23 @@ mod trial_tests {
 mod gyro_scale_tests {
     use super::*;
 
+    /// Uniform noise in ±σ from a seeded linear congruential generator (reproducible).
+    fn uniform_noise(mut seed: u64) -> impl FnMut(f64) -> f64 {
+        move |sigma: f64| {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2.0 * sigma
+        }
+    }
+
     /// A synthetic trial: rests and 1.5 rad/s turns about the body axes and their diagonals
     /// (no translation, the IMU at the centre of rotation), the gyro scaled by `1 + scale`
     /// per axis, both sensors with a little deterministic noise; the reference is the truth.
     fn turning_trial(scale: Vector3<f64>) -> Trial {
         let rate_hz = 200.0;
         let dt = 1.0 / rate_hz;
-        let mut seed = 3u64;
-        let mut noise = move |sigma: f64| {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2.0 * sigma
-        };
+        let mut noise = uniform_noise(3);
         let axes = [
             Vector3::x(),
             Vector3::y(),
@@ -857,13 +861,7 @@ mod gyro_scale_tests {
     fn spinning_trial(lag: usize, magnet_s: (f64, f64)) -> Trial {
         let rate_hz = 2000.0 / 7.0;
         let dt = 1.0 / rate_hz;
-        let mut seed = 7u64;
-        let mut noise = move |sigma: f64| {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2.0 * sigma
-        };
+        let mut noise = uniform_noise(7);
         let g_world = Vector3::new(0.0, 0.0, quadstate_ekf::GRAVITY_MPS2);
         let earth_ut = Vector3::new(0.0, 20.0, -40.0);
         let magnet_ut = Vector3::new(30.0, 0.0, 10.0);

@@ -88,12 +88,6 @@ impl Tap {
     /// Hands every queued sample, with the time it was taken (CLOCK_MONOTONIC ns), to `f`;
     /// returns how many there were.
     pub fn take_all(&self, f: &mut dyn FnMut(Payload, u64)) -> usize {
-        fn take<P: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
-            p: &Option<Port<P>>,
-            f: &mut dyn FnMut(Payload, u64),
-        ) -> usize {
-            p.as_ref().map_or(0, |p| p.take(f))
-        }
         take(&self.imu, f)
             + take(&self.mocap, f)
             + take(&self.legs, f)
@@ -109,14 +103,16 @@ impl Tap {
     /// last drain of [`Tap::take_all`] may take an estimate whose IMU sample was published
     /// after that drain took the IMU's queue; this, after it, takes that sample too.
     pub fn take_inputs(&self, f: &mut dyn FnMut(Payload, u64)) -> usize {
-        fn take<P: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
-            p: &Option<Port<P>>,
-            f: &mut dyn FnMut(Payload, u64),
-        ) -> usize {
-            p.as_ref().map_or(0, |p| p.take(f))
-        }
         take(&self.imu, f) + take(&self.mocap, f) + take(&self.legs, f)
     }
+}
+
+/// Every queued sample of one port, if the tap has it.
+fn take<P: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
+    p: &Option<Port<P>>,
+    f: &mut dyn FnMut(Payload, u64),
+) -> usize {
+    p.as_ref().map_or(0, |p| p.take(f))
 }
 
 /// Samples a tap's subscriber missed, by the sequence numbers each topic's publisher stamps:
