@@ -847,6 +847,7 @@ fn saturation(
                 "received_fraction": got / (offered.max(1) as f64),
                 "bridge_put_per_s": (h1.published - h0.published) as f64 / secs,
                 "bridge_dropped": h1.bridge().dropped - h0.bridge().dropped,
+                "bridge_lost_in_gaps": h1.bridge().lost_in_gaps - h0.bridge().lost_in_gaps,
                 "bridge_cpu": match (cpu0, cpu1) {
                     (Some(a), Some(b)) => Some((b - a) / (secs + 0.3)),
                     _ => None,

@@ -971,6 +971,8 @@ fn a_far_side_that_takes_nothing_makes_the_bridge_drop_its_oldest_messages_count
                 format!("out_topics = [{}]", every_topic.join(", ")),
             ),
             ("queue_messages = 4096", "queue_messages = 1024".to_string()),
+            // SIGUSR1 stalls a process's loop (the bridge's only, here) for 200 ms.
+            ("stall_ms = 0.0", "stall_ms = 200.0".to_string()),
         ],
     );
     let close_ms = quadstate_config::Config::load(&config)
@@ -1035,8 +1037,17 @@ fn a_far_side_that_takes_nothing_makes_the_bridge_drop_its_oldest_messages_count
         arrivals.lock().unwrap().len()
     );
 
-    // A window of the bus and the bridge: estimator rate, bus gaps, what the bridge put and
-    // dropped, its fewest peers, and the healthy far side's longest wait between estimates, ms.
+    // A window of the bus and the bridge: what the estimator published, what a bus
+    // subscriber saw, what the bridge put, dropped and missed, and the healthy far side.
+    struct Window {
+        estimates_per_s: f64,
+        bus_gaps: usize,
+        put: u64,
+        dropped: u64,
+        lost_in_gaps: u64,
+        fewest_peers: u64,
+        healthy_longest_wait_ms: f64,
+    }
     let window = |secs: u64| {
         let (h0, b0) = (newest(&estimator_health), newest(&bridge_health));
         let (t0, mut seqs, mut peers) = (common::now_ns(), Vec::new(), u64::MAX);
@@ -1054,9 +1065,6 @@ fn a_far_side_that_takes_nothing_makes_the_bridge_drop_its_oldest_messages_count
         }
         let t1 = common::now_ns();
         let h1 = newest(&estimator_health);
-        let rate = (h1.published - h0.published) as f64
-            / ((h1.header.stamp_ns - h0.header.stamp_ns) as f64 * 1e-9);
-        let gaps = seqs.windows(2).filter(|w| w[1] != w[0] + 1).count();
         let longest_wait_ms = {
             let a = arrivals.lock().unwrap();
             let mut times = vec![t0];
@@ -1064,14 +1072,16 @@ fn a_far_side_that_takes_nothing_makes_the_bridge_drop_its_oldest_messages_count
             times.push(t1);
             times.windows(2).map(|w| w[1] - w[0]).max().unwrap_or(0) as f64 / 1e6
         };
-        (
-            rate,
-            gaps,
-            b1.published - b0.published,
-            b1.bridge().dropped - b0.bridge().dropped,
-            peers,
-            longest_wait_ms,
-        )
+        Window {
+            estimates_per_s: (h1.published - h0.published) as f64
+                / ((h1.header.stamp_ns - h0.header.stamp_ns) as f64 * 1e-9),
+            bus_gaps: seqs.windows(2).filter(|w| w[1] != w[0] + 1).count(),
+            put: b1.published - b0.published,
+            dropped: b1.bridge().dropped - b0.bridge().dropped,
+            lost_in_gaps: b1.bridge().lost_in_gaps - b0.bridge().lost_in_gaps,
+            fewest_peers: peers,
+            healthy_longest_wait_ms: longest_wait_ms,
+        }
     };
     let flowing = window(2);
     stuck.store(true, Ordering::Relaxed);
@@ -1089,64 +1099,83 @@ fn a_far_side_that_takes_nothing_makes_the_bridge_drop_its_oldest_messages_count
     );
     let again_ms = (common::now_ns() - let_go) as f64 / 1e6;
     let recovered = window(2);
+    let phases = [
+        ("flowing", &flowing),
+        ("stalled", &stalled),
+        ("recovered", &recovered),
+    ];
+    let row = |f: &dyn Fn(&Window) -> String| {
+        phases
+            .iter()
+            .map(|(_, w)| f(w))
+            .collect::<Vec<_>>()
+            .join(" / ")
+    };
     eprintln!(
-        "far side flowing → taking nothing for 3 s → let go: estimator {:.1} / {:.1} / {:.1} \
-         estimates/s, bus gaps {} / {} / {}, bridge put {} / {} / {}, dropped (counted) {} / {} / \
-         {}, fewest peers {} / {} / {}, longest wait at the healthy far side {:.0} / {:.0} / {:.0} ms; 1000 estimates at the far side again {again_ms:.0} ms \
-         after it was let go (its backlog first) (stalled_peer_close_ms {close_ms}); far side took {taken_while_stuck} \
-         messages in all by the stall's end",
-        flowing.0,
-        stalled.0,
-        recovered.0,
-        flowing.1,
-        stalled.1,
-        recovered.1,
-        flowing.2,
-        stalled.2,
-        recovered.2,
-        flowing.3,
-        stalled.3,
-        recovered.3,
-        flowing.4,
-        stalled.4,
-        recovered.4,
-        flowing.5,
-        stalled.5,
-        recovered.5
+        "far side flowing → taking nothing for 3 s → let go: estimator {} estimates/s, bus \
+         gaps {}, bridge put {}, dropped (counted) {}, lost in the bridge's own bus gaps {}, \
+         fewest peers {}, longest wait at the healthy far side {} ms; 1000 estimates at the \
+         far side again {again_ms:.0} ms after it was let go (its backlog first) \
+         (stalled_peer_close_ms {close_ms}); far side took {taken_while_stuck} messages in all \
+         by the stall's end",
+        row(&|w| format!("{:.1}", w.estimates_per_s)),
+        row(&|w| w.bus_gaps.to_string()),
+        row(&|w| w.put.to_string()),
+        row(&|w| w.dropped.to_string()),
+        row(&|w| w.lost_in_gaps.to_string()),
+        row(&|w| w.fewest_peers.to_string()),
+        row(&|w| format!("{:.0}", w.healthy_longest_wait_ms)),
     );
-    for (what, w) in [
-        ("flowing", flowing),
-        ("stalled", stalled),
-        ("recovered", recovered),
-    ] {
+    for (what, w) in phases {
         assert!(
-            (950.0..1050.0).contains(&w.0),
+            (950.0..1050.0).contains(&w.estimates_per_s),
             "estimator at {}/s, {what}",
-            w.0
+            w.estimates_per_s
         );
-        assert_eq!(w.1, 0, "estimates missing on the bus, {what}");
+        assert_eq!(w.bus_gaps, 0, "estimates missing on the bus, {what}");
     }
-    assert_eq!(flowing.3, 0, "drops with a far side that keeps up");
-    assert_eq!(recovered.3, 0, "drops after the far side recovered");
+    // The network side: a far side that keeps up costs no drop. (What the bridge's own bus
+    // side misses when the host does not run it, `lost_in_gaps`, is the host's, not the
+    // network's: reported above, not asserted.)
+    assert_eq!(flowing.dropped, 0, "drops with a far side that keeps up");
+    assert_eq!(recovered.dropped, 0, "drops after the far side recovered");
     // Blocked for about `stalled_peer_close_ms` at 8 k messages/s over a 1024-message queue:
-    // some 7 000 must go, counted. (The bus side's own sequence gaps count there too, but
-    // its drain waits for no put: 0 in the windows before and after.)
+    // some 7 000 must go, counted.
     assert!(
-        stalled.3 >= 2000,
+        stalled.dropped >= 2000,
         "a far side that took nothing cost {} counted drops",
-        stalled.3
+        stalled.dropped
     );
     // The stalled peer holds the others up for as long as Zenoh waits before closing its
     // link, and no longer: a healthy far side waits that, plus the drain period (10 ms), the
     // queue's backlog put after the close (1024 messages, ~20 ms) and this 2-core machine's
     // scheduling; half a second is allowed for those (measured: 11 ms over).
     assert!(
-        stalled.5 < close_ms + 500.0,
+        stalled.healthy_longest_wait_ms < close_ms + 500.0,
         "the healthy far side waited {:.0} ms for an estimate while the other stalled \
          (stalled_peer_close_ms {close_ms})",
-        stalled.5
+        stalled.healthy_longest_wait_ms
     );
     assert!(bridge.0.try_wait().unwrap().is_none(), "the bridge exited");
+
+    // The bridge's own bus side not run for 200 ms (the fault-injection hook, as a host that
+    // does not schedule it): its 64-sample subscriber buffers overflow on the 1 kHz topics,
+    // and what they missed counts as `lost_in_gaps`, not as a network drop.
+    let b0 = newest(&bridge_health);
+    common::signal(&bridge.0, libc::SIGUSR1);
+    std::thread::sleep(Duration::from_millis(1000));
+    let b1 = newest(&bridge_health);
+    let (host_lost, host_dropped) = (
+        b1.bridge().lost_in_gaps - b0.bridge().lost_in_gaps,
+        b1.bridge().dropped - b0.bridge().dropped,
+    );
+    eprintln!("bridge's bus side stalled 200 ms: lost in gaps {host_lost}, dropped {host_dropped}");
+    // At least (200 − 64) on each of the 1 kHz topics.
+    assert!(
+        host_lost >= 136,
+        "a stalled bus side lost {host_lost} in gaps"
+    );
+    assert_eq!(host_dropped, 0, "a stalled bus side counted network drops");
 
     // Stopped while a put waits for the stalled far side: within the unit's TimeoutStopSec
     // (5 s), cleanly.

@@ -103,7 +103,7 @@ ROLE_COUNTERS: Dict[str, Tuple[str, ...]] = {
     "gait": ("strides", "safe_entries", "falls"),
     "record": ("lost_in_gaps", "queue_drops", "unwritten", "io_errors", "files"),
     "view": ("clients", "subscriptions", "dropped", "connections", "connection_errors"),
-    "bridge": ("dropped", "in_received", "in_refused", "put_errors", "peers"),
+    "bridge": ("dropped", "lost_in_gaps", "in_received", "in_refused", "put_errors", "peers"),
 }
 
 REJECT_REASON_NAMES: Tuple[str, ...] = ("non_finite", "stamp_not_increasing", "stamp_in_future", "duplicate_seq", "out_of_range", "gated", "bad_fit", "malformed", "sensor_fault", "foreign_source", "inconsistent")
@@ -356,7 +356,7 @@ class Health(ctypes.Structure):
         ("deadline_misses", ctypes.c_uint64),
         ("overruns", ctypes.c_uint64),
         ("dead_nodes_swept", ctypes.c_uint64),
-        ("role_words", (ctypes.c_uint64 * 5)),
+        ("role_words", (ctypes.c_uint64 * 6)),
         ("latency_ns", (ctypes.c_uint64 * 4)),
         ("compute_ns", (ctypes.c_uint64 * 4)),
         ("rejected_by_reason", (ctypes.c_uint64 * 11)),
@@ -372,14 +372,14 @@ class Health(ctypes.Structure):
     deadline_misses: int
     overruns: int
     dead_nodes_swept: int
-    role_words: ctypes.Array[Any]  # int × [5]
+    role_words: ctypes.Array[Any]  # int × [6]
     latency_ns: ctypes.Array[Any]  # int × [4]
     compute_ns: ctypes.Array[Any]  # int × [4]
     rejected_by_reason: ctypes.Array[Any]  # int × [11]
 
-    TYPE_NAME = "quadstate.Health.v4"
+    TYPE_NAME = "quadstate.Health.v5"
     """The versioned name iceoryx2 matches the service's payload on."""
-    SIZE = 272
+    SIZE = 280
     ALIGN = 8
 
     @classmethod

@@ -338,7 +338,7 @@ constants! {
 /// Health of one process, 10 Hz and on every change.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
-#[type_name("quadstate.Health.v4")]
+#[type_name("quadstate.Health.v5")]
 pub struct Health {
     pub header: Header,
     /// `Role as u8`.
@@ -372,7 +372,7 @@ pub struct Health {
 }
 
 /// Words of [`Health`] that carry the role's own counters.
-const ROLE_WORDS: usize = 5;
+const ROLE_WORDS: usize = 6;
 
 /// Defines a role's counters struct and, from the same list, the order its fields take in
 /// [`Health`]'s role words (`NAMES`), so the wire order and the names never drift apart.
@@ -517,11 +517,15 @@ role_counters! {
     /// `health/bridge`'s own counters (`published` counts the messages put to Zenoh).
     BridgeCounters {
         /// Messages lost in the bridge: dropped by a full queue, the oldest first (outbound:
-        /// the Zenoh side behind; inbound: the bus side behind), missed by its bus
-        /// subscribers (sequence gaps), refused by the bus (inbound), or discarded while a
-        /// client's session waits for its router. (Zenoh's own drops under congestion are
-        /// not reported to the putter: they are not in here.)
+        /// the Zenoh side behind; inbound: the bus side behind), refused by the bus
+        /// (inbound), or discarded while a client's session waits for its router. A network
+        /// that does not take what the bridge puts shows here. (Zenoh's own drops under
+        /// congestion are not reported to the putter: they are not in here.)
         dropped,
+        /// Samples the bus's publishers sent that the bridge's subscribers never saw (gaps
+        /// in their sequence numbers: the bridge's own bus side was behind, a host that did
+        /// not run it for longer than a subscriber buffer lasts, or a publisher restarted).
+        lost_in_gaps,
         /// Inbound messages received from Zenoh (motion capture).
         in_received,
         /// Inbound messages refused: not decodable as their type, or the wrong size.
@@ -921,7 +925,7 @@ const _: () = assert!(core::mem::size_of::<LegState>() == 24 + 5 * 16 + 8);
 const _: () = assert!(core::mem::size_of::<LegCommand>() == 24 + 16 + 3 * 16 + 8);
 const _: () = assert!(core::mem::size_of::<StateEstimate>() == 24 + 32 + 5 * 24 + 120 + 24 + 16);
 const _: () = assert!(
-    core::mem::size_of::<Health>() == 24 + 8 + 6 * 8 + 40 + 32 + 32 + 8 * reject_reason::COUNT
+    core::mem::size_of::<Health>() == 24 + 8 + 6 * 8 + 48 + 32 + 32 + 8 * reject_reason::COUNT
 );
 const _: () = assert!(core::mem::size_of::<AidRecord>() == 8 + 24 + 8 + 5 * 8);
 const _: () = assert!(core::mem::size_of::<AidingStatus>() == 24 + 6 * 80);

@@ -370,7 +370,7 @@ mod tests {
     #[test]
     fn the_type_names_are_the_ones_iceoryx2_matches_on() {
         assert_eq!(STATE_ESTIMATE.type_name(), "quadstate.StateEstimate.v1");
-        assert_eq!(HEALTH.type_name(), "quadstate.Health.v4");
+        assert_eq!(HEALTH.type_name(), "quadstate.Health.v5");
         assert_eq!(MOCAP_SAMPLE.type_name(), "quadstate.MocapSample.v2");
     }
 

@@ -25,8 +25,9 @@
 //!   network never reaches the bus.
 //! - **Reconnects on its own**: the session keeps retrying its `bridge.connect` endpoints and
 //!   accepts peers on `bridge.listen` for as long as it runs.
-//! - `health/bridge` counts what was put (`published`), dropped, received, refused, the
-//!   puts Zenoh refused and the peers connected now; `INPUT_STALE` while motion capture in
+//! - `health/bridge` counts what was put (`published`), dropped (the network side behind),
+//!   lost in sequence gaps (the bridge's own bus side behind), received, refused, the puts
+//!   Zenoh refused and the peers connected now; `INPUT_STALE` while motion capture in
 //!   is on and nothing came for a second.
 
 pub mod keys;
@@ -184,6 +185,7 @@ impl<T> DropOldest<T> {
 struct Counts {
     put: AtomicU64,
     dropped: AtomicU64,
+    lost_in_gaps: AtomicU64,
     in_received: AtomicU64,
     in_refused: AtomicU64,
     put_errors: AtomicU64,
@@ -386,7 +388,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             .map_err(|e| ExitError::bus(BridgeError::Thread(e).to_string()))?;
         let mut drains = quadstate_rt::Periodic::new(monotonic_now_ns(), drain_ns);
         let mut frames = Vec::new();
-        // Samples the bridge's subscribers missed count as dropped.
+        // Samples the bridge's subscribers missed: its bus side behind, not the network.
         let mut gaps = SeqGaps::default();
         let role_loop = RoleLoop::new(Role::Bridge, shutdown, link, stall, reporter);
         let result = role_loop.run(
@@ -394,7 +396,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             |h: &mut Health| {
                 let n = tap.take_all(&mut |payload, _rx_ns| {
                     let lost = gaps.lost_before(payload.topic(), payload.header().seq);
-                    counts.dropped.fetch_add(lost, Ordering::Relaxed);
+                    counts.lost_in_gaps.fetch_add(lost, Ordering::Relaxed);
                     for (i, k) in out_keys.iter().enumerate() {
                         if k.bus_topic != payload.topic() {
                             continue;
@@ -417,6 +419,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                 h.published = counts.put.load(Ordering::Relaxed);
                 h.set_counters(RoleCounters::Bridge(BridgeCounters {
                     dropped: counts.dropped.load(Ordering::Relaxed),
+                    lost_in_gaps: counts.lost_in_gaps.load(Ordering::Relaxed),
                     in_received: counts.in_received.load(Ordering::Relaxed),
                     in_refused: counts.in_refused.load(Ordering::Relaxed),
                     put_errors: counts.put_errors.load(Ordering::Relaxed),
