@@ -106,7 +106,7 @@ ROLE_COUNTERS: Dict[str, Tuple[str, ...]] = {
     "bridge": ("dropped", "lost_in_gaps", "in_received", "in_refused", "put_errors", "peers"),
 }
 
-REJECT_REASON_NAMES: Tuple[str, ...] = ("non_finite", "stamp_not_increasing", "stamp_in_future", "duplicate_seq", "out_of_range", "gated", "bad_fit", "malformed", "sensor_fault", "foreign_source", "inconsistent")
+REJECT_REASON_NAMES: Tuple[str, ...] = ("non_finite", "stamp_not_increasing", "stamp_in_future", "duplicate_seq", "out_of_range", "gated", "bad_fit", "malformed", "sensor_fault", "foreign_source", "inconsistent", "too_late")
 
 
 class RejectReason(enum.IntEnum):
@@ -123,6 +123,7 @@ class RejectReason(enum.IntEnum):
     SENSOR_FAULT = 8
     FOREIGN_SOURCE = 9
     INCONSISTENT = 10
+    TOO_LATE = 11
 
 
 AID_SOURCE_NAMES: Tuple[str, ...] = ("mocap_attitude", "mocap_position", "stance_leg", "gravity", "magnetometer", "zero_velocity")
@@ -359,7 +360,7 @@ class Health(ctypes.Structure):
         ("role_words", (ctypes.c_uint64 * 6)),
         ("latency_ns", (ctypes.c_uint64 * 4)),
         ("compute_ns", (ctypes.c_uint64 * 4)),
-        ("rejected_by_reason", (ctypes.c_uint64 * 11)),
+        ("rejected_by_reason", (ctypes.c_uint64 * 12)),
     ]
     header: Header
     role: int
@@ -375,11 +376,11 @@ class Health(ctypes.Structure):
     role_words: ctypes.Array[Any]  # int × [6]
     latency_ns: ctypes.Array[Any]  # int × [4]
     compute_ns: ctypes.Array[Any]  # int × [4]
-    rejected_by_reason: ctypes.Array[Any]  # int × [11]
+    rejected_by_reason: ctypes.Array[Any]  # int × [12]
 
     TYPE_NAME = "quadstate.Health.v5"
     """The versioned name iceoryx2 matches the service's payload on."""
-    SIZE = 280
+    SIZE = 288
     ALIGN = 8
 
     @classmethod

@@ -1,5 +1,6 @@
-//! The covariance kernels: the Joseph-form update and the block propagation Φ P Φᵀ, in
-//! place, allocation-free, exactly symmetric results.
+//! The covariance kernels: the Joseph-form update (as the product, which keeps P positive
+//! semi-definite) and the block propagation Φ P Φᵀ, in place, allocation-free, exactly
+//! symmetric results.
 //!
 //! Contract: the portable kernels and the AVX2 + FMA variants (feature `std`, chosen at run
 //! time on x86-64) give bit-identical results: Rust never fuses a multiply and an add on
@@ -10,24 +11,60 @@ use nalgebra::{Matrix3, SMatrix};
 use crate::state::idx::{ACCEL_BIAS, ATT, GYRO_BIAS, POS, VEL};
 use crate::Mat15;
 
-/// The Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, for any gain K, from G = P Hᵀ and
-/// S = H P Hᵀ + R: expanded, it is P − K Gᵀ − G Kᵀ + K S Kᵀ = P − K Gᵀ + (K S − G) Kᵀ.
-/// Two rank-M updates of P instead of three dense 15×15 products; the upper triangle is
-/// mirrored so the result is exactly symmetric.
-/// In place: element (i, j) needs only P[i, j] besides K, G, S.
+/// The shape of a measurement Jacobian H, for the products with it.
+#[derive(Debug, Clone, Copy)]
+pub enum Jacobian<'a, const M: usize> {
+    /// H = [0 I 0]: M consecutive error-state elements from `start`.
+    Block { start: usize },
+    /// Any H (most entries of the models' Jacobians are zero: only those are multiplied).
+    Dense(&'a SMatrix<f64, M, 15>),
+}
+
+impl<const M: usize> Jacobian<'_, M> {
+    /// A Hᵀ for a 15 × 15 A.
+    #[inline(always)]
+    pub fn right_of(&self, a: &Mat15) -> SMatrix<f64, 15, M> {
+        match *self {
+            Self::Block { start } => a.fixed_columns::<M>(start).into_owned(),
+            Self::Dense(h) => {
+                let mut out = SMatrix::<f64, 15, M>::zeros();
+                for m in 0..M {
+                    for c in 0..15 {
+                        let hv = h[(m, c)];
+                        if hv != 0.0 {
+                            out.column_mut(m).axpy(hv, &a.column(c), 1.0);
+                        }
+                    }
+                }
+                out
+            }
+        }
+    }
+}
+
+/// The Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, for any gain K, as the product it is:
+/// L = (I − KH) P = P − K Gᵀ (G = P Hᵀ), then L (I − KH)ᵀ + K R Kᵀ = L − (L Hᵀ − K R) Kᵀ
+/// with L Hᵀ taken from L itself, so what rounding left in L along the measured directions
+/// is multiplied by (I − KH)ᵀ, which removes it. The expanded form
+/// P − K Gᵀ + (K S − G) Kᵀ is the same in exact arithmetic, but for the optimal gain its
+/// second term is zero to rounding and it is the standard form (I − KH) P, which a
+/// measurement far more precise than the state makes indefinite (a test in
+/// `tests/invariants.rs` finds such sequences). The result is made exactly symmetric.
+/// Two rank-M updates of P, as the expanded form, each over the whole matrix.
 pub fn joseph<const M: usize>(
     p: &mut Mat15,
     k: &SMatrix<f64, 15, M>,
     g: &SMatrix<f64, 15, M>,
-    s: &SMatrix<f64, M, M>,
+    rn: &SMatrix<f64, M, M>,
+    h: Jacobian<'_, M>,
 ) {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     if simd::wide() {
         // SAFETY: `simd::wide` checked at run time that this CPU has AVX2 and FMA.
-        unsafe { simd::joseph(p, k, g, s) };
+        unsafe { simd::joseph(p, k, g, rn, h) };
         return;
     }
-    joseph_kernel(p, k, g, s);
+    joseph_kernel(p, k, g, rn, h);
 }
 
 /// The body of [`joseph`], inlined into each instruction-set variant.
@@ -36,45 +73,34 @@ fn joseph_kernel<const M: usize>(
     p: &mut Mat15,
     k: &SMatrix<f64, 15, M>,
     g: &SMatrix<f64, 15, M>,
-    s: &SMatrix<f64, M, M>,
+    rn: &SMatrix<f64, M, M>,
+    h: Jacobian<'_, M>,
 ) {
-    // W = K S − G: zero for the optimal gain up to rounding, kept so the form holds for any K.
-    let w = k * s - g;
-    // The upper triangle, column j from row 0 down to the diagonal rounded up to whole
-    // 4-row blocks (141 of 225 elements): fixed lengths vectorise, where the triangle's exact
-    // ragged columns measured slower than whole ones. What falls below the diagonal is
-    // overwritten by the mirror.
-    let (ks, gs, ws) = (k.as_slice(), g.as_slice(), w.as_slice());
-    for (j, col) in p.as_mut_slice().chunks_exact_mut(15).enumerate() {
-        match j {
-            0..=3 => joseph_column::<4, M>(col, j, ws, ks, gs),
-            4..=7 => joseph_column::<8, M>(col, j, ws, ks, gs),
-            8..=11 => joseph_column::<12, M>(col, j, ws, ks, gs),
-            _ => joseph_column::<15, M>(col, j, ws, ks, gs),
+    // L = P − K Gᵀ, in place.
+    rank_update(p, k, g);
+    // W = L Hᵀ − K R; then L − W Kᵀ.
+    let w = h.right_of(p) - k * rn;
+    rank_update(p, &w, k);
+    // The two triangles differ by rounding: their mean.
+    for j in 1..15 {
+        for i in 0..j {
+            let v = 0.5 * (p[(i, j)] + p[(j, i)]);
+            p[(i, j)] = v;
+            p[(j, i)] = v;
         }
     }
-    mirror_upper(p);
 }
 
-/// Rows 0..N of column j of the Joseph update: P[i, j] += Σ_m W[i, m] K[j, m] − K[i, m] G[j, m]
-/// (the sum in the order m = 0, 1, …), from the column-major slices of W, K and G.
+/// A −= U Vᵀ for 15 × M factors, column by column (the sum in the order m = 0, 1, …).
 #[inline(always)]
-fn joseph_column<const N: usize, const M: usize>(
-    col: &mut [f64],
-    j: usize,
-    ws: &[f64],
-    ks: &[f64],
-    gs: &[f64],
-) {
-    let col = &mut col[..N];
-    for ((wm, km), gm) in ws
-        .chunks_exact(15)
-        .zip(ks.chunks_exact(15))
-        .zip(gs.chunks_exact(15))
-    {
-        let (kj, gj) = (km[j], gm[j]);
-        for ((c, wi), ki) in col.iter_mut().zip(&wm[..N]).zip(&km[..N]) {
-            *c += wi * kj - ki * gj;
+fn rank_update<const M: usize>(a: &mut Mat15, u: &SMatrix<f64, 15, M>, v: &SMatrix<f64, 15, M>) {
+    let (us, vs) = (u.as_slice(), v.as_slice());
+    for (j, col) in a.as_mut_slice().chunks_exact_mut(15).enumerate() {
+        for (um, vm) in us.chunks_exact(15).zip(vs.chunks_exact(15)) {
+            let vj = vm[j];
+            for (c, ui) in col.iter_mut().zip(um) {
+                *c -= ui * vj;
+            }
         }
     }
 }
@@ -219,9 +245,10 @@ mod simd {
         p: &mut Mat15,
         k: &SMatrix<f64, 15, M>,
         g: &SMatrix<f64, 15, M>,
-        s: &SMatrix<f64, M, M>,
+        rn: &SMatrix<f64, M, M>,
+        h: super::Jacobian<'_, M>,
     ) {
-        super::joseph_kernel(p, k, g, s);
+        super::joseph_kernel(p, k, g, rn, h);
     }
 
     #[target_feature(enable = "avx2,fma")]
@@ -299,12 +326,15 @@ mod tests {
             assert_eq!(portable, wide);
             let k = SMatrix::<f64, 15, 6>::from_fn(|_, _| rnd());
             let g = SMatrix::<f64, 15, 6>::from_fn(|_, _| rnd());
-            let s = SMatrix::<f64, 6, 6>::from_fn(|_, _| rnd());
-            let (mut portable, mut wide) = (p, p);
-            joseph_kernel(&mut portable, &k, &g, &s);
-            // SAFETY: as above.
-            unsafe { simd::joseph(&mut wide, &k, &g, &s) };
-            assert_eq!(portable, wide);
+            let rn = SMatrix::<f64, 6, 6>::from_fn(|_, _| rnd());
+            let h = SMatrix::<f64, 6, 15>::from_fn(|_, _| rnd());
+            for jac in [Jacobian::Block { start: 3 }, Jacobian::Dense(&h)] {
+                let (mut portable, mut wide) = (p, p);
+                joseph_kernel(&mut portable, &k, &g, &rn, jac);
+                // SAFETY: as above.
+                unsafe { simd::joseph(&mut wide, &k, &g, &rn, jac) };
+                assert_eq!(portable, wide);
+            }
         }
     }
 }

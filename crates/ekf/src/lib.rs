@@ -16,8 +16,10 @@
 //!   by how far the body is from quasi-static, magnetometer heading, a velocity
 //!   pseudo-measurement. Each source records its outcome in its status record
 //!   ([`Eskf::status`], [`status`]).
-//! - Numerical health: Joseph-form update, symmetrised covariance, variance floors and
-//!   ceilings, quaternion renormalisation, a chi-square gate on every update.
+//! - Numerical health: the Joseph form as the product, the attitude reset Jacobian, S solved
+//!   by Cholesky, symmetrised covariance, variance floors and a ceiling that keeps P
+//!   definite, quaternion renormalisation, a chi-square gate on every update; an update that
+//!   would leave P without a Cholesky factor is refused and changes nothing.
 //! - Units SI; world z up, gravity −9.80665 m/s² along z.
 //! - Feature `std` (default): the covariance kernels ([`kernels`]) also built for AVX2 + FMA
 //!   and picked at run time on x86-64; without it, one portable build. The results are
@@ -83,7 +85,7 @@ pub mod update;
 
 pub use aiding::legs::StanceLeg;
 pub use check::NumericFault;
-pub use kernels::{joseph, propagate_covariance};
+pub use kernels::{joseph, propagate_covariance, Jacobian};
 pub use params::{FilterParams, ImuSampling};
 pub use reset::align_from_accel;
 pub use state::{idx, Block, ErrorSigma, Mat15, Mat6, NominalState, Vec15};

@@ -52,11 +52,12 @@ pub struct FilterParams {
     /// Attitude-rate uncertainty added per sample with a clipped gyro axis, rad/s (1σ): the
     /// true rate is unknown beyond the range (a fall can spin the body past it).
     pub saturated_gyro_sigma_radps: f64,
-    /// Chi-square gate probability mass (0.999 → 99.9 %), used per measurement dimension.
+    /// Chi-square gates at 99.9 % by the measurement's dimension: 1 (the magnetometer's
+    /// heading), 3 (gravity, a stance leg, each half of a motion-capture pose) and 6 (the
+    /// pose's two halves fused together).
+    pub gate_chi2_1: f64,
     pub gate_chi2_3: f64,
     pub gate_chi2_6: f64,
-    pub gate_chi2_1: f64,
-    pub gate_chi2_2: f64,
     /// Variance floor and ceiling applied to every diagonal element.
     pub var_floor: f64,
     pub var_ceiling: f64,
@@ -83,7 +84,6 @@ impl Default for FilterParams {
             gyro_range_radps: 300.0 * core::f64::consts::PI / 180.0,
             saturated_gyro_sigma_radps: 5.0,
             gate_chi2_1: 10.83,
-            gate_chi2_2: 13.82,
             gate_chi2_3: 16.27,
             gate_chi2_6: 22.46,
             var_floor: 1e-14,

@@ -156,6 +156,47 @@ mod tests {
     }
 
     #[test]
+    fn the_error_state_transition_is_the_numerical_linearisation_of_the_nominal_propagation() {
+        // Φ[:, j] = ∂(f(x ⊞ ε eⱼ) ⊟ f(x)) / ∂ε by central differences, f one prediction.
+        let x = some_state();
+        let (gyro, accel, dt) = (
+            Vector3::new(1.5, -2.0, 0.8),
+            Vector3::new(1.0, 2.0, 9.5),
+            0.001,
+        );
+        let propagate = |s: &NominalState| {
+            let mut f = Eskf::new(FilterParams::default(), *s, &sigma0());
+            f.predict(&gyro, &accel, dt);
+            f.x
+        };
+        let after = propagate(&x);
+        let numeric = numeric_jacobian::<15>(&x, |s| {
+            crate::smoothing::error_between(&propagate(s), &after)
+        });
+        let r = x.world_from_body.to_rotation_matrix().into_inner();
+        let phi = crate::smoothing::transition(
+            &(gyro - x.gyro_bias_radps),
+            &(accel - x.accel_bias_mps2),
+            &r,
+            dt,
+        );
+        // Φ leaves out the position's second-order terms (½ dt² through the attitude and
+        // the accelerometer bias: ≤ ½ |a| dt² ≈ 5e-6) and the bias's rotation over the step
+        // (|ω| dt² ≈ 3e-6); the entries it has are dt (1e-3) and |a| dt (1e-2), so a wrong
+        // sign or a missing term shows far above 2e-5.
+        let worst = (numeric - phi).abs().max();
+        assert!(
+            worst < 2e-5,
+            "Φ differs from the numerical linearisation by {worst}\n{}",
+            numeric - phi
+        );
+        assert!(
+            (numeric - Mat15::identity()).abs().max() > 5e-3,
+            "the step moved nothing"
+        );
+    }
+
+    #[test]
     fn the_prediction_propagates_the_covariance_by_the_transition_the_smoothers_use() {
         // The smoothers (RTS, fixed lag) and the gyro scale stage rebuild Φ with
         // `smoothing::transition`: it must be the Φ the prediction applied.

@@ -9,9 +9,9 @@
 
 use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
-use crate::kernels::{joseph, mirror_upper};
+use crate::kernels::{joseph, mirror_upper, Jacobian};
 use crate::state::idx::{ACCEL_BIAS, ATT, GYRO_BIAS, POS, VEL};
-use crate::{Eskf, Vec15};
+use crate::{skew, Eskf, Vec15};
 
 /// Why an update was not applied.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -32,7 +32,10 @@ impl Eskf {
         self.clamp_diagonal();
     }
 
-    /// Clamps P's diagonal into [floor, ceiling].
+    /// Clamps P's diagonal into [floor, ceiling], keeping P positive semi-definite: a
+    /// variance raised to the floor adds a positive diagonal term; one above the ceiling has
+    /// its whole row and column scaled by √(ceiling / variance) (D P D with D diagonal, which
+    /// keeps the correlations), since lowering the diagonal alone can make P indefinite.
     /// A NaN variance stays NaN: the floor must not hide a broken covariance from
     /// [`Eskf::check`].
     pub(crate) fn clamp_diagonal(&mut self) {
@@ -41,6 +44,11 @@ impl Eskf {
             if v < self.params.var_floor {
                 self.p[(i, i)] = self.params.var_floor;
             } else if v > self.params.var_ceiling {
+                let scale = libm::sqrt(self.params.var_ceiling / v);
+                for j in 0..15 {
+                    self.p[(i, j)] *= scale;
+                    self.p[(j, i)] *= scale;
+                }
                 self.p[(i, i)] = self.params.var_ceiling;
             }
         }
@@ -81,7 +89,7 @@ impl Eskf {
                 }
             }
         }
-        self.gated_update(r, &g, &s, gate)
+        self.gated_update(r, &g, &s, rn, Jacobian::Dense(h), gate)
     }
 
     /// The update for a measurement of three consecutive error-state elements from `start`
@@ -98,7 +106,7 @@ impl Eskf {
         }
         let g: SMatrix<f64, 15, 3> = self.p.fixed_columns::<3>(start).into_owned();
         let s = g.fixed_rows::<3>(start).into_owned() + rn;
-        self.gated_update(r, &g, &s, gate)
+        self.gated_update(r, &g, &s, rn, Jacobian::Block { start }, gate)
     }
 
     /// Gate, gain, Joseph-form covariance and injection, from G = P Hᵀ and S = H P Hᵀ + R.
@@ -107,13 +115,12 @@ impl Eskf {
         r: &SVector<f64, M>,
         g: &SMatrix<f64, 15, M>,
         s: &SMatrix<f64, M, M>,
+        rn: &SMatrix<f64, M, M>,
+        h: Jacobian<'_, M>,
         gate: f64,
     ) -> Result<f64, UpdateError> {
         match gate_nis(r, s, gate) {
-            Ok((nis, s_inv)) => {
-                self.apply_update(r, g, s, &s_inv);
-                Ok(nis)
-            }
+            Ok((nis, s_inv)) => self.apply_update(r, g, &s_inv, rn, h).map(|()| nis),
             Err(e) => {
                 if matches!(e, UpdateError::Gated { .. }) {
                     self.rejected += 1;
@@ -123,19 +130,32 @@ impl Eskf {
         }
     }
 
-    /// Gain, Joseph-form covariance and injection of an accepted measurement.
+    /// Gain, Joseph-form covariance and injection of an accepted measurement; refused
+    /// ([`UpdateError::Singular`], nothing changed) when the new covariance would not be
+    /// positive definite.
     pub(crate) fn apply_update<const M: usize>(
         &mut self,
         r: &SVector<f64, M>,
         g: &SMatrix<f64, 15, M>,
-        s: &SMatrix<f64, M, M>,
         s_inv: &SMatrix<f64, M, M>,
-    ) {
+        rn: &SMatrix<f64, M, M>,
+        h: Jacobian<'_, M>,
+    ) -> Result<(), UpdateError> {
+        let (x0, p0) = (self.x, self.p);
         let k = g * s_inv;
-        let dx = k * r;
-        joseph(&mut self.p, &k, g, s);
-        self.inject(&dx);
+        joseph(&mut self.p, &k, g, rn, h);
+        self.inject(&(k * r));
         self.clamp_diagonal();
+        // A measurement far more precise than the state (a gain of 1e9 against variances of
+        // 1e4) leaves rounding that the gain multiplies, which no form short of a square-root
+        // filter avoids: an update that would leave P indefinite is refused, and nothing
+        // changes. (Cholesky succeeds on a matrix within rounding of a positive definite
+        // one; it costs about what the Joseph form does.)
+        if self.p.cholesky().is_none() {
+            (self.x, self.p) = (x0, p0);
+            return Err(UpdateError::Singular);
+        }
+        Ok(())
     }
 
     /// Folds an error-state correction into the nominal state.
@@ -148,8 +168,23 @@ impl Eskf {
         self.x.vel_world_mps += dx.fixed_rows::<3>(VEL);
         self.x.gyro_bias_radps += dx.fixed_rows::<3>(GYRO_BIAS);
         self.x.accel_bias_mps2 += dx.fixed_rows::<3>(ACCEL_BIAS);
-        // The reset Jacobian of the attitude error is I − ½[δθ]×; at these step sizes the
-        // correction to P is below the floor, so it is left out.
+        // The reset: the attitude error is now taken about the corrected attitude, so its
+        // covariance turns with it, P ← G P Gᵀ with G = I − ½[δθ]× on the attitude block
+        // (the other blocks are additive: their G is I). Small for small corrections, but
+        // not below the floor: a 10 mrad correction turns a 1 mrad² attitude block's
+        // correlations by 0.5 %.
+        let a = Matrix3::identity() - skew(&dth) * 0.5;
+        let rows = a * self.p.fixed_rows::<3>(ATT);
+        self.p.fixed_rows_mut::<3>(ATT).copy_from(&rows);
+        let cols = self.p.fixed_columns::<3>(ATT) * a.transpose();
+        self.p.fixed_columns_mut::<3>(ATT).copy_from(&cols);
+        // Rows and columns outside the attitude block are mirrors of each other bit for bit
+        // (the same products); the block itself is made symmetric.
+        for i in ATT..ATT + 3 {
+            for j in i + 1..ATT + 3 {
+                self.p[(j, i)] = self.p[(i, j)];
+            }
+        }
     }
 }
 
@@ -159,8 +194,11 @@ pub(crate) fn gate_nis<const M: usize>(
     s: &SMatrix<f64, M, M>,
     gate: f64,
 ) -> Result<(f64, SMatrix<f64, M, M>), UpdateError> {
-    let s_inv = s.try_inverse().ok_or(UpdateError::Singular)?;
-    let nis = (r.transpose() * s_inv * r)[(0, 0)];
+    // S is a covariance: Cholesky both proves it positive definite (else the update is
+    // refused as singular) and solves with it more stably than a general inverse.
+    let c = s.cholesky().ok_or(UpdateError::Singular)?;
+    let nis = r.dot(&c.solve(r));
+    let s_inv = c.inverse();
     if !nis.is_finite() {
         Err(UpdateError::Singular)
     } else if nis > gate {
@@ -211,6 +249,11 @@ mod tests {
     #[test]
     fn the_update_is_the_joseph_form() {
         let mut f = Eskf::new(FilterParams::default(), some_state(), &sigma0());
+        // With correlations and an anisotropic attitude block (an isotropic one commutes
+        // with the reset's rotation).
+        let mut rnd = uniform(7);
+        let a = Mat15::from_fn(|_, _| rnd() * 0.03);
+        f.p += a * a.transpose();
         let p0 = f.p;
         let mut h = SMatrix::<f64, 3, 15>::zeros();
         h.fixed_view_mut::<3, 3>(0, POS)
@@ -223,8 +266,62 @@ mod tests {
         let k = p0 * h.transpose() * s.try_inverse().unwrap();
         let ikh = Mat15::identity() - k * h;
         let joseph = ikh * p0 * ikh.transpose() + k * rn * k.transpose();
-        let sym = (joseph + joseph.transpose()) * 0.5;
+        // Then the reset to the corrected attitude: G = I − ½[δθ]× on the attitude block.
+        let dth = (k * r).fixed_rows::<3>(ATT).into_owned();
+        let mut g = Mat15::identity();
+        g.fixed_view_mut::<3, 3>(ATT, ATT)
+            .copy_from(&(Matrix3::identity() - skew(&dth) * 0.5));
+        let expected = g * joseph * g.transpose();
+        let sym = (expected + expected.transpose()) * 0.5;
+        assert!(dth.norm() > 1e-4, "the test needs an attitude correction");
         assert!((f.p - sym).abs().max() < 1e-12);
+        // Without the reset the two differ by more than rounding.
+        let plain = (joseph + joseph.transpose()) * 0.5;
+        let reset = (f.p - plain).abs().max();
+        assert!(reset > 1e-9, "the reset changed P by {reset}");
+    }
+
+    #[test]
+    fn the_kernel_is_the_joseph_form_for_any_gain_not_only_the_optimal_one() {
+        let f = Eskf::new(FilterParams::default(), some_state(), &sigma0());
+        let mut rnd = uniform(99);
+        // A covariance with correlations: A Aᵀ + P0.
+        let a = Mat15::from_fn(|_, _| rnd() * 0.05);
+        let p0 = a * a.transpose() + f.p;
+        let h = SMatrix::<f64, 3, 15>::from_fn(|_, _| rnd());
+        let rn = Matrix3::identity() * 1e-3;
+        let g = p0 * h.transpose();
+        let optimal = g * (h * g + rn).try_inverse().unwrap();
+        for k in [
+            optimal,
+            optimal * 0.5,
+            optimal + SMatrix::<f64, 15, 3>::from_fn(|_, _| rnd() * 0.3),
+        ] {
+            let mut p = p0;
+            joseph(&mut p, &k, &g, &rn, Jacobian::Dense(&h));
+            let ikh = Mat15::identity() - k * h;
+            let dense = ikh * p0 * ikh.transpose() + k * rn * k.transpose();
+            let err = (p - dense).abs().max() / dense.abs().max();
+            assert!(err < 1e-12, "relative difference {err}");
+        }
+    }
+
+    #[test]
+    fn a_variance_above_the_ceiling_is_lowered_with_its_correlations_so_p_stays_definite() {
+        let mut f = Eskf::new(FilterParams::default(), some_state(), &sigma0());
+        // Position x and velocity x correlated at 0.999, x's variance far above the ceiling.
+        let ceiling = f.params.var_ceiling;
+        let (vx, vv) = (ceiling * 100.0, 1.0);
+        f.p[(POS, POS)] = vx;
+        f.p[(VEL, VEL)] = vv;
+        let c = 0.999 * (vx * vv).sqrt();
+        f.p[(POS, VEL)] = c;
+        f.p[(VEL, POS)] = c;
+        f.clamp_diagonal();
+        assert_eq!(f.p[(POS, POS)], ceiling);
+        assert!(f.p.cholesky().is_some(), "P indefinite after the ceiling");
+        let corr = f.p[(POS, VEL)] / (f.p[(POS, POS)] * f.p[(VEL, VEL)]).sqrt();
+        assert!((corr - 0.999).abs() < 1e-12, "correlation {corr}");
     }
 
     #[test]

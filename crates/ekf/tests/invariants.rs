@@ -1,9 +1,12 @@
 //! Invariants of the filter over random inputs (proptest): after any sequence of predictions
 //! and updates the covariance is symmetric positive definite and the attitude a unit
-//! quaternion; an update whose measurement equals the prediction leaves the state unchanged
-//! and never increases any variance.
+//! quaternion, also over long sequences of bad updates (measurements far more precise than
+//! the state, dense and near-degenerate Jacobians, useless ones, variances driven to the
+//! ceiling); an update whose measurement equals the
+//! prediction leaves the state unchanged and never increases any variance.
 
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::{Matrix2, SMatrix, Vector2};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use proptest::prelude::*;
 use quadstate_ekf::{Eskf, FilterParams, Mat6, NominalState, StanceLeg, Vec15};
 
@@ -69,6 +72,111 @@ fn step() -> impl Strategy<Value = Step> {
         1 => (-0.6f64..0.6, 0.2f64..0.34, -3.0f64..3.0)
             .prop_map(|(angle, length, rate)| Step::Leg { angle, length, rate }),
     ]
+}
+
+/// An update that a well-behaved filter never sees, or an ordinary step between them.
+#[derive(Debug, Clone)]
+enum BadStep {
+    /// A rough prediction: large rates and forces, steps up to 50 ms.
+    Predict {
+        gyro: [f64; 3],
+        accel: [f64; 3],
+        dt: f64,
+    },
+    /// Three state elements measured with a noise variance of `10^log_var` (down to 1e-18,
+    /// far below the variance floor; up to 1e10, a measurement that says nothing).
+    Block {
+        start: usize,
+        r: [f64; 3],
+        log_var: f64,
+    },
+    /// Two measurements with a dense Jacobian whose rows may be nearly parallel.
+    Dense {
+        h: [f64; 30],
+        parallel: f64,
+        r: [f64; 2],
+        log_var: f64,
+    },
+    /// A variance driven far above the ceiling by a clipped accelerometer for a long step.
+    Saturated { accel: [f64; 3] },
+}
+
+fn bad_step() -> impl Strategy<Value = BadStep> {
+    let v = |r: f64| prop::array::uniform3(-r..r);
+    let start = prop::sample::select(vec![0usize, 3, 6, 9, 12]);
+    prop_oneof![
+        6 => (v(20.0), v(80.0), 0.0001f64..0.05)
+            .prop_map(|(gyro, accel, dt)| BadStep::Predict { gyro, accel, dt }),
+        2 => (start.clone(), v(1.0), -18.0f64..10.0)
+            .prop_map(|(start, r, log_var)| BadStep::Block { start, r, log_var }),
+        2 => (prop::array::uniform::<_, 30>(-2.0f64..2.0), 0.0f64..1.0, prop::array::uniform2(-1.0f64..1.0), -16.0f64..4.0)
+            .prop_map(|(h, parallel, r, log_var)| BadStep::Dense { h, parallel, r, log_var }),
+        1 => v(1e3).prop_map(|accel| BadStep::Saturated { accel }),
+    ]
+}
+
+/// Symmetric to rounding, and positive semi-definite: its smallest eigenvalue no further
+/// below zero than rounding (a few ε) of `scale`, the largest entry P has had in the
+/// sequence (what an operation on a larger P leaves in a direction nothing measures later
+/// stays there when the large directions are measured away).
+fn symmetric_psd(f: &Eskf, scale: f64) -> Result<(), String> {
+    let p = f.p;
+    if !p.iter().all(|v| v.is_finite()) {
+        return Err("not finite".into());
+    }
+    let asym = (p - p.transpose()).abs().max();
+    if asym > 1e-12 * p.abs().max() {
+        return Err(format!("asymmetric by {asym}"));
+    }
+    let smallest = p.symmetric_eigenvalues().min();
+    if smallest < -64.0 * f64::EPSILON * scale {
+        return Err(format!(
+            "smallest eigenvalue {smallest:e} (largest entry so far {scale:e}, now {:e})",
+            p.abs().max()
+        ));
+    }
+    Ok(())
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+    #[test]
+    fn long_sequences_of_bad_updates_keep_the_covariance_symmetric_positive_semi_definite(
+        start in prop::array::uniform3(-1.0f64..1.0),
+        steps in prop::collection::vec(bad_step(), 500..2000),
+    ) {
+        let mut f = filter(start[0], start[1], start[2]);
+        let mut scale = f.p.abs().max();
+        for (n, s) in steps.into_iter().enumerate() {
+            match s.clone() {
+                BadStep::Predict { gyro, accel, dt } => {
+                    f.predict(&Vector3::from(gyro), &Vector3::from(accel), dt)
+                }
+                BadStep::Block { start, r, log_var } => {
+                    let rn = Matrix3::identity() * 10f64.powf(log_var);
+                    let _ = f.update_block3(start, &Vector3::from(r), &rn, f64::INFINITY);
+                }
+                BadStep::Dense { h, parallel, r, log_var } => {
+                    let mut h = SMatrix::<f64, 2, 15>::from_row_slice(&h);
+                    // The second row towards the first: at 1, a degenerate pair.
+                    let first = h.row(0).into_owned();
+                    let second = h.row(1) * (1.0 - parallel) + first * parallel;
+                    h.set_row(1, &second);
+                    let rn = Matrix2::identity() * 10f64.powf(log_var);
+                    let _ = f.update(&Vector2::from(r), &h, &rn, f64::INFINITY);
+                }
+                BadStep::Saturated { accel } => {
+                    f.predict_with(&Vector3::zeros(), &Vector3::from(accel), 0.5, true)
+                }
+            }
+            scale = scale.max(f.p.abs().max());
+            let psd = symmetric_psd(&f, scale);
+            prop_assert!(psd.is_ok(), "step {} ({:?}): {:?}", n, s, psd);
+            let q = f.x.world_from_body.quaternion().norm();
+            prop_assert!((q - 1.0).abs() < 1e-12, "quaternion norm {}", q);
+        }
+    }
 }
 
 proptest! {

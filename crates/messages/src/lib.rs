@@ -804,6 +804,9 @@ pub enum RejectReason {
     /// A motion-capture stream whose motion disagrees with the IMU's over the
     /// re-initialisation window: it would take over the state, so it is not obeyed.
     Inconsistent = 10,
+    /// A motion-capture frame older than the estimator's history of past cycles: it can no
+    /// longer be fused at its own time, and fused now it would pull the state to a past pose.
+    TooLate = 11,
 }
 
 impl RejectReason {
@@ -820,6 +823,7 @@ impl RejectReason {
         Self::SensorFault,
         Self::ForeignSource,
         Self::Inconsistent,
+        Self::TooLate,
     ];
 
     /// Its index into [`Health::rejected_by_reason`].
@@ -840,7 +844,7 @@ impl RejectReason {
 
 /// The wire's view of [`RejectReason`]: how many there are and their names by index.
 pub mod reject_reason {
-    pub const COUNT: usize = 11;
+    pub const COUNT: usize = 12;
     pub const NAMES: [&str; COUNT] = [
         "non_finite",
         "stamp_not_increasing",
@@ -853,6 +857,7 @@ pub mod reject_reason {
         "sensor_fault",
         "foreign_source",
         "inconsistent",
+        "too_late",
     ];
 }
 

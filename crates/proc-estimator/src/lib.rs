@@ -564,6 +564,36 @@ mod tests {
     }
 
     #[test]
+    fn a_motion_capture_frame_older_than_the_history_is_refused_as_too_late_and_changes_nothing() {
+        let mut cfg = quadstate_config::EstimatorSection::default();
+        cfg.init_samples = 100;
+        let mut e = Estimator::new(cfg);
+        let last = feed(&mut e, 0, 400).expect("estimates");
+        assert!(last.flags & ef::VALID != 0);
+        // Then the stream falls behind: 200 ms of IMU with no frame.
+        for k in 400..600u64 {
+            e.step(&imu(k + 1, 1_000_000_000 + k * 1_000_000));
+        }
+        let oldest_ns = e.history.front().map(|c| c.stamp_ns).expect("a history");
+        let before = e.filter().cloned().expect("a filter");
+        // The next frame, 10 cm off and stamped just before the oldest cycle kept (newer than
+        // the last frame): fused now it would move the state; it must be refused, counted.
+        let mut late = mocap(10_000, oldest_ns - 1);
+        late.pos_world_m[0] += 0.1;
+        e.offer_mocap(late);
+        assert_eq!(e.rejections.of(RejectReason::TooLate), 1);
+        let after = e.filter().expect("a filter");
+        assert_eq!(after.x, before.x);
+        assert_eq!(after.p, before.p);
+        // A frame within the history is fused at its own time, as before.
+        let mut within = mocap(10_001, oldest_ns + 1);
+        within.pos_world_m[0] += 0.001;
+        e.offer_mocap(within);
+        assert_eq!(e.rejections.of(RejectReason::TooLate), 1);
+        assert_ne!(e.filter().expect("a filter").x, before.x);
+    }
+
+    #[test]
     fn with_updates_every_second_cycle_they_run_every_other_cycle_with_the_same_information() {
         let legs = |k: u64| LegState {
             header: Header {

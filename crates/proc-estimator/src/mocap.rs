@@ -1,5 +1,6 @@
 //! Motion capture: a frame is fused at its own stamp (the history from that cycle is
-//! re-run), its two halves gated apart; frames rejected in a row reset the state to it, but
+//! re-run), its two halves gated apart and then together; a frame older than the history is
+//! refused and counted `too_late`; frames rejected in a row reset the state to it, but
 //! only when the stream moved as the IMU-propagated state moved over those frames (a wrong
 //! stream, a replay or another body, must not take over the state: it is refused and counted
 //! `inconsistent`, and the run starts over).
@@ -113,6 +114,16 @@ impl Estimator {
         }
         // The current cycle belongs in the history before anything is fused in the past.
         self.correct();
+        // Older than every cycle the history keeps: it cannot be fused at its own time, and
+        // fused now it would pull the state towards a past pose.
+        if self
+            .history
+            .front()
+            .is_some_and(|c| m.header.stamp_ns < c.stamp_ns)
+        {
+            self.rejections.count(RejectReason::TooLate);
+            return;
+        }
         let (att, pos) = self.fuse_mocap(&m);
         let gated = |r: &Result<f64, UpdateError>| matches!(r, Err(UpdateError::Gated { .. }));
         if gated(&att) || gated(&pos) {
@@ -194,7 +205,8 @@ impl Estimator {
             .iter()
             .rposition(|c| c.stamp_ns <= m.header.stamp_ns)
         else {
-            // Older than the history (or no history yet): fuse now.
+            // No history yet (the first cycle after a start or a reset; a frame older than
+            // a history there is refused before this): fuse now.
             let Some(f) = self.filter.as_mut() else {
                 return (
                     Err(UpdateError::NotApplicable),

@@ -4,14 +4,15 @@
 //! Contract: one 6-D update whose noise is the sample's covariance plus the configured extra
 //! noise; orientation and position are gated apart, each on its marginal innovation, so a
 //! bad position (a jump) does not take a good orientation with it; when both pass they are
-//! fused together with their correlation. Records [`AidSource::MocapAttitude`] and
+//! gated together at the 6-D gate and fused together with their correlation (failing it,
+//! neither is fused). Records [`AidSource::MocapAttitude`] and
 //! [`AidSource::MocapPosition`].
 
 use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
 use crate::state::idx::{ATT, POS};
 use crate::update::gate_nis;
-use crate::{AidSource, Eskf, Mat6, UpdateError};
+use crate::{AidSource, Eskf, Jacobian, Mat6, UpdateError};
 
 impl Eskf {
     /// A pose measured `dt_s` after the state's time, moved back to it with the state's
@@ -92,20 +93,26 @@ impl Eskf {
             }
         }
         let applied = match (&att, &pos) {
-            (Ok(_), Ok(_)) => match s.cholesky() {
-                Some(c) => {
-                    self.apply_update(&r, &g, &s, &c.inverse());
-                    Ok(())
+            // Both halves pass: the pose is fused whole, and gated whole, at the 6-D gate (two
+            // halves each just inside their gate, or correlated against the fit's own
+            // covariance, can make a 6-D innovation that is not plausible).
+            (Ok(_), Ok(_)) => match gate_nis(&r, &s, self.params.gate_chi2_6) {
+                Ok((_, s_inv)) => {
+                    self.apply_update(&r, &g, &s_inv, &rn, Jacobian::Block { start: ATT })
                 }
-                None => Err(UpdateError::Singular),
+                Err(e) => {
+                    if matches!(e, UpdateError::Gated { .. }) {
+                        self.rejected += 1;
+                    }
+                    Err(e)
+                }
             },
             (Ok((_, s_inv)), Err(_)) | (Err(_), Ok((_, s_inv))) => {
                 let start = if att.is_ok() { ATT } else { POS };
                 let g3: SMatrix<f64, 15, 3> = g.fixed_columns::<3>(start).into_owned();
-                let s3: Matrix3<f64> = s.fixed_view::<3, 3>(start, start).into_owned();
+                let rn3: Matrix3<f64> = rn.fixed_view::<3, 3>(start, start).into_owned();
                 let r3: Vector3<f64> = r.fixed_rows::<3>(start).into_owned();
-                self.apply_update(&r3, &g3, &s3, s_inv);
-                Ok(())
+                self.apply_update(&r3, &g3, s_inv, &rn3, Jacobian::Block { start })
             }
             (Err(_), Err(_)) => Ok(()),
         };
@@ -151,6 +158,37 @@ mod tests {
         assert!(matches!(r, Err(UpdateError::Gated { .. })));
         assert_eq!(f.x, before);
         assert_eq!(f.rejected, 1);
+    }
+
+    #[test]
+    fn two_halves_each_inside_their_gate_are_refused_together_when_the_whole_pose_is_not() {
+        let base = Eskf::new(FilterParams::default(), at_rest(), &sigma0());
+        // P is diagonal here, so the 6-D NIS is the two halves' sum: each half at NIS 12
+        // (inside χ²₃'s 16.27), together 24 (outside χ²₆'s 22.46); at 8 each, 16 passes.
+        let pose_at = |nis_each: f64| {
+            let s_att = base.p[(ATT, ATT)] + base.params.mocap_att_extra_sigma_rad.powi(2);
+            let s_pos = base.p[(POS, POS)] + base.params.mocap_pos_extra_sigma_m.powi(2);
+            let q = UnitQuaternion::from_scaled_axis(Vector3::x() * (nis_each * s_att).sqrt());
+            let p = base.x.pos_world_m + Vector3::x() * (nis_each * s_pos).sqrt();
+            (p, q)
+        };
+        let mut f = base.clone();
+        let (p, q) = pose_at(12.0);
+        let (att, pos) = f.update_mocap_pose(&p, &q, &Mat6::zeros());
+        let joint = |r: &Result<f64, UpdateError>| match r {
+            Err(UpdateError::Gated { nis }) => *nis,
+            other => panic!("not gated: {other:?}"),
+        };
+        assert!((joint(&att) - 24.0).abs() < 1e-6, "{att:?}");
+        assert!((joint(&pos) - 24.0).abs() < 1e-6, "{pos:?}");
+        assert_eq!(f.x, base.x);
+        assert_eq!(f.p, base.p);
+        assert_eq!(f.rejected, 1);
+        let mut f = base.clone();
+        let (p, q) = pose_at(8.0);
+        let (att, pos) = f.update_mocap_pose(&p, &q, &Mat6::zeros());
+        assert!(att.is_ok() && pos.is_ok(), "{att:?} {pos:?}");
+        assert_ne!(f.x, base.x);
     }
 
     #[test]
