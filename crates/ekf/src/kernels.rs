@@ -1,6 +1,7 @@
-//! The covariance kernels: the Joseph-form update (as the product, which keeps P positive
-//! semi-definite) and the block propagation Φ P Φᵀ, in place, allocation-free, exactly
-//! symmetric results.
+//! The covariance kernels: the Joseph-form update (as the product, less sensitive to
+//! rounding than its expansion) and the block propagation Φ P Φᵀ, in place, allocation-free,
+//! exactly symmetric results. Neither proves P definite on its own: the update that calls
+//! them checks it ([`crate::UpdateError::Singular`]).
 //!
 //! Contract: the portable kernels and the AVX2 + FMA variants (feature `std`, chosen at run
 //! time on x86-64) give bit-identical results: Rust never fuses a multiply and an add on
@@ -89,6 +90,48 @@ fn joseph_kernel<const M: usize>(
             p[(j, i)] = v;
         }
     }
+}
+
+/// Whether P (symmetric; only its upper triangle is read) has a Cholesky factor P = Uᵀ U
+/// with a positive diagonal: positive definite in floating point. Column by column on a copy
+/// of the upper triangle, each entry a dot product of two contiguous columns of U; stops at
+/// the first pivot that is not positive (or not a number). (Measured against nalgebra's
+/// factorisation, a right-looking elimination and fixed-length dot products: the fastest.)
+pub fn has_cholesky_factor(p: &Mat15) -> bool {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if simd::wide() {
+        // SAFETY: `simd::wide` checked at run time that this CPU has AVX2 and FMA.
+        return unsafe { simd::has_cholesky_factor(p) };
+    }
+    has_cholesky_factor_kernel(p)
+}
+
+/// The body of [`has_cholesky_factor`], inlined into each instruction-set variant.
+#[inline(always)]
+fn has_cholesky_factor_kernel(p: &Mat15) -> bool {
+    // u[j] is column j of U (rows 0..=j).
+    let mut u = [[0.0f64; 15]; 15];
+    let mut inv_diag = [0.0f64; 15];
+    for j in 0..15 {
+        for i in 0..=j {
+            let (ui, uj) = (&u[i][..i], &u[j][..i]);
+            let mut s = p[(i, j)];
+            for (a, b) in ui.iter().zip(uj) {
+                s -= a * b;
+            }
+            if i < j {
+                u[j][i] = s * inv_diag[i];
+            } else {
+                if !(s > 0.0) {
+                    return false;
+                }
+                let d = libm::sqrt(s);
+                u[j][j] = d;
+                inv_diag[j] = 1.0 / d;
+            }
+        }
+    }
+    true
 }
 
 /// A −= U Vᵀ for 15 × M factors, column by column (the sum in the order m = 0, 1, …).
@@ -252,6 +295,11 @@ mod simd {
     }
 
     #[target_feature(enable = "avx2,fma")]
+    pub(super) fn has_cholesky_factor(p: &Mat15) -> bool {
+        super::has_cholesky_factor_kernel(p)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
     pub(super) fn propagate_covariance(
         p: &mut Mat15,
         w_skew: &Matrix3<f64>,
@@ -300,6 +348,24 @@ mod tests {
             "{}",
             (dense - blocks).abs().max()
         );
+    }
+
+    #[test]
+    fn the_definiteness_check_agrees_with_a_cholesky_factorisation() {
+        let mut rnd = uniform(5);
+        for k in 0..200 {
+            let m = Mat15::from_fn(|_, _| rnd());
+            let mut p = m * m.transpose() + Mat15::identity() * 1e-9;
+            // Every fourth one indefinite: one eigenvalue pushed below zero.
+            if k % 4 == 0 {
+                let v = nalgebra::SVector::<f64, 15>::from_fn(|_, _| rnd()).normalize();
+                let lowest = p.symmetric_eigenvalues().min();
+                p -= v * v.transpose() * (lowest + 1.0 + 10.0 * rnd().abs());
+                p = (p + p.transpose()) * 0.5;
+            }
+            assert_eq!(has_cholesky_factor(&p), p.cholesky().is_some(), "case {k}");
+        }
+        assert!(!has_cholesky_factor(&(Mat15::identity() * f64::NAN)));
     }
 
     /// Both instruction-set variants of the covariance kernels give bit-identical results (no

@@ -180,10 +180,12 @@ mod tests {
             &r,
             dt,
         );
-        // Φ leaves out the position's second-order terms (½ dt² through the attitude and
-        // the accelerometer bias: ≤ ½ |a| dt² ≈ 5e-6) and the bias's rotation over the step
-        // (|ω| dt² ≈ 3e-6); the entries it has are dt (1e-3) and |a| dt (1e-2), so a wrong
-        // sign or a missing term shows far above 2e-5.
+        // Φ leaves out the position's second-order terms (½ |a| dt² ≈ 5e-6 through the
+        // attitude, ½ dt² through the accelerometer bias) and the gyro bias's rotation over
+        // the step (½ |ω| dt² ≈ 1.3e-6); the entries it has are dt (1e-3) and |a| dt (1e-2),
+        // so a wrong sign or a missing first-order term shows far above 2e-5. (The attitude
+        // block's second-order part, ~3e-6 here, is below this test's resolution:
+        // `attitude_rate_matrix` has its own.)
         let worst = (numeric - phi).abs().max();
         assert!(
             worst < 2e-5,

@@ -1,15 +1,16 @@
 //! The generic measurement update: gate, gain, Joseph-form covariance, injection.
 //!
-//! Contract: a residual that is not finite, or an innovation covariance that cannot be
-//! inverted, is [`UpdateError::Singular`] and changes nothing; one whose normalised squared
-//! size exceeds the gate is [`UpdateError::Gated`], changes nothing but `rejected`; an
-//! accepted one leaves P exactly symmetric with its diagonal in [floor, ceiling] and the
-//! quaternion unit. The aiding sources ([`crate::aiding`]) build their residual and
+//! Contract: a residual that is not finite, an innovation covariance S that is not positive
+//! definite, or an update after which P would not be, is [`UpdateError::Singular`] and
+//! changes nothing; one whose normalised squared size exceeds the gate is
+//! [`UpdateError::Gated`], changes nothing but `rejected`; an accepted one leaves P exactly
+//! symmetric and positive definite (it has a Cholesky factor), its diagonal in [floor,
+//! ceiling], and the quaternion unit. The aiding sources ([`crate::aiding`]) build their residual and
 //! Jacobian and come here.
 
-use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
+use nalgebra::{Cholesky, Const, Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
-use crate::kernels::{joseph, mirror_upper, Jacobian};
+use crate::kernels::{has_cholesky_factor, joseph, mirror_upper, Jacobian};
 use crate::state::idx::{ACCEL_BIAS, ATT, GYRO_BIAS, POS, VEL};
 use crate::{skew, Eskf, Vec15};
 
@@ -18,7 +19,9 @@ use crate::{skew, Eskf, Vec15};
 pub enum UpdateError {
     /// The innovation failed the chi-square gate (its normalised squared size is given).
     Gated { nis: f64 },
-    /// The innovation covariance could not be inverted, or an input was not finite.
+    /// An input was not finite, the innovation covariance is not positive definite (it has
+    /// no Cholesky factor), or the covariance after the update would not be (the update is
+    /// then refused and nothing changes).
     Singular,
     /// Not applicable now (e.g. the body is far from quasi-static for a gravity update).
     NotApplicable,
@@ -120,7 +123,7 @@ impl Eskf {
         gate: f64,
     ) -> Result<f64, UpdateError> {
         match gate_nis(r, s, gate) {
-            Ok((nis, s_inv)) => self.apply_update(r, g, &s_inv, rn, h).map(|()| nis),
+            Ok((nis, c)) => self.apply_update(r, g, &c, rn, h).map(|()| nis),
             Err(e) => {
                 if matches!(e, UpdateError::Gated { .. }) {
                     self.rejected += 1;
@@ -137,12 +140,13 @@ impl Eskf {
         &mut self,
         r: &SVector<f64, M>,
         g: &SMatrix<f64, 15, M>,
-        s_inv: &SMatrix<f64, M, M>,
+        s_chol: &Cholesky<f64, Const<M>>,
         rn: &SMatrix<f64, M, M>,
         h: Jacobian<'_, M>,
     ) -> Result<(), UpdateError> {
         let (x0, p0) = (self.x, self.p);
-        let k = g * s_inv;
+        // K = G S⁻¹, S⁻¹ from S's Cholesky factor (M × M: cheaper than solving for 15 columns).
+        let k = g * s_chol.inverse();
         joseph(&mut self.p, &k, g, rn, h);
         self.inject(&(k * r));
         self.clamp_diagonal();
@@ -151,7 +155,7 @@ impl Eskf {
         // filter avoids: an update that would leave P indefinite is refused, and nothing
         // changes. (Cholesky succeeds on a matrix within rounding of a positive definite
         // one; it costs about what the Joseph form does.)
-        if self.p.cholesky().is_none() {
+        if !has_cholesky_factor(&self.p) {
             (self.x, self.p) = (x0, p0);
             return Err(UpdateError::Singular);
         }
@@ -188,23 +192,23 @@ impl Eskf {
     }
 }
 
-/// The NIS of residual `r` with innovation covariance `s` and S⁻¹, or why it fails the gate.
+/// The NIS of residual `r` with innovation covariance `s` and S's Cholesky factor (what the
+/// gain is solved with), or why it fails the gate.
 pub(crate) fn gate_nis<const M: usize>(
     r: &SVector<f64, M>,
     s: &SMatrix<f64, M, M>,
     gate: f64,
-) -> Result<(f64, SMatrix<f64, M, M>), UpdateError> {
+) -> Result<(f64, Cholesky<f64, Const<M>>), UpdateError> {
     // S is a covariance: Cholesky both proves it positive definite (else the update is
     // refused as singular) and solves with it more stably than a general inverse.
     let c = s.cholesky().ok_or(UpdateError::Singular)?;
     let nis = r.dot(&c.solve(r));
-    let s_inv = c.inverse();
     if !nis.is_finite() {
         Err(UpdateError::Singular)
     } else if nis > gate {
         Err(UpdateError::Gated { nis })
     } else {
-        Ok((nis, s_inv))
+        Ok((nis, c))
     }
 }
 

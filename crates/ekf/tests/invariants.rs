@@ -8,7 +8,7 @@
 use nalgebra::{Matrix2, SMatrix, Vector2};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use proptest::prelude::*;
-use quadstate_ekf::{Eskf, FilterParams, Mat6, NominalState, StanceLeg, Vec15};
+use quadstate_ekf::{Eskf, FilterParams, Mat6, NominalState, StanceLeg, UpdateError, Vec15};
 
 fn filter(roll: f64, pitch: f64, yaw: f64) -> Eskf {
     let x = NominalState {
@@ -115,24 +115,24 @@ fn bad_step() -> impl Strategy<Value = BadStep> {
     ]
 }
 
-/// Symmetric to rounding, and positive semi-definite: its smallest eigenvalue no further
-/// below zero than rounding (a few ε) of `scale`, the largest entry P has had in the
-/// sequence (what an operation on a larger P leaves in a direction nothing measures later
-/// stays there when the large directions are measured away).
-fn symmetric_psd(f: &Eskf, scale: f64) -> Result<(), String> {
+/// Symmetric to rounding and positive semi-definite to rounding: its smallest eigenvalue no
+/// further below zero than 64 ε of its largest entry (what the eigenvalues themselves can
+/// be computed to), after every step, the predictions too, which nothing checks inside the
+/// filter.
+fn symmetric_psd(f: &Eskf) -> Result<(), String> {
     let p = f.p;
     if !p.iter().all(|v| v.is_finite()) {
         return Err("not finite".into());
     }
+    let scale = p.abs().max();
     let asym = (p - p.transpose()).abs().max();
-    if asym > 1e-12 * p.abs().max() {
+    if asym > 1e-12 * scale {
         return Err(format!("asymmetric by {asym}"));
     }
     let smallest = p.symmetric_eigenvalues().min();
     if smallest < -64.0 * f64::EPSILON * scale {
         return Err(format!(
-            "smallest eigenvalue {smallest:e} (largest entry so far {scale:e}, now {:e})",
-            p.abs().max()
+            "smallest eigenvalue {smallest:e}, largest entry {scale:e}"
         ));
     }
     Ok(())
@@ -147,7 +147,14 @@ proptest! {
         steps in prop::collection::vec(bad_step(), 500..2000),
     ) {
         let mut f = filter(start[0], start[1], start[2]);
-        let mut scale = f.p.abs().max();
+        // Updates fused and updates refused as `Singular` (the filter's own check that P stays
+        // definite): the check must not be what passes the test by refusing everything.
+        let (mut fused, mut refused) = (0u32, 0u32);
+        let mut count = |r: Result<f64, UpdateError>| match r {
+            Ok(_) => fused += 1,
+            Err(UpdateError::Singular) => refused += 1,
+            Err(_) => {}
+        };
         for (n, s) in steps.into_iter().enumerate() {
             match s.clone() {
                 BadStep::Predict { gyro, accel, dt } => {
@@ -155,7 +162,7 @@ proptest! {
                 }
                 BadStep::Block { start, r, log_var } => {
                     let rn = Matrix3::identity() * 10f64.powf(log_var);
-                    let _ = f.update_block3(start, &Vector3::from(r), &rn, f64::INFINITY);
+                    count(f.update_block3(start, &Vector3::from(r), &rn, f64::INFINITY));
                 }
                 BadStep::Dense { h, parallel, r, log_var } => {
                     let mut h = SMatrix::<f64, 2, 15>::from_row_slice(&h);
@@ -164,18 +171,19 @@ proptest! {
                     let second = h.row(1) * (1.0 - parallel) + first * parallel;
                     h.set_row(1, &second);
                     let rn = Matrix2::identity() * 10f64.powf(log_var);
-                    let _ = f.update(&Vector2::from(r), &h, &rn, f64::INFINITY);
+                    count(f.update(&Vector2::from(r), &h, &rn, f64::INFINITY));
                 }
                 BadStep::Saturated { accel } => {
                     f.predict_with(&Vector3::zeros(), &Vector3::from(accel), 0.5, true)
                 }
             }
-            scale = scale.max(f.p.abs().max());
-            let psd = symmetric_psd(&f, scale);
+            let psd = symmetric_psd(&f);
             prop_assert!(psd.is_ok(), "step {} ({:?}): {:?}", n, s, psd);
             let q = f.x.world_from_body.quaternion().norm();
             prop_assert!((q - 1.0).abs() < 1e-12, "quaternion norm {}", q);
         }
+        eprintln!("bad updates: {fused} fused, {refused} refused as singular");
+        prop_assert!(fused >= 4 * refused, "{} fused, {} refused", fused, refused);
     }
 }
 

@@ -516,10 +516,10 @@ role_counters! {
 role_counters! {
     /// `health/bridge`'s own counters (`published` counts the messages put to Zenoh).
     BridgeCounters {
-        /// Messages lost in the bridge: dropped by a full queue, the oldest first (outbound:
-        /// the Zenoh side behind; inbound: the bus side behind), refused by the bus
-        /// (inbound), or discarded while a client's session waits for its router. A network
-        /// that does not take what the bridge puts shows here. (Zenoh's own drops under
+        /// Messages lost in the bridge's own queues: dropped by a full one, the oldest first
+        /// (outbound: the network does not take what is put; inbound: frames come faster
+        /// than the bus side publishes them), refused by the bus (inbound), or discarded
+        /// while a client's session waits for its router. (Zenoh's own drops under
         /// congestion are not reported to the putter: they are not in here.)
         dropped,
         /// Samples the bus's publishers sent that the bridge's subscribers never saw (gaps

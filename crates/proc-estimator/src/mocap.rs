@@ -1,6 +1,6 @@
 //! Motion capture: a frame is fused at its own stamp (the history from that cycle is
-//! re-run), its two halves gated apart and then together; a frame older than the history is
-//! refused and counted `too_late`; frames rejected in a row reset the state to it, but
+//! re-run), its two halves gated apart and then together; a frame older than the full
+//! history is refused and counted `too_late`; frames rejected in a row reset the state to it, but
 //! only when the stream moved as the IMU-propagated state moved over those frames (a wrong
 //! stream, a replay or another body, must not take over the state: it is refused and counted
 //! `inconsistent`, and the run starts over).
@@ -114,12 +114,17 @@ impl Estimator {
         }
         // The current cycle belongs in the history before anything is fused in the past.
         self.correct();
-        // Older than every cycle the history keeps: it cannot be fused at its own time, and
-        // fused now it would pull the state towards a past pose.
-        if self
-            .history
-            .front()
-            .is_some_and(|c| m.header.stamp_ns < c.stamp_ns)
+        // Older than every cycle a full history keeps: it cannot be fused at its own time,
+        // and fused now it would pull the state towards a past pose. (It was still taken as
+        // the latest frame above: the replay rebuilds the live order from the sequence
+        // numbers estimates hold, and, older than `mocap_stale_ms`, it leaves motion capture
+        // stale.) Until the history is full, after a start or a reset, such a frame is fused
+        // now, as the frames in flight then are.
+        if self.history.is_full()
+            && self
+                .history
+                .front()
+                .is_some_and(|c| m.header.stamp_ns < c.stamp_ns)
         {
             self.rejections.count(RejectReason::TooLate);
             return;
@@ -205,8 +210,8 @@ impl Estimator {
             .iter()
             .rposition(|c| c.stamp_ns <= m.header.stamp_ns)
         else {
-            // No history yet (the first cycle after a start or a reset; a frame older than
-            // a history there is refused before this): fuse now.
+            // Older than a history that is not full yet (after a start or a reset; a full
+            // one's is refused before this), or no history yet: fuse now.
             let Some(f) = self.filter.as_mut() else {
                 return (
                     Err(UpdateError::NotApplicable),

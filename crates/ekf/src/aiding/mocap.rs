@@ -48,8 +48,9 @@ impl Eskf {
     /// (attitude error in the body frame, then position; zero when not given); the
     /// configured extra noise is added to it. Orientation and position are gated apart, each
     /// on its marginal innovation, so a bad position (a jump) does not take a good
-    /// orientation with it; when both pass they are fused together, with their correlation
-    /// (the fit's attitude error moves the CoM it reports through the markers' lever arm).
+    /// orientation with it; when both pass they are gated together at the 6-D gate and fused
+    /// together, with their correlation (the fit's attitude error moves the CoM it reports
+    /// through the markers' lever arm); refused there, each half is `Gated` with its own NIS.
     /// Returns (orientation, position), each its NIS or why it was not applied.
     pub fn update_mocap_pose(
         &mut self,
@@ -92,34 +93,44 @@ impl Eskf {
                 self.rejected += 1;
             }
         }
-        let applied = match (&att, &pos) {
+        // Each half's outcome: its NIS, or why it was not fused.
+        let (att_nis, pos_nis) = match (&att, &pos) {
             // Both halves pass: the pose is fused whole, and gated whole, at the 6-D gate (two
             // halves each just inside their gate, or correlated against the fit's own
-            // covariance, can make a 6-D innovation that is not plausible).
-            (Ok(_), Ok(_)) => match gate_nis(&r, &s, self.params.gate_chi2_6) {
-                Ok((_, s_inv)) => {
-                    self.apply_update(&r, &g, &s_inv, &rn, Jacobian::Block { start: ATT })
-                }
-                Err(e) => {
-                    if matches!(e, UpdateError::Gated { .. }) {
-                        self.rejected += 1;
+            // covariance, can make a 6-D innovation that is not plausible). Refused there,
+            // each half is `Gated` with its own NIS, inside its own gate.
+            (Ok((na, _)), Ok((np, _))) => {
+                let whole = gate_nis(&r, &s, self.params.gate_chi2_6).and_then(|(_, c)| {
+                    self.apply_update(&r, &g, &c, &rn, Jacobian::Block { start: ATT })
+                });
+                match whole {
+                    Ok(()) => (Ok(*na), Ok(*np)),
+                    Err(UpdateError::Gated { .. }) => {
+                        self.rejected += 2;
+                        (
+                            Err(UpdateError::Gated { nis: *na }),
+                            Err(UpdateError::Gated { nis: *np }),
+                        )
                     }
-                    Err(e)
+                    Err(e) => (Err(e), Err(e)),
                 }
-            },
-            (Ok((_, s_inv)), Err(_)) | (Err(_), Ok((_, s_inv))) => {
+            }
+            // One half passes: it alone is fused; the other keeps its own refusal.
+            (Ok((n, c)), Err(e)) | (Err(e), Ok((n, c))) => {
                 let start = if att.is_ok() { ATT } else { POS };
                 let g3: SMatrix<f64, 15, 3> = g.fixed_columns::<3>(start).into_owned();
                 let rn3: Matrix3<f64> = rn.fixed_view::<3, 3>(start, start).into_owned();
                 let r3: Vector3<f64> = r.fixed_rows::<3>(start).into_owned();
-                self.apply_update(&r3, &g3, s_inv, &rn3, Jacobian::Block { start })
+                let fused = self
+                    .apply_update(&r3, &g3, c, &rn3, Jacobian::Block { start })
+                    .map(|()| *n);
+                if start == ATT {
+                    (fused, Err(*e))
+                } else {
+                    (Err(*e), fused)
+                }
             }
-            (Err(_), Err(_)) => Ok(()),
-        };
-        let (att_nis, pos_nis) = (att.map(|(n, _)| n), pos.map(|(n, _)| n));
-        let (att_nis, pos_nis) = match applied {
-            Ok(()) => (att_nis, pos_nis),
-            Err(e) => (Err(e), Err(e)),
+            (Err(a), Err(p)) => (Err(*a), Err(*p)),
         };
         let t_ns = self.time_ns;
         self.status.get_mut(AidSource::MocapAttitude).record(
@@ -175,15 +186,16 @@ mod tests {
         let mut f = base.clone();
         let (p, q) = pose_at(12.0);
         let (att, pos) = f.update_mocap_pose(&p, &q, &Mat6::zeros());
-        let joint = |r: &Result<f64, UpdateError>| match r {
+        let gated = |r: &Result<f64, UpdateError>| match r {
             Err(UpdateError::Gated { nis }) => *nis,
             other => panic!("not gated: {other:?}"),
         };
-        assert!((joint(&att) - 24.0).abs() < 1e-6, "{att:?}");
-        assert!((joint(&pos) - 24.0).abs() < 1e-6, "{pos:?}");
+        // Each half refused with its own NIS (inside its own gate): the whole was not.
+        assert!((gated(&att) - 12.0).abs() < 1e-6, "{att:?}");
+        assert!((gated(&pos) - 12.0).abs() < 1e-6, "{pos:?}");
         assert_eq!(f.x, base.x);
         assert_eq!(f.p, base.p);
-        assert_eq!(f.rejected, 1);
+        assert_eq!(f.rejected, 2);
         let mut f = base.clone();
         let (p, q) = pose_at(8.0);
         let (att, pos) = f.update_mocap_pose(&p, &q, &Mat6::zeros());
