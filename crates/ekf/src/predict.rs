@@ -155,6 +155,22 @@ mod tests {
         );
     }
 
+    /// The Φ `smoothing::transition` builds for one prediction from `x`.
+    fn transition_at(
+        x: &NominalState,
+        gyro: &Vector3<f64>,
+        accel: &Vector3<f64>,
+        dt: f64,
+    ) -> Mat15 {
+        let r = x.world_from_body.to_rotation_matrix().into_inner();
+        crate::smoothing::transition(
+            &(gyro - x.gyro_bias_radps),
+            &(accel - x.accel_bias_mps2),
+            &r,
+            dt,
+        )
+    }
+
     #[test]
     fn the_error_state_transition_is_the_numerical_linearisation_of_the_nominal_propagation() {
         // Φ[:, j] = ∂(f(x ⊞ ε eⱼ) ⊟ f(x)) / ∂ε by central differences, f one prediction.
@@ -173,13 +189,7 @@ mod tests {
         let numeric = numeric_jacobian::<15>(&x, |s| {
             crate::smoothing::error_between(&propagate(s), &after)
         });
-        let r = x.world_from_body.to_rotation_matrix().into_inner();
-        let phi = crate::smoothing::transition(
-            &(gyro - x.gyro_bias_radps),
-            &(accel - x.accel_bias_mps2),
-            &r,
-            dt,
-        );
+        let phi = transition_at(&x, &gyro, &accel, dt);
         // Φ leaves out the position's second-order terms (½ |a| dt² ≈ 5e-6 through the
         // attitude, ½ dt² through the accelerometer bias) and the gyro bias's rotation over
         // the step (½ |ω| dt² ≈ 1.3e-6); the entries it has are dt (1e-3) and |a| dt (1e-2),
@@ -221,13 +231,7 @@ mod tests {
             0.0035,
         );
         f.predict(&gyro, &accel, dt);
-        let r = x.world_from_body.to_rotation_matrix().into_inner();
-        let phi = crate::smoothing::transition(
-            &(gyro - x.gyro_bias_radps),
-            &(accel - x.accel_bias_mps2),
-            &r,
-            dt,
-        );
+        let phi = transition_at(&x, &gyro, &accel, dt);
         let mut expected = phi * p0 * phi.transpose();
         let q = |sigma: f64| sigma * sigma * dt;
         for i in 0..3 {
