@@ -1149,9 +1149,9 @@ fn a_far_side_that_takes_nothing_makes_the_bridge_drop_its_oldest_messages_count
     // The stalled peer holds the others up for as long as Zenoh waits before closing its
     // link, and no longer: a healthy far side waits that, plus the drain period (10 ms), the
     // queue's backlog put after the close (1024 messages, ~20 ms) and this 2-core machine's
-    // scheduling; half a second is allowed for those (measured: 11 ms over).
+    // scheduling; 200 ms are allowed for those (measured: 8–12 ms over, here and in CI).
     assert!(
-        stalled.healthy_longest_wait_ms < close_ms + 500.0,
+        stalled.healthy_longest_wait_ms < close_ms + 200.0,
         "the healthy far side waited {:.0} ms for an estimate while the other stalled \
          (stalled_peer_close_ms {close_ms})",
         stalled.healthy_longest_wait_ms

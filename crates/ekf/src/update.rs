@@ -68,18 +68,9 @@ impl Eskf {
         if !r.iter().all(|v| v.is_finite()) {
             return Err(UpdateError::Singular);
         }
-        // G = P Hᵀ from H's non-zero entries (every model here has a sparse H; P symmetric, so
-        // column m of G is Σ_c H[m,c]·P[:,c]).
-        let mut g = SMatrix::<f64, 15, M>::zeros();
-        for m in 0..M {
-            for c in 0..15 {
-                let hv = h[(m, c)];
-                if hv != 0.0 {
-                    let mut col = g.column_mut(m);
-                    col.axpy(hv, &self.p.column(c), 1.0);
-                }
-            }
-        }
+        // G = P Hᵀ from H's non-zero entries (every model here has a sparse H).
+        let jacobian = Jacobian::Dense(h);
+        let g = jacobian.right_of(&self.p);
         // S = H G + R, again from H's non-zero entries.
         let mut s = *rn;
         for m in 0..M {
@@ -92,7 +83,7 @@ impl Eskf {
                 }
             }
         }
-        self.gated_update(r, &g, &s, rn, Jacobian::Dense(h), gate)
+        self.gated_update(r, &g, &s, rn, jacobian, gate)
     }
 
     /// The update for a measurement of three consecutive error-state elements from `start`
@@ -107,9 +98,10 @@ impl Eskf {
         if !r.iter().all(|v| v.is_finite()) {
             return Err(UpdateError::Singular);
         }
-        let g: SMatrix<f64, 15, 3> = self.p.fixed_columns::<3>(start).into_owned();
+        let jacobian = Jacobian::Block { start };
+        let g = jacobian.right_of(&self.p);
         let s = g.fixed_rows::<3>(start).into_owned() + rn;
-        self.gated_update(r, &g, &s, rn, Jacobian::Block { start }, gate)
+        self.gated_update(r, &g, &s, rn, jacobian, gate)
     }
 
     /// Gate, gain, Joseph-form covariance and injection, from G = P Hᵀ and S = H P Hᵀ + R.
@@ -154,7 +146,8 @@ impl Eskf {
         // 1e4) leaves rounding that the gain multiplies, which no form short of a square-root
         // filter avoids: an update that would leave P indefinite is refused, and nothing
         // changes. (Cholesky succeeds on a matrix within rounding of a positive definite
-        // one; it costs about what the Joseph form does.)
+        // one. It is the dearest part of an update: about 40 % of a cycle's instructions,
+        // docs/results.md, "Estimator cost".)
         if !has_cholesky_factor(&self.p) {
             (self.x, self.p) = (x0, p0);
             return Err(UpdateError::Singular);

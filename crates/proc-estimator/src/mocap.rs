@@ -114,22 +114,14 @@ impl Estimator {
         }
         // The current cycle belongs in the history before anything is fused in the past.
         self.correct();
-        // Older than every cycle a full history keeps: it cannot be fused at its own time,
-        // and fused now it would pull the state towards a past pose. (It was still taken as
-        // the latest frame above: the replay rebuilds the live order from the sequence
-        // numbers estimates hold, and, older than `mocap_stale_ms`, it leaves motion capture
-        // stale.) Until the history is full, after a start or a reset, such a frame is fused
-        // now, as the frames in flight then are.
-        if self.history.is_full()
-            && self
-                .history
-                .front()
-                .is_some_and(|c| m.header.stamp_ns < c.stamp_ns)
-        {
+        // Too late (older than every cycle a full history keeps; see `fuse_mocap`): refused.
+        // It was still taken as the latest frame above: the replay rebuilds the live order
+        // from the sequence numbers estimates hold, and, older than `mocap_stale_ms`, it
+        // leaves motion capture stale.
+        let Some((att, pos)) = self.fuse_mocap(&m) else {
             self.rejections.count(RejectReason::TooLate);
             return;
-        }
-        let (att, pos) = self.fuse_mocap(&m);
+        };
         let gated = |r: &Result<f64, UpdateError>| matches!(r, Err(UpdateError::Gated { .. }));
         if gated(&att) || gated(&pos) {
             self.rejections.count(RejectReason::Gated);
@@ -198,10 +190,14 @@ impl Estimator {
 
     /// Fuses a motion-capture sample at its own time: from the filter of the last cycle at or
     /// before its stamp, update, then re-run the later cycles with their stored inputs.
+    /// `None` (nothing changed) for a frame older than every cycle of a full history: it
+    /// cannot be fused at its own time, and fused now it would pull the state towards a past
+    /// pose. Until the history is full, after a start or a reset, such a frame is fused now,
+    /// as the frames in flight then are.
     pub(crate) fn fuse_mocap(
         &mut self,
         m: &MocapSample,
-    ) -> (Result<f64, UpdateError>, Result<f64, UpdateError>) {
+    ) -> Option<(Result<f64, UpdateError>, Result<f64, UpdateError>)> {
         let q_m = from_wxyz(m.world_from_body);
         let p_m = Vector3::from(m.pos_world_m);
         let cov = mocap_covariance(m);
@@ -210,23 +206,25 @@ impl Estimator {
             .iter()
             .rposition(|c| c.stamp_ns <= m.header.stamp_ns)
         else {
-            // Older than a history that is not full yet (after a start or a reset; a full
-            // one's is refused before this), or no history yet: fuse now.
+            if self.history.is_full() {
+                return None;
+            }
+            // Older than a history that is not full yet, or no history yet: fuse now.
             let Some(f) = self.filter.as_mut() else {
-                return (
+                return Some((
                     Err(UpdateError::NotApplicable),
                     Err(UpdateError::NotApplicable),
-                );
+                ));
             };
-            return f.update_mocap_pose(&p_m, &q_m, &cov);
+            return Some(f.update_mocap_pose(&p_m, &q_m, &cov));
         };
         let cfg = &self.cfg;
         let mut iter = self.history.iter_mut().skip(idx);
         let Some(first) = iter.next() else {
-            return (
+            return Some((
                 Err(UpdateError::NotApplicable),
                 Err(UpdateError::NotApplicable),
-            );
+            ));
         };
         // The frame falls between two cycles: moved back to this one's time.
         let dt_s = m.header.stamp_ns.saturating_sub(first.stamp_ns) as f64 * 1e-9;
@@ -238,6 +236,6 @@ impl Estimator {
             c.after = f.clone();
         }
         self.filter = Some(f);
-        (att, pos)
+        Some((att, pos))
     }
 }

@@ -64,16 +64,17 @@ struct Receiving {
 impl Receiving {
     /// Every queued sample of every topic to the writer's queue, counted.
     fn take(&mut self, tap: &Tap, tx: &SyncSender<Captured>, losses: &Mutex<Losses>) -> usize {
-        self.take_with(tap, tx, losses, false)
+        self.take_with(tap, tx, losses, Tap::take_all)
     }
 
-    /// As [`Receiving::take`], of every topic or (`inputs_only`) of the estimator's inputs.
+    /// As [`Receiving::take`], of what `taking` takes from the tap ([`Tap::take_all`] or
+    /// [`Tap::take_inputs`]).
     fn take_with(
         &mut self,
         tap: &Tap,
         tx: &SyncSender<Captured>,
         losses: &Mutex<Losses>,
-        inputs_only: bool,
+        taking: fn(&Tap, &mut dyn FnMut(quadstate_recording::Payload, u64)) -> usize,
     ) -> usize {
         let mut table = losses.lock().unwrap_or_else(PoisonError::into_inner);
         let mut each = |payload: quadstate_recording::Payload, rx_ns: u64| {
@@ -98,11 +99,7 @@ impl Receiving {
             }
             self.received += 1;
         };
-        if inputs_only {
-            tap.take_inputs(&mut each)
-        } else {
-            tap.take_all(&mut each)
-        }
+        taking(tap, &mut each)
     }
 }
 
@@ -287,7 +284,7 @@ pub fn run_into(
         });
         // The last drain took the IMU's queue before the estimates': the inputs once more,
         // so that every estimate written has its IMU sample written (the replay needs it).
-        receiving.take_with(&tap, &tx, &losses, true);
+        receiving.take_with(&tap, &tx, &losses, Tap::take_inputs);
         // The writer drains what is queued, closes the file and ends.
         drop(tx);
         let _ = handle.join();

@@ -78,7 +78,8 @@ impl Eskf {
             rn[(POS + i, POS + i)] += ep;
         }
         // Attitude and position are the error state's first six elements: H = [I 0].
-        let g: SMatrix<f64, 15, 6> = self.p.fixed_columns::<6>(ATT).into_owned();
+        let jacobian = Jacobian::Block { start: ATT };
+        let g: SMatrix<f64, 15, 6> = jacobian.right_of(&self.p);
         let s = g.fixed_rows::<6>(ATT).into_owned() + rn;
         let gate = self.params.gate_chi2_3;
         // Each half's gate on its marginal; its S⁻¹ is kept for a half fused alone.
@@ -100,9 +101,8 @@ impl Eskf {
             // covariance, can make a 6-D innovation that is not plausible). Refused there,
             // each half is `Gated` with its own NIS, inside its own gate.
             (Ok((na, _)), Ok((np, _))) => {
-                let whole = gate_nis(&r, &s, self.params.gate_chi2_6).and_then(|(_, c)| {
-                    self.apply_update(&r, &g, &c, &rn, Jacobian::Block { start: ATT })
-                });
+                let whole = gate_nis(&r, &s, self.params.gate_chi2_6)
+                    .and_then(|(_, c)| self.apply_update(&r, &g, &c, &rn, jacobian));
                 match whole {
                     Ok(()) => (Ok(*na), Ok(*np)),
                     Err(UpdateError::Gated { .. }) => {
