@@ -276,6 +276,7 @@ fn apply_realtime(role: Role, config: &quadstate_config::Config) {
         core: None,
         fifo_priority: (fifo > 0).then_some(fifo),
         lock_memory: rt.lock_memory,
+        stack_prefault_bytes: quadstate_rt::LOOP_STACK_BYTES,
     });
     for w in report.warnings() {
         eprintln!(

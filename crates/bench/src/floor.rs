@@ -59,6 +59,7 @@ fn setup_thread(core: usize, sched: Sched) -> Result<(), FloorError> {
             Sched::Fifo(p) => Some(p),
         },
         lock_memory: false,
+        stack_prefault_bytes: quadstate_rt::LOOP_STACK_BYTES,
     });
     r.pinned
         .map_err(|detail| FloorError::Pin { core, detail })?;

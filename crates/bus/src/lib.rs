@@ -125,6 +125,13 @@ impl Namespace {
             .map_err(|_| InvalidNamespace(self.0.clone()))?;
         config.global.prefix = prefix;
         config.global.set_root_path(&root);
+        // iceoryx2 would list every node of the namespace (reading each one's details file)
+        // whenever a node is made, to remove the dead: ≈3 ms of each process's start here,
+        // spent again by every restart. The dead are swept where it is needed instead: a
+        // publisher whose one slot a killed predecessor holds sweeps ([`Bus::publisher`],
+        // and every role publishes at least its health), and a consumer sweeps once its
+        // input falls silent.
+        config.global.node.cleanup_dead_nodes_on_creation = false;
         Ok(config)
     }
 }
@@ -503,16 +510,19 @@ impl Bus {
                     if waited_ms < PUBLISHER_WAIT_MS =>
                 {
                     // A sweep that removed a dead node has freed its slots: try again at
-                    // once. Otherwise wait, from 1 ms growing to the retry period: the
-                    // holder may be alive, or being swept right now by another thread of
-                    // this process (iceoryx2 lets one at a time), done within milliseconds.
+                    // once. Otherwise wait: the holder may be alive, or being swept right
+                    // now by another thread or process (iceoryx2 lets one at a time), done
+                    // within milliseconds; so every 1 ms at first, then growing to the
+                    // retry period once it looks like a live holder.
                     let swept = self.node.try_cleanup_dead_nodes().cleanups;
                     if swept > 0 && retried_at_once < PUBLISHER_RETRIES_AT_ONCE {
                         retried_at_once += 1;
                     } else {
                         std::thread::sleep(Duration::from_millis(retry_ms));
                         waited_ms += retry_ms;
-                        retry_ms = (retry_ms * 2).min(PUBLISHER_RETRY_MS);
+                        if waited_ms >= PUBLISHER_FAST_RETRY_MS {
+                            retry_ms = (retry_ms * 2).min(PUBLISHER_RETRY_MS);
+                        }
                     }
                 }
                 Err(PublisherCreateError::ExceedsMaxSupportedPublishers) => {
@@ -623,6 +633,8 @@ pub const PUBLISHER_MAX_LOANED_SAMPLES: usize = 2;
 /// How long [`Bus::publisher`] sweeps and retries while a topic's one publisher slot is
 /// held (a killed process's node shows as dead within tens of ms), ms.
 pub const PUBLISHER_WAIT_MS: u64 = 1000;
+/// How long [`Bus::publisher`] retries every 1 ms (a sweep elsewhere ends within it), ms.
+const PUBLISHER_FAST_RETRY_MS: u64 = 50;
 /// The longest wait between two tries, ms.
 const PUBLISHER_RETRY_MS: u64 = 20;
 /// Retries without a wait after sweeps that removed a node (bounded, so a namespace whose

@@ -51,6 +51,10 @@ enum Waiter {
 /// this long (a silent IMU must not have the loop hold the core), ns.
 const PHASE_POLL_SLEEP_NS: u64 = 100_000;
 
+/// The loop's stack kept resident: it holds the 64-cycle history (≈190 KB) and copies a
+/// smoothing window.
+const LOOP_STACK_BYTES: usize = 1024 * 1024;
+
 /// A sample stamped further ahead of the estimator's clock than this is rejected, ns.
 pub(crate) const FUTURE_TOLERANCE_NS: u64 = 2_000_000;
 
@@ -109,10 +113,11 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
     let (loop_side, helper_side) = helper::split(&mut queues);
     let health_period_ns = (1e9 / config.health.rate_hz) as u64;
     let avoid = es.exclusive_core.then_some(es.core);
-    // systemd starts the process pinned at SCHED_FIFO: until the loop's set-up below, this
-    // thread too is a normal one off the core, or it would keep the helper (same core, same
-    // priority) from running while it opens its ports, and the two would not overlap.
-    let _ = quadstate_rt::become_helper(avoid);
+    // systemd starts the process pinned at SCHED_FIFO: until the loop's set-up below this
+    // thread is a normal one, on its own core (idle: its predecessor is gone) while the
+    // helper, started from it, moves to the others; so the two open their ports side by
+    // side instead of taking turns on one core with the rest of the set.
+    let _ = quadstate_rt::become_normal_on(es.core, avoid);
     std::thread::scope(|scope| {
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let shared_ref = &shared;
@@ -191,11 +196,15 @@ fn run_loop(
             (es.wake_guard_us * 1e3) as u64,
         )),
     };
+    // Touched now, while the helper may still be opening its ports (set-up below finds the
+    // pages resident).
+    quadstate_rt::prefault_stack(LOOP_STACK_BYTES);
     helper_ready()?;
     let report = setup_realtime(&RtRequest {
         core: Some(es.core),
         fifo_priority: (es.fifo_priority > 0).then_some(es.fifo_priority),
         lock_memory: es.lock_memory,
+        stack_prefault_bytes: LOOP_STACK_BYTES,
     });
     for w in report.warnings() {
         if es.require_realtime {

@@ -359,6 +359,32 @@ pub fn become_helper(avoid: Option<usize>) -> HelperReport {
     }
 }
 
+/// Makes the calling thread a normal-priority thread on `core` alone (SCHED_OTHER, pinned):
+/// a real-time loop's thread while it sets up, before [`setup_realtime`]. A core that is not
+/// online falls back to [`become_helper`]`(avoid)`.
+pub fn become_normal_on(core: usize, avoid: Option<usize>) -> HelperReport {
+    if !online_cores().contains(&core) {
+        return become_helper(avoid);
+    }
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: param is valid; 0 = the calling thread.
+    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) };
+    let normal_policy = if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error().to_string())
+    };
+    let cores = if core_affinity::set_for_current(core_affinity::CoreId { id: core }) {
+        Ok(vec![core])
+    } else {
+        Err(format!("core {core} refused"))
+    };
+    HelperReport {
+        normal_policy,
+        cores,
+    }
+}
+
 /// Restricts the calling thread (and the threads it starts later) to every available core
 /// but `core`; returns the cores kept. With no other core it changes nothing and says so.
 pub fn avoid_core(core: usize) -> Result<Vec<usize>, String> {
@@ -394,7 +420,16 @@ pub struct RtRequest {
     pub fifo_priority: Option<i32>,
     /// `mlockall(MCL_CURRENT | MCL_FUTURE)`.
     pub lock_memory: bool,
+    /// Stack the loop may use, touched so its pages are resident before the loop starts
+    /// ([`prefault_stack`]; each 4 KiB page is a fault of a few µs, so a restart pays for
+    /// what it asks here: [`LOOP_STACK_BYTES`] unless the loop keeps more on its stack).
+    pub stack_prefault_bytes: usize,
 }
+
+/// The stack a 1 kHz role's loop is given resident ([`RtRequest::stack_prefault_bytes`]):
+/// their cycles keep a few KiB on it; the estimator, with its history on the stack, asks
+/// for more.
+pub const LOOP_STACK_BYTES: usize = 128 * 1024;
 
 /// What [`setup_realtime`] achieved; each `Err` says why a step was refused.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -450,9 +485,7 @@ pub fn setup_realtime(req: &RtRequest) -> RtReport {
     } else {
         Ok(false)
     };
-    // The estimator keeps its 64-cycle history (≈190 KB) and copies a smoothing window on
-    // its loop's stack: every page of that is touched before the loop starts.
-    prefault_stack(1024 * 1024);
+    prefault_stack(req.stack_prefault_bytes);
     let pinned = match req.core {
         None => Ok(None),
         // The machine's cores, not the inherited affinity: a process started from a launcher
@@ -631,6 +664,7 @@ mod tests {
             core: Some(10_000),
             fifo_priority: None,
             lock_memory: false,
+            stack_prefault_bytes: LOOP_STACK_BYTES,
         });
         assert!(r.pinned.is_err());
         assert_eq!(r.warnings().len(), 1);
