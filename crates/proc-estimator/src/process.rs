@@ -8,9 +8,11 @@
 //!   past. It hands its cycle times, its health record and the smoother's window to the
 //!   helper through preallocated queues; it publishes nothing but `estimate`, sweeps nothing,
 //!   records no histogram and never logs.
-//! - At start the loop opens its ports while the helper opens its own (a restart's first node
-//!   also sweeps a killed predecessor's nodes, unless the gait controller did already); the
-//!   loop's first turn waits for the helper's ports, so no turn runs without them.
+//! - At start the loop thread, at normal policy on its own core, opens its ports and
+//!   prefaults its stack while the helper, on the other cores, opens its own (a publisher
+//!   slot a killed predecessor still holds is swept by whichever needs it, unless the gait
+//!   controller did already); the loop's first turn waits for the helper's ports, so no turn
+//!   runs without them.
 //! - The deadline contract: a cycle over `compute_budget_us`, or whose sample came after a
 //!   missed input deadline, is flagged `DEADLINE_TROUBLE` (estimate and health) and counted;
 //!   `max_consecutive_misses` misses or `max_consecutive_overruns` overruns in a row stop the

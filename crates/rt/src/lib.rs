@@ -652,6 +652,42 @@ mod tests {
     }
 
     #[test]
+    fn a_loop_thread_setting_up_runs_at_normal_policy_on_its_core_alone() {
+        let core = *online_cores().last().unwrap();
+        let r = std::thread::spawn(move || {
+            // SAFETY: plain syscall on the calling thread.
+            unsafe {
+                libc::sched_setscheduler(
+                    0,
+                    libc::SCHED_FIFO,
+                    &libc::sched_param { sched_priority: 1 },
+                )
+            };
+            let report = become_normal_on(core, None);
+            // SAFETY: as above.
+            let policy = unsafe { libc::sched_getscheduler(0) };
+            (report, available_cores(), policy)
+        })
+        .join()
+        .unwrap();
+        let (report, now, policy) = r;
+        assert_eq!(report.normal_policy, Ok(()));
+        assert_eq!(report.cores, Ok(vec![core]));
+        assert_eq!(now, vec![core]);
+        assert_eq!(policy, libc::SCHED_OTHER);
+        // A core that is not online: the helper's set-up instead, never a refusal.
+        let avoid = (online_cores().len() > 1).then_some(core);
+        let (report, now) =
+            std::thread::spawn(move || (become_normal_on(10_000, avoid), available_cores()))
+                .join()
+                .unwrap();
+        assert_eq!(report.cores, Ok(now.clone()));
+        if let Some(c) = avoid {
+            assert!(!now.contains(&c), "{now:?}");
+        }
+    }
+
+    #[test]
     fn a_kernel_cpu_list_gives_every_core_it_names() {
         assert_eq!(parse_cpu_list("0"), vec![0]);
         assert_eq!(parse_cpu_list("0-3,6"), vec![0, 1, 2, 3, 6]);
