@@ -34,8 +34,12 @@ pub(crate) const HEALTHS: usize = 8;
 /// Smoothing windows circulating (the loop fills one while the helper smooths the other).
 pub(crate) const WINDOWS: usize = 4;
 
-/// IMU silence after which the namespace's dead nodes are swept, ns.
-const SWEEP_AFTER_SILENCE_NS: u64 = 10_000_000;
+/// IMU silence after which the namespace's dead nodes are swept, ns: just past the IMU
+/// deadline (1.5 periods), so a killed reader's node is being removed while its successor
+/// still execs, instead of by the successor when it opens the `imu` service (≈6 ms here
+/// that its start otherwise waits for; docs/decisions.md). A sweep that finds nothing dead
+/// costs this thread well under a millisecond, at most every [`SWEEP_EVERY_NS`].
+const SWEEP_AFTER_SILENCE_NS: u64 = 2_000_000;
 /// At most one sweep per this long, ns.
 const SWEEP_EVERY_NS: u64 = 100_000_000;
 
