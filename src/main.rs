@@ -196,6 +196,10 @@ fn exec_bridge(args: &RoleArgs) -> i32 {
     }
 }
 
+/// When a role process sweeps the namespace's dead nodes once (its start is over by then:
+/// ≈15–30 ms here).
+const SWEEP_AFTER_START: std::time::Duration = std::time::Duration::from_millis(200);
+
 fn run_role_with(role: Role, args: &RoleArgs, record_dir: Option<PathBuf>) -> i32 {
     quadstate_rt::set_process_name(&format!("qs-{}", role.name()));
     quadstate_bus::quiet_iceoryx2_logs();
@@ -228,6 +232,15 @@ fn run_role_with(role: Role, args: &RoleArgs, record_dir: Option<PathBuf>) -> i3
             .exclusive_core
             .then_some(config.estimator.core),
     );
+    // The dead nodes no consumer sweeps (iceoryx2 would at the node's creation, on the
+    // restart's critical path), once the process is up.
+    let avoid = config
+        .estimator
+        .exclusive_core
+        .then_some(config.estimator.core);
+    let _sweep = config.bus.namespace().ok().and_then(|ns| {
+        quadstate_rt::sweeper::SweepAfterStart::spawn(ns, SWEEP_AFTER_START, avoid).ok()
+    });
     let result: Result<(), ExitError> = match role {
         Role::Sim => quadstate_proc_sim::run(&config, &shutdown, &link),
         Role::Imu => quadstate_proc_imu::run(&config, &shutdown, &link),

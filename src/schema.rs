@@ -411,10 +411,12 @@ NAMESPACE_ALPHABET = {:?}
 FILE_PREFIX_START = {:?}
 FILE_PREFIX_END = {:?}
 DEFAULT_ROOT_DIR = {:?}
-# Publishers: at most this many samples on loan; a taken slot is retried this long while
-# dead nodes are swept.
+# Publishers: at most this many samples on loan; a writer lock held by a live process, or
+# every slot held, is waited for this long (dead nodes swept meanwhile). The writer lock of
+# topic T is the file <root>/WRITER_LOCK_DIR/<T with '/' as '.'>.lock, flock()ed.
 PUBLISHER_MAX_LOANED_SAMPLES = {}
-PUBLISHER_WAIT_MS = {}"#,
+PUBLISHER_WAIT_MS = {}
+WRITER_LOCK_DIR = {:?}"#,
         Namespace::MAX_LEN,
         Namespace::ALPHABET,
         quadstate_bus::FILE_PREFIX_START,
@@ -422,6 +424,7 @@ PUBLISHER_WAIT_MS = {}"#,
         quadstate_bus::DEFAULT_ROOT_DIR,
         quadstate_bus::PUBLISHER_MAX_LOANED_SAMPLES,
         quadstate_bus::PUBLISHER_WAIT_MS,
+        quadstate_bus::WRITER_LOCK_DIR,
     );
     o
 }

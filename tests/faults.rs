@@ -502,7 +502,18 @@ fn a_killed_imu_reader_is_flagged_at_once_the_gait_goes_safe_and_a_restart_resum
         safe.push((t_kill, t_safe));
         recover.push((t_start, t_valid));
         gap_ms.push(ms(gap));
-        std::thread::sleep(Duration::from_millis(1500));
+        // The successor took the spare publisher slot; the killed reader's node is the
+        // estimator's to sweep once the IMU is back (its helper polls every 1 ms; the sweep
+        // of a reader's node takes ≈6 ms here).
+        std::thread::sleep(Duration::from_nanos(
+            (t_valid + 100 * MS).saturating_sub(now_ns()),
+        ));
+        let (_, dead) = quadstate_bus::count_nodes(&set.ns).unwrap();
+        assert_eq!(
+            dead, 0,
+            "{dead} dead nodes 100 ms after the restarted reader's first valid estimate"
+        );
+        std::thread::sleep(Duration::from_millis(1400));
     }
 
     // A long silence: invalid after invalid_after_ms, valid again soon after the restart.

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import fcntl
+import os
 import time
 from typing import Any, Dict, Generic, Iterator, Optional, Type, TypeVar, Union, overload
 
@@ -229,10 +231,11 @@ class Subscriber(Generic[T]):
 class Publisher(Generic[T]):
     """The one publisher of a topic; stamps ``header.seq`` and ``header.sent_ns``."""
 
-    def __init__(self, topic: Topic, service: Any, port: Any) -> None:
+    def __init__(self, topic: Topic, service: Any, port: Any, writer_lock: int) -> None:
         self.topic = topic
         self._service = service
         self._port = port
+        self._writer_lock = writer_lock
         self.seq = 0
 
     def publish(self, value: T, stamp_ns: Optional[int] = None) -> int:
@@ -260,8 +263,17 @@ class Publisher(Generic[T]):
         return self.seq
 
     def close(self) -> None:
-        """Releases the publisher slot (also done when the object is collected)."""
+        """Releases the publisher slot and the topic's writer lock (also done when the
+        object is collected, or the process ends)."""
         self._port.delete()
+        if self._writer_lock >= 0:
+            os.close(self._writer_lock)
+            self._writer_lock = -1
+
+    def __del__(self) -> None:
+        if getattr(self, "_writer_lock", -1) >= 0:
+            os.close(self._writer_lock)
+            self._writer_lock = -1
 
 
 class Bus:
@@ -375,6 +387,19 @@ class Bus:
             )
         waited_ms = 0
         retry_ms = 20
+        # The topic's one writer holds its writer lock (the kernel drops it when the holder
+        # dies), as the Rust processes do.
+        while True:
+            lock = self._try_writer_lock(t)
+            if lock >= 0:
+                break
+            if waited_ms >= messages.PUBLISHER_WAIT_MS:
+                raise PublisherTaken(
+                    f"{t.name!r} already has its writer, alive (its writer lock held for "
+                    f"{waited_ms} ms): is another source of it running?"
+                )
+            time.sleep(retry_ms / 1000)
+            waited_ms += retry_ms
         while True:
             try:
                 port = (
@@ -383,18 +408,33 @@ class Bus:
                     .max_loaned_samples(messages.PUBLISHER_MAX_LOANED_SAMPLES)
                     .create()
                 )
-                return Publisher(t, service, port)
+                return Publisher(t, service, port, lock)
             except Exception as e:
                 if "ExceedsMaxSupportedPublishers" not in repr(e) + str(e):
+                    os.close(lock)
                     raise BusError(f"could not create a publisher on {t.name!r}: {e}") from e
                 if waited_ms >= messages.PUBLISHER_WAIT_MS:
+                    os.close(lock)
                     raise PublisherTaken(
-                        f"{t.name!r} already has its one publisher, alive (after {waited_ms} ms "
+                        f"{t.name!r} has every publisher slot held (after {waited_ms} ms "
                         "of sweeping dead nodes): is another source of it running?"
                     ) from e
                 self._node.try_cleanup_dead_nodes()
                 time.sleep(retry_ms / 1000)
                 waited_ms += retry_ms
+
+    def _try_writer_lock(self, t: Topic) -> int:
+        """The writer lock of ``t`` as an open descriptor, or -1 while another holds it."""
+        d = os.path.join(self.namespace.root_path, messages.WRITER_LOCK_DIR)
+        os.makedirs(d, mode=0o750, exist_ok=True)
+        path = os.path.join(d, t.name.replace("/", ".") + ".lock")
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            return -1
+        return fd
 
     def health(
         self, role: Union[Role, str], wait_s: float = 0.5, max_age_s: float = 1.0

@@ -553,22 +553,22 @@ class Topic(NamedTuple):
 
 
 TOPICS: Dict[str, Topic] = {
-    "imu": Topic("imu", ImuSample, Qos(64, 0, 1, 8, 16), Role.IMU),
-    "mocap": Topic("mocap", MocapSample, Qos(64, 0, 1, 8, 16), Role.MOCAP),
-    "legs": Topic("legs", LegState, Qos(64, 0, 1, 8, 16), Role.GAIT),
-    "command": Topic("command", LegCommand, Qos(64, 0, 1, 8, 16), Role.GAIT),
-    "estimate": Topic("estimate", StateEstimate, Qos(64, 0, 1, 8, 16), Role.ESTIMATOR),
-    "estimate/smoothed": Topic("estimate/smoothed", StateEstimate, Qos(64, 0, 1, 8, 16), Role.ESTIMATOR),
-    "sim/truth": Topic("sim/truth", SimTruth, Qos(64, 0, 1, 8, 16), Role.SIM),
-    "estimator/aiding": Topic("estimator/aiding", AidingStatus, Qos(8, 1, 1, 8, 16), Role.ESTIMATOR),
-    "health/sim": Topic("health/sim", Health, Qos(8, 1, 1, 8, 16), Role.SIM),
-    "health/imu": Topic("health/imu", Health, Qos(8, 1, 1, 8, 16), Role.IMU),
-    "health/mocap": Topic("health/mocap", Health, Qos(8, 1, 1, 8, 16), Role.MOCAP),
-    "health/estimator": Topic("health/estimator", Health, Qos(8, 1, 1, 8, 16), Role.ESTIMATOR),
-    "health/gait": Topic("health/gait", Health, Qos(8, 1, 1, 8, 16), Role.GAIT),
-    "health/record": Topic("health/record", Health, Qos(8, 1, 1, 8, 16), Role.RECORD),
-    "health/view": Topic("health/view", Health, Qos(8, 1, 1, 8, 16), Role.VIEW),
-    "health/bridge": Topic("health/bridge", Health, Qos(8, 1, 1, 8, 16), Role.BRIDGE),
+    "imu": Topic("imu", ImuSample, Qos(64, 0, 2, 8, 16), Role.IMU),
+    "mocap": Topic("mocap", MocapSample, Qos(64, 0, 2, 8, 16), Role.MOCAP),
+    "legs": Topic("legs", LegState, Qos(64, 0, 2, 8, 16), Role.GAIT),
+    "command": Topic("command", LegCommand, Qos(64, 0, 2, 8, 16), Role.GAIT),
+    "estimate": Topic("estimate", StateEstimate, Qos(64, 0, 2, 8, 16), Role.ESTIMATOR),
+    "estimate/smoothed": Topic("estimate/smoothed", StateEstimate, Qos(64, 0, 2, 8, 16), Role.ESTIMATOR),
+    "sim/truth": Topic("sim/truth", SimTruth, Qos(64, 0, 2, 8, 16), Role.SIM),
+    "estimator/aiding": Topic("estimator/aiding", AidingStatus, Qos(8, 1, 2, 8, 16), Role.ESTIMATOR),
+    "health/sim": Topic("health/sim", Health, Qos(8, 1, 2, 8, 16), Role.SIM),
+    "health/imu": Topic("health/imu", Health, Qos(8, 1, 2, 8, 16), Role.IMU),
+    "health/mocap": Topic("health/mocap", Health, Qos(8, 1, 2, 8, 16), Role.MOCAP),
+    "health/estimator": Topic("health/estimator", Health, Qos(8, 1, 2, 8, 16), Role.ESTIMATOR),
+    "health/gait": Topic("health/gait", Health, Qos(8, 1, 2, 8, 16), Role.GAIT),
+    "health/record": Topic("health/record", Health, Qos(8, 1, 2, 8, 16), Role.RECORD),
+    "health/view": Topic("health/view", Health, Qos(8, 1, 2, 8, 16), Role.VIEW),
+    "health/bridge": Topic("health/bridge", Health, Qos(8, 1, 2, 8, 16), Role.BRIDGE),
 }
 
 # Namespaces: a name of 1 to NAMESPACE_MAX_LEN characters of NAMESPACE_ALPHABET; its iceoryx2
@@ -579,7 +579,9 @@ NAMESPACE_ALPHABET = "abcdefghijklmnopqrstuvwxyz0123456789-_"
 FILE_PREFIX_START = "iox2_qs_"
 FILE_PREFIX_END = "_"
 DEFAULT_ROOT_DIR = "/dev/shm/quadstate"
-# Publishers: at most this many samples on loan; a taken slot is retried this long while
-# dead nodes are swept.
+# Publishers: at most this many samples on loan; a writer lock held by a live process, or
+# every slot held, is waited for this long (dead nodes swept meanwhile). The writer lock of
+# topic T is the file <root>/WRITER_LOCK_DIR/<T with '/' as '.'>.lock, flock()ed.
 PUBLISHER_MAX_LOANED_SAMPLES = 2
 PUBLISHER_WAIT_MS = 1000
+WRITER_LOCK_DIR = "writers"

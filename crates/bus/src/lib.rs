@@ -128,10 +128,13 @@ impl Namespace {
         // iceoryx2 would list every node of the namespace (reading each one's details file)
         // whenever a node is made, to remove the dead: ≈3 ms of each process's start here,
         // spent again by every restart. The dead are swept where it is needed instead: a
-        // publisher whose one slot a killed predecessor holds sweeps ([`Bus::publisher`],
-        // and every role publishes at least its health), and a consumer sweeps once its
-        // input falls silent.
+        // consumer sweeps once its input falls silent (and once it is back), and a
+        // publisher that finds every slot of its topic held sweeps ([`Bus::publisher`]).
         config.global.node.cleanup_dead_nodes_on_creation = false;
+        // Nor every service it opens (a killed writer's whole node, before its successor
+        // may publish: 6–9 ms of an at-once restart here): the successor takes the second
+        // slot instead ([`Bus::publisher`]).
+        config.global.service.cleanup_dead_nodes_on_open = false;
         Ok(config)
     }
 }
@@ -158,17 +161,23 @@ pub struct Qos {
     pub subscriber_buffer: usize,
     /// Samples a late-joining subscriber receives on connect.
     pub history: usize,
-    /// Publishers: one (a topic has exactly one writer; a restarted process sweeps its
-    /// killed predecessor's port first, see [`Bus::publisher`]).
+    /// Publisher slots: [`PUBLISHER_SLOTS`], for one live writer (kept to one by its
+    /// writer lock, see [`Bus::publisher`]) and the successor of a killed one, whose port
+    /// stays until it is swept.
     pub max_publishers: usize,
     pub max_subscribers: usize,
     pub max_nodes: usize,
 }
 
+/// Publisher slots of every topic: the writer's and its successor's (iceoryx2 frees a
+/// killed writer's slot only when its node is swept, which took 6–9 ms of an at-once
+/// restart here; docs/decisions.md).
+pub const PUBLISHER_SLOTS: usize = 2;
+
 const QOS_STREAM: Qos = Qos {
     subscriber_buffer: 64,
     history: 0,
-    max_publishers: 1,
+    max_publishers: PUBLISHER_SLOTS,
     max_subscribers: 8,
     max_nodes: 16,
 };
@@ -176,7 +185,7 @@ const QOS_STREAM: Qos = Qos {
 const QOS_LATEST: Qos = Qos {
     subscriber_buffer: 8,
     history: 1,
-    max_publishers: 1,
+    max_publishers: PUBLISHER_SLOTS,
     max_subscribers: 8,
     max_nodes: 16,
 };
@@ -332,17 +341,25 @@ pub enum PortError {
         source: EventOpenOrCreateError,
     },
     #[error(
-        "{service:?} already has its one publisher, alive (after {waited_ms} ms of sweeping dead \
-         nodes): is another process of this role running in the namespace? alive nodes: {alive}"
+        "{service:?} already has its writer, alive (its writer lock, or every publisher slot \
+         after sweeping dead nodes, held for {waited_ms} ms): is another process of this role \
+         running in the namespace? alive nodes: {alive}"
     )]
     PublisherTaken {
         service: &'static str,
         waited_ms: u64,
         alive: String,
     },
+    #[error("could not take the writer lock of {service:?} at {path:?}: {source}")]
+    WriterLock {
+        service: &'static str,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error(
-        "{service:?} was made (by an older build?) for {allowed} publishers, not one: stop the \
-         whole set so it is made again"
+        "{service:?} was made (by an older build?) for {allowed} publishers, not {PUBLISHER_SLOTS}: \
+         stop the whole set so it is made again"
     )]
     TooManyPublishersAllowed {
         service: &'static str,
@@ -476,10 +493,15 @@ impl Bus {
             })
     }
 
-    /// The topic's publisher. Each topic allows exactly one: a killed predecessor still
-    /// holds the slot until its node is cleaned up, so a refused creation sweeps the
-    /// namespace's dead nodes and tries again for up to [`PUBLISHER_WAIT_MS`]; a slot
-    /// still held then belongs to a live process and is [`PortError::PublisherTaken`].
+    /// The topic's publisher. A topic has one writer: the one holding its writer lock (a
+    /// file lock the kernel drops when the holder dies, so a killed writer's successor takes
+    /// it at once). A lock held by a live process is waited for up to
+    /// [`PUBLISHER_WAIT_MS`], then [`PortError::PublisherTaken`]. With the lock, the
+    /// publisher takes a free one of the topic's [`PUBLISHER_SLOTS`]: the killed writer's
+    /// port keeps its slot until swept (by the consumers, off the restart), so the
+    /// successor does not wait for that sweep; if no slot is free (writers killed one after
+    /// the other, none swept yet) it sweeps the namespace's dead nodes and tries again,
+    /// within the same wait.
     pub fn publisher<P: Debug + ZeroCopySend + Copy + 'static>(
         &self,
         topic: Topic<P>,
@@ -495,9 +517,28 @@ impl Bus {
                 allowed,
             });
         }
-        let mut waited_ms = 0;
+        let mut retry = Retry::default();
+        let taken = |waited_ms| PortError::PublisherTaken {
+            service: topic.name,
+            waited_ms,
+            alive: alive_node_names(&self.config).join(", "),
+        };
+        let path = self.writer_lock_path(topic.name);
+        let writer_lock = loop {
+            match try_lock_writer(&path) {
+                Ok(Some(file)) => break file,
+                Ok(None) if retry.wait() => {}
+                Ok(None) => return Err(taken(retry.waited_ms)),
+                Err(source) => {
+                    return Err(PortError::WriterLock {
+                        service: topic.name,
+                        path,
+                        source,
+                    })
+                }
+            }
+        };
         let mut retried_at_once = 0;
-        let mut retry_ms = 1;
         let publisher = loop {
             match service
                 .publisher_builder()
@@ -506,31 +547,18 @@ impl Bus {
                 .create()
             {
                 Ok(p) => break p,
-                Err(PublisherCreateError::ExceedsMaxSupportedPublishers)
-                    if waited_ms < PUBLISHER_WAIT_MS =>
-                {
-                    // A sweep that removed a dead node has freed its slots: try again at
-                    // once. Otherwise wait: the holder may be alive, or being swept right
-                    // now by another thread or process (iceoryx2 lets one at a time), done
-                    // within milliseconds; so every 1 ms at first, then growing to the
-                    // retry period once it looks like a live holder.
+                Err(PublisherCreateError::ExceedsMaxSupportedPublishers) => {
+                    // Every slot held while the writer lock is ours: by killed writers not
+                    // yet swept (or by a program that bypasses the lock). A sweep that
+                    // removed a node has freed slots: try again at once; otherwise the
+                    // nodes may be being swept right now elsewhere (iceoryx2 lets one at a
+                    // time): wait and try again.
                     let swept = self.node.try_cleanup_dead_nodes().cleanups;
                     if swept > 0 && retried_at_once < PUBLISHER_RETRIES_AT_ONCE {
                         retried_at_once += 1;
-                    } else {
-                        std::thread::sleep(Duration::from_millis(retry_ms));
-                        waited_ms += retry_ms;
-                        if waited_ms >= PUBLISHER_FAST_RETRY_MS {
-                            retry_ms = (retry_ms * 2).min(PUBLISHER_RETRY_MS);
-                        }
+                    } else if !retry.wait() {
+                        return Err(taken(retry.waited_ms));
                     }
-                }
-                Err(PublisherCreateError::ExceedsMaxSupportedPublishers) => {
-                    return Err(PortError::PublisherTaken {
-                        service: topic.name,
-                        waited_ms,
-                        alive: alive_node_names(&self.config).join(", "),
-                    })
                 }
                 Err(source) => {
                     return Err(PortError::Publisher {
@@ -543,9 +571,18 @@ impl Bus {
         Ok(Pub {
             publisher,
             _service: service,
+            _writer_lock: writer_lock,
             name: topic.name,
             seq: 0,
         })
+    }
+
+    /// Where the writer lock of `service` is: `<root>/writers/<service, '/' as '.'>.lock`.
+    fn writer_lock_path(&self, service: &str) -> PathBuf {
+        self.namespace
+            .root_path()
+            .join(WRITER_LOCK_DIR)
+            .join(format!("{}.lock", service.replace('/', ".")))
     }
 
     pub fn subscriber<P: Debug + ZeroCopySend + Copy + 'static>(
@@ -627,11 +664,70 @@ impl Bus {
     }
 }
 
+/// The directory of the writer locks, in the namespace's root.
+pub const WRITER_LOCK_DIR: &str = "writers";
+
+/// The writer lock at `path`, if no one else holds it (the directory and file are made as
+/// needed, readable by the set's user only).
+fn try_lock_writer(path: &std::path::Path) -> std::io::Result<Option<std::fs::File>> {
+    use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt};
+    if let Some(dir) = path.parent() {
+        std::fs::DirBuilder::new()
+            .recursive(true)
+            .mode(0o750)
+            .create(dir)?;
+    }
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .mode(0o600)
+        .open(path)?;
+    match file.try_lock() {
+        Ok(()) => Ok(Some(file)),
+        Err(std::fs::TryLockError::WouldBlock) => Ok(None),
+        Err(std::fs::TryLockError::Error(e)) => Err(e),
+    }
+}
+
+/// The waits of [`Bus::publisher`]: every 1 ms for the first [`PUBLISHER_FAST_RETRY_MS`] (a
+/// sweep elsewhere ends within it), then growing to [`PUBLISHER_RETRY_MS`] (a live holder);
+/// none after [`PUBLISHER_WAIT_MS`] in all.
+struct Retry {
+    waited_ms: u64,
+    retry_ms: u64,
+}
+
+impl Default for Retry {
+    fn default() -> Self {
+        Self {
+            waited_ms: 0,
+            retry_ms: 1,
+        }
+    }
+}
+
+impl Retry {
+    /// Waits once; false (without waiting) when the time is up.
+    fn wait(&mut self) -> bool {
+        if self.waited_ms >= PUBLISHER_WAIT_MS {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(self.retry_ms));
+        self.waited_ms += self.retry_ms;
+        if self.waited_ms >= PUBLISHER_FAST_RETRY_MS {
+            self.retry_ms = (self.retry_ms * 2).min(PUBLISHER_RETRY_MS);
+        }
+        true
+    }
+}
+
 /// Samples a publisher may hold on loan at once (one being written, one spare).
 pub const PUBLISHER_MAX_LOANED_SAMPLES: usize = 2;
 
-/// How long [`Bus::publisher`] sweeps and retries while a topic's one publisher slot is
-/// held (a killed process's node shows as dead within tens of ms), ms.
+/// How long [`Bus::publisher`] waits for a topic's writer lock held by a live process, or
+/// for a free slot (sweeping), ms.
 pub const PUBLISHER_WAIT_MS: u64 = 1000;
 /// How long [`Bus::publisher`] retries every 1 ms (a sweep elsewhere ends within it), ms.
 const PUBLISHER_FAST_RETRY_MS: u64 = 50;
@@ -743,6 +839,8 @@ pub fn remove_namespace_leftovers(namespace: &Namespace) -> Result<usize, Leftov
 pub struct Pub<P: Debug + ZeroCopySend + Copy + 'static> {
     publisher: Publisher<ipc::Service, P, ()>,
     _service: PortFactory<ipc::Service, P, ()>,
+    /// Held for the publisher's life (the kernel releases it when the process dies).
+    _writer_lock: std::fs::File,
     name: &'static str,
     seq: u64,
 }
@@ -844,14 +942,15 @@ impl<P: Debug + ZeroCopySend + Copy + 'static> Sub<P> {
         }
     }
 
-    /// Drains the buffer; returns the newest sample and how many were drained.
-    /// The publishers and subscribers the topic has now (every process's, this one's too).
+    /// The publishers and subscribers the topic has now (every process's, this one's too;
+    /// a killed writer's port counts until it is swept).
     pub fn ports(&self) -> (usize, usize) {
         use iceoryx2::service::port_factory::PortFactory as _;
         let d = self._service.dynamic_config();
         (d.number_of_publishers(), d.number_of_subscribers())
     }
 
+    /// Drains the buffer; returns the newest sample and how many were drained.
     pub fn latest(&self) -> Result<(Option<P>, usize), ReceiveError> {
         let mut newest = None;
         let mut n = 0;
@@ -1029,6 +1128,82 @@ mod tests {
             assert_eq!(sub.receive().unwrap().unwrap().header.seq, 1);
             // Another topic is free for it.
             assert!(rogue.publisher(topics::MOCAP).is_ok());
+        }
+        remove_namespace_leftovers(&ns).unwrap();
+    }
+
+    /// A publisher as its process's death leaves it: the port keeps its slot (here its
+    /// node lives on, so no sweep frees it), the writer lock is gone. Returns the port, to
+    /// be dropped at the test's end.
+    fn abandon<P: Debug + ZeroCopySend + Copy + 'static>(
+        p: Pub<P>,
+    ) -> (
+        Publisher<ipc::Service, P, ()>,
+        PortFactory<ipc::Service, P, ()>,
+    ) {
+        let Pub {
+            publisher,
+            _service,
+            _writer_lock,
+            ..
+        } = p;
+        drop(_writer_lock);
+        (publisher, _service)
+    }
+
+    #[test]
+    fn a_killed_writers_successor_takes_the_spare_slot_at_once_and_a_third_is_refused() {
+        let ns = unique_namespace("spare-slot");
+        {
+            let reader = Bus::open(&ns, "reader").unwrap();
+            let sub = reader.subscriber(topics::IMU).unwrap();
+            let first = Bus::open(&ns, "first").unwrap();
+            let abandoned = abandon(first.publisher(topics::IMU).unwrap());
+            let successor = Bus::open(&ns, "successor").unwrap();
+            let t0 = std::time::Instant::now();
+            let mut p = successor.publisher(topics::IMU).unwrap();
+            // No wait: the first try has the lock and the spare slot.
+            assert!(t0.elapsed() < Duration::from_millis(PUBLISHER_FAST_RETRY_MS));
+            assert_eq!(sub.ports().0, 2, "the abandoned port and the successor's");
+            p.publish(ImuSample::default(), 7).unwrap();
+            assert_eq!(sub.receive().unwrap().unwrap().header.seq, 1);
+            // The successor holds the lock: a third is refused, the reason names the lock.
+            let third = Bus::open(&ns, "third").unwrap();
+            let e = third
+                .publisher(topics::IMU)
+                .err()
+                .expect("a third publisher");
+            assert!(
+                matches!(e, PortError::PublisherTaken { service: "imu", waited_ms, .. } if waited_ms >= PUBLISHER_WAIT_MS),
+                "{e}"
+            );
+            assert!(e.to_string().contains("writer lock"), "{e}");
+            drop(abandoned);
+        }
+        remove_namespace_leftovers(&ns).unwrap();
+    }
+
+    #[test]
+    fn with_the_writer_lock_free_but_every_slot_held_by_the_living_the_publisher_is_refused() {
+        let ns = unique_namespace("slots-held");
+        {
+            let holders: Vec<Bus> = (0..PUBLISHER_SLOTS)
+                .map(|i| Bus::open(&ns, &format!("holder-{i}")).unwrap())
+                .collect();
+            let abandoned: Vec<_> = holders
+                .iter()
+                .map(|h| abandon(h.publisher(topics::MOCAP).unwrap()))
+                .collect();
+            let late = Bus::open(&ns, "late").unwrap();
+            let e = late
+                .publisher(topics::MOCAP)
+                .err()
+                .expect("no slot is free");
+            assert!(
+                matches!(e, PortError::PublisherTaken { service: "mocap", waited_ms, .. } if waited_ms >= PUBLISHER_WAIT_MS),
+                "{e}"
+            );
+            drop(abandoned);
         }
         remove_namespace_leftovers(&ns).unwrap();
     }

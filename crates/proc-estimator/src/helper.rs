@@ -34,12 +34,14 @@ pub(crate) const HEALTHS: usize = 8;
 /// Smoothing windows circulating (the loop fills one while the helper smooths the other).
 pub(crate) const WINDOWS: usize = 4;
 
-/// IMU silence after which the namespace's dead nodes are swept, ns: just past the IMU
-/// deadline (1.5 periods), so a killed reader's node is being removed while its successor
-/// still execs, instead of by the successor when it opens the `imu` service (≈6 ms here
-/// that its start otherwise waits for; docs/decisions.md). A sweep that finds nothing dead
-/// costs this thread well under a millisecond, at most every [`SWEEP_EVERY_NS`].
-const SWEEP_AFTER_SILENCE_NS: u64 = 2_000_000;
+/// IMU silence after which the namespace's dead nodes are swept, ns. A reader restarted at
+/// once takes its topic's spare publisher slot and needs no sweep ([`quadstate_bus::Bus::publisher`]);
+/// sweeping then would only take the core it starts on (≈6 ms for a reader's node here).
+/// So the sweep waits this long, or until the IMU is back ([`SWEEP_ONCE_BACK_AFTER_NS`]).
+const SWEEP_AFTER_SILENCE_NS: u64 = 50_000_000;
+/// An IMU silence at least this long (past the 1.5-period deadline) is swept once the
+/// samples are back: its writer may have been killed and replaced, its port left behind.
+const SWEEP_ONCE_BACK_AFTER_NS: u64 = 2_000_000;
 /// At most one sweep per this long, ns.
 const SWEEP_EVERY_NS: u64 = 100_000_000;
 
@@ -188,6 +190,7 @@ pub(crate) fn serve(
     };
     let mut windows = LatencyWindows::default();
     let mut last_sweep_ns = 0u64;
+    let mut sweep_when_back = false;
     loop {
         let done = shared.done.load(Ordering::Acquire);
         while let Some((e2e, compute)) = q.times.dequeue() {
@@ -224,9 +227,17 @@ pub(crate) fn serve(
         }
         let now = quadstate_rt::monotonic_now_ns();
         let silent_ns = now.saturating_sub(shared.last_imu_rx_ns.load(Ordering::Relaxed));
-        // A sweep walks the namespace's files (≈0.1–1 ms): for a real silence only.
-        if silent_ns > SWEEP_AFTER_SILENCE_NS && now.saturating_sub(last_sweep_ns) > SWEEP_EVERY_NS
+        if silent_ns >= SWEEP_ONCE_BACK_AFTER_NS {
+            sweep_when_back = true;
+        }
+        let back = sweep_when_back && silent_ns < SWEEP_ONCE_BACK_AFTER_NS;
+        // A sweep walks the namespace's files (≈0.1–1 ms, more with a dead node): for a real
+        // silence only.
+        if back
+            || (silent_ns > SWEEP_AFTER_SILENCE_NS
+                && now.saturating_sub(last_sweep_ns) > SWEEP_EVERY_NS)
         {
+            sweep_when_back = false;
             shared
                 .swept
                 .fetch_add(ports.bus.sweep_dead_nodes(), Ordering::Relaxed);

@@ -9,9 +9,9 @@
 //!   helper through preallocated queues; it publishes nothing but `estimate`, sweeps nothing,
 //!   records no histogram and never logs.
 //! - At start the loop thread, at normal policy on its own core, opens its ports and
-//!   prefaults its stack while the helper, on the other cores, opens its own (a publisher
-//!   slot a killed predecessor still holds is swept by whichever needs it, unless the gait
-//!   controller did already); the loop's first turn waits for the helper's ports, so no turn
+//!   prefaults its stack while the helper, on the other cores, opens its own (a killed
+//!   predecessor's ports, until the gait controller sweeps them, leave the spare publisher
+//!   slots to the restart); the loop's first turn waits for the helper's ports, so no turn
 //!   runs without them.
 //! - The deadline contract: a cycle over `compute_budget_us`, or whose sample came after a
 //!   missed input deadline, is flagged `DEADLINE_TROUBLE` (estimate and health) and counted;

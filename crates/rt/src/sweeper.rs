@@ -8,11 +8,15 @@
 //! - After `silence_ns` without the input the thread sweeps (`quadstate_bus::sweep_dead_nodes`,
 //!   which opens no node), and again every `every_ns` while the silence lasts. A killed
 //!   publisher's node is so removed within `silence_ns`, a 5 ms poll and the sweep's own
-//!   time (≈10–20 ms for an estimator's nodes here) of its death, and its
-//!   restart (systemd's `RestartSec=` is 200 ms) finds its slots free instead of sweeping its
-//!   predecessor itself, the longest step of a restart.
+//!   time (≈10–20 ms for an estimator's nodes here) of its death: its port and history do
+//!   not linger, and its slot is free again (its successor does not need it: it takes the
+//!   topic's spare slot, `quadstate_bus::Bus::publisher`).
 //! - [`SilenceSweeper::swept`] is the count of nodes removed, for the role's health.
 //! - Dropping it stops and joins the thread.
+//! - [`SweepAfterStart`] is every process's own sweep, once, `delay` after its start, on a
+//!   helper thread: the dead nodes no consumer swept (a killed subscriber's, a writer
+//!   nobody listens to for silence). iceoryx2 would do it at every node's creation, on the
+//!   restart's critical path; here it waits until the process is up.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -93,6 +97,64 @@ impl Drop for SilenceSweeper {
     }
 }
 
+/// A helper thread that sweeps the namespace's dead nodes once, a while after the process
+/// started.
+pub struct SweepAfterStart {
+    shared: Arc<Shared>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl SweepAfterStart {
+    /// Starts the thread `sweep-at-start`; it sweeps `delay` from now.
+    pub fn spawn(
+        namespace: Namespace,
+        delay: Duration,
+        avoid_core: Option<usize>,
+    ) -> std::io::Result<Self> {
+        let shared = Arc::new(Shared::default());
+        let s = Arc::clone(&shared);
+        let thread = std::thread::Builder::new()
+            .name("sweep-at-start".into())
+            .spawn(move || {
+                let _ = crate::become_helper(avoid_core);
+                let until = std::time::Instant::now() + delay;
+                while std::time::Instant::now() < until {
+                    if s.stop.load(Ordering::Relaxed) {
+                        return;
+                    }
+                    std::thread::sleep(POLL.min(until - std::time::Instant::now()));
+                }
+                if let Ok(n) = quadstate_bus::sweep_dead_nodes(&namespace) {
+                    s.swept.fetch_add(n, Ordering::Relaxed);
+                }
+                s.last_seen_ns.store(1, Ordering::Release);
+            })?;
+        Ok(Self {
+            shared,
+            thread: Some(thread),
+        })
+    }
+
+    /// Dead nodes it removed (0 until it swept).
+    pub fn swept(&self) -> u64 {
+        self.shared.swept.load(Ordering::Relaxed)
+    }
+
+    /// Whether its sweep is done.
+    pub fn done(&self) -> bool {
+        self.shared.last_seen_ns.load(Ordering::Acquire) == 1
+    }
+}
+
+impl Drop for SweepAfterStart {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -140,6 +202,33 @@ mod tests {
         let _publisher = bus.publisher(topics::ESTIMATE).unwrap();
         println!("NODE OPEN");
         std::thread::sleep(Duration::from_secs(30));
+    }
+
+    #[test]
+    fn a_process_sweeps_the_dead_once_after_its_start_and_not_before() {
+        let ns = namespace("at-start");
+        dead_node(&ns);
+        let t0 = std::time::Instant::now();
+        let sweep = SweepAfterStart::spawn(ns.clone(), Duration::from_millis(60), None).unwrap();
+        std::thread::sleep(Duration::from_millis(30));
+        // Checked only while the machine kept us on time (30 ms of a 60 ms delay).
+        if t0.elapsed() < Duration::from_millis(55) {
+            assert!(!sweep.done());
+            assert_eq!(quadstate_bus::count_nodes(&ns).unwrap(), (0, 1));
+        }
+        while !sweep.done() && t0.elapsed() < Duration::from_secs(3) {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        assert!(sweep.done(), "no sweep 3 s after the start");
+        assert!(
+            t0.elapsed() >= Duration::from_millis(60),
+            "{:?}",
+            t0.elapsed()
+        );
+        assert_eq!(sweep.swept(), 1);
+        assert_eq!(quadstate_bus::count_nodes(&ns).unwrap(), (0, 0));
+        drop(sweep);
+        remove_namespace_leftovers(&ns).unwrap();
     }
 
     #[test]
