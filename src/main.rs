@@ -196,10 +196,6 @@ fn exec_bridge(args: &RoleArgs) -> i32 {
     }
 }
 
-/// When a role process sweeps the namespace's dead nodes once (its start is over by then:
-/// ≈15–30 ms here).
-const SWEEP_AFTER_START: std::time::Duration = std::time::Duration::from_millis(200);
-
 fn run_role_with(role: Role, args: &RoleArgs, record_dir: Option<PathBuf>) -> i32 {
     quadstate_rt::set_process_name(&format!("qs-{}", role.name()));
     quadstate_bus::quiet_iceoryx2_logs();
@@ -238,9 +234,24 @@ fn run_role_with(role: Role, args: &RoleArgs, record_dir: Option<PathBuf>) -> i3
         .estimator
         .exclusive_core
         .then_some(config.estimator.core);
-    let _sweep = config.bus.namespace().ok().and_then(|ns| {
-        quadstate_rt::sweeper::SweepAfterStart::spawn(ns, SWEEP_AFTER_START, avoid).ok()
-    });
+    let _sweep = match config.bus.namespace() {
+        Ok(ns) => match quadstate_rt::sweeper::SweepAfterStart::spawn(
+            ns,
+            quadstate_rt::sweeper::SWEEP_AFTER_START,
+            avoid,
+        ) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                eprintln!(
+                    "quadstate-{}: warning: no sweep after the start: {e}",
+                    role.name()
+                );
+                None
+            }
+        },
+        // The role itself reports the bad namespace (exit 2).
+        Err(_) => None,
+    };
     let result: Result<(), ExitError> = match role {
         Role::Sim => quadstate_proc_sim::run(&config, &shutdown, &link),
         Role::Imu => quadstate_proc_imu::run(&config, &shutdown, &link),

@@ -9,7 +9,7 @@
 //! other than 1 the samples' physics no longer match their stamps' spacing (a gyro rate is
 //! still per real second): for viewing, not for estimating.
 //!
-//! A topic's one publisher must be free: run it in a namespace where the set's roles that
+//! A topic's writer lock must be free: run it in a namespace where the set's roles that
 //! publish these topics (the IMU reader, the receiver, the gait controller) are not running.
 
 use std::path::PathBuf;
@@ -125,6 +125,8 @@ pub fn run(args: &ReplayArgs) -> i32 {
             return exit_code::BUS;
         }
     };
+    // What iceoryx2 no longer does when a node is made (a tool's start may take the time).
+    let _ = bus.sweep_dead_nodes();
     let ports = (
         bus.publisher(topics::IMU),
         bus.publisher(topics::MOCAP),

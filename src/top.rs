@@ -304,6 +304,9 @@ pub fn run(args: &TopArgs) -> i32 {
 fn watch_namespace(ns: &Namespace, args: &TopArgs) -> Result<(), String> {
     let shutdown = Shutdown::install().map_err(|e| e.to_string())?;
     let bus = Bus::open(ns, "quadstate-top").map_err(|e| e.to_string())?;
+    // The dead nodes' ports would count as publishers and subscribers here (iceoryx2 no
+    // longer sweeps when a node is made; a tool's start may take the time).
+    let _ = bus.sweep_dead_nodes();
     let health_of = |h: &Health| Some(*h);
     let mut watches: Vec<Box<dyn Watch>> = vec![
         watch(&bus, topics::IMU, no_health)?,

@@ -760,7 +760,7 @@ fn a_second_gait_controller_is_refused_its_topics_and_the_first_keeps_driving() 
     // Exit 3 (the bus could not be set up), naming the topic and the live holder.
     assert_eq!(out.status.code(), Some(3), "{stderr}");
     assert!(
-        stderr.contains("already has its one publisher") && stderr.contains("quadstate-gait"),
+        stderr.contains("already has its writer") && stderr.contains("quadstate-gait"),
         "{stderr}"
     );
     std::thread::sleep(Duration::from_millis(300));

@@ -357,7 +357,7 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
     assert_ne!(e.flags & estimate_flags::MOCAP_STALE, 0);
 
     // 3. The Python motion-capture source: its frames are fused, its broken ones refused
-    // by the estimator's checks and counted, and it holds the topic's one publisher slot.
+    // by the estimator's checks and counted, and it holds the topic's writer lock.
     let mut source = py("examples/mocap_source.py")
         .args([
             "--namespace",
@@ -370,8 +370,8 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
-    // Once its frames are fused it holds the slot: a Rust publisher and a second Python
-    // source are both refused.
+    // Once its frames are fused it holds the writer lock: a Rust publisher and a second
+    // Python source are both refused.
     let t0 = Instant::now();
     while aiding_sub
         .latest()
@@ -399,7 +399,7 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
         .unwrap();
     assert_eq!(second.status.code(), Some(3), "a second Python source");
     let err = String::from_utf8_lossy(&second.stderr);
-    assert!(err.contains("already has its one publisher"), "{err}");
+    assert!(err.contains("already has its writer"), "{err}");
     // A topic whose role runs is never Python's, even for the asking.
     let taken = Command::new(python())
         .env("PYTHONPATH", repo().join("python"))

@@ -64,7 +64,7 @@ class InvalidNamespace(BusError, ValueError):
 
 
 class PublisherTaken(BusError):
-    """The topic already has its one publisher, alive."""
+    """The topic already has its writer (the holder of its writer lock), alive."""
 
 
 class Namespace:
@@ -229,7 +229,8 @@ class Subscriber(Generic[T]):
 
 
 class Publisher(Generic[T]):
-    """The one publisher of a topic; stamps ``header.seq`` and ``header.sent_ns``."""
+    """The writer of a topic (it holds the topic's writer lock); stamps ``header.seq`` and
+    ``header.sent_ns``."""
 
     def __init__(self, topic: Topic, service: Any, port: Any, writer_lock: int) -> None:
         self.topic = topic
@@ -265,10 +266,12 @@ class Publisher(Generic[T]):
     def close(self) -> None:
         """Releases the publisher slot and the topic's writer lock (also done when the
         object is collected, or the process ends)."""
-        self._port.delete()
-        if self._writer_lock >= 0:
-            os.close(self._writer_lock)
-            self._writer_lock = -1
+        try:
+            self._port.delete()
+        finally:
+            if self._writer_lock >= 0:
+                os.close(self._writer_lock)
+                self._writer_lock = -1
 
     def __del__(self) -> None:
         if getattr(self, "_writer_lock", -1) >= 0:
@@ -366,9 +369,10 @@ class Bus:
         self, topic: Union[str, Topic], payload: Optional[Type[T]] = None
     ) -> Publisher[Any]:
         """The publisher of ``topic``: refused (:class:`PublisherTaken`) while a node of the
-        role that owns the topic is in the namespace, alive or dead, or when another program
-        holds the slot. A slot held by a dead non-role node (a killed Python source) is freed
-        by sweeping dead nodes for up to ``messages.PUBLISHER_WAIT_MS``."""
+        role that owns the topic is in the namespace, alive or dead, or while another program
+        holds the topic's writer lock (waited for up to ``messages.PUBLISHER_WAIT_MS``). With
+        the lock, a killed writer's port leaves the spare slot free; slots all held by dead
+        nodes are freed by sweeping them, within the same wait."""
         t = _topic(topic)
         _check_payload(t, payload)
         owners = self._role_nodes(t.owner)
@@ -400,41 +404,66 @@ class Bus:
                 )
             time.sleep(retry_ms / 1000)
             waited_ms += retry_ms
-        while True:
-            try:
-                port = (
-                    service.publisher_builder()
-                    .backpressure_strategy(iox2.BackpressureStrategy.DiscardData)
-                    .max_loaned_samples(messages.PUBLISHER_MAX_LOANED_SAMPLES)
-                    .create()
-                )
-                return Publisher(t, service, port, lock)
-            except Exception as e:
-                if "ExceedsMaxSupportedPublishers" not in repr(e) + str(e):
-                    os.close(lock)
-                    raise BusError(f"could not create a publisher on {t.name!r}: {e}") from e
-                if waited_ms >= messages.PUBLISHER_WAIT_MS:
-                    os.close(lock)
-                    raise PublisherTaken(
-                        f"{t.name!r} has every publisher slot held (after {waited_ms} ms "
-                        "of sweeping dead nodes): is another source of it running?"
-                    ) from e
-                self._node.try_cleanup_dead_nodes()
-                time.sleep(retry_ms / 1000)
-                waited_ms += retry_ms
+        # However this ends but with the publisher made (an error, KeyboardInterrupt), the
+        # lock goes with it.
+        handed_over = False
+        try:
+            while True:
+                try:
+                    port = (
+                        service.publisher_builder()
+                        .backpressure_strategy(iox2.BackpressureStrategy.DiscardData)
+                        .max_loaned_samples(messages.PUBLISHER_MAX_LOANED_SAMPLES)
+                        .create()
+                    )
+                except Exception as e:
+                    if "ExceedsMaxSupportedPublishers" not in repr(e) + str(e):
+                        raise BusError(
+                            f"could not create a publisher on {t.name!r}: {e}"
+                        ) from e
+                    if waited_ms >= messages.PUBLISHER_WAIT_MS:
+                        raise PublisherTaken(
+                            f"{t.name!r} has every publisher slot held (after {waited_ms} ms "
+                            "of sweeping dead nodes): is another source of it running?"
+                        ) from e
+                    self._node.try_cleanup_dead_nodes()
+                    time.sleep(retry_ms / 1000)
+                    waited_ms += retry_ms
+                    continue
+                publisher: Publisher[Any] = Publisher(t, service, port, lock)
+                handed_over = True
+                return publisher
+        finally:
+            if not handed_over:
+                os.close(lock)
 
     def _try_writer_lock(self, t: Topic) -> int:
-        """The writer lock of ``t`` as an open descriptor, or -1 while another holds it."""
+        """The writer lock of ``t`` as an open descriptor, or -1 while another holds it (a
+        file removed or replaced after it was opened is not the lock any more: again)."""
         d = os.path.join(self.namespace.root_path, messages.WRITER_LOCK_DIR)
-        os.makedirs(d, mode=0o750, exist_ok=True)
         path = os.path.join(d, t.name.replace("/", ".") + ".lock")
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            return -1
-        return fd
+            while True:
+                os.makedirs(d, mode=0o750, exist_ok=True)
+                fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    held = os.fstat(fd)
+                    now = os.stat(path)
+                except BlockingIOError:
+                    os.close(fd)
+                    return -1
+                except FileNotFoundError:
+                    os.close(fd)
+                    continue
+                except BaseException:
+                    os.close(fd)
+                    raise
+                if (now.st_dev, now.st_ino) == (held.st_dev, held.st_ino):
+                    return fd
+                os.close(fd)
+        except OSError as e:
+            raise BusError(f"could not take the writer lock of {t.name!r} at {path}: {e}") from e
 
     def health(
         self, role: Union[Role, str], wait_s: float = 0.5, max_age_s: float = 1.0

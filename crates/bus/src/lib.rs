@@ -57,8 +57,10 @@ use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
 use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
 use iceoryx2::port::LoanError;
 use iceoryx2::prelude::*;
-use iceoryx2::service::builder::event::EventOpenOrCreateError;
-use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
+use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::service_name::ServiceNameError;
 use quadstate_messages::{Header, Role};
@@ -477,20 +479,46 @@ impl Bus {
             service: topic.name,
             source,
         })?;
-        self.node
-            .service_builder(&name)
-            .publish_subscribe::<P>()
-            .enable_safe_overflow(true)
-            .subscriber_max_buffer_size(topic.qos.subscriber_buffer)
-            .history_size(topic.qos.history)
-            .max_publishers(topic.qos.max_publishers)
-            .max_subscribers(topic.qos.max_subscribers)
-            .max_nodes(topic.qos.max_nodes)
-            .open_or_create()
-            .map_err(|source| PortError::PublishSubscribe {
-                service: topic.name,
-                source,
-            })
+        self.swept_if_full(
+            || {
+                self.node
+                    .service_builder(&name)
+                    .publish_subscribe::<P>()
+                    .enable_safe_overflow(true)
+                    .subscriber_max_buffer_size(topic.qos.subscriber_buffer)
+                    .history_size(topic.qos.history)
+                    .max_publishers(topic.qos.max_publishers)
+                    .max_subscribers(topic.qos.max_subscribers)
+                    .max_nodes(topic.qos.max_nodes)
+                    .open_or_create()
+            },
+            |e| {
+                matches!(
+                    e,
+                    PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                        PublishSubscribeOpenError::ExceedsMaxNumberOfNodes
+                    )
+                )
+            },
+        )
+        .map_err(|source| PortError::PublishSubscribe {
+            service: topic.name,
+            source,
+        })
+    }
+
+    /// `make`, and once more after a sweep that removed a dead node when it failed for a
+    /// limit (`full`) the dead may be taking up: iceoryx2 no longer sweeps on opening a
+    /// service (see [`Namespace::iceoryx2_config`]).
+    fn swept_if_full<T, E>(
+        &self,
+        make: impl Fn() -> Result<T, E>,
+        full: impl Fn(&E) -> bool,
+    ) -> Result<T, E> {
+        match make() {
+            Err(e) if full(&e) && self.node.try_cleanup_dead_nodes().cleanups > 0 => make(),
+            other => other,
+        }
     }
 
     /// The topic's publisher. A topic has one writer: the one holding its writer lock (a
@@ -590,10 +618,16 @@ impl Bus {
         topic: Topic<P>,
     ) -> Result<Sub<P>, PortError> {
         let service = self.service(topic)?;
-        let subscriber = service
-            .subscriber_builder()
-            .buffer_size(topic.qos.subscriber_buffer)
-            .create()
+        let subscriber = self
+            .swept_if_full(
+                || {
+                    service
+                        .subscriber_builder()
+                        .buffer_size(topic.qos.subscriber_buffer)
+                        .create()
+                },
+                |e| matches!(e, SubscriberCreateError::ExceedsMaxSupportedSubscribers),
+            )
             .map_err(|source| PortError::Subscriber {
                 service: topic.name,
                 source,
@@ -613,42 +647,54 @@ impl Bus {
             service: name,
             source,
         })?;
-        self.node
-            .service_builder(&service_name)
-            .event()
-            .max_notifiers(4)
-            .max_listeners(8)
-            .max_nodes(16)
-            .open_or_create()
-            .map_err(|source| PortError::Event {
-                service: name,
-                source,
-            })
+        self.swept_if_full(
+            || {
+                self.node
+                    .service_builder(&service_name)
+                    .event()
+                    .max_notifiers(4)
+                    .max_listeners(8)
+                    .max_nodes(16)
+                    .open_or_create()
+            },
+            |e| {
+                matches!(
+                    e,
+                    EventOpenOrCreateError::EventOpenError(EventOpenError::ExceedsMaxNumberOfNodes)
+                )
+            },
+        )
+        .map_err(|source| PortError::Event {
+            service: name,
+            source,
+        })
     }
 
     pub fn notifier(&self, name: &'static str) -> Result<Notify, PortError> {
         let service = self.event_service(name)?;
-        let notifier =
-            service
-                .notifier_builder()
-                .create()
-                .map_err(|source| PortError::Notifier {
-                    service: name,
-                    source,
-                })?;
+        let notifier = self
+            .swept_if_full(
+                || service.notifier_builder().create(),
+                |e| matches!(e, NotifierCreateError::ExceedsMaxSupportedNotifiers),
+            )
+            .map_err(|source| PortError::Notifier {
+                service: name,
+                source,
+            })?;
         Ok(Notify { notifier })
     }
 
     pub fn listener(&self, name: &'static str) -> Result<Listen, PortError> {
         let service = self.event_service(name)?;
-        let listener =
-            service
-                .listener_builder()
-                .create()
-                .map_err(|source| PortError::Listener {
-                    service: name,
-                    source,
-                })?;
+        let listener = self
+            .swept_if_full(
+                || service.listener_builder().create(),
+                |e| matches!(e, ListenerCreateError::ExceedsMaxSupportedListeners),
+            )
+            .map_err(|source| PortError::Listener {
+                service: name,
+                source,
+            })?;
         Ok(Listen { listener })
     }
 
@@ -668,26 +714,42 @@ impl Bus {
 pub const WRITER_LOCK_DIR: &str = "writers";
 
 /// The writer lock at `path`, if no one else holds it (the directory and file are made as
-/// needed, readable by the set's user only).
+/// needed, readable by the set's user only). It is `flock(2)`, as Python's `fcntl.flock`
+/// takes it, so Rust and Python writers exclude each other; a file that was removed or
+/// replaced after it was opened (a namespace's leftovers removed meanwhile) is not the lock
+/// any more: opened again.
 fn try_lock_writer(path: &std::path::Path) -> std::io::Result<Option<std::fs::File>> {
-    use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt};
-    if let Some(dir) = path.parent() {
-        std::fs::DirBuilder::new()
-            .recursive(true)
-            .mode(0o750)
-            .create(dir)?;
-    }
-    let file = std::fs::OpenOptions::new()
-        .read(true)
-        .write(true)
-        .create(true)
-        .truncate(false)
-        .mode(0o600)
-        .open(path)?;
-    match file.try_lock() {
-        Ok(()) => Ok(Some(file)),
-        Err(std::fs::TryLockError::WouldBlock) => Ok(None),
-        Err(std::fs::TryLockError::Error(e)) => Err(e),
+    use std::os::fd::AsRawFd;
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt, OpenOptionsExt};
+    loop {
+        if let Some(dir) = path.parent() {
+            std::fs::DirBuilder::new()
+                .recursive(true)
+                .mode(0o750)
+                .create(dir)?;
+        }
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .mode(0o600)
+            .open(path)?;
+        // SAFETY: flock on a descriptor this function owns.
+        if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+            let e = std::io::Error::last_os_error();
+            return match e.raw_os_error() {
+                Some(libc::EWOULDBLOCK) => Ok(None),
+                _ => Err(e),
+            };
+        }
+        let held = file.metadata()?;
+        match std::fs::metadata(path) {
+            Ok(now) if now.dev() == held.dev() && now.ino() == held.ino() => return Ok(Some(file)),
+            Ok(_) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e),
+        }
     }
 }
 

@@ -348,8 +348,8 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         .map_err(|e| ExitError::config(e.to_string()))?;
     let bus = Bus::for_role(&ns, Role::Bridge).map_err(ExitError::bus)?;
     let out_keys = keys::out_keys(&b.key_prefix, ns.as_str(), &b.out_topics);
-    // The one publisher slot first, before this node opens (and so cleans up after a killed
-    // predecessor in) a dozen other services.
+    // The writer lock and its publisher slot first, before this node opens a dozen other
+    // services.
     let mut mocap_pub = if b.mocap_in {
         Some(bus.publisher(topics::MOCAP).map_err(ExitError::bus)?)
     } else {

@@ -79,6 +79,25 @@ fn run(path: &std::path::Path) -> i32 {
             .exclusive_core
             .then_some(config.estimator.core),
     );
+    // The dead nodes no consumer sweeps, once the bridge is up (as every role does).
+    let _sweep = match config.bus.namespace() {
+        Ok(ns) => match quadstate_rt::sweeper::SweepAfterStart::spawn(
+            ns,
+            quadstate_rt::sweeper::SWEEP_AFTER_START,
+            config
+                .estimator
+                .exclusive_core
+                .then_some(config.estimator.core),
+        ) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                eprintln!("quadstate-bridge: warning: no sweep after the start: {e}");
+                None
+            }
+        },
+        // The role itself reports the bad namespace.
+        Err(_) => None,
+    };
     match quadstate_proc_bridge::run(&config, &shutdown, &link) {
         Ok(()) => exit_code::OK,
         Err(e) => {

@@ -42,6 +42,8 @@ const SWEEP_AFTER_SILENCE_NS: u64 = 50_000_000;
 /// An IMU silence at least this long (past the 1.5-period deadline) is swept once the
 /// samples are back: its writer may have been killed and replaced, its port left behind.
 const SWEEP_ONCE_BACK_AFTER_NS: u64 = 2_000_000;
+/// At most one sweep on the IMU's return per this long, ns (a skipped one is made later).
+const SWEEP_BACK_EVERY_NS: u64 = 20_000_000;
 /// At most one sweep per this long, ns.
 const SWEEP_EVERY_NS: u64 = 100_000_000;
 
@@ -230,7 +232,11 @@ pub(crate) fn serve(
         if silent_ns >= SWEEP_ONCE_BACK_AFTER_NS {
             sweep_when_back = true;
         }
-        let back = sweep_when_back && silent_ns < SWEEP_ONCE_BACK_AFTER_NS;
+        // (At most one every SWEEP_BACK_EVERY_NS: a machine whose timer stalls 2 ms now and
+        // then does not have this thread walk the namespace at each.)
+        let back = sweep_when_back
+            && silent_ns < SWEEP_ONCE_BACK_AFTER_NS
+            && now.saturating_sub(last_sweep_ns) > SWEEP_BACK_EVERY_NS;
         // A sweep walks the namespace's files (≈0.1–1 ms, more with a dead node): for a real
         // silence only.
         if back

@@ -55,7 +55,7 @@ const PHASE_POLL_SLEEP_NS: u64 = 100_000;
 
 /// The loop's stack kept resident: it holds the 64-cycle history (≈190 KB) and copies a
 /// smoothing window.
-const LOOP_STACK_BYTES: usize = 1024 * 1024;
+const ESTIMATOR_STACK_BYTES: usize = 1024 * 1024;
 
 /// A sample stamped further ahead of the estimator's clock than this is rejected, ns.
 pub(crate) const FUTURE_TOLERANCE_NS: u64 = 2_000_000;
@@ -137,8 +137,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
                 )
             })
             .map_err(|e| ExitError::bus(format!("cannot start the helper thread: {e}")))?;
-        // The loop opens its own ports while the helper opens its (and sweeps a killed
-        // predecessor's nodes, the longest step of a restart); it waits for the helper
+        // The loop opens its own ports while the helper opens its; it waits for the helper
         // only before its first turn.
         let helper_ready = || {
             ready_rx.recv().unwrap_or_else(|_| {
@@ -200,13 +199,14 @@ fn run_loop(
     };
     // Touched now, while the helper may still be opening its ports (set-up below finds the
     // pages resident).
-    quadstate_rt::prefault_stack(LOOP_STACK_BYTES);
+    quadstate_rt::prefault_stack(ESTIMATOR_STACK_BYTES);
     helper_ready()?;
     let report = setup_realtime(&RtRequest {
         core: Some(es.core),
         fifo_priority: (es.fifo_priority > 0).then_some(es.fifo_priority),
         lock_memory: es.lock_memory,
-        stack_prefault_bytes: LOOP_STACK_BYTES,
+        // Resident already (above).
+        stack_prefault_bytes: 0,
     });
     for w in report.warnings() {
         if es.require_realtime {

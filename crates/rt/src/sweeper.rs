@@ -97,10 +97,21 @@ impl Drop for SilenceSweeper {
     }
 }
 
+/// When a process sweeps the namespace's dead nodes after its start ([`SweepAfterStart`]):
+/// its start is over by then (≈10–30 ms here), and systemd restarts nothing sooner.
+pub const SWEEP_AFTER_START: Duration = Duration::from_millis(200);
+
+#[derive(Default)]
+struct OnceShared {
+    swept: AtomicU64,
+    done: AtomicBool,
+    stop: AtomicBool,
+}
+
 /// A helper thread that sweeps the namespace's dead nodes once, a while after the process
 /// started.
 pub struct SweepAfterStart {
-    shared: Arc<Shared>,
+    shared: Arc<OnceShared>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
@@ -111,7 +122,7 @@ impl SweepAfterStart {
         delay: Duration,
         avoid_core: Option<usize>,
     ) -> std::io::Result<Self> {
-        let shared = Arc::new(Shared::default());
+        let shared = Arc::new(OnceShared::default());
         let s = Arc::clone(&shared);
         let thread = std::thread::Builder::new()
             .name("sweep-at-start".into())
@@ -127,7 +138,7 @@ impl SweepAfterStart {
                 if let Ok(n) = quadstate_bus::sweep_dead_nodes(&namespace) {
                     s.swept.fetch_add(n, Ordering::Relaxed);
                 }
-                s.last_seen_ns.store(1, Ordering::Release);
+                s.done.store(true, Ordering::Release);
             })?;
         Ok(Self {
             shared,
@@ -142,7 +153,7 @@ impl SweepAfterStart {
 
     /// Whether its sweep is done.
     pub fn done(&self) -> bool {
-        self.shared.last_seen_ns.load(Ordering::Acquire) == 1
+        self.shared.done.load(Ordering::Acquire)
     }
 }
 
@@ -159,6 +170,10 @@ impl Drop for SweepAfterStart {
 mod tests {
     use super::*;
     use quadstate_bus::{remove_namespace_leftovers, topics, Bus};
+
+    /// iceoryx2 lets one thread of a process sweep at a time (any namespace): the tests
+    /// that count a sweep's removals take turns.
+    static SWEEPS: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
     fn namespace(tag: &str) -> Namespace {
         Namespace::new(&format!("sw-{tag}-{}", std::process::id())).unwrap()
@@ -206,6 +221,7 @@ mod tests {
 
     #[test]
     fn a_process_sweeps_the_dead_once_after_its_start_and_not_before() {
+        let _turn = SWEEPS.lock().unwrap_or_else(|e| e.into_inner());
         let ns = namespace("at-start");
         dead_node(&ns);
         let t0 = std::time::Instant::now();
@@ -233,6 +249,7 @@ mod tests {
 
     #[test]
     fn a_silent_input_has_its_dead_publisher_swept_and_a_fed_one_does_not() {
+        let _turn = SWEEPS.lock().unwrap_or_else(|e| e.into_inner());
         let ns = namespace("silent");
         dead_node(&ns);
         assert_eq!(quadstate_bus::count_nodes(&ns).unwrap(), (0, 1));
