@@ -320,17 +320,22 @@ pub struct HelperReport {
     pub cores: Result<Vec<usize>, String>,
 }
 
-/// Makes the calling thread a normal-priority helper: SCHED_OTHER, on every online core but
-/// `avoid` (all online cores when `avoid` is the only one). Only this thread changes.
-pub fn become_helper(avoid: Option<usize>) -> HelperReport {
+/// SCHED_OTHER for the calling thread.
+fn set_normal_policy() -> Result<(), String> {
     let param = libc::sched_param { sched_priority: 0 };
     // SAFETY: param is valid; 0 = the calling thread.
     let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) };
-    let normal_policy = if rc == 0 {
+    if rc == 0 {
         Ok(())
     } else {
         Err(std::io::Error::last_os_error().to_string())
-    };
+    }
+}
+
+/// Makes the calling thread a normal-priority helper: SCHED_OTHER, on every online core but
+/// `avoid` (all online cores when `avoid` is the only one). Only this thread changes.
+pub fn become_helper(avoid: Option<usize>) -> HelperReport {
+    let normal_policy = set_normal_policy();
     let online = online_cores();
     let mut keep: Vec<usize> = online
         .iter()
@@ -366,14 +371,7 @@ pub fn become_normal_on(core: usize, avoid: Option<usize>) -> HelperReport {
     if !online_cores().contains(&core) {
         return become_helper(avoid);
     }
-    let param = libc::sched_param { sched_priority: 0 };
-    // SAFETY: param is valid; 0 = the calling thread.
-    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) };
-    let normal_policy = if rc == 0 {
-        Ok(())
-    } else {
-        Err(std::io::Error::last_os_error().to_string())
-    };
+    let normal_policy = set_normal_policy();
     let cores = if core_affinity::set_for_current(core_affinity::CoreId { id: core }) {
         Ok(vec![core])
     } else {
