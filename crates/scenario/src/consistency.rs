@@ -3,8 +3,8 @@
 //! Contract: [`measure`] runs `seeds` runs of `bound-60s` (motion capture on), each
 //! `seconds` long, and after the first `skip_s` compares the filter's error against the truth
 //! with its own covariance: the NEES (normalised estimation error squared) of the attitude
-//! (3 dof, the error in the body frame as the filter defines it), the position (3) and both
-//! together (6, with their cross-covariance). Per time step the NEES is averaged over the
+//! (3 dof, the error in the body frame as the filter defines it), the position (3), both
+//! together (6, with their cross-covariance) and the velocity (3). Per time step the NEES is averaged over the
 //! runs; for a consistent filter that average of M runs is χ²(n·M)/M-distributed, so it lies
 //! inside that distribution's two-sided 95 % band on ≈95 % of the steps, and its mean over
 //! the steps (the ANEES) lies well inside the band.
@@ -42,6 +42,7 @@ pub struct Consistency {
     pub attitude: Group,
     pub position: Group,
     pub pose: Group,
+    pub velocity: Group,
 }
 
 /// The p-quantile of χ²(k) (Wilson–Hilferty: within 0.2 % of the exact value for k ≥ 24).
@@ -58,7 +59,7 @@ pub fn measure(base: &Config, seeds: u64, seconds: f64, skip_s: f64) -> Consiste
     let steps = (seconds * 1000.0).round() as usize;
     let skip = (skip_s * 1000.0).round() as usize;
     // Per step: sums over the runs of the three NEES, and how many runs had a filter.
-    let mut sums = vec![[0.0f64; 3]; steps];
+    let mut sums = vec![[0.0f64; 4]; steps];
     let mut count = vec![0u64; steps];
     for seed in 1..=seeds {
         let mut c = Scenario::Bound60s.configure(base);
@@ -74,14 +75,18 @@ pub fn measure(base: &Config, seeds: u64, seconds: f64, skip_s: f64) -> Consiste
                 let p6: Matrix6<f64> = f.p.fixed_view::<6, 6>(idx::ATT, idx::ATT).into_owned();
                 let pa = f.cov_of(Block::Att);
                 let pp = f.cov_of(Block::Pos);
-                if let (Some(ia), Some(ip), Some(i6)) = (
+                let dv = Vector3::from(s.truth.vel_world_mps) - f.x.vel_world_mps;
+                let pv = f.cov_of(Block::Vel);
+                if let (Some(ia), Some(ip), Some(i6), Some(iv)) = (
                     pa.try_inverse(),
                     pp.try_inverse(),
                     p6.cholesky().map(|c| c.inverse()),
+                    pv.try_inverse(),
                 ) {
                     slot[0] += (dtheta.transpose() * ia * dtheta)[(0, 0)];
                     slot[1] += (dp.transpose() * ip * dp)[(0, 0)];
                     slot[2] += (e.transpose() * i6 * e)[(0, 0)];
+                    slot[3] += (dv.transpose() * iv * dv)[(0, 0)];
                     count[k] += 1;
                 }
             }
@@ -112,6 +117,7 @@ pub fn measure(base: &Config, seeds: u64, seconds: f64, skip_s: f64) -> Consiste
         attitude: group(0, 3),
         position: group(1, 3),
         pose: group(2, 6),
+        velocity: group(3, 3),
     }
 }
 

@@ -11,6 +11,10 @@ fn the_mean_nees_of_attitude_position_and_pose_is_inside_the_chi_square_band() {
     let base = Config::load(&path).unwrap();
     let c = measure(&base, 16, 15.0, 2.0);
     assert!(c.judged_steps > 12_000, "{c:?}");
+    eprintln!(
+        "velocity (reported, not yet held to the band): {:?}",
+        c.velocity
+    );
     for g in [c.attitude, c.position, c.pose] {
         eprintln!(
             "{} dof: ANEES {:.2} in [{:.2}, {:.2}]? {:.1} % of steps inside",
