@@ -1,6 +1,6 @@
 //! Monte-Carlo consistency of the estimator on the simulator (`cargo run --release -p
 //! quadstate-scenario --example nees [SEEDS [SECONDS]]`, default 16 × 15 s of `bound-60s`,
-//! the first 2 s not judged): the ANEES of attitude, position and both, the χ² 95 % band of
+//! the first 2 s not judged): the ANEES of attitude, position, both, and velocity, the χ² 95 % band of
 //! the runs' mean, and the share of the steps inside it (see `quadstate_scenario::consistency`).
 //! The test `tests/consistency.rs` asserts the ANEES; this prints the figures.
 
@@ -28,6 +28,7 @@ fn main() {
         ("attitude", c.attitude),
         ("position", c.position),
         ("pose", c.pose),
+        ("velocity", c.velocity),
     ] {
         println!(
             "{name:>8}: ANEES {:.2} ({} dof), band [{:.2}, {:.2}], {:.1} % of steps inside",
