@@ -221,37 +221,22 @@ fn run_role_with(role: Role, args: &RoleArgs, record_dir: Option<PathBuf>) -> i3
             return exit_code::BUS;
         }
     };
-    // READY / WATCHDOG / STOPPING for systemd (a no-op when not started by it).
-    let link = quadstate_rt::systemd::SystemdLink::from_env_avoiding(
-        config
-            .estimator
-            .exclusive_core
-            .then_some(config.estimator.core),
-    );
-    // The dead nodes no consumer sweeps (iceoryx2 would at the node's creation, on the
-    // restart's critical path), once the process is up.
     let avoid = config
         .estimator
         .exclusive_core
         .then_some(config.estimator.core);
-    let _sweep = match config.bus.namespace() {
-        Ok(ns) => match quadstate_rt::sweeper::SweepAfterStart::spawn(
+    // READY / WATCHDOG / STOPPING for systemd (a no-op when not started by it).
+    let link = quadstate_rt::systemd::SystemdLink::from_env_avoiding(avoid);
+    // The dead nodes no consumer sweeps (iceoryx2 would at the node's creation, on the
+    // restart's critical path), once the process is up. A bad namespace is the role's to
+    // report (exit 2).
+    let _sweep = config.bus.namespace().ok().and_then(|ns| {
+        quadstate_rt::sweeper::SweepAfterStart::for_process(
             ns,
-            quadstate_rt::sweeper::SWEEP_AFTER_START,
             avoid,
-        ) {
-            Ok(s) => Some(s),
-            Err(e) => {
-                eprintln!(
-                    "quadstate-{}: warning: no sweep after the start: {e}",
-                    role.name()
-                );
-                None
-            }
-        },
-        // The role itself reports the bad namespace (exit 2).
-        Err(_) => None,
-    };
+            &format!("quadstate-{}", role.name()),
+        )
+    });
     let result: Result<(), ExitError> = match role {
         Role::Sim => quadstate_proc_sim::run(&config, &shutdown, &link),
         Role::Imu => quadstate_proc_imu::run(&config, &shutdown, &link),

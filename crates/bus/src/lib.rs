@@ -129,9 +129,10 @@ impl Namespace {
         config.global.set_root_path(&root);
         // iceoryx2 would list every node of the namespace (reading each one's details file)
         // whenever a node is made, to remove the dead: ≈3 ms of each process's start here,
-        // spent again by every restart. The dead are swept where it is needed instead: a
-        // consumer sweeps once its input falls silent (and once it is back), and a
-        // publisher that finds every slot of its topic held sweeps ([`Bus::publisher`]).
+        // spent again by every restart. The dead are swept off the restart instead: every
+        // role process once, a while after its start (`quadstate_rt::sweeper`), a consumer
+        // once its input falls silent, and a port or service whose every place is taken
+        // ([`Bus::publisher`], `swept_if_full`).
         config.global.node.cleanup_dead_nodes_on_creation = false;
         // Nor every service it opens (a killed writer's whole node, before its successor
         // may publish: 6–9 ms of an at-once restart here): the successor takes the second

@@ -72,32 +72,17 @@ fn run(path: &std::path::Path) -> i32 {
             return exit_code::BUS;
         }
     };
+    let avoid = config
+        .estimator
+        .exclusive_core
+        .then_some(config.estimator.core);
     // READY / WATCHDOG / STOPPING for systemd (a no-op when not started by it).
-    let link = quadstate_rt::systemd::SystemdLink::from_env_avoiding(
-        config
-            .estimator
-            .exclusive_core
-            .then_some(config.estimator.core),
-    );
-    // The dead nodes no consumer sweeps, once the bridge is up (as every role does).
-    let _sweep = match config.bus.namespace() {
-        Ok(ns) => match quadstate_rt::sweeper::SweepAfterStart::spawn(
-            ns,
-            quadstate_rt::sweeper::SWEEP_AFTER_START,
-            config
-                .estimator
-                .exclusive_core
-                .then_some(config.estimator.core),
-        ) {
-            Ok(s) => Some(s),
-            Err(e) => {
-                eprintln!("quadstate-bridge: warning: no sweep after the start: {e}");
-                None
-            }
-        },
-        // The role itself reports the bad namespace.
-        Err(_) => None,
-    };
+    let link = quadstate_rt::systemd::SystemdLink::from_env_avoiding(avoid);
+    // The dead nodes no consumer sweeps, once the bridge is up (as every role does); a bad
+    // namespace is the role's to report.
+    let _sweep = config.bus.namespace().ok().and_then(|ns| {
+        quadstate_rt::sweeper::SweepAfterStart::for_process(ns, avoid, "quadstate-bridge")
+    });
     match quadstate_proc_bridge::run(&config, &shutdown, &link) {
         Ok(()) => exit_code::OK,
         Err(e) => {

@@ -146,6 +146,19 @@ impl SweepAfterStart {
         })
     }
 
+    /// A process's own sweep, [`SWEEP_AFTER_START`] from now; a thread refused is said on
+    /// stderr as `who`'s warning, and the process runs on without it (its consumers still
+    /// sweep).
+    pub fn for_process(namespace: Namespace, avoid_core: Option<usize>, who: &str) -> Option<Self> {
+        match Self::spawn(namespace, SWEEP_AFTER_START, avoid_core) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                eprintln!("{who}: warning: no sweep after the start: {e}");
+                None
+            }
+        }
+    }
+
     /// Dead nodes it removed (0 until it swept).
     pub fn swept(&self) -> u64 {
         self.shared.swept.load(Ordering::Relaxed)

@@ -1,7 +1,8 @@
 //! Monte-Carlo consistency of the estimator on the simulator (`cargo run --release -p
 //! quadstate-scenario --example nees [SEEDS [SECONDS]]`, default 16 × 15 s of `bound-60s`,
-//! the first 2 s not judged): the ANEES of attitude, position, both, and velocity, the χ² 95 % band of
-//! the runs' mean, and the share of the steps inside it (see `quadstate_scenario::consistency`).
+//! the first 2 s not judged): the ANEES of attitude, position, both, and velocity, the χ²
+//! 95 % band of the runs' mean, and the share of the steps inside it (see
+//! `quadstate_scenario::consistency`).
 //! The test `tests/consistency.rs` asserts the ANEES; this prints the figures.
 
 use quadstate_config::Config;

@@ -4,8 +4,8 @@
 //! `seconds` long, and after the first `skip_s` compares the filter's error against the truth
 //! with its own covariance: the NEES (normalised estimation error squared) of the attitude
 //! (3 dof, the error in the body frame as the filter defines it), the position (3), both
-//! together (6, with their cross-covariance) and the velocity (3). Per time step the NEES is averaged over the
-//! runs; for a consistent filter that average of M runs is χ²(n·M)/M-distributed, so it lies
+//! together (6, with their cross-covariance) and the velocity (3). Per time step the NEES
+//! is averaged over the runs; for a consistent filter that average of M runs is χ²(n·M)/M-distributed, so it lies
 //! inside that distribution's two-sided 95 % band on ≈95 % of the steps, and its mean over
 //! the steps (the ANEES) lies well inside the band.
 
@@ -58,7 +58,7 @@ const Z_975: f64 = 1.959_964;
 pub fn measure(base: &Config, seeds: u64, seconds: f64, skip_s: f64) -> Consistency {
     let steps = (seconds * 1000.0).round() as usize;
     let skip = (skip_s * 1000.0).round() as usize;
-    // Per step: sums over the runs of the three NEES, and how many runs had a filter.
+    // Per step: sums over the runs of the four NEES, and how many runs had a filter.
     let mut sums = vec![[0.0f64; 4]; steps];
     let mut count = vec![0u64; steps];
     for seed in 1..=seeds {
