@@ -140,7 +140,8 @@ struct SimArgs {
     #[arg(long, default_value = "config/sim.toml")]
     config: PathBuf,
     /// Run this scenario offline: rest-10min, bound-60s, bound-60s-no-mocap,
-    /// bound-60s-mocap-dropouts, four-strides-fall.
+    /// bound-60s-mocap-dropouts, four-strides-fall, bound-60s-real, bound-60s-real-no-mocap,
+    /// bound-60s-slip.
     #[arg(long)]
     scenario: Option<String>,
     /// Seed of the scenario (default: the config's scenario.seed).
@@ -151,7 +152,8 @@ struct SimArgs {
     duration: Option<f64>,
     /// With `--scenario`: an effect of a robot that is not the filter's model, on top of
     /// the scenario (repeatable): imu-warm-up, gyro-g-sensitivity, imu-nonlinearity,
-    /// mocap-latency-jitter, mocap-calibration-error.
+    /// mocap-latency-jitter, mocap-calibration-error, leg-sensors, contact-detection,
+    /// foot-slip, uneven-ground.
     #[arg(long)]
     effect: Vec<String>,
     /// Write the run's metrics as JSON here.

@@ -151,7 +151,17 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
     let started = std::time::Instant::now();
     let mut points: Vec<quadstate_report::estimate::Point> = Vec::new();
     let mut aiding: Vec<(f64, quadstate_messages::AidingStatus)> = Vec::new();
+    // One run's NEES against the χ²(3) band, from the first valid estimate on.
+    let mut in_band = quadstate_scenario::consistency::InBand::default();
+    // The run in delivery order, for the thesis's planar model afterwards.
+    let mut records: Vec<Record> = Vec::new();
     let summary = run(scenario, &cfg, duration_s, |s| {
+        if let Some(m) = s.mocap {
+            records.push(Record::Mocap(m));
+        }
+        records.push(Record::Legs(s.legs));
+        records.push(Record::Imu(s.imu));
+        records.push(Record::Truth(s.truth));
         if report.is_some() {
             let t_s = s.truth.header.stamp_ns as f64 * 1e-9;
             if let Some(e) = s.estimate {
@@ -197,14 +207,14 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
         }
         if let Some(w) = writer.as_mut() {
             // In delivery order: what the estimator takes before the IMU sample of this step.
-            let mut records = Vec::with_capacity(4);
+            let mut step_records = Vec::with_capacity(4);
             if let Some(m) = s.mocap {
-                records.push(Record::Mocap(m));
+                step_records.push(Record::Mocap(m));
             }
-            records.push(Record::Legs(s.legs));
-            records.push(Record::Imu(s.imu));
-            records.push(Record::Truth(s.truth));
-            for r in &records {
+            step_records.push(Record::Legs(s.legs));
+            step_records.push(Record::Imu(s.imu));
+            step_records.push(Record::Truth(s.truth));
+            for r in &step_records {
                 if let Err(e) = w.write(r) {
                     write_failed.get_or_insert(e);
                 }
@@ -223,6 +233,12 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
         let Some(e) = s.estimate.filter(|e| e.flags & estimate_flags::VALID != 0) else {
             return;
         };
+        if let Some(n) = s
+            .filter
+            .and_then(|f| quadstate_scenario::consistency::step_nees(f, &s.truth))
+        {
+            in_band.add(&n);
+        }
         let q_t = quadstate_sim::rotation::from_wxyz(s.truth.world_from_body);
         let q_e = quadstate_sim::rotation::from_wxyz(e.world_from_body);
         pitch.add((q_t.inverse() * q_e).scaled_axis().y.to_degrees());
@@ -250,6 +266,10 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
         eprintln!("quadstate sim: writing the log failed: {e}");
         return 1;
     }
+    let planar = quadstate_scenario::planar::run(&records, &cfg.estimator);
+    drop(records);
+    let [att_in, pos_in, vel_in] = in_band.fractions();
+    let [att_mean, pos_mean, vel_mean] = in_band.means();
     let json = serde_json::json!({
         "scenario": scenario.name(),
         "seed": cfg.scenario.seed,
@@ -258,6 +278,20 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
         "mean_apex_m": apex_sum / apexes.max(1) as f64,
         "mean_speed_mps": speed_sum / speed_n.max(1) as f64,
         "falls": summary.falls,
+        "slip_events": summary.slip_events,
+        "false_contacts": summary.false_contacts,
+        "missed_contacts": summary.missed_contacts,
+        "nees_in_band_fraction": {
+            "attitude": att_in, "position": pos_in, "velocity": vel_in,
+        },
+        "mean_nees": {
+            "attitude": att_mean, "position": pos_mean, "velocity": vel_mean,
+        },
+        "planar": planar.map(|p| serde_json::json!({
+            "pitch_rmse_deg": p.pitch_rmse_deg,
+            "height_rmse_mm": p.height_rmse_mm,
+            "resets": p.resets,
+        })),
         "pitch_rmse_deg": pitch.rms(),
         "pitch_mae_deg": pitch.mae(),
         "height_rmse_mm": height.rms(),

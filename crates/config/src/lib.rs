@@ -47,8 +47,9 @@
 use std::path::{Path, PathBuf};
 
 use quadstate_ekf::FilterParams;
-use quadstate_gait::GaitParams;
+use quadstate_gait::{ContactParams, GaitParams};
 use quadstate_sim::imu_model::ImuModelParams;
+use quadstate_sim::leg_sensor_model::LegSensorParams;
 use quadstate_sim::mocap_model::MocapModelParams;
 use quadstate_sim::PlantParams;
 use serde::Deserialize;
@@ -373,6 +374,7 @@ pub struct SimSection {
     pub plant: PlantParams,
     pub imu: ImuModelParams,
     pub mocap: MocapModelParams,
+    pub legs: LegSensorParams,
 }
 
 impl Default for SimSection {
@@ -383,6 +385,7 @@ impl Default for SimSection {
             plant: PlantParams::default(),
             imu: ImuModelParams::default(),
             mocap: MocapModelParams::default(),
+            legs: LegSensorParams::default(),
         }
     }
 }
@@ -834,6 +837,8 @@ pub struct GaitSection {
     /// 1σ of the leg-angle encoder noise, rad.
     pub encoder_noise_rad: f64,
     pub controller: GaitParams,
+    /// How the controller tells stance from flight.
+    pub contact: ContactParams,
 }
 
 /// What starts a gait-controller cycle (`gait.cycle`).
@@ -857,6 +862,7 @@ impl Default for GaitSection {
             estimate_stale_ms: 4.0,
             encoder_noise_rad: 0.0005,
             controller: GaitParams::default(),
+            contact: ContactParams::default(),
         }
     }
 }
@@ -1329,6 +1335,16 @@ impl Config {
         positive("gait.rate_hz", self.gait.rate_hz)?;
         positive("gait.estimate_stale_ms", self.gait.estimate_stale_ms)?;
         non_negative("gait.encoder_noise_rad", self.gait.encoder_noise_rad)?;
+        let contact = &self.gait.contact;
+        if contact.liftoff_compression_m >= contact.touchdown_compression_m {
+            return Err(err(
+                "gait.contact.liftoff_compression_m",
+                format!(
+                    "must be below gait.contact.touchdown_compression_m ({} m: the hysteresis), got {}",
+                    contact.touchdown_compression_m, contact.liftoff_compression_m
+                ),
+            ));
+        }
         positive(
             "gait.controller.hop_height_m",
             self.gait.controller.hop_height_m,

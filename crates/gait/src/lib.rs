@@ -29,5 +29,7 @@
 //! assert_eq!(gait.mode(), Mode::Safe);
 //! assert!(out.iter().all(|leg| leg.rest_length_offset_m == 0.0));
 //! ```
+pub mod contact;
 pub mod controller;
+pub use contact::{ContactDetector, ContactParams, ContactSource};
 pub use controller::{BodyFeedback, Controller, GaitParams, LegOutput, LegReading, Mode};

@@ -9,8 +9,8 @@
 //!   controller's own `gait.rate_hz` timer runs its cycles (counted in `health/gait`
 //!   `overruns`), so its safe behaviour is on time when estimates stop. `"timer"`: the
 //!   `gait.rate_hz` timer alone (absolute deadlines), taking the newest estimate.
-//! - Each cycle takes the leg encoders (sim: the joint readings of `sim/truth` plus encoder
-//!   noise), runs the bounding law of `quadstate-gait`, and publishes `command` (with the
+//! - Each cycle takes the leg sensors (sim: the joint readings of `sim/truth` through the
+//!   leg sensor model, with contact detected from them as `gait.contact` says: [`legs`]), runs the bounding law of `quadstate-gait`, and publishes `command` (with the
 //!   estimate's stamp and send time) and `legs`. With `gait.legs_source = "none"` (no leg
 //!   hardware interface) it only holds the safe behaviour.
 //! - An estimate older than `gait.estimate_stale_ms`, flagged IMU-stale or not flagged valid
@@ -40,11 +40,13 @@
 //! assert_eq!((fb.vel_x_mps, fb.height_m), (0.4, 0.33));
 //! ```
 
+pub mod legs;
+
 use nalgebra::UnitQuaternion;
 use quadstate_bus::{topics, Bus};
 use quadstate_config::Config;
 use quadstate_config::GaitCycle;
-use quadstate_gait::{BodyFeedback, Controller, LegReading, Mode};
+use quadstate_gait::{BodyFeedback, Controller, Mode};
 use quadstate_messages::{
     health_flags, GaitCounters, Header, LegCommand, LegState, Role, RoleCounters, SimTruth,
     StateEstimate,
@@ -55,8 +57,6 @@ use quadstate_rt::sweeper::SilenceSweeper;
 use quadstate_rt::systemd::SystemdLink;
 use quadstate_rt::task::{InputWatch, RoleLoop, Turn};
 use quadstate_rt::{sleep_until_ns, Clock, ExitError, MonotonicClock, Periodic, Shutdown};
-use rand::SeedableRng;
-use rand_distr::{Distribution, Normal};
 
 pub fn feedback_from(e: &StateEstimate) -> BodyFeedback {
     let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
@@ -117,9 +117,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         params.stand_time_s = f64::INFINITY;
     }
     let mut controller = Controller::new(params, config.sim.plant.leg_free_length_m);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.scenario.seed ^ 0x6a17);
-    let encoder = Normal::new(0.0, config.gait.encoder_noise_rad)
-        .unwrap_or_else(|_| Normal::new(0.0, 0.0).unwrap_or_else(|_| unreachable!()));
+    let mut leg_interface = legs::LegInterface::new(config);
     let period_ns = (1e9 / config.gait.rate_hz) as u64;
     let start_ns = clock.now_ns();
     let mut periodic = Periodic::new(start_ns, period_ns);
@@ -218,13 +216,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
             h.flags = health_flags::RUNNING | health_flags::INPUT_STALE;
             return Ok(Turn::Idle);
         };
-        let legs = [0, 1].map(|i| LegReading {
-            contact: t.contact[i] != 0,
-            angle_body_rad: t.leg_angle_body_rad[i] + encoder.sample(&mut rng),
-            angle_rate_body_radps: t.leg_angle_rate_body_radps[i],
-            length_m: t.leg_length_m[i],
-            length_rate_mps: t.leg_length_rate_mps[i],
-        });
+        let legs = leg_interface.read(&t);
         let now = clock.now_ns();
         // An estimate the estimator flags IMU-stale is a frozen state, not a measurement:
         // the controller goes safe as soon as it sees one, as it does on an old or invalid one.
@@ -233,6 +225,7 @@ pub fn run(config: &Config, shutdown: &Shutdown, link: &SystemdLink) -> Result<(
         let fb = usable.as_ref().map(feedback_from);
         let t_s = (t_ns - start_ns) as f64 * 1e-9;
         let out = controller.step(t_s, fb.as_ref(), &legs);
+        leg_interface.commanded(&out);
         let safe = controller.mode() == Mode::Safe;
         if safe && !was_safe {
             safe_entries += 1;

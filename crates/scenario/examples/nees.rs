@@ -1,12 +1,14 @@
 //! Monte-Carlo consistency of the estimator on the simulator (`cargo run --release -p
-//! quadstate-scenario --example nees [SEEDS [SECONDS]]`, default 16 × 15 s of `bound-60s`,
+//! quadstate-scenario --example nees [SEEDS [SECONDS [SCENARIO]]]`, default 16 × 15 s of
+//! `bound-60s`,
 //! the first 2 s not judged): the ANEES of attitude, position, both, and velocity, the χ²
 //! 95 % band of the runs' mean, and the share of the steps inside it (see
 //! `quadstate_scenario::consistency`).
 //! The test `tests/consistency.rs` asserts the ANEES; this prints the figures.
 
 use quadstate_config::Config;
-use quadstate_scenario::consistency::measure;
+use quadstate_scenario::consistency::measure_on;
+use quadstate_scenario::Scenario;
 
 fn main() {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/sim.toml");
@@ -20,9 +22,14 @@ fn main() {
     let mut args = std::env::args().skip(1);
     let seeds = args.next().and_then(|a| a.parse().ok()).unwrap_or(16);
     let seconds = args.next().and_then(|a| a.parse().ok()).unwrap_or(15.0);
-    let c = measure(&base, seeds, seconds, 2.0);
+    let name = args.next().unwrap_or_else(|| "bound-60s".into());
+    let Some(scenario) = Scenario::from_name(&name) else {
+        eprintln!("no scenario {name:?}");
+        std::process::exit(2);
+    };
+    let c = measure_on(scenario, &base, seeds, seconds, 2.0);
     println!(
-        "{} runs × {seconds} s, {} steps judged",
+        "{name}: {} runs × {seconds} s, {} steps judged",
         c.runs, c.judged_steps
     );
     for (name, g) in [

@@ -12,6 +12,7 @@
 use nalgebra::{Matrix6, Vector3, Vector6};
 use quadstate_config::Config;
 use quadstate_ekf::{idx, Block};
+use quadstate_messages::SimTruth;
 use quadstate_sim::rotation::from_wxyz;
 
 use crate::{run, Scenario};
@@ -58,8 +59,96 @@ pub fn chi2_quantile(k: f64, z_p: f64) -> f64 {
 /// The standard normal's 97.5 % quantile.
 const Z_975: f64 = 1.959_964;
 
-/// Runs the Monte-Carlo (see the module doc). Seeds 1..=`seeds`.
+/// One step's NEES of the filter against the truth.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepNees {
+    pub attitude: f64,
+    pub position: f64,
+    /// Attitude and position together (6 dof).
+    pub pose: f64,
+    pub velocity: f64,
+    /// eᵢ² / Pᵢᵢ per axis of the attitude, the position and the velocity.
+    pub per_axis: [[f64; 3]; 3],
+}
+
+/// The NEES of `f` against `truth`; `None` when a covariance block cannot be inverted.
+pub fn step_nees(f: &quadstate_ekf::Eskf, truth: &SimTruth) -> Option<StepNees> {
+    let q_true = from_wxyz(truth.world_from_body);
+    let dtheta = (f.x.world_from_body.inverse() * q_true).scaled_axis();
+    let dp = Vector3::from(truth.pos_world_m) - f.x.pos_world_m;
+    let e = Vector6::new(dtheta.x, dtheta.y, dtheta.z, dp.x, dp.y, dp.z);
+    // Attitude then position: the error state's first six elements.
+    let p6: Matrix6<f64> = f.p.fixed_view::<6, 6>(idx::ATT, idx::ATT).into_owned();
+    let pa = f.cov_of(Block::Att);
+    let pp = f.cov_of(Block::Pos);
+    let dv = Vector3::from(truth.vel_world_mps) - f.x.vel_world_mps;
+    let pv = f.cov_of(Block::Vel);
+    let (ia, ip, i6, iv) = (
+        pa.try_inverse()?,
+        pp.try_inverse()?,
+        p6.cholesky()?.inverse(),
+        pv.try_inverse()?,
+    );
+    let per =
+        |e: &Vector3<f64>, p: &nalgebra::Matrix3<f64>| [0, 1, 2].map(|i| e[i] * e[i] / p[(i, i)]);
+    Some(StepNees {
+        attitude: (dtheta.transpose() * ia * dtheta)[(0, 0)],
+        position: (dp.transpose() * ip * dp)[(0, 0)],
+        pose: (e.transpose() * i6 * e)[(0, 0)],
+        velocity: (dv.transpose() * iv * dv)[(0, 0)],
+        per_axis: [per(&dtheta, &pa), per(&dp, &pp), per(&dv, &pv)],
+    })
+}
+
+/// The two-sided 95 % band of χ²(3), one run's NEES of a 3-dof block (tables: 0.2158 and
+/// 9.3484; the Wilson–Hilferty form is not accurate at 3 dof).
+pub const CHI2_3_BAND_95: (f64, f64) = (0.2158, 9.3484);
+
+/// Per block, the share of one run's steps whose NEES lies inside [`CHI2_3_BAND_95`].
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct InBand {
+    steps: u64,
+    inside: [u64; 3],
+    sums: [f64; 3],
+}
+
+impl InBand {
+    pub fn add(&mut self, n: &StepNees) {
+        self.steps += 1;
+        for (i, v) in [n.attitude, n.position, n.velocity].into_iter().enumerate() {
+            self.inside[i] += u64::from((CHI2_3_BAND_95.0..=CHI2_3_BAND_95.1).contains(&v));
+            self.sums[i] += v;
+        }
+    }
+
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// Attitude, position, velocity: the share inside the band.
+    pub fn fractions(&self) -> [f64; 3] {
+        self.inside.map(|k| k as f64 / self.steps.max(1) as f64)
+    }
+
+    /// Attitude, position, velocity: the mean NEES (3 for a consistent filter).
+    pub fn means(&self) -> [f64; 3] {
+        self.sums.map(|s| s / self.steps.max(1) as f64)
+    }
+}
+
+/// Runs the Monte-Carlo (see the module doc) on `bound-60s`. Seeds 1..=`seeds`.
 pub fn measure(base: &Config, seeds: u64, seconds: f64, skip_s: f64) -> Consistency {
+    measure_on(Scenario::Bound60s, base, seeds, seconds, skip_s)
+}
+
+/// [`measure`] on any scenario.
+pub fn measure_on(
+    scenario: Scenario,
+    base: &Config,
+    seeds: u64,
+    seconds: f64,
+    skip_s: f64,
+) -> Consistency {
     let steps = (seconds * 1000.0).round() as usize;
     let skip = (skip_s * 1000.0).round() as usize;
     // Per step: sums over the runs of the four NEES and the nine per-axis ones, and how
@@ -67,34 +156,19 @@ pub fn measure(base: &Config, seeds: u64, seconds: f64, skip_s: f64) -> Consiste
     let mut sums = vec![[0.0f64; 13]; steps];
     let mut count = vec![0u64; steps];
     for seed in 1..=seeds {
-        let mut c = Scenario::Bound60s.configure(base);
+        let mut c = scenario.configure(base);
         c.scenario.seed = seed;
         let mut k = 0usize;
-        run(Scenario::Bound60s, &c, seconds, |s| {
+        run(scenario, &c, seconds, |s| {
             if let (Some(f), Some(slot)) = (s.filter, sums.get_mut(k)) {
-                let q_true = from_wxyz(s.truth.world_from_body);
-                let dtheta = (f.x.world_from_body.inverse() * q_true).scaled_axis();
-                let dp = Vector3::from(s.truth.pos_world_m) - f.x.pos_world_m;
-                let e = Vector6::new(dtheta.x, dtheta.y, dtheta.z, dp.x, dp.y, dp.z);
-                // Attitude then position: the error state's first six elements.
-                let p6: Matrix6<f64> = f.p.fixed_view::<6, 6>(idx::ATT, idx::ATT).into_owned();
-                let pa = f.cov_of(Block::Att);
-                let pp = f.cov_of(Block::Pos);
-                let dv = Vector3::from(s.truth.vel_world_mps) - f.x.vel_world_mps;
-                let pv = f.cov_of(Block::Vel);
-                if let (Some(ia), Some(ip), Some(i6), Some(iv)) = (
-                    pa.try_inverse(),
-                    pp.try_inverse(),
-                    p6.cholesky().map(|c| c.inverse()),
-                    pv.try_inverse(),
-                ) {
-                    slot[0] += (dtheta.transpose() * ia * dtheta)[(0, 0)];
-                    slot[1] += (dp.transpose() * ip * dp)[(0, 0)];
-                    slot[2] += (e.transpose() * i6 * e)[(0, 0)];
-                    slot[3] += (dv.transpose() * iv * dv)[(0, 0)];
-                    for (b, (e, p)) in [(dtheta, pa), (dp, pp), (dv, pv)].iter().enumerate() {
-                        for i in 0..3 {
-                            slot[4 + 3 * b + i] += e[i] * e[i] / p[(i, i)];
+                if let Some(n) = step_nees(f, &s.truth) {
+                    slot[0] += n.attitude;
+                    slot[1] += n.position;
+                    slot[2] += n.pose;
+                    slot[3] += n.velocity;
+                    for (b, axes) in n.per_axis.iter().enumerate() {
+                        for (i, v) in axes.iter().enumerate() {
+                            slot[4 + 3 * b + i] += v;
                         }
                     }
                     count[k] += 1;
@@ -137,6 +211,24 @@ pub fn measure(base: &Config, seeds: u64, seconds: f64, skip_s: f64) -> Consiste
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_in_band_share_counts_each_block_against_the_three_dof_band() {
+        let n = |v: f64| StepNees {
+            attitude: v,
+            position: 1.0,
+            velocity: 20.0,
+            pose: 0.0,
+            per_axis: [[0.0; 3]; 3],
+        };
+        let mut b = InBand::default();
+        for v in [0.1, 1.0, 3.0, 9.0] {
+            b.add(&n(v));
+        }
+        assert_eq!(b.steps(), 4);
+        assert_eq!(b.fractions(), [0.75, 1.0, 0.0]);
+        assert!((b.means()[0] - 13.1 / 4.0).abs() < 1e-12);
+    }
 
     #[test]
     fn the_chi_square_quantiles_match_the_tables() {

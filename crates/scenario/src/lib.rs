@@ -51,14 +51,12 @@ pub mod stats;
 use std::collections::VecDeque;
 
 use quadstate_config::Config;
-use quadstate_gait::{Controller, LegReading, Mode};
+use quadstate_gait::{Controller, Mode};
 use quadstate_messages::{Header, ImuSample, LegState, MocapSample, SimTruth, StateEstimate};
 use quadstate_proc_estimator::Estimator;
 use quadstate_sim::imu_model::ImuModel;
 use quadstate_sim::mocap_model::{MarkerFrame, MocapModel};
 use quadstate_sim::{LegInput, Plant};
-use rand::SeedableRng;
-use rand_distr::{Distribution, Normal};
 
 /// A named scenario.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -73,15 +71,26 @@ pub enum Scenario {
     Bound60sMocapDropouts,
     /// Four strides, then the controller stops and the robot falls.
     FourStridesFall,
+    /// Bounding for 60 s with motion capture, on a robot that is not the filter's model:
+    /// every [`effects::Effect`] on.
+    Bound60sReal,
+    /// The same robot without motion capture.
+    Bound60sRealNoMocap,
+    /// Bounding for 60 s with motion capture, slipping feet on uneven ground (the other
+    /// effects off).
+    Bound60sSlip,
 }
 
 impl Scenario {
-    pub const ALL: [Scenario; 5] = [
+    pub const ALL: [Scenario; 8] = [
         Scenario::Rest10Min,
         Scenario::Bound60s,
         Scenario::Bound60sNoMocap,
         Scenario::Bound60sMocapDropouts,
         Scenario::FourStridesFall,
+        Scenario::Bound60sReal,
+        Scenario::Bound60sRealNoMocap,
+        Scenario::Bound60sSlip,
     ];
 
     pub fn name(self) -> &'static str {
@@ -91,6 +100,9 @@ impl Scenario {
             Scenario::Bound60sNoMocap => "bound-60s-no-mocap",
             Scenario::Bound60sMocapDropouts => "bound-60s-mocap-dropouts",
             Scenario::FourStridesFall => "four-strides-fall",
+            Scenario::Bound60sReal => "bound-60s-real",
+            Scenario::Bound60sRealNoMocap => "bound-60s-real-no-mocap",
+            Scenario::Bound60sSlip => "bound-60s-slip",
         }
     }
 
@@ -116,13 +128,28 @@ impl Scenario {
                 c.sim.mocap.latency_s = 0.020;
                 c.scenario.name = "bounding".into();
             }
+            Scenario::Bound60sReal | Scenario::Bound60sRealNoMocap => {
+                for e in effects::Effect::ALL {
+                    e.apply(&mut c);
+                }
+                c.scenario.name = "bounding".into();
+            }
+            Scenario::Bound60sSlip => {
+                effects::Effect::FootSlip.apply(&mut c);
+                effects::Effect::UnevenGround.apply(&mut c);
+                c.scenario.name = "bounding".into();
+            }
             _ => c.scenario.name = "bounding".into(),
         }
         c
     }
 
-    fn has_mocap(self) -> bool {
-        self != Scenario::Bound60sNoMocap
+    /// Whether motion capture is part of the scenario.
+    pub fn has_mocap(self) -> bool {
+        !matches!(
+            self,
+            Scenario::Bound60sNoMocap | Scenario::Bound60sRealNoMocap
+        )
     }
 }
 
@@ -149,6 +176,55 @@ pub struct Summary {
     pub strides: u64,
     pub falls: u64,
     pub controller_falls: u64,
+    /// Stances whose foot slid more than 1 mm (the plant's count).
+    pub slip_events: u64,
+    /// Detected stances during which the plant's foot never touched the ground.
+    pub false_contacts: u64,
+    /// Plant stances the detector never saw.
+    pub missed_contacts: u64,
+}
+
+/// Detected contact against the plant's: per leg pair, whether the current detected stance
+/// has overlapped a true one, and the current true stance a detected one.
+#[derive(Debug, Default)]
+struct ContactScore {
+    detected: [bool; 2],
+    truth: [bool; 2],
+    detected_saw_truth: [bool; 2],
+    truth_saw_detected: [bool; 2],
+    false_contacts: u64,
+    missed_contacts: u64,
+}
+
+impl ContactScore {
+    fn add(&mut self, detected: [bool; 2], truth: [bool; 2]) {
+        for i in 0..2 {
+            // An interval that ended: score it.
+            if self.detected[i] && !detected[i] && !self.detected_saw_truth[i] {
+                self.false_contacts += 1;
+            }
+            if self.truth[i] && !truth[i] && !self.truth_saw_detected[i] {
+                self.missed_contacts += 1;
+            }
+            if detected[i] && !self.detected[i] {
+                self.detected_saw_truth[i] = false;
+            }
+            if truth[i] && !self.truth[i] {
+                self.truth_saw_detected[i] = false;
+            }
+            if detected[i] && truth[i] {
+                self.detected_saw_truth[i] = true;
+                self.truth_saw_detected[i] = true;
+            }
+            self.detected[i] = detected[i];
+            self.truth[i] = truth[i];
+        }
+    }
+
+    /// Scores the intervals still open at the end.
+    fn finish(&mut self) {
+        self.add([false; 2], [false; 2]);
+    }
 }
 
 const STEP_NS: u64 = 1_000_000;
@@ -174,8 +250,8 @@ pub fn run(
         gait_params.stand_time_s = f64::INFINITY;
     }
     let mut controller = Controller::new(gait_params, config.sim.plant.leg_free_length_m);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6a17);
-    let encoder = Normal::new(0.0, config.gait.encoder_noise_rad.max(0.0)).ok();
+    let mut leg_interface = quadstate_proc_gait::legs::LegInterface::new(config);
+    let mut contacts = ContactScore::default();
     let frame_period_ns = (1e9 / config.mocap.rate_hz) as u64;
     let mut next_frame_ns = T0_NS;
     let mut frame_no = 0u64;
@@ -244,14 +320,8 @@ pub fn run(
             }
         }
         // Legs (the encoders, as the gait controller reads and publishes them).
-        let legs = [0, 1].map(|i| LegReading {
-            contact: truth.contact[i] != 0,
-            angle_body_rad: truth.leg_angle_body_rad[i]
-                + encoder.map_or(0.0, |n| n.sample(&mut rng)),
-            angle_rate_body_radps: truth.leg_angle_rate_body_radps[i],
-            length_m: truth.leg_length_m[i],
-            length_rate_mps: truth.leg_length_rate_mps[i],
-        });
+        let legs = leg_interface.read(&truth);
+        contacts.add(legs.map(|l| l.contact), truth.contact.map(|c| c != 0));
         legs_seq += 1;
         let legs_sample = LegState {
             header: Header {
@@ -287,6 +357,7 @@ pub fn run(
         } else {
             controller.step(t_s, fb.as_ref(), &legs)
         };
+        leg_interface.commanded(&out);
         applied_torque_nm = out.map(|o| o.hip_torque_nm);
         plant.set_input(out.map(|o| LegInput {
             hip_torque_nm: o.hip_torque_nm,
@@ -308,11 +379,15 @@ pub fn run(
         }
         plant.advance(STEP_NS as f64 * 1e-9);
     }
+    contacts.finish();
     Summary {
         steps,
         strides: controller.strides,
         falls,
         controller_falls: controller.falls,
+        slip_events: plant.slip_events(),
+        false_contacts: contacts.false_contacts,
+        missed_contacts: contacts.missed_contacts,
     }
 }
 

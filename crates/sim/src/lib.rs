@@ -10,6 +10,8 @@
 //! - [`imu_model`]: the ADIS16354 — white noise, bias with random-walk drift, scale error,
 //!   mounting misalignment, saturation at the range, quantisation to 14-bit words, sample
 //!   timing jitter.
+//! - [`leg_sensor_model`]: the leg encoders and length sensors (noise, resolution, offset,
+//!   differenced rates); contact is detected from them by the gait controller.
 //! - [`mocap_model`]: the motion-capture system — markers on the body, seen in the camera
 //!   frame (a camera-to-world calibration), 0.5 mm noise, occlusions, dropped frames, latency.
 //! - Every random process takes a seed: the same configuration and seed give the same output
@@ -49,6 +51,7 @@
 //! ```
 
 pub mod imu_model;
+pub mod leg_sensor_model;
 pub mod mocap_model;
 pub mod plant;
 pub mod rotation;

@@ -8,6 +8,13 @@
 //! its target with a first-order lag. Touchdown: the foot reaches the ground (located inside
 //! the integration step, so the spring starts at its rest length). Lift-off: the leg is back at
 //! its rest length and extending.
+//!
+//! Beyond the thesis's ideal floor, each off by default (the ideal scenarios): ground that is
+//! not flat ([`Terrain`]: a seeded undulation and level steps, flat for the first half metre
+//! where the robot starts), a compliant ground (a spring-damper under a massless foot, so the
+//! foot sinks by the force it carries), and Coulomb feet (a stance foot slides while the leg's
+//! horizontal force exceeds μ times its vertical force; the sliding foot moves at the excess
+//! force over `slip_damping_nspm`, a regularised friction that keeps the plant smooth).
 
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
@@ -40,6 +47,45 @@ pub struct PlantParams {
     pub lateral_amplitude_m: f64,
     pub roll_amplitude_rad: f64,
     pub yaw_amplitude_rad: f64,
+    /// The ground under the feet.
+    pub ground: Ground,
+    /// With `ground = "compliant"`: its stiffness (N/m) and damping (N·s/m) under one foot.
+    pub ground_stiffness_npm: f64,
+    pub ground_damping_nspm: f64,
+    /// Whether a stance foot can slide.
+    pub feet: Feet,
+    /// With `feet = "coulomb"`: the friction coefficient μ and the sliding foot's damping
+    /// (its speed = the force beyond the cone / this), N·s/m.
+    pub friction_coefficient: f64,
+    pub slip_damping_nspm: f64,
+    /// Amplitude of the seeded height undulation (its largest term), m.
+    pub terrain_undulation_m: f64,
+    /// Largest level step: each segment's level is uniform in ±this, m.
+    pub terrain_step_m: f64,
+    /// Length of one level segment, m.
+    pub terrain_step_spacing_m: f64,
+}
+
+/// The ground's mechanics (`sim.plant.ground`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+pub enum Ground {
+    /// A foot in stance stays on the surface.
+    #[serde(rename = "rigid")]
+    Rigid,
+    /// A foot sinks into a spring-damper ground.
+    #[serde(rename = "compliant")]
+    Compliant,
+}
+
+/// The feet's grip (`sim.plant.feet`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+pub enum Feet {
+    /// A stance foot never slides (the thesis's model, and the filter's).
+    #[serde(rename = "sticking")]
+    Sticking,
+    /// Coulomb friction: a foot slides while the horizontal force leaves the cone.
+    #[serde(rename = "coulomb")]
+    Coulomb,
 }
 
 impl Default for PlantParams {
@@ -57,6 +103,15 @@ impl Default for PlantParams {
             lateral_amplitude_m: 0.004,
             roll_amplitude_rad: 0.008,
             yaw_amplitude_rad: 0.008,
+            ground: Ground::Rigid,
+            ground_stiffness_npm: 1.0e5,
+            ground_damping_nspm: 300.0,
+            feet: Feet::Sticking,
+            friction_coefficient: 0.8,
+            slip_damping_nspm: 100.0,
+            terrain_undulation_m: 0.0,
+            terrain_step_m: 0.0,
+            terrain_step_spacing_m: 1.5,
         }
     }
 }
@@ -74,8 +129,87 @@ pub struct LegInput {
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum LegPhase {
-    Flight { angle_body_rad: f64 },
-    Stance { foot_x_m: f64 },
+    Flight {
+        angle_body_rad: f64,
+    },
+    Stance {
+        foot_x_m: f64,
+        /// The surface's height under the foot.
+        ground_z_m: f64,
+        /// How far the foot has sunk into a compliant ground (≥ 0).
+        sink_m: f64,
+        /// Where the stance began, for the slip count.
+        touchdown_x_m: f64,
+    },
+}
+
+/// A stance whose foot slid farther than this counts as a slip event, m.
+const SLIP_EVENT_M: f64 = 0.001;
+
+/// The ground's height along x: flat (0) where the robot starts, then a seeded undulation
+/// plus level steps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Terrain {
+    undulation: [(f64, f64, f64); 3], // amplitude, rad/m, phase
+    /// Both amplitudes zero: the thesis's flat floor (and no trigonometry per step).
+    flat: bool,
+    step_spacing_m: f64,
+    levels_m: Vec<f64>,
+}
+
+/// The terrain is flat for x below this, and blends in over the next metre, m.
+const FLAT_START_M: f64 = 0.5;
+
+impl Terrain {
+    fn new(p: &PlantParams, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7e44_a1c3);
+        let mut undulation = [(0.0, 0.0, 0.0); 3];
+        for (i, u) in undulation.iter_mut().enumerate() {
+            let wavelength_m = [3.0, 1.1, 0.45][i] * rng.gen_range(0.8..1.25);
+            *u = (
+                p.terrain_undulation_m / (i as f64 + 1.0),
+                core::f64::consts::TAU / wavelength_m,
+                rng.gen_range(0.0..core::f64::consts::TAU),
+            );
+        }
+        // Enough segments for a few hundred metres of travel; beyond, the last level holds.
+        let levels_m = (0..256)
+            .map(|k| {
+                if k == 0 || p.terrain_step_m <= 0.0 {
+                    0.0
+                } else {
+                    rng.gen_range(-p.terrain_step_m..=p.terrain_step_m)
+                }
+            })
+            .collect();
+        Self {
+            undulation,
+            flat: p.terrain_undulation_m == 0.0 && p.terrain_step_m == 0.0,
+            step_spacing_m: p.terrain_step_spacing_m.max(0.01),
+            levels_m,
+        }
+    }
+
+    /// The ground's height at `x_m`.
+    pub fn height_m(&self, x_m: f64) -> f64 {
+        if self.flat || x_m <= FLAT_START_M {
+            return 0.0;
+        }
+        let blend = ((x_m - FLAT_START_M) / 1.0).min(1.0);
+        let wave: f64 = self
+            .undulation
+            .iter()
+            .map(|&(a, k, phase)| a * ((k * x_m + phase).sin() - phase.sin()))
+            .sum();
+        let segment = ((x_m - FLAT_START_M) / self.step_spacing_m) as usize;
+        let level = self
+            .levels_m
+            .get(segment)
+            .or(self.levels_m.last())
+            .copied()
+            .unwrap_or(0.0);
+        blend * wave + level
+    }
 }
 
 /// Sagittal state.
@@ -180,6 +314,8 @@ pub struct Plant {
     wobble: [Wobble; 3], // lateral, roll, yaw
     fallen: bool,
     falls: u64,
+    terrain: Terrain,
+    slip_events: u64,
 }
 
 const G: f64 = quadstate_messages::GRAVITY_MPS2;
@@ -192,8 +328,18 @@ impl Plant {
         let mut plant = Self::in_flight(p, seed, z, 0.0, 0.0, 0.0);
         let d = p.hip_separation_m / 2.0;
         plant.legs = [
-            LegPhase::Stance { foot_x_m: -d },
-            LegPhase::Stance { foot_x_m: d },
+            LegPhase::Stance {
+                foot_x_m: -d,
+                ground_z_m: 0.0,
+                sink_m: 0.0,
+                touchdown_x_m: -d,
+            },
+            LegPhase::Stance {
+                foot_x_m: d,
+                ground_z_m: 0.0,
+                sink_m: 0.0,
+                touchdown_x_m: d,
+            },
         ];
         plant
     }
@@ -225,7 +371,19 @@ impl Plant {
             wobble,
             fallen: false,
             falls: 0,
+            terrain: Terrain::new(&p, seed),
+            slip_events: 0,
         }
+    }
+
+    /// The ground the plant stands on.
+    pub fn terrain(&self) -> &Terrain {
+        &self.terrain
+    }
+
+    /// Stances whose foot slid farther than 1 mm, since start.
+    pub fn slip_events(&self) -> u64 {
+        self.slip_events
     }
 
     pub fn params(&self) -> &PlantParams {
@@ -280,8 +438,13 @@ impl Plant {
                         / self.p.leg_servo_tau_s,
                 ..Default::default()
             },
-            LegPhase::Stance { foot_x_m } => {
-                let (rx, rz) = (hx - foot_x_m, hz); // foot → hip
+            LegPhase::Stance {
+                foot_x_m,
+                ground_z_m,
+                sink_m,
+                ..
+            } => {
+                let (rx, rz) = (hx - foot_x_m, hz - (ground_z_m - sink_m)); // foot → hip
                 let l = (rx * rx + rz * rz).sqrt().max(1e-6);
                 let (ux, uz) = (rx / l, rz / l);
                 let l_dot = ux * vhx + uz * vhz;
@@ -321,9 +484,10 @@ impl Plant {
         let mut f = (0.0, 0.0, 0.0);
         for i in 0..2 {
             let (hx, hz) = self.hip(s, i);
-            if hz < 0.0 {
+            let below = hz - self.terrain.height_m(hx);
+            if below < 0.0 {
                 let (vhx, vhz) = self.hip_vel(s, i);
-                let fz = (-2.0e4 * hz - 400.0 * vhz).max(0.0);
+                let fz = (-2.0e4 * below - 400.0 * vhz).max(0.0);
                 let fx = -0.8 * fz * vhx.signum().min(1.0) * (vhx.abs() / 0.05).min(1.0);
                 let (ax, az) = (hx - s.x, hz - s.z);
                 f.0 += fx;
@@ -384,8 +548,10 @@ impl Plant {
 
     /// Height of a flight leg's foot above the ground at state `s`.
     fn flight_foot_z(&self, s: &Sagittal, i: usize, angle_body_rad: f64) -> f64 {
-        let (_, hz) = self.hip(s, i);
-        hz - self.rest_length(i) * (angle_body_rad + s.theta).cos()
+        let (hx, hz) = self.hip(s, i);
+        let phi = angle_body_rad + s.theta;
+        let l0 = self.rest_length(i);
+        hz - l0 * phi.cos() - self.terrain.height_m(hx - l0 * phi.sin())
     }
 
     fn step(&mut self, h: f64) {
@@ -421,14 +587,21 @@ impl Plant {
                 let l0 = self.rest_length(i);
                 let phi = angle_body_rad + self.s.theta;
                 // A foot swung into the ground touches where its arc meets the ground, at
-                // rest length; otherwise along the leg's current direction.
-                let phi = if hz < l0 * phi.cos() {
-                    (hz / l0).clamp(-1.0, 1.0).acos().copysign(phi)
+                // rest length; otherwise along the leg's current direction. (The ground's
+                // height is taken where the leg's direction meets it.)
+                let ground = self.terrain.height_m(hx - l0 * phi.sin());
+                let above = hz - ground;
+                let phi = if above < l0 * phi.cos() {
+                    (above / l0).clamp(-1.0, 1.0).acos().copysign(phi)
                 } else {
                     phi
                 };
+                let foot_x_m = hx - l0 * phi.sin();
                 self.legs[i] = LegPhase::Stance {
-                    foot_x_m: hx - l0 * phi.sin(),
+                    foot_x_m,
+                    ground_z_m: ground,
+                    sink_m: 0.0,
+                    touchdown_x_m: foot_x_m,
                 };
             }
             let rest = h - h1;
@@ -440,25 +613,71 @@ impl Plant {
         self.s = after;
         self.t_s += h;
         self.servo_legs(h);
+        self.move_feet(h);
         for i in 0..2 {
-            if let LegPhase::Stance { .. } = self.legs[i] {
+            if let LegPhase::Stance {
+                foot_x_m,
+                touchdown_x_m,
+                ..
+            } = self.legs[i]
+            {
                 let e = self.eval_leg(&self.s, i);
                 // The foot leaves once the leg is back at its rest length and extending (a
                 // massless leg cannot pull; until then the damped force is clamped at zero).
                 if e.length >= self.rest_length(i) && e.length_rate > 0.0 {
+                    if (foot_x_m - touchdown_x_m).abs() > SLIP_EVENT_M {
+                        self.slip_events += 1;
+                    }
                     self.legs[i] = LegPhase::Flight {
                         angle_body_rad: e.angle_world - self.s.theta,
                     };
                 }
             }
         }
-        // Down = the body (a hip) is on the floor or the CoM is that low; counted per fall.
-        let down =
-            self.s.z < 0.12 || self.hip(&self.s, 0).1 < 0.02 || self.hip(&self.s, 1).1 < 0.02;
+        // Down = the body (a hip) is on the floor or the CoM is that low (above the ground
+        // under it); counted per fall.
+        let ground_at = |x: f64| self.terrain.height_m(x);
+        let (h0, h1) = (self.hip(&self.s, 0), self.hip(&self.s, 1));
+        let down = self.s.z - ground_at(self.s.x) < 0.12
+            || h0.1 - ground_at(h0.0) < 0.02
+            || h1.1 - ground_at(h1.0) < 0.02;
         if down && !self.fallen {
             self.falls += 1;
         }
         self.fallen = down;
+    }
+
+    /// The stance feet's own motion over `h` (explicit: both are slow against the step): a
+    /// compliant ground's sink follows the leg's vertical force, and a Coulomb foot slides
+    /// while the leg's horizontal force leaves the friction cone.
+    fn move_feet(&mut self, h: f64) {
+        if self.p.ground == Ground::Rigid && self.p.feet == Feet::Sticking {
+            return;
+        }
+        for i in 0..2 {
+            let e = self.eval_leg(&self.s, i);
+            if let LegPhase::Stance {
+                foot_x_m,
+                ground_z_m,
+                sink_m,
+                ..
+            } = &mut self.legs[i]
+            {
+                if self.p.ground == Ground::Compliant {
+                    let k = self.p.ground_stiffness_npm;
+                    let c = self.p.ground_damping_nspm;
+                    *sink_m = (*sink_m + h * (e.force_z - k * *sink_m) / c).max(0.0);
+                }
+                if self.p.feet == Feet::Coulomb {
+                    let excess = e.force_x.abs() - self.p.friction_coefficient * e.force_z.max(0.0);
+                    if excess > 0.0 {
+                        // The ground cannot hold the leg's push: the foot gives way against it.
+                        *foot_x_m -= e.force_x.signum() * excess / self.p.slip_damping_nspm * h;
+                        *ground_z_m = self.terrain.height_m(*foot_x_m);
+                    }
+                }
+            }
+        }
     }
 
     /// Flight legs follow their angle target with a first-order lag; a leg whose foot is
@@ -622,6 +841,85 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_terrain_is_flat_where_the_robot_starts_and_within_its_amplitudes_beyond() {
+        let p = PlantParams {
+            terrain_undulation_m: 0.01,
+            terrain_step_m: 0.02,
+            ..PlantParams::default()
+        };
+        let t = Terrain::new(&p, 5);
+        assert_eq!(t.height_m(-1.0), 0.0);
+        assert_eq!(t.height_m(0.5), 0.0);
+        let heights: Vec<f64> = (0..3000)
+            .map(|k| t.height_m(0.5 + k as f64 * 0.01))
+            .collect();
+        // The undulation's three terms (a, a/2, a/3), each moved to start at zero, and a level.
+        let bound = 2.0 * 0.01 * (1.0 + 0.5 + 1.0 / 3.0) + 0.02;
+        assert!(heights.iter().all(|h| h.abs() <= bound));
+        let spread = heights.iter().cloned().fold(f64::MIN, f64::max)
+            - heights.iter().cloned().fold(f64::MAX, f64::min);
+        assert!(spread > 0.02, "not flat: spread {spread}");
+        assert_eq!(Terrain::new(&PlantParams::default(), 5).height_m(7.0), 0.0);
+    }
+
+    #[test]
+    fn a_compliant_ground_gives_by_the_load_over_its_stiffness() {
+        let p = PlantParams {
+            ground: Ground::Compliant,
+            lateral_amplitude_m: 0.0,
+            roll_amplitude_rad: 0.0,
+            yaw_amplitude_rad: 0.0,
+            ..PlantParams::default()
+        };
+        let mut plant = Plant::standing(p, 1);
+        let z_rigid = plant.truth().pos_world_m.z;
+        for _ in 0..2000 {
+            plant.advance(0.001);
+        }
+        let t = plant.truth();
+        // Each pair carries half the weight; its foot sinks by that over the ground's
+        // stiffness, and the body with it.
+        let sink = p.mass_kg * G / 2.0 / p.ground_stiffness_npm;
+        for foot in t.foot_world_m {
+            assert!(
+                (foot[1] + sink).abs() < 0.05 * sink,
+                "foot at {} m, sink {sink}",
+                foot[1]
+            );
+        }
+        assert!((z_rigid - t.pos_world_m.z - sink).abs() < 0.1 * sink);
+    }
+
+    #[test]
+    fn a_foot_pushed_beyond_its_friction_cone_slides_and_a_sticking_one_does_not() {
+        let run = |feet: Feet| {
+            let p = PlantParams {
+                feet,
+                friction_coefficient: 0.05,
+                ..PlantParams::default()
+            };
+            let mut plant = Plant::standing(p, 1);
+            // A hip torque tilts both legs: their horizontal force exceeds 0.05 of the load.
+            plant.set_input(
+                [LegInput {
+                    hip_torque_nm: 3.0,
+                    ..LegInput::default()
+                }; 2],
+            );
+            let before = plant.truth().foot_world_m;
+            for _ in 0..100 {
+                plant.advance(0.001);
+            }
+            let after = plant.truth().foot_world_m;
+            (after[0][0] - before[0][0])
+                .abs()
+                .max((after[1][0] - before[1][0]).abs())
+        };
+        assert!(run(Feet::Coulomb) > 0.005, "{}", run(Feet::Coulomb));
+        assert!(run(Feet::Sticking) < 1e-9, "{}", run(Feet::Sticking));
     }
 
     #[test]
