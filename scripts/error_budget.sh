@@ -14,7 +14,8 @@ rm -f "$out"/*.json
 exe=target/release/quadstate
 # Always from the checkout's sources: a stale binary would give stale figures.
 cargo build --release -q --bin quadstate
-effects=(none imu-warm-up gyro-g-sensitivity imu-nonlinearity mocap-latency-jitter mocap-calibration-error)
+effects=(none imu-warm-up gyro-g-sensitivity imu-nonlinearity mocap-latency-jitter mocap-calibration-error
+    leg-sensors contact-detection foot-slip uneven-ground)
 for sc in bound-60s bound-60s-no-mocap; do
     for e in "${effects[@]}"; do
         flag=()
@@ -35,10 +36,12 @@ for f in sorted(glob.glob(os.path.join(out, "*.*.*.json"))):
 json.dump(runs, open(os.path.join(out, "budget.json"), "w"), indent=1)
 keys = [("pitch_rmse_deg", "pitch RMSE", "°", 4), ("height_rmse_mm", "CoM height RMSE", " mm", 3),
         ("height_drift_mm", "height drift", " mm", 2)]
+counts = [("slip_events", "slips"), ("false_contacts", "false contacts"), ("missed_contacts", "missed contacts")]
 for sc in ("bound-60s", "bound-60s-no-mocap"):
     print(f"\n{sc}, seeds 1–8 (median of the size / the worst seed):\n")
-    print("| effect | " + " | ".join(k[1] for k in keys) + " | falls |")
-    print("|---|" + "---|" * (len(keys) + 1))
+    print("| effect | " + " | ".join(k[1] for k in keys) + " | falls | "
+          + " | ".join(c[1] + " (median)" for c in counts) + " |")
+    print("|---|" + "---|" * (len(keys) + 1 + len(counts)))
     for e in effects:
         rs = [r for r in runs if r["scenario"] == sc and r["effect"] == e]
         cells = []
@@ -51,6 +54,8 @@ for sc in ("bound-60s", "bound-60s-no-mocap"):
         fell = [str(r["seed"]) for r in rs if r["falls"]]
         seeds = ("seed " if len(fell) == 1 else "seeds ") + ", ".join(fell)
         cells.append(f"{falls}" + (f" ({seeds})" if fell else ""))
+        for key, _ in counts:
+            cells.append(f"{statistics.median(r.get(key, 0) for r in rs):g}")
         name = "ideal" if e == "none" else f"`{e}`"
         print(f"| {name} | " + " | ".join(cells) + " |")
 PY

@@ -40,6 +40,11 @@ pub struct UpArgs {
     /// beside this one (`cargo build --release -p quadstate-proc-bridge`).
     #[arg(long)]
     pub bridge: bool,
+    /// Run a named scenario of `quadstate sim --scenario` live: its configuration over the
+    /// file's (a scenario without motion capture runs no receiver), for its own length
+    /// unless `--duration` says otherwise. `four-strides-fall` is offline only.
+    #[arg(long)]
+    pub scenario: Option<String>,
 }
 
 impl Default for UpArgs {
@@ -53,6 +58,7 @@ impl Default for UpArgs {
             record: None,
             view: false,
             bridge: false,
+            scenario: None,
         }
     }
 }
@@ -220,6 +226,15 @@ pub fn run(args: &UpArgs) -> i32 {
             return exit_code::CONFIG;
         }
     };
+    if let Some(name) = &args.scenario {
+        return match scenario_config(name, &config) {
+            Ok((config, duration_s)) => run_scenario(args, &config, duration_s),
+            Err(problem) => {
+                eprintln!("quadstate up: --scenario {name:?}: {problem}");
+                exit_code::CONFIG
+            }
+        };
+    }
     if let Some(d) = args.duration {
         if !(d.is_finite() && d > 0.0) {
             eprintln!("quadstate up: --duration must be a positive number of seconds, got {d}");
@@ -269,6 +284,59 @@ pub fn run(args: &UpArgs) -> i32 {
     }
     let _ = quadstate_bus::remove_namespace_leftovers(&ns);
     supervise(args, &config, &ns, &shutdown)
+}
+
+/// The configuration of the live scenario `name` over `base`, and its length.
+fn scenario_config(
+    name: &str,
+    base: &quadstate_config::Config,
+) -> Result<(quadstate_config::Config, f64), String> {
+    use quadstate_scenario::Scenario;
+    let Some(scenario) = Scenario::from_name(name) else {
+        let known: Vec<&str> = Scenario::ALL.iter().map(|s| s.name()).collect();
+        return Err(format!("no such scenario; known: {known:?}"));
+    };
+    if scenario == Scenario::FourStridesFall {
+        return Err("offline only (its controller stops by itself): run `quadstate sim --scenario four-strides-fall`".into());
+    }
+    let mut config = scenario.configure(base);
+    if !scenario.has_mocap() {
+        // Nothing publishes `mocap`: the estimator runs on the IMU and the legs.
+        config.mocap.source = quadstate_config::MocapSource::External;
+    }
+    Ok((config, scenario.duration_s()))
+}
+
+/// `up --scenario`: the set on the scenario's configuration, written beside the namespace's
+/// other files for the children to load, and removed afterwards.
+fn run_scenario(args: &UpArgs, config: &quadstate_config::Config, duration_s: f64) -> i32 {
+    let text = match toml::to_string(config) {
+        Ok(t) => t,
+        Err(e) => {
+            eprintln!("quadstate up: cannot write the scenario's configuration: {e}");
+            return exit_code::CONFIG;
+        }
+    };
+    let path = std::env::temp_dir().join(format!(
+        "quadstate-up-{}-{}.toml",
+        config.bus.namespace,
+        std::process::id()
+    ));
+    if let Err(e) = std::fs::write(&path, text) {
+        eprintln!("quadstate up: cannot write {}: {e}", path.display());
+        return 1;
+    }
+    let scenario_args = UpArgs {
+        config: path.clone(),
+        duration: args.duration.or(Some(duration_s)),
+        scenario: None,
+        summary: args.summary.clone(),
+        record: args.record.clone(),
+        ..*args
+    };
+    let code = run(&scenario_args);
+    let _ = std::fs::remove_file(&path);
+    code
 }
 
 fn supervise(
