@@ -755,10 +755,28 @@ pub enum ImuSamples {
     Instant,
 }
 
+/// How a stance leg aids the filter (`estimator.filter.stance_model`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StanceModel {
+    /// The foot is on a flat floor (z = 0) and at rest: its height and x, z velocity from
+    /// the encoders and their rates, every cycle (`leg_height_sigma_m`, `leg_vel_sigma_mps`).
+    FootVelocity,
+    /// The stance feet are states: placed at touchdown (with `ground_height_sigma_m` as a
+    /// prior on the floor), then held where they landed from the encoders' positions alone
+    /// (`foot_kinematics_sigma_m`, `foot_walk_m_rthz`); a gated foot has slipped and is
+    /// placed anew.
+    FootPosition,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FilterSection {
     pub imu_samples: ImuSamples,
+    pub stance_model: StanceModel,
+    pub foot_kinematics_sigma_m: f64,
+    pub ground_height_sigma_m: f64,
+    pub foot_walk_m_rthz: f64,
     pub gyro_noise_radps_rthz: f64,
     pub accel_noise_mps2_rthz: f64,
     pub accel_step_fraction: f64,
@@ -780,6 +798,10 @@ impl Default for FilterSection {
                 quadstate_ekf::ImuSampling::IntervalMean => ImuSamples::IntervalMean,
                 quadstate_ekf::ImuSampling::Instantaneous => ImuSamples::Instant,
             },
+            stance_model: StanceModel::FootVelocity,
+            foot_kinematics_sigma_m: f.foot_kinematics_sigma_m,
+            ground_height_sigma_m: f.ground_height_sigma_m,
+            foot_walk_m_rthz: f.foot_walk_m_rthz,
             gyro_noise_radps_rthz: f.gyro_noise_radps_rthz,
             accel_noise_mps2_rthz: f.accel_noise_mps2_rthz,
             accel_step_fraction: f.accel_step_fraction,
@@ -813,6 +835,9 @@ impl FilterSection {
             leg_vel_sigma_mps: self.leg_vel_sigma_mps,
             gravity_sigma_mps2: self.gravity_sigma_mps2,
             gravity_max_dev_mps2: self.gravity_max_dev_mps2,
+            foot_kinematics_sigma_m: self.foot_kinematics_sigma_m,
+            ground_height_sigma_m: self.ground_height_sigma_m,
+            foot_walk_m_rthz: self.foot_walk_m_rthz,
             ..FilterParams::default()
         }
     }

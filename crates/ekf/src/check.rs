@@ -21,7 +21,7 @@ pub enum NumericFault {
     NonPositiveVariance,
 }
 
-impl Eskf {
+impl<const N: usize> Eskf<N> {
     /// Checks the state and the covariance (see the module's contract).
     pub fn check(&self) -> Result<(), NumericFault> {
         let x = &self.x;

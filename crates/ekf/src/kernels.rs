@@ -10,27 +10,27 @@
 use nalgebra::{Matrix3, SMatrix};
 
 use crate::state::idx::{ACCEL_BIAS, ATT, GYRO_BIAS, POS, VEL};
-use crate::Mat15;
+use crate::MatN;
 
 /// The shape of a measurement Jacobian H, for the products with it.
 #[derive(Debug, Clone, Copy)]
-pub enum Jacobian<'a, const M: usize> {
+pub enum Jacobian<'a, const M: usize, const N: usize> {
     /// H = [0 I 0]: M consecutive error-state elements from `start`.
     Block { start: usize },
     /// Any H (most entries of the models' Jacobians are zero: only those are multiplied).
-    Dense(&'a SMatrix<f64, M, 15>),
+    Dense(&'a SMatrix<f64, M, N>),
 }
 
-impl<const M: usize> Jacobian<'_, M> {
+impl<const M: usize, const N: usize> Jacobian<'_, M, N> {
     /// A Hᵀ for a 15 × 15 A.
     #[inline(always)]
-    pub fn right_of(&self, a: &Mat15) -> SMatrix<f64, 15, M> {
+    pub fn right_of(&self, a: &MatN<N>) -> SMatrix<f64, N, M> {
         match *self {
             Self::Block { start } => a.fixed_columns::<M>(start).into_owned(),
             Self::Dense(h) => {
-                let mut out = SMatrix::<f64, 15, M>::zeros();
+                let mut out = SMatrix::<f64, N, M>::zeros();
                 for m in 0..M {
-                    for c in 0..15 {
+                    for c in 0..N {
                         let hv = h[(m, c)];
                         if hv != 0.0 {
                             out.column_mut(m).axpy(hv, &a.column(c), 1.0);
@@ -52,12 +52,12 @@ impl<const M: usize> Jacobian<'_, M> {
 /// measurement far more precise than the state makes indefinite (a test in
 /// `tests/invariants.rs` finds such sequences). The result is made exactly symmetric.
 /// Two rank-M updates of P, as the expanded form, each over the whole matrix.
-pub fn joseph<const M: usize>(
-    p: &mut Mat15,
-    k: &SMatrix<f64, 15, M>,
-    g: &SMatrix<f64, 15, M>,
+pub fn joseph<const M: usize, const N: usize>(
+    p: &mut MatN<N>,
+    k: &SMatrix<f64, N, M>,
+    g: &SMatrix<f64, N, M>,
     rn: &SMatrix<f64, M, M>,
-    h: Jacobian<'_, M>,
+    h: Jacobian<'_, M, N>,
 ) {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     if simd::wide() {
@@ -70,12 +70,12 @@ pub fn joseph<const M: usize>(
 
 /// The body of [`joseph`], inlined into each instruction-set variant.
 #[inline(always)]
-fn joseph_kernel<const M: usize>(
-    p: &mut Mat15,
-    k: &SMatrix<f64, 15, M>,
-    g: &SMatrix<f64, 15, M>,
+fn joseph_kernel<const M: usize, const N: usize>(
+    p: &mut MatN<N>,
+    k: &SMatrix<f64, N, M>,
+    g: &SMatrix<f64, N, M>,
     rn: &SMatrix<f64, M, M>,
-    h: Jacobian<'_, M>,
+    h: Jacobian<'_, M, N>,
 ) {
     // L = P − K Gᵀ, in place.
     rank_update(p, k, g);
@@ -83,7 +83,7 @@ fn joseph_kernel<const M: usize>(
     let w = h.right_of(p) - k * rn;
     rank_update(p, &w, k);
     // The two triangles differ by rounding: their mean.
-    for j in 1..15 {
+    for j in 1..N {
         for i in 0..j {
             let v = 0.5 * (p[(i, j)] + p[(j, i)]);
             p[(i, j)] = v;
@@ -97,7 +97,7 @@ fn joseph_kernel<const M: usize>(
 /// of the upper triangle, each entry a dot product of two contiguous columns of U; stops at
 /// the first pivot that is not positive (or not a number). (Measured against nalgebra's
 /// factorisation, a right-looking elimination and fixed-length dot products: the fastest.)
-pub fn has_cholesky_factor(p: &Mat15) -> bool {
+pub fn has_cholesky_factor<const N: usize>(p: &MatN<N>) -> bool {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     if simd::wide() {
         // SAFETY: `simd::wide` checked at run time that this CPU has AVX2 and FMA.
@@ -108,11 +108,11 @@ pub fn has_cholesky_factor(p: &Mat15) -> bool {
 
 /// The body of [`has_cholesky_factor`], inlined into each instruction-set variant.
 #[inline(always)]
-fn has_cholesky_factor_kernel(p: &Mat15) -> bool {
+fn has_cholesky_factor_kernel<const N: usize>(p: &MatN<N>) -> bool {
     // u[j] is column j of U (rows 0..=j).
-    let mut u = [[0.0f64; 15]; 15];
-    let mut inv_diag = [0.0f64; 15];
-    for j in 0..15 {
+    let mut u = [[0.0f64; N]; N];
+    let mut inv_diag = [0.0f64; N];
+    for j in 0..N {
         for i in 0..=j {
             let (ui, uj) = (&u[i][..i], &u[j][..i]);
             let mut s = p[(i, j)];
@@ -136,10 +136,14 @@ fn has_cholesky_factor_kernel(p: &Mat15) -> bool {
 
 /// A −= U Vᵀ for 15 × M factors, column by column (the sum in the order m = 0, 1, …).
 #[inline(always)]
-fn rank_update<const M: usize>(a: &mut Mat15, u: &SMatrix<f64, 15, M>, v: &SMatrix<f64, 15, M>) {
+fn rank_update<const M: usize, const N: usize>(
+    a: &mut MatN<N>,
+    u: &SMatrix<f64, N, M>,
+    v: &SMatrix<f64, N, M>,
+) {
     let (us, vs) = (u.as_slice(), v.as_slice());
-    for (j, col) in a.as_mut_slice().chunks_exact_mut(15).enumerate() {
-        for (um, vm) in us.chunks_exact(15).zip(vs.chunks_exact(15)) {
+    for (j, col) in a.as_mut_slice().chunks_exact_mut(N).enumerate() {
+        for (um, vm) in us.chunks_exact(N).zip(vs.chunks_exact(N)) {
             let vj = vm[j];
             for (c, ui) in col.iter_mut().zip(um) {
                 *c -= ui * vj;
@@ -149,14 +153,14 @@ fn rank_update<const M: usize>(a: &mut Mat15, u: &SMatrix<f64, 15, M>, v: &SMatr
 }
 
 /// Copies the upper triangle of `p` onto the lower: exactly symmetric afterwards.
-pub(crate) fn mirror_upper(p: &mut Mat15) {
-    mirror_upper_block::<15>(p);
+pub(crate) fn mirror_upper<const N: usize>(p: &mut MatN<N>) {
+    mirror_upper_block::<N, N>(p);
 }
 
-/// Copies the upper triangle of `p`'s leading N × N block onto its lower triangle.
+/// Copies the upper triangle of `p`'s leading B × B block onto its lower triangle.
 #[inline]
-pub(crate) fn mirror_upper_block<const N: usize>(p: &mut Mat15) {
-    for j in 1..N {
+pub(crate) fn mirror_upper_block<const B: usize, const N: usize>(p: &mut MatN<N>) {
+    for j in 1..B {
         for i in 0..j {
             p[(j, i)] = p[(i, j)];
         }
@@ -170,8 +174,8 @@ pub(crate) fn mirror_upper_block<const N: usize>(p: &mut Mat15) {
 /// rest of that block and the bias rows of its columns are mirrored (the result is exactly
 /// symmetric for a symmetric P), everything else is copied.
 /// In place: each column (then row) is read before it is written, so no copy is made.
-pub fn propagate_covariance(
-    p: &mut Mat15,
+pub fn propagate_covariance<const N: usize>(
+    p: &mut MatN<N>,
     w_skew: &Matrix3<f64>,
     v_th: &Matrix3<f64>,
     v_ba: &Matrix3<f64>,
@@ -188,8 +192,8 @@ pub fn propagate_covariance(
 
 /// The body of [`propagate_covariance`], inlined into each instruction-set variant.
 #[inline(always)]
-fn propagate_covariance_kernel(
-    p: &mut Mat15,
+fn propagate_covariance_kernel<const N: usize>(
+    p: &mut MatN<N>,
     w_skew: &Matrix3<f64>,
     v_th: &Matrix3<f64>,
     v_ba: &Matrix3<f64>,
@@ -199,7 +203,7 @@ fn propagate_covariance_kernel(
     let vt = v_th * dt;
     let vb = v_ba * dt;
     let a = p;
-    for c in 0..15 {
+    for c in 0..N {
         let pt = [a[(ATT, c)], a[(ATT + 1, c)], a[(ATT + 2, c)]];
         let pv = [a[(VEL, c)], a[(VEL + 1, c)], a[(VEL + 2, c)]];
         let pbg = [
@@ -261,8 +265,8 @@ fn propagate_covariance_kernel(
                 + vb[(j, 2)] * aba[2];
         }
     }
-    mirror_upper_block::<9>(out);
-    for r in GYRO_BIAS..15 {
+    mirror_upper_block::<9, N>(out);
+    for r in GYRO_BIAS..N {
         for c in 0..9 {
             out[(r, c)] = out[(c, r)];
         }
@@ -276,7 +280,7 @@ fn propagate_covariance_kernel(
 /// same order and give bit-identical results.
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod simd {
-    use super::{Mat15, Matrix3, SMatrix};
+    use super::{MatN, Matrix3, SMatrix};
 
     /// Whether this CPU has AVX2 and FMA (detected once, then a cached load).
     pub(super) fn wide() -> bool {
@@ -284,24 +288,24 @@ mod simd {
     }
 
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn joseph<const M: usize>(
-        p: &mut Mat15,
-        k: &SMatrix<f64, 15, M>,
-        g: &SMatrix<f64, 15, M>,
+    pub(super) fn joseph<const M: usize, const N: usize>(
+        p: &mut MatN<N>,
+        k: &SMatrix<f64, N, M>,
+        g: &SMatrix<f64, N, M>,
         rn: &SMatrix<f64, M, M>,
-        h: super::Jacobian<'_, M>,
+        h: super::Jacobian<'_, M, N>,
     ) {
         super::joseph_kernel(p, k, g, rn, h);
     }
 
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn has_cholesky_factor(p: &Mat15) -> bool {
+    pub(super) fn has_cholesky_factor<const N: usize>(p: &MatN<N>) -> bool {
         super::has_cholesky_factor_kernel(p)
     }
 
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn propagate_covariance(
-        p: &mut Mat15,
+    pub(super) fn propagate_covariance<const N: usize>(
+        p: &mut MatN<N>,
         w_skew: &Matrix3<f64>,
         v_th: &Matrix3<f64>,
         v_ba: &Matrix3<f64>,

@@ -92,7 +92,7 @@ pub use check::NumericFault;
 pub use kernels::{joseph, propagate_covariance, Jacobian};
 pub use params::{FilterParams, ImuSampling};
 pub use reset::align_from_accel;
-pub use state::{idx, Block, ErrorSigma, Mat15, Mat6, NominalState, Vec15};
+pub use state::{idx, Block, ErrorSigma, Mat15, Mat6, MatN, NominalState, Vec15, VecN};
 pub use status::{AidOutcome, AidSource, AidStatus, AidStatusSet};
 pub use update::UpdateError;
 
@@ -113,14 +113,15 @@ pub fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
 }
 
-/// The error-state EKF.
+/// The error-state EKF with `N` error states: the base state (15, [`idx`]), and with
+/// [`idx::LEGGED_DIM`] the two stance feet too ([`aiding::feet`]).
 #[derive(Debug, Clone)]
-pub struct Eskf {
+pub struct Eskf<const N: usize = 15> {
     pub params: FilterParams,
     pub x: NominalState,
     /// The error-state covariance, exactly symmetric: every method keeps it so (and the
     /// prediction relies on it), so one set from outside must be too.
-    pub p: Mat15,
+    pub p: MatN<N>,
     /// Last bias-corrected body rate, rad/s (used by the leg update).
     pub last_gyro_body_radps: Vector3<f64>,
     /// The last sample's raw rate and specific force (for [`ImuSampling::Instantaneous`]).
@@ -129,15 +130,17 @@ pub struct Eskf {
     pub rejected: u64,
     /// One status record per aiding source.
     pub status: AidStatusSet,
+    /// The stance feet (used by the legged filter only: [`aiding::feet`]).
+    pub feet: aiding::feet::FeetState,
     /// The state's time, ns, as the owner last set it: it stamps the status records.
     time_ns: u64,
 }
 
-impl Eskf {
+impl<const N: usize> Eskf<N> {
     /// A filter at `x` with the diagonal covariance `sigma` (1σ per error-state element).
-    pub fn new(params: FilterParams, x: NominalState, sigma: &Vec15) -> Self {
-        let mut p = Mat15::zeros();
-        for i in 0..15 {
+    pub fn new(params: FilterParams, x: NominalState, sigma: &VecN<N>) -> Self {
+        let mut p = MatN::<N>::zeros();
+        for i in 0..N {
             p[(i, i)] = sigma[i] * sigma[i];
         }
         Self {
@@ -148,6 +151,7 @@ impl Eskf {
             last_input: None,
             rejected: 0,
             status: AidStatusSet::default(),
+            feet: aiding::feet::FeetState::default(),
             time_ns: 0,
         }
     }
@@ -163,13 +167,19 @@ impl Eskf {
     }
 
     /// 1σ of the error state (square root of P's diagonal).
-    pub fn sigma(&self) -> Vec15 {
-        Vec15::from_fn(|i, _| libm::sqrt(self.p[(i, i)]))
+    pub fn sigma(&self) -> VecN<N> {
+        VecN::<N>::from_fn(|i, _| libm::sqrt(self.p[(i, i)]))
     }
 
     /// 1σ of one error-state block, per axis.
     pub fn sigma_of(&self, block: Block) -> Vector3<f64> {
         state::block3(&self.sigma(), block)
+    }
+
+    /// The covariance of the base state (the first 15 error states), for what knows only it
+    /// (the smoother's transition).
+    pub fn base_cov(&self) -> Mat15 {
+        self.p.fixed_view::<15, 15>(0, 0).into_owned()
     }
 
     /// The 3 × 3 covariance of one error-state block.

@@ -41,6 +41,12 @@ pub struct FilterParams {
     /// Stance-foot height and velocity noise (1σ), m and m/s.
     pub leg_height_sigma_m: f64,
     pub leg_vel_sigma_mps: f64,
+    /// The stance feet as states ([`crate::aiding::feet`]): 1σ of the kinematic foot
+    /// position (encoders, leg geometry), m; the prior on a landing foot's height against
+    /// the floor's nominal z = 0 (0 = none), m; the stance foot's random walk, m/√s.
+    pub foot_kinematics_sigma_m: f64,
+    pub ground_height_sigma_m: f64,
+    pub foot_walk_m_rthz: f64,
     /// Gravity update: base noise (1σ, m/s²) and growth per m/s² of |‖a‖ − g| and per rad/s
     /// of body rate; above `gravity_max_dev_mps2` the update is skipped.
     pub gravity_sigma_mps2: f64,
@@ -62,6 +68,8 @@ pub struct FilterParams {
     /// heading), 3 (gravity, a stance leg, each half of a motion-capture pose) and 6 (the
     /// pose's two halves fused together).
     pub gate_chi2_1: f64,
+    /// 2: a stance foot's x and z.
+    pub gate_chi2_2: f64,
     pub gate_chi2_3: f64,
     pub gate_chi2_6: f64,
     /// Variance floor and ceiling applied to every diagonal element.
@@ -82,6 +90,9 @@ impl Default for FilterParams {
             mocap_att_extra_sigma_rad: 0.0002,
             leg_height_sigma_m: 0.004,
             leg_vel_sigma_mps: 0.05,
+            foot_kinematics_sigma_m: 0.002,
+            ground_height_sigma_m: 0.004,
+            foot_walk_m_rthz: 0.01,
             gravity_sigma_mps2: 0.3,
             gravity_sigma_per_dev: 4.0,
             gravity_sigma_per_rate: 2.0,
@@ -91,6 +102,7 @@ impl Default for FilterParams {
             gyro_range_radps: 300.0 * core::f64::consts::PI / 180.0,
             saturated_gyro_sigma_radps: 5.0,
             gate_chi2_1: 10.83,
+            gate_chi2_2: 13.82,
             gate_chi2_3: 16.27,
             gate_chi2_6: 22.46,
             var_floor: 1e-14,

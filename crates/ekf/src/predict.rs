@@ -11,10 +11,10 @@
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 use crate::kernels::propagate_covariance;
-use crate::state::idx::{ACCEL_BIAS, ATT, GYRO_BIAS, POS, VEL};
+use crate::state::idx::{ACCEL_BIAS, ATT, FOOT_BACK, FOOT_FRONT, GYRO_BIAS, LEGGED_DIM, POS, VEL};
 use crate::{attitude_rate_matrix, skew, Eskf, ImuSampling, GRAVITY_MPS2};
 
-impl Eskf {
+impl<const N: usize> Eskf<N> {
     /// Propagates by `dt_s` with one IMU sample (body-frame rate and specific force).
     pub fn predict(&mut self, gyro_radps: &Vector3<f64>, accel_mps2: &Vector3<f64>, dt_s: f64) {
         self.predict_with(gyro_radps, accel_mps2, dt_s, false);
@@ -117,6 +117,16 @@ impl Eskf {
             self.p[(GYRO_BIAS + i, GYRO_BIAS + i)] += qbg;
             self.p[(ACCEL_BIAS + i, ACCEL_BIAS + i)] += qba;
         }
+        // The legged filter's stance feet may wander (a slow slip).
+        if N >= LEGGED_DIM {
+            let qf = pr.foot_walk_m_rthz * pr.foot_walk_m_rthz * dt_s;
+            for (i, start) in [FOOT_BACK, FOOT_FRONT].into_iter().enumerate() {
+                if self.feet.stance[i] {
+                    self.p[(start, start)] += qf;
+                    self.p[(start + 1, start + 1)] += qf;
+                }
+            }
+        }
         self.clamp_diagonal();
     }
 }
@@ -124,7 +134,11 @@ impl Eskf {
 /// Adds the covariance of a velocity impulse spread over the interval (`cov_world`, world
 /// frame): velocity by it, position by it · dt²/4, and their cross-covariance by it · dt/2.
 /// Made exactly symmetric first, so P stays exactly symmetric.
-fn add_velocity_impulse(p: &mut crate::Mat15, cov_world: &Matrix3<f64>, dt_s: f64) {
+fn add_velocity_impulse<const N: usize>(
+    p: &mut crate::MatN<N>,
+    cov_world: &Matrix3<f64>,
+    dt_s: f64,
+) {
     let mut c = *cov_world;
     for a in 0..3 {
         for b in a + 1..3 {

@@ -10,13 +10,13 @@ use nalgebra::{UnitQuaternion, Vector3};
 use crate::state::idx::{ATT, POS, VEL};
 use crate::Eskf;
 
-impl Eskf {
+impl<const N: usize> Eskf<N> {
     /// Re-initialises the attitude from a trusted one (motion capture), with its covariance
     /// re-inflated and decorrelated from the rest of the state.
     pub fn reset_attitude(&mut self, world_from_body: &UnitQuaternion<f64>, att_sigma_rad: f64) {
         self.x.world_from_body = *world_from_body;
         for i in ATT..ATT + 3 {
-            for j in 0..15 {
+            for j in 0..N {
                 self.p[(i, j)] = 0.0;
                 self.p[(j, i)] = 0.0;
             }
@@ -36,7 +36,7 @@ impl Eskf {
     ) {
         self.x.pos_world_m = *pos_world_m;
         for i in POS..VEL + 3 {
-            for j in 0..15 {
+            for j in 0..N {
                 self.p[(i, j)] = 0.0;
                 self.p[(j, i)] = 0.0;
             }

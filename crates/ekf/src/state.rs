@@ -6,8 +6,12 @@
 
 use nalgebra::{SMatrix, SVector, UnitQuaternion, Vector3};
 
-pub type Mat15 = SMatrix<f64, 15, 15>;
-pub type Vec15 = SVector<f64, 15>;
+/// An error-state covariance of a filter with `N` error states.
+pub type MatN<const N: usize> = SMatrix<f64, N, N>;
+/// An error-state vector of a filter with `N` error states.
+pub type VecN<const N: usize> = SVector<f64, N>;
+pub type Mat15 = MatN<15>;
+pub type Vec15 = VecN<15>;
 /// A covariance of attitude error (body frame) then position: the layout of a pose
 /// measurement (see [`crate::Eskf::update_mocap_pose`]).
 pub type Mat6 = SMatrix<f64, 6, 6>;
@@ -26,6 +30,12 @@ pub mod idx {
     pub const ACCEL_BIAS: usize = 12;
     /// The error state's dimension.
     pub const DIM: usize = 15;
+    /// With the stance feet as states ([`crate::aiding::feet`]): the back and the front
+    /// pair's foot, world x and z, two elements each.
+    pub const FOOT_BACK: usize = 15;
+    pub const FOOT_FRONT: usize = 17;
+    /// The dimension of the legged filter (the base state and both feet).
+    pub const LEGGED_DIM: usize = 19;
 }
 
 /// The error state's blocks, for typed access to them ([`crate::Eskf::sigma_of`],
@@ -93,7 +103,17 @@ impl From<ErrorSigma> for Vec15 {
     }
 }
 
+impl ErrorSigma {
+    /// The legged filter's initial 1σ: this for the base state, and `foot_m` for each foot
+    /// (placed, with its own covariance, at its first touchdown).
+    pub fn legged(self, foot_m: f64) -> VecN<{ idx::LEGGED_DIM }> {
+        let mut v = VecN::<{ idx::LEGGED_DIM }>::from_element(foot_m);
+        v.fixed_rows_mut::<15>(0).copy_from(&Vec15::from(self));
+        v
+    }
+}
+
 /// The three elements of one block of an error-state vector.
-pub fn block3(v: &Vec15, block: Block) -> Vector3<f64> {
+pub fn block3<const N: usize>(v: &VecN<N>, block: Block) -> Vector3<f64> {
     v.fixed_rows::<3>(block.start()).into_owned()
 }

@@ -11,8 +11,8 @@
 use nalgebra::{Cholesky, Const, Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
 use crate::kernels::{has_cholesky_factor, joseph, mirror_upper, Jacobian};
-use crate::state::idx::{ACCEL_BIAS, ATT, GYRO_BIAS, POS, VEL};
-use crate::{skew, Eskf, Vec15};
+use crate::state::idx::{ACCEL_BIAS, ATT, FOOT_BACK, FOOT_FRONT, GYRO_BIAS, LEGGED_DIM, POS, VEL};
+use crate::{skew, Eskf, VecN};
 
 /// Why an update was not applied.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -27,7 +27,7 @@ pub enum UpdateError {
     NotApplicable,
 }
 
-impl Eskf {
+impl<const N: usize> Eskf<N> {
     /// Makes P exactly symmetric and clamps its diagonal into [floor, ceiling].
     pub(crate) fn condition(&mut self) {
         // The two triangles differ by rounding only.
@@ -42,13 +42,13 @@ impl Eskf {
     /// A NaN variance stays NaN: the floor must not hide a broken covariance from
     /// [`Eskf::check`].
     pub(crate) fn clamp_diagonal(&mut self) {
-        for i in 0..15 {
+        for i in 0..N {
             let v = self.p[(i, i)];
             if v < self.params.var_floor {
                 self.p[(i, i)] = self.params.var_floor;
             } else if v > self.params.var_ceiling {
                 let scale = libm::sqrt(self.params.var_ceiling / v);
-                for j in 0..15 {
+                for j in 0..N {
                     self.p[(i, j)] *= scale;
                     self.p[(j, i)] *= scale;
                 }
@@ -61,7 +61,7 @@ impl Eskf {
     pub fn update<const M: usize>(
         &mut self,
         r: &SVector<f64, M>,
-        h: &SMatrix<f64, M, 15>,
+        h: &SMatrix<f64, M, N>,
         rn: &SMatrix<f64, M, M>,
         gate: f64,
     ) -> Result<f64, UpdateError> {
@@ -74,7 +74,7 @@ impl Eskf {
         // S = H G + R, again from H's non-zero entries.
         let mut s = *rn;
         for m in 0..M {
-            for c in 0..15 {
+            for c in 0..N {
                 let hv = h[(m, c)];
                 if hv != 0.0 {
                     for m2 in 0..M {
@@ -108,10 +108,10 @@ impl Eskf {
     fn gated_update<const M: usize>(
         &mut self,
         r: &SVector<f64, M>,
-        g: &SMatrix<f64, 15, M>,
+        g: &SMatrix<f64, N, M>,
         s: &SMatrix<f64, M, M>,
         rn: &SMatrix<f64, M, M>,
-        h: Jacobian<'_, M>,
+        h: Jacobian<'_, M, N>,
         gate: f64,
     ) -> Result<f64, UpdateError> {
         match gate_nis(r, s, gate) {
@@ -131,10 +131,10 @@ impl Eskf {
     pub(crate) fn apply_update<const M: usize>(
         &mut self,
         r: &SVector<f64, M>,
-        g: &SMatrix<f64, 15, M>,
+        g: &SMatrix<f64, N, M>,
         s_chol: &Cholesky<f64, Const<M>>,
         rn: &SMatrix<f64, M, M>,
-        h: Jacobian<'_, M>,
+        h: Jacobian<'_, M, N>,
     ) -> Result<(), UpdateError> {
         let (x0, p0) = (self.x, self.p);
         // K = G S⁻¹, S⁻¹ from S's Cholesky factor (M × M: cheaper than solving for 15 columns).
@@ -156,7 +156,7 @@ impl Eskf {
     }
 
     /// Folds an error-state correction into the nominal state.
-    pub(crate) fn inject(&mut self, dx: &Vec15) {
+    pub(crate) fn inject(&mut self, dx: &VecN<N>) {
         let dth = Vector3::new(dx[ATT], dx[ATT + 1], dx[ATT + 2]);
         self.x.world_from_body = UnitQuaternion::new_normalize(
             *(self.x.world_from_body * UnitQuaternion::from_scaled_axis(dth)).quaternion(),
@@ -165,6 +165,17 @@ impl Eskf {
         self.x.vel_world_mps += dx.fixed_rows::<3>(VEL);
         self.x.gyro_bias_radps += dx.fixed_rows::<3>(GYRO_BIAS);
         self.x.accel_bias_mps2 += dx.fixed_rows::<3>(ACCEL_BIAS);
+        if N >= LEGGED_DIM {
+            for (foot, start) in self
+                .feet
+                .pos_world_m
+                .iter_mut()
+                .zip([FOOT_BACK, FOOT_FRONT])
+            {
+                foot[0] += dx[start];
+                foot[1] += dx[start + 1];
+            }
+        }
         // The reset: the attitude error is now taken about the corrected attitude, so its
         // covariance turns with it, P ← G P Gᵀ with G = I − ½[δθ]× on the attitude block
         // (the other blocks are additive: their G is I). Small for small corrections, but

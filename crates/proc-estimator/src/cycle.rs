@@ -2,9 +2,10 @@
 //! direction, stance legs), and the corrections still pending from the last cycle.
 
 use super::*;
+use quadstate_config::StanceModel;
 
 /// The prediction of one IMU sample.
-pub(crate) fn predict(f: &mut Eskf, imu: &ImuSample, dt_s: f64) {
+pub(crate) fn predict(f: &mut Filter, imu: &ImuSample, dt_s: f64) {
     let gyro = Vector3::from(imu.gyro_radps);
     let accel = Vector3::from(imu.accel_mps2);
     let saturated = imu.flags & quadstate_messages::imu_flags::SATURATED != 0;
@@ -15,7 +16,7 @@ pub(crate) fn predict(f: &mut Eskf, imu: &ImuSample, dt_s: f64) {
 
 /// The per-cycle updates of one IMU sample: gravity direction, stance legs.
 pub(crate) fn correct(
-    f: &mut Eskf,
+    f: &mut Filter,
     cfg: &quadstate_config::EstimatorSection,
     imu: &ImuSample,
     legs: Option<&LegState>,
@@ -28,17 +29,34 @@ pub(crate) fn correct(
         let _ = f.update_gravity(&accel);
     }
     if let Some(l) = legs {
-        let d = cfg.hip_separation_m / 2.0;
-        for i in 0..2 {
-            if l.contact[i] != 0 {
-                let leg = StanceLeg {
-                    hip_body_m: Vector3::new(if i == 0 { -d } else { d }, 0.0, 0.0),
-                    angle_body_rad: l.angle_body_rad[i],
-                    angle_rate_body_radps: l.angle_rate_body_radps[i],
-                    length_m: l.length_m[i],
-                    length_rate_mps: l.length_rate_mps[i],
-                };
-                let _ = f.update_stance_leg(&leg);
+        update_legs(f, cfg, l);
+    }
+}
+
+/// The stance legs' updates of one cycle, as `estimator.filter.stance_model` says.
+pub fn update_legs(f: &mut Filter, cfg: &quadstate_config::EstimatorSection, l: &LegState) {
+    let d = cfg.hip_separation_m / 2.0;
+    for i in 0..2 {
+        let leg = StanceLeg {
+            hip_body_m: Vector3::new(if i == 0 { -d } else { d }, 0.0, 0.0),
+            angle_body_rad: l.angle_body_rad[i],
+            angle_rate_body_radps: l.angle_rate_body_radps[i],
+            length_m: l.length_m[i],
+            length_rate_mps: l.length_rate_mps[i],
+        };
+        let stance = l.contact[i] != 0;
+        match cfg.filter.stance_model {
+            StanceModel::FootVelocity => {
+                if stance {
+                    let _ = f.update_stance_leg(&leg);
+                }
+            }
+            StanceModel::FootPosition => {
+                if stance {
+                    let _ = f.update_stance_foot(i, &leg);
+                } else {
+                    f.release_foot(i);
+                }
             }
         }
     }
@@ -46,7 +64,7 @@ pub(crate) fn correct(
 
 /// Prediction and the per-cycle updates of one IMU sample (the updates when `updates`).
 pub(crate) fn cycle(
-    f: &mut Eskf,
+    f: &mut Filter,
     cfg: &quadstate_config::EstimatorSection,
     imu: &ImuSample,
     dt_s: f64,

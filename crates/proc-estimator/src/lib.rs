@@ -79,14 +79,23 @@ use heapless::Deque;
 use nalgebra::Vector3;
 use quadstate_ekf::planar::{PlanarEkf, PlanarLeg, PlanarParams, PlanarPose};
 use quadstate_ekf::{
-    align_from_accel, ErrorSigma, Eskf, Mat6, NominalState, StanceLeg, UpdateError,
+    align_from_accel, idx, ErrorSigma, Eskf, Mat6, NominalState, StanceLeg, UpdateError,
 };
+
+/// The estimator's filter: the base state and the two stance feet (used with
+/// `estimator.filter.stance_model = "foot_position"`; with `"foot_velocity"` the feet are
+/// never placed and change nothing).
+pub type Filter = Eskf<{ idx::LEGGED_DIM }>;
+
+/// 1σ of a foot not yet placed, m (no measurement reads it before its touchdown sets it).
+const UNPLACED_FOOT_SIGMA_M: f64 = 1.0;
 use quadstate_frames::{from_wxyz, pitch_of, wxyz};
 use quadstate_messages::{
     aid_outcome, estimate_flags as ef, AidRecord, AidingStatus, Header, ImuSample, LegState,
     MocapSample, RejectReason, Rejections, StateEstimate,
 };
 
+pub use cycle::update_legs;
 use cycle::{correct, cycle, predict, PendingCorrection};
 pub use mocap::mocap_covariance;
 pub use smoother::{smooth_window, SmoothingWindow};
@@ -121,7 +130,7 @@ fn stateless(
 /// The estimator's filter logic around the EKF, clock-free (times come with the samples).
 pub struct Estimator {
     cfg: quadstate_config::EstimatorSection,
-    filter: Option<Eskf>,
+    filter: Option<Filter>,
     init_sum_accel: Vector3<f64>,
     init_sum_gyro: Vector3<f64>,
     init_n: u32,
@@ -342,7 +351,11 @@ impl Estimator {
                     gyro_bias_radps: 0.002,
                     accel_bias_mps2: 0.05,
                 };
-                self.filter = Some(Eskf::new(self.filter_params(), x, &sigma.into()));
+                self.filter = Some(Filter::new(
+                    self.filter_params(),
+                    x,
+                    &sigma.legged(UNPLACED_FOOT_SIGMA_M),
+                ));
                 self.history.clear();
             }
             return Some(stateless(
@@ -386,7 +399,7 @@ impl Estimator {
 
     /// A filter started from a motion-capture pose (for a start while moving and a restart):
     /// zero velocity and biases, with their start-up uncertainty.
-    fn filter_from_mocap(&self, m: &MocapSample) -> Eskf {
+    fn filter_from_mocap(&self, m: &MocapSample) -> Filter {
         let x = NominalState {
             world_from_body: from_wxyz(m.world_from_body),
             pos_world_m: Vector3::from(m.pos_world_m),
@@ -401,7 +414,11 @@ impl Estimator {
             gyro_bias_radps: 0.005,
             accel_bias_mps2: 0.1,
         };
-        Eskf::new(self.filter_params(), x, &sigma.into())
+        Filter::new(
+            self.filter_params(),
+            x,
+            &sigma.legged(UNPLACED_FOOT_SIGMA_M),
+        )
     }
 
     /// The filter's state failed its check: count it, drop it and start again from the best
@@ -476,7 +493,7 @@ impl Estimator {
     }
 
     /// The filter (state and full covariance) after the last cycle; `None` while aligning.
-    pub fn filter(&self) -> Option<&Eskf> {
+    pub fn filter(&self) -> Option<&Filter> {
         self.filter.as_ref()
     }
 

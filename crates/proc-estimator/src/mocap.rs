@@ -43,7 +43,7 @@ pub(crate) struct TakeoverWindow {
 }
 
 impl TakeoverWindow {
-    pub(crate) fn open(m: &MocapSample, f: &Eskf) -> Self {
+    pub(crate) fn open(m: &MocapSample, f: &Filter) -> Self {
         Self {
             stamp_ns: m.header.stamp_ns,
             mocap_pos_world_m: Vector3::from(m.pos_world_m),
@@ -57,7 +57,7 @@ impl TakeoverWindow {
     /// terms a wrong heading does not change (a filter whose yaw drifted must still be
     /// reset): the distance moved horizontally, the change of height, and the rotation in
     /// the body frame.
-    pub(crate) fn agrees(&self, m: &MocapSample, f: &Eskf) -> bool {
+    pub(crate) fn agrees(&self, m: &MocapSample, f: &Filter) -> bool {
         let window_s = m.header.stamp_ns.saturating_sub(self.stamp_ns) as f64 * 1e-9;
         let moved_mocap_m = Vector3::from(m.pos_world_m) - self.mocap_pos_world_m;
         let moved_filter_m = f.x.pos_world_m - self.filter_pos_world_m;
@@ -184,7 +184,7 @@ impl Estimator {
 
     /// The filter as it was at `stamp_ns` (the last cycle of the history at or before it;
     /// the current filter when the history does not reach back that far).
-    pub(crate) fn filter_at(&self, stamp_ns: u64) -> Option<&Eskf> {
+    pub(crate) fn filter_at(&self, stamp_ns: u64) -> Option<&Filter> {
         self.history
             .iter()
             .rev()

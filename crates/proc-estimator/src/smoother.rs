@@ -14,7 +14,7 @@ pub(crate) struct Cycle {
     pub(crate) legs: Option<LegState>,
     /// Whether the gravity and leg updates ran on this cycle (`updates_every_cycles`).
     pub(crate) updates: bool,
-    pub(crate) after: Eskf,
+    pub(crate) after: Filter,
 }
 
 /// Cycles kept: 64 ms at 1 kHz, above the motion-capture latency of every scenario.
@@ -53,7 +53,15 @@ pub fn smooth_window(w: &SmoothingWindow) -> Option<StateEstimate> {
         let phi = transition(&wb, &a, &r, later.dt_s);
         // A prior that is not positive definite (a diverged stretch): start over from
         // this cycle's posterior rather than give up the window.
-        x_s = backward_step(&c.after.x, &c.after.p, &phi, &f.x, &f.p, &x_s).unwrap_or(c.after.x);
+        x_s = backward_step(
+            &c.after.x,
+            &c.after.base_cov(),
+            &phi,
+            &f.x,
+            &f.base_cov(),
+            &x_s,
+        )
+        .unwrap_or(c.after.x);
         later = c;
     }
     let oldest = later;

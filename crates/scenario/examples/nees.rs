@@ -1,5 +1,5 @@
 //! Monte-Carlo consistency of the estimator on the simulator (`cargo run --release -p
-//! quadstate-scenario --example nees [SEEDS [SECONDS [SCENARIO]]]`, default 16 × 15 s of
+//! quadstate-scenario --example nees [SEEDS [SECONDS [SCENARIO [CONFIG]]]]`, default 16 × 15 s of
 //! `bound-60s`,
 //! the first 2 s not judged): the ANEES of attitude, position, both, and velocity, the χ²
 //! 95 % band of the runs' mean, and the share of the steps inside it (see
@@ -11,7 +11,14 @@ use quadstate_scenario::consistency::measure_on;
 use quadstate_scenario::Scenario;
 
 fn main() {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/sim.toml");
+    let mut args = std::env::args().skip(1);
+    let seeds = args.next().and_then(|a| a.parse().ok()).unwrap_or(16);
+    let seconds = args.next().and_then(|a| a.parse().ok()).unwrap_or(15.0);
+    let name = args.next().unwrap_or_else(|| "bound-60s".into());
+    let path = args.next().map_or_else(
+        || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/sim.toml"),
+        std::path::PathBuf::from,
+    );
     let base = match Config::load(&path) {
         Ok(c) => c,
         Err(e) => {
@@ -19,10 +26,6 @@ fn main() {
             std::process::exit(2);
         }
     };
-    let mut args = std::env::args().skip(1);
-    let seeds = args.next().and_then(|a| a.parse().ok()).unwrap_or(16);
-    let seconds = args.next().and_then(|a| a.parse().ok()).unwrap_or(15.0);
-    let name = args.next().unwrap_or_else(|| "bound-60s".into());
     let Some(scenario) = Scenario::from_name(&name) else {
         eprintln!("no scenario {name:?}");
         std::process::exit(2);

@@ -72,7 +72,7 @@ pub struct StepNees {
 }
 
 /// The NEES of `f` against `truth`; `None` when a covariance block cannot be inverted.
-pub fn step_nees(f: &quadstate_ekf::Eskf, truth: &SimTruth) -> Option<StepNees> {
+pub fn step_nees<const N: usize>(f: &quadstate_ekf::Eskf<N>, truth: &SimTruth) -> Option<StepNees> {
     let q_true = from_wxyz(truth.world_from_body);
     let dtheta = (f.x.world_from_body.inverse() * q_true).scaled_axis();
     let dp = Vector3::from(truth.pos_world_m) - f.x.pos_world_m;

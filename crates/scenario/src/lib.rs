@@ -164,7 +164,7 @@ pub struct Step<'a> {
     pub gait_mode: Mode,
     /// The filter after this step's updates (state and full covariance), for consistency
     /// checks; `None` while aligning.
-    pub filter: Option<&'a quadstate_ekf::Eskf>,
+    pub filter: Option<&'a quadstate_proc_estimator::Filter>,
     /// The estimator itself (its aiding status, for reports).
     pub estimator: &'a quadstate_proc_estimator::Estimator,
 }
@@ -399,6 +399,41 @@ mod tests {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/sim.toml");
         #[allow(clippy::unwrap_used)]
         Config::load(&path).unwrap()
+    }
+
+    /// Worst position and CoM height error (m) of the valid estimates after `settle_s`, and
+    /// the feet the filter distrusted, over `seconds` of `scenario` with the stance feet as
+    /// states.
+    fn foot_position_run(scenario: Scenario, seconds: f64, settle_s: f64) -> (f64, f64, u64) {
+        let mut c = scenario.configure(&config());
+        c.estimator.filter.stance_model = quadstate_config::StanceModel::FootPosition;
+        let (mut worst_pos, mut worst_z, mut slips) = (0.0f64, 0.0f64, 0u64);
+        let mut k = 0u64;
+        run(scenario, &c, seconds, |s| {
+            k += 1;
+            if let (Some(e), Some(f)) = (s.estimate.filter(|e| e.is_valid()), s.filter) {
+                slips = f.feet.slips;
+                if k as f64 * 1e-3 > settle_s {
+                    let d = nalgebra::Vector3::from(e.pos_world_m)
+                        - nalgebra::Vector3::from(s.truth.pos_world_m);
+                    worst_pos = worst_pos.max(d.norm());
+                    worst_z = worst_z.max(d.z.abs());
+                }
+            }
+        });
+        (worst_pos, worst_z, slips)
+    }
+
+    #[test]
+    fn with_the_feet_as_states_the_estimate_follows_the_bounding_robot() {
+        // With motion capture: as close as the flat-floor model (0.1 mm typical).
+        let (pos, _, slips) = foot_position_run(Scenario::Bound60s, 6.0, 1.0);
+        assert!(pos < 0.002, "position off by {pos} m");
+        assert_eq!(slips, 0, "no foot slides on the ideal plant");
+        // Without it the height rests on the feet alone: within 1 cm over 6 s of bounding
+        // (the flat-floor prior is one update per touchdown).
+        let (_, z, _) = foot_position_run(Scenario::Bound60sNoMocap, 6.0, 1.0);
+        assert!(z < 0.01, "height off by {z} m");
     }
 
     #[test]

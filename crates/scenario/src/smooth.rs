@@ -13,7 +13,7 @@
 use nalgebra::{Matrix3, Vector3};
 use quadstate_config::EstimatorSection;
 use quadstate_ekf::smoothing::{backward_step, transition};
-use quadstate_ekf::{Eskf, Mat15, NominalState, StanceLeg};
+use quadstate_ekf::{Mat15, NominalState};
 use quadstate_messages::{imu_flags, LegState, MocapSample};
 use quadstate_proc_estimator::Estimator;
 use quadstate_sim::rotation::from_wxyz;
@@ -41,26 +41,11 @@ struct StepStore {
     p_post: Mat15,
 }
 
-fn legs_update(f: &mut Eskf, cfg: &EstimatorSection, l: &LegState) {
-    let d = cfg.hip_separation_m / 2.0;
-    for i in 0..2 {
-        if l.contact[i] != 0 {
-            let _ = f.update_stance_leg(&StanceLeg {
-                hip_body_m: Vector3::new(if i == 0 { -d } else { d }, 0.0, 0.0),
-                angle_body_rad: l.angle_body_rad[i],
-                angle_rate_body_radps: l.angle_rate_body_radps[i],
-                length_m: l.length_m[i],
-                length_rate_mps: l.length_rate_mps[i],
-            });
-        }
-    }
-}
-
 /// Forward filter and RTS smoother over `records` (a scenario log, in its order).
 pub fn rts(records: &[Record], cfg: &EstimatorSection) -> SmoothRun {
     // The estimator aligns; the smoother's forward pass starts from its filter.
     let mut aligner = Estimator::new(cfg.clone());
-    let mut filter: Option<Eskf> = None;
+    let mut filter: Option<quadstate_proc_estimator::Filter> = None;
     let mut steps: Vec<StepStore> = Vec::new();
     // Offline every frame is known in advance: fuse each at the step of its capture stamp (the
     // log holds it where it was delivered, its latency later).
@@ -110,9 +95,9 @@ pub fn rts(records: &[Record], cfg: &EstimatorSection) -> SmoothRun {
                             r: Matrix3::identity(),
                             dt: 0.0,
                             x_prior: f.x,
-                            p_prior: f.p,
+                            p_prior: f.base_cov(),
                             x_post: f.x,
-                            p_post: f.p,
+                            p_post: f.base_cov(),
                         });
                     }
                     continue;
@@ -127,7 +112,7 @@ pub fn rts(records: &[Record], cfg: &EstimatorSection) -> SmoothRun {
                 let a = accel - f.x.accel_bias_mps2;
                 let rmat = f.x.world_from_body.to_rotation_matrix().into_inner();
                 f.predict_with(&gyro, &accel, dt, saturated);
-                let (x_prior, p_prior) = (f.x, f.p);
+                let (x_prior, p_prior) = (f.x, f.base_cov());
                 // As the estimator: the gravity and leg updates on one cycle in
                 // `updates_every_cycles`.
                 cycles += 1;
@@ -138,7 +123,7 @@ pub fn rts(records: &[Record], cfg: &EstimatorSection) -> SmoothRun {
                     if let Some(l) =
                         legs.filter(|l| t.saturating_sub(l.header.stamp_ns) < 20_000_000)
                     {
-                        legs_update(f, cfg, &l);
+                        quadstate_proc_estimator::update_legs(f, cfg, &l);
                     }
                 }
                 while mocap.front().is_some_and(|m| m.header.stamp_ns <= t) {
@@ -166,7 +151,7 @@ pub fn rts(records: &[Record], cfg: &EstimatorSection) -> SmoothRun {
                     x_prior,
                     p_prior,
                     x_post: f.x,
-                    p_post: f.p,
+                    p_post: f.base_cov(),
                 });
             }
         }

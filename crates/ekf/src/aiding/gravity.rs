@@ -10,7 +10,7 @@ use nalgebra::{Matrix3, SMatrix, Vector3};
 use crate::state::idx::{ACCEL_BIAS, ATT};
 use crate::{skew, AidSource, Eskf, UpdateError, GRAVITY_MPS2};
 
-impl Eskf {
+impl<const N: usize> Eskf<N> {
     /// Gravity-direction update from the accelerometer, weighted by how far the body is from
     /// quasi-static (|‖a‖ − g| and body rate); skipped far from it.
     pub fn update_gravity(&mut self, accel_mps2: &Vector3<f64>) -> Result<f64, UpdateError> {
@@ -49,10 +49,10 @@ impl Eskf {
 
     /// The accelerometer-at-rest model: the predicted specific force (gravity seen in the
     /// body frame plus the bias) and its Jacobian with respect to the error state.
-    pub fn gravity_model(&self) -> (Vector3<f64>, SMatrix<f64, 3, 15>) {
+    pub fn gravity_model(&self) -> (Vector3<f64>, SMatrix<f64, 3, N>) {
         let rot = self.x.world_from_body.to_rotation_matrix().into_inner();
         let up_body = rot.transpose() * Vector3::new(0.0, 0.0, GRAVITY_MPS2);
-        let mut h = SMatrix::<f64, 3, 15>::zeros();
+        let mut h = SMatrix::<f64, 3, N>::zeros();
         h.fixed_view_mut::<3, 3>(0, ATT).copy_from(&skew(&up_body));
         h.fixed_view_mut::<3, 3>(0, ACCEL_BIAS)
             .copy_from(&Matrix3::identity());

@@ -23,7 +23,7 @@ pub struct StanceLeg {
 
 impl StanceLeg {
     /// Hip→foot vector in the body frame.
-    fn leg_body(&self) -> Vector3<f64> {
+    pub(crate) fn leg_body(&self) -> Vector3<f64> {
         let (s, c) = (
             libm::sin(self.angle_body_rad),
             libm::cos(self.angle_body_rad),
@@ -42,7 +42,7 @@ impl StanceLeg {
     }
 }
 
-impl Eskf {
+impl<const N: usize> Eskf<N> {
     /// Stance-leg update: the foot is on the ground (z = 0) and does not move (x, z velocity).
     pub fn update_stance_leg(&mut self, leg: &StanceLeg) -> Result<f64, UpdateError> {
         let (predicted, h) = self.stance_leg_model(leg);
@@ -62,13 +62,13 @@ impl Eskf {
     /// The stance-leg measurement model at the current state: the predicted stance-foot
     /// height and x, z velocity (world frame), and its Jacobian with respect to the error
     /// state.
-    pub fn stance_leg_model(&self, leg: &StanceLeg) -> (Vector3<f64>, SMatrix<f64, 3, 15>) {
+    pub fn stance_leg_model(&self, leg: &StanceLeg) -> (Vector3<f64>, SMatrix<f64, 3, N>) {
         let rot = self.x.world_from_body.to_rotation_matrix().into_inner();
         let r_foot_b = leg.hip_body_m + leg.leg_body();
         let u = self.last_gyro_body_radps.cross(&r_foot_b) + leg.leg_body_rate();
         let foot_z = self.x.pos_world_m.z + (rot * r_foot_b).z;
         let foot_v = self.x.vel_world_mps + rot * u;
-        let mut h = SMatrix::<f64, 3, 15>::zeros();
+        let mut h = SMatrix::<f64, 3, N>::zeros();
         // Height row: ∂/∂δp_z = 1, ∂/∂δθ = −e_zᵀ R [r]×.
         h[(0, POS + 2)] = 1.0;
         let hth = -(rot * skew(&r_foot_b));

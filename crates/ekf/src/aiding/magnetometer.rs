@@ -11,7 +11,7 @@ use nalgebra::{SMatrix, SVector, Vector3};
 use crate::state::idx::ATT;
 use crate::{skew, AidSource, Eskf, UpdateError};
 
-impl Eskf {
+impl<const N: usize> Eskf<N> {
     /// Heading update from a magnetometer: the horizontal part of the field, seen in the world
     /// frame, points to magnetic north (+y of an east-north-up world). Only heading is
     /// corrected; the field's inclination and magnitude are not used, so a disturbed field can
@@ -44,12 +44,12 @@ impl Eskf {
     pub fn magnetic_heading_measurement(
         &self,
         mag_body: &Vector3<f64>,
-    ) -> Option<(SVector<f64, 1>, SMatrix<f64, 1, 15>)> {
+    ) -> Option<(SVector<f64, 1>, SMatrix<f64, 1, N>)> {
         let (psi, h) = self.magnetic_heading_model(mag_body)?;
         let up_body = self.x.world_from_body.inverse() * Vector3::z();
         let h_th = Vector3::new(h[(0, ATT)], h[(0, ATT + 1)], h[(0, ATT + 2)]);
         let h_yaw = up_body * h_th.dot(&up_body);
-        let mut h = SMatrix::<f64, 1, 15>::zeros();
+        let mut h = SMatrix::<f64, 1, N>::zeros();
         for j in 0..3 {
             h[(0, ATT + j)] = h_yaw[j];
         }
@@ -61,7 +61,7 @@ impl Eskf {
     pub fn magnetic_heading_model(
         &self,
         mag_body: &Vector3<f64>,
-    ) -> Option<(f64, SMatrix<f64, 1, 15>)> {
+    ) -> Option<(f64, SMatrix<f64, 1, N>)> {
         let rot = self.x.world_from_body.to_rotation_matrix().into_inner();
         let h = rot * mag_body;
         let n2 = h.x * h.x + h.y * h.y;
@@ -71,7 +71,7 @@ impl Eskf {
         let psi = libm::atan2(h.x, h.y);
         // dh = −R [m]× δθ; dψ = (h_y dh_x − h_x dh_y) / (h_x² + h_y²).
         let dh = -(rot * skew(mag_body));
-        let mut jac = SMatrix::<f64, 1, 15>::zeros();
+        let mut jac = SMatrix::<f64, 1, N>::zeros();
         for j in 0..3 {
             jac[(0, ATT + j)] = (h.y * dh[(0, j)] - h.x * dh[(1, j)]) / n2;
         }

@@ -14,7 +14,7 @@ use crate::state::idx::{ATT, POS};
 use crate::update::gate_nis;
 use crate::{AidSource, Eskf, Jacobian, Mat6, UpdateError};
 
-impl Eskf {
+impl<const N: usize> Eskf<N> {
     /// A pose measured `dt_s` after the state's time, moved back to it with the state's
     /// velocity and body rate. Motion-capture frames (480 Hz) fall between IMU cycles (1 kHz):
     /// fused unshifted, a frame up to 1 ms off carries v·dt of position (0.5 mm at 0.5 m/s)
@@ -79,7 +79,7 @@ impl Eskf {
         }
         // Attitude and position are the error state's first six elements: H = [I 0].
         let jacobian = Jacobian::Block { start: ATT };
-        let g: SMatrix<f64, 15, 6> = jacobian.right_of(&self.p);
+        let g: SMatrix<f64, N, 6> = jacobian.right_of(&self.p);
         let s = g.fixed_rows::<6>(ATT).into_owned() + rn;
         let gate = self.params.gate_chi2_3;
         // Each half's gate on its marginal; its S⁻¹ is kept for a half fused alone.
@@ -118,7 +118,7 @@ impl Eskf {
             // One half passes: it alone is fused; the other keeps its own refusal.
             (Ok((n, c)), Err(e)) | (Err(e), Ok((n, c))) => {
                 let start = if att.is_ok() { ATT } else { POS };
-                let g3: SMatrix<f64, 15, 3> = g.fixed_columns::<3>(start).into_owned();
+                let g3: SMatrix<f64, N, 3> = g.fixed_columns::<3>(start).into_owned();
                 let rn3: Matrix3<f64> = rn.fixed_view::<3, 3>(start, start).into_owned();
                 let r3: Vector3<f64> = r.fixed_rows::<3>(start).into_owned();
                 let fused = self

@@ -2,6 +2,7 @@
 //! Every update records its outcome in the filter's status record for its source
 //! ([`crate::status`]) and returns it.
 
+pub mod feet;
 pub mod gravity;
 pub mod legs;
 pub mod magnetic_disturbance;

@@ -11,7 +11,7 @@ use nalgebra::{Matrix3, Vector3};
 use crate::state::idx::VEL;
 use crate::{AidSource, Eskf, UpdateError};
 
-impl Eskf {
+impl<const N: usize> Eskf<N> {
     /// Velocity update (world frame) with noise `sigma_mps` (1σ) on each axis.
     pub fn update_velocity(
         &mut self,
