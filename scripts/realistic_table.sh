@@ -4,18 +4,25 @@
 # bound-60s-real-no-mocap and bound-60s-slip, seeds 1–8. Writes every run's metrics to OUT
 # (default target/realistic), all of them to OUT/realistic.json, and prints the markdown
 # tables from that file: each figure's median over the seeds and its worst seed, beside the
-# target.
+# target. STANCE (default foot_velocity) is the estimator's `estimator.filter.stance_model`,
+# set over config/sim.toml (the ideal bound-60s and bound-60s-no-mocap are run too, for the
+# comparison of the two stance models).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-target/realistic}
+stance=${STANCE:-foot_velocity}
 mkdir -p "$out"
 rm -f "$out"/*.json
 exe=target/release/quadstate
 cargo build --release -q --bin quadstate
-scenarios=(bound-60s-real bound-60s-real-no-mocap bound-60s-slip)
+config="$out/config.toml"
+sed "s/^\[estimator.filter\]\$/[estimator.filter]\nstance_model = \"$stance\"/" config/sim.toml > "$config"
+grep -q "^stance_model = \"$stance\"" "$config"
+scenarios=(bound-60s-real bound-60s-real-no-mocap bound-60s-slip bound-60s bound-60s-no-mocap)
 for sc in "${scenarios[@]}"; do
     for seed in 1 2 3 4 5 6 7 8; do
-        "$exe" sim --scenario "$sc" --seed "$seed" --metrics "$out/$sc.$seed.json" > /dev/null
+        "$exe" sim --config "$config" --scenario "$sc" --seed "$seed" \
+            --metrics "$out/$sc.$seed.json" > /dev/null
     done
 done
 python3 - "$out" "${scenarios[@]}" <<'PY'
@@ -50,7 +57,7 @@ rows = [("pitch_rmse_deg", "pitch RMSE", "°", 3, "≤ 0.1", "≤ 0.5"),
 for sc in scenarios:
     rs = [r for r in runs if r["scenario"] == sc]
     mocap = "no-mocap" not in sc
-    print(f"\n{sc}, seeds 1–8:\n")
+    print(f"\n{sc}, seeds 1–8 (stance model {os.environ.get('STANCE', 'foot_velocity')}):\n")
     print("| figure | median | worst seed | target |")
     print("|---|---|---|---|")
     for key, name, unit, digits, t_mocap, t_none in rows:

@@ -153,6 +153,8 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
     let mut aiding: Vec<(f64, quadstate_messages::AidingStatus)> = Vec::new();
     // One run's NEES against the χ²(3) band, from the first valid estimate on.
     let mut in_band = quadstate_scenario::consistency::InBand::default();
+    // Stance feet the filter stopped trusting (`stance_model = "foot_position"`).
+    let mut feet_distrusted = 0u64;
     // The run in delivery order, for the thesis's planar model afterwards.
     let mut records: Vec<Record> = Vec::new();
     let summary = run(scenario, &cfg, duration_s, |s| {
@@ -233,6 +235,9 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
         let Some(e) = s.estimate.filter(|e| e.flags & estimate_flags::VALID != 0) else {
             return;
         };
+        if let Some(f) = s.filter {
+            feet_distrusted = f.feet.slips;
+        }
         if let Some(n) = s
             .filter
             .and_then(|f| quadstate_scenario::consistency::step_nees(f, &s.truth))
@@ -281,6 +286,7 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
         "slip_events": summary.slip_events,
         "false_contacts": summary.false_contacts,
         "missed_contacts": summary.missed_contacts,
+        "feet_distrusted": feet_distrusted,
         "nees_in_band_fraction": {
             "attitude": att_in, "position": pos_in, "velocity": vel_in,
         },

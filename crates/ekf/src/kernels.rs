@@ -52,7 +52,9 @@ impl<const M: usize, const N: usize> Jacobian<'_, M, N> {
 /// measurement far more precise than the state makes indefinite (a test in
 /// `tests/invariants.rs` finds such sequences). The result is made exactly symmetric.
 /// Two rank-M updates of P, as the expanded form, each over the whole matrix.
-pub fn joseph<const M: usize, const N: usize>(
+/// `A` (≤ N) is the dimension in use: rows and columns from `n` on must be uncorrelated
+/// with the rest (zero off the diagonal) and are left as they are.
+pub fn joseph<const M: usize, const N: usize, const A: usize>(
     p: &mut MatN<N>,
     k: &SMatrix<f64, N, M>,
     g: &SMatrix<f64, N, M>,
@@ -62,28 +64,29 @@ pub fn joseph<const M: usize, const N: usize>(
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     if simd::wide() {
         // SAFETY: `simd::wide` checked at run time that this CPU has AVX2 and FMA.
-        unsafe { simd::joseph(p, k, g, rn, h) };
+        unsafe { simd::joseph::<M, N, A>(p, k, g, rn, h) };
         return;
     }
-    joseph_kernel(p, k, g, rn, h);
+    joseph_kernel::<M, N, A>(p, k, g, rn, h);
 }
 
 /// The body of [`joseph`], inlined into each instruction-set variant.
 #[inline(always)]
-fn joseph_kernel<const M: usize, const N: usize>(
+fn joseph_kernel<const M: usize, const N: usize, const A: usize>(
     p: &mut MatN<N>,
     k: &SMatrix<f64, N, M>,
     g: &SMatrix<f64, N, M>,
     rn: &SMatrix<f64, M, M>,
     h: Jacobian<'_, M, N>,
 ) {
+    let n = if A < N { A } else { N };
     // L = P − K Gᵀ, in place.
-    rank_update(p, k, g);
+    rank_update::<M, N, A>(p, k, g);
     // W = L Hᵀ − K R; then L − W Kᵀ.
     let w = h.right_of(p) - k * rn;
-    rank_update(p, &w, k);
+    rank_update::<M, N, A>(p, &w, k);
     // The two triangles differ by rounding: their mean.
-    for j in 1..N {
+    for j in 1..n {
         for i in 0..j {
             let v = 0.5 * (p[(i, j)] + p[(j, i)]);
             p[(i, j)] = v;
@@ -97,22 +100,24 @@ fn joseph_kernel<const M: usize, const N: usize>(
 /// of the upper triangle, each entry a dot product of two contiguous columns of U; stops at
 /// the first pivot that is not positive (or not a number). (Measured against nalgebra's
 /// factorisation, a right-looking elimination and fixed-length dot products: the fastest.)
-pub fn has_cholesky_factor<const N: usize>(p: &MatN<N>) -> bool {
+/// Only the leading `A` × `A` block is read: the rest must be uncorrelated with it and
+/// positive on its diagonal (the legged filter's unused feet).
+pub fn has_cholesky_factor<const N: usize, const A: usize>(p: &MatN<N>) -> bool {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     if simd::wide() {
         // SAFETY: `simd::wide` checked at run time that this CPU has AVX2 and FMA.
-        return unsafe { simd::has_cholesky_factor(p) };
+        return unsafe { simd::has_cholesky_factor::<N, A>(p) };
     }
-    has_cholesky_factor_kernel(p)
+    has_cholesky_factor_kernel::<N, A>(p)
 }
 
 /// The body of [`has_cholesky_factor`], inlined into each instruction-set variant.
 #[inline(always)]
-fn has_cholesky_factor_kernel<const N: usize>(p: &MatN<N>) -> bool {
+fn has_cholesky_factor_kernel<const N: usize, const A: usize>(p: &MatN<N>) -> bool {
     // u[j] is column j of U (rows 0..=j).
-    let mut u = [[0.0f64; N]; N];
-    let mut inv_diag = [0.0f64; N];
-    for j in 0..N {
+    let mut u = [[0.0f64; A]; A];
+    let mut inv_diag = [0.0f64; A];
+    for j in 0..(if A < N { A } else { N }) {
         for i in 0..=j {
             let (ui, uj) = (&u[i][..i], &u[j][..i]);
             let mut s = p[(i, j)];
@@ -134,18 +139,20 @@ fn has_cholesky_factor_kernel<const N: usize>(p: &MatN<N>) -> bool {
     true
 }
 
-/// A −= U Vᵀ for 15 × M factors, column by column (the sum in the order m = 0, 1, …).
+/// A −= U Vᵀ for N × M factors on the leading `A` × `A` block, column by column (the sum in
+/// the order m = 0, 1, …).
 #[inline(always)]
-fn rank_update<const M: usize, const N: usize>(
+fn rank_update<const M: usize, const N: usize, const A: usize>(
     a: &mut MatN<N>,
     u: &SMatrix<f64, N, M>,
     v: &SMatrix<f64, N, M>,
 ) {
+    let n = if A < N { A } else { N };
     let (us, vs) = (u.as_slice(), v.as_slice());
-    for (j, col) in a.as_mut_slice().chunks_exact_mut(N).enumerate() {
+    for (j, col) in a.as_mut_slice().chunks_exact_mut(N).take(n).enumerate() {
         for (um, vm) in us.chunks_exact(N).zip(vs.chunks_exact(N)) {
             let vj = vm[j];
-            for (c, ui) in col.iter_mut().zip(um) {
+            for (c, ui) in col[..n].iter_mut().zip(&um[..n]) {
                 *c -= ui * vj;
             }
         }
@@ -153,8 +160,12 @@ fn rank_update<const M: usize, const N: usize>(
 }
 
 /// Copies the upper triangle of `p` onto the lower: exactly symmetric afterwards.
-pub(crate) fn mirror_upper<const N: usize>(p: &mut MatN<N>) {
-    mirror_upper_block::<N, N>(p);
+pub(crate) fn mirror_upper<const N: usize, const A: usize>(p: &mut MatN<N>) {
+    for j in 1..(if A < N { A } else { N }) {
+        for i in 0..j {
+            p[(j, i)] = p[(i, j)];
+        }
+    }
 }
 
 /// Copies the upper triangle of `p`'s leading B × B block onto its lower triangle.
@@ -174,7 +185,9 @@ pub(crate) fn mirror_upper_block<const B: usize, const N: usize>(p: &mut MatN<N>
 /// rest of that block and the bias rows of its columns are mirrored (the result is exactly
 /// symmetric for a symmetric P), everything else is copied.
 /// In place: each column (then row) is read before it is written, so no copy is made.
-pub fn propagate_covariance<const N: usize>(
+/// Columns and rows from `A` (≤ N) on must be uncorrelated with the base state; Φ leaves
+/// them alone (the feet do not move), so they are not visited.
+pub fn propagate_covariance<const N: usize, const A: usize>(
     p: &mut MatN<N>,
     w_skew: &Matrix3<f64>,
     v_th: &Matrix3<f64>,
@@ -184,26 +197,27 @@ pub fn propagate_covariance<const N: usize>(
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     if simd::wide() {
         // SAFETY: `simd::wide` checked at run time that this CPU has AVX2 and FMA.
-        unsafe { simd::propagate_covariance(p, w_skew, v_th, v_ba, dt) };
+        unsafe { simd::propagate_covariance::<N, A>(p, w_skew, v_th, v_ba, dt) };
         return;
     }
-    propagate_covariance_kernel(p, w_skew, v_th, v_ba, dt);
+    propagate_covariance_kernel::<N, A>(p, w_skew, v_th, v_ba, dt);
 }
 
 /// The body of [`propagate_covariance`], inlined into each instruction-set variant.
 #[inline(always)]
-fn propagate_covariance_kernel<const N: usize>(
+fn propagate_covariance_kernel<const N: usize, const A: usize>(
     p: &mut MatN<N>,
     w_skew: &Matrix3<f64>,
     v_th: &Matrix3<f64>,
     v_ba: &Matrix3<f64>,
     dt: f64,
 ) {
+    let n = if A < N { A } else { N };
     let ws = w_skew * dt;
     let vt = v_th * dt;
     let vb = v_ba * dt;
     let a = p;
-    for c in 0..N {
+    for c in 0..n {
         let pt = [a[(ATT, c)], a[(ATT + 1, c)], a[(ATT + 2, c)]];
         let pv = [a[(VEL, c)], a[(VEL + 1, c)], a[(VEL + 2, c)]];
         let pbg = [
@@ -266,7 +280,7 @@ fn propagate_covariance_kernel<const N: usize>(
         }
     }
     mirror_upper_block::<9, N>(out);
-    for r in GYRO_BIAS..N {
+    for r in GYRO_BIAS..n {
         for c in 0..9 {
             out[(r, c)] = out[(c, r)];
         }
@@ -288,30 +302,30 @@ mod simd {
     }
 
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn joseph<const M: usize, const N: usize>(
+    pub(super) fn joseph<const M: usize, const N: usize, const A: usize>(
         p: &mut MatN<N>,
         k: &SMatrix<f64, N, M>,
         g: &SMatrix<f64, N, M>,
         rn: &SMatrix<f64, M, M>,
         h: super::Jacobian<'_, M, N>,
     ) {
-        super::joseph_kernel(p, k, g, rn, h);
+        super::joseph_kernel::<M, N, A>(p, k, g, rn, h);
     }
 
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn has_cholesky_factor<const N: usize>(p: &MatN<N>) -> bool {
-        super::has_cholesky_factor_kernel(p)
+    pub(super) fn has_cholesky_factor<const N: usize, const A: usize>(p: &MatN<N>) -> bool {
+        super::has_cholesky_factor_kernel::<N, A>(p)
     }
 
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn propagate_covariance<const N: usize>(
+    pub(super) fn propagate_covariance<const N: usize, const A: usize>(
         p: &mut MatN<N>,
         w_skew: &Matrix3<f64>,
         v_th: &Matrix3<f64>,
         v_ba: &Matrix3<f64>,
         dt: f64,
     ) {
-        super::propagate_covariance_kernel(p, w_skew, v_th, v_ba, dt);
+        super::propagate_covariance_kernel::<N, A>(p, w_skew, v_th, v_ba, dt);
     }
 }
 
@@ -346,7 +360,7 @@ mod tests {
             .copy_from(&(-r * dt));
         let dense = phi * p * phi.transpose();
         let mut blocks = p;
-        propagate_covariance(&mut blocks, &w_att, &(-r * skew(&a)), &(-r), dt);
+        propagate_covariance::<15, 15>(&mut blocks, &w_att, &(-r * skew(&a)), &(-r), dt);
         assert!(
             (dense - blocks).abs().max() < 1e-12,
             "{}",
@@ -367,9 +381,15 @@ mod tests {
                 p -= v * v.transpose() * (lowest + 1.0 + 10.0 * rnd().abs());
                 p = (p + p.transpose()) * 0.5;
             }
-            assert_eq!(has_cholesky_factor(&p), p.cholesky().is_some(), "case {k}");
+            assert_eq!(
+                has_cholesky_factor::<15, 15>(&p),
+                p.cholesky().is_some(),
+                "case {k}"
+            );
         }
-        assert!(!has_cholesky_factor(&(Mat15::identity() * f64::NAN)));
+        assert!(!has_cholesky_factor::<15, 15>(
+            &(Mat15::identity() * f64::NAN)
+        ));
     }
 
     /// Both instruction-set variants of the covariance kernels give bit-identical results (no
@@ -390,9 +410,9 @@ mod tests {
             let v_th = Matrix3::from_fn(|_, _| rnd());
             let v_ba = Matrix3::from_fn(|_, _| rnd());
             let (mut portable, mut wide) = (p, p);
-            propagate_covariance_kernel(&mut portable, &w, &v_th, &v_ba, 0.001);
+            propagate_covariance_kernel::<15, 15>(&mut portable, &w, &v_th, &v_ba, 0.001);
             // SAFETY: `simd::wide` returned true above.
-            unsafe { simd::propagate_covariance(&mut wide, &w, &v_th, &v_ba, 0.001) };
+            unsafe { simd::propagate_covariance::<15, 15>(&mut wide, &w, &v_th, &v_ba, 0.001) };
             assert_eq!(portable, wide);
             let k = SMatrix::<f64, 15, 6>::from_fn(|_, _| rnd());
             let g = SMatrix::<f64, 15, 6>::from_fn(|_, _| rnd());
@@ -400,9 +420,9 @@ mod tests {
             let h = SMatrix::<f64, 6, 15>::from_fn(|_, _| rnd());
             for jac in [Jacobian::Block { start: 3 }, Jacobian::Dense(&h)] {
                 let (mut portable, mut wide) = (p, p);
-                joseph_kernel(&mut portable, &k, &g, &rn, jac);
+                joseph_kernel::<6, 15, 15>(&mut portable, &k, &g, &rn, jac);
                 // SAFETY: as above.
-                unsafe { simd::joseph(&mut wide, &k, &g, &rn, jac) };
+                unsafe { simd::joseph::<6, 15, 15>(&mut wide, &k, &g, &rn, jac) };
                 assert_eq!(portable, wide);
             }
         }

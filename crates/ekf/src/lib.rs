@@ -134,6 +134,9 @@ pub struct Eskf<const N: usize = 15> {
     pub feet: aiding::feet::FeetState,
     /// The state's time, ns, as the owner last set it: it stamps the status records.
     time_ns: u64,
+    /// The error states in use (≤ N): the covariance kernels visit only these, so a legged
+    /// filter whose feet are not used ([`Eskf::without_feet`]) costs what the base one does.
+    dim: usize,
 }
 
 impl<const N: usize> Eskf<N> {
@@ -153,7 +156,21 @@ impl<const N: usize> Eskf<N> {
             status: AidStatusSet::default(),
             feet: aiding::feet::FeetState::default(),
             time_ns: 0,
+            dim: N,
         }
+    }
+
+    /// The same filter with only the base state in use: the feet's error states stay at
+    /// their initial variance, uncorrelated, and nothing reads or changes them (the foot
+    /// updates are not applicable).
+    pub fn without_feet(mut self) -> Self {
+        self.dim = self.dim.min(state::idx::DIM);
+        self
+    }
+
+    /// The error states in use.
+    pub fn dim(&self) -> usize {
+        self.dim
     }
 
     /// Sets the state's time (the owner's clock, ns): the status records are stamped with it.

@@ -11,7 +11,9 @@
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 use crate::kernels::propagate_covariance;
-use crate::state::idx::{ACCEL_BIAS, ATT, FOOT_BACK, FOOT_FRONT, GYRO_BIAS, LEGGED_DIM, POS, VEL};
+use crate::state::idx::{
+    ACCEL_BIAS, ATT, DIM, FOOT_BACK, FOOT_FRONT, GYRO_BIAS, LEGGED_DIM, POS, VEL,
+};
 use crate::{attitude_rate_matrix, skew, Eskf, ImuSampling, GRAVITY_MPS2};
 
 impl<const N: usize> Eskf<N> {
@@ -62,13 +64,12 @@ impl<const N: usize> Eskf<N> {
 
         // Φ = I + F·dt, its attitude block to second order (`attitude_rate_matrix`); Φ P Φᵀ
         // by blocks, F being sparse.
-        propagate_covariance(
-            &mut self.p,
-            &attitude_rate_matrix(&w, dt_s),
-            &(-r * skew(&a)),
-            &(-r),
-            dt_s,
-        );
+        let (w_skew, v_th, v_ba) = (attitude_rate_matrix(&w, dt_s), -r * skew(&a), -r);
+        if self.dim < N {
+            propagate_covariance::<N, { DIM }>(&mut self.p, &w_skew, &v_th, &v_ba, dt_s);
+        } else {
+            propagate_covariance::<N, N>(&mut self.p, &w_skew, &v_th, &v_ba, dt_s);
+        }
 
         let pr = &self.params;
         let qg = pr.gyro_noise_radps_rthz * pr.gyro_noise_radps_rthz * dt_s;
@@ -118,7 +119,7 @@ impl<const N: usize> Eskf<N> {
             self.p[(ACCEL_BIAS + i, ACCEL_BIAS + i)] += qba;
         }
         // The legged filter's stance feet may wander (a slow slip).
-        if N >= LEGGED_DIM {
+        if self.dim >= LEGGED_DIM {
             let qf = pr.foot_walk_m_rthz * pr.foot_walk_m_rthz * dt_s;
             for (i, start) in [FOOT_BACK, FOOT_FRONT].into_iter().enumerate() {
                 if self.feet.stance[i] {

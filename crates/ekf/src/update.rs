@@ -11,7 +11,9 @@
 use nalgebra::{Cholesky, Const, Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
 use crate::kernels::{has_cholesky_factor, joseph, mirror_upper, Jacobian};
-use crate::state::idx::{ACCEL_BIAS, ATT, FOOT_BACK, FOOT_FRONT, GYRO_BIAS, LEGGED_DIM, POS, VEL};
+use crate::state::idx::{
+    ACCEL_BIAS, ATT, DIM, FOOT_BACK, FOOT_FRONT, GYRO_BIAS, LEGGED_DIM, POS, VEL,
+};
 use crate::{skew, Eskf, VecN};
 
 /// Why an update was not applied.
@@ -31,7 +33,11 @@ impl<const N: usize> Eskf<N> {
     /// Makes P exactly symmetric and clamps its diagonal into [floor, ceiling].
     pub(crate) fn condition(&mut self) {
         // The two triangles differ by rounding only.
-        mirror_upper(&mut self.p);
+        if self.dim < N {
+            mirror_upper::<N, { DIM }>(&mut self.p);
+        } else {
+            mirror_upper::<N, N>(&mut self.p);
+        }
         self.clamp_diagonal();
     }
 
@@ -42,13 +48,13 @@ impl<const N: usize> Eskf<N> {
     /// A NaN variance stays NaN: the floor must not hide a broken covariance from
     /// [`Eskf::check`].
     pub(crate) fn clamp_diagonal(&mut self) {
-        for i in 0..N {
+        for i in 0..self.dim {
             let v = self.p[(i, i)];
             if v < self.params.var_floor {
                 self.p[(i, i)] = self.params.var_floor;
             } else if v > self.params.var_ceiling {
                 let scale = libm::sqrt(self.params.var_ceiling / v);
-                for j in 0..N {
+                for j in 0..self.dim {
                     self.p[(i, j)] *= scale;
                     self.p[(j, i)] *= scale;
                 }
@@ -139,7 +145,11 @@ impl<const N: usize> Eskf<N> {
         let (x0, p0) = (self.x, self.p);
         // K = G S⁻¹, S⁻¹ from S's Cholesky factor (M × M: cheaper than solving for 15 columns).
         let k = g * s_chol.inverse();
-        joseph(&mut self.p, &k, g, rn, h);
+        if self.dim < N {
+            joseph::<M, N, { DIM }>(&mut self.p, &k, g, rn, h);
+        } else {
+            joseph::<M, N, N>(&mut self.p, &k, g, rn, h);
+        }
         self.inject(&(k * r));
         self.clamp_diagonal();
         // A measurement far more precise than the state (a gain of 1e9 against variances of
@@ -148,7 +158,12 @@ impl<const N: usize> Eskf<N> {
         // changes. (Cholesky succeeds on a matrix within rounding of a positive definite
         // one. It is the dearest part of an update: about 40 % of a cycle's instructions,
         // docs/results.md, "Estimator cost".)
-        if !has_cholesky_factor(&self.p) {
+        let definite = if self.dim < N {
+            has_cholesky_factor::<N, { DIM }>(&self.p)
+        } else {
+            has_cholesky_factor::<N, N>(&self.p)
+        };
+        if !definite {
             (self.x, self.p) = (x0, p0);
             return Err(UpdateError::Singular);
         }
@@ -165,7 +180,7 @@ impl<const N: usize> Eskf<N> {
         self.x.vel_world_mps += dx.fixed_rows::<3>(VEL);
         self.x.gyro_bias_radps += dx.fixed_rows::<3>(GYRO_BIAS);
         self.x.accel_bias_mps2 += dx.fixed_rows::<3>(ACCEL_BIAS);
-        if N >= LEGGED_DIM {
+        if self.dim >= LEGGED_DIM {
             for (foot, start) in self
                 .feet
                 .pos_world_m
@@ -306,7 +321,7 @@ mod tests {
             optimal + SMatrix::<f64, 15, 3>::from_fn(|_, _| rnd() * 0.3),
         ] {
             let mut p = p0;
-            joseph(&mut p, &k, &g, &rn, Jacobian::Dense(&h));
+            joseph::<3, 15, 15>(&mut p, &k, &g, &rn, Jacobian::Dense(&h));
             let ikh = Mat15::identity() - k * h;
             let dense = ikh * p0 * ikh.transpose() + k * rn * k.transpose();
             let err = (p - dense).abs().max() / dense.abs().max();

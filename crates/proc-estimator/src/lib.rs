@@ -219,6 +219,20 @@ impl Estimator {
         p
     }
 
+    /// A filter at `x`: with the feet as states if the stance model uses them, else with
+    /// only the base state in use (the cost of the base filter).
+    fn new_filter(&self, x: NominalState, sigma: ErrorSigma) -> Filter {
+        let f = Filter::new(
+            self.filter_params(),
+            x,
+            &sigma.legged(UNPLACED_FOOT_SIGMA_M),
+        );
+        match self.cfg.filter.stance_model {
+            quadstate_config::StanceModel::FootPosition => f,
+            quadstate_config::StanceModel::FootVelocity => f.without_feet(),
+        }
+    }
+
     fn fresh(stamp_ns: u64, now_ns: u64, limit_ms: f64) -> bool {
         (now_ns.saturating_sub(stamp_ns) as f64) < limit_ms * 1e6
     }
@@ -351,11 +365,7 @@ impl Estimator {
                     gyro_bias_radps: 0.002,
                     accel_bias_mps2: 0.05,
                 };
-                self.filter = Some(Filter::new(
-                    self.filter_params(),
-                    x,
-                    &sigma.legged(UNPLACED_FOOT_SIGMA_M),
-                ));
+                self.filter = Some(self.new_filter(x, sigma));
                 self.history.clear();
             }
             return Some(stateless(
@@ -414,11 +424,7 @@ impl Estimator {
             gyro_bias_radps: 0.005,
             accel_bias_mps2: 0.1,
         };
-        Filter::new(
-            self.filter_params(),
-            x,
-            &sigma.legged(UNPLACED_FOOT_SIGMA_M),
-        )
+        self.new_filter(x, sigma)
     }
 
     /// The filter's state failed its check: count it, drop it and start again from the best

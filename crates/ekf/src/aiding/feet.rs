@@ -45,7 +45,7 @@ impl Eskf<LEGGED_DIM> {
     /// it: placed at touchdown, then fused (see the module's contract).
     pub fn update_stance_foot(&mut self, i: usize, leg: &StanceLeg) -> Result<f64, UpdateError> {
         let i = i.min(1);
-        if self.feet.distrusted[i] {
+        if self.dim < LEGGED_DIM || self.feet.distrusted[i] {
             return Err(UpdateError::NotApplicable);
         }
         if !self.feet.stance[i] {
@@ -216,7 +216,7 @@ mod tests {
         assert!(f.p[(FOOT_BACK, POS)] != 0.0);
         // At least the position's own uncertainty along x (plus the attitude's lever arm).
         assert!(f.p[(FOOT_BACK, FOOT_BACK)] >= before[(POS, POS)] - 1e-12);
-        assert!(crate::kernels::has_cholesky_factor(&f.p));
+        assert!(crate::kernels::has_cholesky_factor::<LEGGED_DIM, LEGGED_DIM>(&f.p));
     }
 
     #[test]
@@ -224,20 +224,20 @@ mod tests {
         let x = at_rest();
         let mut f = legged(&x);
         f.update_stance_foot(0, &leg()).expect("placed");
-        // The body believes it moved 1 cm forward while the leg says the foot is still where
+        // The body believes it moved 1 mm forward while the leg says the foot is still where
         // it was relative to the hip: the body did not move.
         let placed = f.feet.pos_world_m[0];
-        f.x.pos_world_m.x += 0.01;
+        f.x.pos_world_m.x += 0.001;
         for _ in 0..50 {
             let _ = f.update_stance_foot(0, &leg());
         }
         let (kin, _) = f.kinematic_foot(&leg());
         assert!(
-            (kin.x - f.feet.pos_world_m[0][0]).abs() < 1e-3,
+            (kin.x - f.feet.pos_world_m[0][0]).abs() < 1e-4,
             "the kinematics and the foot agree again"
         );
-        assert!(f.feet.slips <= 1);
-        assert!((f.feet.pos_world_m[0][0] - placed[0]).abs() < 0.01);
+        assert_eq!(f.feet.slips, 0);
+        assert!((f.feet.pos_world_m[0][0] - placed[0]).abs() < 0.001);
         // Now the foot jumps 20 cm: gated, counted, and not trusted for the rest of the stance.
         let slips = f.feet.slips;
         f.x.pos_world_m.x += 0.2;
