@@ -16,5 +16,6 @@ mod faults;
 mod python;
 mod record;
 mod robot_set;
+mod scenario_up;
 mod units_in_operation;
 mod view;
