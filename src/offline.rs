@@ -155,15 +155,19 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
     let mut in_band = quadstate_scenario::consistency::InBand::default();
     // Stance feet the filter stopped trusting (`stance_model = "foot_position"`).
     let mut feet_distrusted = 0u64;
-    // The run in delivery order, for the thesis's planar model afterwards.
-    let mut records: Vec<Record> = Vec::new();
+    // The thesis's planar model on the same samples, fed as they come.
+    let mut planar = quadstate_scenario::planar::PlanarStream::new(&cfg.estimator);
+    // The NEES is judged after the filter's first two seconds (its start-up transient), as
+    // the Monte-Carlo's `skip_s`.
+    let mut first_filter_ns: Option<u64> = None;
+    let mut last_filter_slips = 0u64;
     let summary = run(scenario, &cfg, duration_s, |s| {
         if let Some(m) = s.mocap {
-            records.push(Record::Mocap(m));
+            planar.offer(&Record::Mocap(m));
         }
-        records.push(Record::Legs(s.legs));
-        records.push(Record::Imu(s.imu));
-        records.push(Record::Truth(s.truth));
+        planar.offer(&Record::Legs(s.legs));
+        planar.offer(&Record::Imu(s.imu));
+        planar.offer(&Record::Truth(s.truth));
         if report.is_some() {
             let t_s = s.truth.header.stamp_ns as f64 * 1e-9;
             if let Some(e) = s.estimate {
@@ -236,13 +240,17 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
             return;
         };
         if let Some(f) = s.filter {
-            feet_distrusted = f.feet.slips;
-        }
-        if let Some(n) = s
-            .filter
-            .and_then(|f| quadstate_scenario::consistency::step_nees(f, &s.truth))
-        {
-            in_band.add(&n);
+            // Counted across the filter's restarts (each starts its count at zero).
+            feet_distrusted += f.feet.slips.saturating_sub(last_filter_slips);
+            last_filter_slips = f.feet.slips;
+            let t0 = *first_filter_ns.get_or_insert(s.truth.header.stamp_ns);
+            if s.truth.header.stamp_ns >= t0 + 2_000_000_000 {
+                if let Some(n) = quadstate_scenario::consistency::step_nees(f, &s.truth) {
+                    in_band.add(&n);
+                }
+            }
+        } else {
+            last_filter_slips = 0;
         }
         let q_t = quadstate_sim::rotation::from_wxyz(s.truth.world_from_body);
         let q_e = quadstate_sim::rotation::from_wxyz(e.world_from_body);
@@ -271,8 +279,7 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
         eprintln!("quadstate sim: writing the log failed: {e}");
         return 1;
     }
-    let planar = quadstate_scenario::planar::run(&records, &cfg.estimator);
-    drop(records);
+    let planar = planar.finish();
     let [att_in, pos_in, vel_in] = in_band.fractions();
     let [att_mean, pos_mean, vel_mean] = in_band.means();
     let json = serde_json::json!({

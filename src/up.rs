@@ -300,10 +300,15 @@ fn scenario_config(
         return Err("offline only (its controller stops by itself): run `quadstate sim --scenario four-strides-fall`".into());
     }
     let mut config = scenario.configure(base);
-    if !scenario.has_mocap() {
+    // The scenario's robot is the simulated one: every source from it.
+    config.imu.source = quadstate_config::ImuSource::Sim;
+    config.gait.legs_source = quadstate_config::LegsSource::Sim;
+    config.mocap.source = if scenario.has_mocap() {
+        quadstate_config::MocapSource::Sim
+    } else {
         // Nothing publishes `mocap`: the estimator runs on the IMU and the legs.
-        config.mocap.source = quadstate_config::MocapSource::External;
-    }
+        quadstate_config::MocapSource::External
+    };
     Ok((config, scenario.duration_s()))
 }
 
@@ -324,7 +329,7 @@ fn run_scenario(args: &UpArgs, config: &quadstate_config::Config, duration_s: f6
     ));
     if let Err(e) = std::fs::write(&path, text) {
         eprintln!("quadstate up: cannot write {}: {e}", path.display());
-        return 1;
+        return exit_code::CONFIG;
     }
     let scenario_args = UpArgs {
         config: path.clone(),

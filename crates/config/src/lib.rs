@@ -764,8 +764,8 @@ pub enum StanceModel {
     FootVelocity,
     /// The stance feet are states: placed at touchdown (with `ground_height_sigma_m` as a
     /// prior on the floor), then held where they landed from the encoders' positions alone
-    /// (`foot_kinematics_sigma_m`, `foot_walk_m_rthz`); a gated foot has slipped and is
-    /// placed anew.
+    /// (`foot_kinematics_sigma_m`, `foot_walk_m_rthz`); a gated foot has slipped (or lifted)
+    /// and is not trusted again before its next touchdown.
     FootPosition,
 }
 
@@ -1360,6 +1360,20 @@ impl Config {
         positive("gait.rate_hz", self.gait.rate_hz)?;
         positive("gait.estimate_stale_ms", self.gait.estimate_stale_ms)?;
         non_negative("gait.encoder_noise_rad", self.gait.encoder_noise_rad)?;
+        // The sliding foot is integrated explicitly: its step must be short against the legs'
+        // stiffness over the slip damping (a pair's stiffness is twice a leg's).
+        let plant = &self.sim.plant;
+        let slip_rate = plant.step_s * 2.0 * plant.leg_stiffness_npm / plant.slip_damping_nspm;
+        if slip_rate >= 0.5 {
+            return Err(err(
+                "sim.plant.slip_damping_nspm",
+                format!(
+                    "must exceed 4 × step_s × leg_stiffness_npm ({} N·s/m) for the sliding foot to integrate stably, got {}",
+                    4.0 * plant.step_s * plant.leg_stiffness_npm,
+                    plant.slip_damping_nspm
+                ),
+            ));
+        }
         let contact = &self.gait.contact;
         if contact.liftoff_compression_m >= contact.touchdown_compression_m {
             return Err(err(

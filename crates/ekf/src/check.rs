@@ -32,6 +32,7 @@ impl<const N: usize> Eskf<N> {
                 .chain(x.vel_world_mps.iter())
                 .chain(x.gyro_bias_radps.iter())
                 .chain(x.accel_bias_mps2.iter())
+                .chain(self.feet.pos_world_m.iter().flatten())
                 .all(|v| v.is_finite());
         if !state_finite {
             return Err(NumericFault::NonFiniteState);

@@ -22,7 +22,7 @@ pub enum Jacobian<'a, const M: usize, const N: usize> {
 }
 
 impl<const M: usize, const N: usize> Jacobian<'_, M, N> {
-    /// A Hᵀ for a 15 × 15 A.
+    /// P Hᵀ for an N × N P.
     #[inline(always)]
     pub fn right_of(&self, a: &MatN<N>) -> SMatrix<f64, N, M> {
         match *self {
@@ -52,7 +52,7 @@ impl<const M: usize, const N: usize> Jacobian<'_, M, N> {
 /// measurement far more precise than the state makes indefinite (a test in
 /// `tests/invariants.rs` finds such sequences). The result is made exactly symmetric.
 /// Two rank-M updates of P, as the expanded form, each over the whole matrix.
-/// `A` (≤ N) is the dimension in use: rows and columns from `n` on must be uncorrelated
+/// `A` (≤ N) is the dimension in use: rows and columns from `A` on must be uncorrelated
 /// with the rest (zero off the diagonal) and are left as they are.
 pub fn joseph<const M: usize, const N: usize, const A: usize>(
     p: &mut MatN<N>,
@@ -390,6 +390,44 @@ mod tests {
         assert!(!has_cholesky_factor::<15, 15>(
             &(Mat15::identity() * f64::NAN)
         ));
+    }
+
+    /// The same for the legged filter, all 19 states in use and only the base's 15.
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    #[test]
+    fn the_wide_kernels_match_the_portable_ones_for_the_legged_filter_too() {
+        if !simd::wide() {
+            return;
+        }
+        let mut rnd = uniform(12);
+        let m = MatN::<19>::from_fn(|_, _| rnd());
+        let p = m * m.transpose();
+        let w = Matrix3::from_fn(|_, _| rnd());
+        let k = SMatrix::<f64, 19, 2>::from_fn(|_, _| rnd());
+        let g = SMatrix::<f64, 19, 2>::from_fn(|_, _| rnd());
+        let rn = SMatrix::<f64, 2, 2>::from_fn(|_, _| rnd());
+        let h = SMatrix::<f64, 2, 19>::from_fn(|_, _| rnd());
+        let (mut portable, mut wide) = (p, p);
+        propagate_covariance_kernel::<19, 19>(&mut portable, &w, &w, &w, 0.001);
+        // SAFETY: `simd::wide` returned true above.
+        unsafe { simd::propagate_covariance::<19, 19>(&mut wide, &w, &w, &w, 0.001) };
+        assert_eq!(portable, wide);
+        let (mut portable, mut wide) = (p, p);
+        joseph_kernel::<2, 19, 15>(&mut portable, &k, &g, &rn, Jacobian::Dense(&h));
+        // SAFETY: as above.
+        unsafe { simd::joseph::<2, 19, 15>(&mut wide, &k, &g, &rn, Jacobian::Dense(&h)) };
+        assert_eq!(portable, wide);
+        // With 15 in use, rows and columns from 15 on are not touched.
+        for i in 15..19 {
+            for j in 0..19 {
+                assert_eq!(portable[(i, j)], p[(i, j)]);
+                assert_eq!(portable[(j, i)], p[(j, i)]);
+            }
+        }
+        // SAFETY: as above.
+        assert_eq!(has_cholesky_factor::<19, 19>(&p), unsafe {
+            simd::has_cholesky_factor::<19, 19>(&p)
+        });
     }
 
     /// Both instruction-set variants of the covariance kernels give bit-identical results (no

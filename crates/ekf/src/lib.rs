@@ -164,7 +164,18 @@ impl<const N: usize> Eskf<N> {
     /// their initial variance, uncorrelated, and nothing reads or changes them (the foot
     /// updates are not applicable).
     pub fn without_feet(mut self) -> Self {
-        self.dim = self.dim.min(state::idx::DIM);
+        let base = state::idx::DIM;
+        // Whatever the feet held: uncorrelated from here on, as the kernels then assume.
+        for i in base..N {
+            for j in 0..N {
+                if i != j {
+                    self.p[(i, j)] = 0.0;
+                    self.p[(j, i)] = 0.0;
+                }
+            }
+        }
+        self.feet = aiding::feet::FeetState::default();
+        self.dim = self.dim.min(base);
         self
     }
 

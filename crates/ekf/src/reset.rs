@@ -11,10 +11,17 @@ use crate::state::idx::{ATT, POS, VEL};
 use crate::Eskf;
 
 impl<const N: usize> Eskf<N> {
+    /// A reset moves the body, not the feet placed under the old one: they are placed again
+    /// where the kinematics put them at their next stance cycle (not distrusted).
+    fn unplace_feet(&mut self) {
+        self.feet.stance = [false; 2];
+    }
+
     /// Re-initialises the attitude from a trusted one (motion capture), with its covariance
     /// re-inflated and decorrelated from the rest of the state.
     pub fn reset_attitude(&mut self, world_from_body: &UnitQuaternion<f64>, att_sigma_rad: f64) {
         self.x.world_from_body = *world_from_body;
+        self.unplace_feet();
         for i in ATT..ATT + 3 {
             for j in 0..N {
                 self.p[(i, j)] = 0.0;
@@ -35,6 +42,7 @@ impl<const N: usize> Eskf<N> {
         vel_sigma_mps: f64,
     ) {
         self.x.pos_world_m = *pos_world_m;
+        self.unplace_feet();
         for i in POS..VEL + 3 {
             for j in 0..N {
                 self.p[(i, j)] = 0.0;

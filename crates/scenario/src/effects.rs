@@ -13,7 +13,7 @@
 //! noise, 0.1 mm steps and a 2 mm offset, rates differenced through a 4 ms filter; contact
 //! detected from the length (`quadstate_gait::contact`'s defaults); Coulomb feet with
 //! μ = 0.5 (rubber on a smooth floor is 0.5–0.8); ground with a ±1 cm undulation, level
-//! steps of up to ±2 cm every 1.5 m, and a compliant surface (10⁵ N/m, 300 N·s/m a foot).
+//! steps of up to ±2 cm every 1.5 m, and a compliant surface (10⁵ N/m, 300 N·s/m under a leg pair's foot).
 
 use quadstate_config::Config;
 use quadstate_gait::ContactSource;
@@ -56,14 +56,6 @@ impl Effect {
         Effect::FootSlip,
         Effect::UnevenGround,
     ];
-
-    /// Whether the effect is of the motion capture (nothing to a run without it).
-    pub fn is_mocap(self) -> bool {
-        matches!(
-            self,
-            Effect::MocapLatencyJitter | Effect::MocapCalibrationError
-        )
-    }
 
     /// The name `quadstate sim --effect` takes.
     pub fn name(self) -> &'static str {

@@ -29,6 +29,78 @@ pub struct PlanarScores {
     pub resets: u32,
 }
 
+/// The planar model fed one record at a time, in a scenario's own order (each step's motion
+/// capture, legs, IMU, then its truth): scored like [`run`] without keeping the run.
+pub struct PlanarStream {
+    estimator: Estimator,
+    pending: Option<quadstate_messages::StateEstimate>,
+    pitch: ErrorStats,
+    height: ErrorStats,
+    x: ErrorStats,
+}
+
+impl PlanarStream {
+    pub fn new(es: &EstimatorSection) -> Self {
+        Self {
+            estimator: Estimator::new(EstimatorSection {
+                model: quadstate_config::ProcessModel::Planar,
+                ..es.clone()
+            }),
+            pending: None,
+            pitch: ErrorStats::default(),
+            height: ErrorStats::default(),
+            x: ErrorStats::default(),
+        }
+    }
+
+    pub fn offer(&mut self, r: &Record) {
+        match r {
+            Record::Legs(l) => self.estimator.offer_legs(*l),
+            Record::Mocap(m) => self.estimator.offer_mocap(*m),
+            Record::Imu(s) => {
+                self.pending = self.estimator.step(s).filter(|e| {
+                    e.flags & estimate_flags::VALID != 0 && self.estimator.planar().is_some()
+                });
+            }
+            Record::Truth(t) => {
+                let ms = |ns: u64| (ns + 500_000) / 1_000_000;
+                if let Some(e) = self.pending.take() {
+                    if ms(e.header.stamp_ns) == ms(t.header.stamp_ns) {
+                        score(&e, t, &mut self.pitch, &mut self.height, &mut self.x);
+                    }
+                }
+            }
+        }
+    }
+
+    /// The scores; `None` when the 3D estimator never became valid.
+    pub fn finish(&self) -> Option<PlanarScores> {
+        Some(PlanarScores {
+            pitch_rmse_deg: self.pitch.rms(),
+            height_rmse_mm: self.height.rms(),
+            x_rmse_mm: self.x.rms(),
+            scored_samples: self.pitch.count(),
+            resets: self.estimator.planar()?.resets,
+        })
+    }
+}
+
+/// The 3D filter's metrics of one planar estimate against the truth of its instant: pitch
+/// (the error's component about body y), CoM height and forward position.
+fn score(
+    e: &quadstate_messages::StateEstimate,
+    t: &quadstate_messages::SimTruth,
+    pitch: &mut ErrorStats,
+    height: &mut ErrorStats,
+    x: &mut ErrorStats,
+) {
+    let q_t = from_wxyz(t.world_from_body);
+    let q_e = from_wxyz(e.world_from_body);
+    pitch.add((q_t.inverse() * q_e).scaled_axis().y.to_degrees());
+    height.add((e.pos_world_m[2] - t.pos_world_m[2]) * 1e3);
+    x.add((e.pos_world_m[0] - t.pos_world_m[0]) * 1e3);
+}
+
 /// Runs the planar model over `records`; `None` when the 3D estimator never became valid
 /// (nothing to start from).
 pub fn run(records: &[Record], es: &EstimatorSection) -> Option<PlanarScores> {
@@ -58,12 +130,7 @@ pub fn run(records: &[Record], es: &EstimatorSection) -> Option<PlanarScores> {
                 }
                 let ms = (e.header.stamp_ns + 500_000) / 1_000_000;
                 if let Some(t) = truth_by_ms.get(&ms) {
-                    // The 3D filter's metric: the error's component about body y.
-                    let q_t = from_wxyz(t.world_from_body);
-                    let q_e = from_wxyz(e.world_from_body);
-                    pitch.add((q_t.inverse() * q_e).scaled_axis().y.to_degrees());
-                    height.add((e.pos_world_m[2] - t.pos_world_m[2]) * 1e3);
-                    x.add((e.pos_world_m[0] - t.pos_world_m[0]) * 1e3);
+                    score(&e, t, &mut pitch, &mut height, &mut x);
                 }
             }
             Record::Truth(_) => {}
@@ -100,6 +167,12 @@ mod tests {
         });
         let p = run(&records, &c.estimator).unwrap();
         assert!(p.scored_samples > 6000, "{p:?}");
+        // Fed one record at a time, the same scores.
+        let mut stream = PlanarStream::new(&c.estimator);
+        for r in &records {
+            stream.offer(r);
+        }
+        assert_eq!(stream.finish(), Some(p));
         // The thesis's one pass on its experiments: 0.3° pitch, 6 mm CoM height.
         assert!(p.pitch_rmse_deg < 0.3, "{p:?}");
         assert!(p.height_rmse_mm < 6.0, "{p:?}");

@@ -49,7 +49,8 @@ pub struct PlantParams {
     pub yaw_amplitude_rad: f64,
     /// The ground under the feet.
     pub ground: Ground,
-    /// With `ground = "compliant"`: its stiffness (N/m) and damping (N·s/m) under one foot.
+    /// With `ground = "compliant"`: its stiffness (N/m) and damping (N·s/m) under one leg
+    /// pair's foot (the plant is planar: a pair is one leg).
     pub ground_stiffness_npm: f64,
     pub ground_damping_nspm: f64,
     /// Whether a stance foot can slide.
@@ -599,7 +600,9 @@ impl Plant {
                 let foot_x_m = hx - l0 * phi.sin();
                 self.legs[i] = LegPhase::Stance {
                     foot_x_m,
-                    ground_z_m: ground,
+                    // Where the foot is, which on a step's edge need not be where the leg's
+                    // first direction met the ground.
+                    ground_z_m: self.terrain.height_m(foot_x_m),
                     sink_m: 0.0,
                     touchdown_x_m: foot_x_m,
                 };
@@ -666,7 +669,8 @@ impl Plant {
                 if self.p.ground == Ground::Compliant {
                     let k = self.p.ground_stiffness_npm;
                     let c = self.p.ground_damping_nspm;
-                    *sink_m = (*sink_m + h * (e.force_z - k * *sink_m) / c).max(0.0);
+                    // Implicit in the ground's own spring (stable for any stiffness and step).
+                    *sink_m = ((*sink_m + h * e.force_z / c) / (1.0 + h * k / c)).max(0.0);
                 }
                 if self.p.feet == Feet::Coulomb {
                     let excess = e.force_x.abs() - self.p.friction_coefficient * e.force_z.max(0.0);
@@ -910,16 +914,22 @@ mod tests {
                 }; 2],
             );
             let before = plant.truth().foot_world_m;
+            let push = plant.eval_leg(&plant.s, 0).force_x;
             for _ in 0..100 {
                 plant.advance(0.001);
             }
             let after = plant.truth().foot_world_m;
-            (after[0][0] - before[0][0])
-                .abs()
-                .max((after[1][0] - before[1][0]).abs())
+            (push, after[0][0] - before[0][0], after[1][0] - before[1][0])
         };
-        assert!(run(Feet::Coulomb) > 0.005, "{}", run(Feet::Coulomb));
-        assert!(run(Feet::Sticking) < 1e-9, "{}", run(Feet::Sticking));
+        let (push, back, front) = run(Feet::Coulomb);
+        assert!(back.abs().max(front.abs()) > 0.005, "{back} {front}");
+        // The ground cannot hold the leg's push: the foot gives way against it.
+        assert!(
+            push != 0.0 && back * push < 0.0,
+            "push {push} N, slide {back} m"
+        );
+        let (_, back, front) = run(Feet::Sticking);
+        assert!(back.abs().max(front.abs()) < 1e-9, "{back} {front}");
     }
 
     #[test]

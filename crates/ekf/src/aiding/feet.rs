@@ -27,7 +27,8 @@ pub struct FeetState {
     pub stance: [bool; 2],
     /// A foot whose update was gated this stance: not trusted again until the leg lifts.
     pub distrusted: [bool; 2],
-    /// Feet placed anew because their update was gated (a slip or a false contact).
+    /// Feet distrusted because their update was gated (a slip, a late lift-off or a false
+    /// contact) until they lift and land again.
     pub slips: u64,
 }
 
@@ -217,6 +218,43 @@ mod tests {
         // At least the position's own uncertainty along x (plus the attitude's lever arm).
         assert!(f.p[(FOOT_BACK, FOOT_BACK)] >= before[(POS, POS)] - 1e-12);
         assert!(crate::kernels::has_cholesky_factor::<LEGGED_DIM, LEGGED_DIM>(&f.p));
+    }
+
+    #[test]
+    fn a_placed_foots_covariance_is_the_augmentation_j_p_and_j_p_jt_plus_its_noise() {
+        let mut f = legged(&some_state());
+        // A correlated base covariance, and the other foot placed (correlated too).
+        let mut rnd = uniform(3);
+        let m = SMatrix::<f64, 15, 15>::from_fn(|_, _| rnd() * 0.01);
+        f.p.fixed_view_mut::<15, 15>(0, 0)
+            .copy_from(&(m * m.transpose()));
+        f.place_foot(1, &leg());
+        let before = f.p;
+        f.place_foot(0, &leg());
+        let (_, jac) = f.kinematic_foot(&leg());
+        let jp = jac * before;
+        let s2 = f.params.foot_kinematics_sigma_m.powi(2);
+        let block = jp * jac.transpose() + Matrix2::identity() * s2;
+        for k in 0..2 {
+            for j in 0..LEGGED_DIM {
+                if j != FOOT_BACK && j != FOOT_BACK + 1 {
+                    assert!(
+                        (f.p[(FOOT_BACK + k, j)] - jp[(k, j)]).abs() < 1e-15,
+                        "({k}, {j})"
+                    );
+                    assert_eq!(f.p[(FOOT_BACK + k, j)], f.p[(j, FOOT_BACK + k)]);
+                }
+            }
+            for l in 0..2 {
+                assert!((f.p[(FOOT_BACK + k, FOOT_BACK + l)] - block[(k, l)]).abs() < 1e-15);
+            }
+        }
+        // The other foot's block is untouched; the placed one is correlated with it.
+        assert_eq!(
+            f.p.fixed_view::<2, 2>(FOOT_FRONT, FOOT_FRONT),
+            before.fixed_view::<2, 2>(FOOT_FRONT, FOOT_FRONT)
+        );
+        assert!(f.p[(FOOT_BACK, FOOT_FRONT)] != 0.0);
     }
 
     #[test]
