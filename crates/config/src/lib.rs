@@ -777,6 +777,8 @@ pub struct FilterSection {
     pub foot_kinematics_sigma_m: f64,
     pub ground_height_sigma_m: f64,
     pub foot_walk_m_rthz: f64,
+    /// A treadmill's belt speed (the ground moves at −this along world x), m/s.
+    pub belt_speed_mps: f64,
     pub gyro_noise_radps_rthz: f64,
     pub accel_noise_mps2_rthz: f64,
     pub accel_step_fraction: f64,
@@ -802,6 +804,7 @@ impl Default for FilterSection {
             foot_kinematics_sigma_m: f.foot_kinematics_sigma_m,
             ground_height_sigma_m: f.ground_height_sigma_m,
             foot_walk_m_rthz: f.foot_walk_m_rthz,
+            belt_speed_mps: f.belt_speed_mps,
             gyro_noise_radps_rthz: f.gyro_noise_radps_rthz,
             accel_noise_mps2_rthz: f.accel_noise_mps2_rthz,
             accel_step_fraction: f.accel_step_fraction,
@@ -838,6 +841,7 @@ impl FilterSection {
             foot_kinematics_sigma_m: self.foot_kinematics_sigma_m,
             ground_height_sigma_m: self.ground_height_sigma_m,
             foot_walk_m_rthz: self.foot_walk_m_rthz,
+            belt_speed_mps: self.belt_speed_mps,
             ..FilterParams::default()
         }
     }

@@ -47,6 +47,9 @@ pub struct FilterParams {
     pub foot_kinematics_sigma_m: f64,
     pub ground_height_sigma_m: f64,
     pub foot_walk_m_rthz: f64,
+    /// The ground's speed under the feet along world x is −this (a treadmill's belt, from
+    /// the configuration), m/s: a stance foot moves with it.
+    pub belt_speed_mps: f64,
     /// Gravity update: base noise (1σ, m/s²) and growth per m/s² of |‖a‖ − g| and per rad/s
     /// of body rate; above `gravity_max_dev_mps2` the update is skipped.
     pub gravity_sigma_mps2: f64,
@@ -93,6 +96,7 @@ impl Default for FilterParams {
             foot_kinematics_sigma_m: 0.001,
             ground_height_sigma_m: 0.004,
             foot_walk_m_rthz: 0.001,
+            belt_speed_mps: 0.0,
             gravity_sigma_mps2: 0.3,
             gravity_sigma_per_dev: 4.0,
             gravity_sigma_per_rate: 2.0,

@@ -123,6 +123,8 @@ impl<const N: usize> Eskf<N> {
             let qf = pr.foot_walk_m_rthz * pr.foot_walk_m_rthz * dt_s;
             for (i, start) in [FOOT_BACK, FOOT_FRONT].into_iter().enumerate() {
                 if self.feet.stance[i] {
+                    // Carried by a treadmill's belt.
+                    self.feet.pos_world_m[i][0] -= pr.belt_speed_mps * dt_s;
                     self.p[(start, start)] += qf;
                     self.p[(start + 1, start + 1)] += qf;
                 }

@@ -62,6 +62,10 @@ pub struct GaitParams {
     pub brake_m: f64,
     /// Stance hip torque per m/s of speed error, N·m·s/m.
     pub speed_torque_gain_nms_per_m: f64,
+    /// The ground's own speed along world x, m/s: a treadmill's belt moves at −this (0 on a
+    /// floor). Speeds are the body's over the ground: `forward_speed_mps` on a belt of the
+    /// same speed keeps the body in place.
+    pub belt_speed_mps: f64,
     /// Half the hip separation (d), m.
     pub hip_half_separation_m: f64,
     /// A pitch beyond this, or a CoM below `fall_height_m`, is a fall: the controller goes
@@ -100,6 +104,7 @@ impl Default for GaitParams {
             attitude_kd_nms_per_rad: 20.0,
             launch_thrust_m: 0.03,
             speed_torque_gain_nms_per_m: 80.0,
+            belt_speed_mps: 0.0,
             brake_band_m: 0.02,
             brake_m: 0.04,
             hip_half_separation_m: 0.27,
@@ -347,10 +352,12 @@ impl Controller {
             self.was_contact[i] = c;
         }
         let l0 = self.leg_free_length_m;
-        let speed_err = fb.vel_x_mps - self.p.forward_speed_mps;
+        // Over the ground, which on a treadmill moves at −belt.
+        let speed_over_ground = fb.vel_x_mps + self.p.belt_speed_mps;
+        let speed_err = speed_over_ground - self.p.forward_speed_mps;
         self.speed_error_integral_m =
             (self.speed_error_integral_m + speed_err * dt).clamp(-2.0, 2.0);
-        let x_foot = fb.vel_x_mps * self.stance_duration_s / 2.0
+        let x_foot = speed_over_ground * self.stance_duration_s / 2.0
             + self.p.speed_gain_s * speed_err
             + self.p.speed_integral_gain * self.speed_error_integral_m;
         let x_foot = x_foot.clamp(-self.p.foot_offset_max_m, self.p.foot_offset_max_m);

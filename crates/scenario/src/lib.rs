@@ -79,10 +79,18 @@ pub enum Scenario {
     /// Bounding for 60 s with motion capture, slipping feet on uneven ground (the other
     /// effects off).
     Bound60sSlip,
+    /// The thesis's lab: bounding for 60 s on a treadmill (belt at 0.5 m/s, the robot at
+    /// 0.5 m/s over it, so in place), with motion capture. The estimator and the controller
+    /// take the belt's speed from the configuration: the true one unless the configuration
+    /// gives its own (`estimator.filter.belt_speed_mps`, `gait.controller.belt_speed_mps`).
+    Treadmill60s,
 }
 
+/// The treadmill's belt speed in `treadmill-60s`, m/s.
+pub const TREADMILL_BELT_SPEED_MPS: f64 = 0.5;
+
 impl Scenario {
-    pub const ALL: [Scenario; 8] = [
+    pub const ALL: [Scenario; 9] = [
         Scenario::Rest10Min,
         Scenario::Bound60s,
         Scenario::Bound60sNoMocap,
@@ -91,6 +99,7 @@ impl Scenario {
         Scenario::Bound60sReal,
         Scenario::Bound60sRealNoMocap,
         Scenario::Bound60sSlip,
+        Scenario::Treadmill60s,
     ];
 
     pub fn name(self) -> &'static str {
@@ -103,6 +112,7 @@ impl Scenario {
             Scenario::Bound60sReal => "bound-60s-real",
             Scenario::Bound60sRealNoMocap => "bound-60s-real-no-mocap",
             Scenario::Bound60sSlip => "bound-60s-slip",
+            Scenario::Treadmill60s => "treadmill-60s",
         }
     }
 
@@ -137,6 +147,17 @@ impl Scenario {
             Scenario::Bound60sSlip => {
                 effects::Effect::FootSlip.apply(&mut c);
                 effects::Effect::UnevenGround.apply(&mut c);
+                c.scenario.name = "bounding".into();
+            }
+            Scenario::Treadmill60s => {
+                let belt = TREADMILL_BELT_SPEED_MPS;
+                c.sim.plant.belt_speed_mps = belt;
+                if c.estimator.filter.belt_speed_mps == 0.0 {
+                    c.estimator.filter.belt_speed_mps = belt;
+                }
+                if c.gait.controller.belt_speed_mps == 0.0 {
+                    c.gait.controller.belt_speed_mps = belt;
+                }
                 c.scenario.name = "bounding".into();
             }
             _ => c.scenario.name = "bounding".into(),
@@ -434,6 +455,37 @@ mod tests {
         // (the flat-floor prior is one update per touchdown).
         let (_, z, _) = foot_position_run(Scenario::Bound60sNoMocap, 6.0, 1.0);
         assert!(z < 0.01, "height off by {z} m");
+    }
+
+    #[test]
+    fn on_the_treadmill_the_robot_bounds_in_place_and_the_estimate_follows_it() {
+        let scenario = Scenario::Treadmill60s;
+        let c = scenario.configure(&config());
+        assert_eq!(c.estimator.filter.belt_speed_mps, TREADMILL_BELT_SPEED_MPS);
+        let (mut worst_m, mut k, mut x_end, mut x_3s) = (0.0f64, 0u64, 0.0, 0.0);
+        let summary = run(scenario, &c, 8.0, |s| {
+            k += 1;
+            x_end = s.truth.pos_world_m[0];
+            if k == 3000 {
+                x_3s = x_end;
+            }
+            if let Some(e) = s.estimate.filter(|e| e.is_valid()) {
+                if k > 1000 {
+                    let d = nalgebra::Vector3::from(e.pos_world_m)
+                        - nalgebra::Vector3::from(s.truth.pos_world_m);
+                    worst_m = worst_m.max(d.norm());
+                }
+            }
+        });
+        assert!(summary.strides > 10 && summary.falls == 0, "{summary:?}");
+        // Bounding at 0.5 m/s over the belt from 3 s to 8 s (2.5 m on a floor), the robot stays
+        // within a metre in the world. (Standing before, the belt drags it back.)
+        assert!(
+            (x_end - x_3s).abs() < 1.0,
+            "the robot went {} m",
+            x_end - x_3s
+        );
+        assert!(worst_m < 0.002, "position off by {worst_m} m");
     }
 
     #[test]

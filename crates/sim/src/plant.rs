@@ -65,6 +65,9 @@ pub struct PlantParams {
     pub terrain_step_m: f64,
     /// Length of one level segment, m.
     pub terrain_step_spacing_m: f64,
+    /// A treadmill: the ground under the feet moves at −this along world x (a stance foot
+    /// is carried back with it), m/s; 0 = a floor.
+    pub belt_speed_mps: f64,
 }
 
 /// The ground's mechanics (`sim.plant.ground`).
@@ -113,6 +116,7 @@ impl Default for PlantParams {
             terrain_undulation_m: 0.0,
             terrain_step_m: 0.0,
             terrain_step_spacing_m: 1.5,
+            belt_speed_mps: 0.0,
         }
     }
 }
@@ -141,6 +145,10 @@ enum LegPhase {
         sink_m: f64,
         /// Where the stance began, for the slip count.
         touchdown_x_m: f64,
+        /// The foot's own velocity (world x: belt and slide; z: the ground giving), from
+        /// the last step's foot motion: the leg's length and angle rates are the hip's
+        /// motion relative to it.
+        foot_vel_mps: [f64; 2],
     },
 }
 
@@ -334,12 +342,14 @@ impl Plant {
                 ground_z_m: 0.0,
                 sink_m: 0.0,
                 touchdown_x_m: -d,
+                foot_vel_mps: [0.0; 2],
             },
             LegPhase::Stance {
                 foot_x_m: d,
                 ground_z_m: 0.0,
                 sink_m: 0.0,
                 touchdown_x_m: d,
+                foot_vel_mps: [0.0; 2],
             },
         ];
         plant
@@ -443,9 +453,12 @@ impl Plant {
                 foot_x_m,
                 ground_z_m,
                 sink_m,
+                foot_vel_mps,
                 ..
             } => {
                 let (rx, rz) = (hx - foot_x_m, hz - (ground_z_m - sink_m)); // foot → hip
+                                                                            // The hip's velocity relative to the foot.
+                let (vhx, vhz) = (vhx - foot_vel_mps[0], vhz - foot_vel_mps[1]);
                 let l = (rx * rx + rz * rz).sqrt().max(1e-6);
                 let (ux, uz) = (rx / l, rz / l);
                 let l_dot = ux * vhx + uz * vhz;
@@ -605,6 +618,7 @@ impl Plant {
                     ground_z_m: self.terrain.height_m(foot_x_m),
                     sink_m: 0.0,
                     touchdown_x_m: foot_x_m,
+                    foot_vel_mps: [0.0; 2],
                 };
             }
             let rest = h - h1;
@@ -654,7 +668,10 @@ impl Plant {
     /// compliant ground's sink follows the leg's vertical force, and a Coulomb foot slides
     /// while the leg's horizontal force leaves the friction cone.
     fn move_feet(&mut self, h: f64) {
-        if self.p.ground == Ground::Rigid && self.p.feet == Feet::Sticking {
+        if self.p.ground == Ground::Rigid
+            && self.p.feet == Feet::Sticking
+            && self.p.belt_speed_mps == 0.0
+        {
             return;
         }
         for i in 0..2 {
@@ -663,14 +680,20 @@ impl Plant {
                 foot_x_m,
                 ground_z_m,
                 sink_m,
+                foot_vel_mps,
                 ..
             } = &mut self.legs[i]
             {
+                let (x0, depth0) = (*foot_x_m, *ground_z_m - *sink_m);
                 if self.p.ground == Ground::Compliant {
                     let k = self.p.ground_stiffness_npm;
                     let c = self.p.ground_damping_nspm;
                     // Implicit in the ground's own spring (stable for any stiffness and step).
                     *sink_m = ((*sink_m + h * e.force_z / c) / (1.0 + h * k / c)).max(0.0);
+                }
+                if self.p.belt_speed_mps != 0.0 {
+                    // The belt carries the foot (a treadmill has no terrain to follow).
+                    *foot_x_m -= self.p.belt_speed_mps * h;
                 }
                 if self.p.feet == Feet::Coulomb {
                     let excess = e.force_x.abs() - self.p.friction_coefficient * e.force_z.max(0.0);
@@ -680,6 +703,12 @@ impl Plant {
                         *ground_z_m = self.terrain.height_m(*foot_x_m);
                     }
                 }
+                // Over a level segment (a step's riser is a jump, not a speed).
+                let dz = *ground_z_m - *sink_m - depth0;
+                *foot_vel_mps = [
+                    (*foot_x_m - x0) / h,
+                    if dz.abs() < 0.005 { dz / h } else { 0.0 },
+                ];
             }
         }
     }
@@ -930,6 +959,49 @@ mod tests {
         );
         let (_, back, front) = run(Feet::Sticking);
         assert!(back.abs().max(front.abs()) < 1e-9, "{back} {front}");
+    }
+
+    #[test]
+    fn on_a_treadmill_a_stance_foot_moves_with_the_belt_and_the_leg_rates_are_over_it() {
+        let p = PlantParams {
+            belt_speed_mps: 0.3,
+            ..PlantParams::default()
+        };
+        let mut plant = Plant::standing(p, 1);
+        let x0 = plant.truth().foot_world_m;
+        for _ in 0..100 {
+            plant.advance(0.001);
+        }
+        let t = plant.truth();
+        assert_eq!(t.contact, [true, true]);
+        for i in 0..2 {
+            let moved = t.foot_world_m[i][0] - x0[i][0];
+            assert!(
+                (moved + 0.03).abs() < 1e-6,
+                "foot {i} moved {moved} m in 0.1 s"
+            );
+        }
+        // The length and angle rates the sensors read are those of the hip over the moving
+        // foot: the derivatives of the length and the angle.
+        let mut later = plant.clone();
+        later.advance(1e-5);
+        let u = later.truth();
+        for i in 0..2 {
+            let dl = (u.leg_length_m[i] - t.leg_length_m[i]) / 1e-5;
+            let da = (u.leg_angle_body_rad[i] - t.leg_angle_body_rad[i]) / 1e-5;
+            assert!(
+                (dl - t.leg_length_rate_mps[i]).abs() < 1e-3,
+                "{dl} vs {}",
+                t.leg_length_rate_mps[i]
+            );
+            assert!(
+                (da - t.leg_angle_rate_body_radps[i]).abs() < 1e-2,
+                "{da} vs {}",
+                t.leg_angle_rate_body_radps[i]
+            );
+        }
+        // The body is dragged back with the feet (nothing drives it forward here).
+        assert!(t.vel_world_mps.x < -0.1, "{}", t.vel_world_mps.x);
     }
 
     #[test]

@@ -1,4 +1,5 @@
-//! Stance legs: a foot in stance is on the ground (z = 0) and does not move.
+//! Stance legs: a foot in stance is on the ground (z = 0) and does not move (or moves with a
+//! treadmill's belt, `belt_speed_mps`).
 //!
 //! Contract: one 3-D update per stance leg — the foot's height and its x, z velocity in the
 //! world frame, predicted from the state, the encoders and the last bias-corrected body rate
@@ -46,8 +47,9 @@ impl<const N: usize> Eskf<N> {
     /// Stance-leg update: the foot is on the ground (z = 0) and does not move (x, z velocity).
     pub fn update_stance_leg(&mut self, leg: &StanceLeg) -> Result<f64, UpdateError> {
         let (predicted, h) = self.stance_leg_model(leg);
-        // Measured: the foot on the ground (z = 0) and at rest (x, z velocity 0).
-        let r = -predicted;
+        // Measured: the foot on the ground (z = 0) and at rest (x, z velocity 0), or on a
+        // treadmill moving with its belt (x velocity −belt).
+        let r = Vector3::new(0.0, -self.params.belt_speed_mps, 0.0) - predicted;
         let sh = self.params.leg_height_sigma_m * self.params.leg_height_sigma_m;
         let sv = self.params.leg_vel_sigma_mps * self.params.leg_vel_sigma_mps;
         let rn = Matrix3::from_diagonal(&Vector3::new(sh, sv, sv));
