@@ -1005,6 +1005,30 @@ mod tests {
     }
 
     #[test]
+    fn on_a_giving_ground_the_leg_rates_are_the_derivatives_of_the_leg_readings() {
+        let p = PlantParams {
+            ground: Ground::Compliant,
+            ..PlantParams::default()
+        };
+        let mut plant = Plant::in_flight(p, 1, 0.40, 0.3, 0.0, 0.5);
+        let mut worst = 0.0f64;
+        for _ in 0..600 {
+            plant.advance(0.001);
+            let t = plant.truth();
+            let mut later = plant.clone();
+            later.advance(1e-5);
+            let u = later.truth();
+            for i in 0..2 {
+                if t.contact[i] && u.contact[i] {
+                    let dl = (u.leg_length_m[i] - t.leg_length_m[i]) / 1e-5;
+                    worst = worst.max((dl - t.leg_length_rate_mps[i]).abs());
+                }
+            }
+        }
+        assert!(worst < 0.02, "length rate off by {worst} m/s");
+    }
+
+    #[test]
     fn the_same_seed_gives_the_same_motion_to_the_bit() {
         let run = |seed| {
             let mut p = Plant::in_flight(PlantParams::default(), seed, 0.4, 0.2, 0.0, 0.0);
