@@ -1378,6 +1378,39 @@ impl Config {
                 ),
             ));
         }
+        // The foot's own velocity enters the leg's damper one step late: that loop must stay
+        // well inside its stability (a pair's damping is twice a leg's).
+        let pair_damping = 2.0 * plant.leg_damping_nspm;
+        for (key, damping, on) in [
+            (
+                "sim.plant.ground_damping_nspm",
+                plant.ground_damping_nspm,
+                plant.ground == quadstate_sim::plant::Ground::Compliant,
+            ),
+            (
+                "sim.plant.slip_damping_nspm",
+                plant.slip_damping_nspm,
+                plant.feet == quadstate_sim::plant::Feet::Coulomb,
+            ),
+        ] {
+            if on && damping < 2.0 * pair_damping {
+                return Err(err(
+                    key,
+                    format!(
+                        "must be at least 4 × sim.plant.leg_damping_nspm ({} N·s/m) for the moving foot to integrate stably, got {damping}",
+                        2.0 * pair_damping
+                    ),
+                ));
+            }
+        }
+        if plant.belt_speed_mps != 0.0
+            && (plant.terrain_undulation_m != 0.0 || plant.terrain_step_m != 0.0)
+        {
+            return Err(err(
+                "sim.plant.belt_speed_mps",
+                "a treadmill has no terrain: set sim.plant.terrain_undulation_m and terrain_step_m to 0 with a belt".into(),
+            ));
+        }
         let contact = &self.gait.contact;
         if contact.liftoff_compression_m >= contact.touchdown_compression_m {
             return Err(err(

@@ -7,7 +7,7 @@
 //! - hopping height: the stance pair thrusts during decompression until its hip's predicted
 //!   apex reaches a target (a brake above it), and that target is adapted once per stride
 //!   (back-pair touchdown to the next) from the stride's CoM apex against `hop_height_m`;
-//! - forward speed: the touchdown angle places the foot at `vx·T_s/2 + k_v·(vx − v_des)`;
+//! - forward speed: the touchdown angle places the foot at `vx·T_s/2 + k_v·(vx − v_des)` with vx the speed over the ground (the world speed plus a treadmill's `belt_speed_mps`);
 //! - pitch: the stance pair's hip torque is a PD on pitch and pitch rate.
 //!
 //! Feedback comes from the estimator's [`BodyFeedback`]; leg readings from the leg encoders.

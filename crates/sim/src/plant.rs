@@ -342,14 +342,14 @@ impl Plant {
                 ground_z_m: 0.0,
                 sink_m: 0.0,
                 touchdown_x_m: -d,
-                foot_vel_mps: [0.0; 2],
+                foot_vel_mps: [-p.belt_speed_mps, 0.0],
             },
             LegPhase::Stance {
                 foot_x_m: d,
                 ground_z_m: 0.0,
                 sink_m: 0.0,
                 touchdown_x_m: d,
-                foot_vel_mps: [0.0; 2],
+                foot_vel_mps: [-p.belt_speed_mps, 0.0],
             },
         ];
         plant
@@ -596,6 +596,10 @@ impl Plant {
             };
             self.t_s += h1;
             self.servo_legs(h1);
+            // The feet already down move over the part of the step before the touchdown too.
+            if h1 > 0.0 {
+                self.move_feet(h1);
+            }
             if let LegPhase::Flight { angle_body_rad } = self.legs[i] {
                 let (hx, hz) = self.hip(&self.s, i);
                 let l0 = self.rest_length(i);
@@ -618,7 +622,7 @@ impl Plant {
                     ground_z_m: self.terrain.height_m(foot_x_m),
                     sink_m: 0.0,
                     touchdown_x_m: foot_x_m,
-                    foot_vel_mps: [0.0; 2],
+                    foot_vel_mps: [-self.p.belt_speed_mps, 0.0],
                 };
             }
             let rest = h - h1;
@@ -684,7 +688,7 @@ impl Plant {
                 touchdown_x_m,
             } = &mut self.legs[i]
             {
-                let (x0, depth0) = (*foot_x_m, *ground_z_m - *sink_m);
+                let (x0, sink0) = (*foot_x_m, *sink_m);
                 if self.p.ground == Ground::Compliant {
                     let k = self.p.ground_stiffness_npm;
                     let c = self.p.ground_damping_nspm;
@@ -705,12 +709,9 @@ impl Plant {
                         *ground_z_m = self.terrain.height_m(*foot_x_m);
                     }
                 }
-                // Over a level segment (a step's riser is a jump, not a speed).
-                let dz = *ground_z_m - *sink_m - depth0;
-                *foot_vel_mps = [
-                    (*foot_x_m - x0) / h,
-                    if dz.abs() < 0.005 { dz / h } else { 0.0 },
-                ];
+                // Vertically the ground's giving only: a slide over a riser is a jump of the
+                // surface under the foot, and along a slope a small part of the slide.
+                *foot_vel_mps = [(*foot_x_m - x0) / h, -(*sink_m - sink0) / h];
             }
         }
     }

@@ -49,7 +49,11 @@ impl<const N: usize> Eskf<N> {
         let (predicted, h) = self.stance_leg_model(leg);
         // Measured: the foot on the ground (z = 0) and at rest (x, z velocity 0), or on a
         // treadmill moving with its belt (x velocity −belt).
-        let r = Vector3::new(0.0, -self.params.belt_speed_mps, 0.0) - predicted;
+        let r = Vector3::new(
+            -predicted.x,
+            -self.params.belt_speed_mps - predicted.y,
+            -predicted.z,
+        );
         let sh = self.params.leg_height_sigma_m * self.params.leg_height_sigma_m;
         let sv = self.params.leg_vel_sigma_mps * self.params.leg_vel_sigma_mps;
         let rn = Matrix3::from_diagonal(&Vector3::new(sh, sv, sv));
