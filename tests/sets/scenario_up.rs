@@ -4,38 +4,27 @@
 //! process, no motion-capture receiver without motion capture), and an offline-only
 //! scenario is refused by name.
 //!
-//! Fixture: `e2e_up.toml` (the end-to-end test's configuration, the namespace replaced),
+//! Fixture: `config/sim.toml` as shipped, its namespace replaced (`common::sim_config`),
 //! with the scenario's keys over it as `up --scenario` applies them.
 
 use crate::common;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use quadstate_bus::{topics, Bus, Namespace};
 
-const RUN_S: f64 = 7.0;
+const RUN_S: u32 = 7;
 
 #[test]
 fn a_named_scenario_runs_live_with_its_own_robot() {
     let _file = common::file_gate(module_path!());
     let ns_name = format!("scen-{}", std::process::id());
     let ns = Namespace::new(&ns_name).unwrap();
-    let dir = std::env::temp_dir().join(&ns_name);
-    std::fs::create_dir_all(&dir).unwrap();
-    let config = dir.join("scenario.toml");
-    std::fs::write(
-        &config,
-        include_str!("e2e_up.toml").replace("NAMESPACE", &ns_name),
-    )
-    .unwrap();
+    let (dir, config) = common::sim_config(&ns_name, &[]);
     let summary = dir.join("summary.json");
-    let mut up = Command::new(env!("CARGO_BIN_EXE_quadstate"))
-        .args(["up", "--scenario", "bound-60s-real-no-mocap"])
-        .args(["--duration", &RUN_S.to_string(), "--config"])
-        .arg(&config)
-        .arg("--summary")
+    let mut up = common::up_command(&config, RUN_S)
+        .args(["--scenario", "bound-60s-real-no-mocap", "--summary"])
         .arg(&summary)
-        .stdout(Stdio::null())
         .spawn()
         .unwrap();
     std::thread::sleep(Duration::from_millis(1500));
