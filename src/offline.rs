@@ -232,7 +232,10 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
             apexes += 1;
         }
         prev_vz = vz;
-        if s.gait_mode == quadstate_gait::Mode::Bound {
+        if matches!(
+            s.gait_mode,
+            quadstate_gait::Mode::Bound | quadstate_gait::Mode::Pronk
+        ) {
             speed_sum += s.truth.vel_world_mps[0];
             speed_n += 1;
         }

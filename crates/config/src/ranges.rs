@@ -227,6 +227,7 @@ pub const RANGES: &[(&str, Range)] = &[
     ("gait.controller.pitch_kd_nms_per_rad", nonneg(1e5)),
     ("gait.controller.apex_lead_m", between(-1.0, 1.0)),
     ("gait.controller.pitch_rate_limit_radps", pos(100.0)),
+    ("gait.controller.pronk_pitch_rate_limit_radps", pos(100.0)),
     ("gait.controller.attitude_kp_nm_per_rad", nonneg(1e5)),
     ("gait.controller.attitude_kd_nms_per_rad", nonneg(1e5)),
     ("gait.controller.launch_thrust_m", nonneg(1.0)),

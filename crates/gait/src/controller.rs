@@ -1,6 +1,13 @@
-//! The bounding controller (pure: no I/O, no clock of its own).
+//! The hopping controller, bounding or pronking (pure: no I/O, no clock of its own).
 //!
-//! Event-driven bound: the two leg pairs take turns. While one pair is in stance the other is
+//! `pattern` chooses the gait. Pronking (`"pronk"`): both pairs land, thrust and lift off
+//! together, the same three loops acting on each. Two things keep the pairs together: in
+//! flight the lower hip's leg is shortened by the hips' height difference, so both feet reach
+//! the ground at once, and a pair stops thrusting at a much lower pitch rate
+//! (`pronk_pitch_rate_limit_radps`), since a body that leaves the ground pitching lands on one
+//! pair first.
+//!
+//! Event-driven bound (`"bound"`): the two leg pairs take turns. While one pair is in stance the other is
 //! retracted (its thrust actuator shortens it) and swung to its touchdown angle; when the
 //! stance pair lifts off, the other pair is extended ("armed") and lands. Three loops, after
 //! Raibert:
@@ -18,10 +25,32 @@ use serde::Deserialize;
 
 const GRAVITY_MPS2: f64 = 9.80665;
 
+/// Pair `i`'s side along the body: −1 the back pair, +1 the front pair.
+fn side_of(i: usize) -> f64 {
+    if i == 1 {
+        1.0
+    } else {
+        -1.0
+    }
+}
+
+/// The gait's footfall pattern (`gait.controller.pattern`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+pub enum GaitPattern {
+    /// The pairs take turns: back, then front.
+    #[serde(rename = "bound")]
+    Bound,
+    /// Both pairs together.
+    #[serde(rename = "pronk")]
+    Pronk,
+}
+
 /// Controller gains and targets (config section `[gait]`).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GaitParams {
+    /// Bounding or pronking.
+    pub pattern: GaitPattern,
     /// Forward speed target, m/s.
     pub forward_speed_mps: f64,
     /// CoM apex height target, m.
@@ -51,6 +80,9 @@ pub struct GaitParams {
     pub apex_lead_m: f64,
     /// A pair stops thrusting once the pitch rate it drives exceeds this, rad/s.
     pub pitch_rate_limit_radps: f64,
+    /// The same limit in the pronk, where a pitch rate at lift-off only unsynchronises the
+    /// next landing (0.08–0.15 rad/s all keep the pairs together), rad/s.
+    pub pronk_pitch_rate_limit_radps: f64,
     /// Stance attitude servo on the instantaneous pitch and pitch rate, N·m/rad, N·m·s/rad.
     pub attitude_kp_nm_per_rad: f64,
     pub attitude_kd_nms_per_rad: f64,
@@ -85,6 +117,7 @@ pub struct GaitParams {
 impl Default for GaitParams {
     fn default() -> Self {
         Self {
+            pattern: GaitPattern::Bound,
             forward_speed_mps: 0.5,
             hop_height_m: 0.38,
             stand_time_s: 1.5,
@@ -100,6 +133,7 @@ impl Default for GaitParams {
             pitch_kd_nms_per_rad: 10.0,
             apex_lead_m: 0.0,
             pitch_rate_limit_radps: 0.5,
+            pronk_pitch_rate_limit_radps: 0.1,
             attitude_kp_nm_per_rad: 100.0,
             attitude_kd_nms_per_rad: 20.0,
             launch_thrust_m: 0.03,
@@ -152,6 +186,8 @@ pub enum Mode {
     /// A hop on both pairs that gets the body airborne; the back pair lands first.
     Launch,
     Bound,
+    /// Both pairs hopping together.
+    Pronk,
     Safe,
 }
 
@@ -220,7 +256,7 @@ impl Controller {
         legs: &[LegReading; 2],
     ) -> [LegOutput; 2] {
         let Some(fb) = feedback else {
-            if matches!(self.mode, Mode::Bound | Mode::Launch) {
+            if matches!(self.mode, Mode::Bound | Mode::Pronk | Mode::Launch) {
                 self.interrupted_at_s = Some(t_s);
             }
             if self.interrupted_at_s.is_some() {
@@ -236,9 +272,9 @@ impl Controller {
                 // A short loss mid-bound (a late estimate on a busy machine): the legs took
                 // the safe posture meanwhile; the bound goes on. A long one: stand first.
                 if t_s - at <= self.p.resume_within_s {
-                    self.mode = Mode::Bound;
+                    self.mode = self.hopping_mode();
                     self.last_t_s = t_s;
-                    return self.bound(t_s, fb, legs);
+                    return self.hop(t_s, fb, legs);
                 }
             }
         }
@@ -261,8 +297,21 @@ impl Controller {
                 self.launch(fb, legs)
             }
             Mode::Launch => self.launch(fb, legs),
-            Mode::Bound => self.bound(t_s, fb, legs),
+            Mode::Bound | Mode::Pronk => self.hop(t_s, fb, legs),
         }
+    }
+
+    /// The mode of the gait `pattern` chooses.
+    fn hopping_mode(&self) -> Mode {
+        match self.p.pattern {
+            GaitPattern::Bound => Mode::Bound,
+            GaitPattern::Pronk => Mode::Pronk,
+        }
+    }
+
+    /// Whether pair `i` may land and thrust now: its turn in the bound, always in the pronk.
+    fn is_armed(&self, i: usize) -> bool {
+        self.p.pattern == GaitPattern::Pronk || i == self.armed
     }
 
     fn stand(&self, legs: &[LegReading; 2], fb: Option<&BodyFeedback>) -> [LegOutput; 2] {
@@ -287,12 +336,15 @@ impl Controller {
     fn launch(&mut self, fb: &BodyFeedback, legs: &[LegReading; 2]) -> [LegOutput; 2] {
         let mut out = self.stand(legs, Some(fb));
         if !legs[0].contact && !legs[1].contact {
-            // Airborne: bound, the back pair lands first, the front retracts.
-            self.mode = Mode::Bound;
+            // Airborne: in the bound the back pair lands first and the front retracts; in
+            // the pronk both land.
+            self.mode = self.hopping_mode();
             self.armed = 0;
             self.was_contact = [false, false];
             self.apex_m = fb.height_m;
-            out[1].rest_length_offset_m = -self.p.retract_m;
+            if !self.is_armed(1) {
+                out[1].rest_length_offset_m = -self.p.retract_m;
+            }
             return out;
         }
         for (o, l) in out.iter_mut().zip(legs) {
@@ -309,7 +361,7 @@ impl Controller {
         tau.clamp(-self.p.torque_limit_nm, self.p.torque_limit_nm)
     }
 
-    fn bound(&mut self, t_s: f64, fb: &BodyFeedback, legs: &[LegReading; 2]) -> [LegOutput; 2] {
+    fn hop(&mut self, t_s: f64, fb: &BodyFeedback, legs: &[LegReading; 2]) -> [LegOutput; 2] {
         if fb.pitch_rad.abs() > self.p.fall_pitch_rad || fb.height_m < self.p.fall_height_m {
             // A fall: stand up again, then relaunch.
             self.falls += 1;
@@ -369,7 +421,7 @@ impl Controller {
             let o = &mut out[i];
             if l.contact {
                 let decompressing = l.length_rate_mps > 0.0;
-                o.rest_length_offset_m = if i != self.armed {
+                o.rest_length_offset_m = if !self.is_armed(i) {
                     // Not this pair's turn (the other has landed, or this one touched down
                     // while retracted): stay short and get out of the way.
                     -self.p.retract_m
@@ -386,7 +438,11 @@ impl Controller {
                         + side * self.p.pitch_thrust_gain_m_per_rad * self.pitch_mean_rad;
                     // The back pair drives the nose down (positive rate), the front pair up:
                     // no thrust once that rate is already at its limit.
-                    let rate_ok = side * fb.pitch_rate_radps > -self.p.pitch_rate_limit_radps;
+                    let rate_limit = match self.p.pattern {
+                        GaitPattern::Bound => self.p.pitch_rate_limit_radps,
+                        GaitPattern::Pronk => self.p.pronk_pitch_rate_limit_radps,
+                    };
+                    let rate_ok = side * fb.pitch_rate_radps > -rate_limit;
                     if rate_ok && apex + self.p.apex_lead_m < target {
                         self.p.thrust_max_m
                     } else if apex > target + self.p.brake_band_m {
@@ -411,7 +467,13 @@ impl Controller {
                 );
                 o.angle_target_body_rad = l.angle_body_rad;
             } else {
-                o.rest_length_offset_m = if i == self.armed {
+                o.rest_length_offset_m = if self.p.pattern == GaitPattern::Pronk {
+                    // Both feet reach the ground together: the lower hip's leg is shorter by
+                    // the hips' height difference.
+                    let lower_by_m =
+                        2.0 * side_of(i) * self.p.hip_half_separation_m * fb.pitch_rad.sin();
+                    -lower_by_m.clamp(0.0, self.p.retract_m)
+                } else if self.is_armed(i) {
                     0.0
                 } else {
                     -self.p.retract_m
@@ -437,6 +499,7 @@ mod tests {
         /// Of all touchdowns, the fraction made by the other pair than the one before.
         alternation: f64,
         flight_fraction: f64,
+        double_stance_fraction: f64,
     }
 
     /// The truth as the controller's feedback, and the leg readings.
@@ -475,7 +538,7 @@ mod tests {
         let pp = PlantParams::default();
         let mut plant = Plant::standing(pp, 1);
         let mut c = Controller::new(gp, pp.leg_free_length_m);
-        let (mut n, mut speed, mut single, mut flight) = (0.0, 0.0, 0.0, 0.0);
+        let (mut n, mut speed, mut single, mut flight, mut double) = (0.0, 0.0, 0.0, 0.0, 0.0);
         let (mut touchdowns, mut alternating, mut last_pair) = (0u32, 0u32, None::<usize>);
         let mut was = [true, true];
         let (mut apex_sum, mut apexes, mut apex, mut apex_open) = (0.0f64, 0.0f64, 0.0f64, false);
@@ -491,6 +554,7 @@ mod tests {
                     single_stance_fraction: 0.0,
                     alternation: 0.0,
                     flight_fraction: 0.0,
+                    double_stance_fraction: 0.0,
                 };
             }
             let (fb, legs) = feedback_and_legs(&t);
@@ -502,6 +566,7 @@ mod tests {
                 speed += t.vel_world_mps.x;
                 single += f64::from(u8::from(t.contact[0] ^ t.contact[1]));
                 flight += f64::from(u8::from(!t.contact[0] && !t.contact[1]));
+                double += f64::from(u8::from(t.contact[0] && t.contact[1]));
                 for i in 0..2 {
                     if t.contact[i] && !was[i] {
                         touchdowns += 1;
@@ -532,6 +597,7 @@ mod tests {
             single_stance_fraction: single / n,
             alternation: f64::from(alternating) / f64::from(touchdowns.max(2) - 1),
             flight_fraction: flight / n,
+            double_stance_fraction: double / n,
         }
     }
 
@@ -557,6 +623,36 @@ mod tests {
             r.mean_speed_mps
         );
         // Hopping height regulated: the strides' mean apex at its target.
+        assert!(
+            (r.mean_apex_m - gp.hop_height_m).abs() < 0.01,
+            "apex {}",
+            r.mean_apex_m
+        );
+    }
+
+    #[test]
+    fn the_controller_keeps_the_plant_pronking_for_thirty_seconds() {
+        let gp = GaitParams {
+            pattern: GaitPattern::Pronk,
+            ..GaitParams::default()
+        };
+        let r = run_with(gp, 30.0);
+        assert_eq!(r.fell_at_s, None);
+        assert!(r.strides > 50, "strides {}", r.strides);
+        // Pronking: the pairs are in stance together, with flight phases between (measured:
+        // double stance 0.271 of the time, single 0.011; the bound's single stance is > 0.2).
+        assert!(
+            r.double_stance_fraction > 10.0 * r.single_stance_fraction,
+            "double stance {} single {}",
+            r.double_stance_fraction,
+            r.single_stance_fraction
+        );
+        assert!(r.flight_fraction > 0.1, "flight {}", r.flight_fraction);
+        assert!(
+            (r.mean_speed_mps - gp.forward_speed_mps).abs() < 0.2,
+            "speed {}",
+            r.mean_speed_mps
+        );
         assert!(
             (r.mean_apex_m - gp.hop_height_m).abs() < 0.01,
             "apex {}",

@@ -32,4 +32,6 @@
 pub mod contact;
 pub mod controller;
 pub use contact::{ContactDetector, ContactParams, ContactSource};
-pub use controller::{BodyFeedback, Controller, GaitParams, LegOutput, LegReading, Mode};
+pub use controller::{
+    BodyFeedback, Controller, GaitParams, GaitPattern, LegOutput, LegReading, Mode,
+};

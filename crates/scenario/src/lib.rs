@@ -84,13 +84,16 @@ pub enum Scenario {
     /// take the belt's speed from the configuration: the true one unless the configuration
     /// gives its own (`estimator.filter.belt_speed_mps`, `gait.controller.belt_speed_mps`).
     Treadmill60s,
+    /// The thesis's other gait: pronking (both pairs together) for 60 s on the ideal robot,
+    /// with motion capture.
+    Pronk60s,
 }
 
 /// The treadmill's belt speed in `treadmill-60s`, m/s.
 pub const TREADMILL_BELT_SPEED_MPS: f64 = 0.5;
 
 impl Scenario {
-    pub const ALL: [Scenario; 9] = [
+    pub const ALL: [Scenario; 10] = [
         Scenario::Rest10Min,
         Scenario::Bound60s,
         Scenario::Bound60sNoMocap,
@@ -100,6 +103,7 @@ impl Scenario {
         Scenario::Bound60sRealNoMocap,
         Scenario::Bound60sSlip,
         Scenario::Treadmill60s,
+        Scenario::Pronk60s,
     ];
 
     pub fn name(self) -> &'static str {
@@ -113,6 +117,7 @@ impl Scenario {
             Scenario::Bound60sRealNoMocap => "bound-60s-real-no-mocap",
             Scenario::Bound60sSlip => "bound-60s-slip",
             Scenario::Treadmill60s => "treadmill-60s",
+            Scenario::Pronk60s => "pronk-60s",
         }
     }
 
@@ -158,6 +163,10 @@ impl Scenario {
                 if c.gait.controller.belt_speed_mps == 0.0 {
                     c.gait.controller.belt_speed_mps = belt;
                 }
+                c.scenario.name = "bounding".into();
+            }
+            Scenario::Pronk60s => {
+                c.gait.controller.pattern = quadstate_gait::GaitPattern::Pronk;
                 c.scenario.name = "bounding".into();
             }
             _ => c.scenario.name = "bounding".into(),
@@ -486,6 +495,52 @@ mod tests {
             x_end - x_3s
         );
         assert!(worst_m < 0.002, "position off by {worst_m} m");
+    }
+
+    #[test]
+    fn pronking_with_the_estimator_in_the_loop_lands_both_pairs_together() {
+        let scenario = Scenario::Pronk60s;
+        let c = scenario.configure(&config());
+        assert_eq!(
+            c.gait.controller.pattern,
+            quadstate_gait::GaitPattern::Pronk
+        );
+        let (mut k, mut worst_m, mut worst_att_rad) = (0u64, 0.0f64, 0.0f64);
+        let (mut single, mut double) = (0u64, 0u64);
+        let summary = run(scenario, &c, 16.0, |s| {
+            k += 1;
+            if k <= 10_000 {
+                // Standing, the launch, and the height loop's first strides (the pairs drift
+                // apart until the hop height is reached: seed 1 has 0.2 s of single stance
+                // a second at 5 s, 0.013 s from 11 s on).
+                return;
+            }
+            match s.truth.contact {
+                [1, 1] => double += 1,
+                [0, 0] => {}
+                _ => single += 1,
+            }
+            if let Some(e) = s.estimate.filter(|e| e.is_valid()) {
+                let d = nalgebra::Vector3::from(e.pos_world_m)
+                    - nalgebra::Vector3::from(s.truth.pos_world_m);
+                worst_m = worst_m.max(d.norm());
+                let q_e = quadstate_sim::rotation::from_wxyz(e.world_from_body);
+                let q_t = quadstate_sim::rotation::from_wxyz(s.truth.world_from_body);
+                worst_att_rad = worst_att_rad.max(q_e.angle_to(&q_t));
+            }
+        });
+        assert!(summary.strides > 10 && summary.falls == 0, "{summary:?}");
+        // Both pairs in stance together, nearly never one alone (seed 1 from 10 s to 20 s:
+        // 0.27 of the time in double stance, 0.013 in single).
+        assert!(
+            double > 10 * single,
+            "double stance {double} ms, single {single} ms"
+        );
+        assert!(worst_m < 0.002, "position off by {worst_m} m");
+        assert!(
+            worst_att_rad < 0.1_f64.to_radians(),
+            "attitude off by {worst_att_rad} rad"
+        );
     }
 
     #[test]
