@@ -18,7 +18,7 @@ cargo build --release -q --bin quadstate
 config="$out/config.toml"
 sed "s/^stance_model = .*/stance_model = \"$stance\"/" config/sim.toml > "$config"
 [ "$(grep -c "^stance_model = \"$stance\"" "$config")" = 1 ]
-scenarios=(bound-60s-real bound-60s-real-no-mocap bound-60s-slip treadmill-60s bound-60s bound-60s-no-mocap)
+scenarios=(bound-60s-real bound-60s-real-no-mocap bound-60s-slip treadmill-60s pronk-60s bound-60s bound-60s-no-mocap)
 for sc in "${scenarios[@]}"; do
     for seed in 1 2 3 4 5 6 7 8; do
         "$exe" sim --config "$config" --scenario "$sc" --seed "$seed" \

@@ -432,7 +432,19 @@ impl Controller {
                     let d = side * self.p.hip_half_separation_m;
                     let (s_th, c_th) = fb.pitch_rad.sin_cos();
                     let z_hip = fb.height_m - d * s_th;
-                    let vz_hip = fb.vel_z_mps - d * c_th * fb.pitch_rate_radps;
+                    let vz_hip = match self.p.pattern {
+                        GaitPattern::Bound => fb.vel_z_mps - d * c_th * fb.pitch_rate_radps,
+                        // The stance leg's own kinematics: the hip's rise over its planted
+                        // foot. (An IMU whose accelerometer clips at the pronk's landings
+                        // gives a vertical speed tens of mm/s off, and the pronk's thrust,
+                        // which must stay level, does not bear that.)
+                        GaitPattern::Pronk => {
+                            let world_rad = l.angle_body_rad + fb.pitch_rad;
+                            let world_rate = l.angle_rate_body_radps + fb.pitch_rate_radps;
+                            l.length_rate_mps * world_rad.cos()
+                                - l.length_m * world_rad.sin() * world_rate
+                        }
+                    };
                     let apex = z_hip + vz_hip.max(0.0).powi(2) / (2.0 * GRAVITY_MPS2);
                     let target = self.hip_apex_target_m
                         + side * self.p.pitch_thrust_gain_m_per_rad * self.pitch_mean_rad;

@@ -507,12 +507,10 @@ mod tests {
         );
         let (mut k, mut worst_m, mut worst_att_rad) = (0u64, 0.0f64, 0.0f64);
         let (mut single, mut double) = (0u64, 0u64);
-        let summary = run(scenario, &c, 16.0, |s| {
+        let summary = run(scenario, &c, 12.0, |s| {
             k += 1;
-            if k <= 10_000 {
-                // Standing, the launch, and the height loop's first strides (the pairs drift
-                // apart until the hop height is reached: seed 1 has 0.2 s of single stance
-                // a second at 5 s, 0.013 s from 11 s on).
+            if k <= 4_000 {
+                // Standing, the launch and the first strides.
                 return;
             }
             match s.truth.contact {
@@ -530,8 +528,8 @@ mod tests {
             }
         });
         assert!(summary.strides > 10 && summary.falls == 0, "{summary:?}");
-        // Both pairs in stance together, nearly never one alone (seed 1 from 10 s to 20 s:
-        // 0.27 of the time in double stance, 0.013 in single).
+        // Both pairs in stance together, nearly never one alone (seed 1 from 4 s to 16 s:
+        // 0.28 of the time in double stance, 0.014 in single).
         assert!(
             double > 10 * single,
             "double stance {double} ms, single {single} ms"
