@@ -1123,5 +1123,43 @@ fn observe(
             })
         }),
         "scenario": config.scenario.name,
+        "gait_pattern": config.gait.controller.pattern,
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shipped() -> quadstate_config::Config {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml");
+        #[allow(clippy::unwrap_used)]
+        quadstate_config::Config::load(&path).unwrap()
+    }
+
+    #[test]
+    fn every_live_scenario_writes_a_configuration_the_children_load_back_unchanged() {
+        let base = shipped();
+        for scenario in quadstate_scenario::Scenario::ALL {
+            let name = scenario.name();
+            let Ok((config, _)) = scenario_config(name, &base) else {
+                assert_eq!(scenario, quadstate_scenario::Scenario::FourStridesFall);
+                continue;
+            };
+            let text = toml::to_string(&config).unwrap();
+            let back =
+                quadstate_config::Config::parse(&text, std::path::Path::new("scenario.toml"))
+                    .unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(back, config, "{name}");
+        }
+        let (pronk, _) = scenario_config("pronk-60s", &base).unwrap();
+        assert_eq!(
+            pronk.gait.controller.pattern,
+            quadstate_gait::GaitPattern::Pronk
+        );
+        assert_eq!(
+            base.gait.controller.pattern,
+            quadstate_gait::GaitPattern::Bound
+        );
+    }
 }
