@@ -42,7 +42,10 @@ pub struct AssessArgs {
     /// The two markers (indices, front then back) for the two-marker pitch/yaw fallback.
     #[arg(long, value_delimiter = ',')]
     fallback_markers: Option<Vec<usize>>,
-    /// An IMU log at rest for the Allan deviation (default: the longest still segment).
+    /// An IMU log at rest for the Allan deviation (default: the longest still segment): an
+    /// IMU log as `--imu`, or a `quadstate sim --out` log (its IMU samples). Alone (no
+    /// `--input`, `--imu`), the noise only: `DIR/noise.toml` holds the estimator's noise keys
+    /// read off it, `DIR/imu.yaml` the same for Kalibr, `DIR/metrics.json` every axis's terms.
     #[arg(long = "static")]
     static_log: Option<PathBuf>,
     /// Butterworth low-pass of the IMU before the comparison: cut-off, Hz.
@@ -148,7 +151,50 @@ fn progress(t0: Instant) -> impl FnMut(&str) {
     move |stage: &str| eprintln!("assess: {:6.2} s  {stage}", t0.elapsed().as_secs_f64())
 }
 
+/// `--static` alone: the noise of a record at rest, no reference.
+fn run_static(a: &AssessArgs, path: &std::path::Path) -> i32 {
+    let started = Instant::now();
+    let (dt, gyro, accel) = match read_static(path) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("quadstate assess: {e}");
+            return 2;
+        }
+    };
+    let segment = format!(
+        "{}, {:.1} s at {:.0} Hz",
+        path.display(),
+        gyro.len() as f64 * dt,
+        1.0 / dt
+    );
+    let noise = quadstate_assess::analysis::static_noise(segment, dt, &gyro, &accel);
+    let metrics = quadstate_assess::report::static_metrics(&noise, started.elapsed().as_secs_f64());
+    let written = std::fs::create_dir_all(&a.out)
+        .and_then(|()| std::fs::write(a.out.join("noise.toml"), &noise.noise_toml))
+        .and_then(|()| std::fs::write(a.out.join("imu.yaml"), &noise.kalibr_yaml))
+        .and_then(|()| {
+            std::fs::write(
+                a.out.join("metrics.json"),
+                serde_json::to_string_pretty(&metrics).unwrap_or_default(),
+            )
+        });
+    if let Err(e) = written {
+        eprintln!("quadstate assess: {}: {e}", a.out.display());
+        return 1;
+    }
+    println!(
+        "noise ({}):\n{}",
+        noise.segment,
+        noise.noise_toml.trim_end()
+    );
+    println!("written: {}", a.out.join("noise.toml").display());
+    0
+}
+
 pub fn run(a: &AssessArgs) -> i32 {
+    if let (None, None, Some(p)) = (&a.input, &a.imu, &a.static_log) {
+        return run_static(a, p);
+    }
     let t0 = Instant::now();
     let base = match load(a) {
         Ok(r) => r,
@@ -217,7 +263,11 @@ pub fn run(a: &AssessArgs) -> i32 {
 /// A static log for the Allan deviation: its longest stretch without a gap in the stamps
 /// (the deviation needs evenly spaced samples), with what was left out said.
 fn read_static(p: &std::path::Path) -> Result<(f64, Vec<Vector3<f64>>, Vec<Vector3<f64>>), String> {
-    let r = quadstate_assess::logs::read_imu(p).map_err(|e| e.to_string())?;
+    let r = if quadstate_scenario::log::is_log(p) {
+        imu_of_scenario_log(p)?
+    } else {
+        quadstate_assess::logs::read_imu(p).map_err(|e| e.to_string())?
+    };
     let dt = r.imu_period_s();
     let limit = quadstate_assess::timing::GAP_FACTOR * dt;
     let (mut best, mut start) = ((0, 0), 0);
@@ -249,6 +299,42 @@ fn read_static(p: &std::path::Path) -> Result<(f64, Vec<Vector3<f64>>, Vec<Vecto
         r.gyro_radps[best.0..best.1].to_vec(),
         r.accel_mps2[best.0..best.1].to_vec(),
     ))
+}
+
+/// The IMU samples of a `quadstate sim --out` log, in stamp order (a repeated stamp dropped
+/// and counted, as the IMU log reader does).
+fn imu_of_scenario_log(p: &std::path::Path) -> Result<Record, String> {
+    let mut samples: Vec<quadstate_messages::ImuSample> = quadstate_scenario::log::read(p)
+        .map_err(|e| e.to_string())?
+        .into_iter()
+        .filter_map(|r| match r {
+            quadstate_scenario::log::Record::Imu(s) => Some(s),
+            _ => None,
+        })
+        .collect();
+    samples.sort_by_key(|s| s.header.stamp_ns);
+    let before = samples.len();
+    samples.dedup_by_key(|s| s.header.stamp_ns);
+    if samples.len() < 2 {
+        return Err(format!("{}: fewer than two IMU samples", p.display()));
+    }
+    Ok(Record {
+        name: p.display().to_string(),
+        imu_t_s: samples
+            .iter()
+            .map(|s| s.header.stamp_ns as f64 * 1e-9)
+            .collect(),
+        gyro_radps: samples
+            .iter()
+            .map(|s| Vector3::from(s.gyro_radps))
+            .collect(),
+        accel_mps2: samples
+            .iter()
+            .map(|s| Vector3::from(s.accel_mps2))
+            .collect(),
+        imu_duplicates: before - samples.len(),
+        ..Record::default()
+    })
 }
 
 fn misalignment(a: &AssessArgs) -> Option<UnitQuaternion<f64>> {

@@ -141,7 +141,7 @@ struct SimArgs {
     config: PathBuf,
     /// Run this scenario offline: rest-10min, bound-60s, bound-60s-no-mocap,
     /// bound-60s-mocap-dropouts, four-strides-fall, bound-60s-real, bound-60s-real-no-mocap,
-    /// bound-60s-slip, treadmill-60s, pronk-60s.
+    /// bound-60s-slip, treadmill-60s, pronk-60s, bench-10min.
     #[arg(long)]
     scenario: Option<String>,
     /// Seed of the scenario (default: the config's scenario.seed).

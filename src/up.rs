@@ -42,7 +42,8 @@ pub struct UpArgs {
     pub bridge: bool,
     /// Run a named scenario of `quadstate sim --scenario` live: its configuration over the
     /// file's (a scenario without motion capture runs no receiver), for its own length
-    /// unless `--duration` says otherwise. `four-strides-fall` is offline only.
+    /// unless `--duration` says otherwise. `four-strides-fall` and `bench-10min` are offline
+    /// only.
     #[arg(long)]
     pub scenario: Option<String>,
 }
@@ -296,8 +297,10 @@ fn scenario_config(
         let known: Vec<&str> = Scenario::ALL.iter().map(|s| s.name()).collect();
         return Err(format!("no such scenario; known: {known:?}"));
     };
-    if scenario == Scenario::FourStridesFall {
-        return Err("offline only (its controller stops by itself): run `quadstate sim --scenario four-strides-fall`".into());
+    match scenario {
+        Scenario::FourStridesFall => return Err("offline only (its controller stops by itself): run `quadstate sim --scenario four-strides-fall`".into()),
+        Scenario::Bench10Min => return Err("offline only (the live plant cannot be held still): run `quadstate sim --scenario bench-10min`".into()),
+        _ => {}
     }
     let mut config = scenario.configure(base);
     // The scenario's robot is the simulated one: every source from it.
@@ -1143,7 +1146,14 @@ mod tests {
         for scenario in quadstate_scenario::Scenario::ALL {
             let name = scenario.name();
             let Ok((config, _)) = scenario_config(name, &base) else {
-                assert_eq!(scenario, quadstate_scenario::Scenario::FourStridesFall);
+                assert!(
+                    matches!(
+                        scenario,
+                        quadstate_scenario::Scenario::FourStridesFall
+                            | quadstate_scenario::Scenario::Bench10Min
+                    ),
+                    "{name} refused"
+                );
                 continue;
             };
             let text = toml::to_string(&config).unwrap();

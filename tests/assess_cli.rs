@@ -694,3 +694,88 @@ fn malformed_inputs_name_the_file_the_line_and_the_problem() {
     );
     let _ = std::fs::remove_dir_all(&d);
 }
+
+#[test]
+fn the_filter_noise_shipped_is_what_assess_reads_from_a_simulated_bench_recording() {
+    // config/sim.toml's filter noise densities come from `quadstate assess --static` of
+    // `quadstate sim --scenario bench-10min --seed 1 --out LOG` (docs/results.md): a change of
+    // the IMU model that moves them out of what a bench recording shows fails here. Two
+    // minutes of the same recording stand in for the ten.
+    let d = dir("bench");
+    let log = d.join("bench.log");
+    let sim = Command::new(env!("CARGO_BIN_EXE_quadstate"))
+        .args([
+            "sim",
+            "--scenario",
+            "bench-10min",
+            "--seed",
+            "1",
+            "--duration",
+            "120",
+        ])
+        .arg("--out")
+        .arg(&log)
+        .output()
+        .unwrap();
+    assert!(
+        sim.status.success(),
+        "{}",
+        String::from_utf8_lossy(&sim.stderr)
+    );
+    let out = d.join("noise");
+    let (o, metrics) = assess(&["--static", log.to_str().unwrap()], &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let metrics = metrics.unwrap();
+    let fragment: toml::Value =
+        toml::from_str(&std::fs::read_to_string(out.join("noise.toml")).unwrap()).unwrap();
+    let shipped = quadstate_config::Config::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml"),
+    )
+    .unwrap()
+    .estimator
+    .filter;
+    for (key, axes, shipped) in [
+        (
+            "gyro_noise_radps_rthz",
+            ["gyro_x", "gyro_y", "gyro_z"],
+            shipped.gyro_noise_radps_rthz,
+        ),
+        (
+            "accel_noise_mps2_rthz",
+            ["accel_x", "accel_y", "accel_z"],
+            shipped.accel_noise_mps2_rthz,
+        ),
+    ] {
+        // The fragment's value is the worst axis's; the shipped one lies in its interval.
+        let read = fragment["estimator"]["filter"][key].as_float().unwrap();
+        let worst = axes
+            .iter()
+            .map(|a| &metrics["allan"][a]["white_noise_density_rthz"])
+            .max_by(|a, b| {
+                a["value"]
+                    .as_f64()
+                    .unwrap()
+                    .total_cmp(&b["value"].as_f64().unwrap())
+            })
+            .unwrap();
+        assert!(
+            (worst["value"].as_f64().unwrap() - read).abs() <= 1e-3 * read,
+            "{key}"
+        );
+        let (lo, hi) = (
+            worst["ci95"][0].as_f64().unwrap(),
+            worst["ci95"][1].as_f64().unwrap(),
+        );
+        assert!(
+            lo <= shipped && shipped <= hi,
+            "{key}: shipped {shipped}, a bench recording reads {read} (95 %: {lo} to {hi})"
+        );
+    }
+    // The gyro's bias walk needs a longer record: said, not guessed.
+    let text = std::fs::read_to_string(out.join("noise.toml")).unwrap();
+    assert!(
+        text.contains("# gyro_bias_walk_radps2_rthz: rate random walk not observable"),
+        "{text}"
+    );
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -359,14 +359,53 @@ fn noise_of(rec: &Record, o: &Options) -> (String, Vec<AxisNoise>, String, Strin
             ),
         },
     };
+    let n = static_noise(static_segment, sdt, &sg, &sa);
+    (n.segment, n.axes, n.noise_toml, n.kalibr_yaml)
+}
+
+/// The noise of a record at rest: each axis's Allan deviation and terms, and the settings read
+/// off them (the worst axis of each sensor).
+#[derive(Debug, Clone)]
+pub struct StaticNoise {
+    /// Where the record came from, and its length.
+    pub segment: String,
+    /// gyro x, y, z, then accel x, y, z.
+    pub axes: Vec<AxisNoise>,
+    /// The estimator's `[estimator.filter]` noise keys, each with its 95 % interval (or
+    /// commented out with the record length it would need).
+    pub noise_toml: String,
+    /// The same as a Kalibr / OpenVINS `imu.yaml`.
+    pub kalibr_yaml: String,
+}
+
+impl StaticNoise {
+    /// The worst axis's term of one sensor (`accel` false: the gyro), if the record shows it.
+    pub fn worst(&self, accel: bool, f: impl Fn(&NoiseTerms) -> Term) -> Option<Term> {
+        let range = if accel { 3..6 } else { 0..3 };
+        self.axes[range]
+            .iter()
+            .filter_map(|a| a.terms.as_ref().map(&f))
+            .filter(Term::observable)
+            .max_by(|a, b| a.value.unwrap_or(0.0).total_cmp(&b.value.unwrap_or(0.0)))
+    }
+}
+
+/// The Allan deviation of every axis of `gyro` and `accel` (evenly spaced by `dt_s`, at rest).
+pub fn static_noise(
+    segment: String,
+    dt_s: f64,
+    gyro: &[Vector3<f64>],
+    accel: &[Vector3<f64>],
+) -> StaticNoise {
+    let (static_segment, sdt, sg, sa) = (segment, dt_s, gyro, accel);
     let mut noise = Vec::new();
     for (name, data, i) in [
-        ("gyro_x", &sg, 0),
-        ("gyro_y", &sg, 1),
-        ("gyro_z", &sg, 2),
-        ("accel_x", &sa, 0),
-        ("accel_y", &sa, 1),
-        ("accel_z", &sa, 2),
+        ("gyro_x", sg, 0),
+        ("gyro_y", sg, 1),
+        ("gyro_z", sg, 2),
+        ("accel_x", sa, 0),
+        ("accel_y", sa, 1),
+        ("accel_z", sa, 2),
     ] {
         let v: Vec<f64> = data.iter().map(|x| x[i]).collect();
         let curve = allan_deviation(&v, sdt);
@@ -435,7 +474,12 @@ fn noise_of(rec: &Record, o: &Options) -> (String, Vec<AxisNoise>, String, Strin
         ],
     );
 
-    (static_segment, noise, noise_toml, kalibr)
+    StaticNoise {
+        segment: static_segment,
+        axes: noise,
+        noise_toml,
+        kalibr_yaml: kalibr,
+    }
 }
 
 /// The noise as a Kalibr / OpenVINS `imu.yaml` (continuous-time densities: rad/s/√Hz,

@@ -79,11 +79,9 @@ fn error_json(e: &ErrorStats, euler: &[Stats; 3]) -> serde_json::Value {
     })
 }
 
-pub fn metrics(a: &Analysis, elapsed_s: f64) -> serde_json::Value {
-    let q = a.body_from_imu;
-    let allan: serde_json::Map<String, serde_json::Value> = a
-        .noise
-        .iter()
+/// Each axis's noise terms (`metrics.json`'s `allan`).
+pub fn allan_json(axes: &[crate::analysis::AxisNoise]) -> serde_json::Value {
+    axes.iter()
         .map(|n| {
             let v = match &n.terms {
                 Some(f) => serde_json::json!({
@@ -95,7 +93,24 @@ pub fn metrics(a: &Analysis, elapsed_s: f64) -> serde_json::Value {
             };
             (n.axis.to_string(), v)
         })
-        .collect();
+        .collect::<serde_json::Map<String, serde_json::Value>>()
+        .into()
+}
+
+/// The metrics of a noise-only assessment (a record at rest, no reference).
+pub fn static_metrics(n: &crate::analysis::StaticNoise, elapsed_s: f64) -> serde_json::Value {
+    serde_json::json!({
+        "analysis_s": elapsed_s,
+        "static_segment": n.segment,
+        "allan": allan_json(&n.axes),
+        "noise_toml": n.noise_toml,
+        "kalibr_imu_yaml": n.kalibr_yaml,
+    })
+}
+
+pub fn metrics(a: &Analysis, elapsed_s: f64) -> serde_json::Value {
+    let q = a.body_from_imu;
+    let allan = allan_json(&a.noise);
     let ratio: Vec<f64> = a
         .series
         .pitch_ratio

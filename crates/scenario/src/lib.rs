@@ -84,6 +84,10 @@ pub enum Scenario {
     /// take the belt's speed from the configuration: the true one unless the configuration
     /// gives its own (`estimator.filter.belt_speed_mps`, `gait.controller.belt_speed_mps`).
     Treadmill60s,
+    /// The robot held still on a bench for 10 minutes: the body does not move (no sway, no
+    /// leg servo's jitter), so the IMU sees gravity and its own errors alone. The record `quadstate assess --static` reads the
+    /// filter's noise settings from.
+    Bench10Min,
     /// The thesis's other gait: pronking (both pairs together) for 60 s on the ideal robot,
     /// with motion capture.
     Pronk60s,
@@ -93,7 +97,7 @@ pub enum Scenario {
 pub const TREADMILL_BELT_SPEED_MPS: f64 = 0.5;
 
 impl Scenario {
-    pub const ALL: [Scenario; 10] = [
+    pub const ALL: [Scenario; 11] = [
         Scenario::Rest10Min,
         Scenario::Bound60s,
         Scenario::Bound60sNoMocap,
@@ -104,6 +108,7 @@ impl Scenario {
         Scenario::Bound60sSlip,
         Scenario::Treadmill60s,
         Scenario::Pronk60s,
+        Scenario::Bench10Min,
     ];
 
     pub fn name(self) -> &'static str {
@@ -118,6 +123,7 @@ impl Scenario {
             Scenario::Bound60sSlip => "bound-60s-slip",
             Scenario::Treadmill60s => "treadmill-60s",
             Scenario::Pronk60s => "pronk-60s",
+            Scenario::Bench10Min => "bench-10min",
         }
     }
 
@@ -127,7 +133,7 @@ impl Scenario {
 
     pub fn duration_s(self) -> f64 {
         match self {
-            Scenario::Rest10Min => 600.0,
+            Scenario::Rest10Min | Scenario::Bench10Min => 600.0,
             Scenario::FourStridesFall => 8.0,
             _ => 60.0,
         }
@@ -138,6 +144,7 @@ impl Scenario {
         let mut c = base.clone();
         match self {
             Scenario::Rest10Min => c.scenario.name = "rest".into(),
+            Scenario::Bench10Min => c.scenario.name = "rest".into(),
             Scenario::Bound60sMocapDropouts => {
                 c.sim.mocap.frame_drop_probability = 0.3;
                 c.sim.mocap.latency_s = 0.020;
@@ -295,9 +302,29 @@ pub fn run(
     let mut falls = 0;
     let mut was_fallen = false;
     let mut controller_stopped = false;
+    // On the bench: the standing pose, level, at rest.
+    let bench = (scenario == Scenario::Bench10Min).then(|| {
+        let mut t = quadstate_proc_sim::truth_sample(&plant, T0_NS);
+        t.world_from_body = [1.0, 0.0, 0.0, 0.0];
+        t.vel_world_mps = [0.0; 3];
+        t.acc_world_mps2 = [0.0; 3];
+        t.gyro_body_radps = [0.0; 3];
+        t.pitch_rad = 0.0;
+        t
+    });
     for k in 0..steps {
         let t_ns = T0_NS + k * STEP_NS;
-        let truth = quadstate_proc_sim::truth_sample(&plant, t_ns);
+        let truth = match bench {
+            // The body held still, whatever the legs do: only the clock moves.
+            Some(still) => SimTruth {
+                header: Header {
+                    stamp_ns: t_ns,
+                    ..still.header
+                },
+                ..still
+            },
+            None => quadstate_proc_sim::truth_sample(&plant, t_ns),
+        };
         if truth.fallen != 0 && !was_fallen {
             falls += 1;
         }
