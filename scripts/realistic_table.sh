@@ -11,6 +11,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-target/realistic}
 stance=${STANCE:-foot_velocity}
+# FEEDBACK=truth: the gait controller acts on the truth (`--controller-feedback truth`), so
+# the falls left are the controller's own, not the estimate's.
+feedback=${FEEDBACK:-estimate}
 mkdir -p "$out"
 rm -f "$out"/*.json
 exe=target/release/quadstate
@@ -22,7 +25,7 @@ scenarios=(bound-60s-real bound-60s-real-no-mocap bound-60s-slip treadmill-60s p
 for sc in "${scenarios[@]}"; do
     for seed in 1 2 3 4 5 6 7 8; do
         "$exe" sim --config "$config" --scenario "$sc" --seed "$seed" \
-            --metrics "$out/$sc.$seed.json" > /dev/null
+            --controller-feedback "$feedback" --metrics "$out/$sc.$seed.json" > /dev/null
     done
 done
 python3 - "$out" "${scenarios[@]}" <<'PY'
@@ -57,7 +60,9 @@ rows = [("pitch_rmse_deg", "pitch RMSE", "°", 3, "≤ 0.1", "≤ 0.5"),
 for sc in scenarios:
     rs = [r for r in runs if r["scenario"] == sc]
     mocap = "no-mocap" not in sc
-    print(f"\n{sc}, seeds 1–8 (stance model {os.environ.get('STANCE', 'foot_velocity')}):\n")
+    fb = os.environ.get('FEEDBACK', 'estimate')
+    fb = "" if fb == "estimate" else f", the controller on the {fb}"
+    print(f"\n{sc}, seeds 1–8 (stance model {os.environ.get('STANCE', 'foot_velocity')}{fb}):\n")
     print("| figure | median | worst seed | target |")
     print("|---|---|---|---|")
     for key, name, unit, digits, t_mocap, t_none in rows:

@@ -156,6 +156,11 @@ struct SimArgs {
     /// foot-slip, uneven-ground.
     #[arg(long)]
     effect: Vec<String>,
+    /// With `--scenario`: what the gait controller acts on, "estimate" (as on the robot) or
+    /// "truth" (the estimator runs and is scored, out of the loop): tells the controller's
+    /// own falls from those the estimate causes.
+    #[arg(long, default_value = "estimate")]
+    controller_feedback: String,
     /// Write the run's metrics as JSON here.
     #[arg(long)]
     metrics: Option<PathBuf>,
@@ -344,6 +349,7 @@ fn main() -> ExitCode {
                 seed: a.seed,
                 duration: a.duration,
                 effects: &a.effect,
+                controller_feedback: &a.controller_feedback,
                 metrics: a.metrics.as_deref(),
                 out: a.out.as_deref(),
                 report: a.report.as_deref(),

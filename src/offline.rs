@@ -6,7 +6,7 @@ use quadstate_ekf::orientation::OrientationOptions;
 use quadstate_messages::estimate_flags;
 use quadstate_rt::exit_code;
 use quadstate_scenario::log::{LogWriter, Record};
-use quadstate_scenario::{run, Scenario};
+use quadstate_scenario::Scenario;
 
 /// Writes `text` to `path` when one is given; reports a failure on stderr.
 fn write_file(path: Option<&Path>, text: &str, tool: &str) -> bool {
@@ -48,6 +48,8 @@ pub struct ScenarioRun<'a> {
     /// Effects of a robot that is not the filter's model, on top of the scenario
     /// (`quadstate_scenario::effects`), by name.
     pub effects: &'a [String],
+    /// What the gait controller acts on: "estimate" (as on the robot) or "truth".
+    pub controller_feedback: &'a str,
     pub metrics: Option<&'a Path>,
     pub out: Option<&'a Path>,
     pub report: Option<&'a Path>,
@@ -60,10 +62,21 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
         seed,
         duration,
         effects,
+        controller_feedback,
         metrics,
         out,
         report,
     } = *args;
+    let feedback = match controller_feedback {
+        "estimate" => quadstate_scenario::ControllerFeedback::Estimate,
+        "truth" => quadstate_scenario::ControllerFeedback::Truth,
+        other => {
+            eprintln!(
+                "quadstate sim: --controller-feedback {other:?}: give \"estimate\" or \"truth\""
+            );
+            return exit_code::CONFIG;
+        }
+    };
     let Some(scenario) = Scenario::from_name(name) else {
         let known: Vec<&str> = Scenario::ALL.iter().map(|s| s.name()).collect();
         eprintln!("quadstate sim: unknown scenario {name:?}; known: {known:?}");
@@ -161,7 +174,7 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
     // the Monte-Carlo's `skip_s`.
     let mut first_filter_ns: Option<u64> = None;
     let mut last_filter_slips = 0u64;
-    let summary = run(scenario, &cfg, duration_s, |s| {
+    let summary = quadstate_scenario::run_with(scenario, &cfg, duration_s, feedback, |s| {
         if let Some(m) = s.mocap {
             planar.offer(&Record::Mocap(m));
         }
@@ -287,6 +300,7 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
     let [att_mean, pos_mean, vel_mean] = in_band.means();
     let json = serde_json::json!({
         "scenario": scenario.name(),
+        "controller_feedback": controller_feedback,
         "seed": cfg.scenario.seed,
         "duration_s": duration_s,
         "strides": summary.strides,

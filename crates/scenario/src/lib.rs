@@ -268,11 +268,39 @@ const STEP_NS: u64 = 1_000_000;
 /// Simulated clock origin (CLOCK_MONOTONIC-like, away from zero).
 const T0_NS: u64 = 1_000_000_000;
 
+/// What the gait controller acts on in an offline run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ControllerFeedback {
+    /// The estimator's estimate, as on the robot.
+    #[default]
+    Estimate,
+    /// The plant's truth (the estimator still runs, scored, but out of the loop): tells the
+    /// controller's own falls from those the estimate causes.
+    Truth,
+}
+
 /// Runs `scenario` with `config` (already [`Scenario::configure`]d) for `duration_s`.
 pub fn run(
     scenario: Scenario,
     config: &Config,
     duration_s: f64,
+    on_step: impl FnMut(&Step),
+) -> Summary {
+    run_with(
+        scenario,
+        config,
+        duration_s,
+        ControllerFeedback::Estimate,
+        on_step,
+    )
+}
+
+/// [`run`], the controller acting on `feedback`.
+pub fn run_with(
+    scenario: Scenario,
+    config: &Config,
+    duration_s: f64,
+    feedback: ControllerFeedback,
     mut on_step: impl FnMut(&Step),
 ) -> Summary {
     let seed = config.scenario.seed;
@@ -297,6 +325,7 @@ pub fn run(
     let mut last_delivery_ns: Option<u64> = None;
     let mut applied_torque_nm = [0.0f64; 2];
     let mut last_estimate: Option<StateEstimate> = None;
+    let mut last_truth: Option<SimTruth> = None;
     let (mut imu_seq, mut mocap_seq, mut legs_seq) = (0u64, 0u64, 0u64);
     let steps = (duration_s * 1000.0).round() as u64;
     let mut falls = 0;
@@ -401,9 +430,20 @@ pub fn run(
         estimator.offer_legs(legs_sample);
         let estimate = estimator.step(&imu);
         // Gait controller on the previous estimate.
-        let fb = last_estimate
-            .filter(|e| e.is_valid())
-            .map(|e| quadstate_proc_gait::feedback_from(&e));
+        let fb = match feedback {
+            ControllerFeedback::Estimate => last_estimate
+                .filter(|e| e.is_valid())
+                .map(|e| quadstate_proc_gait::feedback_from(&e)),
+            // The truth of the step before, as the estimate would be.
+            ControllerFeedback::Truth => last_truth.map(|t| quadstate_gait::BodyFeedback {
+                pitch_rad: t.pitch_rad,
+                pitch_rate_radps: t.gyro_body_radps[1],
+                vel_x_mps: t.vel_world_mps[0],
+                height_m: t.pos_world_m[2],
+                vel_z_mps: t.vel_world_mps[2],
+            }),
+        };
+        last_truth = Some(truth);
         let t_s = (t_ns - T0_NS) as f64 * 1e-9;
         if scenario == Scenario::FourStridesFall && controller.strides >= 4 {
             controller_stopped = true;
@@ -565,6 +605,27 @@ mod tests {
         assert!(
             worst_att_rad < 0.1_f64.to_radians(),
             "attitude off by {worst_att_rad} rad"
+        );
+    }
+
+    #[test]
+    fn with_the_truth_in_the_loop_the_robot_does_not_depend_on_the_estimator() {
+        let base = Scenario::Bound60s.configure(&config());
+        let mut other = base.clone();
+        other.estimator.filter.gyro_noise_radps_rthz *= 10.0;
+        let truths = |c: &Config, feedback: ControllerFeedback| {
+            let mut t = Vec::new();
+            run_with(Scenario::Bound60s, c, 4.0, feedback, |s| t.push(s.truth));
+            t
+        };
+        let a = truths(&base, ControllerFeedback::Truth);
+        assert!(a == truths(&other, ControllerFeedback::Truth));
+        // The robot bounds on it (the launch is at 1.5 s).
+        assert!(a.iter().any(|t| t.contact == [0, 0]), "never airborne");
+        // With the estimate in the loop the same change moves the robot.
+        assert!(
+            truths(&base, ControllerFeedback::Estimate)
+                != truths(&other, ControllerFeedback::Estimate)
         );
     }
 
