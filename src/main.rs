@@ -360,6 +360,10 @@ fn main() -> ExitCode {
                 eprintln!("quadstate sim: --effect needs --scenario");
                 exit_code::CONFIG
             }
+            None if a.controller_feedback != "estimate" => {
+                eprintln!("quadstate sim: --controller-feedback needs --scenario");
+                exit_code::CONFIG
+            }
             None => run_role(
                 Role::Sim,
                 &RoleArgs {

@@ -231,5 +231,28 @@ fn an_effect_on_top_of_a_scenario_reaches_the_sensors_replays_exactly_and_an_unk
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // The controller's feedback: the estimate or the truth, nothing else, and only offline.
+    let out = quadstate(&[
+        "sim",
+        "--config",
+        config,
+        "--scenario",
+        "bound-60s",
+        "--controller-feedback",
+        "oracle",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("--controller-feedback \"oracle\""),
+        "{stderr}"
+    );
+    let out = quadstate(&["sim", "--config", config, "--controller-feedback", "truth"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("--controller-feedback needs --scenario"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }

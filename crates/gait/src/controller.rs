@@ -430,21 +430,18 @@ impl Controller {
                     // hopping-height loop); the front hip aims higher when the nose is down.
                     let side = if i == 1 { 1.0 } else { -1.0 };
                     let d = side * self.p.hip_half_separation_m;
-                    let (s_th, c_th) = fb.pitch_rad.sin_cos();
+                    let s_th = fb.pitch_rad.sin();
                     let z_hip = fb.height_m - d * s_th;
-                    let vz_hip = match self.p.pattern {
-                        GaitPattern::Bound => fb.vel_z_mps - d * c_th * fb.pitch_rate_radps,
-                        // The stance leg's own kinematics: the hip's rise over its planted
-                        // foot. (An IMU whose accelerometer clips at the pronk's landings
-                        // gives a vertical speed tens of mm/s off, and the pronk's thrust,
-                        // which must stay level, does not bear that.)
-                        GaitPattern::Pronk => {
-                            let world_rad = l.angle_body_rad + fb.pitch_rad;
-                            let world_rate = l.angle_rate_body_radps + fb.pitch_rate_radps;
-                            l.length_rate_mps * world_rad.cos()
-                                - l.length_m * world_rad.sin() * world_rate
-                        }
-                    };
+                    // The hip's rise over its planted foot, from the stance leg's own
+                    // kinematics, not the estimate's vertical speed: the ADIS16354's
+                    // accelerometer clips at 1.7 g at the landings, and the estimate's
+                    // vertical speed is then off by tens of mm/s (up to 0.1 m/s) just when
+                    // the thrust decides. The pronk, which must stay level, fell over on it;
+                    // the bound fell less often without it (docs/decisions.md).
+                    let world_rad = l.angle_body_rad + fb.pitch_rad;
+                    let world_rate = l.angle_rate_body_radps + fb.pitch_rate_radps;
+                    let vz_hip = l.length_rate_mps * world_rad.cos()
+                        - l.length_m * world_rad.sin() * world_rate;
                     let apex = z_hip + vz_hip.max(0.0).powi(2) / (2.0 * GRAVITY_MPS2);
                     let target = self.hip_apex_target_m
                         + side * self.p.pitch_thrust_gain_m_per_rad * self.pitch_mean_rad;
