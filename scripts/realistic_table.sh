@@ -2,18 +2,18 @@
 # The targets of issue 16 on the scenarios of a robot that is not the filter's model
 # (docs/results.md, "The realistic scenarios"): `quadstate sim` on bound-60s-real,
 # bound-60s-real-no-mocap and bound-60s-slip, seeds 1–8. Writes every run's metrics to OUT
-# (default target/realistic), all of them to OUT/realistic.json, and prints the markdown
+# (default target/realistic-STANCE-FEEDBACK), all of them to OUT/realistic.json, and prints the markdown
 # tables from that file: each figure's median over the seeds and its worst seed, beside the
 # target. STANCE (default foot_velocity) is the estimator's `estimator.filter.stance_model`,
 # set over config/sim.toml (the ideal bound-60s and bound-60s-no-mocap are run too, for the
 # comparison of the two stance models).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-out=${1:-target/realistic}
 stance=${STANCE:-foot_velocity}
 # FEEDBACK=truth: the gait controller acts on the truth (`--controller-feedback truth`), so
 # the falls left are the controller's own, not the estimate's.
 feedback=${FEEDBACK:-estimate}
+out=${1:-target/realistic-$stance-$feedback}
 mkdir -p "$out"
 rm -f "$out"/*.json
 exe=target/release/quadstate

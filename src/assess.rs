@@ -154,6 +154,10 @@ fn progress(t0: Instant) -> impl FnMut(&str) {
 /// `--static` alone: the noise of a record at rest, no reference.
 fn run_static(a: &AssessArgs, path: &std::path::Path) -> i32 {
     let started = Instant::now();
+    if a.shift_reference_s.is_some() || a.misalign_deg.is_some() || a.lowpass_hz.is_some() {
+        eprintln!("quadstate assess: --shift-reference-s, --misalign-deg and --lowpass-hz need a reference (--input, or --imu with --mocap or --markers); --static alone reads the noise only");
+        return 2;
+    }
     let (dt, gyro, accel) = match read_static(path) {
         Ok(s) => s,
         Err(e) => {
@@ -161,6 +165,10 @@ fn run_static(a: &AssessArgs, path: &std::path::Path) -> i32 {
             return 2;
         }
     };
+    if let Err(e) = at_rest(&gyro, &accel) {
+        eprintln!("quadstate assess: {}: {e}", path.display());
+        return 2;
+    }
     let segment = format!(
         "{}, {:.1} s at {:.0} Hz",
         path.display(),
@@ -258,6 +266,30 @@ pub fn run(a: &AssessArgs) -> i32 {
     print_summary(&analysis, &metrics);
     println!("report: {}", a.out.join("index.html").display());
     0
+}
+
+/// Refuses a "static" record that moves: its Allan deviation would read the motion as noise.
+/// Moving = a sample's rate above 0.1 rad/s or its specific force off the record's mean by
+/// more than 0.5 m/s² (each far beyond an IMU's noise at rest); 1 % of such samples is
+/// allowed (a knock on the bench).
+fn at_rest(gyro: &[Vector3<f64>], accel: &[Vector3<f64>]) -> Result<(), String> {
+    if accel.is_empty() {
+        return Err("no samples".into());
+    }
+    let mean_accel = accel.iter().sum::<Vector3<f64>>() / accel.len() as f64;
+    let moving = gyro
+        .iter()
+        .zip(accel)
+        .filter(|(w, f)| w.norm() > 0.1 || (*f - mean_accel).norm() > 0.5)
+        .count();
+    let share = moving as f64 / accel.len() as f64;
+    if share > 0.01 {
+        return Err(format!(
+            "not at rest: {:.1} % of the samples move (rate above 0.1 rad/s, or specific force 0.5 m/s² off its mean); the Allan deviation needs a record at rest",
+            100.0 * share
+        ));
+    }
+    Ok(())
 }
 
 /// A static log for the Allan deviation: its longest stretch without a gap in the stamps

@@ -156,11 +156,11 @@ struct SimArgs {
     /// foot-slip, uneven-ground.
     #[arg(long)]
     effect: Vec<String>,
-    /// With `--scenario`: what the gait controller acts on, "estimate" (as on the robot) or
-    /// "truth" (the estimator runs and is scored, out of the loop): tells the controller's
-    /// own falls from those the estimate causes.
-    #[arg(long, default_value = "estimate")]
-    controller_feedback: String,
+    /// With `--scenario`: what the gait controller acts on, the estimate (the default, as on
+    /// the robot) or the truth (the estimator runs and is scored, out of the loop): tells the
+    /// controller's own falls from those the estimate causes.
+    #[arg(long, value_enum)]
+    controller_feedback: Option<ControllerFeedbackArg>,
     /// Write the run's metrics as JSON here.
     #[arg(long)]
     metrics: Option<PathBuf>,
@@ -172,6 +172,13 @@ struct SimArgs {
     /// Write an HTML report with plots of the run against its truth here.
     #[arg(long)]
     report: Option<PathBuf>,
+}
+
+/// `sim --controller-feedback`.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+enum ControllerFeedbackArg {
+    Estimate,
+    Truth,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -349,7 +356,14 @@ fn main() -> ExitCode {
                 seed: a.seed,
                 duration: a.duration,
                 effects: &a.effect,
-                controller_feedback: &a.controller_feedback,
+                controller_feedback: match a.controller_feedback {
+                    Some(ControllerFeedbackArg::Truth) => {
+                        quadstate_scenario::ControllerFeedback::Truth
+                    }
+                    Some(ControllerFeedbackArg::Estimate) | None => {
+                        quadstate_scenario::ControllerFeedback::Estimate
+                    }
+                },
                 metrics: a.metrics.as_deref(),
                 out: a.out.as_deref(),
                 report: a.report.as_deref(),
@@ -360,7 +374,7 @@ fn main() -> ExitCode {
                 eprintln!("quadstate sim: --effect needs --scenario");
                 exit_code::CONFIG
             }
-            None if a.controller_feedback != "estimate" => {
+            None if a.controller_feedback.is_some() => {
                 eprintln!("quadstate sim: --controller-feedback needs --scenario");
                 exit_code::CONFIG
             }

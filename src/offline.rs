@@ -48,8 +48,8 @@ pub struct ScenarioRun<'a> {
     /// Effects of a robot that is not the filter's model, on top of the scenario
     /// (`quadstate_scenario::effects`), by name.
     pub effects: &'a [String],
-    /// What the gait controller acts on: "estimate" (as on the robot) or "truth".
-    pub controller_feedback: &'a str,
+    /// What the gait controller acts on.
+    pub controller_feedback: quadstate_scenario::ControllerFeedback,
     pub metrics: Option<&'a Path>,
     pub out: Option<&'a Path>,
     pub report: Option<&'a Path>,
@@ -67,16 +67,7 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
         out,
         report,
     } = *args;
-    let feedback = match controller_feedback {
-        "estimate" => quadstate_scenario::ControllerFeedback::Estimate,
-        "truth" => quadstate_scenario::ControllerFeedback::Truth,
-        other => {
-            eprintln!(
-                "quadstate sim: --controller-feedback {other:?}: give \"estimate\" or \"truth\""
-            );
-            return exit_code::CONFIG;
-        }
-    };
+    let feedback = controller_feedback;
     let Some(scenario) = Scenario::from_name(name) else {
         let known: Vec<&str> = Scenario::ALL.iter().map(|s| s.name()).collect();
         eprintln!("quadstate sim: unknown scenario {name:?}; known: {known:?}");
@@ -300,7 +291,10 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
     let [att_mean, pos_mean, vel_mean] = in_band.means();
     let json = serde_json::json!({
         "scenario": scenario.name(),
-        "controller_feedback": controller_feedback,
+        "controller_feedback": match feedback {
+            quadstate_scenario::ControllerFeedback::Estimate => "estimate",
+            quadstate_scenario::ControllerFeedback::Truth => "truth",
+        },
         "seed": cfg.scenario.seed,
         "duration_s": duration_s,
         "strides": summary.strides,

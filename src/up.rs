@@ -1162,6 +1162,10 @@ mod tests {
                     .unwrap_or_else(|e| panic!("{name}: {e}"));
             assert_eq!(back, config, "{name}");
         }
+        for offline in ["four-strides-fall", "bench-10min"] {
+            let refused = scenario_config(offline, &base).unwrap_err();
+            assert!(refused.starts_with("offline only"), "{offline}: {refused}");
+        }
         let (pronk, _) = scenario_config("pronk-60s", &base).unwrap();
         assert_eq!(
             pronk.gait.controller.pattern,

@@ -698,9 +698,11 @@ fn malformed_inputs_name_the_file_the_line_and_the_problem() {
 #[test]
 fn the_filter_noise_shipped_is_what_assess_reads_from_a_simulated_bench_recording() {
     // config/sim.toml's filter noise densities come from `quadstate assess --static` of
-    // `quadstate sim --scenario bench-10min --seed 1 --out LOG` (docs/results.md): a change of
-    // the IMU model that moves them out of what a bench recording shows fails here. Two
-    // minutes of the same recording stand in for the ten.
+    // `quadstate sim --scenario bench-10min --seed 1 --out LOG` (docs/results.md, "The
+    // filter's noise from a bench recording"): a change of the IMU model, or of the shipped
+    // values, that leaves what a bench recording shows fails here. Two minutes of the same
+    // recording stand in for the ten, so the check is as wide as their 95 % intervals (about
+    // ±4 %): it guards the values, it cannot tell them from others that close.
     let d = dir("bench");
     let log = d.join("bench.log");
     let sim = Command::new(env!("CARGO_BIN_EXE_quadstate"))
@@ -713,6 +715,8 @@ fn the_filter_noise_shipped_is_what_assess_reads_from_a_simulated_bench_recordin
             "--duration",
             "120",
         ])
+        .arg("--config")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml"))
         .arg("--out")
         .arg(&log)
         .output()
@@ -777,5 +781,28 @@ fn the_filter_noise_shipped_is_what_assess_reads_from_a_simulated_bench_recordin
         text.contains("# gyro_bias_walk_radps2_rthz: rate random walk not observable"),
         "{text}"
     );
+    // A record that moves is refused: its Allan deviation would read the motion as noise.
+    let moving = d.join("moving.log");
+    let sim = Command::new(env!("CARGO_BIN_EXE_quadstate"))
+        .args([
+            "sim",
+            "--scenario",
+            "bound-60s",
+            "--seed",
+            "1",
+            "--duration",
+            "6",
+        ])
+        .arg("--config")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml"))
+        .arg("--out")
+        .arg(&moving)
+        .output()
+        .unwrap();
+    assert!(sim.status.success());
+    let (o, _) = assess(&["--static", moving.to_str().unwrap()], &d.join("moving"));
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("not at rest"), "{err}");
     let _ = std::fs::remove_dir_all(&d);
 }

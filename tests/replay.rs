@@ -244,7 +244,7 @@ fn an_effect_on_top_of_a_scenario_reaches_the_sensors_replays_exactly_and_an_unk
     assert_eq!(out.status.code(), Some(2));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(
-        stderr.contains("--controller-feedback \"oracle\""),
+        stderr.contains("'oracle'") && stderr.contains("--controller-feedback"),
         "{stderr}"
     );
     let out = quadstate(&["sim", "--config", config, "--controller-feedback", "truth"]);

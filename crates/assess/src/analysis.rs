@@ -378,18 +378,6 @@ pub struct StaticNoise {
     pub kalibr_yaml: String,
 }
 
-impl StaticNoise {
-    /// The worst axis's term of one sensor (`accel` false: the gyro), if the record shows it.
-    pub fn worst(&self, accel: bool, f: impl Fn(&NoiseTerms) -> Term) -> Option<Term> {
-        let range = if accel { 3..6 } else { 0..3 };
-        self.axes[range]
-            .iter()
-            .filter_map(|a| a.terms.as_ref().map(&f))
-            .filter(Term::observable)
-            .max_by(|a, b| a.value.unwrap_or(0.0).total_cmp(&b.value.unwrap_or(0.0)))
-    }
-}
-
 /// The Allan deviation of every axis of `gyro` and `accel` (evenly spaced by `dt_s`, at rest).
 pub fn static_noise(
     segment: String,
@@ -442,7 +430,7 @@ pub fn static_noise(
         }) => {
             format!("# {k}: {what} not observable in this record (needs ≥ {needs:.0} s at rest)\n")
         }
-        _ => format!("# {k}: {what} not measurable (no static segment)\n"),
+        _ => format!("# {k}: {what} not measurable (no static segment, or one too short)\n"),
     };
     noise_toml += &line(
         "gyro_noise_radps_rthz",

@@ -159,7 +159,6 @@ pub struct BodyFeedback {
     pub pitch_rate_radps: f64,
     pub vel_x_mps: f64,
     pub height_m: f64,
-    pub vel_z_mps: f64,
 }
 
 /// One leg pair's encoder and contact readings.
@@ -183,7 +182,8 @@ pub struct LegOutput {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mode {
     Stand,
-    /// A hop on both pairs that gets the body airborne; the back pair lands first.
+    /// A hop on both pairs that gets the body airborne; in the bound the back pair lands
+    /// first, in the pronk both.
     Launch,
     Bound,
     /// Both pairs hopping together.
@@ -428,7 +428,7 @@ impl Controller {
                 } else if decompressing {
                     // Thrust until this hip's predicted apex reaches its target (a per-hip
                     // hopping-height loop); the front hip aims higher when the nose is down.
-                    let side = if i == 1 { 1.0 } else { -1.0 };
+                    let side = side_of(i);
                     let d = side * self.p.hip_half_separation_m;
                     let s_th = fb.pitch_rad.sin();
                     let z_hip = fb.height_m - d * s_th;
@@ -437,7 +437,8 @@ impl Controller {
                     // accelerometer clips at 1.7 g at the landings, and the estimate's
                     // vertical speed is then off by tens of mm/s (up to 0.1 m/s) just when
                     // the thrust decides. The pronk, which must stay level, fell over on it;
-                    // the bound fell less often without it (docs/decisions.md).
+                    // the bound falls less often with the leg's speed, though its falls have
+                    // more than this one cause (docs/decisions.md, "The bound's thrust").
                     let world_rad = l.angle_body_rad + fb.pitch_rad;
                     let world_rate = l.angle_rate_body_radps + fb.pitch_rate_radps;
                     let vz_hip = l.length_rate_mps * world_rad.cos()
@@ -518,7 +519,6 @@ mod tests {
             pitch_rate_radps: t.gyro_body_radps.y,
             vel_x_mps: t.vel_world_mps.x,
             height_m: t.pos_world_m.z,
-            vel_z_mps: t.vel_world_mps.z,
         };
         let legs = [0, 1].map(|i| LegReading {
             contact: t.contact[i],

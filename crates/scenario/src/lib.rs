@@ -107,8 +107,8 @@ impl Scenario {
         Scenario::Bound60sRealNoMocap,
         Scenario::Bound60sSlip,
         Scenario::Treadmill60s,
-        Scenario::Pronk60s,
         Scenario::Bench10Min,
+        Scenario::Pronk60s,
     ];
 
     pub fn name(self) -> &'static str {
@@ -440,7 +440,6 @@ pub fn run_with(
                 pitch_rate_radps: t.gyro_body_radps[1],
                 vel_x_mps: t.vel_world_mps[0],
                 height_m: t.pos_world_m[2],
-                vel_z_mps: t.vel_world_mps[2],
             }),
         };
         last_truth = Some(truth);
@@ -595,8 +594,8 @@ mod tests {
             }
         });
         assert!(summary.strides > 10 && summary.falls == 0, "{summary:?}");
-        // Both pairs in stance together, nearly never one alone (seed 1 from 4 s to 16 s:
-        // 0.28 of the time in double stance, 0.014 in single).
+        // Both pairs in stance together, nearly never one alone (seed 1 from 4 s to 12 s:
+        // 2159 ms in double stance, 99 ms in single).
         assert!(
             double > 10 * single,
             "double stance {double} ms, single {single} ms"
