@@ -1,6 +1,6 @@
 //! Robustness sweep of the bounding controller on the plant: truth feedback with noise and one
-//! cycle of delay (as from the estimator), leg rates with noise (the thrust reads the stance
-//! leg's), several seeds, 60 s each. Prints falls per gain set.
+//! cycle of delay (as from the estimator), leg readings with noise (the pronk's thrust reads
+//! the stance leg's rates), several seeds, 60 s each. Prints falls per gain set.
 //! `cargo run --release -p quadstate-gait --example closed_loop -- [kt kd kv kh kp]`
 use quadstate_gait::controller::*;
 use quadstate_sim::{LegInput, Plant, PlantParams};
@@ -50,6 +50,7 @@ fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) 
             pitch_rate_radps: d.gyro_body_radps.y + nr.sample(&mut rng),
             vel_x_mps: d.vel_world_mps.x + nv.sample(&mut rng),
             height_m: d.pos_world_m.z + nz.sample(&mut rng),
+            vel_z_mps: d.vel_world_mps.z + nv.sample(&mut rng),
         };
         let legs = [0, 1].map(|i| LegReading {
             contact: t.contact[i],

@@ -159,6 +159,8 @@ pub struct BodyFeedback {
     pub pitch_rate_radps: f64,
     pub vel_x_mps: f64,
     pub height_m: f64,
+    /// The CoM's vertical speed (world), m/s: the bound's thrust (the pronk reads the legs').
+    pub vel_z_mps: f64,
 }
 
 /// One leg pair's encoder and contact readings.
@@ -430,19 +432,23 @@ impl Controller {
                     // hopping-height loop); the front hip aims higher when the nose is down.
                     let side = side_of(i);
                     let d = side * self.p.hip_half_separation_m;
-                    let s_th = fb.pitch_rad.sin();
+                    let (s_th, c_th) = fb.pitch_rad.sin_cos();
                     let z_hip = fb.height_m - d * s_th;
-                    // The hip's rise over its planted foot, from the stance leg's own
-                    // kinematics, not the estimate's vertical speed: the ADIS16354's
-                    // accelerometer clips at 1.7 g at the landings, and the estimate's
-                    // vertical speed is then off by tens of mm/s (up to 0.1 m/s) just when
-                    // the thrust decides. The pronk, which must stay level, fell over on it;
-                    // the bound falls less often with the leg's speed, though its falls have
-                    // more than this one cause (docs/decisions.md, "The bound's thrust").
-                    let world_rad = l.angle_body_rad + fb.pitch_rad;
-                    let world_rate = l.angle_rate_body_radps + fb.pitch_rate_radps;
-                    let vz_hip = l.length_rate_mps * world_rad.cos()
-                        - l.length_m * world_rad.sin() * world_rate;
+                    let vz_hip = match self.p.pattern {
+                        GaitPattern::Bound => fb.vel_z_mps - d * c_th * fb.pitch_rate_radps,
+                        // The hip's rise over its planted foot, from the stance leg's own
+                        // kinematics: the ADIS16354's accelerometer clips at 1.7 g at the
+                        // pronk's landings, and the estimate's vertical speed is then off by
+                        // tens of mm/s (up to 0.1 m/s) just when the thrust decides. The
+                        // pronk, which must stay level, fell over on it. (The bound with the
+                        // leg's speed: docs/decisions.md, "The bound's thrust", not kept.)
+                        GaitPattern::Pronk => {
+                            let world_rad = l.angle_body_rad + fb.pitch_rad;
+                            let world_rate = l.angle_rate_body_radps + fb.pitch_rate_radps;
+                            l.length_rate_mps * world_rad.cos()
+                                - l.length_m * world_rad.sin() * world_rate
+                        }
+                    };
                     let apex = z_hip + vz_hip.max(0.0).powi(2) / (2.0 * GRAVITY_MPS2);
                     let target = self.hip_apex_target_m
                         + side * self.p.pitch_thrust_gain_m_per_rad * self.pitch_mean_rad;
@@ -519,6 +525,7 @@ mod tests {
             pitch_rate_radps: t.gyro_body_radps.y,
             vel_x_mps: t.vel_world_mps.x,
             height_m: t.pos_world_m.z,
+            vel_z_mps: t.vel_world_mps.z,
         };
         let legs = [0, 1].map(|i| LegReading {
             contact: t.contact[i],

@@ -70,6 +70,7 @@ pub fn feedback_from(e: &StateEstimate) -> BodyFeedback {
         pitch_rate_radps: e.gyro_body_radps[1],
         vel_x_mps: e.vel_world_mps[0],
         height_m: e.pos_world_m[2],
+        vel_z_mps: e.vel_world_mps[2],
     }
 }
 

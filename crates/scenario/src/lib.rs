@@ -440,6 +440,7 @@ pub fn run_with(
                 pitch_rate_radps: t.gyro_body_radps[1],
                 vel_x_mps: t.vel_world_mps[0],
                 height_m: t.pos_world_m[2],
+                vel_z_mps: t.vel_world_mps[2],
             }),
         };
         last_truth = Some(truth);
