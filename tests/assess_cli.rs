@@ -695,6 +695,24 @@ fn malformed_inputs_name_the_file_the_line_and_the_problem() {
     let _ = std::fs::remove_dir_all(&d);
 }
 
+/// `quadstate sim ARGS --out LOG` on the shipped config/sim.toml (it must succeed).
+fn sim_log(args: &[&str], log: &Path) {
+    let sim = Command::new(env!("CARGO_BIN_EXE_quadstate"))
+        .arg("sim")
+        .args(args)
+        .arg("--config")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml"))
+        .arg("--out")
+        .arg(log)
+        .output()
+        .unwrap();
+    assert!(
+        sim.status.success(),
+        "{}",
+        String::from_utf8_lossy(&sim.stderr)
+    );
+}
+
 #[test]
 fn the_filter_noise_shipped_is_what_assess_reads_from_a_simulated_bench_recording() {
     // config/sim.toml's filter noise densities come from `quadstate assess --static` of
@@ -705,26 +723,16 @@ fn the_filter_noise_shipped_is_what_assess_reads_from_a_simulated_bench_recordin
     // ±4 %): it guards the values, it cannot tell them from others that close.
     let d = dir("bench");
     let log = d.join("bench.log");
-    let sim = Command::new(env!("CARGO_BIN_EXE_quadstate"))
-        .args([
-            "sim",
+    sim_log(
+        &[
             "--scenario",
             "bench-10min",
             "--seed",
             "1",
             "--duration",
             "120",
-        ])
-        .arg("--config")
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml"))
-        .arg("--out")
-        .arg(&log)
-        .output()
-        .unwrap();
-    assert!(
-        sim.status.success(),
-        "{}",
-        String::from_utf8_lossy(&sim.stderr)
+        ],
+        &log,
     );
     let out = d.join("noise");
     let (o, metrics) = assess(&["--static", log.to_str().unwrap()], &out);
@@ -783,23 +791,10 @@ fn the_filter_noise_shipped_is_what_assess_reads_from_a_simulated_bench_recordin
     );
     // A record that moves is refused: its Allan deviation would read the motion as noise.
     let moving = d.join("moving.log");
-    let sim = Command::new(env!("CARGO_BIN_EXE_quadstate"))
-        .args([
-            "sim",
-            "--scenario",
-            "bound-60s",
-            "--seed",
-            "1",
-            "--duration",
-            "6",
-        ])
-        .arg("--config")
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml"))
-        .arg("--out")
-        .arg(&moving)
-        .output()
-        .unwrap();
-    assert!(sim.status.success());
+    sim_log(
+        &["--scenario", "bound-60s", "--seed", "1", "--duration", "6"],
+        &moving,
+    );
     let (o, _) = assess(&["--static", moving.to_str().unwrap()], &d.join("moving"));
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);

@@ -208,51 +208,34 @@ fn an_effect_on_top_of_a_scenario_reaches_the_sensors_replays_exactly_and_an_unk
     // It lives in the sensor streams: the log replays to the same score.
     let r = replay(&log, &dir.join("replay.json"));
     assert_eq!(r["height_rmse_mm"], tilted["height_rmse_mm"]);
-    let out = quadstate(&[
-        "sim",
-        "--config",
-        config,
-        "--scenario",
-        "bound-60s",
-        "--effect",
-        "gremlins",
-    ]);
-    assert_eq!(out.status.code(), Some(2));
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        stderr.contains("unknown effect \"gremlins\"") && stderr.contains("imu-warm-up"),
-        "{stderr}"
+    // Refused with the configuration error's code, stderr naming the problem by every needle.
+    let refused = |args: &[&str], needles: &[&str]| {
+        let out = quadstate(args);
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            needles.iter().all(|n| stderr.contains(n)),
+            "{args:?}: {stderr}"
+        );
+    };
+    let bound = ["sim", "--config", config, "--scenario", "bound-60s"];
+    refused(
+        &[&bound[..], &["--effect", "gremlins"]].concat(),
+        &["unknown effect \"gremlins\"", "imu-warm-up"],
     );
     // Without a scenario an effect would be lost: refused.
-    let out = quadstate(&["sim", "--config", config, "--effect", "imu-warm-up"]);
-    assert_eq!(out.status.code(), Some(2));
-    assert!(
-        String::from_utf8_lossy(&out.stderr).contains("--effect needs --scenario"),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    refused(
+        &["sim", "--config", config, "--effect", "imu-warm-up"],
+        &["--effect needs --scenario"],
     );
     // The controller's feedback: the estimate or the truth, nothing else, and only offline.
-    let out = quadstate(&[
-        "sim",
-        "--config",
-        config,
-        "--scenario",
-        "bound-60s",
-        "--controller-feedback",
-        "oracle",
-    ]);
-    assert_eq!(out.status.code(), Some(2));
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        stderr.contains("'oracle'") && stderr.contains("--controller-feedback"),
-        "{stderr}"
+    refused(
+        &[&bound[..], &["--controller-feedback", "oracle"]].concat(),
+        &["'oracle'", "--controller-feedback"],
     );
-    let out = quadstate(&["sim", "--config", config, "--controller-feedback", "truth"]);
-    assert_eq!(out.status.code(), Some(2));
-    assert!(
-        String::from_utf8_lossy(&out.stderr).contains("--controller-feedback needs --scenario"),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    refused(
+        &["sim", "--config", config, "--controller-feedback", "truth"],
+        &["--controller-feedback needs --scenario"],
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }

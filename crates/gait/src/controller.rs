@@ -631,14 +631,17 @@ mod tests {
             r.single_stance_fraction
         );
         assert!(r.flight_fraction > 0.1, "flight {}", r.flight_fraction);
-        // Forward speed regulated: the mean speed near its target.
-        let gp = GaitParams::default();
+        assert_regulated(&r, &GaitParams::default());
+    }
+
+    /// Forward speed regulated (the mean speed near its target) and hopping height regulated
+    /// (the strides' mean apex at its target).
+    fn assert_regulated(r: &Run, gp: &GaitParams) {
         assert!(
             (r.mean_speed_mps - gp.forward_speed_mps).abs() < 0.2,
             "speed {}",
             r.mean_speed_mps
         );
-        // Hopping height regulated: the strides' mean apex at its target.
         assert!(
             (r.mean_apex_m - gp.hop_height_m).abs() < 0.01,
             "apex {}",
@@ -664,16 +667,7 @@ mod tests {
             r.single_stance_fraction
         );
         assert!(r.flight_fraction > 0.1, "flight {}", r.flight_fraction);
-        assert!(
-            (r.mean_speed_mps - gp.forward_speed_mps).abs() < 0.2,
-            "speed {}",
-            r.mean_speed_mps
-        );
-        assert!(
-            (r.mean_apex_m - gp.hop_height_m).abs() < 0.01,
-            "apex {}",
-            r.mean_apex_m
-        );
+        assert_regulated(&r, &gp);
     }
 
     #[test]
