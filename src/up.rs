@@ -1131,12 +1131,12 @@ fn observe(
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 
     fn shipped() -> quadstate_config::Config {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml");
-        #[allow(clippy::unwrap_used)]
         quadstate_config::Config::load(&path).unwrap()
     }
 
