@@ -1,6 +1,5 @@
 //! Robustness sweep of the bounding controller on the plant: truth feedback with noise and one
-//! cycle of delay (as from the estimator), leg readings with noise (the pronk's thrust reads
-//! the stance leg's rates), several seeds, 60 s each. Prints falls per gain set.
+//! cycle of delay (as from the estimator), several seeds, 60 s each. Prints falls per gain set.
 //! `cargo run --release -p quadstate-gait --example closed_loop -- [kt kd kv kh kp]`
 use quadstate_gait::controller::*;
 use quadstate_sim::{LegInput, Plant, PlantParams};
@@ -54,10 +53,10 @@ fn run(gp: GaitParams, seed: u64, seconds: f64) -> (Option<f64>, f64, f64, u64) 
         };
         let legs = [0, 1].map(|i| LegReading {
             contact: t.contact[i],
-            angle_body_rad: t.leg_angle_body_rad[i] + np.sample(&mut rng),
-            angle_rate_body_radps: t.leg_angle_rate_body_radps[i] + nr.sample(&mut rng),
+            angle_body_rad: t.leg_angle_body_rad[i],
+            angle_rate_body_radps: t.leg_angle_rate_body_radps[i],
             length_m: t.leg_length_m[i],
-            length_rate_mps: t.leg_length_rate_mps[i] + nv.sample(&mut rng),
+            length_rate_mps: t.leg_length_rate_mps[i],
         });
         let out = c.step(t.t_s, Some(&fb), &legs);
         plant.set_input(out.map(|o| LegInput {

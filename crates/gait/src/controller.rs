@@ -152,7 +152,8 @@ impl Default for GaitParams {
     }
 }
 
-/// Body state the controller uses (from the estimate).
+/// Body state the controller uses: the estimate's (offline, `--controller-feedback truth`
+/// gives the truth's).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct BodyFeedback {
     pub pitch_rad: f64,
@@ -668,6 +669,47 @@ mod tests {
         );
         assert!(r.flight_fraction > 0.1, "flight {}", r.flight_fraction);
         assert_regulated(&r, &gp);
+    }
+
+    /// The armed back pair in stance, decompressing, its hip 2 cm below the apex target:
+    /// the thrust offset it is given when the estimate's vertical speed is `vel_z_mps` and the
+    /// leg's own reading says the hip rises at 0.1 m/s.
+    fn thrust_at(pattern: GaitPattern, vel_z_mps: f64) -> f64 {
+        let mut c = Controller::new(
+            GaitParams {
+                pattern,
+                ..GaitParams::default()
+            },
+            0.33,
+        );
+        c.mode = c.hopping_mode();
+        c.armed = 0;
+        c.was_contact = [true, false];
+        let fb = BodyFeedback {
+            height_m: c.hip_apex_target_m() - 0.02,
+            vel_z_mps,
+            ..BodyFeedback::default()
+        };
+        let stance = LegReading {
+            contact: true,
+            length_m: 0.31,
+            length_rate_mps: 0.1,
+            ..LegReading::default()
+        };
+        let out = c.step(0.0, Some(&fb), &[stance, LegReading::default()]);
+        out[0].rest_length_offset_m
+    }
+
+    #[test]
+    fn the_bound_thrusts_on_the_estimates_vertical_speed_and_the_pronk_on_the_legs() {
+        let gp = GaitParams::default();
+        // Still: thrust. Rising at 1 m/s (apex 5 cm higher): a brake. The bound believes
+        // the estimate.
+        assert_eq!(thrust_at(GaitPattern::Bound, 0.0), gp.thrust_max_m);
+        assert_eq!(thrust_at(GaitPattern::Bound, 1.0), -gp.brake_m);
+        // The pronk reads the leg's 0.1 m/s whatever the estimate says: thrust both times.
+        assert_eq!(thrust_at(GaitPattern::Pronk, 0.0), gp.thrust_max_m);
+        assert_eq!(thrust_at(GaitPattern::Pronk, 1.0), gp.thrust_max_m);
     }
 
     #[test]
