@@ -419,3 +419,17 @@ pub fn sim_config(ns: &str, extra: &[(&str, String)]) -> (PathBuf, PathBuf) {
     std::fs::write(&config, text).expect("config");
     (dir, config)
 }
+
+/// `up` left nothing of namespace `ns` in /dev/shm: its summary says so and none is there
+/// (the caller's client node dropped before `up` stopped).
+pub fn assert_up_left_the_namespace_clean(
+    summary: &serde_json::Value,
+    ns: &quadstate_bus::Namespace,
+) {
+    assert_eq!(summary["leftover_shm_files"], 0, "{summary}");
+    assert!(
+        quadstate_bus::shm_files(ns).is_empty(),
+        "{:?}",
+        quadstate_bus::shm_files(ns)
+    );
+}

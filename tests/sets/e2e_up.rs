@@ -217,13 +217,7 @@ fn the_process_set_runs_end_to_end_and_leaves_nothing_behind() {
         "smoothed pitch RMS error {rms_sm}° (one pass {rms}°)"
     );
 
-    // Nothing left in /dev/shm for the namespace.
-    // (Our client node was dropped before `up` stopped, so `up` itself must have cleaned up.)
-    assert_eq!(s["leftover_shm_files"], 0, "{s}");
-    assert!(
-        quadstate_bus::shm_files(&ns).is_empty(),
-        "{:?}",
-        quadstate_bus::shm_files(&ns)
-    );
+    // `up` cleaned its namespace up (the client node was dropped before it stopped).
+    common::assert_up_left_the_namespace_clean(&s, &ns);
     let _ = std::fs::remove_dir_all(&dir);
 }

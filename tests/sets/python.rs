@@ -496,8 +496,8 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
     assert!(status.success(), "quadstate up: {status}");
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
-    assert_eq!(s["leftover_shm_files"], 0, "{s}");
-    assert!(quadstate_bus::shm_files(&ns).is_empty());
+    // `up` cleaned its namespace up (the client node was dropped before it stopped).
+    common::assert_up_left_the_namespace_clean(&s, &ns);
     let _ = py_bin;
     let _ = std::fs::remove_dir_all(&dir);
 }

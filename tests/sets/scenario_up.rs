@@ -87,11 +87,6 @@ fn a_named_scenario_runs_live_with_its_own_robot() {
         "{err}"
     );
     // `up` cleaned its namespace up (the client node was dropped before it stopped).
-    assert_eq!(s["leftover_shm_files"], 0, "{s}");
-    assert!(
-        quadstate_bus::shm_files(&ns).is_empty(),
-        "{:?}",
-        quadstate_bus::shm_files(&ns)
-    );
+    common::assert_up_left_the_namespace_clean(&s, &ns);
     let _ = std::fs::remove_dir_all(&dir);
 }

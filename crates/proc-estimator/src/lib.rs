@@ -81,14 +81,6 @@ use quadstate_ekf::planar::{PlanarEkf, PlanarLeg, PlanarParams, PlanarPose};
 use quadstate_ekf::{
     align_from_accel, idx, ErrorSigma, Eskf, Mat6, NominalState, StanceLeg, UpdateError,
 };
-
-/// The estimator's filter: the base state and the two stance feet (used with
-/// `estimator.filter.stance_model = "foot_position"`; with `"foot_velocity"` the feet are
-/// never placed and change nothing).
-pub type Filter = Eskf<{ idx::LEGGED_DIM }>;
-
-/// 1σ of a foot not yet placed, m (no measurement reads it before its touchdown sets it).
-const UNPLACED_FOOT_SIGMA_M: f64 = 1.0;
 use quadstate_frames::{from_wxyz, pitch_of, wxyz};
 use quadstate_messages::{
     aid_outcome, estimate_flags as ef, AidRecord, AidingStatus, Header, ImuSample, LegState,
@@ -100,6 +92,14 @@ use cycle::{correct, cycle, predict, PendingCorrection};
 pub use mocap::mocap_covariance;
 pub use smoother::{smooth_window, SmoothingWindow};
 use smoother::{Cycle, HISTORY};
+
+/// The estimator's filter: the base state and the two stance feet (used with
+/// `estimator.filter.stance_model = "foot_position"`; with `"foot_velocity"` the feet are
+/// never placed and change nothing).
+pub type Filter = Eskf<{ idx::LEGGED_DIM }>;
+
+/// 1σ of a foot not yet placed, m (no measurement reads it before its touchdown sets it).
+const UNPLACED_FOOT_SIGMA_M: f64 = 1.0;
 
 /// An estimate without a state (initialising, or the cycle of a restart): not `VALID`, and
 /// still a well-formed one, the identity rotation at the origin, so that nothing a consumer

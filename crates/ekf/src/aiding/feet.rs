@@ -64,10 +64,7 @@ impl Eskf<LEGGED_DIM> {
         let s = self.params.foot_kinematics_sigma_m;
         let rn = Matrix2::identity() * (s * s);
         let result = self.update(&r, &h, &rn, self.params.gate_chi2_2);
-        let t_ns = self.time_ns;
-        self.status
-            .get_mut(AidSource::StanceLeg)
-            .record(r.as_slice(), &result, t_ns);
+        let result = self.recorded(AidSource::StanceLeg, r.as_slice(), result);
         if matches!(result, Err(UpdateError::Gated { .. })) {
             // The foot is not where it was: it slid, or it is already in the air (a late
             // lift-off, a false contact). Not trusted again before its next touchdown.
@@ -157,11 +154,7 @@ impl Eskf<LEGGED_DIM> {
         let r = nalgebra::Vector1::new(-self.feet.pos_world_m[i][1]);
         let rn = nalgebra::Matrix1::new(sigma_m * sigma_m);
         let result = self.update(&r, &h, &rn, self.params.gate_chi2_1);
-        let t_ns = self.time_ns;
-        self.status
-            .get_mut(AidSource::StanceLeg)
-            .record(r.as_slice(), &result, t_ns);
-        result
+        self.recorded(AidSource::StanceLeg, r.as_slice(), result)
     }
 }
 

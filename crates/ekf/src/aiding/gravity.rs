@@ -16,12 +16,7 @@ impl<const N: usize> Eskf<N> {
     pub fn update_gravity(&mut self, accel_mps2: &Vector3<f64>) -> Result<f64, UpdateError> {
         let dev = libm::fabs(accel_mps2.norm() - GRAVITY_MPS2);
         if dev > self.params.gravity_max_dev_mps2 {
-            let result = Err(UpdateError::NotApplicable);
-            let t_ns = self.time_ns;
-            self.status
-                .get_mut(AidSource::Gravity)
-                .record(&[], &result, t_ns);
-            return result;
+            return self.recorded(AidSource::Gravity, &[], Err(UpdateError::NotApplicable));
         }
         let rate = self.last_gyro_body_radps.norm();
         let sigma = self.params.gravity_sigma_mps2
@@ -40,11 +35,7 @@ impl<const N: usize> Eskf<N> {
         let r = accel_mps2 - predicted;
         let rn = Matrix3::identity() * (sigma * sigma);
         let result = self.update(&r, &h, &rn, self.params.gate_chi2_3);
-        let t_ns = self.time_ns;
-        self.status
-            .get_mut(AidSource::Gravity)
-            .record(r.as_slice(), &result, t_ns);
-        result
+        self.recorded(AidSource::Gravity, r.as_slice(), result)
     }
 
     /// The accelerometer-at-rest model: the predicted specific force (gravity seen in the

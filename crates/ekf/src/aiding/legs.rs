@@ -58,11 +58,7 @@ impl<const N: usize> Eskf<N> {
         let sv = self.params.leg_vel_sigma_mps * self.params.leg_vel_sigma_mps;
         let rn = Matrix3::from_diagonal(&Vector3::new(sh, sv, sv));
         let result = self.update(&r, &h, &rn, self.params.gate_chi2_3);
-        let t_ns = self.time_ns;
-        self.status
-            .get_mut(AidSource::StanceLeg)
-            .record(r.as_slice(), &result, t_ns);
-        result
+        self.recorded(AidSource::StanceLeg, r.as_slice(), result)
     }
 
     /// The stance-leg measurement model at the current state: the predicted stance-foot

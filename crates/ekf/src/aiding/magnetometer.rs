@@ -21,20 +21,16 @@ impl<const N: usize> Eskf<N> {
         mag_body: &Vector3<f64>,
         sigma_rad: f64,
     ) -> Result<f64, UpdateError> {
-        let t_ns = self.time_ns;
         let Some((r, h)) = self.magnetic_heading_measurement(mag_body) else {
-            let result = Err(UpdateError::NotApplicable);
-            self.status
-                .get_mut(AidSource::Magnetometer)
-                .record(&[], &result, t_ns);
-            return result;
+            return self.recorded(
+                AidSource::Magnetometer,
+                &[],
+                Err(UpdateError::NotApplicable),
+            );
         };
         let rn = SMatrix::<f64, 1, 1>::new(sigma_rad * sigma_rad);
         let result = self.update(&r, &h, &rn, self.params.gate_chi2_1);
-        self.status
-            .get_mut(AidSource::Magnetometer)
-            .record(r.as_slice(), &result, t_ns);
-        result
+        self.recorded(AidSource::Magnetometer, r.as_slice(), result)
     }
 
     /// The residual and Jacobian [`Eskf::update_heading_from_magnetometer`] applies: the

@@ -62,11 +62,8 @@ impl<const N: usize> Eskf<N> {
         let dp = pos_world_m - self.x.pos_world_m;
         let r = SVector::<f64, 6>::new(att.x, att.y, att.z, dp.x, dp.y, dp.z);
         if !r.iter().chain(fit_cov.iter()).all(|v| v.is_finite()) {
-            let t_ns = self.time_ns;
             for source in [AidSource::MocapAttitude, AidSource::MocapPosition] {
-                self.status
-                    .get_mut(source)
-                    .record(&[], &Err(UpdateError::Singular), t_ns);
+                let _ = self.recorded(source, &[], Err(UpdateError::Singular));
             }
             return (Err(UpdateError::Singular), Err(UpdateError::Singular));
         }
@@ -132,16 +129,15 @@ impl<const N: usize> Eskf<N> {
             }
             (Err(a), Err(p)) => (Err(*a), Err(*p)),
         };
-        let t_ns = self.time_ns;
-        self.status.get_mut(AidSource::MocapAttitude).record(
+        let att_nis = self.recorded(
+            AidSource::MocapAttitude,
             &r.as_slice()[ATT..ATT + 3],
-            &att_nis,
-            t_ns,
+            att_nis,
         );
-        self.status.get_mut(AidSource::MocapPosition).record(
+        let pos_nis = self.recorded(
+            AidSource::MocapPosition,
             &r.as_slice()[POS..POS + 3],
-            &pos_nis,
-            t_ns,
+            pos_nis,
         );
         (att_nis, pos_nis)
     }

@@ -9,3 +9,22 @@ pub mod magnetic_disturbance;
 pub mod magnetometer;
 pub mod mocap;
 pub mod zero_velocity;
+
+use crate::{AidSource, Eskf, UpdateError};
+
+impl<const N: usize> Eskf<N> {
+    /// Records `result`, an update from `source` with innovation `innovation`, in that
+    /// source's status record at the filter's time, and returns it.
+    pub(crate) fn recorded(
+        &mut self,
+        source: AidSource,
+        innovation: &[f64],
+        result: Result<f64, UpdateError>,
+    ) -> Result<f64, UpdateError> {
+        let t_ns = self.time_ns;
+        self.status
+            .get_mut(source)
+            .record(innovation, &result, t_ns);
+        result
+    }
+}

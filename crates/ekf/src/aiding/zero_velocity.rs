@@ -21,11 +21,7 @@ impl<const N: usize> Eskf<N> {
         let r = vel_world_mps - self.x.vel_world_mps;
         let rn = Matrix3::identity() * (sigma_mps * sigma_mps);
         let result = self.update_block3(VEL, &r, &rn, f64::INFINITY);
-        let t_ns = self.time_ns;
-        self.status
-            .get_mut(AidSource::ZeroVelocity)
-            .record(r.as_slice(), &result, t_ns);
-        result
+        self.recorded(AidSource::ZeroVelocity, r.as_slice(), result)
     }
 }
 
