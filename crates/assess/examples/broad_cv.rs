@@ -29,6 +29,12 @@ const SETTINGS: &[(&str, fn(&mut OrientationOptions, f64))] = &[
     ("zero_velocity_sigma_mps", |o, v| {
         o.zero_velocity_sigma_mps = v
     }),
+    ("zero_velocity_every", |o, v| {
+        o.zero_velocity_every = v as usize
+    }),
+    ("rest_gravity_every", |o, v| {
+        o.rest_gravity_every = v as usize
+    }),
     ("rest_gyro_radps", |o, v| o.rest_gyro_radps = v),
     ("rest_accel_dev_mps2", |o, v| o.rest_accel_dev_mps2 = v),
     ("rest_s", |o, v| o.rest_s = v),

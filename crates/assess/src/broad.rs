@@ -406,7 +406,7 @@ mod trial_tests {
     const TRIAL_02_INCLINATION_BOUND_DEG: f64 = 0.5;
 
     #[test]
-    fn the_zero_velocity_update_on_every_fourth_sample_scores_as_on_every_sample() {
+    fn the_zero_velocity_update_on_every_eighth_sample_scores_as_on_every_sample() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../../tests/data/broad/04_undisturbed_slow_rotation_with_breaks_A_60s.csv.gz");
         let trial = read(&path).unwrap();
@@ -414,13 +414,13 @@ mod trial_tests {
             zero_velocity_every: 1,
             ..OrientationOptions::default()
         };
-        let fourth = OrientationOptions {
-            zero_velocity_every: 4,
+        let eighth = OrientationOptions {
+            zero_velocity_every: 8,
             ..OrientationOptions::default()
         };
         let (a, b) = (
             score(&trial, &estimate(&trial, &every).unwrap()),
-            score(&trial, &estimate(&trial, &fourth).unwrap()),
+            score(&trial, &estimate(&trial, &eighth).unwrap()),
         );
         assert!(
             (a.inclination_rmse_deg - b.inclination_rmse_deg).abs() < 0.002,

@@ -41,6 +41,28 @@ impl<const M: usize, const N: usize> Jacobian<'_, M, N> {
             }
         }
     }
+
+    /// H X for an N × C X, from H's non-zero entries.
+    #[inline(always)]
+    pub fn left_of<const C: usize>(&self, x: &SMatrix<f64, N, C>) -> SMatrix<f64, M, C> {
+        match *self {
+            Self::Block { start } => x.fixed_rows::<M>(start).into_owned(),
+            Self::Dense(h) => {
+                let mut out = SMatrix::<f64, M, C>::zeros();
+                for m in 0..M {
+                    for c in 0..N {
+                        let hv = h[(m, c)];
+                        if hv != 0.0 {
+                            for k in 0..C {
+                                out[(m, k)] += hv * x[(c, k)];
+                            }
+                        }
+                    }
+                }
+                out
+            }
+        }
+    }
 }
 
 /// The Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, for any gain K, as the product it is:

@@ -4,7 +4,7 @@
 //! the first one's body frame) and its application, and one backward step.
 //! Allocation-free, `no_std`.
 
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, SMatrix, UnitQuaternion, Vector3};
 
 use crate::state::idx::{ACCEL_BIAS, ATT, GYRO_BIAS, POS, VEL};
 use crate::state::{block3, Block};
@@ -26,6 +26,37 @@ pub fn transition(w: &Vector3<f64>, a: &Vector3<f64>, r: &Matrix3<f64>, dt: f64)
         phi[(POS + i, VEL + i)] += dt; // p ← v
     }
     phi
+}
+
+/// Φ·M for the Φ of [`transition`] (extended by the identity to N ≥ 15 states: the feet do
+/// not move) without forming Φ: only the rows θ, p and v change, each by the few blocks of F
+/// that reach it. The same products as `transition(w, a, r, dt) * m` to rounding.
+pub fn transition_times<const N: usize, const C: usize>(
+    w: &Vector3<f64>,
+    a: &Vector3<f64>,
+    r: &Matrix3<f64>,
+    dt: f64,
+    m: &SMatrix<f64, N, C>,
+) -> SMatrix<f64, N, C> {
+    let ws = attitude_rate_matrix(w, dt) * dt;
+    let vth = -(r * skew(a)) * dt;
+    let vba = r * dt;
+    let mut out = *m;
+    for c in 0..C {
+        let th = [m[(ATT, c)], m[(ATT + 1, c)], m[(ATT + 2, c)]];
+        for i in 0..3 {
+            let mut dth = -dt * m[(GYRO_BIAS + i, c)];
+            let mut dv = 0.0;
+            for j in 0..3 {
+                dth -= ws[(i, j)] * th[j];
+                dv += vth[(i, j)] * th[j] - vba[(i, j)] * m[(ACCEL_BIAS + j, c)];
+            }
+            out[(ATT + i, c)] += dth;
+            out[(POS + i, c)] += dt * m[(VEL + i, c)];
+            out[(VEL + i, c)] += dv;
+        }
+    }
+    out
 }
 
 /// `b ⊟ a`: the error state that takes `a` to `b`.
@@ -73,4 +104,33 @@ pub fn backward_step(
         x_post,
         &(c * error_between(x_smoothed_next, x_prior)),
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_sparse_transition_product_equals_the_dense_one() {
+        let w = Vector3::new(3.0, -1.5, 0.7);
+        let a = Vector3::new(0.4, -2.0, 9.6);
+        let r = UnitQuaternion::from_euler_angles(0.3, -0.2, 1.1)
+            .to_rotation_matrix()
+            .into_inner();
+        let dt = 0.0035;
+        let m = SMatrix::<f64, 15, 3>::from_fn(|i, j| ((i * 7 + j * 3) % 11) as f64 - 5.0);
+        let dense = transition(&w, &a, &r, dt) * m;
+        let sparse = transition_times(&w, &a, &r, dt, &m);
+        assert!(
+            (dense - sparse).amax() < 1e-12,
+            "{}",
+            (dense - sparse).amax()
+        );
+        // Beyond the base state the rows are left alone.
+        let m19 = SMatrix::<f64, 19, 3>::from_fn(|i, j| (i + j) as f64);
+        let s19 = transition_times(&w, &a, &r, dt, &m19);
+        assert_eq!(s19.fixed_rows::<4>(15), m19.fixed_rows::<4>(15));
+        let base = transition_times(&w, &a, &r, dt, &m19.fixed_rows::<15>(0).into_owned());
+        assert_eq!(s19.fixed_rows::<15>(0), base);
+    }
 }

@@ -170,8 +170,17 @@ impl<const N: usize> Eskf<N> {
         Ok(())
     }
 
-    /// Folds an error-state correction into the nominal state.
+    /// Folds an error-state correction into the nominal state and turns the covariance's
+    /// attitude block with it (the reset).
     pub(crate) fn inject(&mut self, dx: &VecN<N>) {
+        self.shift_nominal(dx);
+        self.reset_attitude_covariance(&Vector3::new(dx[ATT], dx[ATT + 1], dx[ATT + 2]));
+    }
+
+    /// Moves the nominal state by an error-state vector, the covariance untouched (what a
+    /// second stage beside the filter does when its own estimate moves the filter's,
+    /// [`crate::orientation::gyro_scale`]).
+    pub fn shift_nominal(&mut self, dx: &VecN<N>) {
         let dth = Vector3::new(dx[ATT], dx[ATT + 1], dx[ATT + 2]);
         self.x.world_from_body = UnitQuaternion::new_normalize(
             *(self.x.world_from_body * UnitQuaternion::from_scaled_axis(dth)).quaternion(),
@@ -191,12 +200,16 @@ impl<const N: usize> Eskf<N> {
                 foot[1] += dx[start + 1];
             }
         }
+    }
+
+    /// The reset of an attitude correction `dth`.
+    fn reset_attitude_covariance(&mut self, dth: &Vector3<f64>) {
         // The reset: the attitude error is now taken about the corrected attitude, so its
         // covariance turns with it, P ← G P Gᵀ with G = I − ½[δθ]× on the attitude block
         // (the other blocks are additive: their G is I). Small for small corrections, but
         // not below the floor: a 10 mrad correction turns a 1 mrad² attitude block's
         // correlations by 0.5 %.
-        let a = Matrix3::identity() - skew(&dth) * 0.5;
+        let a = Matrix3::identity() - skew(dth) * 0.5;
         let rows = a * self.p.fixed_rows::<3>(ATT);
         self.p.fixed_rows_mut::<3>(ATT).copy_from(&rows);
         let cols = self.p.fixed_columns::<3>(ATT) * a.transpose();

@@ -23,6 +23,7 @@ use nalgebra::{Matrix3, SMatrix, UnitQuaternion, Vector3};
 use crate::aiding::magnetic_disturbance::{
     FieldShape, MagDisturbance, MagDisturbanceParams, MagVerdict,
 };
+use crate::kernels::Jacobian;
 use crate::{idx, Eskf, Mat15, NominalState, Vec15, GRAVITY_MPS2};
 use gyro_scale::{unscaled, GyroScale};
 
@@ -40,8 +41,9 @@ pub struct OrientationOptions {
     /// A hand-held or table-top IMU does not travel: zero velocity with this 1σ, m/s.
     pub zero_velocity_sigma_mps: f64,
     /// The zero-velocity pseudo-measurement on one sample in this many, its σ divided by
-    /// √n so the information per second stays the same (4: the scores agree with every
-    /// sample's to 1e-4°, at a third of the update cost).
+    /// √n so the information per second stays the same (8: the eight BROAD trials' mean
+    /// agrees with every fourth sample's to 1e-4° and every sample's within 0.002°, at an
+    /// eighth of the update cost; docs/results.md, "The orientation path's cost").
     pub zero_velocity_every: usize,
     /// Rest = gyro below this and |‖a‖ − g| below `rest_accel_dev_mps2` for `rest_s`.
     pub rest_gyro_radps: f64,
@@ -49,6 +51,10 @@ pub struct OrientationOptions {
     pub rest_s: f64,
     /// Gravity update noise at rest, m/s² (1σ).
     pub rest_gravity_sigma_mps2: f64,
+    /// The gravity update at rest on one sample in this many, its σ divided by √n (as
+    /// `zero_velocity_every`). 1: on every sample at rest; fewer move the scores by more
+    /// than they save (every 2nd, 4th, 8th: 0.583°, 0.581°, 0.586° against 0.579°).
+    pub rest_gravity_every: usize,
     /// Initial 1σ of the accelerometer bias, m/s².
     pub accel_bias_sigma_mps2: f64,
     /// Longest initial rest used for the alignment and the gyro bias, s.
@@ -91,11 +97,12 @@ impl Default for OrientationOptions {
                 ..crate::FilterParams::default()
             },
             zero_velocity_sigma_mps: 2.0,
-            zero_velocity_every: 4,
+            zero_velocity_every: 8,
             rest_gyro_radps: 0.05,
             rest_accel_dev_mps2: 0.3,
             rest_s: 0.2,
             rest_gravity_sigma_mps2: 0.03,
+            rest_gravity_every: 1,
             accel_bias_sigma_mps2: 0.01,
             init_max_s: 1.0,
             magnetometer_heading_sigma_rad: None,
@@ -335,11 +342,7 @@ impl OrientationFilter {
             let w = gyro - f.x.gyro_bias_radps;
             let a = accel_mps2 - f.x.accel_bias_mps2;
             let r = f.x.world_from_body.to_rotation_matrix().into_inner();
-            s.predict(
-                &crate::smoothing::transition(&w, &a, &r, dt_s),
-                gyro_radps,
-                dt_s,
-            );
+            s.predict(&w, &a, &r, gyro_radps, dt_s);
         }
         if self.mag_lag > 0 {
             self.gyro_attitude = UnitQuaternion::new_normalize(
@@ -370,15 +373,12 @@ impl OrientationFilter {
             let r = -f.x.vel_world_mps;
             if f.update_velocity(&Vector3::zeros(), sigma).is_ok() {
                 if let Some(s) = self.scale_stage.as_mut() {
-                    let mut h = SMatrix::<f64, 3, 15>::zeros();
-                    for i in 0..3 {
-                        h[(i, idx::VEL + i)] = 1.0;
-                    }
+                    let h = Jacobian::Block { start: idx::VEL };
                     let rn = Matrix3::identity() * (sigma * sigma);
                     if self.linear_lp_mps2 < o.gyro_scale_max_linear_accel_mps2 {
-                        s.update(f, &p_before, &r, &h, &rn);
+                        s.update(f, &p_before, &r, h, &rn);
                     } else {
-                        let _ = s.pass(&p_before, &h, &rn);
+                        let _ = s.pass(&p_before, h, &rn);
                     }
                 }
             }
@@ -388,15 +388,16 @@ impl OrientationFilter {
         let at_rest = gyro_radps.norm() < o.rest_gyro_radps
             && libm::fabs(accel_mps2.norm() - GRAVITY_MPS2) < o.rest_accel_dev_mps2;
         self.rest_run = if at_rest { self.rest_run + 1 } else { 0 };
-        if self.rest_run >= self.rest_samples {
+        let gravity_every = o.rest_gravity_every.max(1);
+        if self.rest_run >= self.rest_samples && k % gravity_every == 0 {
             let (predicted, h) = f.gravity_model();
             let r = accel_mps2 - predicted;
             let p_before = f.p;
-            let sigma = o.rest_gravity_sigma_mps2;
+            let sigma = o.rest_gravity_sigma_mps2 / libm::sqrt(gravity_every as f64);
             if f.update_gravity_with_sigma(accel_mps2, sigma).is_ok() {
                 if let Some(s) = self.scale_stage.as_mut() {
                     let rn = Matrix3::identity() * (sigma * sigma);
-                    s.update(f, &p_before, &r, &h, &rn);
+                    s.update(f, &p_before, &r, Jacobian::Dense(&h), &rn);
                 }
             }
         }
@@ -437,7 +438,7 @@ impl OrientationFilter {
                 // innovation corrects the heading only.
                 if let (Some(s), Some((_, h))) = (self.scale_stage.as_mut(), measured) {
                     let rn = SMatrix::<f64, 1, 1>::new(sigma * sigma);
-                    let _ = s.pass(&p_before, &h, &rn);
+                    let _ = s.pass(&p_before, Jacobian::Dense(&h), &rn);
                 }
             }
         }
@@ -580,13 +581,13 @@ mod tests {
             "bias {learned:?} against {bias:?}"
         );
         // The rest was detected (gravity fused on nearly every sample after the first 0.2 s)
-        // and the zero-velocity update ran on every fourth.
+        // and the zero-velocity update ran on every eighth.
         let samples = (20.0 / dt) as u64;
         let status = &f.eskf.status;
         assert!(status.get(crate::AidSource::Gravity).fused > samples - 100);
         assert_eq!(
             status.get(crate::AidSource::ZeroVelocity).fused,
-            samples / 4
+            samples / 8
         );
     }
 }
