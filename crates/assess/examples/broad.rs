@@ -36,8 +36,9 @@ fn main() {
     }
     if let Some(v) = env("MAG") {
         o.magnetometer_heading_sigma_rad = Some(v);
-        o.gyro_scale_sigma =
-            quadstate_ekf::orientation::OrientationOptions::nine_d().gyro_scale_sigma;
+        o.filter.gyro_scale_sigma = quadstate_ekf::orientation::OrientationOptions::nine_d()
+            .filter
+            .gyro_scale_sigma;
     }
     if let Some(v) = env("RG") {
         o.rest_gyro_radps = v;
@@ -52,7 +53,7 @@ fn main() {
         o.filter.accel_noise_mps2_rthz = v;
     }
     if let Some(v) = env("SCALE") {
-        o.gyro_scale_sigma = (v > 0.0).then_some(v);
+        o.filter.gyro_scale_sigma = v;
     }
     if let Some(v) = env("GATE1") {
         o.filter.gate_chi2_1 = v;

@@ -55,9 +55,7 @@ const SETTINGS: &[(&str, fn(&mut OrientationOptions, f64))] = &[
         o.filter.accel_bias_walk_mps3_rthz = v
     }),
     // 0: the scale stage off.
-    ("gyro_scale_sigma", |o, v| {
-        o.gyro_scale_sigma = (v > 0.0).then_some(v)
-    }),
+    ("gyro_scale_sigma", |o, v| o.filter.gyro_scale_sigma = v),
     ("magnetometer_heading_sigma_rad", |o, v| {
         o.magnetometer_heading_sigma_rad = Some(v)
     }),
@@ -71,7 +69,7 @@ const SETTINGS: &[(&str, fn(&mut OrientationOptions, f64))] = &[
         o.magnetometer_skip_repeated = v != 0.0
     }),
     ("linear_accel_velocity_noise_rts", |o, v| {
-        o.linear_accel_velocity_noise_rts = v
+        o.filter.linear_accel_velocity_noise_rts = v
     }),
     // 1: disturbance rejection on (the detector's defaults); 0: off. Any of the settings
     // below turns it on.

@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
-use quadstate_ekf::orientation::gyro_scale::unscaled;
+use quadstate_ekf::gyro_scale::unscaled;
 use quadstate_ekf::orientation::{
     OrientationError, OrientationFilter, OrientationOptions, OrientationStart,
 };
@@ -265,9 +265,10 @@ pub fn smooth(
     // With the scale estimated, a first pass gives its value at the end of the recording, and
     // the smoothed pass runs on the rates corrected by it: the smoother then works on the
     // 15-state filter it is exact for.
-    let scale = match o.gyro_scale_sigma {
-        Some(_) => run_filter(trial, o, None, false, |_| {})?,
-        None => None,
+    let scale = if o.filter.gyro_scale_sigma > 0.0 {
+        run_filter(trial, o, None, false, |_| {})?
+    } else {
+        None
     };
     let mut steps: Vec<Step> = Vec::with_capacity(trial.len());
     let scale = scale.unwrap_or_else(Vector3::zeros);
@@ -536,9 +537,12 @@ mod gyro_scale_tests {
     /// and the scale the stage ends with.
     fn with_and_without_the_stage(trial: &Trial) -> (Scores, Scores, Vector3<f64>) {
         let on = OrientationOptions::default();
-        assert!(on.gyro_scale_sigma.is_some());
+        assert!(on.filter.gyro_scale_sigma > 0.0);
         let off = OrientationOptions {
-            gyro_scale_sigma: None,
+            filter: quadstate_ekf::FilterParams {
+                gyro_scale_sigma: 0.0,
+                ..on.filter
+            },
             ..on
         };
         let with = score(trial, &estimate(trial, &on).unwrap());

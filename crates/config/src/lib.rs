@@ -790,6 +790,12 @@ pub struct FilterSection {
     pub leg_vel_sigma_mps: f64,
     pub gravity_sigma_mps2: f64,
     pub gravity_max_dev_mps2: f64,
+    /// Gyro scale factors estimated beside the filter with this prior 1σ per axis (a
+    /// fraction; 0: not estimated), and the velocity noise per unit of linear acceleration
+    /// (√s; 0: none): the orientation options recorded data is scored with
+    /// (`quadstate_ekf::FilterParams`, the same keys there).
+    pub gyro_scale_sigma: f64,
+    pub linear_accel_velocity_noise_rts: f64,
 }
 
 impl Default for FilterSection {
@@ -816,6 +822,8 @@ impl Default for FilterSection {
             leg_vel_sigma_mps: f.leg_vel_sigma_mps,
             gravity_sigma_mps2: f.gravity_sigma_mps2,
             gravity_max_dev_mps2: f.gravity_max_dev_mps2,
+            gyro_scale_sigma: f.gyro_scale_sigma,
+            linear_accel_velocity_noise_rts: f.linear_accel_velocity_noise_rts,
         }
     }
 }
@@ -842,6 +850,8 @@ impl FilterSection {
             ground_height_sigma_m: self.ground_height_sigma_m,
             foot_walk_m_rthz: self.foot_walk_m_rthz,
             belt_speed_mps: self.belt_speed_mps,
+            gyro_scale_sigma: self.gyro_scale_sigma,
+            linear_accel_velocity_noise_rts: self.linear_accel_velocity_noise_rts,
             ..FilterParams::default()
         }
     }

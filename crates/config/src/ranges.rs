@@ -189,6 +189,11 @@ pub const RANGES: &[(&str, Range)] = &[
     ("gait.controller.belt_speed_mps", between(-10.0, 10.0)),
     ("estimator.filter.gravity_sigma_mps2", pos(100.0)),
     ("estimator.filter.gravity_max_dev_mps2", pos(100.0)),
+    ("estimator.filter.gyro_scale_sigma", between(0.0, 0.2)),
+    (
+        "estimator.filter.linear_accel_velocity_noise_rts",
+        nonneg(1.0),
+    ),
     ("estimator.planar.mass_kg", pos(10_000.0)),
     ("estimator.planar.inertia_kgm2", pos(10_000.0)),
     ("estimator.planar.leg_stiffness_npm", pos(1e8)),

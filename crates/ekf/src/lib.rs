@@ -76,6 +76,7 @@ use nalgebra::{Matrix3, Vector3};
 
 pub mod aiding;
 pub mod check;
+pub mod gyro_scale;
 pub mod kernels;
 pub mod orientation;
 pub mod params;
@@ -137,6 +138,12 @@ pub struct Eskf<const N: usize = 15> {
     /// The error states in use (≤ N): the covariance kernels visit only these, so a legged
     /// filter whose feet are not used ([`Eskf::without_feet`]) costs what the base one does.
     dim: usize,
+    /// The gyro scale stage, when `params.gyro_scale_sigma` > 0.
+    gyro_scale: Option<gyro_scale::GyroScale<N>>,
+    /// Whether the next updates may teach the gyro scale stage (they always pass through
+    /// it): its owner turns it off for an update whose innovation is not the scale's (a
+    /// zero-velocity pseudo-measurement during a translation, a disturbed field's heading).
+    pub gyro_scale_learns: bool,
 }
 
 impl<const N: usize> Eskf<N> {
@@ -157,7 +164,15 @@ impl<const N: usize> Eskf<N> {
             feet: aiding::feet::FeetState::default(),
             time_ns: 0,
             dim: N,
+            gyro_scale: (params.gyro_scale_sigma > 0.0)
+                .then(|| gyro_scale::GyroScale::new(params.gyro_scale_sigma)),
+            gyro_scale_learns: true,
         }
+    }
+
+    /// The gyro scale factors the stage has learned (`None`: not estimated).
+    pub fn gyro_scale(&self) -> Option<Vector3<f64>> {
+        self.gyro_scale.as_ref().map(gyro_scale::GyroScale::scale)
     }
 
     /// The same filter with only the base state in use: the feet's error states stay at

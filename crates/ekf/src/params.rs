@@ -78,6 +78,14 @@ pub struct FilterParams {
     /// Variance floor and ceiling applied to every diagonal element.
     pub var_floor: f64,
     pub var_ceiling: f64,
+    /// Gyro scale factors estimated beside the filter ([`crate::gyro_scale`], the two-stage
+    /// form) with this prior 1σ per axis, a fraction; 0: not estimated.
+    pub gyro_scale_sigma: f64,
+    /// Velocity noise per unit of linear (non-gravity) acceleration, √s: the velocity's
+    /// variance grows by (k·‖R·a + g‖)²·dt more per step, so that what assumes the body
+    /// does not accelerate (gravity's direction, a zero-velocity pseudo-measurement) weighs
+    /// less while it does. 0: none.
+    pub linear_accel_velocity_noise_rts: f64,
 }
 
 impl Default for FilterParams {
@@ -111,6 +119,8 @@ impl Default for FilterParams {
             gate_chi2_6: 22.46,
             var_floor: 1e-14,
             var_ceiling: 1e4,
+            gyro_scale_sigma: 0.0,
+            linear_accel_velocity_noise_rts: 0.0,
         }
     }
 }

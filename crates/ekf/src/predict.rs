@@ -38,6 +38,13 @@ impl<const N: usize> Eskf<N> {
         if !(dt_s > 0.0 && dt_s < 1.0) {
             return;
         }
+        // With the scale stage the filter runs on the rates its scale corrects.
+        let measured_radps = *gyro_radps;
+        let corrected = self
+            .gyro_scale
+            .as_ref()
+            .map(|s| crate::gyro_scale::unscaled(gyro_radps, &s.scale()));
+        let gyro_radps = corrected.as_ref().unwrap_or(gyro_radps);
         // The rate and specific force over the interval (see [`ImuSampling`]).
         // With instantaneous samples also the change of specific force since the last
         // sample, for the trapezoid's noise.
@@ -54,6 +61,9 @@ impl<const N: usize> Eskf<N> {
         let w = gyro_mean - self.x.gyro_bias_radps;
         let a = accel_mean - self.x.accel_bias_mps2;
         let r = self.x.world_from_body.to_rotation_matrix().into_inner();
+        if let Some(s) = self.gyro_scale.as_mut() {
+            s.predict(&w, &a, &r, &measured_radps, dt_s);
+        }
         let g = Vector3::new(0.0, 0.0, -GRAVITY_MPS2);
         let acc_world = r * a + g;
         self.x.pos_world_m += self.x.vel_world_mps * dt_s + acc_world * (0.5 * dt_s * dt_s);
@@ -80,7 +90,7 @@ impl<const N: usize> Eskf<N> {
         let clip = 0.999 * pr.gyro_range_radps;
         let mut gyro_clipped = false;
         for i in 0..3 {
-            if libm::fabs(gyro_radps[i]) >= clip {
+            if libm::fabs(measured_radps[i]) >= clip {
                 let q = pr.saturated_gyro_sigma_radps * dt_s;
                 self.p[(ATT + i, ATT + i)] += q * q;
                 gyro_clipped = true;
@@ -111,9 +121,13 @@ impl<const N: usize> Eskf<N> {
         if impulse != Matrix3::zeros() {
             add_velocity_impulse(&mut self.p, &impulse, dt_s);
         }
+        let ql = {
+            let sd = pr.linear_accel_velocity_noise_rts * acc_world.norm();
+            sd * sd * dt_s
+        };
         for i in 0..3 {
             self.p[(ATT + i, ATT + i)] += qg;
-            self.p[(VEL + i, VEL + i)] += qa;
+            self.p[(VEL + i, VEL + i)] += qa + ql;
             self.p[(POS + i, POS + i)] += qa * dt_s * dt_s * 0.25;
             self.p[(GYRO_BIAS + i, GYRO_BIAS + i)] += qbg;
             self.p[(ACCEL_BIAS + i, ACCEL_BIAS + i)] += qba;

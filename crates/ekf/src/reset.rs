@@ -29,6 +29,9 @@ impl<const N: usize> Eskf<N> {
             }
             self.p[(i, i)] = att_sigma_rad * att_sigma_rad;
         }
+        if let Some(s) = self.gyro_scale.as_mut() {
+            s.forget_rows(ATT, 3);
+        }
         self.condition();
     }
 
@@ -52,6 +55,9 @@ impl<const N: usize> Eskf<N> {
         for i in 0..3 {
             self.p[(POS + i, POS + i)] = pos_sigma_m * pos_sigma_m;
             self.p[(VEL + i, VEL + i)] = vel_sigma_mps * vel_sigma_mps;
+        }
+        if let Some(s) = self.gyro_scale.as_mut() {
+            s.forget_rows(POS, 6);
         }
         self.condition();
     }

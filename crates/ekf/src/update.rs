@@ -167,6 +167,18 @@ impl<const N: usize> Eskf<N> {
             (self.x, self.p) = (x0, p0);
             return Err(UpdateError::Singular);
         }
+        // The scale stage sees the update the filter applied (and may learn from it): its
+        // estimate moves the state by sens·Δŝ, the covariance untouched.
+        if let Some(stage) = self.gyro_scale.as_mut() {
+            if self.gyro_scale_learns {
+                let s = h.left_of(g) + rn;
+                if let Some(dx) = stage.update(&k, r, &s, h) {
+                    self.shift_nominal(&dx);
+                }
+            } else {
+                let _ = stage.pass(&k, h);
+            }
+        }
         Ok(())
     }
 

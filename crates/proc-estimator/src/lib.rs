@@ -586,6 +586,59 @@ mod tests {
         last
     }
 
+    /// The robot's estimator turning in yaw, back and forth (2 rad/s peak, 0.5 Hz: a bias
+    /// cannot stand for a scale error), its gyro's z reading 2 % high, motion capture giving
+    /// the true attitude every 2 ms: the z scale it ends with and its largest yaw error over
+    /// the last 5 s, with the gyro scale stage's key at `sigma` (0: off).
+    fn turning_with_a_scale_error(sigma: f64) -> (Option<Vector3<f64>>, f64) {
+        let mut cfg = quadstate_config::EstimatorSection::default();
+        cfg.init_samples = 100;
+        cfg.filter.gyro_scale_sigma = sigma;
+        let mut e = Estimator::new(cfg);
+        let dt = 1e-3;
+        let (mut yaw, mut worst_deg) = (0.0f64, 0.0f64);
+        for k in 0..20_000u64 {
+            let t_s = k as f64 * dt;
+            let t_ns = 1_000_000_000 + k * 1_000_000;
+            // At rest for the alignment, then turning.
+            let rate = if t_s < 0.5 {
+                0.0
+            } else {
+                2.0 * (2.0 * core::f64::consts::PI * 0.5 * (t_s - 0.5)).sin()
+            };
+            yaw += rate * dt;
+            let truth = [(yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()];
+            if k % 2 == 0 {
+                let mut m = mocap(k / 2 + 1, t_ns);
+                m.world_from_body = truth;
+                e.offer_mocap(m);
+            }
+            let mut s = imu(k + 1, t_ns);
+            s.gyro_radps = [0.0, 0.0, 1.02 * rate];
+            if let Some(est) = e.step(&s) {
+                if t_s > 15.0 && est.is_valid() {
+                    let err = from_wxyz(est.world_from_body).angle_to(&from_wxyz(truth));
+                    worst_deg = worst_deg.max(err.to_degrees());
+                }
+            }
+        }
+        (e.filter().and_then(|f| f.gyro_scale()), worst_deg)
+    }
+
+    #[test]
+    fn the_robots_estimator_learns_a_gyro_scale_error_by_the_key_recorded_data_is_scored_with() {
+        let (learned, with_deg) = turning_with_a_scale_error(0.01);
+        let (none, without_deg) = turning_with_a_scale_error(0.0);
+        eprintln!("learned {learned:?}, yaw error {with_deg:.4}° with the stage, {without_deg:.4}° without");
+        assert!(none.is_none());
+        let s = learned.expect("the stage runs when its key is set");
+        assert!((s.z - 0.02).abs() < 0.002, "z scale {}", s.z);
+        assert!(s.x.abs() < 0.002 && s.y.abs() < 0.002, "{s:?}");
+        // Motion capture holds the attitude either way; the stage takes the scale's share out
+        // of what is left between frames.
+        assert!(with_deg < without_deg, "{with_deg}° against {without_deg}°");
+    }
+
     #[test]
     fn a_motion_capture_frame_older_than_the_history_is_refused_as_too_late_and_changes_nothing() {
         let mut cfg = quadstate_config::EstimatorSection::default();

@@ -44,7 +44,11 @@ pub fn smooth_window(w: &SmoothingWindow) -> Option<StateEstimate> {
         let c = &w.cycles[k];
         // The prior of the later cycle, from this cycle's posterior and the later inputs.
         let mut f = c.after.clone();
-        let gyro = Vector3::from(later.imu.gyro_radps);
+        // The rates the filter ran on: with the gyro scale stage, corrected by its scale.
+        let measured = Vector3::from(later.imu.gyro_radps);
+        let gyro = f.gyro_scale().map_or(measured, |s| {
+            quadstate_ekf::gyro_scale::unscaled(&measured, &s)
+        });
         let accel = Vector3::from(later.imu.accel_mps2);
         let wb = gyro - f.x.gyro_bias_radps;
         let a = accel - f.x.accel_bias_mps2;

@@ -16,16 +16,16 @@
 //!   is held in a fixed ring, up to [`MAX_MAGNETOMETER_DELAY_SAMPLES`] samples of it (112 ms
 //!   at BROAD's 285.7 Hz, 32 ms at the robot's 1 kHz).
 
-pub mod gyro_scale;
+/// The gyro scale stage, part of every filter since it moved into [`Eskf`].
+pub use crate::gyro_scale;
 
-use nalgebra::{Matrix3, SMatrix, UnitQuaternion, Vector3};
+use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::aiding::magnetic_disturbance::{
     FieldShape, MagDisturbance, MagDisturbanceParams, MagVerdict,
 };
-use crate::kernels::Jacobian;
-use crate::{idx, Eskf, Mat15, NominalState, Vec15, GRAVITY_MPS2};
-use gyro_scale::{unscaled, GyroScale};
+use crate::{Eskf, Mat15, NominalState, Vec15, GRAVITY_MPS2};
+use gyro_scale::unscaled;
 
 /// The longest magnetometer lag the filter holds, in samples.
 pub const MAX_MAGNETOMETER_DELAY_SAMPLES: usize = 32;
@@ -61,9 +61,6 @@ pub struct OrientationOptions {
     pub init_max_s: f64,
     /// 9D: heading from the magnetometer with this noise (1σ, rad); `None` = 6D.
     pub magnetometer_heading_sigma_rad: Option<f64>,
-    /// Gyro scale factors estimated beside the filter, with this prior 1σ per axis
-    /// (fraction); `None` = not estimated. See [`GyroScale`].
-    pub gyro_scale_sigma: Option<f64>,
     /// The magnetometer's reading lags the gyro's by this much, s: each reading is turned by
     /// the attitude change since (from the filter's own recent attitudes) before it is fused.
     pub magnetometer_delay_s: f64,
@@ -73,10 +70,6 @@ pub struct OrientationOptions {
     /// Magnetic disturbance rejection for the heading update (9D), seeded with the field of
     /// the initial rest; `None`: every reading is used.
     pub mag_disturbance: Option<MagDisturbanceParams>,
-    /// Velocity noise per unit of linear (non-gravity) acceleration, √s: the velocity's
-    /// variance grows by (k·‖R·a + g‖)²·dt more per step, so that a translation's
-    /// accelerations, which the zero-velocity pseudo-measurement would read as tilt, weigh less.
-    pub linear_accel_velocity_noise_rts: f64,
     /// The gyro scale stage learns from a zero-velocity update only while the linear
     /// acceleration (‖R·a + g‖, low-passed over 0.5 s) is below this, m/s²: in a translation
     /// the update's innovation is the body's own velocity, not a scale error (it still
@@ -94,6 +87,13 @@ impl Default for OrientationOptions {
                 // BROAD's IMU reads rates past the ADIS16354's 300 °/s (unclipped), which the
                 // filter's default would treat as clipped: ±2000 °/s, a consumer IMU's range.
                 gyro_range_radps: 2000f64.to_radians(),
+                // 0.5 %: a MEMS gyro's scale-factor error after calibration, as a prior.
+                gyro_scale_sigma: 0.005,
+                // Chosen by leave-one-trial-out cross-validation over the eight BROAD
+                // trials (docs/results.md, "BROAD, the eight trials"): a translation's
+                // accelerations, which the zero-velocity pseudo-measurement would read as
+                // tilt, weigh less.
+                linear_accel_velocity_noise_rts: 0.005,
                 ..crate::FilterParams::default()
             },
             zero_velocity_sigma_mps: 2.0,
@@ -106,14 +106,11 @@ impl Default for OrientationOptions {
             accel_bias_sigma_mps2: 0.01,
             init_max_s: 1.0,
             magnetometer_heading_sigma_rad: None,
-            // 0.5 %: a MEMS gyro's scale-factor error after calibration, as a prior.
-            gyro_scale_sigma: Some(0.005),
             magnetometer_delay_s: 0.0,
             magnetometer_skip_repeated: false,
             mag_disturbance: None,
-            // Both chosen by leave-one-trial-out cross-validation over the eight BROAD
-            // trials (docs/results.md, "BROAD, the eight trials").
-            linear_accel_velocity_noise_rts: 0.005,
+            // Chosen by leave-one-trial-out cross-validation over the eight BROAD trials
+            // (docs/results.md, "BROAD, the eight trials").
             gyro_scale_max_linear_accel_mps2: 2.0,
         }
     }
@@ -129,16 +126,20 @@ impl OrientationOptions {
     /// that repeats the one before scores a little better fused again than skipped (each is
     /// turned by the same 4 samples, though a repeat is older).
     pub fn nine_d() -> Self {
+        let six = Self::default();
         Self {
+            filter: crate::FilterParams {
+                gyro_scale_sigma: 0.0,
+                ..six.filter
+            },
             magnetometer_heading_sigma_rad: Some(MAGNETOMETER_HEADING_SIGMA_RAD),
-            gyro_scale_sigma: None,
             magnetometer_delay_s: 0.014,
             magnetometer_skip_repeated: false,
             mag_disturbance: Some(MagDisturbanceParams {
                 norm_rel_threshold: 0.2,
                 ..MagDisturbanceParams::default()
             }),
-            ..Self::default()
+            ..six
         }
     }
 }
@@ -225,8 +226,6 @@ pub struct OrientationFilter {
     /// The 15-state filter (its state and covariance are the estimate).
     pub eskf: Eskf,
     options: OrientationOptions,
-    /// Estimated when `gyro_scale_sigma` is set and no scale was given.
-    scale_stage: Option<GyroScale>,
     fixed_gyro_scale: Option<Vector3<f64>>,
     disturbance: Option<MagDisturbance>,
     mag_lag: usize,
@@ -273,15 +272,19 @@ impl OrientationFilter {
             }
             d
         });
-        let eskf = Eskf::new(options.filter, start.x, &start.sigma);
+        // A scale given is applied as it is; only without one is it estimated.
+        let params = crate::FilterParams {
+            gyro_scale_sigma: match fixed_gyro_scale {
+                Some(_) => 0.0,
+                None => options.filter.gyro_scale_sigma,
+            },
+            ..options.filter
+        };
+        let eskf = Eskf::new(params, start.x, &start.sigma);
         Ok(Self {
             prior: (eskf.x, eskf.p),
             eskf,
             options: *options,
-            scale_stage: match fixed_gyro_scale {
-                Some(_) => None,
-                None => options.gyro_scale_sigma.map(GyroScale::new),
-            },
             fixed_gyro_scale,
             disturbance,
             mag_lag,
@@ -309,7 +312,7 @@ impl OrientationFilter {
 
     /// The gyro scale factors the stage has learned (`None`: not estimated).
     pub fn gyro_scale(&self) -> Option<Vector3<f64>> {
-        self.scale_stage.as_ref().map(GyroScale::scale)
+        self.eskf.gyro_scale()
     }
 
     /// The state and covariance after the last sample's prediction, before its updates (the
@@ -332,18 +335,12 @@ impl OrientationFilter {
         self.k += 1;
         let k = self.k;
         let f = &mut self.eskf;
-        let gyro = self
-            .scale_stage
-            .as_ref()
-            .map(GyroScale::scale)
-            .or(self.fixed_gyro_scale)
+        // The rates the filter runs on (the stage corrects them inside the prediction; a
+        // fixed scale is applied here).
+        let gyro_in = self
+            .fixed_gyro_scale
             .map_or(*gyro_radps, |s| unscaled(gyro_radps, &s));
-        if let Some(s) = self.scale_stage.as_mut() {
-            let w = gyro - f.x.gyro_bias_radps;
-            let a = accel_mps2 - f.x.accel_bias_mps2;
-            let r = f.x.world_from_body.to_rotation_matrix().into_inner();
-            s.predict(&w, &a, &r, gyro_radps, dt_s);
-        }
+        let gyro = f.gyro_scale().map_or(gyro_in, |s| unscaled(&gyro_in, &s));
         if self.mag_lag > 0 {
             self.gyro_attitude = UnitQuaternion::new_normalize(
                 *(self.gyro_attitude
@@ -351,37 +348,21 @@ impl OrientationFilter {
                 .quaternion(),
             );
         }
-        f.predict(&gyro, accel_mps2, dt_s);
+        f.predict(&gyro_in, accel_mps2, dt_s);
         let linear_mps2 = (f.x.world_from_body * (accel_mps2 - f.x.accel_bias_mps2)
             - Vector3::z() * GRAVITY_MPS2)
             .norm();
         self.linear_lp_mps2 += (linear_mps2 - self.linear_lp_mps2) * dt_s / (0.5 + dt_s);
-        if o.linear_accel_velocity_noise_rts > 0.0 {
-            let sd = o.linear_accel_velocity_noise_rts * linear_mps2;
-            let q = sd * sd * dt_s;
-            for i in 0..3 {
-                f.p[(idx::VEL + i, idx::VEL + i)] += q;
-            }
-        }
         if self.keep_priors {
             self.prior = (f.x, f.p);
         }
         let every = o.zero_velocity_every.max(1);
         if k % every == 0 {
             let sigma = o.zero_velocity_sigma_mps / libm::sqrt(every as f64);
-            let p_before = f.p;
-            let r = -f.x.vel_world_mps;
-            if f.update_velocity(&Vector3::zeros(), sigma).is_ok() {
-                if let Some(s) = self.scale_stage.as_mut() {
-                    let h = Jacobian::Block { start: idx::VEL };
-                    let rn = Matrix3::identity() * (sigma * sigma);
-                    if self.linear_lp_mps2 < o.gyro_scale_max_linear_accel_mps2 {
-                        s.update(f, &p_before, &r, h, &rn);
-                    } else {
-                        let _ = s.pass(&p_before, h, &rn);
-                    }
-                }
-            }
+            // In a translation the innovation is the body's own velocity, not a scale error.
+            f.gyro_scale_learns = self.linear_lp_mps2 < o.gyro_scale_max_linear_accel_mps2;
+            let _ = f.update_velocity(&Vector3::zeros(), sigma);
+            f.gyro_scale_learns = true;
         }
         // Position is not observable here; keep it from growing without bound.
         f.x.pos_world_m = Vector3::zeros();
@@ -390,16 +371,8 @@ impl OrientationFilter {
         self.rest_run = if at_rest { self.rest_run + 1 } else { 0 };
         let gravity_every = o.rest_gravity_every.max(1);
         if self.rest_run >= self.rest_samples && k % gravity_every == 0 {
-            let (predicted, h) = f.gravity_model();
-            let r = accel_mps2 - predicted;
-            let p_before = f.p;
             let sigma = o.rest_gravity_sigma_mps2 / libm::sqrt(gravity_every as f64);
-            if f.update_gravity_with_sigma(accel_mps2, sigma).is_ok() {
-                if let Some(s) = self.scale_stage.as_mut() {
-                    let rn = Matrix3::identity() * (sigma * sigma);
-                    s.update(f, &p_before, &r, Jacobian::Dense(&h), &rn);
-                }
-            }
+            let _ = f.update_gravity_with_sigma(accel_mps2, sigma);
         }
         if self.mag_lag > 0 {
             self.recent.push(self.gyro_attitude);
@@ -426,20 +399,12 @@ impl OrientationFilter {
                 ),
                 None => MagVerdict::Use { sigma_factor: 1.0 },
             };
-            let sigma = match verdict {
-                MagVerdict::Use { sigma_factor } => Some(sigma * sigma_factor),
-                MagVerdict::Reject => None,
-            };
-            let measured = f.magnetic_heading_measurement(&mag);
-            let p_before = f.p;
-            let fused = sigma.filter(|s| f.update_heading_from_magnetometer(&mag, *s).is_ok());
-            if let Some(sigma) = fused {
-                // A disturbed indoor field would teach the scale a wrong z: its
-                // innovation corrects the heading only.
-                if let (Some(s), Some((_, h))) = (self.scale_stage.as_mut(), measured) {
-                    let rn = SMatrix::<f64, 1, 1>::new(sigma * sigma);
-                    let _ = s.pass(&p_before, Jacobian::Dense(&h), &rn);
-                }
+            if let MagVerdict::Use { sigma_factor } = verdict {
+                // A disturbed indoor field would teach the scale a wrong z: its innovation
+                // corrects the heading only.
+                f.gyro_scale_learns = false;
+                let _ = f.update_heading_from_magnetometer(&mag, sigma * sigma_factor);
+                f.gyro_scale_learns = true;
             }
         }
     }
@@ -448,6 +413,7 @@ impl OrientationFilter {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::idx;
     use crate::testing::{at_rest, sigma0, uniform};
 
     /// Level and still, with the first 1σ of the recorded-data alignment (attitude 0.02 rad,

@@ -1,16 +1,17 @@
 //! Gyro scale factors as the second stage of a two-stage filter beside the error-state filter.
 //!
-//! Contract: the filter's states and code stay as they are; the stage is told of every
-//! prediction ([`GyroScale::predict`]) and every update the filter applied
-//! ([`GyroScale::update`] when the update may teach the scale, [`GyroScale::pass`] when it
-//! may not), and the filter then runs on the rates [`unscaled`] by the current estimate.
+//! Contract: the filter's states stay as they are; the stage is told of every prediction
+//! ([`GyroScale::predict`]) and every update the filter applied ([`GyroScale::update`] when
+//! the update may teach the scale, [`GyroScale::pass`] when it may not), and the filter then
+//! runs on the rates [`unscaled`] by the current estimate. [`crate::Eskf`] does all of this
+//! itself when `FilterParams::gyro_scale_sigma` is set: every filter that runs (the robot's,
+//! recorded data's) has the stage by the same key.
 //! Products with Φ and H use their sparsity (Φ's blocks, H's non-zero entries): the stage
 //! costs a fraction of the filter's own prediction.
 
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 use crate::kernels::Jacobian;
-use crate::{Eskf, MatN};
 
 /// A measured rate with the scale factors `scale` taken out (to first order).
 pub fn unscaled(gyro_radps: &Vector3<f64>, scale: &Vector3<f64>) -> Vector3<f64> {
@@ -64,44 +65,46 @@ impl<const N: usize> GyroScale<N> {
         }
     }
 
-    /// The sensitivity through an update the filter applied (Jacobian `h`, noise `rn`, its
-    /// covariance before the update `p`): sens ← (I − KH)·sens. Returns the update's S and
-    /// H·sens from before it, or `None` when S is singular (the filter then applied nothing).
+    /// The sensitivity through an update the filter applied with gain `k` (Jacobian `h`):
+    /// sens ← (I − KH)·sens. Returns H·sens from before it.
     pub fn pass<const M: usize>(
         &mut self,
-        p: &MatN<N>,
+        k: &SMatrix<f64, N, M>,
         h: Jacobian<'_, M, N>,
-        rn: &SMatrix<f64, M, M>,
-    ) -> Option<(SMatrix<f64, M, M>, SMatrix<f64, M, 3>)> {
-        let g = h.right_of(p);
-        let s = h.left_of(&g) + rn;
+    ) -> SMatrix<f64, M, 3> {
         let hs = h.left_of(&self.sens);
-        self.sens -= g * (s.try_inverse()? * hs);
-        Some((s, hs))
+        self.sens -= k * hs;
+        hs
     }
 
-    /// One update the filter `f` applied, with its residual `r` (see [`GyroScale::pass`] for
-    /// the rest): its innovation also updates ŝ, and the state moves by sens·Δŝ.
+    /// An update the filter applied, with its residual `r`, innovation covariance `s` and
+    /// gain `k` (see [`GyroScale::pass`]): its innovation also updates ŝ. Returns how far the
+    /// filter's state moves with ŝ, sens·Δŝ (the caller shifts its nominal state by it).
     pub fn update<const M: usize>(
         &mut self,
-        f: &mut Eskf<N>,
-        p: &MatN<N>,
+        k: &SMatrix<f64, N, M>,
         r: &SVector<f64, M>,
+        s: &SMatrix<f64, M, M>,
         h: Jacobian<'_, M, N>,
-        rn: &SMatrix<f64, M, M>,
-    ) {
-        let Some((s, hs)) = self.pass(p, h, rn) else {
-            return;
-        };
-        let Some(ss_inv) = (hs * self.cov * hs.transpose() + s).try_inverse() else {
-            return;
-        };
+    ) -> Option<SVector<f64, N>> {
+        let hs = self.pass(k, h);
+        let ss_inv = (hs * self.cov * hs.transpose() + s).try_inverse()?;
         let ks = self.cov * hs.transpose() * ss_inv;
         let ds = ks * r;
         let ikh = Matrix3::identity() - ks * hs;
         self.cov = ikh * self.cov * ikh.transpose() + ks * s * ks.transpose();
         self.cov = (self.cov + self.cov.transpose()) * 0.5;
         self.scale += ds;
-        f.shift_nominal(&(self.sens * ds));
+        Some(self.sens * ds)
+    }
+
+    /// The filter's error state in rows `start..start + len` was re-initialised (a reset):
+    /// it no longer depends on the scale error.
+    pub fn forget_rows(&mut self, start: usize, len: usize) {
+        for i in start..(start + len).min(N) {
+            for j in 0..3 {
+                self.sens[(i, j)] = 0.0;
+            }
+        }
     }
 }
