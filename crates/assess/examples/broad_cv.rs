@@ -36,6 +36,24 @@ const SETTINGS: &[(&str, fn(&mut OrientationOptions, f64))] = &[
         o.rest_gravity_every = v as usize
     }),
     ("rest_gyro_radps", |o, v| o.rest_gyro_radps = v),
+    // 1: the robot's quasi-static gravity update on every sample; 0: at detected rest.
+    ("gravity_quasi_static", |o, v| {
+        o.gravity = if v != 0.0 {
+            quadstate_ekf::orientation::GravityAid::QuasiStatic
+        } else {
+            quadstate_ekf::orientation::GravityAid::AtRest
+        }
+    }),
+    ("gravity_sigma_mps2", |o, v| o.filter.gravity_sigma_mps2 = v),
+    ("gravity_sigma_per_dev", |o, v| {
+        o.filter.gravity_sigma_per_dev = v
+    }),
+    ("gravity_sigma_per_rate", |o, v| {
+        o.filter.gravity_sigma_per_rate = v
+    }),
+    ("gravity_max_dev_mps2", |o, v| {
+        o.filter.gravity_max_dev_mps2 = v
+    }),
     ("rest_accel_dev_mps2", |o, v| o.rest_accel_dev_mps2 = v),
     ("rest_s", |o, v| o.rest_s = v),
     ("rest_gravity_sigma_mps2", |o, v| {
@@ -63,6 +81,9 @@ const SETTINGS: &[(&str, fn(&mut OrientationOptions, f64))] = &[
         o.gyro_scale_max_linear_accel_mps2 = v
     }),
     ("magnetometer_delay_s", |o, v| o.magnetometer_delay_s = v),
+    ("magnetometer_every", |o, v| {
+        o.magnetometer_every = v as usize
+    }),
     ("gate_chi2_3", |o, v| o.filter.gate_chi2_3 = v),
     // 1: a repeated reading is not fused again; 0: it is.
     ("magnetometer_skip_repeated", |o, v| {

@@ -34,6 +34,16 @@ pub const MAX_MAGNETOMETER_DELAY_SAMPLES: usize = 32;
 /// disturbed; chosen by leave-one-trial-out cross-validation over the eight BROAD trials.
 pub const MAGNETOMETER_HEADING_SIGMA_RAD: f64 = 0.5;
 
+/// Where the orientation filter takes gravity's direction from the accelerometer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GravityAid {
+    /// At detected rest only (`rest_*`), with `rest_gravity_sigma_mps2`.
+    AtRest,
+    /// On every sample, the robot's quasi-static update ([`Eskf::update_gravity`]): its
+    /// noise grows with |‖a‖ − g| and the body rate (`filter.gravity_*`).
+    QuasiStatic,
+}
+
 /// Settings of the orientation filter (one set for every recording of a kind).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OrientationOptions {
@@ -49,6 +59,8 @@ pub struct OrientationOptions {
     pub rest_gyro_radps: f64,
     pub rest_accel_dev_mps2: f64,
     pub rest_s: f64,
+    /// Where gravity's direction comes from.
+    pub gravity: GravityAid,
     /// Gravity update noise at rest, m/s² (1σ).
     pub rest_gravity_sigma_mps2: f64,
     /// The gravity update at rest on one sample in this many, its σ divided by √n (as
@@ -67,6 +79,8 @@ pub struct OrientationOptions {
     /// A reading equal to the one before is not fused again (a magnetometer slower than the
     /// IMU repeats its last value).
     pub magnetometer_skip_repeated: bool,
+    /// The heading update on one sample in this many that has a reading, its σ divided by √n.
+    pub magnetometer_every: usize,
     /// Magnetic disturbance rejection for the heading update (9D), seeded with the field of
     /// the initial rest; `None`: every reading is used.
     pub mag_disturbance: Option<MagDisturbanceParams>,
@@ -101,6 +115,7 @@ impl Default for OrientationOptions {
             rest_gyro_radps: 0.05,
             rest_accel_dev_mps2: 0.3,
             rest_s: 0.2,
+            gravity: GravityAid::AtRest,
             rest_gravity_sigma_mps2: 0.03,
             rest_gravity_every: 1,
             accel_bias_sigma_mps2: 0.01,
@@ -108,6 +123,7 @@ impl Default for OrientationOptions {
             magnetometer_heading_sigma_rad: None,
             magnetometer_delay_s: 0.0,
             magnetometer_skip_repeated: false,
+            magnetometer_every: 1,
             mag_disturbance: None,
             // Chosen by leave-one-trial-out cross-validation over the eight BROAD trials
             // (docs/results.md, "BROAD, the eight trials").
@@ -135,6 +151,9 @@ impl OrientationOptions {
             magnetometer_heading_sigma_rad: Some(MAGNETOMETER_HEADING_SIGMA_RAD),
             magnetometer_delay_s: 0.014,
             magnetometer_skip_repeated: false,
+            // Every second sample: the eight trials' mean moves by 4e-4° (every fourth:
+            // 5e-4°, but trial 02 by 0.03°), at half the update cost.
+            magnetometer_every: 2,
             mag_disturbance: Some(MagDisturbanceParams {
                 norm_rel_threshold: 0.2,
                 ..MagDisturbanceParams::default()
@@ -370,9 +389,16 @@ impl OrientationFilter {
             && libm::fabs(accel_mps2.norm() - GRAVITY_MPS2) < o.rest_accel_dev_mps2;
         self.rest_run = if at_rest { self.rest_run + 1 } else { 0 };
         let gravity_every = o.rest_gravity_every.max(1);
-        if self.rest_run >= self.rest_samples && k % gravity_every == 0 {
-            let sigma = o.rest_gravity_sigma_mps2 / libm::sqrt(gravity_every as f64);
-            let _ = f.update_gravity_with_sigma(accel_mps2, sigma);
+        match o.gravity {
+            GravityAid::AtRest => {
+                if self.rest_run >= self.rest_samples && k % gravity_every == 0 {
+                    let sigma = o.rest_gravity_sigma_mps2 / libm::sqrt(gravity_every as f64);
+                    let _ = f.update_gravity_with_sigma(accel_mps2, sigma);
+                }
+            }
+            GravityAid::QuasiStatic => {
+                let _ = f.update_gravity(accel_mps2);
+            }
         }
         if self.mag_lag > 0 {
             self.recent.push(self.gyro_attitude);
@@ -384,7 +410,13 @@ impl OrientationFilter {
         };
         let repeated = o.magnetometer_skip_repeated && self.last_mag_ut == Some(*mag_ut);
         self.last_mag_ut = Some(*mag_ut);
-        if let (Some(sigma), false) = (o.magnetometer_heading_sigma_rad, repeated) {
+        let mag_every = o.magnetometer_every.max(1);
+        if let (Some(sigma), false, true) = (
+            o.magnetometer_heading_sigma_rad,
+            repeated,
+            k % mag_every == 0,
+        ) {
+            let sigma = sigma / libm::sqrt(mag_every as f64);
             // The reading is the field at the body's attitude `mag_lag` samples ago.
             let mag = match self.recent.oldest() {
                 Some(then) if self.mag_lag > 0 => (self.gyro_attitude.inverse() * then) * mag_ut,
