@@ -2,7 +2,10 @@
 //! motion-capture update, one stance-leg update, one gravity update, and one whole 1 kHz cycle
 //! of the estimator process's logic (legs every cycle, motion capture every other cycle with
 //! 4 ms latency, so fused in the past and re-propagated), also with the gravity and leg
-//! updates on every second cycle only (`estimator.updates_every_cycles = 2`).
+//! updates on every second cycle only (`estimator.updates_every_cycles = 2`); and the
+//! orientation path recorded data runs (`quadstate estimate` on a BROAD trial: the filter's
+//! pass over the repository's 60 s excerpt of trial 04, 6D and 9D, reported per sample as
+//! criterion's elements/s).
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use nalgebra::{UnitQuaternion, Vector3};
@@ -86,5 +89,28 @@ fn whole_cycle_with(c: &mut Criterion, name: &str, updates_every_cycles: u32) {
     c.bench_function(name, |b| b.iter(|| step(&mut e)));
 }
 
-criterion_group!(benches, parts, whole_cycle);
+fn orientation_path(c: &mut Criterion) {
+    use quadstate_assess::broad;
+    use quadstate_ekf::orientation::OrientationOptions;
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/broad/04_undisturbed_slow_rotation_with_breaks_A_60s.csv.gz");
+    let Ok(trial) = broad::read(&path) else {
+        eprintln!(
+            "{}: not readable, the orientation path is not measured",
+            path.display()
+        );
+        return;
+    };
+    let mut g = c.benchmark_group("orientation_pass");
+    g.throughput(criterion::Throughput::Elements(trial.len() as u64));
+    for (name, o) in [
+        ("6d", OrientationOptions::default()),
+        ("9d", OrientationOptions::nine_d()),
+    ] {
+        g.bench_function(name, |b| b.iter(|| broad::estimate(black_box(&trial), &o)));
+    }
+    g.finish();
+}
+
+criterion_group!(benches, parts, whole_cycle, orientation_path);
 criterion_main!(benches);
