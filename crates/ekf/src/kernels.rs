@@ -117,13 +117,14 @@ fn joseph_kernel<const M: usize, const N: usize, const A: usize>(
     }
 }
 
-/// Whether P (symmetric; only its upper triangle is read) has a Cholesky factor P = Uᵀ U
-/// with a positive diagonal: positive definite in floating point. Column by column on a copy
-/// of the upper triangle, each entry a dot product of two contiguous columns of U; stops at
-/// the first pivot that is not positive (or not a number). (Measured against nalgebra's
-/// factorisation, a right-looking elimination and fixed-length dot products: the fastest.)
-/// Only the leading `A` × `A` block is read: the rest must be uncorrelated with it and
-/// positive on its diagonal (the legged filter's unused feet).
+/// Whether P (symmetric; its lower triangle is read) has a factor P = L D Lᵀ with a
+/// positive diagonal D: positive definite in floating point (the pivots of its Cholesky
+/// factor squared). On a copy, pivot by pivot, whole columns at a time; stops at the first
+/// pivot that is not positive (or not a number). (Measured against the dot-product form
+/// this replaced, 2026-12-25: 10 % fewer instructions per BROAD sample, the live 1 kHz cycle
+/// 9.8 → 8.6 µs; against nalgebra's factorisation and a right-looking form over the ragged
+/// triangle, both slower.) Only the leading `A` × `A` block is read: the rest must be
+/// uncorrelated with it and positive on its diagonal (the legged filter's unused feet).
 pub fn has_cholesky_factor<const N: usize, const A: usize>(p: &MatN<N>) -> bool {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     if simd::wide() {
@@ -134,27 +135,34 @@ pub fn has_cholesky_factor<const N: usize, const A: usize>(p: &MatN<N>) -> bool 
 }
 
 /// The body of [`has_cholesky_factor`], inlined into each instruction-set variant.
+/// Right-looking (outer-product) LDLᵀ without square roots: each pivot's column is
+/// subtracted from the trailing block's lower triangle column by column; the updates of one
+/// column are independent of each other (no chain of dependent adds, unlike a dot product),
+/// so they run in wide registers. P is positive definite exactly when every pivot is
+/// positive.
 #[inline(always)]
 fn has_cholesky_factor_kernel<const N: usize, const A: usize>(p: &MatN<N>) -> bool {
-    // u[j] is column j of U (rows 0..=j).
-    let mut u = [[0.0f64; A]; A];
-    let mut inv_diag = [0.0f64; A];
-    for j in 0..(if A < N { A } else { N }) {
-        for i in 0..=j {
-            let (ui, uj) = (&u[i][..i], &u[j][..i]);
-            let mut s = p[(i, j)];
-            for (a, b) in ui.iter().zip(uj) {
-                s -= a * b;
-            }
-            if i < j {
-                u[j][i] = s * inv_diag[i];
-            } else {
-                if !(s > 0.0) {
-                    return false;
-                }
-                let d = libm::sqrt(s);
-                u[j][j] = d;
-                inv_diag[j] = 1.0 / d;
+    let n = if A < N { A } else { N };
+    // a[j] is column j of P; its rows from j on become the trailing block's. Whole columns
+    // are updated (the rows above are never read again): fixed-length loops the compiler
+    // turns into wide operations without remainders to branch on.
+    let mut a = [[0.0f64; A]; A];
+    for (j, col) in a.iter_mut().enumerate().take(n) {
+        for (i, v) in col.iter_mut().enumerate().take(n) {
+            *v = p[(i, j)];
+        }
+    }
+    for k in 0..n {
+        let d = a[k][k];
+        if !(d > 0.0) {
+            return false;
+        }
+        let inv = 1.0 / d;
+        let pivot = a[k];
+        for (j, col) in a.iter_mut().enumerate().take(n).skip(k + 1) {
+            let f = pivot[j] * inv;
+            for (c, l) in col.iter_mut().zip(&pivot) {
+                *c -= f * l;
             }
         }
     }
