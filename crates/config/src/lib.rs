@@ -790,11 +790,13 @@ pub struct FilterSection {
     pub leg_vel_sigma_mps: f64,
     pub gravity_sigma_mps2: f64,
     pub gravity_max_dev_mps2: f64,
-    /// Gyro scale factors estimated beside the filter with this prior 1σ per axis (a
-    /// fraction; 0: not estimated), and the velocity noise per unit of linear acceleration
-    /// (√s; 0: none): the orientation options recorded data is scored with
-    /// (`quadstate_ekf::FilterParams`, the same keys there).
+    /// Gyro scale factors estimated beside the filter with this prior 1σ per axis, a
+    /// fraction; 0: not estimated (`quadstate_ekf::FilterParams::gyro_scale_sigma`, which
+    /// recorded data runs with at 0.005).
     pub gyro_scale_sigma: f64,
+    /// Velocity noise per unit of linear acceleration, √s; 0: none
+    /// (`quadstate_ekf::FilterParams::linear_accel_velocity_noise_rts`, 0.005 on recorded
+    /// data).
     pub linear_accel_velocity_noise_rts: f64,
 }
 

@@ -19,7 +19,14 @@ pub enum NumericFault {
     NonFiniteCovariance,
     /// A variance (a diagonal element of P) is zero or negative.
     NonPositiveVariance,
+    /// The gyro scale stage's estimate is not finite or beyond ±[`MAX_GYRO_SCALE`], or its
+    /// variance is not finite and positive.
+    GyroScale,
 }
+
+/// The largest gyro scale error the stage's estimate may reach (a fraction): no MEMS gyro's
+/// scale is off by a fifth; beyond it the stage has diverged.
+pub const MAX_GYRO_SCALE: f64 = 0.2;
 
 impl<const N: usize> Eskf<N> {
     /// Checks the state and the covariance (see the module's contract).
@@ -43,6 +50,11 @@ impl<const N: usize> Eskf<N> {
         }
         if !diagonal.iter().all(|v| *v > 0.0) {
             return Err(NumericFault::NonPositiveVariance);
+        }
+        if let Some(s) = self.gyro_scale.as_ref() {
+            if !s.is_plausible(MAX_GYRO_SCALE) {
+                return Err(NumericFault::GyroScale);
+            }
         }
         Ok(())
     }

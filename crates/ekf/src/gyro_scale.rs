@@ -39,6 +39,7 @@ impl<const N: usize> GyroScale<N> {
         self.scale
     }
 
+    /// A stage with no scale error learned yet and prior 1σ `sigma` per axis (a fraction).
     pub fn new(sigma: f64) -> Self {
         Self {
             scale: Vector3::zeros(),
@@ -65,30 +66,41 @@ impl<const N: usize> GyroScale<N> {
         }
     }
 
-    /// The sensitivity through an update the filter applied with gain `k` (Jacobian `h`):
-    /// sens ← (I − KH)·sens. Returns H·sens from before it.
-    pub fn pass<const M: usize>(
-        &mut self,
-        k: &SMatrix<f64, N, M>,
-        h: Jacobian<'_, M, N>,
-    ) -> SMatrix<f64, M, 3> {
-        let hs = h.left_of(&self.sens);
-        self.sens -= k * hs;
-        hs
+    /// The measurement's sensitivity to the remaining scale error, H·sens (through the
+    /// state), for Jacobian `h`; a model that reads the corrected rate itself adds its own
+    /// direct term ([`crate::Eskf`] does).
+    pub fn through_state<const M: usize>(&self, h: Jacobian<'_, M, N>) -> SMatrix<f64, M, 3> {
+        h.left_of(&self.sens)
     }
 
-    /// An update the filter applied, with its residual `r`, innovation covariance `s` and
-    /// gain `k` (see [`GyroScale::pass`]): its innovation also updates ŝ. Returns how far the
-    /// filter's state moves with ŝ, sens·Δŝ (the caller shifts its nominal state by it).
+    /// What the scale's own uncertainty adds to an innovation covariance whose measurement
+    /// has sensitivity `hs` to it.
+    pub fn innovation_cov<const M: usize>(&self, hs: &SMatrix<f64, M, 3>) -> SMatrix<f64, M, M> {
+        hs * self.cov * hs.transpose()
+    }
+
+    /// The sensitivity through an update the filter applied with gain `k`, the
+    /// measurement's sensitivity to the scale error being `hs` (from before the update):
+    /// sens ← sens − K·hs ((I − KH)·sens when the scale reaches the measurement only
+    /// through the state).
+    pub fn pass<const M: usize>(&mut self, k: &SMatrix<f64, N, M>, hs: &SMatrix<f64, M, 3>) {
+        self.sens -= k * hs;
+    }
+
+    /// An update the filter applied, with its residual `r`, innovation covariance `s`, gain
+    /// `k` and the sensitivity `hs` (see [`GyroScale::pass`]): its innovation also updates
+    /// ŝ. Returns how far the filter's state moves with ŝ, sens·Δŝ (the caller shifts its
+    /// nominal state by it), or `None` when the stage's own innovation covariance is
+    /// singular (the stage then only passed the update).
     pub fn update<const M: usize>(
         &mut self,
         k: &SMatrix<f64, N, M>,
         r: &SVector<f64, M>,
         s: &SMatrix<f64, M, M>,
-        h: Jacobian<'_, M, N>,
+        hs: &SMatrix<f64, M, 3>,
     ) -> Option<SVector<f64, N>> {
-        let hs = self.pass(k, h);
-        let ss_inv = (hs * self.cov * hs.transpose() + s).try_inverse()?;
+        self.pass(k, hs);
+        let ss_inv = (self.innovation_cov(hs) + s).try_inverse()?;
         let ks = self.cov * hs.transpose() * ss_inv;
         let ds = ks * r;
         let ikh = Matrix3::identity() - ks * hs;
@@ -96,6 +108,34 @@ impl<const N: usize> GyroScale<N> {
         self.cov = (self.cov + self.cov.transpose()) * 0.5;
         self.scale += ds;
         Some(self.sens * ds)
+    }
+
+    /// Whether the estimate is usable: finite, within ±`max` per axis, its variances finite
+    /// and positive.
+    pub fn is_plausible(&self, max: f64) -> bool {
+        self.scale
+            .iter()
+            .all(|v| v.is_finite() && libm::fabs(*v) <= max)
+            && (0..3).all(|i| self.cov[(i, i)].is_finite() && self.cov[(i, i)] > 0.0)
+    }
+
+    /// Rows `rows` of the filter's error state were set to `jac` times the base state's
+    /// error (a foot placed from the kinematics): their sensitivity is `jac` times the
+    /// base state's.
+    pub fn place_rows<const R: usize>(&mut self, start: usize, jac: &SMatrix<f64, R, N>) {
+        let rows = jac * self.sens;
+        for i in 0..R {
+            for j in 0..3 {
+                self.sens[(start + i, j)] = rows[(i, j)];
+            }
+        }
+    }
+
+    /// The sensitivity and the scale's covariance (what a test compares with the augmented
+    /// filter).
+    #[cfg(test)]
+    pub(crate) fn parts(&self) -> (SMatrix<f64, N, 3>, Matrix3<f64>) {
+        (self.sens, self.cov)
     }
 
     /// The filter's error state in rows `start..start + len` was re-initialised (a reset):

@@ -135,11 +135,12 @@ pub fn has_cholesky_factor<const N: usize, const A: usize>(p: &MatN<N>) -> bool 
 }
 
 /// The body of [`has_cholesky_factor`], inlined into each instruction-set variant.
-/// Right-looking (outer-product) LDLᵀ without square roots: each pivot's column is
-/// subtracted from the trailing block's lower triangle column by column; the updates of one
-/// column are independent of each other (no chain of dependent adds, unlike a dot product),
-/// so they run in wide registers. P is positive definite exactly when every pivot is
-/// positive.
+/// Right-looking (outer-product) LDLᵀ without square roots: each pivot's column, scaled,
+/// is subtracted from every later column (whole columns: only their rows from the diagonal
+/// down are read again, the rows above hold what the subtraction left and are never read);
+/// the updates of one column are independent of each other (no chain of dependent adds,
+/// unlike a dot product), so they run in wide registers. P is positive definite exactly
+/// when every pivot is positive.
 #[inline(always)]
 fn has_cholesky_factor_kernel<const N: usize, const A: usize>(p: &MatN<N>) -> bool {
     let n = if A < N { A } else { N };
@@ -420,6 +421,57 @@ mod tests {
         assert!(!has_cholesky_factor::<15, 15>(
             &(Mat15::identity() * f64::NAN)
         ));
+    }
+
+    /// The legged filter's sizes: all 19 states in use, and only the leading 15 (the rest
+    /// then never read: NaN there changes nothing), positive definite and indefinite cases
+    /// against nalgebra's factorisation of the block in use; both instruction-set variants.
+    #[test]
+    fn the_definiteness_check_of_the_legged_sizes_agrees_with_a_cholesky_factorisation() {
+        let mut rnd = uniform(9);
+        for k in 0..200 {
+            let m = MatN::<19>::from_fn(|_, _| rnd());
+            let mut p = m * m.transpose() + MatN::<19>::identity() * 1e-9;
+            if k % 3 == 0 {
+                let v = nalgebra::SVector::<f64, 19>::from_fn(|_, _| rnd()).normalize();
+                let lowest = p.symmetric_eigenvalues().min();
+                p -= v * v.transpose() * (lowest + 1.0 + 10.0 * rnd().abs());
+                p = (p + p.transpose()) * 0.5;
+            }
+            assert_eq!(
+                has_cholesky_factor::<19, 19>(&p),
+                p.cholesky().is_some(),
+                "19 of 19, case {k}"
+            );
+            // The leading 15 alone, the feet's rows and columns poisoned.
+            let base: Mat15 = p.fixed_view::<15, 15>(0, 0).into_owned();
+            let mut poisoned = p;
+            for i in 15..19 {
+                for j in 0..19 {
+                    poisoned[(i, j)] = f64::NAN;
+                    poisoned[(j, i)] = f64::NAN;
+                }
+            }
+            assert_eq!(
+                has_cholesky_factor::<19, 15>(&poisoned),
+                base.cholesky().is_some(),
+                "15 of 19, case {k}"
+            );
+            #[cfg(all(feature = "std", target_arch = "x86_64"))]
+            if simd::wide() {
+                // SAFETY: `simd::wide` returned true.
+                unsafe {
+                    assert_eq!(
+                        simd::has_cholesky_factor::<19, 15>(&poisoned),
+                        has_cholesky_factor_kernel::<19, 15>(&poisoned)
+                    );
+                    assert_eq!(
+                        simd::has_cholesky_factor::<19, 19>(&p),
+                        has_cholesky_factor_kernel::<19, 19>(&p)
+                    );
+                }
+            }
+        }
     }
 
     /// The same for the legged filter, all 19 states in use and only the base's 15.

@@ -16,9 +16,12 @@
 //!   by how far the body is from quasi-static, magnetometer heading, a velocity
 //!   pseudo-measurement. Each source records its outcome in its status record
 //!   ([`Eskf::status`], [`status`]).
+//! - Options of every filter, the robot's and recorded data's alike: the gyro's scale
+//!   factors estimated beside the state ([`gyro_scale`], `FilterParams::gyro_scale_sigma`)
+//!   and velocity noise that grows with the linear acceleration.
 //! - The orientation filter of recorded data ([`orientation`]): this filter with the aiding
-//!   a body that does not travel far allows (zero velocity, gravity at rest, the gyro's scale
-//!   factors, the magnetometer's heading with its lag and disturbances), one sample at a time.
+//!   a body that does not travel far allows (zero velocity, gravity at rest, the
+//!   magnetometer's heading with its lag and disturbances), one sample at a time.
 //! - Numerical health: the Joseph form as the product, the attitude reset Jacobian, S solved
 //!   by Cholesky, symmetrised covariance, variance floors and a ceiling that keeps P
 //!   definite, quaternion renormalisation, a chi-square gate on every update; an update that
@@ -123,10 +126,18 @@ pub struct Eskf<const N: usize = 15> {
     /// The error-state covariance, exactly symmetric: every method keeps it so (and the
     /// prediction relies on it), so one set from outside must be too.
     pub p: MatN<N>,
-    /// Last bias-corrected body rate, rad/s (used by the leg update).
+    /// Last body rate, bias- and (with the stage) scale-corrected, rad/s (used by the leg
+    /// update).
     pub last_gyro_body_radps: Vector3<f64>,
     /// The last sample's raw rate and specific force (for [`ImuSampling::Instantaneous`]).
     pub last_input: Option<(Vector3<f64>, Vector3<f64>)>,
+    /// The last sample's measured rate, rad/s: what `last_gyro_body_radps` was corrected from
+    /// (the scale stage's direct term in a model that reads that rate).
+    last_gyro_measured_radps: Vector3<f64>,
+    /// Set by an update whose model reads `last_gyro_body_radps` (the stance leg's foot
+    /// velocity) for the duration of that update: the scale error then reaches the
+    /// measurement directly too, not only through the state.
+    model_reads_rate: bool,
     /// Updates rejected by the gate since start.
     pub rejected: u64,
     /// One status record per aiding source.
@@ -141,9 +152,9 @@ pub struct Eskf<const N: usize = 15> {
     /// The gyro scale stage, when `params.gyro_scale_sigma` > 0.
     gyro_scale: Option<gyro_scale::GyroScale<N>>,
     /// Whether the next updates may teach the gyro scale stage (they always pass through
-    /// it): its owner turns it off for an update whose innovation is not the scale's (a
-    /// zero-velocity pseudo-measurement during a translation, a disturbed field's heading).
-    pub gyro_scale_learns: bool,
+    /// it): the orientation filter turns it off for an update whose innovation is not the
+    /// scale's (a zero-velocity pseudo-measurement during a translation, a field's heading).
+    pub(crate) gyro_scale_learns: bool,
 }
 
 impl<const N: usize> Eskf<N> {
@@ -159,6 +170,8 @@ impl<const N: usize> Eskf<N> {
             p,
             last_gyro_body_radps: Vector3::zeros(),
             last_input: None,
+            last_gyro_measured_radps: Vector3::zeros(),
+            model_reads_rate: false,
             rejected: 0,
             status: AidStatusSet::default(),
             feet: aiding::feet::FeetState::default(),

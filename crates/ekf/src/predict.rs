@@ -6,7 +6,10 @@
 //! afterwards; a clipped gyro or accelerometer axis makes the
 //! state along it uncertain by the configured excess; with instantaneous samples a change of
 //! specific force between them makes the velocity along it uncertain by the share the
-//! trapezoid may miss (`accel_step_fraction`); a step outside (0, 1) s is ignored.
+//! trapezoid may miss (`accel_step_fraction`); with `linear_accel_velocity_noise_rts` the
+//! velocity's noise grows with the linear acceleration; with the gyro scale stage
+//! ([`crate::gyro_scale`]) the filter runs on the rates its scale corrects and the stage's
+//! sensitivity is propagated with the same Φ; a step outside (0, 1) s is ignored.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
@@ -38,13 +41,6 @@ impl<const N: usize> Eskf<N> {
         if !(dt_s > 0.0 && dt_s < 1.0) {
             return;
         }
-        // With the scale stage the filter runs on the rates its scale corrects.
-        let measured_radps = *gyro_radps;
-        let corrected = self
-            .gyro_scale
-            .as_ref()
-            .map(|s| crate::gyro_scale::unscaled(gyro_radps, &s.scale()));
-        let gyro_radps = corrected.as_ref().unwrap_or(gyro_radps);
         // The rate and specific force over the interval (see [`ImuSampling`]).
         // With instantaneous samples also the change of specific force since the last
         // sample, for the trapezoid's noise.
@@ -57,12 +53,20 @@ impl<const N: usize> Eskf<N> {
             _ => (*gyro_radps, *accel_mps2, None),
         };
         self.last_input = Some((*gyro_radps, *accel_mps2));
-        self.last_gyro_body_radps = gyro_radps - self.x.gyro_bias_radps;
-        let w = gyro_mean - self.x.gyro_bias_radps;
+        self.last_gyro_measured_radps = *gyro_radps;
+        // With the scale stage the filter runs on the rates its scale corrects (linear in
+        // the rate: the mean of the corrected rates is the corrected mean).
+        let scale = self
+            .gyro_scale
+            .as_ref()
+            .map(crate::gyro_scale::GyroScale::scale);
+        let corrected = |g: &Vector3<f64>| scale.map_or(*g, |s| crate::gyro_scale::unscaled(g, &s));
+        self.last_gyro_body_radps = corrected(gyro_radps) - self.x.gyro_bias_radps;
+        let w = corrected(&gyro_mean) - self.x.gyro_bias_radps;
         let a = accel_mean - self.x.accel_bias_mps2;
         let r = self.x.world_from_body.to_rotation_matrix().into_inner();
         if let Some(s) = self.gyro_scale.as_mut() {
-            s.predict(&w, &a, &r, &measured_radps, dt_s);
+            s.predict(&w, &a, &r, &gyro_mean, dt_s);
         }
         let g = Vector3::new(0.0, 0.0, -GRAVITY_MPS2);
         let acc_world = r * a + g;
@@ -90,7 +94,7 @@ impl<const N: usize> Eskf<N> {
         let clip = 0.999 * pr.gyro_range_radps;
         let mut gyro_clipped = false;
         for i in 0..3 {
-            if libm::fabs(measured_radps[i]) >= clip {
+            if libm::fabs(gyro_radps[i]) >= clip {
                 let q = pr.saturated_gyro_sigma_radps * dt_s;
                 self.p[(ATT + i, ATT + i)] += q * q;
                 gyro_clipped = true;
@@ -121,9 +125,12 @@ impl<const N: usize> Eskf<N> {
         if impulse != Matrix3::zeros() {
             add_velocity_impulse(&mut self.p, &impulse, dt_s);
         }
-        let ql = {
+        // (Only when set: 0 · a non-finite force would be NaN.)
+        let ql = if pr.linear_accel_velocity_noise_rts > 0.0 {
             let sd = pr.linear_accel_velocity_noise_rts * acc_world.norm();
             sd * sd * dt_s
+        } else {
+            0.0
         };
         for i in 0..3 {
             self.p[(ATT + i, ATT + i)] += qg;

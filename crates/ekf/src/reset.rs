@@ -2,7 +2,8 @@
 //! measurement.
 //!
 //! Contract: a reset sets the state blocks it names and re-inflates their covariance,
-//! decorrelated from the rest of the state; P stays exactly symmetric, its diagonal in
+//! decorrelated from the rest of the state (and, with the gyro scale stage, from the scale
+//! error: their sensitivity rows are cleared); P stays exactly symmetric, its diagonal in
 //! [floor, ceiling].
 
 use nalgebra::{UnitQuaternion, Vector3};

@@ -92,3 +92,96 @@ fn a_legged_filter_without_its_feet_gives_the_base_filters_results_to_the_bit() 
         }
     }
 }
+
+/// The two-stage split is exact for an update: the scale-free filter's correction plus the
+/// stage's, sens·Δŝ, is what the augmented filter (error state and scale error together,
+/// covariance [[P + sens Σ sensᵀ, sens Σ], [Σ sensᵀ, Σ]]) corrects, and Δŝ is its scale
+/// correction. Checked on the stance-leg update, whose model reads the corrected rate itself
+/// (the direct term H_bg·diag(ω_m)), after 0.2 s of turning has built the sensitivity.
+#[test]
+fn the_gyro_scale_stage_corrects_as_the_augmented_filter_does_for_a_stance_leg() {
+    let params = FilterParams {
+        gyro_scale_sigma: 0.01,
+        gate_chi2_3: f64::INFINITY,
+        ..FilterParams::default()
+    };
+    let mut f = Eskf::new(params, some_state(), &sigma0());
+    let gyro = Vector3::new(0.4, 2.0, -0.8);
+    let accel = Vector3::new(0.3, 0.2, GRAVITY_MPS2);
+    for _ in 0..200 {
+        f.predict(&gyro, &accel, 0.001);
+    }
+    let leg = StanceLeg {
+        hip_body_m: Vector3::new(-0.27, 0.0, 0.0),
+        angle_body_rad: 0.2,
+        angle_rate_body_radps: -1.5,
+        length_m: 0.31,
+        length_rate_mps: 0.1,
+    };
+    let (predicted, h) = f.stance_leg_model(&leg);
+    let r = Vector3::new(-predicted.x, -predicted.y, -predicted.z);
+    let sh = params.leg_height_sigma_m * params.leg_height_sigma_m;
+    let sv = params.leg_vel_sigma_mps * params.leg_vel_sigma_mps;
+    let rn = Matrix3::from_diagonal(&Vector3::new(sh, sv, sv));
+    let (sens, sigma) = f.gyro_scale.as_ref().unwrap().parts();
+    assert!(
+        sens.abs().max() > 1e-4,
+        "the turning built no sensitivity: {sens}"
+    );
+    // The augmented filter's gain.
+    let mut p_aug = SMatrix::<f64, 18, 18>::zeros();
+    p_aug
+        .fixed_view_mut::<15, 15>(0, 0)
+        .copy_from(&(f.p + sens * sigma * sens.transpose()));
+    p_aug
+        .fixed_view_mut::<15, 3>(0, 15)
+        .copy_from(&(sens * sigma));
+    p_aug
+        .fixed_view_mut::<3, 15>(15, 0)
+        .copy_from(&(sigma * sens.transpose()));
+    p_aug.fixed_view_mut::<3, 3>(15, 15).copy_from(&sigma);
+    let direct = h.fixed_columns::<3>(idx::GYRO_BIAS) * Matrix3::from_diagonal(&gyro);
+    let mut h_aug = SMatrix::<f64, 3, 18>::zeros();
+    h_aug.fixed_columns_mut::<15>(0).copy_from(&h);
+    h_aug.fixed_columns_mut::<3>(15).copy_from(&direct);
+    let s_aug = h_aug * p_aug * h_aug.transpose() + rn;
+    let k_aug = p_aug * h_aug.transpose() * s_aug.try_inverse().unwrap();
+    let expected = k_aug * r;
+    // The two-stage filter's.
+    let before = f.clone();
+    f.update_stance_leg(&leg).unwrap();
+    let moved = crate::smoothing::error_between(&f.x, &before.x);
+    let ds = f.gyro_scale().unwrap() - before.gyro_scale().unwrap();
+    let want_x = expected.fixed_rows::<15>(0).into_owned();
+    let want_s = expected.fixed_rows::<3>(15).into_owned();
+    eprintln!(
+        "state: moved {:.3e}, off the augmented filter's by {:.3e}; scale: {:.3e}, off by {:.3e}",
+        want_x.amax(),
+        (moved - want_x).amax(),
+        want_s.amax(),
+        (ds - want_s).amax()
+    );
+    // Equal to first order (the nominal state composes rotations, the error state adds:
+    // 7e-5 of the correction here); the scale's correction is the same arithmetic.
+    assert!(
+        (moved - want_x).amax() < 1e-3 * want_x.amax(),
+        "state moved {moved}\nthe augmented filter: {want_x}"
+    );
+    assert!(
+        (ds - want_s).amax() < 1e-9 * want_s.amax(),
+        "scale moved {ds}\nthe augmented filter: {want_s}"
+    );
+    // Without the direct term the scale's correction would differ: the term matters here.
+    let h_no_direct = {
+        let mut m = h_aug;
+        m.fixed_columns_mut::<3>(15).fill(0.0);
+        m
+    };
+    let s_nd = h_no_direct * p_aug * h_no_direct.transpose() + rn;
+    let k_nd = p_aug * h_no_direct.transpose() * s_nd.try_inverse().unwrap();
+    let without = (k_nd * r).fixed_rows::<3>(15).into_owned();
+    assert!(
+        (without - want_s).amax() > 10.0 * (ds - want_s).amax(),
+        "{without} vs {want_s}"
+    );
+}

@@ -5,8 +5,11 @@
 //! changes nothing; one whose normalised squared size exceeds the gate is
 //! [`UpdateError::Gated`], changes nothing but `rejected`; an accepted one leaves P exactly
 //! symmetric and positive definite (it has a Cholesky factor), its diagonal in [floor,
-//! ceiling], and the quaternion unit. The aiding sources ([`crate::aiding`]) build their residual and
-//! Jacobian and come here.
+//! ceiling], and the quaternion unit. With the gyro scale stage ([`crate::gyro_scale`]) the
+//! gate sees the stage's share of the innovation covariance too, and an accepted update
+//! passes through the stage, which may learn from it and then moves the nominal state by
+//! sens·Δŝ. The aiding sources ([`crate::aiding`]) build their residual and Jacobian and
+//! come here.
 
 use nalgebra::{Cholesky, Const, Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
@@ -120,7 +123,14 @@ impl<const N: usize> Eskf<N> {
         h: Jacobian<'_, M, N>,
         gate: f64,
     ) -> Result<f64, UpdateError> {
-        match gate_nis(r, s, gate) {
+        // The gate sees the whole innovation covariance: with the scale stage, its own
+        // uncertainty's share too (the filter's P is the scale-free part).
+        let gated = match self.scale_sensitivity(h) {
+            Some(hs) => gate_nis(r, &(s + self.stage_innovation_cov(&hs)), gate)
+                .and_then(|(nis, _)| gate_nis(r, s, f64::INFINITY).map(|(_, c)| (nis, c))),
+            None => gate_nis(r, s, gate),
+        };
+        match gated {
             Ok((nis, c)) => self.apply_update(r, g, &c, rn, h).map(|()| nis),
             Err(e) => {
                 if matches!(e, UpdateError::Gated { .. }) {
@@ -156,8 +166,9 @@ impl<const N: usize> Eskf<N> {
         // 1e4) leaves rounding that the gain multiplies, which no form short of a square-root
         // filter avoids: an update that would leave P indefinite is refused, and nothing
         // changes. (Cholesky succeeds on a matrix within rounding of a positive definite
-        // one. It is the dearest part of an update: about 40 % of a cycle's instructions,
-        // docs/results.md, "Estimator cost".)
+        // one. It was the dearest part of an update, about 40 % of a cycle's instructions,
+        // docs/results.md "Estimator cost"; its LDLᵀ form since 2026-12-25 costs less:
+        // "The orientation path's cost".)
         let definite = if self.dim < N {
             has_cholesky_factor::<N, { DIM }>(&self.p)
         } else {
@@ -168,18 +179,51 @@ impl<const N: usize> Eskf<N> {
             return Err(UpdateError::Singular);
         }
         // The scale stage sees the update the filter applied (and may learn from it): its
-        // estimate moves the state by sens·Δŝ, the covariance untouched.
-        if let Some(stage) = self.gyro_scale.as_mut() {
-            if self.gyro_scale_learns {
-                let s = h.left_of(g) + rn;
-                if let Some(dx) = stage.update(&k, r, &s, h) {
+        // estimate moves the state by sens·Δŝ, the covariance untouched. Its sensitivity
+        // is taken before the update (`hs` from the stage's sens as it was).
+        if let Some(hs) = self.scale_sensitivity(h) {
+            let learns = self.gyro_scale_learns;
+            let s = h.left_of(g) + rn;
+            if let Some(stage) = self.gyro_scale.as_mut() {
+                if !learns {
+                    stage.pass(&k, &hs);
+                } else if let Some(dx) = stage.update(&k, r, &s, &hs) {
                     self.shift_nominal(&dx);
                 }
-            } else {
-                let _ = stage.pass(&k, h);
             }
         }
         Ok(())
+    }
+
+    /// The measurement's sensitivity to the scale stage's remaining error (`None` without
+    /// the stage): through the state, H·sens, and, for a model that reads the corrected
+    /// rate itself (`model_reads_rate`), directly: the rate's error is −δb − diag(ω_m)·δs,
+    /// so the direct term is H's gyro-bias columns times diag(ω_m).
+    pub(crate) fn scale_sensitivity<const M: usize>(
+        &self,
+        h: Jacobian<'_, M, N>,
+    ) -> Option<SMatrix<f64, M, 3>> {
+        let stage = self.gyro_scale.as_ref()?;
+        let mut hs = stage.through_state(h);
+        if let (true, Jacobian::Dense(hm)) = (self.model_reads_rate, h) {
+            for m in 0..M {
+                for j in 0..3 {
+                    hs[(m, j)] += hm[(m, GYRO_BIAS + j)] * self.last_gyro_measured_radps[j];
+                }
+            }
+        }
+        Some(hs)
+    }
+
+    /// What the scale stage's own uncertainty adds to an innovation covariance (zero
+    /// without the stage).
+    pub(crate) fn stage_innovation_cov<const M: usize>(
+        &self,
+        hs: &SMatrix<f64, M, 3>,
+    ) -> SMatrix<f64, M, M> {
+        self.gyro_scale
+            .as_ref()
+            .map_or_else(SMatrix::zeros, |s| s.innovation_cov(hs))
     }
 
     /// Folds an error-state correction into the nominal state and turns the covariance's
@@ -189,10 +233,9 @@ impl<const N: usize> Eskf<N> {
         self.reset_attitude_covariance(&Vector3::new(dx[ATT], dx[ATT + 1], dx[ATT + 2]));
     }
 
-    /// Moves the nominal state by an error-state vector, the covariance untouched (what a
-    /// second stage beside the filter does when its own estimate moves the filter's,
-    /// [`crate::orientation::gyro_scale`]).
-    pub fn shift_nominal(&mut self, dx: &VecN<N>) {
+    /// Moves the nominal state by an error-state vector, the covariance untouched (what the
+    /// gyro scale stage does when its own estimate moves the filter's, [`crate::gyro_scale`]).
+    pub(crate) fn shift_nominal(&mut self, dx: &VecN<N>) {
         let dth = Vector3::new(dx[ATT], dx[ATT + 1], dx[ATT + 2]);
         self.x.world_from_body = UnitQuaternion::new_normalize(
             *(self.x.world_from_body * UnitQuaternion::from_scaled_axis(dth)).quaternion(),

@@ -588,8 +588,8 @@ mod tests {
 
     /// The robot's estimator turning in yaw, back and forth (2 rad/s peak, 0.5 Hz: a bias
     /// cannot stand for a scale error), its gyro's z reading 2 % high, motion capture giving
-    /// the true attitude every 2 ms: the z scale it ends with and its largest yaw error over
-    /// the last 5 s, with the gyro scale stage's key at `sigma` (0: off).
+    /// the true attitude every 2 ms: the z scale it ends with and its largest attitude error
+    /// over the last 5 s, with the gyro scale stage's key at `sigma` (0: off).
     fn turning_with_a_scale_error(sigma: f64) -> (Option<Vector3<f64>>, f64) {
         let mut cfg = quadstate_config::EstimatorSection::default();
         cfg.init_samples = 100;
@@ -626,17 +626,22 @@ mod tests {
     }
 
     #[test]
-    fn the_robots_estimator_learns_a_gyro_scale_error_by_the_key_recorded_data_is_scored_with() {
+    fn the_robots_estimator_learns_a_gyro_scale_error_when_the_stage_key_is_set() {
         let (learned, with_deg) = turning_with_a_scale_error(0.01);
         let (none, without_deg) = turning_with_a_scale_error(0.0);
-        eprintln!("learned {learned:?}, yaw error {with_deg:.4}° with the stage, {without_deg:.4}° without");
+        eprintln!(
+            "learned {learned:?}, attitude error {with_deg:.4}° with the stage, {without_deg:.4}° without"
+        );
         assert!(none.is_none());
         let s = learned.expect("the stage runs when its key is set");
         assert!((s.z - 0.02).abs() < 0.002, "z scale {}", s.z);
         assert!(s.x.abs() < 0.002 && s.y.abs() < 0.002, "{s:?}");
         // Motion capture holds the attitude either way; the stage takes the scale's share out
-        // of what is left between frames.
-        assert!(with_deg < without_deg, "{with_deg}° against {without_deg}°");
+        // of what is left between frames (measured 0.0004° against 0.0233°).
+        assert!(
+            with_deg < without_deg / 10.0,
+            "{with_deg}° against {without_deg}°"
+        );
     }
 
     #[test]

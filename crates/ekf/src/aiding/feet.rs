@@ -143,6 +143,10 @@ impl Eskf<LEGGED_DIM> {
         self.p[(f + 1, f + 1)] = block[(1, 1)];
         self.p[(f, f + 1)] = off;
         self.p[(f + 1, f)] = off;
+        // The placed foot's error is J δx: so is its sensitivity to the gyro scale error.
+        if let Some(s) = self.gyro_scale.as_mut() {
+            s.place_rows(f, &jac);
+        }
         self.condition();
     }
 

@@ -57,7 +57,11 @@ impl<const N: usize> Eskf<N> {
         let sh = self.params.leg_height_sigma_m * self.params.leg_height_sigma_m;
         let sv = self.params.leg_vel_sigma_mps * self.params.leg_vel_sigma_mps;
         let rn = Matrix3::from_diagonal(&Vector3::new(sh, sv, sv));
+        // The model reads the corrected body rate: the scale stage's error reaches it
+        // directly too.
+        self.model_reads_rate = true;
         let result = self.update(&r, &h, &rn, self.params.gate_chi2_3);
+        self.model_reads_rate = false;
         self.recorded(AidSource::StanceLeg, r.as_slice(), result)
     }
 

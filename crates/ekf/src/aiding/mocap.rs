@@ -79,11 +79,35 @@ impl<const N: usize> Eskf<N> {
         let g: SMatrix<f64, N, 6> = jacobian.right_of(&self.p);
         let s = g.fixed_rows::<6>(ATT).into_owned() + rn;
         let gate = self.params.gate_chi2_3;
+        // The gates see the whole innovation covariance: with the gyro scale stage, its own
+        // uncertainty's share too; the gain is the scale-free filter's, from S alone.
+        let s_gate = match self.scale_sensitivity(jacobian) {
+            Some(hs) => s + self.stage_innovation_cov(&hs),
+            None => s,
+        };
+        let staged = self.gyro_scale.is_some();
+        let gated = |r: &SVector<f64, 6>, gate6: f64| {
+            gate_nis(r, &s_gate, gate6).and_then(|(nis, c)| {
+                if staged {
+                    gate_nis(r, &s, f64::INFINITY).map(|(_, c)| (nis, c))
+                } else {
+                    Ok((nis, c))
+                }
+            })
+        };
         // Each half's gate on its marginal; its S⁻¹ is kept for a half fused alone.
         let marginal = |start: usize| {
-            let sb: Matrix3<f64> = s.fixed_view::<3, 3>(start, start).into_owned();
+            let block = |m: &SMatrix<f64, 6, 6>| -> Matrix3<f64> {
+                m.fixed_view::<3, 3>(start, start).into_owned()
+            };
             let rb: Vector3<f64> = r.fixed_rows::<3>(start).into_owned();
-            gate_nis(&rb, &sb, gate)
+            gate_nis(&rb, &block(&s_gate), gate).and_then(|(nis, c)| {
+                if staged {
+                    gate_nis(&rb, &block(&s), f64::INFINITY).map(|(_, c)| (nis, c))
+                } else {
+                    Ok((nis, c))
+                }
+            })
         };
         let (att, pos) = (marginal(ATT), marginal(POS));
         for v in [&att, &pos] {
@@ -98,7 +122,7 @@ impl<const N: usize> Eskf<N> {
             // covariance, can make a 6-D innovation that is not plausible). Refused there,
             // each half is `Gated` with its own NIS, inside its own gate.
             (Ok((na, _)), Ok((np, _))) => {
-                let whole = gate_nis(&r, &s, self.params.gate_chi2_6)
+                let whole = gated(&r, self.params.gate_chi2_6)
                     .and_then(|(_, c)| self.apply_update(&r, &g, &c, &rn, jacobian));
                 match whole {
                     Ok(()) => (Ok(*na), Ok(*np)),

@@ -4,28 +4,28 @@
 //!
 //! Contract:
 //! - Per sample ([`OrientationFilter::step`]), in this order: the prediction (on the rates
-//!   the gyro scale stage corrects, [`gyro_scale`]) with the velocity noise grown by the
-//!   linear acceleration; a loose zero-velocity pseudo-measurement on one sample in
-//!   `zero_velocity_every`; the position held at zero (it is not observable); the gravity
-//!   direction at detected rest; the magnetometer's heading (9D), its reading turned by the
-//!   gyro's own attitude change over its lag, and rejected or down-weighted while the field
-//!   is disturbed ([`crate::aiding::magnetic_disturbance`]).
+//!   the gyro scale stage corrects, [`crate::gyro_scale`], with the velocity noise grown by
+//!   the linear acceleration: both options of the filter itself); a loose zero-velocity
+//!   pseudo-measurement on one sample in `zero_velocity_every`; the position held at zero
+//!   (it is not observable); the gravity direction at detected rest, on one sample in
+//!   `rest_gravity_every` (or the robot's quasi-static update on every sample,
+//!   [`GravityAid`]); the magnetometer's heading (9D) on one reading in
+//!   `magnetometer_every`, its reading turned by the gyro's own attitude change over its
+//!   lag, and rejected or down-weighted while the field is disturbed
+//!   ([`crate::aiding::magnetic_disturbance`]).
 //! - The start (attitude, biases, first uncertainty, the field's reference) is the
 //!   caller's: an alignment belongs to the recording ([`OrientationStart`]).
 //! - No allocation, no clock, `no_std`, like the rest of the crate: the magnetometer's lag
 //!   is held in a fixed ring, up to [`MAX_MAGNETOMETER_DELAY_SAMPLES`] samples of it (112 ms
 //!   at BROAD's 285.7 Hz, 32 ms at the robot's 1 kHz).
 
-/// The gyro scale stage, part of every filter since it moved into [`Eskf`].
-pub use crate::gyro_scale;
-
 use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::aiding::magnetic_disturbance::{
     FieldShape, MagDisturbance, MagDisturbanceParams, MagVerdict,
 };
+use crate::gyro_scale::unscaled;
 use crate::{Eskf, Mat15, NominalState, Vec15, GRAVITY_MPS2};
-use gyro_scale::unscaled;
 
 /// The longest magnetometer lag the filter holds, in samples.
 pub const MAX_MAGNETOMETER_DELAY_SAMPLES: usize = 32;
@@ -64,8 +64,9 @@ pub struct OrientationOptions {
     /// Gravity update noise at rest, m/s² (1σ).
     pub rest_gravity_sigma_mps2: f64,
     /// The gravity update at rest on one sample in this many, its σ divided by √n (as
-    /// `zero_velocity_every`). 1: on every sample at rest; fewer move the scores by more
-    /// than they save (every 2nd, 4th, 8th: 0.583°, 0.581°, 0.586° against 0.579°).
+    /// `zero_velocity_every`; with [`GravityAid::AtRest`] only). 1: on every sample at rest;
+    /// fewer move the scores by more than they save (every 2nd, 4th, 8th: 0.583°, 0.581°,
+    /// 0.586° against 0.579°, measured with the zero-velocity update on every 4th).
     pub rest_gravity_every: usize,
     /// Initial 1σ of the accelerometer bias, m/s².
     pub accel_bias_sigma_mps2: f64,
@@ -79,7 +80,8 @@ pub struct OrientationOptions {
     /// A reading equal to the one before is not fused again (a magnetometer slower than the
     /// IMU repeats its last value).
     pub magnetometer_skip_repeated: bool,
-    /// The heading update on one sample in this many that has a reading, its σ divided by √n.
+    /// The heading update on one reading in this many (of those not skipped as repeated),
+    /// its σ divided by √n.
     pub magnetometer_every: usize,
     /// Magnetic disturbance rejection for the heading update (9D), seeded with the field of
     /// the initial rest; `None`: every reading is used.
@@ -257,6 +259,8 @@ pub struct OrientationFilter {
     /// Time since the disturbance detector last saw a reading, s (a magnetometer slower than
     /// the IMU gives none on most samples).
     mag_interval_s: f64,
+    /// Readings offered to the heading update so far (`magnetometer_every` counts them).
+    mag_readings: usize,
     /// The sample's index (0: the start's).
     k: usize,
     /// Each sample's prior is kept for [`OrientationFilter::prior`] (a smoother's need; a
@@ -314,6 +318,7 @@ impl OrientationFilter {
             linear_lp_mps2: 0.0,
             last_mag_ut: start.mag_ut,
             mag_interval_s: 0.0,
+            mag_readings: 0,
             k: 0,
             keep_priors: false,
         })
@@ -411,10 +416,13 @@ impl OrientationFilter {
         let repeated = o.magnetometer_skip_repeated && self.last_mag_ut == Some(*mag_ut);
         self.last_mag_ut = Some(*mag_ut);
         let mag_every = o.magnetometer_every.max(1);
-        if let (Some(sigma), false, true) = (
+        let offered = o.magnetometer_heading_sigma_rad.is_some() && !repeated;
+        if offered {
+            self.mag_readings += 1;
+        }
+        if let (Some(sigma), true) = (
             o.magnetometer_heading_sigma_rad,
-            repeated,
-            k % mag_every == 0,
+            offered && self.mag_readings % mag_every == 0,
         ) {
             let sigma = sigma / libm::sqrt(mag_every as f64);
             // The reading is the field at the body's attitude `mag_lag` samples ago.
@@ -518,6 +526,80 @@ mod tests {
             (every_fourth - every_sample).abs() < 5.0 / 285.7,
             "{every_fourth} s against {every_sample} s"
         );
+    }
+
+    /// Heading updates fused in 3 000 samples with a reading on one sample in `period`, the
+    /// heading update on one reading in `every` (no disturbance rejection).
+    fn heading_updates(period: usize, every: usize) -> u64 {
+        let dt = 1.0 / 285.7;
+        let field = Vector3::new(0.0, 20.0, -40.0);
+        let o = OrientationOptions {
+            magnetometer_every: every,
+            mag_disturbance: None,
+            ..OrientationOptions::nine_d()
+        };
+        let start = OrientationStart {
+            field_world_ut: Some(field),
+            mag_ut: Some(field),
+            ..start()
+        };
+        let mut f = OrientationFilter::new(&o, &start, dt, None).unwrap();
+        let still = Vector3::new(0.0, 0.0, GRAVITY_MPS2);
+        for k in 1..=3000 {
+            let reading = (k % period == 0).then_some(field);
+            f.step(&Vector3::zeros(), &still, reading.as_ref(), dt);
+        }
+        f.eskf.status.get(crate::AidSource::Magnetometer).fused
+    }
+
+    #[test]
+    fn the_heading_update_is_thinned_by_readings_not_by_samples() {
+        // Readings on one sample in 3 (odd: a sample count would fuse none of them, or all).
+        assert_eq!(heading_updates(3, 1), 1000);
+        assert_eq!(heading_updates(3, 2), 500);
+        assert_eq!(heading_updates(1, 2), 1500);
+        assert_eq!(heading_updates(4, 4), 187);
+    }
+
+    /// The still IMU of the test below, tilted 2°, under other gravity settings: the tilt
+    /// left after 20 s and the gravity updates fused.
+    fn levelled(o: &OrientationOptions) -> (f64, u64) {
+        let dt = 1.0 / 285.7;
+        let truth = UnitQuaternion::from_euler_angles(2f64.to_radians(), 0.0, 0.0);
+        let accel = truth.inverse() * Vector3::new(0.0, 0.0, GRAVITY_MPS2);
+        let mut noise = uniform(11);
+        let mut f = OrientationFilter::new(o, &start(), dt, None).unwrap();
+        for _ in 0..(20.0 / dt) as usize {
+            let n = Vector3::new(noise(), noise(), noise());
+            f.step(&(n * 0.002), &(accel + n * 0.01), None, dt);
+        }
+        let up = Vector3::z();
+        let up_est = f.eskf.x.world_from_body.inverse() * up;
+        let tilt_deg = up_est.angle(&(truth.inverse() * up)).to_degrees();
+        (tilt_deg, f.eskf.status.get(crate::AidSource::Gravity).fused)
+    }
+
+    #[test]
+    fn the_gravity_update_at_rest_may_be_thinned_and_the_robots_quasi_static_one_levels_too() {
+        let samples = (20.0 / (1.0 / 285.7)) as u64;
+        let every = levelled(&OrientationOptions::default());
+        let fourth = levelled(&OrientationOptions {
+            rest_gravity_every: 4,
+            ..OrientationOptions::default()
+        });
+        let quasi_static = levelled(&OrientationOptions {
+            gravity: GravityAid::QuasiStatic,
+            ..OrientationOptions::default()
+        });
+        eprintln!("tilt left, updates: every {every:?}, every 4th {fourth:?}, quasi-static {quasi_static:?}");
+        // The rest detector needs 0.2 s (57 samples) of rest first.
+        assert!(every.1 > samples - 100, "{every:?}");
+        assert!(fourth.1.abs_diff(samples / 4) < 25, "{fourth:?}");
+        // The robot's update runs on every sample near rest, from the first.
+        assert_eq!(quasi_static.1, samples);
+        for (tilt_deg, _) in [every, fourth, quasi_static] {
+            assert!(tilt_deg < 0.05, "{tilt_deg}° left");
+        }
     }
 
     #[test]
