@@ -185,3 +185,39 @@ fn the_gyro_scale_stage_corrects_as_the_augmented_filter_does_for_a_stance_leg()
         "{without} vs {want_s}"
     );
 }
+
+/// A reset decorrelates the state it sets from the scale error too: the stage's sensitivity
+/// rows of the reset blocks are cleared, the others kept.
+#[test]
+fn a_reset_clears_the_gyro_scale_stages_rows_of_what_it_sets() {
+    let params = FilterParams {
+        gyro_scale_sigma: 0.01,
+        ..FilterParams::default()
+    };
+    let mut f = Eskf::new(params, some_state(), &sigma0());
+    for _ in 0..200 {
+        f.predict(
+            &Vector3::new(0.4, 2.0, -0.8),
+            &Vector3::new(0.3, 0.2, GRAVITY_MPS2),
+            0.001,
+        );
+    }
+    let rows = |f: &Eskf, start: usize| {
+        f.gyro_scale
+            .as_ref()
+            .unwrap()
+            .parts()
+            .0
+            .fixed_rows::<3>(start)
+            .amax()
+    };
+    assert!(rows(&f, ATT) > 0.0 && rows(&f, POS) > 0.0 && rows(&f, VEL) > 0.0);
+    let mut a = f.clone();
+    a.reset_attitude(&UnitQuaternion::identity(), 0.01);
+    assert_eq!(rows(&a, ATT), 0.0);
+    assert!(rows(&a, POS) > 0.0);
+    let mut p = f.clone();
+    p.reset_position(&Vector3::zeros(), 0.005, 0.5);
+    assert_eq!((rows(&p, POS), rows(&p, VEL)), (0.0, 0.0));
+    assert!(rows(&p, ATT) > 0.0);
+}
