@@ -167,6 +167,12 @@ fn main() {
                             .unwrap_or_else(|_| usage(&format!("{name}: {v:?} is not a number")))
                     })
                     .collect();
+                // A count takes whole numbers from 1 on (a cast would truncate silently).
+                if name.ends_with("_every") {
+                    if let Some(v) = values.iter().find(|v| !(v.fract() == 0.0 && **v >= 1.0)) {
+                        usage(&format!("{name}: {v} is not a count (1, 2, …)"))
+                    }
+                }
                 axes.push(Axis {
                     name: name.to_string(),
                     set: *set,
