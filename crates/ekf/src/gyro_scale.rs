@@ -110,6 +110,12 @@ impl<const N: usize> GyroScale<N> {
         Some(self.sens * ds)
     }
 
+    /// What the scale's uncertainty adds to each error-state variance, diag(sens Σ sensᵀ).
+    pub fn variances_added(&self) -> SVector<f64, N> {
+        let ss = self.sens * self.cov;
+        SVector::<f64, N>::from_fn(|i, _| ss.row(i).dot(&self.sens.row(i)))
+    }
+
     /// Whether the estimate is usable: finite, within ±`max` per axis, its variances finite
     /// and positive.
     pub fn is_plausible(&self, max: f64) -> bool {

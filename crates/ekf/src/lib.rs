@@ -222,6 +222,17 @@ impl<const N: usize> Eskf<N> {
         self.time_ns
     }
 
+    /// The error state's variances: P's diagonal, and with the gyro scale stage what the
+    /// scale's own uncertainty adds through the sensitivity, diag(sens Σ sensᵀ) (P is the
+    /// scale-free part).
+    pub fn variances(&self) -> VecN<N> {
+        let mut v = self.p.diagonal();
+        if let Some(s) = self.gyro_scale.as_ref() {
+            v += s.variances_added();
+        }
+        v
+    }
+
     /// 1σ of the error state (square root of P's diagonal).
     pub fn sigma(&self) -> VecN<N> {
         VecN::<N>::from_fn(|i, _| libm::sqrt(self.p[(i, i)]))

@@ -187,7 +187,8 @@ fn the_gyro_scale_stage_corrects_as_the_augmented_filter_does_for_a_stance_leg()
 }
 
 /// A reset decorrelates the state it sets from the scale error too: the stage's sensitivity
-/// rows of the reset blocks are cleared, the others kept.
+/// rows of the reset blocks are cleared, the others kept. (And the variances the filter
+/// reports include the scale's share.)
 #[test]
 fn a_reset_clears_the_gyro_scale_stages_rows_of_what_it_sets() {
     let params = FilterParams {
@@ -212,6 +213,14 @@ fn a_reset_clears_the_gyro_scale_stages_rows_of_what_it_sets() {
             .amax()
     };
     assert!(rows(&f, ATT) > 0.0 && rows(&f, POS) > 0.0 && rows(&f, VEL) > 0.0);
+    // The variances it reports hold the scale's share: more than P's own where the
+    // sensitivity is, exactly P's without the stage.
+    let v = f.variances();
+    for i in ATT..ATT + 3 {
+        assert!(v[i] > f.p[(i, i)], "{i}: {} against {}", v[i], f.p[(i, i)]);
+    }
+    let plain = Eskf::new(FilterParams::default(), some_state(), &sigma0());
+    assert_eq!(plain.variances(), plain.p.diagonal());
     let mut a = f.clone();
     a.reset_attitude(&UnitQuaternion::identity(), 0.01);
     assert_eq!(rows(&a, ATT), 0.0);

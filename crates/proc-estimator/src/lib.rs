@@ -469,7 +469,8 @@ impl Estimator {
                 (self.latest_mocap, self.latest_legs),
             );
         };
-        let sigma2 = f.p.diagonal();
+        // With the gyro scale stage, its share too.
+        let sigma2 = f.variances();
         let x = f.x;
         StateEstimate {
             header: Header {

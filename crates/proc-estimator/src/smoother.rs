@@ -74,7 +74,7 @@ pub fn smooth_window(w: &SmoothingWindow) -> Option<StateEstimate> {
         later = c;
     }
     let oldest = later;
-    let sigma2 = oldest.after.p.diagonal();
+    let sigma2 = oldest.after.variances();
     Some(StateEstimate {
         header: Header {
             stamp_ns: oldest.stamp_ns,
