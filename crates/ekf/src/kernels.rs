@@ -399,19 +399,30 @@ mod tests {
         );
     }
 
+    /// A random symmetric matrix, positive definite, or indefinite (negative along a random
+    /// direction) when `indefinite`.
+    fn random_covariance<const N: usize>(
+        rnd: &mut impl FnMut() -> f64,
+        indefinite: bool,
+    ) -> MatN<N> {
+        let m = MatN::<N>::from_fn(|_, _| rnd());
+        let mut p = m * m.transpose() + MatN::<N>::identity() * 1e-9;
+        if indefinite {
+            let v = nalgebra::SVector::<f64, N>::from_fn(|_, _| rnd()).normalize();
+            // vᵀ P v − c < 0 afterwards: P is then indefinite along v.
+            let along = (v.transpose() * p * v)[(0, 0)];
+            p -= v * v.transpose() * (along + 1.0 + 10.0 * rnd().abs());
+            p = (p + p.transpose()) * 0.5;
+        }
+        p
+    }
+
     #[test]
     fn the_definiteness_check_agrees_with_a_cholesky_factorisation() {
         let mut rnd = uniform(5);
         for k in 0..200 {
-            let m = Mat15::from_fn(|_, _| rnd());
-            let mut p = m * m.transpose() + Mat15::identity() * 1e-9;
-            // Every fourth one indefinite: one eigenvalue pushed below zero.
-            if k % 4 == 0 {
-                let v = nalgebra::SVector::<f64, 15>::from_fn(|_, _| rnd()).normalize();
-                let lowest = p.symmetric_eigenvalues().min();
-                p -= v * v.transpose() * (lowest + 1.0 + 10.0 * rnd().abs());
-                p = (p + p.transpose()) * 0.5;
-            }
+            // Every fourth one indefinite.
+            let p = random_covariance::<15>(&mut rnd, k % 4 == 0);
             assert_eq!(
                 has_cholesky_factor::<15, 15>(&p),
                 p.cholesky().is_some(),
@@ -430,14 +441,7 @@ mod tests {
     fn the_definiteness_check_of_the_legged_sizes_agrees_with_a_cholesky_factorisation() {
         let mut rnd = uniform(9);
         for k in 0..200 {
-            let m = MatN::<19>::from_fn(|_, _| rnd());
-            let mut p = m * m.transpose() + MatN::<19>::identity() * 1e-9;
-            if k % 3 == 0 {
-                let v = nalgebra::SVector::<f64, 19>::from_fn(|_, _| rnd()).normalize();
-                let lowest = p.symmetric_eigenvalues().min();
-                p -= v * v.transpose() * (lowest + 1.0 + 10.0 * rnd().abs());
-                p = (p + p.transpose()) * 0.5;
-            }
+            let p = random_covariance::<19>(&mut rnd, k % 3 == 0);
             assert_eq!(
                 has_cholesky_factor::<19, 19>(&p),
                 p.cholesky().is_some(),

@@ -14,6 +14,17 @@ pub(crate) fn at_rest() -> NominalState {
     }
 }
 
+/// A stance leg of the back pair as its encoders see it, moving.
+pub(crate) fn moving_leg() -> StanceLeg {
+    StanceLeg {
+        hip_body_m: Vector3::new(-0.27, 0.0, 0.0),
+        angle_body_rad: 0.3,
+        angle_rate_body_radps: -1.0,
+        length_m: 0.31,
+        length_rate_mps: 0.2,
+    }
+}
+
 /// A seeded stream of uniform values in [−1, 1) (a 64-bit LCG): the tests' random inputs.
 pub(crate) fn uniform(mut seed: u64) -> impl FnMut() -> f64 {
     move || {

@@ -111,13 +111,7 @@ fn the_gyro_scale_stage_corrects_as_the_augmented_filter_does_for_a_stance_leg()
     for _ in 0..200 {
         f.predict(&gyro, &accel, 0.001);
     }
-    let leg = StanceLeg {
-        hip_body_m: Vector3::new(-0.27, 0.0, 0.0),
-        angle_body_rad: 0.2,
-        angle_rate_body_radps: -1.5,
-        length_m: 0.31,
-        length_rate_mps: 0.1,
-    };
+    let leg = moving_leg();
     let (predicted, h) = f.stance_leg_model(&leg);
     let r = Vector3::new(-predicted.x, -predicted.y, -predicted.z);
     let sh = params.leg_height_sigma_m * params.leg_height_sigma_m;

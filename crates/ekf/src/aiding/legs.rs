@@ -103,13 +103,7 @@ mod tests {
     #[test]
     fn the_stance_leg_jacobian_matches_finite_differences() {
         let x = some_state();
-        let leg = StanceLeg {
-            hip_body_m: Vector3::new(-0.27, 0.0, 0.0),
-            angle_body_rad: 0.3,
-            angle_rate_body_radps: -1.0,
-            length_m: 0.31,
-            length_rate_mps: 0.2,
-        };
+        let leg = moving_leg();
         let gyro_meas = Vector3::new(0.1, 1.5, -0.2);
         // The filter's own model, evaluated at perturbed states (the body rate it uses is the
         // measured rate minus the perturbed bias).
