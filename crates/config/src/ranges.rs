@@ -189,7 +189,8 @@ pub const RANGES: &[(&str, Range)] = &[
     ("gait.controller.belt_speed_mps", between(-10.0, 10.0)),
     ("estimator.filter.gravity_sigma_mps2", pos(100.0)),
     ("estimator.filter.gravity_max_dev_mps2", pos(100.0)),
-    ("estimator.filter.gyro_scale_sigma", between(0.0, 0.2)),
+    // Its prior well inside the plausibility bound `Eskf::check` holds the stage to (±0.2).
+    ("estimator.filter.gyro_scale_sigma", between(0.0, 0.05)),
     (
         "estimator.filter.linear_accel_velocity_noise_rts",
         nonneg(1.0),

@@ -13,6 +13,9 @@ use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 use crate::kernels::Jacobian;
 
+/// The smallest prior 1σ that turns the stage on (see `FilterParams::gyro_scale_sigma`).
+pub const MIN_SIGMA: f64 = 1e-6;
+
 /// A measured rate with the scale factors `scale` taken out (to first order).
 pub fn unscaled(gyro_radps: &Vector3<f64>, scale: &Vector3<f64>) -> Vector3<f64> {
     gyro_radps - gyro_radps.component_mul(scale)
@@ -116,6 +119,13 @@ impl<const N: usize> GyroScale<N> {
         SVector::<f64, N>::from_fn(|i, _| ss.row(i).dot(&self.sens.row(i)))
     }
 
+    /// What the scale's uncertainty adds to the 3 × 3 covariance block of the error state
+    /// from `start`: the block of sens Σ sensᵀ.
+    pub fn block_added(&self, start: usize) -> Matrix3<f64> {
+        let rows = self.sens.fixed_rows::<3>(start);
+        rows * self.cov * rows.transpose()
+    }
+
     /// Whether the estimate is usable: finite, within ±`max` per axis, its variances finite
     /// and positive.
     pub fn is_plausible(&self, max: f64) -> bool {
@@ -125,7 +135,7 @@ impl<const N: usize> GyroScale<N> {
             && (0..3).all(|i| self.cov[(i, i)].is_finite() && self.cov[(i, i)] > 0.0)
     }
 
-    /// Rows `rows` of the filter's error state were set to `jac` times the base state's
+    /// Rows `start..start + R` of the filter's error state were set to `jac` times the base state's
     /// error (a foot placed from the kinematics): their sensitivity is `jac` times the
     /// base state's.
     pub fn place_rows<const R: usize>(&mut self, start: usize, jac: &SMatrix<f64, R, N>) {
@@ -152,5 +162,37 @@ impl<const N: usize> GyroScale<N> {
                 self.sens[(i, j)] = 0.0;
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::*;
+    use crate::NumericFault;
+
+    #[test]
+    fn a_diverged_stage_is_a_numeric_fault_of_the_filter() {
+        let params = FilterParams {
+            gyro_scale_sigma: 0.01,
+            ..FilterParams::default()
+        };
+        let f = Eskf::new(params, some_state(), &sigma0());
+        assert_eq!(f.check(), Ok(()));
+        for bad in [f64::NAN, 0.3, -0.25] {
+            let mut g = f.clone();
+            if let Some(s) = g.gyro_scale.as_mut() {
+                s.scale.y = bad;
+            }
+            assert_eq!(g.check(), Err(NumericFault::GyroScale), "{bad}");
+        }
+        // A prior too small to be a prior leaves the stage off.
+        let tiny = FilterParams {
+            gyro_scale_sigma: 1e-200,
+            ..FilterParams::default()
+        };
+        assert!(Eskf::new(tiny, some_state(), &sigma0())
+            .gyro_scale()
+            .is_none());
     }
 }

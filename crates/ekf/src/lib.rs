@@ -177,7 +177,7 @@ impl<const N: usize> Eskf<N> {
             feet: aiding::feet::FeetState::default(),
             time_ns: 0,
             dim: N,
-            gyro_scale: (params.gyro_scale_sigma > 0.0)
+            gyro_scale: (params.gyro_scale_sigma >= gyro_scale::MIN_SIGMA)
                 .then(|| gyro_scale::GyroScale::new(params.gyro_scale_sigma)),
             gyro_scale_learns: true,
         }
@@ -233,9 +233,9 @@ impl<const N: usize> Eskf<N> {
         v
     }
 
-    /// 1σ of the error state (square root of P's diagonal).
+    /// 1σ of the error state (the square roots of [`Eskf::variances`]).
     pub fn sigma(&self) -> VecN<N> {
-        VecN::<N>::from_fn(|i, _| libm::sqrt(self.p[(i, i)]))
+        self.variances().map(libm::sqrt)
     }
 
     /// 1σ of one error-state block, per axis.
@@ -249,10 +249,14 @@ impl<const N: usize> Eskf<N> {
         self.p.fixed_view::<15, 15>(0, 0).into_owned()
     }
 
-    /// The 3 × 3 covariance of one error-state block.
+    /// The 3 × 3 covariance of one error-state block (with the gyro scale stage, its share
+    /// too, as [`Eskf::variances`]).
     pub fn cov_of(&self, block: Block) -> Matrix3<f64> {
         let s = block.start();
-        self.p.fixed_view::<3, 3>(s, s).into_owned()
+        let own = self.p.fixed_view::<3, 3>(s, s).into_owned();
+        self.gyro_scale
+            .as_ref()
+            .map_or(own, |g| own + g.block_added(s))
     }
 }
 

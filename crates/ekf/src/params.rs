@@ -79,7 +79,8 @@ pub struct FilterParams {
     pub var_floor: f64,
     pub var_ceiling: f64,
     /// Gyro scale factors estimated beside the filter ([`crate::gyro_scale`], the two-stage
-    /// form) with this prior 1σ per axis, a fraction; 0: not estimated.
+    /// form) with this prior 1σ per axis, a fraction; 0 (or below 1e-6, a prior no gyro's
+    /// calibration reaches and whose variance could round to zero): not estimated.
     pub gyro_scale_sigma: f64,
     /// Velocity noise per unit of linear (non-gravity) acceleration, √s: the velocity's
     /// variance grows by (k·‖R·a + g‖)²·dt more per step, so that what assumes the body

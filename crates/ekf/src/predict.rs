@@ -25,6 +25,46 @@ impl<const N: usize> Eskf<N> {
         self.predict_with(gyro_radps, accel_mps2, dt_s, false);
     }
 
+    /// The measured rate and the specific force over the interval the next prediction with
+    /// this sample integrates (see [`ImuSampling`]): the sample's, or with instantaneous
+    /// samples the mean with the one before.
+    fn interval_means(
+        &self,
+        gyro_radps: &Vector3<f64>,
+        accel_mps2: &Vector3<f64>,
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        match (self.params.imu_sampling, self.last_input) {
+            (ImuSampling::Instantaneous, Some((g0, a0))) => {
+                ((g0 + gyro_radps) * 0.5, (a0 + accel_mps2) * 0.5)
+            }
+            _ => (*gyro_radps, *accel_mps2),
+        }
+    }
+
+    /// A measured rate with the scale stage's current estimate taken out (itself without
+    /// the stage).
+    pub fn corrected_rate(&self, gyro_radps: &Vector3<f64>) -> Vector3<f64> {
+        self.gyro_scale()
+            .map_or(*gyro_radps, |s| crate::gyro_scale::unscaled(gyro_radps, &s))
+    }
+
+    /// The body rate and specific force the next prediction with this sample integrates and
+    /// propagates the covariance with (Φ's ω and a, [`crate::smoothing::transition`]): over
+    /// the interval, the rate corrected by the scale stage, both less their biases. What a
+    /// smoother needs to rebuild the Φ the filter applied.
+    pub fn interval_inputs(
+        &self,
+        gyro_radps: &Vector3<f64>,
+        accel_mps2: &Vector3<f64>,
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        let (g, a) = self.interval_means(gyro_radps, accel_mps2);
+        // (Linear in the rate: the corrected mean is the mean of the corrected rates.)
+        (
+            self.corrected_rate(&g) - self.x.gyro_bias_radps,
+            a - self.x.accel_bias_mps2,
+        )
+    }
+
     /// As [`Eskf::predict`]; `accel_saturated` marks a sample the sensor flagged as clipped:
     /// along each accelerometer axis at the end of its range (`accel_range_mps2`) the true
     /// specific force is unknown, so the velocity uncertainty along that axis grows by
@@ -44,26 +84,17 @@ impl<const N: usize> Eskf<N> {
         // The rate and specific force over the interval (see [`ImuSampling`]).
         // With instantaneous samples also the change of specific force since the last
         // sample, for the trapezoid's noise.
-        let (gyro_mean, accel_mean, step) = match (self.params.imu_sampling, self.last_input) {
-            (ImuSampling::Instantaneous, Some((g0, a0))) => (
-                (g0 + gyro_radps) * 0.5,
-                (a0 + accel_mps2) * 0.5,
-                (self.params.accel_step_fraction > 0.0).then(|| accel_mps2 - a0),
-            ),
-            _ => (*gyro_radps, *accel_mps2, None),
+        let (gyro_mean, _) = self.interval_means(gyro_radps, accel_mps2);
+        let step = match (self.params.imu_sampling, self.last_input) {
+            (ImuSampling::Instantaneous, Some((_, a0))) => {
+                (self.params.accel_step_fraction > 0.0).then(|| accel_mps2 - a0)
+            }
+            _ => None,
         };
+        let (w, a) = self.interval_inputs(gyro_radps, accel_mps2);
+        self.last_gyro_body_radps = self.corrected_rate(gyro_radps) - self.x.gyro_bias_radps;
         self.last_input = Some((*gyro_radps, *accel_mps2));
         self.last_gyro_measured_radps = *gyro_radps;
-        // With the scale stage the filter runs on the rates its scale corrects (linear in
-        // the rate: the mean of the corrected rates is the corrected mean).
-        let scale = self
-            .gyro_scale
-            .as_ref()
-            .map(crate::gyro_scale::GyroScale::scale);
-        let corrected = |g: &Vector3<f64>| scale.map_or(*g, |s| crate::gyro_scale::unscaled(g, &s));
-        self.last_gyro_body_radps = corrected(gyro_radps) - self.x.gyro_bias_radps;
-        let w = corrected(&gyro_mean) - self.x.gyro_bias_radps;
-        let a = accel_mean - self.x.accel_bias_mps2;
         let r = self.x.world_from_body.to_rotation_matrix().into_inner();
         if let Some(s) = self.gyro_scale.as_mut() {
             s.predict(&w, &a, &r, &gyro_mean, dt_s);

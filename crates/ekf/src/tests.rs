@@ -224,3 +224,69 @@ fn a_reset_clears_the_gyro_scale_stages_rows_of_what_it_sets() {
     assert_eq!((rows(&p, POS), rows(&p, VEL)), (0.0, 0.0));
     assert!(rows(&p, ATT) > 0.0);
 }
+
+/// The scale error reaches the stance leg's foot velocity directly through the corrected
+/// rate: the direct term the filter adds (H_bg·diag(ω_m)) is the model's derivative with
+/// respect to the scale, by finite differences.
+#[test]
+fn the_stance_legs_direct_sensitivity_to_the_scale_is_the_models_derivative() {
+    let params = FilterParams {
+        gyro_scale_sigma: 0.01,
+        ..FilterParams::default()
+    };
+    let mut f = Eskf::new(params, some_state(), &sigma0());
+    let measured = Vector3::new(0.4, 2.0, -0.8);
+    f.predict(&measured, &Vector3::new(0.3, 0.2, GRAVITY_MPS2), 0.001);
+    let leg = moving_leg();
+    let at_scale = |s: &Vector3<f64>| {
+        let mut g = f.clone();
+        g.last_gyro_body_radps = crate::gyro_scale::unscaled(&measured, s) - g.x.gyro_bias_radps;
+        g.stance_leg_model(&leg).0
+    };
+    let eps = 1e-6;
+    let numeric = SMatrix::<f64, 3, 3>::from_fn(|m, j| {
+        let mut d = Vector3::zeros();
+        d[j] = eps;
+        (at_scale(&d)[m] - at_scale(&-d)[m]) / (2.0 * eps)
+    });
+    let (_, h) = f.stance_leg_model(&leg);
+    f.model_reads_rate = true;
+    let with = f.scale_sensitivity(Jacobian::Dense(&h)).unwrap();
+    f.model_reads_rate = false;
+    let through_state = f.scale_sensitivity(Jacobian::Dense(&h)).unwrap();
+    let direct = with - through_state;
+    assert!(
+        (direct - numeric).amax() < 1e-6 * numeric.amax().max(1.0),
+        "{direct}\nvs\n{numeric}"
+    );
+    assert!(numeric.amax() > 0.01, "{numeric}");
+}
+
+/// The gate sees the scale's uncertainty: the same gravity residual has a smaller
+/// normalised size with the stage than without, the filters otherwise equal (the stage has
+/// learned nothing yet, so both ran on the same rates).
+#[test]
+fn the_gate_counts_the_gyro_scale_stages_share_of_the_innovation() {
+    let with = FilterParams {
+        gyro_scale_sigma: 0.05,
+        ..FilterParams::default()
+    };
+    let mut f = Eskf::new(with, some_state(), &sigma0());
+    let mut g = Eskf::new(FilterParams::default(), some_state(), &sigma0());
+    for _ in 0..500 {
+        for e in [&mut f, &mut g] {
+            e.predict(
+                &Vector3::new(0.4, 3.0, -0.8),
+                &Vector3::new(0.0, 0.0, GRAVITY_MPS2),
+                0.001,
+            );
+        }
+    }
+    assert_eq!((f.x, f.p), (g.x, g.p));
+    let accel = Vector3::new(0.2, -0.1, GRAVITY_MPS2);
+    let (nis_with, nis_without) = (
+        f.update_gravity(&accel).unwrap(),
+        g.update_gravity(&accel).unwrap(),
+    );
+    assert!(nis_with < nis_without, "{nis_with} against {nis_without}");
+}

@@ -28,15 +28,6 @@ pub struct SmoothingWindow {
     pub(crate) resets: u32,
 }
 
-/// The rate `filter` ran (or runs) sample `imu` on: with the gyro scale stage, corrected by
-/// its scale.
-fn corrected_rate(filter: &Filter, imu: &ImuSample) -> Vector3<f64> {
-    let measured = Vector3::from(imu.gyro_radps);
-    filter.gyro_scale().map_or(measured, |s| {
-        quadstate_ekf::gyro_scale::unscaled(&measured, &s)
-    })
-}
-
 /// The RTS pass over a window: the smoothed state of its oldest cycle (`None` for a window
 /// of fewer than two cycles).
 pub fn smooth_window(w: &SmoothingWindow) -> Option<StateEstimate> {
@@ -53,10 +44,12 @@ pub fn smooth_window(w: &SmoothingWindow) -> Option<StateEstimate> {
         let c = &w.cycles[k];
         // The prior of the later cycle, from this cycle's posterior and the later inputs.
         let mut f = c.after.clone();
-        let gyro = corrected_rate(&f, &later.imu);
-        let accel = Vector3::from(later.imu.accel_mps2);
-        let wb = gyro - f.x.gyro_bias_radps;
-        let a = accel - f.x.accel_bias_mps2;
+        // Φ's rate and force as the prediction takes them (the interval's, the rate
+        // corrected by the scale stage).
+        let (wb, a) = f.interval_inputs(
+            &Vector3::from(later.imu.gyro_radps),
+            &Vector3::from(later.imu.accel_mps2),
+        );
         let r = f.x.world_from_body.to_rotation_matrix().into_inner();
         predict(&mut f, &later.imu, later.dt_s);
         let phi = transition(&wb, &a, &r, later.dt_s);
@@ -83,7 +76,11 @@ pub fn smooth_window(w: &SmoothingWindow) -> Option<StateEstimate> {
         world_from_body: wxyz(&x_s.world_from_body),
         pos_world_m: x_s.pos_world_m.into(),
         vel_world_mps: x_s.vel_world_mps.into(),
-        gyro_body_radps: (corrected_rate(&oldest.after, &oldest.imu) - x_s.gyro_bias_radps).into(),
+        gyro_body_radps: (oldest
+            .after
+            .corrected_rate(&Vector3::from(oldest.imu.gyro_radps))
+            - x_s.gyro_bias_radps)
+            .into(),
         gyro_bias_radps: x_s.gyro_bias_radps.into(),
         accel_bias_mps2: x_s.accel_bias_mps2.into(),
         cov_diag: core::array::from_fn(|i| sigma2[i]),

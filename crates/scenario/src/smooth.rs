@@ -108,8 +108,9 @@ pub fn rts(records: &[Record], cfg: &EstimatorSection) -> SmoothRun {
                 let gyro = Vector3::from(s.gyro_radps);
                 let accel = Vector3::from(s.accel_mps2);
                 let saturated = s.flags & imu_flags::SATURATED != 0;
-                let w = gyro - f.x.gyro_bias_radps;
-                let a = accel - f.x.accel_bias_mps2;
+                // Φ's rate and force as the prediction takes them (the interval's, the rate
+                // corrected by the scale stage).
+                let (w, a) = f.interval_inputs(&gyro, &accel);
                 let rmat = f.x.world_from_body.to_rotation_matrix().into_inner();
                 f.predict_with(&gyro, &accel, dt, saturated);
                 let (x_prior, p_prior) = (f.x, f.base_cov());

@@ -184,6 +184,38 @@ mod tests {
         }
     }
 
+    /// With the gyro scale stage, a foot placed from the kinematics is J δx: its
+    /// sensitivity to the scale error is J·sens, not what its rows held before.
+    #[test]
+    fn a_placed_foot_takes_the_kinematics_sensitivity_to_the_gyro_scale() {
+        let mut sigma = VecN::<LEGGED_DIM>::from_element(1.0);
+        sigma.fixed_rows_mut::<15>(0).copy_from(&sigma0());
+        let params = FilterParams {
+            gyro_scale_sigma: 0.01,
+            ground_height_sigma_m: 0.0,
+            ..FilterParams::default()
+        };
+        let mut f = Eskf::<LEGGED_DIM>::new(params, some_state(), &sigma);
+        for _ in 0..200 {
+            f.predict(
+                &Vector3::new(0.4, 2.0, -0.8),
+                &Vector3::new(0.3, 0.2, GRAVITY_MPS2),
+                0.001,
+            );
+        }
+        let (_, jac) = f.kinematic_foot(&leg());
+        let (sens_before, _) = f.gyro_scale.as_ref().unwrap().parts();
+        let expected = jac * sens_before;
+        assert!(expected.amax() > 1e-6, "{expected}");
+        f.update_stance_foot(1, &leg()).unwrap();
+        let (sens, _) = f.gyro_scale.as_ref().unwrap().parts();
+        let placed = sens.fixed_rows::<2>(FOOT_FRONT).into_owned();
+        assert!(
+            (placed - expected).amax() < 1e-15,
+            "{placed}\nvs\n{expected}"
+        );
+    }
+
     #[test]
     fn the_stance_foot_jacobian_matches_finite_differences() {
         let x = some_state();

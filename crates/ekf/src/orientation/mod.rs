@@ -153,7 +153,7 @@ impl OrientationOptions {
             magnetometer_heading_sigma_rad: Some(MAGNETOMETER_HEADING_SIGMA_RAD),
             magnetometer_delay_s: 0.014,
             magnetometer_skip_repeated: false,
-            // Every second sample: the eight trials' mean moves by 4e-4° (every fourth:
+            // Every second reading: the eight trials' mean moves by 4e-4° (every fourth:
             // 5e-4°, but trial 02 by 0.03°), at half the update cost.
             magnetometer_every: 2,
             mag_disturbance: Some(MagDisturbanceParams {
@@ -554,10 +554,13 @@ mod tests {
 
     #[test]
     fn the_heading_update_is_thinned_by_readings_not_by_samples() {
-        // Readings on one sample in 3 (odd: a sample count would fuse none of them, or all).
+        // One reading in `every` is fused, whatever the readings' period: counting samples
+        // instead would fuse all of the readings every 2nd sample at every = 2 (1500, not
+        // 750) and one in 1 of those every 4th at every = 4 (750, not 187).
         assert_eq!(heading_updates(3, 1), 1000);
         assert_eq!(heading_updates(3, 2), 500);
         assert_eq!(heading_updates(1, 2), 1500);
+        assert_eq!(heading_updates(2, 2), 750);
         assert_eq!(heading_updates(4, 4), 187);
     }
 
