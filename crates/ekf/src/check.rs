@@ -1,9 +1,10 @@
 //! The filter's own health: whether its state and covariance can still be used.
 //!
-//! Contract: [`Eskf::check`] refuses a nominal state with a non-finite element and a variance
-//! (a diagonal element of P) that is not finite and positive; allocation-free, 31
-//! comparisons (it runs every cycle: reading all of P measured 0.35 µs a cycle, a tenth of
-//! the cycle). A NaN or Inf off the diagonal is refused within a few predictions: Φ P Φᵀ
+//! Contract: [`Eskf::check`] refuses a nominal state with a non-finite element, a variance
+//! (a diagonal element of P) that is not finite and positive, and a gyro scale stage whose
+//! estimate is not finite or beyond ±[`MAX_GYRO_SCALE`]; allocation-free, about 50 (15
+//! states) to 58 (19) comparisons, 12 more with the stage (it runs every cycle: reading all
+//! of P measured 0.35 µs a cycle, a tenth of the cycle). A NaN or Inf off the diagonal is refused within a few predictions: Φ P Φᵀ
 //! spreads it onto the diagonal (the variance floor leaves a NaN a NaN), and an update that
 //! uses it spoils the state, which is refused at once. The owner decides what to do (the
 //! estimator publishes INVALID and starts the filter again from its best measurement).

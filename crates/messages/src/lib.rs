@@ -228,11 +228,13 @@ pub struct StateEstimate {
     pub world_from_body: [f64; 4],
     pub pos_world_m: [f64; 3],
     pub vel_world_mps: [f64; 3],
-    /// Angular rate, body frame, bias removed, rad/s.
+    /// Angular rate, body frame, bias removed (and the scale, with the estimator's gyro scale
+    /// stage), rad/s.
     pub gyro_body_radps: [f64; 3],
     pub gyro_bias_radps: [f64; 3],
     pub accel_bias_mps2: [f64; 3],
-    /// Error-state covariance diagonal: attitude (rad²), position, velocity, gyro bias, accel bias.
+    /// Error-state covariance diagonal: attitude (rad²), position, velocity, gyro bias, accel
+    /// bias (with the gyro scale stage, its share included).
     pub cov_diag: [f64; 15],
     /// Sequence numbers of the inputs used: imu, mocap, legs.
     pub imu_seq: u64,

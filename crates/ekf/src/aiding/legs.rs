@@ -2,8 +2,10 @@
 //! treadmill's belt, `belt_speed_mps`).
 //!
 //! Contract: one 3-D update per stance leg — the foot's height and its x, z velocity in the
-//! world frame, predicted from the state, the encoders and the last bias-corrected body rate
-//! — with the configured height and velocity noise. Records [`AidSource::StanceLeg`].
+//! world frame, predicted from the state, the encoders and the last body rate (bias- and,
+//! with the gyro scale stage, scale-corrected at the prediction: the update then tells the
+//! stage that it reads that rate) — with the configured height and velocity noise. Records
+//! [`AidSource::StanceLeg`].
 
 use nalgebra::{Matrix3, SMatrix, Vector3};
 
