@@ -792,7 +792,7 @@ pub struct FilterSection {
     pub gravity_max_dev_mps2: f64,
     /// Gyro scale factors estimated beside the filter with this prior 1σ per axis, a
     /// fraction; 0: not estimated (`quadstate_ekf::FilterParams::gyro_scale_sigma`, which
-    /// recorded data runs with at 0.005).
+    /// recorded data's 6D runs with at 0.005, its 9D at 0).
     pub gyro_scale_sigma: f64,
     /// Velocity noise per unit of linear acceleration, √s; 0: none
     /// (`quadstate_ekf::FilterParams::linear_accel_velocity_noise_rts`, 0.005 on recorded

@@ -7,7 +7,11 @@
 //! itself when `FilterParams::gyro_scale_sigma` is set: every filter that runs (the robot's,
 //! recorded data's) has the stage by the same key.
 //! Products with Φ and H use their sparsity (Φ's blocks, H's non-zero entries): the stage
-//! costs a fraction of the filter's own prediction.
+//! costs a fraction of the filter's own prediction. [`crate::Eskf`] also adds the scale's
+//! direct term for a model that reads the corrected rate itself (the stance leg), counts
+//! the stage's share of the innovation covariance in the gates and of the covariance it
+//! reports, clears the rows a reset sets ([`GyroScale::forget_rows`]) and gives a placed
+//! foot the kinematics' sensitivity ([`GyroScale::place_rows`]).
 
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
@@ -26,7 +30,8 @@ pub fn unscaled(gyro_radps: &Vector3<f64>, scale: &Vector3<f64>) -> Vector3<f64>
 /// runs on the rates corrected by the current ŝ; `sens` is the sensitivity of its error
 /// state to the remaining scale error (propagated with the filter's Φ, driven by the rate,
 /// and passed through (I − KH) at each update); each update's innovation, which the filter
-/// takes as its own, also updates ŝ through H·sens, and the state moves by sens·Δŝ. For a
+/// takes as its own, also updates ŝ through H·sens (plus the model's direct term, when it
+/// reads the corrected rate), and the state moves by sens·Δŝ. For a
 /// constant s this is the augmented (N + 3)-state filter split in two, so the filter's own
 /// states and code stay as they are.
 #[derive(Debug, Clone)]
