@@ -178,11 +178,7 @@ mod tests {
 
     #[test]
     fn a_diverged_stage_is_a_numeric_fault_of_the_filter() {
-        let params = FilterParams {
-            gyro_scale_sigma: 0.01,
-            ..FilterParams::default()
-        };
-        let f = Eskf::new(params, some_state(), &sigma0());
+        let f = Eskf::new(with_gyro_scale_stage(), some_state(), &sigma0());
         assert_eq!(f.check(), Ok(()));
         for bad in [f64::NAN, 0.3, -0.25] {
             let mut g = f.clone();

@@ -14,6 +14,26 @@ pub(crate) fn at_rest() -> NominalState {
     }
 }
 
+/// The filter's defaults with the gyro scale stage on (prior 1 % per axis).
+pub(crate) fn with_gyro_scale_stage() -> FilterParams {
+    FilterParams {
+        gyro_scale_sigma: 0.01,
+        ..FilterParams::default()
+    }
+}
+
+/// `steps` predictions of 1 ms turning about all three axes (up to 2 rad/s), nearly level:
+/// what builds the scale stage's sensitivity.
+pub(crate) fn turn<const N: usize>(f: &mut Eskf<N>, steps: usize) {
+    for _ in 0..steps {
+        f.predict(
+            &Vector3::new(0.4, 2.0, -0.8),
+            &Vector3::new(0.3, 0.2, GRAVITY_MPS2),
+            0.001,
+        );
+    }
+}
+
 /// A stance leg of the back pair as its encoders see it, moving.
 pub(crate) fn moving_leg() -> StanceLeg {
     StanceLeg {

@@ -101,16 +101,12 @@ fn a_legged_filter_without_its_feet_gives_the_base_filters_results_to_the_bit() 
 #[test]
 fn the_gyro_scale_stage_corrects_as_the_augmented_filter_does_for_a_stance_leg() {
     let params = FilterParams {
-        gyro_scale_sigma: 0.01,
         gate_chi2_3: f64::INFINITY,
-        ..FilterParams::default()
+        ..with_gyro_scale_stage()
     };
     let mut f = Eskf::new(params, some_state(), &sigma0());
-    let gyro = Vector3::new(0.4, 2.0, -0.8);
-    let accel = Vector3::new(0.3, 0.2, GRAVITY_MPS2);
-    for _ in 0..200 {
-        f.predict(&gyro, &accel, 0.001);
-    }
+    turn(&mut f, 200);
+    let gyro = f.last_input.unwrap().0;
     let leg = moving_leg();
     let (predicted, h) = f.stance_leg_model(&leg);
     let r = Vector3::new(-predicted.x, -predicted.y, -predicted.z);
@@ -156,7 +152,7 @@ fn the_gyro_scale_stage_corrects_as_the_augmented_filter_does_for_a_stance_leg()
         (ds - want_s).amax()
     );
     // Equal to first order (the nominal state composes rotations, the error state adds:
-    // 7e-5 of the correction here); the scale's correction is the same arithmetic.
+    // 1e-4 of the correction here); the scale's correction is the same arithmetic.
     assert!(
         (moved - want_x).amax() < 1e-3 * want_x.amax(),
         "state moved {moved}\nthe augmented filter: {want_x}"
@@ -185,18 +181,8 @@ fn the_gyro_scale_stage_corrects_as_the_augmented_filter_does_for_a_stance_leg()
 /// reports include the scale's share.)
 #[test]
 fn a_reset_clears_the_gyro_scale_stages_rows_of_what_it_sets() {
-    let params = FilterParams {
-        gyro_scale_sigma: 0.01,
-        ..FilterParams::default()
-    };
-    let mut f = Eskf::new(params, some_state(), &sigma0());
-    for _ in 0..200 {
-        f.predict(
-            &Vector3::new(0.4, 2.0, -0.8),
-            &Vector3::new(0.3, 0.2, GRAVITY_MPS2),
-            0.001,
-        );
-    }
+    let mut f = Eskf::new(with_gyro_scale_stage(), some_state(), &sigma0());
+    turn(&mut f, 200);
     let rows = |f: &Eskf, start: usize| {
         f.gyro_scale
             .as_ref()
@@ -230,13 +216,9 @@ fn a_reset_clears_the_gyro_scale_stages_rows_of_what_it_sets() {
 /// respect to the scale, by finite differences.
 #[test]
 fn the_stance_legs_direct_sensitivity_to_the_scale_is_the_models_derivative() {
-    let params = FilterParams {
-        gyro_scale_sigma: 0.01,
-        ..FilterParams::default()
-    };
-    let mut f = Eskf::new(params, some_state(), &sigma0());
-    let measured = Vector3::new(0.4, 2.0, -0.8);
-    f.predict(&measured, &Vector3::new(0.3, 0.2, GRAVITY_MPS2), 0.001);
+    let mut f = Eskf::new(with_gyro_scale_stage(), some_state(), &sigma0());
+    turn(&mut f, 1);
+    let measured = f.last_input.unwrap().0;
     let leg = moving_leg();
     let at_scale = |s: &Vector3<f64>| {
         let mut g = f.clone();

@@ -191,18 +191,11 @@ mod tests {
         let mut sigma = VecN::<LEGGED_DIM>::from_element(1.0);
         sigma.fixed_rows_mut::<15>(0).copy_from(&sigma0());
         let params = FilterParams {
-            gyro_scale_sigma: 0.01,
             ground_height_sigma_m: 0.0,
-            ..FilterParams::default()
+            ..with_gyro_scale_stage()
         };
         let mut f = Eskf::<LEGGED_DIM>::new(params, some_state(), &sigma);
-        for _ in 0..200 {
-            f.predict(
-                &Vector3::new(0.4, 2.0, -0.8),
-                &Vector3::new(0.3, 0.2, GRAVITY_MPS2),
-                0.001,
-            );
-        }
+        turn(&mut f, 200);
         let (_, jac) = f.kinematic_foot(&leg());
         let (sens_before, _) = f.gyro_scale.as_ref().unwrap().parts();
         let expected = jac * sens_before;
