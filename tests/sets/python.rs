@@ -439,18 +439,24 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
     let fused = aiding_after.sources[mocap_pos].fused;
     let health = health_sub.latest().unwrap().0.expect("estimator health");
     let refused_nan = health.rejected_by_reason[RejectReason::NonFinite.index()];
+    let too_late = health.rejected_by_reason[RejectReason::TooLate.index()];
+    let gated = health.rejected_by_reason[RejectReason::Gated.index()];
     eprintln!(
         "python mocap source: {sent} frames sent, {broken} broken; the estimator fused \
-         {fused} positions, refused {refused_nan} as non_finite; {fresh} estimates with \
-         motion capture fresh"
+         {fused} positions, refused {refused_nan} as non_finite, {too_late} as too late, \
+         {gated} gated; {fresh} estimates with motion capture fresh"
     );
     assert_eq!(
         refused_nan, broken,
         "every broken frame refused, and only those"
     );
+    // A good frame is fused, or, when the machine held the source or the estimator off for
+    // longer than the estimator's history (a loaded CI machine: once 740 of 824 fused),
+    // refused as too late and counted: that is the estimator's contract, not a fault of the
+    // Python path. Either way it must be accounted for.
     assert!(
-        fused * 10 >= (sent - broken) * 9,
-        "{fused} fused of {} good",
+        (fused + too_late) * 10 >= (sent - broken) * 9,
+        "{fused} fused and {too_late} refused as too late of {} good ({gated} gated)",
         sent - broken
     );
     // At least a second of estimates with motion capture fresh (the take-over waits for 24
