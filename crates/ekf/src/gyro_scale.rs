@@ -180,7 +180,13 @@ mod tests {
     fn a_diverged_stage_is_a_numeric_fault_of_the_filter() {
         let f = Eskf::new(with_gyro_scale_stage(), some_state(), &sigma0());
         assert_eq!(f.check(), Ok(()));
-        for bad in [f64::NAN, 0.3, -0.25] {
+        // At the bound it is still a scale; beyond it, or not a number, the stage diverged.
+        let mut at_bound = f.clone();
+        if let Some(s) = at_bound.gyro_scale.as_mut() {
+            s.scale.y = -crate::check::MAX_GYRO_SCALE;
+        }
+        assert_eq!(at_bound.check(), Ok(()));
+        for bad in [f64::NAN, 0.3, -0.25, 0.2000001] {
             let mut g = f.clone();
             if let Some(s) = g.gyro_scale.as_mut() {
                 s.scale.y = bad;

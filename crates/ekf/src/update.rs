@@ -123,15 +123,12 @@ impl<const N: usize> Eskf<N> {
         h: Jacobian<'_, M, N>,
         gate: f64,
     ) -> Result<f64, UpdateError> {
-        // The gate sees the whole innovation covariance: with the scale stage, its own
-        // uncertainty's share too (the filter's P is the scale-free part).
-        let gated = match self.scale_sensitivity(h) {
-            Some(hs) => gate_nis(r, &(s + self.stage_innovation_cov(&hs)), gate)
-                .and_then(|(nis, _)| gate_nis(r, s, f64::INFINITY).map(|(_, c)| (nis, c))),
-            None => gate_nis(r, s, gate),
-        };
-        match gated {
-            Ok((nis, c)) => self.apply_update(r, g, &c, rn, h).map(|()| nis),
+        let hs = self.scale_sensitivity(h);
+        let share = hs.as_ref().map(|hs| self.stage_innovation_cov(hs));
+        match gate_nis_with(r, s, share.as_ref(), gate) {
+            Ok((nis, c)) => self
+                .apply_update(r, g, &c, rn, h, hs.as_ref())
+                .map(|()| nis),
             Err(e) => {
                 if matches!(e, UpdateError::Gated { .. }) {
                     self.rejected += 1;
@@ -143,7 +140,8 @@ impl<const N: usize> Eskf<N> {
 
     /// Gain, Joseph-form covariance and injection of an accepted measurement; refused
     /// ([`UpdateError::Singular`], nothing changed) when the new covariance would not be
-    /// positive definite.
+    /// positive definite. `hs`: the measurement's sensitivity to the gyro scale stage's
+    /// error before the update ([`Eskf::scale_sensitivity`]; `None` without the stage).
     pub(crate) fn apply_update<const M: usize>(
         &mut self,
         r: &SVector<f64, M>,
@@ -151,6 +149,7 @@ impl<const N: usize> Eskf<N> {
         s_chol: &Cholesky<f64, Const<M>>,
         rn: &SMatrix<f64, M, M>,
         h: Jacobian<'_, M, N>,
+        hs: Option<&SMatrix<f64, M, 3>>,
     ) -> Result<(), UpdateError> {
         let (x0, p0) = (self.x, self.p);
         // K = G S⁻¹, S⁻¹ from S's Cholesky factor (M × M: cheaper than solving for 15 columns).
@@ -179,17 +178,12 @@ impl<const N: usize> Eskf<N> {
             return Err(UpdateError::Singular);
         }
         // The scale stage sees the update the filter applied (and may learn from it): its
-        // estimate moves the state by sens·Δŝ, the covariance untouched. Its sensitivity
-        // is taken before the update (`hs` from the stage's sens as it was).
-        if let Some(hs) = self.scale_sensitivity(h) {
-            let learns = self.gyro_scale_learns;
-            let s = h.left_of(g) + rn;
-            if let Some(stage) = self.gyro_scale.as_mut() {
-                if !learns {
-                    stage.pass(&k, &hs);
-                } else if let Some(dx) = stage.update(&k, r, &s, &hs) {
-                    self.shift_nominal(&dx);
-                }
+        // estimate moves the state by sens·Δŝ, the covariance untouched.
+        if let (Some(hs), Some(stage)) = (hs, self.gyro_scale.as_mut()) {
+            if !self.gyro_scale_learns {
+                stage.pass(&k, hs);
+            } else if let Some(dx) = stage.update(&k, r, &(h.left_of(g) + rn), hs) {
+                self.shift_nominal(&dx);
             }
         }
         Ok(())
@@ -275,6 +269,25 @@ impl<const N: usize> Eskf<N> {
             for j in i + 1..ATT + 3 {
                 self.p[(j, i)] = self.p[(i, j)];
             }
+        }
+    }
+}
+
+/// As [`gate_nis`], the gate on S plus `share` (the gyro scale stage's share of the
+/// innovation covariance, when there is a stage), the factor S's own: the scale-free
+/// filter's gain is solved with it.
+pub(crate) fn gate_nis_with<const M: usize>(
+    r: &SVector<f64, M>,
+    s: &SMatrix<f64, M, M>,
+    share: Option<&SMatrix<f64, M, M>>,
+    gate: f64,
+) -> Result<(f64, Cholesky<f64, Const<M>>), UpdateError> {
+    match share {
+        None => gate_nis(r, s, gate),
+        Some(share) => {
+            let (nis, _) = gate_nis(r, &(s + share), gate)?;
+            let (_, c) = gate_nis(r, s, f64::INFINITY)?;
+            Ok((nis, c))
         }
     }
 }

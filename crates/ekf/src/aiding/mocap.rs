@@ -11,7 +11,7 @@
 use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
 use crate::state::idx::{ATT, POS};
-use crate::update::gate_nis;
+use crate::update::gate_nis_with;
 use crate::{AidSource, Eskf, Jacobian, Mat6, UpdateError};
 
 impl<const N: usize> Eskf<N> {
@@ -80,34 +80,16 @@ impl<const N: usize> Eskf<N> {
         let s = g.fixed_rows::<6>(ATT).into_owned() + rn;
         let gate = self.params.gate_chi2_3;
         // The gates see the whole innovation covariance: with the gyro scale stage, its own
-        // uncertainty's share too; the gain is the scale-free filter's, from S alone.
-        let s_gate = match self.scale_sensitivity(jacobian) {
-            Some(hs) => s + self.stage_innovation_cov(&hs),
-            None => s,
-        };
-        let staged = self.gyro_scale.is_some();
-        let gated = |r: &SVector<f64, 6>, gate6: f64| {
-            gate_nis(r, &s_gate, gate6).and_then(|(nis, c)| {
-                if staged {
-                    gate_nis(r, &s, f64::INFINITY).map(|(_, c)| (nis, c))
-                } else {
-                    Ok((nis, c))
-                }
-            })
-        };
+        // uncertainty's share too (`gate_nis_with`); the gain is the scale-free filter's.
+        let hs = self.scale_sensitivity(jacobian);
+        let share = hs.as_ref().map(|hs| self.stage_innovation_cov(hs));
         // Each half's gate on its marginal; its S⁻¹ is kept for a half fused alone.
         let marginal = |start: usize| {
             let block = |m: &SMatrix<f64, 6, 6>| -> Matrix3<f64> {
                 m.fixed_view::<3, 3>(start, start).into_owned()
             };
             let rb: Vector3<f64> = r.fixed_rows::<3>(start).into_owned();
-            gate_nis(&rb, &block(&s_gate), gate).and_then(|(nis, c)| {
-                if staged {
-                    gate_nis(&rb, &block(&s), f64::INFINITY).map(|(_, c)| (nis, c))
-                } else {
-                    Ok((nis, c))
-                }
-            })
+            gate_nis_with(&rb, &block(&s), share.as_ref().map(block).as_ref(), gate)
         };
         let (att, pos) = (marginal(ATT), marginal(POS));
         for v in [&att, &pos] {
@@ -122,8 +104,8 @@ impl<const N: usize> Eskf<N> {
             // covariance, can make a 6-D innovation that is not plausible). Refused there,
             // each half is `Gated` with its own NIS, inside its own gate.
             (Ok((na, _)), Ok((np, _))) => {
-                let whole = gated(&r, self.params.gate_chi2_6)
-                    .and_then(|(_, c)| self.apply_update(&r, &g, &c, &rn, jacobian));
+                let whole = gate_nis_with(&r, &s, share.as_ref(), self.params.gate_chi2_6)
+                    .and_then(|(_, c)| self.apply_update(&r, &g, &c, &rn, jacobian, hs.as_ref()));
                 match whole {
                     Ok(()) => (Ok(*na), Ok(*np)),
                     Err(UpdateError::Gated { .. }) => {
@@ -142,8 +124,10 @@ impl<const N: usize> Eskf<N> {
                 let g3: SMatrix<f64, N, 3> = g.fixed_columns::<3>(start).into_owned();
                 let rn3: Matrix3<f64> = rn.fixed_view::<3, 3>(start, start).into_owned();
                 let r3: Vector3<f64> = r.fixed_rows::<3>(start).into_owned();
+                // The half's sensitivity: its rows of the pose's (H = [0 I 0] on either).
+                let hs3 = hs.map(|m| m.fixed_rows::<3>(start).into_owned());
                 let fused = self
-                    .apply_update(&r3, &g3, c, &rn3, Jacobian::Block { start })
+                    .apply_update(&r3, &g3, c, &rn3, Jacobian::Block { start }, hs3.as_ref())
                     .map(|()| *n);
                 if start == ATT {
                     (fused, Err(*e))
