@@ -99,7 +99,7 @@ ROLE_COUNTERS: Dict[str, Tuple[str, ...]] = {
     "sim": ("command_timeouts",),
     "imu": ("diag_stat", "retried_transfers", "stale_reads", "alarms", "injected_bad_samples"),
     "mocap": ("accepted", "lost", "late", "sender_restarts", "frames_in_file"),
-    "estimator": ("resets", "gate_rejections", "seq_gaps", "saturated_samples", "numeric_faults"),
+    "estimator": ("resets", "gate_rejections", "seq_gaps", "saturated_samples", "numeric_faults", "mocap_superseded"),
     "gait": ("strides", "safe_entries", "falls"),
     "record": ("lost_in_gaps", "queue_drops", "unwritten", "io_errors", "files"),
     "view": ("clients", "subscriptions", "dropped", "connections", "connection_errors"),

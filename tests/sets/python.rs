@@ -441,10 +441,12 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
     let refused_nan = health.rejected_by_reason[RejectReason::NonFinite.index()];
     let too_late = health.rejected_by_reason[RejectReason::TooLate.index()];
     let gated = health.rejected_by_reason[RejectReason::Gated.index()];
+    let superseded = health.estimator().mocap_superseded;
     eprintln!(
         "python mocap source: {sent} frames sent, {broken} broken; the estimator fused \
          {fused} positions, refused {refused_nan} as non_finite, {too_late} as too late, \
-         {gated} gated; {fresh} estimates with motion capture fresh"
+         {gated} gated, passed over {superseded} while the IMU was silent; {fresh} estimates \
+         with motion capture fresh"
     );
     assert_eq!(
         refused_nan, broken,
@@ -452,11 +454,15 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
     );
     // A good frame is fused, or, when the machine held the source or the estimator off for
     // longer than the estimator's history (a loaded CI machine: once 740 of 824 fused),
-    // refused as too late and counted: that is the estimator's contract, not a fault of the
-    // Python path. Either way it must be accounted for.
+    // refused as too late, or, while the IMU was silent past its deadline (a loaded machine
+    // holding the IMU reader off), passed over for a newer one: each counted, that is the
+    // estimator's contract, not a fault of the Python path. Either way it is accounted for.
+    // (A broken frame is refused and counted in every case, the equality above: one taken
+    // while the IMU was silent once went uncounted, 15 of 16.)
     assert!(
-        (fused + too_late) * 10 >= (sent - broken) * 9,
-        "{fused} fused and {too_late} refused as too late of {} good ({gated} gated)",
+        (fused + too_late + superseded) * 10 >= (sent - broken) * 9,
+        "{fused} fused, {too_late} refused as too late, {superseded} passed over of {} good \
+         ({gated} gated)",
         sent - broken
     );
     // At least a second of estimates with motion capture fresh (the take-over waits for 24

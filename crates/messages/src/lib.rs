@@ -466,6 +466,9 @@ role_counters! {
         saturated_samples,
         /// Times the filter's own state failed its check and the filter was started again.
         numeric_faults,
+        /// Good motion-capture frames passed over while the IMU was silent: only the newest
+        /// is held, to start from when the IMU comes back (a stale pose cannot be fused).
+        mocap_superseded,
     }
 }
 
@@ -1055,6 +1058,7 @@ mod tests {
                 seq_gaps: 3,
                 saturated_samples: 4,
                 numeric_faults: 5,
+                mocap_superseded: 6,
             }),
             RoleCounters::Gait(GaitCounters {
                 strides: 7,

@@ -154,6 +154,8 @@ pub struct Estimator {
     /// Times the filter's own state failed its check (non-finite or non-positive variance)
     /// and the filter was started again.
     pub numeric_faults: u64,
+    /// Good motion-capture frames the process passed over while the IMU was silent.
+    pub mocap_superseded: u64,
     reset_pending: bool,
     pending: Option<PendingCorrection>,
     /// Gate rejections already reported in an estimate's flags.
@@ -194,6 +196,7 @@ impl Estimator {
             imu_restarts: 0,
             saturated_samples: 0,
             numeric_faults: 0,
+            mocap_superseded: 0,
             reset_pending: false,
             pending: None,
             rejections_reported: 0,

@@ -74,18 +74,19 @@ impl TakeoverWindow {
 }
 
 impl Estimator {
-    pub fn offer_mocap(&mut self, m: MocapSample) {
+    /// The checks every motion-capture frame passes before anything is done with it: values
+    /// finite, a unit quaternion, a position a capture volume can hold, a stamp after the
+    /// newest frame taken (`newer_than`, or the estimator's own newest frame when `None`).
+    /// A failed check is counted under its reason.
+    pub fn screen_mocap(&mut self, m: &MocapSample, newer_than: Option<&MocapSample>) -> bool {
         let finite = m
             .pos_world_m
             .iter()
             .chain(&m.world_from_body)
             .all(|v| v.is_finite());
-        let newer = self
-            .latest_mocap
-            .is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
         if !finite {
             self.rejections.count(RejectReason::NonFinite);
-            return;
+            return false;
         }
         // A rotation must be a unit quaternion ([0, 0, 0, 0], a default sample, would become
         // NaN), and the body somewhere a capture volume can be.
@@ -94,10 +95,20 @@ impl Estimator {
         let in_range = m.pos_world_m.iter().all(|v| v.abs() <= MAX_MOCAP_POS_M);
         if (norm - 1.0).abs() > UNIT_QUATERNION_TOLERANCE || !in_range {
             self.rejections.count(RejectReason::OutOfRange);
-            return;
+            return false;
         }
+        let newer = newer_than
+            .or(self.latest_mocap.as_ref())
+            .is_none_or(|l| m.header.stamp_ns > l.header.stamp_ns);
         if !newer {
             self.rejections.count(RejectReason::StampNotIncreasing);
+            return false;
+        }
+        true
+    }
+
+    pub fn offer_mocap(&mut self, m: MocapSample) {
+        if !self.screen_mocap(&m, None) {
             return;
         }
         self.latest_mocap = Some(m);

@@ -84,6 +84,34 @@ fn drain<T: core::fmt::Debug + ZeroCopySend + Copy + Stamped + 'static>(
     }
 }
 
+/// Takes every motion-capture frame queued while the IMU is silent: each is screened as a fused
+/// frame is (and a failure counted), the newest good one is held, and a good one it replaces is
+/// counted `mocap_superseded`.
+fn hold_newest_mocap(
+    sub: &Sub<MocapSample>,
+    now_ns: u64,
+    est: &mut Estimator,
+    held: &mut Option<MocapSample>,
+) {
+    loop {
+        match sub.receive() {
+            Ok(Some(m)) if m.header.stamp_ns > now_ns + FUTURE_TOLERANCE_NS => {
+                est.reject(RejectReason::StampInFuture)
+            }
+            Ok(Some(m)) => {
+                if est.screen_mocap(&m, held.as_ref()) && held.replace(m).is_some() {
+                    est.mocap_superseded += 1;
+                }
+            }
+            Ok(None) => break,
+            Err(_) => {
+                est.reject(RejectReason::Malformed);
+                break;
+            }
+        }
+    }
+}
+
 /// The record `health/estimator` carries from the loop (the helper adds the percentiles).
 fn health_record(h: &Health, est: &Estimator, monitor: &DeadlineMonitor, flags: u32) -> Health {
     let mut out = *h;
@@ -97,6 +125,7 @@ fn health_record(h: &Health, est: &Estimator, monitor: &DeadlineMonitor, flags: 
         seq_gaps: est.seq_gaps,
         saturated_samples: est.saturated_samples,
         numeric_faults: est.numeric_faults,
+        mocap_superseded: est.mocap_superseded,
     }));
     out
 }
@@ -372,10 +401,10 @@ fn run_loop(
             }
             // Motion capture goes on while the IMU is silent: hold the newest frame, so a
             // reader that comes back after a long gap is re-initialised from a fresh pose.
+            // Every frame passes the same checks as a fused one (a broken frame is counted
+            // whether or not the IMU runs); a good one held is superseded by a newer, counted.
             if silent_ns > monitor.limits().imu_deadline_ns {
-                if let Ok((Some(m), _)) = mocap_sub.latest() {
-                    held_mocap = Some(m);
-                }
+                hold_newest_mocap(&mocap_sub, now, &mut est, &mut held_mocap);
             }
             match &waiter {
                 Waiter::Spin => core::hint::spin_loop(),
@@ -484,4 +513,66 @@ fn run_loop(
         );
     }
     result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use quadstate_bus::Namespace;
+    use quadstate_messages::Header;
+
+    fn frame(seq: u64, stamp_ns: u64) -> MocapSample {
+        MocapSample {
+            header: Header {
+                seq,
+                stamp_ns,
+                sent_ns: stamp_ns,
+            },
+            pos_world_m: [0.0, 0.0, 0.32],
+            world_from_body: [1.0, 0.0, 0.0, 0.0],
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn frames_taken_while_the_imu_is_silent_are_screened_and_every_one_passed_over_is_counted() {
+        let ns = Namespace::new(&format!("t-hold-{}", std::process::id())).unwrap();
+        {
+            let bus = Bus::open(&ns, "t-hold").unwrap();
+            let mut publisher = bus.publisher(topics::MOCAP).unwrap();
+            let sub = bus.subscriber(topics::MOCAP).unwrap();
+            let mut est = Estimator::new(quadstate_config::EstimatorSection::default());
+            let now_ns = 10_000_000_000;
+            let mut broken = frame(2, now_ns - 3_000_000);
+            broken.pos_world_m[2] = f64::NAN;
+            let mut unnormalised = frame(4, now_ns - 1_500_000);
+            unnormalised.world_from_body = [0.0; 4];
+            for m in [
+                frame(1, now_ns - 4_000_000),
+                broken,
+                frame(3, now_ns - 2_000_000),
+                unnormalised,
+                // Older than the frame held: refused, it does not replace it.
+                frame(5, now_ns - 2_500_000),
+                frame(6, now_ns + 3_600_000_000_000),
+            ] {
+                publisher.publish_as_is(m).unwrap();
+            }
+            let mut held = None;
+            hold_newest_mocap(&sub, now_ns, &mut est, &mut held);
+            assert_eq!(held.map(|m| m.header.seq), Some(3));
+            let by = |r: RejectReason| est.rejections.by_reason[r.index()];
+            assert_eq!(by(RejectReason::NonFinite), 1);
+            assert_eq!(by(RejectReason::OutOfRange), 1);
+            assert_eq!(by(RejectReason::StampNotIncreasing), 1);
+            assert_eq!(by(RejectReason::StampInFuture), 1);
+            assert_eq!(est.mocap_superseded, 1, "frame 1, replaced by frame 3");
+            // The frame held is then offered as any other: it passes the same checks.
+            let before = est.rejected_inputs();
+            est.offer_mocap(held.unwrap());
+            assert_eq!(est.rejected_inputs(), before);
+        }
+        quadstate_bus::remove_namespace_leftovers(&ns).unwrap();
+        assert!(quadstate_bus::shm_files(&ns).is_empty());
+    }
 }
