@@ -165,6 +165,9 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
     // the Monte-Carlo's `skip_s`.
     let mut first_filter_ns: Option<u64> = None;
     let mut last_filter_slips = 0u64;
+    // The motion-capture frame's tilt the estimator fitted, at the run's end (deg), and the
+    // footholds it was fitted on.
+    let mut mocap_tilt = (0.0f64, 0u64);
     let summary = quadstate_scenario::run_with(scenario, &cfg, duration_s, feedback, |s| {
         if let Some(m) = s.mocap {
             planar.offer(&Record::Mocap(m));
@@ -243,6 +246,13 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
             speed_sum += s.truth.vel_world_mps[0];
             speed_n += 1;
         }
+        let (world_from_mocap, footholds) = s.estimator.world_from_mocap();
+        mocap_tilt = (
+            (world_from_mocap * nalgebra::Vector3::z())
+                .angle(&nalgebra::Vector3::z())
+                .to_degrees(),
+            footholds,
+        );
         let Some(e) = s.estimate.filter(|e| e.flags & estimate_flags::VALID != 0) else {
             return;
         };
@@ -305,6 +315,7 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
         "false_contacts": summary.false_contacts,
         "missed_contacts": summary.missed_contacts,
         "feet_distrusted": feet_distrusted,
+        "mocap_tilt": { "fitted_deg": mocap_tilt.0, "footholds": mocap_tilt.1 },
         "nees_in_band_fraction": {
             "attitude": att_in, "position": pos_in, "velocity": vel_in,
         },

@@ -654,6 +654,12 @@ pub struct EstimatorSection {
     /// Robot geometry the leg update needs: hip separation (2d) and leg free length, m.
     pub hip_separation_m: f64,
     pub leg_free_length_m: f64,
+    /// The motion-capture frame levelled from the stance feet's footholds
+    /// (`quadstate_ekf::aiding::mocap_frame`): the prior 1σ of its tilt against gravity, rad
+    /// (0 = off: the frame is taken as calibrated), and the footholds' scatter about a level
+    /// floor, m.
+    pub mocap_tilt_prior_sigma_rad: f64,
+    pub foothold_sigma_m: f64,
     /// The process model of the published estimate.
     pub model: ProcessModel,
     pub filter: FilterSection,
@@ -738,6 +744,8 @@ impl Default for EstimatorSection {
             updates_every_cycles: 1,
             hip_separation_m: 0.54,
             leg_free_length_m: 0.33,
+            mocap_tilt_prior_sigma_rad: 0.0,
+            foothold_sigma_m: 0.02,
             model: ProcessModel::Eskf,
             filter: FilterSection::default(),
             planar: PlanarSection::default(),
@@ -1289,6 +1297,7 @@ impl Config {
             ("estimator.imu_accel_limit_mps2", es.imu_accel_limit_mps2),
             ("estimator.hip_separation_m", es.hip_separation_m),
             ("estimator.leg_free_length_m", es.leg_free_length_m),
+            ("estimator.foothold_sigma_m", es.foothold_sigma_m),
         ] {
             positive(k, v)?;
         }

@@ -33,17 +33,26 @@ pub(crate) fn correct(
     }
 }
 
+/// Leg pair `i` (0 rear, 1 front) of a leg sample as the filter's models take it.
+pub(crate) fn stance_leg(
+    cfg: &quadstate_config::EstimatorSection,
+    l: &LegState,
+    i: usize,
+) -> StanceLeg {
+    let d = cfg.hip_separation_m / 2.0;
+    StanceLeg {
+        hip_body_m: Vector3::new(if i == 0 { -d } else { d }, 0.0, 0.0),
+        angle_body_rad: l.angle_body_rad[i],
+        angle_rate_body_radps: l.angle_rate_body_radps[i],
+        length_m: l.length_m[i],
+        length_rate_mps: l.length_rate_mps[i],
+    }
+}
+
 /// The stance legs' updates of one cycle, as `estimator.filter.stance_model` says.
 pub fn update_legs(f: &mut Filter, cfg: &quadstate_config::EstimatorSection, l: &LegState) {
-    let d = cfg.hip_separation_m / 2.0;
     for i in 0..2 {
-        let leg = StanceLeg {
-            hip_body_m: Vector3::new(if i == 0 { -d } else { d }, 0.0, 0.0),
-            angle_body_rad: l.angle_body_rad[i],
-            angle_rate_body_radps: l.angle_rate_body_radps[i],
-            length_m: l.length_m[i],
-            length_rate_mps: l.length_rate_mps[i],
-        };
+        let leg = stance_leg(cfg, l, i);
         let stance = l.contact[i] != 0;
         match cfg.filter.stance_model {
             StanceModel::FootVelocity => {

@@ -138,6 +138,11 @@ pub struct Estimator {
     latest_mocap: Option<MocapSample>,
     latest_legs: Option<LegState>,
     history: Deque<Cycle, HISTORY>,
+    /// The motion-capture frame's tilt, fitted on the footholds (with
+    /// `mocap_tilt_prior_sigma_rad` > 0).
+    mocap_tilt: quadstate_ekf::aiding::mocap_frame::MocapFrameTilt,
+    /// Per leg pair, the current stance's footholds so far (sum, frames).
+    stance_footholds: [(Vector3<f64>, u32); 2],
     pub resets: u32,
     /// Motion-capture positions rejected in a row (the reset trigger).
     mocap_rejections_in_row: u32,
@@ -177,6 +182,10 @@ pub struct Estimator {
 impl Estimator {
     pub fn new(cfg: quadstate_config::EstimatorSection) -> Self {
         let cfg_model_is_planar = cfg.model == quadstate_config::ProcessModel::Planar;
+        let mocap_tilt = quadstate_ekf::aiding::mocap_frame::MocapFrameTilt::new(
+            cfg.mocap_tilt_prior_sigma_rad,
+            cfg.foothold_sigma_m,
+        );
         Self {
             cfg,
             filter: None,
@@ -187,6 +196,8 @@ impl Estimator {
             latest_mocap: None,
             latest_legs: None,
             history: Deque::new(),
+            mocap_tilt,
+            stance_footholds: [(Vector3::zeros(), 0); 2],
             resets: 0,
             mocap_rejections_in_row: 0,
             mocap_att_rejections_in_row: 0,
@@ -677,6 +688,63 @@ mod tests {
         e.offer_mocap(within);
         assert_eq!(e.rejections.of(RejectReason::TooLate), 1);
         assert_ne!(e.filter().expect("a filter").x, before.x);
+    }
+
+    /// 20 s of a body carried along x at 1 m/s over a level floor, its leg pairs in stance
+    /// in turn (100 ms each), seen by a camera frame tilted by `mocap_from_world`: the
+    /// estimator's fitted world_from_mocap after it.
+    fn carried_past_a_tilted_camera(
+        prior_sigma_rad: f64,
+        mocap_from_world: nalgebra::UnitQuaternion<f64>,
+    ) -> (nalgebra::UnitQuaternion<f64>, u64) {
+        let mut cfg = quadstate_config::EstimatorSection::default();
+        cfg.init_samples = 100;
+        cfg.mocap_tilt_prior_sigma_rad = prior_sigma_rad;
+        cfg.foothold_sigma_m = 0.005;
+        let mut e = Estimator::new(cfg);
+        for k in 0..20_000u64 {
+            let t = 1_000_000_000 + k * 1_000_000;
+            let stance_pair = ((k / 100) % 2) as usize;
+            let mut contact = [0u8; 2];
+            contact[stance_pair] = 1;
+            e.offer_legs(LegState {
+                header: Header {
+                    seq: k + 1,
+                    stamp_ns: t,
+                    sent_ns: t,
+                },
+                length_m: [0.3; 2],
+                contact,
+                ..Default::default()
+            });
+            e.step(&imu(k + 1, t));
+            if k % 8 == 4 {
+                // The feet, 0.3 m below the hips, are on the floor (z = 0).
+                let pos_world_m = Vector3::new(k as f64 * 1e-3, 0.0, 0.3);
+                let mut m = mocap(k / 8 + 1, t - 2_000_000);
+                m.pos_world_m = (mocap_from_world * pos_world_m).into();
+                let q = mocap_from_world;
+                m.world_from_body = [q.w, q.i, q.j, q.k];
+                e.offer_mocap(m);
+            }
+        }
+        e.world_from_mocap()
+    }
+
+    #[test]
+    fn a_camera_frame_tilted_against_the_floor_is_levelled_from_the_footholds() {
+        let mocap_from_world =
+            nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.1f64.to_radians(), 0.0);
+        let (world_from_mocap, footholds) = carried_past_a_tilted_camera(0.002, mocap_from_world);
+        // One foothold per stance: 100 stances of each pair in 20 s (the first ones before
+        // the filter's alignment has a history, the last one still open).
+        assert!((195..=200).contains(&footholds), "{footholds}");
+        let up = world_from_mocap * (mocap_from_world * Vector3::z());
+        let left_deg = up.angle(&Vector3::z()).to_degrees();
+        assert!(left_deg < 0.002, "{left_deg}° of the camera's 0.1° left");
+        // With the key at 0 the frame is taken as calibrated.
+        let (off, none) = carried_past_a_tilted_camera(0.0, mocap_from_world);
+        assert_eq!((off, none), (nalgebra::UnitQuaternion::identity(), 0));
     }
 
     #[test]

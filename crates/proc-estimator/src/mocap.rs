@@ -111,6 +111,8 @@ impl Estimator {
         if !self.screen_mocap(&m, None) {
             return;
         }
+        self.observe_footholds(&m);
+        let m = self.levelled(m);
         self.latest_mocap = Some(m);
         if let Some(p) = self.planar.as_mut() {
             // The planar model keeps no history: the frame is fused with its age against the
@@ -210,6 +212,68 @@ impl Estimator {
     /// cannot be fused at its own time, and fused now it would pull the state towards a past
     /// pose. Until the history is full, after a start or a reset, such a frame is fused now,
     /// as the frames in flight then are.
+    /// The stance feet at the frame's time in the frame's own coordinates, from the camera's
+    /// pose and the legs of the cycle the frame falls in (no filter state: the fit does not
+    /// see its own correction). Each stance gives the fit one foothold, its frames' mean, when
+    /// it ends (the frames of one stance are one foothold, not tens). A frame older than the
+    /// history, or one before any cycle, gives none.
+    fn observe_footholds(&mut self, m: &MocapSample) {
+        if self.cfg.mocap_tilt_prior_sigma_rad <= 0.0 {
+            return;
+        }
+        let Some(legs) = self
+            .history
+            .iter()
+            .rev()
+            .find(|c| c.stamp_ns <= m.header.stamp_ns)
+            .and_then(|c| c.legs)
+        else {
+            return;
+        };
+        let mocap_from_body = from_wxyz(m.world_from_body);
+        let body_mocap_m = Vector3::from(m.pos_world_m);
+        for i in 0..2 {
+            let (sum_m, frames) = &mut self.stance_footholds[i];
+            if legs.contact[i] != 0 {
+                let foot_body_m = crate::cycle::stance_leg(&self.cfg, &legs, i).foot_body_m();
+                *sum_m += body_mocap_m + mocap_from_body * foot_body_m;
+                *frames += 1;
+            } else if *frames > 0 {
+                self.mocap_tilt
+                    .observe_foothold(&(*sum_m / f64::from(*frames)));
+                *sum_m = Vector3::zeros();
+                *frames = 0;
+            }
+        }
+    }
+
+    /// The frame in the levelled world: its pose turned by the fitted world_from_mocap.
+    /// (Its covariance is left as it is: a turn of tenths of a degree changes it by well
+    /// under 1 %.)
+    fn levelled(&self, mut m: MocapSample) -> MocapSample {
+        if self.cfg.mocap_tilt_prior_sigma_rad <= 0.0 {
+            return m;
+        }
+        let world_from_mocap = self.mocap_tilt.world_from_mocap();
+        let p = world_from_mocap * Vector3::from(m.pos_world_m);
+        let q = world_from_mocap * from_wxyz(m.world_from_body);
+        m.pos_world_m = p.into();
+        m.world_from_body = [q.w, q.i, q.j, q.k];
+        m
+    }
+
+    /// The fitted rotation from the motion-capture frame to the levelled world (identity
+    /// with `estimator.mocap_tilt_prior_sigma_rad` = 0), and the footholds it is fitted on.
+    pub fn world_from_mocap(&self) -> (nalgebra::UnitQuaternion<f64>, u64) {
+        if self.cfg.mocap_tilt_prior_sigma_rad <= 0.0 {
+            return (nalgebra::UnitQuaternion::identity(), 0);
+        }
+        (
+            self.mocap_tilt.world_from_mocap(),
+            self.mocap_tilt.footholds(),
+        )
+    }
+
     pub(crate) fn fuse_mocap(
         &mut self,
         m: &MocapSample,

@@ -34,6 +34,11 @@ impl StanceLeg {
         Vector3::new(-s, 0.0, -c) * self.length_m
     }
 
+    /// The foot in the body frame, m.
+    pub fn foot_body_m(&self) -> Vector3<f64> {
+        self.hip_body_m + self.leg_body()
+    }
+
     /// d/dt of the hip→foot vector in the body frame.
     fn leg_body_rate(&self) -> Vector3<f64> {
         let (s, c) = (
