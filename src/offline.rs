@@ -167,7 +167,7 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
     let mut last_filter_slips = 0u64;
     // The motion-capture frame's tilt the estimator fitted, at the run's end (deg), and the
     // footholds it was fitted on.
-    let mut mocap_tilt = (0.0f64, 0u64);
+    let mut mocap_tilt = (0.0f64, (0u64, 0u64));
     let summary = quadstate_scenario::run_with(scenario, &cfg, duration_s, feedback, |s| {
         if let Some(m) = s.mocap {
             planar.offer(&Record::Mocap(m));
@@ -315,7 +315,9 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
         "false_contacts": summary.false_contacts,
         "missed_contacts": summary.missed_contacts,
         "feet_distrusted": feet_distrusted,
-        "mocap_tilt": { "fitted_deg": mocap_tilt.0, "footholds": mocap_tilt.1 },
+        "mocap_tilt": {
+            "fitted_deg": mocap_tilt.0, "footholds": mocap_tilt.1 .0, "patches": mocap_tilt.1 .1,
+        },
         "nees_in_band_fraction": {
             "attitude": att_in, "position": pos_in, "velocity": vel_in,
         },

@@ -657,9 +657,11 @@ pub struct EstimatorSection {
     /// The motion-capture frame levelled from the stance feet's footholds
     /// (`quadstate_ekf::aiding::mocap_frame`): the prior 1σ of its tilt against gravity, rad
     /// (0 = off: the frame is taken as calibrated), and the footholds' scatter about a level
-    /// floor, m.
+    /// floor, m: a patch's, whose footholds (those within `foothold_patch_m` of its first)
+    /// are one observation.
     pub mocap_tilt_prior_sigma_rad: f64,
     pub foothold_sigma_m: f64,
+    pub foothold_patch_m: f64,
     /// The process model of the published estimate.
     pub model: ProcessModel,
     pub filter: FilterSection,
@@ -746,6 +748,7 @@ impl Default for EstimatorSection {
             leg_free_length_m: 0.33,
             mocap_tilt_prior_sigma_rad: 0.0,
             foothold_sigma_m: 0.02,
+            foothold_patch_m: 0.5,
             model: ProcessModel::Eskf,
             filter: FilterSection::default(),
             planar: PlanarSection::default(),
@@ -1298,6 +1301,7 @@ impl Config {
             ("estimator.hip_separation_m", es.hip_separation_m),
             ("estimator.leg_free_length_m", es.leg_free_length_m),
             ("estimator.foothold_sigma_m", es.foothold_sigma_m),
+            ("estimator.foothold_patch_m", es.foothold_patch_m),
         ] {
             positive(k, v)?;
         }

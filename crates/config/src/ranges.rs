@@ -174,6 +174,7 @@ pub const RANGES: &[(&str, Range)] = &[
     ("estimator.leg_free_length_m", pos(10.0)),
     ("estimator.mocap_tilt_prior_sigma_rad", between(0.0, 0.1)),
     ("estimator.foothold_sigma_m", pos(1.0)),
+    ("estimator.foothold_patch_m", pos(100.0)),
     ("estimator.filter.gyro_noise_radps_rthz", pos(1.0)),
     ("estimator.filter.accel_noise_mps2_rthz", pos(10.0)),
     ("estimator.filter.accel_step_fraction", between(0.0, 1.0)),

@@ -185,6 +185,7 @@ impl Estimator {
         let mocap_tilt = quadstate_ekf::aiding::mocap_frame::MocapFrameTilt::new(
             cfg.mocap_tilt_prior_sigma_rad,
             cfg.foothold_sigma_m,
+            cfg.foothold_patch_m,
         );
         Self {
             cfg,
@@ -696,11 +697,12 @@ mod tests {
     fn carried_past_a_tilted_camera(
         prior_sigma_rad: f64,
         mocap_from_world: nalgebra::UnitQuaternion<f64>,
-    ) -> (nalgebra::UnitQuaternion<f64>, u64) {
+    ) -> (nalgebra::UnitQuaternion<f64>, (u64, u64)) {
         let mut cfg = quadstate_config::EstimatorSection::default();
         cfg.init_samples = 100;
         cfg.mocap_tilt_prior_sigma_rad = prior_sigma_rad;
         cfg.foothold_sigma_m = 0.005;
+        cfg.foothold_patch_m = 0.5;
         let mut e = Estimator::new(cfg);
         for k in 0..20_000u64 {
             let t = 1_000_000_000 + k * 1_000_000;
@@ -735,16 +737,20 @@ mod tests {
     fn a_camera_frame_tilted_against_the_floor_is_levelled_from_the_footholds() {
         let mocap_from_world =
             nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.1f64.to_radians(), 0.0);
-        let (world_from_mocap, footholds) = carried_past_a_tilted_camera(0.002, mocap_from_world);
+        let (world_from_mocap, (footholds, patches)) =
+            carried_past_a_tilted_camera(0.002, mocap_from_world);
         // One foothold per stance: 100 stances of each pair in 20 s (the first ones before
-        // the filter's alignment has a history, the last one still open).
+        // the filter's alignment has a history, the last one still open); a patch closes at
+        // the first foothold past 0.5 m from its first, front and rear footholds
+        // alternating a hip separation apart, so each takes 0.6 m or so of the 20 m.
         assert!((195..=200).contains(&footholds), "{footholds}");
+        assert!((30..=34).contains(&patches), "{patches}");
         let up = world_from_mocap * (mocap_from_world * Vector3::z());
         let left_deg = up.angle(&Vector3::z()).to_degrees();
         assert!(left_deg < 0.002, "{left_deg}° of the camera's 0.1° left");
         // With the key at 0 the frame is taken as calibrated.
         let (off, none) = carried_past_a_tilted_camera(0.0, mocap_from_world);
-        assert_eq!((off, none), (nalgebra::UnitQuaternion::identity(), 0));
+        assert_eq!((off, none), (nalgebra::UnitQuaternion::identity(), (0, 0)));
     }
 
     #[test]

@@ -263,10 +263,11 @@ impl Estimator {
     }
 
     /// The fitted rotation from the motion-capture frame to the levelled world (identity
-    /// with `estimator.mocap_tilt_prior_sigma_rad` = 0), and the footholds it is fitted on.
-    pub fn world_from_mocap(&self) -> (nalgebra::UnitQuaternion<f64>, u64) {
+    /// with `estimator.mocap_tilt_prior_sigma_rad` = 0), and the footholds and the patches of
+    /// ground it is fitted on.
+    pub fn world_from_mocap(&self) -> (nalgebra::UnitQuaternion<f64>, (u64, u64)) {
         if self.cfg.mocap_tilt_prior_sigma_rad <= 0.0 {
-            return (nalgebra::UnitQuaternion::identity(), 0);
+            return (nalgebra::UnitQuaternion::identity(), (0, 0));
         }
         (
             self.mocap_tilt.world_from_mocap(),

@@ -1,15 +1,20 @@
 //! The motion-capture frame's tilt against gravity, from where the stance feet stand.
 //!
 //! Contract: footholds in the motion-capture frame (a stance foot's position from the
-//! camera's pose and the leg's encoders, no filter state involved) are fitted by a plane,
-//! z = a·x + b·y + c, in the least-squares sense with a Gaussian prior on the two slopes
-//! (`tilt_prior_sigma_rad`, against the footholds' own scatter `foothold_sigma_m`). The floor
+//! camera's pose and the leg's encoders, no filter state involved) are gathered into patches
+//! of ground `patch_m` across (a foothold farther than that from the patch's first one starts
+//! the next patch), and the patches' mean footholds are fitted by a plane, z = a·x + b·y + c,
+//! in the least-squares sense with a Gaussian prior on the two slopes (`tilt_prior_sigma_rad`,
+//! against a patch's scatter `foothold_sigma_m`). A patch, not a foothold, is one observation:
+//! the ground's unevenness is correlated over a stride or two, so footholds a few centimetres
+//! apart do not average it out, and counting them apart made the fit swing to 0.15° on
+//! uneven ground that has no tilt at all. The floor
 //! is level in the world (the stance models' assumption), so the plane's normal is the
 //! world's up seen in the camera's frame: [`MocapFrameTilt::world_from_mocap`] is the
 //! rotation, without yaw, that takes it to +z. With footholds along one line only the slope
 //! across it stays at the prior's zero, so a robot running straight is not tilted sideways
-//! by noise. The fit keeps sums over every foothold (no window), so it is the same whatever
-//! order the footholds come in.
+//! by noise. The fit keeps sums over every patch (no window, no allocation), and a robot in
+//! place (on a treadmill) fills one patch and leaves the frame as it is.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
@@ -17,10 +22,15 @@ use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 /// well conditioned far from the camera frame's origin).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MocapFrameTilt {
-    /// The prior on each slope (rad), and the footholds' scatter about the plane (m).
+    /// The prior on each slope (rad), a patch's scatter about the plane (m), and a patch's
+    /// size (m).
     tilt_prior_sigma_rad: f64,
     foothold_sigma_m: f64,
+    patch_m: f64,
     origin_m: Option<Vector3<f64>>,
+    /// The open patch: its first foothold, and its footholds' sum and count.
+    patch: Option<(Vector3<f64>, Vector3<f64>, u32)>,
+    footholds: u64,
     n: f64,
     sx: f64,
     sy: f64,
@@ -33,11 +43,14 @@ pub struct MocapFrameTilt {
 }
 
 impl MocapFrameTilt {
-    pub fn new(tilt_prior_sigma_rad: f64, foothold_sigma_m: f64) -> Self {
+    pub fn new(tilt_prior_sigma_rad: f64, foothold_sigma_m: f64, patch_m: f64) -> Self {
         Self {
             tilt_prior_sigma_rad,
             foothold_sigma_m,
+            patch_m,
             origin_m: None,
+            patch: None,
+            footholds: 0,
             n: 0.0,
             sx: 0.0,
             sy: 0.0,
@@ -50,9 +63,9 @@ impl MocapFrameTilt {
         }
     }
 
-    /// Footholds taken so far.
-    pub fn footholds(&self) -> u64 {
-        self.n as u64
+    /// Footholds taken so far, and the closed patches the plane is fitted on.
+    pub fn footholds(&self) -> (u64, u64) {
+        (self.footholds, self.n as u64)
     }
 
     /// One stance foot's position in the motion-capture frame, m (a non-finite one is not
@@ -61,8 +74,23 @@ impl MocapFrameTilt {
         if !foot_mocap_m.iter().all(|v| v.is_finite()) {
             return;
         }
-        let o = *self.origin_m.get_or_insert(*foot_mocap_m);
-        let d = foot_mocap_m - o;
+        self.footholds += 1;
+        match &mut self.patch {
+            Some((first, sum, n)) if (foot_mocap_m - *first).xy().norm() <= self.patch_m => {
+                *sum += foot_mocap_m;
+                *n += 1;
+            }
+            open => {
+                if let Some((_, sum, n)) = open.replace((*foot_mocap_m, *foot_mocap_m, 1)) {
+                    self.add_patch(&(sum / f64::from(n)));
+                }
+            }
+        }
+    }
+
+    fn add_patch(&mut self, mean_mocap_m: &Vector3<f64>) {
+        let o = *self.origin_m.get_or_insert(*mean_mocap_m);
+        let d = mean_mocap_m - o;
         self.n += 1.0;
         self.sx += d.x;
         self.sy += d.y;
@@ -143,7 +171,7 @@ mod tests {
     fn a_tilted_camera_frame_is_levelled_from_its_footholds() {
         let tilt =
             UnitQuaternion::from_euler_angles(0.1f64.to_radians(), -0.07f64.to_radians(), 0.3);
-        let mut fit = MocapFrameTilt::new(0.01, 0.005);
+        let mut fit = MocapFrameTilt::new(0.01, 0.005, 0.0);
         for f in footholds(&tilt, 20.0, 5.0, 0.005) {
             fit.observe_foothold(&f);
         }
@@ -166,7 +194,7 @@ mod tests {
     #[test]
     fn footholds_along_one_line_leave_the_slope_across_it_at_the_prior() {
         let tilt = UnitQuaternion::from_euler_angles(0.0, 0.1f64.to_radians(), 0.0);
-        let mut fit = MocapFrameTilt::new(0.01, 0.005);
+        let mut fit = MocapFrameTilt::new(0.01, 0.005, 0.0);
         for f in footholds(&tilt, 30.0, 0.0, 0.005) {
             fit.observe_foothold(&f);
         }
@@ -178,15 +206,39 @@ mod tests {
 
     #[test]
     fn without_footholds_or_with_the_prior_off_the_frame_is_left_as_it_is() {
-        let fit = MocapFrameTilt::new(0.01, 0.005);
+        let fit = MocapFrameTilt::new(0.01, 0.005, 0.0);
         assert_eq!(fit.world_from_mocap(), UnitQuaternion::identity());
-        let mut off = MocapFrameTilt::new(0.0, 0.005);
+        let mut off = MocapFrameTilt::new(0.0, 0.005, 0.0);
         let tilt = UnitQuaternion::from_euler_angles(0.01, 0.0, 0.0);
         for f in footholds(&tilt, 10.0, 10.0, 0.0) {
             off.observe_foothold(&f);
         }
         assert_eq!(off.slopes(), (0.0, 0.0));
         off.observe_foothold(&Vector3::new(f64::NAN, 0.0, 0.0));
-        assert_eq!(off.footholds(), 400);
+        assert_eq!(off.footholds(), (400, 399), "the last patch still open");
+    }
+
+    #[test]
+    fn the_footholds_of_one_patch_of_ground_are_one_observation() {
+        // A robot in place (on a treadmill): its footholds never leave the first patch, so
+        // however sloped they look, the frame is left as it is.
+        let mut fit = MocapFrameTilt::new(0.01, 0.005, 1.0);
+        for k in 0..1000 {
+            let x = (k % 10) as f64 * 0.05;
+            fit.observe_foothold(&Vector3::new(x, 0.0, 0.01 * x));
+        }
+        assert_eq!(fit.footholds(), (1000, 0));
+        assert_eq!(fit.slopes(), (0.0, 0.0));
+        // Travelling on, each metre closes a patch, and the patches' means are fitted.
+        let tilt = UnitQuaternion::from_euler_angles(0.0, 0.1f64.to_radians(), 0.0);
+        for k in 0..2000 {
+            let world = Vector3::new(k as f64 * 0.01, 0.0, 0.0);
+            fit.observe_foothold(&(tilt.inverse() * world));
+        }
+        let (footholds, patches) = fit.footholds();
+        assert_eq!(footholds, 3000);
+        assert!((19..=21).contains(&patches), "{patches}");
+        let (a, _) = fit.slopes();
+        assert!((a - 0.1f64.to_radians().tan()).abs() < 2e-4, "{a}");
     }
 }
