@@ -42,12 +42,15 @@ fn main() {
         ("velocity", c.velocity),
     ] {
         println!(
-            "{name:>8}: ANEES {:.2} ({} dof), band [{:.2}, {:.2}], {:.1} % of steps inside",
+            "{name:>8}: ANEES {:.2} ({} dof), band [{:.2}, {:.2}], {:.1} % of steps inside \
+             ({:.1} % above, {:.1} % below)",
             g.anees,
             g.dof,
             g.band.0,
             g.band.1,
-            g.share_inside * 100.0
+            g.share_inside * 100.0,
+            g.share_above * 100.0,
+            (1.0 - g.share_inside - g.share_above) * 100.0
         );
     }
     for (name, axes) in ["attitude", "position", "velocity"].iter().zip(c.per_axis) {

@@ -26,8 +26,10 @@ pub struct Group {
     pub anees: f64,
     /// The two-sided 95 % band of χ²(dof·M)/M.
     pub band: (f64, f64),
-    /// Share of the judged steps whose runs' mean NEES is inside the band.
+    /// Share of the judged steps whose runs' mean NEES is inside the band, and above it
+    /// (overconfident; the rest is below it, conservative).
     pub share_inside: f64,
+    pub share_above: f64,
 }
 
 impl Group {
@@ -193,6 +195,7 @@ pub fn measure_on(
                 .filter(|v| (band.0..=band.1).contains(*v))
                 .count() as f64
                 / len,
+            share_above: means.iter().filter(|v| **v > band.1).count() as f64 / len,
         }
     };
     let len = judged.len().max(1) as f64;
