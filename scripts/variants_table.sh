@@ -12,11 +12,13 @@
 #              were chosen);
 #   legs       the stance legs' velocity noise, 0.05 and 0.4 m/s, with robot.toml's
 #              motion-capture noise, seeds 1–8;
-#   legs-grid  that noise from 0.05 to 0.8 m/s, seeds 101–108.
+#   legs-grid  that noise from 0.05 to 0.8 m/s, seeds 101–108;
+#   rest       the zero-velocity update of a body still on no leg off and on (0.02 m/s),
+#              seeds 1–8.
 # SEEDS overrides the seeds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-study=${1:?usage: scripts/variants_table.sh tilt|tilt-grid|legs|legs-grid [OUT]}
+study=${1:?usage: scripts/variants_table.sh tilt|tilt-grid|legs|legs-grid|rest [OUT]}
 out=${2:-target/variants-$study}
 exe=target/release/quadstate
 cargo build --release -q --bin quadstate
@@ -64,6 +66,14 @@ case "$study" in
             variant[leg-$s]=$(legs "$s")
         done
         cases=("bound-60s leg-sensors contact-detection" "bound-60s-real")
+        ;;
+    rest)
+        seeds=${SEEDS:-1 2 3 4 5 6 7 8}
+        names=(off on)
+        variant[off]='s/^rest_velocity_sigma_mps = .*/rest_velocity_sigma_mps = 0.0/'
+        variant[on]=''
+        cases=("bound-60s-real-no-mocap" "bound-60s-no-mocap leg-sensors" "bound-60s-real"
+            "bound-60s" "four-strides-fall")
         ;;
     *)
         echo "unknown study $study" >&2

@@ -662,6 +662,14 @@ pub struct EstimatorSection {
     pub mocap_tilt_prior_sigma_rad: f64,
     pub foothold_sigma_m: f64,
     pub foothold_patch_m: f64,
+    /// At rest with no stance leg (a robot that fell and lies still, one held still in
+    /// the air): zero velocity with this 1σ, m/s, on every cycle (0 = off). Rest is the
+    /// rate as read below `rest_gyro_radps` and |‖a‖ − g| below
+    /// `rest_accel_dev_mps2` on every sample for `rest_s`.
+    pub rest_velocity_sigma_mps: f64,
+    pub rest_gyro_radps: f64,
+    pub rest_accel_dev_mps2: f64,
+    pub rest_s: f64,
     /// The process model of the published estimate.
     pub model: ProcessModel,
     pub filter: FilterSection,
@@ -749,6 +757,10 @@ impl Default for EstimatorSection {
             mocap_tilt_prior_sigma_rad: 0.0,
             foothold_sigma_m: 0.02,
             foothold_patch_m: 0.5,
+            rest_velocity_sigma_mps: 0.0,
+            rest_gyro_radps: 0.05,
+            rest_accel_dev_mps2: 0.3,
+            rest_s: 0.2,
             model: ProcessModel::Eskf,
             filter: FilterSection::default(),
             planar: PlanarSection::default(),
@@ -1302,6 +1314,9 @@ impl Config {
             ("estimator.leg_free_length_m", es.leg_free_length_m),
             ("estimator.foothold_sigma_m", es.foothold_sigma_m),
             ("estimator.foothold_patch_m", es.foothold_patch_m),
+            ("estimator.rest_gyro_radps", es.rest_gyro_radps),
+            ("estimator.rest_accel_dev_mps2", es.rest_accel_dev_mps2),
+            ("estimator.rest_s", es.rest_s),
         ] {
             positive(k, v)?;
         }

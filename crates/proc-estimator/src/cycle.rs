@@ -14,12 +14,14 @@ pub(crate) fn predict(f: &mut Filter, imu: &ImuSample, dt_s: f64) {
     f.predict_with(&gyro, &accel, dt_s, saturated);
 }
 
-/// The per-cycle updates of one IMU sample: gravity direction, stance legs.
+/// The per-cycle updates of one IMU sample: gravity direction, stance legs, and zero
+/// velocity when the body is `at_rest` with no leg in stance.
 pub(crate) fn correct(
     f: &mut Filter,
     cfg: &quadstate_config::EstimatorSection,
     imu: &ImuSample,
     legs: Option<&LegState>,
+    at_rest: bool,
 ) {
     let accel = Vector3::from(imu.accel_mps2);
     let saturated = imu.flags & quadstate_messages::imu_flags::SATURATED != 0;
@@ -30,6 +32,13 @@ pub(crate) fn correct(
     }
     if let Some(l) = legs {
         update_legs(f, cfg, l);
+    }
+    // Nothing else holds the velocity of a body on no leg (one that fell and lies still):
+    // unheld, one impact's velocity error would carry it off at metres a second.
+    let on_a_leg = legs.is_some_and(|l| l.contact.iter().any(|&c| c != 0));
+    if at_rest && !on_a_leg && cfg.rest_velocity_sigma_mps > 0.0 {
+        let sigma = cfg.rest_velocity_sigma_mps / f64::from(cfg.updates_every_cycles.max(1)).sqrt();
+        let _ = f.update_velocity(&Vector3::zeros(), sigma);
     }
 }
 
@@ -79,10 +88,11 @@ pub(crate) fn cycle(
     dt_s: f64,
     legs: Option<&LegState>,
     updates: bool,
+    at_rest: bool,
 ) {
     predict(f, imu, dt_s);
     if updates {
-        correct(f, cfg, imu, legs);
+        correct(f, cfg, imu, legs, at_rest);
     }
 }
 
@@ -94,4 +104,6 @@ pub(crate) struct PendingCorrection {
     pub(crate) imu: ImuSample,
     pub(crate) legs: Option<LegState>,
     pub(crate) updates: bool,
+    /// Still for `estimator.rest_s` up to this sample (judged when it arrived).
+    pub(crate) at_rest: bool,
 }

@@ -70,6 +70,7 @@ mod inputs;
 mod mocap;
 mod planar;
 mod process;
+mod rest;
 mod smoother;
 pub mod workload;
 
@@ -174,6 +175,8 @@ pub struct Estimator {
     planar_model: bool,
     /// Cycles predicted since start (`updates_every_cycles` counts on it).
     cycles: u64,
+    /// Whether the IMU has been still (the zero-velocity update on no leg).
+    rest: rest::RestDetector,
     /// The smoother's window when it runs in place ([`Estimator::smooth_lagged`]), boxed
     /// (it is as large as the history) and taken out while in use.
     window: Option<Box<SmoothingWindow>>,
@@ -216,6 +219,7 @@ impl Estimator {
             planar: None,
             planar_model: cfg_model_is_planar,
             cycles: 0,
+            rest: rest::RestDetector::default(),
             window: Some(Box::default()),
         }
     }
@@ -272,7 +276,7 @@ impl Estimator {
             return;
         };
         if p.updates {
-            correct(f, &self.cfg, &p.imu, p.legs.as_ref());
+            correct(f, &self.cfg, &p.imu, p.legs.as_ref(), p.at_rest);
         }
         if self.history.is_full() {
             self.history.pop_front();
@@ -283,6 +287,7 @@ impl Estimator {
             imu: p.imu,
             legs: p.legs,
             updates: p.updates,
+            at_rest: p.at_rest,
             after: f.clone(),
         });
     }
@@ -403,12 +408,14 @@ impl Estimator {
             return Some(self.restart_after_numeric_fault(s, flags, mocap_fresh));
         }
         self.cycles += 1;
+        let at_rest = self.rest.step(&self.cfg, s, dt_s);
         self.pending = Some(PendingCorrection {
             stamp_ns: now,
             dt_s,
             imu: *s,
             legs,
             updates: self.cycles % u64::from(self.cfg.updates_every_cycles.max(1)) == 0,
+            at_rest,
         });
         // Rejections since the last estimate (updates of the previous cycle, motion capture).
         if f.rejected > self.rejections_reported {
@@ -957,6 +964,57 @@ mod tests {
                 "{source:?}"
             );
         }
+    }
+
+    /// A body at rest is shoved (0.1 s at 5 m/s² up: 0.5 m/s the filter integrates, with
+    /// nothing to correct it), then lies still for 1 s with no leg in stance (or with the
+    /// back pair in stance, `on_a_leg`): its estimated vertical velocity after, and the
+    /// zero-velocity updates fused.
+    fn shoved_then_still(rest_sigma_mps: f64, on_a_leg: bool) -> (f64, u64) {
+        let mut cfg = quadstate_config::EstimatorSection::default();
+        cfg.init_samples = 100;
+        cfg.rest_velocity_sigma_mps = rest_sigma_mps;
+        let mut e = Estimator::new(cfg);
+        for k in 0..1300u64 {
+            let t = 1_000_000_000 + k * 1_000_000;
+            if on_a_leg {
+                e.offer_legs(LegState {
+                    header: Header {
+                        seq: k + 1,
+                        stamp_ns: t,
+                        sent_ns: t,
+                    },
+                    length_m: [0.3; 2],
+                    contact: [1, 0],
+                    ..Default::default()
+                });
+            }
+            let mut s = imu(k + 1, t);
+            if (200..300).contains(&k) {
+                s.accel_mps2[2] += 5.0;
+            }
+            e.step(&s);
+        }
+        let vz = e.filter().map_or(f64::NAN, |f| f.x.vel_world_mps.z);
+        let fused =
+            e.aiding_status(0).sources[quadstate_ekf::AidSource::ZeroVelocity as usize].fused;
+        (vz, fused)
+    }
+
+    #[test]
+    fn a_body_lying_still_on_no_leg_has_its_velocity_held_at_zero() {
+        let (held, fused) = shoved_then_still(0.02, false);
+        assert!(held.abs() < 0.01, "{held} m/s after 1 s still");
+        // The low-pass (τ = 50 ms) forgets the shove's 5 m/s² to within 0.3 in 0.14 s, and
+        // rest is judged after 0.2 s still after that: about 0.66 s of the 1 s fused.
+        assert!((600..=700).contains(&fused), "{fused}");
+        // Off, the shove's 0.5 m/s stays.
+        let (unheld, none) = shoved_then_still(0.0, false);
+        assert!((unheld - 0.5).abs() < 0.05, "{unheld}");
+        assert_eq!(none, 0);
+        // On a leg the stance update holds the body; the rest update stays out of it.
+        let (_, on_a_leg) = shoved_then_still(0.02, true);
+        assert_eq!(on_a_leg, 0);
     }
 
     #[test]

@@ -313,7 +313,15 @@ impl Estimator {
         let (att, pos) = first.after.update_mocap_pose(&p_c, &q_c, &cov);
         let mut f = first.after.clone();
         for c in iter {
-            cycle(&mut f, cfg, &c.imu, c.dt_s, c.legs.as_ref(), c.updates);
+            cycle(
+                &mut f,
+                cfg,
+                &c.imu,
+                c.dt_s,
+                c.legs.as_ref(),
+                c.updates,
+                c.at_rest,
+            );
             c.after = f.clone();
         }
         self.filter = Some(f);

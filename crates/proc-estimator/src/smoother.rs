@@ -14,6 +14,8 @@ pub(crate) struct Cycle {
     pub(crate) legs: Option<LegState>,
     /// Whether the gravity and leg updates ran on this cycle (`updates_every_cycles`).
     pub(crate) updates: bool,
+    /// Still for `estimator.rest_s` up to this cycle (the zero-velocity update's condition).
+    pub(crate) at_rest: bool,
     pub(crate) after: Filter,
 }
 
