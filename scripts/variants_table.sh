@@ -111,7 +111,7 @@ for f in sorted(glob.glob(os.path.join(out, "*.*.*.json"))):
     runs.append({"variant": name, "case": cases[int(case)], "seed": int(seed), **json.load(open(f))})
 json.dump(runs, open(os.path.join(out, "variants.json"), "w"), indent=1)
 seeds = sorted({r["seed"] for r in runs})
-print(f"\n{study}, seeds {seeds[0]}–{seeds[-1]} (median / worst seed; falls summed):\n")
+print(f"\n{study}, seeds {seeds[0]}–{seeds[-1]} (median / largest over the seeds; falls summed):\n")
 print("| case | variant | CoM height RMSE | pitch RMSE | position RMSE | falls | fitted tilt | patches |")
 print("|---|---|---|---|---|---|---|---|")
 variants = list(dict.fromkeys(r["variant"] for r in runs))

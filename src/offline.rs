@@ -167,7 +167,7 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
     let mut last_filter_slips = 0u64;
     // The motion-capture frame's tilt the estimator fitted, at the run's end (deg), and the
     // footholds it was fitted on.
-    let mut mocap_tilt = (0.0f64, (0u64, 0u64));
+    let mut mocap_tilt = (0.0f64, 0u64, 0u64);
     let summary = quadstate_scenario::run_with(scenario, &cfg, duration_s, feedback, |s| {
         if let Some(m) = s.mocap {
             planar.offer(&Record::Mocap(m));
@@ -246,12 +246,13 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
             speed_sum += s.truth.vel_world_mps[0];
             speed_n += 1;
         }
-        let (world_from_mocap, footholds) = s.estimator.world_from_mocap();
+        let fit = s.estimator.mocap_frame_fit();
         mocap_tilt = (
-            (world_from_mocap * nalgebra::Vector3::z())
+            (fit.world_from_mocap * nalgebra::Vector3::z())
                 .angle(&nalgebra::Vector3::z())
                 .to_degrees(),
-            footholds,
+            fit.footholds,
+            fit.patches,
         );
         let Some(e) = s.estimate.filter(|e| e.flags & estimate_flags::VALID != 0) else {
             return;
@@ -316,7 +317,7 @@ pub fn run_scenario(args: &ScenarioRun<'_>) -> i32 {
         "missed_contacts": summary.missed_contacts,
         "feet_distrusted": feet_distrusted,
         "mocap_tilt": {
-            "fitted_deg": mocap_tilt.0, "footholds": mocap_tilt.1 .0, "patches": mocap_tilt.1 .1,
+            "fitted_deg": mocap_tilt.0, "footholds": mocap_tilt.1, "patches": mocap_tilt.2,
         },
         "nees_in_band_fraction": {
             "attitude": att_in, "position": pos_in, "velocity": vel_in,

@@ -657,15 +657,16 @@ pub struct EstimatorSection {
     /// The motion-capture frame levelled from the stance feet's footholds
     /// (`quadstate_ekf::aiding::mocap_frame`): the prior 1σ of its tilt against gravity, rad
     /// (0 = off: the frame is taken as calibrated), and the footholds' scatter about a level
-    /// floor, m: a patch's, whose footholds (those within `foothold_patch_m` of its first)
-    /// are one observation.
+    /// floor, m: a patch's, whose footholds (those taken while the body stays within
+    /// `foothold_patch_m` of where it stood at the first) are one observation.
     pub mocap_tilt_prior_sigma_rad: f64,
     pub foothold_sigma_m: f64,
     pub foothold_patch_m: f64,
     /// At rest with no stance leg (a robot that fell and lies still, one held still in
-    /// the air): zero velocity with this 1σ, m/s, on every cycle (0 = off). Rest is the
-    /// rate as read below `rest_gyro_radps` and |‖a‖ − g| below
-    /// `rest_accel_dev_mps2` on every sample for `rest_s`.
+    /// the air): zero velocity with this 1σ, m/s, on each update cycle (σ/√
+    /// `updates_every_cycles`; 0 = off). Rest: the rate as read and the specific force,
+    /// low-passed over `rest_s`/4, the rate's norm below `rest_gyro_radps` and the force's
+    /// within `rest_accel_dev_mps2` of g, for `rest_s`.
     pub rest_velocity_sigma_mps: f64,
     pub rest_gyro_radps: f64,
     pub rest_accel_dev_mps2: f64,

@@ -172,7 +172,6 @@ impl<const N: usize> GyroScale<N> {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
     use crate::testing::*;
     use crate::NumericFault;
 

@@ -10,8 +10,11 @@
 //!   capture) run after it is published and reach the next estimate, so the IMU → estimate
 //!   path holds only the prediction (offline runs do the same, in the same order).
 //! - Motion capture is fused at its own time stamp: the residual is formed against the state
-//!   of that time (a short history), then applied now. Stance legs give the foot-on-ground and
-//!   foot-at-rest updates; the accelerometer gives gravity direction near rest.
+//!   of that time (a short history), then applied now; with
+//!   `estimator.mocap_tilt_prior_sigma_rad` > 0 each frame is first levelled by the tilt the
+//!   stance footholds show (`quadstate_ekf::aiding::mocap_frame`). Stance legs give the
+//!   foot-on-ground and foot-at-rest updates; the accelerometer gives gravity direction near
+//!   rest; a body still on no leg (`estimator.rest_*`) gets zero velocity.
 //! - It never stops publishing because an input died: stale inputs are flagged; a silent IMU
 //!   gives prediction-free estimates flagged `IMU_STALE`, invalid after
 //!   `estimator.invalid_after_ms`. Bad samples (non-finite, stamps going backwards, duplicate
@@ -24,7 +27,8 @@
 //! Layout: the filter's orchestration around the EKF ([`Estimator`]), clock-free and shared
 //! with the offline tools — this file (the state, initialisation, the cycle's estimate, the
 //! aiding status), `inputs` (the checks of the IMU and leg samples), `mocap` (delayed fusion
-//! and the reset), `cycle` (prediction and the per-cycle updates), `planar` (the planar
+//! and the reset, the footholds and the levelling), `cycle` (prediction and the per-cycle
+//! updates), `rest` (the rest detector of the zero-velocity update), `planar` (the planar
 //! model), `smoother` (the history's window and the fixed-lag pass); `process` is the
 //! real-time loop; `helper` the thread that publishes health, the aiding status and the
 //! smoothed estimate, records the latency histograms and sweeps dead nodes.
@@ -142,8 +146,8 @@ pub struct Estimator {
     /// The motion-capture frame's tilt, fitted on the footholds (with
     /// `mocap_tilt_prior_sigma_rad` > 0).
     mocap_tilt: quadstate_ekf::aiding::mocap_frame::MocapFrameTilt,
-    /// Per leg pair, the current stance's footholds so far (sum, frames).
-    stance_footholds: [(Vector3<f64>, u32); 2],
+    /// Per leg pair, the current stance's footholds so far.
+    stance_footholds: [mocap::StanceFootholds; 2],
     pub resets: u32,
     /// Motion-capture positions rejected in a row (the reset trigger).
     mocap_rejections_in_row: u32,
@@ -201,7 +205,7 @@ impl Estimator {
             latest_legs: None,
             history: Deque::new(),
             mocap_tilt,
-            stance_footholds: [(Vector3::zeros(), 0); 2],
+            stance_footholds: [mocap::StanceFootholds::default(); 2],
             resets: 0,
             mocap_rejections_in_row: 0,
             mocap_att_rejections_in_row: 0,
@@ -250,6 +254,14 @@ impl Estimator {
             quadstate_config::StanceModel::FootPosition => f,
             quadstate_config::StanceModel::FootVelocity => f.without_feet(),
         }
+    }
+
+    /// After a start, a gap, a reset or a restart: the cycles kept, the stillness seen and
+    /// the open stances' footholds belong to a past the filter no longer continues.
+    fn forget_the_past(&mut self) {
+        self.history.clear();
+        self.rest = rest::RestDetector::default();
+        self.stance_footholds = [mocap::StanceFootholds::default(); 2];
     }
 
     fn fresh(stamp_ns: u64, now_ns: u64, limit_ms: f64) -> bool {
@@ -324,7 +336,7 @@ impl Estimator {
         // capture: re-initialise them from it at once, keeping the biases (and their
         // covariance), which a gap does not change. Without: start over from the alignment.
         if self.filter.is_some() && gap_ns as f64 > self.cfg.invalid_after_ms * 1e6 {
-            self.history.clear();
+            self.forget_the_past();
             self.resets += 1;
             flags |= ef::RESET;
             match (self.filter.as_mut(), self.latest_mocap) {
@@ -355,7 +367,7 @@ impl Estimator {
             self.latest_mocap,
         ) {
             self.filter = Some(self.filter_from_mocap(&m));
-            self.history.clear();
+            self.forget_the_past();
             return Some(self.estimate(s, flags));
         }
         let Some(f) = self.filter.as_mut() else {
@@ -386,7 +398,7 @@ impl Estimator {
                     accel_bias_mps2: 0.05,
                 };
                 self.filter = Some(self.new_filter(x, sigma));
-                self.history.clear();
+                self.forget_the_past();
             }
             return Some(stateless(
                 now,
@@ -461,7 +473,7 @@ impl Estimator {
     ) -> StateEstimate {
         self.numeric_faults += 1;
         self.resets += 1;
-        self.history.clear();
+        self.forget_the_past();
         self.pending = None;
         self.init_n = 0;
         self.init_sum_accel = Vector3::zeros();
@@ -698,19 +710,31 @@ mod tests {
         assert_ne!(e.filter().expect("a filter").x, before.x);
     }
 
-    /// 20 s of a body carried along x at 1 m/s over a level floor, its leg pairs in stance
-    /// in turn (100 ms each), seen by a camera frame tilted by `mocap_from_world`: the
-    /// estimator's fitted world_from_mocap after it.
+    /// A body carried along x over a level floor (still until 0.3 s, then 0.2 s at 5 m/s²,
+    /// then 1 m/s to 20 s, the IMU reading the same), its leg pairs in stance in turn
+    /// (100 ms each), seen by a camera frame tilted by `mocap_from_world`: the estimator's
+    /// fitted levelling after it. (The legs' rates are not the motion's: their updates are
+    /// given noise enough not to weigh.)
     fn carried_past_a_tilted_camera(
         prior_sigma_rad: f64,
         mocap_from_world: nalgebra::UnitQuaternion<f64>,
-    ) -> (nalgebra::UnitQuaternion<f64>, (u64, u64)) {
+    ) -> quadstate_ekf::aiding::mocap_frame::MocapFrameFit {
         let mut cfg = quadstate_config::EstimatorSection::default();
         cfg.init_samples = 100;
         cfg.mocap_tilt_prior_sigma_rad = prior_sigma_rad;
         cfg.foothold_sigma_m = 0.005;
         cfg.foothold_patch_m = 0.5;
+        cfg.filter.leg_height_sigma_m = 100.0;
+        cfg.filter.leg_vel_sigma_mps = 100.0;
         let mut e = Estimator::new(cfg);
+        let x_at = |k: u64| {
+            let t_s = k.saturating_sub(300) as f64 * 1e-3;
+            if t_s < 0.2 {
+                2.5 * t_s * t_s
+            } else {
+                0.1 + (t_s - 0.2)
+            }
+        };
         for k in 0..20_000u64 {
             let t = 1_000_000_000 + k * 1_000_000;
             let stance_pair = ((k / 100) % 2) as usize;
@@ -726,10 +750,15 @@ mod tests {
                 contact,
                 ..Default::default()
             });
-            e.step(&imu(k + 1, t));
+            let mut s = imu(k + 1, t);
+            if (300..500).contains(&k) {
+                s.accel_mps2[0] = 5.0;
+            }
+            e.step(&s);
             if k % 8 == 4 {
-                // The feet, 0.3 m below the hips, are on the floor (z = 0).
-                let pos_world_m = Vector3::new(k as f64 * 1e-3, 0.0, 0.3);
+                // The feet, 0.3 m below the hips, are on the floor (z = 0); the frame is
+                // 2 ms old.
+                let pos_world_m = Vector3::new(x_at(k - 2), 0.0, 0.3);
                 let mut m = mocap(k / 8 + 1, t - 2_000_000);
                 m.pos_world_m = (mocap_from_world * pos_world_m).into();
                 let q = mocap_from_world;
@@ -737,27 +766,32 @@ mod tests {
                 e.offer_mocap(m);
             }
         }
-        e.world_from_mocap()
+        e.mocap_frame_fit()
     }
 
     #[test]
     fn a_camera_frame_tilted_against_the_floor_is_levelled_from_the_footholds() {
         let mocap_from_world =
             nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.1f64.to_radians(), 0.0);
-        let (world_from_mocap, (footholds, patches)) =
-            carried_past_a_tilted_camera(0.002, mocap_from_world);
-        // One foothold per stance: 100 stances of each pair in 20 s (the first ones before
-        // the filter's alignment has a history, the last one still open); a patch closes at
-        // the first foothold past 0.5 m from its first, front and rear footholds
-        // alternating a hip separation apart, so each takes 0.6 m or so of the 20 m.
-        assert!((195..=200).contains(&footholds), "{footholds}");
-        assert!((30..=34).contains(&patches), "{patches}");
-        let up = world_from_mocap * (mocap_from_world * Vector3::z());
+        let fit = carried_past_a_tilted_camera(0.002, mocap_from_world);
+        let (footholds, patches) = (fit.footholds, fit.patches);
+        // One foothold per stance of a fused frame: 100 stances of each pair in 20 s, less
+        // the first second's (the frames are gated until the filter takes the camera's
+        // attitude: its 0.1° tilt is 8σ of a frame's attitude noise) and the last, still
+        // open. A patch closes when the body has gone more than 0.5 m from where it stood
+        // at the patch's first foothold, so at each 0.6 m (six stances of 0.1 m) of the
+        // 19.6 m travelled.
+        assert!((180..=195).contains(&footholds), "{footholds}");
+        assert!((31..=33).contains(&patches), "{patches}");
+        let up = fit.world_from_mocap * (mocap_from_world * Vector3::z());
         let left_deg = up.angle(&Vector3::z()).to_degrees();
         assert!(left_deg < 0.002, "{left_deg}° of the camera's 0.1° left");
         // With the key at 0 the frame is taken as calibrated.
-        let (off, none) = carried_past_a_tilted_camera(0.0, mocap_from_world);
-        assert_eq!((off, none), (nalgebra::UnitQuaternion::identity(), (0, 0)));
+        let off = carried_past_a_tilted_camera(0.0, mocap_from_world);
+        assert_eq!(
+            (off.world_from_mocap, off.footholds, off.patches),
+            (nalgebra::UnitQuaternion::identity(), 0, 0)
+        );
     }
 
     #[test]
@@ -967,17 +1001,17 @@ mod tests {
     }
 
     /// A body at rest is shoved (0.1 s at 5 m/s² up: 0.5 m/s the filter integrates, with
-    /// nothing to correct it), then lies still for 1 s with no leg in stance (or with the
-    /// back pair in stance, `on_a_leg`): its estimated vertical velocity after, and the
-    /// zero-velocity updates fused.
-    fn shoved_then_still(rest_sigma_mps: f64, on_a_leg: bool) -> (f64, u64) {
+    /// nothing to correct it), then lies still for 1 s: its estimated vertical velocity
+    /// after, and the
+    /// zero-velocity updates fused. `contact`: the legs' flags (None: no leg data at all).
+    fn shoved_then_still(rest_sigma_mps: f64, contact: Option<[u8; 2]>) -> (f64, u64) {
         let mut cfg = quadstate_config::EstimatorSection::default();
         cfg.init_samples = 100;
         cfg.rest_velocity_sigma_mps = rest_sigma_mps;
         let mut e = Estimator::new(cfg);
         for k in 0..1300u64 {
             let t = 1_000_000_000 + k * 1_000_000;
-            if on_a_leg {
+            if let Some(contact) = contact {
                 e.offer_legs(LegState {
                     header: Header {
                         seq: k + 1,
@@ -985,7 +1019,7 @@ mod tests {
                         sent_ns: t,
                     },
                     length_m: [0.3; 2],
-                    contact: [1, 0],
+                    contact,
                     ..Default::default()
                 });
             }
@@ -1003,17 +1037,20 @@ mod tests {
 
     #[test]
     fn a_body_lying_still_on_no_leg_has_its_velocity_held_at_zero() {
-        let (held, fused) = shoved_then_still(0.02, false);
-        assert!(held.abs() < 0.01, "{held} m/s after 1 s still");
-        // The low-pass (τ = 50 ms) forgets the shove's 5 m/s² to within 0.3 in 0.14 s, and
-        // rest is judged after 0.2 s still after that: about 0.66 s of the 1 s fused.
-        assert!((600..=700).contains(&fused), "{fused}");
+        // With no leg data, and with legs that report no contact (a robot on its back).
+        for contact in [None, Some([0, 0])] {
+            let (held, fused) = shoved_then_still(0.02, contact);
+            assert!(held.abs() < 0.01, "{contact:?}: {held} m/s after 1 s still");
+            // The low-pass (τ = 50 ms) forgets the shove's 5 m/s² to within 0.3 in 0.14 s,
+            // and rest is judged after 0.2 s still after that: about 0.66 s of the 1 s.
+            assert!((600..=700).contains(&fused), "{contact:?}: {fused}");
+        }
         // Off, the shove's 0.5 m/s stays.
-        let (unheld, none) = shoved_then_still(0.0, false);
+        let (unheld, none) = shoved_then_still(0.0, None);
         assert!((unheld - 0.5).abs() < 0.05, "{unheld}");
         assert_eq!(none, 0);
         // On a leg the stance update holds the body; the rest update stays out of it.
-        let (_, on_a_leg) = shoved_then_still(0.02, true);
+        let (_, on_a_leg) = shoved_then_still(0.02, Some([1, 0]));
         assert_eq!(on_a_leg, 0);
     }
 

@@ -7,6 +7,7 @@
 
 use super::*;
 use crate::planar::planar_pose;
+use quadstate_ekf::aiding::mocap_frame::MocapFrameFit;
 use quadstate_ekf::planar::PlanarRejection;
 
 /// The covariance a motion-capture sample carries, as the filter takes it.
@@ -31,6 +32,15 @@ pub(crate) const RESET_AFTER_REJECTIONS: u32 = 24;
 /// a degree; both windows are taken at the frames' stamps (the filter from its history).
 pub(crate) const TAKEOVER_POS_TOL_M: f64 = 0.01;
 pub(crate) const TAKEOVER_ATT_TOL_RAD: f64 = 0.01;
+
+/// One leg pair's current stance as the camera saw it: the sums of its frames' foot and
+/// body positions in the motion-capture frame, m.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub(crate) struct StanceFootholds {
+    foot_sum_mocap_m: Vector3<f64>,
+    body_sum_mocap_m: Vector3<f64>,
+    frames: u32,
+}
 
 /// The first frame of a run of gated frames and the filter's pose when it came.
 #[derive(Debug, Clone, Copy)]
@@ -111,7 +121,8 @@ impl Estimator {
         if !self.screen_mocap(&m, None) {
             return;
         }
-        self.observe_footholds(&m);
+        // The footholds are the camera's own (unlevelled) view, taken once the frame is fused.
+        let raw = m;
         let m = self.levelled(m);
         self.latest_mocap = Some(m);
         if let Some(p) = self.planar.as_mut() {
@@ -143,6 +154,8 @@ impl Estimator {
         let gated = |r: &Result<f64, UpdateError>| matches!(r, Err(UpdateError::Gated { .. }));
         if gated(&att) || gated(&pos) {
             self.rejections.count(RejectReason::Gated);
+        } else {
+            self.observe_footholds(&raw);
         }
         self.mocap_att_rejections_in_row = if gated(&att) {
             self.mocap_att_rejections_in_row + 1
@@ -186,7 +199,7 @@ impl Estimator {
                     f.reset_position(&Vector3::from(m.pos_world_m), 0.002, 0.3);
                 }
             }
-            self.history.clear();
+            self.forget_the_past();
             self.mocap_rejections_in_row = 0;
             self.mocap_att_rejections_in_row = 0;
             self.takeover = None;
@@ -206,26 +219,24 @@ impl Estimator {
             .or(self.filter.as_ref())
     }
 
-    /// Fuses a motion-capture sample at its own time: from the filter of the last cycle at or
-    /// before its stamp, update, then re-run the later cycles with their stored inputs.
-    /// `None` (nothing changed) for a frame older than every cycle of a full history: it
-    /// cannot be fused at its own time, and fused now it would pull the state towards a past
-    /// pose. Until the history is full, after a start or a reset, such a frame is fused now,
-    /// as the frames in flight then are.
     /// The stance feet at the frame's time in the frame's own coordinates, from the camera's
     /// pose and the legs of the cycle the frame falls in (no filter state: the fit does not
-    /// see its own correction). Each stance gives the fit one foothold, its frames' mean, when
-    /// it ends (the frames of one stance are one foothold, not tens). A frame older than the
-    /// history, or one before any cycle, gives none.
+    /// see its own correction), for a frame the filter fused. Each stance gives the fit one
+    /// foothold, its frames' mean, with the body's mean place, when a frame finds the leg
+    /// lifted (the frames of one stance are one foothold, not tens). A frame before every
+    /// cycle of the history, or more than `legs_stale_ms` after the one it falls in (after an
+    /// IMU silence), gives none.
     fn observe_footholds(&mut self, m: &MocapSample) {
         if self.cfg.mocap_tilt_prior_sigma_rad <= 0.0 {
             return;
         }
+        let stale_ns = (self.cfg.legs_stale_ms * 1e6) as u64;
         let Some(legs) = self
             .history
             .iter()
             .rev()
             .find(|c| c.stamp_ns <= m.header.stamp_ns)
+            .filter(|c| m.header.stamp_ns - c.stamp_ns <= stale_ns)
             .and_then(|c| c.legs)
         else {
             return;
@@ -233,48 +244,67 @@ impl Estimator {
         let mocap_from_body = from_wxyz(m.world_from_body);
         let body_mocap_m = Vector3::from(m.pos_world_m);
         for i in 0..2 {
-            let (sum_m, frames) = &mut self.stance_footholds[i];
+            let stance = &mut self.stance_footholds[i];
             if legs.contact[i] != 0 {
                 let foot_body_m = crate::cycle::stance_leg(&self.cfg, &legs, i).foot_body_m();
-                *sum_m += body_mocap_m + mocap_from_body * foot_body_m;
-                *frames += 1;
-            } else if *frames > 0 {
-                self.mocap_tilt
-                    .observe_foothold(&(*sum_m / f64::from(*frames)));
-                *sum_m = Vector3::zeros();
-                *frames = 0;
+                stance.foot_sum_mocap_m += body_mocap_m + mocap_from_body * foot_body_m;
+                stance.body_sum_mocap_m += body_mocap_m;
+                stance.frames += 1;
+            } else if stance.frames > 0 {
+                let n = f64::from(stance.frames);
+                self.mocap_tilt.observe_foothold(
+                    &(stance.foot_sum_mocap_m / n),
+                    &(stance.body_sum_mocap_m / n),
+                );
+                *stance = StanceFootholds::default();
             }
         }
     }
 
-    /// The frame in the levelled world: its pose turned by the fitted world_from_mocap.
-    /// (Its covariance is left as it is: a turn of tenths of a degree changes it by well
-    /// under 1 %.)
+    /// The frame in the levelled world: its pose turned by the fitted world_from_mocap about
+    /// the motion-capture frame's origin, and its position covariance with it (the attitude
+    /// error is the body's, which the turn does not change). The fit's own uncertainty is
+    /// not added: docs/decisions.md, "The motion-capture frame levelled from the footholds".
     fn levelled(&self, mut m: MocapSample) -> MocapSample {
         if self.cfg.mocap_tilt_prior_sigma_rad <= 0.0 {
             return m;
         }
-        let world_from_mocap = self.mocap_tilt.world_from_mocap();
+        let world_from_mocap = self.mocap_tilt.fit().world_from_mocap;
         let p = world_from_mocap * Vector3::from(m.pos_world_m);
         let q = world_from_mocap * from_wxyz(m.world_from_body);
         m.pos_world_m = p.into();
         m.world_from_body = [q.w, q.i, q.j, q.k];
+        let mut turn = Mat6::identity();
+        turn.fixed_view_mut::<3, 3>(3, 3)
+            .copy_from(world_from_mocap.to_rotation_matrix().matrix());
+        let cov = turn * mocap_covariance(&m) * turn.transpose();
+        for (i, row) in m.pose_covariance.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = cov[(i, j)];
+            }
+        }
         m
     }
 
-    /// The fitted rotation from the motion-capture frame to the levelled world (identity
-    /// with `estimator.mocap_tilt_prior_sigma_rad` = 0), and the footholds and the patches of
-    /// ground it is fitted on.
-    pub fn world_from_mocap(&self) -> (nalgebra::UnitQuaternion<f64>, (u64, u64)) {
+    /// The fitted levelling of the motion-capture frame and what it is fitted on (the
+    /// identity and nothing with `estimator.mocap_tilt_prior_sigma_rad` = 0).
+    pub fn mocap_frame_fit(&self) -> MocapFrameFit {
         if self.cfg.mocap_tilt_prior_sigma_rad <= 0.0 {
-            return (nalgebra::UnitQuaternion::identity(), (0, 0));
+            return MocapFrameFit {
+                world_from_mocap: nalgebra::UnitQuaternion::identity(),
+                footholds: 0,
+                patches: 0,
+            };
         }
-        (
-            self.mocap_tilt.world_from_mocap(),
-            self.mocap_tilt.footholds(),
-        )
+        self.mocap_tilt.fit()
     }
 
+    /// Fuses a motion-capture sample at its own time: from the filter of the last cycle at or
+    /// before its stamp, update, then re-run the later cycles with their stored inputs.
+    /// `None` (nothing changed) for a frame older than every cycle of a full history: it
+    /// cannot be fused at its own time, and fused now it would pull the state towards a past
+    /// pose. Until the history is full, after a start or a reset, such a frame is fused now,
+    /// as the frames in flight then are.
     pub(crate) fn fuse_mocap(
         &mut self,
         m: &MocapSample,

@@ -8,7 +8,10 @@
 //! rate is noisy by 0.02 rad/s per axis (0.03–0.1 in norm at rest), which a threshold on the
 //! sample alone would read as motion; the rate is as read, not bias-corrected, because
 //! after a fall the filter's bias estimate may be off by more than the threshold while the
-//! gyro's own bias is far below it. No clock: time is the samples' intervals.
+//! gyro's own bias is far below it. An interval longer than the low-pass's time constant
+//! (an IMU gap) starts the stillness over: what was not seen is not rest. The estimator
+//! starts it over too wherever it forgets its history. No clock: time is the samples'
+//! intervals.
 
 use nalgebra::Vector3;
 use quadstate_messages::{imu_flags, ImuSample, GRAVITY_MPS2};
@@ -31,7 +34,15 @@ impl RestDetector {
         let rate = Vector3::from(imu.gyro_radps);
         let accel = Vector3::from(imu.accel_mps2);
         let tau_s = cfg.rest_s / 4.0;
-        let a = (dt_s / (tau_s + dt_s)).clamp(0.0, 1.0);
+        // A gap longer than the low-pass's memory was not seen: stillness starts over, from
+        // this sample, and the gap is not counted as still.
+        let seen_s = if (0.0..=tau_s).contains(&dt_s) {
+            dt_s
+        } else {
+            *self = Self::default();
+            0.0
+        };
+        let a = seen_s / (tau_s + seen_s);
         let rate_lp = match self.rate_lp_radps.as_mut() {
             Some(lp) => {
                 *lp += (rate - *lp) * a;
@@ -46,7 +57,11 @@ impl RestDetector {
         let still = imu.flags & imu_flags::SATURATED == 0
             && rate_lp.norm() < cfg.rest_gyro_radps
             && (self.accel_lp_mps2.norm() - GRAVITY_MPS2).abs() < cfg.rest_accel_dev_mps2;
-        self.still_for_s = if still { self.still_for_s + dt_s } else { 0.0 };
+        self.still_for_s = if still {
+            self.still_for_s + seen_s
+        } else {
+            0.0
+        };
         self.still_for_s >= cfg.rest_s
     }
 }
@@ -108,6 +123,20 @@ mod tests {
             )),
             None
         );
+    }
+
+    #[test]
+    fn an_imu_gap_longer_than_the_low_pass_starts_the_rest_over() {
+        let cfg = quadstate_config::EstimatorSection::default();
+        let mut d = RestDetector::default();
+        let still = sample([0.0; 3], [0.0, 0.0, GRAVITY_MPS2]);
+        for _ in 0..150 {
+            assert!(!d.step(&cfg, &still, 0.001));
+        }
+        // 0.1 s unseen (under rest_s, over its low-pass's 50 ms): not counted as still.
+        assert!(!d.step(&cfg, &still, 0.1));
+        let again = (0..400).position(|_| d.step(&cfg, &still, 0.001));
+        assert!(matches!(again, Some(198..=200)), "{again:?}");
     }
 
     #[test]

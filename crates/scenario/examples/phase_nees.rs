@@ -15,8 +15,15 @@ const BINS: usize = 20;
 
 fn main() {
     let mut args = std::env::args().skip(1);
-    let seeds: u64 = args.next().and_then(|a| a.parse().ok()).unwrap_or(16);
-    let seconds: f64 = args.next().and_then(|a| a.parse().ok()).unwrap_or(15.0);
+    let number = |a: Option<String>, default: f64, what: &str| match a {
+        None => default,
+        Some(a) => a.parse().unwrap_or_else(|_| {
+            eprintln!("{what}: not a number: {a:?}");
+            std::process::exit(2)
+        }),
+    };
+    let seeds = number(args.next(), 16.0, "SEEDS") as u64;
+    let seconds = number(args.next(), 15.0, "SECONDS");
     let name = args.next().unwrap_or_else(|| "bound-60s".into());
     let path = args.next().map_or_else(
         || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/sim.toml"),
@@ -39,6 +46,8 @@ fn main() {
     let mut steps = [0u64; 4];
     // Per bin of time since the last touchdown: the velocity's per-axis sums, and the steps.
     let mut by_bin = [([0.0f64; 3], 0u64); BINS];
+    // The scenarios step at 1 kHz: the first 2 s are the standing start and the filter's
+    // settling, not judged (as in `nees`).
     let skip = 2000u64;
     for seed in 1..=seeds {
         let mut c = scenario.configure(&base);

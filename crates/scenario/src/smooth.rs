@@ -4,7 +4,10 @@
 //! Contract: [`rts`] runs a forward pass of the same error-state filter (`quadstate-ekf`,
 //! the same prediction and updates as the estimator, started from the estimator's own
 //! alignment) over the log in time order — every motion-capture frame fused at the IMU step
-//! of its capture stamp, the legs and gravity updates every step — keeping each step's prior
+//! of its capture stamp, the legs and gravity updates every step (not the estimator's
+//! levelling of the motion-capture frame, `estimator.mocap_tilt_prior_sigma_rad`, nor its
+//! zero-velocity update of a body still on no leg, `estimator.rest_*`: the two passes differ
+//! where the frame is levelled or the robot lies fallen) — keeping each step's prior
 //! and posterior; then the backward pass: with Φ the step's transition (I + F·dt, the F the
 //! filter propagates with), C = P⁺ₖ Φᵀ (P⁻ₖ₊₁)⁻¹ and x̂ₖ = x⁺ₖ ⊞ C (x̂ₖ₊₁ ⊟ x⁻ₖ₊₁), attitude
 //! errors in the body frame. It returns both passes on the IMU stamps. Memory: ≈4 KB per IMU
