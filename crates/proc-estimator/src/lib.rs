@@ -710,6 +710,20 @@ mod tests {
         assert_ne!(e.filter().expect("a filter").x, before.x);
     }
 
+    /// A leg sample, both legs 0.3 m long and still, with these contact flags.
+    fn legs_of_length_0_3(seq: u64, t_ns: u64, contact: [u8; 2]) -> LegState {
+        LegState {
+            header: Header {
+                seq,
+                stamp_ns: t_ns,
+                sent_ns: t_ns,
+            },
+            length_m: [0.3; 2],
+            contact,
+            ..Default::default()
+        }
+    }
+
     /// A body carried along x over a level floor (still until 0.3 s, then 0.2 s at 5 m/s²,
     /// then 1 m/s to 20 s, the IMU reading the same), its leg pairs in stance in turn
     /// (100 ms each), seen by a camera frame tilted by `mocap_from_world`: the estimator's
@@ -740,16 +754,7 @@ mod tests {
             let stance_pair = ((k / 100) % 2) as usize;
             let mut contact = [0u8; 2];
             contact[stance_pair] = 1;
-            e.offer_legs(LegState {
-                header: Header {
-                    seq: k + 1,
-                    stamp_ns: t,
-                    sent_ns: t,
-                },
-                length_m: [0.3; 2],
-                contact,
-                ..Default::default()
-            });
+            e.offer_legs(legs_of_length_0_3(k + 1, t, contact));
             let mut s = imu(k + 1, t);
             if (300..500).contains(&k) {
                 s.accel_mps2[0] = 5.0;
@@ -1012,16 +1017,7 @@ mod tests {
         for k in 0..1300u64 {
             let t = 1_000_000_000 + k * 1_000_000;
             if let Some(contact) = contact {
-                e.offer_legs(LegState {
-                    header: Header {
-                        seq: k + 1,
-                        stamp_ns: t,
-                        sent_ns: t,
-                    },
-                    length_m: [0.3; 2],
-                    contact,
-                    ..Default::default()
-                });
+                e.offer_legs(legs_of_length_0_3(k + 1, t, contact));
             }
             let mut s = imu(k + 1, t);
             if (200..300).contains(&k) {

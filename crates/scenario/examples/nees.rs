@@ -6,34 +6,16 @@
 //! `quadstate_scenario::consistency`).
 //! The test `tests/consistency.rs` asserts the ANEES; this prints the figures.
 
-use quadstate_config::Config;
+mod common;
+
 use quadstate_scenario::consistency::measure_on;
-use quadstate_scenario::Scenario;
 
 fn main() {
-    let mut args = std::env::args().skip(1);
-    let seeds = args.next().and_then(|a| a.parse().ok()).unwrap_or(16);
-    let seconds = args.next().and_then(|a| a.parse().ok()).unwrap_or(15.0);
-    let name = args.next().unwrap_or_else(|| "bound-60s".into());
-    let path = args.next().map_or_else(
-        || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/sim.toml"),
-        std::path::PathBuf::from,
-    );
-    let base = match Config::load(&path) {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("{e}");
-            std::process::exit(2);
-        }
-    };
-    let Some(scenario) = Scenario::from_name(&name) else {
-        eprintln!("no scenario {name:?}");
-        std::process::exit(2);
-    };
-    let c = measure_on(scenario, &base, seeds, seconds, 2.0);
+    let a = common::args();
+    let c = measure_on(a.scenario, &a.base, a.seeds, a.seconds, 2.0);
     println!(
-        "{name}: {} runs × {seconds} s, {} steps judged",
-        c.runs, c.judged_steps
+        "{}: {} runs × {} s, {} steps judged",
+        a.name, c.runs, a.seconds, c.judged_steps
     );
     for (name, g) in [
         ("attitude", c.attitude),

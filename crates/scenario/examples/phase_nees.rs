@@ -6,40 +6,16 @@
 //! the last touchdown of either pair, in 20 ms bins. The `nees` example gives the totals;
 //! this says which phase makes them.
 
-use quadstate_config::Config;
+mod common;
+
 use quadstate_scenario::consistency::step_nees;
-use quadstate_scenario::{run, Scenario};
+use quadstate_scenario::run;
 
 const BIN_MS: usize = 20;
 const BINS: usize = 20;
 
 fn main() {
-    let mut args = std::env::args().skip(1);
-    let number = |a: Option<String>, default: f64, what: &str| match a {
-        None => default,
-        Some(a) => a.parse().unwrap_or_else(|_| {
-            eprintln!("{what}: not a number: {a:?}");
-            std::process::exit(2)
-        }),
-    };
-    let seeds = number(args.next(), 16.0, "SEEDS") as u64;
-    let seconds = number(args.next(), 15.0, "SECONDS");
-    let name = args.next().unwrap_or_else(|| "bound-60s".into());
-    let path = args.next().map_or_else(
-        || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/sim.toml"),
-        std::path::PathBuf::from,
-    );
-    let base = match Config::load(&path) {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("{e}");
-            std::process::exit(2);
-        }
-    };
-    let Some(scenario) = Scenario::from_name(&name) else {
-        eprintln!("no scenario {name:?}");
-        std::process::exit(2);
-    };
+    let a = common::args();
     // Per phase (contact bits of the back and front pair): per block and axis the sum of
     // eᵢ² / Pᵢᵢ, and the steps.
     let mut by_phase = [[[0.0f64; 3]; 3]; 4];
@@ -49,13 +25,13 @@ fn main() {
     // The scenarios step at 1 kHz: the first 2 s are the standing start and the filter's
     // settling, not judged (as in `nees`).
     let skip = 2000u64;
-    for seed in 1..=seeds {
-        let mut c = scenario.configure(&base);
+    for seed in 1..=a.seeds {
+        let mut c = a.scenario.configure(&a.base);
         c.scenario.seed = seed;
         let mut k = 0u64;
         let mut last_contact = [0u8; 2];
         let mut since_touchdown_ms = usize::MAX;
-        run(scenario, &c, seconds, |s| {
+        run(a.scenario, &c, a.seconds, |s| {
             k += 1;
             for (last, now) in last_contact.iter_mut().zip(s.truth.contact) {
                 if now == 1 && *last == 0 {
@@ -86,7 +62,10 @@ fn main() {
             }
         });
     }
-    println!("{name}: {seeds} runs × {seconds} s; eᵢ² / Pᵢᵢ per axis x, y, z (1 if consistent)");
+    println!(
+        "{}: {} runs × {} s; eᵢ² / Pᵢᵢ per axis x, y, z (1 if consistent)",
+        a.name, a.seeds, a.seconds
+    );
     for (phase, label) in ["no pair", "back pair", "front pair", "both pairs"]
         .iter()
         .enumerate()
