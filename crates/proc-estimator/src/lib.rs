@@ -148,6 +148,8 @@ pub struct Estimator {
     mocap_tilt: quadstate_ekf::aiding::mocap_frame::MocapFrameTilt,
     /// Per leg pair, the current stance's footholds so far.
     stance_footholds: [mocap::StanceFootholds; 2],
+    /// The levelling the frames are turned by, following the fit.
+    levelling: mocap::Levelling,
     pub resets: u32,
     /// Motion-capture positions rejected in a row (the reset trigger).
     mocap_rejections_in_row: u32,
@@ -206,6 +208,7 @@ impl Estimator {
             history: Deque::new(),
             mocap_tilt,
             stance_footholds: [mocap::StanceFootholds::default(); 2],
+            levelling: mocap::Levelling::default(),
             resets: 0,
             mocap_rejections_in_row: 0,
             mocap_att_rejections_in_row: 0,
@@ -726,13 +729,13 @@ mod tests {
 
     /// A body carried along x over a level floor (still until 0.3 s, then 0.2 s at 5 m/s²,
     /// then 1 m/s to 20 s, the IMU reading the same), its leg pairs in stance in turn
-    /// (100 ms each), seen by a camera frame tilted by `mocap_from_world`: the estimator's
-    /// fitted levelling after it. (The legs' rates are not the motion's: their updates are
+    /// (100 ms each), seen by a camera frame tilted by `mocap_from_world`: the estimator
+    /// after it. (The legs' rates are not the motion's: their updates are
     /// given noise enough not to weigh.)
     fn carried_past_a_tilted_camera(
         prior_sigma_rad: f64,
         mocap_from_world: nalgebra::UnitQuaternion<f64>,
-    ) -> quadstate_ekf::aiding::mocap_frame::MocapFrameFit {
+    ) -> Estimator {
         let mut cfg = quadstate_config::EstimatorSection::default();
         cfg.init_samples = 100;
         cfg.mocap_tilt_prior_sigma_rad = prior_sigma_rad;
@@ -771,28 +774,31 @@ mod tests {
                 e.offer_mocap(m);
             }
         }
-        e.mocap_frame_fit()
+        e
     }
 
     #[test]
     fn a_camera_frame_tilted_against_the_floor_is_levelled_from_the_footholds() {
         let mocap_from_world =
             nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.1f64.to_radians(), 0.0);
-        let fit = carried_past_a_tilted_camera(0.002, mocap_from_world);
+        let e = carried_past_a_tilted_camera(0.002, mocap_from_world);
+        // The levelling follows the fit slowly enough that no frame is gated for its steps
+        // (turned at once, each step moved the frames far from the origin by more than
+        // the gate: 198 frames gated, 5 resets).
+        assert_eq!((e.rejections.of(RejectReason::Gated), e.resets), (0, 0));
+        let fit = e.mocap_frame_fit();
         let (footholds, patches) = (fit.footholds, fit.patches);
-        // One foothold per stance of a fused frame: 100 stances of each pair in 20 s, less
-        // the first second's (the frames are gated until the filter takes the camera's
-        // attitude: its 0.1° tilt is 8σ of a frame's attitude noise) and the last, still
-        // open. A patch closes when the body has gone more than 0.5 m from where it stood
-        // at the patch's first foothold, so at each 0.6 m (six stances of 0.1 m) of the
-        // 19.6 m travelled.
-        assert!((180..=195).contains(&footholds), "{footholds}");
+        // One foothold per stance: 100 stances of each pair in 20 s (the first ones before
+        // the filter's alignment has a history, the last one still open). A patch closes
+        // when the body has gone more than 0.5 m from where it stood at the patch's first
+        // foothold, so at each 0.6 m (six stances of 0.1 m) of the 19.6 m travelled.
+        assert!((195..=200).contains(&footholds), "{footholds}");
         assert!((31..=33).contains(&patches), "{patches}");
         let up = fit.world_from_mocap * (mocap_from_world * Vector3::z());
         let left_deg = up.angle(&Vector3::z()).to_degrees();
         assert!(left_deg < 0.002, "{left_deg}° of the camera's 0.1° left");
         // With the key at 0 the frame is taken as calibrated.
-        let off = carried_past_a_tilted_camera(0.0, mocap_from_world);
+        let off = carried_past_a_tilted_camera(0.0, mocap_from_world).mocap_frame_fit();
         assert_eq!(
             (off.world_from_mocap, off.footholds, off.patches),
             (nalgebra::UnitQuaternion::identity(), 0, 0)

@@ -33,6 +33,54 @@ pub(crate) const RESET_AFTER_REJECTIONS: u32 = 24;
 pub(crate) const TAKEOVER_POS_TOL_M: f64 = 0.01;
 pub(crate) const TAKEOVER_ATT_TOL_RAD: f64 = 0.01;
 
+/// How fast the levelling a frame is turned by may follow the fit, rad/s (0.01°/s). The fit
+/// moves in a step each time a patch of ground closes, and a step of δ moves every later
+/// frame's position by x·δ at x from the frame's origin: 0.005° at 10 m is 0.9 mm, against
+/// frames trusted to 70 µm, and turned at once it had the filter gate frames and reset (5
+/// resets in the 20 s of the estimator's tilted-camera test). Followed at this rate a step
+/// takes half a second and moves a frame 10 µm at 30 m.
+pub(crate) const LEVELLING_SLEW_RADPS: f64 = 1.745e-4;
+
+/// The levelling applied to the frames: it follows the fit at no more than
+/// [`LEVELLING_SLEW_RADPS`], timed by the frames' stamps (which only increase).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Levelling {
+    world_from_mocap: nalgebra::UnitQuaternion<f64>,
+    last_stamp_ns: Option<u64>,
+}
+
+impl Default for Levelling {
+    fn default() -> Self {
+        Self {
+            world_from_mocap: nalgebra::UnitQuaternion::identity(),
+            last_stamp_ns: None,
+        }
+    }
+}
+
+impl Levelling {
+    /// The levelling for a frame stamped `stamp_ns`, one step closer to `fit`.
+    pub(crate) fn follow(
+        &mut self,
+        fit: &nalgebra::UnitQuaternion<f64>,
+        stamp_ns: u64,
+    ) -> nalgebra::UnitQuaternion<f64> {
+        let dt_s = self
+            .last_stamp_ns
+            .map_or(0.0, |t| stamp_ns.saturating_sub(t) as f64 * 1e-9);
+        self.last_stamp_ns = Some(stamp_ns);
+        let to_fit = self.world_from_mocap.rotation_to(fit);
+        let angle_rad = to_fit.angle();
+        let max_rad = LEVELLING_SLEW_RADPS * dt_s;
+        self.world_from_mocap = if angle_rad <= max_rad {
+            *fit
+        } else {
+            to_fit.powf(max_rad / angle_rad) * self.world_from_mocap
+        };
+        self.world_from_mocap
+    }
+}
+
 /// One leg pair's current stance as the camera saw it: the sums of its frames' foot and
 /// body positions in the motion-capture frame, m.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -154,7 +202,9 @@ impl Estimator {
         let gated = |r: &Result<f64, UpdateError>| matches!(r, Err(UpdateError::Gated { .. }));
         if gated(&att) || gated(&pos) {
             self.rejections.count(RejectReason::Gated);
-        } else {
+        }
+        // Only a frame fused whole gives footholds (not a gated nor a singular one).
+        if att.is_ok() && pos.is_ok() {
             self.observe_footholds(&raw);
         }
         self.mocap_att_rejections_in_row = if gated(&att) {
@@ -261,15 +311,17 @@ impl Estimator {
         }
     }
 
-    /// The frame in the levelled world: its pose turned by the fitted world_from_mocap about
-    /// the motion-capture frame's origin, and its position covariance with it (the attitude
+    /// The frame in the levelled world: its pose turned by the levelling (which follows the
+    /// fitted world_from_mocap, [`Levelling`]) about the motion-capture frame's origin, and its position covariance with it (the attitude
     /// error is the body's, which the turn does not change). The fit's own uncertainty is
     /// not added: docs/decisions.md, "The motion-capture frame levelled from the footholds".
-    fn levelled(&self, mut m: MocapSample) -> MocapSample {
+    fn levelled(&mut self, mut m: MocapSample) -> MocapSample {
         if self.cfg.mocap_tilt_prior_sigma_rad <= 0.0 {
             return m;
         }
-        let world_from_mocap = self.mocap_tilt.fit().world_from_mocap;
+        let world_from_mocap = self
+            .levelling
+            .follow(&self.mocap_tilt.fit().world_from_mocap, m.header.stamp_ns);
         let p = world_from_mocap * Vector3::from(m.pos_world_m);
         let q = world_from_mocap * from_wxyz(m.world_from_body);
         m.pos_world_m = p.into();

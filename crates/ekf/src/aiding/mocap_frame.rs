@@ -10,8 +10,8 @@
 //! unevenness is correlated over a stride or two, so footholds a few centimetres apart do
 //! not average it out, and counting them apart made the fit swing to 0.15° on uneven ground
 //! that has no tilt at all. Patches go by the body, not by the feet, because the front and
-//! rear feet stand a hip separation apart: a robot bounding in place fills one patch and
-//! leaves the frame as it is. The floor is level in the world (the stance models'
+//! rear feet stand a hip separation apart: a robot that bounds within half a metre of one
+//! place fills one patch and leaves the frame as it is. The floor is level in the world (the stance models'
 //! assumption), so the plane's normal is the world's up seen in the camera's frame:
 //! [`MocapFrameTilt::fit`] gives the rotation, without yaw, that takes it to +z, about the
 //! motion-capture frame's origin. With footholds along one line only the slope across it
@@ -285,7 +285,7 @@ mod tests {
         // the in-place one closed first and the last one still open.
         assert!((39..=40).contains(&f.patches), "{}", f.patches);
         let (a, _) = fit.slopes();
-        // The in-place patch's mean lies 0.45 mm above the travelled line's plane (its
+        // The in-place patch's mean lies 0.35 mm above the travelled line's plane (its
         // sloped footholds about x = 0.045 m): the slope is off by 0.17 %.
         let expected = 0.1f64.to_radians().tan();
         assert!(

@@ -19,18 +19,21 @@ pub fn args() -> Args {
         eprintln!("{what}");
         std::process::exit(2)
     };
-    let mut number = |default: f64, what: &str| match args.next() {
-        None => (default, None),
-        Some(a) => match a.parse() {
-            Ok(v) => (v, None),
-            Err(_) => (default, Some(format!("{what}: not a number: {a:?}"))),
+    let seeds = match args.next() {
+        None => 16,
+        Some(a) => match a.parse::<u64>() {
+            Ok(n) if n > 0 => n,
+            _ => refuse(format!("SEEDS: not a count of runs: {a:?}")),
         },
     };
-    let (seeds, e1) = number(16.0, "SEEDS");
-    let (seconds, e2) = number(15.0, "SECONDS");
-    if let Some(e) = e1.or(e2) {
-        refuse(e);
-    }
+    let seconds = match args.next() {
+        None => 15.0,
+        // An hour at most: the per-step sums are held for the whole run.
+        Some(a) => match a.parse::<f64>() {
+            Ok(s) if s > 0.0 && s <= 3600.0 => s,
+            _ => refuse(format!("SECONDS: not a duration in (0, 3600] s: {a:?}")),
+        },
+    };
     let name = args.next().unwrap_or_else(|| "bound-60s".into());
     let path = args.next().map_or_else(
         || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/sim.toml"),
@@ -40,7 +43,7 @@ pub fn args() -> Args {
     let scenario =
         Scenario::from_name(&name).unwrap_or_else(|| refuse(format!("no scenario {name:?}")));
     Args {
-        seeds: seeds as u64,
+        seeds,
         seconds,
         name,
         scenario,
