@@ -970,11 +970,18 @@ fn key_at(text: &str, offset: usize) -> String {
                 .then(|| l.trim_matches(['[', ']']).trim().to_string())
         })
         .unwrap_or_default();
-    match (section.is_empty(), key.starts_with('[')) {
-        (_, true) => key.trim_matches(['[', ']']).to_string(),
+    let named = match (section.is_empty(), key.starts_with('[')) {
+        (_, true) => key.trim_matches(['[', ']']).trim().to_string(),
         (true, false) => key,
-        (false, false) if key.is_empty() => section,
+        (false, false) if key.is_empty() => section.clone(),
         (false, false) => format!("{section}.{key}"),
+    };
+    // A line that names nothing (a lone `[`, an `= 1`): the table it is in, or "-" before
+    // any, so that an error always names where it is.
+    match (named.is_empty(), section.is_empty()) {
+        (false, _) => named,
+        (true, false) => section,
+        (true, true) => "-".to_string(),
     }
 }
 
@@ -1572,6 +1579,19 @@ impl Config {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_line_that_names_nothing_is_refused_naming_the_table_it_is_in() {
+        // A lone `[` (a fuzzed config found it named no key at all).
+        for (text, key) in [
+            ("[gait]\nrate_hz = 500.0\n[\n", "gait"),
+            ("[\n", "-"),
+            ("[gait]\n= 1\n", "gait"),
+        ] {
+            let e = Config::parse(text, Path::new("t.toml")).unwrap_err();
+            assert_eq!(e.key, key, "{text:?}: {e}");
+        }
+    }
+
     #[test]
     fn every_numeric_key_has_a_range_and_each_is_enforced() {
         let text = include_str!("../../../config/sim.toml");
