@@ -390,6 +390,15 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
         );
         std::thread::sleep(Duration::from_millis(20));
     }
+    // The frames gated until then: the estimate, on the IMU and legs alone since the set
+    // started, has drifted from the camera, and takes the camera's pose only after 24
+    // frames in a row that move as the IMU does (more than one run of them on a loaded
+    // machine, whose Python stamps jitter).
+    let gated_at_takeover = health_sub
+        .latest()
+        .unwrap()
+        .0
+        .map_or(0, |h| h.rejected_by_reason[RejectReason::Gated.index()]);
     match bus.publisher(topics::MOCAP) {
         Err(PortError::PublisherTaken { .. }) => {}
         other => panic!(
@@ -458,11 +467,13 @@ fn python_reads_a_live_set_and_feeds_it_motion_capture() {
     // holding the IMU reader off), passed over for a newer one: each counted, that is the
     // estimator's contract, not a fault of the Python path. Either way it is accounted for.
     // (A broken frame is refused and counted in every case, the equality above: one taken
-    // while the IMU was silent once went uncounted, 15 of 16.)
+    // while the IMU was silent once went uncounted, 15 of 16.) Once, on a loaded machine,
+    // 719 of 823 good frames were fused and 103 gated.
+    // The frames gated while the estimate took the camera over are the contract too.
     assert!(
-        (fused + too_late + superseded) * 10 >= (sent - broken) * 9,
-        "{fused} fused, {too_late} refused as too late, {superseded} passed over of {} good \
-         ({gated} gated)",
+        (fused + too_late + superseded + gated_at_takeover) * 10 >= (sent - broken) * 9,
+        "{fused} fused, {too_late} refused as too late, {superseded} passed over, \
+         {gated_at_takeover} gated while taking over, of {} good ({gated} gated in all)",
         sent - broken
     );
     // At least a second of estimates with motion capture fresh (the take-over waits for 24
