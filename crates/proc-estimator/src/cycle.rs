@@ -104,6 +104,4 @@ pub(crate) struct PendingCorrection {
     pub(crate) imu: ImuSample,
     pub(crate) legs: Option<LegState>,
     pub(crate) updates: bool,
-    /// Still for `estimator.rest_s` up to this sample (judged when it arrived).
-    pub(crate) at_rest: bool,
 }

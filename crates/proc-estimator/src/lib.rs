@@ -290,8 +290,11 @@ impl Estimator {
         let Some(f) = self.filter.as_mut() else {
             return;
         };
+        // Judged here, off the IMU → estimate path, on every predicted sample in order; the
+        // verdict stays with the cycle for a re-run.
+        let at_rest = self.rest.step(&self.cfg, &p.imu, p.dt_s);
         if p.updates {
-            correct(f, &self.cfg, &p.imu, p.legs.as_ref(), p.at_rest);
+            correct(f, &self.cfg, &p.imu, p.legs.as_ref(), at_rest);
         }
         if self.history.is_full() {
             self.history.pop_front();
@@ -302,7 +305,7 @@ impl Estimator {
             imu: p.imu,
             legs: p.legs,
             updates: p.updates,
-            at_rest: p.at_rest,
+            at_rest,
             after: f.clone(),
         });
     }
@@ -423,14 +426,12 @@ impl Estimator {
             return Some(self.restart_after_numeric_fault(s, flags, mocap_fresh));
         }
         self.cycles += 1;
-        let at_rest = self.rest.step(&self.cfg, s, dt_s);
         self.pending = Some(PendingCorrection {
             stamp_ns: now,
             dt_s,
             imu: *s,
             legs,
             updates: self.cycles % u64::from(self.cfg.updates_every_cycles.max(1)) == 0,
-            at_rest,
         });
         // Rejections since the last estimate (updates of the previous cycle, motion capture).
         if f.rejected > self.rejections_reported {
@@ -1012,13 +1013,14 @@ mod tests {
     }
 
     /// A body at rest is shoved (0.1 s at 5 m/s² up: 0.5 m/s the filter integrates, with
-    /// nothing to correct it), then lies still for 1 s: its estimated vertical velocity
-    /// after, and the
-    /// zero-velocity updates fused. `contact`: the legs' flags (None: no leg data at all).
-    fn shoved_then_still(rest_sigma_mps: f64, contact: Option<[u8; 2]>) -> (f64, u64) {
-        let mut cfg = quadstate_config::EstimatorSection::default();
+    /// nothing to correct it), then lies still for 1 s, under the estimator settings `cfg`:
+    /// its estimated vertical velocity after, and the zero-velocity updates fused.
+    /// `contact`: the legs' flags (None: no leg data at all).
+    fn shoved_then_still(
+        mut cfg: quadstate_config::EstimatorSection,
+        contact: Option<[u8; 2]>,
+    ) -> (f64, u64) {
         cfg.init_samples = 100;
-        cfg.rest_velocity_sigma_mps = rest_sigma_mps;
         let mut e = Estimator::new(cfg);
         for k in 0..1300u64 {
             let t = 1_000_000_000 + k * 1_000_000;
@@ -1039,21 +1041,37 @@ mod tests {
 
     #[test]
     fn a_body_lying_still_on_no_leg_has_its_velocity_held_at_zero() {
-        // With no leg data, and with legs that report no contact (a robot on its back).
-        for contact in [None, Some([0, 0])] {
-            let (held, fused) = shoved_then_still(0.02, contact);
-            assert!(held.abs() < 0.01, "{contact:?}: {held} m/s after 1 s still");
-            // The low-pass (τ = 50 ms) forgets the shove's 5 m/s² to within 0.3 in 0.14 s,
-            // and rest is judged after 0.2 s still after that: about 0.66 s of the 1 s.
-            assert!((600..=700).contains(&fused), "{contact:?}: {fused}");
+        // With the estimator settings that ship: the robot's and the simulated robot's.
+        for (name, text) in [
+            ("robot.toml", include_str!("../../../config/robot.toml")),
+            ("sim.toml", include_str!("../../../config/sim.toml")),
+        ] {
+            let shipped = quadstate_config::Config::parse(text, std::path::Path::new(name))
+                .unwrap()
+                .estimator;
+            assert_eq!(shipped.rest_velocity_sigma_mps, 0.02, "{name}");
+            // With no leg data, and with legs that report no contact (a robot on its back).
+            for contact in [None, Some([0, 0])] {
+                let (held, fused) = shoved_then_still(shipped.clone(), contact);
+                assert!(
+                    held.abs() < 0.01,
+                    "{name}, {contact:?}: {held} m/s after 1 s still"
+                );
+                // The low-pass (τ = 50 ms) forgets the shove's 5 m/s² to within 0.3 in
+                // 0.14 s, and rest is judged after 0.2 s still after that: about 0.66 s of
+                // the 1 s.
+                assert!((600..=700).contains(&fused), "{name}, {contact:?}: {fused}");
+            }
+            // On a leg the stance update holds the body; the rest update stays out of it.
+            let (_, on_a_leg) = shoved_then_still(shipped.clone(), Some([1, 0]));
+            assert_eq!(on_a_leg, 0, "{name}");
+            // Off, the shove's 0.5 m/s stays.
+            let mut off = shipped;
+            off.rest_velocity_sigma_mps = 0.0;
+            let (unheld, none) = shoved_then_still(off, None);
+            assert!((unheld - 0.5).abs() < 0.05, "{name}: {unheld}");
+            assert_eq!(none, 0, "{name}");
         }
-        // Off, the shove's 0.5 m/s stays.
-        let (unheld, none) = shoved_then_still(0.0, None);
-        assert!((unheld - 0.5).abs() < 0.05, "{unheld}");
-        assert_eq!(none, 0);
-        // On a leg the stance update holds the body; the rest update stays out of it.
-        let (_, on_a_leg) = shoved_then_still(0.02, Some([1, 0]));
-        assert_eq!(on_a_leg, 0);
     }
 
     #[test]
