@@ -126,7 +126,7 @@ class RejectReason(enum.IntEnum):
     TOO_LATE = 11
 
 
-AID_SOURCE_NAMES: Tuple[str, ...] = ("mocap_attitude", "mocap_position", "stance_leg", "gravity", "magnetometer", "zero_velocity")
+AID_SOURCE_NAMES: Tuple[str, ...] = ("mocap_attitude", "mocap_position", "stance_leg", "gravity", "magnetometer", "zero_velocity", "zero_rate")
 
 
 class AidSource(enum.IntEnum):
@@ -138,6 +138,7 @@ class AidSource(enum.IntEnum):
     GRAVITY = 3
     MAGNETOMETER = 4
     ZERO_VELOCITY = 5
+    ZERO_RATE = 6
 
 
 class Header(ctypes.Structure):
@@ -455,14 +456,14 @@ class AidingStatus(ctypes.Structure):
 
     _fields_ = [
         ("header", Header),
-        ("sources", (AidRecord * 6)),
+        ("sources", (AidRecord * 7)),
     ]
     header: Header
-    sources: ctypes.Array[Any]  # AidRecord × [6]
+    sources: ctypes.Array[Any]  # AidRecord × [7]
 
-    TYPE_NAME = "quadstate.AidingStatus.v1"
+    TYPE_NAME = "quadstate.AidingStatus.v2"
     """The versioned name iceoryx2 matches the service's payload on."""
-    SIZE = 504
+    SIZE = 584
     ALIGN = 8
 
     @classmethod

@@ -60,6 +60,11 @@ const SETTINGS: &[(&str, fn(&mut OrientationOptions, f64))] = &[
         o.rest_gravity_sigma_mps2 = v
     }),
     ("accel_bias_sigma_mps2", |o, v| o.accel_bias_sigma_mps2 = v),
+    ("init_max_s", |o, v| o.init_max_s = v),
+    // 0: no zero-rate update at rest.
+    ("rest_zero_rate_sigma_radps", |o, v| {
+        o.rest_zero_rate_sigma_radps = v
+    }),
     ("gyro_noise_radps_rthz", |o, v| {
         o.filter.gyro_noise_radps_rthz = v
     }),
@@ -322,6 +327,14 @@ fn main() {
                     "settings": label(p),
                     "mean_deg": mean_without(p, None),
                     "per_trial_deg": scores[p].iter().map(objective).collect::<Vec<_>>(),
+                    "per_trial_inclination_deg": scores[p]
+                        .iter()
+                        .map(|s| s.inclination_rmse_deg)
+                        .collect::<Vec<_>>(),
+                    "per_trial_heading_deg": scores[p]
+                        .iter()
+                        .map(|s| s.heading_rmse_deg)
+                        .collect::<Vec<_>>(),
                 })
             })
             .collect();

@@ -406,6 +406,10 @@ mod trial_tests {
     /// trial 0.36°, VQF 0.43° there).
     const TRIAL_02_INCLINATION_BOUND_DEG: f64 = 0.5;
 
+    /// The 9D heading error on trial 04's excerpt with the gyro bias read at rest, against
+    /// without it, at most (measured 0.977° against 1.280°, 0.76×, 2026-12-25).
+    const WITH_AGAINST_WITHOUT: f64 = 0.85;
+
     #[test]
     fn the_zero_velocity_update_on_every_eighth_sample_scores_as_on_every_sample() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -443,6 +447,37 @@ mod trial_tests {
         assert!(
             rts.inclination_rmse_deg < one.inclination_rmse_deg,
             "{rts:?} vs {one:?}"
+        );
+    }
+
+    #[test]
+    fn the_gyro_bias_read_at_rest_holds_the_9d_heading_of_trial_04s_excerpt_between_its_rests() {
+        // Slow rotations with rests between them, a minute of them.
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../tests/data/broad/04_undisturbed_slow_rotation_with_breaks_A_60s.csv.gz");
+        let trial = read(&path).unwrap();
+        let on = OrientationOptions::nine_d();
+        assert!(
+            on.rest_zero_rate_sigma_radps > 0.0,
+            "9D reads the bias at rest"
+        );
+        let off = OrientationOptions {
+            rest_zero_rate_sigma_radps: 0.0,
+            ..on
+        };
+        let (with, without) = (
+            score(&trial, &estimate(&trial, &on).unwrap()),
+            score(&trial, &estimate(&trial, &off).unwrap()),
+        );
+        eprintln!("9D on the excerpt: {with:?} with the bias read at rest, {without:?} without");
+        assert!(
+            with.heading_rmse_deg < WITH_AGAINST_WITHOUT * without.heading_rmse_deg,
+            "{with:?} vs {without:?}"
+        );
+        // The tilt is gravity's: the update leaves it (0.527° against 0.523°).
+        assert!(
+            with.inclination_rmse_deg < 1.05 * without.inclination_rmse_deg,
+            "{with:?} vs {without:?}"
         );
     }
 

@@ -668,6 +668,10 @@ pub struct EstimatorSection {
     /// low-passed over `rest_s`/4, the rate's norm below `rest_gyro_radps` and the force's
     /// within `rest_accel_dev_mps2` of g, for `rest_s`.
     pub rest_velocity_sigma_mps: f64,
+    /// At the same rest, on a leg or not (a body at rest does not turn): the gyro reads its
+    /// bias, a zero-rate update with this 1σ, rad/s, on each update cycle (σ/√
+    /// `updates_every_cycles`; 0 = off; `quadstate_ekf::aiding::zero_rate`).
+    pub rest_zero_rate_sigma_radps: f64,
     pub rest_gyro_radps: f64,
     pub rest_accel_dev_mps2: f64,
     pub rest_s: f64,
@@ -759,6 +763,7 @@ impl Default for EstimatorSection {
             foothold_sigma_m: 0.02,
             foothold_patch_m: 0.5,
             rest_velocity_sigma_mps: 0.0,
+            rest_zero_rate_sigma_radps: 0.0,
             rest_gyro_radps: 0.05,
             rest_accel_dev_mps2: 0.3,
             rest_s: 0.2,

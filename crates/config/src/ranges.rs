@@ -176,6 +176,7 @@ pub const RANGES: &[(&str, Range)] = &[
     ("estimator.foothold_sigma_m", pos(1.0)),
     ("estimator.foothold_patch_m", pos(100.0)),
     ("estimator.rest_velocity_sigma_mps", between(0.0, 10.0)),
+    ("estimator.rest_zero_rate_sigma_radps", between(0.0, 1.0)),
     ("estimator.rest_gyro_radps", pos(1.0)),
     ("estimator.rest_accel_dev_mps2", pos(10.0)),
     ("estimator.rest_s", pos(60.0)),

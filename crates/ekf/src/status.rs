@@ -24,10 +24,12 @@ pub enum AidSource {
     Magnetometer = 4,
     /// A velocity pseudo-measurement (zero velocity of a body that does not travel).
     ZeroVelocity = 5,
+    /// The gyro bias read at rest (zero rate).
+    ZeroRate = 6,
 }
 
 impl AidSource {
-    pub const COUNT: usize = 6;
+    pub const COUNT: usize = 7;
     /// Every source, in index order.
     pub const ALL: [Self; Self::COUNT] = [
         Self::MocapAttitude,
@@ -36,6 +38,7 @@ impl AidSource {
         Self::Gravity,
         Self::Magnetometer,
         Self::ZeroVelocity,
+        Self::ZeroRate,
     ];
 
     /// Its name in reports and JSON.
@@ -47,6 +50,7 @@ impl AidSource {
             Self::Gravity => "gravity",
             Self::Magnetometer => "magnetometer",
             Self::ZeroVelocity => "zero_velocity",
+            Self::ZeroRate => "zero_rate",
         }
     }
 }

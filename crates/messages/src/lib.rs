@@ -703,7 +703,7 @@ impl Health {
 /// The estimator's aiding sources as `estimator/aiding` carries them: how many there are and
 /// their names by index (the filter's `AidSource` order).
 pub mod aid_source {
-    pub const COUNT: usize = 6;
+    pub const COUNT: usize = 7;
     pub const NAMES: [&str; COUNT] = [
         "mocap_attitude",
         "mocap_position",
@@ -711,6 +711,7 @@ pub mod aid_source {
         "gravity",
         "magnetometer",
         "zero_velocity",
+        "zero_rate",
     ];
 }
 
@@ -772,7 +773,7 @@ impl Default for AidRecord {
 /// with each health record; stamped when the loop hands it over).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
-#[type_name("quadstate.AidingStatus.v1")]
+#[type_name("quadstate.AidingStatus.v2")]
 pub struct AidingStatus {
     pub header: Header,
     /// By [`aid_source`] index.
@@ -938,7 +939,7 @@ const _: () = assert!(
     core::mem::size_of::<Health>() == 24 + 8 + 6 * 8 + 48 + 32 + 32 + 8 * reject_reason::COUNT
 );
 const _: () = assert!(core::mem::size_of::<AidRecord>() == 8 + 24 + 8 + 5 * 8);
-const _: () = assert!(core::mem::size_of::<AidingStatus>() == 24 + 6 * 80);
+const _: () = assert!(core::mem::size_of::<AidingStatus>() == 24 + 7 * 80);
 const _: () = assert!(core::mem::size_of::<SimTruth>() == 24 + 32 + 4 * 24 + 8 + 32 + 4 * 16 + 8);
 const _: () = assert!(core::mem::align_of::<ImuSample>() == 8);
 const _: () = assert!(core::mem::align_of::<StateEstimate>() == 8);

@@ -14,8 +14,8 @@ pub(crate) fn predict(f: &mut Filter, imu: &ImuSample, dt_s: f64) {
     f.predict_with(&gyro, &accel, dt_s, saturated);
 }
 
-/// The per-cycle updates of one IMU sample: gravity direction, stance legs, and zero
-/// velocity when the body is `at_rest` with no leg in stance.
+/// The per-cycle updates of one IMU sample: gravity direction, stance legs, zero velocity
+/// when the body is `at_rest` with no leg in stance, and zero rate when it is `at_rest`.
 pub(crate) fn correct(
     f: &mut Filter,
     cfg: &quadstate_config::EstimatorSection,
@@ -39,6 +39,12 @@ pub(crate) fn correct(
     if at_rest && !on_a_leg && cfg.rest_velocity_sigma_mps > 0.0 {
         let sigma = cfg.rest_velocity_sigma_mps / f64::from(cfg.updates_every_cycles.max(1)).sqrt();
         let _ = f.update_velocity(&Vector3::zeros(), sigma);
+    }
+    // A body at rest does not turn, on a leg or not: the gyro reads its bias.
+    if at_rest && cfg.rest_zero_rate_sigma_radps > 0.0 {
+        let sigma =
+            cfg.rest_zero_rate_sigma_radps / f64::from(cfg.updates_every_cycles.max(1)).sqrt();
+        let _ = f.update_zero_rate(&Vector3::from(imu.gyro_radps), sigma);
     }
 }
 

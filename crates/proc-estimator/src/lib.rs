@@ -997,11 +997,12 @@ mod tests {
                 r.last_fused_ns
             );
         }
-        // No legs, no magnetometer, no zero-velocity pseudo-measurement here.
+        // No legs, no magnetometer, no zero-velocity or zero-rate pseudo-measurement here.
         for source in [
             quadstate_ekf::AidSource::StanceLeg,
             quadstate_ekf::AidSource::Magnetometer,
             quadstate_ekf::AidSource::ZeroVelocity,
+            quadstate_ekf::AidSource::ZeroRate,
         ] {
             let r = &a.sources[source as usize];
             assert_eq!(
@@ -1072,6 +1073,65 @@ mod tests {
             assert!((unheld - 0.5).abs() < 0.05, "{name}: {unheld}");
             assert_eq!(none, 0, "{name}");
         }
+    }
+
+    /// A still, level robot whose gyro starts reading 0.01 rad/s about z at 0.5 s (a bias
+    /// that moved after the start's alignment), with the robot's estimator settings and the
+    /// zero-rate update's 1σ `sigma` (0: off), for 4 s: its gyro bias about z at the end, the
+    /// yaw it turned in the last second, and the zero-rate updates fused.
+    fn still_with_a_moved_bias(sigma: f64) -> (f64, f64, u64) {
+        let mut cfg = quadstate_config::Config::parse(
+            include_str!("../../../config/robot.toml"),
+            std::path::Path::new("robot.toml"),
+        )
+        .unwrap()
+        .estimator;
+        assert_eq!(
+            cfg.rest_zero_rate_sigma_radps, 0.0,
+            "robot.toml ships it off"
+        );
+        cfg.init_samples = 100;
+        cfg.rest_zero_rate_sigma_radps = sigma;
+        let mut e = Estimator::new(cfg);
+        let mut yaw_at_3s = f64::NAN;
+        for k in 0..4000u64 {
+            let mut s = imu(k + 1, 1_000_000_000 + k * 1_000_000);
+            if k >= 500 {
+                s.gyro_radps[2] = 0.01;
+            }
+            e.step(&s);
+            if k == 3000 {
+                yaw_at_3s = e
+                    .filter()
+                    .map_or(f64::NAN, |f| f.x.world_from_body.euler_angles().2);
+            }
+        }
+        let f = e.filter().unwrap();
+        let turned = f.x.world_from_body.euler_angles().2 - yaw_at_3s;
+        let fused = e.aiding_status(0).sources[quadstate_ekf::AidSource::ZeroRate as usize].fused;
+        (f.x.gyro_bias_radps.z, turned, fused)
+    }
+
+    #[test]
+    fn a_still_robot_learns_a_gyro_bias_about_the_vertical_when_the_zero_rate_key_is_set() {
+        let (bias_on, turned_on, fused_on) = still_with_a_moved_bias(0.002);
+        let (bias_off, turned_off, fused_off) = still_with_a_moved_bias(0.0);
+        eprintln!(
+            "bias z {bias_on} / {bias_off} rad/s, turned {turned_on} / {turned_off} rad in the \
+             last second, {fused_on} / {fused_off} fused (on / off)"
+        );
+        // Gravity cannot see a bias about the vertical of a level body: off, the filter
+        // takes the 0.01 rad/s for a turn.
+        assert!(bias_off.abs() < 1e-3, "{bias_off}");
+        assert!((turned_off - 0.01).abs() < 1e-3, "{turned_off}");
+        assert_eq!(fused_off, 0);
+        // On, the rest detector's verdict (0.2 s still, the rate low-passed) stays at rest
+        // through the step, and the bias is learned (0.00956 rad/s after the 3.5 s: the
+        // heading the bias turned before it was learned shares the innovation) while the
+        // heading stops turning (3e-5 rad in the last second).
+        assert!((bias_on - 0.01).abs() < 1e-3, "{bias_on}");
+        assert!(turned_on.abs() < 1e-4, "{turned_on}");
+        assert!(fused_on > 3500, "{fused_on}");
     }
 
     #[test]

@@ -9,6 +9,7 @@ pub mod magnetic_disturbance;
 pub mod magnetometer;
 pub mod mocap;
 pub mod mocap_frame;
+pub mod zero_rate;
 pub mod zero_velocity;
 
 use crate::{AidSource, Eskf, UpdateError};

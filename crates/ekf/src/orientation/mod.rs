@@ -9,7 +9,8 @@
 //!   pseudo-measurement on one sample in `zero_velocity_every`; the position held at zero
 //!   (it is not observable); the gravity direction at detected rest, on one sample in
 //!   `rest_gravity_every` (or the robot's quasi-static update on every sample,
-//!   [`GravityAid`]); the magnetometer's heading (9D) on one reading in
+//!   [`GravityAid`]), and with it the gyro bias read at the same rest
+//!   ([`crate::aiding::zero_rate`], when `rest_zero_rate_sigma_radps` is set); the magnetometer's heading (9D) on one reading in
 //!   `magnetometer_every`, its reading turned by the gyro's own attitude change over its
 //!   lag, and rejected or down-weighted while the field is disturbed
 //!   ([`crate::aiding::magnetic_disturbance`]).
@@ -31,8 +32,9 @@ use crate::{Eskf, Mat15, NominalState, Vec15, GRAVITY_MPS2};
 pub const MAX_MAGNETOMETER_DELAY_SAMPLES: usize = 32;
 
 /// Heading noise of the magnetometer update for 9D runs (1σ): loose, since indoor fields are
-/// disturbed; chosen by leave-one-trial-out cross-validation over the eight BROAD trials.
-pub const MAGNETOMETER_HEADING_SIGMA_RAD: f64 = 0.5;
+/// disturbed and differ from place to place; chosen by leave-one-trial-out cross-validation
+/// over the eight BROAD trials.
+pub const MAGNETOMETER_HEADING_SIGMA_RAD: f64 = 0.7;
 
 /// Where the orientation filter takes gravity's direction from the accelerometer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -68,6 +70,11 @@ pub struct OrientationOptions {
     /// fewer move the scores by more than they save (every 2nd, 4th, 8th: 0.583°, 0.581°,
     /// 0.586° against 0.579°, measured with the zero-velocity update on every 4th).
     pub rest_gravity_every: usize,
+    /// At the same detected rest and cadence as the gravity update, the gyro reads its bias:
+    /// a zero-rate update with this 1σ, rad/s, divided by √`rest_gravity_every` (0: none).
+    /// The gyro's own white noise per sample is the honest value: BROAD's reads 0.0015–0.0022
+    /// rad/s per axis at the trials' initial rests.
+    pub rest_zero_rate_sigma_radps: f64,
     /// Initial 1σ of the accelerometer bias, m/s².
     pub accel_bias_sigma_mps2: f64,
     /// Longest initial rest used for the alignment and the gyro bias, s.
@@ -120,6 +127,9 @@ impl Default for OrientationOptions {
             gravity: GravityAid::AtRest,
             rest_gravity_sigma_mps2: 0.03,
             rest_gravity_every: 1,
+            // 6D: off. Chosen by leave-one-trial-out cross-validation over the eight BROAD
+            // trials (docs/results.md, "The gyro bias read at rest").
+            rest_zero_rate_sigma_radps: 0.0,
             accel_bias_sigma_mps2: 0.01,
             init_max_s: 1.0,
             magnetometer_heading_sigma_rad: None,
@@ -135,23 +145,30 @@ impl Default for OrientationOptions {
 }
 
 impl OrientationOptions {
-    /// The 9D settings: heading from the magnetometer (`MAGNETOMETER_HEADING_SIGMA_RAD`), and
-    /// no gyro scale stage (it improves the inclination but worsens trial 04's heading, and
-    /// heading is what 9D is for: on the eight trials the cross-validation below chose it off).
-    /// The magnetometer's settings were chosen by leave-one-trial-out cross-validation over
-    /// the eight BROAD trials (docs/results.md, "BROAD, the eight trials"): of the lags
-    /// tried (0, 3, 4, 5 samples) 4 (14 ms) scores best; the about one reading in three
-    /// that repeats the one before scores a little better fused again than skipped (each is
-    /// turned by the same 4 samples, though a repeat is older).
+    /// The 9D settings: heading from the magnetometer (`MAGNETOMETER_HEADING_SIGMA_RAD`),
+    /// the gyro bias read at rest, and a gyro scale stage with a tighter prior than 6D's.
+    /// All chosen by leave-one-trial-out cross-validation over the eight BROAD trials
+    /// (docs/results.md, "The gyro bias read at rest"): with the bias held at each rest the
+    /// heading leans on the gyro more (σ 0.5 → 0.7 rad) and follows less of the field's
+    /// differences from place to place; the magnetometer's lag is 3 samples (10.5 ms; 4
+    /// before the bias was read at rest); the about one reading in three that repeats the
+    /// one before scores a little better fused again than skipped (each is turned by the
+    /// same lag, though a repeat is older). The gyro scale stage at 6D's 0.5 % prior cost
+    /// trial 04's heading (1.08° → 1.85°, without the bias read at rest); at 0.1 %, with
+    /// it, the stage takes trial 04's total from 1.24° to 0.85°.
     pub fn nine_d() -> Self {
         let six = Self::default();
         Self {
             filter: crate::FilterParams {
-                gyro_scale_sigma: 0.0,
+                gyro_scale_sigma: 0.001,
                 ..six.filter
             },
+            // BROAD's gyro reads 0.0015–0.0022 rad/s of white noise per axis at rest: the
+            // cross-validation chose 0.001 of 0.001, 0.002 and 0.004 (below the noise the
+            // filter claims to know the bias better than the readings can tell it).
+            rest_zero_rate_sigma_radps: 0.001,
             magnetometer_heading_sigma_rad: Some(MAGNETOMETER_HEADING_SIGMA_RAD),
-            magnetometer_delay_s: 0.014,
+            magnetometer_delay_s: 0.0105,
             magnetometer_skip_repeated: false,
             // Every second reading: the eight trials' mean moves by 4e-4° (every fourth:
             // 5e-4°, but trial 02 by 0.03°), at half the update cost.
@@ -397,8 +414,12 @@ impl OrientationFilter {
         match o.gravity {
             GravityAid::AtRest => {
                 if self.rest_run >= self.rest_samples && k % gravity_every == 0 {
-                    let sigma = o.rest_gravity_sigma_mps2 / libm::sqrt(gravity_every as f64);
-                    let _ = f.update_gravity_with_sigma(accel_mps2, sigma);
+                    let thin = libm::sqrt(gravity_every as f64);
+                    let _ =
+                        f.update_gravity_with_sigma(accel_mps2, o.rest_gravity_sigma_mps2 / thin);
+                    if o.rest_zero_rate_sigma_radps > 0.0 {
+                        let _ = f.update_zero_rate(&gyro_in, o.rest_zero_rate_sigma_radps / thin);
+                    }
                 }
             }
             GravityAid::QuasiStatic => {
