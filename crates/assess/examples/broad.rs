@@ -36,9 +36,9 @@ fn main() {
     }
     if let Some(v) = env("MAG") {
         o.magnetometer_heading_sigma_rad = Some(v);
-        o.filter.gyro_scale_sigma = quadstate_ekf::orientation::OrientationOptions::nine_d()
-            .filter
-            .gyro_scale_sigma;
+        let nine = quadstate_ekf::orientation::OrientationOptions::nine_d();
+        o.filter.gyro_scale_sigma = nine.filter.gyro_scale_sigma;
+        o.rest_zero_rate_sigma_radps = nine.rest_zero_rate_sigma_radps;
     }
     if let Some(v) = env("RG") {
         o.rest_gyro_radps = v;

@@ -240,9 +240,7 @@ pub fn estimate(
     o: &OrientationOptions,
 ) -> Result<Vec<UnitQuaternion<f64>>, EstimateError> {
     let mut out = Vec::with_capacity(trial.len());
-    run_filter(trial, o, None, false, |f| {
-        out.push(f.eskf.x.world_from_body)
-    })?;
+    run_filter(trial, o, None, false, |f| out.push(f.attitude()))?;
     Ok(out)
 }
 
@@ -305,7 +303,15 @@ pub fn smooth(
             smoothed[k] = x;
         }
     }
-    Ok(smoothed.iter().map(|x| x.world_from_body).collect())
+    // Published as the one pass is: carried past the IMU's delay with each sample's rate.
+    Ok(smoothed
+        .iter()
+        .enumerate()
+        .map(|(k, x)| {
+            let rate = unscaled(&trial.gyro_radps[k], &scale) - x.gyro_bias_radps;
+            quadstate_ekf::latency::ahead(x, &rate, o.imu_delay_s).world_from_body
+        })
+        .collect())
 }
 
 /// Why a trial cannot be estimated.
@@ -406,9 +412,9 @@ mod trial_tests {
     /// trial 0.36°, VQF 0.43° there).
     const TRIAL_02_INCLINATION_BOUND_DEG: f64 = 0.5;
 
-    /// The 9D heading error on trial 04's excerpt with the gyro bias read at rest, against
-    /// without it, at most (measured 0.977° against 1.280°, 0.76×, 2026-12-25).
-    const WITH_AGAINST_WITHOUT: f64 = 0.85;
+    /// The largest ratio of the 9D heading RMSE on trial 04's excerpt with the gyro bias read
+    /// at rest to the one without it (measured 0.977° against 1.280°, 0.76×, 2026-12-25).
+    const HEADING_WITH_TO_WITHOUT_MAX: f64 = 0.85;
 
     #[test]
     fn the_zero_velocity_update_on_every_eighth_sample_scores_as_on_every_sample() {
@@ -451,7 +457,7 @@ mod trial_tests {
     }
 
     #[test]
-    fn the_gyro_bias_read_at_rest_holds_the_9d_heading_of_trial_04s_excerpt_between_its_rests() {
+    fn the_gyro_bias_read_at_rest_lowers_the_9d_heading_error_on_trial_04s_excerpt() {
         // Slow rotations with rests between them, a minute of them.
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../../tests/data/broad/04_undisturbed_slow_rotation_with_breaks_A_60s.csv.gz");
@@ -471,7 +477,7 @@ mod trial_tests {
         );
         eprintln!("9D on the excerpt: {with:?} with the bias read at rest, {without:?} without");
         assert!(
-            with.heading_rmse_deg < WITH_AGAINST_WITHOUT * without.heading_rmse_deg,
+            with.heading_rmse_deg < HEADING_WITH_TO_WITHOUT_MAX * without.heading_rmse_deg,
             "{with:?} vs {without:?}"
         );
         // The tilt is gravity's: the update leaves it (0.527° against 0.523°).
@@ -571,7 +577,11 @@ mod gyro_scale_tests {
     /// The trial's scores with the default options (the stage on) and with the stage off,
     /// and the scale the stage ends with.
     fn with_and_without_the_stage(trial: &Trial) -> (Scores, Scores, Vector3<f64>) {
-        let on = OrientationOptions::default();
+        // The synthetic IMU has no delay of its own.
+        let on = OrientationOptions {
+            imu_delay_s: 0.0,
+            ..OrientationOptions::default()
+        };
         assert!(on.filter.gyro_scale_sigma > 0.0);
         let off = OrientationOptions {
             filter: quadstate_ekf::FilterParams {
@@ -613,6 +623,41 @@ mod gyro_scale_tests {
         // the stage and 0.055° with it (the estimate wanders by ~3e-4 before it settles), far
         // below what a real gyro's scale error costs (the test above: 0.54° → 0.18°).
         assert!(with.inclination_rmse_deg < 0.1, "{with:?} vs {without:?}");
+    }
+
+    #[test]
+    fn an_imu_whose_samples_lag_the_reference_is_published_ahead_by_its_delay() {
+        // The turning trial's IMU one sample (5 ms) behind its reference: each sample is
+        // the one before's.
+        let on_time = turning_trial(Vector3::zeros());
+        let mut late = on_time.clone();
+        for k in (1..late.len()).rev() {
+            late.gyro_radps[k] = late.gyro_radps[k - 1];
+            late.accel_mps2[k] = late.accel_mps2[k - 1];
+        }
+        let inclination = |trial: &Trial, delay_s: f64| {
+            let o = OrientationOptions {
+                imu_delay_s: delay_s,
+                ..OrientationOptions::default()
+            };
+            score(trial, &estimate(trial, &o).unwrap()).inclination_rmse_deg
+        };
+        let (truth, lagging, compensated) = (
+            inclination(&on_time, 0.0),
+            inclination(&late, 0.0),
+            inclination(&late, 0.005),
+        );
+        eprintln!(
+            "inclination: {truth:.3}° on time, {lagging:.3}° a sample late, \
+             {compensated:.3}° late and published ahead by it"
+        );
+        // 1.5 rad/s × 5 ms is 0.43° behind while turning (measured: 0.056° on time, 0.279°
+        // late, 0.060° compensated).
+        assert!(lagging > 3.0 * truth, "{lagging}° against {truth}°");
+        assert!(
+            compensated < truth + 0.02,
+            "{compensated}° against {truth}°"
+        );
     }
 
     /// A spinning sensor with a magnetometer: 1.5 s at rest, then 30 s turning about the
@@ -672,6 +717,8 @@ mod gyro_scale_tests {
             let o = OrientationOptions {
                 magnetometer_delay_s: delay_s,
                 mag_disturbance: None,
+                // The synthetic IMU has no delay of its own.
+                imu_delay_s: 0.0,
                 ..OrientationOptions::nine_d()
             };
             score(&trial, &estimate(&trial, &o).unwrap()).heading_rmse_deg
@@ -695,6 +742,8 @@ mod gyro_scale_tests {
             let o = OrientationOptions {
                 magnetometer_delay_s: 0.0,
                 mag_disturbance: rejection.then(Default::default),
+                // The synthetic IMU has no delay of its own.
+                imu_delay_s: 0.0,
                 ..OrientationOptions::nine_d()
             };
             score(&trial, &estimate(&trial, &o).unwrap()).heading_rmse_deg

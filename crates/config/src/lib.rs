@@ -669,12 +669,20 @@ pub struct EstimatorSection {
     /// within `rest_accel_dev_mps2` of g, for `rest_s`.
     pub rest_velocity_sigma_mps: f64,
     /// At the same rest, on a leg or not (a body at rest does not turn): the gyro reads its
-    /// bias, a zero-rate update with this 1σ, rad/s, on each update cycle (σ/√
-    /// `updates_every_cycles`; 0 = off; `quadstate_ekf::aiding::zero_rate`).
+    /// bias, a zero-rate update of the cycle's rate with this 1σ, rad/s, on each update
+    /// cycle (not divided by √`updates_every_cycles`: one sample is read; 0 = off;
+    /// `quadstate_ekf::aiding::zero_rate`). The honest σ is one sample's white noise: the
+    /// ADIS16354's 0.02 rad/s per axis at 1 kHz. A slow sway below `rest_gyro_radps` goes
+    /// into the bias.
     pub rest_zero_rate_sigma_radps: f64,
     pub rest_gyro_radps: f64,
     pub rest_accel_dev_mps2: f64,
     pub rest_s: f64,
+    /// The IMU's output lags the motion by this much, s (its own filter's group delay):
+    /// each estimate published is the filter's carried this far ahead with the sample's
+    /// rate and the velocity (`quadstate_ekf::latency`; 0 = as the filter has it). The
+    /// filter runs as the samples come.
+    pub imu_delay_s: f64,
     /// The process model of the published estimate.
     pub model: ProcessModel,
     pub filter: FilterSection,
@@ -767,6 +775,7 @@ impl Default for EstimatorSection {
             rest_gyro_radps: 0.05,
             rest_accel_dev_mps2: 0.3,
             rest_s: 0.2,
+            imu_delay_s: 0.0,
             model: ProcessModel::Eskf,
             filter: FilterSection::default(),
             planar: PlanarSection::default(),

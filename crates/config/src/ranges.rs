@@ -180,6 +180,7 @@ pub const RANGES: &[(&str, Range)] = &[
     ("estimator.rest_gyro_radps", pos(1.0)),
     ("estimator.rest_accel_dev_mps2", pos(10.0)),
     ("estimator.rest_s", pos(60.0)),
+    ("estimator.imu_delay_s", nonneg(0.1)),
     ("estimator.filter.gyro_noise_radps_rthz", pos(1.0)),
     ("estimator.filter.accel_noise_mps2_rthz", pos(10.0)),
     ("estimator.filter.accel_step_fraction", between(0.0, 1.0)),

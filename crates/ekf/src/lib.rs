@@ -81,6 +81,7 @@ pub mod aiding;
 pub mod check;
 pub mod gyro_scale;
 pub mod kernels;
+pub mod latency;
 pub mod orientation;
 pub mod params;
 pub mod planar;

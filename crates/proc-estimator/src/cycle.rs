@@ -1,5 +1,6 @@
 //! One filter cycle: the prediction with an IMU sample, then its updates (gravity
-//! direction, stance legs), and the corrections still pending from the last cycle.
+//! direction, stance legs, and at rest zero velocity on no leg and zero rate), and the
+//! corrections still pending from the last cycle.
 
 use super::*;
 use quadstate_config::StanceModel;
@@ -40,11 +41,13 @@ pub(crate) fn correct(
         let sigma = cfg.rest_velocity_sigma_mps / f64::from(cfg.updates_every_cycles.max(1)).sqrt();
         let _ = f.update_velocity(&Vector3::zeros(), sigma);
     }
-    // A body at rest does not turn, on a leg or not: the gyro reads its bias.
+    // A body at rest does not turn, on a leg or not: the gyro reads its bias (one sample's
+    // rate, so σ is not divided by √updates_every_cycles: the cycles skipped are not read).
     if at_rest && cfg.rest_zero_rate_sigma_radps > 0.0 {
-        let sigma =
-            cfg.rest_zero_rate_sigma_radps / f64::from(cfg.updates_every_cycles.max(1)).sqrt();
-        let _ = f.update_zero_rate(&Vector3::from(imu.gyro_radps), sigma);
+        let _ = f.update_zero_rate(
+            &Vector3::from(imu.gyro_radps),
+            cfg.rest_zero_rate_sigma_radps,
+        );
     }
 }
 

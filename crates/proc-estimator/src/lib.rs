@@ -181,7 +181,7 @@ pub struct Estimator {
     planar_model: bool,
     /// Cycles predicted since start (`updates_every_cycles` counts on it).
     cycles: u64,
-    /// Whether the IMU has been still (the zero-velocity update on no leg).
+    /// Whether the IMU has been still (the zero-velocity update on no leg, the zero rate).
     rest: rest::RestDetector,
     /// The smoother's window when it runs in place ([`Estimator::smooth_lagged`]), boxed
     /// (it is as large as the history) and taken out while in use.
@@ -280,7 +280,8 @@ impl Estimator {
         e
     }
 
-    /// Applies the updates of the last predicted cycle (gravity direction, stance legs) and
+    /// Applies the updates of the last predicted cycle (gravity direction, stance legs, at
+    /// rest zero velocity and zero rate) and
     /// keeps the cycle in the history. The process calls it after publishing the estimate, so
     /// the updates' cost is off the IMU → estimate path.
     pub fn correct(&mut self) {
@@ -509,7 +510,8 @@ impl Estimator {
         };
         // With the gyro scale stage, its share too.
         let sigma2 = f.variances();
-        let x = f.x;
+        // At the sample's stamp: past the IMU's own delay.
+        let x = quadstate_ekf::latency::ahead(&f.x, &f.last_gyro_body_radps, self.cfg.imu_delay_s);
         StateEstimate {
             header: Header {
                 stamp_ns: s.header.stamp_ns,
@@ -1114,7 +1116,7 @@ mod tests {
 
     #[test]
     fn a_still_robot_learns_a_gyro_bias_about_the_vertical_when_the_zero_rate_key_is_set() {
-        let (bias_on, turned_on, fused_on) = still_with_a_moved_bias(0.002);
+        let (bias_on, turned_on, fused_on) = still_with_a_moved_bias(0.02);
         let (bias_off, turned_off, fused_off) = still_with_a_moved_bias(0.0);
         eprintln!(
             "bias z {bias_on} / {bias_off} rad/s, turned {turned_on} / {turned_off} rad in the \
@@ -1125,13 +1127,56 @@ mod tests {
         assert!(bias_off.abs() < 1e-3, "{bias_off}");
         assert!((turned_off - 0.01).abs() < 1e-3, "{turned_off}");
         assert_eq!(fused_off, 0);
-        // On, the rest detector's verdict (0.2 s still, the rate low-passed) stays at rest
-        // through the step, and the bias is learned (0.00956 rad/s after the 3.5 s: the
-        // heading the bias turned before it was learned shares the innovation) while the
-        // heading stops turning (3e-5 rad in the last second).
+        // On, at the ADIS16354's own noise per 1 kHz sample (0.02 rad/s), the rest
+        // detector's verdict (0.2 s still, the rate low-passed) stays at rest through the
+        // step, and the bias is learned (0.00921 rad/s after the 3.5 s: the heading the bias
+        // turned before it was learned shares the innovation) while the heading stops
+        // turning (3e-5 rad in the last second, against 0.01 off).
         assert!((bias_on - 0.01).abs() < 1e-3, "{bias_on}");
         assert!(turned_on.abs() < 1e-4, "{turned_on}");
         assert!(fused_on > 3500, "{fused_on}");
+    }
+
+    #[test]
+    fn the_estimate_published_past_the_imus_delay_leads_the_filters_state_by_the_turn_in_it() {
+        // The robot's settings, turning at 1 rad/s about z from the start's alignment on.
+        let run = |delay_s: f64| {
+            let mut cfg = quadstate_config::Config::parse(
+                include_str!("../../../config/robot.toml"),
+                std::path::Path::new("robot.toml"),
+            )
+            .unwrap()
+            .estimator;
+            assert_eq!(cfg.imu_delay_s, 0.0, "robot.toml ships it off");
+            cfg.init_samples = 100;
+            cfg.imu_delay_s = delay_s;
+            let mut e = Estimator::new(cfg);
+            let mut last = None;
+            for k in 0..1000u64 {
+                let mut s = imu(k + 1, 1_000_000_000 + k * 1_000_000);
+                if k >= 100 {
+                    s.gyro_radps[2] = 1.0;
+                }
+                if let Some(published) = e.step(&s) {
+                    last = Some(published);
+                }
+            }
+            let published = last.unwrap();
+            let q = |w: [f64; 4]| {
+                nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                    w[0], w[1], w[2], w[3],
+                ))
+            };
+            let filter = e.filter().unwrap().x.world_from_body;
+            (q(published.world_from_body), filter)
+        };
+        let (late, late_filter) = run(0.0);
+        let (ahead, ahead_filter) = run(0.002);
+        // The filter runs the same either way; what is published leads by 1 rad/s × 2 ms.
+        assert!(late_filter.angle_to(&ahead_filter) < 1e-12);
+        let lead_rad = (late.inverse() * ahead).scaled_axis();
+        assert!((lead_rad.z - 0.002).abs() < 1e-5, "{lead_rad:?}");
+        assert!(lead_rad.xy().norm() < 1e-6, "{lead_rad:?}");
     }
 
     #[test]

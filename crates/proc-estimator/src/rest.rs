@@ -1,4 +1,4 @@
-//! Rest detection for the zero-velocity update of a body on no leg.
+//! Rest detection for the zero-velocity update of a body on no leg and the zero-rate update.
 //!
 //! Contract: [`RestDetector::step`] takes each IMU sample (in order, with its interval) and
 //! says whether the body has been still for `estimator.rest_s`: the rate and the specific

@@ -3,10 +3,15 @@
 //! Contract: the caller decides when the body is at rest. The rate as the filter takes it
 //! (corrected by the gyro scale stage's estimate, [`Eskf::corrected_rate`]) is then a
 //! measurement of the gyro bias state, with noise σ on each axis: the gyro's own white
-//! noise per sample is the honest σ. It is not gated (rest was decided from the same rate).
-//! It is what makes the bias about the vertical, which gravity cannot see, observable
-//! without a magnetometer, and it holds the whole bias through each rest. Records
-//! [`AidSource::ZeroRate`].
+//! noise per sample is the honest σ. It is not gated: the caller's rest detector is the
+//! judge, and a slow turn it lets through goes into the bias (on BROAD a stricter stillness
+//! scored worse at every σ tried: docs/results.md, "The gyro bias read at rest"). In the
+//! orientation filter it is what makes the bias about the vertical, which gravity cannot
+//! see, observable without a magnetometer, and it holds the whole bias through each rest.
+//! The gyro scale stage learns from it through its sensitivity (the bias state's to the
+//! scale error), as the augmented filter would; the direct term a model that reads the
+//! corrected rate adds, H_bg·diag(ω_m), is left out: at rest ω_m is the bias, ≤ 0.01 rad/s,
+//! so it is below 1e-5 rad/s per 0.1 % of scale error. Records [`AidSource::ZeroRate`].
 
 use nalgebra::{Matrix3, Vector3};
 

@@ -9,9 +9,9 @@
 //!   pseudo-measurement on one sample in `zero_velocity_every`; the position held at zero
 //!   (it is not observable); the gravity direction at detected rest, on one sample in
 //!   `rest_gravity_every` (or the robot's quasi-static update on every sample,
-//!   [`GravityAid`]), and with it the gyro bias read at the same rest
-//!   ([`crate::aiding::zero_rate`], when `rest_zero_rate_sigma_radps` is set); the magnetometer's heading (9D) on one reading in
-//!   `magnetometer_every`, its reading turned by the gyro's own attitude change over its
+//!   [`GravityAid`]), and with it (at rest only) the gyro bias read at the same rest
+//!   ([`crate::aiding::zero_rate`], when `rest_zero_rate_sigma_radps` is set); the
+//!   magnetometer's heading (9D) on one reading in `magnetometer_every`, its reading turned by the gyro's own attitude change over its
 //!   lag, and rejected or down-weighted while the field is disturbed
 //!   ([`crate::aiding::magnetic_disturbance`]).
 //! - The start (attitude, biases, first uncertainty, the field's reference) is the
@@ -70,15 +70,20 @@ pub struct OrientationOptions {
     /// fewer move the scores by more than they save (every 2nd, 4th, 8th: 0.583°, 0.581°,
     /// 0.586° against 0.579°, measured with the zero-velocity update on every 4th).
     pub rest_gravity_every: usize,
-    /// At the same detected rest and cadence as the gravity update, the gyro reads its bias:
-    /// a zero-rate update with this 1σ, rad/s, divided by √`rest_gravity_every` (0: none).
-    /// The gyro's own white noise per sample is the honest value: BROAD's reads 0.0015–0.0022
-    /// rad/s per axis at the trials' initial rests.
+    /// At the same detected rest and cadence as the gravity update ([`GravityAid::AtRest`]
+    /// only), the gyro reads its bias: a zero-rate update of one sample's rate with this 1σ,
+    /// rad/s (0: none). Not divided by √`rest_gravity_every`: a thinned update reads one
+    /// sample, not the mean of those skipped. The gyro's own white noise per sample is the
+    /// honest value: BROAD's reads 0.0015–0.0022 rad/s per axis at the trials' initial rests.
     pub rest_zero_rate_sigma_radps: f64,
     /// Initial 1σ of the accelerometer bias, m/s².
     pub accel_bias_sigma_mps2: f64,
     /// Longest initial rest used for the alignment and the gyro bias, s.
     pub init_max_s: f64,
+    /// The IMU's output lags the motion by this much, s: the attitude published for a
+    /// sample ([`OrientationFilter::attitude`]) is the filter's carried this far ahead with
+    /// the sample's rate ([`crate::latency`]); the filter itself runs as the samples come.
+    pub imu_delay_s: f64,
     /// 9D: heading from the magnetometer with this noise (1σ, rad); `None` = 6D.
     pub magnetometer_heading_sigma_rad: Option<f64>,
     /// The magnetometer's reading lags the gyro's by this much, s: each reading is turned by
@@ -132,6 +137,11 @@ impl Default for OrientationOptions {
             rest_zero_rate_sigma_radps: 0.0,
             accel_bias_sigma_mps2: 0.01,
             init_max_s: 1.0,
+            // BROAD's IMU samples lag its reference by about 0.6 samples: chosen by
+            // leave-one-trial-out cross-validation over the eight trials, 6D (seven folds
+            // of eight chose it; docs/results.md, "The IMU's delay"), and kept for 9D, one
+            // number for one sensor.
+            imu_delay_s: 0.0021,
             magnetometer_heading_sigma_rad: None,
             magnetometer_delay_s: 0.0,
             magnetometer_skip_repeated: false,
@@ -155,7 +165,7 @@ impl OrientationOptions {
     /// one before scores a little better fused again than skipped (each is turned by the
     /// same lag, though a repeat is older). The gyro scale stage at 6D's 0.5 % prior cost
     /// trial 04's heading (1.08° → 1.85°, without the bias read at rest); at 0.1 %, with
-    /// it, the stage takes trial 04's total from 1.24° to 0.85°.
+    /// it, the stage takes trial 04's total from 1.18° to 0.85°.
     pub fn nine_d() -> Self {
         let six = Self::default();
         Self {
@@ -163,9 +173,12 @@ impl OrientationOptions {
                 gyro_scale_sigma: 0.001,
                 ..six.filter
             },
-            // BROAD's gyro reads 0.0015–0.0022 rad/s of white noise per axis at rest: the
-            // cross-validation chose 0.001 of 0.001, 0.002 and 0.004 (below the noise the
-            // filter claims to know the bias better than the readings can tell it).
+            // BROAD's gyro reads 0.0015–0.0022 rad/s of white noise per axis at rest. The
+            // cross-validation chose 0.001 of 0.001, 0.002 and 0.004, a grid floored at
+            // about half that noise by judgement, not by the score: far below it the filter
+            // claims to know the bias better than the readings can tell, and 3e-5 scored
+            // better on 9D while it tilted the estimate (docs/results.md, "The gyro bias read
+            // at rest").
             rest_zero_rate_sigma_radps: 0.001,
             magnetometer_heading_sigma_rad: Some(MAGNETOMETER_HEADING_SIGMA_RAD),
             magnetometer_delay_s: 0.0105,
@@ -346,6 +359,17 @@ impl OrientationFilter {
         self.keep_priors = true;
     }
 
+    /// The attitude at the last sample's stamp: the filter's, carried `imu_delay_s` ahead
+    /// with the sample's bias-corrected rate.
+    pub fn attitude(&self) -> UnitQuaternion<f64> {
+        crate::latency::ahead(
+            &self.eskf.x,
+            &self.eskf.last_gyro_body_radps,
+            self.options.imu_delay_s,
+        )
+        .world_from_body
+    }
+
     /// The magnetic disturbance detector, when the options have one.
     pub fn magnetic_disturbance(&self) -> Option<&MagDisturbance> {
         self.disturbance.as_ref()
@@ -418,7 +442,7 @@ impl OrientationFilter {
                     let _ =
                         f.update_gravity_with_sigma(accel_mps2, o.rest_gravity_sigma_mps2 / thin);
                     if o.rest_zero_rate_sigma_radps > 0.0 {
-                        let _ = f.update_zero_rate(&gyro_in, o.rest_zero_rate_sigma_radps / thin);
+                        let _ = f.update_zero_rate(&gyro_in, o.rest_zero_rate_sigma_radps);
                     }
                 }
             }
@@ -624,6 +648,50 @@ mod tests {
         for (tilt_deg, _) in [every, fourth, quasi_static] {
             assert!(tilt_deg < 0.05, "{tilt_deg}° left");
         }
+    }
+
+    #[test]
+    fn the_gyro_bias_is_read_where_gravity_is_at_rest_and_never_with_the_quasi_static_update() {
+        // A still, level IMU whose gyro reads 0.005 rad/s about the vertical, which the
+        // start did not take out: 10 s of it.
+        let dt = 1.0 / 285.7;
+        let run = |gravity: GravityAid, every: usize| {
+            let o = OrientationOptions {
+                rest_zero_rate_sigma_radps: 0.002,
+                gravity,
+                rest_gravity_every: every,
+                ..OrientationOptions::default()
+            };
+            let mut f = OrientationFilter::new(&o, &start(), dt, None).unwrap();
+            let still = Vector3::new(0.0, 0.0, GRAVITY_MPS2);
+            let gyro = Vector3::new(0.0, 0.0, 0.005);
+            for _ in 0..(10.0 / dt) as usize {
+                f.step(&gyro, &still, None, dt);
+            }
+            let s = &f.eskf.status;
+            (
+                s.get(crate::AidSource::Gravity).fused,
+                s.get(crate::AidSource::ZeroRate).fused,
+                f.eskf.x.gyro_bias_radps.z,
+            )
+        };
+        let (gravity, zero_rate, bias) = run(GravityAid::AtRest, 1);
+        assert!(
+            zero_rate > 2700 && zero_rate == gravity,
+            "{zero_rate} {gravity}"
+        );
+        assert!((bias - 0.005).abs() < 1e-4, "{bias}");
+        // Thinned with the gravity update, on the same samples.
+        let (gravity, zero_rate, bias) = run(GravityAid::AtRest, 4);
+        assert!(
+            zero_rate > 650 && zero_rate == gravity,
+            "{zero_rate} {gravity}"
+        );
+        assert!((bias - 0.005).abs() < 1e-4, "{bias}");
+        // The robot's quasi-static update has no rest to read the bias at.
+        let (_, zero_rate, bias) = run(GravityAid::QuasiStatic, 1);
+        assert_eq!(zero_rate, 0);
+        assert!(bias.abs() < 1e-3, "{bias}");
     }
 
     #[test]
