@@ -118,6 +118,26 @@ const SETTINGS: &[(&str, fn(&mut OrientationOptions, f64))] = &[
             .get_or_insert_with(Default::default)
             .max_rejection_s = v
     }),
+    // 1: a magnet travelling with the sensor is learned and taken out (the defaults); 0:
+    // off. The settings below turn it on.
+    ("mag_hard_iron", |o, v| {
+        o.mag_hard_iron = (v != 0.0).then(|| o.mag_hard_iron.unwrap_or_default())
+    }),
+    ("mag_hard_iron_forget_s", |o, v| {
+        o.mag_hard_iron
+            .get_or_insert_with(Default::default)
+            .forget_s = v
+    }),
+    ("mag_hard_iron_noise_ut", |o, v| {
+        o.mag_hard_iron
+            .get_or_insert_with(Default::default)
+            .noise_ut = v
+    }),
+    ("mag_hard_iron_min_offset_ut", |o, v| {
+        o.mag_hard_iron
+            .get_or_insert_with(Default::default)
+            .min_offset_ut = v
+    }),
     ("mag_new_field_s", |o, v| {
         o.mag_disturbance
             .get_or_insert_with(Default::default)

@@ -80,7 +80,12 @@ impl Default for Options {
             max_lag_s: 2.0,
             lowpass: None,
             static_imu: None,
-            orientation: OrientationOptions::default(),
+            // The records are aligned in time before the estimator runs (the offset found):
+            // the IMU's delay is already taken out, so it is not carried ahead again.
+            orientation: OrientationOptions {
+                imu_delay_s: 0.0,
+                ..OrientationOptions::default()
+            },
         }
     }
 }

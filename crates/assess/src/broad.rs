@@ -413,7 +413,8 @@ mod trial_tests {
     const TRIAL_02_INCLINATION_BOUND_DEG: f64 = 0.5;
 
     /// The largest ratio of the 9D heading RMSE on trial 04's excerpt with the gyro bias read
-    /// at rest to the one without it (measured 0.977° against 1.280°, 0.76×, 2026-12-25).
+    /// at rest to the one without it (measured 1.001° against 1.302°, 0.77×, 2026-12-25, with
+    /// the IMU's delay; 0.977° against 1.280° before it).
     const HEADING_WITH_TO_WITHOUT_MAX: f64 = 0.85;
 
     #[test]
@@ -480,7 +481,7 @@ mod trial_tests {
             with.heading_rmse_deg < HEADING_WITH_TO_WITHOUT_MAX * without.heading_rmse_deg,
             "{with:?} vs {without:?}"
         );
-        // The tilt is gravity's: the update leaves it (0.527° against 0.523°).
+        // The tilt is gravity's: the update leaves it (0.480° against 0.475°).
         assert!(
             with.inclination_rmse_deg < 1.05 * without.inclination_rmse_deg,
             "{with:?} vs {without:?}"
@@ -658,6 +659,42 @@ mod gyro_scale_tests {
             compensated < truth + 0.02,
             "{compensated}° against {truth}°"
         );
+    }
+
+    #[test]
+    fn a_magnet_that_travels_with_the_sensor_is_learned_and_the_heading_follows_the_earths_field() {
+        // The turning trial with a magnetometer: the earth's field, and a magnet fixed to the
+        // sensor (its field constant in the body frame) from the start.
+        let earth_ut = Vector3::new(0.0, 15.0, -42.0);
+        let magnet_ut = Vector3::new(12.0, -8.0, 10.0);
+        let mut trial = turning_trial(Vector3::zeros());
+        let mut noise = uniform_noise(21);
+        for k in 0..trial.len() {
+            let q = trial.reference[k].unwrap();
+            trial.mag_ut[k] = q.inverse() * earth_ut
+                + magnet_ut
+                + Vector3::new(noise(0.3), noise(0.3), noise(0.3));
+            // Scored over the trial's second half, once the offset can have been learned.
+            trial.movement[k] = trial.t_s[k] > 0.5 * trial.t_s[trial.len() - 1];
+        }
+        let heading = |hard_iron: bool| {
+            let o = OrientationOptions {
+                // The synthetic IMU has no delay of its own, and its magnetometer no lag.
+                imu_delay_s: 0.0,
+                magnetometer_delay_s: 0.0,
+                mag_hard_iron: hard_iron.then(Default::default),
+                ..OrientationOptions::nine_d()
+            };
+            score(&trial, &estimate(&trial, &o).unwrap()).heading_rmse_deg
+        };
+        let (raw, learned) = (heading(false), heading(true));
+        eprintln!(
+            "heading RMSE with a magnet on the sensor: {raw:.3}° as read, {learned:.3}° learned"
+        );
+        // Measured: 61.6° as read, 2.4° learned (the heading comes back at the update's
+        // loose σ once the offset is known and the field learned with it is the reference).
+        assert!(raw > 30.0, "{raw}°");
+        assert!(learned < 4.0, "{learned}° against {raw}°");
     }
 
     /// A spinning sensor with a magnetometer: 1.5 s at rest, then 30 s turning about the

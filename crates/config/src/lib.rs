@@ -679,9 +679,11 @@ pub struct EstimatorSection {
     pub rest_accel_dev_mps2: f64,
     pub rest_s: f64,
     /// The IMU's output lags the motion by this much, s (its own filter's group delay):
-    /// each estimate published is the filter's carried this far ahead with the sample's
-    /// rate and the velocity (`quadstate_ekf::latency`; 0 = as the filter has it). The
-    /// filter runs as the samples come.
+    /// each 3D estimate published on `estimate/state` is the filter's carried this far ahead
+    /// with the sample's rate and the velocity (`quadstate_ekf::latency`; 0 = as the filter
+    /// has it). The filter runs as the samples come; motion capture and legs are still
+    /// matched by stamp to its state, τ behind, and the planar model's and the smoother's
+    /// estimates are not carried (docs/decisions.md, "The IMU's delay").
     pub imu_delay_s: f64,
     /// The process model of the published estimate.
     pub model: ProcessModel,

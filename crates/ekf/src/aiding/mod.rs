@@ -4,6 +4,7 @@
 
 pub mod feet;
 pub mod gravity;
+pub mod hard_iron;
 pub mod legs;
 pub mod magnetic_disturbance;
 pub mod magnetometer;

@@ -11,9 +11,13 @@
 //!   `rest_gravity_every` (or the robot's quasi-static update on every sample,
 //!   [`GravityAid`]), and with it (at rest only) the gyro bias read at the same rest
 //!   ([`crate::aiding::zero_rate`], when `rest_zero_rate_sigma_radps` is set); the
-//!   magnetometer's heading (9D) on one reading in `magnetometer_every`, its reading turned by the gyro's own attitude change over its
-//!   lag, and rejected or down-weighted while the field is disturbed
+//!   magnetometer's heading (9D) on one reading in `magnetometer_every`, its reading turned
+//!   by the gyro's own attitude change over its lag, a magnet travelling with the sensor
+//!   taken out of it once learned ([`crate::aiding::hard_iron`], when `mag_hard_iron` is
+//!   set), and rejected or down-weighted while the field is disturbed
 //!   ([`crate::aiding::magnetic_disturbance`]).
+//! - What is published for a sample ([`OrientationFilter::attitude`]) is the filter's
+//!   attitude carried `imu_delay_s` ahead ([`crate::latency`]).
 //! - The start (attitude, biases, first uncertainty, the field's reference) is the
 //!   caller's: an alignment belongs to the recording ([`OrientationStart`]).
 //! - No allocation, no clock, `no_std`, like the rest of the crate: the magnetometer's lag
@@ -22,6 +26,7 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 
+use crate::aiding::hard_iron::{HardIron, HardIronParams};
 use crate::aiding::magnetic_disturbance::{
     FieldShape, MagDisturbance, MagDisturbanceParams, MagVerdict,
 };
@@ -95,6 +100,10 @@ pub struct OrientationOptions {
     /// The heading update on one reading in this many (of those not skipped as repeated),
     /// its σ divided by √n.
     pub magnetometer_every: usize,
+    /// A magnet that travels with the sensor: its body-fixed field learned on line and taken
+    /// out of each reading before the disturbance detector and the heading update see it
+    /// ([`crate::aiding::hard_iron`]); `None`: readings as they come.
+    pub mag_hard_iron: Option<HardIronParams>,
     /// Magnetic disturbance rejection for the heading update (9D), seeded with the field of
     /// the initial rest; `None`: every reading is used.
     pub mag_disturbance: Option<MagDisturbanceParams>,
@@ -146,6 +155,7 @@ impl Default for OrientationOptions {
             magnetometer_delay_s: 0.0,
             magnetometer_skip_repeated: false,
             magnetometer_every: 1,
+            mag_hard_iron: None,
             mag_disturbance: None,
             // Chosen by leave-one-trial-out cross-validation over the eight BROAD trials
             // (docs/results.md, "BROAD, the eight trials").
@@ -279,6 +289,10 @@ pub struct OrientationFilter {
     options: OrientationOptions,
     fixed_gyro_scale: Option<Vector3<f64>>,
     disturbance: Option<MagDisturbance>,
+    hard_iron: Option<HardIron>,
+    /// Whether the hard-iron offset has been known once (the disturbance detector then took
+    /// the field learned with it as its reference).
+    hard_iron_known: bool,
     mag_lag: usize,
     recent: AttitudeRing,
     gyro_attitude: UnitQuaternion<f64>,
@@ -340,6 +354,8 @@ impl OrientationFilter {
             options: *options,
             fixed_gyro_scale,
             disturbance,
+            hard_iron: options.mag_hard_iron.map(HardIron::new),
+            hard_iron_known: false,
             mag_lag,
             recent: AttitudeRing::new(mag_lag + 1),
             gyro_attitude: UnitQuaternion::identity(),
@@ -458,7 +474,9 @@ impl OrientationFilter {
             self.last_mag_ut = None;
             return;
         };
-        let repeated = o.magnetometer_skip_repeated && self.last_mag_ut == Some(*mag_ut);
+        // A magnetometer slower than the IMU repeats its last reading.
+        let fresh = self.last_mag_ut != Some(*mag_ut);
+        let repeated = o.magnetometer_skip_repeated && !fresh;
         self.last_mag_ut = Some(*mag_ut);
         let mag_every = o.magnetometer_every.max(1);
         let offered = o.magnetometer_heading_sigma_rad.is_some() && !repeated;
@@ -470,12 +488,42 @@ impl OrientationFilter {
             offered && self.mag_readings % mag_every == 0,
         ) {
             let sigma = sigma / libm::sqrt(mag_every as f64);
-            // The reading is the field at the body's attitude `mag_lag` samples ago.
-            let mag = match self.recent.oldest() {
-                Some(then) if self.mag_lag > 0 => (self.gyro_attitude.inverse() * then) * mag_ut,
-                _ => *mag_ut,
+            // The reading is the field at the body's attitude `mag_lag` samples ago: the
+            // turn since, from the gyro's own attitudes.
+            let turn = match self.recent.oldest() {
+                Some(then) if self.mag_lag > 0 => Some(self.gyro_attitude.inverse() * then),
+                _ => None,
             };
             let interval_s = core::mem::take(&mut self.mag_interval_s);
+            // A magnet that travels with the sensor: its field out of the reading, once
+            // known, learned with the attitude the reading was taken at.
+            let raw = match self.hard_iron.as_mut() {
+                Some(cal) => {
+                    // A repeat is older than the lag says: it would pair a reading with the
+                    // wrong attitude.
+                    if fresh {
+                        let then = turn.map_or(f.x.world_from_body, |t| f.x.world_from_body * t);
+                        cal.step(mag_ut, &then, interval_s);
+                    }
+                    match cal.offset() {
+                        Some(b) => {
+                            // The start's reference field had the magnet's in it: the field
+                            // learned with the offset is the earth's.
+                            if !self.hard_iron_known {
+                                self.hard_iron_known = true;
+                                let shape = FieldShape::of(&cal.field_world_ut());
+                                if let (Some(d), Some(shape)) = (self.disturbance.as_mut(), shape) {
+                                    d.seed(shape);
+                                }
+                            }
+                            mag_ut - b
+                        }
+                        None => *mag_ut,
+                    }
+                }
+                None => *mag_ut,
+            };
+            let mag = turn.map_or(raw, |t| t * raw);
             let verdict = match self.disturbance.as_mut() {
                 Some(d) => d.step(
                     &(f.x.world_from_body * mag),
