@@ -61,6 +61,9 @@ const SETTINGS: &[(&str, fn(&mut OrientationOptions, f64))] = &[
     }),
     ("accel_bias_sigma_mps2", |o, v| o.accel_bias_sigma_mps2 = v),
     ("init_max_s", |o, v| o.init_max_s = v),
+    ("rest_zero_rate_every", |o, v| {
+        o.rest_zero_rate_every = v as usize
+    }),
     ("imu_delay_s", |o, v| o.imu_delay_s = v),
     // 0: no zero-rate update at rest.
     ("rest_zero_rate_sigma_radps", |o, v| {

@@ -9,8 +9,9 @@
 //!   pseudo-measurement on one sample in `zero_velocity_every`; the position held at zero
 //!   (it is not observable); the gravity direction at detected rest, on one sample in
 //!   `rest_gravity_every` (or the robot's quasi-static update on every sample,
-//!   [`GravityAid`]), and with it (at rest only) the gyro bias read at the same rest
-//!   ([`crate::aiding::zero_rate`], when `rest_zero_rate_sigma_radps` is set); the
+//!   [`GravityAid`]), and at the same rest the gyro bias read as the mean rate of
+//!   `rest_zero_rate_every` samples ([`crate::aiding::zero_rate`], when
+//!   `rest_zero_rate_sigma_radps` is set); the
 //!   magnetometer's heading (9D) on one reading in `magnetometer_every`, its reading turned
 //!   by the gyro's own attitude change over its lag, a magnet travelling with the sensor
 //!   taken out of it once learned ([`crate::aiding::hard_iron`], when `mag_hard_iron` is
@@ -75,12 +76,14 @@ pub struct OrientationOptions {
     /// fewer move the scores by more than they save (every 2nd, 4th, 8th: 0.583°, 0.581°,
     /// 0.586° against 0.579°, measured with the zero-velocity update on every 4th).
     pub rest_gravity_every: usize,
-    /// At the same detected rest and cadence as the gravity update ([`GravityAid::AtRest`]
-    /// only), the gyro reads its bias: a zero-rate update of one sample's rate with this 1σ,
-    /// rad/s (0: none). Not divided by √`rest_gravity_every`: a thinned update reads one
-    /// sample, not the mean of those skipped. The gyro's own white noise per sample is the
-    /// honest value: BROAD's reads 0.0015–0.0022 rad/s per axis at the trials' initial rests.
+    /// At the same detected rest as the gravity update ([`GravityAid::AtRest`] only), the
+    /// gyro reads its bias: a zero-rate update with this 1σ per sample, rad/s (0: none). The
+    /// gyro's own white noise per sample is the honest value: BROAD's reads 0.0015–0.0022
+    /// rad/s per axis at the trials' initial rests.
     pub rest_zero_rate_sigma_radps: f64,
+    /// The zero-rate update reads the mean rate of this many rest samples, its σ divided by
+    /// √n (the same information at 1/n of the updates).
+    pub rest_zero_rate_every: usize,
     /// Initial 1σ of the accelerometer bias, m/s².
     pub accel_bias_sigma_mps2: f64,
     /// Longest initial rest used for the alignment and the gyro bias, s.
@@ -144,6 +147,7 @@ impl Default for OrientationOptions {
             // 6D: off. Chosen by leave-one-trial-out cross-validation over the eight BROAD
             // trials (docs/results.md, "The gyro bias read at rest").
             rest_zero_rate_sigma_radps: 0.0,
+            rest_zero_rate_every: 8,
             accel_bias_sigma_mps2: 0.01,
             init_max_s: 1.0,
             // BROAD's IMU samples lag its reference by about 0.6 samples: chosen by
@@ -298,6 +302,9 @@ pub struct OrientationFilter {
     gyro_attitude: UnitQuaternion<f64>,
     rest_samples: usize,
     rest_run: usize,
+    /// The rates summed since the last zero-rate update, and how many.
+    rest_rate_sum: Vector3<f64>,
+    rest_rate_n: usize,
     linear_lp_mps2: f64,
     last_mag_ut: Option<Vector3<f64>>,
     /// Time since the disturbance detector last saw a reading, s (a magnetometer slower than
@@ -361,6 +368,8 @@ impl OrientationFilter {
             gyro_attitude: UnitQuaternion::identity(),
             rest_samples: (options.rest_s / period_s) as usize,
             rest_run: 0,
+            rest_rate_sum: Vector3::zeros(),
+            rest_rate_n: 0,
             linear_lp_mps2: 0.0,
             last_mag_ut: start.mag_ut,
             mag_interval_s: 0.0,
@@ -457,9 +466,20 @@ impl OrientationFilter {
                     let thin = libm::sqrt(gravity_every as f64);
                     let _ =
                         f.update_gravity_with_sigma(accel_mps2, o.rest_gravity_sigma_mps2 / thin);
-                    if o.rest_zero_rate_sigma_radps > 0.0 {
-                        let _ = f.update_zero_rate(&gyro_in, o.rest_zero_rate_sigma_radps);
+                }
+                // The rates of the rest, averaged over `rest_zero_rate_every` samples: one
+                // update reads their mean (σ/√n), at a fraction of the cost of n.
+                if o.rest_zero_rate_sigma_radps > 0.0 && self.rest_run >= self.rest_samples {
+                    self.rest_rate_sum += gyro_in;
+                    self.rest_rate_n += 1;
+                    if self.rest_rate_n >= o.rest_zero_rate_every.max(1) {
+                        let n = self.rest_rate_n as f64;
+                        let sigma = o.rest_zero_rate_sigma_radps / libm::sqrt(n);
+                        let _ = f.update_zero_rate(&(self.rest_rate_sum / n), sigma);
+                        (self.rest_rate_sum, self.rest_rate_n) = (Vector3::zeros(), 0);
                     }
+                } else {
+                    (self.rest_rate_sum, self.rest_rate_n) = (Vector3::zeros(), 0);
                 }
             }
             GravityAid::QuasiStatic => {
@@ -699,15 +719,16 @@ mod tests {
     }
 
     #[test]
-    fn the_gyro_bias_is_read_where_gravity_is_at_rest_and_never_with_the_quasi_static_update() {
+    fn the_gyro_bias_is_read_at_rest_as_the_mean_rate_of_its_samples_and_never_without_a_rest() {
         // A still, level IMU whose gyro reads 0.005 rad/s about the vertical, which the
         // start did not take out: 10 s of it.
         let dt = 1.0 / 285.7;
-        let run = |gravity: GravityAid, every: usize| {
+        let run = |gravity: GravityAid, gravity_every: usize, zero_rate_every: usize| {
             let o = OrientationOptions {
                 rest_zero_rate_sigma_radps: 0.002,
+                rest_zero_rate_every: zero_rate_every,
                 gravity,
-                rest_gravity_every: every,
+                rest_gravity_every: gravity_every,
                 ..OrientationOptions::default()
             };
             let mut f = OrientationFilter::new(&o, &start(), dt, None).unwrap();
@@ -723,22 +744,23 @@ mod tests {
                 f.eskf.x.gyro_bias_radps.z,
             )
         };
-        let (gravity, zero_rate, bias) = run(GravityAid::AtRest, 1);
+        // On every rest sample, the gravity update's samples.
+        let (gravity, every_sample, bias) = run(GravityAid::AtRest, 1, 1);
         assert!(
-            zero_rate > 2700 && zero_rate == gravity,
-            "{zero_rate} {gravity}"
+            every_sample > 2700 && every_sample == gravity,
+            "{every_sample} {gravity}"
         );
         assert!((bias - 0.005).abs() < 1e-4, "{bias}");
-        // Thinned with the gravity update, on the same samples.
-        let (gravity, zero_rate, bias) = run(GravityAid::AtRest, 4);
-        assert!(
-            zero_rate > 650 && zero_rate == gravity,
-            "{zero_rate} {gravity}"
-        );
-        assert!((bias - 0.005).abs() < 1e-4, "{bias}");
+        // The mean of eight: an eighth of the updates, whatever the gravity update's cadence,
+        // and the same bias learned.
+        for gravity_every in [1, 4] {
+            let (_, eighth, bias) = run(GravityAid::AtRest, gravity_every, 8);
+            assert_eq!(eighth, every_sample / 8, "gravity every {gravity_every}");
+            assert!((bias - 0.005).abs() < 1e-4, "{bias}");
+        }
         // The robot's quasi-static update has no rest to read the bias at.
-        let (_, zero_rate, bias) = run(GravityAid::QuasiStatic, 1);
-        assert_eq!(zero_rate, 0);
+        let (_, none, bias) = run(GravityAid::QuasiStatic, 1, 8);
+        assert_eq!(none, 0);
         assert!(bias.abs() < 1e-3, "{bias}");
     }
 
