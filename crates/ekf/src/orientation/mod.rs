@@ -71,10 +71,10 @@ pub struct OrientationOptions {
     pub gravity: GravityAid,
     /// Gravity update noise at rest, m/s² (1σ).
     pub rest_gravity_sigma_mps2: f64,
-    /// The gravity update at rest on one sample in this many, its σ divided by √n (as
-    /// `zero_velocity_every`; with [`GravityAid::AtRest`] only). 1: on every sample at rest;
-    /// fewer move the scores by more than they save (every 2nd, 4th, 8th: 0.583°, 0.581°,
-    /// 0.586° against 0.579°, measured with the zero-velocity update on every 4th).
+    /// The gravity update at rest reads the mean specific force of this many rest samples,
+    /// its σ divided by √n ([`GravityAid::AtRest`] only; 1: every sample). (Until
+    /// 2026-12-25 it read one sample in n with σ/√n, claiming the information of the n it
+    /// skipped: every 2nd, 4th, 8th then scored 0.583°, 0.581°, 0.586° against 0.579°.)
     pub rest_gravity_every: usize,
     /// At the same detected rest as the gravity update ([`GravityAid::AtRest`] only), the
     /// gyro reads its bias: a zero-rate update with this 1σ per sample, rad/s (0: none). The
@@ -302,6 +302,9 @@ pub struct OrientationFilter {
     gyro_attitude: UnitQuaternion<f64>,
     rest_samples: usize,
     rest_run: usize,
+    /// The specific force summed since the last gravity update at rest, and how many.
+    rest_accel_sum: Vector3<f64>,
+    rest_accel_n: usize,
     /// The rates summed since the last zero-rate update, and how many.
     rest_rate_sum: Vector3<f64>,
     rest_rate_n: usize,
@@ -368,6 +371,8 @@ impl OrientationFilter {
             gyro_attitude: UnitQuaternion::identity(),
             rest_samples: (options.rest_s / period_s) as usize,
             rest_run: 0,
+            rest_accel_sum: Vector3::zeros(),
+            rest_accel_n: 0,
             rest_rate_sum: Vector3::zeros(),
             rest_rate_n: 0,
             linear_lp_mps2: 0.0,
@@ -462,10 +467,19 @@ impl OrientationFilter {
         let gravity_every = o.rest_gravity_every.max(1);
         match o.gravity {
             GravityAid::AtRest => {
-                if self.rest_run >= self.rest_samples && k % gravity_every == 0 {
-                    let thin = libm::sqrt(gravity_every as f64);
-                    let _ =
-                        f.update_gravity_with_sigma(accel_mps2, o.rest_gravity_sigma_mps2 / thin);
+                // The specific force of the rest, averaged over `rest_gravity_every` samples:
+                // one update reads the mean (σ/√n).
+                if self.rest_run >= self.rest_samples {
+                    self.rest_accel_sum += accel_mps2;
+                    self.rest_accel_n += 1;
+                    if self.rest_accel_n >= gravity_every {
+                        let n = self.rest_accel_n as f64;
+                        let sigma = o.rest_gravity_sigma_mps2 / libm::sqrt(n);
+                        let _ = f.update_gravity_with_sigma(&(self.rest_accel_sum / n), sigma);
+                        (self.rest_accel_sum, self.rest_accel_n) = (Vector3::zeros(), 0);
+                    }
+                } else {
+                    (self.rest_accel_sum, self.rest_accel_n) = (Vector3::zeros(), 0);
                 }
                 // The rates of the rest, averaged over `rest_zero_rate_every` samples: one
                 // update reads their mean (σ/√n), at a fraction of the cost of n.
