@@ -413,8 +413,8 @@ mod trial_tests {
     const TRIAL_02_INCLINATION_BOUND_DEG: f64 = 0.5;
 
     /// The largest ratio of the 9D heading RMSE on trial 04's excerpt with the gyro bias read
-    /// at rest to the one without it (measured 1.001° against 1.302°, 0.77×, 2026-12-25, with
-    /// the IMU's delay; 0.977° against 1.280° before it).
+    /// at rest to the one without it (measured 1.004° against 1.302°, 0.77×, 2026-12-25, with
+    /// the IMU's delay and the mean of eight rest samples; 0.977° against 1.280° before).
     const HEADING_WITH_TO_WITHOUT_MAX: f64 = 0.85;
 
     #[test]

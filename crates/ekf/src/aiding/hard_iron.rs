@@ -12,7 +12,9 @@
 //!   `min_offset_ut` (a magnet, not what a field that differs from place to place fits). The
 //!   heading update then reads m − b ([`crate::orientation`]).
 //! - The attitude's own error enters as reading noise (`noise_ut` covers it: 1° of a 45 µT
-//!   field is 0.8 µT). Pure math, `no_std`, no clock.
+//!   field is 0.8 µT). Every reading given is learned from, a disturbed one too (the
+//!   disturbance detector judges the reading with the offset taken out, so it comes after).
+//!   Forgetting stops once P reaches the prior. Pure math, `no_std`, no clock.
 
 use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
@@ -83,7 +85,11 @@ impl HardIron {
             self.x.fixed_rows_mut::<3>(0).copy_from(&f0);
             self.started = true;
         }
-        if dt_s > 0.0 && self.params.forget_s > 0.0 {
+        // Forgetting inflates P, also in the directions a still or level sensor cannot
+        // see: it stops at the prior, so a long stillness neither overflows P nor leaves it
+        // more uncertain than at the start.
+        let prior = self.params.prior_sigma_ut * self.params.prior_sigma_ut;
+        if dt_s > 0.0 && self.params.forget_s > 0.0 && self.p.diagonal().max() < prior {
             self.p *= libm::exp(dt_s / self.params.forget_s);
         }
         let mut h = SMatrix::<f64, 3, 6>::zeros();
@@ -128,7 +134,11 @@ mod tests {
         let field = Vector3::new(0.0, 15.0, -42.0);
         let magnet = Vector3::new(60.0, -25.0, 40.0);
         let mut noise = uniform(9);
-        let mut cal = HardIron::new(HardIronParams::default());
+        // No floor on the offset's size: what is tested is the σ criterion.
+        let mut cal = HardIron::new(HardIronParams {
+            min_offset_ut: 0.0,
+            ..HardIronParams::default()
+        });
         let dt = 0.01;
         // Still for 2 s: the offset cannot be told from the field yet.
         for _ in 0..200 {
@@ -148,6 +158,12 @@ mod tests {
         let b = cal.offset().expect("known after turning");
         assert!((b - magnet).amax() < 0.3, "{b:?} against {magnet:?}");
         assert!((cal.field_world_ut() - field).amax() < 0.3);
+        // Ten minutes still after it: the forgetting stops at the prior, P stays finite.
+        for _ in 0..60_000 {
+            cal.step(&(q.inverse() * field + magnet), &q, dt);
+        }
+        assert!(cal.p.iter().all(|v| v.is_finite()));
+        assert!(cal.p.diagonal().max() < 1.01 * 100.0 * 100.0 * libm::exp(dt / 60.0));
         // A reading that is not finite changes nothing.
         let before = cal.clone();
         cal.step(&Vector3::new(f64::NAN, 0.0, 0.0), &q, dt);

@@ -7,8 +7,8 @@
 //!   the gyro scale stage corrects, [`crate::gyro_scale`], with the velocity noise grown by
 //!   the linear acceleration: both options of the filter itself); a loose zero-velocity
 //!   pseudo-measurement on one sample in `zero_velocity_every`; the position held at zero
-//!   (it is not observable); the gravity direction at detected rest, on one sample in
-//!   `rest_gravity_every` (or the robot's quasi-static update on every sample,
+//!   (it is not observable); the gravity direction at detected rest, the mean specific
+//!   force of `rest_gravity_every` samples (or the robot's quasi-static update on every sample,
 //!   [`GravityAid`]), and at the same rest the gyro bias read as the mean rate of
 //!   `rest_zero_rate_every` samples ([`crate::aiding::zero_rate`], when
 //!   `rest_zero_rate_sigma_radps` is set); the
@@ -297,6 +297,8 @@ pub struct OrientationFilter {
     /// Whether the hard-iron offset has been known once (the disturbance detector then took
     /// the field learned with it as its reference).
     hard_iron_known: bool,
+    /// Time since the hard-iron estimate last took a reading, s (repeats are not given it).
+    hard_iron_dt_s: f64,
     mag_lag: usize,
     recent: AttitudeRing,
     gyro_attitude: UnitQuaternion<f64>,
@@ -366,6 +368,7 @@ impl OrientationFilter {
             disturbance,
             hard_iron: options.mag_hard_iron.map(HardIron::new),
             hard_iron_known: false,
+            hard_iron_dt_s: 0.0,
             mag_lag,
             recent: AttitudeRing::new(mag_lag + 1),
             gyro_attitude: UnitQuaternion::identity(),
@@ -535,9 +538,10 @@ impl OrientationFilter {
                 Some(cal) => {
                     // A repeat is older than the lag says: it would pair a reading with the
                     // wrong attitude.
+                    self.hard_iron_dt_s += interval_s;
                     if fresh {
                         let then = turn.map_or(f.x.world_from_body, |t| f.x.world_from_body * t);
-                        cal.step(mag_ut, &then, interval_s);
+                        cal.step(mag_ut, &then, core::mem::take(&mut self.hard_iron_dt_s));
                     }
                     match cal.offset() {
                         Some(b) => {
