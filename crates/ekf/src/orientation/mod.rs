@@ -285,6 +285,38 @@ impl AttitudeRing {
     }
 }
 
+/// A sum of samples taken while a rest lasts, handed over as their mean every `n`.
+#[derive(Debug, Clone, Copy, Default)]
+struct RestMean {
+    sum: Vector3<f64>,
+    n: usize,
+}
+
+impl RestMean {
+    /// Adds `v` while `resting` (a stretch that is not rest starts the sum over); at the
+    /// `every`-th sample, the mean and how many it is of, and the sum starts over.
+    fn take_mean(
+        &mut self,
+        resting: bool,
+        v: &Vector3<f64>,
+        every: usize,
+    ) -> Option<(Vector3<f64>, f64)> {
+        if !resting {
+            *self = Self::default();
+            return None;
+        }
+        self.sum += v;
+        self.n += 1;
+        if self.n < every {
+            return None;
+        }
+        let n = self.n as f64;
+        let mean = self.sum / n;
+        *self = Self::default();
+        Some((mean, n))
+    }
+}
+
 /// The orientation filter: the 15-state filter and its aiding's state.
 #[derive(Debug, Clone)]
 pub struct OrientationFilter {
@@ -304,12 +336,10 @@ pub struct OrientationFilter {
     gyro_attitude: UnitQuaternion<f64>,
     rest_samples: usize,
     rest_run: usize,
-    /// The specific force summed since the last gravity update at rest, and how many.
-    rest_accel_sum: Vector3<f64>,
-    rest_accel_n: usize,
-    /// The rates summed since the last zero-rate update, and how many.
-    rest_rate_sum: Vector3<f64>,
-    rest_rate_n: usize,
+    /// The specific force since the last gravity update at rest.
+    rest_accel: RestMean,
+    /// The rates since the last zero-rate update.
+    rest_rate: RestMean,
     linear_lp_mps2: f64,
     last_mag_ut: Option<Vector3<f64>>,
     /// Time since the disturbance detector last saw a reading, s (a magnetometer slower than
@@ -374,10 +404,8 @@ impl OrientationFilter {
             gyro_attitude: UnitQuaternion::identity(),
             rest_samples: (options.rest_s / period_s) as usize,
             rest_run: 0,
-            rest_accel_sum: Vector3::zeros(),
-            rest_accel_n: 0,
-            rest_rate_sum: Vector3::zeros(),
-            rest_rate_n: 0,
+            rest_accel: RestMean::default(),
+            rest_rate: RestMean::default(),
             linear_lp_mps2: 0.0,
             last_mag_ut: start.mag_ut,
             mag_interval_s: 0.0,
@@ -470,33 +498,21 @@ impl OrientationFilter {
         let gravity_every = o.rest_gravity_every.max(1);
         match o.gravity {
             GravityAid::AtRest => {
-                // The specific force of the rest, averaged over `rest_gravity_every` samples:
-                // one update reads the mean (σ/√n).
-                if self.rest_run >= self.rest_samples {
-                    self.rest_accel_sum += accel_mps2;
-                    self.rest_accel_n += 1;
-                    if self.rest_accel_n >= gravity_every {
-                        let n = self.rest_accel_n as f64;
-                        let sigma = o.rest_gravity_sigma_mps2 / libm::sqrt(n);
-                        let _ = f.update_gravity_with_sigma(&(self.rest_accel_sum / n), sigma);
-                        (self.rest_accel_sum, self.rest_accel_n) = (Vector3::zeros(), 0);
-                    }
-                } else {
-                    (self.rest_accel_sum, self.rest_accel_n) = (Vector3::zeros(), 0);
+                // The rest's specific force and rates, each averaged over its own count of
+                // samples: one update reads the mean (σ/√n), at a fraction of the cost of n.
+                let at_rest = self.rest_run >= self.rest_samples;
+                if let Some((accel, n)) =
+                    self.rest_accel
+                        .take_mean(at_rest, accel_mps2, gravity_every)
+                {
+                    let sigma = o.rest_gravity_sigma_mps2 / libm::sqrt(n);
+                    let _ = f.update_gravity_with_sigma(&accel, sigma);
                 }
-                // The rates of the rest, averaged over `rest_zero_rate_every` samples: one
-                // update reads their mean (σ/√n), at a fraction of the cost of n.
-                if o.rest_zero_rate_sigma_radps > 0.0 && self.rest_run >= self.rest_samples {
-                    self.rest_rate_sum += gyro_in;
-                    self.rest_rate_n += 1;
-                    if self.rest_rate_n >= o.rest_zero_rate_every.max(1) {
-                        let n = self.rest_rate_n as f64;
-                        let sigma = o.rest_zero_rate_sigma_radps / libm::sqrt(n);
-                        let _ = f.update_zero_rate(&(self.rest_rate_sum / n), sigma);
-                        (self.rest_rate_sum, self.rest_rate_n) = (Vector3::zeros(), 0);
-                    }
-                } else {
-                    (self.rest_rate_sum, self.rest_rate_n) = (Vector3::zeros(), 0);
+                let zero_rate = o.rest_zero_rate_sigma_radps > 0.0 && at_rest;
+                let every = o.rest_zero_rate_every.max(1);
+                if let Some((rate, n)) = self.rest_rate.take_mean(zero_rate, &gyro_in, every) {
+                    let sigma = o.rest_zero_rate_sigma_radps / libm::sqrt(n);
+                    let _ = f.update_zero_rate(&rate, sigma);
                 }
             }
             GravityAid::QuasiStatic => {
